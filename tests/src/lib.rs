@@ -1,0 +1,1 @@
+//! Integration tests that spawn the real binaries live in tests/tests/.
