@@ -1,6 +1,28 @@
 //! vservo servo math: the blocks of the paper "A New Image-Based Visual Servoing Method with
-//! Rotational Compensation" as a pure library (no IPC, no I/O).
+//! Rotational Compensation" as a pure library (no IPC, no I/O, no heap in a control step).
+//!
+//! - [`interaction`]: eq 3, 5, 8, 10 and the least-squares solves.
+//! - [`law`]: traditional (eq 6) and rotational compensation (eq 6, 7, 9).
+//! - [`monitor`]: eq 11, 12.
+//! - [`depth`]: eq 4 and its exact least-squares form.
+//! - [`convergence`], [`servo`] (one control step), [`sim`] (in-process closed loop).
+//! - [`camera`] (eq 1, 13, 14), [`handeye`] (eq 15, 16), [`pose`] (SE(3) increments).
 
 pub mod camera;
+pub mod convergence;
+pub mod depth;
+pub mod error;
+pub mod features;
 pub mod handeye;
+pub mod interaction;
+pub mod law;
+pub mod monitor;
 pub mod pose;
+pub mod servo;
+
+pub use error::ServoError;
+pub use features::{Depths, Features, MAX_POINTS};
+pub use law::{InteractionChoice, Law, LawInput, LawKind, TranslationTerm};
+pub use monitor::{Monitor, Norm};
+pub use pose::Increment;
+pub use servo::{Servo, ServoConfig, Step};

@@ -1,0 +1,178 @@
+//! Fixed-capacity point-feature sets in normalized image coordinates, and their depths.
+
+use nalgebra::Vector2;
+
+use crate::error::ServoError;
+
+/// Largest number of points a feature set holds (the stack capacity of every matrix).
+pub const MAX_POINTS: usize = 16;
+/// Rows of a stacked interaction matrix at capacity.
+pub const MAX_ROWS: usize = 2 * MAX_POINTS;
+/// Fewest points the laws accept: four coplanar points, no three collinear (paper § III-D).
+pub const MIN_POINTS: usize = 4;
+/// Below this sine of the angle between two sides, three points count as collinear.
+pub const COLLINEAR_SINE: f64 = 1e-3;
+
+/// Up to [`MAX_POINTS`] points `(x, y)` in normalized image coordinates (eq 1), on the stack.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Features {
+    len: usize,
+    xy: [Vector2<f64>; MAX_POINTS],
+}
+
+impl Features {
+    /// Builds a set from `[x, y]` pairs; refuses more than the capacity and non-finite values.
+    pub fn from_slice(points: &[[f64; 2]]) -> Result<Self, ServoError> {
+        Self::from_iter_checked("features", points.iter().map(|p| Vector2::new(p[0], p[1])))
+    }
+
+    /// Builds a set from points; `what` names the set in errors.
+    pub fn from_iter_checked(
+        what: &'static str,
+        points: impl IntoIterator<Item = Vector2<f64>>,
+    ) -> Result<Self, ServoError> {
+        let mut out = Self { len: 0, xy: [Vector2::zeros(); MAX_POINTS] };
+        for (i, p) in points.into_iter().enumerate() {
+            if i >= MAX_POINTS {
+                return Err(ServoError::TooManyPoints { n: i + 1, max: MAX_POINTS });
+            }
+            if !(p.x.is_finite() && p.y.is_finite()) {
+                return Err(ServoError::NonFinite { what, index: i });
+            }
+            out.xy[i] = p;
+            out.len = i + 1;
+        }
+        Ok(out)
+    }
+
+    #[inline]
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    #[inline]
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    #[inline]
+    pub fn points(&self) -> &[Vector2<f64>] {
+        &self.xy[..self.len]
+    }
+
+    /// Checks what the laws need of a set: enough points and, for four, no three collinear
+    /// (with more points the interaction matrix's conditioning is the test).
+    pub fn check_geometry(&self) -> Result<(), ServoError> {
+        if self.len < MIN_POINTS {
+            return Err(ServoError::TooFewPoints { n: self.len, min: MIN_POINTS });
+        }
+        if self.len == 4 {
+            const TRIPLES: [[usize; 3]; 4] = [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]];
+            for [i, j, k] in TRIPLES {
+                let sine = triangle_sine(self.xy[i], self.xy[j], self.xy[k]);
+                if sine < COLLINEAR_SINE {
+                    return Err(ServoError::Collinear { i, j, k, sine });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The largest `|x_i − x_i*|` or `|y_i − y_i*|` (the paper's convergence measure).
+    pub fn max_abs_error(&self, desired: &Features) -> f64 {
+        self.points()
+            .iter()
+            .zip(desired.points())
+            .map(|(s, d)| (s.x - d.x).abs().max((s.y - d.y).abs()))
+            .fold(0.0, f64::max)
+    }
+}
+
+/// The smallest sine of the triangle's angles, scale-free: 0 for collinear points.
+fn triangle_sine(a: Vector2<f64>, b: Vector2<f64>, c: Vector2<f64>) -> f64 {
+    let (ab, ac, bc) = (b - a, c - a, c - b);
+    let cross2 = (ab.x * ac.y - ab.y * ac.x).abs();
+    let longest = ab.norm_squared().max(ac.norm_squared()).max(bc.norm_squared());
+    if longest == 0.0 { 0.0 } else { cross2 / longest }
+}
+
+/// One depth per feature point (m, in the camera frame), on the stack.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Depths {
+    len: usize,
+    z: [f64; MAX_POINTS],
+}
+
+impl Depths {
+    /// Builds depths; refuses more than the capacity, non-finite and non-positive values.
+    pub fn from_slice(what: &'static str, z: &[f64]) -> Result<Self, ServoError> {
+        if z.len() > MAX_POINTS {
+            return Err(ServoError::TooManyPoints { n: z.len(), max: MAX_POINTS });
+        }
+        let mut out = Self { len: z.len(), z: [0.0; MAX_POINTS] };
+        for (i, &v) in z.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(ServoError::NonFinite { what, index: i });
+            }
+            if v <= 0.0 {
+                return Err(ServoError::NonPositiveDepth { what, index: i, value: v });
+            }
+            out.z[i] = v;
+        }
+        Ok(out)
+    }
+
+    /// The same depth for `n` points.
+    pub fn constant(what: &'static str, n: usize, z: f64) -> Result<Self, ServoError> {
+        let buf = [z; MAX_POINTS];
+        Self::from_slice(what, buf.get(..n).ok_or(ServoError::TooManyPoints { n, max: MAX_POINTS })?)
+    }
+
+    #[inline]
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    #[inline]
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    #[inline]
+    pub fn as_slice(&self) -> &[f64] {
+        &self.z[..self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn capacity_and_finiteness_are_enforced() {
+        let many = [[0.0, 0.0]; MAX_POINTS + 1];
+        assert!(matches!(Features::from_slice(&many), Err(ServoError::TooManyPoints { .. })));
+        assert!(matches!(
+            Features::from_slice(&[[0.0, f64::NAN]]),
+            Err(ServoError::NonFinite { index: 0, .. })
+        ));
+        assert!(matches!(
+            Depths::from_slice("depths", &[1.0, 0.0]),
+            Err(ServoError::NonPositiveDepth { index: 1, .. })
+        ));
+        assert!(matches!(
+            Depths::from_slice("depths", &[f64::INFINITY]),
+            Err(ServoError::NonFinite { .. })
+        ));
+    }
+
+    #[test]
+    fn collinear_triples_are_refused() {
+        let f = Features::from_slice(&[[0.0, 0.0], [0.1, 0.1], [0.2, 0.2], [0.0, 0.3]]).unwrap();
+        assert!(matches!(f.check_geometry(), Err(ServoError::Collinear { i: 0, j: 1, k: 2, .. })));
+        let ok = Features::from_slice(&[[-0.3, -0.2], [0.3, -0.2], [0.3, 0.2], [-0.3, 0.2]]);
+        assert!(ok.unwrap().check_geometry().is_ok());
+        let three = Features::from_slice(&[[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]).unwrap();
+        assert!(matches!(three.check_geometry(), Err(ServoError::TooFewPoints { n: 3, .. })));
+    }
+}

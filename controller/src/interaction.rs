@@ -1,0 +1,247 @@
+//! Interaction matrices of point features: one point (eq 3), n points (eq 5), and its
+//! translational (eq 10) and rotational (eq 8) parts, plus the least-squares solves
+//! (`L⁺ e`) the laws need.
+//!
+//! Matrices are stored at capacity ([`MAX_ROWS`] rows, on the stack); rows past `2n` stay zero,
+//! which leaves `LᵀL`, `Lᵀe` and so the pseudo-inverse solution unchanged.
+
+use nalgebra::{Matrix2x6, SMatrix, SVector, Vector3, Vector6};
+
+use crate::error::ServoError;
+use crate::features::{Depths, Features, MAX_ROWS};
+
+pub type Stacked = SMatrix<f64, MAX_ROWS, 6>;
+pub type ErrorVector = SVector<f64, MAX_ROWS>;
+
+/// Interaction matrix of one point (eq 3): `[ẋ, ẏ]ᵀ = L_p1 [v; ω]`.
+#[inline]
+pub fn point(x: f64, y: f64, z: f64) -> Matrix2x6<f64> {
+    let iz = 1.0 / z;
+    Matrix2x6::new(
+        -iz,
+        0.0,
+        x * iz,
+        x * y,
+        -(1.0 + x * x),
+        y,
+        0.0,
+        -iz,
+        y * iz,
+        1.0 + y * y,
+        -x * y,
+        -x,
+    )
+}
+
+/// The stacked interaction matrix of `n` points (eq 5).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Interaction {
+    l: Stacked,
+    n: usize,
+}
+
+impl Interaction {
+    /// Stacks eq 3 for every point. The sizes must already agree (checked by the law).
+    pub fn new(features: &Features, depths: &Depths) -> Self {
+        let mut l = Stacked::zeros();
+        for (i, (p, &z)) in features.points().iter().zip(depths.as_slice()).enumerate() {
+            l.fixed_view_mut::<2, 6>(2 * i, 0).copy_from(&point(p.x, p.y, z));
+        }
+        Self { l, n: features.len() }
+    }
+
+    /// `(a + b) / 2`, the "mean" interaction matrix of ViSP's vpServo.
+    pub fn mean(a: &Self, b: &Self) -> Self {
+        Self { l: (a.l + b.l) * 0.5, n: a.n }
+    }
+
+    #[inline]
+    pub fn points(&self) -> usize {
+        self.n
+    }
+
+    /// The full `MAX_ROWS × 6` matrix (rows past `2n` are zero).
+    #[inline]
+    pub fn matrix(&self) -> &Stacked {
+        &self.l
+    }
+
+    /// `L_vn`, the translational columns (eq 10).
+    #[inline]
+    pub fn translational(&self) -> SMatrix<f64, MAX_ROWS, 3> {
+        self.l.fixed_columns::<3>(0).into_owned()
+    }
+
+    /// `L_wn`, the rotational columns (eq 8).
+    #[inline]
+    pub fn rotational(&self) -> SMatrix<f64, MAX_ROWS, 3> {
+        self.l.fixed_columns::<3>(3).into_owned()
+    }
+
+    /// Minimum-norm least-squares solution `L⁺ e` and the condition number of `L`.
+    pub fn solve(&self, e: &ErrorVector, max_condition: f64) -> Result<Solved<6>, ServoError> {
+        solve_normal6(&self.l, self.n, e, max_condition, "full (eq 5)")
+    }
+
+    /// `L_vn⁺ b` and the condition number of `L_vn`.
+    pub fn solve_translational(
+        &self,
+        b: &ErrorVector,
+        max_condition: f64,
+    ) -> Result<Solved<3>, ServoError> {
+        solve_normal3(&self.translational(), self.n, b, max_condition, "translational (eq 10)")
+    }
+
+    /// `L_wn ω` (eq 7): the feature motion a rotation alone causes.
+    #[inline]
+    pub fn rotational_motion(&self, w: &Vector3<f64>) -> ErrorVector {
+        self.l.fixed_columns::<3>(3) * w
+    }
+
+    /// `L [v; ω]` (eq 5).
+    #[inline]
+    pub fn feature_motion(&self, twist: &Vector6<f64>) -> ErrorVector {
+        self.l * twist
+    }
+}
+
+/// A least-squares solution with the condition number of the matrix it came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Solved<const C: usize> {
+    pub x: SVector<f64, C>,
+    pub condition: f64,
+}
+
+/// Solves `min ‖A x − b‖` through the eigen-decomposition of `AᵀA` (C × C, C ≤ 6), which gives
+/// the condition number (`√(λmax/λmin)`) on the way. Only the first `2n` rows are touched.
+/// The bound on the condition number keeps the squared conditioning of the normal equations
+/// far from double precision's limit (1e6 → 1e12).
+macro_rules! solve_normal {
+    ($name:ident, $c:literal) => {
+        fn $name(
+            a: &SMatrix<f64, MAX_ROWS, $c>,
+            n: usize,
+            b: &ErrorVector,
+            max_condition: f64,
+            which: &'static str,
+        ) -> Result<Solved<$c>, ServoError> {
+            let rows = 2 * n;
+            let a_used = a.rows(0, rows);
+            let g: SMatrix<f64, $c, $c> = a_used.tr_mul(&a_used);
+            let atb: SVector<f64, $c> = a_used.tr_mul(&b.rows(0, rows));
+            if !g.iter().chain(atb.iter()).all(|v| v.is_finite()) {
+                return Err(ServoError::RankDeficient { which });
+            }
+            let eig = g.symmetric_eigen();
+            let (mut lo, mut hi) = (f64::INFINITY, 0.0_f64);
+            for &ev in eig.eigenvalues.iter() {
+                lo = lo.min(ev);
+                hi = hi.max(ev);
+            }
+            if hi <= 0.0 || lo <= hi * 1e3 * f64::EPSILON {
+                return Err(ServoError::RankDeficient { which });
+            }
+            let condition = (hi / lo).sqrt();
+            if condition > max_condition {
+                return Err(ServoError::IllConditioned { which, condition, max: max_condition });
+            }
+            // x = V Λ⁻¹ Vᵀ Aᵀb
+            let mut y = eig.eigenvectors.tr_mul(&atb);
+            for (yi, &ev) in y.iter_mut().zip(eig.eigenvalues.iter()) {
+                *yi /= ev;
+            }
+            Ok(Solved { x: eig.eigenvectors * y, condition })
+        }
+    };
+}
+solve_normal!(solve_normal6, 6);
+solve_normal!(solve_normal3, 3);
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{DMatrix, DVector, Point3};
+
+    use super::*;
+    use crate::pose::Increment;
+
+    fn rectangle() -> (Features, Depths) {
+        let f = Features::from_slice(&[[-0.34, -0.18], [0.33, -0.19], [0.34, 0.22], [-0.34, 0.23]])
+            .unwrap();
+        let z = Depths::from_slice("depths", &[0.61, 0.58, 0.63, 0.66]).unwrap();
+        (f, z)
+    }
+
+    /// Eq 3 against finite differences of the pinhole projection under a small camera twist.
+    #[test]
+    fn eq3_matches_finite_differences() {
+        let p = Point3::new(0.12, -0.07, 0.8);
+        let (x, y) = (p.x / p.z, p.y / p.z);
+        let l = point(x, y, p.z);
+        let h = 1e-6;
+        for axis in 0..6 {
+            let mut twist = [0.0; 6];
+            twist[axis] = h;
+            let inc = Increment::new(
+                Vector3::new(twist[0], twist[1], twist[2]),
+                Vector3::new(twist[3], twist[4], twist[5]),
+            );
+            let fwd = inc.exp().inverse_transform_point(&p);
+            let bwd = inc.scaled(-1.0).exp().inverse_transform_point(&p);
+            let dx = (fwd.x / fwd.z - bwd.x / bwd.z) / (2.0 * h);
+            let dy = (fwd.y / fwd.z - bwd.y / bwd.z) / (2.0 * h);
+            assert!((dx - l[(0, axis)]).abs() < 1e-7, "axis {axis}: {dx} vs {}", l[(0, axis)]);
+            assert!((dy - l[(1, axis)]).abs() < 1e-7, "axis {axis}: {dy} vs {}", l[(1, axis)]);
+        }
+    }
+
+    #[test]
+    fn stacked_parts_are_eq8_and_eq10() {
+        let (f, z) = rectangle();
+        let l = Interaction::new(&f, &z);
+        for (i, (p, &zi)) in f.points().iter().zip(z.as_slice()).enumerate() {
+            let lv = l.translational();
+            let lw = l.rotational();
+            assert_eq!(lv[(2 * i, 0)], -1.0 / zi);
+            assert_eq!(lv[(2 * i + 1, 2)], p.y / zi);
+            assert_eq!(lw[(2 * i, 1)], -(1.0 + p.x * p.x));
+            assert_eq!(lw[(2 * i + 1, 2)], -p.x);
+        }
+        assert!(l.matrix().rows(8, MAX_ROWS - 8).iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn solve_matches_svd_pseudo_inverse() {
+        let (f, z) = rectangle();
+        let l = Interaction::new(&f, &z);
+        let mut e = ErrorVector::zeros();
+        for (i, v) in [0.01, -0.02, 0.03, 0.015, -0.01, 0.02, 0.005, -0.03].iter().enumerate() {
+            e[i] = *v;
+        }
+        let got = l.solve(&e, 1e6).unwrap();
+        let dl = DMatrix::from_fn(8, 6, |r, c| l.matrix()[(r, c)]);
+        let de = DVector::from_fn(8, |r, _| e[r]);
+        let want = dl.clone().pseudo_inverse(1e-12).unwrap() * de;
+        for k in 0..6 {
+            assert!((got.x[k] - want[k]).abs() < 1e-12, "{k}: {} vs {}", got.x[k], want[k]);
+        }
+        let sv = dl.singular_values();
+        let cond = sv.max() / sv.min();
+        assert!((got.condition - cond).abs() / cond < 1e-8);
+    }
+
+    #[test]
+    fn degenerate_matrices_are_refused() {
+        // All four points identical: rank 2.
+        let f = Features::from_slice(&[[0.1, 0.1]; 4]).unwrap();
+        let z = Depths::constant("depths", 4, 1.0).unwrap();
+        let l = Interaction::new(&f, &z);
+        let err = l.solve(&ErrorVector::zeros(), 1e6).unwrap_err();
+        assert!(matches!(
+            err,
+            ServoError::RankDeficient { .. } | ServoError::IllConditioned { .. }
+        ));
+        let (f, z) = rectangle();
+        let err = Interaction::new(&f, &z).solve(&ErrorVector::zeros(), 1.5).unwrap_err();
+        assert!(matches!(err, ServoError::IllConditioned { .. }));
+    }
+}

@@ -1,0 +1,196 @@
+//! The control laws: traditional IBVS (eq 6) and rotational compensation (eq 6, 7, 9).
+//!
+//! Every law is linear in the gain λ, so a law computes its command for λ = 1 (a
+//! [`UnitCommand`]) and the monitor scales it: "recomputing with λ = λ_pd/k" (eq 12) is then
+//! exact and cannot change the command's direction.
+
+use nalgebra::{Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use crate::error::ServoError;
+use crate::features::{Depths, Features};
+use crate::interaction::{ErrorVector, Interaction};
+use crate::pose::Increment;
+
+/// Which control law.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LawKind {
+    /// Eq 6: `[v; ω] = −λ L⁺ e`.
+    Traditional,
+    /// The paper's law: ω from eq 6, `v = v_cap + v_caw` with `v_caw = −L_vn⁺ L_wn ω` (eq 9).
+    #[default]
+    RotationalCompensation,
+}
+
+/// What `v_cap` is in the rotational-compensation law.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TranslationTerm {
+    /// The translational part of the full 6-DOF solution of eq 6 (the paper read literally).
+    #[default]
+    Full,
+    /// `v_cap = −λ L_vn⁺ e`, the first term of the derivation after eq 10.
+    TranslationOnly,
+}
+
+/// Which interaction matrix a law uses (as ViSP's vpServo offers).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InteractionChoice {
+    /// `L(s, z)` at the current features and depths (the paper's).
+    #[default]
+    Current,
+    /// `L(s*, z*)` at the desired features and depths.
+    Desired,
+    /// `(L(s, z) + L(s*, z*)) / 2`.
+    Mean,
+}
+
+impl InteractionChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Current => "current",
+            Self::Desired => "desired",
+            Self::Mean => "mean",
+        }
+    }
+}
+
+/// A law with its parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Law {
+    pub kind: LawKind,
+    pub translation_term: TranslationTerm,
+    pub interaction: InteractionChoice,
+    /// Condition-number bound above which the interaction matrix is refused.
+    pub max_condition: f64,
+}
+
+/// Default bound on the interaction matrix's condition number. A well-spread 4-point pattern
+/// sits near 10–100; 1e4 refuses near-degenerate geometry long before the numbers fail.
+pub const DEFAULT_MAX_CONDITION: f64 = 1e4;
+
+impl Default for Law {
+    fn default() -> Self {
+        Self {
+            kind: LawKind::default(),
+            translation_term: TranslationTerm::default(),
+            interaction: InteractionChoice::default(),
+            max_condition: DEFAULT_MAX_CONDITION,
+        }
+    }
+}
+
+/// The law's command for λ = 1: the per-step camera increment is `λ · per_unit_gain`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UnitCommand {
+    pub per_unit_gain: Increment,
+    /// Condition number of the interaction matrix used.
+    pub condition: f64,
+}
+
+/// What a law needs for one step. `desired_depths` is needed by the `desired` and `mean`
+/// interaction matrices only.
+#[derive(Debug, Clone, Copy)]
+pub struct LawInput<'a> {
+    pub features: &'a Features,
+    pub desired: &'a Features,
+    pub depths: &'a Depths,
+    pub desired_depths: Option<&'a Depths>,
+}
+
+impl LawInput<'_> {
+    /// Checks sizes and geometry: bad input gives an error, never a command.
+    pub fn validate(&self, interaction: InteractionChoice) -> Result<(), ServoError> {
+        let n = self.features.len();
+        self.features.check_geometry()?;
+        if self.desired.len() != n {
+            return Err(ServoError::SizeMismatch {
+                what: "desired",
+                got: self.desired.len(),
+                expected: n,
+            });
+        }
+        if self.depths.len() != n {
+            return Err(ServoError::SizeMismatch {
+                what: "depths",
+                got: self.depths.len(),
+                expected: n,
+            });
+        }
+        if interaction != InteractionChoice::Current {
+            let Some(dz) = self.desired_depths else {
+                return Err(ServoError::MissingDesiredDepths { interaction: interaction.name() });
+            };
+            if dz.len() != n {
+                return Err(ServoError::SizeMismatch {
+                    what: "desired_depths",
+                    got: dz.len(),
+                    expected: n,
+                });
+            }
+            self.desired.check_geometry()?;
+        }
+        Ok(())
+    }
+
+    /// `e = s − s*`, stacked `[x1, y1, …, xn, yn]`.
+    pub fn error(&self) -> ErrorVector {
+        let mut e = ErrorVector::zeros();
+        for (i, (s, d)) in self.features.points().iter().zip(self.desired.points()).enumerate() {
+            e[2 * i] = s.x - d.x;
+            e[2 * i + 1] = s.y - d.y;
+        }
+        e
+    }
+}
+
+impl Law {
+    /// The interaction matrix this law uses for `input` (sizes already validated).
+    fn interaction(&self, input: &LawInput<'_>) -> Result<Interaction, ServoError> {
+        let desired = || {
+            input
+                .desired_depths
+                .map(|dz| Interaction::new(input.desired, dz))
+                .ok_or(ServoError::MissingDesiredDepths { interaction: self.interaction.name() })
+        };
+        Ok(match self.interaction {
+            InteractionChoice::Current => Interaction::new(input.features, input.depths),
+            InteractionChoice::Desired => desired()?,
+            InteractionChoice::Mean => {
+                Interaction::mean(&Interaction::new(input.features, input.depths), &desired()?)
+            }
+        })
+    }
+
+    /// The command for λ = 1.
+    pub fn unit_command(&self, input: &LawInput<'_>) -> Result<UnitCommand, ServoError> {
+        input.validate(self.interaction)?;
+        let l = self.interaction(input)?;
+        let e = input.error();
+        let full = l.solve(&e, self.max_condition)?;
+        // Eq 6 with λ = 1.
+        let u: Vector6<f64> = -full.x;
+        let w = Vector3::new(u[3], u[4], u[5]);
+        let (v, condition) = match self.kind {
+            LawKind::Traditional => (Vector3::new(u[0], u[1], u[2]), full.condition),
+            LawKind::RotationalCompensation => {
+                // Eq 7 and 9: v_caw = −L_vn⁺ (L_wn ω).
+                let comp = l.solve_translational(&l.rotational_motion(&w), self.max_condition)?;
+                let v_cap = match self.translation_term {
+                    TranslationTerm::Full => Vector3::new(u[0], u[1], u[2]),
+                    TranslationTerm::TranslationOnly => {
+                        -l.solve_translational(&e, self.max_condition)?.x
+                    }
+                };
+                (v_cap - comp.x, full.condition.max(comp.condition))
+            }
+        };
+        let per_unit_gain = Increment::new(v, w);
+        if !per_unit_gain.is_finite() {
+            return Err(ServoError::NonFiniteCommand);
+        }
+        Ok(UnitCommand { per_unit_gain, condition })
+    }
+}

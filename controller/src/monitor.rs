@@ -1,0 +1,128 @@
+//! The monitor (eq 11, 12): scales the gain so each step stays inside the translation and
+//! rotation limits, without changing the command's direction.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::ServoError;
+use crate::pose::Increment;
+use nalgebra::Vector3;
+
+/// How the size of a step is measured against its limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Norm {
+    /// The largest absolute component: the paper's experiments limit "each direction".
+    #[default]
+    PerAxis,
+    /// The Euclidean norm, eq 11 as printed.
+    Euclidean,
+}
+
+impl Norm {
+    #[inline]
+    pub fn of(self, v: &Vector3<f64>) -> f64 {
+        match self {
+            Norm::PerAxis => v.amax(),
+            Norm::Euclidean => v.norm(),
+        }
+    }
+}
+
+/// Per-step limits (SI: m and rad per step).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Monitor {
+    pub max_translation_m: f64,
+    pub max_rotation_rad: f64,
+    pub norm: Norm,
+}
+
+impl Monitor {
+    /// The paper's limits: 200 mm and 5° per step in each direction.
+    pub const PAPER: Monitor =
+        Monitor { max_translation_m: 0.2, max_rotation_rad: 5.0 * std::f64::consts::PI / 180.0, norm: Norm::PerAxis };
+
+    /// Checks the limits are positive and finite.
+    pub fn validate(&self) -> Result<(), ServoError> {
+        let ok = |v: f64| v.is_finite() && v > 0.0;
+        if !ok(self.max_translation_m) {
+            return Err(ServoError::InvalidParameter {
+                key: "max_translation_step",
+                value: self.max_translation_m,
+                allowed: "> 0 and finite",
+            });
+        }
+        if !ok(self.max_rotation_rad) {
+            return Err(ServoError::InvalidParameter {
+                key: "max_rotation_step",
+                value: self.max_rotation_rad,
+                allowed: "> 0 and finite",
+            });
+        }
+        Ok(())
+    }
+
+    /// `k` of eq 11 for a command.
+    #[inline]
+    pub fn k(&self, cmd: &Increment) -> f64 {
+        (self.norm.of(&cmd.translation) / self.max_translation_m)
+            .max(self.norm.of(&cmd.rotation) / self.max_rotation_rad)
+    }
+
+    /// Whether `cmd` is inside the limits. A relative slack of 1e-12 absorbs the rounding of
+    /// the division in eq 12; anything more is a violation.
+    pub fn check(&self, cmd: &Increment, k: f64) -> Result<(), ServoError> {
+        const SLACK: f64 = 1.0 + 1e-12;
+        let t = self.norm.of(&cmd.translation);
+        if t > self.max_translation_m * SLACK || !t.is_finite() {
+            return Err(ServoError::MonitorViolation {
+                what: "translation",
+                value: t,
+                limit: self.max_translation_m,
+                k,
+            });
+        }
+        let r = self.norm.of(&cmd.rotation);
+        if r > self.max_rotation_rad * SLACK || !r.is_finite() {
+            return Err(ServoError::MonitorViolation {
+                what: "rotation",
+                value: r,
+                limit: self.max_rotation_rad,
+                k,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A command after the monitor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Monitored {
+    pub command: Increment,
+    /// `k` of eq 11 at the set gain λ_pd.
+    pub k: f64,
+    /// The gain used: λ_pd, or λ_pd / k when k > 1 (eq 12).
+    pub lambda: f64,
+    /// Whether a limit bound (k > 1).
+    pub limited: bool,
+}
+
+/// Applies eq 11–12 to a law's unit-gain command. Without a monitor the command is
+/// `λ_pd · unit`. With one, the result is checked against the limits: a violation is an error.
+pub fn apply(
+    monitor: Option<&Monitor>,
+    lambda_pd: f64,
+    unit: &Increment,
+) -> Result<Monitored, ServoError> {
+    let at_pd = unit.scaled(lambda_pd);
+    let Some(m) = monitor else {
+        return Ok(Monitored { command: at_pd, k: 0.0, lambda: lambda_pd, limited: false });
+    };
+    let k = m.k(&at_pd);
+    if !k.is_finite() {
+        return Err(ServoError::NonFiniteCommand);
+    }
+    let (lambda, limited) = if k > 1.0 { (lambda_pd / k, true) } else { (lambda_pd, false) };
+    let command = unit.scaled(lambda);
+    m.check(&command, k)?;
+    Ok(Monitored { command, k, lambda, limited })
+}
