@@ -1,0 +1,31 @@
+//! `vs-controller`: the servoing controller daemon (`run`) and a one-shot law evaluator (`law`).
+
+mod law_cmd;
+mod run;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "vs-controller", version, about = "vservo IBVS controller")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Read one JSON law request on stdin, print the command it gives as JSON on stdout.
+    Law,
+    /// Run the controller daemon.
+    Run(run::RunArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Law => law_cmd::main(),
+        Command::Run(args) => run::main(args),
+    }
+}
