@@ -19,6 +19,7 @@ pub mod law;
 pub mod monitor;
 pub mod pose;
 pub mod servo;
+pub mod sim;
 
 pub use error::ServoError;
 pub use features::{Depths, Features, MAX_POINTS};
