@@ -13,7 +13,9 @@ pub struct Convergence {
 
 impl Default for Convergence {
     fn default() -> Self {
-        Self { threshold: PAPER_THRESHOLD }
+        Self {
+            threshold: PAPER_THRESHOLD,
+        }
     }
 }
 

@@ -153,7 +153,10 @@ pub struct DepthEstimator {
 impl DepthEstimator {
     pub fn new(config: DepthConfig) -> Result<Self, ServoError> {
         config.validate()?;
-        Ok(Self { config, depths: None })
+        Ok(Self {
+            config,
+            depths: None,
+        })
     }
 
     pub fn config(&self) -> &DepthConfig {
@@ -181,12 +184,20 @@ impl DepthEstimator {
     ) -> Result<DepthUpdate, ServoError> {
         let n = before.len();
         if after.len() != n {
-            return Err(ServoError::SizeMismatch { what: "after", got: after.len(), expected: n });
+            return Err(ServoError::SizeMismatch {
+                what: "after",
+                got: after.len(),
+                expected: n,
+            });
         }
         if let Some(prev) = &self.depths
             && prev.len() != n
         {
-            return Err(ServoError::SizeMismatch { what: "depths", got: prev.len(), expected: n });
+            return Err(ServoError::SizeMismatch {
+                what: "depths",
+                got: prev.len(),
+                expected: n,
+            });
         }
         if !motion.is_finite() {
             return Err(ServoError::NonFiniteCommand);
@@ -197,7 +208,14 @@ impl DepthEstimator {
         for i in 0..n {
             let b = (before.points()[i].x, before.points()[i].y);
             let a = (after.points()[i].x, after.points()[i].y);
-            match estimate_point(self.config.method, self.config.min_parallax, &m, motion, b, a) {
+            match estimate_point(
+                self.config.method,
+                self.config.min_parallax,
+                &m,
+                motion,
+                b,
+                a,
+            ) {
                 Some(zi) => {
                     z[i] = zi;
                     out.estimated += 1;
@@ -252,18 +270,33 @@ mod tests {
 
     fn run(method: DepthMethod, motion: Increment, noise: f64, seed: u64) -> f64 {
         let mut rng = StdRng::seed_from_u64(seed);
-        let start = Increment::new(Vector3::new(0.03, -0.02, -0.05), Vector3::new(0.1, -0.05, 0.2))
-            .exp();
+        let start = Increment::new(
+            Vector3::new(0.03, -0.02, -0.05),
+            Vector3::new(0.1, -0.05, 0.2),
+        )
+        .exp();
         let (before, _) = observe(&start, noise, &mut rng);
         let after_pose = start * motion.exp();
         let (after, truth) = observe(&after_pose, noise, &mut rng);
         // Exact data needs only a token guard; noisy data keeps the default.
-        let min_parallax = if noise > 0.0 { DepthConfig::default().min_parallax } else { 1e-4 };
-        let cfg = DepthConfig { method, min_parallax, ..DepthConfig::default() };
+        let min_parallax = if noise > 0.0 {
+            DepthConfig::default().min_parallax
+        } else {
+            1e-4
+        };
+        let cfg = DepthConfig {
+            method,
+            min_parallax,
+            ..DepthConfig::default()
+        };
         let mut est = DepthEstimator::new(cfg).unwrap();
         est.update(&before, &after, &motion).unwrap();
         let got = est.depths().unwrap();
-        got.as_slice().iter().zip(truth).map(|(g, t)| ((g - t) / t).abs()).fold(0.0, f64::max)
+        got.as_slice()
+            .iter()
+            .zip(truth)
+            .map(|(g, t)| ((g - t) / t).abs())
+            .fold(0.0, f64::max)
     }
 
     #[test]
@@ -271,14 +304,20 @@ mod tests {
         let probe = DepthConfig::default().probe;
         assert!(run(DepthMethod::LeastSquares, probe, 0.0, 1) < 1e-9);
         // A probe with rotation and depth motion too.
-        let mixed = Increment::new(Vector3::new(0.02, -0.01, 0.03), Vector3::new(0.03, -0.05, 0.08));
+        let mixed = Increment::new(
+            Vector3::new(0.02, -0.01, 0.03),
+            Vector3::new(0.03, -0.05, 0.08),
+        );
         assert!(run(DepthMethod::LeastSquares, mixed, 0.0, 1) < 1e-9);
     }
 
     #[test]
     fn paper_average_is_within_one_percent_for_small_steps_with_exact_data() {
         // Eq 4 is first order: its error grows with motion/depth, about 1 % at 5 mm here.
-        let small = Increment::new(Vector3::new(0.003, 0.003, 0.0), Vector3::new(0.0, 0.0, 0.002));
+        let small = Increment::new(
+            Vector3::new(0.003, 0.003, 0.0),
+            Vector3::new(0.0, 0.0, 0.002),
+        );
         let err = run(DepthMethod::PaperAverage, small, 0.0, 1);
         assert!(err < 0.01, "relative error {err}");
     }
@@ -308,7 +347,13 @@ mod tests {
         let pose2 = pose1 * rot.exp();
         let (f2, truth) = observe(&pose2, 0.0, &mut rng);
         let up = est.update(&f1, &f2, &rot).unwrap();
-        assert_eq!(up, DepthUpdate { estimated: 0, propagated: 4 });
+        assert_eq!(
+            up,
+            DepthUpdate {
+                estimated: 0,
+                propagated: 4
+            }
+        );
         for (g, t) in est.depths().unwrap().as_slice().iter().zip(truth) {
             assert!((g - t).abs() < 1e-12, "{g} vs {t}");
         }
@@ -321,7 +366,10 @@ mod tests {
         let rot = Increment::new(Vector3::zeros(), Vector3::new(0.0, 0.0, 0.05));
         let (f1, _) = observe(&rot.exp(), 0.0, &mut rng);
         let mut est = DepthEstimator::new(DepthConfig::default()).unwrap();
-        assert!(matches!(est.update(&f0, &f1, &rot), Err(ServoError::DepthUnavailable { .. })));
+        assert!(matches!(
+            est.update(&f0, &f1, &rot),
+            Err(ServoError::DepthUnavailable { .. })
+        ));
         assert!(est.depths().is_none());
         let _ = rng.random::<u8>();
     }

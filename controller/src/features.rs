@@ -31,10 +31,16 @@ impl Features {
         what: &'static str,
         points: impl IntoIterator<Item = Vector2<f64>>,
     ) -> Result<Self, ServoError> {
-        let mut out = Self { len: 0, xy: [Vector2::zeros(); MAX_POINTS] };
+        let mut out = Self {
+            len: 0,
+            xy: [Vector2::zeros(); MAX_POINTS],
+        };
         for (i, p) in points.into_iter().enumerate() {
             if i >= MAX_POINTS {
-                return Err(ServoError::TooManyPoints { n: i + 1, max: MAX_POINTS });
+                return Err(ServoError::TooManyPoints {
+                    n: i + 1,
+                    max: MAX_POINTS,
+                });
             }
             if !(p.x.is_finite() && p.y.is_finite()) {
                 return Err(ServoError::NonFinite { what, index: i });
@@ -64,7 +70,10 @@ impl Features {
     /// (with more points the interaction matrix's conditioning is the test).
     pub fn check_geometry(&self) -> Result<(), ServoError> {
         if self.len < MIN_POINTS {
-            return Err(ServoError::TooFewPoints { n: self.len, min: MIN_POINTS });
+            return Err(ServoError::TooFewPoints {
+                n: self.len,
+                min: MIN_POINTS,
+            });
         }
         if self.len == 4 {
             const TRIPLES: [[usize; 3]; 4] = [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]];
@@ -92,8 +101,15 @@ impl Features {
 fn triangle_sine(a: Vector2<f64>, b: Vector2<f64>, c: Vector2<f64>) -> f64 {
     let (ab, ac, bc) = (b - a, c - a, c - b);
     let cross2 = (ab.x * ac.y - ab.y * ac.x).abs();
-    let longest = ab.norm_squared().max(ac.norm_squared()).max(bc.norm_squared());
-    if longest == 0.0 { 0.0 } else { cross2 / longest }
+    let longest = ab
+        .norm_squared()
+        .max(ac.norm_squared())
+        .max(bc.norm_squared());
+    if longest == 0.0 {
+        0.0
+    } else {
+        cross2 / longest
+    }
 }
 
 /// One depth per feature point (m, in the camera frame), on the stack.
@@ -107,15 +123,25 @@ impl Depths {
     /// Builds depths; refuses more than the capacity, non-finite and non-positive values.
     pub fn from_slice(what: &'static str, z: &[f64]) -> Result<Self, ServoError> {
         if z.len() > MAX_POINTS {
-            return Err(ServoError::TooManyPoints { n: z.len(), max: MAX_POINTS });
+            return Err(ServoError::TooManyPoints {
+                n: z.len(),
+                max: MAX_POINTS,
+            });
         }
-        let mut out = Self { len: z.len(), z: [0.0; MAX_POINTS] };
+        let mut out = Self {
+            len: z.len(),
+            z: [0.0; MAX_POINTS],
+        };
         for (i, &v) in z.iter().enumerate() {
             if !v.is_finite() {
                 return Err(ServoError::NonFinite { what, index: i });
             }
             if v <= 0.0 {
-                return Err(ServoError::NonPositiveDepth { what, index: i, value: v });
+                return Err(ServoError::NonPositiveDepth {
+                    what,
+                    index: i,
+                    value: v,
+                });
             }
             out.z[i] = v;
         }
@@ -125,7 +151,11 @@ impl Depths {
     /// The same depth for `n` points.
     pub fn constant(what: &'static str, n: usize, z: f64) -> Result<Self, ServoError> {
         let buf = [z; MAX_POINTS];
-        Self::from_slice(what, buf.get(..n).ok_or(ServoError::TooManyPoints { n, max: MAX_POINTS })?)
+        Self::from_slice(
+            what,
+            buf.get(..n)
+                .ok_or(ServoError::TooManyPoints { n, max: MAX_POINTS })?,
+        )
     }
 
     #[inline]
@@ -151,7 +181,10 @@ mod tests {
     #[test]
     fn capacity_and_finiteness_are_enforced() {
         let many = [[0.0, 0.0]; MAX_POINTS + 1];
-        assert!(matches!(Features::from_slice(&many), Err(ServoError::TooManyPoints { .. })));
+        assert!(matches!(
+            Features::from_slice(&many),
+            Err(ServoError::TooManyPoints { .. })
+        ));
         assert!(matches!(
             Features::from_slice(&[[0.0, f64::NAN]]),
             Err(ServoError::NonFinite { index: 0, .. })
@@ -169,10 +202,21 @@ mod tests {
     #[test]
     fn collinear_triples_are_refused() {
         let f = Features::from_slice(&[[0.0, 0.0], [0.1, 0.1], [0.2, 0.2], [0.0, 0.3]]).unwrap();
-        assert!(matches!(f.check_geometry(), Err(ServoError::Collinear { i: 0, j: 1, k: 2, .. })));
+        assert!(matches!(
+            f.check_geometry(),
+            Err(ServoError::Collinear {
+                i: 0,
+                j: 1,
+                k: 2,
+                ..
+            })
+        ));
         let ok = Features::from_slice(&[[-0.3, -0.2], [0.3, -0.2], [0.3, 0.2], [-0.3, 0.2]]);
         assert!(ok.unwrap().check_geometry().is_ok());
         let three = Features::from_slice(&[[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]).unwrap();
-        assert!(matches!(three.check_geometry(), Err(ServoError::TooFewPoints { n: 3, .. })));
+        assert!(matches!(
+            three.check_geometry(),
+            Err(ServoError::TooFewPoints { n: 3, .. })
+        ));
     }
 }

@@ -55,11 +55,17 @@ impl HandEye {
         let r = u * v_t;
         let deviation = (m - r).norm();
         if deviation > tolerance {
-            return Err(HandEyeError::NotOrthonormal { deviation, tolerance });
+            return Err(HandEyeError::NotOrthonormal {
+                deviation,
+                tolerance,
+            });
         }
         let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
         let t = Translation3::from(Vector3::from(translation_m));
-        Ok(Self { m_ex: Isometry3::from_parts(t, rot), deviation })
+        Ok(Self {
+            m_ex: Isometry3::from_parts(t, rot),
+            deviation,
+        })
     }
 
     /// The paper's calibrated hand-eye matrix (eq 15), translation converted from mm to m.
@@ -89,7 +95,11 @@ mod tests {
     fn paper_matrix_is_accepted_after_orthonormalization() {
         let he = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
             .unwrap();
-        assert!(he.deviation > 0.01 && he.deviation < 0.06, "deviation {}", he.deviation);
+        assert!(
+            he.deviation > 0.01 && he.deviation < 0.06,
+            "deviation {}",
+            he.deviation
+        );
         let r = he.m_ex.rotation.to_rotation_matrix().into_inner();
         assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12);
     }
@@ -117,7 +127,10 @@ mod tests {
         let he = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
             .unwrap();
         let f = Increment::new(Vector3::new(0.4, 0.1, 0.6), Vector3::new(0.2, -1.0, 0.3)).exp();
-        let cam = Increment::new(Vector3::new(0.01, -0.02, 0.03), Vector3::new(0.05, 0.02, -0.04));
+        let cam = Increment::new(
+            Vector3::new(0.01, -0.02, 0.03),
+            Vector3::new(0.05, 0.02, -0.04),
+        );
         let t_e = he.end_effector_motion(&cam);
         let c0 = f * he.m_ex;
         let c1 = (f * t_e) * he.m_ex;

@@ -45,14 +45,21 @@ impl Interaction {
     pub fn new(features: &Features, depths: &Depths) -> Self {
         let mut l = Stacked::zeros();
         for (i, (p, &z)) in features.points().iter().zip(depths.as_slice()).enumerate() {
-            l.fixed_view_mut::<2, 6>(2 * i, 0).copy_from(&point(p.x, p.y, z));
+            l.fixed_view_mut::<2, 6>(2 * i, 0)
+                .copy_from(&point(p.x, p.y, z));
         }
-        Self { l, n: features.len() }
+        Self {
+            l,
+            n: features.len(),
+        }
     }
 
     /// `(a + b) / 2`, the "mean" interaction matrix of ViSP's vpServo.
     pub fn mean(a: &Self, b: &Self) -> Self {
-        Self { l: (a.l + b.l) * 0.5, n: a.n }
+        Self {
+            l: (a.l + b.l) * 0.5,
+            n: a.n,
+        }
     }
 
     #[inline]
@@ -89,7 +96,13 @@ impl Interaction {
         b: &ErrorVector,
         max_condition: f64,
     ) -> Result<Solved<3>, ServoError> {
-        solve_normal3(&self.translational(), self.n, b, max_condition, "translational (eq 10)")
+        solve_normal3(
+            &self.translational(),
+            self.n,
+            b,
+            max_condition,
+            "translational (eq 10)",
+        )
     }
 
     /// `L_wn ω` (eq 7): the feature motion a rotation alone causes.
@@ -143,14 +156,21 @@ macro_rules! solve_normal {
             }
             let condition = (hi / lo).sqrt();
             if condition > max_condition {
-                return Err(ServoError::IllConditioned { which, condition, max: max_condition });
+                return Err(ServoError::IllConditioned {
+                    which,
+                    condition,
+                    max: max_condition,
+                });
             }
             // x = V Λ⁻¹ Vᵀ Aᵀb
             let mut y = eig.eigenvectors.tr_mul(&atb);
             for (yi, &ev) in y.iter_mut().zip(eig.eigenvalues.iter()) {
                 *yi /= ev;
             }
-            Ok(Solved { x: eig.eigenvectors * y, condition })
+            Ok(Solved {
+                x: eig.eigenvectors * y,
+                condition,
+            })
         }
     };
 }
@@ -189,8 +209,16 @@ mod tests {
             let bwd = inc.scaled(-1.0).exp().inverse_transform_point(&p);
             let dx = (fwd.x / fwd.z - bwd.x / bwd.z) / (2.0 * h);
             let dy = (fwd.y / fwd.z - bwd.y / bwd.z) / (2.0 * h);
-            assert!((dx - l[(0, axis)]).abs() < 1e-7, "axis {axis}: {dx} vs {}", l[(0, axis)]);
-            assert!((dy - l[(1, axis)]).abs() < 1e-7, "axis {axis}: {dy} vs {}", l[(1, axis)]);
+            assert!(
+                (dx - l[(0, axis)]).abs() < 1e-7,
+                "axis {axis}: {dx} vs {}",
+                l[(0, axis)]
+            );
+            assert!(
+                (dy - l[(1, axis)]).abs() < 1e-7,
+                "axis {axis}: {dy} vs {}",
+                l[(1, axis)]
+            );
         }
     }
 
@@ -214,7 +242,10 @@ mod tests {
         let (f, z) = rectangle();
         let l = Interaction::new(&f, &z);
         let mut e = ErrorVector::zeros();
-        for (i, v) in [0.01, -0.02, 0.03, 0.015, -0.01, 0.02, 0.005, -0.03].iter().enumerate() {
+        for (i, v) in [0.01, -0.02, 0.03, 0.015, -0.01, 0.02, 0.005, -0.03]
+            .iter()
+            .enumerate()
+        {
             e[i] = *v;
         }
         let got = l.solve(&e, 1e6).unwrap();
@@ -222,7 +253,12 @@ mod tests {
         let de = DVector::from_fn(8, |r, _| e[r]);
         let want = dl.clone().pseudo_inverse(1e-12).unwrap() * de;
         for k in 0..6 {
-            assert!((got.x[k] - want[k]).abs() < 1e-12, "{k}: {} vs {}", got.x[k], want[k]);
+            assert!(
+                (got.x[k] - want[k]).abs() < 1e-12,
+                "{k}: {} vs {}",
+                got.x[k],
+                want[k]
+            );
         }
         let sv = dl.singular_values();
         let cond = sv.max() / sv.min();
@@ -241,7 +277,9 @@ mod tests {
             ServoError::RankDeficient { .. } | ServoError::IllConditioned { .. }
         ));
         let (f, z) = rectangle();
-        let err = Interaction::new(&f, &z).solve(&ErrorVector::zeros(), 1.5).unwrap_err();
+        let err = Interaction::new(&f, &z)
+            .solve(&ErrorVector::zeros(), 1.5)
+            .unwrap_err();
         assert!(matches!(err, ServoError::IllConditioned { .. }));
     }
 }

@@ -121,7 +121,9 @@ impl LawInput<'_> {
         }
         if interaction != InteractionChoice::Current {
             let Some(dz) = self.desired_depths else {
-                return Err(ServoError::MissingDesiredDepths { interaction: interaction.name() });
+                return Err(ServoError::MissingDesiredDepths {
+                    interaction: interaction.name(),
+                });
             };
             if dz.len() != n {
                 return Err(ServoError::SizeMismatch {
@@ -138,7 +140,13 @@ impl LawInput<'_> {
     /// `e = s − s*`, stacked `[x1, y1, …, xn, yn]`.
     pub fn error(&self) -> ErrorVector {
         let mut e = ErrorVector::zeros();
-        for (i, (s, d)) in self.features.points().iter().zip(self.desired.points()).enumerate() {
+        for (i, (s, d)) in self
+            .features
+            .points()
+            .iter()
+            .zip(self.desired.points())
+            .enumerate()
+        {
             e[2 * i] = s.x - d.x;
             e[2 * i + 1] = s.y - d.y;
         }
@@ -153,7 +161,9 @@ impl Law {
             input
                 .desired_depths
                 .map(|dz| Interaction::new(input.desired, dz))
-                .ok_or(ServoError::MissingDesiredDepths { interaction: self.interaction.name() })
+                .ok_or(ServoError::MissingDesiredDepths {
+                    interaction: self.interaction.name(),
+                })
         };
         Ok(match self.interaction {
             InteractionChoice::Current => Interaction::new(input.features, input.depths),
@@ -191,6 +201,9 @@ impl Law {
         if !per_unit_gain.is_finite() {
             return Err(ServoError::NonFiniteCommand);
         }
-        Ok(UnitCommand { per_unit_gain, condition })
+        Ok(UnitCommand {
+            per_unit_gain,
+            condition,
+        })
     }
 }

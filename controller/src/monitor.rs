@@ -38,8 +38,11 @@ pub struct Monitor {
 
 impl Monitor {
     /// The paper's limits: 200 mm and 5° per step in each direction.
-    pub const PAPER: Monitor =
-        Monitor { max_translation_m: 0.2, max_rotation_rad: 5.0 * std::f64::consts::PI / 180.0, norm: Norm::PerAxis };
+    pub const PAPER: Monitor = Monitor {
+        max_translation_m: 0.2,
+        max_rotation_rad: 5.0 * std::f64::consts::PI / 180.0,
+        norm: Norm::PerAxis,
+    };
 
     /// Checks the limits are positive and finite.
     pub fn validate(&self) -> Result<(), ServoError> {
@@ -72,8 +75,11 @@ impl Monitor {
     /// the division in eq 12; anything more is a violation.
     pub fn check(&self, cmd: &Increment, k: f64) -> Result<(), ServoError> {
         const SLACK: f64 = 1.0 + 1e-12;
+        if !cmd.is_finite() {
+            return Err(ServoError::NonFiniteCommand);
+        }
         let t = self.norm.of(&cmd.translation);
-        if t > self.max_translation_m * SLACK || !t.is_finite() {
+        if t > self.max_translation_m * SLACK {
             return Err(ServoError::MonitorViolation {
                 what: "translation",
                 value: t,
@@ -82,7 +88,7 @@ impl Monitor {
             });
         }
         let r = self.norm.of(&cmd.rotation);
-        if r > self.max_rotation_rad * SLACK || !r.is_finite() {
+        if r > self.max_rotation_rad * SLACK {
             return Err(ServoError::MonitorViolation {
                 what: "rotation",
                 value: r,
@@ -113,16 +119,34 @@ pub fn apply(
     lambda_pd: f64,
     unit: &Increment,
 ) -> Result<Monitored, ServoError> {
+    // NaN slips through max/amax comparisons: refuse it before measuring anything.
+    if !(unit.is_finite() && lambda_pd.is_finite() && lambda_pd > 0.0) {
+        return Err(ServoError::NonFiniteCommand);
+    }
     let at_pd = unit.scaled(lambda_pd);
     let Some(m) = monitor else {
-        return Ok(Monitored { command: at_pd, k: 0.0, lambda: lambda_pd, limited: false });
+        return Ok(Monitored {
+            command: at_pd,
+            k: 0.0,
+            lambda: lambda_pd,
+            limited: false,
+        });
     };
     let k = m.k(&at_pd);
     if !k.is_finite() {
         return Err(ServoError::NonFiniteCommand);
     }
-    let (lambda, limited) = if k > 1.0 { (lambda_pd / k, true) } else { (lambda_pd, false) };
+    let (lambda, limited) = if k > 1.0 {
+        (lambda_pd / k, true)
+    } else {
+        (lambda_pd, false)
+    };
     let command = unit.scaled(lambda);
     m.check(&command, k)?;
-    Ok(Monitored { command, k, lambda, limited })
+    Ok(Monitored {
+        command,
+        k,
+        lambda,
+        limited,
+    })
 }

@@ -18,18 +18,27 @@ impl Increment {
     };
 
     pub fn new(translation: Vector3<f64>, rotation: Vector3<f64>) -> Self {
-        Self { translation, rotation }
+        Self {
+            translation,
+            rotation,
+        }
     }
 
     /// `self * s`.
     #[inline]
     pub fn scaled(&self, s: f64) -> Self {
-        Self { translation: self.translation * s, rotation: self.rotation * s }
+        Self {
+            translation: self.translation * s,
+            rotation: self.rotation * s,
+        }
     }
 
     #[inline]
     pub fn is_finite(&self) -> bool {
-        self.translation.iter().chain(self.rotation.iter()).all(|c| c.is_finite())
+        self.translation
+            .iter()
+            .chain(self.rotation.iter())
+            .all(|c| c.is_finite())
     }
 
     /// The rigid motion obtained by applying this twist for unit time: the SE(3) exponential
@@ -41,10 +50,16 @@ impl Increment {
         // V = I + (1 - cos θ)/θ² [w]x + (θ - sin θ)/θ³ [w]x², with series near θ = 0.
         let wx = w.cross_matrix();
         let (a, b) = if theta < 1e-6 {
-            (0.5 - theta * theta / 24.0, 1.0 / 6.0 - theta * theta / 120.0)
+            (
+                0.5 - theta * theta / 24.0,
+                1.0 / 6.0 - theta * theta / 120.0,
+            )
         } else {
             let t2 = theta * theta;
-            ((1.0 - theta.cos()) / t2, (theta - theta.sin()) / (t2 * theta))
+            (
+                (1.0 - theta.cos()) / t2,
+                (theta - theta.sin()) / (t2 * theta),
+            )
         };
         let v = Matrix3::identity() + wx * a + wx * wx * b;
         Isometry3::from_parts(Translation3::from(v * self.translation), rot)
@@ -62,7 +77,10 @@ impl Increment {
             (1.0 - theta * theta.sin() / (2.0 * (1.0 - theta.cos()))) / (theta * theta)
         };
         let vinv = Matrix3::identity() - wx * 0.5 + wx * wx * c;
-        Self { translation: vinv * m.translation.vector, rotation: w }
+        Self {
+            translation: vinv * m.translation.vector,
+            rotation: w,
+        }
     }
 }
 

@@ -89,7 +89,11 @@ impl Servo {
     /// Law and monitor for one step. Any bad input or violated limit is an error: no command.
     pub fn step(&self, input: &LawInput<'_>) -> Result<Step, ServoError> {
         let unit = self.config.law.unit_command(input)?;
-        let m = monitor::apply(self.config.monitor.as_ref(), self.config.lambda, &unit.per_unit_gain)?;
+        let m = monitor::apply(
+            self.config.monitor.as_ref(),
+            self.config.lambda,
+            &unit.per_unit_gain,
+        )?;
         Ok(Step {
             increment: m.command,
             k: m.k,
@@ -101,6 +105,8 @@ impl Servo {
 
     /// The convergence test of this configuration.
     pub fn is_converged(&self, input: &LawInput<'_>) -> bool {
-        self.config.convergence.is_converged(input.features, input.desired)
+        self.config
+            .convergence
+            .is_converged(input.features, input.desired)
     }
 }

@@ -38,11 +38,18 @@ pub struct Scene {
 impl Scene {
     /// The paper's scene: a rectangle whose desired view is Table I at 0.6 m depth.
     pub fn paper() -> Self {
-        const TABLE_I: [[f64; 2]; 4] =
-            [[-0.3442, -0.1831], [0.3331, -0.1916], [0.3359, 0.2154], [-0.3356, 0.2335]];
+        const TABLE_I: [[f64; 2]; 4] = [
+            [-0.3442, -0.1831],
+            [0.3331, -0.1916],
+            [0.3359, 0.2154],
+            [-0.3356, 0.2335],
+        ];
         let z = 0.6;
         Self {
-            points: TABLE_I.iter().map(|p| Point3::new(p[0] * z, p[1] * z, z)).collect(),
+            points: TABLE_I
+                .iter()
+                .map(|p| Point3::new(p[0] * z, p[1] * z, z))
+                .collect(),
             intrinsics: Intrinsics::PAPER,
         }
     }
@@ -78,7 +85,9 @@ impl Scene {
 
     /// Whether every feature lies inside the image.
     pub fn in_view(&self, f: &Features) -> bool {
-        f.points().iter().all(|p| self.intrinsics.contains(self.intrinsics.to_pixel(*p), 0.0))
+        f.points()
+            .iter()
+            .all(|p| self.intrinsics.contains(self.intrinsics.to_pixel(*p), 0.0))
     }
 }
 
@@ -174,11 +183,16 @@ impl Camera<'_> {
         if !self.scene.in_view(&f) {
             return Err(Outcome::LeftImage);
         }
-        let Some(noise) = self.noise else { return Ok((f, d)) };
+        let Some(noise) = self.noise else {
+            return Ok((f, d));
+        };
         let k = &self.scene.intrinsics;
         let rng = &mut self.rng;
         let noisy = f.points().iter().map(|p| {
-            Vector2::new(p.x + noise.sample(rng) / k.kx, p.y + noise.sample(rng) / k.ky)
+            Vector2::new(
+                p.x + noise.sample(rng) / k.kx,
+                p.y + noise.sample(rng) / k.ky,
+            )
         });
         let f = Features::from_iter_checked("features", noisy).map_err(Outcome::Refused)?;
         Ok((f, d))
@@ -207,8 +221,14 @@ pub fn run(scene: &Scene, initial_pose: Isometry3<f64>, cfg: &SimConfig) -> SimR
             return out;
         }
     };
-    let noise = (cfg.noise_px > 0.0).then(|| Normal::new(0.0, cfg.noise_px).ok()).flatten();
-    let mut cam = Camera { scene, rng: StdRng::seed_from_u64(cfg.seed), noise };
+    let noise = (cfg.noise_px > 0.0)
+        .then(|| Normal::new(0.0, cfg.noise_px).ok())
+        .flatten();
+    let mut cam = Camera {
+        scene,
+        rng: StdRng::seed_from_u64(cfg.seed),
+        noise,
+    };
     let (desired, desired_depths) = match scene.view(&Isometry3::identity()) {
         Some(v) => v,
         None => {
@@ -217,7 +237,10 @@ pub fn run(scene: &Scene, initial_pose: Isometry3<f64>, cfg: &SimConfig) -> SimR
         }
     };
     out.outcome = simulate(&servo, &mut cam, &desired, &desired_depths, cfg, &mut out);
-    if !matches!(out.outcome, Outcome::Converged | Outcome::StepLimit | Outcome::Refused(_)) {
+    if !matches!(
+        out.outcome,
+        Outcome::Converged | Outcome::StepLimit | Outcome::Refused(_)
+    ) {
         out.features_in_view_every_step = false;
     }
     out
@@ -333,7 +356,11 @@ fn simulate(
 /// An initial camera pose (in the desired frame) from a rotation vector and a translation,
 /// applied about the target's centre so the pattern stays roughly in view: the camera is
 /// rotated about the point `pivot_depth` metres ahead on its optical axis, then translated.
-pub fn offset_pose(rotation: Vector3<f64>, translation: Vector3<f64>, pivot_depth: f64) -> Isometry3<f64> {
+pub fn offset_pose(
+    rotation: Vector3<f64>,
+    translation: Vector3<f64>,
+    pivot_depth: f64,
+) -> Isometry3<f64> {
     let pivot = Vector3::new(0.0, 0.0, pivot_depth);
     let r = Increment::new(Vector3::zeros(), rotation).exp();
     let about_pivot = Isometry3::translation(pivot.x, pivot.y, pivot.z)

@@ -14,10 +14,20 @@ fn scene() -> Scene {
 fn laws() -> [(&'static str, Law); 3] {
     let base = Law::default();
     [
-        ("traditional", Law { kind: LawKind::Traditional, ..base }),
+        (
+            "traditional",
+            Law {
+                kind: LawKind::Traditional,
+                ..base
+            },
+        ),
         (
             "rotational-compensation/full",
-            Law { kind: LawKind::RotationalCompensation, translation_term: TranslationTerm::Full, ..base },
+            Law {
+                kind: LawKind::RotationalCompensation,
+                translation_term: TranslationTerm::Full,
+                ..base
+            },
         ),
         (
             "rotational-compensation/translation-only",
@@ -35,10 +45,19 @@ fn laws() -> [(&'static str, Law); 3] {
 fn offsets() -> Vec<nalgebra::Isometry3<f64>> {
     let a = 30f64.to_radians();
     let cases = [
-        (Vector3::new(0.3, 0.4, 1.0), Vector3::new(-0.07, 0.04, -0.06)),
-        (Vector3::new(-0.5, 0.2, 0.8), Vector3::new(-0.03, -0.03, -0.09)),
+        (
+            Vector3::new(0.3, 0.4, 1.0),
+            Vector3::new(-0.07, 0.04, -0.06),
+        ),
+        (
+            Vector3::new(-0.5, 0.2, 0.8),
+            Vector3::new(-0.03, -0.03, -0.09),
+        ),
         (Vector3::new(0.2, -0.6, 0.7), Vector3::new(0.03, 0.03, 0.09)),
-        (Vector3::new(0.3, 0.4, 1.0), Vector3::new(0.07, -0.04, -0.06)),
+        (
+            Vector3::new(0.3, 0.4, 1.0),
+            Vector3::new(0.07, -0.04, -0.06),
+        ),
     ];
     cases
         .iter()
@@ -53,14 +72,22 @@ fn check(depth: DepthSource, noise_px: f64) {
             let start = scene.view(&pose).expect("in front");
             assert!(scene.in_view(&start.0), "offset {i} must start in view");
             let cfg = SimConfig {
-                servo: ServoConfig { law, ..ServoConfig::default() },
+                servo: ServoConfig {
+                    law,
+                    ..ServoConfig::default()
+                },
                 depth,
                 noise_px,
                 max_steps: 150,
                 seed: i as u64,
             };
             let run = sim::run(&scene, pose, &cfg);
-            assert_eq!(run.outcome, Outcome::Converged, "{name}, offset {i}: {:?}", run.outcome);
+            assert_eq!(
+                run.outcome,
+                Outcome::Converged,
+                "{name}, offset {i}: {:?}",
+                run.outcome
+            );
             assert!(run.features_in_view_every_step, "{name}, offset {i}");
             // The monitor bound at the start: 30° cannot be done in 5° steps.
             assert!(run.records.iter().any(|r| r.limited), "{name}, offset {i}");
@@ -86,9 +113,16 @@ fn every_law_converges_with_true_depths() {
 fn a_tight_threshold_reaches_the_desired_pose() {
     let scene = scene();
     for (name, law) in laws() {
-        let mut servo = ServoConfig { law, ..ServoConfig::default() };
+        let mut servo = ServoConfig {
+            law,
+            ..ServoConfig::default()
+        };
         servo.convergence.threshold = 1e-4;
-        let cfg = SimConfig { servo, depth: DepthSource::True, ..SimConfig::default() };
+        let cfg = SimConfig {
+            servo,
+            depth: DepthSource::True,
+            ..SimConfig::default()
+        };
         let run = sim::run(&scene, offsets()[0], &cfg);
         assert!(run.converged(), "{name}: {:?}", run.outcome);
         let t = run.final_pose.translation.vector.norm();
@@ -105,17 +139,27 @@ fn every_law_converges_with_estimated_depths_and_noise() {
 #[test]
 fn every_interaction_choice_converges() {
     let scene = scene();
-    for interaction in [InteractionChoice::Current, InteractionChoice::Desired, InteractionChoice::Mean]
-    {
+    for interaction in [
+        InteractionChoice::Current,
+        InteractionChoice::Desired,
+        InteractionChoice::Mean,
+    ] {
         for (name, law) in laws() {
             let law = Law { interaction, ..law };
             let cfg = SimConfig {
-                servo: ServoConfig { law, ..ServoConfig::default() },
+                servo: ServoConfig {
+                    law,
+                    ..ServoConfig::default()
+                },
                 depth: DepthSource::True,
                 ..SimConfig::default()
             };
             let run = sim::run(&scene, offsets()[0], &cfg);
-            assert!(run.converged(), "{name} / {interaction:?}: {:?}", run.outcome);
+            assert!(
+                run.converged(),
+                "{name} / {interaction:?}: {:?}",
+                run.outcome
+            );
         }
     }
 }
@@ -124,9 +168,17 @@ fn every_interaction_choice_converges() {
 fn leaving_the_image_is_detected() {
     // Unmonitored traditional law with a wrong (tiny) constant depth overshoots wildly.
     let scene = scene();
-    let law = Law { kind: LawKind::Traditional, ..Law::default() };
+    let law = Law {
+        kind: LawKind::Traditional,
+        ..Law::default()
+    };
     let cfg = SimConfig {
-        servo: ServoConfig { law, lambda: 1.0, monitor: None, ..ServoConfig::default() },
+        servo: ServoConfig {
+            law,
+            lambda: 1.0,
+            monitor: None,
+            ..ServoConfig::default()
+        },
         depth: DepthSource::Constant(0.05),
         ..SimConfig::default()
     };

@@ -58,7 +58,9 @@ pub fn main() -> ExitCode {
 
 fn respond() -> Result<String> {
     let mut text = String::new();
-    std::io::stdin().read_to_string(&mut text).context("reading stdin")?;
+    std::io::stdin()
+        .read_to_string(&mut text)
+        .context("reading stdin")?;
     let req: Request = serde_json::from_str(&text).context("invalid request")?;
     if req.law == LawKind::Traditional && req.translation_term.is_some() {
         anyhow::bail!("`translation_term` applies to the rotational-compensation law only");
@@ -72,24 +74,27 @@ fn respond() -> Result<String> {
         interaction: req.interaction,
         max_condition: req.max_condition.unwrap_or(DEFAULT_MAX_CONDITION),
     };
-    let monitor = req
-        .monitor
-        .map(|m| Monitor {
-            max_translation_m: m.max_translation_step_mm * 1e-3,
-            max_rotation_rad: m.max_rotation_step_deg.to_radians(),
-            norm: m.norm,
-        });
+    let monitor = req.monitor.map(|m| Monitor {
+        max_translation_m: m.max_translation_step_mm * 1e-3,
+        max_rotation_rad: m.max_rotation_step_deg.to_radians(),
+        norm: m.norm,
+    });
     if let Some(m) = &monitor {
         m.validate().context("invalid `monitor`")?;
     }
     let features = Features::from_slice(&req.features)?;
     let desired = Features::from_iter_checked(
         "desired",
-        req.desired.iter().map(|p| nalgebra::Vector2::new(p[0], p[1])),
+        req.desired
+            .iter()
+            .map(|p| nalgebra::Vector2::new(p[0], p[1])),
     )?;
     let depths = Depths::from_slice("depths", &req.depths)?;
-    let desired_depths =
-        req.desired_depths.as_deref().map(|z| Depths::from_slice("desired_depths", z)).transpose()?;
+    let desired_depths = req
+        .desired_depths
+        .as_deref()
+        .map(|z| Depths::from_slice("desired_depths", z))
+        .transpose()?;
     let input = LawInput {
         features: &features,
         desired: &desired,

@@ -11,6 +11,9 @@ pub struct RunArgs {
 }
 
 pub fn main(args: RunArgs) -> ExitCode {
-    eprintln!("vs-controller run: the daemon is not built yet ({})", args.config.display());
+    eprintln!(
+        "vs-controller run: the daemon is not built yet ({})",
+        args.config.display()
+    );
     ExitCode::from(2)
 }

@@ -1,0 +1,103 @@
+//! A steady-state control step allocates nothing: counted by a global allocator.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use controller::depth::{DepthConfig, DepthEstimator};
+use controller::{
+    Depths, Features, Increment, Law, LawInput, LawKind, Servo, ServoConfig, TranslationTerm,
+};
+use nalgebra::Vector3;
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn points(n: usize) -> Vec<[f64; 2]> {
+    (0..n)
+        .map(|i| {
+            let a = i as f64 / n as f64 * std::f64::consts::TAU;
+            [0.3 * a.cos() + 0.01 * i as f64, 0.2 * a.sin()]
+        })
+        .collect()
+}
+
+#[test]
+fn control_step_and_depth_update_do_not_allocate() {
+    for n in [4usize, 8, 16] {
+        let pts = points(n);
+        let f = Features::from_slice(&pts).unwrap();
+        let desired_pts: Vec<[f64; 2]> = pts
+            .iter()
+            .map(|p| [p[0] * 1.05 + 0.01, p[1] * 0.95])
+            .collect();
+        let d = Features::from_slice(&desired_pts).unwrap();
+        let z = Depths::from_slice("depths", &vec![0.6; n]).unwrap();
+        let mut est = DepthEstimator::new(DepthConfig::default()).unwrap();
+        let motion = Increment::new(Vector3::new(0.02, 0.01, 0.0), Vector3::zeros());
+        let servos: Vec<Servo> = [
+            (LawKind::Traditional, TranslationTerm::Full),
+            (LawKind::RotationalCompensation, TranslationTerm::Full),
+            (
+                LawKind::RotationalCompensation,
+                TranslationTerm::TranslationOnly,
+            ),
+        ]
+        .iter()
+        .map(|&(kind, translation_term)| {
+            let law = Law {
+                kind,
+                translation_term,
+                ..Law::default()
+            };
+            Servo::new(ServoConfig {
+                law,
+                ..ServoConfig::default()
+            })
+            .unwrap()
+        })
+        .collect();
+
+        let before = ALLOCS.load(Ordering::Relaxed);
+        let mut acc = 0.0;
+        // 10,000 cycles at the common size, fewer at the larger ones (debug builds are slow).
+        let cycles = if n == 4 { 10_000 } else { 1_000 };
+        for _ in 0..cycles {
+            for servo in &servos {
+                let input = LawInput {
+                    features: &f,
+                    desired: &d,
+                    depths: &z,
+                    desired_depths: Some(&z),
+                };
+                let step = servo.step(&input).unwrap();
+                acc += step.increment.translation.x + servo.is_converged(&input) as u8 as f64;
+            }
+            let _ = est.update(&f, &d, &motion);
+        }
+        let after = ALLOCS.load(Ordering::Relaxed);
+        assert_eq!(
+            after - before,
+            0,
+            "{n} points: {} allocations in {cycles} cycles",
+            after - before
+        );
+        assert!(acc.is_finite());
+    }
+}
