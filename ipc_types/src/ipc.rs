@@ -1,0 +1,372 @@
+//! The iceoryx2 plumbing the three daemons share: a node with a per-system configuration, typed
+//! publish-subscribe + event pairs, and the monotonic clock every stamp uses.
+//!
+//! A WaitSet cannot wait on a subscriber, so every stream is a publish-subscribe service plus an
+//! event service of the same name: [`Sender::send`] publishes and then notifies; a
+//! [`Receiver`]'s listener is what a WaitSet attaches. Notifications coalesce, so after a
+//! wake-up a receiver must drain every queued sample ([`Receiver::drain`]).
+
+use core::fmt::Debug;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+use crate::services::StreamSpec;
+
+/// The iceoryx2 service variant: shared memory, inter-process.
+pub type Svc = ipc::Service;
+
+/// Environment variable overriding the configured iceoryx2 file prefix.
+pub const ENV_PREFIX: &str = "VSERVO_IPC_PREFIX";
+/// Environment variable overriding the configured iceoryx2 root path.
+pub const ENV_ROOT: &str = "VSERVO_IPC_ROOT";
+/// The prefix used when neither the config nor the environment gives one.
+pub const DEFAULT_PREFIX: &str = "vservo_";
+
+/// Why an IPC operation failed. iceoryx2's errors are kept as text: they are logged, not matched.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("invalid iceoryx2 {what} `{value}`: {reason}")]
+    InvalidName {
+        what: &'static str,
+        value: String,
+        reason: String,
+    },
+    #[error("{op} `{service}` failed: {reason}")]
+    Service {
+        op: &'static str,
+        service: &'static str,
+        reason: String,
+    },
+    #[error("creating the iceoryx2 node `{name}` failed: {reason}")]
+    Node { name: String, reason: String },
+    #[error("sending on `{service}` failed: {reason}")]
+    Send {
+        service: &'static str,
+        reason: String,
+    },
+    #[error("receiving on `{service}` failed: {reason}")]
+    Receive {
+        service: &'static str,
+        reason: String,
+    },
+}
+
+/// Which iceoryx2 instance a daemon joins: systems with different prefixes (or root paths)
+/// never see each other's services, so tests and several systems on one PC cannot collide.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IpcSettings {
+    /// File prefix of every shared-memory object and file (a plain file name, e.g. `vservo_`).
+    pub prefix: String,
+    /// Directory for iceoryx2's service and node files; `None` keeps iceoryx2's default.
+    pub root_path: Option<String>,
+}
+
+impl Default for IpcSettings {
+    fn default() -> Self {
+        Self {
+            prefix: DEFAULT_PREFIX.to_owned(),
+            root_path: None,
+        }
+    }
+}
+
+impl IpcSettings {
+    /// Applies [`ENV_PREFIX`] and [`ENV_ROOT`] over the configured values (empty means unset).
+    pub fn with_env_overrides(mut self) -> Self {
+        if let Ok(p) = std::env::var(ENV_PREFIX)
+            && !p.is_empty()
+        {
+            self.prefix = p;
+        }
+        if let Ok(r) = std::env::var(ENV_ROOT)
+            && !r.is_empty()
+        {
+            self.root_path = Some(r);
+        }
+        self
+    }
+
+    /// Checks the values are usable by iceoryx2, without creating anything.
+    pub fn validate(&self) -> Result<(), IpcError> {
+        self.to_config().map(|_| ())
+    }
+
+    /// The iceoryx2 configuration for these settings.
+    pub fn to_config(&self) -> Result<Config, IpcError> {
+        let mut config = Config::default();
+        config.global.prefix =
+            FileName::new(self.prefix.as_bytes()).map_err(|e| IpcError::InvalidName {
+                what: "prefix",
+                value: self.prefix.clone(),
+                reason: format!("{e:?} (a plain file name is needed)"),
+            })?;
+        if let Some(root) = &self.root_path {
+            // iceoryx2 joins entries onto the root: keep exactly one trailing separator.
+            let mut r = root.trim_end_matches('/').to_owned();
+            r.push('/');
+            let path = Path::new(r.as_bytes()).map_err(|e| IpcError::InvalidName {
+                what: "root_path",
+                value: root.clone(),
+                reason: format!("{e:?} (an absolute directory path is needed)"),
+            })?;
+            config.global.set_root_path(&path);
+        }
+        Ok(config)
+    }
+}
+
+/// Creates this daemon's node. The node registers SIGINT/SIGTERM handlers: a WaitSet created
+/// afterwards returns `TerminationRequest` instead of the process dying mid-step.
+pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
+    let config = settings.to_config()?;
+    let node_name = NodeName::new(name).map_err(|e| IpcError::InvalidName {
+        what: "node name",
+        value: name.to_owned(),
+        reason: format!("{e:?}"),
+    })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| IpcError::Node {
+            name: name.to_owned(),
+            reason: format!("{e:?}"),
+        })
+}
+
+/// Creates a WaitSet that reports SIGINT/SIGTERM as a termination request.
+pub fn waitset() -> Result<WaitSet<Svc>, IpcError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| IpcError::Service {
+            op: "creating a WaitSet for",
+            service: "(all)",
+            reason: format!("{e:?}"),
+        })
+}
+
+fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
+    ServiceName::new(spec.name).map_err(|e| IpcError::InvalidName {
+        what: "service name",
+        value: spec.name.to_owned(),
+        reason: format!("{e:?}"),
+    })
+}
+
+/// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
+/// same spec, so whoever comes first creates the service and the others' opens are compatible.
+fn open_pair<T: Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<Svc>,
+    spec: &StreamSpec,
+) -> Result<
+    (
+        publish_subscribe::PortFactory<Svc, T, ()>,
+        event::PortFactory<Svc>,
+    ),
+    IpcError,
+> {
+    let name = service_name(spec)?;
+    let ps = node
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .max_publishers(spec.max_publishers)
+        .max_subscribers(spec.max_subscribers)
+        .history_size(spec.history)
+        .subscriber_max_buffer_size(spec.buffer)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            op: "opening publish-subscribe service",
+            service: spec.name,
+            reason: format!("{e:?}"),
+        })?;
+    let ev = node
+        .service_builder(&name)
+        .event()
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            op: "opening event service",
+            service: spec.name,
+            reason: format!("{e:?}"),
+        })?;
+    Ok((ps, ev))
+}
+
+/// The sending end of a stream: a publisher plus a notifier.
+pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
+    spec: StreamSpec,
+    publisher: Publisher<Svc, T, ()>,
+    notifier: Notifier<Svc>,
+    _ps: publish_subscribe::PortFactory<Svc, T, ()>,
+    _ev: event::PortFactory<Svc>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
+    /// Opens the stream and creates the publisher. On a stream with `max_publishers = 1` a
+    /// second sender fails here: that is what keeps a second controller off the robot.
+    pub fn open(node: &Node<Svc>, spec: StreamSpec) -> Result<Self, IpcError> {
+        let (ps, ev) = open_pair::<T>(node, &spec)?;
+        let publisher = ps
+            .publisher_builder()
+            .create()
+            .map_err(|e| IpcError::Service {
+                op: "creating a publisher on",
+                service: spec.name,
+                reason: format!("{e:?}"),
+            })?;
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| IpcError::Service {
+                op: "creating a notifier on",
+                service: spec.name,
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            spec,
+            publisher,
+            notifier,
+            _ps: ps,
+            _ev: ev,
+        })
+    }
+
+    /// Publishes a copy of `msg`, then wakes the listeners.
+    pub fn send(&self, msg: &T) -> Result<(), IpcError> {
+        self.publisher.send_copy(*msg).map_err(|e| IpcError::Send {
+            service: self.spec.name,
+            reason: format!("{e:?}"),
+        })?;
+        self.notifier.notify().map_err(|e| IpcError::Send {
+            service: self.spec.name,
+            reason: format!("{e:?}"),
+        })?;
+        Ok(())
+    }
+}
+
+/// The receiving end of a stream: a subscriber plus the listener a WaitSet waits on.
+pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
+    spec: StreamSpec,
+    subscriber: Subscriber<Svc, T, ()>,
+    listener: Listener<Svc>,
+    _ps: publish_subscribe::PortFactory<Svc, T, ()>,
+    _ev: event::PortFactory<Svc>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
+    pub fn open(node: &Node<Svc>, spec: StreamSpec) -> Result<Self, IpcError> {
+        let (ps, ev) = open_pair::<T>(node, &spec)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(|e| IpcError::Service {
+                op: "creating a subscriber on",
+                service: spec.name,
+                reason: format!("{e:?}"),
+            })?;
+        let listener = ev
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::Service {
+                op: "creating a listener on",
+                service: spec.name,
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self {
+            spec,
+            subscriber,
+            listener,
+            _ps: ps,
+            _ev: ev,
+        })
+    }
+
+    /// What a WaitSet attaches.
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// Consumes pending notifications and hands every queued sample, oldest first, to `f`.
+    /// Returns how many samples there were.
+    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, IpcError> {
+        // Consume the notifications first: a sample sent after this point re-arms the listener,
+        // so nothing is left queued without a pending wake-up.
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| IpcError::Receive {
+                service: self.spec.name,
+                reason: format!("{e:?}"),
+            })?;
+        let mut n = 0;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    n += 1;
+                    f(&*sample);
+                }
+                Ok(None) => return Ok(n),
+                Err(e) => {
+                    return Err(IpcError::Receive {
+                        service: self.spec.name,
+                        reason: format!("{e:?}"),
+                    });
+                }
+            }
+        }
+    }
+
+    /// Drains the queue and returns only the newest sample, if any.
+    pub fn latest(&self) -> Result<Option<T>, IpcError> {
+        let mut last = None;
+        self.drain(|m| last = Some(*m))?;
+        Ok(last)
+    }
+}
+
+/// CLOCK_MONOTONIC in nanoseconds: the time base of every stamp, shared by all processes on
+/// the machine (unlike `std::time::Instant`, whose value cannot leave the process).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    let secs = u64::try_from(ts.tv_sec).unwrap_or(0);
+    let nanos = u64::try_from(ts.tv_nsec).unwrap_or(0);
+    secs.saturating_mul(1_000_000_000).saturating_add(nanos)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn monotonic_clock_advances() {
+        let a = monotonic_ns();
+        let b = monotonic_ns();
+        assert!(a > 0 && b >= a);
+    }
+
+    #[test]
+    fn bad_prefix_is_refused() {
+        let s = IpcSettings {
+            prefix: "a/b".into(),
+            root_path: None,
+        };
+        assert!(s.validate().is_err());
+        assert!(IpcSettings::default().validate().is_ok());
+    }
+}

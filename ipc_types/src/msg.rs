@@ -1,0 +1,337 @@
+//! Fixed-layout messages exchanged over shared memory.
+//!
+//! Every message is `#[repr(C)]`, `Copy`, holds no pointers, and carries a pinned iceoryx2 type
+//! name with a layout version (`vservo::FeatureFrame.v1`): a daemon built against another
+//! layout fails to open the service instead of misreading bytes. Enumerations travel as `u8`
+//! and are decoded with `from_u8`, never transmuted: a peer may write any byte.
+//!
+//! All stamps are CLOCK_MONOTONIC nanoseconds ([`crate::ipc::monotonic_ns`]), comparable across
+//! processes on one machine. `session_ns` is the publisher's start stamp: a restarted publisher
+//! begins a new, larger session, so its sequence numbers may restart without being mistaken
+//! for a replay.
+
+use core::mem::{align_of, size_of};
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Largest number of feature points in a frame (equals `controller::MAX_POINTS`).
+pub const MAX_POINTS: usize = 16;
+
+/// The start of every message.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("vservo::Header.v1")]
+pub struct Header {
+    /// Publication counter of the sender, starting at 1 (0 means "never sent").
+    pub seq: u64,
+    /// When the message was published (CLOCK_MONOTONIC, ns).
+    pub stamp_ns: u64,
+}
+
+/// Defines a `#[repr(u8)]` enum with a total decoder from raw bytes.
+macro_rules! wire_enum {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $val:expr),+ $(,)? }) => {
+        $(#[$m])*
+        #[repr(u8)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub enum $name { $($(#[$vm])* $var = $val),+ }
+
+        impl $name {
+            /// Decodes a wire byte; an unknown value is `None`, never undefined behaviour.
+            pub const fn from_u8(v: u8) -> Option<Self> {
+                match v { $($val => Some(Self::$var),)+ _ => None }
+            }
+            pub const fn as_u8(self) -> u8 { self as u8 }
+            pub const fn name(self) -> &'static str {
+                match self { $(Self::$var => stringify!($var),)+ }
+            }
+        }
+    };
+}
+
+wire_enum!(
+    /// What a frame's detector found. 0 is reserved so zeroed memory decodes to nothing.
+    FrameStatus {
+        /// Every point of the pattern was found.
+        Ok = 1,
+        /// The pattern was not found: no valid point.
+        Lost = 2,
+        /// Some points are valid, others are outside the image or undetected.
+        Partial = 3,
+    }
+);
+
+wire_enum!(
+    /// The robot's motion state.
+    MotionState {
+        /// Executing a commanded motion.
+        Moving = 1,
+        /// The last accepted command finished; waiting for the next.
+        Settled = 2,
+        /// Stopped on purpose: a hold command, or no fresh command before the deadline.
+        Holding = 3,
+        /// The driver reported a fault; commands are refused.
+        Fault = 4,
+    }
+);
+
+wire_enum!(
+    /// The controller's state machine.
+    ControllerState {
+        Idle = 1,
+        DepthProbe = 2,
+        Servoing = 3,
+        Converged = 4,
+        Holding = 5,
+        Fault = 6,
+    }
+);
+
+wire_enum!(
+    /// How the controller commands the robot.
+    ServoMode {
+        /// Look-then-move: one command, wait until executed and settled, fresh frame, repeat.
+        Step = 1,
+        /// One command per frame; the robot executes the newest.
+        Stream = 2,
+    }
+);
+
+/// Camera → controller: one detected frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vservo::FeatureFrame.v1")]
+pub struct FeatureFrame {
+    pub header: Header,
+    /// The camera daemon's start stamp (see module docs).
+    pub session_ns: u64,
+    /// Counter of captured frames (a source may drop frames, so it can skip).
+    pub frame_seq: u64,
+    /// `header.seq` of the RobotState after which the image was captured (0: none known).
+    pub robot_state_seq: u64,
+    /// Exposure time stamp (CLOCK_MONOTONIC, ns).
+    pub capture_ns: u64,
+    /// When detection finished (CLOCK_MONOTONIC, ns).
+    pub detect_ns: u64,
+    /// When the frame was handed to IPC (CLOCK_MONOTONIC, ns).
+    pub publish_ns: u64,
+    /// Undistorted normalized coordinates `(x, y)` per point (eq 1 after eq 14 inverted).
+    pub normalized: [[f64; 2]; MAX_POINTS],
+    /// Measured (distorted) pixel coordinates `(u, v)` per point.
+    pub pixels: [[f64; 2]; MAX_POINTS],
+    /// 1 if point `i` was detected inside the image, else 0. Only the first `point_count`.
+    pub valid: [u8; MAX_POINTS],
+    /// Points in the pattern (valid or not), at most [`MAX_POINTS`].
+    pub point_count: u8,
+    /// A [`FrameStatus`] byte.
+    pub status: u8,
+    pub _pad: [u8; 6],
+}
+
+/// Controller → robot: one per-step camera increment.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vservo::PoseCommand.v1")]
+pub struct PoseCommand {
+    /// `header.seq` is the command sequence number.
+    pub header: Header,
+    /// The controller daemon's start stamp (see module docs).
+    pub session_ns: u64,
+    /// `frame_seq` of the FeatureFrame this command answers (0 for probe or hold).
+    pub frame_seq: u64,
+    /// The robot must not execute this command after this time (CLOCK_MONOTONIC, ns).
+    pub deadline_ns: u64,
+    /// Camera-frame translation increment (m), in the current camera frame.
+    pub translation_m: [f64; 3],
+    /// Camera-frame rotation increment as a rotation vector (rad).
+    pub rotation_rad: [f64; 3],
+    /// Eq 11's `k` at the set gain.
+    pub k: f64,
+    /// The gain used (eq 12).
+    pub lambda: f64,
+    /// 1: stop where you are and ignore the increment.
+    pub hold: u8,
+    pub _pad: [u8; 7],
+}
+
+/// Robot → all: the robot's state.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vservo::RobotState.v1")]
+pub struct RobotState {
+    pub header: Header,
+    /// The robot daemon's start stamp.
+    pub session_ns: u64,
+    /// End-effector position in the base frame (m).
+    pub translation_m: [f64; 3],
+    /// End-effector orientation in the base frame, unit quaternion `[x, y, z, w]`.
+    pub rotation_xyzw: [f64; 4],
+    /// `header.seq` of the last accepted (executing or executed) command; 0 before any.
+    pub last_command_seq: u64,
+    /// When the last motion finished (CLOCK_MONOTONIC, ns), 0 while moving.
+    pub settled_ns: u64,
+    /// Commands executed since start (holds included).
+    pub executed: u32,
+    /// Rejected: past their deadline.
+    pub rejected_deadline: u32,
+    /// Rejected: sequence number not after the last accepted one, or an older session.
+    pub rejected_sequence: u32,
+    /// Rejected: beyond the robot's own per-step limits.
+    pub rejected_limit: u32,
+    /// Rejected: non-finite values or refused by the driver.
+    pub rejected_invalid: u32,
+    /// A [`MotionState`] byte.
+    pub motion_state: u8,
+    pub _pad: [u8; 3],
+}
+
+/// Controller → all: what the controller is doing, after every step and periodically.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("vservo::ControllerStatus.v1")]
+pub struct ControllerStatus {
+    pub header: Header,
+    pub session_ns: u64,
+    /// Servo steps commanded so far (the probe excluded).
+    pub step: u64,
+    /// `frame_seq` of the frame the last step used.
+    pub frame_seq: u64,
+    /// `header.seq` of the last command sent.
+    pub command_seq: u64,
+    /// The largest `|x − x*|` or `|y − y*|` of the last valid frame.
+    pub feature_error: f64,
+    /// The gain used in the last step (eq 12).
+    pub lambda: f64,
+    /// Eq 11's `k` of the last step.
+    pub k: f64,
+    /// The last step's camera translation (m) and rotation vector (rad).
+    pub translation_m: [f64; 3],
+    pub rotation_rad: [f64; 3],
+    /// Mean estimated depth (m) of the points, 0 before an estimate.
+    pub mean_depth_m: f64,
+    /// Compute time of the last step: frame received → command published (ns).
+    pub compute_ns: u64,
+    /// Time between the last two steps (ns).
+    pub period_ns: u64,
+    /// Steps whose compute time exceeded the budget.
+    pub deadline_misses: u32,
+    /// Steps whose period exceeded the configured cycle time.
+    pub period_misses: u32,
+    /// Steps the monitor refused (limit violated after scaling, eq 11–12).
+    pub monitor_violations: u32,
+    /// Frames older than the allowed age when used.
+    pub frame_age_violations: u32,
+    /// Steps the law refused (degenerate geometry, ill-conditioned matrix).
+    pub law_errors: u32,
+    /// Times Holding was entered.
+    pub holds: u32,
+    /// Rejected frames by reason.
+    pub rejected_non_finite: u32,
+    pub rejected_too_few_points: u32,
+    pub rejected_sequence: u32,
+    pub rejected_stamp: u32,
+    pub rejected_malformed: u32,
+    /// A [`ControllerState`] byte.
+    pub state: u8,
+    /// A [`ServoMode`] byte.
+    pub mode: u8,
+    /// 1 if a monitor limit bound in the last step (k > 1).
+    pub limit_bound: u8,
+    /// Valid points in the last valid frame.
+    pub features_in_view: u8,
+}
+
+// The layouts are a wire contract: a change must bump the `.vN` in the type name.
+const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
+const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
+const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
+const _: () = assert!(size_of::<RobotState>() == 120 && align_of::<RobotState>() == 8);
+const _: () = assert!(size_of::<ControllerStatus>() == 192 && align_of::<ControllerStatus>() == 8);
+
+impl FeatureFrame {
+    /// The decoded status, `None` for an unknown byte.
+    pub fn status(&self) -> Option<FrameStatus> {
+        FrameStatus::from_u8(self.status)
+    }
+
+    /// Number of valid points among the first `point_count` (a bad count is clamped).
+    pub fn valid_count(&self) -> usize {
+        let n = usize::from(self.point_count).min(MAX_POINTS);
+        self.valid[..n].iter().filter(|&&v| v != 0).count()
+    }
+}
+
+impl PoseCommand {
+    pub fn is_hold(&self) -> bool {
+        self.hold != 0
+    }
+}
+
+impl RobotState {
+    pub fn motion_state(&self) -> Option<MotionState> {
+        MotionState::from_u8(self.motion_state)
+    }
+
+    /// Settled or holding: the robot is not moving.
+    pub fn at_rest(&self) -> bool {
+        matches!(
+            self.motion_state(),
+            Some(MotionState::Settled | MotionState::Holding)
+        )
+    }
+}
+
+impl ControllerStatus {
+    pub fn state(&self) -> Option<ControllerState> {
+        ControllerState::from_u8(self.state)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn enums_decode_every_byte_safely() {
+        for b in 0..=u8::MAX {
+            if let Some(s) = FrameStatus::from_u8(b) {
+                assert_eq!(s.as_u8(), b);
+            }
+            if let Some(s) = MotionState::from_u8(b) {
+                assert_eq!(s.as_u8(), b);
+            }
+            if let Some(s) = ControllerState::from_u8(b) {
+                assert_eq!(s.as_u8(), b);
+            }
+        }
+        assert_eq!(FrameStatus::from_u8(0), None);
+        assert_eq!(MotionState::from_u8(200), None);
+    }
+
+    #[test]
+    fn type_names_carry_a_layout_version() {
+        use iceoryx2::prelude::ZeroCopySend;
+        // SAFETY: type_name only returns the pinned string.
+        let names = unsafe {
+            [
+                <FeatureFrame as ZeroCopySend>::type_name(),
+                <PoseCommand as ZeroCopySend>::type_name(),
+                <RobotState as ZeroCopySend>::type_name(),
+                <ControllerStatus as ZeroCopySend>::type_name(),
+            ]
+        };
+        for n in names {
+            assert!(n.starts_with("vservo::") && n.ends_with(".v1"), "{n}");
+        }
+    }
+
+    #[test]
+    fn valid_count_clamps_a_bad_point_count() {
+        let f = FeatureFrame {
+            point_count: 200,
+            valid: [1; MAX_POINTS],
+            ..Default::default()
+        };
+        assert_eq!(f.valid_count(), MAX_POINTS);
+    }
+}
