@@ -1,1 +1,2 @@
 //! robot_adapter
+pub mod hses;

@@ -1,0 +1,632 @@
+//! A fake HSES controller: protocol logic ([`FakeController`]) and a UDP server around it
+//! ([`FakeServer`] for in-process tests, [`serve`] for the `vs-fake-hses` binary).
+//!
+//! It keeps robot 1's flange pose in the base frame and executes straight moves over time:
+//! translation at the commanded V (or a default), rotation interpolated proportionally in time
+//! (axis-angle scaled by the same fraction); the duration is the larger of the translation and
+//! rotation times. Status shows `running` while a move executes. A new move while running is
+//! refused with 0x2010 (manipulator operating). Hold, servo off and alarms stop the motion
+//! where it is (the remainder is discarded). Error replies follow the manual's codes; which
+//! code a real controller picks for each malformed case is a guess and is listed in
+//! docs/HSES.md.
+
+use std::collections::VecDeque;
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use tracing::{debug, info, warn};
+
+use super::codec::{
+    CartesianMove, CartesianPosition, DIVISION_FILE, DIVISION_ROBOT, MoveKind,
+    POSITION_INSTANCE_R1_CARTESIAN, Reply, Request, RobotStatus, SpeedClass, added, command,
+    coordinate, isometry_from_units, service, status, units_from_isometry,
+};
+use super::error::CodecError;
+
+/// Fake controller settings and fault injection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FakeConfig {
+    /// Initial flange pose in the base frame (m, rad).
+    pub start_pose: Isometry3<f64>,
+    pub servo_on: bool,
+    /// Play mode with command remote on; if false, 0x83 and 0x8A are refused with 0x2100.
+    pub remote: bool,
+    /// Drop every Nth reply (counting all replies); 0 = never.
+    pub drop_every: u32,
+    /// Delay before each reply is sent.
+    pub reply_delay: Duration,
+    /// After this many accepted moves, the next move request raises an alarm.
+    pub alarm_after_moves: Option<u32>,
+    /// Translation speed used when a move is commanded with VR (rotation) speed.
+    pub default_translation_mm_s: f64,
+    /// Rotation speed used when a move is commanded with V (translation) speed.
+    pub default_rotation_deg_s: f64,
+}
+
+impl Default for FakeConfig {
+    fn default() -> Self {
+        Self {
+            // 0.5 m in front, 0.4 m up, tool pointing down (Rx = 180°).
+            start_pose: Isometry3::from_parts(
+                Translation3::new(0.5, 0.0, 0.4),
+                UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+            ),
+            servo_on: false,
+            remote: true,
+            drop_every: 0,
+            reply_delay: Duration::ZERO,
+            alarm_after_moves: None,
+            default_translation_mm_s: 100.0,
+            default_rotation_deg_s: 30.0,
+        }
+    }
+}
+
+/// One datagram the fake received and what it did with it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RequestRecord {
+    pub request_id: u8,
+    /// 0 if the datagram did not decode.
+    pub command: u16,
+    pub instance: u16,
+    /// Status of the reply produced (`None` if no reply could be formed).
+    pub reply_status: Option<u8>,
+    pub added_status: u16,
+    /// The reply was produced but deliberately not sent.
+    pub dropped: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Motion {
+    from: Isometry3<f64>,
+    /// Target = from · local.
+    local: Isometry3<f64>,
+    started: Instant,
+    duration: Duration,
+}
+
+impl Motion {
+    fn at(&self, now: Instant) -> (Isometry3<f64>, bool) {
+        let elapsed = now.saturating_duration_since(self.started);
+        if elapsed >= self.duration || self.duration.is_zero() {
+            return (self.from * self.local, true);
+        }
+        let s = elapsed.as_secs_f64() / self.duration.as_secs_f64();
+        let t = self.local.translation.vector * s;
+        // Axis-angle scaling: never panics, unlike slerp at 180°.
+        let r = UnitQuaternion::from_scaled_axis(self.local.rotation.scaled_axis() * s);
+        (
+            self.from * Isometry3::from_parts(Translation3::from(t), r),
+            false,
+        )
+    }
+}
+
+type Refusal = (u8, u16);
+
+fn refuse_added(code: u16) -> Refusal {
+    (status::ADDED_STATUS, code)
+}
+
+/// The protocol logic of the fake controller, free of I/O (time is passed in).
+#[derive(Debug)]
+pub struct FakeController {
+    config: FakeConfig,
+    pose: Isometry3<f64>,
+    motion: Option<Motion>,
+    servo_on: bool,
+    remote: bool,
+    hold: bool,
+    hlock: bool,
+    alarm: bool,
+    accepted_moves: u32,
+    replies: u64,
+    drop_next: VecDeque<u16>,
+    log: Vec<RequestRecord>,
+}
+
+impl FakeController {
+    pub fn new(config: FakeConfig) -> Self {
+        Self {
+            pose: config.start_pose,
+            motion: None,
+            servo_on: config.servo_on,
+            remote: config.remote,
+            hold: false,
+            hlock: false,
+            alarm: false,
+            accepted_moves: 0,
+            replies: 0,
+            drop_next: VecDeque::new(),
+            log: Vec::new(),
+            config,
+        }
+    }
+
+    pub fn config(&self) -> &FakeConfig {
+        &self.config
+    }
+
+    /// Every datagram received so far, in order.
+    pub fn log(&self) -> &[RequestRecord] {
+        &self.log
+    }
+
+    /// Drops the next reply to `command` (in addition to `drop_every`).
+    pub fn drop_next_reply_to(&mut self, command: u16) {
+        self.drop_next.push_back(command);
+    }
+
+    pub fn set_reply_delay(&mut self, delay: Duration) {
+        self.config.reply_delay = delay;
+    }
+
+    pub fn set_remote(&mut self, on: bool) {
+        self.remote = on;
+    }
+
+    /// Raises an alarm now: motion stops, servo goes off.
+    pub fn raise_alarm(&mut self, now: Instant) {
+        self.stop_motion(now);
+        self.alarm = true;
+        self.servo_on = false;
+    }
+
+    pub fn reset_alarm(&mut self) {
+        self.alarm = false;
+    }
+
+    pub fn accepted_moves(&self) -> u32 {
+        self.accepted_moves
+    }
+
+    /// Current flange pose in the base frame.
+    pub fn pose(&mut self, now: Instant) -> Isometry3<f64> {
+        self.advance(now);
+        match &self.motion {
+            Some(m) => m.at(now).0,
+            None => self.pose,
+        }
+    }
+
+    pub fn status(&mut self, now: Instant) -> RobotStatus {
+        self.advance(now);
+        RobotStatus {
+            continuous: true,
+            running: self.motion.is_some(),
+            teach: !self.remote,
+            play: self.remote,
+            remote: self.remote,
+            hold_command: self.hold,
+            alarm: self.alarm,
+            servo_on: self.servo_on,
+            ..RobotStatus::default()
+        }
+    }
+
+    /// Handles one datagram; returns the reply to send, or `None` (too short to answer, or
+    /// dropped by fault injection).
+    pub fn handle(&mut self, datagram: &[u8], now: Instant) -> Option<Vec<u8>> {
+        self.advance(now);
+        let (reply, command, instance) = match Request::decode(datagram) {
+            Ok(req) => {
+                let reply = match self.dispatch(&req, now) {
+                    Ok(payload) => Reply::ok(&req, payload),
+                    Err((st, add)) => {
+                        Reply::error(req.division, req.request_id, req.service, st, add)
+                    }
+                };
+                (reply, req.command, req.instance)
+            }
+            Err(e) => {
+                // Without byte 11 there is no request id to answer to.
+                let Some(&request_id) = datagram.get(11) else {
+                    debug!(len = datagram.len(), "fake HSES: runt datagram ignored");
+                    self.log.push(RequestRecord {
+                        request_id: 0,
+                        command: 0,
+                        instance: 0,
+                        reply_status: None,
+                        added_status: 0,
+                        dropped: false,
+                    });
+                    return None;
+                };
+                let division = match datagram.get(9) {
+                    Some(&d) if d == DIVISION_ROBOT || d == DIVISION_FILE => d,
+                    _ => DIVISION_ROBOT,
+                };
+                let svc = datagram.get(29).copied().unwrap_or(0);
+                debug!(error = %e, "fake HSES: malformed request");
+                let code = format_error_code(&e);
+                (
+                    Reply::error(division, request_id, svc, status::ADDED_STATUS, code),
+                    0,
+                    0,
+                )
+            }
+        };
+        self.replies += 1;
+        let every = self.config.drop_every;
+        let mut dropped = every > 0 && self.replies.is_multiple_of(u64::from(every));
+        if let Some(i) = self.drop_next.iter().position(|&c| c == command) {
+            self.drop_next.remove(i);
+            dropped = true;
+        }
+        self.log.push(RequestRecord {
+            request_id: reply.request_id,
+            command,
+            instance,
+            reply_status: Some(reply.status),
+            added_status: reply.added_status,
+            dropped,
+        });
+        if dropped {
+            debug!(
+                id = reply.request_id,
+                command, "fake HSES: reply dropped (fault injection)"
+            );
+            return None;
+        }
+        reply.encode().ok()
+    }
+
+    fn advance(&mut self, now: Instant) {
+        if let Some(m) = &self.motion {
+            let (pose, done) = m.at(now);
+            if done {
+                self.pose = pose;
+                self.motion = None;
+            }
+        }
+    }
+
+    fn stop_motion(&mut self, now: Instant) {
+        if let Some(m) = self.motion.take() {
+            self.pose = m.at(now).0;
+        }
+    }
+
+    fn dispatch(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
+        if req.division != DIVISION_ROBOT {
+            // The fake has no file-control division.
+            return Err(refuse_added(added::FORMAT_DIVISION));
+        }
+        match req.command {
+            command::READ_STATUS => self.read_status(req, now),
+            command::READ_POSITION => self.read_position(req, now),
+            command::HOLD_SERVO => self.hold_servo(req, now),
+            command::MOVE_CARTESIAN => self.cartesian_move(req, now),
+            _ => Err((status::UNDEFINED_COMMAND, 0)),
+        }
+    }
+
+    fn read_status(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
+        if req.instance != 1 {
+            return Err((status::NO_SUCH_INSTANCE, 0));
+        }
+        if !req.payload.is_empty() {
+            return Err(refuse_added(added::DATA_SIZE_ERROR));
+        }
+        let st = self.status(now);
+        let (d1, d2) = st.to_words();
+        match (req.service, req.attribute) {
+            (service::GET_ALL, 0) => Ok(st.encode().to_vec()),
+            (service::GET_SINGLE, 1) => Ok(d1.to_le_bytes().to_vec()),
+            (service::GET_SINGLE, 2) => Ok(d2.to_le_bytes().to_vec()),
+            (service::GET_ALL | service::GET_SINGLE, _) => {
+                Err(refuse_added(added::ATTRIBUTE_ERROR))
+            }
+            _ => Err((status::UNDEFINED_COMMAND, 0)),
+        }
+    }
+
+    fn read_position(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
+        if req.instance != POSITION_INSTANCE_R1_CARTESIAN {
+            return Err((status::NO_SUCH_INSTANCE, 0));
+        }
+        if req.service != service::GET_ALL {
+            return Err((status::UNDEFINED_COMMAND, 0));
+        }
+        if req.attribute != 0 {
+            return Err(refuse_added(added::ATTRIBUTE_ERROR));
+        }
+        if !req.payload.is_empty() {
+            return Err(refuse_added(added::DATA_SIZE_ERROR));
+        }
+        let pose = self.pose(now);
+        let units =
+            units_from_isometry(&pose).map_err(|_| refuse_added(added::DATA_OUT_OF_RANGE))?;
+        let pos = CartesianPosition {
+            data_type: coordinate::BASE,
+            units,
+            ..Default::default()
+        };
+        Ok(pos.encode().to_vec())
+    }
+
+    fn hold_servo(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
+        if !(1..=3).contains(&req.instance) {
+            return Err((status::NO_SUCH_INSTANCE, 0));
+        }
+        if req.service != service::SET_SINGLE {
+            return Err((status::UNDEFINED_COMMAND, 0));
+        }
+        if req.attribute != 1 {
+            return Err(refuse_added(added::ATTRIBUTE_ERROR));
+        }
+        let on = match req.payload.as_slice() {
+            [1, 0, 0, 0] => true,
+            [2, 0, 0, 0] => false,
+            [_, _, _, _] => return Err(refuse_added(added::DATA_OUT_OF_RANGE)),
+            _ => return Err(refuse_added(added::DATA_SIZE_ERROR)),
+        };
+        if !self.remote {
+            return Err(refuse_added(added::COMMAND_REMOTE_NOT_SET));
+        }
+        match (req.instance, on) {
+            (1, true) => {
+                self.stop_motion(now);
+                self.hold = true;
+            }
+            (1, false) => self.hold = false,
+            (2, true) if self.alarm => return Err(refuse_added(added::SERVO_POWER_CANNOT_BE_ON)),
+            (2, true) => self.servo_on = true,
+            (2, false) => {
+                self.stop_motion(now);
+                self.servo_on = false;
+            }
+            (_, on) => self.hlock = on,
+        }
+        info!(
+            instance = req.instance,
+            on, "fake HSES: hold/servo switched"
+        );
+        Ok(Vec::new())
+    }
+
+    fn cartesian_move(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
+        let kind = match MoveKind::from_instance(req.instance) {
+            Some(k @ (MoveKind::StraightAbsolute | MoveKind::StraightIncremental)) => k,
+            // Link (joint-interpolated) moves are not simulated.
+            _ => return Err((status::NO_SUCH_INSTANCE, 0)),
+        };
+        if req.service != service::SET_ALL {
+            return Err((status::UNDEFINED_COMMAND, 0));
+        }
+        if req.attribute != 1 {
+            return Err(refuse_added(added::ATTRIBUTE_ERROR));
+        }
+        let mv = CartesianMove::decode(&req.payload).map_err(|e| match e {
+            CodecError::BadField { .. } => refuse_added(added::SPEED_SETTING_ERROR),
+            _ => refuse_added(added::DATA_SIZE_ERROR),
+        })?;
+        if self.alarm {
+            return Err(refuse_added(added::ALARM_OR_ERROR));
+        }
+        if !self.remote {
+            return Err(refuse_added(added::COMMAND_REMOTE_NOT_SET));
+        }
+        if self.hold {
+            return Err(refuse_added(added::HOLD_COMMAND));
+        }
+        if !self.servo_on {
+            return Err(refuse_added(added::SERVO_OFF));
+        }
+        if self.motion.is_some() {
+            return Err(refuse_added(added::MANIPULATOR_OPERATING));
+        }
+        if self
+            .config
+            .alarm_after_moves
+            .is_some_and(|n| self.accepted_moves >= n)
+        {
+            warn!(moves = self.accepted_moves, "fake HSES: injected alarm");
+            self.raise_alarm(now);
+            return Err(refuse_added(added::ALARM_OR_ERROR));
+        }
+        if mv.robot != 1 {
+            return Err(refuse_added(added::CONTROL_GROUP_ERROR));
+        }
+        if mv.speed.class == SpeedClass::Link || mv.speed.value == 0 {
+            return Err(refuse_added(added::SPEED_SETTING_ERROR));
+        }
+        let from = self.pose;
+        let inc = isometry_from_units(&mv.units);
+        let target = match (kind, mv.coordinate) {
+            (MoveKind::StraightIncremental, coordinate::TOOL) => from * inc,
+            // Base/robot frame increment: translate along base axes, rotate about base axes
+            // around the tool centre point.
+            (MoveKind::StraightIncremental, coordinate::BASE | coordinate::ROBOT) => {
+                Isometry3::from_parts(
+                    Translation3::from(from.translation.vector + inc.translation.vector),
+                    inc.rotation * from.rotation,
+                )
+            }
+            (MoveKind::StraightAbsolute, coordinate::BASE | coordinate::ROBOT) => inc,
+            _ => return Err(refuse_added(added::COORDINATE_SETTING_ERROR)),
+        };
+        let local = from.inverse() * target;
+        let duration = self.move_duration(&local, mv.speed.class, mv.speed.value);
+        self.motion = Some(Motion {
+            from,
+            local,
+            started: now,
+            duration,
+        });
+        self.accepted_moves += 1;
+        info!(kind = ?kind, units = ?mv.units, ?duration, "fake HSES: move accepted");
+        Ok(Vec::new())
+    }
+
+    fn move_duration(&self, local: &Isometry3<f64>, class: SpeedClass, value: u32) -> Duration {
+        let tenth = f64::from(value) / 10.0;
+        let (v_mm_s, w_deg_s) = match class {
+            SpeedClass::Translation => (tenth, self.config.default_rotation_deg_s),
+            SpeedClass::Rotation => (self.config.default_translation_mm_s, tenth),
+            SpeedClass::Link => (
+                self.config.default_translation_mm_s,
+                self.config.default_rotation_deg_s,
+            ),
+        };
+        let dist_mm = local.translation.vector.norm() * 1000.0;
+        let angle_deg = local.rotation.angle().to_degrees();
+        let secs = (dist_mm / v_mm_s.max(1e-3)).max(angle_deg / w_deg_s.max(1e-3));
+        Duration::try_from_secs_f64(secs).unwrap_or(Duration::from_secs(3600))
+    }
+}
+
+/// The added status the fake answers for a request that failed to decode.
+fn format_error_code(e: &CodecError) -> u16 {
+    match e {
+        CodecError::BadIdentifier { .. } => added::FORMAT_IDENTIFIER,
+        CodecError::BadHeaderSize(_)
+        | CodecError::BadReservedMagic(_)
+        | CodecError::BadReserved => added::FORMAT_HEADER_SIZE,
+        CodecError::BadAck { .. } => added::FORMAT_ACK,
+        CodecError::BadDivision(_) => added::FORMAT_DIVISION,
+        CodecError::BadBlockNumber(_) => added::FORMAT_BLOCK_NUMBER,
+        CodecError::TooShort { .. }
+        | CodecError::PayloadSizeMismatch { .. }
+        | CodecError::PayloadTooLarge(_)
+        | CodecError::PayloadLength { .. }
+        | CodecError::BadField { .. } => added::FORMAT_SIZE_MISMATCH,
+    }
+}
+
+fn lock(m: &Mutex<FakeController>) -> MutexGuard<'_, FakeController> {
+    // A panic elsewhere must not take the fake down with a second panic.
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// Serves HSES on `socket` until `stop` is set. Used by [`FakeServer`] and the binary.
+pub fn serve(
+    socket: &UdpSocket,
+    controller: &Mutex<FakeController>,
+    stop: &AtomicBool,
+) -> io::Result<()> {
+    // Short receive timeout so the stop flag is seen promptly.
+    socket.set_read_timeout(Some(Duration::from_millis(20)))?;
+    let mut buf = [0u8; 2048];
+    while !stop.load(Ordering::Relaxed) {
+        match socket.recv_from(&mut buf) {
+            Ok((n, from)) => {
+                let datagram = buf.get(..n).unwrap_or(&[]);
+                let (reply, delay) = {
+                    let mut c = lock(controller);
+                    (c.handle(datagram, Instant::now()), c.config.reply_delay)
+                };
+                if let Some(bytes) = reply {
+                    if !delay.is_zero() {
+                        std::thread::sleep(delay);
+                    }
+                    if let Err(e) = socket.send_to(&bytes, from) {
+                        warn!(error = %e, %from, "fake HSES: send failed");
+                    }
+                }
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock
+                        | io::ErrorKind::TimedOut
+                        | io::ErrorKind::ConnectionRefused
+                        | io::ErrorKind::ConnectionReset
+                        | io::ErrorKind::Interrupted
+                ) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+/// A fake controller serving on its own thread; stops (and joins) on drop.
+#[derive(Debug)]
+pub struct FakeServer {
+    addr: SocketAddr,
+    controller: Arc<Mutex<FakeController>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<io::Result<()>>>,
+}
+
+impl FakeServer {
+    /// Binds `bind` (use port 0 in tests) and starts serving.
+    pub fn spawn(bind: SocketAddr, config: FakeConfig) -> io::Result<Self> {
+        let socket = UdpSocket::bind(bind)?;
+        let addr = socket.local_addr()?;
+        let controller = Arc::new(Mutex::new(FakeController::new(config)));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (c, s) = (Arc::clone(&controller), Arc::clone(&stop));
+        let thread = std::thread::Builder::new()
+            .name("vs-fake-hses".into())
+            .spawn(move || serve(&socket, &c, &s))?;
+        Ok(Self {
+            addr,
+            controller,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// Convenience: 127.0.0.1 on an ephemeral port.
+    pub fn spawn_local(config: FakeConfig) -> io::Result<Self> {
+        Self::spawn(SocketAddr::from(([127, 0, 0, 1], 0)), config)
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    pub fn port(&self) -> u16 {
+        self.addr.port()
+    }
+
+    /// Runs `f` on the controller state (e.g. to inject faults or inspect the log).
+    pub fn with_controller<R>(&self, f: impl FnOnce(&mut FakeController) -> R) -> R {
+        f(&mut lock(&self.controller))
+    }
+
+    /// Stops the server thread and returns how it ended.
+    pub fn stop(&mut self) -> io::Result<()> {
+        self.stop.store(true, Ordering::Relaxed);
+        match self.thread.take().map(JoinHandle::join) {
+            Some(Ok(result)) => result,
+            Some(Err(_)) => Err(io::Error::other("fake HSES server thread panicked")),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for FakeServer {
+    fn drop(&mut self) {
+        if let Err(e) = self.stop() {
+            warn!(error = %e, "fake HSES server ended with an error");
+        }
+    }
+}
+
+/// Parses "x,y,z,rx,ry,rz" (mm and degrees, R = Rz·Ry·Rx) into a pose in m/rad.
+pub fn parse_pose_mm_deg(s: &str) -> Result<Isometry3<f64>, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    let [x, y, z, rx, ry, rz] = v.as_slice() else {
+        return Err(format!(
+            "expected 6 comma-separated numbers, got {}",
+            v.len()
+        ));
+    };
+    if !v.iter().all(|c| c.is_finite()) {
+        return Err("pose values must be finite".into());
+    }
+    Ok(Isometry3::from_parts(
+        Translation3::from(Vector3::new(*x, *y, *z) / 1000.0),
+        UnitQuaternion::from_euler_angles(rx.to_radians(), ry.to_radians(), rz.to_radians()),
+    ))
+}

@@ -1,0 +1,20 @@
+//! Yaskawa High-Speed Ethernet Server (HSES) protocol: codec, UDP client, fake controller.
+//!
+//! HSES is a UDP request/reply protocol on port 10040 (robot control) offered by the FS100,
+//! DX200, YRC1000 and YRC1000micro controllers (DX100 with an option). See docs/HSES.md for
+//! setup on the controller, frames, units and what still has to be checked on a real arm.
+
+pub mod client;
+pub mod codec;
+pub mod error;
+pub mod fake;
+
+pub use client::{
+    ClientConfig, ClientStats, HsesClient, LostMoveReport, MotionEvidence, MoveOutcome,
+};
+pub use codec::{
+    CartesianMove, CartesianPosition, MoveKind, MoveSpeed, Reply, Request, RobotStatus, SpeedClass,
+    isometry_from_units, tool_increment_from_isometry,
+};
+pub use error::{CodecError, HsesError};
+pub use fake::{FakeConfig, FakeController, FakeServer};

@@ -1,0 +1,414 @@
+//! The HSES client against the in-process fake controller (127.0.0.1, ephemeral ports).
+
+use std::net::UdpSocket;
+use std::time::Duration;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use robot_adapter::hses::codec::{
+    self, Reply, Request, command, isometry_from_units, units_from_isometry,
+};
+use robot_adapter::hses::{
+    ClientConfig, FakeConfig, FakeServer, HsesClient, HsesError, MotionEvidence, MoveOutcome,
+    MoveSpeed, tool_increment_from_isometry,
+};
+
+const SETTLE: Duration = Duration::from_secs(3);
+
+fn setup(config: FakeConfig, client: ClientConfig) -> (FakeServer, HsesClient) {
+    let fake = FakeServer::spawn_local(config).unwrap();
+    let client = HsesClient::connect(fake.local_addr(), client).unwrap();
+    (fake, client)
+}
+
+fn servo_on() -> FakeConfig {
+    FakeConfig {
+        servo_on: true,
+        ..FakeConfig::default()
+    }
+}
+
+fn speed(mm_s: f64) -> MoveSpeed {
+    MoveSpeed::translation_mm_per_s(mm_s).unwrap()
+}
+
+/// Per-axis difference in wire units, angles modulo 360°.
+fn max_unit_error(a: &[i32; 6], b: &[i32; 6]) -> i64 {
+    a.iter()
+        .zip(b)
+        .enumerate()
+        .map(|(i, (x, y))| {
+            let d = (i64::from(*x) - i64::from(*y)).abs();
+            if i >= 3 { d.min(3_600_000 - d) } else { d }
+        })
+        .max()
+        .unwrap()
+}
+
+#[test]
+fn reads_status_and_position_and_switches_servo() {
+    let (fake, mut client) = setup(FakeConfig::default(), ClientConfig::default());
+    let st = client.read_status().unwrap();
+    assert!(st.remote && st.play && !st.teach);
+    assert!(!st.servo_on && !st.running && !st.alarm);
+
+    let p = client.read_cartesian_position().unwrap();
+    assert_eq!(p.data_type, codec::coordinate::BASE);
+    let start = units_from_isometry(&FakeConfig::default().start_pose).unwrap();
+    assert_eq!(max_unit_error(&p.units, &start), 0);
+    assert_eq!(p.units[..3], [500_000, 0, 400_000]);
+
+    client.set_servo(true).unwrap();
+    assert!(client.read_status().unwrap().servo_on);
+    client.set_hold(true).unwrap();
+    assert!(client.read_status().unwrap().hold_command);
+    client.set_hold(false).unwrap();
+    client.set_servo(false).unwrap();
+    assert!(!client.read_status().unwrap().servo_on);
+
+    // Ids increment per new request.
+    let ids: Vec<u8> = fake.with_controller(|c| c.log().iter().map(|r| r.request_id).collect());
+    assert_eq!(ids, (0..ids.len() as u8).collect::<Vec<_>>());
+    assert_eq!(client.stats().retries, 0);
+}
+
+#[test]
+fn incremental_tool_move_lands_on_start_composed_with_increment() {
+    let start = Isometry3::from_parts(
+        Translation3::new(0.45, -0.1, 0.35),
+        UnitQuaternion::from_euler_angles(3.0, 0.2, -1.0),
+    );
+    let cfg = FakeConfig {
+        start_pose: start,
+        ..servo_on()
+    };
+    let (_fake, mut client) = setup(cfg, ClientConfig::default());
+    let before = client.wait_settled(SETTLE).unwrap();
+
+    let inc = Isometry3::from_parts(
+        Translation3::new(0.01, -0.005, 0.02),
+        UnitQuaternion::from_euler_angles(0.01, -0.02, 0.03),
+    );
+    let outcome = client
+        .move_straight_incremental_tool(&inc, speed(250.0))
+        .unwrap();
+    assert_eq!(outcome, MoveOutcome::Accepted);
+    assert!(client.read_status().unwrap().running, "moves take time");
+    let after = client.wait_settled(SETTLE).unwrap();
+
+    // Expected: start ∘ increment (as sent, i.e. quantized), within 1 µm / 0.0001°.
+    let sent = isometry_from_units(&tool_increment_from_isometry(&inc).unwrap());
+    let expected = units_from_isometry(&(before.to_isometry() * sent)).unwrap();
+    assert!(
+        max_unit_error(&after.units, &expected) <= 1,
+        "{after:?} vs {expected:?}"
+    );
+    // Also against the unquantized composition: the tool frame, not the base frame, was used.
+    let ideal = units_from_isometry(&(start * inc)).unwrap();
+    assert!(
+        max_unit_error(&after.units, &ideal) <= 2,
+        "{:?} vs {ideal:?}",
+        after.units
+    );
+    let base_frame = units_from_isometry(&(inc * start)).unwrap();
+    assert!(max_unit_error(&after.units, &base_frame) > 1000);
+}
+
+#[test]
+fn a_dropped_read_reply_is_retried_with_the_same_request_id() {
+    let (fake, mut client) = setup(
+        FakeConfig::default(),
+        ClientConfig {
+            timeout: Duration::from_millis(100),
+            ..ClientConfig::default()
+        },
+    );
+    client.read_status().unwrap();
+    fake.with_controller(|c| c.drop_next_reply_to(command::READ_POSITION));
+    let p = client.read_cartesian_position().unwrap();
+    assert_eq!(p.units[0], 500_000);
+    assert_eq!(client.stats().retries, 1);
+    assert_eq!(client.stats().timeouts, 1);
+    let log = fake.with_controller(|c| c.log().to_vec());
+    let pos: Vec<_> = log
+        .iter()
+        .filter(|r| r.command == command::READ_POSITION)
+        .collect();
+    assert_eq!(pos.len(), 2);
+    assert_eq!(pos[0].request_id, pos[1].request_id, "retry reuses the id");
+    assert!(pos[0].dropped && !pos[1].dropped);
+    assert_ne!(
+        log[0].request_id, pos[0].request_id,
+        "a new request takes a new id"
+    );
+}
+
+#[test]
+fn every_reply_dropped_means_a_timeout_after_bounded_attempts() {
+    let (fake, mut client) = setup(
+        FakeConfig {
+            drop_every: 1,
+            ..FakeConfig::default()
+        },
+        ClientConfig {
+            timeout: Duration::from_millis(50),
+            read_retries: 2,
+            ..Default::default()
+        },
+    );
+    let err = client.read_status().unwrap_err();
+    assert!(
+        matches!(err, HsesError::Timeout { attempts: 3, .. }),
+        "{err:?}"
+    );
+    assert_eq!(fake.with_controller(|c| c.log().len()), 3);
+}
+
+#[test]
+fn a_dropped_move_reply_is_not_resent_and_the_motion_is_reported() {
+    let (fake, mut client) = setup(
+        servo_on(),
+        ClientConfig {
+            timeout: Duration::from_millis(100),
+            ..ClientConfig::default()
+        },
+    );
+    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
+    // 40 mm at 100 mm/s = 0.4 s: still running when the client reads back.
+    let units = [40_000, 0, 0, 0, 0, 0];
+    let outcome = client
+        .move_straight_incremental_tool_units(units, speed(100.0))
+        .unwrap();
+    let MoveOutcome::StartedReplyLost(report) = outcome else {
+        panic!("expected StartedReplyLost, got {outcome:?}");
+    };
+    assert_eq!(report.evidence, MotionEvidence::Running);
+    assert_eq!(report.units, units);
+    assert!(report.status.unwrap().running);
+    assert!(report.position.is_some());
+    let moves = fake.with_controller(|c| {
+        c.log()
+            .iter()
+            .filter(|r| r.command == command::MOVE_CARTESIAN)
+            .count()
+    });
+    assert_eq!(moves, 1, "a move must never be resent");
+    // And the robot ends where one (not two) increments take it.
+    let end = client.wait_settled(SETTLE).unwrap();
+    let expected =
+        units_from_isometry(&(FakeConfig::default().start_pose * isometry_from_units(&units)))
+            .unwrap();
+    assert!(max_unit_error(&end.units, &expected) <= 1);
+}
+
+#[test]
+fn a_lost_reply_of_a_short_move_is_judged_against_the_settled_reference() {
+    let (fake, mut client) = setup(
+        servo_on(),
+        ClientConfig {
+            timeout: Duration::from_millis(150),
+            ..ClientConfig::default()
+        },
+    );
+    let reference = client.wait_settled(SETTLE).unwrap();
+    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
+    // 1 mm at 100 mm/s = 10 ms: finished before the client reads back.
+    let outcome = client.move_straight_incremental_tool_units([0, 0, 1000, 0, 0, 0], speed(100.0));
+    let MoveOutcome::StartedReplyLost(report) = outcome.unwrap() else {
+        panic!("expected StartedReplyLost");
+    };
+    assert_eq!(report.evidence, MotionEvidence::MovedFromReference);
+    assert_eq!(report.reference, Some(reference));
+    assert!(
+        client.settled_reference().is_none(),
+        "a move invalidates the reference"
+    );
+}
+
+#[test]
+fn a_lost_reply_with_no_motion_is_an_unknown_outcome() {
+    // Servo off: the fake refuses the move, and that refusal is lost.
+    let (fake, mut client) = setup(
+        FakeConfig::default(),
+        ClientConfig {
+            timeout: Duration::from_millis(100),
+            ..ClientConfig::default()
+        },
+    );
+    client.wait_settled(SETTLE).unwrap();
+    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
+    let err = client.move_straight_incremental_tool_units([1000, 0, 0, 0, 0, 0], speed(50.0));
+    let Err(HsesError::MoveOutcomeUnknown(report)) = err else {
+        panic!("expected MoveOutcomeUnknown, got {err:?}");
+    };
+    assert_eq!(report.evidence, MotionEvidence::NoneSeen);
+    assert!(report.reference.is_some() && report.position == report.reference);
+    assert!(!report.status.unwrap().servo_on);
+}
+
+#[test]
+fn controller_refusals_are_typed() {
+    let (fake, mut client) = setup(FakeConfig::default(), ClientConfig::default());
+    let mv = |c: &mut HsesClient| {
+        c.move_straight_incremental_tool_units([1000, 0, 0, 0, 0, 0], speed(50.0))
+    };
+    assert!(matches!(
+        mv(&mut client),
+        Err(HsesError::ServoOff {
+            added_status: 0x2070
+        })
+    ));
+    client.set_servo(true).unwrap();
+    client.set_hold(true).unwrap();
+    assert!(matches!(
+        mv(&mut client),
+        Err(HsesError::Hold {
+            added_status: 0x2050
+        })
+    ));
+    client.set_hold(false).unwrap();
+    assert_eq!(mv(&mut client).unwrap(), MoveOutcome::Accepted);
+    // A second move while the first one runs.
+    assert!(matches!(mv(&mut client), Err(HsesError::RobotOperating)));
+    fake.with_controller(|c| c.set_remote(false));
+    assert!(matches!(
+        client.set_servo(false),
+        Err(HsesError::NotRemote {
+            added_status: 0x2100
+        })
+    ));
+}
+
+#[test]
+fn an_alarm_after_n_moves_is_a_typed_alarm_error() {
+    let (_fake, mut client) = setup(
+        FakeConfig {
+            alarm_after_moves: Some(1),
+            ..servo_on()
+        },
+        ClientConfig::default(),
+    );
+    let units = [0, 2000, 0, 0, 0, 0];
+    assert_eq!(
+        client
+            .move_straight_incremental_tool_units(units, speed(200.0))
+            .unwrap(),
+        MoveOutcome::Accepted
+    );
+    client.wait_settled(SETTLE).unwrap();
+    let err = client
+        .move_straight_incremental_tool_units(units, speed(200.0))
+        .unwrap_err();
+    assert!(matches!(err, HsesError::Alarm), "{err:?}");
+    let st = client.read_status().unwrap();
+    assert!(st.alarm && !st.servo_on);
+    assert!(matches!(client.wait_settled(SETTLE), Err(HsesError::Alarm)));
+    assert!(matches!(
+        client.set_servo(true),
+        Err(HsesError::ServoPowerUnavailable)
+    ));
+}
+
+#[test]
+fn late_replies_with_old_ids_are_discarded_and_counted() {
+    let (fake, mut client) = setup(
+        FakeConfig {
+            reply_delay: Duration::from_millis(80),
+            ..FakeConfig::default()
+        },
+        ClientConfig {
+            timeout: Duration::from_millis(50),
+            read_retries: 4,
+            ..Default::default()
+        },
+    );
+    // The first attempt's reply arrives after the retry went out: same id, accepted.
+    client.read_status().unwrap();
+    fake.with_controller(|c| c.set_reply_delay(Duration::ZERO));
+    // The reply to the retry arrives during the next request and must be discarded.
+    let p = client.read_cartesian_position().unwrap();
+    assert_eq!(p.units[0], 500_000);
+    assert!(
+        client.stats().mismatched_replies >= 1,
+        "{:?}",
+        client.stats()
+    );
+}
+
+fn raw_exchange(fake: &FakeServer, datagram: &[u8]) -> Reply {
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    sock.send_to(datagram, fake.local_addr()).unwrap();
+    let mut buf = [0u8; 600];
+    let n = sock.recv(&mut buf).unwrap();
+    Reply::decode(&buf[..n]).unwrap()
+}
+
+#[test]
+fn malformed_packets_get_protocol_error_replies() {
+    let fake = FakeServer::spawn_local(FakeConfig::default()).unwrap();
+    let good = Request {
+        request_id: 0x33,
+        ..codec::read_status_request(codec::StatusPart::All)
+    }
+    .encode()
+    .unwrap();
+
+    let mut bad_magic = good.clone();
+    bad_magic[..4].copy_from_slice(b"YERK");
+    let r = raw_exchange(&fake, &bad_magic);
+    assert_eq!(
+        (r.request_id, r.status, r.added_status),
+        (0x33, 0x1F, 0xE4A6)
+    );
+    assert_eq!(r.added_status_size, 1);
+
+    let mut bad_size = good.clone();
+    bad_size[6] = 4; // claims a 4-byte payload that is not there
+    let r = raw_exchange(&fake, &bad_size);
+    assert_eq!((r.status, r.added_status), (0x1F, 0xE4A7));
+
+    let mut bad_header = good.clone();
+    bad_header[4] = 0x18;
+    assert_eq!(raw_exchange(&fake, &bad_header).added_status, 0xE4A5);
+
+    let unknown = Request::robot(0x99, 1, 0, 1, Vec::new()).encode().unwrap();
+    let r = raw_exchange(&fake, &unknown);
+    assert_eq!((r.status, r.service), (0x08, 0x81));
+    assert!(matches!(r.check(), Err(HsesError::UndefinedCommand)));
+
+    let pulse = codec::read_position_request(1).encode().unwrap();
+    assert!(matches!(
+        raw_exchange(&fake, &pulse).check(),
+        Err(HsesError::NoSuchInstance)
+    ));
+
+    // A move whose payload is one word short.
+    let mut mv = codec::CartesianMove::tool_increment([0; 6], speed(10.0))
+        .request(codec::MoveKind::StraightIncremental);
+    mv.payload.truncate(100);
+    let r = raw_exchange(&fake, &mv.encode().unwrap());
+    assert_eq!((r.status, r.added_status), (0x1F, 0xB003));
+
+    // The fake keeps serving normal requests afterwards.
+    assert_eq!(raw_exchange(&fake, &good).status, 0);
+}
+
+#[test]
+fn the_fake_stops_on_request_and_the_client_then_times_out() {
+    let (mut fake, mut client) = setup(
+        FakeConfig::default(),
+        ClientConfig {
+            timeout: Duration::from_millis(30),
+            read_retries: 1,
+            ..Default::default()
+        },
+    );
+    client.read_status().unwrap();
+    fake.stop().unwrap();
+    let err = client.read_status().unwrap_err();
+    // Port closed: either no reply at all or an ICMP "port unreachable".
+    assert!(
+        matches!(err, HsesError::Timeout { .. } | HsesError::Io(_)),
+        "{err:?}"
+    );
+}
