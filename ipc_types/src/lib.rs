@@ -1,9 +1,13 @@
 //! vservo IPC: the fixed-layout messages the daemons exchange ([`msg`]), the service names and
 //! their settings ([`services`]), and the shared iceoryx2 plumbing ([`ipc`]).
 
+pub mod config;
 pub mod ipc;
 pub mod msg;
 pub mod services;
+
+/// Re-exported so the daemons use exactly the iceoryx2 this crate was built with.
+pub use iceoryx2;
 
 pub use msg::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, MotionState,

@@ -168,6 +168,8 @@ pub struct RobotState {
     pub rotation_xyzw: [f64; 4],
     /// `header.seq` of the last accepted (executing or executed) command; 0 before any.
     pub last_command_seq: u64,
+    /// `session_ns` of the controller that sent that command.
+    pub command_session_ns: u64,
     /// When the last motion finished (CLOCK_MONOTONIC, ns), 0 while moving.
     pub settled_ns: u64,
     /// Commands executed since start (holds included).
@@ -245,7 +247,7 @@ pub struct ControllerStatus {
 const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
 const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
-const _: () = assert!(size_of::<RobotState>() == 120 && align_of::<RobotState>() == 8);
+const _: () = assert!(size_of::<RobotState>() == 128 && align_of::<RobotState>() == 8);
 const _: () = assert!(size_of::<ControllerStatus>() == 192 && align_of::<ControllerStatus>() == 8);
 
 impl FeatureFrame {

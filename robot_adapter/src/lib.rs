@@ -1,2 +1,6 @@
-//! robot_adapter
-pub mod hses;
+//! robot_adapter: the robot side of vservo. [`driver`] defines the driver lifecycle and the
+//! robot's own command checks; [`sim`] is a simulated robot; `hses` talks to a Yaskawa
+//! controller over UDP.
+
+pub mod driver;
+pub mod sim;

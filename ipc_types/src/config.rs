@@ -1,0 +1,168 @@
+//! What every daemon's configuration shares: loading a TOML file with errors that name the file,
+//! the `[ipc]` section, and range checks whose errors name the key and the allowed range.
+
+use std::path::Path;
+
+use serde::Deserialize;
+use serde::de::DeserializeOwned;
+
+use crate::ipc::{DEFAULT_PREFIX, IpcSettings};
+
+/// A configuration error. The daemons exit with code 2 on any of these.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read: {reason}")]
+    Read { file: String, reason: String },
+    #[error("{file}: {reason}")]
+    Parse { file: String, reason: String },
+    #[error("{file}: `{key}` = {value}: allowed {allowed}")]
+    Invalid {
+        file: String,
+        key: String,
+        value: String,
+        allowed: String,
+    },
+}
+
+/// Reads and parses a TOML file into `T` (which should `deny_unknown_fields`).
+pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+        file: file.clone(),
+        reason: e.to_string(),
+    })?;
+    toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        file,
+        reason: e.to_string(),
+    })
+}
+
+/// The `[ipc]` section of every daemon's configuration.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IpcSection {
+    /// iceoryx2 file prefix; systems with different prefixes never see each other.
+    #[serde(default = "default_prefix")]
+    pub prefix: String,
+    /// iceoryx2 root directory; absent keeps iceoryx2's default.
+    #[serde(default)]
+    pub root_path: Option<String>,
+}
+
+fn default_prefix() -> String {
+    DEFAULT_PREFIX.to_owned()
+}
+
+impl Default for IpcSection {
+    fn default() -> Self {
+        Self {
+            prefix: default_prefix(),
+            root_path: None,
+        }
+    }
+}
+
+impl IpcSection {
+    /// The settings to use: this section with the environment overrides applied, validated.
+    pub fn settings(&self, check: &Check) -> Result<IpcSettings, ConfigError> {
+        let s = IpcSettings {
+            prefix: self.prefix.clone(),
+            root_path: self.root_path.clone(),
+        }
+        .with_env_overrides();
+        if s.prefix.is_empty()
+            || !s
+                .prefix
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+        {
+            return Err(check.invalid(
+                "ipc.prefix (or VSERVO_IPC_PREFIX)",
+                &s.prefix,
+                "a non-empty file name of [A-Za-z0-9_.-]",
+            ));
+        }
+        if let Some(r) = &s.root_path
+            && !r.starts_with('/')
+        {
+            return Err(check.invalid(
+                "ipc.root_path (or VSERVO_IPC_ROOT)",
+                r,
+                "an absolute directory path",
+            ));
+        }
+        s.validate()
+            .map_err(|e| check.invalid("ipc", &s.prefix, &e.to_string()))?;
+        Ok(s)
+    }
+}
+
+/// Range checks for one file; every error names the file, the key and what is allowed.
+#[derive(Debug, Clone)]
+pub struct Check {
+    file: String,
+}
+
+impl Check {
+    pub fn new(path: &Path) -> Self {
+        Self {
+            file: path.display().to_string(),
+        }
+    }
+
+    pub fn invalid(&self, key: &str, value: &dyn core::fmt::Display, allowed: &str) -> ConfigError {
+        ConfigError::Invalid {
+            file: self.file.clone(),
+            key: key.to_owned(),
+            value: value.to_string(),
+            allowed: allowed.to_owned(),
+        }
+    }
+
+    /// `lo <= v <= hi`, finite.
+    pub fn range(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v >= lo && v <= hi {
+            Ok(v)
+        } else {
+            Err(self.invalid(key, &v, &format!("[{lo}, {hi}]")))
+        }
+    }
+
+    /// `lo < v <= hi`, finite.
+    pub fn range_open_low(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v > lo && v <= hi {
+            Ok(v)
+        } else {
+            Err(self.invalid(key, &v, &format!("({lo}, {hi}]")))
+        }
+    }
+
+    /// Every element finite.
+    pub fn finite(&self, key: &str, v: &[f64]) -> Result<(), ConfigError> {
+        match v.iter().position(|x| !x.is_finite()) {
+            None => Ok(()),
+            Some(i) => Err(self.invalid(&format!("{key}[{i}]"), &v[i], "a finite number")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn range_errors_name_file_key_and_range() {
+        let c = Check::new(Path::new("robot.toml"));
+        let e = c
+            .range("limits.max_rotation_step_deg", 99.0, 0.0, 45.0)
+            .unwrap_err();
+        let s = e.to_string();
+        assert!(
+            s.contains("robot.toml") && s.contains("limits.max_rotation_step_deg"),
+            "{s}"
+        );
+        assert!(s.contains("[0, 45]"), "{s}");
+        assert!(c.range_open_low("x", 0.0, 0.0, 1.0).is_err());
+        assert!(c.range("x", f64::NAN, 0.0, 1.0).is_err());
+    }
+}

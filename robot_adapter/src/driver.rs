@@ -1,0 +1,288 @@
+//! The robot driver interface and the robot-side command checks that hold for every driver.
+//!
+//! The lifecycle follows ros2_control's hardware interfaces: `configure` (connect, read
+//! parameters) → `activate` (servo power on, ready to move) → `command` / `hold` /
+//! `read_state` while active → `deactivate` (stop, power off). Every call is fallible with a
+//! typed [`DriverError`], because a driver that talks to hardware (the HSES UDP driver) can
+//! time out, lose the link or see a robot alarm at any call.
+
+use controller::Increment;
+use ipc_types::{MotionState, PoseCommand};
+use nalgebra::Isometry3;
+
+/// Where a driver is in its lifecycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lifecycle {
+    Unconfigured,
+    /// Configured but not accepting motion.
+    Inactive,
+    Active,
+}
+
+/// Why a driver call failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DriverError {
+    #[error("`{call}` is not allowed in the {state:?} lifecycle state")]
+    WrongState {
+        call: &'static str,
+        state: Lifecycle,
+    },
+    #[error("the driver refused the motion: {0}")]
+    Refused(String),
+    #[error("communication with the robot failed: {0}")]
+    Communication(String),
+    #[error("no answer from the robot within {0} ms")]
+    Timeout(u64),
+    #[error("the robot reports a fault: {0}")]
+    Fault(String),
+}
+
+/// What a driver reports about the robot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriverState {
+    /// End-effector (flange/tool) pose in the base frame.
+    pub pose: Isometry3<f64>,
+    pub motion: MotionState,
+    /// When the last motion ended (CLOCK_MONOTONIC ns), 0 while moving.
+    pub settled_ns: u64,
+}
+
+/// A robot the daemon can command with end-effector increments.
+pub trait RobotDriver {
+    /// A short name for logs (`sim`, `hses`).
+    fn name(&self) -> &'static str;
+    fn lifecycle(&self) -> Lifecycle;
+    /// Unconfigured → Inactive.
+    fn configure(&mut self) -> Result<(), DriverError>;
+    /// Inactive → Active.
+    fn activate(&mut self) -> Result<(), DriverError>;
+    /// Starts moving the end effector by `motion`, expressed in the current end-effector frame
+    /// (the new flange frame in the old one). A motion in progress is replaced: the new one
+    /// starts from wherever the robot is now.
+    fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError>;
+    /// Stops where the robot is now and stays there until the next command.
+    fn hold(&mut self, now_ns: u64) -> Result<(), DriverError>;
+    /// The current pose and motion state.
+    fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError>;
+    /// Active → Inactive (stops any motion first).
+    fn deactivate(&mut self) -> Result<(), DriverError>;
+}
+
+/// The robot's own per-step limits, on the camera increment, per axis (as the paper limits
+/// "each direction"), independent of whatever the controller's monitor did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepLimits {
+    pub max_translation_m: f64,
+    pub max_rotation_rad: f64,
+}
+
+/// Why a command was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// Received after its deadline.
+    Deadline,
+    /// Sequence number not after the last accepted one, or from an older controller session.
+    Sequence,
+    /// An axis beyond the robot's own per-step limits.
+    Limit,
+    /// Non-finite values or a missing deadline.
+    Invalid,
+}
+
+impl Rejection {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Deadline => "deadline",
+            Self::Sequence => "sequence",
+            Self::Limit => "limit",
+            Self::Invalid => "invalid",
+        }
+    }
+}
+
+/// What to do with an accepted command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Accepted {
+    Hold,
+    Move(Increment),
+}
+
+/// Rejection counts, as published in RobotState.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RejectionCounts {
+    pub deadline: u32,
+    pub sequence: u32,
+    pub limit: u32,
+    pub invalid: u32,
+}
+
+/// The checks a robot applies to every command before a driver sees it.
+#[derive(Debug, Clone)]
+pub struct CommandGate {
+    limits: StepLimits,
+    session_ns: u64,
+    last_seq: u64,
+    pub counts: RejectionCounts,
+}
+
+impl CommandGate {
+    pub fn new(limits: StepLimits) -> Self {
+        Self {
+            limits,
+            session_ns: 0,
+            last_seq: 0,
+            counts: RejectionCounts::default(),
+        }
+    }
+
+    /// `header.seq` of the last accepted command.
+    pub fn last_seq(&self) -> u64 {
+        self.last_seq
+    }
+
+    /// `session_ns` of the controller whose commands are being accepted.
+    pub fn session_ns(&self) -> u64 {
+        self.session_ns
+    }
+
+    /// Checks one command at time `now_ns`, counting a rejection by reason.
+    pub fn check(&mut self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
+        let r = self.classify(cmd, now_ns);
+        match r {
+            // An older session's hold is obeyed but must not move the numbering.
+            Ok(_) if cmd.session_ns >= self.session_ns => {
+                self.session_ns = cmd.session_ns;
+                self.last_seq = self.last_seq.max(cmd.header.seq);
+            }
+            Ok(_) => {}
+            Err(Rejection::Deadline) => {
+                self.counts.deadline = self.counts.deadline.saturating_add(1)
+            }
+            Err(Rejection::Sequence) => {
+                self.counts.sequence = self.counts.sequence.saturating_add(1)
+            }
+            Err(Rejection::Limit) => self.counts.limit = self.counts.limit.saturating_add(1),
+            Err(Rejection::Invalid) => self.counts.invalid = self.counts.invalid.saturating_add(1),
+        }
+        r
+    }
+
+    fn classify(&mut self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
+        // A hold is always safe to obey, whatever its age or order.
+        if cmd.is_hold() {
+            if cmd.session_ns > self.session_ns {
+                self.last_seq = 0;
+            }
+            return Ok(Accepted::Hold);
+        }
+        let values = cmd.translation_m.iter().chain(cmd.rotation_rad.iter());
+        if !values.clone().all(|v| v.is_finite()) || cmd.deadline_ns == 0 {
+            return Err(Rejection::Invalid);
+        }
+        if cmd.session_ns < self.session_ns {
+            return Err(Rejection::Sequence);
+        }
+        // A restarted controller starts a newer session whose numbering starts again.
+        let last = if cmd.session_ns > self.session_ns {
+            0
+        } else {
+            self.last_seq
+        };
+        if cmd.header.seq <= last {
+            return Err(Rejection::Sequence);
+        }
+        if now_ns > cmd.deadline_ns {
+            return Err(Rejection::Deadline);
+        }
+        // Relative slack: a monitor that scaled exactly to the limit must pass.
+        const SLACK: f64 = 1.0 + 1e-9;
+        let t_max = cmd
+            .translation_m
+            .iter()
+            .fold(0.0_f64, |m, v| m.max(v.abs()));
+        let r_max = cmd.rotation_rad.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        if t_max > self.limits.max_translation_m * SLACK
+            || r_max > self.limits.max_rotation_rad * SLACK
+        {
+            return Err(Rejection::Limit);
+        }
+        if cmd.session_ns > self.session_ns {
+            self.last_seq = 0;
+        }
+        Ok(Accepted::Move(Increment::new(
+            cmd.translation_m.into(),
+            cmd.rotation_rad.into(),
+        )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::Header;
+
+    fn cmd(seq: u64, session: u64, deadline: u64, t: f64) -> PoseCommand {
+        PoseCommand {
+            header: Header { seq, stamp_ns: 1 },
+            session_ns: session,
+            deadline_ns: deadline,
+            translation_m: [t, 0.0, 0.0],
+            ..Default::default()
+        }
+    }
+
+    fn gate() -> CommandGate {
+        CommandGate::new(StepLimits {
+            max_translation_m: 0.2,
+            max_rotation_rad: 0.1,
+        })
+    }
+
+    #[test]
+    fn sequence_deadline_and_limits_are_enforced() {
+        let mut g = gate();
+        assert!(matches!(
+            g.check(&cmd(1, 10, 100, 0.1), 50),
+            Ok(Accepted::Move(_))
+        ));
+        assert_eq!(g.check(&cmd(1, 10, 100, 0.1), 50), Err(Rejection::Sequence));
+        assert_eq!(
+            g.check(&cmd(2, 10, 100, 0.1), 101),
+            Err(Rejection::Deadline)
+        );
+        assert_eq!(g.check(&cmd(3, 10, 100, 0.3), 50), Err(Rejection::Limit));
+        assert_eq!(
+            g.check(&cmd(4, 10, 100, f64::NAN), 50),
+            Err(Rejection::Invalid)
+        );
+        assert_eq!(g.check(&cmd(5, 9, 100, 0.1), 50), Err(Rejection::Sequence));
+        assert_eq!(
+            g.counts,
+            RejectionCounts {
+                deadline: 1,
+                sequence: 2,
+                limit: 1,
+                invalid: 1
+            }
+        );
+        assert_eq!(g.last_seq(), 1);
+    }
+
+    #[test]
+    fn a_new_session_restarts_numbering_and_holds_always_pass() {
+        let mut g = gate();
+        assert!(g.check(&cmd(7, 10, 100, 0.0), 0).is_ok());
+        assert!(g.check(&cmd(1, 20, 100, 0.0), 0).is_ok());
+        assert_eq!(g.check(&cmd(1, 20, 100, 0.0), 0), Err(Rejection::Sequence));
+        let mut hold = cmd(1, 5, 1, 0.0);
+        hold.hold = 1;
+        assert_eq!(g.check(&hold, 1000), Ok(Accepted::Hold));
+    }
+
+    #[test]
+    fn a_rejected_command_does_not_consume_its_sequence_number() {
+        let mut g = gate();
+        assert_eq!(g.check(&cmd(1, 10, 100, 0.5), 0), Err(Rejection::Limit));
+        assert!(g.check(&cmd(1, 10, 100, 0.1), 0).is_ok());
+    }
+}
