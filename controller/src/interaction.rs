@@ -5,7 +5,7 @@
 //! Matrices are stored at capacity ([`MAX_ROWS`] rows, on the stack); rows past `2n` stay zero,
 //! which leaves `LᵀL`, `Lᵀe` and so the pseudo-inverse solution unchanged.
 
-use nalgebra::{Matrix2x6, SMatrix, SVector, Vector3, Vector6};
+use nalgebra::{Cholesky, Const, Matrix2x6, Matrix3, Matrix6, SMatrix, SVector, Vector3, Vector6};
 
 use crate::error::ServoError;
 use crate::features::{Depths, Features, MAX_ROWS};
@@ -85,9 +85,22 @@ impl Interaction {
         self.l.fixed_columns::<3>(3).into_owned()
     }
 
-    /// Minimum-norm least-squares solution `L⁺ e` and the condition number of `L`.
+    /// The normal equations `LᵀL`, `Lᵀe` of this matrix and an error vector, accumulated row
+    /// by row over the first `2n` rows only.
+    pub fn normal(&self, e: &ErrorVector) -> Normal {
+        let mut g = Matrix6::zeros();
+        let mut h = Vector6::zeros();
+        for r in 0..2 * self.n {
+            let row = self.l.fixed_view::<1, 6>(r, 0).transpose();
+            g.ger(1.0, &row, &row, 1.0);
+            h.axpy(e[r], &row, 1.0);
+        }
+        Normal { g, h }
+    }
+
+    /// Least-squares solution `L⁺ e` (L has full column rank) and the condition number of `L`.
     pub fn solve(&self, e: &ErrorVector, max_condition: f64) -> Result<Solved<6>, ServoError> {
-        solve_normal6(&self.l, self.n, e, max_condition, "full (eq 5)")
+        self.normal(e).solve(max_condition)
     }
 
     /// `L_vn⁺ b` and the condition number of `L_vn`.
@@ -96,13 +109,20 @@ impl Interaction {
         b: &ErrorVector,
         max_condition: f64,
     ) -> Result<Solved<3>, ServoError> {
-        solve_normal3(
-            &self.translational(),
-            self.n,
-            b,
-            max_condition,
-            "translational (eq 10)",
-        )
+        let normal = self.normal(b);
+        let f = normal.translational(max_condition)?;
+        Ok(Solved {
+            x: f.solve(&normal.h_translational()),
+            condition: f.condition,
+        })
+    }
+
+    /// The exact condition number of the stacked matrix (an eigen-decomposition: not for the
+    /// control step, which bounds it cheaply).
+    pub fn condition(&self) -> Option<f64> {
+        let rows = self.l.rows(0, 2 * self.n);
+        let g: SMatrix<f64, 6, 6> = rows.tr_mul(&rows);
+        condition_of_gram6(&g)
     }
 
     /// `L_wn ω` (eq 7): the feature motion a rotation alone causes.
@@ -125,57 +145,127 @@ pub struct Solved<const C: usize> {
     pub condition: f64,
 }
 
-/// Solves `min ‖A x − b‖` through the eigen-decomposition of `AᵀA` (C × C, C ≤ 6), which gives
-/// the condition number (`√(λmax/λmin)`) on the way. Only the first `2n` rows are touched.
-/// The bound on the condition number keeps the squared conditioning of the normal equations
-/// far from double precision's limit (1e6 → 1e12).
-macro_rules! solve_normal {
-    ($name:ident, $c:literal) => {
+/// The normal equations `G = LᵀL`, `h = Lᵀe` of a stacked system. The translational blocks
+/// are sub-blocks: `L_vnᵀL_vn = G[0..3, 0..3]`, `L_vnᵀL_wn = G[0..3, 3..6]`, `L_vnᵀe = h[0..3]`,
+/// so eq 9 needs no second pass over the rows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Normal {
+    g: Matrix6<f64>,
+    h: Vector6<f64>,
+}
+
+impl Normal {
+    /// `L⁺ e` from `G x = h`.
+    pub fn solve(&self, max_condition: f64) -> Result<Solved<6>, ServoError> {
+        let f = factor6(&self.g, max_condition, "full (eq 5)")?;
+        finite(f.chol.solve(&self.h), "full (eq 5)").map(|x| Solved {
+            x,
+            condition: f.condition,
+        })
+    }
+
+    /// The factorised `L_vnᵀ L_vn` (eq 10), after the same conditioning check.
+    pub fn translational(&self, max_condition: f64) -> Result<Factor<3>, ServoError> {
+        let g: Matrix3<f64> = self.g.fixed_view::<3, 3>(0, 0).into_owned();
+        factor3(&g, max_condition, "translational (eq 10)")
+    }
+
+    /// `L_vnᵀ e`.
+    pub fn h_translational(&self) -> Vector3<f64> {
+        self.h.fixed_rows::<3>(0).into_owned()
+    }
+
+    /// `L_vnᵀ L_wn ω`: the right-hand side of eq 9.
+    pub fn rotation_coupling(&self, w: &Vector3<f64>) -> Vector3<f64> {
+        self.g.fixed_view::<3, 3>(0, 3) * w
+    }
+}
+
+/// A Cholesky factor of a Gram matrix with the condition number of the matrix it came from.
+#[derive(Debug, Clone, Copy)]
+pub struct Factor<const C: usize> {
+    chol: Cholesky<f64, Const<C>>,
+    pub condition: f64,
+}
+
+impl Factor<3> {
+    /// `G⁻¹ b`.
+    pub fn solve(&self, b: &Vector3<f64>) -> Vector3<f64> {
+        self.chol.solve(b)
+    }
+}
+
+fn finite<const C: usize>(
+    x: SVector<f64, C>,
+    which: &'static str,
+) -> Result<SVector<f64, C>, ServoError> {
+    if x.iter().all(|v| v.is_finite()) {
+        Ok(x)
+    } else {
+        Err(ServoError::RankDeficient { which })
+    }
+}
+
+/// Factorises a Gram matrix `G = AᵀA` after checking the condition number of `A`.
+///
+/// The exact `κ(A) = √(λmax/λmin)` needs an eigen-decomposition, which costs more than the rest
+/// of the step. The cheap bound `κ_F = √(‖G‖_F · tr(G⁻¹))`, with `tr(G⁻¹) = ‖L⁻¹‖_F²` from the
+/// Cholesky factor, satisfies `κ(A) ≤ κ_F ≤ (C√C)^½ κ(A)`, so it is used when it is below the
+/// limit; only when it is not is the exact value computed and compared: the accept/refuse
+/// decision is exact. The limit also keeps the squared conditioning of the normal equations far
+/// from double precision's limit (1e4 → 1e8).
+macro_rules! factor {
+    ($name:ident, $c:literal, $cond:ident) => {
         fn $name(
-            a: &SMatrix<f64, MAX_ROWS, $c>,
-            n: usize,
-            b: &ErrorVector,
+            g: &SMatrix<f64, $c, $c>,
             max_condition: f64,
             which: &'static str,
-        ) -> Result<Solved<$c>, ServoError> {
-            let rows = 2 * n;
-            let a_used = a.rows(0, rows);
-            let g: SMatrix<f64, $c, $c> = a_used.tr_mul(&a_used);
-            let atb: SVector<f64, $c> = a_used.tr_mul(&b.rows(0, rows));
-            if !g.iter().chain(atb.iter()).all(|v| v.is_finite()) {
+        ) -> Result<Factor<$c>, ServoError> {
+            if !g.iter().all(|v| v.is_finite()) {
                 return Err(ServoError::RankDeficient { which });
             }
-            let eig = g.symmetric_eigen();
-            let (mut lo, mut hi) = (f64::INFINITY, 0.0_f64);
-            for &ev in eig.eigenvalues.iter() {
-                lo = lo.min(ev);
-                hi = hi.max(ev);
-            }
-            if hi <= 0.0 || lo <= hi * 1e3 * f64::EPSILON {
-                return Err(ServoError::RankDeficient { which });
-            }
-            let condition = (hi / lo).sqrt();
-            if condition > max_condition {
-                return Err(ServoError::IllConditioned {
-                    which,
-                    condition,
-                    max: max_condition,
-                });
-            }
-            // x = V Λ⁻¹ Vᵀ Aᵀb
-            let mut y = eig.eigenvectors.tr_mul(&atb);
-            for (yi, &ev) in y.iter_mut().zip(eig.eigenvalues.iter()) {
-                *yi /= ev;
-            }
-            Ok(Solved {
-                x: eig.eigenvectors * y,
-                condition,
-            })
+            let chol = g.cholesky().ok_or(ServoError::RankDeficient { which })?;
+            let linv = chol
+                .l_dirty()
+                .lower_triangle()
+                .solve_lower_triangular(&SMatrix::<f64, $c, $c>::identity())
+                .ok_or(ServoError::RankDeficient { which })?;
+            let bound = (g.norm() * linv.norm_squared()).sqrt();
+            let condition = if bound.is_finite() && bound <= max_condition {
+                bound
+            } else {
+                let exact = $cond(g).ok_or(ServoError::RankDeficient { which })?;
+                if exact > max_condition {
+                    return Err(ServoError::IllConditioned {
+                        which,
+                        condition: exact,
+                        max: max_condition,
+                    });
+                }
+                exact
+            };
+            Ok(Factor { chol, condition })
         }
     };
 }
-solve_normal!(solve_normal6, 6);
-solve_normal!(solve_normal3, 3);
+factor!(factor6, 6, condition_of_gram6);
+factor!(factor3, 3, condition_of_gram3);
+
+/// `√(λmax/λmin)` of a Gram matrix `AᵀA`: the exact 2-norm condition number of `A`.
+/// `None` when `A` is rank deficient to working precision.
+macro_rules! condition_of_gram {
+    ($name:ident, $c:literal) => {
+        fn $name(g: &SMatrix<f64, $c, $c>) -> Option<f64> {
+            let ev = g.symmetric_eigenvalues();
+            let (lo, hi) = ev.iter().fold((f64::INFINITY, 0.0_f64), |(lo, hi), &e| {
+                (lo.min(e), hi.max(e))
+            });
+            (hi > 0.0 && lo > hi * 1e3 * f64::EPSILON).then(|| (hi / lo).sqrt())
+        }
+    };
+}
+condition_of_gram!(condition_of_gram6, 6);
+condition_of_gram!(condition_of_gram3, 3);
 
 #[cfg(test)]
 mod tests {
@@ -262,7 +352,10 @@ mod tests {
         }
         let sv = dl.singular_values();
         let cond = sv.max() / sv.min();
-        assert!((got.condition - cond).abs() / cond < 1e-8);
+        assert!((l.condition().unwrap() - cond).abs() / cond < 1e-8);
+        // The step's cheap bound brackets the exact value.
+        assert!(got.condition >= cond * (1.0 - 1e-12));
+        assert!(got.condition <= cond * (6.0 * 6f64.sqrt()).sqrt());
     }
 
     #[test]

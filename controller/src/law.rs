@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::ServoError;
 use crate::features::{Depths, Features};
 use crate::interaction::{ErrorVector, Interaction};
+
 use crate::pose::Increment;
 
 /// Which control law.
@@ -179,22 +180,22 @@ impl Law {
         input.validate(self.interaction)?;
         let l = self.interaction(input)?;
         let e = input.error();
-        let full = l.solve(&e, self.max_condition)?;
+        let normal = l.normal(&e);
+        let full = normal.solve(self.max_condition)?;
         // Eq 6 with λ = 1.
         let u: Vector6<f64> = -full.x;
         let w = Vector3::new(u[3], u[4], u[5]);
         let (v, condition) = match self.kind {
             LawKind::Traditional => (Vector3::new(u[0], u[1], u[2]), full.condition),
             LawKind::RotationalCompensation => {
-                // Eq 7 and 9: v_caw = −L_vn⁺ (L_wn ω).
-                let comp = l.solve_translational(&l.rotational_motion(&w), self.max_condition)?;
+                // Eq 7 and 9: v_caw = −L_vn⁺ (L_wn ω) = −(L_vnᵀL_vn)⁻¹ L_vnᵀL_wn ω.
+                let t = normal.translational(self.max_condition)?;
+                let v_caw = -t.solve(&normal.rotation_coupling(&w));
                 let v_cap = match self.translation_term {
                     TranslationTerm::Full => Vector3::new(u[0], u[1], u[2]),
-                    TranslationTerm::TranslationOnly => {
-                        -l.solve_translational(&e, self.max_condition)?.x
-                    }
+                    TranslationTerm::TranslationOnly => -t.solve(&normal.h_translational()),
                 };
-                (v_cap - comp.x, full.condition.max(comp.condition))
+                (v_cap + v_caw, full.condition.max(t.condition))
             }
         };
         let per_unit_gain = Increment::new(v, w);
