@@ -32,6 +32,10 @@ pub enum TranslationTerm {
     #[default]
     Full,
     /// `v_cap = −λ L_vn⁺ e`, the first term of the derivation after eq 10.
+    ///
+    /// With the same interaction matrix for both terms this equals the traditional law exactly:
+    /// the least-squares optimum of eq 6 already satisfies `v = −L_vn⁺(λe + L_wn ω)`. It is kept
+    /// so that the equivalence can be checked and measured, not as a different behaviour.
     TranslationOnly,
 }
 
