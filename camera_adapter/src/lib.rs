@@ -1,1 +1,3 @@
-//! camera_adapter
+//! camera_adapter: the camera side of vservo: frame sources behind [`source::FrameSource`].
+pub mod sim_points;
+pub mod source;

@@ -1,0 +1,39 @@
+//! The image-source interface of the camera daemon.
+//!
+//! A source turns "now, and the robot's latest state" into one detected frame. Simulated
+//! sources render from the robot pose; a real camera ignores the pose but records which robot
+//! state it captured after (`robot_state_seq`), which is what step mode relies on.
+
+use ipc_types::{FeatureFrame, RobotState};
+
+/// Why a source produced no frame.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SourceError {
+    /// The source needs the robot pose and no RobotState has arrived yet.
+    #[error("no RobotState received yet")]
+    NoRobotState,
+    /// The robot pose in the latest RobotState is unusable.
+    #[error("invalid robot pose in RobotState {seq}: {reason}")]
+    InvalidPose { seq: u64, reason: &'static str },
+    /// The capture device failed.
+    #[error("capture failed: {0}")]
+    Device(String),
+}
+
+/// A producer of feature frames.
+pub trait FrameSource {
+    /// A short name for logs (`sim-points`, `sim-image`, …).
+    fn name(&self) -> &'static str;
+
+    /// Captures and detects one frame at `now_ns` (CLOCK_MONOTONIC).
+    ///
+    /// The source fills the points (`normalized`, `pixels`, `valid`, `point_count`), `status`,
+    /// `robot_state_seq`, `capture_ns` and `detect_ns`. The daemon fills `header`,
+    /// `session_ns`, `frame_seq` and `publish_ns`. Points outside the image must be marked
+    /// invalid, never clamped or kept.
+    fn next_frame(
+        &mut self,
+        latest: Option<&RobotState>,
+        now_ns: u64,
+    ) -> Result<FeatureFrame, SourceError>;
+}
