@@ -127,11 +127,11 @@ struct SimSection {
 
 impl Default for SimSection {
     fn default() -> Self {
-        // The scenario of config/robot.toml: 32° from the desired pose, all points in view.
+        // The scenario of config/robot.toml: 30° from the desired pose, all points in view.
         Self {
-            motion_time_ms: 200.0,
-            initial_translation_mm: [762.36, -266.21, 890.05],
-            initial_rpy_deg: [-161.877, -8.343, 62.868],
+            motion_time_ms: 50.0,
+            initial_translation_mm: [462.749, -18.261, 851.453],
+            initial_rpy_deg: [177.2426, -7.9007, 62.1851],
             noise_translation_mm: 0.0,
             noise_rotation_deg: 0.0,
             seed: 1,

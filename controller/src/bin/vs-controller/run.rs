@@ -1,19 +1,255 @@
-//! The controller daemon (filled in by the daemons work).
+//! `vs-controller run --config controller.toml [--summary FILE]`: the controller daemon.
+//!
+//! One WaitSet waits on the feature stream (with the feature deadline attached, so a dead
+//! camera wakes the loop), the robot-state stream and a status interval. After each wake-up
+//! every queued sample is drained (notifications coalesce), the state machine
+//! ([`machine::Machine`]) acts, and its command and status are published.
+//!
+//! Exit codes: 0 after convergence (with `exit_on_converged`) or on SIGINT/SIGTERM (a hold is
+//! sent first), 1 on a runtime failure or a fault, 2 on a bad configuration.
 
-use std::path::PathBuf;
+mod config;
+mod machine;
+
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use ipc_types::config::load;
+use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
+use ipc_types::iceoryx2::waitset::WaitSetRunResult;
+use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::services;
+use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
+use serde::Serialize;
+use tracing::{error, info};
+
+use config::{ControllerConfig, Settings};
+use machine::{Counts, Machine, Row};
 
 #[derive(clap::Args)]
 pub struct RunArgs {
     /// The controller's TOML configuration.
     #[arg(long)]
     pub config: PathBuf,
+    /// Write a JSON summary of every step to this file on exit.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
 }
 
 pub fn main(args: RunArgs) -> ExitCode {
-    eprintln!(
-        "vs-controller run: the daemon is not built yet ({})",
-        args.config.display()
+    init_logging();
+    let settings = match load::<ControllerConfig>(&args.config)
+        .and_then(|c| config::validate(&args.config, &c))
+    {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("vs-controller: configuration error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run(settings, args.summary.as_deref()) {
+        Ok(code) => code,
+        Err(e) => {
+            error!("vs-controller: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// The `--summary` file.
+#[derive(Serialize)]
+struct Summary<'a> {
+    law: &'static str,
+    translation_term: &'static str,
+    mode: &'static str,
+    converged: bool,
+    final_state: &'static str,
+    steps: u64,
+    final_error: f64,
+    threshold: f64,
+    rows: &'a [Row],
+    messages: Counts,
+    violations: Violations,
+    rejected_frames: Rejected,
+}
+
+#[derive(Serialize)]
+struct Violations {
+    monitor: u32,
+    compute_budget: u32,
+    cycle_time: u32,
+    frame_age: u32,
+    law_errors: u32,
+    holds: u32,
+}
+
+#[derive(Serialize)]
+struct Rejected {
+    non_finite: u32,
+    too_few_points: u32,
+    sequence: u32,
+    stamp: u32,
+    malformed: u32,
+}
+
+fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
+    let st: &ControllerStatus = m.status_snapshot();
+    let law = &s.servo.law;
+    let summary = Summary {
+        law: match law.kind {
+            controller::LawKind::Traditional => "traditional",
+            controller::LawKind::RotationalCompensation => "rotational-compensation",
+        },
+        translation_term: match law.translation_term {
+            controller::TranslationTerm::Full => "full",
+            controller::TranslationTerm::TranslationOnly => "translation-only",
+        },
+        mode: match s.mode {
+            ipc_types::ServoMode::Step => "step",
+            ipc_types::ServoMode::Stream => "stream",
+        },
+        converged: m.converged(),
+        final_state: m.state().name(),
+        steps: st.step,
+        final_error: st.feature_error,
+        threshold: s.servo.convergence.threshold,
+        rows: m.rows(),
+        messages: m.counts,
+        violations: Violations {
+            monitor: st.monitor_violations,
+            compute_budget: st.deadline_misses,
+            cycle_time: st.period_misses,
+            frame_age: st.frame_age_violations,
+            law_errors: st.law_errors,
+            holds: st.holds,
+        },
+        rejected_frames: Rejected {
+            non_finite: st.rejected_non_finite,
+            too_few_points: st.rejected_too_few_points,
+            sequence: st.rejected_sequence,
+            stamp: st.rejected_stamp,
+            malformed: st.rejected_malformed,
+        },
+    };
+    let json = serde_json::to_string_pretty(&summary)?;
+    std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
+    let node = ipc::open_node("vs-controller", &s.ipc)?;
+    let features = Receiver::<FeatureFrame>::open(&node, services::FEATURES)?;
+    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
+    // max_publishers(1): fails while another controller owns the robot.
+    let commands = Sender::<PoseCommand>::open(&node, services::COMMAND)
+        .context("opening the command stream (is another controller running?)")?;
+    let status_out = Sender::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
+
+    let session = monotonic_ns();
+    let mut m = Machine::new(s.clone(), session).map_err(|e| anyhow!("servo settings: {e}"))?;
+    info!(mode = ?s.mode, "controller running");
+
+    let ws = ipc::waitset()?;
+    let feature_guard = ws
+        .attach_deadline(
+            features.listener(),
+            Duration::from_nanos(s.feature_deadline_ns),
+        )
+        .map_err(|e| anyhow!("attaching the feature listener: {e:?}"))?;
+    let state_guard = ws
+        .attach_notification(states.listener())
+        .map_err(|e| anyhow!("attaching the robot-state listener: {e:?}"))?;
+    // Frequent enough for the status rate and to notice a timeout promptly.
+    let tick_ns = s
+        .status_period_ns
+        .min(s.feature_deadline_ns / 5)
+        .clamp(1_000_000, 100_000_000);
+    let tick_guard = ws
+        .attach_interval(Duration::from_nanos(tick_ns))
+        .map_err(|e| anyhow!("attaching the status interval: {e:?}"))?;
+
+    let mut status_seq = 0u64;
+    let mut last_status_ns = 0u64;
+    let mut terminated = false;
+    loop {
+        let (mut got_features, mut got_state) = (false, false);
+        let result = ws.wait_and_process_once(|id: WaitSetAttachmentId<Svc>| {
+            if id.has_event_from(&feature_guard) {
+                got_features = true;
+            } else if id.has_event_from(&state_guard) {
+                got_state = true;
+            }
+            // Tick and missed feature deadline: on_tick below handles both.
+            let _ = (&tick_guard, id.has_missed_deadline(&feature_guard));
+            CallbackProgression::Continue
+        });
+        match result {
+            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+                terminated = true;
+                break;
+            }
+            Ok(_) => {}
+            Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
+        }
+        let now = monotonic_ns();
+        // Robot states first: a frame is usable only after the state it was captured at.
+        if got_state {
+            states.drain(|st| m.on_robot_state(st))?;
+        }
+        if got_features {
+            features.drain(|f| m.on_frame(f, now))?;
+        }
+        m.on_tick(now);
+        m.decide(now);
+        if let Some(cmd) = m.take_command() {
+            commands.send(&cmd)?;
+        }
+        if m.take_status_dirty() || now.saturating_sub(last_status_ns) >= s.status_period_ns {
+            status_seq += 1;
+            last_status_ns = now;
+            status_out.send(&m.status(status_seq, now))?;
+        }
+        if m.should_exit() {
+            break;
+        }
+    }
+    if terminated {
+        info!("termination requested: holding");
+        m.hold(monotonic_ns(), ControllerState::Holding);
+        if let Some(cmd) = m.take_command() {
+            commands.send(&cmd).ok();
+        }
+    }
+    status_seq += 1;
+    status_out.send(&m.status(status_seq, monotonic_ns())).ok();
+    if let Some(path) = summary {
+        write_summary(path, &s, &m)?;
+        info!(path = %path.display(), "summary written");
+    }
+    let st = m.status_snapshot();
+    info!(
+        converged = m.converged(),
+        steps = st.step,
+        error = st.feature_error,
+        features = m.counts.features,
+        commands = m.counts.commands,
+        states = m.counts.states,
+        "controller done"
     );
-    ExitCode::from(2)
+    if terminated || m.converged() {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        Ok(ExitCode::from(1))
+    }
 }

@@ -1,0 +1,441 @@
+//! `controller.toml`: parsed with `deny_unknown_fields`, units in the key names, validated into
+//! SI [`Settings`] with errors naming the file, the key and the allowed range.
+
+use std::path::Path;
+
+use controller::convergence::Convergence;
+use controller::depth::{DepthConfig, DepthMethod};
+use controller::law::DEFAULT_MAX_CONDITION;
+use controller::{
+    Depths, Features, Increment, InteractionChoice, Law, LawKind, Monitor, Norm, ServoConfig,
+    TranslationTerm,
+};
+use ipc_types::config::{Check, ConfigError, IpcSection};
+use ipc_types::ipc::IpcSettings;
+use ipc_types::{MAX_POINTS, ServoMode};
+use nalgebra::Vector3;
+use serde::Deserialize;
+
+/// Table I of the paper: the desired features (normalized coordinates).
+pub const TABLE_I: [[f64; 2]; 4] = [
+    [-0.3442, -0.1831],
+    [0.3331, -0.1916],
+    [0.3359, 0.2154],
+    [-0.3356, 0.2335],
+];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModeKey {
+    Step,
+    Stream,
+}
+
+/// What to do when a step violates a limit (monitor, compute budget, cycle time, frame age).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Policy {
+    /// Count and log; go on.
+    #[default]
+    Warn,
+    /// Count, log, command a hold and wait for the next good frame.
+    Hold,
+    /// Count, log, command a hold and stop servoing until restarted.
+    Fault,
+}
+
+/// `depth = "estimated"` or `depth = { constant_m = 0.6 }`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum DepthKey {
+    Named(String),
+    Constant(ConstantDepth),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConstantDepth {
+    pub constant_m: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    pub mode: ModeKey,
+    #[serde(default = "yes")]
+    pub exit_on_converged: bool,
+    #[serde(default = "estimated")]
+    pub depth: DepthKey,
+    #[serde(default = "table_i")]
+    pub desired_features: Vec<[f64; 2]>,
+    #[serde(default = "default_max_steps")]
+    pub max_steps: u32,
+    #[serde(default)]
+    pub ipc: IpcSection,
+    #[serde(default)]
+    pub law: LawSection,
+    #[serde(default)]
+    pub monitor: MonitorSection,
+    #[serde(default)]
+    pub depth_probe: ProbeSection,
+    #[serde(default)]
+    pub timing: TimingSection,
+}
+
+fn yes() -> bool {
+    true
+}
+fn estimated() -> DepthKey {
+    DepthKey::Named("estimated".into())
+}
+fn table_i() -> Vec<[f64; 2]> {
+    TABLE_I.to_vec()
+}
+fn default_max_steps() -> u32 {
+    500
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LawSection {
+    pub kind: LawKind,
+    pub translation_term: TranslationTerm,
+    pub interaction: InteractionChoice,
+    pub lambda: f64,
+    pub max_condition: f64,
+    /// Convergence threshold on every |x − x*|, |y − y*| (normalized units).
+    pub threshold: f64,
+    /// Desired depth of every point (m), for the `desired` and `mean` interaction matrices.
+    pub desired_depth_m: f64,
+}
+
+impl Default for LawSection {
+    fn default() -> Self {
+        Self {
+            kind: LawKind::RotationalCompensation,
+            translation_term: TranslationTerm::Full,
+            interaction: InteractionChoice::Current,
+            lambda: controller::servo::PAPER_LAMBDA,
+            max_condition: DEFAULT_MAX_CONDITION,
+            threshold: controller::convergence::PAPER_THRESHOLD,
+            desired_depth_m: 0.6,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MonitorSection {
+    pub enabled: bool,
+    pub max_translation_step_mm: f64,
+    pub max_rotation_step_deg: f64,
+    pub norm: Norm,
+}
+
+impl Default for MonitorSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            max_translation_step_mm: 200.0,
+            max_rotation_step_deg: 5.0,
+            norm: Norm::PerAxis,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProbeSection {
+    pub method: DepthMethod,
+    /// The probe motion (camera frame).
+    pub translation_mm: [f64; 3],
+    pub rotation_deg: [f64; 3],
+    /// Smallest translation-induced image motion accepted for an estimate (normalized units).
+    pub min_parallax: f64,
+}
+
+impl Default for ProbeSection {
+    fn default() -> Self {
+        let d = DepthConfig::default();
+        let t = d.probe.translation * 1e3;
+        let r = d.probe.rotation.map(f64::to_degrees);
+        Self {
+            method: d.method,
+            translation_mm: [t.x, t.y, t.z],
+            rotation_deg: [r.x, r.y, r.z],
+            min_parallax: d.min_parallax,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TimingSection {
+    /// Largest allowed time between two consecutive steps.
+    pub cycle_time_ms: f64,
+    /// Largest allowed compute time of a step (frame received → command published).
+    pub compute_budget_ms: f64,
+    /// No valid frame for this long while servoing: command a hold.
+    pub feature_deadline_ms: f64,
+    /// Largest allowed age of the frame a step uses (capture → step).
+    pub max_frame_age_ms: f64,
+    /// Every command's deadline is its send time plus this.
+    pub command_deadline_ms: f64,
+    /// A command not executed within this long: hold (step mode, probe, resume).
+    pub robot_timeout_ms: f64,
+    /// ControllerStatus publication rate (also published after every step).
+    pub status_rate_hz: f64,
+    pub violation_policy: Policy,
+}
+
+impl Default for TimingSection {
+    fn default() -> Self {
+        Self {
+            cycle_time_ms: 1000.0,
+            compute_budget_ms: 20.0,
+            feature_deadline_ms: 500.0,
+            max_frame_age_ms: 300.0,
+            command_deadline_ms: 1000.0,
+            robot_timeout_ms: 3000.0,
+            status_rate_hz: 10.0,
+            violation_policy: Policy::Warn,
+        }
+    }
+}
+
+/// Where the depths come from.
+#[derive(Debug, Clone, Copy)]
+pub enum DepthSource {
+    Estimated(DepthConfig),
+    Constant(Depths),
+}
+
+/// The validated controller settings (SI units, ns).
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub mode: ServoMode,
+    pub exit_on_converged: bool,
+    pub ipc: IpcSettings,
+    pub servo: ServoConfig,
+    pub desired: Features,
+    pub desired_depths: Option<Depths>,
+    pub depth: DepthSource,
+    pub max_steps: u32,
+    pub cycle_time_ns: u64,
+    pub compute_budget_ns: u64,
+    pub feature_deadline_ns: u64,
+    pub max_frame_age_ns: u64,
+    pub command_deadline_ns: u64,
+    pub robot_timeout_ns: u64,
+    pub status_period_ns: u64,
+    pub policy: Policy,
+}
+
+fn ms_to_ns(ms: f64) -> u64 {
+    // Range-checked before: finite, positive and far below u64::MAX ns.
+    (ms * 1e6) as u64
+}
+
+pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigError> {
+    let check = Check::new(path);
+    let ipc = c.ipc.settings(&check)?;
+    let n = c.desired_features.len();
+    if !(controller::features::MIN_POINTS..=MAX_POINTS).contains(&n) {
+        return Err(check.invalid("desired_features", &format!("{n} points"), "4 to 16 points"));
+    }
+    for (i, p) in c.desired_features.iter().enumerate() {
+        check.finite(&format!("desired_features[{i}]"), p)?;
+    }
+    let desired = Features::from_slice(&c.desired_features)
+        .map_err(|e| check.invalid("desired_features", &e, "finite points"))?;
+    desired
+        .check_geometry()
+        .map_err(|e| check.invalid("desired_features", &e, "points with no three collinear"))?;
+
+    let l = &c.law;
+    let lambda = check.range_open_low("law.lambda", l.lambda, 0.0, 1.0)?;
+    let max_condition = check.range("law.max_condition", l.max_condition, 1.0 + 1e-9, 1e12)?;
+    let threshold = check.range_open_low("law.threshold", l.threshold, 0.0, 1.0)?;
+    let dz = check.range_open_low("law.desired_depth_m", l.desired_depth_m, 0.0, 100.0)?;
+    let desired_depths = Some(
+        Depths::constant("desired depths", n, dz)
+            .map_err(|e| check.invalid("law.desired_depth_m", &e, "> 0"))?,
+    );
+    if l.kind == LawKind::Traditional && l.translation_term != TranslationTerm::Full {
+        return Err(check.invalid(
+            "law.translation_term",
+            &"\"translation-only\"",
+            "\"full\" with law.kind = \"traditional\" (the term belongs to the paper's law)",
+        ));
+    }
+    let m = &c.monitor;
+    let monitor = if m.enabled {
+        Some(Monitor {
+            max_translation_m: check.range_open_low(
+                "monitor.max_translation_step_mm",
+                m.max_translation_step_mm,
+                0.0,
+                1000.0,
+            )? * 1e-3,
+            max_rotation_rad: check
+                .range_open_low(
+                    "monitor.max_rotation_step_deg",
+                    m.max_rotation_step_deg,
+                    0.0,
+                    45.0,
+                )?
+                .to_radians(),
+            norm: m.norm,
+        })
+    } else {
+        None
+    };
+    let servo = ServoConfig {
+        law: Law {
+            kind: l.kind,
+            translation_term: l.translation_term,
+            interaction: l.interaction,
+            max_condition,
+        },
+        lambda,
+        monitor,
+        convergence: Convergence { threshold },
+    };
+
+    let depth = match &c.depth {
+        DepthKey::Named(s) if s == "estimated" => {
+            let p = &c.depth_probe;
+            check.finite("depth_probe.translation_mm", &p.translation_mm)?;
+            check.finite("depth_probe.rotation_deg", &p.rotation_deg)?;
+            let t_max = p.translation_mm.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            check.range_open_low(
+                "depth_probe.translation_mm (largest axis)",
+                t_max,
+                0.0,
+                100.0,
+            )?;
+            let r_max = p.rotation_deg.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            check.range("depth_probe.rotation_deg (largest axis)", r_max, 0.0, 5.0)?;
+            let min_parallax =
+                check.range_open_low("depth_probe.min_parallax", p.min_parallax, 0.0, 0.5)?;
+            DepthSource::Estimated(DepthConfig {
+                method: p.method,
+                min_parallax,
+                probe: Increment::new(
+                    Vector3::from(p.translation_mm) * 1e-3,
+                    Vector3::from(p.rotation_deg.map(f64::to_radians)),
+                ),
+            })
+        }
+        DepthKey::Named(s) => {
+            return Err(check.invalid(
+                "depth",
+                &format!("{s:?}"),
+                "\"estimated\" or { constant_m = <m> }",
+            ));
+        }
+        DepthKey::Constant(cd) => {
+            let z = check.range_open_low("depth.constant_m", cd.constant_m, 0.0, 100.0)?;
+            DepthSource::Constant(
+                Depths::constant("constant depth", n, z)
+                    .map_err(|e| check.invalid("depth.constant_m", &e, "> 0"))?,
+            )
+        }
+    };
+    if c.max_steps == 0 || c.max_steps > 100_000 {
+        return Err(check.invalid("max_steps", &c.max_steps, "[1, 100000]"));
+    }
+    let t = &c.timing;
+    let status_hz = check.range("timing.status_rate_hz", t.status_rate_hz, 0.1, 1000.0)?;
+    Ok(Settings {
+        mode: match c.mode {
+            ModeKey::Step => ServoMode::Step,
+            ModeKey::Stream => ServoMode::Stream,
+        },
+        exit_on_converged: c.exit_on_converged,
+        ipc,
+        servo,
+        desired,
+        desired_depths,
+        depth,
+        max_steps: c.max_steps,
+        cycle_time_ns: ms_to_ns(check.range(
+            "timing.cycle_time_ms",
+            t.cycle_time_ms,
+            1.0,
+            60_000.0,
+        )?),
+        compute_budget_ns: ms_to_ns(check.range(
+            "timing.compute_budget_ms",
+            t.compute_budget_ms,
+            0.01,
+            10_000.0,
+        )?),
+        feature_deadline_ns: ms_to_ns(check.range(
+            "timing.feature_deadline_ms",
+            t.feature_deadline_ms,
+            10.0,
+            60_000.0,
+        )?),
+        max_frame_age_ns: ms_to_ns(check.range(
+            "timing.max_frame_age_ms",
+            t.max_frame_age_ms,
+            1.0,
+            60_000.0,
+        )?),
+        command_deadline_ns: ms_to_ns(check.range(
+            "timing.command_deadline_ms",
+            t.command_deadline_ms,
+            1.0,
+            60_000.0,
+        )?),
+        robot_timeout_ns: ms_to_ns(check.range(
+            "timing.robot_timeout_ms",
+            t.robot_timeout_ms,
+            10.0,
+            600_000.0,
+        )?),
+        status_period_ns: (1e9 / status_hz) as u64,
+        policy: t.violation_policy,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Settings, String> {
+        let c: ControllerConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        validate(Path::new("controller.toml"), &c).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn defaults_reproduce_the_paper() {
+        let s = parse("mode = \"step\"").unwrap();
+        assert_eq!(s.servo.lambda, 0.6);
+        assert_eq!(s.servo.convergence.threshold, 0.02);
+        let m = s.servo.monitor.unwrap();
+        assert!((m.max_rotation_rad - 5f64.to_radians()).abs() < 1e-15);
+        assert!((m.max_translation_m - 0.2).abs() < 1e-15);
+        assert_eq!(s.desired.points()[0].x, -0.3442);
+        assert!(matches!(s.depth, DepthSource::Estimated(_)));
+    }
+
+    #[test]
+    fn errors_name_the_key_and_range() {
+        let e = parse("mode = \"step\"\n[law]\nlambda = 1.5").unwrap_err();
+        assert!(e.contains("law.lambda") && e.contains("(0, 1]"), "{e}");
+        let e = parse("mode = \"step\"\ndepth = { constant_m = -1.0 }").unwrap_err();
+        assert!(e.contains("depth.constant_m"), "{e}");
+        let e = parse("mode = \"step\"\ndepth = \"guess\"").unwrap_err();
+        assert!(e.contains("`depth`"), "{e}");
+        let e = parse("mode = \"step\"\nbogus = 1").unwrap_err();
+        assert!(e.contains("bogus"), "{e}");
+        assert!(matches!(
+            parse("mode = \"stream\"\ndepth = { constant_m = 0.6 }")
+                .unwrap()
+                .depth,
+            DepthSource::Constant(_)
+        ));
+    }
+}

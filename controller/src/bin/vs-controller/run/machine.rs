@@ -1,0 +1,711 @@
+//! The controller's state machine, free of IPC so it can be driven by tests.
+//!
+//! Idle → DepthProbe → Servoing → Converged, with Holding (no valid frame within the feature
+//! deadline, a robot that does not execute, or a `hold` policy violation) and Fault (a `fault`
+//! policy violation, a failed probe, or too many steps). The run loop feeds it RobotStates,
+//! FeatureFrames and clock ticks, and sends what it puts in its outbox.
+//!
+//! Nothing here allocates after construction: features and depths live on the stack, and the
+//! summary rows go into a vector reserved for `max_steps` rows up front.
+
+use controller::depth::DepthEstimator;
+use controller::{Depths, Features, Increment, LawInput, Servo, ServoError};
+use ipc_types::{
+    ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, PoseCommand,
+    RobotState, ServoMode,
+};
+use nalgebra::Vector2;
+use serde::Serialize;
+use tracing::{debug, error, info, warn};
+
+use super::config::{DepthSource, Policy, Settings};
+
+/// One summary row per commanded step.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Row {
+    pub step: u64,
+    pub frame_seq: u64,
+    pub command_seq: u64,
+    pub error: f64,
+    pub translation_m: [f64; 3],
+    pub rotation_rad: [f64; 3],
+    pub k: f64,
+    pub lambda: f64,
+    pub limited: bool,
+    pub features_in_view: u8,
+    pub mean_depth_m: f64,
+    pub compute_us: f64,
+}
+
+/// Message counts for the summary.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Counts {
+    pub features: u64,
+    pub commands: u64,
+    pub states: u64,
+}
+
+/// A frame that passed validation.
+#[derive(Debug, Clone, Copy)]
+struct Frame {
+    features: Features,
+    frame_seq: u64,
+    robot_state_seq: u64,
+    capture_ns: u64,
+    received_ns: u64,
+    n_valid: u8,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pending {
+    Probe,
+    Step,
+    Hold,
+}
+
+/// A command sent and not yet seen executed and at rest.
+#[derive(Debug, Clone, Copy)]
+struct Awaiting {
+    seq: u64,
+    sent_ns: u64,
+    kind: Pending,
+}
+
+/// The last motion command, kept to update the depths from the frame after it.
+#[derive(Debug, Clone, Copy)]
+struct LastMotion {
+    seq: u64,
+    increment: Increment,
+    before: Features,
+    /// `header.seq` of the first RobotState showing it executed and at rest.
+    done_state_seq: Option<u64>,
+}
+
+/// Which limit a step broke.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Violation {
+    Monitor,
+    ComputeTime,
+    CyclePeriod,
+    FrameAge,
+}
+
+impl Violation {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Monitor => "monitor limit",
+            Self::ComputeTime => "compute budget",
+            Self::CyclePeriod => "cycle time",
+            Self::FrameAge => "frame age",
+        }
+    }
+}
+
+pub struct Machine {
+    s: Settings,
+    servo: Servo,
+    estimator: Option<DepthEstimator>,
+    session_ns: u64,
+    state: ControllerState,
+    status: ControllerStatus,
+    outbox: Option<PoseCommand>,
+    status_dirty: bool,
+    exit: bool,
+    converged: bool,
+
+    // Frame stream bookkeeping.
+    frame_session: u64,
+    last_frame_seq: u64,
+    last_frame_stamp: u64,
+    latest: Option<Frame>,
+    last_used_frame_seq: u64,
+    last_valid_ns: u64,
+
+    // Robot bookkeeping.
+    robot: Option<RobotState>,
+    cmd_seq: u64,
+    awaiting: Option<Awaiting>,
+    /// Frames must have been captured at or after this RobotState to be used.
+    required_state_seq: u64,
+    last_motion: Option<LastMotion>,
+    probe_before: Option<Features>,
+    probes: u32,
+    last_step_ns: u64,
+
+    rows: Vec<Row>,
+    pub counts: Counts,
+}
+
+impl Machine {
+    pub fn new(s: Settings, session_ns: u64) -> Result<Self, ServoError> {
+        let servo = Servo::new(s.servo)?;
+        let estimator = match s.depth {
+            DepthSource::Estimated(cfg) => Some(DepthEstimator::new(cfg)?),
+            DepthSource::Constant(_) => None,
+        };
+        let rows = Vec::with_capacity(s.max_steps as usize + 1);
+        let status = ControllerStatus {
+            session_ns,
+            state: ControllerState::Idle.as_u8(),
+            mode: s.mode.as_u8(),
+            ..Default::default()
+        };
+        Ok(Self {
+            s,
+            servo,
+            estimator,
+            session_ns,
+            state: ControllerState::Idle,
+            status,
+            outbox: None,
+            status_dirty: true,
+            exit: false,
+            converged: false,
+            frame_session: 0,
+            last_frame_seq: 0,
+            last_frame_stamp: 0,
+            latest: None,
+            last_used_frame_seq: 0,
+            last_valid_ns: 0,
+            robot: None,
+            cmd_seq: 0,
+            awaiting: None,
+            required_state_seq: 0,
+            last_motion: None,
+            probe_before: None,
+            probes: 0,
+            last_step_ns: 0,
+            rows,
+            counts: Counts::default(),
+        })
+    }
+
+    pub fn state(&self) -> ControllerState {
+        self.state
+    }
+    pub fn should_exit(&self) -> bool {
+        self.exit
+    }
+    pub fn converged(&self) -> bool {
+        self.converged
+    }
+    pub fn rows(&self) -> &[Row] {
+        &self.rows
+    }
+    pub fn status_snapshot(&self) -> &ControllerStatus {
+        &self.status
+    }
+    pub fn take_command(&mut self) -> Option<PoseCommand> {
+        let c = self.outbox.take();
+        if c.is_some() {
+            self.counts.commands += 1;
+        }
+        c
+    }
+    pub fn take_status_dirty(&mut self) -> bool {
+        core::mem::take(&mut self.status_dirty)
+    }
+
+    /// The status message to publish now.
+    pub fn status(&mut self, seq: u64, now_ns: u64) -> ControllerStatus {
+        self.status.header = Header {
+            seq,
+            stamp_ns: now_ns,
+        };
+        self.status.state = self.state.as_u8();
+        self.status.command_seq = self.cmd_seq;
+        self.status
+    }
+
+    fn set_state(&mut self, next: ControllerState) {
+        if next != self.state {
+            info!(
+                from = self.state.name(),
+                to = next.name(),
+                "controller state"
+            );
+            self.state = next;
+            self.status_dirty = true;
+        }
+    }
+
+    fn command(&mut self, now_ns: u64, frame_seq: u64, inc: &Increment, hold: bool) -> u64 {
+        self.cmd_seq += 1;
+        let (k, lambda) = (self.status.k, self.status.lambda);
+        self.outbox = Some(PoseCommand {
+            header: Header {
+                seq: self.cmd_seq,
+                stamp_ns: now_ns,
+            },
+            session_ns: self.session_ns,
+            frame_seq,
+            deadline_ns: now_ns.saturating_add(self.s.command_deadline_ns),
+            translation_m: [inc.translation.x, inc.translation.y, inc.translation.z],
+            rotation_rad: [inc.rotation.x, inc.rotation.y, inc.rotation.z],
+            k,
+            lambda,
+            hold: u8::from(hold),
+            _pad: [0; 7],
+        });
+        self.status_dirty = true;
+        self.cmd_seq
+    }
+
+    /// Commands a hold and waits in `next` (Holding or Fault).
+    pub fn hold(&mut self, now_ns: u64, next: ControllerState) {
+        let seq = self.command(now_ns, 0, &Increment::ZERO, true);
+        self.awaiting = Some(Awaiting {
+            seq,
+            sent_ns: now_ns,
+            kind: Pending::Hold,
+        });
+        self.last_motion = None;
+        self.last_step_ns = 0;
+        if next == ControllerState::Holding && self.state != ControllerState::Holding {
+            self.status.holds = self.status.holds.saturating_add(1);
+        }
+        self.set_state(next);
+    }
+
+    pub fn on_robot_state(&mut self, st: &RobotState) {
+        self.counts.states += 1;
+        let mine = st.command_session_ns == self.session_ns;
+        if let Some(a) = self.awaiting
+            && mine
+            && st.last_command_seq >= a.seq
+            && st.at_rest()
+        {
+            self.awaiting = None;
+            self.required_state_seq = st.header.seq;
+            debug!(seq = a.seq, state_seq = st.header.seq, "command executed");
+        }
+        if let Some(lm) = &mut self.last_motion
+            && lm.done_state_seq.is_none()
+            && mine
+            && st.last_command_seq == lm.seq
+            && st.at_rest()
+        {
+            lm.done_state_seq = Some(st.header.seq);
+        }
+        if st.motion_state() == Some(ipc_types::MotionState::Fault)
+            && !matches!(
+                self.state,
+                ControllerState::Holding | ControllerState::Fault
+            )
+        {
+            warn!("the robot reports a fault: holding");
+            self.robot = Some(*st);
+            self.hold(ipc_types::ipc::monotonic_ns(), ControllerState::Holding);
+            return;
+        }
+        self.robot = Some(*st);
+    }
+
+    /// Validates a frame; a valid one becomes the latest usable frame.
+    pub fn on_frame(&mut self, f: &FeatureFrame, now_ns: u64) {
+        self.counts.features += 1;
+        let st = &mut self.status;
+        let Some(status) = f.status() else {
+            st.rejected_malformed = st.rejected_malformed.saturating_add(1);
+            warn!(status = f.status, "frame rejected: unknown status byte");
+            return;
+        };
+        if usize::from(f.point_count) > MAX_POINTS {
+            st.rejected_malformed = st.rejected_malformed.saturating_add(1);
+            warn!(
+                count = f.point_count,
+                "frame rejected: point count above capacity"
+            );
+            return;
+        }
+        if f.session_ns < self.frame_session {
+            st.rejected_sequence = st.rejected_sequence.saturating_add(1);
+            warn!(
+                seq = f.header.seq,
+                "frame rejected: from an older camera session"
+            );
+            return;
+        }
+        if f.session_ns > self.frame_session {
+            if self.frame_session != 0 {
+                info!("camera session changed (camera restarted)");
+            }
+            self.frame_session = f.session_ns;
+            self.last_frame_seq = 0;
+            self.last_frame_stamp = 0;
+        }
+        if f.header.seq <= self.last_frame_seq {
+            st.rejected_sequence = st.rejected_sequence.saturating_add(1);
+            warn!(
+                seq = f.header.seq,
+                last = self.last_frame_seq,
+                "frame rejected: sequence"
+            );
+            return;
+        }
+        if f.header.stamp_ns <= self.last_frame_stamp || f.capture_ns > f.header.stamp_ns {
+            st.rejected_stamp = st.rejected_stamp.saturating_add(1);
+            warn!(
+                seq = f.header.seq,
+                "frame rejected: stamp not after the previous one"
+            );
+            return;
+        }
+        self.last_frame_seq = f.header.seq;
+        self.last_frame_stamp = f.header.stamp_ns;
+        if status == FrameStatus::Lost {
+            debug!(seq = f.header.seq, "pattern lost");
+            return;
+        }
+        let n = self.s.desired.len();
+        let mut xy = [Vector2::zeros(); MAX_POINTS];
+        for (i, p) in xy.iter_mut().enumerate().take(n) {
+            let [x, y] = f.normalized[i];
+            let [u, v] = f.pixels[i];
+            if f.valid[i] != 0
+                && !(x.is_finite() && y.is_finite() && u.is_finite() && v.is_finite())
+            {
+                st.rejected_non_finite = st.rejected_non_finite.saturating_add(1);
+                warn!(
+                    seq = f.header.seq,
+                    point = i,
+                    "frame rejected: non-finite point"
+                );
+                return;
+            }
+            *p = Vector2::new(x, y);
+        }
+        let n_valid = f.valid_count();
+        // The law pairs point i with desired point i: every desired point must be seen.
+        if usize::from(f.point_count) < n || f.valid[..n].iter().any(|&v| v == 0) {
+            st.rejected_too_few_points = st.rejected_too_few_points.saturating_add(1);
+            debug!(
+                seq = f.header.seq,
+                valid = n_valid,
+                needed = n,
+                "frame rejected: too few points"
+            );
+            return;
+        }
+        let Ok(features) = Features::from_iter_checked("frame", xy[..n].iter().copied()) else {
+            st.rejected_non_finite = st.rejected_non_finite.saturating_add(1);
+            return;
+        };
+        // Bounded by MAX_POINTS.
+        self.status.features_in_view = n_valid as u8;
+        self.status.feature_error = features.max_abs_error(&self.s.desired);
+        self.latest = Some(Frame {
+            features,
+            frame_seq: f.frame_seq,
+            robot_state_seq: f.robot_state_seq,
+            capture_ns: f.capture_ns,
+            received_ns: now_ns,
+            n_valid: n_valid as u8,
+        });
+        self.last_valid_ns = now_ns;
+    }
+
+    /// Time-driven checks: the feature deadline and the robot timeout.
+    pub fn on_tick(&mut self, now_ns: u64) {
+        let servoing = matches!(
+            self.state,
+            ControllerState::Servoing | ControllerState::DepthProbe | ControllerState::Converged
+        );
+        if servoing
+            && !self.exit
+            && now_ns.saturating_sub(self.last_valid_ns) > self.s.feature_deadline_ns
+        {
+            warn!(
+                deadline_ms = self.s.feature_deadline_ns / 1_000_000,
+                "no valid frame within the feature deadline: holding"
+            );
+            if self.state == ControllerState::DepthProbe {
+                self.probe_before = None;
+            }
+            self.hold(now_ns, ControllerState::Holding);
+            return;
+        }
+        if let Some(a) = self.awaiting
+            && now_ns.saturating_sub(a.sent_ns) > self.s.robot_timeout_ns
+        {
+            match a.kind {
+                // Re-send: a restarted robot never saw the first one.
+                Pending::Hold => {
+                    let next = self.state;
+                    self.hold(now_ns, next);
+                }
+                Pending::Probe | Pending::Step => {
+                    warn!(
+                        seq = a.seq,
+                        "the robot did not execute the command in time: holding"
+                    );
+                    self.probe_before = None;
+                    self.hold(now_ns, ControllerState::Holding);
+                }
+            }
+        }
+    }
+
+    /// The newest valid frame if it may be used now.
+    fn usable_frame(&self) -> Option<Frame> {
+        let f = self.latest?;
+        (f.frame_seq != self.last_used_frame_seq && f.robot_state_seq >= self.required_state_seq)
+            .then_some(f)
+    }
+
+    fn robot_at_rest(&self) -> bool {
+        self.robot.is_some_and(|r| r.at_rest())
+    }
+
+    /// Acts on the current situation: starts a probe, takes a step, or waits.
+    pub fn decide(&mut self, now_ns: u64) {
+        if self.exit || self.outbox.is_some() {
+            return;
+        }
+        match self.state {
+            ControllerState::Fault => {}
+            ControllerState::Idle | ControllerState::Holding => {
+                if self.awaiting.is_some() || !self.robot_at_rest() {
+                    return;
+                }
+                let Some(f) = self.usable_frame() else { return };
+                if now_ns.saturating_sub(f.capture_ns) > self.s.max_frame_age_ns {
+                    return;
+                }
+                let needs_probe = self
+                    .estimator
+                    .as_ref()
+                    .is_some_and(|e| e.depths().is_none());
+                if needs_probe {
+                    self.start_probe(now_ns, f);
+                } else {
+                    self.set_state(ControllerState::Servoing);
+                    self.step(now_ns, f);
+                }
+            }
+            ControllerState::DepthProbe => {
+                if self.awaiting.is_some() {
+                    return;
+                }
+                let Some(f) = self.usable_frame() else { return };
+                let (Some(before), Some(est)) = (self.probe_before, self.estimator.as_mut()) else {
+                    return;
+                };
+                let probe = est.config().probe;
+                match est.update(&before, &f.features, &probe) {
+                    Ok(u) => {
+                        let z = est.depths().map_or(0.0, mean);
+                        info!(
+                            estimated = u.estimated,
+                            mean_depth_m = z,
+                            "depth probe done"
+                        );
+                        self.set_state(ControllerState::Servoing);
+                        self.step(now_ns, f);
+                    }
+                    Err(e) if self.probes < 3 => {
+                        warn!("depth probe failed ({e}): probing again");
+                        self.start_probe(now_ns, f);
+                    }
+                    Err(e) => {
+                        error!("depth probe failed three times ({e}): fault");
+                        self.last_used_frame_seq = f.frame_seq;
+                        self.hold(now_ns, ControllerState::Fault);
+                    }
+                }
+            }
+            ControllerState::Servoing => {
+                if self.s.mode == ServoMode::Step && self.awaiting.is_some() {
+                    return;
+                }
+                if let Some(f) = self.usable_frame() {
+                    self.step(now_ns, f);
+                }
+            }
+            ControllerState::Converged => {
+                // Not exiting: watch, and resume if the view drifts (with hysteresis).
+                if let Some(f) = self.usable_frame() {
+                    self.last_used_frame_seq = f.frame_seq;
+                    let thr = self.s.servo.convergence.threshold;
+                    if f.features.max_abs_error(&self.s.desired) > 1.5 * thr
+                        && self.awaiting.is_none()
+                    {
+                        self.set_state(ControllerState::Servoing);
+                        self.converged = false;
+                    }
+                }
+            }
+        }
+    }
+
+    fn start_probe(&mut self, now_ns: u64, f: Frame) {
+        let Some(est) = &self.estimator else { return };
+        let probe = est.config().probe;
+        self.probes += 1;
+        self.last_used_frame_seq = f.frame_seq;
+        self.probe_before = Some(f.features);
+        self.status.k = 0.0;
+        self.status.lambda = 0.0;
+        let seq = self.command(now_ns, f.frame_seq, &probe, false);
+        self.awaiting = Some(Awaiting {
+            seq,
+            sent_ns: now_ns,
+            kind: Pending::Probe,
+        });
+        self.last_motion = None;
+        self.last_step_ns = 0;
+        info!(seq, "depth probe sent");
+        self.set_state(ControllerState::DepthProbe);
+    }
+
+    /// Handles a violation by policy; returns true if the step must not be commanded.
+    fn violation(&mut self, now_ns: u64, v: Violation) -> bool {
+        warn!(what = v.name(), policy = ?self.s.policy, "limit violated");
+        match self.s.policy {
+            Policy::Warn => false,
+            Policy::Hold => {
+                self.hold(now_ns, ControllerState::Holding);
+                true
+            }
+            Policy::Fault => {
+                self.hold(now_ns, ControllerState::Fault);
+                true
+            }
+        }
+    }
+
+    fn step(&mut self, now_ns: u64, f: Frame) {
+        self.last_used_frame_seq = f.frame_seq;
+        // Depth update from the last motion, if this frame was captured after it finished.
+        if let Some(lm) = self.last_motion.take()
+            && let Some(done) = lm.done_state_seq
+            && f.robot_state_seq >= done
+            && let Some(est) = self.estimator.as_mut()
+            && let Err(e) = est.update(&lm.before, &f.features, &lm.increment)
+        {
+            debug!("depth update skipped: {e}");
+        }
+        let depths: Depths = match (&self.estimator, &self.s.depth) {
+            (Some(e), _) => match e.depths() {
+                Some(d) => *d,
+                None => return,
+            },
+            (None, DepthSource::Constant(d)) => *d,
+            (None, DepthSource::Estimated(_)) => return,
+        };
+        self.status.mean_depth_m = mean(&depths);
+        // Stack copies, so the checks below may borrow `self` mutably.
+        let (desired, desired_depths) = (self.s.desired, self.s.desired_depths);
+        let input = LawInput {
+            features: &f.features,
+            desired: &desired,
+            depths: &depths,
+            desired_depths: desired_depths.as_ref(),
+        };
+        let error = f.features.max_abs_error(&desired);
+        self.status.feature_error = error;
+        self.status.frame_seq = f.frame_seq;
+        if self.servo.is_converged(&input) {
+            info!(steps = self.status.step, error, "converged");
+            self.converged = true;
+            let exit = self.s.exit_on_converged;
+            self.hold(now_ns, ControllerState::Converged);
+            self.exit = exit;
+            return;
+        }
+        if self.status.step >= u64::from(self.s.max_steps) {
+            error!(
+                steps = self.status.step,
+                error, "no convergence within max_steps: fault"
+            );
+            self.hold(now_ns, ControllerState::Fault);
+            return;
+        }
+        let mut refused = false;
+        if self.last_step_ns != 0 {
+            let period = now_ns.saturating_sub(self.last_step_ns);
+            self.status.period_ns = period;
+            if period > self.s.cycle_time_ns {
+                self.status.period_misses = self.status.period_misses.saturating_add(1);
+                refused |= self.violation(now_ns, Violation::CyclePeriod);
+            }
+        }
+        if !refused && now_ns.saturating_sub(f.capture_ns) > self.s.max_frame_age_ns {
+            self.status.frame_age_violations = self.status.frame_age_violations.saturating_add(1);
+            refused |= self.violation(now_ns, Violation::FrameAge);
+        }
+        if refused {
+            return;
+        }
+        let step = match self.servo.step(&input) {
+            Ok(s) => s,
+            Err(e @ ServoError::MonitorViolation { .. }) => {
+                self.status.monitor_violations = self.status.monitor_violations.saturating_add(1);
+                warn!("{e}");
+                self.violation(now_ns, Violation::Monitor);
+                return;
+            }
+            Err(e) => {
+                self.status.law_errors = self.status.law_errors.saturating_add(1);
+                warn!("the law refused the step: {e}");
+                return;
+            }
+        };
+        let compute = ipc_types::ipc::monotonic_ns().saturating_sub(f.received_ns);
+        self.status.compute_ns = compute;
+        if compute > self.s.compute_budget_ns {
+            self.status.deadline_misses = self.status.deadline_misses.saturating_add(1);
+            if self.violation(now_ns, Violation::ComputeTime) {
+                return;
+            }
+        }
+        self.status.k = step.k;
+        self.status.lambda = step.lambda;
+        self.status.limit_bound = u8::from(step.limited);
+        let inc = step.increment;
+        self.status.translation_m = [inc.translation.x, inc.translation.y, inc.translation.z];
+        self.status.rotation_rad = [inc.rotation.x, inc.rotation.y, inc.rotation.z];
+        let seq = self.command(now_ns, f.frame_seq, &inc, false);
+        self.status.step += 1;
+        self.last_step_ns = now_ns;
+        self.last_motion = Some(LastMotion {
+            seq,
+            increment: inc,
+            before: f.features,
+            done_state_seq: None,
+        });
+        if self.s.mode == ServoMode::Step {
+            self.awaiting = Some(Awaiting {
+                seq,
+                sent_ns: now_ns,
+                kind: Pending::Step,
+            });
+        }
+        if self.rows.len() < self.rows.capacity() {
+            self.rows.push(Row {
+                step: self.status.step,
+                frame_seq: f.frame_seq,
+                command_seq: seq,
+                error,
+                translation_m: self.status.translation_m,
+                rotation_rad: self.status.rotation_rad,
+                k: step.k,
+                lambda: step.lambda,
+                limited: step.limited,
+                features_in_view: f.n_valid,
+                mean_depth_m: self.status.mean_depth_m,
+                compute_us: compute as f64 * 1e-3,
+            });
+        }
+        debug!(step = self.status.step, error, k = step.k, "step");
+    }
+}
+
+fn mean(d: &Depths) -> f64 {
+    let z = d.as_slice();
+    if z.is_empty() {
+        0.0
+    } else {
+        z.iter().sum::<f64>() / z.len() as f64
+    }
+}
