@@ -101,6 +101,12 @@ pub struct SimConfig {
     /// Commands sent at most (the probe counts as one).
     pub max_steps: usize,
     pub seed: u64,
+    /// A hand-eye calibration error `E = M_cal⁻¹ M_true` (eq 15's calibrated matrix against
+    /// the true one). The robot turns a commanded camera increment `T` into a flange motion
+    /// with `M_cal` (eq 16), which moves the real camera by `M_true⁻¹ M_cal T M_cal⁻¹ M_true =
+    /// E⁻¹ T E`. The controller (depth estimation included) still believes `T` was executed.
+    /// `None`: perfect calibration.
+    pub execution: Option<Isometry3<f64>>,
 }
 
 impl Default for SimConfig {
@@ -111,6 +117,7 @@ impl Default for SimConfig {
             noise_px: 0.0,
             max_steps: 200,
             seed: 0,
+            execution: None,
         }
     }
 }
@@ -199,6 +206,15 @@ impl Camera<'_> {
     }
 }
 
+/// The camera motion the robot really executes for a commanded increment.
+fn executed(inc: &Increment, error: Option<&Isometry3<f64>>) -> Isometry3<f64> {
+    let t = inc.exp();
+    match error {
+        Some(e) => e.inverse() * t * e,
+        None => t,
+    }
+}
+
 fn to_vec(f: &Features) -> Vec<[f64; 2]> {
     f.points().iter().map(|p| [p.x, p.y]).collect()
 }
@@ -271,7 +287,7 @@ fn simulate(
             Err(o) => return o,
         };
         track_depth(&d0, out);
-        pose *= dc.probe.exp();
+        pose *= executed(&dc.probe, cfg.execution.as_ref());
         out.commands += 1;
         out.records.push(StepRecord {
             step: 0,
@@ -334,7 +350,7 @@ fn simulate(
             Ok(s) => s,
             Err(e) => return Outcome::Refused(e),
         };
-        pose *= step.increment.exp();
+        pose *= executed(&step.increment, cfg.execution.as_ref());
         out.commands += 1;
         out.records.push(StepRecord {
             step: out.records.iter().filter(|r| !r.probe).count() + 1,
@@ -367,4 +383,76 @@ pub fn offset_pose(
         * r
         * Isometry3::translation(-pivot.x, -pivot.y, -pivot.z);
     Isometry3::translation(translation.x, translation.y, translation.z) * about_pivot
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::handeye::HandEye;
+    use crate::law::{Law, LawKind};
+
+    fn cfg(execution: Option<Isometry3<f64>>) -> SimConfig {
+        SimConfig {
+            servo: ServoConfig {
+                law: Law {
+                    kind: LawKind::Traditional,
+                    ..Law::default()
+                },
+                ..ServoConfig::default()
+            },
+            execution,
+            ..SimConfig::default()
+        }
+    }
+
+    fn start() -> Isometry3<f64> {
+        offset_pose(
+            Vector3::new(0.05, -0.1, 0.3),
+            Vector3::new(0.02, -0.01, -0.1),
+            0.6,
+        )
+    }
+
+    #[test]
+    fn an_exact_execution_transform_changes_nothing() {
+        let scene = Scene::rectangle(0.2, 0.14, 0.6);
+        let a = run(&scene, start(), &cfg(None));
+        let b = run(&scene, start(), &cfg(Some(Isometry3::identity())));
+        assert!(a.converged());
+        assert_eq!(a.commands, b.commands);
+        assert!((a.final_pose.translation.vector - b.final_pose.translation.vector).norm() < 1e-12);
+    }
+
+    #[test]
+    fn a_wrong_hand_eye_moves_the_camera_as_the_flange_dictates() {
+        let cal = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
+            .map(|h| h.m_ex)
+            .unwrap_or_else(|e| panic!("paper hand-eye: {e}"));
+        let perturb = Increment::new(
+            Vector3::new(0.005, 0.0, 0.0),
+            Vector3::new(0.0, 1f64.to_radians(), 0.0),
+        )
+        .exp();
+        let truth = cal * perturb;
+        let err = cal.inverse() * truth;
+        let scene = Scene::rectangle(0.2, 0.14, 0.6);
+        let r = run(&scene, start(), &cfg(Some(err)));
+        // Replay the probe through the robot: flange F, true camera F·M_true, flange motion from
+        // the calibrated matrix (eq 16).
+        let probe = DepthConfig::default().probe;
+        let flange =
+            Increment::new(Vector3::new(0.4, 0.1, 0.6), Vector3::new(0.2, -1.0, 0.3)).exp();
+        let t_e = cal * probe.exp() * cal.inverse();
+        let c0 = flange * truth;
+        let c1 = flange * t_e * truth;
+        let want = start() * (c0.inverse() * c1);
+        let got = r.records[0].pose_after;
+        assert!((got.translation.vector - want.translation.vector).norm() < 1e-12);
+        assert!(got.rotation.angle_to(&want.rotation) < 1e-12);
+        // The error is real: the executed probe differs from the commanded one by millimetres.
+        let nominal = start() * probe.exp();
+        assert!((got.translation.vector - nominal.translation.vector).norm() > 1e-4);
+        // IBVS still converges through a 1° / 5 mm hand-eye error.
+        assert!(r.converged(), "{:?}", r.outcome);
+    }
 }

@@ -80,6 +80,7 @@ fn check(depth: DepthSource, noise_px: f64) {
                 noise_px,
                 max_steps: 150,
                 seed: i as u64,
+                execution: None,
             };
             let run = sim::run(&scene, pose, &cfg);
             assert_eq!(

@@ -114,6 +114,7 @@ fn in_process() -> Result<()> {
             noise_px: 0.3,
             max_steps: 200,
             seed: 1,
+            execution: None,
         };
         let run = sim::run(&scene, start, &cfg);
         let (t, r) = pose_error(&run.final_pose);

@@ -1,6 +1,7 @@
 //! `cargo xtask`: the project's front door (`test`, `demo`).
 
 mod demo;
+mod study;
 mod system;
 
 use std::process::{Command, ExitCode};
@@ -21,6 +22,8 @@ enum Task {
     Test,
     /// Run the main job on the built-in simulation and print what it did.
     Demo(demo::DemoArgs),
+    /// Reproduce the paper's experiment and compare the laws (writes results/).
+    Study(study::StudyArgs),
 }
 
 fn main() -> ExitCode {
@@ -28,6 +31,7 @@ fn main() -> ExitCode {
     let result = match cli.task {
         Task::Test => test(),
         Task::Demo(args) => demo::run(&args),
+        Task::Study(args) => study::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,389 @@
+//! Scenario files: `cargo xtask study --scenarios FILE.json --out DIR` runs each scenario in
+//! the in-process simulation (paper camera, eq 13, no distortion) and writes DIR/results.json.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use controller::camera::Intrinsics;
+use controller::convergence::Convergence;
+use controller::depth::DepthConfig;
+use controller::features::{MAX_POINTS, MIN_POINTS};
+use controller::monitor::{Monitor, Norm};
+use controller::sim::{self, DepthSource, Scene, SimConfig, SimRun};
+use controller::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
+use nalgebra::{Isometry3, Point3, Vector3};
+use serde::{Deserialize, Deserializer};
+use serde_json::json;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pose {
+    pub translation_m: [f64; 3],
+    pub rotation_vector_rad: [f64; 3],
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MonitorSpec {
+    pub max_translation_step_mm: f64,
+    pub max_rotation_step_deg: f64,
+    pub norm: Norm,
+}
+
+/// `"true"`, `"estimated"` or `{"constant_m": z}`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DepthSpec {
+    True,
+    Estimated,
+    Constant(f64),
+}
+
+impl<'de> Deserialize<'de> for DepthSpec {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Constant {
+            constant_m: f64,
+        }
+        // An untagged enum would only say "did not match any variant": parse by hand.
+        let v = serde_json::Value::deserialize(d)?;
+        match &v {
+            serde_json::Value::String(s) if s == "true" => Ok(Self::True),
+            serde_json::Value::String(s) if s == "estimated" => Ok(Self::Estimated),
+            serde_json::Value::Object(_) => serde_json::from_value::<Constant>(v)
+                .map(|c| Self::Constant(c.constant_m))
+                .map_err(|e| D::Error::custom(format!("depth: {e}"))),
+            other => Err(D::Error::custom(format!(
+                "depth must be \"true\", \"estimated\" or {{\"constant_m\": z}}, got {other}"
+            ))),
+        }
+    }
+}
+
+/// `null` is allowed but the key is required (no silent default for the monitor).
+fn nullable<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<Option<T>, D::Error> {
+    Option::deserialize(d)
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    /// Target points in the desired camera frame (m).
+    pub target_points_m: Vec<[f64; 3]>,
+    /// The initial camera frame expressed in the desired camera frame.
+    pub initial_pose: Pose,
+    pub law: LawKind,
+    #[serde(default)]
+    pub translation_term: TranslationTerm,
+    #[serde(default)]
+    pub interaction: InteractionChoice,
+    #[serde(default = "default_lambda")]
+    pub lambda: f64,
+    #[serde(deserialize_with = "nullable")]
+    pub monitor: Option<MonitorSpec>,
+    pub depth: DepthSpec,
+    #[serde(default)]
+    pub noise_px: f64,
+    #[serde(default = "default_threshold")]
+    pub threshold: f64,
+    #[serde(default = "default_max_steps")]
+    pub max_steps: usize,
+    /// Noise seed.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_lambda() -> f64 {
+    controller::servo::PAPER_LAMBDA
+}
+fn default_threshold() -> f64 {
+    controller::convergence::PAPER_THRESHOLD
+}
+fn default_max_steps() -> usize {
+    200
+}
+
+const MAX_STEPS_CAP: usize = 100_000;
+
+fn finite(what: &str, v: &[f64]) -> Result<()> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        bail!("{what} must be finite numbers, got {v:?}")
+    }
+}
+
+impl Scenario {
+    /// The scene and the simulation settings, after every check a file can fail.
+    pub fn build(&self) -> Result<(Scene, Isometry3<f64>, SimConfig)> {
+        if self.name.trim().is_empty() {
+            bail!("name must not be empty");
+        }
+        let n = self.target_points_m.len();
+        if !(MIN_POINTS..=MAX_POINTS).contains(&n) {
+            bail!("target_points_m has {n} points: between {MIN_POINTS} and {MAX_POINTS} needed");
+        }
+        for (i, p) in self.target_points_m.iter().enumerate() {
+            finite(&format!("target_points_m[{i}]"), p)?;
+        }
+        finite(
+            "initial_pose.translation_m",
+            &self.initial_pose.translation_m,
+        )?;
+        finite(
+            "initial_pose.rotation_vector_rad",
+            &self.initial_pose.rotation_vector_rad,
+        )?;
+        let scene = Scene {
+            points: self
+                .target_points_m
+                .iter()
+                .map(|p| Point3::new(p[0], p[1], p[2]))
+                .collect(),
+            intrinsics: Intrinsics::PAPER,
+        };
+        let Some((desired, _)) = scene.view(&Isometry3::identity()) else {
+            bail!("a target point is not in front of the desired camera (z must be > 0)");
+        };
+        if !scene.in_view(&desired) {
+            bail!("a target point projects outside the 1626 x 1238 image at the desired pose");
+        }
+        desired
+            .check_geometry()
+            .map_err(|e| anyhow::anyhow!("desired features: {e}"))?;
+        let pose = Isometry3::new(
+            Vector3::from(self.initial_pose.translation_m),
+            Vector3::from(self.initial_pose.rotation_vector_rad),
+        );
+        if !(self.noise_px.is_finite() && self.noise_px >= 0.0) {
+            bail!("noise_px must be >= 0 and finite, got {}", self.noise_px);
+        }
+        if !(1..=MAX_STEPS_CAP).contains(&self.max_steps) {
+            bail!(
+                "max_steps must be in 1..={MAX_STEPS_CAP}, got {}",
+                self.max_steps
+            );
+        }
+        let monitor = match self.monitor {
+            None => None,
+            Some(m) => {
+                let m = Monitor {
+                    max_translation_m: m.max_translation_step_mm * 1e-3,
+                    max_rotation_rad: m.max_rotation_step_deg.to_radians(),
+                    norm: m.norm,
+                };
+                m.validate().map_err(|e| anyhow::anyhow!("monitor: {e}"))?;
+                Some(m)
+            }
+        };
+        let depth = match self.depth {
+            DepthSpec::True => DepthSource::True,
+            DepthSpec::Estimated => DepthSource::Estimated(DepthConfig::default()),
+            DepthSpec::Constant(z) => {
+                if !(z.is_finite() && z > 0.0) {
+                    bail!("depth.constant_m must be > 0 and finite, got {z}");
+                }
+                DepthSource::Constant(z)
+            }
+        };
+        let servo = ServoConfig {
+            law: Law {
+                kind: self.law,
+                translation_term: self.translation_term,
+                interaction: self.interaction,
+                ..Law::default()
+            },
+            lambda: self.lambda,
+            monitor,
+            convergence: Convergence {
+                threshold: self.threshold,
+            },
+        };
+        servo.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let cfg = SimConfig {
+            servo,
+            depth,
+            noise_px: self.noise_px,
+            max_steps: self.max_steps,
+            seed: self.seed,
+            execution: None,
+        };
+        Ok((scene, pose, cfg))
+    }
+}
+
+/// Parses a scenario file's text; errors name the scenario.
+pub fn parse(text: &str) -> Result<Vec<Scenario>> {
+    let list: Vec<Scenario> = serde_json::from_str(text)?;
+    if list.is_empty() {
+        bail!("the file holds no scenario");
+    }
+    for (i, s) in list.iter().enumerate() {
+        s.build()
+            .with_context(|| format!("scenario {i} ({:?})", s.name))?;
+    }
+    Ok(list)
+}
+
+pub fn result_json(s: &Scenario, r: &SimRun) -> serde_json::Value {
+    let t = r.final_pose.translation.vector;
+    let w = r.final_pose.rotation.scaled_axis();
+    json!({
+        "name": s.name,
+        "converged": r.converged(),
+        "steps": r.commands,
+        "features_in_view_every_step": r.features_in_view_every_step,
+        "final_pose": {
+            "translation_m": [t.x, t.y, t.z],
+            "rotation_vector_rad": [w.x, w.y, w.z],
+        },
+        "outcome": format!("{:?}", r.outcome),
+    })
+}
+
+/// Runs every scenario; the list of results in file order.
+pub fn run_all(list: &[Scenario]) -> Result<Vec<serde_json::Value>> {
+    use rayon::prelude::*;
+    list.par_iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let (scene, pose, cfg) = s
+                .build()
+                .with_context(|| format!("scenario {i} ({:?})", s.name))?;
+            Ok(result_json(s, &sim::run(&scene, pose, &cfg)))
+        })
+        .collect()
+}
+
+pub fn run_file(file: &Path, out: &Path) -> Result<()> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let list = parse(&text).with_context(|| format!("in {}", file.display()))?;
+    let results = run_all(&list)?;
+    let path = out.join("results.json");
+    super::write_json(&path, &serde_json::Value::Array(results.clone()))?;
+    for r in &results {
+        eprintln!(
+            "{}: {} after {} commands",
+            r["name"].as_str().unwrap_or("?"),
+            r["outcome"].as_str().unwrap_or("?"),
+            r["steps"]
+        );
+    }
+    eprintln!("{} scenarios written to {}", results.len(), path.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn example() -> String {
+        let path = crate::root().join("scenarios/example.json");
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    }
+
+    #[test]
+    fn the_example_file_runs_and_its_easy_case_converges() {
+        let list = parse(&example()).unwrap_or_else(|e| panic!("{e:#}"));
+        let results = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(results.len(), list.len());
+        let easy = results
+            .iter()
+            .find(|r| r["name"] == "easy-true-depth")
+            .unwrap_or_else(|| panic!("no easy-true-depth scenario"));
+        assert_eq!(easy["converged"], true);
+        assert_eq!(easy["features_in_view_every_step"], true);
+        let steps = easy["steps"].as_u64().unwrap_or(0);
+        assert!((2..50).contains(&steps), "steps {steps}");
+        let t: Vec<f64> = easy["final_pose"]["translation_m"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+            .unwrap_or_default();
+        assert_eq!(t.len(), 3);
+        assert!(t.iter().map(|v| v * v).sum::<f64>().sqrt() < 0.05, "{t:?}");
+        assert_eq!(
+            easy["final_pose"]["rotation_vector_rad"]
+                .as_array()
+                .map(Vec::len),
+            Some(3)
+        );
+        // Deterministic with true depths and no noise.
+        let again = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(results, again);
+    }
+
+    #[test]
+    fn the_classic_180_degree_case_is_reported_not_converged_for_the_traditional_law() {
+        let list = parse(&example()).unwrap_or_else(|e| panic!("{e:#}"));
+        let results = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
+        let r = results
+            .iter()
+            .find(|r| r["name"] == "rotz-180-traditional-unmonitored")
+            .unwrap_or_else(|| panic!("no rotz-180 scenario"));
+        assert_eq!(r["converged"], false);
+    }
+
+    fn one(extra: &str) -> String {
+        format!(
+            r#"[{{"name": "x", "target_points_m": [[-0.1,-0.07,0.6],[0.1,-0.07,0.6],[0.1,0.07,0.6],[-0.1,0.07,0.6]],
+                "initial_pose": {{"translation_m": [0,0,-0.1], "rotation_vector_rad": [0,0,0.2]}},
+                "law": "traditional", "monitor": null, "depth": "true"{extra}}}]"#
+        )
+    }
+
+    #[test]
+    fn defaults_and_the_minimal_form_parse() {
+        let list = parse(&one("")).unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(list[0].lambda, 0.6);
+        assert_eq!(list[0].threshold, 0.02);
+        assert_eq!(list[0].depth, DepthSpec::True);
+        let c = parse(&one(r#", "depth": {"constant_m": 0.5}"#));
+        // The key is given twice: serde refuses duplicates.
+        assert!(c.is_err());
+    }
+
+    #[test]
+    fn bad_files_give_clear_errors() {
+        let cases = [
+            (one(r#", "lambda_typo": 1"#), "unknown field `lambda_typo`"),
+            (one(r#", "lambda": 3"#), "lambda"),
+            (one(r#", "noise_px": -1"#), "noise_px"),
+            (one(r#", "max_steps": 0"#), "max_steps"),
+            (one(r#", "interaction": "avg""#), "unknown variant `avg`"),
+            (
+                one("").replace(r#""depth": "true""#, r#""depth": "oracle""#),
+                "depth must be",
+            ),
+            (
+                one("").replace(r#""depth": "true""#, r#""depth": {"constant_m": -1}"#),
+                "constant_m",
+            ),
+            (
+                one("").replace(r#", "monitor": null"#, ""),
+                "missing field `monitor`",
+            ),
+            (
+                one("").replace("[-0.1,0.07,0.6]", "[-0.1,0.07,-0.6]"),
+                "in front",
+            ),
+            (one("").replace(",[-0.1,0.07,0.6]", ""), "3 points"),
+            ("[]".to_string(), "no scenario"),
+            ("[{".to_string(), "EOF"),
+            ("{}".to_string(), "expected a sequence"),
+        ];
+        for (text, want) in cases {
+            let e = match parse(&text) {
+                Ok(_) => panic!("accepted: {text}"),
+                Err(e) => format!("{e:#}"),
+            };
+            assert!(e.contains(want), "{want:?} not in {e:?}");
+        }
+        let named = parse(&one(r#", "noise_px": -1"#))
+            .err()
+            .map(|e| format!("{e:#}"));
+        assert!(named.is_some_and(|e| e.contains("scenario 0 (\"x\")")));
+    }
+}
