@@ -205,9 +205,9 @@ impl DepthEstimator {
         let m = motion.exp();
         let mut z = [0.0; MAX_POINTS];
         let mut out = DepthUpdate::default();
-        for i in 0..n {
-            let b = (before.points()[i].x, before.points()[i].y);
-            let a = (after.points()[i].x, after.points()[i].y);
+        for (i, (pb, pa)) in before.points().iter().zip(after.points()).enumerate() {
+            let b = (pb.x, pb.y);
+            let a = (pa.x, pa.y);
             match estimate_point(
                 self.config.method,
                 self.config.min_parallax,

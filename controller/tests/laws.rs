@@ -373,11 +373,13 @@ fn invalid_parameters_are_refused() {
             Err(ServoError::InvalidParameter { key: "lambda", .. })
         ));
     }
-    let mut cfg = ServoConfig::default();
-    cfg.monitor = Some(Monitor {
-        max_translation_m: 0.0,
-        ..Monitor::PAPER
-    });
+    let cfg = ServoConfig {
+        monitor: Some(Monitor {
+            max_translation_m: 0.0,
+            ..Monitor::PAPER
+        }),
+        ..ServoConfig::default()
+    };
     assert!(Servo::new(cfg).is_err());
     let mut cfg = ServoConfig::default();
     cfg.convergence.threshold = -1.0;

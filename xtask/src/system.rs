@@ -13,6 +13,8 @@ pub const PACKAGES: &[&str] = &[
     "libopencv-dev",
     "libaravis-dev",
     "libusb-1.0-0-dev",
+    // DejaVuSans.ttf: the study's figures draw their text with it.
+    "fonts-dejavu-core",
 ];
 
 fn installed(pkg: &str) -> bool {
