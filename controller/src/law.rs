@@ -13,14 +13,15 @@ use crate::interaction::{ErrorVector, Interaction};
 
 use crate::pose::Increment;
 
-/// Which control law.
+/// Which control law. The default is the traditional law: with the paper's monitor it matched
+/// or beat the paper's proposed law in every measured case but one (docs/STUDY.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LawKind {
     /// Eq 6: `[v; ω] = −λ L⁺ e`.
+    #[default]
     Traditional,
     /// The paper's law: ω from eq 6, `v = v_cap + v_caw` with `v_caw = −L_vn⁺ L_wn ω` (eq 9).
-    #[default]
     RotationalCompensation,
 }
 

@@ -38,6 +38,7 @@ pub fn laws() -> [(&'static str, &'static str, Law); 3] {
             "rotational-compensation",
             "full",
             Law {
+                kind: LawKind::RotationalCompensation,
                 translation_term: TranslationTerm::Full,
                 ..base
             },
@@ -46,6 +47,7 @@ pub fn laws() -> [(&'static str, &'static str, Law); 3] {
             "rotational-compensation",
             "translation-only",
             Law {
+                kind: LawKind::RotationalCompensation,
                 translation_term: TranslationTerm::TranslationOnly,
                 ..base
             },
