@@ -123,6 +123,23 @@ impl IpcSettings {
 /// Creates this daemon's node. The node registers SIGINT/SIGTERM handlers: a WaitSet created
 /// afterwards returns `TerminationRequest` instead of the process dying mid-step.
 pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
+    create_node(
+        name,
+        settings,
+        SignalHandlingMode::HandleTerminationRequests,
+    )
+}
+
+/// Creates a node that leaves the process's signal handling alone (tools, tests).
+pub fn open_node_passive(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
+    create_node(name, settings, SignalHandlingMode::Disabled)
+}
+
+fn create_node(
+    name: &str,
+    settings: &IpcSettings,
+    mode: SignalHandlingMode,
+) -> Result<Node<Svc>, IpcError> {
     let config = settings.to_config()?;
     let node_name = NodeName::new(name).map_err(|e| IpcError::InvalidName {
         what: "node name",
@@ -132,7 +149,7 @@ pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcErr
     NodeBuilder::new()
         .name(&node_name)
         .config(&config)
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .signal_handling_mode(mode)
         .create::<Svc>()
         .map_err(|e| IpcError::Node {
             name: name.to_owned(),

@@ -1,1 +1,325 @@
-//! Integration tests that spawn the real binaries live in tests/tests/.
+//! Harness for the daemon integration tests: builds the three binaries once, runs them as
+//! child processes of one isolated "system" (unique iceoryx2 prefix and root path, temporary
+//! configs), observes their streams over iceoryx2, and cleans everything up on drop.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use ipc_types::ipc::{self, IpcSettings, Receiver};
+use ipc_types::{ControllerStatus, RobotState, services};
+
+pub use ipc_types::{ControllerState, MotionState};
+
+/// The workspace root (this crate lives in `<root>/tests`).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map_or_else(|| PathBuf::from("."), Path::to_path_buf)
+}
+
+/// The directory holding the binaries of the profile these tests were built with
+/// (`target/<profile>/deps/<test>` → `target/<profile>`).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("current_exe");
+    let deps = exe.parent().expect("test binary directory");
+    deps.parent().expect("profile directory").to_path_buf()
+}
+
+/// Builds vs-controller, vs-robot and vs-camera once per test process. `cargo test` does not
+/// build other packages' binaries for an integration-test crate, so the harness asks cargo
+/// (`$CARGO`, set by cargo for the tests it runs) for exactly those three.
+pub fn ensure_built() {
+    static BUILT: OnceLock<()> = OnceLock::new();
+    BUILT.get_or_init(|| {
+        if std::env::var_os("VSERVO_TESTS_NO_BUILD").is_some() {
+            return;
+        }
+        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(workspace_root()).args([
+            "build",
+            "-p",
+            "controller",
+            "-p",
+            "robot_adapter",
+            "-p",
+            "camera_adapter",
+            "--bin",
+            "vs-controller",
+            "--bin",
+            "vs-robot",
+            "--bin",
+            "vs-camera",
+        ]);
+        if bin_dir().file_name().is_some_and(|n| n == "release") {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().expect("running cargo build");
+        assert!(status.success(), "building the daemons failed");
+    });
+}
+
+/// A base configuration from `config/`, as an editable TOML table.
+pub fn base_config(name: &str) -> toml::Table {
+    let path = workspace_root().join("config").join(name);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Sets `section.key` (or a top-level `key` when `section` is empty).
+pub fn set(table: &mut toml::Table, section: &str, key: &str, value: impl Into<toml::Value>) {
+    let t = if section.is_empty() {
+        table
+    } else {
+        table
+            .entry(section)
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .expect("section is a table")
+    };
+    t.insert(key.to_owned(), value.into());
+}
+
+struct Daemon {
+    name: String,
+    child: Child,
+    log: PathBuf,
+}
+
+/// One isolated system of daemons. Dropping it kills every child and removes its files.
+pub struct System {
+    pub prefix: String,
+    pub dir: PathBuf,
+    root: PathBuf,
+    daemons: Vec<Daemon>,
+}
+
+impl System {
+    pub fn new(test: &str) -> Self {
+        ensure_built();
+        static COUNTER: AtomicU32 = AtomicU32::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let short: String = test
+            .chars()
+            .filter(char::is_ascii_alphanumeric)
+            .take(12)
+            .collect();
+        let prefix = format!("vt{}_{n}_{short}_", std::process::id());
+        let dir = std::env::temp_dir().join(format!("vservo-{prefix}"));
+        let root = dir.join("iox2");
+        std::fs::create_dir_all(&root).expect("creating the test directory");
+        Self {
+            prefix,
+            dir,
+            root,
+            daemons: Vec::new(),
+        }
+    }
+
+    pub fn ipc(&self) -> IpcSettings {
+        IpcSettings {
+            prefix: self.prefix.clone(),
+            root_path: Some(self.root.display().to_string()),
+        }
+    }
+
+    /// Writes `table` as `name` into the system's directory, with this system's `[ipc]`.
+    pub fn config(&self, name: &str, mut table: toml::Table) -> PathBuf {
+        set(&mut table, "ipc", "prefix", self.prefix.clone());
+        set(
+            &mut table,
+            "ipc",
+            "root_path",
+            self.root.display().to_string(),
+        );
+        let path = self.dir.join(name);
+        std::fs::write(&path, toml::to_string(&table).expect("serializing config"))
+            .expect("writing config");
+        path
+    }
+
+    /// Starts `bin run --config <config> <extra…>` as daemon `name`.
+    pub fn spawn(&mut self, name: &str, bin: &str, config: &Path, extra: &[&str]) {
+        let log = self.dir.join(format!("{name}.log"));
+        let file = std::fs::File::create(&log).expect("creating log");
+        let child = Command::new(bin_dir().join(bin))
+            .arg("run")
+            .arg("--config")
+            .arg(config)
+            .args(extra)
+            .env_remove("VSERVO_IPC_PREFIX")
+            .env_remove("VSERVO_IPC_ROOT")
+            .env(
+                "RUST_LOG",
+                std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(file)
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {bin}: {e}"));
+        self.daemons.push(Daemon {
+            name: name.to_owned(),
+            child,
+            log,
+        });
+    }
+
+    fn daemon(&mut self, name: &str) -> &mut Daemon {
+        self.daemons
+            .iter_mut()
+            .rev()
+            .find(|d| d.name == name)
+            .unwrap_or_else(|| panic!("no daemon {name}"))
+    }
+
+    fn signal(&mut self, name: &str, sig: i32) {
+        let pid = self.daemon(name).child.id();
+        // SAFETY: kill(2) on our own child's pid.
+        let pid = i32::try_from(pid).expect("pid fits i32");
+        unsafe { libc::kill(pid, sig) };
+    }
+
+    /// SIGKILL: the daemon dies without any clean-up, as in a crash.
+    pub fn kill(&mut self, name: &str) {
+        self.signal(name, libc::SIGKILL);
+        let d = self.daemon(name);
+        d.child.wait().ok();
+        d.name.push_str("(killed)");
+    }
+
+    /// SIGTERM: a graceful stop request.
+    pub fn terminate(&mut self, name: &str) {
+        self.signal(name, libc::SIGTERM);
+    }
+
+    /// Waits up to `timeout` for daemon `name` to exit.
+    pub fn wait_exit(&mut self, name: &str, timeout: Duration) -> Option<ExitStatus> {
+        let t0 = Instant::now();
+        let d = self.daemon(name);
+        loop {
+            if let Ok(Some(s)) = d.child.try_wait() {
+                return Some(s);
+            }
+            if t0.elapsed() > timeout {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Every daemon's log, for failure messages.
+    pub fn logs(&self) -> String {
+        let mut out = String::new();
+        for d in &self.daemons {
+            let text = std::fs::read_to_string(&d.log).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(40).collect();
+            out.push_str(&format!("--- {} (last lines) ---\n", d.name));
+            for l in tail.iter().rev() {
+                out.push_str(l);
+                out.push('\n');
+            }
+        }
+        out
+    }
+
+    pub fn observer(&self) -> Observer {
+        Observer::new(&self.ipc())
+    }
+}
+
+impl Drop for System {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("{}", self.logs());
+        }
+        for d in &mut self.daemons {
+            d.child.kill().ok();
+            d.child.wait().ok();
+        }
+        // Shared-memory objects are named after the prefix; killed daemons leave some behind.
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
+                    std::fs::remove_file(e.path()).ok();
+                }
+            }
+        }
+        // VSERVO_TESTS_KEEP=1 keeps configs and full logs for a post-mortem.
+        if std::env::var_os("VSERVO_TESTS_KEEP").is_none() {
+            std::fs::remove_dir_all(&self.dir).ok();
+        } else {
+            eprintln!("kept {}", self.dir.display());
+        }
+    }
+}
+
+/// Watches RobotState and ControllerStatus of a system.
+pub struct Observer {
+    _node: ipc_types::iceoryx2::node::Node<ipc::Svc>,
+    states: Receiver<RobotState>,
+    status: Receiver<ControllerStatus>,
+    pub robot: Option<RobotState>,
+    pub controller: Option<ControllerStatus>,
+}
+
+impl Observer {
+    fn new(settings: &IpcSettings) -> Self {
+        let node = ipc::open_node_passive("vs-test-observer", settings).expect("observer node");
+        let states = Receiver::open(&node, services::ROBOT_STATE).expect("robot state stream");
+        let status = Receiver::open(&node, services::CONTROLLER_STATUS).expect("status stream");
+        Self {
+            _node: node,
+            states,
+            status,
+            robot: None,
+            controller: None,
+        }
+    }
+
+    /// Drains both streams into `robot` / `controller`.
+    pub fn poll(&mut self) {
+        if let Ok(Some(s)) = self.states.latest() {
+            self.robot = Some(s);
+        }
+        if let Ok(Some(s)) = self.status.latest() {
+            self.controller = Some(s);
+        }
+    }
+
+    /// Polls until `pred` holds or `timeout` passes; returns whether it held.
+    pub fn wait_for(&mut self, timeout: Duration, mut pred: impl FnMut(&Self) -> bool) -> bool {
+        let t0 = Instant::now();
+        loop {
+            self.poll();
+            if pred(self) {
+                return true;
+            }
+            if t0.elapsed() > timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    pub fn controller_state(&self) -> Option<ControllerState> {
+        self.controller.and_then(|c| c.state())
+    }
+
+    pub fn robot_motion(&self) -> Option<MotionState> {
+        self.robot.and_then(|r| r.motion_state())
+    }
+
+    /// The end-effector position (m), if a RobotState arrived.
+    pub fn robot_position(&self) -> Option<[f64; 3]> {
+        self.robot.map(|r| r.translation_m)
+    }
+}
+
+/// Euclidean distance between two positions.
+pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}

@@ -330,7 +330,10 @@ fn run(s: &Settings) -> Result<()> {
             Ok(_) => {}
             Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
         }
-        if got_state && let Some(st) = states.latest()? {
+        // Drained on every wake-up, not only after a notification: a restarted publisher may
+        // take a moment to reach this listener, and the tick then bounds the delay.
+        let _ = got_state;
+        if let Some(st) = states.latest()? {
             latest = Some(st);
         }
         match s.mode {

@@ -130,8 +130,8 @@ impl Default for SimSection {
         // The scenario of config/robot.toml: 30° from the desired pose, all points in view.
         Self {
             motion_time_ms: 50.0,
-            initial_translation_mm: [462.749, -18.261, 851.453],
-            initial_rpy_deg: [177.2426, -7.9007, 62.1851],
+            initial_translation_mm: [725.440, 68.346, 936.153],
+            initial_rpy_deg: [-174.0019, 6.4271, 62.0714],
             noise_translation_mm: 0.0,
             noise_rotation_deg: 0.0,
             seed: 1,
@@ -355,7 +355,10 @@ fn run(s: &Settings) -> Result<()> {
         }
         let now = monotonic_ns();
         let mut changed = false;
-        if got_cmd {
+        // Drained on every wake-up (see vs-camera): the tick bounds the delay if a restarted
+        // controller's notifier has not reached this listener yet.
+        let _ = got_cmd;
+        {
             let mut newest: Option<(Accepted, u64)> = None;
             commands.drain(|c| match gate.check(c, now) {
                 Ok(a) => newest = Some((a, c.deadline_ns)),

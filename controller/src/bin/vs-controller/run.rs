@@ -204,12 +204,12 @@ fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
         }
         let now = monotonic_ns();
         // Robot states first: a frame is usable only after the state it was captured at.
-        if got_state {
-            states.drain(|st| m.on_robot_state(st))?;
-        }
-        if got_features {
-            features.drain(|f| m.on_frame(f, now))?;
-        }
+        // Both queues are drained on every wake-up, not only after their own notification: a
+        // publisher that restarted may take a moment to reach this listener, and the tick
+        // then bounds the latency instead of the samples waiting for a wake-up forever.
+        let _ = (got_features, got_state);
+        states.drain(|st| m.on_robot_state(st))?;
+        features.drain(|f| m.on_frame(f, now))?;
         m.on_tick(now);
         m.decide(now);
         if let Some(cmd) = m.take_command() {

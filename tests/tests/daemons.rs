@@ -1,0 +1,274 @@
+//! The three daemons closing the loop over iceoryx2, spawned as real processes.
+//! Every test runs its own isolated system (unique iceoryx2 prefix and root path).
+
+use std::time::{Duration, Instant};
+
+use vservo_tests::{ControllerState, MotionState, System, base_config, distance, set};
+
+/// The desired end-effector position of the scenario (m), see config/robot.toml.
+const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
+
+fn summary(path: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("summary written");
+    serde_json::from_str(&text).expect("summary is JSON")
+}
+
+/// Starts robot and camera with `robot_motion_ms`, returning their config paths.
+fn start_robot_and_camera(sys: &mut System, robot_motion_ms: f64) -> std::path::PathBuf {
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "sim", "motion_time_ms", robot_motion_ms);
+    let robot = sys.config("robot.toml", robot);
+    let camera = sys.config("camera.toml", base_config("camera.toml"));
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    camera
+}
+
+fn converges(mode: &str) {
+    let mut sys = System::new(&format!("conv{mode}"));
+    start_robot_and_camera(&mut sys, 50.0);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", mode);
+    if mode == "stream" {
+        set(&mut ctl, "timing", "cycle_time_ms", 200.0);
+    }
+    let ctl = sys.config("controller.toml", ctl);
+    let summary_path = sys.dir.join("summary.json");
+    let mut obs = sys.observer();
+    sys.spawn(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--summary", summary_path.to_str().unwrap()],
+    );
+    let status = sys.wait_exit("controller", Duration::from_secs(20));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?}\n{}",
+        sys.logs()
+    );
+    let s = summary(&summary_path);
+    assert_eq!(s["converged"], true, "{s}");
+    assert_eq!(s["mode"], mode);
+    let rows = s["rows"].as_array().expect("rows");
+    assert!(
+        rows.len() >= 6,
+        "the 5° limit must bind for several steps: {}",
+        rows.len()
+    );
+    assert_eq!(rows[0]["limited"], true);
+    assert!(rows[0]["k"].as_f64().unwrap() > 1.0);
+    assert!(s["final_error"].as_f64().unwrap() < 0.02);
+    assert!(s["messages"]["features"].as_u64().unwrap() >= rows.len() as u64);
+    assert!(s["messages"]["commands"].as_u64().unwrap() >= rows.len() as u64);
+    assert!(s["messages"]["states"].as_u64().unwrap() > 0);
+    for r in rows {
+        assert_eq!(r["features_in_view"], 4);
+        let rot = r["rotation_rad"].as_array().unwrap();
+        for c in rot {
+            assert!(c.as_f64().unwrap().abs() <= 5f64.to_radians() * (1.0 + 1e-9));
+        }
+    }
+    // The robot ends near the desired pose and holds.
+    assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
+        == Some(MotionState::Holding)));
+    let end = obs.robot_position().expect("robot state");
+    let err = distance(end, DESIRED_EE_M);
+    assert!(
+        err < 0.03,
+        "end effector {err:.4} m from the desired position"
+    );
+    assert_eq!(
+        obs.robot.unwrap().rejected_limit + obs.robot.unwrap().rejected_sequence,
+        0
+    );
+}
+
+#[test]
+fn step_mode_converges() {
+    converges("step");
+}
+
+#[test]
+fn stream_mode_converges() {
+    converges("stream");
+}
+
+#[test]
+fn camera_killed_holds_then_restart_resumes_and_converges() {
+    let mut sys = System::new("camkill");
+    // Slow motions so the run lasts long enough to kill the camera mid-way.
+    let camera_cfg = start_robot_and_camera(&mut sys, 300.0);
+    let ctl = sys.config("controller.toml", base_config("controller.toml"));
+    let summary_path = sys.dir.join("summary.json");
+    let mut obs = sys.observer();
+    sys.spawn(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--summary", summary_path.to_str().unwrap()],
+    );
+    assert!(
+        obs.wait_for(Duration::from_secs(10), |o| o
+            .controller
+            .is_some_and(|c| c.step >= 2)),
+        "no servoing\n{}",
+        sys.logs()
+    );
+    sys.kill("camera");
+    let killed = Instant::now();
+    assert!(
+        obs.wait_for(Duration::from_secs(3), |o| o.controller_state()
+            == Some(ControllerState::Holding)),
+        "controller did not hold\n{}",
+        sys.logs()
+    );
+    let held_after = killed.elapsed();
+    // Feature deadline 500 ms; the last motion may still have been executing.
+    assert!(
+        held_after < Duration::from_millis(900),
+        "hold after {held_after:?}"
+    );
+    assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
+        == Some(MotionState::Holding)));
+    let p0 = obs.robot_position().unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    obs.poll();
+    assert!(
+        distance(p0, obs.robot_position().unwrap()) < 1e-9,
+        "the robot kept moving"
+    );
+    assert_eq!(obs.controller_state(), Some(ControllerState::Holding));
+
+    sys.spawn("camera2", "vs-camera", &camera_cfg, &[]);
+    let status = sys.wait_exit("controller", Duration::from_secs(20));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?}\n{}",
+        sys.logs()
+    );
+    let s = summary(&summary_path);
+    assert_eq!(s["converged"], true, "{s}");
+    assert!(s["violations"]["holds"].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn controller_killed_robot_holds_after_the_command_deadline() {
+    let mut sys = System::new("ctlkill");
+    start_robot_and_camera(&mut sys, 60.0);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "stream");
+    set(&mut ctl, "law", "lambda", 0.05); // slow, so the robot is still servoing when killed
+    set(&mut ctl, "timing", "cycle_time_ms", 200.0);
+    set(&mut ctl, "timing", "command_deadline_ms", 400.0);
+    let ctl = sys.config("controller.toml", ctl);
+    let mut obs = sys.observer();
+    sys.spawn("controller", "vs-controller", &ctl, &[]);
+    assert!(
+        obs.wait_for(Duration::from_secs(10), |o| o
+            .controller
+            .is_some_and(|c| c.step >= 3)),
+        "no servoing\n{}",
+        sys.logs()
+    );
+    // A second controller cannot take the command stream (max_publishers = 1).
+    sys.spawn("controller2", "vs-controller", &ctl, &[]);
+    let second = sys.wait_exit("controller2", Duration::from_secs(5));
+    assert!(
+        second.is_some_and(|s| s.code() == Some(1)),
+        "second controller: {second:?}"
+    );
+
+    sys.kill("controller");
+    let killed = Instant::now();
+    assert!(
+        obs.wait_for(Duration::from_secs(3), |o| o.robot_motion()
+            == Some(MotionState::Holding)),
+        "robot did not hold\n{}",
+        sys.logs()
+    );
+    let after = killed.elapsed();
+    assert!(
+        after < Duration::from_millis(700),
+        "robot held after {after:?} (deadline 400 ms)"
+    );
+    let p0 = obs.robot_position().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    obs.poll();
+    assert!(
+        distance(p0, obs.robot_position().unwrap()) < 1e-9,
+        "the robot kept moving"
+    );
+}
+
+#[test]
+fn sigterm_sends_a_hold_and_exits_zero() {
+    let mut sys = System::new("sigterm");
+    start_robot_and_camera(&mut sys, 60.0);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "stream");
+    set(&mut ctl, "law", "lambda", 0.05);
+    set(&mut ctl, "timing", "cycle_time_ms", 200.0);
+    set(&mut ctl, "timing", "command_deadline_ms", 5000.0); // the watchdog must not be what stops it
+    let ctl = sys.config("controller.toml", ctl);
+    let summary_path = sys.dir.join("summary.json");
+    let mut obs = sys.observer();
+    sys.spawn(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--summary", summary_path.to_str().unwrap()],
+    );
+    assert!(obs.wait_for(Duration::from_secs(10), |o| {
+        o.controller.is_some_and(|c| c.step >= 2)
+    }));
+    sys.terminate("controller");
+    let status = sys.wait_exit("controller", Duration::from_secs(3));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?}\n{}",
+        sys.logs()
+    );
+    assert!(
+        obs.wait_for(Duration::from_secs(1), |o| o.robot_motion()
+            == Some(MotionState::Holding)),
+        "no hold after SIGTERM\n{}",
+        sys.logs()
+    );
+    let s = summary(&summary_path);
+    assert_eq!(s["converged"], false);
+    assert!(s["steps"].as_u64().unwrap() >= 2);
+}
+
+#[test]
+fn bad_configs_exit_with_code_2() {
+    let sys = System::new("badcfg");
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "hand_eye", "orthonormal_tolerance", 0.001);
+    let mut camera = base_config("camera.toml");
+    set(&mut camera, "trigger", "frame_rate_hz", -1.0);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "law", "lambda", 3.0);
+    let cases = [
+        ("vs-robot", sys.config("r.toml", robot), "hand_eye.rotation"),
+        (
+            "vs-camera",
+            sys.config("c.toml", camera),
+            "trigger.frame_rate_hz",
+        ),
+        ("vs-controller", sys.config("k.toml", ctl), "law.lambda"),
+    ];
+    for (bin, path, key) in cases {
+        let out = std::process::Command::new(vservo_tests::bin_dir().join(bin))
+            .args(["run", "--config"])
+            .arg(&path)
+            .output()
+            .expect("running daemon");
+        assert_eq!(out.status.code(), Some(2), "{bin}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(key) && err.contains(path.to_str().unwrap()),
+            "{bin}: {err}"
+        );
+    }
+}
