@@ -96,7 +96,9 @@ impl SimPoints {
             if let Some(noise) = self.noise {
                 px += Vector2::new(noise.sample(&mut self.rng), noise.sample(&mut self.rng));
             }
-            if !(px.x.is_finite() && px.y.is_finite()) || !c.intrinsics.contains(px, c.margin_px) {
+            let inside =
+                px.x.is_finite() && px.y.is_finite() && c.intrinsics.contains(px, c.margin_px);
+            if !inside {
                 continue;
             }
             let xy_u = c.distortion.undistort(c.intrinsics.normalize(px));

@@ -177,18 +177,18 @@ fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
     })
 }
 
+/// A stream's publish-subscribe and event port factories.
+type Pair<T> = (
+    publish_subscribe::PortFactory<Svc, T, ()>,
+    event::PortFactory<Svc>,
+);
+
 /// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
 /// same spec, so whoever comes first creates the service and the others' opens are compatible.
 fn open_pair<T: Debug + ZeroCopySend + Copy + 'static>(
     node: &Node<Svc>,
     spec: &StreamSpec,
-) -> Result<
-    (
-        publish_subscribe::PortFactory<Svc, T, ()>,
-        event::PortFactory<Svc>,
-    ),
-    IpcError,
-> {
+) -> Result<Pair<T>, IpcError> {
     let name = service_name(spec)?;
     let ps = node
         .service_builder(&name)

@@ -377,7 +377,7 @@ impl Machine {
         }
         let n_valid = f.valid_count();
         // The law pairs point i with desired point i: every desired point must be seen.
-        if usize::from(f.point_count) < n || f.valid[..n].iter().any(|&v| v == 0) {
+        if usize::from(f.point_count) < n || f.valid[..n].contains(&0) {
             st.rejected_too_few_points = st.rejected_too_few_points.saturating_add(1);
             debug!(
                 seq = f.header.seq,
