@@ -309,7 +309,9 @@ fn run(s: &Settings) -> Result<()> {
     let node = ipc::open_node("vs-robot", &s.ipc)?;
     let commands = Receiver::<PoseCommand>::open(&node, services::COMMAND)?;
     let sender = Sender::<RobotState>::open(&node, services::ROBOT_STATE)?;
-    let mut driver = SimDriver::new(s.sim);
+    // The loop only sees the trait: another driver (hses) is one more arm where `driver` is
+    // validated.
+    let mut driver: Box<dyn RobotDriver> = Box::new(SimDriver::new(s.sim));
     driver.configure().context("configuring the driver")?;
     driver.activate().context("activating the driver")?;
     info!(driver = driver.name(), "robot active");

@@ -709,3 +709,161 @@ fn mean(d: &Depths) -> f64 {
         z.iter().sum::<f64>() / z.len() as f64
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use ipc_types::MotionState;
+
+    use super::*;
+    use crate::run::config::{ControllerConfig, validate};
+
+    const SESSION: u64 = 1_000;
+    /// A view near Table I, as seen from a little further away.
+    const VIEW: [[f64; 2]; 4] = [[-0.25, -0.13], [0.24, -0.14], [0.24, 0.16], [-0.24, 0.17]];
+
+    fn machine(extra: &str) -> Machine {
+        let text = format!("mode = \"step\"\n{extra}");
+        let c: ControllerConfig = toml::from_str(&text).unwrap();
+        Machine::new(validate(Path::new("t.toml"), &c).unwrap(), SESSION).unwrap()
+    }
+
+    fn frame(seq: u64, stamp: u64, state_seq: u64) -> FeatureFrame {
+        let mut f = FeatureFrame {
+            header: Header {
+                seq,
+                stamp_ns: stamp,
+            },
+            session_ns: 5,
+            frame_seq: seq,
+            robot_state_seq: state_seq,
+            capture_ns: stamp,
+            point_count: 4,
+            status: FrameStatus::Ok.as_u8(),
+            ..Default::default()
+        };
+        for (i, p) in VIEW.iter().enumerate() {
+            f.normalized[i] = *p;
+            f.pixels[i] = [800.0 + 1900.0 * p[0], 600.0 + 1900.0 * p[1]];
+            f.valid[i] = 1;
+        }
+        f
+    }
+
+    fn state(seq: u64, last_cmd: u64, motion: MotionState) -> RobotState {
+        RobotState {
+            header: Header { seq, stamp_ns: seq },
+            last_command_seq: last_cmd,
+            command_session_ns: SESSION,
+            rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            motion_state: motion.as_u8(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn bad_frames_are_rejected_and_counted_by_reason() {
+        let mut m = machine("");
+        m.on_frame(&frame(5, 100, 0), 100);
+        m.on_frame(&frame(5, 200, 0), 200); // replayed seq
+        m.on_frame(&frame(4, 300, 0), 300); // seq backwards
+        m.on_frame(&frame(6, 100, 0), 300); // stamp backwards
+        let mut nan = frame(7, 400, 0);
+        nan.normalized[2][0] = f64::NAN;
+        m.on_frame(&nan, 400);
+        let mut partial = frame(8, 500, 0);
+        partial.valid[3] = 0;
+        partial.status = FrameStatus::Partial.as_u8();
+        m.on_frame(&partial, 500);
+        let mut junk = frame(9, 600, 0);
+        junk.status = 77;
+        m.on_frame(&junk, 600);
+        let mut old_session = frame(10, 700, 0);
+        old_session.session_ns = 1;
+        m.on_frame(&old_session, 700);
+        let s = m.status_snapshot();
+        assert_eq!(s.rejected_sequence, 3);
+        assert_eq!(s.rejected_stamp, 1);
+        assert_eq!(s.rejected_non_finite, 1);
+        assert_eq!(s.rejected_too_few_points, 1);
+        assert_eq!(s.rejected_malformed, 1);
+        assert_eq!(m.counts.features, 8);
+        // A restarted camera (newer session) may start its numbering again.
+        let mut restarted = frame(1, 800, 0);
+        restarted.session_ns = 9;
+        m.on_frame(&restarted, 800);
+        assert_eq!(m.status_snapshot().rejected_sequence, 3);
+        assert!(m.latest.is_some_and(|f| f.frame_seq == 1));
+    }
+
+    #[test]
+    fn probe_then_step_then_hold_on_a_dead_camera() {
+        let ms = 1_000_000;
+        let mut m = machine("");
+        m.on_robot_state(&state(1, 0, MotionState::Settled));
+        m.on_frame(&frame(1, 10 * ms, 1), 10 * ms);
+        m.decide(10 * ms);
+        assert_eq!(m.state(), ControllerState::DepthProbe);
+        let probe = m.take_command().expect("probe sent");
+        assert_eq!(probe.header.seq, 1);
+        assert!(!probe.is_hold() && probe.deadline_ns == 10 * ms + 1000 * ms);
+        // Nothing more until the robot has executed the probe and a later frame arrived.
+        m.on_frame(&frame(2, 20 * ms, 1), 20 * ms);
+        m.decide(20 * ms);
+        assert!(m.take_command().is_none());
+        m.on_robot_state(&state(2, 1, MotionState::Moving));
+        m.on_robot_state(&state(3, 1, MotionState::Settled));
+        // The probe moved the camera sideways: the points moved by the parallax.
+        let mut after = frame(3, 90 * ms, 3);
+        let z = 0.8;
+        for p in after.normalized.iter_mut().take(4) {
+            p[0] -= probe.translation_m[0] / z;
+            p[1] -= probe.translation_m[1] / z;
+        }
+        m.on_frame(&after, 90 * ms);
+        m.decide(90 * ms);
+        assert_eq!(m.state(), ControllerState::Servoing);
+        let step = m.take_command().expect("first step");
+        assert_eq!((step.header.seq, step.frame_seq), (2, 3));
+        assert!(step.k > 0.0 && step.lambda > 0.0);
+        let z_est = m.status_snapshot().mean_depth_m;
+        assert!((z_est - z).abs() < 0.02, "depth {z_est}");
+        // Step mode: no second command before the first was executed.
+        m.on_frame(&frame(4, 100 * ms, 3), 100 * ms);
+        m.decide(100 * ms);
+        assert!(m.take_command().is_none());
+        // The camera dies: after the feature deadline the controller holds.
+        m.on_tick(100 * ms + 400 * ms);
+        assert!(m.take_command().is_none());
+        m.on_tick(100 * ms + 501 * ms);
+        let hold = m.take_command().expect("hold");
+        assert!(hold.is_hold());
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.status_snapshot().holds, 1);
+        // The camera is back: once the robot holds, servoing resumes from a fresh frame.
+        m.on_robot_state(&state(9, hold.header.seq, MotionState::Holding));
+        let t = 700 * ms;
+        let mut back = frame(1, t, 9);
+        back.session_ns = 6;
+        m.on_frame(&back, t);
+        m.decide(t);
+        assert_eq!(m.state(), ControllerState::Servoing);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+    }
+
+    #[test]
+    fn constant_depth_skips_the_probe_and_convergence_holds_and_exits() {
+        let mut m = machine("depth = { constant_m = 0.6 }");
+        m.on_robot_state(&state(1, 0, MotionState::Settled));
+        let mut f = frame(1, 10, 1);
+        for (i, p) in crate::run::config::TABLE_I.iter().enumerate() {
+            f.normalized[i] = [p[0] + 0.001, p[1] - 0.001];
+        }
+        m.on_frame(&f, 10);
+        m.decide(10);
+        assert!(m.converged() && m.should_exit());
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Converged);
+    }
+}
