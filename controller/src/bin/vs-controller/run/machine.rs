@@ -866,4 +866,93 @@ mod tests {
         assert!(m.take_command().is_some_and(|c| c.is_hold()));
         assert_eq!(m.state(), ControllerState::Converged);
     }
+
+    /// Counts heap allocations made by the current thread (tests run on parallel threads).
+    mod counting {
+        use std::alloc::{GlobalAlloc, Layout, System};
+        use std::cell::Cell;
+
+        thread_local!(static COUNT: Cell<u64> = const { Cell::new(0) });
+
+        pub struct Counting;
+
+        // SAFETY: forwards to the system allocator; only counts.
+        unsafe impl GlobalAlloc for Counting {
+            unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+                COUNT.with(|c| c.set(c.get() + 1));
+                unsafe { System.alloc(layout) }
+            }
+            unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+                unsafe { System.dealloc(ptr, layout) }
+            }
+            unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, size: usize) -> *mut u8 {
+                COUNT.with(|c| c.set(c.get() + 1));
+                unsafe { System.realloc(ptr, layout, size) }
+            }
+        }
+
+        #[global_allocator]
+        static ALLOCATOR: Counting = Counting;
+
+        pub fn count() -> u64 {
+            COUNT.with(Cell::get)
+        }
+    }
+
+    #[test]
+    fn the_steady_state_loop_does_not_allocate() {
+        let ms = 1_000_000;
+        let mut m = machine("max_steps = 1000\n[law]\nlambda = 0.01");
+        let mut state_seq = 1;
+        m.on_robot_state(&state(state_seq, 0, MotionState::Settled));
+        let mut t = 10 * ms;
+        let mut seq = 1;
+        m.on_frame(&frame(seq, t, state_seq), t);
+        m.decide(t);
+        let probe = m.take_command().expect("probe");
+        let mut last_cmd = probe.header.seq;
+        // The frame after the probe shows its parallax (depth 0.8 m).
+        let mut view = VIEW.map(|p| {
+            [
+                p[0] - probe.translation_m[0] / 0.8,
+                p[1] - probe.translation_m[1] / 0.8,
+            ]
+        });
+        let mut run = |m: &mut Machine, view: &mut [[f64; 2]; 4]| {
+            // The robot executes the last command and settles; a frame after it arrives.
+            state_seq += 1;
+            m.on_robot_state(&state(state_seq, last_cmd, MotionState::Settled));
+            seq += 1;
+            t += 100 * ms;
+            let mut f = frame(seq, t, state_seq);
+            // After the probe frame, a tiny alternating shift: the depth update runs (and
+            // keeps its estimate, too little parallax) and the law keeps commanding.
+            for (i, p) in view.iter_mut().enumerate() {
+                if seq > 2 {
+                    p[0] += if seq % 2 == 0 { 1e-4 } else { -1e-4 };
+                }
+                f.normalized[i] = *p;
+            }
+            m.on_frame(&f, t);
+            m.on_tick(t);
+            m.decide(t);
+            if let Some(c) = m.take_command() {
+                last_cmd = c.header.seq;
+            }
+            let _ = m.take_status_dirty();
+            let _ = m.status(seq, t);
+        };
+        for _ in 0..5 {
+            run(&mut m, &mut view);
+        }
+        assert_eq!(m.state(), ControllerState::Servoing);
+        let before = counting::count();
+        for _ in 0..50 {
+            run(&mut m, &mut view);
+        }
+        let allocations = counting::count() - before;
+        assert_eq!(m.state(), ControllerState::Servoing);
+        assert!(m.status_snapshot().step >= 50, "{:?}", m.status_snapshot());
+        assert_eq!(allocations, 0, "heap allocations in 50 steady-state steps");
+    }
 }
