@@ -3,4 +3,6 @@
 //! controller over UDP.
 
 pub mod driver;
+pub mod hses;
+pub mod jog;
 pub mod sim;

@@ -6,6 +6,7 @@
 
 pub mod client;
 pub mod codec;
+pub mod driver;
 pub mod error;
 pub mod fake;
 
@@ -16,5 +17,6 @@ pub use codec::{
     CartesianMove, CartesianPosition, MoveKind, MoveSpeed, Reply, Request, RobotStatus, SpeedClass,
     isometry_from_units, tool_increment_from_isometry,
 };
+pub use driver::{HsesConfigError, HsesDriver, HsesDriverConfig};
 pub use error::{CodecError, HsesError};
 pub use fake::{FakeConfig, FakeController, FakeServer};

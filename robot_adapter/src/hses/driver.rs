@@ -1,0 +1,762 @@
+//! [`HsesDriver`]: the [`RobotDriver`] lifecycle on a Yaskawa controller over HSES.
+//!
+//! - `configure`: opens the UDP client, reads status (alarm/error → `Fault`, not play mode with
+//!   command remote → `Refused`) and the Cartesian position.
+//! - `activate`: releases a leftover command hold, servo on (0x83), waits until the status shows
+//!   the servo on.
+//! - `command`: exactly one 0x8A straight incremental move in the TOOL frame per call, never
+//!   resent. A motion still in progress is stopped first (hold on, wait, hold off) because the
+//!   controller refuses a move while the manipulator operates.
+//! - `hold`: hold on (the controller stops the motion), wait until `running` clears, hold off,
+//!   so the robot stays where it stopped and the next `command` is one datagram again. The
+//!   driver remembers it held and reports `Holding` until the next command.
+//! - `read_state`: status + position (two round trips), at most once per `poll_interval_ms`;
+//!   faster calls return the cached state.
+//! - `deactivate`: hold on, wait until stopped, servo off, hold off.
+//!
+//! A lost move reply is reported as [`DriverError::Communication`] with the client's evidence;
+//! the move is never resent, and the driver keeps reporting `Moving` while the robot may still
+//! execute it. See docs/HSES.md, "Using the hses driver".
+
+use std::net::{SocketAddr, ToSocketAddrs};
+use std::ops::RangeInclusive;
+use std::time::{Duration, Instant};
+
+use ipc_types::MotionState;
+use nalgebra::Isometry3;
+use serde::Deserialize;
+use tracing::{info, warn};
+
+use super::client::MoveOutcome;
+use super::client::{ClientConfig, ClientStats, HsesClient, LostMoveReport, MotionEvidence};
+use super::codec::{
+    CartesianPosition, MoveSpeed, RobotStatus, coordinate, tool_increment_from_isometry,
+};
+use super::error::HsesError;
+use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
+
+/// Allowed range of `timeout_ms`.
+pub const TIMEOUT_MS_RANGE: RangeInclusive<u64> = 1..=10_000;
+/// Allowed range of `read_retries`.
+pub const READ_RETRIES_RANGE: RangeInclusive<u32> = 0..=10;
+/// Allowed range of `translation_speed_mm_s`.
+pub const TRANSLATION_SPEED_MM_S_RANGE: RangeInclusive<f64> = 0.1..=500.0;
+/// Allowed range of `rotation_speed_deg_s`.
+pub const ROTATION_SPEED_DEG_S_RANGE: RangeInclusive<f64> = 0.1..=180.0;
+/// Allowed range of `settle_timeout_ms`.
+pub const SETTLE_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=600_000;
+/// Allowed range of `poll_interval_ms`.
+pub const POLL_INTERVAL_MS_RANGE: RangeInclusive<u64> = 1..=1_000;
+
+/// Largest per-axis difference (µm / 0.0001°) still counted as "not moved" (the client's).
+const STILL_TOLERANCE: i32 = 2;
+
+/// Settings of the HSES driver: the `[hses]` section of robot.toml.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HsesDriverConfig {
+    /// Controller address, `HOST:PORT` (the robot-control port is 10040).
+    pub address: String,
+    /// Reply timeout per attempt.
+    #[serde(default = "default_timeout_ms")]
+    pub timeout_ms: u64,
+    /// Extra attempts for idempotent requests (status, position, servo, hold); never moves.
+    #[serde(default = "default_read_retries")]
+    pub read_retries: u32,
+    /// Straight-move speed V when translation dominates the motion time.
+    #[serde(default = "default_translation_speed")]
+    pub translation_speed_mm_s: f64,
+    /// Straight-move speed VR when rotation dominates the motion time.
+    #[serde(default = "default_rotation_speed")]
+    pub rotation_speed_deg_s: f64,
+    /// How long to wait for the robot to stop (hold, deactivate), the servo to come on, and an
+    /// accepted move to show motion.
+    #[serde(default = "default_settle_timeout_ms")]
+    pub settle_timeout_ms: u64,
+    /// Shortest time between two status/position polls of `read_state`; also the polling period
+    /// while waiting for a stop.
+    #[serde(default = "default_poll_interval_ms")]
+    pub poll_interval_ms: u64,
+}
+
+fn default_timeout_ms() -> u64 {
+    200
+}
+fn default_read_retries() -> u32 {
+    2
+}
+fn default_translation_speed() -> f64 {
+    50.0
+}
+fn default_rotation_speed() -> f64 {
+    10.0
+}
+fn default_settle_timeout_ms() -> u64 {
+    10_000
+}
+fn default_poll_interval_ms() -> u64 {
+    10
+}
+
+/// Why an HSES driver configuration was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum HsesConfigError {
+    #[error("hses.{key} = {value}: allowed {allowed}")]
+    Invalid {
+        /// The key inside `[hses]`, e.g. `timeout_ms`.
+        key: &'static str,
+        value: String,
+        allowed: String,
+    },
+    #[error("[hses]: {0}")]
+    Parse(String),
+}
+
+fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), HsesConfigError>
+where
+    T: PartialOrd + std::fmt::Display,
+{
+    if r.contains(&v) {
+        Ok(())
+    } else {
+        Err(HsesConfigError::Invalid {
+            key,
+            value: v.to_string(),
+            allowed: format!("[{}, {}]", r.start(), r.end()),
+        })
+    }
+}
+
+impl HsesDriverConfig {
+    /// `address` with every other key at its default.
+    pub fn with_address(address: impl Into<String>) -> Self {
+        Self {
+            address: address.into(),
+            timeout_ms: default_timeout_ms(),
+            read_retries: default_read_retries(),
+            translation_speed_mm_s: default_translation_speed(),
+            rotation_speed_deg_s: default_rotation_speed(),
+            settle_timeout_ms: default_settle_timeout_ms(),
+            poll_interval_ms: default_poll_interval_ms(),
+        }
+    }
+
+    /// Parses and validates a `[hses]` table (unknown keys are refused).
+    pub fn from_table(table: &toml::Table) -> Result<Self, HsesConfigError> {
+        let c: Self = toml::Value::Table(table.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| HsesConfigError::Parse(e.message().to_owned()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Checks every key; the error names the key and its allowed range.
+    pub fn validate(&self) -> Result<(), HsesConfigError> {
+        if !address_is_well_formed(&self.address) {
+            return Err(HsesConfigError::Invalid {
+                key: "address",
+                value: format!("{:?}", self.address),
+                allowed: "\"HOST:PORT\" with a port in [1, 65535] (IPv6 as \"[ADDR]:PORT\")".into(),
+            });
+        }
+        check_range("timeout_ms", self.timeout_ms, &TIMEOUT_MS_RANGE)?;
+        check_range("read_retries", self.read_retries, &READ_RETRIES_RANGE)?;
+        check_range(
+            "translation_speed_mm_s",
+            self.translation_speed_mm_s,
+            &TRANSLATION_SPEED_MM_S_RANGE,
+        )?;
+        check_range(
+            "rotation_speed_deg_s",
+            self.rotation_speed_deg_s,
+            &ROTATION_SPEED_DEG_S_RANGE,
+        )?;
+        check_range(
+            "settle_timeout_ms",
+            self.settle_timeout_ms,
+            &SETTLE_TIMEOUT_MS_RANGE,
+        )?;
+        check_range(
+            "poll_interval_ms",
+            self.poll_interval_ms,
+            &POLL_INTERVAL_MS_RANGE,
+        )?;
+        Ok(())
+    }
+
+    fn client_config(&self) -> ClientConfig {
+        ClientConfig {
+            timeout: Duration::from_millis(self.timeout_ms),
+            read_retries: self.read_retries,
+            settle_poll: Duration::from_millis(self.poll_interval_ms),
+            still_tolerance: STILL_TOLERANCE,
+        }
+    }
+}
+
+fn address_is_well_formed(a: &str) -> bool {
+    if a.parse::<SocketAddr>().is_ok() {
+        return true;
+    }
+    let Some((host, port)) = a.rsplit_once(':') else {
+        return false;
+    };
+    let port_ok = port.parse::<u16>().is_ok_and(|p| p != 0);
+    let host_ok = !host.is_empty()
+        && host
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '.' || c == '-');
+    port_ok && host_ok
+}
+
+fn ms(d: Duration) -> u64 {
+    u64::try_from(d.as_millis()).unwrap_or(u64::MAX)
+}
+
+/// Maps a client error to the driver's error kinds.
+fn map_err(e: HsesError) -> DriverError {
+    match e {
+        HsesError::Timeout { attempts, timeout } => {
+            DriverError::Timeout(ms(timeout).saturating_mul(u64::from(attempts)))
+        }
+        HsesError::SettleTimeout(d) => DriverError::Timeout(ms(d)),
+        HsesError::Alarm
+        | HsesError::ServoPowerUnavailable
+        | HsesError::HomePositionNotRegistered => DriverError::Fault(e.to_string()),
+        HsesError::ServoOff { .. }
+        | HsesError::NotRemote { .. }
+        | HsesError::Hold { .. }
+        | HsesError::RobotOperating
+        | HsesError::NonFinite { .. }
+        | HsesError::OutOfRange { .. }
+        | HsesError::Controller { .. } => DriverError::Refused(e.to_string()),
+        HsesError::MoveOutcomeUnknown(report) => DriverError::Communication(describe_lost(&report)),
+        HsesError::Io(_)
+        | HsesError::Codec(_)
+        | HsesError::UndefinedCommand
+        | HsesError::InvalidElement
+        | HsesError::NoSuchInstance => DriverError::Communication(e.to_string()),
+    }
+}
+
+/// The evidence of a lost move reply, for the error message.
+fn describe_lost(r: &LostMoveReport) -> String {
+    let evidence = match r.evidence {
+        MotionEvidence::Running => "the robot was seen running (the move started)",
+        MotionEvidence::MovedFromReference => {
+            "the position moved away from the settled reference (the move started)"
+        }
+        MotionEvidence::NoneSeen => "no motion seen (outcome unknown: it may still execute)",
+    };
+    let status = match &r.status {
+        Some(s) => format!(
+            "running={} alarm={} servo_on={}",
+            s.running, s.alarm, s.servo_on
+        ),
+        None => "unreadable".to_owned(),
+    };
+    let position = match &r.position {
+        Some(p) => format!("{:?}", p.units),
+        None => "unreadable".to_owned(),
+    };
+    format!(
+        "0x8A move reply lost (request id {}, increment {:?} µm/0.0001°); {evidence}; \
+         read back: status {status}, position {position}; NOT resent — re-measure before the \
+         next command",
+        r.request_id, r.units
+    )
+}
+
+fn within(a: &[i32; 6], b: &[i32; 6], tol: i32) -> bool {
+    const FULL_TURN: i64 = 360 * 10_000;
+    a.iter().zip(b.iter()).enumerate().all(|(i, (x, y))| {
+        let mut d = (i64::from(*x) - i64::from(*y)).abs();
+        if i >= 3 {
+            d %= FULL_TURN;
+            d = d.min(FULL_TURN - d);
+        }
+        d <= i64::from(tol)
+    })
+}
+
+/// A move that was sent and whose end has not been seen yet.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PendingMove {
+    sent_ns: u64,
+    /// Position before the move, if known.
+    before: Option<[i32; 6]>,
+    /// Large enough (beyond the still tolerance) that its motion must be visible.
+    visible: bool,
+    /// The controller replied that it accepted the move (false: reply lost).
+    confirmed: bool,
+    /// `running` or a displacement has been seen since it was sent.
+    started: bool,
+}
+
+/// The Yaskawa HSES robot driver.
+#[derive(Debug)]
+pub struct HsesDriver {
+    config: HsesDriverConfig,
+    lifecycle: Lifecycle,
+    client: Option<HsesClient>,
+    /// Time (the caller's `now_ns`) and result of the last poll.
+    cache: Option<(u64, DriverState)>,
+    pending: Option<PendingMove>,
+    /// Set by `hold`, cleared by the next command.
+    holding: bool,
+    settled_ns: u64,
+    /// A fault the driver itself detected (kept until the next command).
+    fault: Option<String>,
+    /// Position of the last poll that saw the robot still with no move pending.
+    still_units: Option<[i32; 6]>,
+    moves_sent: u64,
+}
+
+impl HsesDriver {
+    /// Validates `config`; nothing is sent until [`RobotDriver::configure`].
+    pub fn new(config: HsesDriverConfig) -> Result<Self, HsesConfigError> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            lifecycle: Lifecycle::Unconfigured,
+            client: None,
+            cache: None,
+            pending: None,
+            holding: false,
+            settled_ns: 0,
+            fault: None,
+            still_units: None,
+            moves_sent: 0,
+        })
+    }
+
+    pub fn config(&self) -> &HsesDriverConfig {
+        &self.config
+    }
+
+    /// 0x8A datagrams sent so far (each at most once).
+    pub fn moves_sent(&self) -> u64 {
+        self.moves_sent
+    }
+
+    /// The client's counters, once configured.
+    pub fn client_stats(&self) -> Option<ClientStats> {
+        self.client.as_ref().map(HsesClient::stats)
+    }
+
+    fn settle_timeout(&self) -> Duration {
+        Duration::from_millis(self.config.settle_timeout_ms)
+    }
+
+    fn poll_interval(&self) -> Duration {
+        Duration::from_millis(self.config.poll_interval_ms)
+    }
+
+    fn wrong_state(&self, call: &'static str) -> DriverError {
+        DriverError::WrongState {
+            call,
+            state: self.lifecycle,
+        }
+    }
+
+    fn require_active(&self, call: &'static str) -> Result<(), DriverError> {
+        if self.lifecycle == Lifecycle::Active {
+            Ok(())
+        } else {
+            Err(self.wrong_state(call))
+        }
+    }
+
+    fn client(&mut self) -> Result<&mut HsesClient, DriverError> {
+        self.client
+            .as_mut()
+            .ok_or_else(|| DriverError::Communication("no HSES client (not configured)".into()))
+    }
+
+    fn read_status(&mut self) -> Result<RobotStatus, DriverError> {
+        self.client()?.read_status().map_err(map_err)
+    }
+
+    fn read_position(&mut self) -> Result<CartesianPosition, DriverError> {
+        let p = self.client()?.read_cartesian_position().map_err(map_err)?;
+        if p.data_type != coordinate::BASE && p.data_type != coordinate::ROBOT {
+            return Err(DriverError::Communication(format!(
+                "position reported in coordinate {} (expected 16 base or 17 robot)",
+                p.data_type
+            )));
+        }
+        Ok(p)
+    }
+
+    fn set_hold(&mut self, on: bool) -> Result<(), DriverError> {
+        self.client()?.set_hold(on).map_err(map_err)
+    }
+
+    /// Polls status until `running` is clear, up to the settle timeout. An alarm stops the
+    /// robot too; it is an error unless `alarm_ok`.
+    fn wait_stopped(&mut self, alarm_ok: bool) -> Result<(), DriverError> {
+        let deadline = Instant::now() + self.settle_timeout();
+        loop {
+            let st = self.read_status()?;
+            if (st.alarm || st.error) && !alarm_ok {
+                return Err(DriverError::Fault("alarm/error while stopping".into()));
+            }
+            if !st.running {
+                return Ok(());
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(DriverError::Timeout(self.config.settle_timeout_ms));
+            }
+            std::thread::sleep(self.poll_interval().min(deadline - now));
+        }
+    }
+
+    /// Hold on, wait until stopped, hold off; returns the position where the robot stopped.
+    /// On failure the hold is left on (nothing moves until the next command releases it).
+    fn stop_here(&mut self) -> Result<CartesianPosition, DriverError> {
+        self.set_hold(true)?;
+        self.pending = None;
+        self.wait_stopped(false)?;
+        self.set_hold(false)?;
+        let st = self.read_status()?;
+        if st.running {
+            // Releasing the hold resumed the interrupted move: stop it again and stay held.
+            self.set_hold(true).ok();
+            return Err(DriverError::Fault(
+                "the controller resumed the interrupted move when hold was released; hold left on"
+                    .into(),
+            ));
+        }
+        self.read_position()
+    }
+
+    /// V or VR, whichever makes the motion take longer, so neither speed is exceeded.
+    fn speed_for(&self, motion: &Isometry3<f64>) -> Result<MoveSpeed, DriverError> {
+        let dist_mm = motion.translation.vector.norm() * 1000.0;
+        let angle_deg = motion.rotation.angle().to_degrees();
+        let v = self.config.translation_speed_mm_s;
+        let w = self.config.rotation_speed_deg_s;
+        let speed = if angle_deg / w > dist_mm / v {
+            MoveSpeed::rotation_deg_per_s(w)
+        } else {
+            MoveSpeed::translation_mm_per_s(v)
+        };
+        speed.map_err(map_err)
+    }
+
+    /// Reads status and position and derives the motion state.
+    fn poll(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
+        let status = self.read_status()?;
+        let pos = self.read_position()?;
+        let motion = self.classify(&status, &pos, now_ns);
+        if motion == MotionState::Moving {
+            self.settled_ns = 0;
+        } else if self.settled_ns == 0 {
+            self.settled_ns = now_ns.max(1);
+        }
+        // The next command may skip its status read only after a still, fault-free poll.
+        self.still_units = match motion {
+            MotionState::Settled | MotionState::Holding if self.pending.is_none() => {
+                Some(pos.units)
+            }
+            _ => None,
+        };
+        Ok(DriverState {
+            pose: pos.to_isometry(),
+            motion,
+            settled_ns: self.settled_ns,
+        })
+    }
+
+    fn classify(&mut self, st: &RobotStatus, pos: &CartesianPosition, now_ns: u64) -> MotionState {
+        if st.alarm || st.error {
+            // An alarm stops the motion.
+            self.pending = None;
+            return MotionState::Fault;
+        }
+        if self.fault.is_some() {
+            return MotionState::Fault;
+        }
+        if self.lifecycle == Lifecycle::Active && !(st.servo_on && st.remote) {
+            return MotionState::Fault;
+        }
+        if st.running {
+            if let Some(p) = &mut self.pending {
+                p.started = true;
+            }
+            return MotionState::Moving;
+        }
+        if let Some(p) = self.pending {
+            let moved = p
+                .before
+                .is_some_and(|b| !within(&b, &pos.units, STILL_TOLERANCE));
+            let waited_ns = now_ns.saturating_sub(p.sent_ns);
+            let limit_ns = self.config.settle_timeout_ms.saturating_mul(1_000_000);
+            if p.started || moved || !p.visible {
+                self.pending = None;
+            } else if waited_ns <= limit_ns {
+                // The running bit may lag the reply: not settled before motion was seen.
+                return MotionState::Moving;
+            } else if p.confirmed {
+                self.pending = None;
+                let msg = format!(
+                    "the controller accepted a move but no motion was seen within {} ms",
+                    self.config.settle_timeout_ms
+                );
+                warn!("{msg}");
+                self.fault = Some(msg);
+                return MotionState::Fault;
+            } else {
+                warn!("the move whose reply was lost never showed motion: assuming it was lost");
+                self.pending = None;
+            }
+        }
+        if st.held() || self.holding {
+            MotionState::Holding
+        } else {
+            MotionState::Settled
+        }
+    }
+}
+
+impl RobotDriver for HsesDriver {
+    fn name(&self) -> &'static str {
+        "hses"
+    }
+
+    fn lifecycle(&self) -> Lifecycle {
+        self.lifecycle
+    }
+
+    fn configure(&mut self) -> Result<(), DriverError> {
+        if self.lifecycle != Lifecycle::Unconfigured {
+            return Err(self.wrong_state("configure"));
+        }
+        let addr = self
+            .config
+            .address
+            .to_socket_addrs()
+            .map_err(|e| {
+                DriverError::Communication(format!("resolving {:?}: {e}", self.config.address))
+            })?
+            .next()
+            .ok_or_else(|| {
+                DriverError::Communication(format!("{:?} resolves to nothing", self.config.address))
+            })?;
+        self.client =
+            Some(HsesClient::connect(addr, self.config.client_config()).map_err(map_err)?);
+        let result = (|| {
+            let st = self.read_status()?;
+            if st.alarm || st.error {
+                return Err(DriverError::Fault(format!(
+                    "controller at {addr} reports an alarm/error (alarm={}, error={})",
+                    st.alarm, st.error
+                )));
+            }
+            if !(st.play && st.remote) {
+                return Err(DriverError::Refused(format!(
+                    "controller at {addr} is not in play mode with command remote (play={}, \
+                     remote={})",
+                    st.play, st.remote
+                )));
+            }
+            let pos = self.read_position()?;
+            Ok((st, pos))
+        })();
+        match result {
+            Ok((st, pos)) => {
+                self.still_units = (!st.running).then_some(pos.units);
+                self.cache = None;
+                self.lifecycle = Lifecycle::Inactive;
+                info!(%addr, units = ?pos.units, "HSES driver configured");
+                Ok(())
+            }
+            Err(e) => {
+                self.client = None;
+                Err(e)
+            }
+        }
+    }
+
+    fn activate(&mut self) -> Result<(), DriverError> {
+        if self.lifecycle != Lifecycle::Inactive {
+            return Err(self.wrong_state("activate"));
+        }
+        let st = self.read_status()?;
+        if st.alarm || st.error {
+            return Err(DriverError::Fault(
+                "controller reports an alarm/error".into(),
+            ));
+        }
+        if !(st.play && st.remote) {
+            return Err(DriverError::Refused(
+                "controller is not in play mode with command remote".into(),
+            ));
+        }
+        if st.hold_pendant || st.hold_external {
+            return Err(DriverError::Refused(
+                "controller is held by the pendant or an external hold".into(),
+            ));
+        }
+        if st.hold_command {
+            // A command hold left by an earlier session.
+            self.set_hold(false)?;
+        }
+        self.client()?.set_servo(true).map_err(map_err)?;
+        let deadline = Instant::now() + self.settle_timeout();
+        loop {
+            let st = self.read_status()?;
+            if st.alarm || st.error {
+                return Err(DriverError::Fault(
+                    "alarm/error while turning servo on".into(),
+                ));
+            }
+            if st.servo_on {
+                break;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(DriverError::Fault(format!(
+                    "servo power did not come on within {} ms",
+                    self.config.settle_timeout_ms
+                )));
+            }
+            std::thread::sleep(self.poll_interval().min(deadline - now));
+        }
+        self.cache = None;
+        self.holding = false;
+        self.fault = None;
+        self.lifecycle = Lifecycle::Active;
+        info!("HSES driver active (servo on)");
+        Ok(())
+    }
+
+    fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
+        self.require_active("command")?;
+        let units = tool_increment_from_isometry(motion).map_err(map_err)?;
+        let speed = self.speed_for(motion)?;
+        self.fault = None;
+        self.cache = None;
+        // Where the robot is before the move, and stop it first if it may still be moving.
+        let before = match (self.pending, self.still_units) {
+            (None, Some(u)) => u,
+            _ => {
+                let st = self.read_status()?;
+                if st.alarm || st.error {
+                    return Err(DriverError::Fault(
+                        "controller reports an alarm/error".into(),
+                    ));
+                }
+                if st.running || st.hold_command {
+                    self.stop_here()?.units
+                } else {
+                    self.read_position()?.units
+                }
+            }
+        };
+        self.still_units = None;
+        self.moves_sent += 1;
+        let outcome = self.client()?.move_straight_incremental_tool(motion, speed);
+        let visible = units.iter().any(|u| u.abs() > STILL_TOLERANCE);
+        let mut pending = PendingMove {
+            sent_ns: now_ns,
+            before: Some(before),
+            visible,
+            confirmed: true,
+            started: false,
+        };
+        match outcome {
+            Ok(MoveOutcome::Accepted) => {
+                self.pending = Some(pending);
+                self.holding = false;
+                self.settled_ns = 0;
+                Ok(())
+            }
+            Ok(MoveOutcome::StartedReplyLost(report)) => {
+                pending.confirmed = false;
+                pending.started = true;
+                self.pending = Some(pending);
+                self.holding = false;
+                self.settled_ns = 0;
+                Err(DriverError::Communication(describe_lost(&report)))
+            }
+            Err(HsesError::MoveOutcomeUnknown(report)) => {
+                // It may still execute: report Moving until motion is seen or the settle
+                // timeout shows it did not start.
+                pending.confirmed = false;
+                self.pending = Some(pending);
+                self.holding = false;
+                self.settled_ns = 0;
+                Err(DriverError::Communication(describe_lost(&report)))
+            }
+            Err(e) => {
+                // The controller answered and refused (or the datagram never left): the robot
+                // is where it was. After a fault the next command reads the status first.
+                let e = map_err(e);
+                if !matches!(e, DriverError::Fault(_)) {
+                    self.still_units = Some(before);
+                }
+                Err(e)
+            }
+        }
+    }
+
+    fn hold(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        self.require_active("hold")?;
+        let t0 = Instant::now();
+        self.holding = true;
+        self.cache = None;
+        self.still_units = None;
+        let pos = self.stop_here()?;
+        self.still_units = Some(pos.units);
+        if self.settled_ns == 0 {
+            let elapsed = u64::try_from(t0.elapsed().as_nanos()).unwrap_or(u64::MAX);
+            self.settled_ns = now_ns.saturating_add(elapsed).max(1);
+        }
+        Ok(())
+    }
+
+    fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
+        if self.lifecycle == Lifecycle::Unconfigured {
+            return Err(self.wrong_state("read_state"));
+        }
+        let interval_ns = self.config.poll_interval_ms.saturating_mul(1_000_000);
+        if let Some((t, state)) = self.cache
+            && now_ns.saturating_sub(t) < interval_ns
+        {
+            return Ok(state);
+        }
+        let state = self.poll(now_ns)?;
+        self.cache = Some((now_ns, state));
+        Ok(state)
+    }
+
+    fn deactivate(&mut self) -> Result<(), DriverError> {
+        self.require_active("deactivate")?;
+        // Whatever fails, the driver stops accepting motion.
+        self.lifecycle = Lifecycle::Inactive;
+        self.cache = None;
+        self.pending = None;
+        self.holding = false;
+        self.still_units = None;
+        let stopped = self.set_hold(true).and_then(|()| self.wait_stopped(true));
+        let servo = self
+            .client()
+            .and_then(|c| c.set_servo(false).map_err(map_err));
+        let released = self.set_hold(false);
+        info!("HSES driver inactive (servo off)");
+        stopped.and(servo).and(released)
+    }
+}
+
+impl Drop for HsesDriver {
+    /// An active driver going away stops the robot and turns the servo off (best effort).
+    fn drop(&mut self) {
+        if self.lifecycle == Lifecycle::Active
+            && let Err(e) = self.deactivate()
+        {
+            warn!(error = %e, "HSES driver dropped while active: deactivation failed");
+        }
+    }
+}

@@ -1,0 +1,662 @@
+//! The HSES driver and the jog function against the in-process fake controller (127.0.0.1,
+//! ephemeral ports, short timeouts).
+
+use std::time::{Duration, Instant};
+
+use controller::Increment;
+use controller::handeye::HandEye;
+use ipc_types::MotionState;
+use ipc_types::ipc::monotonic_ns;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use robot_adapter::driver::{DriverError, DriverState, Lifecycle, RobotDriver, StepLimits};
+use robot_adapter::hses::codec::command;
+use robot_adapter::hses::{FakeConfig, FakeServer, HsesConfigError, HsesDriver, HsesDriverConfig};
+use robot_adapter::jog::{
+    Axis, JogError, JogOptions, jog, jog_with, parse_camera_increment_mm_deg,
+};
+
+const WAIT: Duration = Duration::from_secs(2);
+
+fn start_pose() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(0.45, -0.1, 0.35),
+        UnitQuaternion::from_euler_angles(3.0, 0.2, -1.0),
+    )
+}
+
+fn fake(config: FakeConfig) -> FakeServer {
+    FakeServer::spawn_local(FakeConfig {
+        start_pose: start_pose(),
+        ..config
+    })
+    .unwrap()
+}
+
+fn driver_config(fake: &FakeServer) -> HsesDriverConfig {
+    HsesDriverConfig {
+        timeout_ms: 50,
+        read_retries: 1,
+        translation_speed_mm_s: 500.0,
+        rotation_speed_deg_s: 180.0,
+        settle_timeout_ms: 500,
+        poll_interval_ms: 2,
+        ..HsesDriverConfig::with_address(fake.local_addr().to_string())
+    }
+}
+
+fn active(fake: &FakeServer) -> HsesDriver {
+    let mut d = HsesDriver::new(driver_config(fake)).unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    d
+}
+
+fn accepted_moves(fake: &FakeServer) -> u32 {
+    fake.with_controller(|c| c.accepted_moves())
+}
+
+/// 0x8A datagrams the fake received (accepted or not).
+fn move_requests(fake: &FakeServer) -> usize {
+    fake.with_controller(|c| {
+        c.log()
+            .iter()
+            .filter(|r| r.command == command::MOVE_CARTESIAN)
+            .count()
+    })
+}
+
+fn fake_pose(fake: &FakeServer) -> Isometry3<f64> {
+    fake.with_controller(|c| c.pose(Instant::now()))
+}
+
+fn wait_for(d: &mut HsesDriver, want: MotionState) -> DriverState {
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let st = d.read_state(monotonic_ns()).unwrap();
+        if st.motion == want {
+            return st;
+        }
+        assert!(Instant::now() < deadline, "never {want:?}, last {st:?}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// Translation error (m) and rotation error (deg) between two poses.
+fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    (
+        (a.translation.vector - b.translation.vector).norm(),
+        a.rotation.angle_to(&b.rotation).to_degrees(),
+    )
+}
+
+fn motion(t_mm: [f64; 3], r_deg: [f64; 3]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::from(Vector3::from(t_mm) * 1e-3),
+        UnitQuaternion::from_euler_angles(
+            r_deg[0].to_radians(),
+            r_deg[1].to_radians(),
+            r_deg[2].to_radians(),
+        ),
+    )
+}
+
+#[test]
+fn lifecycle_order_is_enforced() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(driver_config(&fake)).unwrap();
+    assert_eq!(d.name(), "hses");
+    let unconfigured = |call| DriverError::WrongState {
+        call,
+        state: Lifecycle::Unconfigured,
+    };
+    assert_eq!(
+        d.command(&Isometry3::identity(), 0),
+        Err(unconfigured("command"))
+    );
+    assert_eq!(d.hold(0), Err(unconfigured("hold")));
+    assert_eq!(d.activate(), Err(unconfigured("activate")));
+    assert_eq!(d.deactivate(), Err(unconfigured("deactivate")));
+    assert_eq!(d.read_state(0), Err(unconfigured("read_state")));
+    d.configure().unwrap();
+    assert_eq!(d.lifecycle(), Lifecycle::Inactive);
+    assert!(matches!(
+        d.command(&Isometry3::identity(), 0),
+        Err(DriverError::WrongState {
+            call: "command",
+            state: Lifecycle::Inactive
+        })
+    ));
+    assert!(matches!(d.configure(), Err(DriverError::WrongState { .. })));
+    // Reading is allowed while inactive.
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Settled
+    );
+    d.activate().unwrap();
+    assert_eq!(d.lifecycle(), Lifecycle::Active);
+    assert!(matches!(d.activate(), Err(DriverError::WrongState { .. })));
+    d.deactivate().unwrap();
+    assert!(matches!(
+        d.hold(0),
+        Err(DriverError::WrongState {
+            call: "hold",
+            state: Lifecycle::Inactive
+        })
+    ));
+    assert_eq!(accepted_moves(&fake), 0);
+    assert_eq!(move_requests(&fake), 0);
+}
+
+#[test]
+fn configure_and_activate_turn_the_servo_on_and_deactivate_turns_it_off() {
+    let fake = fake(FakeConfig::default());
+    assert!(!fake.with_controller(|c| c.status(Instant::now()).servo_on));
+    let mut d = HsesDriver::new(driver_config(&fake)).unwrap();
+    d.configure().unwrap();
+    let st = d.read_state(monotonic_ns()).unwrap();
+    let (dt, dr) = pose_error(&st.pose, &start_pose());
+    assert!(dt < 1e-6 && dr < 1e-4, "{dt} m {dr} deg");
+    d.activate().unwrap();
+    assert!(fake.with_controller(|c| c.status(Instant::now()).servo_on));
+    d.deactivate().unwrap();
+    let st = fake.with_controller(|c| c.status(Instant::now()));
+    assert!(!st.servo_on && !st.hold_command, "{st:?}");
+}
+
+#[test]
+fn configure_refuses_not_remote_and_alarm() {
+    let fake_local = fake(FakeConfig {
+        remote: false,
+        ..FakeConfig::default()
+    });
+    let mut d = HsesDriver::new(driver_config(&fake_local)).unwrap();
+    assert!(matches!(d.configure(), Err(DriverError::Refused(_))));
+    assert_eq!(d.lifecycle(), Lifecycle::Unconfigured);
+
+    let fake_alarm = fake(FakeConfig::default());
+    fake_alarm.with_controller(|c| c.raise_alarm(Instant::now()));
+    let mut d = HsesDriver::new(driver_config(&fake_alarm)).unwrap();
+    assert!(matches!(d.configure(), Err(DriverError::Fault(_))));
+    assert_eq!(d.lifecycle(), Lifecycle::Unconfigured);
+}
+
+#[test]
+fn no_reply_is_a_timeout() {
+    let fake = fake(FakeConfig {
+        reply_delay: Duration::from_millis(150),
+        ..FakeConfig::default()
+    });
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        timeout_ms: 20,
+        read_retries: 0,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    assert_eq!(d.configure(), Err(DriverError::Timeout(20)));
+}
+
+#[test]
+fn a_command_moves_the_fake_by_exactly_the_tool_frame_increment() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    let inc = motion([12.0, -7.0, 5.0], [2.0, -1.5, 3.0]);
+    d.command(&inc, monotonic_ns()).unwrap();
+    let st = wait_for(&mut d, MotionState::Settled);
+    let expected = start_pose() * inc;
+    let (dt, dr) = pose_error(&fake_pose(&fake), &expected);
+    assert!(dt < 1e-6, "translation error {dt} m");
+    assert!(dr < 1e-4, "rotation error {dr} deg");
+    // The driver's reading (rounded to µm / 0.0001° once more) agrees too.
+    let (dt, dr) = pose_error(&st.pose, &expected);
+    assert!(dt < 2e-6 && dr < 2e-4, "{dt} m {dr} deg");
+    assert_eq!(accepted_moves(&fake), 1);
+    assert_eq!(move_requests(&fake), 1);
+    assert_eq!(d.moves_sent(), 1);
+}
+
+#[test]
+fn read_state_reports_moving_then_settled() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        translation_speed_mm_s: 100.0,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    let before = d.read_state(monotonic_ns()).unwrap();
+    assert_eq!(before.motion, MotionState::Settled);
+    assert_ne!(before.settled_ns, 0);
+    // 30 mm at 100 mm/s: 300 ms.
+    let t_cmd = monotonic_ns();
+    d.command(&motion([30.0, 0.0, 0.0], [0.0; 3]), t_cmd)
+        .unwrap();
+    let moving = d.read_state(monotonic_ns()).unwrap();
+    assert_eq!(moving.motion, MotionState::Moving);
+    assert_eq!(moving.settled_ns, 0);
+    let settled = wait_for(&mut d, MotionState::Settled);
+    assert!(settled.settled_ns > t_cmd);
+    let moved = before.pose.inverse() * settled.pose;
+    assert!((moved.translation.vector.x - 0.03).abs() < 2e-6, "{moved}");
+}
+
+#[test]
+fn read_state_polls_at_most_once_per_poll_interval() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        poll_interval_ms: 1000,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    let requests = || fake.with_controller(|c| c.log().len());
+    let t = monotonic_ns();
+    let first = d.read_state(t).unwrap();
+    let n = requests();
+    let again = d.read_state(t + 999_000_000).unwrap();
+    assert_eq!(requests(), n, "a read within the interval must not poll");
+    assert_eq!(again, first);
+    d.read_state(t + 1_000_000_000).unwrap();
+    assert_eq!(
+        requests(),
+        n + 2,
+        "status and position once the interval has passed"
+    );
+}
+
+#[test]
+fn hold_stops_the_motion_and_the_next_command_is_accepted() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        translation_speed_mm_s: 50.0,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    // 50 mm at 50 mm/s: 1 s; held after ~100 ms.
+    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    d.hold(monotonic_ns()).unwrap();
+    let held = fake_pose(&fake);
+    let travelled = (start_pose().inverse() * held).translation.vector.x;
+    assert!(
+        travelled > 0.001 && travelled < 0.04,
+        "travelled {travelled} m"
+    );
+    std::thread::sleep(Duration::from_millis(100));
+    let (dt, _) = pose_error(&fake_pose(&fake), &held);
+    assert!(dt < 1e-9, "moved {dt} m after the hold");
+    let st = d.read_state(monotonic_ns()).unwrap();
+    assert_eq!(st.motion, MotionState::Holding);
+    assert_ne!(st.settled_ns, 0);
+    // The hold was released on the controller: the next command is one accepted move.
+    assert!(!fake.with_controller(|c| c.status(Instant::now()).hold_command));
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    wait_for(&mut d, MotionState::Settled);
+    assert_eq!(accepted_moves(&fake), 2);
+    assert_eq!(move_requests(&fake), 2);
+}
+
+#[test]
+fn a_command_replaces_a_motion_in_progress() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        translation_speed_mm_s: 50.0,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    d.command(&motion([0.0, 2.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    wait_for(&mut d, MotionState::Settled);
+    assert_eq!(accepted_moves(&fake), 2);
+    // No move was refused as "operating": the first was stopped before the second was sent.
+    assert_eq!(move_requests(&fake), 2);
+    let moved = (start_pose().inverse() * fake_pose(&fake))
+        .translation
+        .vector;
+    assert!(moved.x > 0.0 && moved.x < 0.03, "{moved}");
+    assert!((moved.y - 0.002).abs() < 2e-6, "{moved}");
+}
+
+#[test]
+fn an_alarm_is_a_fault() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    fake.with_controller(|c| c.raise_alarm(Instant::now()));
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Fault
+    );
+    assert!(matches!(
+        d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()),
+        Err(DriverError::Fault(_))
+    ));
+    assert_eq!(move_requests(&fake), 0);
+
+    // An alarm raised by the move request itself.
+    let fake = fake_with_alarm_on_first_move();
+    let mut d = active(&fake);
+    assert!(matches!(
+        d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()),
+        Err(DriverError::Fault(_))
+    ));
+    assert_eq!(accepted_moves(&fake), 0);
+}
+
+fn fake_with_alarm_on_first_move() -> FakeServer {
+    fake(FakeConfig {
+        alarm_after_moves: Some(0),
+        ..FakeConfig::default()
+    })
+}
+
+#[test]
+fn not_remote_is_refused() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    fake.with_controller(|c| c.set_remote(false));
+    assert!(matches!(
+        d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()),
+        Err(DriverError::Refused(_))
+    ));
+    assert_eq!(accepted_moves(&fake), 0);
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Fault
+    );
+}
+
+#[test]
+fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        translation_speed_mm_s: 100.0,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
+    // 40 mm at 100 mm/s: still running when the client reads back after its 50 ms timeout.
+    let inc = motion([40.0, 0.0, 0.0], [0.0; 3]);
+    match d.command(&inc, monotonic_ns()) {
+        Err(DriverError::Communication(msg)) => {
+            assert!(msg.contains("reply lost"), "{msg}");
+            assert!(msg.contains("seen running"), "{msg}");
+            assert!(msg.contains("NOT resent"), "{msg}");
+        }
+        other => panic!("expected a communication error, got {other:?}"),
+    }
+    // The robot executes it; the driver reports Moving, then Settled, and never resends.
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Moving
+    );
+    wait_for(&mut d, MotionState::Settled);
+    assert_eq!(accepted_moves(&fake), 1);
+    assert_eq!(move_requests(&fake), 1);
+    let (dt, _) = pose_error(&fake_pose(&fake), &(start_pose() * inc));
+    assert!(dt < 1e-6, "{dt} m");
+}
+
+#[test]
+fn a_lost_reply_with_no_motion_seen_is_reported_as_unknown_and_not_resent() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
+    // 5 µm at 500 mm/s ends long before the client reads back: no running bit seen, and the
+    // client has no settled reference of its own, so the outcome is unknown.
+    let inc = motion([0.005, 0.0, 0.0], [0.0; 3]);
+    match d.command(&inc, monotonic_ns()) {
+        Err(DriverError::Communication(msg)) => {
+            assert!(msg.contains("outcome unknown"), "{msg}");
+            assert!(msg.contains("NOT resent"), "{msg}");
+        }
+        other => panic!("expected a communication error, got {other:?}"),
+    }
+    // The driver compares with the position before the move: it moved, so it is settled.
+    let st = wait_for(&mut d, MotionState::Settled);
+    let (dt, _) = pose_error(&st.pose, &(start_pose() * inc));
+    assert!(dt < 1.5e-6, "{dt} m");
+    assert_eq!(move_requests(&fake), 1);
+    assert_eq!(d.moves_sent(), 1);
+}
+
+#[test]
+fn a_non_finite_motion_is_refused_before_sending() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    let bad = Isometry3::from_parts(
+        Translation3::new(f64::NAN, 0.0, 0.0),
+        UnitQuaternion::identity(),
+    );
+    assert!(matches!(
+        d.command(&bad, monotonic_ns()),
+        Err(DriverError::Refused(_))
+    ));
+    assert_eq!(move_requests(&fake), 0);
+}
+
+#[test]
+fn config_validation_errors_name_the_key_and_range() {
+    let base = HsesDriverConfig::with_address("192.168.255.1:10040");
+    assert_eq!(base.validate(), Ok(()));
+    let cases: Vec<(HsesDriverConfig, &str)> = vec![
+        (HsesDriverConfig::with_address("192.168.255.1"), "address"),
+        (HsesDriverConfig::with_address("robot:0"), "address"),
+        (
+            HsesDriverConfig {
+                timeout_ms: 0,
+                ..base.clone()
+            },
+            "timeout_ms",
+        ),
+        (
+            HsesDriverConfig {
+                read_retries: 11,
+                ..base.clone()
+            },
+            "read_retries",
+        ),
+        (
+            HsesDriverConfig {
+                translation_speed_mm_s: f64::NAN,
+                ..base.clone()
+            },
+            "translation_speed_mm_s",
+        ),
+        (
+            HsesDriverConfig {
+                rotation_speed_deg_s: 181.0,
+                ..base.clone()
+            },
+            "rotation_speed_deg_s",
+        ),
+        (
+            HsesDriverConfig {
+                settle_timeout_ms: 1,
+                ..base.clone()
+            },
+            "settle_timeout_ms",
+        ),
+        (
+            HsesDriverConfig {
+                poll_interval_ms: 0,
+                ..base.clone()
+            },
+            "poll_interval_ms",
+        ),
+    ];
+    for (config, want) in cases {
+        let e = config.validate().unwrap_err();
+        let HsesConfigError::Invalid { key, .. } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!(*key, want);
+        let text = e.to_string();
+        assert!(text.contains(&format!("hses.{want}")), "{text}");
+        assert!(text.contains("allowed"), "{text}");
+        assert!(HsesDriver::new(config).is_err());
+    }
+    let e = HsesDriverConfig {
+        rotation_speed_deg_s: 181.0,
+        ..base.clone()
+    }
+    .validate()
+    .unwrap_err();
+    assert!(e.to_string().contains("[0.1, 180]"), "{e}");
+}
+
+#[test]
+fn config_tables_are_parsed_with_defaults_and_unknown_keys_refused() {
+    let t: toml::Table = toml::from_str(
+        "address = \"10.0.0.2:10040\"\ntimeout_ms = 100\ntranslation_speed_mm_s = 20.0\n",
+    )
+    .unwrap();
+    let c = HsesDriverConfig::from_table(&t).unwrap();
+    assert_eq!(c.timeout_ms, 100);
+    assert_eq!(c.read_retries, 2);
+    assert_eq!(c.poll_interval_ms, 10);
+
+    let t: toml::Table = toml::from_str("address = \"10.0.0.2:10040\"\ntimeout = 100\n").unwrap();
+    let e = HsesDriverConfig::from_table(&t).unwrap_err();
+    assert!(matches!(e, HsesConfigError::Parse(_)));
+    assert!(e.to_string().contains("timeout"), "{e}");
+
+    let t: toml::Table = toml::from_str("timeout_ms = 100\n").unwrap();
+    let e = HsesDriverConfig::from_table(&t).unwrap_err();
+    assert!(e.to_string().contains("address"), "{e}");
+
+    let t: toml::Table = toml::from_str("address = \"10.0.0.2:10040\"\ntimeout_ms = 0\n").unwrap();
+    assert!(matches!(
+        HsesDriverConfig::from_table(&t),
+        Err(HsesConfigError::Invalid {
+            key: "timeout_ms",
+            ..
+        })
+    ));
+}
+
+// ---------------------------------------------------------------------------------------------
+// jog
+
+fn paper_hand_eye() -> HandEye {
+    HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1).unwrap()
+}
+
+fn limits() -> StepLimits {
+    StepLimits {
+        max_translation_m: 0.2,
+        max_rotation_rad: 5f64.to_radians(),
+    }
+}
+
+fn fast_jog() -> JogOptions {
+    JogOptions {
+        settle_timeout: WAIT,
+        poll_interval: Duration::from_millis(2),
+    }
+}
+
+#[test]
+fn parse_camera_increment_converts_mm_and_degrees() {
+    let inc = parse_camera_increment_mm_deg([10.0, -20.0, 30.0, 1.0, -2.0, 90.0]);
+    assert!((inc.translation - Vector3::new(0.01, -0.02, 0.03)).norm() < 1e-15);
+    let want = Vector3::new(1f64, -2.0, 90.0).map(f64::to_radians);
+    assert!((inc.rotation - want).norm() < 1e-15);
+}
+
+#[test]
+fn jog_beyond_the_limits_sends_nothing() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(driver_config(&fake)).unwrap();
+    let he = paper_hand_eye();
+    let inc = parse_camera_increment_mm_deg([10.0, 0.0, 0.0, 0.0, -6.0, 0.0]);
+    let e = jog(&mut d, &he, &inc, &limits()).unwrap_err();
+    let JogError::BeyondLimits { axis, value, limit } = e else {
+        panic!("{e:?}");
+    };
+    assert_eq!(axis, Axis::Ry);
+    assert!((value - (-6f64).to_radians()).abs() < 1e-12);
+    assert!((limit - 5f64.to_radians()).abs() < 1e-12);
+    assert!(e.is_input_error());
+    let text = e.to_string();
+    assert!(
+        text.contains("RY") && text.contains("-6.0000 deg"),
+        "{text}"
+    );
+    assert!(text.contains("±5.0000 deg"), "{text}");
+
+    let inc = parse_camera_increment_mm_deg([0.0, 0.0, 250.0, 0.0, 0.0, 0.0]);
+    assert!(matches!(
+        jog(&mut d, &he, &inc, &limits()),
+        Err(JogError::BeyondLimits { axis: Axis::Tz, .. })
+    ));
+    let inc = parse_camera_increment_mm_deg([0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0]);
+    assert!(matches!(
+        jog(&mut d, &he, &inc, &limits()),
+        Err(JogError::NonFinite { axis: Axis::Ty, .. })
+    ));
+    // Nothing at all reached the controller, and the driver was not even configured.
+    assert_eq!(accepted_moves(&fake), 0);
+    assert_eq!(fake.with_controller(|c| c.log().len()), 0);
+    assert_eq!(d.lifecycle(), Lifecycle::Unconfigured);
+}
+
+#[test]
+fn jog_within_the_limits_sends_one_move_and_the_pose_changes_as_eq16_predicts() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(driver_config(&fake)).unwrap();
+    let he = paper_hand_eye();
+    let inc = parse_camera_increment_mm_deg([8.0, -5.0, 12.0, 1.0, -2.0, 1.5]);
+    let report = jog_with(&mut d, &he, &inc, &limits(), &fast_jog()).unwrap();
+    assert_eq!(report.driver, "hses");
+    assert_eq!(accepted_moves(&fake), 1);
+    assert_eq!(move_requests(&fake), 1);
+    // Start as the fake started; end as eq 16 predicts.
+    let (dt, dr) = pose_error(&report.start_pose, &start_pose());
+    assert!(dt < 1e-6 && dr < 1e-4, "{dt} m {dr} deg");
+    let expected = start_pose() * he.end_effector_motion(&inc);
+    let (dt, dr) = pose_error(&fake_pose(&fake), &expected);
+    assert!(dt < 2e-6 && dr < 2e-4, "{dt} m {dr} deg");
+    assert!(report.translation_error_m < 3e-6, "{report:?}");
+    assert!(report.rotation_error_rad.to_degrees() < 3e-4, "{report:?}");
+    // The camera itself moved by the commanded increment in its own frame.
+    let cam0 = report.start_pose * he.m_ex;
+    let cam1 = report.end_pose * he.m_ex;
+    let (dt, dr) = pose_error(&(cam0.inverse() * cam1), &inc.exp());
+    assert!(dt < 5e-6 && dr < 5e-4, "{dt} m {dr} deg");
+    assert_ne!(report.settled_ns, 0);
+    // The jog brought the driver down again: servo off.
+    assert_eq!(d.lifecycle(), Lifecycle::Inactive);
+    assert!(!fake.with_controller(|c| c.status(Instant::now()).servo_on));
+}
+
+#[test]
+fn jog_reports_a_fault_and_still_deactivates() {
+    let fake = fake_with_alarm_on_first_move();
+    let mut d = HsesDriver::new(driver_config(&fake)).unwrap();
+    let inc = Increment::new(Vector3::new(0.001, 0.0, 0.0), Vector3::zeros());
+    let e = jog_with(&mut d, &paper_hand_eye(), &inc, &limits(), &fast_jog()).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            JogError::Driver {
+                source: DriverError::Fault(_),
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(!e.is_input_error());
+    assert_eq!(d.lifecycle(), Lifecycle::Inactive);
+    assert_eq!(accepted_moves(&fake), 0);
+}
