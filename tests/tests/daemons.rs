@@ -13,12 +13,15 @@ fn summary(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("summary is JSON")
 }
 
-/// Starts robot and camera with `robot_motion_ms`, returning their config paths.
-fn start_robot_and_camera(sys: &mut System, robot_motion_ms: f64) -> std::path::PathBuf {
+/// Starts robot and camera (camera `trigger.mode` = `trigger`) with `robot_motion_ms`,
+/// returning the camera's config path.
+fn start(sys: &mut System, robot_motion_ms: f64, trigger: &str) -> std::path::PathBuf {
     let mut robot = base_config("robot.toml");
     set(&mut robot, "sim", "motion_time_ms", robot_motion_ms);
     let robot = sys.config("robot.toml", robot);
-    let camera = sys.config("camera.toml", base_config("camera.toml"));
+    let mut camera = base_config("camera.toml");
+    set(&mut camera, "trigger", "mode", trigger);
+    let camera = sys.config("camera.toml", camera);
     sys.spawn("robot", "vs-robot", &robot, &[]);
     sys.spawn("camera", "vs-camera", &camera, &[]);
     camera
@@ -26,7 +29,12 @@ fn start_robot_and_camera(sys: &mut System, robot_motion_ms: f64) -> std::path::
 
 fn converges(mode: &str) {
     let mut sys = System::new(&format!("conv{mode}"));
-    start_robot_and_camera(&mut sys, 50.0);
+    // Step mode with the camera triggered by the robot settling; stream mode at the frame rate.
+    start(
+        &mut sys,
+        50.0,
+        if mode == "step" { "settled" } else { "rate" },
+    );
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", mode);
     if mode == "stream" {
@@ -98,7 +106,7 @@ fn stream_mode_converges() {
 fn camera_killed_holds_then_restart_resumes_and_converges() {
     let mut sys = System::new("camkill");
     // Slow motions so the run lasts long enough to kill the camera mid-way.
-    let camera_cfg = start_robot_and_camera(&mut sys, 300.0);
+    let camera_cfg = start(&mut sys, 300.0, "rate");
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
     let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
@@ -155,7 +163,7 @@ fn camera_killed_holds_then_restart_resumes_and_converges() {
 #[test]
 fn controller_killed_robot_holds_after_the_command_deadline() {
     let mut sys = System::new("ctlkill");
-    start_robot_and_camera(&mut sys, 60.0);
+    start(&mut sys, 60.0, "rate");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "stream");
     set(&mut ctl, "law", "lambda", 0.05); // slow, so the robot is still servoing when killed
@@ -204,7 +212,7 @@ fn controller_killed_robot_holds_after_the_command_deadline() {
 #[test]
 fn sigterm_sends_a_hold_and_exits_zero() {
     let mut sys = System::new("sigterm");
-    start_robot_and_camera(&mut sys, 60.0);
+    start(&mut sys, 60.0, "rate");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "stream");
     set(&mut ctl, "law", "lambda", 0.05);
