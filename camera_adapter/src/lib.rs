@@ -1,3 +1,5 @@
 //! camera_adapter: the camera side of vservo: frame sources behind [`source::FrameSource`].
+pub mod detector;
+pub mod render;
 pub mod sim_points;
 pub mod source;

@@ -1,0 +1,96 @@
+//! Detector speed on a 1626 × 1238 rendered frame (blur σ 1.5 px, noise σ 5): full-frame
+//! search, tracked detection, the ROI search alone, and OpenCV goodFeaturesToTrack as the
+//! naive baseline; plus the renderer itself.
+
+use camera_adapter::detector::{Detector, DetectorConfig, Hints, SearchMode, Status};
+use camera_adapter::render::{RenderOptions, Renderer, Target};
+use controller::camera::{Distortion, Intrinsics};
+use criterion::{Criterion, criterion_group, criterion_main};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use opencv::core::{Mat, Point2f, Vector, no_array};
+use opencv::imgproc;
+use std::hint::black_box;
+
+fn bench(c: &mut Criterion) {
+    let renderer = Renderer::new(Intrinsics::PAPER, Distortion::PAPER).unwrap();
+    let iso = Isometry3::from_parts(
+        Translation3::new(0.01, 0.0, 0.52),
+        UnitQuaternion::from_euler_angles(8f64.to_radians(), -6f64.to_radians(), 0.03),
+    );
+    let target = Target::rectangle(&iso, 0.3, 0.2, Some(0.03));
+    let opts = RenderOptions {
+        blur_sigma_px: 1.5,
+        noise_sigma: 5.0,
+        seed: 1,
+        ..Default::default()
+    };
+    let frame = renderer.render(&target, &opts).unwrap();
+    let mat = frame.image.as_mat().unwrap();
+    let mut det = Detector::new(
+        Intrinsics::PAPER,
+        Distortion::PAPER,
+        DetectorConfig::default(),
+    )
+    .unwrap();
+
+    let first = det.detect(&mat).unwrap();
+    assert_eq!(first.status, Status::Ok);
+    let tracked = Hints {
+        previous: Some(first.corners_px),
+        order_reference: None,
+    };
+    assert_eq!(
+        det.detect_with(&mat, &tracked).unwrap().mode,
+        SearchMode::Track
+    );
+    // A previous position 40 px off is outside the edge band: the ROI search runs.
+    let moved = first
+        .corners_px
+        .map(|p| p + nalgebra::Vector2::new(40.0, 25.0));
+    let roi = Hints {
+        previous: Some(moved),
+        order_reference: None,
+    };
+    assert_eq!(det.detect_with(&mat, &roi).unwrap().mode, SearchMode::Roi);
+
+    let mut g = c.benchmark_group("detect_1626x1238");
+    g.bench_function("full_frame", |b| {
+        b.iter(|| black_box(det.detect(&mat).unwrap()))
+    });
+    g.bench_function("tracked_edge_band", |b| {
+        b.iter(|| black_box(det.detect_with(&mat, &tracked).unwrap()))
+    });
+    g.bench_function("roi_search", |b| {
+        b.iter(|| black_box(det.detect_with(&mat, &roi).unwrap()))
+    });
+    let mut corners: Vector<Point2f> = Vector::new();
+    g.bench_function("good_features_to_track_baseline", |b| {
+        b.iter(|| {
+            imgproc::good_features_to_track(
+                &mat,
+                &mut corners,
+                4,
+                0.01,
+                10.0,
+                &no_array(),
+                3,
+                false,
+                0.04,
+            )
+            .unwrap();
+            black_box(corners.len())
+        })
+    });
+    g.finish();
+
+    let mut r = c.benchmark_group("render_1626x1238");
+    r.sample_size(10);
+    r.bench_function("blur_noise", |b| {
+        b.iter(|| black_box(renderer.render(&target, &opts).unwrap()))
+    });
+    r.finish();
+    let _ = Mat::default();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
