@@ -207,6 +207,20 @@ fn controller_killed_robot_holds_after_the_command_deadline() {
         distance(p0, obs.robot_position().unwrap()) < 1e-9,
         "the robot kept moving"
     );
+
+    // A new controller can take over the command stream the dead one held (iceoryx2 cleans
+    // up the dead node), and the robot accepts its new session's commands.
+    let old_session = obs.controller.unwrap().session_ns;
+    sys.spawn("controller3", "vs-controller", &ctl, &[]);
+    assert!(
+        obs.wait_for(Duration::from_secs(10), |o| {
+            o.controller
+                .is_some_and(|c| c.session_ns != old_session && c.step >= 1)
+                && o.robot.is_some_and(|r| r.command_session_ns != old_session)
+        }),
+        "a restarted controller did not take over\n{}",
+        sys.logs()
+    );
 }
 
 #[test]
