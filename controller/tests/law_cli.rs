@@ -89,9 +89,9 @@ fn matches_the_library() {
         .per_unit_gain
         .scaled(0.5);
     let t = v["translation_m"].as_array().unwrap();
-    for k in 0..3 {
+    for (got, want) in t.iter().zip(u.translation.iter()) {
         // serde_json parses to within one ulp (no float_roundtrip feature).
-        assert!((t[k].as_f64().unwrap() - u.translation[k]).abs() <= 1e-15);
+        assert!((got.as_f64().unwrap() - want).abs() <= 1e-15);
     }
 }
 

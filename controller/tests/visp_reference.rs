@@ -62,15 +62,13 @@ fn traditional_law_equals_visp_vpservo() {
             got.rotation.y,
             got.rotation.z,
         ];
-        for k in 0..6 {
-            let diff = (g[k] - c.v[k]).abs();
+        for (k, (got, visp)) in g.iter().zip(&c.v).enumerate() {
+            let diff = (got - visp).abs();
             worst = worst.max(diff);
             assert!(
                 diff < 1e-9,
-                "case {i} ({:?}) component {k}: {} vs ViSP {}",
+                "case {i} ({:?}) component {k}: {got} vs ViSP {visp}",
                 c.interaction_choice,
-                g[k],
-                c.v[k]
             );
         }
         // The error vector and the interaction matrix agree too.
@@ -86,9 +84,9 @@ fn traditional_law_equals_visp_vpservo() {
             }
         };
         for (r, row) in c.interaction.iter().enumerate() {
-            for k in 0..6 {
+            for (k, v) in row.iter().enumerate() {
                 assert!(
-                    (l.matrix()[(r, k)] - row[k]).abs() < 1e-12,
+                    (l.matrix()[(r, k)] - v).abs() < 1e-12,
                     "case {i} L[{r},{k}]"
                 );
             }
