@@ -112,7 +112,8 @@ pub struct LawSection {
 impl Default for LawSection {
     fn default() -> Self {
         Self {
-            kind: LawKind::RotationalCompensation,
+            // The study's recommendation (docs/STUDY.md); the paper's law is one key away.
+            kind: LawKind::Traditional,
             translation_term: TranslationTerm::Full,
             interaction: InteractionChoice::Current,
             lambda: controller::servo::PAPER_LAMBDA,
