@@ -1,9 +1,22 @@
 //! `vs-robot run --config robot.toml`: the robot daemon. Receives PoseCommands, checks them
 //! against its own limits, deadline and sequence, converts each camera increment into an
-//! end-effector motion with the hand-eye matrix (eq 16), drives the robot, and publishes
-//! RobotState at a fixed rate and on every change.
+//! end-effector motion with the hand-eye matrix (eq 16), drives the robot (`driver = "sim"` or
+//! `"hses"`), and publishes RobotState at a fixed rate and on every change.
 //!
-//! Exit codes: 0 on SIGINT/SIGTERM, 1 on a runtime failure, 2 on a bad configuration.
+//! `vs-robot jog --config robot.toml [--driver hses|sim] [--address HOST:PORT]
+//! --camera-increment TX_MM TY_MM TZ_MM RX_DEG RY_DEG RZ_DEG`: one small camera move for
+//! commissioning (`robot_adapter::jog`), checked against `[limits]` before the driver exists.
+//!
+//! Exit codes: 0 on SIGINT/SIGTERM (jog: moved and settled), 1 on a runtime failure, 2 on a bad
+//! configuration (jog: also an increment beyond the limits; nothing was sent).
+//!
+//! The loop is single-threaded and the driver calls block: with `hses` a `read_state` is two
+//! UDP round trips (up to `timeout_ms × (1 + read_retries)` each when replies are lost), a hold
+//! waits until the robot has stopped (up to `settle_timeout_ms`). No RobotState is published
+//! while a call blocks; commands arriving meanwhile queue (8 deep) and are checked against their
+//! deadlines when the call returns. A move that would preempt a running motion stops it first
+//! (`hold`) and is then re-checked against its deadline on a fresh clock, so a blocking stop
+//! never lets a stale command start.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -18,7 +31,9 @@ use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
 use ipc_types::{Header, MotionState, PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use robot_adapter::driver::{Accepted, CommandGate, RobotDriver, StepLimits};
+use robot_adapter::driver::{Accepted, CommandGate, DriverError, RobotDriver, StepLimits};
+use robot_adapter::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
+use robot_adapter::jog::{self, JogReport, check_camera_increment, parse_camera_increment_mm_deg};
 use robot_adapter::sim::{SimConfig, SimDriver};
 use serde::Deserialize;
 use tracing::{error, info, warn};
@@ -38,12 +53,34 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Move the camera once by a small increment (commissioning): exactly one driver command,
+    /// refused (exit 2, nothing sent) beyond the `[limits]` of the configuration.
+    Jog {
+        /// The robot's TOML configuration (`[limits]`, `[hand_eye]`, the driver's section).
+        #[arg(long)]
+        config: PathBuf,
+        /// Overrides the configuration's `driver`.
+        #[arg(long, value_parser = ["sim", "hses"])]
+        driver: Option<String>,
+        /// Overrides `hses.address` (HOST:PORT of the controller); hses only.
+        #[arg(long, value_name = "HOST:PORT")]
+        address: Option<String>,
+        /// Camera-frame increment: translation in mm, rotation vector in degrees.
+        #[arg(
+            long,
+            num_args = 6,
+            required = true,
+            allow_negative_numbers = true,
+            value_names = ["TX_MM", "TY_MM", "TZ_MM", "RX_DEG", "RY_DEG", "RZ_DEG"]
+        )]
+        camera_increment: Vec<f64>,
+    },
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RobotConfig {
-    /// `sim` (the HSES driver is wired in by its own work).
+    /// `sim` or `hses`.
     driver: String,
     #[serde(default)]
     ipc: IpcSection,
@@ -55,9 +92,8 @@ struct RobotConfig {
     state: StateSection,
     #[serde(default)]
     sim: SimSection,
-    /// Settings of the HSES driver, read by that driver (accepted here so a file can carry them).
+    /// Settings of the HSES driver (`HsesDriverConfig::from_table`), used with `driver = "hses"`.
     #[serde(default)]
-    #[allow(dead_code)]
     hses: Option<toml::Table>,
 }
 
@@ -145,18 +181,63 @@ struct Settings {
     limits: StepLimits,
     hand_eye: HandEye,
     state_period: Duration,
-    sim: SimConfig,
+    driver: DriverSettings,
 }
 
-fn validate(path: &Path, c: &RobotConfig) -> Result<Settings, ConfigError> {
+/// The validated settings of the configured driver.
+#[derive(Debug, Clone)]
+enum DriverSettings {
+    Sim(SimConfig),
+    Hses(HsesDriverConfig),
+}
+
+/// The `[hses]` table (with `address` replaced by the `--address` override, if any), parsed and
+/// validated by the driver's own rules; errors name `hses.<key>` and the allowed range.
+fn hses_settings(
+    check: &Check,
+    table: Option<&toml::Table>,
+    address: Option<&str>,
+) -> Result<HsesDriverConfig, ConfigError> {
+    let mut t = table.cloned().unwrap_or_default();
+    if let Some(a) = address {
+        t.insert("address".into(), toml::Value::String(a.into()));
+    }
+    if !t.contains_key("address") {
+        return Err(check.invalid(
+            "hses.address",
+            &"(missing)",
+            "\"HOST:PORT\" of the controller (required with driver = \"hses\"; port 10040)",
+        ));
+    }
+    HsesDriverConfig::from_table(&t).map_err(|e| match e {
+        HsesConfigError::Invalid {
+            key,
+            value,
+            allowed,
+        } => check.invalid(&format!("hses.{key}"), &value, &allowed),
+        HsesConfigError::Parse(reason) => check.invalid(
+            "hses",
+            &reason,
+            "the keys address, timeout_ms, read_retries, translation_speed_mm_s, \
+             rotation_speed_deg_s, settle_timeout_ms, poll_interval_ms (docs/HSES.md)",
+        ),
+    })
+}
+
+/// Validates `c`; `address` is the `--address` override of `hses.address` (jog only).
+fn validate(path: &Path, c: &RobotConfig, address: Option<&str>) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
-    if c.driver != "sim" {
-        let allowed = if c.driver == "hses" {
-            "\"sim\" (the hses driver is not wired into this build yet)"
-        } else {
-            "\"sim\""
-        };
-        return Err(check.invalid("driver", &format!("{:?}", c.driver), allowed));
+    if c.driver != "sim" && c.driver != "hses" {
+        return Err(check.invalid("driver", &format!("{:?}", c.driver), "\"sim\", \"hses\""));
+    }
+    if let Some(a) = address
+        && c.driver != "hses"
+    {
+        return Err(check.invalid(
+            "--address",
+            &format!("{a:?}"),
+            "only with driver = \"hses\" (or --driver hses)",
+        ));
     }
     let ipc = c.ipc.settings(&check)?;
     let limits = StepLimits {
@@ -212,25 +293,48 @@ fn validate(path: &Path, c: &RobotConfig) -> Result<Settings, ConfigError> {
         Translation3::from(Vector3::from(s.initial_translation_mm.map(|v| v * 1e-3))),
         UnitQuaternion::from_euler_angles(r, p, y),
     );
-    Ok(Settings {
-        ipc,
-        limits,
-        hand_eye,
-        state_period: Duration::from_secs_f64(1.0 / rate),
-        sim: SimConfig {
+    let driver = if c.driver == "hses" {
+        DriverSettings::Hses(hses_settings(&check, c.hses.as_ref(), address)?)
+    } else {
+        DriverSettings::Sim(SimConfig {
             initial_pose,
             motion_time_ns: (motion_ms * 1e6) as u64,
             noise_translation_m: nt * 1e-3,
             noise_rotation_rad: nr.to_radians(),
             seed: s.seed,
-        },
+        })
+    };
+    Ok(Settings {
+        ipc,
+        limits,
+        hand_eye,
+        state_period: Duration::from_secs_f64(1.0 / rate),
+        driver,
+    })
+}
+
+/// The configured driver, not yet configured or activated (nothing is sent here).
+fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
+    Ok(match d {
+        DriverSettings::Sim(c) => Box::new(SimDriver::new(*c)),
+        DriverSettings::Hses(c) => {
+            Box::new(HsesDriver::new(c.clone()).context("the [hses] settings")?)
+        }
     })
 }
 
 fn main() -> ExitCode {
     init_logging();
-    let Command::Run { config } = Cli::parse().command;
-    let settings = match load::<RobotConfig>(&config).and_then(|c| validate(&config, &c)) {
+    let config = match Cli::parse().command {
+        Command::Run { config } => config,
+        Command::Jog {
+            config,
+            driver,
+            address,
+            camera_increment,
+        } => return jog_main(&config, driver, address.as_deref(), &camera_increment),
+    };
+    let settings = match load::<RobotConfig>(&config).and_then(|c| validate(&config, &c, None)) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("vs-robot: configuration error: {e}");
@@ -244,6 +348,96 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// `vs-robot jog`: limits first (exit 2, nothing sent), then the driver, one command, report.
+fn jog_main(
+    config: &Path,
+    driver: Option<String>,
+    address: Option<&str>,
+    increment: &[f64],
+) -> ExitCode {
+    let settings = load::<RobotConfig>(config).and_then(|mut c| {
+        if let Some(d) = driver {
+            c.driver = d;
+        }
+        validate(config, &c, address)
+    });
+    let settings = match settings {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("vs-robot: configuration error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let Ok(values) = <[f64; 6]>::try_from(increment) else {
+        eprintln!(
+            "vs-robot jog: --camera-increment takes 6 values (TX TY TZ mm, RX RY RZ deg), got {}",
+            increment.len()
+        );
+        return ExitCode::from(2);
+    };
+    let inc = parse_camera_increment_mm_deg(values);
+    // Before the driver even exists: nothing can be sent for a refused increment.
+    if let Err(e) = check_camera_increment(&inc, &settings.limits) {
+        eprintln!("vs-robot jog: {e}");
+        return ExitCode::from(2);
+    }
+    let mut driver = match make_driver(&settings.driver) {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("vs-robot: configuration error: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    match jog::jog(driver.as_mut(), &settings.hand_eye, &inc, &settings.limits) {
+        Ok(report) => {
+            print_jog_report(&report);
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("vs-robot jog: {e}");
+            ExitCode::from(if e.is_input_error() { 2 } else { 1 })
+        }
+    }
+}
+
+/// `translation [x, y, z] mm, rpy [r, p, y] deg` (R = Rz(yaw)·Ry(pitch)·Rx(roll)).
+fn fmt_pose(p: &Isometry3<f64>) -> String {
+    let t = p.translation.vector * 1e3;
+    let (r, pi, y) = p.rotation.euler_angles();
+    format!(
+        "translation [{:.3}, {:.3}, {:.3}] mm, rpy [{:.4}, {:.4}, {:.4}] deg",
+        t.x,
+        t.y,
+        t.z,
+        r.to_degrees(),
+        pi.to_degrees(),
+        y.to_degrees()
+    )
+}
+
+fn print_jog_report(r: &JogReport) {
+    let t = r.camera_increment.translation * 1e3;
+    let w = r.camera_increment.rotation.map(f64::to_degrees);
+    println!("driver: {}", r.driver);
+    println!(
+        "camera increment: [{:.3}, {:.3}, {:.3}] mm, rotation vector [{:.4}, {:.4}, {:.4}] deg",
+        t.x, t.y, t.z, w.x, w.y, w.z
+    );
+    println!(
+        "end-effector motion (eq 16): {}",
+        fmt_pose(&r.end_effector_motion)
+    );
+    println!("start pose:    {}", fmt_pose(&r.start_pose));
+    println!("end pose:      {}", fmt_pose(&r.end_pose));
+    println!("expected pose: {}", fmt_pose(&r.expected_end_pose));
+    println!(
+        "end - expected: {:.4} mm, {:.5} deg; motion time {:.3} s",
+        r.translation_error_m * 1e3,
+        r.rotation_error_rad.to_degrees(),
+        r.motion_time.as_secs_f64()
+    );
 }
 
 fn init_logging() {
@@ -309,9 +503,8 @@ fn run(s: &Settings) -> Result<()> {
     let node = ipc::open_node("vs-robot", &s.ipc)?;
     let commands = Receiver::<PoseCommand>::open(&node, services::COMMAND)?;
     let sender = Sender::<RobotState>::open(&node, services::ROBOT_STATE)?;
-    // The loop only sees the trait: another driver (hses) is one more arm where `driver` is
-    // validated.
-    let mut driver: Box<dyn RobotDriver> = Box::new(SimDriver::new(s.sim));
+    // The loop only sees the trait.
+    let mut driver = make_driver(&s.driver)?;
     driver.configure().context("configuring the driver")?;
     driver.activate().context("activating the driver")?;
     info!(driver = driver.name(), "robot active");
@@ -338,6 +531,8 @@ fn run(s: &Settings) -> Result<()> {
 
     let st = driver.read_state(monotonic_ns())?;
     let mut last_pose = st.pose;
+    // Motion state of the last successful read (a move preempting a motion stops it first).
+    let mut last_read_motion = st.motion;
     out.publish(&st.pose, st.motion, st.settled_ns, &gate)?;
 
     loop {
@@ -372,15 +567,24 @@ fn run(s: &Settings) -> Result<()> {
             // Within one wake-up only the newest accepted command is executed.
             if let Some((accepted, deadline_ns)) = newest {
                 changed = true;
-                out.executed = out.executed.saturating_add(1);
                 let r = match accepted {
                     Accepted::Hold => {
                         watchdog_deadline = None;
+                        out.executed = out.executed.saturating_add(1);
                         driver.hold(now)
                     }
                     Accepted::Move(inc) => {
-                        watchdog_deadline = Some(deadline_ns);
-                        driver.command(&s.hand_eye.end_effector_motion(&inc), now)
+                        let motion = s.hand_eye.end_effector_motion(&inc);
+                        move_before_deadline(
+                            driver.as_mut(),
+                            &motion,
+                            deadline_ns,
+                            now,
+                            last_read_motion,
+                            &mut gate,
+                            &mut out,
+                            &mut watchdog_deadline,
+                        )
                     }
                 };
                 if let Err(e) = r {
@@ -399,9 +603,11 @@ fn run(s: &Settings) -> Result<()> {
             }
             changed = true;
         }
-        match driver.read_state(now) {
+        // A fresh clock: the driver calls above may have blocked (hses).
+        match driver.read_state(monotonic_ns()) {
             Ok(st) => {
                 last_pose = st.pose;
+                last_read_motion = st.motion;
                 if changed || tick || out.last_motion != Some(st.motion) {
                     out.publish(&st.pose, st.motion, st.settled_ns, &gate)?;
                 }
@@ -421,4 +627,39 @@ fn run(s: &Settings) -> Result<()> {
     }
     driver.deactivate().ok();
     Ok(())
+}
+
+/// Executes an accepted move unless its deadline has passed by the time it can be sent. A motion
+/// still in progress is stopped first (`hold`: instant for sim, up to `settle_timeout_ms` for
+/// hses), then the deadline is checked again on a fresh clock; a move that became stale while
+/// the robot stopped is counted as a deadline rejection and the robot stays holding.
+#[allow(clippy::too_many_arguments)]
+fn move_before_deadline(
+    driver: &mut dyn RobotDriver,
+    motion: &Isometry3<f64>,
+    deadline_ns: u64,
+    now: u64,
+    last_read_motion: MotionState,
+    gate: &mut CommandGate,
+    out: &mut StateOut,
+    watchdog_deadline: &mut Option<u64>,
+) -> Result<(), DriverError> {
+    let mut t = now;
+    if last_read_motion == MotionState::Moving {
+        *watchdog_deadline = None;
+        driver.hold(now)?;
+        t = monotonic_ns();
+    }
+    if t > deadline_ns {
+        *watchdog_deadline = None;
+        gate.counts.deadline = gate.counts.deadline.saturating_add(1);
+        warn!(
+            late_ms = (t - deadline_ns) as f64 * 1e-6,
+            "command past its deadline once the previous motion had stopped: not executed"
+        );
+        return Ok(());
+    }
+    *watchdog_deadline = Some(deadline_ns);
+    out.executed = out.executed.saturating_add(1);
+    driver.command(motion, t)
 }
