@@ -195,8 +195,9 @@ impl HsesDriverConfig {
 }
 
 fn address_is_well_formed(a: &str) -> bool {
-    if a.parse::<SocketAddr>().is_ok() {
-        return true;
+    if let Ok(s) = a.parse::<SocketAddr>() {
+        // Port 0 would "connect" nowhere: the controller listens on a real port.
+        return s.port() != 0;
     }
     let Some((host, port)) = a.rsplit_once(':') else {
         return false;
