@@ -17,6 +17,15 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Largest number of feature points in a frame (equals `controller::MAX_POINTS`).
 pub const MAX_POINTS: usize = 16;
 
+/// Largest accepted `|x|` or `|y|` of a normalized point: 10 is a half field of view of 84°,
+/// beyond any lens the detector is used with; larger values are hostile or corrupt.
+pub const MAX_ABS_NORMALIZED: f64 = 10.0;
+/// Largest accepted `|u|` or `|v|` of a pixel coordinate (a 1e6-pixel-wide sensor).
+pub const MAX_ABS_PIXEL: f64 = 1.0e6;
+/// Two valid points closer than this (normalized units, ≈ 0.002 px at f = 1900 px) are the
+/// same point twice: the interaction matrix would be rank-deficient.
+pub const MIN_POINT_SEPARATION: f64 = 1.0e-6;
+
 /// The start of every message.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
@@ -190,7 +199,7 @@ pub struct RobotState {
 /// Controller → all: what the controller is doing, after every step and periodically.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("vservo::ControllerStatus.v1")]
+#[type_name("vservo::ControllerStatus.v2")]
 pub struct ControllerStatus {
     pub header: Header,
     pub session_ns: u64,
@@ -233,6 +242,10 @@ pub struct ControllerStatus {
     pub rejected_sequence: u32,
     pub rejected_stamp: u32,
     pub rejected_malformed: u32,
+    /// Two valid points at (nearly) the same image position.
+    pub rejected_duplicate: u32,
+    /// A coordinate beyond any physical camera (see `MAX_ABS_NORMALIZED`, `MAX_ABS_PIXEL`).
+    pub rejected_out_of_range: u32,
     /// A [`ControllerState`] byte.
     pub state: u8,
     /// A [`ServoMode`] byte.
@@ -248,7 +261,7 @@ const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
 const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
 const _: () = assert!(size_of::<RobotState>() == 128 && align_of::<RobotState>() == 8);
-const _: () = assert!(size_of::<ControllerStatus>() == 192 && align_of::<ControllerStatus>() == 8);
+const _: () = assert!(size_of::<ControllerStatus>() == 200 && align_of::<ControllerStatus>() == 8);
 
 impl FeatureFrame {
     /// The decoded status, `None` for an unknown byte.
@@ -323,7 +336,7 @@ mod tests {
             ]
         };
         for n in names {
-            assert!(n.starts_with("vservo::") && n.ends_with(".v1"), "{n}");
+            assert!(n.starts_with("vservo::") && n.contains(".v"), "{n}");
         }
     }
 

@@ -143,13 +143,18 @@ impl System {
 
     /// Starts `bin run --config <config> <extra…>` as daemon `name`.
     pub fn spawn(&mut self, name: &str, bin: &str, config: &Path, extra: &[&str]) {
+        let mut args: Vec<std::ffi::OsString> = vec!["run".into(), "--config".into()];
+        args.push(config.as_os_str().to_owned());
+        args.extend(extra.iter().map(std::ffi::OsString::from));
+        self.spawn_args(name, bin, &args);
+    }
+
+    /// Starts `bin <args…>` (from the harness's binary directory) as daemon `name`.
+    pub fn spawn_args<S: AsRef<std::ffi::OsStr>>(&mut self, name: &str, bin: &str, args: &[S]) {
         let log = self.dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).expect("creating log");
         let child = Command::new(bin_dir().join(bin))
-            .arg("run")
-            .arg("--config")
-            .arg(config)
-            .args(extra)
+            .args(args)
             .env_remove("VSERVO_IPC_PREFIX")
             .env_remove("VSERVO_IPC_ROOT")
             .env(

@@ -102,6 +102,8 @@ struct Rejected {
     sequence: u32,
     stamp: u32,
     malformed: u32,
+    duplicate: u32,
+    out_of_range: u32,
 }
 
 fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
@@ -141,6 +143,8 @@ fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
             sequence: st.rejected_sequence,
             stamp: st.rejected_stamp,
             malformed: st.rejected_malformed,
+            duplicate: st.rejected_duplicate,
+            out_of_range: st.rejected_out_of_range,
         },
     };
     let json = serde_json::to_string_pretty(&summary)?;

@@ -10,6 +10,7 @@
 
 use controller::depth::DepthEstimator;
 use controller::{Depths, Features, Increment, LawInput, Servo, ServoError};
+use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MIN_POINT_SEPARATION};
 use ipc_types::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, PoseCommand,
     RobotState, ServoMode,
@@ -384,6 +385,36 @@ impl Machine {
                 valid = n_valid,
                 needed = n,
                 "frame rejected: too few points"
+            );
+            return;
+        }
+        // Finite but physically impossible: a corrupt or hostile frame, not a detection.
+        if let Some(i) = (0..n).find(|&i| {
+            let [u, v] = f.pixels[i];
+            xy[i].x.abs() > MAX_ABS_NORMALIZED
+                || xy[i].y.abs() > MAX_ABS_NORMALIZED
+                || u.abs() > MAX_ABS_PIXEL
+                || v.abs() > MAX_ABS_PIXEL
+        }) {
+            st.rejected_out_of_range = st.rejected_out_of_range.saturating_add(1);
+            warn!(
+                seq = f.header.seq,
+                point = i,
+                "frame rejected: coordinate out of range"
+            );
+            return;
+        }
+        // The same point twice makes the interaction matrix rank-deficient.
+        if let Some((i, j)) = (0..n)
+            .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+            .find(|&(i, j)| (xy[i] - xy[j]).amax() < MIN_POINT_SEPARATION)
+        {
+            st.rejected_duplicate = st.rejected_duplicate.saturating_add(1);
+            warn!(
+                seq = f.header.seq,
+                first = i,
+                second = j,
+                "frame rejected: duplicated point"
             );
             return;
         }
@@ -782,17 +813,31 @@ mod tests {
         let mut old_session = frame(10, 700, 0);
         old_session.session_ns = 1;
         m.on_frame(&old_session, 700);
+        let mut huge = frame(11, 800, 0);
+        huge.normalized[1][1] = 1e300;
+        m.on_frame(&huge, 800);
+        let mut huge_px = frame(12, 900, 0);
+        huge_px.pixels[0][0] = -1e12;
+        m.on_frame(&huge_px, 900);
+        let mut dup = frame(13, 1000, 0);
+        dup.normalized[3] = dup.normalized[0];
+        m.on_frame(&dup, 1000);
+        let mut too_many = frame(14, 1100, 0);
+        too_many.point_count = 17;
+        m.on_frame(&too_many, 1100);
         let s = m.status_snapshot();
+        assert_eq!(s.rejected_out_of_range, 2);
+        assert_eq!(s.rejected_duplicate, 1);
         assert_eq!(s.rejected_sequence, 3);
         assert_eq!(s.rejected_stamp, 1);
         assert_eq!(s.rejected_non_finite, 1);
         assert_eq!(s.rejected_too_few_points, 1);
-        assert_eq!(s.rejected_malformed, 1);
-        assert_eq!(m.counts.features, 8);
+        assert_eq!(s.rejected_malformed, 2);
+        assert_eq!(m.counts.features, 12);
         // A restarted camera (newer session) may start its numbering again.
-        let mut restarted = frame(1, 800, 0);
+        let mut restarted = frame(1, 1200, 0);
         restarted.session_ns = 9;
-        m.on_frame(&restarted, 800);
+        m.on_frame(&restarted, 1200);
         assert_eq!(m.status_snapshot().rejected_sequence, 3);
         assert!(m.latest.is_some_and(|f| f.frame_seq == 1));
     }
