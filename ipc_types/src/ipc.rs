@@ -120,7 +120,8 @@ impl IpcSettings {
     }
 }
 
-/// Creates this daemon's node. The node registers SIGINT/SIGTERM handlers: a WaitSet created
+/// Creates this daemon's node, after removing the stale resources of dead nodes of the same
+/// system (see [`create_node`]). The node registers SIGINT/SIGTERM handlers: a WaitSet created
 /// afterwards returns `TerminationRequest` instead of the process dying mid-step.
 pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
     create_node(
@@ -146,7 +147,7 @@ fn create_node(
         value: name.to_owned(),
         reason: format!("{e:?}"),
     })?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&node_name)
         .config(&config)
         .signal_handling_mode(mode)
@@ -154,7 +155,22 @@ fn create_node(
         .map_err(|e| IpcError::Node {
             name: name.to_owned(),
             reason: format!("{e:?}"),
-        })
+        })?;
+    // A daemon restarted after a crash (SIGKILL, power loss of the process) finds its old node
+    // dead: remove its stale resources and its ports (a dead robot's RobotState publisher would
+    // otherwise occupy the single publisher slot) before this node opens any service. iceoryx2
+    // also does this on node creation by default; doing it explicitly makes it independent of
+    // the config and visible in the log.
+    let cleanup = node.try_cleanup_dead_nodes();
+    if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
+        tracing::info!(
+            node = name,
+            cleaned = cleanup.cleanups,
+            failed = cleanup.failed_cleanups,
+            "removed the resources of dead iceoryx2 nodes"
+        );
+    }
+    Ok(node)
 }
 
 /// Creates a WaitSet that reports SIGINT/SIGTERM as a termination request.

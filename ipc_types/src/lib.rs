@@ -4,6 +4,7 @@
 pub mod config;
 pub mod ipc;
 pub mod msg;
+pub mod notify;
 pub mod services;
 
 /// Re-exported so the daemons use exactly the iceoryx2 this crate was built with.

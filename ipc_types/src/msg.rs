@@ -166,7 +166,7 @@ pub struct PoseCommand {
 /// Robot → all: the robot's state.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("vservo::RobotState.v1")]
+#[type_name("vservo::RobotState.v2")]
 pub struct RobotState {
     pub header: Header,
     /// The robot daemon's start stamp.
@@ -191,6 +191,11 @@ pub struct RobotState {
     pub rejected_limit: u32,
     /// Rejected: non-finite values or refused by the driver.
     pub rejected_invalid: u32,
+    /// Audit, must stay 0: moves handed to the driver after their deadline had passed
+    /// (checked on a fresh clock right before the driver call, independently of the gate).
+    pub executed_late: u32,
+    /// Audit, must stay 0: moves handed to the driver beyond the robot's per-step limits.
+    pub executed_over_limit: u32,
     /// A [`MotionState`] byte.
     pub motion_state: u8,
     pub _pad: [u8; 3],
@@ -260,7 +265,7 @@ pub struct ControllerStatus {
 const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
 const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
-const _: () = assert!(size_of::<RobotState>() == 128 && align_of::<RobotState>() == 8);
+const _: () = assert!(size_of::<RobotState>() == 136 && align_of::<RobotState>() == 8);
 const _: () = assert!(size_of::<ControllerStatus>() == 200 && align_of::<ControllerStatus>() == 8);
 
 impl FeatureFrame {

@@ -2,6 +2,7 @@
 //! robot's own command checks; [`sim`] is a simulated robot; `hses` talks to a Yaskawa
 //! controller over UDP.
 
+pub mod audit;
 pub mod driver;
 pub mod hses;
 pub mod jog;

@@ -181,7 +181,8 @@ impl System {
             .unwrap_or_else(|| panic!("no daemon {name}"))
     }
 
-    fn signal(&mut self, name: &str, sig: i32) {
+    /// Sends `sig` to daemon `name` (e.g. SIGSTOP / SIGCONT).
+    pub fn signal(&mut self, name: &str, sig: i32) {
         let pid = self.daemon(name).child.id();
         // SAFETY: kill(2) on our own child's pid.
         let pid = i32::try_from(pid).expect("pid fits i32");
@@ -214,6 +215,75 @@ impl System {
             }
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+
+    /// [`System::spawn`] with extra environment variables (e.g. `NOTIFY_SOCKET`).
+    pub fn spawn_env(
+        &mut self,
+        name: &str,
+        bin: &str,
+        config: &Path,
+        extra: &[&str],
+        env: &[(&str, String)],
+    ) {
+        let log = self.dir.join(format!("{name}.log"));
+        let file = std::fs::File::create(&log).expect("creating log");
+        let child = Command::new(bin_dir().join(bin))
+            .arg("run")
+            .arg("--config")
+            .arg(config)
+            .args(extra)
+            .env_remove("VSERVO_IPC_PREFIX")
+            .env_remove("VSERVO_IPC_ROOT")
+            .env(
+                "RUST_LOG",
+                std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(file)
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {bin}: {e}"));
+        self.daemons.push(Daemon {
+            name: name.to_owned(),
+            child,
+            log,
+        });
+    }
+
+    /// The system's iceoryx2 root directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The iceoryx2 files this system has left: every file (not directory) below its root path
+    /// and every `/dev/shm` entry with its prefix. Empty once every node was dropped cleanly.
+    pub fn ipc_leftovers(&self) -> Vec<String> {
+        fn walk(dir: &Path, out: &mut Vec<String>) {
+            let Ok(entries) = std::fs::read_dir(dir) else {
+                return;
+            };
+            for e in entries.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    walk(&p, out);
+                } else {
+                    out.push(p.display().to_string());
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk(&self.root, &mut out);
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
+                    out.push(e.path().display().to_string());
+                }
+            }
+        }
+        out.sort();
+        out
     }
 
     /// Every daemon's log, for failure messages.

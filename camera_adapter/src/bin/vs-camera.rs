@@ -19,6 +19,7 @@ use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::{FeatureFrame, Header, MAX_POINTS, RobotState, services};
 use nalgebra::Point3;
 use serde::Deserialize;
@@ -260,6 +261,8 @@ struct FrameOut {
     session_ns: u64,
     seq: u64,
     last_ns: u64,
+    /// The last capture failed (a source error, not "no robot state yet"): no watchdog ping.
+    failing: bool,
 }
 
 impl FrameOut {
@@ -276,11 +279,15 @@ impl FrameOut {
                     stamp_ns: frame.publish_ns,
                 };
                 self.last_ns = now;
+                self.failing = false;
                 self.sender.send(&frame)?;
             }
             // Expected until the robot is up; not worth a log line per frame.
             Err(SourceError::NoRobotState) => {}
-            Err(e) => warn!("no frame: {e}"),
+            Err(e) => {
+                self.failing = true;
+                warn!("no frame: {e}");
+            }
         }
         Ok(())
     }
@@ -297,6 +304,7 @@ fn run(s: &Settings) -> Result<()> {
         session_ns: monotonic_ns(),
         seq: 0,
         last_ns: 0,
+        failing: false,
     };
 
     let ws = ipc::waitset()?;
@@ -311,6 +319,10 @@ fn run(s: &Settings) -> Result<()> {
     let tick_guard = ws
         .attach_interval(tick_period)
         .map_err(|e| anyhow!("attaching the frame interval: {e:?}"))?;
+
+    // systemd: services open, loop about to start.
+    let mut sd = SdNotify::from_env();
+    sd.ready("Waiting for the robot state", monotonic_ns());
 
     let mut latest: Option<RobotState> = None;
     // (controller session, command seq) the last settled-trigger frame was taken for.
@@ -355,7 +367,16 @@ fn run(s: &Settings) -> Result<()> {
                 }
             }
         }
+        // The watchdog is pinged from this loop only, and not while the source fails.
+        sd.tick(monotonic_ns(), !out.failing, |b| {
+            if latest.is_none() {
+                b.push_str("Waiting for the robot state");
+            } else {
+                write_status(b, format_args!("Publishing, frame {}", out.seq));
+            }
+        });
     }
+    sd.stopping("Stopping");
     info!(frames = out.seq, "termination requested");
     Ok(())
 }

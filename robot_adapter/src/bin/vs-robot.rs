@@ -25,12 +25,15 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use clap::{Parser, Subcommand};
 use controller::handeye::{HandEye, HandEyeError};
+use controller::pose::Increment;
 use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::{Header, MotionState, PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use robot_adapter::audit::ExecutionAudit;
 use robot_adapter::driver::{Accepted, CommandGate, DriverError, RobotDriver, StepLimits};
 use robot_adapter::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
 use robot_adapter::jog::{self, JogReport, check_camera_increment, parse_camera_increment_mm_deg};
@@ -456,6 +459,8 @@ struct StateOut {
     session_ns: u64,
     seq: u64,
     executed: u32,
+    /// Moves that should never have reached the driver (must stay 0).
+    audit: ExecutionAudit,
     last_motion: Option<MotionState>,
 }
 
@@ -487,6 +492,8 @@ impl StateOut {
             rejected_sequence: c.sequence,
             rejected_limit: c.limit,
             rejected_invalid: c.invalid,
+            executed_late: self.audit.late,
+            executed_over_limit: self.audit.over_limit,
             motion_state: motion.as_u8(),
             _pad: [0; 3],
         };
@@ -515,6 +522,7 @@ fn run(s: &Settings) -> Result<()> {
         session_ns: monotonic_ns(),
         seq: 0,
         executed: 0,
+        audit: ExecutionAudit::default(),
         last_motion: None,
     };
     // Deadline of the newest accepted motion: when it passes without a newer command the robot
@@ -534,6 +542,9 @@ fn run(s: &Settings) -> Result<()> {
     // Motion state of the last successful read (a move preempting a motion stops it first).
     let mut last_read_motion = st.motion;
     out.publish(&st.pose, st.motion, st.settled_ns, &gate)?;
+    // systemd: services open, driver active.
+    let mut sd = SdNotify::from_env();
+    sd.ready(&format!("{}, driver {}", st.motion.name(), driver.name()), monotonic_ns());
 
     loop {
         let (mut got_cmd, mut tick) = (false, false);
@@ -577,6 +588,7 @@ fn run(s: &Settings) -> Result<()> {
                         let motion = s.hand_eye.end_effector_motion(&inc);
                         move_before_deadline(
                             driver.as_mut(),
+                            (&inc, &s.limits),
                             &motion,
                             deadline_ns,
                             now,
@@ -604,8 +616,10 @@ fn run(s: &Settings) -> Result<()> {
             changed = true;
         }
         // A fresh clock: the driver calls above may have blocked (hses).
+        let healthy;
         match driver.read_state(monotonic_ns()) {
             Ok(st) => {
+                healthy = st.motion != MotionState::Fault;
                 last_pose = st.pose;
                 last_read_motion = st.motion;
                 if changed || tick || out.last_motion != Some(st.motion) {
@@ -613,11 +627,24 @@ fn run(s: &Settings) -> Result<()> {
                 }
             }
             Err(e) => {
+                healthy = false;
                 error!("reading the robot state failed: {e}");
                 out.publish(&last_pose, MotionState::Fault, 0, &gate)?;
             }
         }
+        // The watchdog is pinged from this loop only, and not while the driver faults.
+        sd.tick(now, healthy, |b| {
+            let c = gate.counts;
+            let rejected = c.deadline + c.sequence + c.limit + c.invalid;
+            let motion = out.last_motion.map_or("Unknown", MotionState::name);
+            let executed = out.executed;
+            write_status(
+                b,
+                format_args!("{motion}, executed {executed}, rejected {rejected}"),
+            );
+        });
     }
+    sd.stopping("Stopping: holding and deactivating the driver");
     info!("termination requested: holding and deactivating");
     let now = monotonic_ns();
     driver.hold(now).ok();
@@ -636,6 +663,7 @@ fn run(s: &Settings) -> Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn move_before_deadline(
     driver: &mut dyn RobotDriver,
+    (inc, limits): (&Increment, &StepLimits),
     motion: &Isometry3<f64>,
     deadline_ns: u64,
     now: u64,
@@ -644,12 +672,13 @@ fn move_before_deadline(
     out: &mut StateOut,
     watchdog_deadline: &mut Option<u64>,
 ) -> Result<(), DriverError> {
-    let mut t = now;
     if last_read_motion == MotionState::Moving {
         *watchdog_deadline = None;
         driver.hold(now)?;
-        t = monotonic_ns();
     }
+    // Always a fresh clock: the process may have been stopped (SIGSTOP, scheduling) anywhere
+    // between the wake-up stamp `now` and this point.
+    let t = monotonic_ns();
     if t > deadline_ns {
         *watchdog_deadline = None;
         gate.counts.deadline = gate.counts.deadline.saturating_add(1);
@@ -661,5 +690,6 @@ fn move_before_deadline(
     }
     *watchdog_deadline = Some(deadline_ns);
     out.executed = out.executed.saturating_add(1);
+    out.audit.record(inc, limits, deadline_ns, t);
     driver.command(motion, t)
 }

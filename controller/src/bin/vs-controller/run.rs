@@ -20,6 +20,7 @@ use ipc_types::config::load;
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::services;
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
 use serde::Serialize;
@@ -183,6 +184,10 @@ fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
         .attach_interval(Duration::from_nanos(tick_ns))
         .map_err(|e| anyhow!("attaching the status interval: {e:?}"))?;
 
+    // systemd: services open, loop about to start.
+    let mut sd = SdNotify::from_env();
+    sd.ready("Idle, waiting for features and the robot", monotonic_ns());
+
     let mut status_seq = 0u64;
     let mut last_status_ns = 0u64;
     let mut terminated = false;
@@ -224,10 +229,28 @@ fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
             last_status_ns = now;
             status_out.send(&m.status(status_seq, now))?;
         }
+        // The watchdog is pinged from this loop only, and not once the machine has faulted.
+        sd.tick(now, m.state() != ControllerState::Fault, |b| {
+            let st = m.status_snapshot();
+            write_status(
+                b,
+                format_args!(
+                    "{} step {}, error {:.3}",
+                    m.state().name(),
+                    st.step,
+                    st.feature_error
+                ),
+            );
+        });
         if m.should_exit() {
             break;
         }
     }
+    sd.stopping(if terminated {
+        "Stopping: holding the robot"
+    } else {
+        "Stopping: done"
+    });
     if terminated {
         info!("termination requested: holding");
         m.hold(monotonic_ns(), ControllerState::Holding);
