@@ -124,16 +124,107 @@ impl IpcSettings {
 /// system (see [`create_node`]). The node registers SIGINT/SIGTERM handlers: a WaitSet created
 /// afterwards returns `TerminationRequest` instead of the process dying mid-step.
 pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
-    create_node(
+    owner_only_before(settings);
+    let node = create_node(
         name,
         settings,
         SignalHandlingMode::HandleTerminationRequests,
-    )
+    )?;
+    owner_only_after(settings);
+    Ok(node)
 }
 
 /// Creates a node that leaves the process's signal handling alone (tools, tests).
 pub fn open_node_passive(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
-    create_node(name, settings, SignalHandlingMode::Disabled)
+    owner_only_before(settings);
+    let node = create_node(name, settings, SignalHandlingMode::Disabled)?;
+    owner_only_after(settings);
+    Ok(node)
+}
+
+/// Access control, before any iceoryx2 resource exists: every file and shared-memory object
+/// this process creates from now on is owner-only (umask 0o077; iceoryx2 0.10 already asks for
+/// owner-only modes on its service, node and data files, the umask covers everything else),
+/// and a missing root directory is created `0700`. A root directory that group or others may
+/// write is reported: they could delete or replace the system's files.
+fn owner_only_before(settings: &IpcSettings) {
+    // SAFETY: umask(2) only sets the process's file-mode creation mask; it cannot fail.
+    unsafe { libc::umask(0o077) };
+    let Some(root) = &settings.root_path else {
+        return;
+    };
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+    let path = std::path::Path::new(root);
+    if !path.exists()
+        && let Err(e) = std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(path)
+    {
+        tracing::warn!(root = %root, "cannot create the iceoryx2 root directory: {e}");
+    }
+    if let Ok(meta) = std::fs::metadata(path)
+        && meta.mode() & 0o022 != 0
+        && meta.mode() & 0o1000 == 0
+    {
+        tracing::warn!(
+            root = %root,
+            mode = format_args!("{:o}", meta.mode() & 0o7777),
+            "the iceoryx2 root directory is writable by group or others"
+        );
+    }
+}
+
+/// Access control, after the node exists. iceoryx2 0.10 creates its global management segment
+/// (`/dev/shm/<prefix>…global_mgmt`, the node counter) readable and writable by everyone, on
+/// purpose and regardless of the umask; every vservo process runs as one user, so it is made
+/// owner-only (`0600`). Only segments of this system's prefix owned by this user are touched.
+fn owner_only_after(settings: &IpcSettings) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    // SAFETY: geteuid(2) cannot fail.
+    let me = unsafe { libc::geteuid() };
+    // iceoryx2 creates its directories below the root (`services/`, `nodes/`, one per node)
+    // `0750` explicitly: make the ones this user owns `0700`.
+    if let Some(root) = &settings.root_path {
+        let mut dirs = vec![(std::path::PathBuf::from(root), 0)];
+        while let Some((dir, depth)) = dirs.pop() {
+            let Ok(entries) = std::fs::read_dir(&dir) else {
+                continue;
+            };
+            for e in entries.flatten() {
+                let Ok(meta) = e.metadata() else { continue };
+                if !meta.is_dir() || meta.uid() != me {
+                    continue;
+                }
+                if meta.mode() & 0o077 != 0 {
+                    let perms = std::fs::Permissions::from_mode(0o700);
+                    if let Err(err) = std::fs::set_permissions(e.path(), perms) {
+                        tracing::warn!(dir = %e.path().display(), "cannot restrict: {err}");
+                    }
+                }
+                if depth < 2 {
+                    dirs.push((e.path(), depth + 1));
+                }
+            }
+        }
+    }
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        if !(name.starts_with(settings.prefix.as_str()) && name.ends_with("global_mgmt")) {
+            continue;
+        }
+        let Ok(meta) = e.metadata() else { continue };
+        if meta.uid() == me && meta.mode() & 0o077 != 0 {
+            let perms = std::fs::Permissions::from_mode(0o600);
+            if let Err(err) = std::fs::set_permissions(e.path(), perms) {
+                tracing::warn!(segment = %name, "cannot make the segment owner-only: {err}");
+            }
+        }
+    }
 }
 
 fn create_node(
