@@ -28,9 +28,9 @@ pub fn bin_dir() -> PathBuf {
     deps.parent().expect("profile directory").to_path_buf()
 }
 
-/// Builds vs-controller, vs-robot and vs-camera once per test process. `cargo test` does not
-/// build other packages' binaries for an integration-test crate, so the harness asks cargo
-/// (`$CARGO`, set by cargo for the tests it runs) for exactly those three.
+/// Builds vs-controller, vs-robot, vs-camera and vs-fake-hses once per test process. `cargo test`
+/// does not build other packages' binaries for an integration-test crate, so the harness asks
+/// cargo (`$CARGO`, set by cargo for the tests it runs) for exactly those.
 pub fn ensure_built() {
     static BUILT: OnceLock<()> = OnceLock::new();
     BUILT.get_or_init(|| {
@@ -53,6 +53,8 @@ pub fn ensure_built() {
             "vs-robot",
             "--bin",
             "vs-camera",
+            "--bin",
+            "vs-fake-hses",
         ]);
         if bin_dir().file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
@@ -303,6 +305,50 @@ impl System {
 
     pub fn observer(&self) -> Observer {
         Observer::new(&self.ipc())
+    }
+
+    /// Starts `vs-fake-hses --bind 127.0.0.1:0 <extra…>` as daemon `name` (killed on drop like
+    /// the others, stderr in its log) and returns the address it printed (`listening on ADDR`).
+    pub fn spawn_fake_hses(&mut self, name: &str, extra: &[&str]) -> std::net::SocketAddr {
+        use std::io::BufRead;
+        let log = self.dir.join(format!("{name}.log"));
+        let file = std::fs::File::create(&log).expect("creating log");
+        let mut child = Command::new(bin_dir().join("vs-fake-hses"))
+            .args(["--bind", "127.0.0.1:0"])
+            .args(extra)
+            .env(
+                "RUST_LOG",
+                std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(file)
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning vs-fake-hses: {e}"));
+        let stdout = child.stdout.take().expect("piped stdout");
+        self.daemons.push(Daemon {
+            name: name.to_owned(),
+            child,
+            log,
+        });
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            // Drained until the fake exits, so it never writes into a closed pipe.
+            for line in std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+            {
+                if line.starts_with("listening on ") {
+                    tx.send(line).ok();
+                }
+            }
+        });
+        let line = rx
+            .recv_timeout(Duration::from_secs(10))
+            .unwrap_or_else(|e| panic!("vs-fake-hses printed no address ({e})\n{}", self.logs()));
+        line.strip_prefix("listening on ")
+            .and_then(|a| a.trim().parse().ok())
+            .unwrap_or_else(|| panic!("vs-fake-hses: unexpected first line {line:?}"))
     }
 }
 

@@ -43,6 +43,8 @@ fn main() -> Result<()> {
         .with_env_filter(
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
         )
+        // Logs on stderr: stdout carries only the "listening on ADDR" line for scripts.
+        .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
     let start_pose = parse_pose_mm_deg(&args.start)

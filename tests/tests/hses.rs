@@ -1,0 +1,123 @@
+//! The closed loop with `driver = "hses"`: vs-robot drives a `vs-fake-hses` process over UDP
+//! (HSES), with vs-camera (sim-points) and vs-controller in step mode, in an isolated system.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{Quaternion, UnitQuaternion};
+use vservo_tests::{MotionState, System, base_config, distance, set};
+
+/// The desired end-effector position of the scenario (m), see config/robot.toml.
+const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
+
+/// The sim driver's initial pose in the shipped robot.toml: translation (mm), rpy (deg).
+fn sim_initial_pose() -> ([f64; 3], [f64; 3]) {
+    let robot = base_config("robot.toml");
+    let sim = robot["sim"].as_table().expect("[sim] in robot.toml");
+    let three = |key: &str| {
+        let a = sim[key].as_array().expect("array");
+        let v: Vec<f64> = a.iter().map(|x| x.as_float().expect("number")).collect();
+        [v[0], v[1], v[2]]
+    };
+    (three("initial_translation_mm"), three("initial_rpy_deg"))
+}
+
+#[test]
+fn hses_closed_loop_converges() {
+    let t0 = Instant::now();
+    let mut sys = System::new("hsesloop");
+    // The fake starts where the sim driver would: the same scenario (same --start convention:
+    // mm and degrees, R = Rz·Ry·Rx, as sim.initial_rpy_deg).
+    let (t_mm, rpy_deg) = sim_initial_pose();
+    let start = format!(
+        "{},{},{},{},{},{}",
+        t_mm[0], t_mm[1], t_mm[2], rpy_deg[0], rpy_deg[1], rpy_deg[2]
+    );
+    let addr = sys.spawn_fake_hses("fake", &["--start", &start]);
+
+    // The shipped example, pointed at this fake, with fast moves so the test stays short.
+    let mut robot = base_config("robot-hses.toml");
+    assert_eq!(robot["driver"].as_str(), Some("hses"));
+    set(&mut robot, "hses", "address", addr.to_string());
+    set(&mut robot, "hses", "translation_speed_mm_s", 500.0);
+    set(&mut robot, "hses", "rotation_speed_deg_s", 180.0);
+    let robot = sys.config("robot.toml", robot);
+    let mut camera = base_config("camera.toml");
+    set(&mut camera, "trigger", "mode", "settled");
+    let camera = sys.config("camera.toml", camera);
+    let mut obs = sys.observer();
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+
+    // The pose read back from the fake is the scenario's initial pose.
+    assert!(
+        obs.wait_for(Duration::from_secs(10), |o| o.robot_motion()
+            == Some(MotionState::Settled)),
+        "vs-robot did not come up on the fake\n{}",
+        sys.logs()
+    );
+    let first = obs.robot.expect("robot state");
+    let p0 = first.translation_m;
+    let want = t_mm.map(|v| v * 1e-3);
+    assert!(
+        distance(p0, want) < 2e-6,
+        "initial position {p0:?}, want {want:?}"
+    );
+    let [x, y, z, w] = first.rotation_xyzw;
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
+    let [r, p, yaw] = rpy_deg.map(f64::to_radians);
+    let angle = q.angle_to(&UnitQuaternion::from_euler_angles(r, p, yaw));
+    assert!(angle < 1e-5, "initial orientation {angle} rad off");
+
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    let ctl = sys.config("controller.toml", ctl);
+    let summary_path = sys.dir.join("summary.json");
+    sys.spawn(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--summary", summary_path.to_str().expect("utf-8 path")],
+    );
+    let status = sys.wait_exit("controller", Duration::from_secs(25));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?}\n{}",
+        sys.logs()
+    );
+    let text = std::fs::read_to_string(&summary_path).expect("summary written");
+    let s: serde_json::Value = serde_json::from_str(&text).expect("summary is JSON");
+    assert_eq!(s["converged"], true, "{s}");
+    assert_eq!(s["mode"], "step");
+    let rows = s["rows"].as_array().expect("rows");
+    assert!(rows.len() >= 6, "{} steps", rows.len());
+    assert_eq!(rows[0]["limited"], true);
+    assert!(s["final_error"].as_f64().expect("final_error") < 0.02);
+
+    // The robot holds near the desired pose; every command went through, none was late.
+    assert!(
+        obs.wait_for(Duration::from_secs(3), |o| o.robot_motion()
+            == Some(MotionState::Holding)),
+        "robot not holding\n{}",
+        sys.logs()
+    );
+    let end = obs.robot.expect("robot state");
+    let err = distance(end.translation_m, DESIRED_EE_M);
+    assert!(
+        err < 0.03,
+        "end effector {err:.4} m from the desired position"
+    );
+    assert_eq!(
+        (
+            end.rejected_deadline,
+            end.rejected_sequence,
+            end.rejected_limit,
+            end.rejected_invalid
+        ),
+        (0, 0, 0, 0),
+        "{end:?}\n{}",
+        sys.logs()
+    );
+    assert!(end.executed as usize > rows.len(), "{end:?}");
+    let took = t0.elapsed();
+    assert!(took < Duration::from_secs(30), "took {took:?}");
+}
