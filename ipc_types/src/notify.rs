@@ -135,6 +135,9 @@ mod tests {
         n.ready("x", 1);
         n.tick(10_000_000_000, true, |_| formatted = true);
         n.stopping("bye");
-        assert!(!formatted, "no status is formatted without a service manager");
+        assert!(
+            !formatted,
+            "no status is formatted without a service manager"
+        );
     }
 }

@@ -53,6 +53,12 @@ mod tests {
         a.record(&big, &limits, 100, 50);
         let nan = Increment::new(Vector3::new(f64::NAN, 0.0, 0.0), Vector3::zeros());
         a.record(&nan, &limits, 100, 50);
-        assert_eq!(a, ExecutionAudit { late: 1, over_limit: 2 });
+        assert_eq!(
+            a,
+            ExecutionAudit {
+                late: 1,
+                over_limit: 2
+            }
+        );
     }
 }

@@ -73,7 +73,11 @@ fn check_sequence(name: &str, n: &FakeSystemd, status_must_contain: &str) {
     let pings = n.find("WATCHDOG=1");
     let statuses = n.find("STATUS=");
     let stopping = n.find("STOPPING=1");
-    assert_eq!(ready, vec![0], "{name}: READY=1 must come first, once\n{dump}");
+    assert_eq!(
+        ready,
+        vec![0],
+        "{name}: READY=1 must come first, once\n{dump}"
+    );
     assert_eq!(stopping.len(), 1, "{name}: one STOPPING=1\n{dump}");
     assert_eq!(
         stopping[0],
@@ -145,7 +149,10 @@ fn daemons_notify_ready_watchdog_status_stopping() {
             s.drain();
         }
         if servoing_since.is_none()
-            && sockets[2].messages.iter().any(|(_, m)| m.contains("Servoing step"))
+            && sockets[2]
+                .messages
+                .iter()
+                .any(|(_, m)| m.contains("Servoing step"))
         {
             servoing_since = Some(Instant::now());
         }

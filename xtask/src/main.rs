@@ -1,6 +1,7 @@
 //! `cargo xtask`: the project's front door (`test`, `demo`).
 
 mod demo;
+mod install;
 mod study;
 mod system;
 
@@ -24,6 +25,8 @@ enum Task {
     Demo(demo::DemoArgs),
     /// Reproduce the paper's experiment and compare the laws (writes results/).
     Study(study::StudyArgs),
+    /// Install the daemons as systemd services (binaries, /etc/vservo configs, units, user).
+    Install(install::InstallArgs),
 }
 
 fn main() -> ExitCode {
@@ -32,6 +35,7 @@ fn main() -> ExitCode {
         Task::Test => test(),
         Task::Demo(args) => demo::run(&args),
         Task::Study(args) => study::run(&args),
+        Task::Install(args) => install::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
