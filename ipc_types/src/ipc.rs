@@ -99,6 +99,8 @@ impl IpcSettings {
     /// The iceoryx2 configuration for these settings.
     pub fn to_config(&self) -> Result<Config, IpcError> {
         let mut config = Config::default();
+        // `create_node` removes dead nodes itself, right after creation, and logs what it did.
+        config.global.node.cleanup_dead_nodes_on_creation = false;
         config.global.prefix =
             FileName::new(self.prefix.as_bytes()).map_err(|e| IpcError::InvalidName {
                 what: "prefix",
@@ -250,8 +252,8 @@ fn create_node(
     // A daemon restarted after a crash (SIGKILL, power loss of the process) finds its old node
     // dead: remove its stale resources and its ports (a dead robot's RobotState publisher would
     // otherwise occupy the single publisher slot) before this node opens any service. iceoryx2
-    // also does this on node creation by default; doing it explicitly makes it independent of
-    // the config and visible in the log.
+    // would do this on node creation by default (`to_config` turns that off): doing it here
+    // makes it visible in the log.
     let cleanup = node.try_cleanup_dead_nodes();
     if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
         tracing::info!(
