@@ -1,0 +1,336 @@
+//! The demo over the real daemons: vs-robot, vs-camera and vs-controller as separate processes
+//! in their own iceoryx2 system, once per law.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use ipc_types::ipc::{self, IpcSettings, Receiver};
+use ipc_types::{RobotState, services};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use super::{DemoArgs, Row, print_table, write_summary};
+
+/// The laws the demo compares: (kind, translation_term) as in controller.toml.
+const LAWS: [(&str, &str); 2] = [("traditional", "full"), ("rotational-compensation", "full")];
+
+#[derive(Deserialize)]
+struct Scenario {
+    desired_end_effector: PoseMmDeg,
+}
+
+#[derive(Deserialize)]
+struct PoseMmDeg {
+    translation_mm: [f64; 3],
+    rpy_deg: [f64; 3],
+}
+
+impl PoseMmDeg {
+    fn isometry(&self) -> Isometry3<f64> {
+        let [r, p, y] = self.rpy_deg.map(f64::to_radians);
+        let t = Vector3::from(self.translation_mm) * 1e-3;
+        Isometry3::from_parts(
+            Translation3::from(t),
+            UnitQuaternion::from_euler_angles(r, p, y),
+        )
+    }
+}
+
+/// A child daemon, terminated (SIGTERM, then SIGKILL) when dropped.
+struct Daemon {
+    name: &'static str,
+    child: Child,
+}
+
+impl Daemon {
+    fn spawn(name: &'static str, bin: &Path, args: &[&str], log: &Path) -> Result<Self> {
+        let out =
+            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let err = out.try_clone()?;
+        let child = Command::new(bin)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok(Self { name, child })
+    }
+
+    fn terminate(&mut self, timeout: Duration) -> Result<Option<i32>> {
+        if let Some(s) = self.child.try_wait()? {
+            return Ok(s.code());
+        }
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if let Some(s) = self.child.try_wait()? {
+                return Ok(s.code());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self.child.kill()?;
+        self.child.wait()?;
+        bail!("{} did not stop within {timeout:?} of SIGTERM", self.name)
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn build() -> Result<PathBuf> {
+    let mut b = crate::cargo();
+    b.args([
+        "build",
+        "-p",
+        "controller",
+        "-p",
+        "robot_adapter",
+        "-p",
+        "camera_adapter",
+    ]);
+    b.args([
+        "--bin",
+        "vs-controller",
+        "--bin",
+        "vs-robot",
+        "--bin",
+        "vs-camera",
+    ]);
+    crate::run_step("building the daemons", b)?;
+    Ok(crate::target_dir().join("debug"))
+}
+
+fn load_table(name: &str) -> Result<toml::Table> {
+    let path = crate::root().join("config").join(name);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
+    let v = t
+        .entry(name)
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if !v.is_table() {
+        *v = toml::Value::Table(toml::Table::new());
+    }
+    match v {
+        toml::Value::Table(t) => t,
+        _ => unreachable!("just made a table"),
+    }
+}
+
+fn write_config(dir: &Path, name: &str, mut t: toml::Table, ipc: &IpcSettings) -> Result<PathBuf> {
+    let s = section(&mut t, "ipc");
+    s.insert("prefix".into(), ipc.prefix.clone().into());
+    if let Some(root) = &ipc.root_path {
+        s.insert("root_path".into(), root.clone().into());
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, toml::to_string(&t)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+fn state_pose(s: &RobotState) -> Isometry3<f64> {
+    let [x, y, z, w] = s.rotation_xyzw;
+    Isometry3::from_parts(
+        Translation3::from(Vector3::from(s.translation_m)),
+        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+    )
+}
+
+fn f64s(v: &Value) -> [f64; 3] {
+    let a = v.as_array();
+    let g = |i: usize| {
+        a.and_then(|a| a.get(i))
+            .and_then(Value::as_f64)
+            .unwrap_or(f64::NAN)
+    };
+    [g(0), g(1), g(2)]
+}
+
+pub fn run(args: &DemoArgs) -> Result<()> {
+    let bins = build()?;
+    let scenario: Scenario = {
+        let path = crate::root().join("config/scenario.toml");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+    };
+    let desired = scenario.desired_end_effector.isometry();
+    println!(
+        "\nvservo demo: vs-robot (sim driver), vs-camera (sim-points) and vs-controller (step mode)\n\
+         as three processes over iceoryx2, with the configs in config/ (paper camera, Table I\n\
+         target, 5° / 200 mm per step, lambda 0.6, depths from eq 4 after a probe motion).\n"
+    );
+    let mut runs = Vec::new();
+    for (kind, term) in LAWS {
+        let dir = crate::target_dir().join("demo").join(kind);
+        std::fs::create_dir_all(&dir)?;
+        let ipc = IpcSettings {
+            prefix: format!("vsdemo{}_{}_", std::process::id(), runs.len()),
+            root_path: Some(format!("{}/", dir.join("ipc").display())),
+        };
+        let mut controller = load_table("controller.toml")?;
+        let law = section(&mut controller, "law");
+        law.insert("kind".into(), kind.into());
+        law.insert("translation_term".into(), term.into());
+        let c_cfg = write_config(&dir, "controller.toml", controller, &ipc)?;
+        let r_cfg = write_config(&dir, "robot.toml", load_table("robot.toml")?, &ipc)?;
+        let k_cfg = write_config(&dir, "camera.toml", load_table("camera.toml")?, &ipc)?;
+        let summary_path = dir.join("summary.json");
+        let _ = std::fs::remove_file(&summary_path);
+
+        let node = ipc::open_node_passive("vs-demo", &ipc).context("opening the demo's node")?;
+        let mut robot = Daemon::spawn(
+            "vs-robot",
+            &bins.join("vs-robot"),
+            &["run", "--config", &r_cfg.to_string_lossy()],
+            &dir.join("robot.log"),
+        )?;
+        let mut camera = Daemon::spawn(
+            "vs-camera",
+            &bins.join("vs-camera"),
+            &["run", "--config", &k_cfg.to_string_lossy()],
+            &dir.join("camera.log"),
+        )?;
+        let states = {
+            let start = Instant::now();
+            loop {
+                match Receiver::<RobotState>::open(&node, services::ROBOT_STATE) {
+                    Ok(r) => break r,
+                    Err(e) if start.elapsed() > Duration::from_secs(10) => {
+                        bail!("robot state stream did not appear: {e}")
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(50)),
+                }
+            }
+        };
+        let mut controller = Daemon::spawn(
+            "vs-controller",
+            &bins.join("vs-controller"),
+            &[
+                "run",
+                "--config",
+                &c_cfg.to_string_lossy(),
+                "--summary",
+                &summary_path.to_string_lossy(),
+            ],
+            &dir.join("controller.log"),
+        )?;
+        let pids = json!({
+            "camera": camera.child.id(),
+            "controller": controller.child.id(),
+            "robot": robot.child.id(),
+        });
+        let start = Instant::now();
+        let code = loop {
+            if let Some(s) = controller.child.try_wait()? {
+                break s.code();
+            }
+            if start.elapsed() > Duration::from_secs(args.timeout_s) {
+                let _ = controller.terminate(Duration::from_secs(5));
+                bail!(
+                    "{kind}: no convergence within {} s (logs in {})",
+                    args.timeout_s,
+                    dir.display()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        // The robot's final pose, once it has settled after the last command.
+        std::thread::sleep(Duration::from_millis(300));
+        let last = states.latest().ok().flatten();
+        let camera_code = camera.terminate(Duration::from_secs(5))?;
+        let robot_code = robot.terminate(Duration::from_secs(5))?;
+        drop(states);
+        drop(node);
+
+        let text = std::fs::read_to_string(&summary_path)
+            .with_context(|| format!("{kind}: controller exited {code:?} without a summary"))?;
+        let summary: Value = serde_json::from_str(&text)?;
+        let rows: Vec<Row> = summary["rows"]
+            .as_array()
+            .map(|rows| {
+                rows.iter()
+                    .map(|r| Row {
+                        label: r["step"].as_u64().map_or("?".into(), |s| {
+                            if s == 0 {
+                                "probe".into()
+                            } else {
+                                s.to_string()
+                            }
+                        }),
+                        error: r["error"].as_f64().unwrap_or(f64::NAN),
+                        translation_m: f64s(&r["translation_m"]),
+                        rotation_rad: f64s(&r["rotation_rad"]),
+                        k: r["k"].as_f64().unwrap_or(f64::NAN),
+                        lambda: r["lambda"].as_f64().unwrap_or(f64::NAN),
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let in_view = summary["rows"].as_array().is_some_and(|rows| {
+            rows.iter()
+                .all(|r| r["features_in_view"].as_bool() == Some(true))
+        });
+        let (t_mm, r_deg) = match &last {
+            Some(s) => {
+                let e = desired.inverse() * state_pose(s);
+                let t = e.translation.vector * 1e3;
+                let r = e.rotation.scaled_axis().map(f64::to_degrees);
+                ([t.x, t.y, t.z], [r.x, r.y, r.z])
+            }
+            None => ([f64::NAN; 3], [f64::NAN; 3]),
+        };
+        println!("== {kind} (translation term: {term}) ==");
+        print_table(&rows);
+        let converged = summary["converged"].as_bool() == Some(true);
+        println!(
+            "  {} after {} steps (controller exit {code:?}, camera {camera_code:?}, robot \
+             {robot_code:?}); final end-effector pose error ({:.2} mm, {:.2} mm, {:.2} mm, \
+             {:.2}°, {:.2}°, {:.2}°)\n",
+            if converged {
+                "converged"
+            } else {
+                "NOT converged"
+            },
+            summary["steps"],
+            t_mm[0],
+            t_mm[1],
+            t_mm[2],
+            r_deg[0],
+            r_deg[1],
+            r_deg[2]
+        );
+        runs.push(json!({
+            "law": kind,
+            "translation_term": term,
+            "converged": converged,
+            "steps": summary["steps"],
+            "final_pose_error": {"translation_mm": t_mm, "rotation_deg": r_deg},
+            "features_in_view_every_step": in_view,
+            "pids": pids,
+            "messages": summary["messages"],
+        }));
+        let _ = std::fs::remove_dir_all(dir.join("ipc"));
+    }
+    write_summary(&json!({ "runs": runs }))?;
+    if runs.iter().any(|r| r["converged"] != json!(true)) {
+        bail!("a run did not converge");
+    }
+    Ok(())
+}
