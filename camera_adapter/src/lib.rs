@@ -1,5 +1,7 @@
 //! camera_adapter: the camera side of vservo: frame sources behind [`source::FrameSource`].
+pub mod config;
 pub mod detector;
 pub mod render;
 pub mod sim_points;
 pub mod source;
+pub mod sources;

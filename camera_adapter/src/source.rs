@@ -4,6 +4,8 @@
 //! sources render from the robot pose; a real camera ignores the pose but records which robot
 //! state it captured after (`robot_state_seq`), which is what step mode relies on.
 
+use std::time::Duration;
+
 use ipc_types::{FeatureFrame, RobotState};
 
 /// Why a source produced no frame.
@@ -18,12 +20,28 @@ pub enum SourceError {
     /// The capture device failed.
     #[error("capture failed: {0}")]
     Device(String),
+    /// A frame arrived but could not be decoded or has the wrong format or size.
+    #[error("bad frame: {0}")]
+    Decode(String),
+    /// The detector failed on a well-formed image (an OpenCV error, not a missing pattern).
+    #[error("detection failed: {0}")]
+    Detector(String),
+    /// A replayed source (files, video without looping) has no more frames.
+    #[error("end of stream")]
+    EndOfStream,
 }
 
 /// A producer of feature frames.
 pub trait FrameSource {
     /// A short name for logs (`sim-points`, `sim-image`, …).
     fn name(&self) -> &'static str;
+
+    /// The pace of a replayed source (`files.rate_hz`, `video.rate_hz`): in `trigger.mode =
+    /// "rate"` the daemon asks for frames at this period instead of `trigger.frame_rate_hz`.
+    /// `None` (live and simulated sources) keeps the trigger's rate.
+    fn frame_period(&self) -> Option<Duration> {
+        None
+    }
 
     /// Captures and detects one frame at `now_ns` (CLOCK_MONOTONIC).
     ///

@@ -1,29 +1,32 @@
 //! `vs-camera run --config camera.toml`: the camera daemon. Subscribes to RobotState, asks its
 //! frame source for a frame at the configured rate (`trigger.mode = "rate"`) or once the robot
 //! has settled after a new command (`"settled"`, for step mode, with a slow keep-alive), and
-//! publishes FeatureFrame.
+//! publishes FeatureFrame. The source (`source = ...`, see `camera_adapter::config`) captures
+//! and detects; capture/decode failures are counted and logged (and in the periodic log).
 //!
-//! Exit codes: 0 on SIGINT/SIGTERM, 1 on a runtime failure, 2 on a bad configuration.
+//! `vs-camera detect --config camera.toml IMAGE...`: one JSON line per image.
+//! `vs-camera teach --config camera.toml --out desired.toml`: the desired-features file.
+//!
+//! Exit codes: 0 on SIGINT/SIGTERM (or when a non-looping replay ends), 1 on a runtime
+//! failure, 2 on a bad configuration (detect: also an unreadable image).
 
-use std::path::{Path, PathBuf};
+#[path = "vs-camera/commands.rs"]
+mod commands;
+
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Result, anyhow};
-use camera_adapter::sim_points::{SimPoints, SimPointsConfig};
+use camera_adapter::config::{Settings, TriggerMode, load_settings, open_source};
 use camera_adapter::source::{FrameSource, SourceError};
 use clap::{Parser, Subcommand};
-use controller::camera::{Distortion, Intrinsics};
-use controller::handeye::HandEye;
-use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::iceoryx2::waitset::WaitSetRunResult;
-use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
 use ipc_types::notify::{SdNotify, write_status};
-use ipc_types::{FeatureFrame, Header, MAX_POINTS, RobotState, services};
-use nalgebra::Point3;
-use serde::Deserialize;
-use tracing::{error, info, warn};
+use ipc_types::{FeatureFrame, FrameStatus, Header, RobotState, services};
+use tracing::{debug, debug_span, error, info, warn};
 
 #[derive(Parser)]
 #[command(name = "vs-camera", version, about = "vservo camera daemon")]
@@ -40,196 +43,33 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CameraConfig {
-    /// `sim-points`.
-    source: String,
-    #[serde(default)]
-    ipc: IpcSection,
-    #[serde(default)]
-    trigger: TriggerSection,
-    #[serde(default = "paper_intrinsics")]
-    intrinsics: Intrinsics,
-    #[serde(default = "paper_distortion")]
-    distortion: Distortion,
-    #[serde(default)]
-    sim_points: SimPointsSection,
-}
-
-fn paper_intrinsics() -> Intrinsics {
-    Intrinsics::PAPER
-}
-
-fn paper_distortion() -> Distortion {
-    Distortion::PAPER
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-enum TriggerMode {
-    /// A frame every `1 / frame_rate_hz`.
-    Rate,
-    /// A frame as soon as the robot is at rest after a new command, plus one every
-    /// `keepalive_ms` so the controller can tell a live camera from a dead one.
-    Settled,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct TriggerSection {
-    mode: TriggerMode,
-    frame_rate_hz: f64,
-    keepalive_ms: f64,
-}
-
-impl Default for TriggerSection {
-    fn default() -> Self {
-        // The paper's camera: MER-200-14GX, 14 fps.
-        Self {
-            mode: TriggerMode::Rate,
-            frame_rate_hz: 14.0,
-            keepalive_ms: 250.0,
-        }
-    }
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-struct SimPointsSection {
-    /// Target points in the robot base frame (m), at most 16.
-    target_points_m: Vec<[f64; 3]>,
-    /// The TRUE hand-eye transform (camera frame in the end-effector frame).
-    hand_eye_rotation: [[f64; 3]; 3],
-    hand_eye_translation_mm: [f64; 3],
-    hand_eye_orthonormal_tolerance: f64,
-    pixel_noise_px: f64,
-    margin_px: f64,
-    seed: u64,
-}
-
-/// The scenario target: the four corners at 0.6 m along the Table I rays of a camera at
-/// (0.5, 0, 0.7) m looking straight down (Rx(180°)), i.e. on the plane z = 0.1 m.
-const SCENARIO_TARGETS: [[f64; 3]; 4] = [
-    [0.29348, 0.10986, 0.1],
-    [0.69986, 0.11496, 0.1],
-    [0.70154, -0.12924, 0.1],
-    [0.29864, -0.14010, 0.1],
-];
-
-impl Default for SimPointsSection {
-    fn default() -> Self {
-        let t = HandEye::PAPER_TRANSLATION_M;
-        Self {
-            target_points_m: SCENARIO_TARGETS.to_vec(),
-            hand_eye_rotation: HandEye::PAPER_ROTATION,
-            hand_eye_translation_mm: [t[0] * 1e3, t[1] * 1e3, t[2] * 1e3],
-            hand_eye_orthonormal_tolerance: 0.1,
-            pixel_noise_px: 0.1,
-            margin_px: 2.0,
-            seed: 7,
-        }
-    }
-}
-
-struct Settings {
-    ipc: IpcSettings,
-    mode: TriggerMode,
-    frame_period: Duration,
-    keepalive_ns: u64,
-    sim: SimPointsConfig,
-}
-
-fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> {
-    let check = Check::new(path);
-    if c.source != "sim-points" {
-        return Err(check.invalid("source", &format!("{:?}", c.source), "\"sim-points\""));
-    }
-    let ipc = c.ipc.settings(&check)?;
-    let rate = check.range(
-        "trigger.frame_rate_hz",
-        c.trigger.frame_rate_hz,
-        0.5,
-        1000.0,
-    )?;
-    let keepalive = check.range(
-        "trigger.keepalive_ms",
-        c.trigger.keepalive_ms,
-        10.0,
-        10_000.0,
-    )?;
-    let i = &c.intrinsics;
-    check.range_open_low("intrinsics.kx", i.kx, 0.0, 1e6)?;
-    check.range_open_low("intrinsics.ky", i.ky, 0.0, 1e6)?;
-    check.range("intrinsics.u0", i.u0, 0.0, f64::from(i.width))?;
-    check.range("intrinsics.v0", i.v0, 0.0, f64::from(i.height))?;
-    if i.width == 0 || i.height == 0 {
-        return Err(check.invalid("intrinsics.width/height", &0, "> 0"));
-    }
-    let d = &c.distortion;
-    check.finite("distortion", &[d.k1, d.k2, d.p1, d.p2])?;
-    let s = &c.sim_points;
-    let n = s.target_points_m.len();
-    if !(4..=MAX_POINTS).contains(&n) {
-        return Err(check.invalid(
-            "sim_points.target_points_m",
-            &format!("{n} points"),
-            "4 to 16 points",
-        ));
-    }
-    let mut targets = [Point3::origin(); MAX_POINTS];
-    for (k, p) in s.target_points_m.iter().enumerate() {
-        check.finite(&format!("sim_points.target_points_m[{k}]"), p)?;
-        targets[k] = Point3::new(p[0], p[1], p[2]);
-    }
-    let tol = check.range_open_low(
-        "sim_points.hand_eye_orthonormal_tolerance",
-        s.hand_eye_orthonormal_tolerance,
-        0.0,
-        1.0,
-    )?;
-    check.finite(
-        "sim_points.hand_eye_translation_mm",
-        &s.hand_eye_translation_mm,
-    )?;
-    let he = HandEye::from_matrix(
-        s.hand_eye_rotation,
-        s.hand_eye_translation_mm.map(|v| v * 1e-3),
-        tol,
-    )
-    .map_err(|e| {
-        check.invalid(
-            "sim_points.hand_eye_rotation",
-            &e,
-            "a rotation within the tolerance",
-        )
-    })?;
-    let noise = check.range("sim_points.pixel_noise_px", s.pixel_noise_px, 0.0, 20.0)?;
-    let margin = check.range("sim_points.margin_px", s.margin_px, 0.0, 200.0)?;
-    Ok(Settings {
-        ipc,
-        mode: c.trigger.mode,
-        frame_period: Duration::from_secs_f64(1.0 / rate),
-        keepalive_ns: (keepalive * 1e6) as u64,
-        sim: SimPointsConfig {
-            intrinsics: *i,
-            distortion: *d,
-            hand_eye: he.m_ex,
-            targets,
-            point_count: n,
-            pixel_noise_px: noise,
-            margin_px: margin,
-            seed: s.seed,
-        },
-    })
+    /// Detect the pattern in image files: one JSON line per image on stdout
+    /// (`{"file", "status", "corners_px", "normalized"}`, invalid corners null; default
+    /// order: first corner nearest the top-left, then clockwise). Exit 2 on an unreadable file.
+    Detect {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
+    /// Capture the desired image from the configured source (sim sources: at `[teach]`'s pose
+    /// or the robot's current one), detect it and write the desired-features file.
+    Teach {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
     init_logging();
-    let Command::Run { config } = Cli::parse().command;
-    let settings = match load::<CameraConfig>(&config).and_then(|c| validate(&config, &c)) {
+    let config = match Cli::parse().command {
+        Command::Run { config } => config,
+        Command::Detect { config, images } => return commands::detect(&config, &images),
+        Command::Teach { config, out } => return commands::teach(&config, &out),
+    };
+    let settings = match load_settings(&config) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("vs-camera: configuration error: {e}");
@@ -263,16 +103,36 @@ struct FrameOut {
     last_ns: u64,
     /// The last capture failed (a source error, not "no robot state yet"): no watchdog ping.
     failing: bool,
+    /// Frames the source failed to capture or decode (every one is also logged).
+    failed: u64,
+    /// Published frames with status lost / partial.
+    lost: u64,
+    partial: u64,
+    /// A replayed source ran out of frames.
+    ended: bool,
+    /// Periodic log: last report and the counters then.
+    report_ns: u64,
+    reported: [u64; 4],
 }
+
+/// Period of the camera's summary log line.
+const REPORT_PERIOD_NS: u64 = 10_000_000_000;
 
 impl FrameOut {
     fn capture(&mut self, source: &mut dyn FrameSource, latest: Option<&RobotState>) -> Result<()> {
         let now = monotonic_ns();
+        let _frame = debug_span!("frame", seq = self.seq + 1, source = source.name()).entered();
         match source.next_frame(latest, now) {
             Ok(mut frame) => {
                 self.seq += 1;
                 frame.frame_seq = self.seq;
                 frame.session_ns = self.session_ns;
+                match frame.status() {
+                    Some(FrameStatus::Lost) => self.lost += 1,
+                    Some(FrameStatus::Partial) => self.partial += 1,
+                    _ => {}
+                }
+                let _publish = debug_span!("publish").entered();
                 frame.publish_ns = monotonic_ns();
                 frame.header = Header {
                     seq: self.seq,
@@ -281,15 +141,49 @@ impl FrameOut {
                 self.last_ns = now;
                 self.failing = false;
                 self.sender.send(&frame)?;
+                debug!(
+                    frame = self.seq,
+                    status = frame.status,
+                    valid = frame.valid_count(),
+                    capture_to_detect_us = frame.detect_ns.saturating_sub(frame.capture_ns) / 1000,
+                    detect_to_publish_us = frame.publish_ns.saturating_sub(frame.detect_ns) / 1000,
+                    "frame published"
+                );
             }
             // Expected until the robot is up; not worth a log line per frame.
             Err(SourceError::NoRobotState) => {}
+            Err(SourceError::EndOfStream) => {
+                info!(frames = self.seq, "the source has no more frames");
+                self.ended = true;
+            }
             Err(e) => {
                 self.failing = true;
-                warn!("no frame: {e}");
+                self.failed += 1;
+                warn!(failed = self.failed, "no frame: {e}");
             }
         }
         Ok(())
+    }
+
+    /// Every `REPORT_PERIOD_NS`: frames published, failed, lost and partial since the start
+    /// and in the last period.
+    fn report(&mut self, now: u64) {
+        if now.saturating_sub(self.report_ns) < REPORT_PERIOD_NS {
+            return;
+        }
+        let c = [self.seq, self.failed, self.lost, self.partial];
+        let d: Vec<u64> = c.iter().zip(self.reported).map(|(a, b)| a - b).collect();
+        info!(
+            frames = c[0],
+            failed = c[1],
+            lost = c[2],
+            partial = c[3],
+            new_frames = d[0],
+            new_failed = d[1],
+            "camera counters"
+        );
+        self.report_ns = now;
+        self.reported = c;
     }
 }
 
@@ -297,14 +191,26 @@ fn run(s: &Settings) -> Result<()> {
     let node = ipc::open_node("vs-camera", &s.ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let sender = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
-    let mut source = SimPoints::new(s.sim);
-    info!(source = source.name(), mode = ?s.mode, "camera running");
+    let mut source = open_source(s, s.order_reference())
+        .map_err(|e| anyhow!("opening the camera source: {e}"))?;
+    info!(
+        source = source.name(),
+        mode = ?s.mode,
+        ordered_by_desired = s.desired.is_some(),
+        "camera running"
+    );
     let mut out = FrameOut {
         sender,
         session_ns: monotonic_ns(),
         seq: 0,
         last_ns: 0,
         failing: false,
+        failed: 0,
+        lost: 0,
+        partial: 0,
+        ended: false,
+        report_ns: monotonic_ns(),
+        reported: [0; 4],
     };
 
     let ws = ipc::waitset()?;
@@ -312,7 +218,8 @@ fn run(s: &Settings) -> Result<()> {
         .attach_notification(states.listener())
         .map_err(|e| anyhow!("attaching the robot-state listener: {e:?}"))?;
     let tick_period = match s.mode {
-        TriggerMode::Rate => s.frame_period,
+        // A replayed source (files, video) sets its own pace.
+        TriggerMode::Rate => source.frame_period().unwrap_or(s.frame_period),
         // Checked often enough to keep the keep-alive period.
         TriggerMode::Settled => Duration::from_nanos(s.keepalive_ns / 4),
     };
@@ -338,7 +245,9 @@ fn run(s: &Settings) -> Result<()> {
             CallbackProgression::Continue
         });
         match result {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+            // `Interrupt` is EINTR: any signal, e.g. SIGCONT after a SIGSTOP, interrupts the
+            // wait. A real SIGINT/SIGTERM is reported as TerminationRequest by the next wait.
+            Ok(WaitSetRunResult::TerminationRequest) => break,
             Ok(_) => {}
             Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
         }
@@ -351,7 +260,7 @@ fn run(s: &Settings) -> Result<()> {
         match s.mode {
             TriggerMode::Rate => {
                 if tick {
-                    out.capture(&mut source, latest.as_ref())?;
+                    out.capture(source.as_mut(), latest.as_ref())?;
                 }
             }
             TriggerMode::Settled => {
@@ -361,12 +270,16 @@ fn run(s: &Settings) -> Result<()> {
                     .map(|st| (st.command_session_ns, st.last_command_seq));
                 if settled_on.is_some() && settled_on != triggered_for {
                     triggered_for = settled_on;
-                    out.capture(&mut source, latest.as_ref())?;
+                    out.capture(source.as_mut(), latest.as_ref())?;
                 } else if tick && now.saturating_sub(out.last_ns) >= s.keepalive_ns {
-                    out.capture(&mut source, latest.as_ref())?;
+                    out.capture(source.as_mut(), latest.as_ref())?;
                 }
             }
         }
+        if out.ended {
+            break;
+        }
+        out.report(monotonic_ns());
         // The watchdog is pinged from this loop only, and not while the source fails.
         sd.tick(monotonic_ns(), !out.failing, |b| {
             if latest.is_none() {
@@ -377,6 +290,12 @@ fn run(s: &Settings) -> Result<()> {
         });
     }
     sd.stopping("Stopping");
-    info!(frames = out.seq, "termination requested");
+    info!(
+        frames = out.seq,
+        failed = out.failed,
+        lost = out.lost,
+        partial = out.partial,
+        "camera stopped"
+    );
     Ok(())
 }

@@ -66,8 +66,13 @@ pub struct ControllerConfig {
     pub exit_on_converged: bool,
     #[serde(default = "estimated")]
     pub depth: DepthKey,
-    #[serde(default = "table_i")]
-    pub desired_features: Vec<[f64; 2]>,
+    /// Absent: Table I (or the file `desired_file`).
+    #[serde(default)]
+    pub desired_features: Option<Vec<[f64; 2]>>,
+    /// A TOML file holding `desired_features` (as `vs-camera teach` writes it), relative to
+    /// this file's directory; exclusive with `desired_features`.
+    #[serde(default)]
+    pub desired_file: Option<String>,
     #[serde(default = "default_max_steps")]
     pub max_steps: u32,
     #[serde(default)]
@@ -88,8 +93,11 @@ fn yes() -> bool {
 fn estimated() -> DepthKey {
     DepthKey::Named("estimated".into())
 }
-fn table_i() -> Vec<[f64; 2]> {
-    TABLE_I.to_vec()
+/// The file `desired_file` names (`vs-camera teach` output; comments carry the rest).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DesiredFile {
+    desired_features: Vec<[f64; 2]>,
 }
 fn default_max_steps() -> u32 {
     500
@@ -240,18 +248,42 @@ fn ms_to_ns(ms: f64) -> u64 {
 pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
     let ipc = c.ipc.settings(&check)?;
-    let n = c.desired_features.len();
+    let from_file: DesiredFile;
+    let (dkey, features): (String, &[[f64; 2]]) = match (&c.desired_features, &c.desired_file) {
+        (Some(_), Some(_)) => {
+            let why = "given together with desired_features";
+            return Err(check.invalid("desired_file", &why, "one of the two"));
+        }
+        (Some(f), None) => ("desired_features".into(), f),
+        (None, Some(file)) => {
+            let p = Path::new(file);
+            let p = if p.is_absolute() {
+                p.to_path_buf()
+            } else {
+                path.parent().unwrap_or(Path::new(".")).join(p)
+            };
+            from_file = ipc_types::config::load(&p).map_err(|e| {
+                check.invalid("desired_file", &e, "a TOML file with desired_features")
+            })?;
+            (
+                format!("desired_file {}: desired_features", p.display()),
+                &from_file.desired_features,
+            )
+        }
+        (None, None) => ("desired_features".into(), &TABLE_I),
+    };
+    let n = features.len();
     if !(controller::features::MIN_POINTS..=MAX_POINTS).contains(&n) {
-        return Err(check.invalid("desired_features", &format!("{n} points"), "4 to 16 points"));
+        return Err(check.invalid(&dkey, &format!("{n} points"), "4 to 16 points"));
     }
-    for (i, p) in c.desired_features.iter().enumerate() {
-        check.finite(&format!("desired_features[{i}]"), p)?;
+    for (i, p) in features.iter().enumerate() {
+        check.finite(&format!("{dkey}[{i}]"), p)?;
     }
-    let desired = Features::from_slice(&c.desired_features)
-        .map_err(|e| check.invalid("desired_features", &e, "finite points"))?;
+    let desired =
+        Features::from_slice(features).map_err(|e| check.invalid(&dkey, &e, "finite points"))?;
     desired
         .check_geometry()
-        .map_err(|e| check.invalid("desired_features", &e, "points with no three collinear"))?;
+        .map_err(|e| check.invalid(&dkey, &e, "points with no three collinear"))?;
 
     let l = &c.law;
     let lambda = check.range_open_low("law.lambda", l.lambda, 0.0, 1.0)?;
@@ -408,6 +440,30 @@ mod tests {
     fn parse(text: &str) -> Result<Settings, String> {
         let c: ControllerConfig = toml::from_str(text).map_err(|e| e.to_string())?;
         validate(Path::new("controller.toml"), &c).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn desired_file_replaces_the_inline_features() {
+        let dir = std::env::temp_dir().join(format!("vservo-desired-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("desired.toml");
+        let text =
+            "# taught\ndesired_features = [[-0.3, -0.2], [0.3, -0.2], [0.3, 0.2], [-0.3, 0.2]]\n";
+        std::fs::write(&f, text).unwrap();
+        let key = format!(
+            "mode = \"step\"\ndesired_file = {:?}",
+            f.display().to_string()
+        );
+        let s = parse(&key).unwrap();
+        assert_eq!(s.desired.points()[0].x, -0.3);
+        let e = parse(&format!("{key}\ndesired_features = [[0.0, 0.0]]")).unwrap_err();
+        assert!(e.contains("desired_file"), "{e}");
+        std::fs::write(&f, "desired_features = [[0.0, 0.0]]\n").unwrap();
+        let e = parse(&key).unwrap_err();
+        assert!(e.contains("desired_file") && e.contains("4 to 16"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+        let e = parse(&key).unwrap_err();
+        assert!(e.contains("desired_file"), "{e}");
     }
 
     #[test]

@@ -1,0 +1,741 @@
+//! `camera.toml`: parsed with `deny_unknown_fields`, units in the key names, validated into
+//! [`Settings`] with errors naming the file, the key and the allowed range (the daemon exits
+//! with code 2 on any of them). [`open_source`] builds the configured [`FrameSource`].
+//!
+//! The source is chosen by `source = "sim-points" | "sim-image" | "files" | "video" | "v4l2" |
+//! "genicam"`; every image source feeds the `[detector]`. The detector's output order follows
+//! the desired features (`detector.desired_features`, or the `desired_features` of the file
+//! `detector.desired_file`, e.g. written by `vs-camera teach`), so point i pairs with the
+//! controller's desired point i; without them it is the detector's default order.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use controller::camera::{Distortion, Intrinsics};
+use controller::handeye::HandEye;
+use ipc_types::MAX_POINTS;
+use ipc_types::config::{Check, ConfigError, IpcSection, load};
+use ipc_types::ipc::IpcSettings;
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
+use serde::Deserialize;
+
+use crate::detector::{DetectorConfig, ThresholdMode};
+use crate::sim_points::{SimPoints, SimPointsConfig};
+use crate::source::{FrameSource, SourceError};
+use crate::sources::files::{Files, FilesConfig, list_images};
+use crate::sources::sim_image::{SimImage, SimImageConfig};
+use crate::sources::video::{Device, Video, VideoConfig};
+use crate::sources::{ImagePipeline, features_to_pixels};
+
+/// The names `source` accepts.
+pub const SOURCES: &str =
+    "\"sim-points\", \"sim-image\", \"files\", \"video\", \"v4l2\", \"genicam\"";
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub source: String,
+    #[serde(default)]
+    pub ipc: IpcSection,
+    #[serde(default)]
+    pub trigger: TriggerSection,
+    #[serde(default = "paper_intrinsics")]
+    pub intrinsics: Intrinsics,
+    #[serde(default = "paper_distortion")]
+    pub distortion: Distortion,
+    #[serde(default)]
+    pub sim_points: SimPointsSection,
+    #[serde(default)]
+    pub sim_image: SimImageSection,
+    #[serde(default)]
+    pub detector: DetectorSection,
+    #[serde(default)]
+    pub files: Option<FilesSection>,
+    #[serde(default)]
+    pub video: Option<VideoSection>,
+    #[serde(default)]
+    pub v4l2: Option<V4l2Section>,
+    #[serde(default)]
+    pub genicam: Option<GenicamSection>,
+    #[serde(default)]
+    pub teach: TeachSection,
+}
+
+fn paper_intrinsics() -> Intrinsics {
+    Intrinsics::PAPER
+}
+
+fn paper_distortion() -> Distortion {
+    Distortion::PAPER
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TriggerMode {
+    /// A frame every `1 / frame_rate_hz` (or the replay rate of `files` / `video`).
+    Rate,
+    /// A frame as soon as the robot is at rest after a new command, plus one every
+    /// `keepalive_ms` so the controller can tell a live camera from a dead one.
+    Settled,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TriggerSection {
+    pub mode: TriggerMode,
+    pub frame_rate_hz: f64,
+    pub keepalive_ms: f64,
+}
+
+impl Default for TriggerSection {
+    fn default() -> Self {
+        // The paper's camera: MER-200-14GX, 14 fps.
+        Self {
+            mode: TriggerMode::Rate,
+            frame_rate_hz: 14.0,
+            keepalive_ms: 250.0,
+        }
+    }
+}
+
+/// The simulated scene, shared by `sim-points` and `sim-image`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimPointsSection {
+    /// Target points in the robot base frame (m), at most 16 (`sim-image`: exactly the 4
+    /// pattern corners).
+    pub target_points_m: Vec<[f64; 3]>,
+    /// The TRUE hand-eye transform (camera frame in the end-effector frame).
+    pub hand_eye_rotation: [[f64; 3]; 3],
+    pub hand_eye_translation_mm: [f64; 3],
+    pub hand_eye_orthonormal_tolerance: f64,
+    pub pixel_noise_px: f64,
+    pub margin_px: f64,
+    pub seed: u64,
+}
+
+/// The scenario target: the four corners at 0.6 m along the Table I rays of a camera at
+/// (0.5, 0, 0.7) m looking straight down (Rx(180°)), i.e. on the plane z = 0.1 m.
+pub const SCENARIO_TARGETS: [[f64; 3]; 4] = [
+    [0.29348, 0.10986, 0.1],
+    [0.69986, 0.11496, 0.1],
+    [0.70154, -0.12924, 0.1],
+    [0.29864, -0.14010, 0.1],
+];
+
+impl Default for SimPointsSection {
+    fn default() -> Self {
+        let t = HandEye::PAPER_TRANSLATION_M;
+        Self {
+            target_points_m: SCENARIO_TARGETS.to_vec(),
+            hand_eye_rotation: HandEye::PAPER_ROTATION,
+            hand_eye_translation_mm: [t[0] * 1e3, t[1] * 1e3, t[2] * 1e3],
+            hand_eye_orthonormal_tolerance: 0.1,
+            pixel_noise_px: 0.1,
+            margin_px: 2.0,
+            seed: 7,
+        }
+    }
+}
+
+/// `sim-image` rendering (the scene is `[sim_points]`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimImageSection {
+    pub blur_sigma_px: f64,
+    pub noise_sigma_grey: f64,
+    pub supersample: u32,
+}
+
+impl Default for SimImageSection {
+    fn default() -> Self {
+        Self {
+            blur_sigma_px: 1.5,
+            noise_sigma_grey: 2.0,
+            supersample: 8,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ThresholdKey {
+    Otsu,
+    Adaptive,
+}
+
+/// The corner detector of every image source.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectorSection {
+    /// Expected optics blur σ (px); should roughly match the lens (or `sim_image.blur_sigma_px`).
+    pub blur_sigma_px: f64,
+    pub threshold: ThresholdKey,
+    pub adaptive_block_px: i32,
+    pub adaptive_c_grey: f64,
+    pub border_margin_px: f64,
+    pub min_area_px: f64,
+    pub min_contrast_grey: f64,
+    /// Desired features (normalized, undistorted), the order reference.
+    pub desired_features: Option<Vec<[f64; 2]>>,
+    /// A TOML file with `desired_features` (as `vs-camera teach` writes); relative to this file.
+    pub desired_file: Option<String>,
+}
+
+impl Default for DetectorSection {
+    fn default() -> Self {
+        let d = DetectorConfig::default();
+        Self {
+            blur_sigma_px: d.blur_sigma_px,
+            threshold: ThresholdKey::Otsu,
+            adaptive_block_px: 31,
+            adaptive_c_grey: 10.0,
+            border_margin_px: d.border_margin_px,
+            min_area_px: d.min_area_px,
+            min_contrast_grey: d.min_contrast,
+            desired_features: None,
+            desired_file: None,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilesSection {
+    /// A directory (every image file in it, by name) or a glob pattern; relative to this file.
+    pub path: String,
+    #[serde(default = "default_rate")]
+    pub rate_hz: f64,
+    #[serde(default, rename = "loop")]
+    pub looping: bool,
+}
+
+fn default_rate() -> f64 {
+    14.0
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VideoSection {
+    /// A video file; relative to this file.
+    pub path: String,
+    /// Replay rate; absent = the file's own frame rate.
+    #[serde(default)]
+    pub rate_hz: Option<f64>,
+    #[serde(default, rename = "loop")]
+    pub looping: bool,
+}
+
+/// `device = 0` or `device = "/dev/video0"`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum DeviceKey {
+    Index(i64),
+    Path(String),
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct V4l2Section {
+    pub device: DeviceKey,
+    #[serde(default)]
+    pub width_px: Option<u32>,
+    #[serde(default)]
+    pub height_px: Option<u32>,
+    #[serde(default)]
+    pub fourcc: Option<String>,
+    #[serde(default)]
+    pub exposure_us: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GenicamSection {
+    /// Camera id as Aravis lists it (`arv-tool-0.8`), e.g. `"Aravis-Fake-GV01"`; absent = the
+    /// first camera found.
+    #[serde(default)]
+    pub camera: Option<String>,
+    #[serde(default)]
+    pub exposure_us: Option<f64>,
+    #[serde(default)]
+    pub gain_db: Option<f64>,
+    #[serde(default = "default_timeout")]
+    pub timeout_ms: f64,
+    /// Enable Aravis's simulated camera `Aravis-Fake-GV01` (commissioning without hardware).
+    #[serde(default)]
+    pub fake_interface: bool,
+}
+
+fn default_timeout() -> f64 {
+    1000.0
+}
+
+/// `vs-camera teach`: where a simulated source is when the desired image is taken.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TeachSection {
+    /// End-effector pose for sim sources (base frame); absent = the robot's current pose
+    /// (RobotState).
+    pub ee_translation_mm: Option<[f64; 3]>,
+    /// R = Rz(yaw)·Ry(pitch)·Rx(roll), `[roll, pitch, yaw]`.
+    pub ee_rpy_deg: Option<[f64; 3]>,
+    /// How long to wait for a RobotState (ms), default 5000.
+    pub robot_state_timeout_ms: Option<f64>,
+    /// Frames to try until one is `Ok`, default 10.
+    pub attempts: Option<u32>,
+}
+
+/// The desired-features file (`vs-camera teach` output, also read by vs-controller's
+/// `desired_file`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DesiredFile {
+    pub desired_features: Vec<[f64; 2]>,
+}
+
+/// A validated source.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SourceSettings {
+    SimPoints(Box<SimPointsConfig>),
+    SimImage(Box<SimImageConfig>),
+    Files(FilesConfig),
+    Video(VideoConfig),
+    /// Only in builds with the `genicam` feature; otherwise `source = "genicam"` is refused
+    /// at start.
+    #[cfg(feature = "genicam")]
+    Genicam(crate::sources::genicam::GenicamConfig),
+}
+
+/// The validated configuration.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub ipc: IpcSettings,
+    pub mode: TriggerMode,
+    pub frame_period: Duration,
+    pub keepalive_ns: u64,
+    pub intrinsics: Intrinsics,
+    pub distortion: Distortion,
+    pub detector: DetectorConfig,
+    /// Desired features (normalized), when configured.
+    pub desired: Option<[[f64; 2]; 4]>,
+    pub source: SourceSettings,
+    /// `[teach]`: a fixed end-effector pose for sim sources.
+    pub teach_pose: Option<Isometry3<f64>>,
+    pub teach_timeout: Duration,
+    pub teach_attempts: u32,
+}
+
+impl Settings {
+    /// The order reference (pixels) of the desired features.
+    pub fn order_reference(&self) -> Option<[Vector2<f64>; 4]> {
+        self.desired
+            .map(|d| features_to_pixels(&self.intrinsics, &self.distortion, &d))
+    }
+
+    pub fn is_sim(&self) -> bool {
+        matches!(
+            self.source,
+            SourceSettings::SimPoints(_) | SourceSettings::SimImage(_)
+        )
+    }
+}
+
+/// Loads and validates a camera configuration file.
+pub fn load_settings(path: &Path) -> Result<Settings, ConfigError> {
+    load::<CameraConfig>(path).and_then(|c| validate(path, &c))
+}
+
+/// A path from a config file, relative to that file's directory.
+fn relative_to(config: &Path, p: &str) -> PathBuf {
+    let p = Path::new(p);
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        config.parent().unwrap_or(Path::new(".")).join(p)
+    }
+}
+
+/// Checks 4 desired features (the detector orders exactly four corners).
+fn desired4(check: &Check, key: &str, f: &[[f64; 2]]) -> Result<[[f64; 2]; 4], ConfigError> {
+    if f.len() != 4 {
+        return Err(check.invalid(key, &format!("{} points", f.len()), "exactly 4 points"));
+    }
+    let mut out = [[0.0; 2]; 4];
+    for (i, p) in f.iter().enumerate() {
+        check.finite(&format!("{key}[{i}]"), p)?;
+        out[i] = *p;
+    }
+    Ok(out)
+}
+
+pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> {
+    let check = Check::new(path);
+    let ipc = c.ipc.settings(&check)?;
+    let rate = check.range(
+        "trigger.frame_rate_hz",
+        c.trigger.frame_rate_hz,
+        0.5,
+        1000.0,
+    )?;
+    let keepalive = check.range(
+        "trigger.keepalive_ms",
+        c.trigger.keepalive_ms,
+        10.0,
+        10_000.0,
+    )?;
+    let i = &c.intrinsics;
+    check.range_open_low("intrinsics.kx", i.kx, 0.0, 1e6)?;
+    check.range_open_low("intrinsics.ky", i.ky, 0.0, 1e6)?;
+    check.range("intrinsics.u0", i.u0, 0.0, f64::from(i.width))?;
+    check.range("intrinsics.v0", i.v0, 0.0, f64::from(i.height))?;
+    if !(64..=16384).contains(&i.width) {
+        return Err(check.invalid("intrinsics.width", &i.width, "[64, 16384]"));
+    }
+    if !(64..=16384).contains(&i.height) {
+        return Err(check.invalid("intrinsics.height", &i.height, "[64, 16384]"));
+    }
+    let d = &c.distortion;
+    check.finite("distortion", &[d.k1, d.k2, d.p1, d.p2])?;
+
+    let detector = detector_config(&check, &c.detector)?;
+    let desired = match (&c.detector.desired_features, &c.detector.desired_file) {
+        (Some(_), Some(_)) => {
+            return Err(check.invalid(
+                "detector.desired_file",
+                &"given with detector.desired_features",
+                "one of detector.desired_features and detector.desired_file",
+            ));
+        }
+        (Some(f), None) => Some(desired4(&check, "detector.desired_features", f)?),
+        (None, Some(file)) => {
+            let p = relative_to(path, file);
+            let d: DesiredFile = load(&p).map_err(|e| {
+                check.invalid(
+                    "detector.desired_file",
+                    &e,
+                    "a readable desired-features TOML",
+                )
+            })?;
+            let key = format!("{}: desired_features", p.display());
+            Some(desired4(&check, &key, &d.desired_features)?)
+        }
+        (None, None) => None,
+    };
+
+    let source = match c.source.as_str() {
+        "sim-points" => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
+        "sim-image" => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
+        "files" => {
+            let f = c
+                .files
+                .as_ref()
+                .ok_or_else(|| check.invalid("files", &"missing", "a [files] section"))?;
+            let spec = relative_to(path, &f.path);
+            let paths = list_images(&spec.to_string_lossy())
+                .map_err(|e| check.invalid("files.path", &e, "a directory or glob with images"))?;
+            SourceSettings::Files(FilesConfig {
+                paths,
+                rate_hz: check.range("files.rate_hz", f.rate_hz, 0.1, 1000.0)?,
+                looping: f.looping,
+            })
+        }
+        "video" => {
+            let v = c
+                .video
+                .as_ref()
+                .ok_or_else(|| check.invalid("video", &"missing", "a [video] section"))?;
+            let p = relative_to(path, &v.path);
+            if !p.is_file() {
+                return Err(check.invalid("video.path", &p.display(), "an existing video file"));
+            }
+            let rate_hz = v
+                .rate_hz
+                .map(|r| check.range("video.rate_hz", r, 0.1, 1000.0))
+                .transpose()?;
+            SourceSettings::Video(VideoConfig::File {
+                path: p.to_string_lossy().into_owned(),
+                rate_hz,
+                looping: v.looping,
+            })
+        }
+        "v4l2" => {
+            let v = c
+                .v4l2
+                .as_ref()
+                .ok_or_else(|| check.invalid("v4l2", &"missing", "a [v4l2] section"))?;
+            let device = match &v.device {
+                DeviceKey::Index(n) => Device::Index(
+                    i32::try_from(*n)
+                        .ok()
+                        .filter(|n| (0..=255).contains(n))
+                        .ok_or_else(|| check.invalid("v4l2.device", n, "an index in [0, 255]"))?,
+                ),
+                DeviceKey::Path(p) if p.starts_with("/dev/") => Device::Path(p.clone()),
+                DeviceKey::Path(p) => {
+                    return Err(check.invalid("v4l2.device", p, "an index or a /dev/videoN path"));
+                }
+            };
+            for (key, v) in [
+                ("v4l2.width_px", v.width_px),
+                ("v4l2.height_px", v.height_px),
+            ] {
+                if let Some(v) = v
+                    && !(16..=16384).contains(&v)
+                {
+                    return Err(check.invalid(key, &v, "[16, 16384]"));
+                }
+            }
+            if let Some(f) = &v.fourcc
+                && (f.chars().count() != 4 || !f.is_ascii())
+            {
+                return Err(check.invalid(
+                    "v4l2.fourcc",
+                    f,
+                    "four ASCII characters, e.g. \"MJPG\"",
+                ));
+            }
+            let exposure_us = v
+                .exposure_us
+                .map(|e| check.range("v4l2.exposure_us", e, 1.0, 10_000_000.0))
+                .transpose()?;
+            SourceSettings::Video(VideoConfig::V4l2 {
+                device,
+                width_px: v.width_px,
+                height_px: v.height_px,
+                fourcc: v.fourcc.clone(),
+                exposure_us,
+            })
+        }
+        "genicam" => genicam(&check, c)?,
+        other => return Err(check.invalid("source", &format!("{other:?}"), SOURCES)),
+    };
+
+    let t = &c.teach;
+    let teach_pose = match (t.ee_translation_mm, t.ee_rpy_deg) {
+        (None, None) => None,
+        (Some(tr), Some(rpy)) => {
+            check.finite("teach.ee_translation_mm", &tr)?;
+            check.finite("teach.ee_rpy_deg", &rpy)?;
+            let r = rpy.map(f64::to_radians);
+            Some(Isometry3::from_parts(
+                Translation3::from(Vector3::from(tr.map(|v| v * 1e-3))),
+                UnitQuaternion::from_euler_angles(r[0], r[1], r[2]),
+            ))
+        }
+        _ => {
+            return Err(check.invalid(
+                "teach.ee_translation_mm / teach.ee_rpy_deg",
+                &"only one given",
+                "both or neither",
+            ));
+        }
+    };
+    let teach_timeout = check.range(
+        "teach.robot_state_timeout_ms",
+        t.robot_state_timeout_ms.unwrap_or(5000.0),
+        10.0,
+        600_000.0,
+    )?;
+    let attempts = t.attempts.unwrap_or(10);
+    if !(1..=1000).contains(&attempts) {
+        return Err(check.invalid("teach.attempts", &attempts, "[1, 1000]"));
+    }
+    Ok(Settings {
+        ipc,
+        mode: c.trigger.mode,
+        frame_period: Duration::from_secs_f64(1.0 / rate),
+        keepalive_ns: (keepalive * 1e6) as u64,
+        intrinsics: *i,
+        distortion: *d,
+        detector,
+        desired,
+        source,
+        teach_pose,
+        teach_timeout: Duration::from_secs_f64(teach_timeout * 1e-3),
+        teach_attempts: attempts,
+    })
+}
+
+fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig, ConfigError> {
+    let threshold = match d.threshold {
+        ThresholdKey::Otsu => ThresholdMode::Otsu,
+        ThresholdKey::Adaptive => {
+            let b = d.adaptive_block_px;
+            if !(3..=255).contains(&b) || b % 2 == 0 {
+                return Err(check.invalid("detector.adaptive_block_px", &b, "odd, [3, 255]"));
+            }
+            ThresholdMode::Adaptive {
+                block_size: b,
+                c: check.range("detector.adaptive_c_grey", d.adaptive_c_grey, -255.0, 255.0)?,
+            }
+        }
+    };
+    Ok(DetectorConfig {
+        threshold,
+        blur_sigma_px: check.range("detector.blur_sigma_px", d.blur_sigma_px, 0.0, 10.0)?,
+        border_margin_px: check.range(
+            "detector.border_margin_px",
+            d.border_margin_px,
+            0.0,
+            200.0,
+        )?,
+        min_area_px: check.range("detector.min_area_px", d.min_area_px, 16.0, 1e9)?,
+        min_contrast: check.range(
+            "detector.min_contrast_grey",
+            d.min_contrast_grey,
+            1.0,
+            255.0,
+        )?,
+        ..DetectorConfig::default()
+    })
+}
+
+fn sim_points(check: &Check, c: &CameraConfig) -> Result<SimPointsConfig, ConfigError> {
+    let s = &c.sim_points;
+    let n = s.target_points_m.len();
+    if !(4..=MAX_POINTS).contains(&n) {
+        return Err(check.invalid(
+            "sim_points.target_points_m",
+            &format!("{n} points"),
+            "4 to 16 points",
+        ));
+    }
+    let mut targets = [Point3::origin(); MAX_POINTS];
+    for (k, p) in s.target_points_m.iter().enumerate() {
+        check.finite(&format!("sim_points.target_points_m[{k}]"), p)?;
+        targets[k] = Point3::new(p[0], p[1], p[2]);
+    }
+    let tol = check.range_open_low(
+        "sim_points.hand_eye_orthonormal_tolerance",
+        s.hand_eye_orthonormal_tolerance,
+        0.0,
+        1.0,
+    )?;
+    check.finite(
+        "sim_points.hand_eye_translation_mm",
+        &s.hand_eye_translation_mm,
+    )?;
+    let he = HandEye::from_matrix(
+        s.hand_eye_rotation,
+        s.hand_eye_translation_mm.map(|v| v * 1e-3),
+        tol,
+    )
+    .map_err(|e| {
+        check.invalid(
+            "sim_points.hand_eye_rotation",
+            &e,
+            "a rotation within the tolerance",
+        )
+    })?;
+    let noise = check.range("sim_points.pixel_noise_px", s.pixel_noise_px, 0.0, 20.0)?;
+    let margin = check.range("sim_points.margin_px", s.margin_px, 0.0, 200.0)?;
+    Ok(SimPointsConfig {
+        intrinsics: c.intrinsics,
+        distortion: c.distortion,
+        hand_eye: he.m_ex,
+        targets,
+        point_count: n,
+        pixel_noise_px: noise,
+        margin_px: margin,
+        seed: s.seed,
+    })
+}
+
+fn sim_image(
+    check: &Check,
+    c: &CameraConfig,
+    detector: DetectorConfig,
+) -> Result<SimImageConfig, ConfigError> {
+    let scene = sim_points(check, c)?;
+    if scene.point_count != 4 {
+        return Err(check.invalid(
+            "sim_points.target_points_m",
+            &format!("{} points", scene.point_count),
+            "exactly the 4 pattern corners for source = \"sim-image\"",
+        ));
+    }
+    let s = &c.sim_image;
+    if !(1..=16).contains(&s.supersample) {
+        return Err(check.invalid("sim_image.supersample", &s.supersample, "[1, 16]"));
+    }
+    Ok(SimImageConfig {
+        intrinsics: c.intrinsics,
+        distortion: c.distortion,
+        hand_eye: scene.hand_eye,
+        targets: [
+            scene.targets[0],
+            scene.targets[1],
+            scene.targets[2],
+            scene.targets[3],
+        ],
+        blur_sigma_px: check.range("sim_image.blur_sigma_px", s.blur_sigma_px, 0.0, 10.0)?,
+        noise_sigma_grey: check.range(
+            "sim_image.noise_sigma_grey",
+            s.noise_sigma_grey,
+            0.0,
+            50.0,
+        )?,
+        supersample: s.supersample,
+        seed: scene.seed,
+        detector,
+        // Filled by `open_source` from the settings' desired features.
+        order_reference: None,
+    })
+}
+
+#[cfg(feature = "genicam")]
+fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigError> {
+    let g = c
+        .genicam
+        .as_ref()
+        .ok_or_else(|| check.invalid("genicam", &"missing", "a [genicam] section"))?;
+    Ok(SourceSettings::Genicam(
+        crate::sources::genicam::GenicamConfig {
+            camera: g.camera.clone(),
+            exposure_us: g
+                .exposure_us
+                .map(|e| check.range("genicam.exposure_us", e, 1.0, 10_000_000.0))
+                .transpose()?,
+            gain_db: g
+                .gain_db
+                .map(|e| check.range("genicam.gain_db", e, 0.0, 48.0))
+                .transpose()?,
+            timeout: Duration::from_secs_f64(
+                check.range("genicam.timeout_ms", g.timeout_ms, 1.0, 60_000.0)? * 1e-3,
+            ),
+        },
+    ))
+}
+
+#[cfg(not(feature = "genicam"))]
+fn genicam(check: &Check, _c: &CameraConfig) -> Result<SourceSettings, ConfigError> {
+    Err(check.invalid(
+        "source",
+        &"\"genicam\"",
+        "a source compiled in (vs-camera was built without the `genicam` cargo feature)",
+    ))
+}
+
+/// Builds the configured source. `order_reference` (pixels) orders the detector's output
+/// (`Settings::order_reference()` for the daemon; `None` for `teach`, which writes the
+/// detector's default order).
+pub fn open_source(
+    s: &Settings,
+    order_reference: Option<[Vector2<f64>; 4]>,
+) -> Result<Box<dyn FrameSource>, SourceError> {
+    let pipeline = || ImagePipeline::new(s.intrinsics, s.distortion, s.detector, order_reference);
+    Ok(match &s.source {
+        SourceSettings::SimPoints(c) => Box::new(SimPoints::new(**c)),
+        SourceSettings::SimImage(c) => {
+            let mut c = (**c).clone();
+            c.order_reference = order_reference;
+            Box::new(SimImage::new(c)?)
+        }
+        SourceSettings::Files(c) => Box::new(Files::new(c.clone(), pipeline()?)),
+        SourceSettings::Video(c) => Box::new(Video::open(c, pipeline()?)?),
+        #[cfg(feature = "genicam")]
+        SourceSettings::Genicam(c) => {
+            Box::new(crate::sources::genicam::GenICam::open(c, pipeline()?)?)
+        }
+    })
+}

@@ -1,0 +1,174 @@
+//! Image sources: every one of them produces a grey image and hands it to the same
+//! [`Detector`] ([`ImagePipeline`]), so a simulated image and a real camera's frame are
+//! treated alike: tracking between frames (`Detector::track`, full-frame fallback), per-corner
+//! validity and the `Ok` / `Partial` / `Lost` status come from the detector alone.
+//!
+//! * [`sim_image::SimImage`] (`source = "sim-image"`): renders the pattern at the camera pose
+//!   of the latest RobotState.
+//! * [`files::Files`] (`"files"`): a directory or glob of images, replayed.
+//! * [`video::Video`] (`"video"`, `"v4l2"`): OpenCV videoio, a video file or a V4L2 device.
+//! * `genicam::GenICam` (`"genicam"`, cargo feature `genicam`): GigE Vision / USB3 Vision
+//!   through Aravis.
+
+pub mod files;
+#[cfg(feature = "genicam")]
+pub mod genicam;
+pub mod sim_image;
+pub mod video;
+
+use controller::camera::{Distortion, Intrinsics};
+use ipc_types::{FeatureFrame, FrameStatus};
+use nalgebra::Vector2;
+use opencv::core::{CV_8UC1, CV_8UC3, CV_8UC4, Mat, MatTraitConst, ToInputArray};
+use opencv::imgproc;
+use tracing::debug_span;
+
+use crate::detector::{Detection, Detector, DetectorConfig, Status};
+use crate::source::SourceError;
+
+/// The corner detector with its order reference and a grey-conversion buffer.
+pub struct ImagePipeline {
+    detector: Detector,
+    intrinsics: Intrinsics,
+    gray: Mat,
+}
+
+impl std::fmt::Debug for ImagePipeline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ImagePipeline")
+            .field("detector", &self.detector)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The distorted pixel positions of normalized (undistorted) features: the detector's order
+/// reference for a desired-features set (eq 14, then eq 1).
+pub fn features_to_pixels(
+    intrinsics: &Intrinsics,
+    distortion: &Distortion,
+    features: &[[f64; 2]; 4],
+) -> [Vector2<f64>; 4] {
+    features.map(|f| intrinsics.to_pixel(distortion.distort(Vector2::new(f[0], f[1]))))
+}
+
+impl ImagePipeline {
+    /// `order_reference` (pixels): the output order follows it (the desired features, so
+    /// point i pairs with desired point i); `None` keeps the detector's default order (first
+    /// corner nearest the image's top-left, then clockwise) and then the previous frame's.
+    pub fn new(
+        intrinsics: Intrinsics,
+        distortion: Distortion,
+        config: DetectorConfig,
+        order_reference: Option<[Vector2<f64>; 4]>,
+    ) -> Result<Self, SourceError> {
+        let mut detector = Detector::new(intrinsics, distortion, config)
+            .map_err(|e| SourceError::Detector(e.to_string()))?;
+        detector.set_order_reference(order_reference);
+        Ok(Self {
+            detector,
+            intrinsics,
+            gray: Mat::default(),
+        })
+    }
+
+    pub fn intrinsics(&self) -> &Intrinsics {
+        &self.intrinsics
+    }
+
+    /// Checks a captured 8-bit image (grey, BGR or BGRA) and returns the colour conversion
+    /// it needs (`None`: already grey).
+    fn gray_code(&self, image: &Mat) -> Result<Option<i32>, SourceError> {
+        let (w, h) = (image.cols(), image.rows());
+        if image.empty() {
+            return Err(SourceError::Decode("empty image".into()));
+        }
+        let (iw, ih) = (self.intrinsics.width, self.intrinsics.height);
+        if i64::from(w) != i64::from(iw) || i64::from(h) != i64::from(ih) {
+            return Err(SourceError::Decode(format!(
+                "image is {w}x{h} but the intrinsics are for {iw}x{ih}"
+            )));
+        }
+        match image.typ() {
+            CV_8UC1 => Ok(None),
+            CV_8UC3 => Ok(Some(imgproc::COLOR_BGR2GRAY)),
+            CV_8UC4 => Ok(Some(imgproc::COLOR_BGRA2GRAY)),
+            t => Err(SourceError::Decode(format!(
+                "unsupported pixel type {t} (need 8-bit grey, BGR or BGRA)"
+            ))),
+        }
+    }
+
+    /// `image` as grey, converted into the reused buffer if needed.
+    fn detect_on(&mut self, image: &Mat, tracked: bool) -> Result<Detection, SourceError> {
+        let gray = match self.gray_code(image)? {
+            None => image,
+            Some(code) => {
+                imgproc::cvt_color_def(image, &mut self.gray, code)
+                    .map_err(|e| SourceError::Decode(format!("grey conversion: {e}")))?;
+                &self.gray
+            }
+        };
+        let det = if tracked {
+            self.detector.track(gray)
+        } else {
+            self.detector.detect(gray)
+        };
+        det.map_err(|e| SourceError::Detector(e.to_string()))
+    }
+
+    /// Closed-loop detection (tracking from the previous `Ok` frame) of one captured image.
+    pub fn track(&mut self, image: &Mat) -> Result<Detection, SourceError> {
+        let _span = debug_span!("detect").entered();
+        self.detect_on(image, true)
+    }
+
+    /// Detection of a grey `CV_8UC1` image without any conversion (the renderer's output).
+    pub fn track_gray(
+        &mut self,
+        gray: &(impl MatTraitConst + ToInputArray),
+    ) -> Result<Detection, SourceError> {
+        let _span = debug_span!("detect").entered();
+        self.detector
+            .track(gray)
+            .map_err(|e| SourceError::Detector(e.to_string()))
+    }
+
+    /// A single full-frame detection in the detector's default order (no tracking state).
+    pub fn detect_once(&mut self, image: &Mat) -> Result<Detection, SourceError> {
+        self.detect_on(image, false)
+    }
+}
+
+/// Fills a FeatureFrame's points and status from a detection; `detect_ns` is now. Invalid
+/// corners carry zeros (never NaN: the controller rejects non-finite frames) and `valid = 0`.
+pub fn frame_from_detection(
+    det: &Detection,
+    capture_ns: u64,
+    robot_state_seq: u64,
+) -> FeatureFrame {
+    let mut f = FeatureFrame {
+        capture_ns,
+        robot_state_seq,
+        point_count: 4,
+        ..Default::default()
+    };
+    for i in 0..4 {
+        let (px, n) = (det.corners_px[i], det.normalized[i]);
+        let finite = [px.x, px.y, n.x, n.y].iter().all(|v| v.is_finite());
+        if det.valid[i] && finite {
+            f.pixels[i] = [px.x, px.y];
+            f.normalized[i] = [n.x, n.y];
+            f.valid[i] = 1;
+        }
+    }
+    let valid = f.valid_count();
+    f.status = match det.status {
+        Status::Ok if valid == 4 => FrameStatus::Ok,
+        Status::Lost => FrameStatus::Lost,
+        _ if valid == 0 => FrameStatus::Lost,
+        _ => FrameStatus::Partial,
+    }
+    .as_u8();
+    f.detect_ns = ipc_types::ipc::monotonic_ns();
+    f
+}

@@ -1,0 +1,235 @@
+//! `sim-image`: a simulated camera that renders the pattern and runs the real detector on it.
+//!
+//! The scene is the `sim-points` one (the same target corners in the base frame and the same
+//! TRUE hand-eye transform), so both simulated sources see the same thing. For every frame
+//! the camera pose is the end-effector pose of the latest RobotState composed with the true
+//! `M_ex`; [`Renderer`] draws the dark quadrilateral on a white plane through the paper's lens
+//! model (eq 14) with Gaussian optics blur and sensor noise, and the [`ImagePipeline`] finds
+//! the corners exactly as for a real camera image. Nothing about the points is taken from the
+//! simulation: validity and status are the detector's.
+
+use controller::camera::{Distortion, Intrinsics};
+use ipc_types::{FeatureFrame, RobotState};
+use nalgebra::{Isometry3, Point3, Vector2};
+use opencv::core::{Mat, MatTraitConst};
+use tracing::{debug, debug_span};
+
+use super::{ImagePipeline, frame_from_detection};
+use crate::detector::DetectorConfig;
+use crate::render::{RenderError, RenderOptions, Renderer, Target};
+use crate::sim_points::SimPoints;
+use crate::source::{FrameSource, SourceError};
+
+/// Settings of the image simulation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimImageConfig {
+    pub intrinsics: Intrinsics,
+    pub distortion: Distortion,
+    /// The true `M_ex`: camera frame in the end-effector frame.
+    pub hand_eye: Isometry3<f64>,
+    /// The pattern's four corners in the robot base frame, in feature order.
+    pub targets: [Point3<f64>; 4],
+    /// Optics blur, Gaussian σ (px), 0 = none.
+    pub blur_sigma_px: f64,
+    /// Sensor noise, Gaussian σ (grey levels), 0 = none.
+    pub noise_sigma_grey: f64,
+    /// Samples per pixel side on edges.
+    pub supersample: u32,
+    /// Seeds the noise; frame k uses `seed + k`.
+    pub seed: u64,
+    pub detector: DetectorConfig,
+    /// Pixels the detector's output order follows (the desired features).
+    pub order_reference: Option<[Vector2<f64>; 4]>,
+}
+
+/// The rendering camera.
+pub struct SimImage {
+    config: SimImageConfig,
+    renderer: Renderer,
+    pipeline: ImagePipeline,
+    frames: u64,
+}
+
+impl std::fmt::Debug for SimImage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SimImage")
+            .field("config", &self.config)
+            .field("frames", &self.frames)
+            .finish_non_exhaustive()
+    }
+}
+
+impl SimImage {
+    pub fn new(config: SimImageConfig) -> Result<Self, SourceError> {
+        let renderer = Renderer::new(config.intrinsics, config.distortion)
+            .map_err(|e| SourceError::Device(format!("renderer: {e}")))?;
+        let pipeline = ImagePipeline::new(
+            config.intrinsics,
+            config.distortion,
+            config.detector,
+            config.order_reference,
+        )?;
+        Ok(Self {
+            config,
+            renderer,
+            pipeline,
+            frames: 0,
+        })
+    }
+
+    /// Renders what a camera at `camera_pose` (base frame) sees. A pattern corner behind the
+    /// camera gives a plain white frame (the detector then reports `Lost`).
+    pub fn render(&mut self, camera_pose: &Isometry3<f64>) -> Result<Mat, SourceError> {
+        let c = &self.config;
+        let target = Target {
+            pattern: c.targets.map(|p| camera_pose.inverse_transform_point(&p)),
+            board: None,
+        };
+        let opts = RenderOptions {
+            supersample: c.supersample,
+            blur_sigma_px: c.blur_sigma_px,
+            noise_sigma: c.noise_sigma_grey,
+            seed: c.seed.wrapping_add(self.frames),
+            ..Default::default()
+        };
+        self.frames += 1;
+        match self.renderer.render(&target, &opts) {
+            Ok(r) => {
+                let (w, h) = (r.image.width as i32, r.image.height as i32);
+                Mat::new_rows_cols_with_data(h, w, &r.image.data)
+                    .and_then(|m| m.try_clone())
+                    .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
+            }
+            Err(RenderError::BehindCamera { index, z }) => {
+                debug!(index, z, "pattern corner behind the camera: blank frame");
+                let i = &c.intrinsics;
+                Mat::new_rows_cols_with_default(
+                    i.height as i32,
+                    i.width as i32,
+                    opencv::core::CV_8UC1,
+                    opts.board_level.into(),
+                )
+                .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
+            }
+            Err(e) => Err(SourceError::Device(format!("render: {e}"))),
+        }
+    }
+
+    /// The image at a given end-effector pose (for `vs-camera teach` at a configured pose).
+    pub fn render_at_ee(&mut self, ee: &Isometry3<f64>) -> Result<Mat, SourceError> {
+        let pose = ee * self.config.hand_eye;
+        self.render(&pose)
+    }
+}
+
+impl FrameSource for SimImage {
+    fn name(&self) -> &'static str {
+        "sim-image"
+    }
+
+    fn next_frame(
+        &mut self,
+        latest: Option<&RobotState>,
+        now_ns: u64,
+    ) -> Result<FeatureFrame, SourceError> {
+        let state = latest.ok_or(SourceError::NoRobotState)?;
+        let ee = SimPoints::pose_of(state)?;
+        let image = {
+            let _span = debug_span!("capture", source = "sim-image").entered();
+            self.render_at_ee(&ee)?
+        };
+        let det = self.pipeline.track(&image)?;
+        Ok(frame_from_detection(&det, now_ns, state.header.seq))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::FrameStatus;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    /// A 0.3 × 0.2 m rectangle 0.6 m in front of an identity camera.
+    fn config(order_reference: Option<[Vector2<f64>; 4]>) -> SimImageConfig {
+        SimImageConfig {
+            intrinsics: Intrinsics::PAPER,
+            distortion: Distortion::PAPER,
+            hand_eye: Isometry3::identity(),
+            targets: [
+                Point3::new(-0.15, -0.1, 0.6),
+                Point3::new(0.15, -0.1, 0.6),
+                Point3::new(0.15, 0.1, 0.6),
+                Point3::new(-0.15, 0.1, 0.6),
+            ],
+            blur_sigma_px: 1.5,
+            noise_sigma_grey: 3.0,
+            supersample: 4,
+            seed: 1,
+            detector: DetectorConfig::default(),
+            order_reference,
+        }
+    }
+
+    fn state(seq: u64, ee: &Isometry3<f64>) -> RobotState {
+        let q = ee.rotation.quaternion();
+        let mut s = RobotState {
+            translation_m: ee.translation.vector.into(),
+            rotation_xyzw: [q.i, q.j, q.k, q.w],
+            ..Default::default()
+        };
+        s.header.seq = seq;
+        s
+    }
+
+    #[test]
+    fn detected_corners_match_the_projection_and_follow_the_reference_order() {
+        let c = config(None);
+        let truth: Vec<Vector2<f64>> = c
+            .targets
+            .iter()
+            .map(|p| {
+                let xy = controller::camera::project(p).unwrap_or_default();
+                Vector2::new(xy.x, xy.y)
+            })
+            .collect();
+        // Reference = the true corners rotated by one: the output must follow it.
+        let px = |n: &Vector2<f64>| c.intrinsics.to_pixel(c.distortion.distort(*n));
+        let reference = [px(&truth[1]), px(&truth[2]), px(&truth[3]), px(&truth[0])];
+        let mut s = SimImage::new(config(Some(reference))).expect("source");
+        let f = s
+            .next_frame(Some(&state(9, &Isometry3::identity())), 5)
+            .expect("frame");
+        assert_eq!(f.status(), Some(FrameStatus::Ok));
+        assert_eq!(f.robot_state_seq, 9);
+        assert_eq!(f.capture_ns, 5);
+        assert!(f.detect_ns > 0);
+        for k in 0..4 {
+            let t = truth[(k + 1) % 4];
+            let n = f.normalized[k];
+            let err = ((n[0] - t.x).powi(2) + (n[1] - t.y).powi(2)).sqrt();
+            assert!(err < 2e-4, "corner {k}: {n:?} vs {t:?} ({err})");
+        }
+        assert!(s.frame_period().is_none());
+        assert_eq!(
+            s.next_frame(None, 0).map(|_| ()),
+            Err(SourceError::NoRobotState)
+        );
+    }
+
+    #[test]
+    fn pattern_out_of_view_or_behind_is_lost() {
+        let mut s = SimImage::new(config(None)).expect("source");
+        // Looking away: 90° about x.
+        let away = Isometry3::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 1.6),
+        );
+        let f = s.next_frame(Some(&state(1, &away)), 1).expect("frame");
+        assert_eq!(f.status(), Some(FrameStatus::Lost));
+        assert_eq!(f.valid_count(), 0);
+        // Shifted sideways so the pattern leaves the image: nothing valid either.
+        let side = Isometry3::translation(1.0, 0.0, 0.0);
+        let f = s.next_frame(Some(&state(2, &side)), 2).expect("frame");
+        assert_eq!(f.status(), Some(FrameStatus::Lost));
+    }
+}

@@ -1,0 +1,352 @@
+//! `source = "sim-image"`: the loop closed through rendered images and the real corner
+//! detector; `vs-camera detect` on rendered PNGs; `vs-camera teach` writing a desired file
+//! that the controller and the camera use.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use camera_adapter::render::{RenderOptions, Renderer, Target};
+use controller::camera::{Distortion, Intrinsics};
+use ipc_types::ipc::{self, Receiver};
+use ipc_types::{FeatureFrame, FrameStatus, services};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
+use vservo_tests::{MotionState, System, base_config, bin_dir, distance, ensure_built, set};
+
+/// The desired end-effector position of the scenario (m), see config/robot.toml.
+const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
+const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
+const TABLE_I: [[f64; 2]; 4] = [
+    [-0.3442, -0.1831],
+    [0.3331, -0.1916],
+    [0.3359, 0.2154],
+    [-0.3356, 0.2335],
+];
+
+fn summary(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("summary written");
+    serde_json::from_str(&text).expect("summary is JSON")
+}
+
+fn sim_image_camera(trigger: &str) -> toml::Table {
+    let mut camera = base_config("camera-sim-image.toml");
+    assert_eq!(camera["source"].as_str(), Some("sim-image"));
+    set(&mut camera, "trigger", "mode", trigger);
+    camera
+}
+
+/// Runs robot + sim-image camera + controller in step mode until the controller exits;
+/// checks convergence, the end pose and the per-frame timing stamps. Returns the summary.
+fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> serde_json::Value {
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "sim", "motion_time_ms", 50.0);
+    let robot = sys.config("robot.toml", robot);
+    let camera = sys.config("camera.toml", camera);
+    let ctl = sys.config("controller.toml", controller);
+    let node = ipc::open_node_passive("vs-test-frames", &sys.ipc()).expect("node");
+    let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    let summary_path = sys.dir.join("summary.json");
+    let mut obs = sys.observer();
+    sys.spawn(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--summary", summary_path.to_str().expect("utf-8 path")],
+    );
+    let t0 = Instant::now();
+    let mut seen = 0usize;
+    let mut min_render_ns = u64::MAX;
+    let mut status = None;
+    while t0.elapsed() < Duration::from_secs(90) {
+        frames
+            .drain(|f| {
+                seen += 1;
+                assert!(
+                    f.capture_ns > 0 && f.capture_ns <= f.detect_ns && f.detect_ns <= f.publish_ns,
+                    "stamps out of order: {f:?}"
+                );
+                assert!(f.publish_ns <= f.header.stamp_ns);
+                min_render_ns = min_render_ns.min(f.detect_ns - f.capture_ns);
+            })
+            .expect("draining frames");
+        status = sys.wait_exit("controller", Duration::from_millis(50));
+        if status.is_some() {
+            break;
+        }
+    }
+    let elapsed = t0.elapsed();
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?} after {elapsed:?}\n{}",
+        sys.logs()
+    );
+    eprintln!("sim-image loop: {elapsed:?}, {seen} frames seen");
+    assert!(seen >= 6, "{seen} frames");
+    // Capture → detection covers rendering a 1626 × 1238 frame: a sim-points frame takes µs.
+    assert!(
+        min_render_ns > 2_000_000,
+        "capture→detect only {min_render_ns} ns: not rendered?"
+    );
+    let s = summary(&summary_path);
+    assert_eq!(s["converged"], true, "{s}");
+    let rows = s["rows"].as_array().expect("rows");
+    assert!(rows.len() >= 6, "{} steps", rows.len());
+    assert_eq!(rows[0]["limited"], true);
+    for r in rows {
+        assert_eq!(r["features_in_view"], 4, "{r}");
+    }
+    assert!(s["final_error"].as_f64().expect("error") < 0.02);
+    assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
+        == Some(MotionState::Holding)));
+    let end = obs.robot_position().expect("robot state");
+    let err = distance(end, DESIRED_EE_M);
+    assert!(
+        err < 0.03,
+        "end effector {err:.4} m from the desired position"
+    );
+    let log = std::fs::read_to_string(sys.dir.join("camera.log")).unwrap_or_default();
+    assert!(log.contains("sim-image"), "camera log:\n{log}");
+    s
+}
+
+#[test]
+fn sim_image_loop_converges() {
+    let mut sys = System::new("simimage");
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    let s = run_loop(&mut sys, sim_image_camera("settled"), ctl);
+    assert_eq!(s["mode"], "step");
+}
+
+/// A camera pose 0.6 m in front of a 0.3 × 0.2 m pattern (with a white board), rotated
+/// in-plane by `roll` so the default order must be worked out, not assumed.
+fn rendered(dir: &Path, name: &str, roll: f64, dx: f64) -> (PathBuf, [Vector2<f64>; 4]) {
+    let r = Renderer::new(Intrinsics::PAPER, Distortion::PAPER).expect("renderer");
+    let pose = Isometry3::from_parts(
+        Translation3::new(dx, 0.01, 0.6),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll),
+    );
+    let target = Target::rectangle(&pose, 0.3, 0.2, Some(0.03));
+    let opts = RenderOptions {
+        blur_sigma_px: 1.5,
+        noise_sigma: 3.0,
+        seed: 4,
+        ..Default::default()
+    };
+    let out = r.render(&target, &opts).expect("render");
+    let path = dir.join(name);
+    out.image
+        .save(path.to_str().expect("utf-8 path"))
+        .expect("writing the PNG");
+    (path, out.corners_px)
+}
+
+/// `truth` (clockwise) rotated so the first corner is the one nearest the image's top-left.
+fn default_order(truth: &[Vector2<f64>; 4]) -> [Vector2<f64>; 4] {
+    let first = (0..4)
+        .min_by(|&a, &b| truth[a].norm().total_cmp(&truth[b].norm()))
+        .unwrap_or(0);
+    std::array::from_fn(|k| truth[(first + k) % 4])
+}
+
+fn vs_camera(args: &[&str]) -> std::process::Output {
+    ensure_built();
+    Command::new(bin_dir().join("vs-camera"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("running vs-camera")
+}
+
+#[test]
+fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
+    let sys = System::new("detect");
+    let config = sys.config("camera.toml", base_config("camera-sim-image.toml"));
+    let (tilted, truth) = rendered(&sys.dir, "tilted.png", 0.5, 0.0);
+    let (away, _) = rendered(&sys.dir, "away.png", 0.0, 5.0);
+    let broken = sys.dir.join("broken.png");
+    std::fs::write(&broken, b"not a PNG").expect("writing");
+    let cfg = config.to_str().expect("utf-8");
+    let out = vs_camera(&[
+        "detect",
+        "--config",
+        cfg,
+        tilted.to_str().expect("utf-8"),
+        away.to_str().expect("utf-8"),
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let lines: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert_eq!(lines.len(), 2, "{stdout}");
+    let ok = &lines[0];
+    assert_eq!(ok["status"], "ok", "{ok}");
+    assert!(
+        ok["file"]
+            .as_str()
+            .is_some_and(|f| f.ends_with("tilted.png"))
+    );
+    let expect = default_order(&truth);
+    let px = ok["corners_px"].as_array().expect("corners_px");
+    let n = ok["normalized"].as_array().expect("normalized");
+    assert_eq!((px.len(), n.len()), (4, 4));
+    for (k, e) in expect.iter().enumerate() {
+        let (u, v) = (px[k][0].as_f64().expect("u"), px[k][1].as_f64().expect("v"));
+        let err = ((u - e.x).powi(2) + (v - e.y).powi(2)).sqrt();
+        assert!(err < 0.2, "corner {k}: ({u}, {v}) vs {e:?}");
+        assert!(n[k][0].as_f64().expect("x").abs() < 1.0);
+    }
+    assert_eq!(lines[1]["status"], "lost", "{}", lines[1]);
+    assert!(lines[1]["corners_px"][0].is_null());
+
+    let out = vs_camera(&[
+        "detect",
+        "--config",
+        cfg,
+        broken.to_str().expect("utf-8"),
+        tilted.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("broken.png"), "{stderr}");
+    // The readable image is still reported.
+    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 1);
+    let out = vs_camera(&["detect", "--config", "/nonexistent/camera.toml", cfg]);
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+}
+
+fn features_of(path: &Path) -> Vec<[f64; 2]> {
+    let text = std::fs::read_to_string(path).expect("desired file written");
+    let t: toml::Table = toml::from_str(&text).expect("desired file is TOML");
+    assert_eq!(t.len(), 1, "only desired_features as data: {text}");
+    t["desired_features"]
+        .as_array()
+        .expect("desired_features")
+        .iter()
+        .map(|p| {
+            let a = p.as_array().expect("point");
+            [a[0].as_float().expect("x"), a[1].as_float().expect("y")]
+        })
+        .collect()
+}
+
+/// Teach at the scenario's desired pose (configured) gives Table I; teach at the robot's
+/// current pose (RobotState) gives the start view; a controller and a camera using the taught
+/// file converge.
+#[test]
+fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
+    let mut sys = System::new("teach");
+    let mut camera = sim_image_camera("settled");
+    set(
+        &mut camera,
+        "teach",
+        "ee_translation_mm",
+        toml::Value::try_from(DESIRED_EE_M.map(|v| v * 1e3)).expect("value"),
+    );
+    set(
+        &mut camera,
+        "teach",
+        "ee_rpy_deg",
+        toml::Value::try_from(DESIRED_EE_RPY_DEG).expect("value"),
+    );
+    let cfg = sys.config("camera-teach.toml", camera);
+    let desired = sys.dir.join("desired.toml");
+    let out = vs_camera(&[
+        "teach",
+        "--config",
+        cfg.to_str().expect("utf-8"),
+        "--out",
+        desired.to_str().expect("utf-8"),
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    let taught = features_of(&desired);
+    assert_eq!(taught.len(), 4);
+    for (t, e) in taught.iter().zip(TABLE_I) {
+        let err = (t[0] - e[0]).abs().max((t[1] - e[1]).abs());
+        assert!(err < 5e-4, "taught {t:?} vs Table I {e:?}");
+    }
+
+    // At the robot's current pose: needs a RobotState.
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "sim", "motion_time_ms", 50.0);
+    let robot = sys.config("robot-teach.toml", robot);
+    let plain = sys.config("camera-plain.toml", sim_image_camera("settled"));
+    sys.spawn("robot-teach", "vs-robot", &robot, &[]);
+    let start = sys.dir.join("start.toml");
+    let out = vs_camera(&[
+        "teach",
+        "--config",
+        plain.to_str().expect("utf-8"),
+        "--out",
+        start.to_str().expect("utf-8"),
+    ]);
+    assert!(out.status.success(), "{out:?}\n{}", sys.logs());
+    let at_start = features_of(&start);
+    let moved = at_start
+        .iter()
+        .zip(TABLE_I)
+        .map(|(t, e)| (t[0] - e[0]).abs().max((t[1] - e[1]).abs()))
+        .fold(0.0, f64::max);
+    assert!(
+        moved > 0.05,
+        "the start view should differ from Table I: {at_start:?}"
+    );
+    sys.terminate("robot-teach");
+    assert!(
+        sys.wait_exit("robot-teach", Duration::from_secs(5))
+            .is_some()
+    );
+
+    // The taught file drives both the controller and the camera's corner order.
+    let mut camera = sim_image_camera("settled");
+    let det = camera
+        .get_mut("detector")
+        .and_then(|d| d.as_table_mut())
+        .expect("[detector]");
+    det.remove("desired_features");
+    det.insert("desired_file".into(), "desired.toml".into());
+    let mut ctl = base_config("controller.toml");
+    ctl.remove("desired_features");
+    set(&mut ctl, "", "desired_file", "desired.toml");
+    set(&mut ctl, "", "mode", "step");
+    run_loop(&mut sys, camera, ctl);
+}
+
+#[test]
+fn teach_without_a_robot_or_with_a_bad_config_fails() {
+    let sys = System::new("teachfail");
+    let mut camera = sim_image_camera("settled");
+    set(&mut camera, "teach", "robot_state_timeout_ms", 200.0);
+    let cfg = sys.config("camera.toml", camera);
+    let out_file = sys.dir.join("desired.toml");
+    let out = vs_camera(&[
+        "teach",
+        "--config",
+        cfg.to_str().expect("utf-8"),
+        "--out",
+        out_file.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("RobotState"));
+    assert!(!out_file.exists());
+    let mut bad = sim_image_camera("settled");
+    set(&mut bad, "sim_image", "blur_sigma_px", 99.0);
+    let bad = sys.config("bad.toml", bad);
+    let out = vs_camera(&[
+        "teach",
+        "--config",
+        bad.to_str().expect("utf-8"),
+        "--out",
+        out_file.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("sim_image.blur_sigma_px") && stderr.contains("[0, 10]"),
+        "{stderr}"
+    );
+}
