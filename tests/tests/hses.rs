@@ -23,8 +23,9 @@ fn sim_initial_pose() -> ([f64; 3], [f64; 3]) {
 
 #[test]
 fn hses_closed_loop_converges() {
-    let t0 = Instant::now();
     let mut sys = System::new("hsesloop");
+    // After the harness's build step: the run itself must stay short.
+    let t0 = Instant::now();
     // The fake starts where the sim driver would: the same scenario (same --start convention:
     // mm and degrees, R = Rz·Ry·Rx, as sim.initial_rpy_deg).
     let (t_mm, rpy_deg) = sim_initial_pose();
@@ -120,4 +121,14 @@ fn hses_closed_loop_converges() {
     assert!(end.executed as usize > rows.len(), "{end:?}");
     let took = t0.elapsed();
     assert!(took < Duration::from_secs(30), "took {took:?}");
+
+    // It really was the fake that moved: without it the robot's state reads fail (Fault).
+    sys.kill("fake");
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o.robot_motion()
+            == Some(MotionState::Fault)),
+        "robot state without the controller: {:?}\n{}",
+        obs.robot_motion(),
+        sys.logs()
+    );
 }
