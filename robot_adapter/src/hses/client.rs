@@ -328,10 +328,14 @@ impl HsesClient {
                         warn!(error = %e, "HSES malformed reply discarded");
                     }
                 },
+                // A signal (e.g. the daemon's SIGTERM) interrupts the wait: keep waiting until
+                // the deadline rather than failing the request.
                 Err(e)
                     if matches!(
                         e.kind(),
-                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                        std::io::ErrorKind::WouldBlock
+                            | std::io::ErrorKind::TimedOut
+                            | std::io::ErrorKind::Interrupted
                     ) => {}
                 Err(e) => return Err(e),
             }
