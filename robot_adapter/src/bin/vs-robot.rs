@@ -557,7 +557,9 @@ fn run(s: &Settings) -> Result<()> {
             CallbackProgression::Continue
         });
         match result {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => break,
+            // `Interrupt` is EINTR: any signal, e.g. SIGCONT after a SIGSTOP, interrupts the
+            // wait. A real SIGINT/SIGTERM is reported as TerminationRequest by the next wait.
+            Ok(WaitSetRunResult::TerminationRequest) => break,
             Ok(_) => {}
             Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
         }

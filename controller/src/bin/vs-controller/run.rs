@@ -204,7 +204,9 @@ fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
             CallbackProgression::Continue
         });
         match result {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+            // `Interrupt` is EINTR: any signal, e.g. SIGCONT after a SIGSTOP, interrupts the
+            // wait. A real SIGINT/SIGTERM is reported as TerminationRequest by the next wait.
+            Ok(WaitSetRunResult::TerminationRequest) => {
                 terminated = true;
                 break;
             }

@@ -270,6 +270,14 @@ impl Machine {
 
     pub fn on_robot_state(&mut self, st: &RobotState) {
         self.counts.states += 1;
+        // A restarted robot numbers its states from 1 again: a frame requirement expressed in
+        // the old robot's numbering would never be met.
+        if let Some(prev) = self.robot
+            && st.session_ns != prev.session_ns
+        {
+            info!("robot session changed (robot restarted)");
+            self.required_state_seq = self.required_state_seq.min(st.header.seq);
+        }
         let mine = st.command_session_ns == self.session_ns;
         if let Some(a) = self.awaiting
             && mine
