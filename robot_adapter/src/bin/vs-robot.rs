@@ -544,7 +544,10 @@ fn run(s: &Settings) -> Result<()> {
     out.publish(&st.pose, st.motion, st.settled_ns, &gate)?;
     // systemd: services open, driver active.
     let mut sd = SdNotify::from_env();
-    sd.ready(&format!("{}, driver {}", st.motion.name(), driver.name()), monotonic_ns());
+    sd.ready(
+        &format!("{}, driver {}", st.motion.name(), driver.name()),
+        monotonic_ns(),
+    );
 
     loop {
         let (mut got_cmd, mut tick) = (false, false);
