@@ -1,0 +1,204 @@
+//! `vs-record --ipc-prefix P --ipc-root R --out FILE.mcap [--duration-s S]`: records the four
+//! vservo streams of one system into an MCAP file (JSON messages, a JSON schema per channel;
+//! Foxglove opens it). log_time and publish_time are the publisher's `header.stamp_ns`
+//! (CLOCK_MONOTONIC). Stops on SIGINT/SIGTERM or after `--duration-s`, then finishes the file.
+//! Exit codes: 0 done, 1 failure.
+
+use std::cell::Cell;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use clap::Parser;
+use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
+use ipc_types::iceoryx2::waitset::WaitSetRunResult;
+use ipc_types::ipc::{self, IpcSettings, Receiver, Svc};
+use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
+use recorder::{MESSAGE_ENCODING, Recordable, SCHEMA_ENCODING, channel_metadata};
+use tracing::{info, warn};
+
+#[derive(Parser)]
+#[command(
+    name = "vs-record",
+    version,
+    about = "record the vservo streams to MCAP"
+)]
+struct Cli {
+    /// The system's iceoryx2 prefix.
+    #[arg(long)]
+    ipc_prefix: String,
+    /// The system's iceoryx2 root directory (absent: iceoryx2's default).
+    #[arg(long)]
+    ipc_root: Option<String>,
+    /// The MCAP file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Stop after this many seconds (default: until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration_s: Option<f64>,
+}
+
+fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("vs-record: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// One recorded stream: its receiver, MCAP channel and sequence bookkeeping.
+struct Stream<T>
+where
+    T: Recordable + core::fmt::Debug + ipc_types::iceoryx2::prelude::ZeroCopySend + 'static,
+{
+    rx: Receiver<T>,
+    channel: u16,
+    count: Cell<u32>,
+    last_seq: Cell<u64>,
+    gaps: Cell<u64>,
+}
+
+impl<T> Stream<T>
+where
+    T: Recordable + core::fmt::Debug + ipc_types::iceoryx2::prelude::ZeroCopySend + 'static,
+{
+    fn open(
+        node: &ipc_types::iceoryx2::node::Node<Svc>,
+        spec: services::StreamSpec,
+        w: &mut mcap::Writer<BufWriter<File>>,
+    ) -> Result<Self> {
+        let rx = Receiver::<T>::open(node, spec)?;
+        let schema = w
+            .add_schema(T::SCHEMA_NAME, SCHEMA_ENCODING, &T::schema())
+            .context("adding a schema")?;
+        // SAFETY: type_name only returns the pinned type name string.
+        let type_name = unsafe { <T as ipc_types::iceoryx2::prelude::ZeroCopySend>::type_name() };
+        let channel = w
+            .add_channel(
+                schema,
+                T::TOPIC,
+                MESSAGE_ENCODING,
+                &channel_metadata(spec.name, type_name),
+            )
+            .context("adding a channel")?;
+        Ok(Self {
+            rx,
+            channel,
+            count: Cell::new(0),
+            last_seq: Cell::new(0),
+            gaps: Cell::new(0),
+        })
+    }
+
+    /// Drains the queue into `batch` (log_time, channel, sequence, JSON).
+    fn drain(&self, batch: &mut Vec<(u64, u16, u32, Vec<u8>)>) -> Result<()> {
+        self.rx.drain(|m| {
+            let h = m.header();
+            let last = self.last_seq.get();
+            if last != 0 && h.seq > last + 1 {
+                self.gaps.set(self.gaps.get() + (h.seq - last - 1));
+            }
+            self.last_seq.set(h.seq);
+            let n = self.count.get().wrapping_add(1);
+            self.count.set(n);
+            batch.push((
+                h.stamp_ns,
+                self.channel,
+                n,
+                m.to_json().to_string().into_bytes(),
+            ));
+        })?;
+        Ok(())
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let settings = IpcSettings {
+        prefix: cli.ipc_prefix.clone(),
+        root_path: cli.ipc_root.clone(),
+    };
+    settings.validate()?;
+    let file = File::create(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .create(BufWriter::new(file))
+        .context("starting the MCAP file")?;
+    let node = ipc::open_node("vs-record", &settings)?;
+    let frames = Stream::<FeatureFrame>::open(&node, services::FEATURES, &mut w)?;
+    let commands = Stream::<PoseCommand>::open(&node, services::COMMAND, &mut w)?;
+    let states = Stream::<RobotState>::open(&node, services::ROBOT_STATE, &mut w)?;
+    let status = Stream::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS, &mut w)?;
+
+    let ws = ipc::waitset()?;
+    let _guards = [
+        frames.rx.listener(),
+        commands.rx.listener(),
+        states.rx.listener(),
+        status.rx.listener(),
+    ]
+    .map(|l| ws.attach_notification(l));
+    let _tick = ws
+        .attach_interval(Duration::from_millis(50))
+        .map_err(|e| anyhow!("attaching the interval: {e:?}"))?;
+    let end = cli
+        .duration_s
+        .filter(|d| d.is_finite() && *d >= 0.0)
+        .map(|d| Instant::now() + Duration::from_secs_f64(d));
+    info!(out = %cli.out.display(), "recording");
+    let mut batch = Vec::with_capacity(256);
+    loop {
+        let r =
+            ws.wait_and_process_once(|_: WaitSetAttachmentId<Svc>| CallbackProgression::Continue);
+        let stop = match r {
+            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => true,
+            Ok(_) => false,
+            Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
+        };
+        batch.clear();
+        frames.drain(&mut batch)?;
+        commands.drain(&mut batch)?;
+        states.drain(&mut batch)?;
+        status.drain(&mut batch)?;
+        // Within a wake-up, in publication order across the streams.
+        batch.sort_by_key(|b| b.0);
+        for (t, channel, sequence, data) in &batch {
+            let header = mcap::records::MessageHeader {
+                channel_id: *channel,
+                sequence: *sequence,
+                log_time: *t,
+                publish_time: *t,
+            };
+            w.write_to_known_channel(&header, data)
+                .context("writing a message")?;
+        }
+        if stop || end.is_some_and(|e| Instant::now() >= e) {
+            break;
+        }
+    }
+    w.finish().context("finishing the MCAP file")?;
+    let gaps = frames.gaps.get() + commands.gaps.get() + states.gaps.get() + status.gaps.get();
+    if gaps > 0 {
+        warn!(gaps, "messages lost (queue overflow) while recording");
+    }
+    let counts = BTreeMap::from([
+        ("features", frames.count.get()),
+        ("commands", commands.count.get()),
+        ("robot_states", states.count.get()),
+        ("controller_status", status.count.get()),
+    ]);
+    info!(?counts, gaps, "recording finished");
+    Ok(())
+}

@@ -1,0 +1,255 @@
+//! `vs-replay --in FILE.mcap --ipc-prefix P --ipc-root R [--rate realtime|fast]
+//! [--start controller|beginning]`: plays a recording's FeatureFrames and RobotStates back into
+//! a system's services, in the recorded order (by log_time, the publish stamp), so that a
+//! controller re-run on them computes the same commands.
+//!
+//! - `--start controller` (default): playback starts at the frame the recorded controller's
+//!   first command answered (with the newest robot state before it), then everything after:
+//!   what the controller had received before that frame did not influence it.
+//! - Stamps are moved to now (each message's time fields shifted by now − its log_time), so
+//!   frame ages and deadlines hold as they did; `RobotState.command_session_ns` of the
+//!   recorded controller is rewritten to the live controller's session (read from its
+//!   ControllerStatus), so the live controller sees its own commands executed.
+//! - Pacing: before a message recorded after the recorded controller's n-th command, wait
+//!   until the live controller has sent its n-th command (so it reacts to the same inputs);
+//!   `realtime` also keeps the recorded spacing, `fast` does not sleep.
+//!
+//! Exit codes: 0 played, 1 failure.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, ValueEnum};
+use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, monotonic_ns};
+use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
+use recorder::{Entry, Recorded};
+use tracing::{info, warn};
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Rate {
+    /// Keep the recorded spacing between messages.
+    Realtime,
+    /// As fast as the live controller keeps up.
+    Fast,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Start {
+    /// Where the recorded controller started.
+    Controller,
+    /// The first recorded message.
+    Beginning,
+}
+
+#[derive(Parser)]
+#[command(name = "vs-replay", version, about = "play a vservo recording back")]
+struct Cli {
+    /// The MCAP recording (from vs-record).
+    #[arg(long = "in")]
+    input: PathBuf,
+    #[arg(long)]
+    ipc_prefix: String,
+    #[arg(long)]
+    ipc_root: Option<String>,
+    #[arg(long, value_enum, default_value = "realtime")]
+    rate: Rate,
+    #[arg(long, value_enum, default_value = "controller")]
+    start: Start,
+    /// How long to wait for the live controller (its first ControllerStatus), and for each of
+    /// its commands.
+    #[arg(long, default_value_t = 10.0)]
+    wait_s: f64,
+}
+
+fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("vs-replay: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// `t` moved by `offset` ns (0 stays 0: "never").
+fn shift(t: u64, offset: i128) -> u64 {
+    if t == 0 {
+        return 0;
+    }
+    u64::try_from((i128::from(t) + offset).max(1)).unwrap_or(u64::MAX)
+}
+
+/// The messages to play and the recorded controller's commands (log times).
+fn plan(entries: &[Entry], start: Start) -> (Vec<Entry>, Vec<u64>, Option<u64>) {
+    let session = entries.iter().find_map(|e| match e.msg {
+        Recorded::Command(c) => Some(c.session_ns),
+        Recorded::Status(s) => Some(s.session_ns),
+        _ => None,
+    });
+    let mut cmds: Vec<u64> = entries
+        .iter()
+        .filter_map(|e| match e.msg {
+            Recorded::Command(c) if Some(c.session_ns) == session => Some(e.log_time),
+            _ => None,
+        })
+        .collect();
+    cmds.sort_unstable();
+    let mut play: Vec<Entry> = entries
+        .iter()
+        .filter(|e| matches!(e.msg, Recorded::Frame(_) | Recorded::State(_)))
+        .copied()
+        .collect();
+    // Stable: equal stamps keep the file order.
+    play.sort_by_key(|e| e.log_time);
+    // The frame the recorded controller's first command answered: that is where it started
+    // (what iceoryx2's history and the first wake-ups gave it before are superseded by it).
+    let first_frame = entries.iter().find_map(|e| match e.msg {
+        Recorded::Command(c) if Some(c.session_ns) == session && c.frame_seq != 0 => {
+            Some(c.frame_seq)
+        }
+        _ => None,
+    });
+    let start_at = match (start, first_frame) {
+        (Start::Controller, Some(seq)) => play
+            .iter()
+            .position(|e| matches!(e.msg, Recorded::Frame(f) if f.frame_seq == seq)),
+        _ => None,
+    };
+    if let Some(at) = start_at {
+        // With the newest robot state before that frame.
+        let state = play[..at]
+            .iter()
+            .rposition(|e| matches!(e.msg, Recorded::State(_)));
+        play = play
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i >= at || Some(*i) == state)
+            .map(|(_, e)| *e)
+            .collect();
+    }
+    (play, cmds, session)
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let entries = recorder::read(&cli.input)?;
+    let (play, cmds, recorded_session) = plan(&entries, cli.start);
+    if play.is_empty() {
+        bail!(
+            "{}: no FeatureFrame or RobotState to play",
+            cli.input.display()
+        );
+    }
+    let settings = IpcSettings {
+        prefix: cli.ipc_prefix.clone(),
+        root_path: cli.ipc_root.clone(),
+    };
+    settings.validate()?;
+    let node = ipc::open_node("vs-replay", &settings)?;
+    let frames = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
+    let states = Sender::<RobotState>::open(&node, services::ROBOT_STATE)
+        .context("opening the robot-state stream (is a robot running?)")?;
+    let status = Receiver::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
+    let commands = Receiver::<PoseCommand>::open(&node, services::COMMAND)?;
+    let wait = Duration::from_secs_f64(cli.wait_s.clamp(0.0, 3600.0));
+
+    // The live controller: its session, so the replayed states show its commands executed.
+    let t0 = Instant::now();
+    let live_session = loop {
+        if let Some(s) = status.latest()? {
+            break Some(s.session_ns);
+        }
+        if t0.elapsed() > wait {
+            warn!("no live controller: states are replayed unchanged");
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    info!(
+        messages = play.len(),
+        recorded_commands = cmds.len(),
+        "replaying"
+    );
+    let mut live_cmds = 0usize;
+    let count_live = |live_cmds: &mut usize| -> Result<()> {
+        commands.drain(|c| {
+            if Some(c.session_ns) == live_session {
+                *live_cmds += 1;
+            }
+        })?;
+        Ok(())
+    };
+    let mut prev: Option<(u64, Instant)> = None;
+    let mut diverged = false;
+    for e in &play {
+        // Causality: the recorded commands sent before this message must have been sent live.
+        let due = cmds.partition_point(|&t| t < e.log_time);
+        let t0 = Instant::now();
+        while live_session.is_some() && !diverged {
+            count_live(&mut live_cmds)?;
+            if live_cmds >= due {
+                break;
+            }
+            if t0.elapsed() > wait {
+                warn!(
+                    expected = due,
+                    got = live_cmds,
+                    "the live controller did not send the recorded commands: no more waiting"
+                );
+                diverged = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        if cli.rate == Rate::Realtime
+            && let Some((t, at)) = prev
+        {
+            let gap = Duration::from_nanos(e.log_time.saturating_sub(t));
+            if let Some(rest) = gap.checked_sub(at.elapsed()) {
+                std::thread::sleep(rest);
+            }
+        }
+        prev = Some((e.log_time, Instant::now()));
+        let offset = i128::from(monotonic_ns()) - i128::from(e.log_time);
+        match e.msg {
+            Recorded::Frame(mut f) => {
+                f.header.stamp_ns = shift(f.header.stamp_ns, offset);
+                f.capture_ns = shift(f.capture_ns, offset);
+                f.detect_ns = shift(f.detect_ns, offset);
+                f.publish_ns = shift(f.publish_ns, offset);
+                frames.send(&f)?;
+            }
+            Recorded::State(mut s) => {
+                s.header.stamp_ns = shift(s.header.stamp_ns, offset);
+                s.settled_ns = shift(s.settled_ns, offset);
+                if let (Some(live), Some(rec)) = (live_session, recorded_session)
+                    && s.command_session_ns == rec
+                {
+                    s.command_session_ns = live;
+                }
+                states.send(&s)?;
+            }
+            _ => {}
+        }
+    }
+    // The commands that answered the last messages.
+    let t0 = Instant::now();
+    while live_session.is_some() && !diverged && live_cmds < cmds.len() && t0.elapsed() < wait {
+        count_live(&mut live_cmds)?;
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    info!(
+        played = play.len(),
+        live_commands = live_cmds,
+        recorded_commands = cmds.len(),
+        "replay finished"
+    );
+    Ok(())
+}

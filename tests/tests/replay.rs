@@ -1,0 +1,181 @@
+//! Recording and replay: a controller re-run on a recording (vs-replay feeding it the recorded
+//! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use ipc_types::PoseCommand;
+use recorder::Recorded;
+use vservo_tests::{System, base_config, bin_dir, set, workspace_root};
+
+/// vs-record and vs-replay are not built by the harness: build them once here.
+fn build_recorder() {
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(workspace_root()).args([
+        "build",
+        "-p",
+        "recorder",
+        "--bin",
+        "vs-record",
+        "--bin",
+        "vs-replay",
+    ]);
+    if bin_dir().file_name().is_some_and(|n| n == "release") {
+        cmd.arg("--release");
+    }
+    assert!(
+        cmd.status().expect("cargo build").success(),
+        "building the recorder"
+    );
+}
+
+fn ipc_args(sys: &System) -> Vec<String> {
+    let ipc = sys.ipc();
+    vec![
+        "--ipc-prefix".into(),
+        ipc.prefix,
+        "--ipc-root".into(),
+        ipc.root_path.expect("root"),
+    ]
+}
+
+/// Starts vs-record on `sys` into `out` and waits until it records.
+fn start_recorder(sys: &mut System, name: &str, out: &Path) {
+    let mut args = ipc_args(sys);
+    args.extend(["--out".into(), out.display().to_string()]);
+    sys.spawn_args(name, "vs-record", &args);
+    let log = sys.dir.join(format!("{name}.log"));
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(&log).is_ok_and(|l| l.contains("recording")) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no recorder\n{}",
+            sys.logs()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn stop(sys: &mut System, name: &str) {
+    sys.terminate(name);
+    let s = sys.wait_exit(name, Duration::from_secs(5));
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{name}: {s:?}\n{}",
+        sys.logs()
+    );
+}
+
+fn controller_config(sys: &System) -> PathBuf {
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    sys.config("controller.toml", ctl)
+}
+
+fn run_controller(sys: &mut System, name: &str) {
+    let ctl = controller_config(sys);
+    sys.spawn(name, "vs-controller", &ctl, &[]);
+}
+
+fn wait_success(sys: &mut System, name: &str) {
+    let s = sys.wait_exit(name, Duration::from_secs(25));
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{name}: {s:?}\n{}",
+        sys.logs()
+    );
+}
+
+/// The recorded controller's commands, in order.
+fn commands(path: &Path) -> Vec<PoseCommand> {
+    let entries = recorder::read(path).expect("reading the recording");
+    let cmds: Vec<PoseCommand> = entries
+        .iter()
+        .filter_map(|e| match e.msg {
+            Recorded::Command(c) => Some(c),
+            _ => None,
+        })
+        .collect();
+    let session = cmds.first().map(|c| c.session_ns);
+    cmds.into_iter()
+        .filter(|c| Some(c.session_ns) == session)
+        .collect()
+}
+
+/// What must be bit-identical: the increment, k, lambda, hold.
+fn bits(c: &PoseCommand) -> ([u64; 3], [u64; 3], u64, u64, u8) {
+    (
+        c.translation_m.map(f64::to_bits),
+        c.rotation_rad.map(f64::to_bits),
+        c.k.to_bits(),
+        c.lambda.to_bits(),
+        c.hold,
+    )
+}
+
+/// The replayed commands and the system's logs (for failure messages).
+fn replay(recording: &Path, rate: &str) -> (Vec<PoseCommand>, String) {
+    let mut sys = System::new(&format!("replay{rate}"));
+    let out = sys.dir.join("replayed.mcap");
+    start_recorder(&mut sys, "recorder", &out);
+    run_controller(&mut sys, "controller");
+    let mut args = ipc_args(&sys);
+    args.extend([
+        "--in".into(),
+        recording.display().to_string(),
+        "--rate".into(),
+        rate.into(),
+    ]);
+    sys.spawn_args("replay", "vs-replay", &args);
+    wait_success(&mut sys, "controller");
+    wait_success(&mut sys, "replay");
+    stop(&mut sys, "recorder");
+    (commands(&out), sys.logs())
+}
+
+#[test]
+fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
+    build_recorder();
+    let mut sys = System::new("record");
+    let recording = std::env::temp_dir().join(format!("{}recording.mcap", sys.prefix));
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "sim", "motion_time_ms", 50.0);
+    let robot = sys.config("robot.toml", robot);
+    let mut camera = base_config("camera.toml");
+    set(&mut camera, "trigger", "mode", "settled");
+    let camera = sys.config("camera.toml", camera);
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    start_recorder(&mut sys, "recorder", &recording);
+    std::thread::sleep(Duration::from_millis(300)); // frames and states before the controller
+    run_controller(&mut sys, "controller");
+    wait_success(&mut sys, "controller");
+    std::thread::sleep(Duration::from_millis(100));
+    stop(&mut sys, "recorder");
+    drop(sys);
+
+    let original = commands(&recording);
+    assert!(
+        original.len() >= 8 && original.iter().filter(|c| c.is_hold()).count() >= 1,
+        "probe, steps and the final hold: {}",
+        original.len()
+    );
+    for rate in ["realtime", "fast"] {
+        let (replayed, logs) = replay(&recording, rate);
+        for (i, (a, b)) in original.iter().zip(&replayed).enumerate() {
+            assert_eq!(
+                bits(a),
+                bits(b),
+                "{rate}: command {i}: {a:?} vs {b:?}\n{logs}"
+            );
+        }
+        assert_eq!(
+            replayed.len(),
+            original.len(),
+            "{rate}: command count\n{logs}"
+        );
+    }
+    std::fs::remove_file(&recording).ok();
+}
