@@ -251,7 +251,7 @@ pub struct V4l2Section {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GenicamSection {
-    /// Camera id as Aravis lists it (`arv-tool-0.8`), e.g. `"Aravis-Fake-GV01"`; absent = the
+    /// Camera id as Aravis lists it (`arv-tool-0.8`, e.g. `"Basler-21234567"`); absent = the
     /// first camera found.
     #[serde(default)]
     pub camera: Option<String>,
@@ -262,6 +262,11 @@ pub struct GenicamSection {
     #[serde(default = "default_timeout")]
     pub timeout_ms: f64,
     /// Enable Aravis's simulated camera `Aravis-Fake-GV01` (commissioning without hardware).
+    /// Region of interest (offset 0, 0); absent = the camera's current one.
+    #[serde(default)]
+    pub width_px: Option<u32>,
+    #[serde(default)]
+    pub height_px: Option<u32>,
     #[serde(default)]
     pub fake_interface: bool,
 }
@@ -692,6 +697,10 @@ fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigErro
     Ok(SourceSettings::Genicam(
         crate::sources::genicam::GenicamConfig {
             camera: g.camera.clone(),
+    let size = |key: &str, v: Option<u32>| match v {
+        Some(v) if !(16..=16384).contains(&v) => Err(check.invalid(key, &v, "[16, 16384]")),
+        v => Ok(v),
+    };
             exposure_us: g
                 .exposure_us
                 .map(|e| check.range("genicam.exposure_us", e, 1.0, 10_000_000.0))
@@ -706,6 +715,9 @@ fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigErro
         },
     ))
 }
+            width_px: size("genicam.width_px", g.width_px)?,
+            height_px: size("genicam.height_px", g.height_px)?,
+            fake_interface: g.fake_interface,
 
 #[cfg(not(feature = "genicam"))]
 fn genicam(check: &Check, _c: &CameraConfig) -> Result<SourceSettings, ConfigError> {

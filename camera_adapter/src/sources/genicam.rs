@@ -9,7 +9,7 @@ use std::time::Duration;
 use aravis::prelude::*;
 use aravis::{Buffer, BufferStatus, Camera, PixelFormat, Stream};
 use ipc_types::{FeatureFrame, RobotState};
-use opencv::core::{CV_8UC1, Mat, MatTraitConst};
+use opencv::core::{CV_8UC1, Mat, MatTraitConst, MatTraitManual};
 use tracing::{debug_span, info, warn};
 
 use super::{ImagePipeline, frame_from_detection};
@@ -24,14 +24,17 @@ pub struct GenicamConfig {
     pub camera: Option<String>,
     pub exposure_us: Option<f64>,
     pub gain_db: Option<f64>,
+    /// Region of interest size (offset 0, 0); `None` keeps the camera's.
+    pub width_px: Option<u32>,
+    pub height_px: Option<u32>,
     /// Longest wait for a frame.
     pub timeout: Duration,
-    /// Enable Aravis's built-in fake GigE camera (`Aravis-Fake-GV01`), for commissioning and
-    /// tests without hardware.
+    /// Enable Aravis's "Fake" interface (its simulated camera, id `Fake_1`), for commissioning
+    /// and tests without hardware.
     pub fake_interface: bool,
 }
 
-/// Makes Aravis's "Fake" interface (its simulated camera `Aravis-Fake-GV01`) visible.
+/// Makes Aravis's "Fake" interface (its simulated camera, id `Fake_1`) visible.
 pub fn enable_fake_interface() {
     // SAFETY: a static NUL-terminated string; arv_enable_interface only reads it.
     unsafe { aravis_sys::arv_enable_interface(c"Fake".as_ptr()) }
@@ -79,6 +82,14 @@ impl GenICam {
         if let Some(db) = config.gain_db {
             camera.set_gain(db).map_err(dev("setting the gain"))?;
         }
+        if config.width_px.is_some() || config.height_px.is_some() {
+            let (_, _, w0, h0) = camera.region().map_err(dev("reading the region"))?;
+            let w = config.width_px.map_or(w0, |w| w as i32);
+            let h = config.height_px.map_or(h0, |h| h as i32);
+            camera
+                .set_region(0, 0, w, h)
+                .map_err(dev("setting the region"))?;
+        }
         let (_, _, w, h) = camera.region().map_err(dev("reading the region"))?;
         let payload = camera.payload().map_err(dev("reading the payload size"))?;
         let stream = camera.create_stream().map_err(dev("creating the stream"))?;
@@ -121,7 +132,7 @@ impl GenICam {
     }
 
     /// Copies a Mono8 buffer into the reused `Mat`.
-    fn to_mat(&mut self, b: &Buffer) -> Result<(), SourceError> {
+    fn copy_into_image(&mut self, b: &Buffer) -> Result<(), SourceError> {
         if b.status() != BufferStatus::Success {
             return Err(SourceError::Decode(format!(
                 "buffer status {:?}",
@@ -182,7 +193,7 @@ impl FrameSource for GenICam {
             let b = self.newest()?;
             (b, ipc_types::ipc::monotonic_ns())
         };
-        let copied = self.to_mat(&buffer);
+        let copied = self.copy_into_image(&buffer);
         self.stream.push_buffer(buffer);
         copied?;
         let det = self.pipeline.track(&self.image)?;
