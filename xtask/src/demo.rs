@@ -17,6 +17,10 @@ pub struct DemoArgs {
     /// Give up on a run after this many seconds.
     #[arg(long, default_value_t = 120)]
     pub timeout_s: u64,
+    /// The camera configuration in config/: `camera.toml` (sim-points) or
+    /// `camera-sim-image.toml` (rendered images through the corner detector).
+    #[arg(long, default_value = "camera.toml")]
+    pub camera: String,
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {

@@ -171,10 +171,16 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
     };
     let desired = scenario.desired_end_effector.isometry();
+    let source = load_table(&args.camera)?
+        .get("source")
+        .and_then(|v| v.as_str())
+        .unwrap_or("?")
+        .to_owned();
     println!(
-        "\nvservo demo: vs-robot (sim driver), vs-camera (sim-points) and vs-controller (step mode)\n\
+        "\nvservo demo: vs-robot (sim driver), vs-camera ({source}, config/{}) and vs-controller (step mode)\n\
          as three processes over iceoryx2, with the configs in config/ (paper camera, Table I\n\
-         target, 5° / 200 mm per step, lambda 0.6, depths from eq 4 after a probe motion).\n"
+         target, 5° / 200 mm per step, lambda 0.6, depths from eq 4 after a probe motion).\n",
+        args.camera
     );
     let mut runs = Vec::new();
     for (kind, term) in LAWS {
@@ -190,7 +196,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         law.insert("translation_term".into(), term.into());
         let c_cfg = write_config(&dir, "controller.toml", controller, &ipc)?;
         let r_cfg = write_config(&dir, "robot.toml", load_table("robot.toml")?, &ipc)?;
-        let k_cfg = write_config(&dir, "camera.toml", load_table("camera.toml")?, &ipc)?;
+        let k_cfg = write_config(&dir, "camera.toml", load_table(&args.camera)?, &ipc)?;
         let summary_path = dir.join("summary.json");
         let _ = std::fs::remove_file(&summary_path);
 
