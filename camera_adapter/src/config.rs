@@ -59,6 +59,9 @@ pub struct CameraConfig {
     pub genicam: Option<GenicamSection>,
     #[serde(default)]
     pub teach: TeachSection,
+    /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
+    #[serde(default)]
+    pub realtime: ipc_types::realtime::RealtimeSection,
 }
 
 fn paper_intrinsics() -> Intrinsics {

@@ -3,8 +3,10 @@
 
 pub mod config;
 pub mod ipc;
+pub mod latency;
 pub mod msg;
 pub mod notify;
+pub mod realtime;
 pub mod services;
 
 /// Re-exported so the daemons use exactly the iceoryx2 this crate was built with.

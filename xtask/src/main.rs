@@ -1,5 +1,6 @@
 //! `cargo xtask`: the project's front door (`test`, `demo`).
 
+mod bench;
 mod demo;
 mod install;
 mod study;
@@ -27,6 +28,8 @@ enum Task {
     Study(study::StudyArgs),
     /// Install the daemons as systemd services (binaries, /etc/vservo configs, units, user).
     Install(install::InstallArgs),
+    /// Latency of the real daemons (release) at 14 Hz, 100 Hz and 1 kHz (target/bench/).
+    Bench(bench::BenchArgs),
 }
 
 fn main() -> ExitCode {
@@ -36,6 +39,7 @@ fn main() -> ExitCode {
         Task::Demo(args) => demo::run(&args),
         Task::Study(args) => study::run(&args),
         Task::Install(args) => install::run(&args),
+        Task::Bench(args) => bench::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

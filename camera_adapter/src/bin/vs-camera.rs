@@ -18,7 +18,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Result, anyhow};
-use camera_adapter::config::{Settings, TriggerMode, load_settings, open_source};
+use camera_adapter::config::{Settings, TriggerMode, open_source};
 use camera_adapter::source::{FrameSource, SourceError};
 use clap::{Parser, Subcommand};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
@@ -69,13 +69,21 @@ fn main() -> ExitCode {
         Command::Detect { config, images } => return commands::detect(&config, &images),
         Command::Teach { config, out } => return commands::teach(&config, &out),
     };
-    let settings = match load_settings(&config) {
+    let file = config.display().to_string();
+    let loaded =
+        ipc_types::config::load::<camera_adapter::config::CameraConfig>(&config).and_then(|c| {
+            c.realtime.validate(&file)?;
+            Ok((camera_adapter::config::validate(&config, &c)?, c.realtime))
+        });
+    let (settings, realtime) = match loaded {
         Ok(s) => s,
         Err(e) => {
             eprintln!("vs-camera: configuration error: {e}");
             return ExitCode::from(2);
         }
     };
+    // Before the services and the loop: threads and memory created later inherit it.
+    ipc_types::realtime::apply("vs-camera", &realtime);
     match run(&settings) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -30,6 +30,7 @@ use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::{Header, MotionState, PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -55,6 +56,11 @@ enum Command {
         /// The robot's TOML configuration.
         #[arg(long)]
         config: PathBuf,
+        /// Benchmarks: record every received command (frame_seq, header.seq, stamp_ns, receive
+        /// time; CLOCK_MONOTONIC ns) into a buffer reserved at start, written to this JSON file
+        /// on exit (`ipc_types::latency`, read by `cargo xtask bench`).
+        #[arg(long)]
+        latency_out: Option<PathBuf>,
     },
     /// Move the camera once by a small increment (commissioning): exactly one driver command,
     /// refused (exit 2, nothing sent) beyond the `[limits]` of the configuration.
@@ -95,6 +101,9 @@ struct RobotConfig {
     state: StateSection,
     #[serde(default)]
     sim: SimSection,
+    /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
+    #[serde(default)]
+    realtime: ipc_types::realtime::RealtimeSection,
     /// Settings of the HSES driver (`HsesDriverConfig::from_table`), used with `driver = "hses"`.
     #[serde(default)]
     hses: Option<toml::Table>,
@@ -328,8 +337,11 @@ fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
 
 fn main() -> ExitCode {
     init_logging();
-    let config = match Cli::parse().command {
-        Command::Run { config } => config,
+    let (config, latency_out) = match Cli::parse().command {
+        Command::Run {
+            config,
+            latency_out,
+        } => (config, latency_out),
         Command::Jog {
             config,
             driver,
@@ -337,14 +349,20 @@ fn main() -> ExitCode {
             camera_increment,
         } => return jog_main(&config, driver, address.as_deref(), &camera_increment),
     };
-    let settings = match load::<RobotConfig>(&config).and_then(|c| validate(&config, &c, None)) {
+    let file = config.display().to_string();
+    let (settings, realtime) = match load::<RobotConfig>(&config).and_then(|c| {
+        c.realtime.validate(&file)?;
+        Ok((validate(&config, &c, None)?, c.realtime))
+    }) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("vs-robot: configuration error: {e}");
             return ExitCode::from(2);
         }
     };
-    match run(&settings) {
+    // Before the services and the loop: threads and memory created later inherit it.
+    ipc_types::realtime::apply("vs-robot", &realtime);
+    match run(&settings, latency_out.as_deref()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             error!("vs-robot: {e:#}");
@@ -502,7 +520,13 @@ impl StateOut {
     }
 }
 
-fn run(s: &Settings) -> Result<()> {
+fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
+    let mut latency = latency_out.map(|_| {
+        LatencyLog::new(
+            ["frame_seq", "seq", "stamp_ns", "recv_ns"],
+            latency::DEFAULT_CAPACITY,
+        )
+    });
     info!(
         deviation = s.hand_eye.deviation,
         "hand-eye rotation orthonormalized (Frobenius distance to the given matrix)"
@@ -573,11 +597,16 @@ fn run(s: &Settings) -> Result<()> {
         let _ = got_cmd;
         {
             let mut newest: Option<(Accepted, u64)> = None;
-            commands.drain(|c| match gate.check(c, now) {
-                Ok(a) => newest = Some((a, c.deadline_ns)),
-                Err(r) => {
-                    changed = true;
-                    warn!(seq = c.header.seq, reason = r.name(), "command rejected");
+            commands.drain(|c| {
+                if let Some(log) = latency.as_mut() {
+                    log.record([c.frame_seq, c.header.seq, c.header.stamp_ns, monotonic_ns()]);
+                }
+                match gate.check(c, now) {
+                    Ok(a) => newest = Some((a, c.deadline_ns)),
+                    Err(r) => {
+                        changed = true;
+                        warn!(seq = c.header.seq, reason = r.name(), "command rejected");
+                    }
                 }
             })?;
             // Within one wake-up only the newest accepted command is executed.
@@ -658,6 +687,11 @@ fn run(s: &Settings) -> Result<()> {
             .ok();
     }
     driver.deactivate().ok();
+    if let (Some(path), Some(log)) = (latency_out, latency.as_ref()) {
+        log.write(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        info!(path = %path.display(), commands = log.len(), dropped = log.dropped(), "latency log written");
+    }
     Ok(())
 }
 

@@ -20,6 +20,7 @@ use ipc_types::config::load;
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::services;
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
@@ -37,20 +38,33 @@ pub struct RunArgs {
     /// Write a JSON summary of every step to this file on exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// Benchmarks: record every received frame (frame_seq, header.seq, publish_ns, receive
+    /// time; CLOCK_MONOTONIC ns) into a buffer reserved at start, written to this JSON file on
+    /// exit (`ipc_types::latency`, read by `cargo xtask bench`).
+    #[arg(long)]
+    pub latency_out: Option<PathBuf>,
 }
 
 pub fn main(args: RunArgs) -> ExitCode {
     init_logging();
-    let settings = match load::<ControllerConfig>(&args.config)
-        .and_then(|c| config::validate(&args.config, &c))
-    {
+    let file = args.config.display().to_string();
+    let (settings, realtime) = match load::<ControllerConfig>(&args.config).and_then(|c| {
+        c.realtime.validate(&file)?;
+        Ok((config::validate(&args.config, &c)?, c.realtime))
+    }) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("vs-controller: configuration error: {e}");
             return ExitCode::from(2);
         }
     };
-    match run(settings, args.summary.as_deref()) {
+    // Before the services and the loop: threads and memory created later inherit it.
+    ipc_types::realtime::apply("vs-controller", &realtime);
+    match run(
+        settings,
+        args.summary.as_deref(),
+        args.latency_out.as_deref(),
+    ) {
         Ok(code) => code,
         Err(e) => {
             error!("vs-controller: {e:#}");
@@ -152,7 +166,13 @@ fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
     std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
+fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Result<ExitCode> {
+    let mut latency = latency_out.map(|_| {
+        LatencyLog::new(
+            ["frame_seq", "seq", "publish_ns", "recv_ns"],
+            latency::DEFAULT_CAPACITY,
+        )
+    });
     let node = ipc::open_node("vs-controller", &s.ipc)?;
     let features = Receiver::<FeatureFrame>::open(&node, services::FEATURES)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
@@ -220,7 +240,12 @@ fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
         // then bounds the latency instead of the samples waiting for a wake-up forever.
         let _ = (got_features, got_state);
         states.drain(|st| m.on_robot_state(st))?;
-        features.drain(|f| m.on_frame(f, now))?;
+        features.drain(|f| {
+            if let Some(log) = latency.as_mut() {
+                log.record([f.frame_seq, f.header.seq, f.publish_ns, monotonic_ns()]);
+            }
+            m.on_frame(f, now)
+        })?;
         m.on_tick(now);
         m.decide(now);
         if let Some(cmd) = m.take_command() {
@@ -262,6 +287,11 @@ fn run(s: Settings, summary: Option<&Path>) -> Result<ExitCode> {
     }
     status_seq += 1;
     status_out.send(&m.status(status_seq, monotonic_ns())).ok();
+    if let (Some(path), Some(log)) = (latency_out, latency.as_ref()) {
+        log.write(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        info!(path = %path.display(), frames = log.len(), dropped = log.dropped(), "latency log written");
+    }
     if let Some(path) = summary {
         write_summary(path, &s, &m)?;
         info!(path = %path.display(), "summary written");

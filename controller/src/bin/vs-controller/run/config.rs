@@ -85,6 +85,9 @@ pub struct ControllerConfig {
     pub depth_probe: ProbeSection,
     #[serde(default)]
     pub timing: TimingSection,
+    /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
+    #[serde(default)]
+    pub realtime: ipc_types::realtime::RealtimeSection,
 }
 
 fn yes() -> bool {

@@ -1,0 +1,504 @@
+//! `cargo xtask bench [--quick]`: latency of the real daemons (release builds) over iceoryx2.
+//!
+//! For each camera rate (14 Hz, 100 Hz, 1 kHz) the three daemons run in their own iceoryx2
+//! system (unique prefix and root): vs-camera (sim-points, `trigger.mode = "rate"`),
+//! vs-controller (stream mode, never converging, constant depth) and vs-robot (sim, short
+//! motions). The controller and the robot record every received message with
+//! `--latency-out` (`ipc_types::latency`); the step compute comes from the controller's
+//! `--summary` rows. Measured (all CLOCK_MONOTONIC, one machine):
+//!
+//! - hop: controller receive − FeatureFrame.publish_ns (one IPC hop, one way);
+//! - e2e: robot receive of the PoseCommand answering a frame − that frame's publish_ns (two
+//!   hops and the control step);
+//! - step: the controller's frame received → command computed (`compute_us`);
+//! - late (e2e > min(0.2 period, 5 ms), too-late included), too late (e2e > period), lost
+//!   (gaps in the frame sequence at the controller plus gaps in the command sequence at the
+//!   robot), unanswered (frames the controller received that no command answered).
+//!
+//! Writes `target/bench/latency.json` and prints a table.
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use hdrhistogram::Histogram;
+use serde_json::{Value, json};
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// A shortened run (a few seconds per rate, under 2 minutes in all).
+    #[arg(long)]
+    pub quick: bool,
+    /// Seconds per rate (overrides the defaults: 30 s, 5 s with --quick).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
+    /// Write `[realtime] sched_fifo_priority` into every daemon's config (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub sched_fifo: u8,
+    /// Write `[realtime] mlockall = true` into every daemon's config.
+    #[arg(long)]
+    pub mlockall: bool,
+}
+
+const RATES_HZ: [f64; 3] = [14.0, 100.0, 1000.0];
+/// Records in the first part of a run (start-up, first subscriptions) are not measured.
+const WARMUP_NS: u64 = 1_000_000_000;
+/// Nor those of the last part (the stop).
+const COOLDOWN_NS: u64 = 300_000_000;
+
+/// A child daemon, terminated (SIGTERM, then SIGKILL) when dropped.
+struct Daemon {
+    name: &'static str,
+    child: Child,
+}
+
+impl Daemon {
+    fn spawn(name: &'static str, bin: &Path, args: &[&str], log: &Path) -> Result<Self> {
+        let out =
+            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let err = out.try_clone()?;
+        let child = Command::new(bin)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok(Self { name, child })
+    }
+
+    fn terminate(&mut self, timeout: Duration) -> Result<Option<i32>> {
+        if let Some(s) = self.child.try_wait()? {
+            return Ok(s.code());
+        }
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if let Some(s) = self.child.try_wait()? {
+                return Ok(s.code());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self.child.kill()?;
+        self.child.wait()?;
+        bail!("{} did not stop within {timeout:?} of SIGTERM", self.name)
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn build() -> Result<PathBuf> {
+    let mut b = crate::cargo();
+    b.args([
+        "build",
+        "--release",
+        "-p",
+        "controller",
+        "-p",
+        "robot_adapter",
+        "-p",
+        "camera_adapter",
+        "--bin",
+        "vs-controller",
+        "--bin",
+        "vs-robot",
+        "--bin",
+        "vs-camera",
+    ]);
+    crate::run_step("building the daemons (release)", b)?;
+    Ok(crate::target_dir().join("release"))
+}
+
+fn load_table(name: &str) -> Result<toml::Table> {
+    let path = crate::root().join("config").join(name);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
+    let v = t
+        .entry(name)
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if !v.is_table() {
+        *v = toml::Value::Table(toml::Table::new());
+    }
+    match v {
+        toml::Value::Table(t) => t,
+        _ => unreachable!("just made a table"),
+    }
+}
+
+struct Run<'a> {
+    args: &'a BenchArgs,
+    dir: PathBuf,
+    prefix: String,
+    root: String,
+}
+
+impl Run<'_> {
+    fn write(&self, name: &str, mut t: toml::Table) -> Result<PathBuf> {
+        let s = section(&mut t, "ipc");
+        s.insert("prefix".into(), self.prefix.clone().into());
+        s.insert("root_path".into(), self.root.clone().into());
+        if self.args.sched_fifo > 0 || self.args.mlockall {
+            let r = section(&mut t, "realtime");
+            r.insert(
+                "sched_fifo_priority".into(),
+                i64::from(self.args.sched_fifo).into(),
+            );
+            r.insert("mlockall".into(), self.args.mlockall.into());
+        }
+        let path = self.dir.join(name);
+        std::fs::write(&path, toml::to_string(&t)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(path)
+    }
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// The `rows` of a latency log as 4-tuples (malformed rows skipped).
+fn log_rows(v: &Value) -> Vec<[u64; 4]> {
+    v["rows"]
+        .as_array()
+        .map(|rows| {
+            rows.iter()
+                .filter_map(|r| {
+                    let a = r.as_array()?;
+                    let g = |i: usize| a.get(i).and_then(Value::as_u64);
+                    Some([g(0)?, g(1)?, g(2)?, g(3)?])
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn histogram() -> Result<Histogram<u64>> {
+    // 1 ns .. 100 s, 3 significant digits.
+    Histogram::new_with_bounds(1, 100_000_000_000, 3).context("histogram bounds")
+}
+
+fn summary_us(h: &Histogram<u64>) -> Value {
+    if h.is_empty() {
+        return json!({"count": 0});
+    }
+    let us = |ns: u64| (ns as f64 / 1000.0 * 100.0).round() / 100.0;
+    json!({
+        "min": us(h.min()),
+        "p50": us(h.value_at_quantile(0.5)),
+        "p90": us(h.value_at_quantile(0.9)),
+        "p99": us(h.value_at_quantile(0.99)),
+        "p999": us(h.value_at_quantile(0.999)),
+        "max": us(h.max()),
+        "count": h.len(),
+    })
+}
+
+/// Missing values in a sorted, deduplicated sequence between its first and last element.
+fn gaps(seqs: &mut Vec<u64>) -> u64 {
+    seqs.sort_unstable();
+    seqs.dedup();
+    match (seqs.first(), seqs.last()) {
+        (Some(&a), Some(&b)) => (b - a + 1).saturating_sub(seqs.len() as u64),
+        _ => 0,
+    }
+}
+
+fn machine() -> Value {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| "unknown".into());
+    let load = std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    json!({"cpu": cpu, "cores": cores, "kernel": kernel, "load": load})
+}
+
+fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result<Value> {
+    let period_ms = 1000.0 / rate_hz;
+    let period_ns = (period_ms * 1e6) as u64;
+    let duration_s = args
+        .duration_s
+        .unwrap_or(if args.quick { 5.0 } else { 30.0 });
+    let dir = crate::target_dir()
+        .join("bench")
+        .join(format!("{rate_hz:.0}hz"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let run = Run {
+        args,
+        prefix: format!("vsbench{}_{index}_", std::process::id()),
+        root: format!("{}/", dir.join("ipc").display()),
+        dir: dir.clone(),
+    };
+
+    let mut camera = load_table("camera.toml")?;
+    let trigger = section(&mut camera, "trigger");
+    trigger.insert("mode".into(), "rate".into());
+    trigger.insert("frame_rate_hz".into(), rate_hz.into());
+    let k_cfg = run.write("camera.toml", camera)?;
+
+    let mut robot = load_table("robot.toml")?;
+    section(&mut robot, "sim").insert(
+        "motion_time_ms".into(),
+        (0.5 * period_ms).clamp(1.0, 5.0).into(),
+    );
+    let r_cfg = run.write("robot.toml", robot)?;
+
+    let mut controller = load_table("controller.toml")?;
+    controller.insert("mode".into(), "stream".into());
+    controller.insert("exit_on_converged".into(), false.into());
+    controller.insert("max_steps".into(), 100_000i64.into());
+    let mut depth = toml::Table::new();
+    depth.insert("constant_m".into(), 0.6.into());
+    controller.insert("depth".into(), toml::Value::Table(depth));
+    // Below the pixel noise: the loop never converges and commands every frame.
+    section(&mut controller, "law").insert("threshold".into(), 1e-6.into());
+    section(&mut controller, "timing")
+        .insert("cycle_time_ms".into(), (10.0 * period_ms).max(150.0).into());
+    let c_cfg = run.write("controller.toml", controller)?;
+
+    let c_log = dir.join("controller-latency.json");
+    let r_log = dir.join("robot-latency.json");
+    let summary = dir.join("summary.json");
+    let path = |p: &Path| p.to_string_lossy().into_owned();
+
+    let mut robot = Daemon::spawn(
+        "vs-robot",
+        &bins.join("vs-robot"),
+        &[
+            "run",
+            "--config",
+            &path(&r_cfg),
+            "--latency-out",
+            &path(&r_log),
+        ],
+        &dir.join("robot.log"),
+    )?;
+    let mut camera = Daemon::spawn(
+        "vs-camera",
+        &bins.join("vs-camera"),
+        &["run", "--config", &path(&k_cfg)],
+        &dir.join("camera.log"),
+    )?;
+    let mut controller = Daemon::spawn(
+        "vs-controller",
+        &bins.join("vs-controller"),
+        &[
+            "run",
+            "--config",
+            &path(&c_cfg),
+            "--summary",
+            &path(&summary),
+            "--latency-out",
+            &path(&c_log),
+        ],
+        &dir.join("controller.log"),
+    )?;
+    eprintln!(
+        "==> {rate_hz} Hz: {duration_s} s (logs in {})",
+        dir.display()
+    );
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs_f64(duration_s) {
+        for d in [&mut robot, &mut camera, &mut controller] {
+            if let Some(s) = d.child.try_wait()? {
+                bail!(
+                    "{} exited early ({s}); see {}",
+                    d.name,
+                    dir.join(format!("{}.log", &d.name[3..])).display()
+                );
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let c_code = controller.terminate(Duration::from_secs(5))?;
+    let k_code = camera.terminate(Duration::from_secs(5))?;
+    let r_code = robot.terminate(Duration::from_secs(5))?;
+    let _ = std::fs::remove_dir_all(dir.join("ipc"));
+    if c_code != Some(0) || r_code != Some(0) || k_code != Some(0) {
+        bail!(
+            "{rate_hz} Hz: exit codes controller {c_code:?}, camera {k_code:?}, robot {r_code:?} \
+             (logs in {})",
+            dir.display()
+        );
+    }
+
+    let frames = log_rows(&read_json(&c_log)?);
+    let commands = log_rows(&read_json(&r_log)?);
+    let summary = read_json(&summary)?;
+    let (Some(first), Some(last)) = (
+        frames.iter().map(|r| r[2]).min(),
+        frames.iter().map(|r| r[2]).max(),
+    ) else {
+        bail!("{rate_hz} Hz: the controller received no frame");
+    };
+    let (from, to) = (first + WARMUP_NS, last.saturating_sub(COOLDOWN_NS));
+    let in_window = |publish_ns: u64| publish_ns >= from && publish_ns <= to;
+
+    let mut hop = histogram()?;
+    let mut publish_of: HashMap<u64, u64> = HashMap::new();
+    let mut frame_seqs = Vec::new();
+    for &[frame_seq, seq, publish_ns, recv_ns] in &frames {
+        if !in_window(publish_ns) {
+            continue;
+        }
+        hop.saturating_record(recv_ns.saturating_sub(publish_ns).max(1));
+        publish_of.insert(frame_seq, publish_ns);
+        frame_seqs.push(seq);
+    }
+    let late_ns = (period_ns / 5).min(5_000_000);
+    let (mut late, mut too_late) = (0u64, 0u64);
+    let mut e2e = histogram()?;
+    let mut answered = HashSet::new();
+    let mut command_seqs = Vec::new();
+    for &[frame_seq, seq, _stamp, recv_ns] in &commands {
+        // frame_seq 0: a hold.
+        let Some(&publish_ns) = publish_of.get(&frame_seq).filter(|_| frame_seq != 0) else {
+            continue;
+        };
+        let d = recv_ns.saturating_sub(publish_ns).max(1);
+        e2e.saturating_record(d);
+        late += u64::from(d > late_ns);
+        too_late += u64::from(d > period_ns);
+        answered.insert(frame_seq);
+        command_seqs.push(seq);
+    }
+    let lost = gaps(&mut frame_seqs) + gaps(&mut command_seqs);
+    let unanswered = publish_of.len().saturating_sub(answered.len());
+    let mut step = histogram()?;
+    if let Some(rows) = summary["rows"].as_array() {
+        for r in rows {
+            if let Some(us) = r["compute_us"].as_f64()
+                && us.is_finite()
+                && us >= 0.0
+            {
+                step.saturating_record(((us * 1000.0) as u64).max(1));
+            }
+        }
+    }
+    Ok(json!({
+        "rate_hz": rate_hz,
+        "transport": "iceoryx2",
+        "duration_s": duration_s,
+        "sched_fifo_priority": args.sched_fifo,
+        "mlockall": args.mlockall,
+        "hop_us": summary_us(&hop),
+        "e2e_us": summary_us(&e2e),
+        "step_us": summary_us(&step),
+        "late": late,
+        "late_threshold_us": late_ns as f64 / 1000.0,
+        "too_late": too_late,
+        "lost": lost,
+        "unanswered": unanswered,
+        "frames_received": frames.len(),
+        "commands_received": commands.len(),
+    }))
+}
+
+fn print_table(runs: &[Value]) {
+    println!(
+        "\n{:>7}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}  {:>5} {:>8} {:>5} {:>10}",
+        "rate",
+        "what",
+        "min µs",
+        "p50",
+        "p90",
+        "p99",
+        "p99.9",
+        "max",
+        "count",
+        "late",
+        "too late",
+        "lost",
+        "unanswered"
+    );
+    for r in runs {
+        for (i, key) in ["hop_us", "e2e_us", "step_us"].iter().enumerate() {
+            let h = &r[*key];
+            let f = |k: &str| h[k].as_f64().map_or("-".into(), |v| format!("{v:.1}"));
+            let tail = if i == 0 {
+                let n = |k: &str| r[k].as_u64().map_or("-".into(), |v| v.to_string());
+                format!(
+                    "  {:>5} {:>8} {:>5} {:>10}",
+                    n("late"),
+                    n("too_late"),
+                    n("lost"),
+                    n("unanswered")
+                )
+            } else {
+                String::new()
+            };
+            println!(
+                "{:>7}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}{tail}",
+                if i == 0 {
+                    format!("{} Hz", r["rate_hz"].as_f64().unwrap_or(0.0))
+                } else {
+                    String::new()
+                },
+                &key[..key.len() - 3],
+                f("min"),
+                f("p50"),
+                f("p90"),
+                f("p99"),
+                f("p999"),
+                f("max"),
+                h["count"].as_u64().unwrap_or(0),
+            );
+        }
+    }
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let bins = build()?;
+    let before = machine();
+    let mut runs = Vec::new();
+    for (i, rate) in RATES_HZ.into_iter().enumerate() {
+        runs.push(one_rate(args, &bins, i, rate)?);
+    }
+    let mut machine = machine();
+    machine["load_before"] = before["load"].clone();
+    let out = json!({"machine": machine, "quick": args.quick, "runs": runs});
+    let dir = crate::target_dir().join("bench");
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("latency.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&out)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    print_table(&runs);
+    println!(
+        "\nmachine: {} ({} cores), kernel {}, load {} (before: {})\nwritten: {}",
+        out["machine"]["cpu"],
+        out["machine"]["cores"],
+        out["machine"]["kernel"],
+        out["machine"]["load"],
+        out["machine"]["load_before"],
+        path.display()
+    );
+    Ok(())
+}
