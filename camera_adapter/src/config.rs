@@ -262,14 +262,14 @@ pub struct GenicamSection {
     pub exposure_us: Option<f64>,
     #[serde(default)]
     pub gain_db: Option<f64>,
-    #[serde(default = "default_timeout")]
-    pub timeout_ms: f64,
-    /// Enable Aravis's simulated camera `Aravis-Fake-GV01` (commissioning without hardware).
     /// Region of interest (offset 0, 0); absent = the camera's current one.
     #[serde(default)]
     pub width_px: Option<u32>,
     #[serde(default)]
     pub height_px: Option<u32>,
+    #[serde(default = "default_timeout")]
+    pub timeout_ms: f64,
+    /// Enable Aravis's simulated camera `Aravis-Fake-GV01` (commissioning without hardware).
     #[serde(default)]
     pub fake_interface: bool,
 }
@@ -697,13 +697,13 @@ fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigErro
         .genicam
         .as_ref()
         .ok_or_else(|| check.invalid("genicam", &"missing", "a [genicam] section"))?;
-    Ok(SourceSettings::Genicam(
-        crate::sources::genicam::GenicamConfig {
-            camera: g.camera.clone(),
     let size = |key: &str, v: Option<u32>| match v {
         Some(v) if !(16..=16384).contains(&v) => Err(check.invalid(key, &v, "[16, 16384]")),
         v => Ok(v),
     };
+    Ok(SourceSettings::Genicam(
+        crate::sources::genicam::GenicamConfig {
+            camera: g.camera.clone(),
             exposure_us: g
                 .exposure_us
                 .map(|e| check.range("genicam.exposure_us", e, 1.0, 10_000_000.0))
@@ -715,12 +715,12 @@ fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigErro
             timeout: Duration::from_secs_f64(
                 check.range("genicam.timeout_ms", g.timeout_ms, 1.0, 60_000.0)? * 1e-3,
             ),
-        },
-    ))
-}
             width_px: size("genicam.width_px", g.width_px)?,
             height_px: size("genicam.height_px", g.height_px)?,
             fake_interface: g.fake_interface,
+        },
+    ))
+}
 
 #[cfg(not(feature = "genicam"))]
 fn genicam(check: &Check, _c: &CameraConfig) -> Result<SourceSettings, ConfigError> {
