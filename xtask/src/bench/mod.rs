@@ -22,6 +22,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+pub mod uds;
+
 use anyhow::{Context, Result, bail};
 use hdrhistogram::Histogram;
 use serde_json::{Value, json};
@@ -40,6 +42,10 @@ pub struct BenchArgs {
     /// Write `[realtime] mlockall = true` into every daemon's config.
     #[arg(long)]
     pub mlockall: bool,
+    /// Also run the Unix-domain-socket baseline (`bench::uds`) at every rate and report the
+    /// iceoryx2 / UDS ratio per percentile.
+    #[arg(long)]
+    pub uds: bool,
 }
 
 const RATES_HZ: [f64; 3] = [14.0, 100.0, 1000.0];
@@ -422,9 +428,132 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result
     }))
 }
 
+fn uds_rate(args: &BenchArgs, rate_hz: f64) -> Result<Value> {
+    let period_ns = (1e9 / rate_hz) as u64;
+    let duration_s = args
+        .duration_s
+        .unwrap_or(if args.quick { 5.0 } else { 30.0 });
+    let dir = crate::target_dir()
+        .join("bench")
+        .join(format!("uds-{rate_hz:.0}hz"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let exe = std::env::current_exe().context("locating the xtask binary")?;
+    let d = dir.to_string_lossy().into_owned();
+    let (rate, dur, prio) = (
+        rate_hz.to_string(),
+        duration_s.to_string(),
+        args.sched_fifo.to_string(),
+    );
+    let c_log = dir.join("controller-latency.json");
+    let r_log = dir.join("robot-latency.json");
+    let (c_out, r_out) = (
+        c_log.to_string_lossy().into_owned(),
+        r_log.to_string_lossy().into_owned(),
+    );
+    let spawn = |name: &'static str, role: &str, extra: &[&str]| {
+        let mut a = vec![
+            "bench-uds-peer",
+            "--role",
+            role,
+            "--dir",
+            &d,
+            "--sched-fifo",
+            &prio,
+        ];
+        if args.mlockall {
+            a.push("--mlockall");
+        }
+        a.extend_from_slice(extra);
+        Daemon::spawn(name, &exe, &a, &dir.join(format!("{role}.log")))
+    };
+    let mut robot = spawn("uds robot", "robot", &["--out", &r_out])?;
+    let mut controller = spawn("uds controller", "controller", &["--out", &c_out])?;
+    let mut camera = spawn(
+        "uds camera",
+        "camera",
+        &["--rate-hz", &rate, "--duration-s", &dur],
+    )?;
+    eprintln!("==> UDS baseline {rate_hz} Hz: {duration_s} s");
+    let deadline = Instant::now() + Duration::from_secs_f64(duration_s + 15.0);
+    for d in [&mut camera, &mut controller, &mut robot] {
+        loop {
+            if let Some(s) = d.child.try_wait()? {
+                if !s.success() {
+                    bail!("{} failed ({s}); see {}", d.name, dir.display());
+                }
+                break;
+            }
+            if Instant::now() > deadline {
+                bail!("{} did not finish; see {}", d.name, dir.display());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    let frames = log_rows(&read_json(&c_log)?);
+    let commands = log_rows(&read_json(&r_log)?);
+    let (Some(first), Some(last)) = (
+        frames.iter().map(|r| r[1]).min(),
+        frames.iter().map(|r| r[1]).max(),
+    ) else {
+        bail!("UDS {rate_hz} Hz: the controller received no frame");
+    };
+    let (from, to) = (first + WARMUP_NS, last.saturating_sub(COOLDOWN_NS));
+    let in_window = |p: u64| p >= from && p <= to;
+    let late_ns = (period_ns / 5).min(5_000_000);
+    let (mut hop, mut e2e) = (histogram()?, histogram()?);
+    let (mut seqs, mut cmd_seqs) = (Vec::new(), Vec::new());
+    for &[seq, publish_ns, recv_ns, _] in frames.iter().filter(|r| in_window(r[1])) {
+        hop.saturating_record(recv_ns.saturating_sub(publish_ns).max(1));
+        seqs.push(seq);
+    }
+    let (mut late, mut too_late) = (0u64, 0u64);
+    for &[seq, publish_ns, recv_ns, _] in commands.iter().filter(|r| in_window(r[1])) {
+        let d = recv_ns.saturating_sub(publish_ns).max(1);
+        e2e.saturating_record(d);
+        late += u64::from(d > late_ns);
+        too_late += u64::from(d > period_ns);
+        cmd_seqs.push(seq);
+    }
+    Ok(json!({
+        "rate_hz": rate_hz,
+        "transport": "uds",
+        "duration_s": duration_s,
+        "sched_fifo_priority": args.sched_fifo,
+        "mlockall": args.mlockall,
+        "hop_us": summary_us(&hop),
+        "e2e_us": summary_us(&e2e),
+        "step_us": {"count": 0},
+        "late": late,
+        "late_threshold_us": late_ns as f64 / 1000.0,
+        "too_late": too_late,
+        "lost": gaps(&mut seqs) + gaps(&mut cmd_seqs),
+        "unanswered": 0,
+        "frames_received": frames.len(),
+        "commands_received": commands.len(),
+    }))
+}
+
+/// iceoryx2 / UDS per percentile (below 1: iceoryx2 faster).
+fn ratio(ice: &Value, uds: &Value) -> Value {
+    let mut out = serde_json::Map::new();
+    for key in ["hop_us", "e2e_us"] {
+        let mut m = serde_json::Map::new();
+        for p in ["p50", "p90", "p99", "p999", "max"] {
+            if let (Some(a), Some(b)) = (ice[key][p].as_f64(), uds[key][p].as_f64())
+                && b > 0.0
+            {
+                m.insert(p.into(), json!((a / b * 100.0).round() / 100.0));
+            }
+        }
+        out.insert(key[..key.len() - 3].to_string(), Value::Object(m));
+    }
+    Value::Object(out)
+}
+
 fn print_table(runs: &[Value]) {
     println!(
-        "\n{:>7}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}  {:>5} {:>8} {:>5} {:>10}",
+        "\n{:>11}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}  {:>5} {:>8} {:>5} {:>10}",
         "rate",
         "what",
         "min µs",
@@ -456,9 +585,13 @@ fn print_table(runs: &[Value]) {
                 String::new()
             };
             println!(
-                "{:>7}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}{tail}",
+                "{:>11}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}{tail}",
                 if i == 0 {
-                    format!("{} Hz", r["rate_hz"].as_f64().unwrap_or(0.0))
+                    format!(
+                        "{} Hz{}",
+                        r["rate_hz"].as_f64().unwrap_or(0.0),
+                        if r["transport"] == "uds" { " UDS" } else { "" }
+                    )
                 } else {
                     String::new()
                 },
@@ -482,6 +615,18 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     for (i, rate) in RATES_HZ.into_iter().enumerate() {
         runs.push(one_rate(args, &bins, i, rate)?);
     }
+    if args.uds {
+        for rate in RATES_HZ {
+            let u = uds_rate(args, rate)?;
+            if let Some(ice) = runs
+                .iter_mut()
+                .find(|r| r["transport"] == "iceoryx2" && r["rate_hz"].as_f64() == Some(rate))
+            {
+                ice["iceoryx2_over_uds"] = ratio(ice, &u);
+            }
+            runs.push(u);
+        }
+    }
     let mut machine = machine();
     machine["load_before"] = before["load"].clone();
     let out = json!({"machine": machine, "quick": args.quick, "runs": runs});
@@ -491,6 +636,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     std::fs::write(&path, serde_json::to_string_pretty(&out)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     print_table(&runs);
+    for r in runs.iter().filter(|r| r.get("iceoryx2_over_uds").is_some()) {
+        println!(
+            "iceoryx2 / UDS at {} Hz: {}",
+            r["rate_hz"], r["iceoryx2_over_uds"]
+        );
+    }
     println!(
         "\nmachine: {} ({} cores), kernel {}, load {} (before: {})\nwritten: {}",
         out["machine"]["cpu"],
@@ -501,4 +652,37 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         path.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaps_count_missing_sequence_numbers() {
+        assert_eq!(gaps(&mut vec![]), 0);
+        assert_eq!(gaps(&mut vec![5]), 0);
+        assert_eq!(gaps(&mut vec![3, 1, 2, 2]), 0);
+        assert_eq!(gaps(&mut vec![1, 4, 2, 7]), 3);
+    }
+
+    #[test]
+    fn log_rows_skip_malformed_rows() {
+        let v = json!({"rows": [[1, 2, 3, 4], [1, 2, 3], "x", [1, 2, 3, -4], [5, 6, 7, 8]]});
+        assert_eq!(log_rows(&v), vec![[1, 2, 3, 4], [5, 6, 7, 8]]);
+        assert!(log_rows(&json!({})).is_empty());
+    }
+
+    #[test]
+    fn summaries_are_in_microseconds() {
+        let mut h = histogram().unwrap();
+        for ns in [1_000u64, 2_000, 3_000] {
+            h.record(ns).unwrap();
+        }
+        let s = summary_us(&h);
+        assert_eq!(s["count"], 3);
+        assert_eq!(s["min"], 1.0);
+        assert_eq!(s["max"], 3.0);
+        assert_eq!(summary_us(&histogram().unwrap())["count"], 0);
+    }
 }
