@@ -26,7 +26,9 @@ impl ExecutionAudit {
         let slack = 1.0 + 1e-9;
         let t = inc.translation.amax();
         let r = inc.rotation.amax();
-        if !(t <= limits.max_translation_m * slack && r <= limits.max_rotation_rad * slack) {
+        // amax skips NaN, so a non-finite increment is checked separately.
+        let within = t <= limits.max_translation_m * slack && r <= limits.max_rotation_rad * slack;
+        if !(inc.is_finite() && within) {
             self.over_limit = self.over_limit.saturating_add(1);
         }
     }
