@@ -263,8 +263,125 @@ fn create_node(
             "removed the resources of dead iceoryx2 nodes"
         );
     }
+    let orphans = remove_dead_nodes_without_details(&config);
+    if orphans > 0 {
+        tracing::info!(
+            node = name,
+            removed = orphans,
+            "removed the files of dead iceoryx2 nodes killed before their details were written"
+        );
+    }
     Ok(node)
 }
+
+/// iceoryx2 0.10 cleans a dead node up with the configuration stored in its details file; a
+/// node killed during start-up (before that file was written, or whose details a killed
+/// cleaner had already removed) is "cleaned" with `Config::global_config()` instead, i.e. in
+/// the default root path with the default prefix: nothing of it is removed, and its monitor
+/// files (and any service or port tags) stay below this system's root for good. Such a node is
+/// dead (its monitor lock is free) and never registered a port that its details would list, so
+/// its files are removed here: its details directory, then its monitor files. Returns how many
+/// nodes were removed.
+fn remove_dead_nodes_without_details(config: &Config) -> usize {
+    use iceoryx2::node::{NodeState, NodeView};
+    let mut ids = Vec::new();
+    let listed = Node::<Svc>::list(config, |state| {
+        if let NodeState::Dead(view) = &state
+            && view.details().is_none()
+        {
+            ids.push(view.id().value());
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        tracing::debug!("listing iceoryx2 nodes failed: {e:?}");
+    }
+    let node_dir = std::path::PathBuf::from(config.global.node_dir().to_string());
+    let prefix = config.global.prefix.to_string();
+    let monitor = config.global.node.monitor_suffix.to_string();
+    for id in &ids {
+        let details = node_dir.join(id.to_string());
+        if details.exists()
+            && let Err(e) = std::fs::remove_dir_all(&details)
+        {
+            tracing::warn!(dir = %details.display(), "cannot remove a dead node's details: {e}");
+        }
+        // `<prefix><id><monitor suffix>` and its `_context` / `_owner_lock` companions.
+        let stem = format!("{prefix}{id}{monitor}");
+        let Ok(entries) = std::fs::read_dir(&node_dir) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&stem)
+                && let Err(err) = std::fs::remove_file(e.path())
+                && err.kind() != std::io::ErrorKind::NotFound
+            {
+                tracing::warn!(file = %e.path().display(), "cannot remove a dead node's monitor: {err}");
+            }
+        }
+    }
+    ids.len() + remove_half_created_nodes(&node_dir, &prefix, &monitor)
+}
+
+/// A process killed inside `NodeBuilder::create` leaves a details directory without a monitor
+/// (iceoryx2 writes the details first), or a monitor still in its initial mode (the context
+/// file is `0o200` until the monitor lock is taken). iceoryx2 lists neither as dead, so they
+/// would stay for good. A creation takes microseconds: such files older than
+/// [`HALF_CREATED_AGE`] belong to a dead process and are removed. Returns how many nodes.
+fn remove_half_created_nodes(node_dir: &std::path::Path, prefix: &str, monitor: &str) -> usize {
+    use std::os::unix::fs::PermissionsExt;
+    let old = |meta: &std::fs::Metadata| {
+        meta.modified()
+            .ok()
+            .and_then(|m| m.elapsed().ok())
+            .is_some_and(|age| age > HALF_CREATED_AGE)
+    };
+    let Ok(entries) = std::fs::read_dir(node_dir) else {
+        return 0;
+    };
+    let names: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    let context = format!("{monitor}_context");
+    let mut removed = 0;
+    for name in &names {
+        let path = node_dir.join(name);
+        let Ok(meta) = std::fs::metadata(&path) else {
+            continue;
+        };
+        if !old(&meta) {
+            continue;
+        }
+        let id = if meta.is_dir() {
+            // A details directory `<id>` whose node has no monitor at all.
+            let stem = format!("{prefix}{name}{monitor}");
+            if names.iter().any(|n| n.starts_with(&stem)) {
+                continue;
+            }
+            name.clone()
+        } else if let Some(id) = name
+            .strip_prefix(prefix)
+            .and_then(|n| n.strip_suffix(context.as_str()))
+            && meta.permissions().mode() & 0o777 == 0o200
+        {
+            // A monitor that never left its initial mode.
+            id.to_owned()
+        } else {
+            continue;
+        };
+        std::fs::remove_dir_all(node_dir.join(&id)).ok();
+        let stem = format!("{prefix}{id}{monitor}");
+        for n in names.iter().filter(|n| n.starts_with(&stem)) {
+            std::fs::remove_file(node_dir.join(n)).ok();
+        }
+        removed += 1;
+    }
+    removed
+}
+
+/// See [`remove_half_created_nodes`].
+const HALF_CREATED_AGE: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// Creates a WaitSet that reports SIGINT/SIGTERM as a termination request.
 pub fn waitset() -> Result<WaitSet<Svc>, IpcError> {

@@ -8,6 +8,7 @@
 //! file is left. Seed: `VSERVO_FAULT_SEED` (printed; default from the clock).
 
 use std::path::PathBuf;
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use ipc_types::ipc::monotonic_ns;
@@ -18,8 +19,12 @@ const TRIALS: usize = 20;
 const COMMAND_DEADLINE_MS: u64 = 400;
 /// Controller's feature deadline: a frozen or dead camera makes the controller hold by then.
 const FEATURE_DEADLINE_MS: u64 = 400;
-/// Scheduling slack on a shared 2-core machine (status/tick periods, three systems at once).
+/// Scheduling slack on a shared 2-core machine (status/tick periods, other test binaries).
 const SLACK_MS: u64 = 350;
+
+/// One system at a time: three systems of three daemons each (plus the observers' busy polling)
+/// on two cores made the loop, not the code under test, miss its timeouts.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
 /// splitmix64: small, seeded, reproducible.
 struct Rng(u64);
@@ -145,10 +150,35 @@ impl Rig {
         }
     }
 
+    /// Restarts the (simulated) robot, which resets its pose, and waits until the new robot
+    /// publishes (a RobotState of a new session): until then the controller's status still
+    /// says Converged, and restarting again would kill the new robot in the middle of its
+    /// start-up, again and again on a loaded machine.
+    fn restart_robot(&mut self) {
+        let old = self.obs.robot.map(|r| r.session_ns);
+        self.sys.kill("robot");
+        self.respawn("robot");
+        let up = self.wait(Duration::from_secs(10), |o| {
+            o.robot.is_some_and(|r| Some(r.session_ns) != old)
+        });
+        assert!(
+            up,
+            "the restarted robot did not publish\n{}",
+            self.sys.logs()
+        );
+    }
+
     /// Until the controller (a fresh status) is servoing and the robot executes its commands.
-    /// A converged loop is restarted by restarting the (simulated) robot: its pose resets.
+    /// A converged loop is restarted by restarting the (simulated) robot: its pose resets. So
+    /// is a loop that lost the target: every restarted controller first probes the depths
+    /// (14 mm, always the same direction) and a trial kills it again after a step or two, so
+    /// the probes add up until the points leave the view; the controller then holds (frames
+    /// with too few points), as it must, and only a new pose brings it back.
     fn until_servoing(&mut self) {
         let t0 = Instant::now();
+        // The controller needs a new frame of the restarted robot to leave Converged.
+        let mut restarted: Option<Instant> = None;
+        let mut lost_before = u32::MAX;
         while t0.elapsed() < Duration::from_secs(20) {
             let now = monotonic_ns();
             let fresh = |o: &Observer| {
@@ -168,9 +198,16 @@ impl Rig {
             if ok {
                 return;
             }
-            if self.obs.controller_state() == Some(ControllerState::Converged) {
-                self.sys.kill("robot");
-                self.respawn("robot");
+            let lost_view = self.obs.controller.is_some_and(|c| {
+                c.state() == Some(ControllerState::Holding)
+                    && c.rejected_too_few_points > lost_before
+            });
+            lost_before = self.obs.controller.map_or(0, |c| c.rejected_too_few_points);
+            if (self.obs.controller_state() == Some(ControllerState::Converged) || lost_view)
+                && restarted.is_none_or(|t| t.elapsed() > Duration::from_secs(3))
+            {
+                self.restart_robot();
+                restarted = Some(Instant::now());
             }
         }
         panic!("not servoing again within 20 s\n{}", self.sys.logs());
@@ -194,10 +231,12 @@ impl Rig {
 
     /// The end: converge, then stop cleanly and leave nothing behind.
     fn finish(mut self) {
+        let t0 = Instant::now();
         let ok = self.wait(Duration::from_secs(40), |o| {
             o.controller_state() == Some(ControllerState::Converged)
         });
         assert!(ok, "no convergence after the faults\n{}", self.sys.logs());
+        eprintln!("converged after {:.1} s", t0.elapsed().as_secs_f64());
         for name in ["controller", "camera", "robot"] {
             self.sys.terminate(name);
             let status = self.sys.wait_exit(name, Duration::from_secs(5));
@@ -224,6 +263,10 @@ impl Rig {
 
 /// One process, TRIALS faults.
 fn inject(target: &str) {
+    // A failed test poisons the lock; the others still run (one at a time).
+    let _one = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let t_start = Instant::now();
     let mut rng = Rng(seed(target));
     let mut rig = Rig::new(&format!("fault{target}"));

@@ -277,6 +277,24 @@ impl Machine {
         {
             info!("robot session changed (robot restarted)");
             self.required_state_seq = self.required_state_seq.min(st.header.seq);
+            // Its pose may have jumped (a restarted simulation starts at its initial pose, a
+            // real robot may have been moved by hand): a probe or motion in flight and the
+            // depths estimated so far say nothing about the new pose. Updating them across the
+            // jump corrupted the estimate (an ill-conditioned interaction matrix, no
+            // convergence ever): forget them, hold, and probe again from Holding.
+            self.probe_before = None;
+            self.probes = 0;
+            if let Some(est) = self.estimator.as_mut() {
+                est.reset();
+            }
+            if matches!(
+                self.state,
+                ControllerState::Servoing
+                    | ControllerState::DepthProbe
+                    | ControllerState::Converged
+            ) {
+                self.hold(ipc_types::ipc::monotonic_ns(), ControllerState::Holding);
+            }
         }
         let mine = st.command_session_ns == self.session_ns;
         if let Some(a) = self.awaiting
