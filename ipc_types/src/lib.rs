@@ -1,6 +1,7 @@
 //! vservo IPC: the fixed-layout messages the daemons exchange ([`msg`]), the service names and
 //! their settings ([`services`]), and the shared iceoryx2 plumbing ([`ipc`]).
 
+pub mod clock;
 pub mod config;
 pub mod ipc;
 pub mod latency;

@@ -85,16 +85,14 @@ pub fn peer(a: &PeerArgs) -> Result<()> {
             wait_for(&controller_sock)?;
             let s = UnixDatagram::unbound()?;
             s.connect(&controller_sock)?;
-            let period = Duration::from_secs_f64(1.0 / a.rate_hz.clamp(0.5, 10_000.0));
+            let period_ns = (1e9 / a.rate_hz.clamp(0.5, 10_000.0)) as u64;
             let mut buf = [0u8; FRAME_BYTES];
             let start = Instant::now();
-            let mut next = start;
+            // Absolute deadlines (clock_nanosleep TIMER_ABSTIME): no drift, no bursts.
+            let mut clock = ipc_types::clock::LoopClock::new(period_ns);
             let mut seq = 0u64;
             while start.elapsed() < Duration::from_secs_f64(a.duration_s.max(0.0)) {
-                next += period;
-                if let Some(d) = next.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(d);
-                }
+                clock.wait();
                 seq += 1;
                 put(&mut buf, 0, seq);
                 put(&mut buf, 8, monotonic_ns());
