@@ -71,6 +71,12 @@ fn stop(sys: &mut System, name: &str) {
 fn controller_config(sys: &System) -> PathBuf {
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
+    // Decisions driven by the wall clock (a feature deadline, a stale frame) are not part of
+    // a recording and cannot replay identically on a loaded machine: keep them out of reach in
+    // both runs, so the commands depend on the recorded frames and states alone.
+    set(&mut ctl, "timing", "feature_deadline_ms", 20_000.0);
+    set(&mut ctl, "timing", "max_frame_age_ms", 20_000.0);
+    set(&mut ctl, "timing", "robot_timeout_ms", 30_000.0);
     sys.config("controller.toml", ctl)
 }
 
