@@ -3,6 +3,7 @@
 mod bench;
 mod demo;
 mod install;
+mod procs;
 mod study;
 mod system;
 

@@ -19,7 +19,6 @@
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 pub mod uds;
@@ -27,6 +26,8 @@ pub mod uds;
 use anyhow::{Context, Result, bail};
 use hdrhistogram::Histogram;
 use serde_json::{Value, json};
+
+use crate::procs::{Daemon, build, load_table, section};
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -53,98 +54,6 @@ const RATES_HZ: [f64; 3] = [14.0, 100.0, 1000.0];
 const WARMUP_NS: u64 = 1_000_000_000;
 /// Nor those of the last part (the stop).
 const COOLDOWN_NS: u64 = 300_000_000;
-
-/// A child daemon, terminated (SIGTERM, then SIGKILL) when dropped.
-struct Daemon {
-    name: &'static str,
-    child: Child,
-}
-
-impl Daemon {
-    fn spawn(name: &'static str, bin: &Path, args: &[&str], log: &Path) -> Result<Self> {
-        let out =
-            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-        let err = out.try_clone()?;
-        let child = Command::new(bin)
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err)
-            .spawn()
-            .with_context(|| format!("starting {}", bin.display()))?;
-        Ok(Self { name, child })
-    }
-
-    fn terminate(&mut self, timeout: Duration) -> Result<Option<i32>> {
-        if let Some(s) = self.child.try_wait()? {
-            return Ok(s.code());
-        }
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let start = Instant::now();
-        while start.elapsed() < timeout {
-            if let Some(s) = self.child.try_wait()? {
-                return Ok(s.code());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        self.child.kill()?;
-        self.child.wait()?;
-        bail!("{} did not stop within {timeout:?} of SIGTERM", self.name)
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
-fn build() -> Result<PathBuf> {
-    let mut b = crate::cargo();
-    b.args([
-        "build",
-        "--release",
-        "-p",
-        "controller",
-        "-p",
-        "robot_adapter",
-        "-p",
-        "camera_adapter",
-        "--bin",
-        "vs-controller",
-        "--bin",
-        "vs-robot",
-        "--bin",
-        "vs-camera",
-    ]);
-    crate::run_step("building the daemons (release)", b)?;
-    Ok(crate::target_dir().join("release"))
-}
-
-fn load_table(name: &str) -> Result<toml::Table> {
-    let path = crate::root().join("config").join(name);
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
-}
-
-fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
-    let v = t
-        .entry(name)
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    if !v.is_table() {
-        *v = toml::Value::Table(toml::Table::new());
-    }
-    match v {
-        toml::Value::Table(t) => t,
-        _ => unreachable!("just made a table"),
-    }
-}
 
 struct Run<'a> {
     args: &'a BenchArgs,
@@ -609,7 +518,7 @@ fn print_table(runs: &[Value]) {
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
-    let bins = build()?;
+    let bins = build(true)?;
     let before = machine();
     let mut runs = Vec::new();
     for (i, rate) in RATES_HZ.into_iter().enumerate() {

@@ -2,7 +2,6 @@
 //! in their own iceoryx2 system, once per law.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -13,6 +12,7 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::{DemoArgs, Row, print_table, write_summary};
+use crate::procs::{Daemon, build, load_table, section};
 
 /// The laws the demo compares: (kind, translation_term) as in controller.toml.
 const LAWS: [(&str, &str); 2] = [("traditional", "full"), ("rotational-compensation", "full")];
@@ -36,99 +36,6 @@ impl PoseMmDeg {
             Translation3::from(t),
             UnitQuaternion::from_euler_angles(r, p, y),
         )
-    }
-}
-
-/// A child daemon, terminated (SIGTERM, then SIGKILL) when dropped.
-struct Daemon {
-    name: &'static str,
-    child: Child,
-}
-
-impl Daemon {
-    fn spawn(name: &'static str, bin: &Path, args: &[&str], log: &Path) -> Result<Self> {
-        let out =
-            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-        let err = out.try_clone()?;
-        let child = Command::new(bin)
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err)
-            .spawn()
-            .with_context(|| format!("starting {}", bin.display()))?;
-        Ok(Self { name, child })
-    }
-
-    fn terminate(&mut self, timeout: Duration) -> Result<Option<i32>> {
-        if let Some(s) = self.child.try_wait()? {
-            return Ok(s.code());
-        }
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let start = Instant::now();
-        while start.elapsed() < timeout {
-            if let Some(s) = self.child.try_wait()? {
-                return Ok(s.code());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        self.child.kill()?;
-        self.child.wait()?;
-        bail!("{} did not stop within {timeout:?} of SIGTERM", self.name)
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
-fn build() -> Result<PathBuf> {
-    let mut b = crate::cargo();
-    b.args([
-        "build",
-        "-p",
-        "controller",
-        "-p",
-        "robot_adapter",
-        "-p",
-        "camera_adapter",
-    ]);
-    b.args([
-        "--bin",
-        "vs-controller",
-        "--bin",
-        "vs-robot",
-        "--bin",
-        "vs-camera",
-    ]);
-    crate::run_step("building the daemons", b)?;
-    Ok(crate::target_dir().join("debug"))
-}
-
-fn load_table(name: &str) -> Result<toml::Table> {
-    let path = crate::root().join("config").join(name);
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
-}
-
-fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
-    let v = t
-        .entry(name)
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    if !v.is_table() {
-        *v = toml::Value::Table(toml::Table::new());
-    }
-    match v {
-        toml::Value::Table(t) => t,
-        _ => unreachable!("just made a table"),
     }
 }
 
@@ -163,7 +70,7 @@ fn f64s(v: &Value) -> [f64; 3] {
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {
-    let bins = build()?;
+    let bins = build(false)?;
     let scenario: Scenario = {
         let path = crate::root().join("config/scenario.toml");
         let text = std::fs::read_to_string(&path)
