@@ -5,6 +5,7 @@ pub mod clock;
 pub mod config;
 pub mod ipc;
 pub mod latency;
+pub mod logging;
 pub mod msg;
 pub mod notify;
 pub mod realtime;

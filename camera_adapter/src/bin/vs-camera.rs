@@ -63,7 +63,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    init_logging();
+    ipc_types::logging::init();
     let config = match Cli::parse().command {
         Command::Run { config } => config,
         Command::Detect { config, images } => return commands::detect(&config, &images),
@@ -91,16 +91,6 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
-}
-
-fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
 }
 
 /// Numbers and publishes frames.

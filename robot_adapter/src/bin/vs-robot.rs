@@ -336,7 +336,7 @@ fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
 }
 
 fn main() -> ExitCode {
-    init_logging();
+    ipc_types::logging::init();
     let (config, latency_out) = match Cli::parse().command {
         Command::Run {
             config,
@@ -459,16 +459,6 @@ fn print_jog_report(r: &JogReport) {
         r.rotation_error_rad.to_degrees(),
         r.motion_time.as_secs_f64()
     );
-}
-
-fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
 }
 
 /// Builds and sends RobotState messages.

@@ -46,7 +46,7 @@ pub struct RunArgs {
 }
 
 pub fn main(args: RunArgs) -> ExitCode {
-    init_logging();
+    ipc_types::logging::init();
     let file = args.config.display().to_string();
     let (settings, realtime) = match load::<ControllerConfig>(&args.config).and_then(|c| {
         c.realtime.validate(&file)?;
@@ -71,16 +71,6 @@ pub fn main(args: RunArgs) -> ExitCode {
             ExitCode::from(1)
         }
     }
-}
-
-fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .init();
 }
 
 /// The `--summary` file.
