@@ -14,6 +14,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::services::StreamSpec;
 
@@ -54,6 +55,8 @@ pub enum IpcError {
         service: &'static str,
         reason: String,
     },
+    #[error("waiting for events failed: {reason}")]
+    Wait { reason: String },
 }
 
 /// Which iceoryx2 instance a daemon joins: systems with different prefixes (or root paths)
@@ -393,6 +396,31 @@ pub fn waitset() -> Result<WaitSet<Svc>, IpcError> {
             service: "(all)",
             reason: format!("{e:?}"),
         })
+}
+
+/// Whether a daemon's loop goes on after one wake-up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// Events were handled, a deadline passed, or a signal interrupted the wait: go on.
+    Continue,
+    /// SIGINT/SIGTERM: stop the loop.
+    Terminate,
+}
+
+/// One `wait_and_process_once` of a WaitSet made by [`waitset`], with the result every daemon
+/// needs: `Interrupt` is EINTR from any signal (SIGCONT after a SIGSTOP among them) and must not
+/// stop a daemon; a real SIGINT/SIGTERM is reported as a termination request by the next wait.
+pub fn wait_once(
+    ws: &WaitSet<Svc>,
+    on_event: impl FnMut(WaitSetAttachmentId<Svc>) -> CallbackProgression,
+) -> Result<Wake, IpcError> {
+    match ws.wait_and_process_once(on_event) {
+        Ok(WaitSetRunResult::TerminationRequest) => Ok(Wake::Terminate),
+        Ok(_) => Ok(Wake::Continue),
+        Err(e) => Err(IpcError::Wait {
+            reason: format!("{e:?}"),
+        }),
+    }
 }
 
 fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {

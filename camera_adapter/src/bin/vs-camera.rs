@@ -22,7 +22,6 @@ use camera_adapter::config::{Settings, TriggerMode, open_source};
 use camera_adapter::source::{FrameSource, SourceError};
 use clap::{Parser, Subcommand};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::{FeatureFrame, FrameStatus, Header, RobotState, services};
@@ -234,7 +233,7 @@ fn run(s: &Settings) -> Result<()> {
     let mut triggered_for: Option<(u64, u64)> = None;
     loop {
         let (mut got_state, mut tick) = (false, false);
-        let result = ws.wait_and_process_once(|id: WaitSetAttachmentId<Svc>| {
+        let wake = ipc::wait_once(&ws, |id: WaitSetAttachmentId<Svc>| {
             if id.has_event_from(&state_guard) {
                 got_state = true;
             } else if id.has_event_from(&tick_guard) {
@@ -242,12 +241,8 @@ fn run(s: &Settings) -> Result<()> {
             }
             CallbackProgression::Continue
         });
-        match result {
-            // `Interrupt` is EINTR: any signal, e.g. SIGCONT after a SIGSTOP, interrupts the
-            // wait. A real SIGINT/SIGTERM is reported as TerminationRequest by the next wait.
-            Ok(WaitSetRunResult::TerminationRequest) => break,
-            Ok(_) => {}
-            Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
+        if wake? == ipc::Wake::Terminate {
+            break;
         }
         // Drained on every wake-up, not only after a notification: a restarted publisher may
         // take a moment to reach this listener, and the tick then bounds the delay.

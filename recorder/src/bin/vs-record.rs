@@ -15,7 +15,6 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, IpcSettings, Receiver, Svc};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use recorder::{MESSAGE_ENCODING, Recordable, SCHEMA_ENCODING, channel_metadata};
@@ -43,12 +42,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    ipc_types::logging::init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -160,13 +154,9 @@ fn run(cli: Cli) -> Result<()> {
     info!(out = %cli.out.display(), "recording");
     let mut batch = Vec::with_capacity(256);
     loop {
-        let r =
-            ws.wait_and_process_once(|_: WaitSetAttachmentId<Svc>| CallbackProgression::Continue);
-        let stop = match r {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => true,
-            Ok(_) => false,
-            Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
-        };
+        let stop = ipc::wait_once(&ws, |_: WaitSetAttachmentId<Svc>| {
+            CallbackProgression::Continue
+        })? == ipc::Wake::Terminate;
         batch.clear();
         frames.drain(&mut batch)?;
         commands.drain(&mut batch)?;

@@ -9,7 +9,6 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use robot_adapter::hses::fake::{FakeConfig, FakeController, parse_pose_mm_deg, serve};
 use tracing::info;
-use tracing_subscriber::EnvFilter;
 
 /// Fake Yaskawa High-Speed Ethernet Server (robot-control division).
 #[derive(Debug, Parser)]
@@ -39,13 +38,8 @@ struct Args {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        // Logs on stderr: stdout carries only the "listening on ADDR" line for scripts.
-        .with_writer(std::io::stderr)
-        .init();
+    // Logs on stderr: stdout carries only the "listening on ADDR" line for scripts.
+    ipc_types::logging::init();
     let args = Args::parse();
     let start_pose = parse_pose_mm_deg(&args.start)
         .map_err(anyhow::Error::msg)

@@ -28,7 +28,6 @@ use controller::handeye::{HandEye, HandEyeError};
 use controller::pose::Increment;
 use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
 use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
@@ -565,7 +564,7 @@ fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
 
     loop {
         let (mut got_cmd, mut tick) = (false, false);
-        let result = ws.wait_and_process_once(|id: WaitSetAttachmentId<Svc>| {
+        let wake = ipc::wait_once(&ws, |id: WaitSetAttachmentId<Svc>| {
             if id.has_event_from(&cmd_guard) {
                 got_cmd = true;
             } else if id.has_event_from(&tick_guard) {
@@ -573,12 +572,8 @@ fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
             }
             CallbackProgression::Continue
         });
-        match result {
-            // `Interrupt` is EINTR: any signal, e.g. SIGCONT after a SIGSTOP, interrupts the
-            // wait. A real SIGINT/SIGTERM is reported as TerminationRequest by the next wait.
-            Ok(WaitSetRunResult::TerminationRequest) => break,
-            Ok(_) => {}
-            Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
+        if wake? == ipc::Wake::Terminate {
+            break;
         }
         let now = monotonic_ns();
         let mut changed = false;

@@ -18,7 +18,6 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use ipc_types::config::load;
 use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::iceoryx2::waitset::WaitSetRunResult;
 use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
 use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
@@ -203,7 +202,7 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
     let mut terminated = false;
     loop {
         let (mut got_features, mut got_state) = (false, false);
-        let result = ws.wait_and_process_once(|id: WaitSetAttachmentId<Svc>| {
+        let wake = ipc::wait_once(&ws, |id: WaitSetAttachmentId<Svc>| {
             if id.has_event_from(&feature_guard) {
                 got_features = true;
             } else if id.has_event_from(&state_guard) {
@@ -213,15 +212,9 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
             let _ = (&tick_guard, id.has_missed_deadline(&feature_guard));
             CallbackProgression::Continue
         });
-        match result {
-            // `Interrupt` is EINTR: any signal, e.g. SIGCONT after a SIGSTOP, interrupts the
-            // wait. A real SIGINT/SIGTERM is reported as TerminationRequest by the next wait.
-            Ok(WaitSetRunResult::TerminationRequest) => {
-                terminated = true;
-                break;
-            }
-            Ok(_) => {}
-            Err(e) => return Err(anyhow!("waiting for events: {e:?}")),
+        if wake? == ipc::Wake::Terminate {
+            terminated = true;
+            break;
         }
         let now = monotonic_ns();
         // Robot states first: a frame is usable only after the state it was captured at.
