@@ -1,10 +1,10 @@
 //! The iceoryx2 plumbing the three daemons share: a node with a per-system configuration, typed
 //! publish-subscribe + event pairs, and the monotonic clock every stamp uses.
 //!
-//! A WaitSet cannot wait on a subscriber, so every stream is a publish-subscribe service plus an
-//! event service of the same name: [`Sender::send`] publishes and then notifies; a
-//! [`Receiver`]'s listener is what a WaitSet attaches. Notifications coalesce, so after a
-//! wake-up a receiver must drain every queued sample ([`Receiver::drain`]).
+//! A subscriber has no file descriptor to wait on, so every stream is a publish-subscribe service
+//! plus an event service of the same name: [`Sender::send`] publishes and then notifies; a
+//! [`Receiver`]'s listener is what a [`crate::wait::Waiter`] waits on. Notifications coalesce,
+//! so after a wake-up a receiver must drain every queued sample ([`Receiver::drain`]).
 
 use core::fmt::Debug;
 
@@ -14,7 +14,6 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
-use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::services::StreamSpec;
 
@@ -125,22 +124,11 @@ impl IpcSettings {
     }
 }
 
-/// Creates this daemon's node, after removing the stale resources of dead nodes of the same
-/// system (see [`create_node`]). The node registers SIGINT/SIGTERM handlers: a WaitSet created
-/// afterwards returns `TerminationRequest` instead of the process dying mid-step.
+/// Creates a node, after removing the stale resources of dead nodes of the same system (see
+/// [`create_node`]). iceoryx2's own signal handling stays off: a daemon's
+/// [`crate::wait::Waiter`] turns SIGINT/SIGTERM into a stop request, and a tool or test keeps
+/// the process's default handling.
 pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
-    owner_only_before(settings);
-    let node = create_node(
-        name,
-        settings,
-        SignalHandlingMode::HandleTerminationRequests,
-    )?;
-    owner_only_after(settings);
-    Ok(node)
-}
-
-/// Creates a node that leaves the process's signal handling alone (tools, tests).
-pub fn open_node_passive(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
     owner_only_before(settings);
     let node = create_node(name, settings, SignalHandlingMode::Disabled)?;
     owner_only_after(settings);
@@ -386,43 +374,6 @@ fn remove_half_created_nodes(node_dir: &std::path::Path, prefix: &str, monitor: 
 /// See [`remove_half_created_nodes`].
 const HALF_CREATED_AGE: std::time::Duration = std::time::Duration::from_secs(5);
 
-/// Creates a WaitSet that reports SIGINT/SIGTERM as a termination request.
-pub fn waitset() -> Result<WaitSet<Svc>, IpcError> {
-    WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<Svc>()
-        .map_err(|e| IpcError::Service {
-            op: "creating a WaitSet for",
-            service: "(all)",
-            reason: format!("{e:?}"),
-        })
-}
-
-/// Whether a daemon's loop goes on after one wake-up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Wake {
-    /// Events were handled, a deadline passed, or a signal interrupted the wait: go on.
-    Continue,
-    /// SIGINT/SIGTERM: stop the loop.
-    Terminate,
-}
-
-/// One `wait_and_process_once` of a WaitSet made by [`waitset`], with the result every daemon
-/// needs: `Interrupt` is EINTR from any signal (SIGCONT after a SIGSTOP among them) and must not
-/// stop a daemon; a real SIGINT/SIGTERM is reported as a termination request by the next wait.
-pub fn wait_once(
-    ws: &WaitSet<Svc>,
-    on_event: impl FnMut(WaitSetAttachmentId<Svc>) -> CallbackProgression,
-) -> Result<Wake, IpcError> {
-    match ws.wait_and_process_once(on_event) {
-        Ok(WaitSetRunResult::TerminationRequest) => Ok(Wake::Terminate),
-        Ok(_) => Ok(Wake::Continue),
-        Err(e) => Err(IpcError::Wait {
-            reason: format!("{e:?}"),
-        }),
-    }
-}
-
 fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
     ServiceName::new(spec.name).map_err(|e| IpcError::InvalidName {
         what: "service name",
@@ -511,9 +462,11 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
 
     /// Publishes a copy of `msg`, then wakes the listeners.
     pub fn send(&self, msg: &T) -> Result<(), IpcError> {
-        self.publisher.send_copy(*msg).map_err(|e| IpcError::Send {
-            service: self.spec.name,
-            reason: format!("{e:?}"),
+        crate::alloc::attribute_publish(|| self.publisher.send_copy(*msg)).map_err(|e| {
+            IpcError::Send {
+                service: self.spec.name,
+                reason: format!("{e:?}"),
+            }
         })?;
         self.notifier.notify().map_err(|e| IpcError::Send {
             service: self.spec.name,
@@ -523,7 +476,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
     }
 }
 
-/// The receiving end of a stream: a subscriber plus the listener a WaitSet waits on.
+/// The receiving end of a stream: a subscriber plus the listener a Waiter waits on.
 pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
     spec: StreamSpec,
     subscriber: Subscriber<Svc, T, ()>,
@@ -561,7 +514,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
         })
     }
 
-    /// What a WaitSet attaches.
+    /// What a [`crate::wait::Waiter`] waits on.
     pub fn listener(&self) -> &Listener<Svc> {
         &self.listener
     }

@@ -1,7 +1,7 @@
 //! vservo IPC: the fixed-layout messages the daemons exchange ([`msg`]), the service names and
 //! their settings ([`services`]), and the shared iceoryx2 plumbing ([`ipc`]).
 
-pub mod clock;
+pub mod alloc;
 pub mod config;
 pub mod ipc;
 pub mod latency;
@@ -10,6 +10,7 @@ pub mod msg;
 pub mod notify;
 pub mod realtime;
 pub mod services;
+pub mod wait;
 
 /// Re-exported so the daemons use exactly the iceoryx2 this crate was built with.
 pub use iceoryx2;

@@ -5,11 +5,19 @@
 //! sched_fifo_priority = 0   # 0 = off (SCHED_OTHER), 1..99: SCHED_FIFO at this priority
 //! mlockall = false          # lock current and future memory (no page faults in the loop)
 //! cpu_affinity = []         # CPU cores the process may run on; empty = all
+//! busy_poll = false         # spin on the event set instead of sleeping in epoll_wait
 //! ```
+//!
+//! `busy_poll` trades a whole core for the wake-up latency (the scheduler no longer has to wake
+//! the loop): only for a daemon that has a core to itself (`cpu_affinity`, `isolcpus`). With
+//! SCHED_FIFO a spinning daemon starves everything else on its cores but the kernel's RT
+//! throttling share.
 //!
 //! Each knob is applied independently; one refused for lack of privilege (CAP_SYS_NICE /
 //! RLIMIT_RTPRIO, CAP_IPC_LOCK / RLIMIT_MEMLOCK) or an unavailable core logs a warning and the
 //! daemon goes on without it (never a crash). Invalid values are configuration errors (exit 2).
+
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::Deserialize;
 
@@ -26,6 +34,14 @@ pub struct RealtimeSection {
     pub sched_fifo_priority: u8,
     pub mlockall: bool,
     pub cpu_affinity: Vec<usize>,
+    pub busy_poll: bool,
+}
+
+static BUSY_POLL: AtomicBool = AtomicBool::new(false);
+
+/// Whether [`apply`] asked this process's [`crate::wait::Waiter`]s to busy-poll.
+pub fn busy_poll() -> bool {
+    BUSY_POLL.load(Ordering::Relaxed)
 }
 
 /// What [`apply`] achieved, one entry per requested knob.
@@ -79,7 +95,10 @@ impl RealtimeSection {
     }
 
     pub fn is_off(&self) -> bool {
-        self.sched_fifo_priority == 0 && !self.mlockall && self.cpu_affinity.is_empty()
+        self.sched_fifo_priority == 0
+            && !self.mlockall
+            && self.cpu_affinity.is_empty()
+            && !self.busy_poll
     }
 }
 
@@ -99,6 +118,20 @@ fn errno_text() -> String {
 /// reported in the result.
 pub fn apply(daemon: &str, r: &RealtimeSection) -> Applied {
     let mut out = Applied::default();
+    BUSY_POLL.store(r.busy_poll, Ordering::Relaxed);
+    if r.busy_poll {
+        tracing::info!(
+            daemon,
+            "busy-polling: the event loop spins instead of sleeping"
+        );
+        if r.cpu_affinity.is_empty() {
+            tracing::warn!(
+                daemon,
+                "busy_poll without cpu_affinity: the spinning loop competes with every other \
+                 process for all cores"
+            );
+        }
+    }
     if !r.cpu_affinity.is_empty() {
         // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET is given indices below
         // CPU_SETSIZE (validated ≤ MAX_CPU = 1023); sched_setaffinity reads `size` bytes.
@@ -187,9 +220,12 @@ mod tests {
 
     #[test]
     fn parses_every_knob() {
-        let r =
-            parse("[realtime]\nsched_fifo_priority = 80\nmlockall = true\ncpu_affinity = [1]\n")
-                .unwrap();
+        let r = parse(
+            "[realtime]\nsched_fifo_priority = 80\nmlockall = true\ncpu_affinity = [1]\n\
+             busy_poll = true\n",
+        )
+        .unwrap();
+        assert!(r.busy_poll);
         assert_eq!(r.sched_fifo_priority, 80);
         assert!(r.mlockall);
         assert_eq!(r.cpu_affinity, vec![1]);
@@ -221,6 +257,7 @@ mod tests {
             sched_fifo_priority: 0,
             mlockall: false,
             cpu_affinity: vec![0],
+            busy_poll: false,
         };
         let a = apply("test", &r);
         assert!(a.cpu_affinity.is_some());

@@ -389,7 +389,7 @@ pub struct Observer {
 
 impl Observer {
     fn new(settings: &IpcSettings) -> Self {
-        let node = ipc::open_node_passive("vs-test-observer", settings).expect("observer node");
+        let node = ipc::open_node("vs-test-observer", settings).expect("observer node");
         let states = Receiver::open(&node, services::ROBOT_STATE).expect("robot state stream");
         let status = Receiver::open(&node, services::CONTROLLER_STATUS).expect("status stream");
         Self {

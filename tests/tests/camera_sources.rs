@@ -50,7 +50,7 @@ fn files_source_publishes_counts_a_bad_file_and_exits_at_the_end() {
     set(&mut cam, "files", "path", "frames");
     set(&mut cam, "files", "rate_hz", 20.0);
     let cfg = sys.config("camera.toml", cam);
-    let node = ipc::open_node_passive("vs-test-frames", &sys.ipc()).expect("node");
+    let node = ipc::open_node("vs-test-frames", &sys.ipc()).expect("node");
     let rx = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
     sys.spawn("camera", "vs-camera", &cfg, &[]);
     // Drained while the camera runs: its samples go with it.

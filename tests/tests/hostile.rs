@@ -32,7 +32,7 @@ struct StubCamera {
 
 impl StubCamera {
     fn new(sys: &System) -> Self {
-        let node = ipc::open_node_passive("vs-test-stubcam", &sys.ipc()).expect("stub node");
+        let node = ipc::open_node("vs-test-stubcam", &sys.ipc()).expect("stub node");
         let out = Sender::open(&node, services::FEATURES).expect("feature publisher");
         Self {
             _node: node,
@@ -157,7 +157,7 @@ fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
     set(&mut ctl, "timing", "cycle_time_ms", 5000.0);
     let ctl = sys.config("controller.toml", ctl);
     let mut obs = sys.observer();
-    let node = ipc::open_node_passive("vs-test-cmdtap", &sys.ipc()).expect("tap node");
+    let node = ipc::open_node("vs-test-cmdtap", &sys.ipc()).expect("tap node");
     let cmd_rx = Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("command tap");
     let mut cam = StubCamera::new(&sys);
     sys.spawn("robot", "vs-robot", &robot, &[]);
@@ -286,7 +286,7 @@ fn a_second_command_publisher_is_refused() {
     let log = std::fs::read_to_string(sys.dir.join("controller2.log")).unwrap_or_default();
     assert!(log.contains("another controller"), "{log}");
     // Any other process: no publisher either.
-    let node = ipc::open_node_passive("vs-test-intruder", &sys.ipc()).expect("node");
+    let node = ipc::open_node("vs-test-intruder", &sys.ipc()).expect("node");
     assert!(Sender::<PoseCommand>::open(&node, services::COMMAND).is_err());
     // The first controller is unaffected and the robot executed nothing it did not send.
     obs.poll();

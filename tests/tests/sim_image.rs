@@ -43,7 +43,7 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
     let robot = sys.config("robot.toml", robot);
     let camera = sys.config("camera.toml", camera);
     let ctl = sys.config("controller.toml", controller);
-    let node = ipc::open_node_passive("vs-test-frames", &sys.ipc()).expect("node");
+    let node = ipc::open_node("vs-test-frames", &sys.ipc()).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
     sys.spawn("robot", "vs-robot", &robot, &[]);
     sys.spawn("camera", "vs-camera", &camera, &[]);

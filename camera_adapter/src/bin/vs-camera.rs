@@ -15,17 +15,21 @@ mod commands;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
-use anyhow::{Result, anyhow};
+use anyhow::{Context, Result, anyhow};
 use camera_adapter::config::{Settings, TriggerMode, open_source};
 use camera_adapter::source::{FrameSource, SourceError};
 use clap::{Parser, Subcommand};
-use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::alloc::AllocArgs;
+use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::notify::{SdNotify, write_status};
+use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{FeatureFrame, FrameStatus, Header, RobotState, services};
 use tracing::{debug, debug_span, error, info, warn};
+
+/// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
+#[global_allocator]
+static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
 
 #[derive(Parser)]
 #[command(name = "vs-camera", version, about = "vservo camera daemon")]
@@ -41,6 +45,8 @@ enum Command {
         /// The camera's TOML configuration.
         #[arg(long)]
         config: PathBuf,
+        #[command(flatten)]
+        alloc: AllocArgs,
     },
     /// Detect the pattern in image files: one JSON line per image on stdout
     /// (`{"file", "status", "corners_px", "normalized"}`, invalid corners null; default
@@ -63,8 +69,8 @@ enum Command {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    let config = match Cli::parse().command {
-        Command::Run { config } => config,
+    let (config, alloc) = match Cli::parse().command {
+        Command::Run { config, alloc } => (config, alloc),
         Command::Detect { config, images } => return commands::detect(&config, &images),
         Command::Teach { config, out } => return commands::teach(&config, &out),
     };
@@ -83,7 +89,7 @@ fn main() -> ExitCode {
     };
     // Before the services and the loop: threads and memory created later inherit it.
     ipc_types::realtime::apply("vs-camera", &realtime);
-    match run(&settings) {
+    match run(&settings, &alloc) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             error!("vs-camera: {e:#}");
@@ -169,7 +175,7 @@ impl FrameOut {
             return;
         }
         let c = [self.seq, self.failed, self.lost, self.partial];
-        let d: Vec<u64> = c.iter().zip(self.reported).map(|(a, b)| a - b).collect();
+        let d: [u64; 4] = std::array::from_fn(|i| c[i] - self.reported[i]);
         info!(
             frames = c[0],
             failed = c[1],
@@ -184,7 +190,7 @@ impl FrameOut {
     }
 }
 
-fn run(s: &Settings) -> Result<()> {
+fn run(s: &Settings, alloc: &AllocArgs) -> Result<()> {
     let node = ipc::open_node("vs-camera", &s.ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let sender = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
@@ -210,19 +216,17 @@ fn run(s: &Settings) -> Result<()> {
         reported: [0; 4],
     };
 
-    let ws = ipc::waitset()?;
-    let state_guard = ws
-        .attach_notification(states.listener())
-        .map_err(|e| anyhow!("attaching the robot-state listener: {e:?}"))?;
+    let mut waiter = Waiter::new()?;
+    waiter.add_receiver(&states)?;
     let tick_period = match s.mode {
         // A replayed source (files, video) sets its own pace.
         TriggerMode::Rate => source.frame_period().unwrap_or(s.frame_period),
         // Checked often enough to keep the keep-alive period.
-        TriggerMode::Settled => Duration::from_nanos(s.keepalive_ns / 4),
+        TriggerMode::Settled => std::time::Duration::from_nanos(s.keepalive_ns / 4),
     };
-    let tick_guard = ws
-        .attach_interval(tick_period)
-        .map_err(|e| anyhow!("attaching the frame interval: {e:?}"))?;
+    // The frame clock: a timerfd on absolute deadlines, so the frame rate does not drift and
+    // is not rounded to milliseconds.
+    let tick_token = waiter.add_timer(u64::try_from(tick_period.as_nanos()).unwrap_or(u64::MAX))?;
 
     // systemd: services open, loop about to start.
     let mut sd = SdNotify::from_env();
@@ -231,22 +235,19 @@ fn run(s: &Settings) -> Result<()> {
     let mut latest: Option<RobotState> = None;
     // (controller session, command seq) the last settled-trigger frame was taken for.
     let mut triggered_for: Option<(u64, u64)> = None;
+    let mut allocs = alloc.window();
     loop {
-        let (mut got_state, mut tick) = (false, false);
-        let wake = ipc::wait_once(&ws, |id: WaitSetAttachmentId<Svc>| {
-            if id.has_event_from(&state_guard) {
-                got_state = true;
-            } else if id.has_event_from(&tick_guard) {
+        let mut tick = false;
+        let wake = waiter.wait(None, |t| {
+            if t == tick_token {
                 tick = true;
             }
-            CallbackProgression::Continue
-        });
-        if wake? == ipc::Wake::Terminate {
+        })?;
+        if wake == Wake::Terminate {
             break;
         }
         // Drained on every wake-up, not only after a notification: a restarted publisher may
         // take a moment to reach this listener, and the tick then bounds the delay.
-        let _ = got_state;
         if let Some(st) = states.latest()? {
             latest = Some(st);
         }
@@ -281,14 +282,29 @@ fn run(s: &Settings) -> Result<()> {
                 write_status(b, format_args!("Publishing, frame {}", out.seq));
             }
         });
+        if allocs.cycle() {
+            // The window is complete: report now, while the system still runs.
+            allocs
+                .report()
+                .publish("vs-camera", alloc.alloc_report.as_deref())
+                .context("writing the allocation report")?;
+        }
     }
+    // Before anything at exit allocates.
+    let alloc_report_data = (!allocs.complete()).then(|| allocs.report());
     sd.stopping("Stopping");
     info!(
         frames = out.seq,
         failed = out.failed,
         lost = out.lost,
         partial = out.partial,
+        // Frame-clock periods that passed while a capture was still running.
+        missed_ticks = waiter.missed(tick_token),
         "camera stopped"
     );
+    if let Some(r) = alloc_report_data {
+        r.publish("vs-camera", alloc.alloc_report.as_deref())
+            .context("writing the allocation report")?;
+    }
     Ok(())
 }

@@ -12,10 +12,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result};
 use clap::Parser;
-use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
 use ipc_types::ipc::{self, IpcSettings, Receiver, Svc};
+use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use recorder::{MESSAGE_ENCODING, Recordable, SCHEMA_ENCODING, channel_metadata};
 use tracing::{info, warn};
@@ -136,17 +136,13 @@ fn run(cli: Cli) -> Result<()> {
     let states = Stream::<RobotState>::open(&node, services::ROBOT_STATE, &mut w)?;
     let status = Stream::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS, &mut w)?;
 
-    let ws = ipc::waitset()?;
-    let _guards = [
-        frames.rx.listener(),
-        commands.rx.listener(),
-        states.rx.listener(),
-        status.rx.listener(),
-    ]
-    .map(|l| ws.attach_notification(l));
-    let _tick = ws
-        .attach_interval(Duration::from_millis(50))
-        .map_err(|e| anyhow!("attaching the interval: {e:?}"))?;
+    let mut waiter = Waiter::new()?;
+    waiter.add_receiver(&frames.rx)?;
+    waiter.add_receiver(&commands.rx)?;
+    waiter.add_receiver(&states.rx)?;
+    waiter.add_receiver(&status.rx)?;
+    // Bounds the delay of a sample whose notification has not arrived, and checks the end.
+    waiter.add_timer(50_000_000)?;
     let end = cli
         .duration_s
         .filter(|d| d.is_finite() && *d >= 0.0)
@@ -154,9 +150,7 @@ fn run(cli: Cli) -> Result<()> {
     info!(out = %cli.out.display(), "recording");
     let mut batch = Vec::with_capacity(256);
     loop {
-        let stop = ipc::wait_once(&ws, |_: WaitSetAttachmentId<Svc>| {
-            CallbackProgression::Continue
-        })? == ipc::Wake::Terminate;
+        let stop = waiter.wait(None, |_| {})? == Wake::Terminate;
         batch.clear();
         frames.drain(&mut batch)?;
         commands.drain(&mut batch)?;

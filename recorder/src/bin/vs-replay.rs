@@ -89,10 +89,25 @@ fn plan(entries: &[Entry], start: Start) -> (Vec<Entry>, Vec<u64>, Option<u64>) 
         Recorded::Status(s) => Some(s.session_ns),
         _ => None,
     });
+    // When each recorded command was sent: its stamp, but never before the frame it answers
+    // (an earlier controller stamped a command with its wake-up time, which can precede the
+    // frame read in that same wake-up; waiting for such a command before playing its frame
+    // would deadlock). A camera restart repeats frame numbers: the first one counts.
+    let mut frames = std::collections::HashMap::new();
+    for e in entries {
+        if let Recorded::Frame(f) = e.msg {
+            frames.entry(f.frame_seq).or_insert(e.log_time);
+        }
+    }
+    let frame_time = |seq: u64| frames.get(&seq).copied();
     let mut cmds: Vec<u64> = entries
         .iter()
         .filter_map(|e| match e.msg {
-            Recorded::Command(c) if Some(c.session_ns) == session => Some(e.log_time),
+            Recorded::Command(c) if Some(c.session_ns) == session => Some(
+                frame_time(c.frame_seq)
+                    .filter(|_| c.frame_seq != 0)
+                    .map_or(e.log_time, |t| e.log_time.max(t.saturating_add(1))),
+            ),
             _ => None,
         })
         .collect();

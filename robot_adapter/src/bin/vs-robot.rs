@@ -22,15 +22,16 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use controller::handeye::{HandEye, HandEyeError};
 use controller::pose::Increment;
+use ipc_types::alloc::AllocArgs;
 use ipc_types::config::{Check, ConfigError, IpcSection, load};
-use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
+use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{Header, MotionState, PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::audit::ExecutionAudit;
@@ -40,6 +41,10 @@ use robot_adapter::jog::{self, JogReport, check_camera_increment, parse_camera_i
 use robot_adapter::sim::{SimConfig, SimDriver};
 use serde::Deserialize;
 use tracing::{error, info, warn};
+
+/// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
+#[global_allocator]
+static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
 
 #[derive(Parser)]
 #[command(name = "vs-robot", version, about = "vservo robot daemon")]
@@ -60,6 +65,8 @@ enum Command {
         /// on exit (`ipc_types::latency`, read by `cargo xtask bench`).
         #[arg(long)]
         latency_out: Option<PathBuf>,
+        #[command(flatten)]
+        alloc: AllocArgs,
     },
     /// Move the camera once by a small increment (commissioning): exactly one driver command,
     /// refused (exit 2, nothing sent) beyond the `[limits]` of the configuration.
@@ -336,11 +343,12 @@ fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    let (config, latency_out) = match Cli::parse().command {
+    let (config, latency_out, alloc) = match Cli::parse().command {
         Command::Run {
             config,
             latency_out,
-        } => (config, latency_out),
+            alloc,
+        } => (config, latency_out, alloc),
         Command::Jog {
             config,
             driver,
@@ -361,7 +369,7 @@ fn main() -> ExitCode {
     };
     // Before the services and the loop: threads and memory created later inherit it.
     ipc_types::realtime::apply("vs-robot", &realtime);
-    match run(&settings, latency_out.as_deref()) {
+    match run(&settings, latency_out.as_deref(), &alloc) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             error!("vs-robot: {e:#}");
@@ -509,7 +517,7 @@ impl StateOut {
     }
 }
 
-fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
+fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
     let mut latency = latency_out.map(|_| {
         LatencyLog::new(
             ["frame_seq", "seq", "stamp_ns", "recv_ns"],
@@ -542,13 +550,12 @@ fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
     // holds (a dead controller must not leave the robot moving).
     let mut watchdog_deadline: Option<u64> = None;
 
-    let ws = ipc::waitset()?;
-    let cmd_guard = ws
-        .attach_notification(commands.listener())
-        .map_err(|e| anyhow!("attaching the command listener: {e:?}"))?;
-    let tick_guard = ws
-        .attach_interval(s.state_period)
-        .map_err(|e| anyhow!("attaching the state interval: {e:?}"))?;
+    let mut waiter = Waiter::new()?;
+    waiter.add_receiver(&commands)?;
+    // The state clock: a timerfd on absolute deadlines (drift-free, not rounded to ms).
+    let tick_token =
+        waiter.add_timer(u64::try_from(s.state_period.as_nanos()).unwrap_or(u64::MAX))?;
+    let mut allocs = alloc.window();
 
     let st = driver.read_state(monotonic_ns())?;
     let mut last_pose = st.pose;
@@ -563,23 +570,19 @@ fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
     );
 
     loop {
-        let (mut got_cmd, mut tick) = (false, false);
-        let wake = ipc::wait_once(&ws, |id: WaitSetAttachmentId<Svc>| {
-            if id.has_event_from(&cmd_guard) {
-                got_cmd = true;
-            } else if id.has_event_from(&tick_guard) {
+        let mut tick = false;
+        let wake = waiter.wait(None, |t| {
+            if t == tick_token {
                 tick = true;
             }
-            CallbackProgression::Continue
-        });
-        if wake? == ipc::Wake::Terminate {
+        })?;
+        if wake == Wake::Terminate {
             break;
         }
         let now = monotonic_ns();
         let mut changed = false;
         // Drained on every wake-up (see vs-camera): the tick bounds the delay if a restarted
         // controller's notifier has not reached this listener yet.
-        let _ = got_cmd;
         {
             let mut newest: Option<(Accepted, u64)> = None;
             commands.drain(|c| {
@@ -662,7 +665,16 @@ fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
                 format_args!("{motion}, executed {executed}, rejected {rejected}"),
             );
         });
+        if allocs.cycle() {
+            // The window is complete: report now, while the system still runs.
+            allocs
+                .report()
+                .publish("vs-robot", alloc.alloc_report.as_deref())
+                .context("writing the allocation report")?;
+        }
     }
+    // Before anything at exit allocates.
+    let alloc_report_data = (!allocs.complete()).then(|| allocs.report());
     sd.stopping("Stopping: holding and deactivating the driver");
     info!("termination requested: holding and deactivating");
     let now = monotonic_ns();
@@ -676,6 +688,10 @@ fn run(s: &Settings, latency_out: Option<&Path>) -> Result<()> {
         log.write(path)
             .with_context(|| format!("writing {}", path.display()))?;
         info!(path = %path.display(), commands = log.len(), dropped = log.dropped(), "latency log written");
+    }
+    if let Some(r) = alloc_report_data {
+        r.publish("vs-robot", alloc.alloc_report.as_deref())
+            .context("writing the allocation report")?;
     }
     Ok(())
 }

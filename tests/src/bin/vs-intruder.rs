@@ -44,7 +44,7 @@ fn probe(cli: &Cli) -> Result<ExitCode> {
         prefix: cli.ipc_prefix.clone(),
         root_path: Some(cli.ipc_root.clone()),
     };
-    let node = match ipc::open_node_passive("vs-intruder", &settings) {
+    let node = match ipc::open_node("vs-intruder", &settings) {
         Ok(n) => n,
         Err(e) => {
             eprintln!("vs-intruder: refused (node): {e}");

@@ -43,6 +43,10 @@ pub struct BenchArgs {
     /// Write `[realtime] mlockall = true` into every daemon's config.
     #[arg(long)]
     pub mlockall: bool,
+    /// Write `[realtime] busy_poll = true` into the controller's and the robot's configs (the
+    /// two receivers on the frame → command path; the camera is paced by its timer).
+    #[arg(long)]
+    pub busy_poll: bool,
     /// Also run the Unix-domain-socket baseline (`bench::uds`) at every rate and report the
     /// iceoryx2 / UDS ratio per percentile.
     #[arg(long)]
@@ -74,6 +78,9 @@ impl Run<'_> {
                 i64::from(self.args.sched_fifo).into(),
             );
             r.insert("mlockall".into(), self.args.mlockall.into());
+        }
+        if self.args.busy_poll && matches!(name, "controller.toml" | "robot.toml") {
+            section(&mut t, "realtime").insert("busy_poll".into(), true.into());
         }
         let path = self.dir.join(name);
         std::fs::write(&path, toml::to_string(&t)?)
@@ -324,6 +331,7 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result
         "duration_s": duration_s,
         "sched_fifo_priority": args.sched_fifo,
         "mlockall": args.mlockall,
+        "busy_poll": args.busy_poll,
         "hop_us": summary_us(&hop),
         "e2e_us": summary_us(&e2e),
         "step_us": summary_us(&step),

@@ -5,7 +5,7 @@
 //! camera (600-byte "FeatureFrame" at the rate) → controller (records, answers with a 112-byte
 //! "PoseCommand" carrying the frame's publish stamp) → robot (records).
 //!
-//! It is not the daemons: no validation, no control law, no WaitSet; it measures what the
+//! It is not the daemons: no validation, no control law, no epoll set; it measures what the
 //! kernel's socket path and wake-up cost on this machine, so the iceoryx2 daemons' hop can be
 //! compared with it per percentile.
 
@@ -75,6 +75,7 @@ pub fn peer(a: &PeerArgs) -> Result<()> {
         sched_fifo_priority: a.sched_fifo,
         mlockall: a.mlockall,
         cpu_affinity: Vec::new(),
+        busy_poll: false,
     };
     rt.validate("--sched-fifo")?;
     ipc_types::realtime::apply("bench-uds-peer", &rt);
@@ -88,11 +89,14 @@ pub fn peer(a: &PeerArgs) -> Result<()> {
             let period_ns = (1e9 / a.rate_hz.clamp(0.5, 10_000.0)) as u64;
             let mut buf = [0u8; FRAME_BYTES];
             let start = Instant::now();
-            // Absolute deadlines (clock_nanosleep TIMER_ABSTIME): no drift, no bursts.
-            let mut clock = ipc_types::clock::LoopClock::new(period_ns);
+            // The daemons' frame clock: a timerfd on absolute deadlines (no drift, no bursts).
+            let mut clock = ipc_types::wait::Waiter::new()?;
+            clock.add_timer(period_ns)?;
             let mut seq = 0u64;
             while start.elapsed() < Duration::from_secs_f64(a.duration_s.max(0.0)) {
-                clock.wait();
+                if clock.wait(None, |_| {})? == ipc_types::wait::Wake::Terminate {
+                    break;
+                }
                 seq += 1;
                 put(&mut buf, 0, seq);
                 put(&mut buf, 8, monotonic_ns());

@@ -107,7 +107,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         let summary_path = dir.join("summary.json");
         let _ = std::fs::remove_file(&summary_path);
 
-        let node = ipc::open_node_passive("vs-demo", &ipc).context("opening the demo's node")?;
+        let node = ipc::open_node("vs-demo", &ipc).context("opening the demo's node")?;
         let mut robot = Daemon::spawn(
             "vs-robot",
             &bins.join("vs-robot"),

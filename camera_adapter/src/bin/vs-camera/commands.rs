@@ -114,7 +114,7 @@ fn state_at(pose: &Isometry3<f64>) -> RobotState {
 
 /// The robot's current state over IPC, waiting up to `timeout`.
 fn robot_state(s: &Settings, timeout: Duration) -> Result<RobotState> {
-    let node = ipc::open_node_passive("vs-camera-teach", &s.ipc)?;
+    let node = ipc::open_node("vs-camera-teach", &s.ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let t0 = Instant::now();
     loop {

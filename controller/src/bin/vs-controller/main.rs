@@ -7,6 +7,10 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
+#[global_allocator]
+static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
+
 #[derive(Parser)]
 #[command(name = "vs-controller", version, about = "vservo IBVS controller")]
 struct Cli {

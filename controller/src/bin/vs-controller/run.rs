@@ -1,7 +1,9 @@
-//! `vs-controller run --config controller.toml [--summary FILE]`: the controller daemon.
+//! `vs-controller run --config controller.toml [--summary FILE] [--latency-out FILE]
+//! [--alloc-report FILE [--alloc-cycles N]]`: the controller daemon.
 //!
-//! One WaitSet waits on the feature stream (with the feature deadline attached, so a dead
-//! camera wakes the loop), the robot-state stream and a status interval. After each wake-up
+//! One [`Waiter`] waits on the feature stream, the robot-state stream and a tick timer (the
+//! status period, and often enough that a dead camera's feature deadline or a robot timeout is
+//! noticed promptly). After each wake-up
 //! every queued sample is drained (notifications coalesce), the state machine
 //! ([`machine::Machine`]) acts, and its command and status are published.
 //!
@@ -13,15 +15,15 @@ mod machine;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
+use ipc_types::alloc::AllocArgs;
 use ipc_types::config::load;
-use ipc_types::iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId};
-use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::services;
+use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
 use serde::Serialize;
 use tracing::{error, info};
@@ -42,6 +44,8 @@ pub struct RunArgs {
     /// exit (`ipc_types::latency`, read by `cargo xtask bench`).
     #[arg(long)]
     pub latency_out: Option<PathBuf>,
+    #[command(flatten)]
+    pub alloc: AllocArgs,
 }
 
 pub fn main(args: RunArgs) -> ExitCode {
@@ -59,17 +63,25 @@ pub fn main(args: RunArgs) -> ExitCode {
     };
     // Before the services and the loop: threads and memory created later inherit it.
     ipc_types::realtime::apply("vs-controller", &realtime);
-    match run(
-        settings,
-        args.summary.as_deref(),
-        args.latency_out.as_deref(),
-    ) {
+    let out = Outputs {
+        summary: args.summary.as_deref(),
+        latency: args.latency_out.as_deref(),
+        alloc: &args.alloc,
+    };
+    match run(settings, &out) {
         Ok(code) => code,
         Err(e) => {
             error!("vs-controller: {e:#}");
             ExitCode::from(1)
         }
     }
+}
+
+/// The files written on exit.
+struct Outputs<'a> {
+    summary: Option<&'a Path>,
+    latency: Option<&'a Path>,
+    alloc: &'a AllocArgs,
 }
 
 /// The `--summary` file.
@@ -155,8 +167,8 @@ fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
     std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Result<ExitCode> {
-    let mut latency = latency_out.map(|_| {
+fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
+    let mut latency = out.latency.map(|_| {
         LatencyLog::new(
             ["frame_seq", "seq", "publish_ns", "recv_ns"],
             latency::DEFAULT_CAPACITY,
@@ -174,24 +186,15 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
     let mut m = Machine::new(s.clone(), session).map_err(|e| anyhow!("servo settings: {e}"))?;
     info!(mode = ?s.mode, "controller running");
 
-    let ws = ipc::waitset()?;
-    let feature_guard = ws
-        .attach_deadline(
-            features.listener(),
-            Duration::from_nanos(s.feature_deadline_ns),
-        )
-        .map_err(|e| anyhow!("attaching the feature listener: {e:?}"))?;
-    let state_guard = ws
-        .attach_notification(states.listener())
-        .map_err(|e| anyhow!("attaching the robot-state listener: {e:?}"))?;
+    let mut waiter = Waiter::new()?;
+    waiter.add_receiver(&features)?;
+    waiter.add_receiver(&states)?;
     // Frequent enough for the status rate and to notice a timeout promptly.
     let tick_ns = s
         .status_period_ns
         .min(s.feature_deadline_ns / 5)
         .clamp(1_000_000, 100_000_000);
-    let tick_guard = ws
-        .attach_interval(Duration::from_nanos(tick_ns))
-        .map_err(|e| anyhow!("attaching the status interval: {e:?}"))?;
+    waiter.add_timer(tick_ns)?;
 
     // systemd: services open, loop about to start.
     let mut sd = SdNotify::from_env();
@@ -200,19 +203,11 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
     let mut status_seq = 0u64;
     let mut last_status_ns = 0u64;
     let mut terminated = false;
+    let mut allocs = out.alloc.window();
     loop {
-        let (mut got_features, mut got_state) = (false, false);
-        let wake = ipc::wait_once(&ws, |id: WaitSetAttachmentId<Svc>| {
-            if id.has_event_from(&feature_guard) {
-                got_features = true;
-            } else if id.has_event_from(&state_guard) {
-                got_state = true;
-            }
-            // Tick and missed feature deadline: on_tick below handles both.
-            let _ = (&tick_guard, id.has_missed_deadline(&feature_guard));
-            CallbackProgression::Continue
-        });
-        if wake? == ipc::Wake::Terminate {
+        // Which source woke the loop does not matter: both queues are drained below, and the
+        // tick runs the time-driven checks.
+        if waiter.wait(None, |_| {})? == Wake::Terminate {
             terminated = true;
             break;
         }
@@ -221,7 +216,6 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
         // Both queues are drained on every wake-up, not only after their own notification: a
         // publisher that restarted may take a moment to reach this listener, and the tick
         // then bounds the latency instead of the samples waiting for a wake-up forever.
-        let _ = (got_features, got_state);
         states.drain(|st| m.on_robot_state(st))?;
         features.drain(|f| {
             if let Some(log) = latency.as_mut() {
@@ -231,7 +225,11 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
         })?;
         m.on_tick(now);
         m.decide(now);
-        if let Some(cmd) = m.take_command() {
+        if let Some(mut cmd) = m.take_command() {
+            // The header stamp is the publish time, taken after the inputs were read: a stamp
+            // from the wake-up (`now`) could precede the frame this command answers, and
+            // recordings order by it. The deadline stays relative to the decision.
+            cmd.header.stamp_ns = monotonic_ns();
             commands.send(&cmd)?;
         }
         if m.take_status_dirty() || now.saturating_sub(last_status_ns) >= s.status_period_ns {
@@ -252,10 +250,19 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
                 ),
             );
         });
+        if allocs.cycle() {
+            // The window is complete: report now, while the system still runs.
+            allocs
+                .report()
+                .publish("vs-controller", out.alloc.alloc_report.as_deref())
+                .context("writing the allocation report")?;
+        }
         if m.should_exit() {
             break;
         }
     }
+    // Before anything at exit allocates.
+    let alloc_report = (!allocs.complete()).then(|| allocs.report());
     sd.stopping(if terminated {
         "Stopping: holding the robot"
     } else {
@@ -270,12 +277,16 @@ fn run(s: Settings, summary: Option<&Path>, latency_out: Option<&Path>) -> Resul
     }
     status_seq += 1;
     status_out.send(&m.status(status_seq, monotonic_ns())).ok();
-    if let (Some(path), Some(log)) = (latency_out, latency.as_ref()) {
+    if let Some(r) = alloc_report {
+        r.publish("vs-controller", out.alloc.alloc_report.as_deref())
+            .context("writing the allocation report")?;
+    }
+    if let (Some(path), Some(log)) = (out.latency, latency.as_ref()) {
         log.write(path)
             .with_context(|| format!("writing {}", path.display()))?;
         info!(path = %path.display(), frames = log.len(), dropped = log.dropped(), "latency log written");
     }
-    if let Some(path) = summary {
+    if let Some(path) = out.summary {
         write_summary(path, &s, &m)?;
         info!(path = %path.display(), "summary written");
     }

@@ -938,35 +938,11 @@ mod tests {
         assert_eq!(m.state(), ControllerState::Converged);
     }
 
-    /// Counts heap allocations made by the current thread (tests run on parallel threads).
+    /// Heap allocations by the current thread (tests run on parallel threads): the binary's
+    /// counting allocator (`main.rs`) is also this test build's.
     mod counting {
-        use std::alloc::{GlobalAlloc, Layout, System};
-        use std::cell::Cell;
-
-        thread_local!(static COUNT: Cell<u64> = const { Cell::new(0) });
-
-        pub struct Counting;
-
-        // SAFETY: forwards to the system allocator; only counts.
-        unsafe impl GlobalAlloc for Counting {
-            unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-                COUNT.with(|c| c.set(c.get() + 1));
-                unsafe { System.alloc(layout) }
-            }
-            unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-                unsafe { System.dealloc(ptr, layout) }
-            }
-            unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, size: usize) -> *mut u8 {
-                COUNT.with(|c| c.set(c.get() + 1));
-                unsafe { System.realloc(ptr, layout, size) }
-            }
-        }
-
-        #[global_allocator]
-        static ALLOCATOR: Counting = Counting;
-
         pub fn count() -> u64 {
-            COUNT.with(Cell::get)
+            ipc_types::alloc::thread_allocations()
         }
     }
 
@@ -1017,6 +993,8 @@ mod tests {
             run(&mut m, &mut view);
         }
         assert_eq!(m.state(), ControllerState::Servoing);
+        // A count of 0 must mean "none", not "not counted".
+        assert!(ipc_types::alloc::counting());
         let before = counting::count();
         for _ in 0..50 {
             run(&mut m, &mut view);

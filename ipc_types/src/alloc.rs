@@ -1,0 +1,288 @@
+//! Heap-allocation accounting for the daemons' steady-state loops.
+//!
+//! Each daemon binary installs [`CountingAlloc`] as its global allocator (one relaxed atomic
+//! add per allocation on top of the system allocator) and feeds an [`AllocWindow`] once per
+//! loop cycle. After a warm-up (start-up, first connections, log buffers growing to size) every
+//! allocation counts (for `--alloc-cycles N` cycles, else until exit: the last cycles then
+//! include the teardown, where iceoryx2 allocates as peers leave); the daemon logs the result
+//! at exit and, with `--alloc-report FILE`, writes it as JSON, which the zero-allocation test
+//! asserts on.
+//!
+//! Only Rust's allocator is counted: memory a C/C++ library (OpenCV in the image detector)
+//! takes from `malloc` directly is not seen here.
+//!
+//! iceoryx2 0.10 allocates one small reference-counted block (48 bytes) for every sample a
+//! publisher loans, so `send_copy` is not allocation-free (upstream iceoryx2 issue #101, "Rc
+//! with custom allocator"). [`crate::ipc::Sender::send`] attributes what happens inside it to
+//! [`AllocReport::in_publish`]; everything else the loop does is [`AllocReport::other`].
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use serde::Serialize;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+static BYTES: AtomicU64 = AtomicU64::new(0);
+static IN_PUBLISH: AtomicU64 = AtomicU64::new(0);
+static PUBLISHED: AtomicU64 = AtomicU64::new(0);
+// No destructor (const-initialized `Cell<u64>`), so it is usable at any point of a thread's life.
+thread_local!(static THREAD_ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) });
+
+#[inline]
+fn count(size: usize) {
+    ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    BYTES.fetch_add(size as u64, Ordering::Relaxed);
+    THREAD_ALLOCATIONS.with(|c| c.set(c.get() + 1));
+}
+
+/// The system allocator, counting allocations and reallocations (frees are not counted).
+pub struct CountingAlloc;
+
+// SAFETY: every call is forwarded unchanged to `System`; the counters have no effect on memory.
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count(layout.size());
+        // SAFETY: forwarded with the caller's layout.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count(layout.size());
+        // SAFETY: forwarded with the caller's layout.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` came from this allocator (that is, from `System`) with `layout`.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count(new_size);
+        // SAFETY: forwarded unchanged.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+/// Allocations (and reallocations) so far in this process, all threads.
+pub fn allocations() -> u64 {
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// Allocations so far by the calling thread (tests running in parallel threads).
+pub fn thread_allocations() -> u64 {
+    THREAD_ALLOCATIONS.with(std::cell::Cell::get)
+}
+
+/// Bytes requested by them.
+pub fn allocated_bytes() -> u64 {
+    BYTES.load(Ordering::Relaxed)
+}
+
+/// Runs `publish` (one sample's iceoryx2 publish) and attributes its allocations to it.
+#[inline]
+pub fn attribute_publish<R>(publish: impl FnOnce() -> R) -> R {
+    let before = allocations();
+    let r = publish();
+    IN_PUBLISH.fetch_add(allocations() - before, Ordering::Relaxed);
+    PUBLISHED.fetch_add(1, Ordering::Relaxed);
+    r
+}
+
+/// Whether [`CountingAlloc`] is this process's allocator: without it every count is 0, which
+/// must not read as "no allocation".
+pub fn counting() -> bool {
+    let before = allocations();
+    let probe = std::hint::black_box(Box::new(0u64));
+    drop(probe);
+    allocations() > before
+}
+
+/// The daemons' command-line options for the accounting (`#[command(flatten)]`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct AllocArgs {
+    /// Write the heap allocations counted in the steady-state loop (after
+    /// `ipc_types::alloc::WARMUP_CYCLES` cycles) to this JSON file on exit.
+    #[arg(long)]
+    pub alloc_report: Option<std::path::PathBuf>,
+    /// Count this many steady cycles, then stop counting (default: until exit).
+    #[arg(long)]
+    pub alloc_cycles: Option<u64>,
+}
+
+impl AllocArgs {
+    /// The window these options ask for.
+    pub fn window(&self) -> AllocWindow {
+        AllocWindow::new(WARMUP_CYCLES, self.alloc_cycles)
+    }
+}
+
+/// Cycles a daemon runs before its loop counts as steady.
+pub const WARMUP_CYCLES: u64 = 1_000;
+
+/// Allocation accounting over a loop's cycles after a warm-up.
+#[derive(Debug, Clone, Copy)]
+pub struct AllocWindow {
+    warmup: u64,
+    /// Steady cycles to count; later ones are not (teardown, peers leaving).
+    limit: u64,
+    cycles: u64,
+    start_allocs: u64,
+    start_bytes: u64,
+    start_in_publish: u64,
+    start_published: u64,
+    last_allocs: u64,
+    last_in_publish: u64,
+    first_alloc_cycle: Option<u64>,
+    counting: bool,
+}
+
+/// What an [`AllocWindow`] saw, for the log and `--alloc-report`.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+pub struct AllocReport {
+    /// False when the counting allocator is not installed: the numbers mean nothing.
+    pub counting: bool,
+    pub warmup_cycles: u64,
+    /// Cycles counted after the warm-up.
+    pub steady_cycles: u64,
+    /// All allocations after the warm-up.
+    pub allocations: u64,
+    pub bytes: u64,
+    /// Of them, inside iceoryx2's publish (see the module docs).
+    pub in_publish: u64,
+    /// Samples published after the warm-up.
+    pub published: u64,
+    /// Allocations outside iceoryx2's publish: the loop's own. Must be 0.
+    pub other: u64,
+    /// The first steady cycle (counted from 1) with an allocation outside a publish.
+    pub first_alloc_cycle: Option<u64>,
+}
+
+impl AllocWindow {
+    /// Counts from cycle `warmup` on, for `limit` cycles (`None`: until the report).
+    pub fn new(warmup: u64, limit: Option<u64>) -> Self {
+        Self {
+            warmup,
+            limit: limit.unwrap_or(u64::MAX),
+            cycles: 0,
+            start_allocs: 0,
+            start_bytes: 0,
+            start_in_publish: 0,
+            start_published: 0,
+            last_allocs: 0,
+            last_in_publish: 0,
+            first_alloc_cycle: None,
+            counting: counting(),
+        }
+    }
+
+    /// Whether the `limit` steady cycles have been counted.
+    pub fn complete(&self) -> bool {
+        self.cycles.saturating_sub(self.warmup) >= self.limit
+    }
+
+    /// Call once at the end of every loop cycle. Returns true once: in the cycle that completes
+    /// the window (the daemon publishes the report then, while it keeps running).
+    #[inline]
+    pub fn cycle(&mut self) -> bool {
+        if self.complete() {
+            return false;
+        }
+        self.cycles += 1;
+        let now = allocations();
+        let in_publish = IN_PUBLISH.load(Ordering::Relaxed);
+        if self.cycles == self.warmup {
+            self.start_allocs = now;
+            self.start_bytes = allocated_bytes();
+            self.start_in_publish = in_publish;
+            self.start_published = PUBLISHED.load(Ordering::Relaxed);
+        } else if self.cycles > self.warmup
+            && now - self.last_allocs != in_publish - self.last_in_publish
+            && self.first_alloc_cycle.is_none()
+        {
+            self.first_alloc_cycle = Some(self.cycles - self.warmup);
+        }
+        self.last_allocs = now;
+        self.last_in_publish = in_publish;
+        self.complete()
+    }
+
+    /// Read before anything else allocates at exit (the report itself, log lines).
+    pub fn report(&self) -> AllocReport {
+        let steady = self.cycles > self.warmup;
+        let since = |now: u64, start: u64| if steady { now.saturating_sub(start) } else { 0 };
+        let allocations = since(self.last_allocs, self.start_allocs);
+        let in_publish = since(self.last_in_publish, self.start_in_publish);
+        AllocReport {
+            counting: self.counting,
+            warmup_cycles: self.warmup,
+            steady_cycles: self.cycles.saturating_sub(self.warmup),
+            allocations,
+            bytes: since(allocated_bytes(), self.start_bytes),
+            in_publish,
+            published: since(PUBLISHED.load(Ordering::Relaxed), self.start_published),
+            other: allocations.saturating_sub(in_publish),
+            first_alloc_cycle: self.first_alloc_cycle,
+        }
+    }
+}
+
+impl AllocReport {
+    /// Logs the report and writes it to `path` as JSON, if given.
+    pub fn publish(&self, daemon: &str, path: Option<&Path>) -> std::io::Result<()> {
+        if !self.counting {
+            tracing::warn!(daemon, "allocations not counted (no counting allocator)");
+        } else if self.steady_cycles == 0 {
+            tracing::info!(
+                daemon,
+                cycles = self.warmup_cycles,
+                "too few cycles to count steady-state allocations"
+            );
+        } else {
+            tracing::info!(
+                daemon,
+                steady_cycles = self.steady_cycles,
+                allocations = self.allocations,
+                in_iceoryx2_publish = self.in_publish,
+                published = self.published,
+                other = self.other,
+                first_alloc_cycle = self.first_alloc_cycle,
+                "heap allocations in the steady-state loop"
+            );
+        }
+        if let Some(path) = path {
+            let json = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+            std::fs::write(path, json + "\n")?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn without_the_counting_allocator_nothing_reads_as_zero_allocations() {
+        // The test harness uses the system allocator.
+        let w = AllocWindow::new(0, None);
+        assert!(!w.report().counting);
+    }
+
+    #[test]
+    fn the_window_starts_after_the_warmup() {
+        let mut w = AllocWindow::new(3, None);
+        for _ in 0..10 {
+            w.cycle();
+        }
+        let r = w.report();
+        assert_eq!(r.warmup_cycles, 3);
+        assert_eq!(r.steady_cycles, 7);
+        let mut w = AllocWindow::new(3, Some(4));
+        for _ in 0..10 {
+            w.cycle();
+        }
+        assert_eq!(w.report().steady_cycles, 4);
+    }
+}

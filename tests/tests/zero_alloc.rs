@@ -1,0 +1,132 @@
+//! Zero allocation in the steady state: the three daemons servo in stream mode at 1 kHz (camera
+//! frames, robot states, one command per frame, with pixel noise and a threshold no step
+//! reaches, so the controller keeps stepping) and count, with their counting allocator, the
+//! heap allocations of 10,000 loop cycles after a warm-up (`--alloc-cycles`).
+//!
+//! Asserted: none outside iceoryx2's publish. Inside it, iceoryx2 0.10 allocates one small block
+//! per loaned sample (upstream issue #101); that is asserted to be at most one per sample, so
+//! a regression there is caught too.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use ipc_types::ControllerState;
+use vservo_tests::{System, base_config, set};
+
+#[derive(Debug, serde::Deserialize)]
+struct Report {
+    counting: bool,
+    steady_cycles: u64,
+    allocations: u64,
+    in_publish: u64,
+    published: u64,
+    other: u64,
+    first_alloc_cycle: Option<u64>,
+}
+
+const CYCLES: u64 = 10_000;
+
+fn read(path: &Path) -> Option<Report> {
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+#[test]
+fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000_cycles() {
+    let mut sys = System::new("zeroalloc");
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "state", "rate_hz", 1000.0);
+    set(&mut robot, "sim", "motion_time_ms", 1.0);
+    let robot = sys.config("robot.toml", robot);
+    let mut camera = base_config("camera.toml");
+    set(&mut camera, "trigger", "frame_rate_hz", 1000.0);
+    set(&mut camera, "sim_points", "pixel_noise_px", 0.3);
+    let camera = sys.config("camera.toml", camera);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "stream");
+    set(&mut ctl, "", "exit_on_converged", false);
+    set(&mut ctl, "", "max_steps", 100_000);
+    // Below the noise: the controller never converges and steps on every frame.
+    set(&mut ctl, "law", "threshold", 1e-6);
+    set(&mut ctl, "timing", "cycle_time_ms", 150.0);
+    let ctl = sys.config("controller.toml", ctl);
+
+    let cycles = CYCLES.to_string();
+    let daemons = [
+        ("robot", "vs-robot", robot),
+        ("camera", "vs-camera", camera),
+        ("controller", "vs-controller", ctl),
+    ];
+    for (name, bin, config) in &daemons {
+        let report = sys.dir.join(format!("{name}-alloc.json"));
+        let report = report.display().to_string();
+        sys.spawn(
+            name,
+            bin,
+            config,
+            &["--alloc-report", &report, "--alloc-cycles", &cycles],
+        );
+    }
+    let mut obs = sys.observer();
+    assert!(
+        obs.wait_for(Duration::from_secs(20), |o| {
+            o.controller_state() == Some(ControllerState::Servoing)
+        }),
+        "the controller never servoed\n{}",
+        sys.logs()
+    );
+    let steps_at_start = obs.controller.map_or(0, |c| c.step);
+
+    // Each daemon writes its report once its window is complete.
+    let t0 = Instant::now();
+    let mut reports = Vec::new();
+    for (name, _, _) in &daemons {
+        let path = sys.dir.join(format!("{name}-alloc.json"));
+        let r = loop {
+            if let Some(r) = read(&path) {
+                break r;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(120),
+                "{name}: no allocation report after 120 s\n{}",
+                sys.logs()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        reports.push((*name, r));
+    }
+    // Still servoing at the end: the window was the steady state, not a hold or a fault.
+    obs.poll();
+    let c = obs.controller.expect("controller status");
+    assert_eq!(c.state(), Some(ControllerState::Servoing), "{}", sys.logs());
+    assert!(
+        c.step > steps_at_start + CYCLES / 4,
+        "the controller stepped {} times meanwhile\n{}",
+        c.step - steps_at_start,
+        sys.logs()
+    );
+    for name in ["controller", "camera", "robot"] {
+        sys.terminate(name);
+        let s = sys.wait_exit(name, Duration::from_secs(10));
+        assert!(
+            s.is_some_and(|s| s.success()),
+            "{name}: {s:?}\n{}",
+            sys.logs()
+        );
+    }
+    for (name, r) in &reports {
+        assert!(r.counting, "{name}: no counting allocator: {r:?}");
+        assert_eq!(r.steady_cycles, CYCLES, "{name}: {r:?}");
+        assert!(r.published > 0, "{name}: published nothing: {r:?}");
+        assert_eq!(
+            (r.other, r.first_alloc_cycle),
+            (0, None),
+            "{name}: allocations of its own in the steady state: {r:?}\n{}",
+            sys.logs()
+        );
+        assert!(
+            r.in_publish <= r.published && r.allocations == r.in_publish,
+            "{name}: {r:?}"
+        );
+    }
+}
