@@ -9,9 +9,9 @@
 //! ```
 //!
 //! `busy_poll` trades a whole core for the wake-up latency (the scheduler no longer has to wake
-//! the loop): only for a daemon that has a core to itself (`cpu_affinity`, `isolcpus`). With
-//! SCHED_FIFO a spinning daemon starves everything else on its cores but the kernel's RT
-//! throttling share.
+//! the loop). Use it with SCHED_OTHER, or on a core of its own: a SCHED_FIFO spinner starves
+//! every other task on its core and is itself stopped by the kernel's RT throttling (50 ms of
+//! every second by default), which shows as 30-40 ms latency spikes (docs/BENCHMARKS.md).
 //!
 //! Each knob is applied independently; one refused for lack of privilege (CAP_SYS_NICE /
 //! RLIMIT_RTPRIO, CAP_IPC_LOCK / RLIMIT_MEMLOCK) or an unavailable core logs a warning and the

@@ -207,6 +207,8 @@ impl Waiter {
                 match epoll::wait(&self.epoll, &mut self.events, Some(&zero)) {
                     Ok((ready, _)) if !ready.is_empty() => break ready.len(),
                     Ok(_) if end.is_some_and(|e| monotonic_ns() >= e) => break 0,
+                    // A pure spin: sched_yield here gave millisecond tails under CFS
+                    // (docs/BENCHMARKS.md, "Busy polling").
                     Ok(_) => std::hint::spin_loop(),
                     Err(Errno::INTR) => return Ok(Wake::Continue),
                     Err(e) => return Err(wait_error("waiting", e)),

@@ -43,10 +43,14 @@ pub struct BenchArgs {
     /// Write `[realtime] mlockall = true` into every daemon's config.
     #[arg(long)]
     pub mlockall: bool,
-    /// Write `[realtime] busy_poll = true` into the controller's and the robot's configs (the
-    /// two receivers on the frame → command path; the camera is paced by its timer).
+    /// Write `[realtime] busy_poll = true` into these daemons' configs (comma-separated:
+    /// camera, controller, robot).
+    #[arg(long, value_delimiter = ',', value_parser = ["camera", "controller", "robot"])]
+    pub busy_poll: Vec<String>,
+    /// Give the controller the last core to itself (`cpu_affinity`) and the camera and the
+    /// robot the others.
     #[arg(long)]
-    pub busy_poll: bool,
+    pub pin_controller: bool,
     /// Also run the Unix-domain-socket baseline (`bench::uds`) at every rate and report the
     /// iceoryx2 / UDS ratio per percentile.
     #[arg(long)]
@@ -79,8 +83,21 @@ impl Run<'_> {
             );
             r.insert("mlockall".into(), self.args.mlockall.into());
         }
-        if self.args.busy_poll && matches!(name, "controller.toml" | "robot.toml") {
+        let daemon = name.trim_end_matches(".toml");
+        if self.args.busy_poll.iter().any(|d| d == daemon) {
             section(&mut t, "realtime").insert("busy_poll".into(), true.into());
+        }
+        if self.args.pin_controller {
+            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+            if n < 2 {
+                bail!("--pin-controller needs at least 2 cores, this machine has {n}");
+            }
+            let cores: Vec<toml::Value> = if daemon == "controller" {
+                vec![toml::Value::Integer(n as i64 - 1)]
+            } else {
+                (0..n as i64 - 1).map(toml::Value::Integer).collect()
+            };
+            section(&mut t, "realtime").insert("cpu_affinity".into(), cores.into());
         }
         let path = self.dir.join(name);
         std::fs::write(&path, toml::to_string(&t)?)
@@ -332,6 +349,7 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result
         "sched_fifo_priority": args.sched_fifo,
         "mlockall": args.mlockall,
         "busy_poll": args.busy_poll,
+        "pin_controller": args.pin_controller,
         "hop_us": summary_us(&hop),
         "e2e_us": summary_us(&e2e),
         "step_us": summary_us(&step),
