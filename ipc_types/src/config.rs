@@ -6,7 +6,7 @@ use std::path::Path;
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 
-use crate::ipc::{DEFAULT_PREFIX, IpcSettings};
+use crate::ipc::{DEFAULT_PREFIX, IpcSettings, Transport};
 
 /// A configuration error. The daemons exit with code 2 on any of these.
 #[derive(Debug, thiserror::Error)]
@@ -47,6 +47,10 @@ pub struct IpcSection {
     /// iceoryx2 root directory; absent keeps iceoryx2's default.
     #[serde(default)]
     pub root_path: Option<String>,
+    /// `"iceoryx2"` (default, zero-copy shared memory) or `"uds"` (Unix domain sockets, for
+    /// comparison); every daemon of a system must use the same one.
+    #[serde(default)]
+    pub transport: Transport,
 }
 
 fn default_prefix() -> String {
@@ -58,6 +62,7 @@ impl Default for IpcSection {
         Self {
             prefix: default_prefix(),
             root_path: None,
+            transport: Transport::Iceoryx2,
         }
     }
 }
@@ -68,6 +73,7 @@ impl IpcSection {
         let s = IpcSettings {
             prefix: self.prefix.clone(),
             root_path: self.root_path.clone(),
+            transport: self.transport,
         }
         .with_env_overrides();
         if s.prefix.is_empty()

@@ -1,5 +1,7 @@
-//! The iceoryx2 plumbing the three daemons share: a node with a per-system configuration, typed
-//! publish-subscribe + event pairs, and the monotonic clock every stamp uses.
+//! The IPC plumbing the three daemons share: a node with a per-system configuration, typed
+//! streams, and the monotonic clock every stamp uses. The transport is iceoryx2 shared memory
+//! (the default) or, for comparison, Unix domain sockets (`[ipc] transport = "uds"`,
+//! [`crate::uds`]); the daemons see the same [`Node`], [`Sender`] and [`Receiver`] either way.
 //!
 //! A subscriber has no file descriptor to wait on, so every stream is a publish-subscribe service
 //! plus an event service of the same name: [`Sender::send`] publishes and then notifies; a
@@ -7,6 +9,9 @@
 //! so after a wake-up a receiver must drain every queued sample ([`Receiver::drain`]).
 
 use core::fmt::Debug;
+use std::os::fd::BorrowedFd;
+
+use bytemuck::Pod;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -16,6 +21,23 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use crate::services::StreamSpec;
+use crate::uds::{UdsBus, UdsReceiver, UdsSender};
+
+/// Which transport carries the streams.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// iceoryx2 zero-copy shared memory.
+    #[default]
+    Iceoryx2,
+    /// `SOCK_DGRAM` Unix domain sockets (a copy per receiver; for comparison).
+    Uds,
+}
+
+/// What a stream's messages must be: fixed layout, any bit pattern valid (`Pod`, so a UDS
+/// datagram can be read back safely), shareable through iceoryx2.
+pub trait Message: Debug + ZeroCopySend + Copy + Pod + 'static {}
+impl<T: Debug + ZeroCopySend + Copy + Pod + 'static> Message for T {}
 
 /// The iceoryx2 service variant: shared memory, inter-process.
 pub type Svc = ipc::Service;
@@ -64,8 +86,10 @@ pub enum IpcError {
 pub struct IpcSettings {
     /// File prefix of every shared-memory object and file (a plain file name, e.g. `vservo_`).
     pub prefix: String,
-    /// Directory for iceoryx2's service and node files; `None` keeps iceoryx2's default.
+    /// Directory for iceoryx2's service and node files (and the UDS sockets); `None` keeps
+    /// iceoryx2's default (`/tmp` for UDS).
     pub root_path: Option<String>,
+    pub transport: Transport,
 }
 
 impl Default for IpcSettings {
@@ -73,6 +97,7 @@ impl Default for IpcSettings {
         Self {
             prefix: DEFAULT_PREFIX.to_owned(),
             root_path: None,
+            transport: Transport::Iceoryx2,
         }
     }
 }
@@ -124,15 +149,39 @@ impl IpcSettings {
     }
 }
 
+/// A daemon's handle on its system: an iceoryx2 node, or the UDS socket directory.
+pub struct Node {
+    inner: NodeInner,
+}
+
+enum NodeInner {
+    Iceoryx2(iceoryx2::node::Node<Svc>),
+    Uds(UdsBus),
+}
+
+impl Node {
+    pub fn transport(&self) -> Transport {
+        match self.inner {
+            NodeInner::Iceoryx2(_) => Transport::Iceoryx2,
+            NodeInner::Uds(_) => Transport::Uds,
+        }
+    }
+}
+
 /// Creates a node, after removing the stale resources of dead nodes of the same system (see
 /// [`create_node`]). iceoryx2's own signal handling stays off: a daemon's
 /// [`crate::wait::Waiter`] turns SIGINT/SIGTERM into a stop request, and a tool or test keeps
-/// the process's default handling.
-pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node<Svc>, IpcError> {
+/// the process's default handling. With the UDS transport: the system's socket directory.
+pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node, IpcError> {
     owner_only_before(settings);
-    let node = create_node(name, settings, SignalHandlingMode::Disabled)?;
+    let inner = match settings.transport {
+        Transport::Iceoryx2 => {
+            NodeInner::Iceoryx2(create_node(name, settings, SignalHandlingMode::Disabled)?)
+        }
+        Transport::Uds => NodeInner::Uds(UdsBus::open(settings)?),
+    };
     owner_only_after(settings);
-    Ok(node)
+    Ok(Node { inner })
 }
 
 /// Access control, before any iceoryx2 resource exists: every file and shared-memory object
@@ -224,7 +273,7 @@ fn create_node(
     name: &str,
     settings: &IpcSettings,
     mode: SignalHandlingMode,
-) -> Result<Node<Svc>, IpcError> {
+) -> Result<iceoryx2::node::Node<Svc>, IpcError> {
     let config = settings.to_config()?;
     let node_name = NodeName::new(name).map_err(|e| IpcError::InvalidName {
         what: "node name",
@@ -276,7 +325,7 @@ fn create_node(
 fn remove_dead_nodes_without_details(config: &Config) -> usize {
     use iceoryx2::node::{NodeState, NodeView};
     let mut ids = Vec::new();
-    let listed = Node::<Svc>::list(config, |state| {
+    let listed = iceoryx2::node::Node::<Svc>::list(config, |state| {
         if let NodeState::Dead(view) = &state
             && view.details().is_none()
         {
@@ -390,8 +439,8 @@ type Pair<T> = (
 
 /// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
 /// same spec, so whoever comes first creates the service and the others' opens are compatible.
-fn open_pair<T: Debug + ZeroCopySend + Copy + 'static>(
-    node: &Node<Svc>,
+fn open_pair<T: Message>(
+    node: &iceoryx2::node::Node<Svc>,
     spec: &StreamSpec,
 ) -> Result<Pair<T>, IpcError> {
     let name = service_name(spec)?;
@@ -421,118 +470,181 @@ fn open_pair<T: Debug + ZeroCopySend + Copy + 'static>(
     Ok((ps, ev))
 }
 
-/// The sending end of a stream: a publisher plus a notifier.
-pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
+/// The sending end of a stream: an iceoryx2 publisher plus a notifier, or a UDS sender.
+pub struct Sender<T: Message> {
     spec: StreamSpec,
-    publisher: Publisher<Svc, T, ()>,
-    notifier: Notifier<Svc>,
-    _ps: publish_subscribe::PortFactory<Svc, T, ()>,
-    _ev: event::PortFactory<Svc>,
+    inner: SenderInner<T>,
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
+// One per stream, made at start: its size does not matter, and a Box would cost an indirection
+// per message.
+#[allow(clippy::large_enum_variant)]
+enum SenderInner<T: Message> {
+    Iceoryx2 {
+        publisher: Publisher<Svc, T, ()>,
+        notifier: Notifier<Svc>,
+        _ps: publish_subscribe::PortFactory<Svc, T, ()>,
+        _ev: event::PortFactory<Svc>,
+    },
+    Uds(UdsSender<T>),
+}
+
+impl<T: Message> Sender<T> {
     /// Opens the stream and creates the publisher. On a stream with `max_publishers = 1` a
     /// second sender fails here: that is what keeps a second controller off the robot.
-    pub fn open(node: &Node<Svc>, spec: StreamSpec) -> Result<Self, IpcError> {
-        let (ps, ev) = open_pair::<T>(node, &spec)?;
-        let publisher = ps
-            .publisher_builder()
-            .create()
-            .map_err(|e| IpcError::Service {
-                op: "creating a publisher on",
-                service: spec.name,
-                reason: format!("{e:?}"),
-            })?;
-        let notifier = ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| IpcError::Service {
-                op: "creating a notifier on",
-                service: spec.name,
-                reason: format!("{e:?}"),
-            })?;
-        Ok(Self {
-            spec,
-            publisher,
-            notifier,
-            _ps: ps,
-            _ev: ev,
-        })
+    pub fn open(node: &Node, spec: StreamSpec) -> Result<Self, IpcError> {
+        let inner = match &node.inner {
+            NodeInner::Uds(bus) => SenderInner::Uds(UdsSender::open(bus, spec)?),
+            NodeInner::Iceoryx2(node) => {
+                let (ps, ev) = open_pair::<T>(node, &spec)?;
+                let publisher = ps
+                    .publisher_builder()
+                    .create()
+                    .map_err(|e| IpcError::Service {
+                        op: "creating a publisher on",
+                        service: spec.name,
+                        reason: format!("{e:?}"),
+                    })?;
+                let notifier = ev
+                    .notifier_builder()
+                    .create()
+                    .map_err(|e| IpcError::Service {
+                        op: "creating a notifier on",
+                        service: spec.name,
+                        reason: format!("{e:?}"),
+                    })?;
+                SenderInner::Iceoryx2 {
+                    publisher,
+                    notifier,
+                    _ps: ps,
+                    _ev: ev,
+                }
+            }
+        };
+        Ok(Self { spec, inner })
     }
 
     /// Publishes a copy of `msg`, then wakes the listeners.
     pub fn send(&self, msg: &T) -> Result<(), IpcError> {
-        crate::alloc::attribute_publish(|| self.publisher.send_copy(*msg)).map_err(|e| {
-            IpcError::Send {
-                service: self.spec.name,
-                reason: format!("{e:?}"),
+        match &self.inner {
+            SenderInner::Uds(tx) => {
+                crate::alloc::attribute_publish(|| tx.send(msg))?;
             }
-        })?;
-        self.notifier.notify().map_err(|e| IpcError::Send {
-            service: self.spec.name,
-            reason: format!("{e:?}"),
-        })?;
+            SenderInner::Iceoryx2 {
+                publisher,
+                notifier,
+                ..
+            } => {
+                crate::alloc::attribute_publish(|| publisher.send_copy(*msg)).map_err(|e| {
+                    IpcError::Send {
+                        service: self.spec.name,
+                        reason: format!("{e:?}"),
+                    }
+                })?;
+                notifier.notify().map_err(|e| IpcError::Send {
+                    service: self.spec.name,
+                    reason: format!("{e:?}"),
+                })?;
+            }
+        }
         Ok(())
     }
 }
 
-/// The receiving end of a stream: a subscriber plus the listener a Waiter waits on.
-pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
+/// The receiving end of a stream: an iceoryx2 subscriber plus the listener a Waiter waits on,
+/// or a UDS socket.
+pub struct Receiver<T: Message> {
     spec: StreamSpec,
-    subscriber: Subscriber<Svc, T, ()>,
-    listener: Listener<Svc>,
-    _ps: publish_subscribe::PortFactory<Svc, T, ()>,
-    _ev: event::PortFactory<Svc>,
+    inner: ReceiverInner<T>,
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
-    pub fn open(node: &Node<Svc>, spec: StreamSpec) -> Result<Self, IpcError> {
-        let (ps, ev) = open_pair::<T>(node, &spec)?;
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(spec.buffer)
-            .create()
-            .map_err(|e| IpcError::Service {
-                op: "creating a subscriber on",
-                service: spec.name,
-                reason: format!("{e:?}"),
-            })?;
-        let listener = ev
-            .listener_builder()
-            .create()
-            .map_err(|e| IpcError::Service {
-                op: "creating a listener on",
-                service: spec.name,
-                reason: format!("{e:?}"),
-            })?;
-        Ok(Self {
-            spec,
-            subscriber,
-            listener,
-            _ps: ps,
-            _ev: ev,
-        })
+// One per stream, made at start: its size does not matter, and a Box would cost an indirection
+// per message.
+#[allow(clippy::large_enum_variant)]
+enum ReceiverInner<T: Message> {
+    Iceoryx2 {
+        subscriber: Subscriber<Svc, T, ()>,
+        listener: Listener<Svc>,
+        _ps: publish_subscribe::PortFactory<Svc, T, ()>,
+        _ev: event::PortFactory<Svc>,
+    },
+    Uds(UdsReceiver<T>),
+}
+
+impl<T: Message> Receiver<T> {
+    pub fn open(node: &Node, spec: StreamSpec) -> Result<Self, IpcError> {
+        let inner = match &node.inner {
+            NodeInner::Uds(bus) => ReceiverInner::Uds(UdsReceiver::open(bus, spec)?),
+            NodeInner::Iceoryx2(node) => {
+                let (ps, ev) = open_pair::<T>(node, &spec)?;
+                let subscriber = ps
+                    .subscriber_builder()
+                    .buffer_size(spec.buffer)
+                    .create()
+                    .map_err(|e| IpcError::Service {
+                        op: "creating a subscriber on",
+                        service: spec.name,
+                        reason: format!("{e:?}"),
+                    })?;
+                let listener = ev
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| IpcError::Service {
+                        op: "creating a listener on",
+                        service: spec.name,
+                        reason: format!("{e:?}"),
+                    })?;
+                ReceiverInner::Iceoryx2 {
+                    subscriber,
+                    listener,
+                    _ps: ps,
+                    _ev: ev,
+                }
+            }
+        };
+        Ok(Self { spec, inner })
     }
 
-    /// What a [`crate::wait::Waiter`] waits on.
-    pub fn listener(&self) -> &Listener<Svc> {
-        &self.listener
+    /// What a [`crate::wait::Waiter`] waits on: readable when a message may be queued.
+    pub fn fd(&self) -> BorrowedFd<'_> {
+        match &self.inner {
+            ReceiverInner::Uds(rx) => rx.fd(),
+            ReceiverInner::Iceoryx2 { listener, .. } => {
+                // SAFETY: the listener's descriptor stays open while `listener` (and so `self`)
+                // lives, which bounds the returned borrow.
+                unsafe { BorrowedFd::borrow_raw(listener.file_descriptor().native_handle()) }
+            }
+        }
+    }
+
+    /// Datagrams discarded for not being one message (UDS only; iceoryx2 types its samples).
+    pub fn malformed(&self) -> u64 {
+        match &self.inner {
+            ReceiverInner::Uds(rx) => rx.malformed(),
+            ReceiverInner::Iceoryx2 { .. } => 0,
+        }
     }
 
     /// Consumes pending notifications and hands every queued sample, oldest first, to `f`.
     /// Returns how many samples there were.
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, IpcError> {
+        let (subscriber, listener) = match &self.inner {
+            ReceiverInner::Uds(rx) => return rx.drain(f),
+            ReceiverInner::Iceoryx2 {
+                subscriber,
+                listener,
+                ..
+            } => (subscriber, listener),
+        };
         // Consume the notifications first: a sample sent after this point re-arms the listener,
         // so nothing is left queued without a pending wake-up.
-        self.listener
-            .try_wait(|_| {})
-            .map_err(|e| IpcError::Receive {
-                service: self.spec.name,
-                reason: format!("{e:?}"),
-            })?;
+        listener.try_wait(|_| {}).map_err(|e| IpcError::Receive {
+            service: self.spec.name,
+            reason: format!("{e:?}"),
+        })?;
         let mut n = 0;
         loop {
-            match self.subscriber.receive() {
+            match subscriber.receive() {
                 Ok(Some(sample)) => {
                     n += 1;
                     f(&*sample);
@@ -588,7 +700,7 @@ mod tests {
     fn bad_prefix_is_refused() {
         let s = IpcSettings {
             prefix: "a/b".into(),
-            root_path: None,
+            ..IpcSettings::default()
         };
         assert!(s.validate().is_err());
         assert!(IpcSettings::default().validate().is_ok());

@@ -10,6 +10,7 @@ pub mod msg;
 pub mod notify;
 pub mod realtime;
 pub mod services;
+pub mod uds;
 pub mod wait;
 
 /// Re-exported so the daemons use exactly the iceoryx2 this crate was built with.

@@ -12,6 +12,7 @@
 
 use core::mem::{align_of, size_of};
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Largest number of feature points in a frame (equals `controller::MAX_POINTS`).
@@ -28,7 +29,7 @@ pub const MIN_POINT_SEPARATION: f64 = 1.0e-6;
 
 /// The start of every message.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("vservo::Header.v1")]
 pub struct Header {
     /// Publication counter of the sender, starting at 1 (0 means "never sent").
@@ -108,7 +109,7 @@ wire_enum!(
 
 /// Camera → controller: one detected frame.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("vservo::FeatureFrame.v1")]
 pub struct FeatureFrame {
     pub header: Header,
@@ -139,7 +140,7 @@ pub struct FeatureFrame {
 
 /// Controller → robot: one per-step camera increment.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("vservo::PoseCommand.v1")]
 pub struct PoseCommand {
     /// `header.seq` is the command sequence number.
@@ -165,7 +166,7 @@ pub struct PoseCommand {
 
 /// Robot → all: the robot's state.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("vservo::RobotState.v2")]
 pub struct RobotState {
     pub header: Header,
@@ -203,7 +204,7 @@ pub struct RobotState {
 
 /// Controller → all: what the controller is doing, after every step and periodically.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("vservo::ControllerStatus.v2")]
 pub struct ControllerStatus {
     pub header: Header,

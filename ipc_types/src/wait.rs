@@ -17,7 +17,6 @@ use std::mem::MaybeUninit;
 use std::os::fd::{AsFd, BorrowedFd, OwnedFd};
 use std::os::unix::net::UnixStream;
 
-use iceoryx2::prelude::FileDescriptorBased;
 use rustix::event::epoll;
 use rustix::io::Errno;
 use rustix::time::{
@@ -134,16 +133,13 @@ impl Waiter {
         Ok(token)
     }
 
-    /// Wakes when `rx` has a notification pending (a sample was sent).
-    pub fn add_receiver<T>(&mut self, rx: &Receiver<T>) -> Result<Token, IpcError>
-    where
-        T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Copy + 'static,
-    {
-        // SAFETY: the listener's descriptor is valid while `rx` lives, which covers this call;
-        // epoll keeps its own reference to the open file after it.
-        let raw = unsafe { rx.listener().file_descriptor().native_handle() };
-        let fd = unsafe { BorrowedFd::borrow_raw(raw) };
-        self.add_fd(fd, "adding a stream listener")
+    /// Wakes when `rx` may have a message queued (a notification or a datagram).
+    pub fn add_receiver<T: crate::ipc::Message>(
+        &mut self,
+        rx: &Receiver<T>,
+    ) -> Result<Token, IpcError> {
+        // epoll keeps its own reference to the open file after this call.
+        self.add_fd(rx.fd(), "adding a stream listener")
     }
 
     /// Wakes every `period_ns` (at least 1 µs) on the absolute grid `now + k · period_ns`.

@@ -18,6 +18,7 @@ fn send_wait_and_drain_do_not_allocate() {
     let settings = IpcSettings {
         prefix: format!("vsipc{}_", std::process::id()),
         root_path: Some(dir.display().to_string()),
+        ..IpcSettings::default()
     };
     let node = ipc::open_node("steady-ipc", &settings).expect("node");
     let tx = Sender::<RobotState>::open(&node, services::ROBOT_STATE).expect("sender");

@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-use ipc_types::ipc::{self, IpcSettings, Receiver};
+use ipc_types::ipc::{self, IpcSettings, Receiver, Transport};
 use ipc_types::{ControllerStatus, RobotState, services};
 
 pub use ipc_types::{ControllerState, MotionState};
@@ -97,6 +97,7 @@ pub struct System {
     pub dir: PathBuf,
     root: PathBuf,
     daemons: Vec<Daemon>,
+    transport: Transport,
 }
 
 impl System {
@@ -118,6 +119,7 @@ impl System {
             dir,
             root,
             daemons: Vec::new(),
+            transport: Transport::Iceoryx2,
         }
     }
 
@@ -125,7 +127,13 @@ impl System {
         IpcSettings {
             prefix: self.prefix.clone(),
             root_path: Some(self.root.display().to_string()),
+            transport: self.transport,
         }
+    }
+
+    /// The daemons of this system (configs written from now on) use `transport`.
+    pub fn set_transport(&mut self, transport: Transport) {
+        self.transport = transport;
     }
 
     /// Writes `table` as `name` into the system's directory, with this system's `[ipc]`.
@@ -137,6 +145,9 @@ impl System {
             "root_path",
             self.root.display().to_string(),
         );
+        if self.transport == Transport::Uds {
+            set(&mut table, "ipc", "transport", "uds");
+        }
         let path = self.dir.join(name);
         std::fs::write(&path, toml::to_string(&table).expect("serializing config"))
             .expect("writing config");
@@ -380,7 +391,7 @@ impl Drop for System {
 
 /// Watches RobotState and ControllerStatus of a system.
 pub struct Observer {
-    _node: ipc_types::iceoryx2::node::Node<ipc::Svc>,
+    _node: ipc::Node,
     states: Receiver<RobotState>,
     status: Receiver<ControllerStatus>,
     pub robot: Option<RobotState>,

@@ -1,8 +1,10 @@
-//! The three daemons closing the loop over iceoryx2, spawned as real processes.
-//! Every test runs its own isolated system (unique iceoryx2 prefix and root path).
+//! The three daemons closing the loop over iceoryx2 (and over Unix domain sockets, the
+//! comparison transport), spawned as real processes. Every test runs its own isolated system
+//! (unique iceoryx2 prefix and root path).
 
 use std::time::{Duration, Instant};
 
+use ipc_types::ipc::Transport;
 use vservo_tests::{ControllerState, MotionState, System, base_config, distance, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
@@ -27,8 +29,9 @@ fn start(sys: &mut System, robot_motion_ms: f64, trigger: &str) -> std::path::Pa
     camera
 }
 
-fn converges(mode: &str) {
+fn converges(mode: &str, transport: Transport) {
     let mut sys = System::new(&format!("conv{mode}"));
+    sys.set_transport(transport);
     // Step mode with the camera triggered by the robot settling; stream mode at the frame rate.
     start(
         &mut sys,
@@ -94,12 +97,22 @@ fn converges(mode: &str) {
 
 #[test]
 fn step_mode_converges() {
-    converges("step");
+    converges("step", Transport::Iceoryx2);
 }
 
 #[test]
 fn stream_mode_converges() {
-    converges("stream");
+    converges("stream", Transport::Iceoryx2);
+}
+
+#[test]
+fn step_mode_converges_over_unix_domain_sockets() {
+    converges("step", Transport::Uds);
+}
+
+#[test]
+fn stream_mode_converges_over_unix_domain_sockets() {
+    converges("stream", Transport::Uds);
 }
 
 #[test]

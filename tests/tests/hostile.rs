@@ -6,8 +6,7 @@
 
 use std::time::{Duration, Instant};
 
-use ipc_types::iceoryx2::node::Node;
-use ipc_types::ipc::{self, Receiver, Sender, Svc, monotonic_ns};
+use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MotionState, PoseCommand,
     services,
@@ -22,7 +21,7 @@ const HOSTILE_FRAME_SEQ: u64 = 1_000_000;
 
 /// The test's stand-in camera.
 struct StubCamera {
-    _node: Node<Svc>,
+    _node: ipc::Node,
     out: Sender<FeatureFrame>,
     session: u64,
     seq: u64,

@@ -48,6 +48,13 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
     set(&mut ctl, "", "max_steps", 100_000);
     // Below the noise: the controller never converges and steps on every frame.
     set(&mut ctl, "law", "threshold", 1e-6);
+    // At 1 kHz a command may act on a frame taken before the previous motion ended; a small
+    // gain keeps that delayed loop stable on a loaded machine (with 0.6 it once drove the
+    // pattern out of view), and a constant depth skips the probe.
+    set(&mut ctl, "law", "lambda", 0.1);
+    let mut depth = toml::Table::new();
+    depth.insert("constant_m".into(), 0.6.into());
+    set(&mut ctl, "", "depth", toml::Value::Table(depth));
     set(&mut ctl, "timing", "cycle_time_ms", 150.0);
     let ctl = sys.config("controller.toml", ctl);
 

@@ -31,9 +31,6 @@ enum Task {
     Install(install::InstallArgs),
     /// Latency of the real daemons (release) at 14 Hz, 100 Hz and 1 kHz (target/bench/).
     Bench(bench::BenchArgs),
-    /// One process of the UDS baseline of `bench --uds` (internal).
-    #[command(hide = true)]
-    BenchUdsPeer(bench::uds::PeerArgs),
 }
 
 fn main() -> ExitCode {
@@ -44,7 +41,6 @@ fn main() -> ExitCode {
         Task::Study(args) => study::run(&args),
         Task::Install(args) => install::run(&args),
         Task::Bench(args) => bench::run(&args),
-        Task::BenchUdsPeer(args) => bench::uds::peer(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use ipc_types::ipc::{self, IpcSettings, Receiver, Svc};
+use ipc_types::ipc::{self, IpcSettings, Receiver};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use recorder::{MESSAGE_ENCODING, Recordable, SCHEMA_ENCODING, channel_metadata};
@@ -33,6 +33,9 @@ struct Cli {
     /// The system's iceoryx2 root directory (absent: iceoryx2's default).
     #[arg(long)]
     ipc_root: Option<String>,
+    /// The system's transport (`[ipc] transport` of its daemons).
+    #[arg(long, value_enum, default_value = "iceoryx2")]
+    transport: ipc_types::ipc::Transport,
     /// The MCAP file to write.
     #[arg(long)]
     out: PathBuf,
@@ -55,7 +58,7 @@ fn main() -> ExitCode {
 /// One recorded stream: its receiver, MCAP channel and sequence bookkeeping.
 struct Stream<T>
 where
-    T: Recordable + core::fmt::Debug + ipc_types::iceoryx2::prelude::ZeroCopySend + 'static,
+    T: Recordable + ipc_types::ipc::Message,
 {
     rx: Receiver<T>,
     channel: u16,
@@ -66,10 +69,10 @@ where
 
 impl<T> Stream<T>
 where
-    T: Recordable + core::fmt::Debug + ipc_types::iceoryx2::prelude::ZeroCopySend + 'static,
+    T: Recordable + ipc_types::ipc::Message,
 {
     fn open(
-        node: &ipc_types::iceoryx2::node::Node<Svc>,
+        node: &ipc::Node,
         spec: services::StreamSpec,
         w: &mut mcap::Writer<BufWriter<File>>,
     ) -> Result<Self> {
@@ -122,6 +125,7 @@ fn run(cli: Cli) -> Result<()> {
     let settings = IpcSettings {
         prefix: cli.ipc_prefix.clone(),
         root_path: cli.ipc_root.clone(),
+        transport: cli.transport,
     };
     settings.validate()?;
     let file = File::create(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;

@@ -53,6 +53,9 @@ struct Cli {
     ipc_prefix: String,
     #[arg(long)]
     ipc_root: Option<String>,
+    /// The system's transport (`[ipc] transport` of its daemons).
+    #[arg(long, value_enum, default_value = "iceoryx2")]
+    transport: ipc_types::ipc::Transport,
     #[arg(long, value_enum, default_value = "realtime")]
     rate: Rate,
     #[arg(long, value_enum, default_value = "controller")]
@@ -160,6 +163,7 @@ fn run(cli: Cli) -> Result<()> {
     let settings = IpcSettings {
         prefix: cli.ipc_prefix.clone(),
         root_path: cli.ipc_root.clone(),
+        transport: cli.transport,
     };
     settings.validate()?;
     let node = ipc::open_node("vs-replay", &settings)?;

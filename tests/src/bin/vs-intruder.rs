@@ -43,6 +43,7 @@ fn probe(cli: &Cli) -> Result<ExitCode> {
     let settings = IpcSettings {
         prefix: cli.ipc_prefix.clone(),
         root_path: Some(cli.ipc_root.clone()),
+        ..IpcSettings::default()
     };
     let node = match ipc::open_node("vs-intruder", &settings) {
         Ok(n) => n,

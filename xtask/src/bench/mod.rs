@@ -21,13 +21,12 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-pub mod uds;
-
 use anyhow::{Context, Result, bail};
 use hdrhistogram::Histogram;
 use serde_json::{Value, json};
 
 use crate::procs::{Daemon, build, load_table, section};
+use ipc_types::ipc::Transport;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -51,8 +50,8 @@ pub struct BenchArgs {
     /// robot the others.
     #[arg(long)]
     pub pin_controller: bool,
-    /// Also run the Unix-domain-socket baseline (`bench::uds`) at every rate and report the
-    /// iceoryx2 / UDS ratio per percentile.
+    /// Also run the same daemons with `[ipc] transport = "uds"` (Unix domain sockets) at every
+    /// rate and report the iceoryx2 / UDS ratio per percentile.
     #[arg(long)]
     pub uds: bool,
 }
@@ -68,6 +67,7 @@ struct Run<'a> {
     dir: PathBuf,
     prefix: String,
     root: String,
+    transport: Transport,
 }
 
 impl Run<'_> {
@@ -75,6 +75,9 @@ impl Run<'_> {
         let s = section(&mut t, "ipc");
         s.insert("prefix".into(), self.prefix.clone().into());
         s.insert("root_path".into(), self.root.clone().into());
+        if self.transport == Transport::Uds {
+            s.insert("transport".into(), "uds".into());
+        }
         if self.args.sched_fifo > 0 || self.args.mlockall {
             let r = section(&mut t, "realtime");
             r.insert(
@@ -179,15 +182,23 @@ fn machine() -> Value {
     json!({"cpu": cpu, "cores": cores, "kernel": kernel, "load": load})
 }
 
-fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result<Value> {
+fn one_rate(
+    args: &BenchArgs,
+    bins: &Path,
+    index: usize,
+    rate_hz: f64,
+    transport: Transport,
+) -> Result<Value> {
     let period_ms = 1000.0 / rate_hz;
     let period_ns = (period_ms * 1e6) as u64;
     let duration_s = args
         .duration_s
         .unwrap_or(if args.quick { 5.0 } else { 30.0 });
-    let dir = crate::target_dir()
-        .join("bench")
-        .join(format!("{rate_hz:.0}hz"));
+    let name = match transport {
+        Transport::Iceoryx2 => format!("{rate_hz:.0}hz"),
+        Transport::Uds => format!("{rate_hz:.0}hz-uds"),
+    };
+    let dir = crate::target_dir().join("bench").join(name);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
     let run = Run {
@@ -195,6 +206,7 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result
         prefix: format!("vsbench{}_{index}_", std::process::id()),
         root: format!("{}/", dir.join("ipc").display()),
         dir: dir.clone(),
+        transport,
     };
 
     let mut camera = load_table("camera.toml")?;
@@ -344,7 +356,10 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result
     }
     Ok(json!({
         "rate_hz": rate_hz,
-        "transport": "iceoryx2",
+        "transport": match transport {
+            Transport::Iceoryx2 => "iceoryx2",
+            Transport::Uds => "uds",
+        },
         "duration_s": duration_s,
         "sched_fifo_priority": args.sched_fifo,
         "mlockall": args.mlockall,
@@ -363,113 +378,6 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, rate_hz: f64) -> Result
     }))
 }
 
-fn uds_rate(args: &BenchArgs, rate_hz: f64) -> Result<Value> {
-    let period_ns = (1e9 / rate_hz) as u64;
-    let duration_s = args
-        .duration_s
-        .unwrap_or(if args.quick { 5.0 } else { 30.0 });
-    let dir = crate::target_dir()
-        .join("bench")
-        .join(format!("uds-{rate_hz:.0}hz"));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir)?;
-    let exe = std::env::current_exe().context("locating the xtask binary")?;
-    let d = dir.to_string_lossy().into_owned();
-    let (rate, dur, prio) = (
-        rate_hz.to_string(),
-        duration_s.to_string(),
-        args.sched_fifo.to_string(),
-    );
-    let c_log = dir.join("controller-latency.json");
-    let r_log = dir.join("robot-latency.json");
-    let (c_out, r_out) = (
-        c_log.to_string_lossy().into_owned(),
-        r_log.to_string_lossy().into_owned(),
-    );
-    let spawn = |name: &'static str, role: &str, extra: &[&str]| {
-        let mut a = vec![
-            "bench-uds-peer",
-            "--role",
-            role,
-            "--dir",
-            &d,
-            "--sched-fifo",
-            &prio,
-        ];
-        if args.mlockall {
-            a.push("--mlockall");
-        }
-        a.extend_from_slice(extra);
-        Daemon::spawn(name, &exe, &a, &dir.join(format!("{role}.log")))
-    };
-    let mut robot = spawn("uds robot", "robot", &["--out", &r_out])?;
-    let mut controller = spawn("uds controller", "controller", &["--out", &c_out])?;
-    let mut camera = spawn(
-        "uds camera",
-        "camera",
-        &["--rate-hz", &rate, "--duration-s", &dur],
-    )?;
-    eprintln!("==> UDS baseline {rate_hz} Hz: {duration_s} s");
-    let deadline = Instant::now() + Duration::from_secs_f64(duration_s + 15.0);
-    for d in [&mut camera, &mut controller, &mut robot] {
-        loop {
-            if let Some(s) = d.child.try_wait()? {
-                if !s.success() {
-                    bail!("{} failed ({s}); see {}", d.name, dir.display());
-                }
-                break;
-            }
-            if Instant::now() > deadline {
-                bail!("{} did not finish; see {}", d.name, dir.display());
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-    let frames = log_rows(&read_json(&c_log)?);
-    let commands = log_rows(&read_json(&r_log)?);
-    let (Some(first), Some(last)) = (
-        frames.iter().map(|r| r[1]).min(),
-        frames.iter().map(|r| r[1]).max(),
-    ) else {
-        bail!("UDS {rate_hz} Hz: the controller received no frame");
-    };
-    let (from, to) = (first + WARMUP_NS, last.saturating_sub(COOLDOWN_NS));
-    let in_window = |p: u64| p >= from && p <= to;
-    let late_ns = (period_ns / 5).min(5_000_000);
-    let (mut hop, mut e2e) = (histogram()?, histogram()?);
-    let (mut seqs, mut cmd_seqs) = (Vec::new(), Vec::new());
-    for &[seq, publish_ns, recv_ns, _] in frames.iter().filter(|r| in_window(r[1])) {
-        hop.saturating_record(recv_ns.saturating_sub(publish_ns).max(1));
-        seqs.push(seq);
-    }
-    let (mut late, mut too_late) = (0u64, 0u64);
-    for &[seq, publish_ns, recv_ns, _] in commands.iter().filter(|r| in_window(r[1])) {
-        let d = recv_ns.saturating_sub(publish_ns).max(1);
-        e2e.saturating_record(d);
-        late += u64::from(d > late_ns);
-        too_late += u64::from(d > period_ns);
-        cmd_seqs.push(seq);
-    }
-    Ok(json!({
-        "rate_hz": rate_hz,
-        "transport": "uds",
-        "duration_s": duration_s,
-        "sched_fifo_priority": args.sched_fifo,
-        "mlockall": args.mlockall,
-        "hop_us": summary_us(&hop),
-        "e2e_us": summary_us(&e2e),
-        "step_us": {"count": 0},
-        "late": late,
-        "late_threshold_us": late_ns as f64 / 1000.0,
-        "too_late": too_late,
-        "lost": gaps(&mut seqs) + gaps(&mut cmd_seqs),
-        "unanswered": 0,
-        "frames_received": frames.len(),
-        "commands_received": commands.len(),
-    }))
-}
-
-/// iceoryx2 / UDS per percentile (below 1: iceoryx2 faster).
 fn ratio(ice: &Value, uds: &Value) -> Value {
     let mut out = serde_json::Map::new();
     for key in ["hop_us", "e2e_us"] {
@@ -548,11 +456,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let before = machine();
     let mut runs = Vec::new();
     for (i, rate) in RATES_HZ.into_iter().enumerate() {
-        runs.push(one_rate(args, &bins, i, rate)?);
+        runs.push(one_rate(args, &bins, i, rate, Transport::Iceoryx2)?);
     }
     if args.uds {
-        for rate in RATES_HZ {
-            let u = uds_rate(args, rate)?;
+        for (i, rate) in RATES_HZ.into_iter().enumerate() {
+            let u = one_rate(args, &bins, RATES_HZ.len() + i, rate, Transport::Uds)?;
             if let Some(ice) = runs
                 .iter_mut()
                 .find(|r| r["transport"] == "iceoryx2" && r["rate_hz"].as_f64() == Some(rate))

@@ -96,6 +96,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         let ipc = IpcSettings {
             prefix: format!("vsdemo{}_{}_", std::process::id(), runs.len()),
             root_path: Some(format!("{}/", dir.join("ipc").display())),
+            ..IpcSettings::default()
         };
         let mut controller = load_table("controller.toml")?;
         let law = section(&mut controller, "law");
