@@ -208,6 +208,21 @@ impl AllocWindow {
         self.complete()
     }
 
+    /// [`AllocWindow::cycle`], and in the cycle that completes the window, publishes the
+    /// report (log line, and the file at `path`) while the daemon goes on.
+    pub fn cycle_and_report(&mut self, daemon: &str, path: Option<&Path>) -> std::io::Result<()> {
+        if self.cycle() {
+            self.report().publish(daemon, path)?;
+        }
+        Ok(())
+    }
+
+    /// At exit: the report not published yet (an unbounded window), read before anything
+    /// else allocates; `None` if [`AllocWindow::cycle_and_report`] published it already.
+    pub fn finish(&self) -> Option<AllocReport> {
+        (!self.complete()).then(|| self.report())
+    }
+
     /// Read before anything else allocates at exit (the report itself, log lines).
     pub fn report(&self) -> AllocReport {
         let steady = self.cycles > self.warmup;

@@ -216,6 +216,17 @@ impl System {
     }
 
     /// Waits up to `timeout` for daemon `name` to exit.
+    /// SIGTERM to daemon `name`; asserts it exits 0 within `timeout` (else the logs).
+    pub fn stop(&mut self, name: &str, timeout: Duration) {
+        self.terminate(name);
+        let status = self.wait_exit(name, timeout);
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "{name}: {status:?}\n{}",
+            self.logs()
+        );
+    }
+
     pub fn wait_exit(&mut self, name: &str, timeout: Duration) -> Option<ExitStatus> {
         let t0 = Instant::now();
         let d = self.daemon(name);

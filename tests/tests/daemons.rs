@@ -257,13 +257,7 @@ fn sigterm_sends_a_hold_and_exits_zero() {
     assert!(obs.wait_for(Duration::from_secs(10), |o| {
         o.controller.is_some_and(|c| c.step >= 2)
     }));
-    sys.terminate("controller");
-    let status = sys.wait_exit("controller", Duration::from_secs(3));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "controller: {status:?}\n{}",
-        sys.logs()
-    );
+    sys.stop("controller", Duration::from_secs(3));
     assert!(
         obs.wait_for(Duration::from_secs(1), |o| o.robot_motion()
             == Some(MotionState::Holding)),

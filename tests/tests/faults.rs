@@ -238,13 +238,7 @@ impl Rig {
         assert!(ok, "no convergence after the faults\n{}", self.sys.logs());
         eprintln!("converged after {:.1} s", t0.elapsed().as_secs_f64());
         for name in ["controller", "camera", "robot"] {
-            self.sys.terminate(name);
-            let status = self.sys.wait_exit(name, Duration::from_secs(5));
-            assert!(
-                status.is_some_and(|s| s.success()),
-                "{name}: {status:?}\n{}",
-                self.sys.logs()
-            );
+            self.sys.stop(name, Duration::from_secs(5));
         }
         let Rig { sys, obs, .. } = self;
         drop(obs);

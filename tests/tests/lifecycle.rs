@@ -33,13 +33,7 @@ fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
         sys.logs()
     );
     // The robot first, while it is moving: it must stop and hold by itself.
-    sys.terminate("robot");
-    let status = sys.wait_exit("robot", Duration::from_secs(5));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "robot: {status:?}\n{}",
-        sys.logs()
-    );
+    sys.stop("robot", Duration::from_secs(5));
     obs.poll();
     assert_eq!(
         obs.robot_motion(),
@@ -48,13 +42,7 @@ fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
         sys.logs()
     );
     for name in ["controller", "camera"] {
-        sys.terminate(name);
-        let status = sys.wait_exit(name, Duration::from_secs(5));
-        assert!(
-            status.is_some_and(|s| s.success()),
-            "{name}: {status:?}\n{}",
-            sys.logs()
-        );
+        sys.stop(name, Duration::from_secs(5));
     }
     drop(obs);
     assert_no_ipc_leftovers(&sys);

@@ -168,13 +168,7 @@ fn daemons_notify_ready_watchdog_status_stopping() {
         sys.logs()
     );
     for (name, ..) in daemons.iter().rev() {
-        sys.terminate(name);
-        let status = sys.wait_exit(name, Duration::from_secs(5));
-        assert!(
-            status.is_some_and(|s| s.success()),
-            "{name}: {status:?}\n{}",
-            sys.logs()
-        );
+        sys.stop(name, Duration::from_secs(5));
     }
     for s in &mut sockets {
         s.drain();

@@ -58,16 +58,6 @@ fn start_recorder(sys: &mut System, name: &str, out: &Path) {
     }
 }
 
-fn stop(sys: &mut System, name: &str) {
-    sys.terminate(name);
-    let s = sys.wait_exit(name, Duration::from_secs(5));
-    assert!(
-        s.is_some_and(|s| s.success()),
-        "{name}: {s:?}\n{}",
-        sys.logs()
-    );
-}
-
 fn controller_config(sys: &System) -> PathBuf {
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
@@ -137,7 +127,7 @@ fn replay(recording: &Path, rate: &str) -> (Vec<PoseCommand>, String) {
     sys.spawn_args("replay", "vs-replay", &args);
     wait_success(&mut sys, "controller");
     wait_success(&mut sys, "replay");
-    stop(&mut sys, "recorder");
+    sys.stop("recorder", Duration::from_secs(5));
     (commands(&out), sys.logs())
 }
 
@@ -159,7 +149,7 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     run_controller(&mut sys, "controller");
     wait_success(&mut sys, "controller");
     std::thread::sleep(Duration::from_millis(100));
-    stop(&mut sys, "recorder");
+    sys.stop("recorder", Duration::from_secs(5));
     drop(sys);
 
     let original = commands(&recording);

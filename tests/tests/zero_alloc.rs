@@ -113,13 +113,7 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
         sys.logs()
     );
     for name in ["controller", "camera", "robot"] {
-        sys.terminate(name);
-        let s = sys.wait_exit(name, Duration::from_secs(10));
-        assert!(
-            s.is_some_and(|s| s.success()),
-            "{name}: {s:?}\n{}",
-            sys.logs()
-        );
+        sys.stop(name, Duration::from_secs(10));
     }
     for (name, r) in &reports {
         assert!(r.counting, "{name}: no counting allocator: {r:?}");

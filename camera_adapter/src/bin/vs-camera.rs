@@ -282,16 +282,13 @@ fn run(s: &Settings, alloc: &AllocArgs) -> Result<()> {
                 write_status(b, format_args!("Publishing, frame {}", out.seq));
             }
         });
-        if allocs.cycle() {
-            // The window is complete: report now, while the system still runs.
-            allocs
-                .report()
-                .publish("vs-camera", alloc.alloc_report.as_deref())
-                .context("writing the allocation report")?;
-        }
+        // Once the window is complete the report goes out while the system still runs.
+        allocs
+            .cycle_and_report("vs-camera", alloc.alloc_report.as_deref())
+            .context("writing the allocation report")?;
     }
     // Before anything at exit allocates.
-    let alloc_report_data = (!allocs.complete()).then(|| allocs.report());
+    let alloc_report_data = allocs.finish();
     sd.stopping("Stopping");
     info!(
         frames = out.seq,

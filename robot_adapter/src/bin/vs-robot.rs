@@ -665,16 +665,13 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
                 format_args!("{motion}, executed {executed}, rejected {rejected}"),
             );
         });
-        if allocs.cycle() {
-            // The window is complete: report now, while the system still runs.
-            allocs
-                .report()
-                .publish("vs-robot", alloc.alloc_report.as_deref())
-                .context("writing the allocation report")?;
-        }
+        // Once the window is complete the report goes out while the system still runs.
+        allocs
+            .cycle_and_report("vs-robot", alloc.alloc_report.as_deref())
+            .context("writing the allocation report")?;
     }
     // Before anything at exit allocates.
-    let alloc_report_data = (!allocs.complete()).then(|| allocs.report());
+    let alloc_report_data = allocs.finish();
     sd.stopping("Stopping: holding and deactivating the driver");
     info!("termination requested: holding and deactivating");
     let now = monotonic_ns();

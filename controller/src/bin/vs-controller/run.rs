@@ -250,19 +250,16 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
                 ),
             );
         });
-        if allocs.cycle() {
-            // The window is complete: report now, while the system still runs.
-            allocs
-                .report()
-                .publish("vs-controller", out.alloc.alloc_report.as_deref())
-                .context("writing the allocation report")?;
-        }
+        // Once the window is complete the report goes out while the system still runs.
+        allocs
+            .cycle_and_report("vs-controller", out.alloc.alloc_report.as_deref())
+            .context("writing the allocation report")?;
         if m.should_exit() {
             break;
         }
     }
     // Before anything at exit allocates.
-    let alloc_report = (!allocs.complete()).then(|| allocs.report());
+    let alloc_report = allocs.finish();
     sd.stopping(if terminated {
         "Stopping: holding the robot"
     } else {
