@@ -159,15 +159,6 @@ enum NodeInner {
     Uds(UdsBus),
 }
 
-impl Node {
-    pub fn transport(&self) -> Transport {
-        match self.inner {
-            NodeInner::Iceoryx2(_) => Transport::Iceoryx2,
-            NodeInner::Uds(_) => Transport::Uds,
-        }
-    }
-}
-
 /// Creates a node, after removing the stale resources of dead nodes of the same system (see
 /// [`create_node`]). iceoryx2's own signal handling stays off: a daemon's
 /// [`crate::wait::Waiter`] turns SIGINT/SIGTERM into a stop request, and a tool or test keeps
@@ -614,14 +605,6 @@ impl<T: Message> Receiver<T> {
                 // lives, which bounds the returned borrow.
                 unsafe { BorrowedFd::borrow_raw(listener.file_descriptor().native_handle()) }
             }
-        }
-    }
-
-    /// Datagrams discarded for not being one message (UDS only; iceoryx2 types its samples).
-    pub fn malformed(&self) -> u64 {
-        match &self.inner {
-            ReceiverInner::Uds(rx) => rx.malformed(),
-            ReceiverInner::Iceoryx2 { .. } => 0,
         }
     }
 

@@ -11,7 +11,8 @@
 //! the last message if the stream has history. A receiver whose socket refuses (gone) is
 //! dropped and its file removed. Sends never block: a full receive queue drops the message
 //! (counted, [`UdsSender::dropped`]) where iceoryx2 would drop the oldest. A datagram of the
-//! wrong size is discarded and counted ([`UdsReceiver::malformed`]).
+//! wrong size is discarded and counted ([`UdsReceiver::malformed`]). Both counts are logged as
+//! warnings when the stream closes.
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
@@ -286,7 +287,28 @@ impl<T: Pod + Debug> UdsReceiver<T> {
 
 impl<T: Pod> Drop for UdsReceiver<T> {
     fn drop(&mut self) {
+        // Nothing is lost silently: the count goes to the daemon's log when the stream closes.
+        if self.malformed.get() > 0 {
+            tracing::warn!(
+                service = self.spec.name,
+                discarded = self.malformed.get(),
+                "datagrams of the wrong size discarded"
+            );
+        }
         std::fs::remove_file(&self.path).ok();
+    }
+}
+
+impl<T: Pod> Drop for UdsSender<T> {
+    fn drop(&mut self) {
+        let dropped = self.state.borrow().dropped;
+        if dropped > 0 {
+            tracing::warn!(
+                service = self.spec.name,
+                dropped,
+                "messages not delivered: a receiver's queue was full"
+            );
+        }
     }
 }
 
