@@ -164,6 +164,17 @@ impl System {
 
     /// Starts `bin <args…>` (from the harness's binary directory) as daemon `name`.
     pub fn spawn_args<S: AsRef<std::ffi::OsStr>>(&mut self, name: &str, bin: &str, args: &[S]) {
+        self.spawn_with(name, bin, args, &[]);
+    }
+
+    /// Every spawn: the harness's binary, its own log, no inherited IPC overrides.
+    fn spawn_with<S: AsRef<std::ffi::OsStr>>(
+        &mut self,
+        name: &str,
+        bin: &str,
+        args: &[S],
+        env: &[(&str, String)],
+    ) {
         let log = self.dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).expect("creating log");
         let child = Command::new(bin_dir().join(bin))
@@ -174,6 +185,7 @@ impl System {
                 "RUST_LOG",
                 std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
             )
+            .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(file)
@@ -250,30 +262,44 @@ impl System {
         extra: &[&str],
         env: &[(&str, String)],
     ) {
-        let log = self.dir.join(format!("{name}.log"));
-        let file = std::fs::File::create(&log).expect("creating log");
-        let child = Command::new(bin_dir().join(bin))
-            .arg("run")
-            .arg("--config")
-            .arg(config)
-            .args(extra)
-            .env_remove("VSERVO_IPC_PREFIX")
-            .env_remove("VSERVO_IPC_ROOT")
-            .env(
-                "RUST_LOG",
-                std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
-            )
-            .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .unwrap_or_else(|e| panic!("spawning {bin}: {e}"));
-        self.daemons.push(Daemon {
-            name: name.to_owned(),
-            child,
-            log,
-        });
+        let mut args: Vec<std::ffi::OsString> = vec!["run".into(), "--config".into()];
+        args.push(config.as_os_str().to_owned());
+        args.extend(extra.iter().map(std::ffi::OsString::from));
+        self.spawn_with(name, bin, &args, env);
+    }
+
+    /// Starts a robot and a controller with the base configs (no camera: nothing moves unless
+    /// commanded) and waits until both publish.
+    pub fn start_robot_and_controller(&mut self) -> Observer {
+        let robot = self.config("robot.toml", base_config("robot.toml"));
+        let ctl = self.config("controller.toml", base_config("controller.toml"));
+        let mut obs = self.observer();
+        self.spawn("robot", "vs-robot", &robot, &[]);
+        self.spawn("controller", "vs-controller", &ctl, &[]);
+        assert!(
+            obs.wait_for(Duration::from_secs(10), |o| o.robot.is_some()
+                && o.controller.is_some()),
+            "daemons did not start\n{}",
+            self.logs()
+        );
+        obs
+    }
+
+    /// The streaming system of the lifecycle, notify and fault tests: robot configs with 60 ms
+    /// motions, the base camera, and a stream-mode controller that does not exit on
+    /// convergence, with gain `lambda` and `cycle_time_ms`. Returns the robot's and the
+    /// camera's config paths and the controller's table for the test's own settings.
+    pub fn stream_rig(&self, lambda: f64, cycle_time_ms: f64) -> (PathBuf, PathBuf, toml::Table) {
+        let mut robot = base_config("robot.toml");
+        set(&mut robot, "sim", "motion_time_ms", 60.0);
+        let robot = self.config("robot.toml", robot);
+        let camera = self.config("camera.toml", base_config("camera.toml"));
+        let mut ctl = base_config("controller.toml");
+        set(&mut ctl, "", "mode", "stream");
+        set(&mut ctl, "", "exit_on_converged", false);
+        set(&mut ctl, "law", "lambda", lambda);
+        set(&mut ctl, "timing", "cycle_time_ms", cycle_time_ms);
+        (robot, camera, ctl)
     }
 
     /// The system's iceoryx2 root directory.

@@ -6,25 +6,9 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use vservo_tests::{System, base_config};
+use vservo_tests::System;
 
 const INTRUDER: &str = "vservo-intruder-test";
-
-/// Starts a robot and a controller (no camera: nothing moves unless commanded).
-fn start(sys: &mut System) -> vservo_tests::Observer {
-    let robot = sys.config("robot.toml", base_config("robot.toml"));
-    let ctl = sys.config("controller.toml", base_config("controller.toml"));
-    let mut obs = sys.observer();
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("controller", "vs-controller", &ctl, &[]);
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o.robot.is_some()
-            && o.controller.is_some()),
-        "daemons did not start\n{}",
-        sys.logs()
-    );
-    obs
-}
 
 /// The system's iceoryx2 root directory.
 fn root_of(sys: &System) -> std::path::PathBuf {
@@ -48,7 +32,7 @@ fn walk(dir: &Path, out: &mut Vec<(String, u32)>) {
 #[test]
 fn iceoryx2_resources_are_owner_only() {
     let mut sys = System::new("ownonly");
-    let _obs = start(&mut sys);
+    let _obs = sys.start_robot_and_controller();
     let mut found = Vec::new();
     walk(&root_of(&sys), &mut found);
     let shm_before = found.len();
@@ -109,7 +93,7 @@ fn another_user_can_neither_open_nor_inject_commands() {
         return;
     }
     let mut sys = System::new("intruder");
-    let mut obs = start(&mut sys);
+    let mut obs = sys.start_robot_and_controller();
     // Only iceoryx2's own modes may protect the system: the test's directories are open to
     // everyone to traverse, and the probe binary is a world-executable copy.
     let root = root_of(&sys);

@@ -12,7 +12,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use ipc_types::ipc::monotonic_ns;
-use vservo_tests::{ControllerState, MotionState, Observer, System, base_config, set};
+use vservo_tests::{ControllerState, MotionState, Observer, System, set};
 
 const TRIALS: usize = 20;
 /// Controller's command deadline: a frozen or dead controller leaves the robot holding by then.
@@ -70,15 +70,7 @@ struct Rig {
 impl Rig {
     fn new(name: &str) -> Self {
         let mut sys = System::new(name);
-        let mut robot = base_config("robot.toml");
-        set(&mut robot, "sim", "motion_time_ms", 60.0);
-        let robot = sys.config("robot.toml", robot);
-        let camera = sys.config("camera.toml", base_config("camera.toml"));
-        let mut ctl = base_config("controller.toml");
-        set(&mut ctl, "", "mode", "stream");
-        set(&mut ctl, "", "exit_on_converged", false);
-        set(&mut ctl, "law", "lambda", 0.1);
-        set(&mut ctl, "timing", "cycle_time_ms", 300.0);
+        let (robot, camera, mut ctl) = sys.stream_rig(0.1, 300.0);
         set(
             &mut ctl,
             "timing",

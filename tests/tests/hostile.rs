@@ -264,17 +264,9 @@ fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
 #[test]
 fn a_second_command_publisher_is_refused() {
     let mut sys = System::new("secondpub");
-    let robot = sys.config("robot.toml", base_config("robot.toml"));
-    let ctl = sys.config("controller.toml", base_config("controller.toml"));
-    let mut obs = sys.observer();
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("controller", "vs-controller", &ctl, &[]);
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o.controller.is_some()
-            && o.robot.is_some()),
-        "daemons did not start\n{}",
-        sys.logs()
-    );
+    let mut obs = sys.start_robot_and_controller();
+    // The same configuration as the running controller's.
+    let ctl = sys.dir.join("controller.toml");
     // A second controller: refused the command stream, exit 1, and says why.
     sys.spawn("controller2", "vs-controller", &ctl, &[]);
     let second = sys.wait_exit("controller2", Duration::from_secs(5));

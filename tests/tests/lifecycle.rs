@@ -10,15 +10,7 @@ use vservo_tests::{ControllerState, MotionState, System, base_config, set};
 #[test]
 fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
     let mut sys = System::new("cleanstop");
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 60.0);
-    let robot = sys.config("robot.toml", robot);
-    let camera = sys.config("camera.toml", base_config("camera.toml"));
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "stream");
-    set(&mut ctl, "", "exit_on_converged", false);
-    set(&mut ctl, "law", "lambda", 0.05);
-    set(&mut ctl, "timing", "cycle_time_ms", 200.0);
+    let (robot, camera, mut ctl) = sys.stream_rig(0.05, 200.0);
     set(&mut ctl, "timing", "command_deadline_ms", 5000.0);
     let ctl = sys.config("controller.toml", ctl);
     sys.spawn("robot", "vs-robot", &robot, &[]);

@@ -7,7 +7,7 @@ use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use vservo_tests::{System, base_config, set};
+use vservo_tests::System;
 
 /// The fake watchdog period: pings are expected every 100 ms.
 const WATCHDOG_USEC: u64 = 200_000;
@@ -115,15 +115,7 @@ fn check_sequence(name: &str, n: &FakeSystemd, status_must_contain: &str) {
 #[test]
 fn daemons_notify_ready_watchdog_status_stopping() {
     let mut sys = System::new("notify");
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 60.0);
-    let robot = sys.config("robot.toml", robot);
-    let camera = sys.config("camera.toml", base_config("camera.toml"));
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "stream");
-    set(&mut ctl, "", "exit_on_converged", false);
-    set(&mut ctl, "law", "lambda", 0.05);
-    set(&mut ctl, "timing", "cycle_time_ms", 200.0);
+    let (robot, camera, ctl) = sys.stream_rig(0.05, 200.0);
     let ctl = sys.config("controller.toml", ctl);
 
     let daemons = [
