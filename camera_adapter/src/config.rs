@@ -19,7 +19,7 @@ use ipc_types::ipc::IpcSettings;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::Deserialize;
 
-use crate::detector::{DetectorConfig, ThresholdMode};
+use crate::detector::{DetectorConfig, SearchMode, ThresholdMode};
 use crate::sim_points::{SimPoints, SimPointsConfig};
 use crate::source::{FrameSource, SourceError};
 use crate::sources::files::{Files, FilesConfig, list_images};
@@ -167,6 +167,15 @@ pub enum ThresholdKey {
     Adaptive,
 }
 
+/// `detector.first_stage`: where the search starts when the previous corners are known.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StageKey {
+    Track,
+    Roi,
+    FullFrame,
+}
+
 /// The corner detector of every image source.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -179,6 +188,8 @@ pub struct DetectorSection {
     pub border_margin_px: f64,
     pub min_area_px: f64,
     pub min_contrast_grey: f64,
+    /// `"track"` (edge band, then ROI, then full frame), `"roi"` or `"full-frame"`.
+    pub first_stage: StageKey,
     /// Desired features (normalized, undistorted), the order reference.
     pub desired_features: Option<Vec<[f64; 2]>>,
     /// A TOML file with `desired_features` (as `vs-camera teach` writes); relative to this file.
@@ -196,6 +207,7 @@ impl Default for DetectorSection {
             border_margin_px: d.border_margin_px,
             min_area_px: d.min_area_px,
             min_contrast_grey: d.min_contrast,
+            first_stage: StageKey::Track,
             desired_features: None,
             desired_file: None,
         }
@@ -594,6 +606,11 @@ fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig,
             1.0,
             255.0,
         )?,
+        first_stage: match d.first_stage {
+            StageKey::Track => SearchMode::Track,
+            StageKey::Roi => SearchMode::Roi,
+            StageKey::FullFrame => SearchMode::FullFrame,
+        },
         ..DetectorConfig::default()
     })
 }

@@ -8,6 +8,19 @@ use std::time::Duration;
 
 use ipc_types::{FeatureFrame, RobotState};
 
+use crate::detector::SearchMode;
+
+/// How the corner detector of the last frame ran (image sources; `vs-camera run
+/// --latency-out`, read by `cargo xtask bench`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DetectionTiming {
+    /// The stage whose result was taken.
+    pub mode: SearchMode,
+    /// Detection start and end (CLOCK_MONOTONIC, ns), grey conversion included.
+    pub start_ns: u64,
+    pub end_ns: u64,
+}
+
 /// Why a source produced no frame.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SourceError {
@@ -54,4 +67,10 @@ pub trait FrameSource {
         latest: Option<&RobotState>,
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError>;
+
+    /// The detector timing of the last frame `next_frame` returned; `None` for sources
+    /// without a detector (`sim-points`) or before the first detection.
+    fn last_detection(&self) -> Option<DetectionTiming> {
+        None
+    }
 }

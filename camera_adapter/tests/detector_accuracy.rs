@@ -366,6 +366,43 @@ fn tracking_uses_the_edge_band_and_falls_back_on_a_jump() {
 }
 
 #[test]
+fn first_stage_skips_the_earlier_tracking_stages() {
+    // The same small motion every stage could track; the configured first stage decides.
+    for (first, want) in [
+        (SearchMode::Track, SearchMode::Track),
+        (SearchMode::Roi, SearchMode::Roi),
+        (SearchMode::FullFrame, SearchMode::FullFrame),
+    ] {
+        let mut d = Detector::new(
+            Intrinsics::PAPER,
+            Distortion::PAPER,
+            DetectorConfig {
+                first_stage: first,
+                ..DetectorConfig::default()
+            },
+        )
+        .unwrap();
+        let mut modes = Vec::new();
+        for (k, x) in [0.0, 0.002, 0.004].iter().enumerate() {
+            let img = renderer()
+                .render(
+                    &target(&pose([*x, 0.0, 0.6], [3.0, -2.0, 1.0])),
+                    &noisy(k as u64),
+                )
+                .unwrap();
+            let det = d.track(&img.image.as_mat().unwrap()).unwrap();
+            assert_eq!(det.status, Status::Ok, "{first:?}, frame {k}");
+            assert!(
+                errors(&det, &img).iter().all(|&e| e < 0.5),
+                "{first:?}, frame {k}"
+            );
+            modes.push(det.mode);
+        }
+        assert_eq!(modes, [SearchMode::FullFrame, want, want], "{first:?}");
+    }
+}
+
+#[test]
 fn bad_inputs_are_errors_not_panics() {
     let mut d = detector();
     assert!(d.detect(&Mat::default()).is_err());

@@ -189,6 +189,30 @@ fn a_missing_v4l2_device_is_an_open_error() {
 }
 
 #[test]
+fn detector_first_stage_is_read_from_the_config() {
+    use camera_adapter::detector::SearchMode;
+    let dir = temp_dir("stage");
+    for (value, want) in [
+        (None, SearchMode::Track),
+        (Some("track"), SearchMode::Track),
+        (Some("roi"), SearchMode::Roi),
+        (Some("full-frame"), SearchMode::FullFrame),
+    ] {
+        let line = value.map_or(String::new(), |v| format!("first_stage = \"{v}\"\n"));
+        let cfg = write_config(&dir, &format!("source = \"sim-image\"\n[detector]\n{line}"));
+        let s = load_settings(&cfg).expect("valid config");
+        assert_eq!(s.detector.first_stage, want, "{value:?}");
+        match &s.source {
+            camera_adapter::config::SourceSettings::SimImage(c) => {
+                assert_eq!(c.detector.first_stage, want, "{value:?}")
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn bad_source_configs_name_the_key() {
     let dir = temp_dir("bad");
     std::fs::write(dir.join("clip.avi"), b"x").expect("write");
@@ -235,6 +259,10 @@ fn bad_source_configs_name_the_key() {
         (
             "source = \"sim-image\"\n[detector]\nthreshold = \"adaptive\"\nadaptive_block_px = 4\n",
             "detector.adaptive_block_px",
+        ),
+        (
+            "source = \"sim-image\"\n[detector]\nfirst_stage = \"edge\"\n",
+            "first_stage",
         ),
         (
             "source = \"sim-image\"\n[teach]\nee_rpy_deg = [0.0, 0.0, 0.0]\n",

@@ -227,7 +227,6 @@ impl System {
         self.signal(name, libc::SIGTERM);
     }
 
-    /// Waits up to `timeout` for daemon `name` to exit.
     /// SIGTERM to daemon `name`; asserts it exits 0 within `timeout` (else the logs).
     pub fn stop(&mut self, name: &str, timeout: Duration) {
         self.terminate(name);
@@ -239,6 +238,7 @@ impl System {
         );
     }
 
+    /// Waits up to `timeout` for daemon `name` to exit.
     pub fn wait_exit(&mut self, name: &str, timeout: Duration) -> Option<ExitStatus> {
         let t0 = Instant::now();
         let d = self.daemon(name);

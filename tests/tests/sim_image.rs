@@ -46,7 +46,13 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
     let node = ipc::open_node("vs-test-frames", &sys.ipc()).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
     sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
+    let detect_log = sys.dir.join("camera-latency.json");
+    sys.spawn(
+        "camera",
+        "vs-camera",
+        &camera,
+        &["--latency-out", detect_log.to_str().expect("utf-8 path")],
+    );
     let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
     sys.spawn(
@@ -108,7 +114,37 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
     );
     let log = std::fs::read_to_string(sys.dir.join("camera.log")).unwrap_or_default();
     assert!(log.contains("sim-image"), "camera log:\n{log}");
+    // The detector timing log (`--latency-out`), written when the camera stops.
+    sys.stop("camera", Duration::from_secs(5));
+    check_detection_log(&detect_log);
     s
+}
+
+/// Rows `[frame_seq, stage, start_ns, end_ns]`: increasing frames, stages 1 track / 2 roi /
+/// 3 full-frame, the first (no previous corners) a full-frame search, tracking used later.
+fn check_detection_log(path: &Path) {
+    let log = summary(path);
+    assert_eq!(log["dropped"], 0, "{log}");
+    let rows: Vec<[u64; 4]> = log["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .map(|r| std::array::from_fn(|i| r[i].as_u64().expect("u64")))
+        .collect();
+    assert!(rows.len() >= 6, "{} detections", rows.len());
+    assert_eq!(rows[0][1], 3, "first detection: {:?}", rows[0]);
+    assert!(rows.iter().any(|r| r[1] == 1), "never tracked: {rows:?}");
+    for w in rows.windows(2) {
+        assert!(w[0][0] < w[1][0], "frames out of order: {w:?}");
+    }
+    for r in &rows {
+        assert!((1..=3).contains(&r[1]), "{r:?}");
+        // A real detection takes time, and far less than a second.
+        assert!(
+            r[2] > 0 && r[2] < r[3] && r[3] - r[2] < 1_000_000_000,
+            "{r:?}"
+        );
+    }
 }
 
 #[test]

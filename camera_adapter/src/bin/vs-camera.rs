@@ -13,15 +13,17 @@
 #[path = "vs-camera/commands.rs"]
 mod commands;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, anyhow};
 use camera_adapter::config::{Settings, TriggerMode, open_source};
+use camera_adapter::detector::SearchMode;
 use camera_adapter::source::{FrameSource, SourceError};
 use clap::{Parser, Subcommand};
 use ipc_types::alloc::AllocArgs;
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
+use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{FeatureFrame, FrameStatus, Header, RobotState, services};
@@ -45,6 +47,12 @@ enum Command {
         /// The camera's TOML configuration.
         #[arg(long)]
         config: PathBuf,
+        /// Benchmarks: record the detector timing of every published frame (frame_seq, stage:
+        /// 1 track / 2 roi / 3 full-frame, detection start and end; CLOCK_MONOTONIC ns) into a
+        /// buffer reserved at start, written to this JSON file on exit (`ipc_types::latency`,
+        /// read by `cargo xtask bench`). Image sources only: sim-points has no detector.
+        #[arg(long)]
+        latency_out: Option<PathBuf>,
         #[command(flatten)]
         alloc: AllocArgs,
     },
@@ -69,8 +77,12 @@ enum Command {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    let (config, alloc) = match Cli::parse().command {
-        Command::Run { config, alloc } => (config, alloc),
+    let (config, latency_out, alloc) = match Cli::parse().command {
+        Command::Run {
+            config,
+            latency_out,
+            alloc,
+        } => (config, latency_out, alloc),
         Command::Detect { config, images } => return commands::detect(&config, &images),
         Command::Teach { config, out } => return commands::teach(&config, &out),
     };
@@ -89,7 +101,7 @@ fn main() -> ExitCode {
     };
     // Before the services and the loop: threads and memory created later inherit it.
     ipc_types::realtime::apply("vs-camera", &realtime);
-    match run(&settings, &alloc) {
+    match run(&settings, latency_out.as_deref(), &alloc) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             error!("vs-camera: {e:#}");
@@ -113,6 +125,8 @@ struct FrameOut {
     partial: u64,
     /// A replayed source ran out of frames.
     ended: bool,
+    /// `--latency-out`: the detector timing per published frame.
+    latency: Option<LatencyLog>,
     /// Periodic log: last report and the counters then.
     report_ns: u64,
     reported: [u64; 4],
@@ -144,6 +158,14 @@ impl FrameOut {
                 self.last_ns = now;
                 self.failing = false;
                 self.sender.send(&frame)?;
+                if let (Some(log), Some(t)) = (self.latency.as_mut(), source.last_detection()) {
+                    let stage = match t.mode {
+                        SearchMode::Track => 1,
+                        SearchMode::Roi => 2,
+                        SearchMode::FullFrame => 3,
+                    };
+                    log.record([self.seq, stage, t.start_ns, t.end_ns]);
+                }
                 debug!(
                     frame = self.seq,
                     status = frame.status,
@@ -190,7 +212,7 @@ impl FrameOut {
     }
 }
 
-fn run(s: &Settings, alloc: &AllocArgs) -> Result<()> {
+fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
     let node = ipc::open_node("vs-camera", &s.ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let sender = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
@@ -212,6 +234,12 @@ fn run(s: &Settings, alloc: &AllocArgs) -> Result<()> {
         lost: 0,
         partial: 0,
         ended: false,
+        latency: latency_out.map(|_| {
+            LatencyLog::new(
+                ["frame_seq", "stage", "detect_start_ns", "detect_end_ns"],
+                latency::DEFAULT_CAPACITY,
+            )
+        }),
         report_ns: monotonic_ns(),
         reported: [0; 4],
     };
@@ -299,6 +327,11 @@ fn run(s: &Settings, alloc: &AllocArgs) -> Result<()> {
         missed_ticks = waiter.missed(tick_token),
         "camera stopped"
     );
+    if let (Some(path), Some(log)) = (latency_out, out.latency.as_ref()) {
+        log.write(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        info!(path = %path.display(), frames = log.len(), dropped = log.dropped(), "latency log written");
+    }
     if let Some(r) = alloc_report_data {
         r.publish("vs-camera", alloc.alloc_report.as_deref())
             .context("writing the allocation report")?;

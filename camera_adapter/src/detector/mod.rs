@@ -74,6 +74,10 @@ pub struct DetectorConfig {
     pub roi_pad_frac: f64,
     /// Largest per-frame corner motion the edge-band tracker searches for (px).
     pub track_search_px: f64,
+    /// The first stage tried when the previous corners are known; the later stages are its
+    /// fallbacks (`Track` → `Roi` → `FullFrame`). `Roi` skips the edge band and `FullFrame`
+    /// searches every frame from scratch: slower, but nothing depends on the last frame.
+    pub first_stage: SearchMode,
     /// Minimum dark/bright contrast of an edge profile (grey levels).
     pub min_contrast: f64,
     /// cornerSubPix half window; `None` derives it from the blur.
@@ -92,6 +96,7 @@ impl Default for DetectorConfig {
             roi_pad_px: 40.0,
             roi_pad_frac: 0.15,
             track_search_px: 12.0,
+            first_stage: SearchMode::Track,
             min_contrast: 30.0,
             subpix_half_window: None,
         }
@@ -155,8 +160,8 @@ pub enum Status {
     Lost,
 }
 
-/// Which stage produced the result.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which stage produced the result, in the order they are tried (`Ord` follows it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum SearchMode {
     /// Edge band around the previous corners.
     Track,
@@ -417,7 +422,10 @@ impl Detector {
         };
         let mut best: Option<Found> = None;
         let mut done = false;
-        if let Some(prev) = previous {
+        // The tracking stages need the previous corners and may be configured away.
+        let first_stage = config.first_stage;
+        let previous_for = |stage: SearchMode| previous.filter(|_| first_stage <= stage);
+        if let Some(prev) = previous_for(SearchMode::Track) {
             let seeds = order_cw(prev);
             if let Some((c, v)) = refine_quad(
                 &view,
@@ -430,21 +438,24 @@ impl Detector {
             ) {
                 done = keep(&mut best, (c, v, SearchMode::Track));
             }
-            if !done && let Some(roi) = roi_rect(config, &prev, w, h) {
-                let cands = search_coarse(config, cv, image, roi, Some(&prev))?;
-                done = try_candidates(
-                    &view,
-                    lens,
-                    config,
-                    &params,
-                    cv,
-                    image,
-                    &cands,
-                    SearchMode::Roi,
-                    scratch,
-                    &mut best,
-                )?;
-            }
+        }
+        if !done
+            && let Some(prev) = previous_for(SearchMode::Roi)
+            && let Some(roi) = roi_rect(config, &prev, w, h)
+        {
+            let cands = search_coarse(config, cv, image, roi, Some(&prev))?;
+            done = try_candidates(
+                &view,
+                lens,
+                config,
+                &params,
+                cv,
+                image,
+                &cands,
+                SearchMode::Roi,
+                scratch,
+                &mut best,
+            )?;
         }
         if !done {
             let cands = search_coarse(config, cv, image, Rect::new(0, 0, w, h), None)?;
@@ -462,7 +473,7 @@ impl Detector {
             )?;
         }
         let Some((corners, valid, mode)) = best else {
-            let mode = if previous.is_some() {
+            let mode = if previous_for(SearchMode::Roi).is_some() {
                 SearchMode::Roi
             } else {
                 SearchMode::FullFrame

@@ -10,7 +10,7 @@ use opencv::imgcodecs;
 use tracing::debug_span;
 
 use super::{ImagePipeline, frame_from_detection};
-use crate::source::{FrameSource, SourceError};
+use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// File extensions a directory listing picks up (case-insensitive).
 pub const IMAGE_EXTENSIONS: [&str; 9] = [
@@ -116,5 +116,9 @@ impl FrameSource for Files {
             now_ns,
             latest.map_or(0, |s| s.header.seq),
         ))
+    }
+
+    fn last_detection(&self) -> Option<DetectionTiming> {
+        self.pipeline.last_detection()
     }
 }

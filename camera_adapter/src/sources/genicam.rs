@@ -13,7 +13,7 @@ use opencv::core::{CV_8UC1, Mat, MatTraitConst, MatTraitManual};
 use tracing::{debug_span, info, warn};
 
 use super::{ImagePipeline, frame_from_detection};
-use crate::source::{FrameSource, SourceError};
+use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// Buffers in the acquisition pool.
 const BUFFERS: usize = 4;
@@ -198,5 +198,9 @@ impl FrameSource for GenICam {
         copied?;
         let det = self.pipeline.track(&self.image)?;
         Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+    }
+
+    fn last_detection(&self) -> Option<DetectionTiming> {
+        self.pipeline.last_detection()
     }
 }

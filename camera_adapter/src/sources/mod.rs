@@ -24,13 +24,15 @@ use opencv::imgproc;
 use tracing::debug_span;
 
 use crate::detector::{Detection, Detector, DetectorConfig, Status};
-use crate::source::SourceError;
+use crate::source::{DetectionTiming, SourceError};
+use ipc_types::ipc::monotonic_ns;
 
 /// The corner detector with its order reference and a grey-conversion buffer.
 pub struct ImagePipeline {
     detector: Detector,
     intrinsics: Intrinsics,
     gray: Mat,
+    last: Option<DetectionTiming>,
 }
 
 impl std::fmt::Debug for ImagePipeline {
@@ -68,6 +70,7 @@ impl ImagePipeline {
             detector,
             intrinsics,
             gray: Mat::default(),
+            last: None,
         })
     }
 
@@ -98,8 +101,32 @@ impl ImagePipeline {
         }
     }
 
+    /// The timing of the last successful detection.
+    pub fn last_detection(&self) -> Option<DetectionTiming> {
+        self.last
+    }
+
+    /// Times a detection and keeps its timing for [`ImagePipeline::last_detection`].
+    fn timed(
+        &mut self,
+        detect: impl FnOnce(&mut Self) -> Result<Detection, SourceError>,
+    ) -> Result<Detection, SourceError> {
+        let start_ns = monotonic_ns();
+        let det = detect(self);
+        self.last = det.as_ref().ok().map(|d| DetectionTiming {
+            mode: d.mode,
+            start_ns,
+            end_ns: monotonic_ns(),
+        });
+        det
+    }
+
     /// `image` as grey, converted into the reused buffer if needed.
     fn detect_on(&mut self, image: &Mat, tracked: bool) -> Result<Detection, SourceError> {
+        self.timed(|p| p.detect_grey(image, tracked))
+    }
+
+    fn detect_grey(&mut self, image: &Mat, tracked: bool) -> Result<Detection, SourceError> {
         let gray = match self.gray_code(image)? {
             None => image,
             Some(code) => {
@@ -128,9 +155,11 @@ impl ImagePipeline {
         gray: &(impl MatTraitConst + ToInputArray),
     ) -> Result<Detection, SourceError> {
         let _span = debug_span!("detect").entered();
-        self.detector
-            .track(gray)
-            .map_err(|e| SourceError::Detector(e.to_string()))
+        self.timed(|p| {
+            p.detector
+                .track(gray)
+                .map_err(|e| SourceError::Detector(e.to_string()))
+        })
     }
 
     /// A single full-frame detection in the detector's default order (no tracking state).
@@ -169,6 +198,6 @@ pub fn frame_from_detection(
         _ => FrameStatus::Partial,
     }
     .as_u8();
-    f.detect_ns = ipc_types::ipc::monotonic_ns();
+    f.detect_ns = monotonic_ns();
     f
 }

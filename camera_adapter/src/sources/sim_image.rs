@@ -18,7 +18,7 @@ use super::{ImagePipeline, frame_from_detection};
 use crate::detector::DetectorConfig;
 use crate::render::{RenderError, RenderOptions, Renderer, Target};
 use crate::sim_points::SimPoints;
-use crate::source::{FrameSource, SourceError};
+use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// Settings of the image simulation.
 #[derive(Debug, Clone, PartialEq)]
@@ -140,6 +140,10 @@ impl FrameSource for SimImage {
         };
         let det = self.pipeline.track(&image)?;
         Ok(frame_from_detection(&det, now_ns, state.header.seq))
+    }
+
+    fn last_detection(&self) -> Option<DetectionTiming> {
+        self.pipeline.last_detection()
     }
 }
 

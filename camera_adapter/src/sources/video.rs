@@ -13,7 +13,7 @@ use opencv::videoio::{self, VideoCapture};
 use tracing::{debug_span, info, warn};
 
 use super::{ImagePipeline, frame_from_detection};
-use crate::source::{FrameSource, SourceError};
+use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// A V4L2 device: an index (`/dev/video<index>`) or a device path.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -244,5 +244,9 @@ impl FrameSource for Video {
         }
         let det = self.pipeline.track(&self.frame)?;
         Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+    }
+
+    fn last_detection(&self) -> Option<DetectionTiming> {
+        self.pipeline.last_detection()
     }
 }

@@ -13,7 +13,11 @@
 //! - step: the controller's frame received → command computed (`compute_us`);
 //! - late (e2e > min(0.2 period, 5 ms), too-late included), too late (e2e > period), lost
 //!   (gaps in the frame sequence at the controller plus gaps in the command sequence at the
-//!   robot), unanswered (frames the controller received that no command answered).
+//!   robot), unanswered (frames the controller received that no command answered);
+//! - corner detection: three more closed-loop runs at 14 Hz with vs-camera on rendered images
+//!   (`camera-sim-image.toml`), one per `detector.first_stage` (track, roi, full-frame), the
+//!   camera recording each detection's start and end and the stage that produced it
+//!   (`vs-camera run --latency-out`).
 //!
 //! Writes `target/bench/latency.json` and prints a table.
 
@@ -182,39 +186,20 @@ fn machine() -> Value {
     json!({"cpu": cpu, "cores": cores, "kernel": kernel, "load": load})
 }
 
-fn one_rate(
-    args: &BenchArgs,
-    bins: &Path,
-    index: usize,
-    rate_hz: f64,
-    transport: Transport,
-) -> Result<Value> {
-    let period_ms = 1000.0 / rate_hz;
-    let period_ns = (period_ms * 1e6) as u64;
-    let duration_s = args
-        .duration_s
-        .unwrap_or(if args.quick { 5.0 } else { 30.0 });
-    let name = match transport {
-        Transport::Iceoryx2 => format!("{rate_hz:.0}hz"),
-        Transport::Uds => format!("{rate_hz:.0}hz-uds"),
-    };
-    let dir = crate::target_dir().join("bench").join(name);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir)?;
-    let run = Run {
-        args,
-        prefix: format!("vsbench{}_{index}_", std::process::id()),
-        root: format!("{}/", dir.join("ipc").display()),
-        dir: dir.clone(),
-        transport,
-    };
+/// The logs of one run of the three daemons.
+struct Logs {
+    /// Controller: frame_seq, seq, publish_ns, recv_ns per received FeatureFrame.
+    frames: Vec<[u64; 4]>,
+    /// Robot: frame_seq, seq, stamp_ns, recv_ns per received PoseCommand.
+    commands: Vec<[u64; 4]>,
+    /// Camera (image sources): frame_seq, stage, detect start and end (ns) per frame.
+    detections: Vec<[u64; 4]>,
+    /// The controller's `--summary`.
+    summary: Value,
+}
 
-    let mut camera = load_table("camera.toml")?;
-    let trigger = section(&mut camera, "trigger");
-    trigger.insert("mode".into(), "rate".into());
-    trigger.insert("frame_rate_hz".into(), rate_hz.into());
-    let k_cfg = run.write("camera.toml", camera)?;
-
+/// The robot and controller configurations of every run; the camera's is the caller's.
+fn write_robot_and_controller(run: &Run, period_ms: f64) -> Result<(PathBuf, PathBuf)> {
     let mut robot = load_table("robot.toml")?;
     section(&mut robot, "sim").insert(
         "motion_time_ms".into(),
@@ -234,9 +219,40 @@ fn one_rate(
     section(&mut controller, "timing")
         .insert("cycle_time_ms".into(), (10.0 * period_ms).max(150.0).into());
     let c_cfg = run.write("controller.toml", controller)?;
+    Ok((r_cfg, c_cfg))
+}
 
+/// A fresh run directory under `target/bench/<name>` with its own iceoryx2 prefix and root.
+fn new_run<'a>(
+    args: &'a BenchArgs,
+    index: usize,
+    name: &str,
+    transport: Transport,
+) -> Result<Run<'a>> {
+    let dir = crate::target_dir().join("bench").join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    Ok(Run {
+        args,
+        prefix: format!("vsbench{}_{index}_", std::process::id()),
+        root: format!("{}/", dir.join("ipc").display()),
+        dir,
+        transport,
+    })
+}
+
+/// Runs the three daemons with the configurations in `run.dir` for `duration_s` and reads
+/// their logs.
+fn run_daemons(run: &Run, bins: &Path, label: &str, duration_s: f64) -> Result<Logs> {
+    let dir = &run.dir;
+    let (k_cfg, r_cfg, c_cfg) = (
+        dir.join("camera.toml"),
+        dir.join("robot.toml"),
+        dir.join("controller.toml"),
+    );
     let c_log = dir.join("controller-latency.json");
     let r_log = dir.join("robot-latency.json");
+    let k_log = dir.join("camera-latency.json");
     let summary = dir.join("summary.json");
     let path = |p: &Path| p.to_string_lossy().into_owned();
 
@@ -255,7 +271,13 @@ fn one_rate(
     let mut camera = Daemon::spawn(
         "vs-camera",
         &bins.join("vs-camera"),
-        &["run", "--config", &path(&k_cfg)],
+        &[
+            "run",
+            "--config",
+            &path(&k_cfg),
+            "--latency-out",
+            &path(&k_log),
+        ],
         &dir.join("camera.log"),
     )?;
     let mut controller = Daemon::spawn(
@@ -272,10 +294,7 @@ fn one_rate(
         ],
         &dir.join("controller.log"),
     )?;
-    eprintln!(
-        "==> {rate_hz} Hz: {duration_s} s (logs in {})",
-        dir.display()
-    );
+    eprintln!("==> {label}: {duration_s} s (logs in {})", dir.display());
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs_f64(duration_s) {
         for d in [&mut robot, &mut camera, &mut controller] {
@@ -295,22 +314,63 @@ fn one_rate(
     let _ = std::fs::remove_dir_all(dir.join("ipc"));
     if c_code != Some(0) || r_code != Some(0) || k_code != Some(0) {
         bail!(
-            "{rate_hz} Hz: exit codes controller {c_code:?}, camera {k_code:?}, robot {r_code:?} \
+            "{label}: exit codes controller {c_code:?}, camera {k_code:?}, robot {r_code:?} \
              (logs in {})",
             dir.display()
         );
     }
+    Ok(Logs {
+        frames: log_rows(&read_json(&c_log)?),
+        commands: log_rows(&read_json(&r_log)?),
+        detections: log_rows(&read_json(&k_log)?),
+        summary: read_json(&summary)?,
+    })
+}
 
-    let frames = log_rows(&read_json(&c_log)?);
-    let commands = log_rows(&read_json(&r_log)?);
-    let summary = read_json(&summary)?;
-    let (Some(first), Some(last)) = (
-        frames.iter().map(|r| r[2]).min(),
-        frames.iter().map(|r| r[2]).max(),
-    ) else {
+fn duration_s(args: &BenchArgs) -> f64 {
+    args.duration_s
+        .unwrap_or(if args.quick { 5.0 } else { 30.0 })
+}
+
+/// The measurement window: from `WARMUP_NS` after the first to `COOLDOWN_NS` before the
+/// last stamp.
+fn window(stamps: impl Iterator<Item = u64> + Clone) -> Option<(u64, u64)> {
+    let first = stamps.clone().min()?;
+    let last = stamps.max()?;
+    Some((first + WARMUP_NS, last.saturating_sub(COOLDOWN_NS)))
+}
+
+fn one_rate(
+    args: &BenchArgs,
+    bins: &Path,
+    index: usize,
+    rate_hz: f64,
+    transport: Transport,
+) -> Result<Value> {
+    let period_ms = 1000.0 / rate_hz;
+    let period_ns = (period_ms * 1e6) as u64;
+    let duration_s = duration_s(args);
+    let name = match transport {
+        Transport::Iceoryx2 => format!("{rate_hz:.0}hz"),
+        Transport::Uds => format!("{rate_hz:.0}hz-uds"),
+    };
+    let run = new_run(args, index, &name, transport)?;
+    let mut camera = load_table("camera.toml")?;
+    let trigger = section(&mut camera, "trigger");
+    trigger.insert("mode".into(), "rate".into());
+    trigger.insert("frame_rate_hz".into(), rate_hz.into());
+    run.write("camera.toml", camera)?;
+    write_robot_and_controller(&run, period_ms)?;
+    let Logs {
+        frames,
+        commands,
+        summary,
+        ..
+    } = run_daemons(&run, bins, &format!("{rate_hz} Hz"), duration_s)?;
+
+    let Some((from, to)) = window(frames.iter().map(|r| r[2])) else {
         bail!("{rate_hz} Hz: the controller received no frame");
     };
-    let (from, to) = (first + WARMUP_NS, last.saturating_sub(COOLDOWN_NS));
     let in_window = |publish_ns: u64| publish_ns >= from && publish_ns <= to;
 
     let mut hop = histogram()?;
@@ -376,6 +436,120 @@ fn one_rate(
         "frames_received": frames.len(),
         "commands_received": commands.len(),
     }))
+}
+
+/// The detector's stages: code in the camera's latency log (`vs-camera run --latency-out`),
+/// `detector.first_stage` value, JSON key.
+const STAGES: [(u64, &str, &str); 3] = [
+    (1, "track", "track"),
+    (2, "roi", "roi"),
+    (3, "full-frame", "full_frame"),
+];
+
+/// The paper's camera rate; the sim-image renderer (~40 ms a frame) allows no more.
+const DETECT_RATE_HZ: f64 = 14.0;
+
+/// Corner detection in the camera daemon, on rendered images (`camera-sim-image.toml`) in
+/// the closed loop: one run per `detector.first_stage`, so each stage is timed on its own
+/// (later stages are fallbacks and are reported separately).
+fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Value> {
+    let period_ms = 1000.0 / DETECT_RATE_HZ;
+    let duration_s = duration_s(args);
+    let mut runs = Vec::new();
+    let mut headline = serde_json::Map::new();
+    let mut image_px = Value::Null;
+    for (i, (code, stage, key)) in STAGES.into_iter().enumerate() {
+        let run = new_run(
+            args,
+            first_index + i,
+            &format!("detect-{stage}"),
+            Transport::Iceoryx2,
+        )?;
+        let mut camera = load_table("camera-sim-image.toml")?;
+        let intr = section(&mut camera, "intrinsics");
+        image_px = json!([intr.get("width"), intr.get("height")]);
+        let trigger = section(&mut camera, "trigger");
+        trigger.insert("mode".into(), "rate".into());
+        trigger.insert("frame_rate_hz".into(), DETECT_RATE_HZ.into());
+        section(&mut camera, "detector").insert("first_stage".into(), stage.into());
+        run.write("camera.toml", camera)?;
+        write_robot_and_controller(&run, period_ms)?;
+        let logs = run_daemons(
+            &run,
+            bins,
+            &format!("detection, first stage {stage}"),
+            duration_s,
+        )?;
+        let Some((from, to)) = window(logs.detections.iter().map(|r| r[2])) else {
+            bail!("detection ({stage}): the camera logged no detection");
+        };
+        let mut by_stage = Vec::new();
+        for _ in STAGES {
+            by_stage.push(histogram()?);
+        }
+        let mut frames = 0u64;
+        for &[_seq, c, start, end] in &logs.detections {
+            if start < from || start > to {
+                continue;
+            }
+            frames += 1;
+            if let Some(j) = STAGES.iter().position(|s| s.0 == c) {
+                by_stage[j].saturating_record(end.saturating_sub(start).max(1));
+            }
+        }
+        let stages: serde_json::Map<String, Value> = STAGES
+            .iter()
+            .zip(&by_stage)
+            .map(|(s, h)| (s.2.to_string(), summary_us(h)))
+            .collect();
+        let own = &by_stage[STAGES.iter().position(|s| s.0 == code).unwrap_or(0)];
+        headline.insert(format!("{key}_us"), summary_us(own));
+        runs.push(json!({
+            "first_stage": stage,
+            "frames": frames,
+            "frames_received": logs.frames.len(),
+            "commands_received": logs.commands.len(),
+            "by_stage_us": stages,
+        }));
+    }
+    let mut out = json!({
+        "source": "sim-image",
+        "rate_hz": DETECT_RATE_HZ,
+        "image_px": image_px,
+        "duration_s": duration_s,
+        "runs": runs,
+    });
+    for (k, v) in headline {
+        out[k] = v;
+    }
+    Ok(out)
+}
+
+fn print_detection(d: &Value) {
+    println!(
+        "\ncorner detection in vs-camera ({} at {} Hz, image {}):",
+        d["source"].as_str().unwrap_or("?"),
+        d["rate_hz"],
+        d["image_px"]
+    );
+    println!(
+        "{:>11}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+        "stage", "min µs", "p50", "p90", "p99", "p99.9", "max", "count"
+    );
+    for (_, _, key) in STAGES {
+        let h = &d[format!("{key}_us")];
+        let f = |k: &str| h[k].as_f64().map_or("-".into(), |v| format!("{v:.1}"));
+        println!(
+            "{key:>11}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+            f("min"),
+            f("p50"),
+            f("p90"),
+            f("p99"),
+            f("p999"),
+            f("max"),
+            h["count"].as_u64().unwrap_or(0)
+        );
+    }
 }
 
 fn ratio(ice: &Value, uds: &Value) -> Value {
@@ -470,15 +644,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             runs.push(u);
         }
     }
+    let detect = detection(args, &bins, 2 * RATES_HZ.len())?;
     let mut machine = machine();
     machine["load_before"] = before["load"].clone();
-    let out = json!({"machine": machine, "quick": args.quick, "runs": runs});
+    let out = json!({"machine": machine, "quick": args.quick, "runs": runs, "detect": detect});
     let dir = crate::target_dir().join("bench");
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("latency.json");
     std::fs::write(&path, serde_json::to_string_pretty(&out)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     print_table(&runs);
+    print_detection(&out["detect"]);
     for r in runs.iter().filter(|r| r.get("iceoryx2_over_uds").is_some()) {
         println!(
             "iceoryx2 / UDS at {} Hz: {}",
