@@ -6,6 +6,7 @@
 //! mlockall = false          # lock current and future memory (no page faults in the loop)
 //! cpu_affinity = []         # CPU cores the process may run on; empty = all
 //! busy_poll = false         # spin on the event set instead of sleeping in epoll_wait
+//! spin_window_us = 0        # spin only ± this long around the main input's expected arrival
 //! ```
 //!
 //! `busy_poll` trades a whole core for the wake-up latency (the scheduler no longer has to wake
@@ -13,11 +14,16 @@
 //! every other task on its core and is itself stopped by the kernel's RT throttling (50 ms of
 //! every second by default), which shows as 30-40 ms latency spikes (docs/BENCHMARKS.md).
 //!
+//! `spin_window_us` spins only around the expected arrival of the daemon's main periodic input
+//! (the controller's frames, the robot's commands; [`crate::wait::Waiter::anticipate`]) and
+//! sleeps otherwise: at 100 Hz a 100 µs window costs at most 2 % of a core. It is exclusive
+//! with `busy_poll` (which spins all the time).
+//!
 //! Each knob is applied independently; one refused for lack of privilege (CAP_SYS_NICE /
 //! RLIMIT_RTPRIO, CAP_IPC_LOCK / RLIMIT_MEMLOCK) or an unavailable core logs a warning and the
 //! daemon goes on without it (never a crash). Invalid values are configuration errors (exit 2).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::Deserialize;
 
@@ -27,6 +33,8 @@ use crate::config::ConfigError;
 pub const MAX_FIFO_PRIORITY: u8 = 99;
 /// Largest core index accepted in `cpu_affinity` (the size of a `cpu_set_t`).
 pub const MAX_CPU: usize = 1023;
+/// Largest `spin_window_us`.
+pub const MAX_SPIN_WINDOW_US: u32 = 100_000;
 
 #[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -35,13 +43,20 @@ pub struct RealtimeSection {
     pub mlockall: bool,
     pub cpu_affinity: Vec<usize>,
     pub busy_poll: bool,
+    pub spin_window_us: u32,
 }
 
 static BUSY_POLL: AtomicBool = AtomicBool::new(false);
+static SPIN_WINDOW_NS: AtomicU64 = AtomicU64::new(0);
 
 /// Whether [`apply`] asked this process's [`crate::wait::Waiter`]s to busy-poll.
 pub fn busy_poll() -> bool {
     BUSY_POLL.load(Ordering::Relaxed)
+}
+
+/// The spin window [`apply`] set for this process's [`crate::wait::Waiter`]s (ns, 0: off).
+pub fn spin_window_ns() -> u64 {
+    SPIN_WINDOW_NS.load(Ordering::Relaxed)
 }
 
 /// What [`apply`] achieved, one entry per requested knob.
@@ -77,6 +92,20 @@ impl RealtimeSection {
                 "0 (off) or 1 ..= 99",
             ));
         }
+        if self.spin_window_us > MAX_SPIN_WINDOW_US {
+            return Err(bad(
+                "spin_window_us",
+                self.spin_window_us.to_string(),
+                "0 (off) ..= 100000",
+            ));
+        }
+        if self.spin_window_us > 0 && self.busy_poll {
+            return Err(bad(
+                "spin_window_us",
+                self.spin_window_us.to_string(),
+                "0 with busy_poll = true (busy polling already spins all the time)",
+            ));
+        }
         let mut seen = [false; MAX_CPU + 1];
         for &c in &self.cpu_affinity {
             match seen.get_mut(c) {
@@ -99,6 +128,7 @@ impl RealtimeSection {
             && !self.mlockall
             && self.cpu_affinity.is_empty()
             && !self.busy_poll
+            && self.spin_window_us == 0
     }
 }
 
@@ -119,6 +149,14 @@ fn errno_text() -> String {
 pub fn apply(daemon: &str, r: &RealtimeSection) -> Applied {
     let mut out = Applied::default();
     BUSY_POLL.store(r.busy_poll, Ordering::Relaxed);
+    SPIN_WINDOW_NS.store(u64::from(r.spin_window_us) * 1000, Ordering::Relaxed);
+    if r.spin_window_us > 0 {
+        tracing::info!(
+            daemon,
+            window_us = r.spin_window_us,
+            "spinning around the expected arrival of the main input"
+        );
+    }
     if r.busy_poll {
         tracing::info!(
             daemon,
@@ -226,6 +264,10 @@ mod tests {
         )
         .unwrap();
         assert!(r.busy_poll);
+        let w = parse("[realtime]\nspin_window_us = 150\n").unwrap();
+        assert_eq!(w.spin_window_us, 150);
+        assert!(!w.is_off());
+        assert!(w.validate("x.toml").is_ok());
         assert_eq!(r.sched_fifo_priority, 80);
         assert!(r.mlockall);
         assert_eq!(r.cpu_affinity, vec![1]);
@@ -247,6 +289,12 @@ mod tests {
         assert!(far.validate("x.toml").is_err());
         let twice = parse("[realtime]\ncpu_affinity = [0, 0]\n").unwrap();
         assert!(twice.validate("x.toml").is_err());
+        let wide = parse("[realtime]\nspin_window_us = 100001\n").unwrap();
+        let e = wide.validate("x.toml").unwrap_err().to_string();
+        assert!(e.contains("realtime.spin_window_us"), "{e}");
+        let both = parse("[realtime]\nspin_window_us = 100\nbusy_poll = true\n").unwrap();
+        let e = both.validate("x.toml").unwrap_err().to_string();
+        assert!(e.contains("busy_poll"), "{e}");
     }
 
     #[test]
@@ -258,6 +306,7 @@ mod tests {
             mlockall: false,
             cpu_affinity: vec![0],
             busy_poll: false,
+            spin_window_us: 0,
         };
         let a = apply("test", &r);
         assert!(a.cpu_affinity.is_some());

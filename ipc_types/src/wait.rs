@@ -8,8 +8,14 @@
 //! counted instead of replayed), and nothing allocates after construction.
 //!
 //! Waiting is event-driven (epoll) by default; `[realtime] busy_poll = true` makes it spin on
-//! a zero-timeout epoll_wait instead (see [`crate::realtime`]). A source stays ready until it
-//! is consumed: a listener by
+//! a zero-timeout epoll_wait instead (see [`crate::realtime`]). Between the two,
+//! `[realtime] spin_window_us` spins only around the expected arrival of one periodic stream
+//! ([`Waiter::anticipate`]): the loop sleeps until `window` before it, spins until the message
+//! comes or `window` after it, and sleeps again if it did not come. The expected arrival is
+//! the last one plus the median of the last three intervals, so a stream that stops or turns
+//! irregular costs at most one window per wait, and nothing once it has stopped.
+//!
+//! A source stays ready until it is consumed: a listener by
 //! [`crate::ipc::Receiver::drain`], a timer by this module (before the callback).
 
 use std::io::Read;
@@ -49,6 +55,47 @@ struct Timer {
     missed: u64,
 }
 
+/// Arrival times of the anticipated stream: when its next message is due.
+#[derive(Debug, Clone, Copy, Default)]
+struct Cadence {
+    token: Option<Token>,
+    last_ns: u64,
+    /// The last three intervals (ns), a ring; `count` of them are filled.
+    intervals: [u64; 3],
+    count: usize,
+    next: usize,
+}
+
+impl Cadence {
+    fn observe(&mut self, now_ns: u64) {
+        if self.last_ns != 0 && now_ns > self.last_ns {
+            self.intervals[self.next] = now_ns - self.last_ns;
+            self.next = (self.next + 1) % self.intervals.len();
+            self.count = (self.count + 1).min(self.intervals.len());
+        }
+        self.last_ns = now_ns;
+    }
+
+    /// The last arrival plus the median interval, once three intervals are known.
+    fn expected_ns(&self) -> Option<u64> {
+        if self.count < self.intervals.len() {
+            return None;
+        }
+        let [a, b, c] = self.intervals;
+        let median = a.max(b).min(a.min(b).max(c));
+        Some(self.last_ns.saturating_add(median))
+    }
+}
+
+/// How the spin windows of [`Waiter::anticipate`] went.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SpinStats {
+    /// Windows in which the anticipated message arrived while spinning.
+    pub caught: u64,
+    /// Windows that ended without it (the loop then slept).
+    pub missed: u64,
+}
+
 /// One epoll set; see the module docs.
 pub struct Waiter {
     epoll: OwnedFd,
@@ -59,10 +106,24 @@ pub struct Waiter {
     sources: usize,
     events: [MaybeUninit<epoll::Event>; MAX_SOURCES + 1],
     busy_poll: bool,
+    /// The timeouts' clock: a one-shot timerfd in the set, so a timeout or a spin window
+    /// opens to the ns (epoll_pwait's own timeout has whole milliseconds; epoll_pwait2 needs
+    /// Linux 5.11).
+    deadline: OwnedFd,
+    /// What `deadline` is armed for (absolute ns), if anything.
+    deadline_armed: Option<u64>,
+    /// Half width of the spin window around the anticipated arrival (0: off).
+    spin_window_ns: u64,
+    cadence: Cadence,
+    spin_stats: SpinStats,
 }
 
-/// epoll user data of the signal pipe (sources use 0..MAX_SOURCES).
+/// A wait that a signal interrupted (EINTR): [`Wake::Continue`].
+struct Interrupted;
+
+/// epoll user data of the signal pipe and the deadline timer (sources use 0..MAX_SOURCES).
 const SIGNAL_DATA: u64 = u64::MAX;
+const DEADLINE_DATA: u64 = u64::MAX - 1;
 
 fn wait_error(what: &str, e: impl std::fmt::Display) -> IpcError {
     IpcError::Wait {
@@ -107,6 +168,18 @@ impl Waiter {
             epoll::EventFlags::IN,
         )
         .map_err(|e| wait_error("adding the signal pipe", e))?;
+        let deadline = timerfd_create(
+            TimerfdClockId::Monotonic,
+            TimerfdFlags::NONBLOCK | TimerfdFlags::CLOEXEC,
+        )
+        .map_err(|e| wait_error("creating the deadline timerfd", e))?;
+        epoll::add(
+            &epoll,
+            &deadline,
+            epoll::EventData::new_u64(DEADLINE_DATA),
+            epoll::EventFlags::IN,
+        )
+        .map_err(|e| wait_error("adding the deadline timerfd", e))?;
         Ok(Self {
             epoll,
             signals: rx,
@@ -114,6 +187,11 @@ impl Waiter {
             sources: 0,
             events: [const { MaybeUninit::uninit() }; MAX_SOURCES + 1],
             busy_poll: crate::realtime::busy_poll(),
+            deadline,
+            deadline_armed: None,
+            spin_window_ns: crate::realtime::spin_window_ns(),
+            cadence: Cadence::default(),
+            spin_stats: SpinStats::default(),
         })
     }
 
@@ -170,6 +248,153 @@ impl Waiter {
         self.busy_poll = on;
     }
 
+    /// Spin `window_ns` before and after the anticipated stream's expected arrival (0: never);
+    /// the process's `[realtime] spin_window_us` by default.
+    pub fn set_spin_window(&mut self, window_ns: u64) {
+        self.spin_window_ns = window_ns;
+    }
+
+    /// Learns the cadence of receiver `token` (a periodic stream: the camera's frames at the
+    /// controller, the commands at the robot) for the spin window. One stream per Waiter.
+    pub fn anticipate(&mut self, token: Token) {
+        self.cadence = Cadence {
+            token: Some(token),
+            ..Cadence::default()
+        };
+    }
+
+    pub fn spin_stats(&self) -> SpinStats {
+        self.spin_stats
+    }
+
+    /// Logs the spin windows' outcome (at exit; nothing when the window is off).
+    pub fn log_spin_stats(&self, daemon: &str) {
+        if self.spin_window_ns > 0 {
+            tracing::info!(
+                daemon,
+                window_us = self.spin_window_ns / 1000,
+                caught = self.spin_stats.caught,
+                missed = self.spin_stats.missed,
+                "spin windows: messages caught while spinning, windows that ended without one"
+            );
+        }
+    }
+
+    /// Arms the deadline timer for `at_ns` (absolute; `None` disarms it).
+    fn arm_deadline(&mut self, at_ns: Option<u64>) -> Result<(), IpcError> {
+        if at_ns == self.deadline_armed {
+            return Ok(());
+        }
+        let zero = timespec(0);
+        let spec = Itimerspec {
+            it_interval: zero,
+            // it_value 0 disarms; a time already past fires at once.
+            it_value: at_ns.map_or(zero, |t| timespec(t.max(1))),
+        };
+        timerfd_settime(&self.deadline, TimerfdTimerFlags::ABSTIME, &spec)
+            .map_err(|e| wait_error("arming the deadline timerfd", e))?;
+        self.deadline_armed = at_ns;
+        Ok(())
+    }
+
+    /// Takes the deadline timer's event out of the first `n` events (consuming its
+    /// expiration) and returns how many source events remain.
+    fn without_deadline(&mut self, n: usize) -> usize {
+        for i in 0..n {
+            // SAFETY: epoll_wait initialized the first `n` entries.
+            let data = unsafe { self.events[i].assume_init_ref() }.data.u64();
+            if data == DEADLINE_DATA {
+                let mut buf = [0u8; 8];
+                // Non-blocking; EAGAIN if already consumed. Either way it is no source.
+                let _ = rustix::io::read(&self.deadline, &mut buf);
+                self.deadline_armed = None;
+                self.events.swap(i, n - 1);
+                return n - 1;
+            }
+        }
+        n
+    }
+
+    /// epoll_wait until a source is ready or `until_ns` (absolute; `None`: no deadline);
+    /// returns the number of ready sources (0: the deadline passed).
+    fn sleep(&mut self, until_ns: Option<u64>) -> Result<Result<usize, Interrupted>, IpcError> {
+        self.arm_deadline(until_ns)?;
+        loop {
+            match epoll::wait(&self.epoll, &mut self.events, None) {
+                Ok((ready, _)) => {
+                    let n = ready.len();
+                    let sources = self.without_deadline(n);
+                    // Only the deadline: done if it was this wait's, else an old one.
+                    if sources > 0 || until_ns.is_none_or(|u| monotonic_ns() >= u) {
+                        return Ok(Ok(sources));
+                    }
+                    self.arm_deadline(until_ns)?;
+                }
+                Err(Errno::INTR) => return Ok(Err(Interrupted)),
+                Err(e) => return Err(wait_error("waiting", e)),
+            }
+        }
+    }
+
+    /// Zero-timeout epoll_wait until a source is ready or `until_ns` (`None`: forever).
+    fn spin(&mut self, until_ns: Option<u64>) -> Result<Result<usize, Interrupted>, IpcError> {
+        let zero = Timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        loop {
+            let n = match epoll::wait(&self.epoll, &mut self.events, Some(&zero)) {
+                Ok((ready, _)) => ready.len(),
+                Err(Errno::INTR) => return Ok(Err(Interrupted)),
+                Err(e) => return Err(wait_error("waiting", e)),
+            };
+            let sources = self.without_deadline(n);
+            if sources > 0 {
+                return Ok(Ok(sources));
+            }
+            if until_ns.is_some_and(|e| monotonic_ns() >= e) {
+                return Ok(Ok(0));
+            }
+            // A pure spin: sched_yield here gave millisecond tails under CFS
+            // (docs/BENCHMARKS.md, "Busy polling").
+            std::hint::spin_loop();
+        }
+    }
+
+    /// Sleeps until the spin window opens, spins through it, sleeps after it; `end_ns` is the
+    /// caller's deadline. Returns the ready count and whether it came while spinning.
+    fn wait_windowed(
+        &mut self,
+        now: u64,
+        expected: u64,
+        end_ns: Option<u64>,
+    ) -> Result<Result<(usize, bool), Interrupted>, IpcError> {
+        let (from, until) = (
+            expected.saturating_sub(self.spin_window_ns),
+            expected.saturating_add(self.spin_window_ns),
+        );
+        let passed = |t: u64| end_ns.is_some_and(|e| t >= e);
+        if from > now {
+            let first = end_ns.map_or(from, |e| e.min(from));
+            match self.sleep(Some(first))? {
+                Ok(0) => {}
+                other => return Ok(other.map(|n| (n, false))),
+            }
+            if passed(monotonic_ns()) {
+                return Ok(Ok((0, false)));
+            }
+        }
+        match self.spin(Some(end_ns.map_or(until, |e| e.min(until))))? {
+            Ok(0) => {}
+            other => return Ok(other.map(|n| (n, true))),
+        }
+        if passed(monotonic_ns()) {
+            return Ok(Ok((0, false)));
+        }
+        self.spin_stats.missed += 1;
+        Ok(self.sleep(end_ns)?.map(|n| (n, false)))
+    }
+
     /// The period of timer `t` (0 if `t` is not a timer).
     pub fn period_ns(&self, t: Token) -> u64 {
         self.timers[usize::from(t.0)]
@@ -193,35 +418,33 @@ impl Waiter {
         timeout_ns: Option<u64>,
         mut on_ready: impl FnMut(Token),
     ) -> Result<Wake, IpcError> {
-        let ready = if self.busy_poll {
-            let zero = Timespec {
-                tv_sec: 0,
-                tv_nsec: 0,
-            };
-            let end = timeout_ns.map(|t| monotonic_ns().saturating_add(t));
-            loop {
-                match epoll::wait(&self.epoll, &mut self.events, Some(&zero)) {
-                    Ok((ready, _)) if !ready.is_empty() => break ready.len(),
-                    Ok(_) if end.is_some_and(|e| monotonic_ns() >= e) => break 0,
-                    // A pure spin: sched_yield here gave millisecond tails under CFS
-                    // (docs/BENCHMARKS.md, "Busy polling").
-                    Ok(_) => std::hint::spin_loop(),
-                    Err(Errno::INTR) => return Ok(Wake::Continue),
-                    Err(e) => return Err(wait_error("waiting", e)),
-                }
-            }
-        } else {
-            let timeout = timeout_ns.map(timespec);
-            match epoll::wait(&self.epoll, &mut self.events, timeout.as_ref()) {
-                Ok((ready, _)) => ready.len(),
-                Err(Errno::INTR) => return Ok(Wake::Continue),
-                Err(e) => return Err(wait_error("waiting", e)),
-            }
+        let now = monotonic_ns();
+        let end_ns = timeout_ns.map(|t| now.saturating_add(t));
+        let window = (self.spin_window_ns > 0 && !self.busy_poll)
+            .then(|| self.cadence.expected_ns())
+            .flatten()
+            // Not while the window is already past: the stream is late or has stopped.
+            .filter(|&e| e.saturating_add(self.spin_window_ns) > now);
+        let waited = match window {
+            _ if self.busy_poll => self.spin(end_ns)?.map(|n| (n, false)),
+            Some(expected) => self.wait_windowed(now, expected, end_ns)?,
+            None => self.sleep(end_ns)?.map(|n| (n, false)),
         };
+        let Ok((ready, spun)) = waited else {
+            return Ok(Wake::Continue);
+        };
+        let woke_ns = monotonic_ns();
         // SAFETY: epoll_wait initialized the first `ready` entries.
         let ready = unsafe {
             std::slice::from_raw_parts(self.events.as_ptr().cast::<epoll::Event>(), ready)
         };
+        let anticipated = self.cadence.token.map(|t| u64::from(t.0));
+        if ready.iter().any(|ev| Some(ev.data.u64()) == anticipated) {
+            self.cadence.observe(woke_ns);
+            if spun {
+                self.spin_stats.caught += 1;
+            }
+        }
         let mut terminate = false;
         for ev in ready.iter() {
             let data = ev.data.u64();
@@ -319,6 +542,95 @@ mod tests {
             .expect("wait");
         assert_eq!(r, Wake::Continue);
         assert!(monotonic_ns() - t0 >= 2_000_000);
+    }
+
+    #[test]
+    fn cadence_expects_the_median_interval_after_three() {
+        let mut c = Cadence::default();
+        for t in [1_000, 2_000, 3_000] {
+            c.observe(t);
+            assert_eq!(c.expected_ns(), None, "two intervals are not enough");
+        }
+        // Intervals 1000, 1000, 5000 (one late message): the median ignores the outlier.
+        c.observe(8_000);
+        assert_eq!(c.expected_ns(), Some(9_000));
+        c.observe(8_000);
+        assert_eq!(
+            c.expected_ns(),
+            Some(9_000),
+            "a repeated stamp is no interval"
+        );
+    }
+
+    /// A stream on a socket pair, written every 2 ms by a thread until `stop`.
+    fn periodic_stream(
+        w: &mut Waiter,
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    ) -> (UnixStream, std::thread::JoinHandle<UnixStream>, Token) {
+        use std::io::Write;
+        let (rx, mut tx) = UnixStream::pair().expect("pair");
+        rx.set_nonblocking(true).expect("nonblocking");
+        let token = w.add_fd(rx.as_fd(), "test stream").expect("add");
+        let writer = std::thread::spawn(move || {
+            let t0 = monotonic_ns();
+            let mut k = 1;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let due = t0 + k * 2_000_000;
+                let now = monotonic_ns();
+                if due > now {
+                    std::thread::sleep(std::time::Duration::from_nanos(due - now));
+                }
+                tx.write_all(&[1]).expect("write");
+                k += 1;
+            }
+            // Kept open by the caller: a closed peer would read as ready forever.
+            tx
+        });
+        (rx, writer, token)
+    }
+
+    #[test]
+    fn a_spin_window_catches_a_periodic_stream_and_gives_up_when_it_stops() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let mut w = Waiter::new().expect("waiter");
+        w.set_spin_window(800_000);
+        let stop = Arc::new(AtomicBool::new(false));
+        let (mut rx, writer, token) = periodic_stream(&mut w, stop.clone());
+        w.anticipate(token);
+        let mut got = 0;
+        let mut buf = [0u8; 64];
+        while got < 40 {
+            w.wait(Some(1_000_000_000), |t| assert_eq!(t, token))
+                .expect("wait");
+            // Consume what came, as a daemon drains its receiver.
+            while let Ok(n) = rx.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                got += n;
+            }
+        }
+        let caught = w.spin_stats().caught;
+        // The thread's sleeps jitter; most messages of a 2 ms cadence fall in a ±0.8 ms window.
+        assert!(caught >= 5, "{:?}", w.spin_stats());
+        stop.store(true, Ordering::Relaxed);
+        let _tx = writer.join().expect("writer");
+        while rx.read(&mut buf).is_ok_and(|n| n > 0) {}
+        // The stream stopped: one window runs out, then the waiter just sleeps.
+        let missed = w.spin_stats().missed;
+        for _ in 0..3 {
+            let t0 = monotonic_ns();
+            let r = w.wait(Some(10_000_000), |_| panic!("no message"));
+            assert_eq!(r.expect("wait"), Wake::Continue);
+            assert!(monotonic_ns() - t0 >= 10_000_000, "the timeout is kept");
+        }
+        assert!(
+            w.spin_stats().missed <= missed + 1,
+            "{:?} (before: {missed})",
+            w.spin_stats()
+        );
+        assert_eq!(w.spin_stats().caught, caught);
     }
 
     #[test]

@@ -3,6 +3,8 @@
 //! reaches, so the controller keeps stepping) and count, with their counting allocator, the
 //! heap allocations of 10,000 loop cycles after a warm-up (`--alloc-cycles`).
 //!
+//! The camera and the controller wait with `[realtime] spin_window_us`, the robot without.
+//!
 //! Asserted: none outside iceoryx2's publish. Inside it, iceoryx2 0.10 allocates one small block
 //! per loaned sample (upstream issue #101); that is asserted to be at most one per sample, so
 //! a regression there is caught too.
@@ -41,6 +43,9 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
     let mut camera = base_config("camera.toml");
     set(&mut camera, "trigger", "frame_rate_hz", 1000.0);
     set(&mut camera, "sim_points", "pixel_noise_px", 0.3);
+    // The camera and the controller wait with spin windows (deadline timer, spin, sleep), the
+    // robot plainly: both ways of waiting are counted.
+    set(&mut camera, "realtime", "spin_window_us", 50);
     let camera = sys.config("camera.toml", camera);
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "stream");
@@ -56,6 +61,7 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
     depth.insert("constant_m".into(), 0.6.into());
     set(&mut ctl, "", "depth", toml::Value::Table(depth));
     set(&mut ctl, "timing", "cycle_time_ms", 150.0);
+    set(&mut ctl, "realtime", "spin_window_us", 50);
     let ctl = sys.config("controller.toml", ctl);
 
     let cycles = CYCLES.to_string();

@@ -255,6 +255,10 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     // The frame clock: a timerfd on absolute deadlines, so the frame rate does not drift and
     // is not rounded to milliseconds.
     let tick_token = waiter.add_timer(u64::try_from(tick_period.as_nanos()).unwrap_or(u64::MAX))?;
+    // `[realtime] spin_window_us`: in rate mode the frame clock is the periodic input.
+    if s.mode == TriggerMode::Rate {
+        waiter.anticipate(tick_token);
+    }
 
     // systemd: services open, loop about to start.
     let mut sd = SdNotify::from_env();
@@ -318,6 +322,7 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     // Before anything at exit allocates.
     let alloc_report_data = allocs.finish();
     sd.stopping("Stopping");
+    waiter.log_spin_stats("vs-camera");
     info!(
         frames = out.seq,
         failed = out.failed,

@@ -551,7 +551,9 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     let mut watchdog_deadline: Option<u64> = None;
 
     let mut waiter = Waiter::new()?;
-    waiter.add_receiver(&commands)?;
+    let commands_token = waiter.add_receiver(&commands)?;
+    // `[realtime] spin_window_us`: the controller's commands are the periodic input.
+    waiter.anticipate(commands_token);
     // The state clock: a timerfd on absolute deadlines (drift-free, not rounded to ms).
     let tick_token =
         waiter.add_timer(u64::try_from(s.state_period.as_nanos()).unwrap_or(u64::MAX))?;
@@ -674,6 +676,7 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     let alloc_report_data = allocs.finish();
     sd.stopping("Stopping: holding and deactivating the driver");
     info!("termination requested: holding and deactivating");
+    waiter.log_spin_stats("vs-robot");
     let now = monotonic_ns();
     driver.hold(now).ok();
     if let Ok(st) = driver.read_state(now) {

@@ -50,6 +50,10 @@ pub struct BenchArgs {
     /// camera, controller, robot).
     #[arg(long, value_delimiter = ',', value_parser = ["camera", "controller", "robot"])]
     pub busy_poll: Vec<String>,
+    /// Write `[realtime] spin_window_us = N` into the controller's and the robot's configs
+    /// (spin ± N µs around the expected frame / command; 0: off).
+    #[arg(long, default_value_t = 0)]
+    pub spin_window_us: u32,
     /// Give the controller the last core to itself (`cpu_affinity`) and the camera and the
     /// robot the others.
     #[arg(long)]
@@ -82,15 +86,24 @@ impl Run<'_> {
         if self.transport == Transport::Uds {
             s.insert("transport".into(), "uds".into());
         }
+        let daemon = name.trim_end_matches(".toml");
         if self.args.sched_fifo > 0 || self.args.mlockall {
+            let mut priority = i64::from(self.args.sched_fifo);
+            // A consumer spinning at the producer's priority would keep the producer off the
+            // core until its window ends (SCHED_FIFO does not preempt an equal priority).
+            if daemon == "camera" && priority > 0 && self.args.spin_window_us > 0 {
+                priority = (priority + 1).min(99);
+            }
             let r = section(&mut t, "realtime");
-            r.insert(
-                "sched_fifo_priority".into(),
-                i64::from(self.args.sched_fifo).into(),
-            );
+            r.insert("sched_fifo_priority".into(), priority.into());
             r.insert("mlockall".into(), self.args.mlockall.into());
         }
-        let daemon = name.trim_end_matches(".toml");
+        if self.args.spin_window_us > 0 {
+            section(&mut t, "realtime").insert(
+                "spin_window_us".into(),
+                i64::from(self.args.spin_window_us).into(),
+            );
+        }
         if self.args.busy_poll.iter().any(|d| d == daemon) {
             section(&mut t, "realtime").insert("busy_poll".into(), true.into());
         }
@@ -424,6 +437,7 @@ fn one_rate(
         "sched_fifo_priority": args.sched_fifo,
         "mlockall": args.mlockall,
         "busy_poll": args.busy_poll,
+        "spin_window_us": args.spin_window_us,
         "pin_controller": args.pin_controller,
         "hop_us": summary_us(&hop),
         "e2e_us": summary_us(&e2e),

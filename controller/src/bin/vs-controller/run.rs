@@ -187,8 +187,10 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
     info!(mode = ?s.mode, "controller running");
 
     let mut waiter = Waiter::new()?;
-    waiter.add_receiver(&features)?;
+    let frames_token = waiter.add_receiver(&features)?;
     waiter.add_receiver(&states)?;
+    // `[realtime] spin_window_us`: the camera's frames are the periodic input.
+    waiter.anticipate(frames_token);
     // Frequent enough for the status rate and to notice a timeout promptly.
     let tick_ns = s
         .status_period_ns
@@ -287,6 +289,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
         write_summary(path, &s, &m)?;
         info!(path = %path.display(), "summary written");
     }
+    waiter.log_spin_stats("vs-controller");
     let st = m.status_snapshot();
     info!(
         converged = m.converged(),
