@@ -78,7 +78,7 @@ wire_enum!(
         Moving = 1,
         /// The last accepted command finished; waiting for the next.
         Settled = 2,
-        /// Stopped on purpose: a hold command, or no fresh command before the deadline.
+        /// Stopped on purpose: a hold command, or the controller of the move fell silent.
         Holding = 3,
         /// The driver reported a fault; commands are refused.
         Fault = 4,

@@ -7,3 +7,4 @@ pub mod driver;
 pub mod hses;
 pub mod jog;
 pub mod sim;
+pub mod watch;

@@ -18,8 +18,16 @@ fn summary(path: &std::path::Path) -> serde_json::Value {
 /// Starts robot and camera (camera `trigger.mode` = `trigger`) with `robot_motion_ms`,
 /// returning the camera's config path.
 fn start(sys: &mut System, robot_motion_ms: f64, trigger: &str) -> std::path::PathBuf {
+    start_with(sys, robot_config(robot_motion_ms), trigger)
+}
+
+fn robot_config(motion_ms: f64) -> toml::Table {
     let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", robot_motion_ms);
+    set(&mut robot, "sim", "motion_time_ms", motion_ms);
+    robot
+}
+
+fn start_with(sys: &mut System, robot: toml::Table, trigger: &str) -> std::path::PathBuf {
     let robot = sys.config("robot.toml", robot);
     let mut camera = base_config("camera.toml");
     set(&mut camera, "trigger", "mode", trigger);
@@ -174,14 +182,18 @@ fn camera_killed_holds_then_restart_resumes_and_converges() {
 }
 
 #[test]
-fn controller_killed_robot_holds_after_the_command_deadline() {
+fn controller_killed_robot_holds_after_the_controller_timeout() {
     let mut sys = System::new("ctlkill");
-    start(&mut sys, 60.0, "rate");
+    // Moves outlast the kill-to-hold bound, so only the robot's controller watch can stop one.
+    let mut robot = robot_config(2000.0);
+    set(&mut robot, "safety", "controller_timeout_ms", 400.0);
+    start_with(&mut sys, robot, "rate");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "stream");
     set(&mut ctl, "law", "lambda", 0.05); // slow, so the robot is still servoing when killed
     set(&mut ctl, "timing", "cycle_time_ms", 200.0);
-    set(&mut ctl, "timing", "command_deadline_ms", 400.0);
+    // Far beyond the bound below: the command deadline is not what stops the robot.
+    set(&mut ctl, "timing", "command_deadline_ms", 5000.0);
     let ctl = sys.config("controller.toml", ctl);
     let mut obs = sys.observer();
     sys.spawn("controller", "vs-controller", &ctl, &[]);
@@ -211,7 +223,12 @@ fn controller_killed_robot_holds_after_the_command_deadline() {
     let after = killed.elapsed();
     assert!(
         after < Duration::from_millis(700),
-        "robot held after {after:?} (deadline 400 ms)"
+        "robot held after {after:?} (controller timeout 400 ms)"
+    );
+    let log = std::fs::read_to_string(sys.dir.join("robot.log")).unwrap_or_default();
+    assert!(
+        log.contains("the controller fell silent during a move: holding"),
+        "robot log:\n{log}"
     );
     let p0 = obs.robot_position().unwrap();
     std::thread::sleep(Duration::from_millis(300));
@@ -234,6 +251,53 @@ fn controller_killed_robot_holds_after_the_command_deadline() {
         "a restarted controller did not take over\n{}",
         sys.logs()
     );
+}
+
+#[test]
+fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives() {
+    let mut sys = System::new("slowmove");
+    // Every move takes 900 ms; a command only has to start within 300 ms.
+    start(&mut sys, 900.0, "settled");
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    set(&mut ctl, "timing", "command_deadline_ms", 300.0);
+    let ctl = sys.config("controller.toml", ctl);
+    let mut obs = sys.observer();
+    sys.spawn("controller", "vs-controller", &ctl, &[]);
+    assert!(
+        obs.wait_for(Duration::from_secs(10), |o| o.robot_motion()
+            == Some(MotionState::Moving)),
+        "no move\n{}",
+        sys.logs()
+    );
+    let moving = Instant::now();
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o.robot_motion()
+            != Some(MotionState::Moving)),
+        "the move never ended\n{}",
+        sys.logs()
+    );
+    let took = moving.elapsed();
+    // Finished, not stopped: the controller kept publishing its status meanwhile.
+    assert_eq!(
+        obs.robot_motion(),
+        Some(MotionState::Settled),
+        "{}",
+        sys.logs()
+    );
+    assert!(
+        took >= Duration::from_millis(800),
+        "the move ended after {took:?}"
+    );
+    let status = sys.wait_exit("controller", Duration::from_secs(60));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?}\n{}",
+        sys.logs()
+    );
+    let log = std::fs::read_to_string(sys.dir.join("robot.log")).unwrap_or_default();
+    assert!(!log.contains("during a move: holding"), "robot log:\n{log}");
+    assert!(!log.contains("past its deadline"), "robot log:\n{log}");
 }
 
 #[test]
@@ -274,12 +338,19 @@ fn bad_configs_exit_with_code_2() {
     let sys = System::new("badcfg");
     let mut robot = base_config("robot.toml");
     set(&mut robot, "hand_eye", "orthonormal_tolerance", 0.001);
+    let mut robot_watch = base_config("robot.toml");
+    set(&mut robot_watch, "safety", "controller_timeout_ms", 5.0);
     let mut camera = base_config("camera.toml");
     set(&mut camera, "trigger", "frame_rate_hz", -1.0);
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "law", "lambda", 3.0);
     let cases = [
         ("vs-robot", sys.config("r.toml", robot), "hand_eye.rotation"),
+        (
+            "vs-robot",
+            sys.config("r2.toml", robot_watch),
+            "safety.controller_timeout_ms",
+        ),
         (
             "vs-camera",
             sys.config("c.toml", camera),

@@ -3,9 +3,10 @@
 //! process. Asserted throughout: the robot never hands the driver a move past its deadline or
 //! beyond its limits (RobotState audit counters `executed_late`, `executed_over_limit` stay 0);
 //! when the controller or the camera dies or freezes, the robot is Holding within the
-//! configured deadline (from the fault to the stamp of the first Holding RobotState); after each
-//! fault the loop servoes again; at the end it converges, and after a clean stop no iceoryx2
-//! file is left. Seed: `VSERVO_FAULT_SEED` (printed; default from the clock).
+//! configured timeout (the robot's `safety.controller_timeout_ms`, the controller's
+//! `timing.feature_deadline_ms`; from the fault to the stamp of the first Holding RobotState);
+//! after each fault the loop servoes again; at the end it converges, and after a clean stop no
+//! iceoryx2 file is left. Seed: `VSERVO_FAULT_SEED` (printed; default from the clock).
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -15,7 +16,9 @@ use ipc_types::ipc::monotonic_ns;
 use vservo_tests::{ControllerState, MotionState, Observer, System, set};
 
 const TRIALS: usize = 20;
-/// Controller's command deadline: a frozen or dead controller leaves the robot holding by then.
+/// The robot's controller timeout: a frozen or dead controller leaves the robot holding by then.
+const CONTROLLER_TIMEOUT_MS: u64 = 400;
+/// Controller's command deadline (when a command must have started).
 const COMMAND_DEADLINE_MS: u64 = 400;
 /// Controller's feature deadline: a frozen or dead camera makes the controller hold by then.
 const FEATURE_DEADLINE_MS: u64 = 400;
@@ -70,7 +73,16 @@ struct Rig {
 impl Rig {
     fn new(name: &str) -> Self {
         let mut sys = System::new(name);
-        let (robot, camera, mut ctl) = sys.stream_rig(0.1, 300.0);
+        let (_, camera, mut ctl) = sys.stream_rig(0.1, 300.0);
+        let mut robot = vservo_tests::base_config("robot.toml");
+        set(&mut robot, "sim", "motion_time_ms", 60.0);
+        set(
+            &mut robot,
+            "safety",
+            "controller_timeout_ms",
+            CONTROLLER_TIMEOUT_MS as f64,
+        );
+        let robot = sys.config("robot.toml", robot);
         set(
             &mut ctl,
             "timing",
@@ -258,7 +270,7 @@ fn inject(target: &str) {
     let mut rig = Rig::new(&format!("fault{target}"));
     let bound = Duration::from_millis(
         match target {
-            "controller" => COMMAND_DEADLINE_MS,
+            "controller" => CONTROLLER_TIMEOUT_MS,
             // the controller holds after the feature deadline (checked every 100 ms), then the
             // robot obeys the hold at once
             _ => FEATURE_DEADLINE_MS + 100,
@@ -313,7 +325,7 @@ fn inject(target: &str) {
 }
 
 #[test]
-fn controller_faults_leave_the_robot_holding_within_the_command_deadline() {
+fn controller_faults_leave_the_robot_holding_within_the_controller_timeout() {
     inject("controller");
 }
 

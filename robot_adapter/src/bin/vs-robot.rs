@@ -17,6 +17,10 @@
 //! deadlines when the call returns. A move that would preempt a running motion stops it first
 //! (`hold`) and is then re-checked against its deadline on a fresh clock, so a blocking stop
 //! never lets a stale command start.
+//!
+//! A move runs until it ends, a newer command or a hold replaces it, or its controller falls
+//! silent for `safety.controller_timeout_ms` (`robot_adapter::watch`: no ControllerStatus and
+//! no command from that session); a command's deadline only bounds when it may start.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -32,13 +36,14 @@ use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::wait::{Waiter, Wake};
-use ipc_types::{Header, MotionState, PoseCommand, RobotState, services};
+use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::audit::ExecutionAudit;
 use robot_adapter::driver::{Accepted, CommandGate, DriverError, RobotDriver, StepLimits};
 use robot_adapter::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
 use robot_adapter::jog::{self, JogReport, check_camera_increment, parse_camera_increment_mm_deg};
 use robot_adapter::sim::{SimConfig, SimDriver};
+use robot_adapter::watch::ControllerWatch;
 use serde::Deserialize;
 use tracing::{error, info, warn};
 
@@ -107,6 +112,8 @@ struct RobotConfig {
     state: StateSection,
     #[serde(default)]
     sim: SimSection,
+    #[serde(default)]
+    safety: SafetySection,
     /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
     #[serde(default)]
     realtime: ipc_types::realtime::RealtimeSection,
@@ -167,6 +174,22 @@ impl Default for StateSection {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
+struct SafetySection {
+    /// A moving robot holds when its controller has sent no status and no command for this
+    /// long (`robot_adapter::watch`).
+    controller_timeout_ms: f64,
+}
+
+impl Default for SafetySection {
+    fn default() -> Self {
+        Self {
+            controller_timeout_ms: 500.0,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 struct SimSection {
     motion_time_ms: f64,
     /// Initial end-effector position in the base frame.
@@ -199,6 +222,7 @@ struct Settings {
     limits: StepLimits,
     hand_eye: HandEye,
     state_period: Duration,
+    controller_timeout_ns: u64,
     driver: DriverSettings,
 }
 
@@ -295,6 +319,12 @@ fn validate(path: &Path, c: &RobotConfig, address: Option<&str>) -> Result<Setti
         other => check.invalid("hand_eye.rotation", &other, "a proper rotation matrix"),
     })?;
     let rate = check.range("state.rate_hz", c.state.rate_hz, 1.0, 1000.0)?;
+    let controller_timeout_ms = check.range(
+        "safety.controller_timeout_ms",
+        c.safety.controller_timeout_ms,
+        10.0,
+        60_000.0,
+    )?;
     let s = &c.sim;
     let motion_ms = check.range("sim.motion_time_ms", s.motion_time_ms, 1.0, 60_000.0)?;
     check.finite("sim.initial_translation_mm", &s.initial_translation_mm)?;
@@ -327,6 +357,7 @@ fn validate(path: &Path, c: &RobotConfig, address: Option<&str>) -> Result<Setti
         limits,
         hand_eye,
         state_period: Duration::from_secs_f64(1.0 / rate),
+        controller_timeout_ns: (controller_timeout_ms * 1e6) as u64,
         driver,
     })
 }
@@ -530,6 +561,8 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     );
     let node = ipc::open_node("vs-robot", &s.ipc)?;
     let commands = Receiver::<PoseCommand>::open(&node, services::COMMAND)?;
+    // The controller's heartbeat for the controller watch.
+    let statuses = Receiver::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
     let sender = Sender::<RobotState>::open(&node, services::ROBOT_STATE)?;
     // The loop only sees the trait.
     let mut driver = make_driver(&s.driver)?;
@@ -546,12 +579,12 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         audit: ExecutionAudit::default(),
         last_motion: None,
     };
-    // Deadline of the newest accepted motion: when it passes without a newer command the robot
-    // holds (a dead controller must not leave the robot moving).
-    let mut watchdog_deadline: Option<u64> = None;
+    // A dead or frozen controller must not leave the robot moving (robot_adapter::watch).
+    let mut watch = ControllerWatch::new(s.controller_timeout_ns);
 
     let mut waiter = Waiter::new()?;
     let commands_token = waiter.add_receiver(&commands)?;
+    waiter.add_receiver(&statuses)?;
     // `[realtime] spin_window_us`: the controller's commands are the periodic input.
     waiter.anticipate(commands_token);
     // The state clock: a timerfd on absolute deadlines (drift-free, not rounded to ms).
@@ -586,13 +619,16 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         // Drained on every wake-up (see vs-camera): the tick bounds the delay if a restarted
         // controller's notifier has not reached this listener yet.
         {
-            let mut newest: Option<(Accepted, u64)> = None;
+            statuses.drain(|st| watch.heard(st.session_ns, now))?;
+            let mut newest: Option<(Accepted, u64, u64)> = None;
             commands.drain(|c| {
                 if let Some(log) = latency.as_mut() {
                     log.record([c.frame_seq, c.header.seq, c.header.stamp_ns, monotonic_ns()]);
                 }
+                // Even a rejected command shows its controller is alive.
+                watch.heard(c.session_ns, now);
                 match gate.check(c, now) {
-                    Ok(a) => newest = Some((a, c.deadline_ns)),
+                    Ok(a) => newest = Some((a, c.deadline_ns, c.session_ns)),
                     Err(r) => {
                         changed = true;
                         warn!(seq = c.header.seq, reason = r.name(), "command rejected");
@@ -600,11 +636,11 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
                 }
             })?;
             // Within one wake-up only the newest accepted command is executed.
-            if let Some((accepted, deadline_ns)) = newest {
+            if let Some((accepted, deadline_ns, session_ns)) = newest {
                 changed = true;
                 let r = match accepted {
                     Accepted::Hold => {
-                        watchdog_deadline = None;
+                        watch.disarm();
                         out.executed = out.executed.saturating_add(1);
                         driver.hold(now)
                     }
@@ -614,12 +650,12 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
                             driver.as_mut(),
                             (&inc, &s.limits),
                             &motion,
-                            deadline_ns,
+                            (deadline_ns, session_ns),
                             now,
                             last_read_motion,
                             &mut gate,
                             &mut out,
-                            &mut watchdog_deadline,
+                            &mut watch,
                         )
                     }
                 };
@@ -629,11 +665,19 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
                 }
             }
         }
-        if let Some(d) = watchdog_deadline
-            && now > d
-        {
-            watchdog_deadline = None;
-            warn!("no command before the last command's deadline: holding");
+        if let Some(silent_ns) = watch.expired(now) {
+            let silent_ms = silent_ns as f64 * 1e-6;
+            if last_read_motion == MotionState::Moving {
+                warn!(
+                    silent_ms,
+                    "the controller fell silent during a move: holding"
+                );
+            } else {
+                info!(
+                    silent_ms,
+                    "the controller fell silent after its last move: holding"
+                );
+            }
             if let Err(e) = driver.hold(now) {
                 error!("driver hold failed: {e}");
             }
@@ -705,22 +749,21 @@ fn move_before_deadline(
     driver: &mut dyn RobotDriver,
     (inc, limits): (&Increment, &StepLimits),
     motion: &Isometry3<f64>,
-    deadline_ns: u64,
+    (deadline_ns, session_ns): (u64, u64),
     now: u64,
     last_read_motion: MotionState,
     gate: &mut CommandGate,
     out: &mut StateOut,
-    watchdog_deadline: &mut Option<u64>,
+    watch: &mut ControllerWatch,
 ) -> Result<(), DriverError> {
     if last_read_motion == MotionState::Moving {
-        *watchdog_deadline = None;
+        watch.disarm();
         driver.hold(now)?;
     }
     // Always a fresh clock: the process may have been stopped (SIGSTOP, scheduling) anywhere
     // between the wake-up stamp `now` and this point.
     let t = monotonic_ns();
     if t > deadline_ns {
-        *watchdog_deadline = None;
         gate.counts.deadline = gate.counts.deadline.saturating_add(1);
         warn!(
             late_ms = (t - deadline_ns) as f64 * 1e-6,
@@ -728,7 +771,7 @@ fn move_before_deadline(
         );
         return Ok(());
     }
-    *watchdog_deadline = Some(deadline_ns);
+    watch.arm(session_ns, t);
     out.executed = out.executed.saturating_add(1);
     out.audit.record(inc, limits, deadline_ns, t);
     driver.command(motion, t)
