@@ -551,19 +551,23 @@ fn print_detection(d: &Value) {
         "stage", "min µs", "p50", "p90", "p99", "p99.9", "max", "count"
     );
     for (_, _, key) in STAGES {
-        let h = &d[format!("{key}_us")];
-        let f = |k: &str| h[k].as_f64().map_or("-".into(), |v| format!("{v:.1}"));
-        println!(
-            "{key:>11}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
-            f("min"),
-            f("p50"),
-            f("p90"),
-            f("p99"),
-            f("p999"),
-            f("max"),
-            h["count"].as_u64().unwrap_or(0)
-        );
+        println!("{key:>11}  {}", percentile_cells(&d[format!("{key}_us")]));
     }
+}
+
+/// A histogram summary's min, percentiles, max (µs) and count, as table cells.
+fn percentile_cells(h: &Value) -> String {
+    let f = |k: &str| h[k].as_f64().map_or("-".into(), |v| format!("{v:.1}"));
+    format!(
+        "{:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+        f("min"),
+        f("p50"),
+        f("p90"),
+        f("p99"),
+        f("p999"),
+        f("max"),
+        h["count"].as_u64().unwrap_or(0)
+    )
 }
 
 fn ratio(ice: &Value, uds: &Value) -> Value {
@@ -602,7 +606,6 @@ fn print_table(runs: &[Value]) {
     for r in runs {
         for (i, key) in ["hop_us", "e2e_us", "step_us"].iter().enumerate() {
             let h = &r[*key];
-            let f = |k: &str| h[k].as_f64().map_or("-".into(), |v| format!("{v:.1}"));
             let tail = if i == 0 {
                 let n = |k: &str| r[k].as_u64().map_or("-".into(), |v| v.to_string());
                 format!(
@@ -616,7 +619,7 @@ fn print_table(runs: &[Value]) {
                 String::new()
             };
             println!(
-                "{:>11}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}{tail}",
+                "{:>11}  {:>5}  {}{tail}",
                 if i == 0 {
                     format!(
                         "{} Hz{}",
@@ -627,13 +630,7 @@ fn print_table(runs: &[Value]) {
                     String::new()
                 },
                 &key[..key.len() - 3],
-                f("min"),
-                f("p50"),
-                f("p90"),
-                f("p99"),
-                f("p999"),
-                f("max"),
-                h["count"].as_u64().unwrap_or(0),
+                percentile_cells(h),
             );
         }
     }
