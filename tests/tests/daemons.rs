@@ -285,8 +285,9 @@ fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives(
         "{}",
         sys.logs()
     );
+    // 900 ms less the observer's delay in seeing it start; a cut-off would end near 300 ms.
     assert!(
-        took >= Duration::from_millis(800),
+        took >= Duration::from_millis(600),
         "the move ended after {took:?}"
     );
     let status = sys.wait_exit("controller", Duration::from_secs(60));
