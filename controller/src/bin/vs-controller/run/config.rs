@@ -191,7 +191,8 @@ pub struct TimingSection {
     pub feature_deadline_ms: f64,
     /// Largest allowed age of the frame a step uses (capture → step).
     pub max_frame_age_ms: f64,
-    /// Every command's deadline is its send time plus this.
+    /// Every command's deadline (the latest time the robot may start it) is its send time
+    /// plus this.
     pub command_deadline_ms: f64,
     /// A command not executed within this long: hold (step mode, probe, resume).
     pub robot_timeout_ms: f64,
