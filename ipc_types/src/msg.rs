@@ -149,7 +149,7 @@ pub struct PoseCommand {
     pub session_ns: u64,
     /// `frame_seq` of the FeatureFrame this command answers (0 for probe or hold).
     pub frame_seq: u64,
-    /// The robot must not execute this command after this time (CLOCK_MONOTONIC, ns).
+    /// The robot must not start this command after this time (CLOCK_MONOTONIC, ns).
     pub deadline_ns: u64,
     /// Camera-frame translation increment (m), in the current camera frame.
     pub translation_m: [f64; 3],
