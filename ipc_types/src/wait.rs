@@ -562,75 +562,101 @@ mod tests {
         );
     }
 
-    /// A stream on a socket pair, written every 2 ms by a thread until `stop`.
-    fn periodic_stream(
-        w: &mut Waiter,
-        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    ) -> (UnixStream, std::thread::JoinHandle<UnixStream>, Token) {
-        use std::io::Write;
-        let (rx, mut tx) = UnixStream::pair().expect("pair");
+    /// A socket-pair stream in `w`, anticipated and due at `due_ns` (a learned cadence of 1 s
+    /// intervals, set directly so the test does not depend on a thread's timing).
+    fn anticipated_stream(w: &mut Waiter, due_ns: u64) -> (UnixStream, UnixStream) {
+        let (rx, tx) = UnixStream::pair().expect("pair");
         rx.set_nonblocking(true).expect("nonblocking");
         let token = w.add_fd(rx.as_fd(), "test stream").expect("add");
-        let writer = std::thread::spawn(move || {
-            let t0 = monotonic_ns();
-            let mut k = 1;
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                let due = t0 + k * 2_000_000;
-                let now = monotonic_ns();
-                if due > now {
-                    std::thread::sleep(std::time::Duration::from_nanos(due - now));
-                }
-                tx.write_all(&[1]).expect("write");
-                k += 1;
-            }
+        w.anticipate(token);
+        w.cadence.last_ns = due_ns - 1_000_000_000;
+        w.cadence.intervals = [1_000_000_000; 3];
+        w.cadence.count = 3;
+        (rx, tx)
+    }
+
+    /// Writes one byte to `tx` after `delay`, from a thread; returns the writer's end.
+    fn write_after(
+        mut tx: UnixStream,
+        delay: std::time::Duration,
+    ) -> std::thread::JoinHandle<UnixStream> {
+        use std::io::Write;
+        std::thread::spawn(move || {
+            std::thread::sleep(delay);
+            tx.write_all(&[1]).expect("write");
             // Kept open by the caller: a closed peer would read as ready forever.
             tx
-        });
-        (rx, writer, token)
+        })
     }
 
     #[test]
-    fn a_spin_window_catches_a_periodic_stream_and_gives_up_when_it_stops() {
-        use std::sync::Arc;
-        use std::sync::atomic::{AtomicBool, Ordering};
+    fn a_message_inside_the_spin_window_is_caught_spinning() {
         let mut w = Waiter::new().expect("waiter");
-        w.set_spin_window(800_000);
-        let stop = Arc::new(AtomicBool::new(false));
-        let (mut rx, writer, token) = periodic_stream(&mut w, stop.clone());
-        w.anticipate(token);
-        let mut got = 0;
-        let mut buf = [0u8; 64];
-        while got < 40 {
-            w.wait(Some(1_000_000_000), |t| assert_eq!(t, token))
-                .expect("wait");
-            // Consume what came, as a daemon drains its receiver.
-            while let Ok(n) = rx.read(&mut buf) {
-                if n == 0 {
-                    break;
-                }
-                got += n;
-            }
-        }
-        let caught = w.spin_stats().caught;
-        // The thread's sleeps jitter; most messages of a 2 ms cadence fall in a ±0.8 ms window.
-        assert!(caught >= 5, "{:?}", w.spin_stats());
-        stop.store(true, Ordering::Relaxed);
+        // The window (±500 ms around a time 10 ms away) is already open: the wait spins.
+        w.set_spin_window(500_000_000);
+        let (_rx, tx) = anticipated_stream(&mut w, monotonic_ns() + 10_000_000);
+        let writer = write_after(tx, std::time::Duration::from_millis(10));
+        let mut woke = 0;
+        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
         let _tx = writer.join().expect("writer");
-        while rx.read(&mut buf).is_ok_and(|n| n > 0) {}
-        // The stream stopped: one window runs out, then the waiter just sleeps.
-        let missed = w.spin_stats().missed;
-        for _ in 0..3 {
-            let t0 = monotonic_ns();
-            let r = w.wait(Some(10_000_000), |_| panic!("no message"));
-            assert_eq!(r.expect("wait"), Wake::Continue);
-            assert!(monotonic_ns() - t0 >= 10_000_000, "the timeout is kept");
-        }
-        assert!(
-            w.spin_stats().missed <= missed + 1,
-            "{:?} (before: {missed})",
-            w.spin_stats()
+        assert_eq!(woke, 1);
+        assert_eq!(
+            w.spin_stats(),
+            SpinStats {
+                caught: 1,
+                missed: 0
+            }
         );
-        assert_eq!(w.spin_stats().caught, caught);
+        // The arrival is learned: the next one is due about 1 s (the median interval) later.
+        let next = w.cadence.expected_ns().expect("a cadence");
+        assert!(next > monotonic_ns() + 500_000_000, "{next}");
+    }
+
+    #[test]
+    fn an_early_message_is_taken_while_sleeping_and_a_late_one_after_the_window() {
+        let mut w = Waiter::new().expect("waiter");
+        w.set_spin_window(20_000_000);
+        // Due in 400 ms, window from 380 ms; the message comes at 20 ms, while sleeping.
+        let t0 = monotonic_ns();
+        let (_rx, tx) = anticipated_stream(&mut w, t0 + 400_000_000);
+        let writer = write_after(tx, std::time::Duration::from_millis(20));
+        let mut woke = 0;
+        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
+        let tx = writer.join().expect("writer");
+        assert_eq!(woke, 1);
+        assert!(
+            monotonic_ns() - t0 < 380_000_000,
+            "woke in the sleep, not the window"
+        );
+        assert_eq!(w.spin_stats(), SpinStats::default());
+
+        // No message in the window: it runs out (one miss), then the wait sleeps until its
+        // timeout, which is kept to the ns by the deadline timer.
+        let mut w = Waiter::new().expect("waiter");
+        w.set_spin_window(5_000_000);
+        let t0 = monotonic_ns();
+        let (_rx2, _tx2) = anticipated_stream(&mut w, t0 + 10_000_000);
+        let r = w.wait(Some(60_000_000), |_| panic!("no message"));
+        assert_eq!(r.expect("wait"), Wake::Continue);
+        assert!(monotonic_ns() - t0 >= 60_000_000);
+        assert_eq!(
+            w.spin_stats(),
+            SpinStats {
+                caught: 0,
+                missed: 1
+            }
+        );
+        // The stream is now overdue past its window: later waits do not spin at all.
+        let r = w.wait(Some(20_000_000), |_| panic!("no message"));
+        assert_eq!(r.expect("wait"), Wake::Continue);
+        assert_eq!(
+            w.spin_stats(),
+            SpinStats {
+                caught: 0,
+                missed: 1
+            }
+        );
+        drop(tx);
     }
 
     #[test]
