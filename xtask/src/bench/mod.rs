@@ -636,7 +636,20 @@ fn print_table(runs: &[Value]) {
     }
 }
 
+/// Shortest `--duration-s`: start-up, the unmeasured first second and last 0.3 s, and enough
+/// samples left at 14 Hz.
+const MIN_DURATION_S: f64 = 3.0;
+
 pub fn run(args: &BenchArgs) -> Result<()> {
+    let d = duration_s(args);
+    if !(MIN_DURATION_S..=3600.0).contains(&d) {
+        bail!(
+            "--duration-s {d}: allowed {MIN_DURATION_S} to 3600 s (the first {:.1} s and the last \
+             {:.1} s of every run are not measured)",
+            WARMUP_NS as f64 * 1e-9,
+            COOLDOWN_NS as f64 * 1e-9
+        );
+    }
     let bins = build(true)?;
     let before = machine();
     let mut runs = Vec::new();
