@@ -4,7 +4,8 @@
 
 use std::time::{Duration, Instant};
 
-use ipc_types::ipc::Transport;
+use ipc_types::ipc::{self, Receiver, Transport};
+use ipc_types::{RobotState, services};
 use vservo_tests::{ControllerState, MotionState, System, base_config, distance, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
@@ -256,46 +257,67 @@ fn controller_killed_robot_holds_after_the_controller_timeout() {
 #[test]
 fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives() {
     let mut sys = System::new("slowmove");
+    // Every RobotState, in order (the observer keeps only the newest, and in step mode the
+    // Settled state between two moves lasts only a few ms).
+    let node = ipc::open_node("vs-test-states", &sys.ipc()).expect("node");
+    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
     // Every move takes 900 ms; a command only has to start within 300 ms.
     start(&mut sys, 900.0, "settled");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
     set(&mut ctl, "timing", "command_deadline_ms", 300.0);
     let ctl = sys.config("controller.toml", ctl);
-    let mut obs = sys.observer();
     sys.spawn("controller", "vs-controller", &ctl, &[]);
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o.robot_motion()
-            == Some(MotionState::Moving)),
-        "no move\n{}",
-        sys.logs()
-    );
-    let moving = Instant::now();
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o.robot_motion()
-            != Some(MotionState::Moving)),
-        "the move never ended\n{}",
-        sys.logs()
-    );
-    let took = moving.elapsed();
-    // Finished, not stopped: the controller kept publishing its status meanwhile.
-    assert_eq!(
-        obs.robot_motion(),
-        Some(MotionState::Settled),
-        "{}",
-        sys.logs()
-    );
-    // 900 ms less the observer's delay in seeing it start; a cut-off would end near 300 ms.
-    assert!(
-        took >= Duration::from_millis(600),
-        "the move ended after {took:?}"
-    );
-    let status = sys.wait_exit("controller", Duration::from_secs(60));
+    let mut seen: Vec<RobotState> = Vec::new();
+    let t0 = Instant::now();
+    let mut status = None;
+    while status.is_none() && t0.elapsed() < Duration::from_secs(60) {
+        states.drain(|st| seen.push(*st)).expect("draining states");
+        status = sys.wait_exit("controller", Duration::from_millis(5));
+    }
     assert!(
         status.is_some_and(|s| s.success()),
         "controller: {status:?}\n{}",
         sys.logs()
     );
+    // Every move seen from its first Moving state to the state that ended it (consecutive
+    // sequence numbers, so nothing in between was missed) ended Settled after the full 900 ms.
+    let motion = |st: &RobotState| st.motion_state();
+    let mut moves = 0;
+    let mut i = 1;
+    while i < seen.len() {
+        let starts = motion(&seen[i]) == Some(MotionState::Moving)
+            && motion(&seen[i - 1]) != Some(MotionState::Moving)
+            && seen[i].header.seq == seen[i - 1].header.seq + 1;
+        if !starts {
+            i += 1;
+            continue;
+        }
+        let mut j = i;
+        while j + 1 < seen.len()
+            && seen[j + 1].header.seq == seen[j].header.seq + 1
+            && motion(&seen[j + 1]) == Some(MotionState::Moving)
+        {
+            j += 1;
+        }
+        if j + 1 < seen.len() && seen[j + 1].header.seq == seen[j].header.seq + 1 {
+            let (first, end) = (&seen[i], &seen[j + 1]);
+            let took_ms = (end.header.stamp_ns - first.header.stamp_ns) as f64 * 1e-6;
+            assert_eq!(
+                motion(end),
+                Some(MotionState::Settled),
+                "move {moves} ended {:?} after {took_ms:.0} ms\n{}",
+                motion(end),
+                sys.logs()
+            );
+            // A cut-off at the command deadline would end near 300 ms.
+            assert!(took_ms >= 850.0, "move {moves} took {took_ms:.0} ms");
+            moves += 1;
+        }
+        i = j + 1;
+    }
+    // The probe and at least a few servo steps were seen whole.
+    assert!(moves >= 4, "{moves} whole moves in {} states", seen.len());
     let log = std::fs::read_to_string(sys.dir.join("robot.log")).unwrap_or_default();
     assert!(!log.contains("during a move: holding"), "robot log:\n{log}");
     assert!(!log.contains("past its deadline"), "robot log:\n{log}");
