@@ -167,15 +167,6 @@ pub enum ThresholdKey {
     Adaptive,
 }
 
-/// `detector.first_stage`: where the search starts when the previous corners are known.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum StageKey {
-    Track,
-    Roi,
-    FullFrame,
-}
-
 /// The corner detector of every image source.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -188,8 +179,9 @@ pub struct DetectorSection {
     pub border_margin_px: f64,
     pub min_area_px: f64,
     pub min_contrast_grey: f64,
-    /// `"track"` (edge band, then ROI, then full frame), `"roi"` or `"full-frame"`.
-    pub first_stage: StageKey,
+    /// Where the search starts once the previous corners are known: `"track"` (edge band,
+    /// then ROI, then full frame), `"roi"` or `"full-frame"`.
+    pub first_stage: SearchMode,
     /// Desired features (normalized, undistorted), the order reference.
     pub desired_features: Option<Vec<[f64; 2]>>,
     /// A TOML file with `desired_features` (as `vs-camera teach` writes); relative to this file.
@@ -207,7 +199,7 @@ impl Default for DetectorSection {
             border_margin_px: d.border_margin_px,
             min_area_px: d.min_area_px,
             min_contrast_grey: d.min_contrast,
-            first_stage: StageKey::Track,
+            first_stage: d.first_stage,
             desired_features: None,
             desired_file: None,
         }
@@ -606,11 +598,7 @@ fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig,
             1.0,
             255.0,
         )?,
-        first_stage: match d.first_stage {
-            StageKey::Track => SearchMode::Track,
-            StageKey::Roi => SearchMode::Roi,
-            StageKey::FullFrame => SearchMode::FullFrame,
-        },
+        first_stage: d.first_stage,
         ..DetectorConfig::default()
     })
 }

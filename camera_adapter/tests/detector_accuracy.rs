@@ -341,11 +341,11 @@ fn order_follows_a_reference_by_cyclic_rotation() {
     }
 }
 
-#[test]
-fn tracking_uses_the_edge_band_and_falls_back_on_a_jump() {
-    let mut d = detector();
+/// Tracks the pattern moving along x through `xs` (m, 0.6 m away, slightly tilted): every
+/// frame must be `Ok` within 0.5 px; returns the stage of each frame.
+fn track_modes(d: &mut Detector, xs: &[f64]) -> Vec<SearchMode> {
     let mut modes = Vec::new();
-    for (k, x) in [0.0, 0.002, 0.004, 0.006, 0.06, 0.062].iter().enumerate() {
+    for (k, x) in xs.iter().enumerate() {
         let img = renderer()
             .render(
                 &target(&pose([*x, 0.0, 0.6], [3.0, -2.0, 1.0])),
@@ -357,6 +357,12 @@ fn tracking_uses_the_edge_band_and_falls_back_on_a_jump() {
         assert!(errors(&det, &img).iter().all(|&e| e < 0.5), "frame {k}");
         modes.push(det.mode);
     }
+    modes
+}
+
+#[test]
+fn tracking_uses_the_edge_band_and_falls_back_on_a_jump() {
+    let modes = track_modes(&mut detector(), &[0.0, 0.002, 0.004, 0.006, 0.06, 0.062]);
     eprintln!("tracking modes: {modes:?}");
     assert_eq!(modes[0], SearchMode::FullFrame);
     assert!(modes[1..4].iter().all(|&m| m == SearchMode::Track));
@@ -368,11 +374,7 @@ fn tracking_uses_the_edge_band_and_falls_back_on_a_jump() {
 #[test]
 fn first_stage_skips_the_earlier_tracking_stages() {
     // The same small motion every stage could track; the configured first stage decides.
-    for (first, want) in [
-        (SearchMode::Track, SearchMode::Track),
-        (SearchMode::Roi, SearchMode::Roi),
-        (SearchMode::FullFrame, SearchMode::FullFrame),
-    ] {
+    for first in [SearchMode::Track, SearchMode::Roi, SearchMode::FullFrame] {
         let mut d = Detector::new(
             Intrinsics::PAPER,
             Distortion::PAPER,
@@ -382,23 +384,8 @@ fn first_stage_skips_the_earlier_tracking_stages() {
             },
         )
         .unwrap();
-        let mut modes = Vec::new();
-        for (k, x) in [0.0, 0.002, 0.004].iter().enumerate() {
-            let img = renderer()
-                .render(
-                    &target(&pose([*x, 0.0, 0.6], [3.0, -2.0, 1.0])),
-                    &noisy(k as u64),
-                )
-                .unwrap();
-            let det = d.track(&img.image.as_mat().unwrap()).unwrap();
-            assert_eq!(det.status, Status::Ok, "{first:?}, frame {k}");
-            assert!(
-                errors(&det, &img).iter().all(|&e| e < 0.5),
-                "{first:?}, frame {k}"
-            );
-            modes.push(det.mode);
-        }
-        assert_eq!(modes, [SearchMode::FullFrame, want, want], "{first:?}");
+        let modes = track_modes(&mut d, &[0.0, 0.002, 0.004]);
+        assert_eq!(modes, [SearchMode::FullFrame, first, first], "{first:?}");
     }
 }
 

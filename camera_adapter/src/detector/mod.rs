@@ -160,8 +160,10 @@ pub enum Status {
     Lost,
 }
 
-/// Which stage produced the result, in the order they are tried (`Ord` follows it).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+/// Which stage produced the result, in the order they are tried (`Ord` follows it). Also
+/// `detector.first_stage` in camera.toml: `"track"`, `"roi"`, `"full-frame"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum SearchMode {
     /// Edge band around the previous corners.
     Track,
