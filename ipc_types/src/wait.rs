@@ -104,7 +104,8 @@ pub struct Waiter {
     /// `Some` for timer tokens, indexed by token.
     timers: [Option<Timer>; MAX_SOURCES],
     sources: usize,
-    events: [MaybeUninit<epoll::Event>; MAX_SOURCES + 1],
+    /// One slot per descriptor in the set: the sources, the signal pipe, the deadline timer.
+    events: [MaybeUninit<epoll::Event>; MAX_SOURCES + 2],
     busy_poll: bool,
     /// The timeouts' clock: a one-shot timerfd in the set, so a timeout or a spin window
     /// opens to the ns (epoll_pwait's own timeout has whole milliseconds; epoll_pwait2 needs
@@ -185,7 +186,7 @@ impl Waiter {
             signals: rx,
             timers: Default::default(),
             sources: 0,
-            events: [const { MaybeUninit::uninit() }; MAX_SOURCES + 1],
+            events: [const { MaybeUninit::uninit() }; MAX_SOURCES + 2],
             busy_poll: crate::realtime::busy_poll(),
             deadline,
             deadline_armed: None,
