@@ -119,8 +119,18 @@ pub struct Waiter {
     spin_stats: SpinStats,
 }
 
-/// A wait that a signal interrupted (EINTR): [`Wake::Continue`].
-struct Interrupted;
+/// Why an internal wait step ended without a ready count.
+enum Stop {
+    /// A signal interrupted it (EINTR): [`Wake::Continue`].
+    Interrupted,
+    Failed(IpcError),
+}
+
+impl From<IpcError> for Stop {
+    fn from(e: IpcError) -> Self {
+        Stop::Failed(e)
+    }
+}
 
 /// epoll user data of the signal pipe and the deadline timer (sources use 0..MAX_SOURCES).
 const SIGNAL_DATA: u64 = u64::MAX;
@@ -137,6 +147,25 @@ fn timespec(ns: u64) -> Timespec {
         tv_sec: i64::try_from(ns / 1_000_000_000).unwrap_or(i64::MAX),
         tv_nsec: i64::try_from(ns % 1_000_000_000).unwrap_or(0),
     }
+}
+
+fn new_timerfd(what: &str) -> Result<OwnedFd, IpcError> {
+    timerfd_create(
+        TimerfdClockId::Monotonic,
+        TimerfdFlags::NONBLOCK | TimerfdFlags::CLOEXEC,
+    )
+    .map_err(|e| wait_error(what, e))
+}
+
+/// Adds `fd` to `epoll` for reading, tagged with `data`.
+fn watch_fd(epoll: &OwnedFd, fd: impl AsFd, data: u64, what: &str) -> Result<(), IpcError> {
+    epoll::add(
+        epoll,
+        fd,
+        epoll::EventData::new_u64(data),
+        epoll::EventFlags::IN,
+    )
+    .map_err(|e| wait_error(what, e))
 }
 
 impl Waiter {
@@ -162,25 +191,14 @@ impl Waiter {
             signal_hook::low_level::pipe::register(sig, end)
                 .map_err(|e| wait_error("registering the SIGINT/SIGTERM handler", e))?;
         }
-        epoll::add(
-            &epoll,
-            &rx,
-            epoll::EventData::new_u64(SIGNAL_DATA),
-            epoll::EventFlags::IN,
-        )
-        .map_err(|e| wait_error("adding the signal pipe", e))?;
-        let deadline = timerfd_create(
-            TimerfdClockId::Monotonic,
-            TimerfdFlags::NONBLOCK | TimerfdFlags::CLOEXEC,
-        )
-        .map_err(|e| wait_error("creating the deadline timerfd", e))?;
-        epoll::add(
+        watch_fd(&epoll, &rx, SIGNAL_DATA, "adding the signal pipe")?;
+        let deadline = new_timerfd("creating the deadline timerfd")?;
+        watch_fd(
             &epoll,
             &deadline,
-            epoll::EventData::new_u64(DEADLINE_DATA),
-            epoll::EventFlags::IN,
-        )
-        .map_err(|e| wait_error("adding the deadline timerfd", e))?;
+            DEADLINE_DATA,
+            "adding the deadline timerfd",
+        )?;
         Ok(Self {
             epoll,
             signals: rx,
@@ -201,13 +219,7 @@ impl Waiter {
             return Err(wait_error(what, format!("more than {MAX_SOURCES} sources")));
         }
         let token = Token(self.sources as u8);
-        epoll::add(
-            &self.epoll,
-            fd,
-            epoll::EventData::new_u64(u64::from(token.0)),
-            epoll::EventFlags::IN,
-        )
-        .map_err(|e| wait_error(what, e))?;
+        watch_fd(&self.epoll, fd, u64::from(token.0), what)?;
         self.sources += 1;
         Ok(token)
     }
@@ -224,11 +236,7 @@ impl Waiter {
     /// Wakes every `period_ns` (at least 1 µs) on the absolute grid `now + k · period_ns`.
     pub fn add_timer(&mut self, period_ns: u64) -> Result<Token, IpcError> {
         let period_ns = period_ns.max(1_000);
-        let fd = timerfd_create(
-            TimerfdClockId::Monotonic,
-            TimerfdFlags::NONBLOCK | TimerfdFlags::CLOEXEC,
-        )
-        .map_err(|e| wait_error("creating a timerfd", e))?;
+        let fd = new_timerfd("creating a timerfd")?;
         let spec = Itimerspec {
             it_interval: timespec(period_ns),
             it_value: timespec(monotonic_ns().saturating_add(period_ns)),
@@ -318,43 +326,39 @@ impl Waiter {
 
     /// epoll_wait until a source is ready or `until_ns` (absolute; `None`: no deadline);
     /// returns the number of ready sources (0: the deadline passed).
-    fn sleep(&mut self, until_ns: Option<u64>) -> Result<Result<usize, Interrupted>, IpcError> {
+    fn sleep(&mut self, until_ns: Option<u64>) -> Result<usize, Stop> {
         self.arm_deadline(until_ns)?;
         loop {
-            match epoll::wait(&self.epoll, &mut self.events, None) {
-                Ok((ready, _)) => {
-                    let n = ready.len();
-                    let sources = self.without_deadline(n);
-                    // Only the deadline: done if it was this wait's, else an old one.
-                    if sources > 0 || until_ns.is_none_or(|u| monotonic_ns() >= u) {
-                        return Ok(Ok(sources));
-                    }
-                    self.arm_deadline(until_ns)?;
-                }
-                Err(Errno::INTR) => return Ok(Err(Interrupted)),
-                Err(e) => return Err(wait_error("waiting", e)),
+            let n = self.epoll_wait(None)?;
+            let sources = self.without_deadline(n);
+            // Only the deadline: done if it was this wait's, else an old one.
+            if sources > 0 || until_ns.is_none_or(|u| monotonic_ns() >= u) {
+                return Ok(sources);
             }
+            self.arm_deadline(until_ns)?;
+        }
+    }
+
+    /// One epoll_wait into the event buffer; returns the number of events.
+    fn epoll_wait(&mut self, timeout: Option<&Timespec>) -> Result<usize, Stop> {
+        match epoll::wait(&self.epoll, &mut self.events, timeout) {
+            Ok((ready, _)) => Ok(ready.len()),
+            Err(Errno::INTR) => Err(Stop::Interrupted),
+            Err(e) => Err(Stop::Failed(wait_error("waiting", e))),
         }
     }
 
     /// Zero-timeout epoll_wait until a source is ready or `until_ns` (`None`: forever).
-    fn spin(&mut self, until_ns: Option<u64>) -> Result<Result<usize, Interrupted>, IpcError> {
-        let zero = Timespec {
-            tv_sec: 0,
-            tv_nsec: 0,
-        };
+    fn spin(&mut self, until_ns: Option<u64>) -> Result<usize, Stop> {
+        let zero = timespec(0);
         loop {
-            let n = match epoll::wait(&self.epoll, &mut self.events, Some(&zero)) {
-                Ok((ready, _)) => ready.len(),
-                Err(Errno::INTR) => return Ok(Err(Interrupted)),
-                Err(e) => return Err(wait_error("waiting", e)),
-            };
+            let n = self.epoll_wait(Some(&zero))?;
             let sources = self.without_deadline(n);
             if sources > 0 {
-                return Ok(Ok(sources));
+                return Ok(sources);
             }
             if until_ns.is_some_and(|e| monotonic_ns() >= e) {
-                return Ok(Ok(0));
+                return Ok(0);
             }
             // A pure spin: sched_yield here gave millisecond tails under CFS
             // (docs/BENCHMARKS.md, "Busy polling").
@@ -369,31 +373,24 @@ impl Waiter {
         now: u64,
         expected: u64,
         end_ns: Option<u64>,
-    ) -> Result<Result<(usize, bool), Interrupted>, IpcError> {
+    ) -> Result<(usize, bool), Stop> {
         let (from, until) = (
             expected.saturating_sub(self.spin_window_ns),
             expected.saturating_add(self.spin_window_ns),
         );
-        let passed = |t: u64| end_ns.is_some_and(|e| t >= e);
+        let passed = || end_ns.is_some_and(|e| monotonic_ns() >= e);
         if from > now {
-            let first = end_ns.map_or(from, |e| e.min(from));
-            match self.sleep(Some(first))? {
-                Ok(0) => {}
-                other => return Ok(other.map(|n| (n, false))),
-            }
-            if passed(monotonic_ns()) {
-                return Ok(Ok((0, false)));
+            let n = self.sleep(Some(end_ns.map_or(from, |e| e.min(from))))?;
+            if n > 0 || passed() {
+                return Ok((n, false));
             }
         }
-        match self.spin(Some(end_ns.map_or(until, |e| e.min(until))))? {
-            Ok(0) => {}
-            other => return Ok(other.map(|n| (n, true))),
-        }
-        if passed(monotonic_ns()) {
-            return Ok(Ok((0, false)));
+        let n = self.spin(Some(end_ns.map_or(until, |e| e.min(until))))?;
+        if n > 0 || passed() {
+            return Ok((n, n > 0));
         }
         self.spin_stats.missed += 1;
-        Ok(self.sleep(end_ns)?.map(|n| (n, false)))
+        Ok((self.sleep(end_ns)?, false))
     }
 
     /// The period of timer `t` (0 if `t` is not a timer).
@@ -421,18 +418,20 @@ impl Waiter {
     ) -> Result<Wake, IpcError> {
         let now = monotonic_ns();
         let end_ns = timeout_ns.map(|t| now.saturating_add(t));
-        let window = (self.spin_window_ns > 0 && !self.busy_poll)
+        let window = (self.spin_window_ns > 0)
             .then(|| self.cadence.expected_ns())
             .flatten()
             // Not while the window is already past: the stream is late or has stopped.
             .filter(|&e| e.saturating_add(self.spin_window_ns) > now);
         let waited = match window {
-            _ if self.busy_poll => self.spin(end_ns)?.map(|n| (n, false)),
-            Some(expected) => self.wait_windowed(now, expected, end_ns)?,
-            None => self.sleep(end_ns)?.map(|n| (n, false)),
+            _ if self.busy_poll => self.spin(end_ns).map(|n| (n, false)),
+            Some(expected) => self.wait_windowed(now, expected, end_ns),
+            None => self.sleep(end_ns).map(|n| (n, false)),
         };
-        let Ok((ready, spun)) = waited else {
-            return Ok(Wake::Continue);
+        let (ready, spun) = match waited {
+            Ok(r) => r,
+            Err(Stop::Interrupted) => return Ok(Wake::Continue),
+            Err(Stop::Failed(e)) => return Err(e),
         };
         let woke_ns = monotonic_ns();
         // SAFETY: epoll_wait initialized the first `ready` entries.
