@@ -452,12 +452,12 @@ fn one_rate(
     }))
 }
 
-/// The detector's stages: code in the camera's latency log (`vs-camera run --latency-out`),
-/// `detector.first_stage` value, JSON key.
-const STAGES: [(u64, &str, &str); 3] = [
-    (1, "track", "track"),
-    (2, "roi", "roi"),
-    (3, "full-frame", "full_frame"),
+/// The detector's stages: `detector.first_stage` value and JSON key. A stage's code in the
+/// camera's latency log (`vs-camera run --latency-out`) is its index + 1.
+const STAGES: [(&str, &str); 3] = [
+    ("track", "track"),
+    ("roi", "roi"),
+    ("full-frame", "full_frame"),
 ];
 
 /// The paper's camera rate; the sim-image renderer (~40 ms a frame) allows no more.
@@ -470,18 +470,18 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Value>
     let period_ms = 1000.0 / DETECT_RATE_HZ;
     let duration_s = duration_s(args);
     let mut runs = Vec::new();
-    let mut headline = serde_json::Map::new();
-    let mut image_px = Value::Null;
-    for (i, (code, stage, key)) in STAGES.into_iter().enumerate() {
+    let mut out = serde_json::Map::new();
+    let mut camera_base = load_table("camera-sim-image.toml")?;
+    let intr = section(&mut camera_base, "intrinsics");
+    let image_px = json!([intr.get("width"), intr.get("height")]);
+    for (i, (stage, key)) in STAGES.into_iter().enumerate() {
         let run = new_run(
             args,
             first_index + i,
             &format!("detect-{stage}"),
             Transport::Iceoryx2,
         )?;
-        let mut camera = load_table("camera-sim-image.toml")?;
-        let intr = section(&mut camera, "intrinsics");
-        image_px = json!([intr.get("width"), intr.get("height")]);
+        let mut camera = camera_base.clone();
         let trigger = section(&mut camera, "trigger");
         trigger.insert("mode".into(), "rate".into());
         trigger.insert("frame_rate_hz".into(), DETECT_RATE_HZ.into());
@@ -497,27 +497,26 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Value>
         let Some((from, to)) = window(logs.detections.iter().map(|r| r[2])) else {
             bail!("detection ({stage}): the camera logged no detection");
         };
-        let mut by_stage = Vec::new();
-        for _ in STAGES {
-            by_stage.push(histogram()?);
-        }
+        let mut by_stage = [histogram()?, histogram()?, histogram()?];
         let mut frames = 0u64;
-        for &[_seq, c, start, end] in &logs.detections {
+        for &[_seq, code, start, end] in &logs.detections {
             if start < from || start > to {
                 continue;
             }
             frames += 1;
-            if let Some(j) = STAGES.iter().position(|s| s.0 == c) {
-                by_stage[j].saturating_record(end.saturating_sub(start).max(1));
+            if let Some(h) = code
+                .checked_sub(1)
+                .and_then(|j| by_stage.get_mut(j as usize))
+            {
+                h.saturating_record(end.saturating_sub(start).max(1));
             }
         }
         let stages: serde_json::Map<String, Value> = STAGES
             .iter()
             .zip(&by_stage)
-            .map(|(s, h)| (s.2.to_string(), summary_us(h)))
+            .map(|(s, h)| (s.1.to_string(), summary_us(h)))
             .collect();
-        let own = &by_stage[STAGES.iter().position(|s| s.0 == code).unwrap_or(0)];
-        headline.insert(format!("{key}_us"), summary_us(own));
+        out.insert(format!("{key}_us"), summary_us(&by_stage[i]));
         runs.push(json!({
             "first_stage": stage,
             "frames": frames,
@@ -526,17 +525,14 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Value>
             "by_stage_us": stages,
         }));
     }
-    let mut out = json!({
-        "source": "sim-image",
-        "rate_hz": DETECT_RATE_HZ,
-        "image_px": image_px,
-        "duration_s": duration_s,
-        "runs": runs,
-    });
-    for (k, v) in headline {
-        out[k] = v;
-    }
-    Ok(out)
+    out.extend([
+        ("source".into(), json!("sim-image")),
+        ("rate_hz".into(), json!(DETECT_RATE_HZ)),
+        ("image_px".into(), image_px),
+        ("duration_s".into(), json!(duration_s)),
+        ("runs".into(), Value::Array(runs)),
+    ]);
+    Ok(Value::Object(out))
 }
 
 fn print_detection(d: &Value) {
@@ -550,7 +546,7 @@ fn print_detection(d: &Value) {
         "{:>11}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
         "stage", "min µs", "p50", "p90", "p99", "p99.9", "max", "count"
     );
-    for (_, _, key) in STAGES {
+    for (_, key) in STAGES {
         println!("{key:>11}  {}", percentile_cells(&d[format!("{key}_us")]));
     }
 }
