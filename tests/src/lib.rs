@@ -253,6 +253,26 @@ impl System {
         }
     }
 
+    /// Every message of `rx`, in order, until daemon `name` exits (its status) or `timeout`
+    /// passes (`None`). The receiver is drained every few ms, well within its queue.
+    pub fn drain_until_exit<T: ipc_types::ipc::Message>(
+        &mut self,
+        rx: &Receiver<T>,
+        name: &str,
+        timeout: Duration,
+    ) -> (Vec<T>, Option<ExitStatus>) {
+        let mut got = Vec::new();
+        let t0 = Instant::now();
+        let mut status = None;
+        while status.is_none() && t0.elapsed() < timeout {
+            rx.drain(|m| got.push(*m)).expect("draining a stream");
+            status = self.wait_exit(name, Duration::from_millis(5));
+        }
+        // What came between the last drain and the exit.
+        rx.drain(|m| got.push(*m)).expect("draining a stream");
+        (got, status)
+    }
+
     /// [`System::spawn`] with extra environment variables (e.g. `NOTIFY_SOCKET`).
     pub fn spawn_env(
         &mut self,

@@ -2,7 +2,7 @@
 //! status, an undecodable file is counted and logged (never silently dropped), and a
 //! non-looping replay ends with exit 0 and the counters in the last log line.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use camera_adapter::render::{RenderOptions, Renderer, Target};
 use controller::camera::{Distortion, Intrinsics};
@@ -54,13 +54,7 @@ fn files_source_publishes_counts_a_bad_file_and_exits_at_the_end() {
     let rx = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
     sys.spawn("camera", "vs-camera", &cfg, &[]);
     // Drained while the camera runs: its samples go with it.
-    let mut got = Vec::new();
-    let t0 = Instant::now();
-    let mut status = None;
-    while status.is_none() && t0.elapsed() < Duration::from_secs(15) {
-        rx.drain(|f| got.push(*f)).expect("drain");
-        status = sys.wait_exit("camera", Duration::from_millis(5));
-    }
+    let (got, status) = sys.drain_until_exit(&rx, "camera", Duration::from_secs(15));
     assert!(
         status.is_some_and(|s| s.success()),
         "camera: {status:?}\n{}",

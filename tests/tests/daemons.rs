@@ -268,13 +268,7 @@ fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives(
     set(&mut ctl, "timing", "command_deadline_ms", 300.0);
     let ctl = sys.config("controller.toml", ctl);
     sys.spawn("controller", "vs-controller", &ctl, &[]);
-    let mut seen: Vec<RobotState> = Vec::new();
-    let t0 = Instant::now();
-    let mut status = None;
-    while status.is_none() && t0.elapsed() < Duration::from_secs(60) {
-        states.drain(|st| seen.push(*st)).expect("draining states");
-        status = sys.wait_exit("controller", Duration::from_millis(5));
-    }
+    let (seen, status) = sys.drain_until_exit(&states, "controller", Duration::from_secs(60));
     assert!(
         status.is_some_and(|s| s.success()),
         "controller: {status:?}\n{}",
@@ -282,39 +276,31 @@ fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives(
     );
     // Every move seen from its first Moving state to the state that ended it (consecutive
     // sequence numbers, so nothing in between was missed) ended Settled after the full 900 ms.
-    let motion = |st: &RobotState| st.motion_state();
+    let moving = |st: &RobotState| st.motion_state() == Some(MotionState::Moving);
     let mut moves = 0;
-    let mut i = 1;
-    while i < seen.len() {
-        let starts = motion(&seen[i]) == Some(MotionState::Moving)
-            && motion(&seen[i - 1]) != Some(MotionState::Moving)
-            && seen[i].header.seq == seen[i - 1].header.seq + 1;
-        if !starts {
-            i += 1;
-            continue;
-        }
-        let mut j = i;
-        while j + 1 < seen.len()
-            && seen[j + 1].header.seq == seen[j].header.seq + 1
-            && motion(&seen[j + 1]) == Some(MotionState::Moving)
+    // The first Moving state of the move in progress, if its start was seen.
+    let mut started: Option<&RobotState> = None;
+    for pair in seen.windows(2) {
+        let (prev, cur) = (&pair[0], &pair[1]);
+        if cur.header.seq != prev.header.seq + 1 {
+            started = None; // a gap: this move cannot be judged
+        } else if !moving(prev) && moving(cur) {
+            started = Some(cur);
+        } else if moving(prev)
+            && !moving(cur)
+            && let Some(first) = started.take()
         {
-            j += 1;
-        }
-        if j + 1 < seen.len() && seen[j + 1].header.seq == seen[j].header.seq + 1 {
-            let (first, end) = (&seen[i], &seen[j + 1]);
-            let took_ms = (end.header.stamp_ns - first.header.stamp_ns) as f64 * 1e-6;
+            let took_ms = (cur.header.stamp_ns - first.header.stamp_ns) as f64 * 1e-6;
             assert_eq!(
-                motion(end),
+                cur.motion_state(),
                 Some(MotionState::Settled),
-                "move {moves} ended {:?} after {took_ms:.0} ms\n{}",
-                motion(end),
+                "move {moves} ended after {took_ms:.0} ms\n{}",
                 sys.logs()
             );
             // A cut-off at the command deadline would end near 300 ms.
             assert!(took_ms >= 850.0, "move {moves} took {took_ms:.0} ms");
             moves += 1;
         }
-        i = j + 1;
     }
     // The probe and at least a few servo steps were seen whole.
     assert!(moves >= 4, "{moves} whole moves in {} states", seen.len());

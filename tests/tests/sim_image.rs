@@ -62,32 +62,26 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
         &["--summary", summary_path.to_str().expect("utf-8 path")],
     );
     let t0 = Instant::now();
-    let mut seen = 0usize;
-    let mut min_render_ns = u64::MAX;
-    let mut status = None;
-    while t0.elapsed() < Duration::from_secs(90) {
-        frames
-            .drain(|f| {
-                seen += 1;
-                assert!(
-                    f.capture_ns > 0 && f.capture_ns <= f.detect_ns && f.detect_ns <= f.publish_ns,
-                    "stamps out of order: {f:?}"
-                );
-                assert!(f.publish_ns <= f.header.stamp_ns);
-                min_render_ns = min_render_ns.min(f.detect_ns - f.capture_ns);
-            })
-            .expect("draining frames");
-        status = sys.wait_exit("controller", Duration::from_millis(50));
-        if status.is_some() {
-            break;
-        }
-    }
+    let (got, status) = sys.drain_until_exit(&frames, "controller", Duration::from_secs(90));
     let elapsed = t0.elapsed();
     assert!(
         status.is_some_and(|s| s.success()),
         "controller: {status:?} after {elapsed:?}\n{}",
         sys.logs()
     );
+    for f in &got {
+        assert!(
+            f.capture_ns > 0 && f.capture_ns <= f.detect_ns && f.detect_ns <= f.publish_ns,
+            "stamps out of order: {f:?}"
+        );
+        assert!(f.publish_ns <= f.header.stamp_ns);
+    }
+    let seen = got.len();
+    let min_render_ns = got
+        .iter()
+        .map(|f| f.detect_ns - f.capture_ns)
+        .min()
+        .unwrap_or(u64::MAX);
     eprintln!("sim-image loop: {elapsed:?}, {seen} frames seen");
     assert!(seen >= 6, "{seen} frames");
     // Capture → detection covers rendering a 1626 × 1238 frame: a sim-points frame takes µs.
