@@ -444,21 +444,28 @@ fn open_pair<T: Message>(
         .subscriber_max_buffer_size(spec.buffer)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| IpcError::Service {
-            op: "opening publish-subscribe service",
-            service: spec.name,
-            reason: format!("{e:?}"),
-        })?;
+        .map_err(service_error(
+            "opening publish-subscribe service",
+            spec.name,
+        ))?;
     let ev = node
         .service_builder(&name)
         .event()
         .open_or_create()
-        .map_err(|e| IpcError::Service {
-            op: "opening event service",
-            service: spec.name,
-            reason: format!("{e:?}"),
-        })?;
+        .map_err(service_error("opening event service", spec.name))?;
     Ok((ps, ev))
+}
+
+/// The error of iceoryx2 operation `op` on the stream named `service`.
+fn service_error<E: std::fmt::Debug>(
+    op: &'static str,
+    service: &'static str,
+) -> impl FnOnce(E) -> IpcError {
+    move |e| IpcError::Service {
+        op,
+        service,
+        reason: format!("{e:?}"),
+    }
 }
 
 /// The sending end of a stream: an iceoryx2 publisher plus a notifier, or a UDS sender.
@@ -491,19 +498,11 @@ impl<T: Message> Sender<T> {
                 let publisher = ps
                     .publisher_builder()
                     .create()
-                    .map_err(|e| IpcError::Service {
-                        op: "creating a publisher on",
-                        service: spec.name,
-                        reason: format!("{e:?}"),
-                    })?;
+                    .map_err(service_error("creating a publisher on", spec.name))?;
                 let notifier = ev
                     .notifier_builder()
                     .create()
-                    .map_err(|e| IpcError::Service {
-                        op: "creating a notifier on",
-                        service: spec.name,
-                        reason: format!("{e:?}"),
-                    })?;
+                    .map_err(service_error("creating a notifier on", spec.name))?;
                 SenderInner::Iceoryx2 {
                     publisher,
                     notifier,
@@ -572,19 +571,11 @@ impl<T: Message> Receiver<T> {
                     .subscriber_builder()
                     .buffer_size(spec.buffer)
                     .create()
-                    .map_err(|e| IpcError::Service {
-                        op: "creating a subscriber on",
-                        service: spec.name,
-                        reason: format!("{e:?}"),
-                    })?;
+                    .map_err(service_error("creating a subscriber on", spec.name))?;
                 let listener = ev
                     .listener_builder()
                     .create()
-                    .map_err(|e| IpcError::Service {
-                        op: "creating a listener on",
-                        service: spec.name,
-                        reason: format!("{e:?}"),
-                    })?;
+                    .map_err(service_error("creating a listener on", spec.name))?;
                 ReceiverInner::Iceoryx2 {
                     subscriber,
                     listener,
