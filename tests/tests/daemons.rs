@@ -104,6 +104,79 @@ fn converges(mode: &str, transport: Transport) {
     );
 }
 
+/// `[frame_seq, seq, stamp_ns, recv_ns]` rows of a `--latency-out` file (`ipc_types::latency`).
+fn latency_rows(path: &std::path::Path) -> Vec<[u64; 4]> {
+    let log = summary(path);
+    assert_eq!(log["dropped"], 0, "{log}");
+    log["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .map(|r| std::array::from_fn(|i| r[i].as_u64().expect("u64")))
+        .collect()
+}
+
+/// What `cargo xtask bench` measures from: the controller's log of received frames and the
+/// robot's log of received commands pair each command with the frame it answers.
+#[test]
+fn latency_logs_pair_every_command_with_an_earlier_frame() {
+    let mut sys = System::new("latlog");
+    let (c_log, r_log) = (
+        sys.dir.join("controller-latency.json"),
+        sys.dir.join("robot-latency.json"),
+    );
+    let robot = sys.config("robot.toml", robot_config(50.0));
+    sys.spawn(
+        "robot",
+        "vs-robot",
+        &robot,
+        &["--latency-out", r_log.to_str().expect("utf-8 path")],
+    );
+    let camera = sys.config("camera.toml", base_config("camera.toml"));
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "stream");
+    set(&mut ctl, "timing", "cycle_time_ms", 200.0);
+    let ctl = sys.config("controller.toml", ctl);
+    sys.spawn(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--latency-out", c_log.to_str().expect("utf-8 path")],
+    );
+    let status = sys.wait_exit("controller", Duration::from_secs(20));
+    assert!(status.is_some_and(|s| s.success()), "{}", sys.logs());
+    // The robot writes its log when it stops.
+    sys.stop("robot", Duration::from_secs(5));
+    let frames = latency_rows(&c_log);
+    let commands = latency_rows(&r_log);
+    assert!(
+        frames.len() >= 6 && commands.len() >= 6,
+        "{frames:?} {commands:?}"
+    );
+    for w in frames.windows(2) {
+        assert!(w[0][0] < w[1][0], "frames out of order: {w:?}");
+    }
+    for f in &frames {
+        assert!(
+            f[2] > 0 && f[2] <= f[3],
+            "frame received before it was published: {f:?}"
+        );
+    }
+    let mut answered = 0;
+    for c in commands.iter().filter(|c| c[0] != 0) {
+        assert!(c[2] <= c[3], "command received before its stamp: {c:?}");
+        let frame = frames.iter().find(|f| f[0] == c[0]);
+        let frame = frame.unwrap_or_else(|| panic!("command {c:?} answers no logged frame"));
+        assert!(
+            frame[2] < c[3],
+            "command {c:?} received before frame {frame:?}"
+        );
+        answered += 1;
+    }
+    assert!(answered >= 6, "{answered} commands answered a frame");
+}
+
 #[test]
 fn step_mode_converges() {
     converges("step", Transport::Iceoryx2);
