@@ -1,8 +1,8 @@
 //! Heap-allocation accounting for the daemons' steady-state loops.
 //!
-//! Each daemon binary installs [`CountingAlloc`] as its global allocator (one relaxed atomic
-//! add per allocation on top of the system allocator) and feeds an [`AllocWindow`] once per
-//! loop cycle. After a warm-up (start-up, first connections, log buffers growing to size) every
+//! Each daemon binary installs [`CountingAlloc`] as its global allocator (a thread-local add
+//! per allocation on top of the system allocator) and feeds an [`AllocWindow`] once per loop
+//! cycle, from the loop's thread: a window counts what that thread allocates. After a warm-up (start-up, first connections, log buffers growing to size) every
 //! allocation counts (for `--alloc-cycles N` cycles, else until exit: the last cycles then
 //! include the teardown, where iceoryx2 allocates as peers leave); the daemon logs the result
 //! at exit and, with `--alloc-report FILE`, writes it as JSON, which the zero-allocation test
@@ -17,23 +17,38 @@
 //! [`AllocReport::in_publish`]; everything else the loop does is [`AllocReport::other`].
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde::Serialize;
 
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-static BYTES: AtomicU64 = AtomicU64::new(0);
-static IN_PUBLISH: AtomicU64 = AtomicU64::new(0);
-static PUBLISHED: AtomicU64 = AtomicU64::new(0);
-// No destructor (const-initialized `Cell<u64>`), so it is usable at any point of a thread's life.
-thread_local!(static THREAD_ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) });
+// Per thread, so a loop's window sees only what its own thread allocates: another thread of
+// the process (a test harness's, a library's) cannot make a clean loop look dirty. The
+// daemons' loops are single-threaded, so their windows see every allocation of the loop.
+// No destructors (const-initialized `Cell`s), so they are usable at any point of a thread's
+// life, also inside the allocator while the thread is being torn down.
+thread_local! {
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+    static BYTES: Cell<u64> = const { Cell::new(0) };
+    static IN_PUBLISH: Cell<u64> = const { Cell::new(0) };
+    static PUBLISHED: Cell<u64> = const { Cell::new(0) };
+}
+
+#[inline]
+fn add(counter: &'static std::thread::LocalKey<Cell<u64>>, n: u64) {
+    // `try_with`: after a thread's locals are gone (never for these, but cheap) do not panic.
+    let _ = counter.try_with(|c| c.set(c.get().wrapping_add(n)));
+}
+
+#[inline]
+fn get(counter: &'static std::thread::LocalKey<Cell<u64>>) -> u64 {
+    counter.try_with(Cell::get).unwrap_or(0)
+}
 
 #[inline]
 fn count(size: usize) {
-    ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    BYTES.fetch_add(size as u64, Ordering::Relaxed);
-    THREAD_ALLOCATIONS.with(|c| c.set(c.get() + 1));
+    add(&ALLOCATIONS, 1);
+    add(&BYTES, size as u64);
 }
 
 /// The system allocator, counting allocations and reallocations (frees are not counted).
@@ -65,19 +80,14 @@ unsafe impl GlobalAlloc for CountingAlloc {
     }
 }
 
-/// Allocations (and reallocations) so far in this process, all threads.
+/// Allocations (and reallocations) so far by the calling thread.
 pub fn allocations() -> u64 {
-    ALLOCATIONS.load(Ordering::Relaxed)
-}
-
-/// Allocations so far by the calling thread (tests running in parallel threads).
-pub fn thread_allocations() -> u64 {
-    THREAD_ALLOCATIONS.with(std::cell::Cell::get)
+    get(&ALLOCATIONS)
 }
 
 /// Bytes requested by them.
 pub fn allocated_bytes() -> u64 {
-    BYTES.load(Ordering::Relaxed)
+    get(&BYTES)
 }
 
 /// Runs `publish` (one sample's iceoryx2 publish) and attributes its allocations to it.
@@ -85,8 +95,8 @@ pub fn allocated_bytes() -> u64 {
 pub fn attribute_publish<R>(publish: impl FnOnce() -> R) -> R {
     let before = allocations();
     let r = publish();
-    IN_PUBLISH.fetch_add(allocations() - before, Ordering::Relaxed);
-    PUBLISHED.fetch_add(1, Ordering::Relaxed);
+    add(&IN_PUBLISH, allocations() - before);
+    add(&PUBLISHED, 1);
     r
 }
 
@@ -191,12 +201,12 @@ impl AllocWindow {
         }
         self.cycles += 1;
         let now = allocations();
-        let in_publish = IN_PUBLISH.load(Ordering::Relaxed);
+        let in_publish = get(&IN_PUBLISH);
         if self.cycles == self.warmup {
             self.start_allocs = now;
             self.start_bytes = allocated_bytes();
             self.start_in_publish = in_publish;
-            self.start_published = PUBLISHED.load(Ordering::Relaxed);
+            self.start_published = get(&PUBLISHED);
         } else if self.cycles > self.warmup
             && now - self.last_allocs != in_publish - self.last_in_publish
             && self.first_alloc_cycle.is_none()
@@ -236,7 +246,7 @@ impl AllocWindow {
             allocations,
             bytes: since(allocated_bytes(), self.start_bytes),
             in_publish,
-            published: since(PUBLISHED.load(Ordering::Relaxed), self.start_published),
+            published: since(get(&PUBLISHED), self.start_published),
             other: allocations.saturating_sub(in_publish),
             first_alloc_cycle: self.first_alloc_cycle,
         }

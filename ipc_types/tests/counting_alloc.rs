@@ -1,5 +1,7 @@
 //! The counting allocator, installed as this test binary's allocator (as in every daemon).
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use ipc_types::alloc::{AllocWindow, CountingAlloc, allocations, counting};
 
 #[global_allocator]
@@ -14,7 +16,7 @@ fn the_steady_window_counts_an_allocation_and_reports_zero_for_a_loop_without_on
     drop(v);
 
     let mut w = AllocWindow::new(2, None);
-    let mut keep = Vec::new();
+    let mut keep = Vec::with_capacity(1);
     for i in 0..10 {
         if i == 6 {
             keep.push(std::hint::black_box(Box::new(i)));
@@ -24,11 +26,10 @@ fn the_steady_window_counts_an_allocation_and_reports_zero_for_a_loop_without_on
     let r = w.report();
     assert!(r.counting);
     assert_eq!(r.steady_cycles, 8);
-    // Other test threads may allocate too; at least this one is seen, in cycle 7 - 2 = 5.
-    assert!(r.allocations >= 1 && r.bytes >= 4, "{r:?}");
-    assert!(r.first_alloc_cycle.is_some_and(|c| c <= 5), "{r:?}");
+    // Exactly the one Box (an i32), in cycle 7 - 2 = 5: the window sees this thread only.
+    assert_eq!((r.allocations, r.bytes, r.other), (1, 4, 1), "{r:?}");
+    assert_eq!(r.first_alloc_cycle, Some(5), "{r:?}");
 
-    // One test in this binary, so no other test thread allocates meanwhile.
     let mut w = AllocWindow::new(10, None);
     let mut x = 0u64;
     for i in 0..10_000u64 {
@@ -38,4 +39,35 @@ fn the_steady_window_counts_an_allocation_and_reports_zero_for_a_loop_without_on
     let r = w.report();
     assert_eq!((r.allocations, r.first_alloc_cycle), (0, None), "{r:?}");
     assert_eq!(r.steady_cycles, 9_990);
+}
+
+#[test]
+fn another_threads_allocations_are_not_counted_in_this_threads_window() {
+    let (running, stop) = (AtomicBool::new(false), AtomicBool::new(false));
+    std::thread::scope(|s| {
+        let churn = s.spawn(|| {
+            let mut n = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                n += std::hint::black_box(vec![0u8; 32]).len() as u64;
+                running.store(true, Ordering::Relaxed);
+                std::thread::yield_now();
+            }
+            n
+        });
+        // The other thread is allocating before the window opens and while it counts.
+        while !running.load(Ordering::Relaxed) {
+            std::thread::yield_now();
+        }
+        let mut w = AllocWindow::new(10, None);
+        let mut x = 0u64;
+        for i in 0..100_000u64 {
+            x = std::hint::black_box(x.wrapping_add(i));
+            w.cycle();
+        }
+        stop.store(true, Ordering::Relaxed);
+        let churned = churn.join().expect("the churning thread");
+        let r = w.report();
+        assert!(churned > 0, "the other thread allocated nothing");
+        assert_eq!((r.allocations, r.first_alloc_cycle), (0, None), "{r:?}");
+    });
 }

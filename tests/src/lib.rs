@@ -28,39 +28,44 @@ pub fn bin_dir() -> PathBuf {
     deps.parent().expect("profile directory").to_path_buf()
 }
 
-/// Builds vs-controller, vs-robot, vs-camera and vs-fake-hses once per test process. `cargo test`
-/// does not build other packages' binaries for an integration-test crate, so the harness asks
-/// cargo (`$CARGO`, set by cargo for the tests it runs) for exactly those.
+/// The binaries the tests spawn from other packages.
+const DAEMON_BINARIES: [&str; 6] = [
+    "vs-controller",
+    "vs-robot",
+    "vs-camera",
+    "vs-fake-hses",
+    "vs-record",
+    "vs-replay",
+];
+
+/// Builds [`DAEMON_BINARIES`] once per test process. `cargo test -p vservo-tests` does not
+/// build other packages' binaries for an integration-test crate, so the harness asks cargo
+/// (`$CARGO`, set by cargo for the tests it runs) for exactly those. `cargo test --workspace`
+/// does build them (every one of those packages has integration tests): `cargo xtask test`
+/// sets `VSERVO_TESTS_NO_BUILD` then, and the harness only checks they are there.
 pub fn ensure_built() {
     static BUILT: OnceLock<()> = OnceLock::new();
     BUILT.get_or_init(|| {
-        if std::env::var_os("VSERVO_TESTS_NO_BUILD").is_some() {
-            return;
+        if std::env::var_os("VSERVO_TESTS_NO_BUILD").is_none() {
+            let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+            let mut cmd = Command::new(cargo);
+            cmd.current_dir(workspace_root()).arg("build");
+            for pkg in ["controller", "robot_adapter", "camera_adapter", "recorder"] {
+                cmd.args(["-p", pkg]);
+            }
+            for bin in DAEMON_BINARIES {
+                cmd.args(["--bin", bin]);
+            }
+            if bin_dir().file_name().is_some_and(|n| n == "release") {
+                cmd.arg("--release");
+            }
+            let status = cmd.status().expect("running cargo build");
+            assert!(status.success(), "building the daemons failed");
         }
-        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(workspace_root()).args([
-            "build",
-            "-p",
-            "controller",
-            "-p",
-            "robot_adapter",
-            "-p",
-            "camera_adapter",
-            "--bin",
-            "vs-controller",
-            "--bin",
-            "vs-robot",
-            "--bin",
-            "vs-camera",
-            "--bin",
-            "vs-fake-hses",
-        ]);
-        if bin_dir().file_name().is_some_and(|n| n == "release") {
-            cmd.arg("--release");
+        for bin in DAEMON_BINARIES {
+            let path = bin_dir().join(bin);
+            assert!(path.is_file(), "{} is not built", path.display());
         }
-        let status = cmd.status().expect("running cargo build");
-        assert!(status.success(), "building the daemons failed");
     });
 }
 

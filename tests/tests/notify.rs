@@ -3,6 +3,7 @@
 //! WATCHDOG=1 at about half the watchdog period and STATUS= lines with its state, and STOPPING=1
 //! after SIGTERM, nothing after it.
 
+use std::os::fd::AsRawFd;
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -14,25 +15,74 @@ const WATCHDOG_USEC: u64 = 200_000;
 
 struct FakeSystemd {
     sock: UnixDatagram,
-    /// (arrival, datagram) in arrival order.
-    messages: Vec<(Instant, String)>,
+    /// (kernel receive time, datagram) in arrival order. The kernel stamps each datagram as it
+    /// is queued (SO_TIMESTAMPNS), which is when systemd would see it: the gaps are the
+    /// daemon's, whatever delays this test's own polling thread on a loaded machine.
+    messages: Vec<(Duration, String)>,
 }
 
 impl FakeSystemd {
     fn bind(path: &Path) -> Self {
         let sock = UnixDatagram::bind(path).expect("binding the notify socket");
         sock.set_nonblocking(true).expect("non-blocking socket");
+        let on: libc::c_int = 1;
+        // SAFETY: a valid socket and a c_int option of the size passed.
+        let rc = unsafe {
+            libc::setsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_TIMESTAMPNS,
+                (&raw const on).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        assert_eq!(rc, 0, "SO_TIMESTAMPNS: {}", std::io::Error::last_os_error());
         Self {
             sock,
             messages: Vec::new(),
         }
     }
 
-    fn drain(&mut self) {
+    /// One datagram and its kernel receive stamp, or `None` when none is queued.
+    fn recv_stamped(&self) -> Option<(Duration, String)> {
         let mut buf = [0u8; 4096];
-        while let Ok(n) = self.sock.recv(&mut buf) {
-            let text = String::from_utf8_lossy(&buf[..n]).into_owned();
-            self.messages.push((Instant::now(), text));
+        // Room for one cmsg holding a timespec, aligned for cmsghdr.
+        let mut control = [0u64; 8];
+        let mut iov = libc::iovec {
+            iov_base: buf.as_mut_ptr().cast(),
+            iov_len: buf.len(),
+        };
+        // SAFETY: zeroed msghdr is a valid "no name, no control" header; fields set below.
+        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+        msg.msg_iov = &raw mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = control.as_mut_ptr().cast();
+        msg.msg_controllen = std::mem::size_of_val(&control);
+        // SAFETY: msg points at live buffers of the lengths it states.
+        let n = unsafe { libc::recvmsg(self.sock.as_raw_fd(), &raw mut msg, 0) };
+        let n = usize::try_from(n).ok()?;
+        let mut stamp = None;
+        // SAFETY: walking the control buffer the kernel filled, with the libc cmsg helpers.
+        unsafe {
+            let mut c = libc::CMSG_FIRSTHDR(&raw const msg);
+            while !c.is_null() {
+                if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_TIMESTAMPNS {
+                    let ts: libc::timespec = std::ptr::read_unaligned(libc::CMSG_DATA(c).cast());
+                    stamp = Some(Duration::new(
+                        u64::try_from(ts.tv_sec).unwrap_or(0),
+                        u32::try_from(ts.tv_nsec).unwrap_or(0),
+                    ));
+                }
+                c = libc::CMSG_NXTHDR(&raw const msg, c);
+            }
+        }
+        let stamp = stamp.expect("the kernel stamps every datagram (SO_TIMESTAMPNS)");
+        Some((stamp, String::from_utf8_lossy(&buf[..n]).into_owned()))
+    }
+
+    fn drain(&mut self) {
+        while let Some(m) = self.recv_stamped() {
+            self.messages.push(m);
         }
     }
 
@@ -59,7 +109,7 @@ impl FakeSystemd {
         let t0 = self.messages.first().map(|m| m.0);
         let mut out = String::new();
         for (t, m) in &self.messages {
-            let dt = t0.map_or(0.0, |t0| t.duration_since(t0).as_secs_f64());
+            let dt = t0.map_or(0.0, |t0| t.saturating_sub(t0).as_secs_f64());
             out.push_str(&format!("  {dt:7.3} {m:?}\n"));
         }
         out
@@ -84,20 +134,36 @@ fn check_sequence(name: &str, n: &FakeSystemd, status_must_contain: &str) {
         n.messages.len() - 1,
         "{name}: nothing after STOPPING=1\n{dump}"
     );
-    // Repeated pings, about every WATCHDOG_USEC / 2, all between READY and STOPPING.
+    // Repeated pings, all between READY and STOPPING.
     assert!(pings.len() >= 5, "{name}: too few pings\n{dump}");
     assert!(
         pings.iter().all(|&i| i > ready[0] && i < stopping[0]),
         "{name}: pings outside READY..STOPPING\n{dump}"
     );
-    let half = Duration::from_micros(WATCHDOG_USEC / 2);
-    for w in pings.windows(2) {
-        let gap = n.messages[w[1]].0.duration_since(n.messages[w[0]].0);
+    // systemd's contract: it kills a unit whose pings are WATCHDOG_USEC apart, so every gap
+    // (from READY on, which starts the watchdog clock) must be shorter. The daemon aims at
+    // half of it, so this fails only when a ping is a whole half period late.
+    let period = Duration::from_micros(WATCHDOG_USEC);
+    let at = |i: usize| n.messages[i].0;
+    let mut marks = vec![at(ready[0])];
+    marks.extend(pings.iter().map(|&i| at(i)));
+    for w in marks.windows(2) {
+        let gap = w[1].saturating_sub(w[0]);
         assert!(
-            gap + Duration::from_millis(30) >= half && gap < 2 * half,
-            "{name}: ping gap {gap:?}, expected about {half:?} (< the watchdog period)\n{dump}"
+            gap < period,
+            "{name}: watchdog gap {gap:?}, systemd needs < {period:?}\n{dump}"
         );
     }
+    // Not more often than every half period (the daemon's own clock spaces them; +2 allows
+    // for the first and last ping's send delay): pinging on every loop cycle would fail.
+    let half = period / 2;
+    let span = at(*pings.last().expect("pings")).saturating_sub(at(ready[0]));
+    let most = (span.as_nanos() / half.as_nanos()) as usize + 2;
+    assert!(
+        pings.len() <= most,
+        "{name}: {} pings in {span:?}, at most {most} at one per {half:?}\n{dump}",
+        pings.len()
+    );
     // A status line after the first ping (the state is reported while running).
     let first_ping = pings[0];
     let later: Vec<&str> = statuses

@@ -2,34 +2,11 @@
 //! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use ipc_types::PoseCommand;
 use recorder::Recorded;
-use vservo_tests::{System, base_config, bin_dir, set, workspace_root};
-
-/// vs-record and vs-replay are not built by the harness: build them once here.
-fn build_recorder() {
-    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-    let mut cmd = Command::new(cargo);
-    cmd.current_dir(workspace_root()).args([
-        "build",
-        "-p",
-        "recorder",
-        "--bin",
-        "vs-record",
-        "--bin",
-        "vs-replay",
-    ]);
-    if bin_dir().file_name().is_some_and(|n| n == "release") {
-        cmd.arg("--release");
-    }
-    assert!(
-        cmd.status().expect("cargo build").success(),
-        "building the recorder"
-    );
-}
+use vservo_tests::{System, base_config, set};
 
 fn ipc_args(sys: &System) -> Vec<String> {
     let ipc = sys.ipc();
@@ -133,7 +110,6 @@ fn replay(recording: &Path, rate: &str) -> (Vec<PoseCommand>, String) {
 
 #[test]
 fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
-    build_recorder();
     let mut sys = System::new("record");
     let recording = std::env::temp_dir().join(format!("{}recording.mcap", sys.prefix));
     let mut robot = base_config("robot.toml");

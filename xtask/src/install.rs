@@ -107,16 +107,6 @@ fn under(destdir: Option<&Path>, p: &Path) -> PathBuf {
     }
 }
 
-fn is_root() -> bool {
-    // SAFETY: geteuid has no preconditions and cannot fail.
-    unsafe { libc_geteuid() == 0 }
-}
-
-unsafe extern "C" {
-    #[link_name = "geteuid"]
-    fn libc_geteuid() -> u32;
-}
-
 fn user_exists() -> bool {
     Command::new("getent")
         .args(["passwd", USER])
@@ -184,7 +174,7 @@ fn plan(args: &InstallArgs, src: &Sources) -> Result<Vec<Step>> {
     if dest.is_none() {
         if user_exists() {
             steps.push(Step::UserExists);
-        } else if is_root() {
+        } else if crate::system::is_root() {
             steps.push(Step::CreateUser);
         } else {
             steps.push(Step::Advice(format!(
@@ -192,7 +182,7 @@ fn plan(args: &InstallArgs, src: &Sources) -> Result<Vec<Step>> {
                  --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin {USER}"
             )));
         }
-        if is_root() {
+        if crate::system::is_root() {
             steps.push(Step::DaemonReload);
         } else {
             steps.push(Step::Advice(
@@ -206,6 +196,7 @@ fn plan(args: &InstallArgs, src: &Sources) -> Result<Vec<Step>> {
 fn execute(step: &Step) -> Result<()> {
     match step {
         Step::Build => {
+            crate::system::ensure_packages()?;
             let mut c = crate::cargo();
             c.args(["build", "--release"]);
             for (pkg, _) in BINARIES {

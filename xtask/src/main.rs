@@ -46,7 +46,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("xtask: {e:#}");
-            ExitCode::FAILURE
+            if e.downcast_ref::<system::NeedsRoot>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }
@@ -95,7 +99,12 @@ fn test() -> Result<()> {
     ]);
     run_step("cargo clippy", clippy)?;
     let mut test = cargo();
-    test.args(["test", "--workspace"]);
+    // `cargo test --workspace` builds every package's binaries itself (each daemon's package
+    // has integration tests), so the harness in tests/ must not build them again: its own
+    // `cargo build -p …` resolves features differently and rebuilt them inside the first
+    // test (minutes, on a fresh machine, charged to access.rs).
+    test.args(["test", "--workspace"])
+        .env("VSERVO_TESTS_NO_BUILD", "1");
     run_step("cargo test", test)?;
     Ok(())
 }

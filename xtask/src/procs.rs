@@ -59,6 +59,7 @@ impl Drop for Daemon {
 
 /// Builds vs-controller, vs-robot and vs-camera; returns the directory holding them.
 pub fn build(release: bool) -> Result<PathBuf> {
+    crate::system::ensure_packages()?;
     let mut b = crate::cargo();
     b.arg("build");
     if release {

@@ -1,11 +1,13 @@
 //! System packages the build needs (OpenCV for the camera adapter, libclang for its bindings,
-//! aravis for GenICam cameras), installed with apt-get when missing.
+//! aravis for GenICam cameras, a font for the study's figures), installed with apt-get when
+//! missing. Every xtask command that builds the daemons or draws figures calls
+//! [`ensure_packages`] first, so each of them works as the first command on a fresh machine.
 
 use std::process::Command;
 
 use anyhow::{Result, bail};
 
-/// Debian packages the workspace builds against.
+/// Debian packages the workspace builds against (the README lists the same).
 pub const PACKAGES: &[&str] = &[
     "pkg-config",
     "clang",
@@ -17,6 +19,26 @@ pub const PACKAGES: &[&str] = &[
     "fonts-dejavu-core",
 ];
 
+/// Packages are missing and this process cannot install them: the operator must. `main` exits
+/// 2 on it (a setup problem, not a failed task).
+#[derive(Debug)]
+pub struct NeedsRoot {
+    pub missing: Vec<String>,
+}
+
+impl std::fmt::Display for NeedsRoot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "missing system packages: {m}; installing them needs root: run\n    \
+             sudo apt-get install -y {m}\nand then this command again",
+            m = self.missing.join(" ")
+        )
+    }
+}
+
+impl std::error::Error for NeedsRoot {}
+
 fn installed(pkg: &str) -> bool {
     Command::new("dpkg-query")
         .args(["-W", "-f=${Status}", pkg])
@@ -25,14 +47,17 @@ fn installed(pkg: &str) -> bool {
         .unwrap_or(false)
 }
 
-fn is_root() -> bool {
-    Command::new("id")
-        .arg("-u")
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
-        .unwrap_or(false)
+pub fn is_root() -> bool {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { geteuid() == 0 }
 }
 
+unsafe extern "C" {
+    fn geteuid() -> u32;
+}
+
+/// Installs what is missing of [`PACKAGES`] (`apt-get update`, then `apt-get install`), saying
+/// what it installs; as non-root it fails with [`NeedsRoot`] instead.
 pub fn ensure_packages() -> Result<()> {
     if Command::new("dpkg-query")
         .arg("--version")
@@ -50,16 +75,16 @@ pub fn ensure_packages() -> Result<()> {
         eprintln!("==> system packages present: {}", PACKAGES.join(" "));
         return Ok(());
     }
+    if !is_root() {
+        return Err(NeedsRoot {
+            missing: missing.iter().map(|s| (*s).to_owned()).collect(),
+        }
+        .into());
+    }
     eprintln!(
         "==> installing missing system packages: {}",
         missing.join(" ")
     );
-    if !is_root() {
-        bail!(
-            "missing packages and not root: run `sudo apt-get install -y {}`",
-            missing.join(" ")
-        );
-    }
     crate::run_step("apt-get update", {
         let mut c = Command::new("apt-get");
         c.args(["update", "-qq"]);
@@ -70,5 +95,13 @@ pub fn ensure_packages() -> Result<()> {
         .env("DEBIAN_FRONTEND", "noninteractive")
         .args(["install", "-y", "-qq"])
         .args(&missing);
-    crate::run_step("apt-get install", install)
+    crate::run_step("apt-get install", install)?;
+    let still: Vec<&str> = missing.into_iter().filter(|p| !installed(p)).collect();
+    if !still.is_empty() {
+        bail!(
+            "apt-get install finished but these are still missing: {}",
+            still.join(" ")
+        );
+    }
+    Ok(())
 }

@@ -36,6 +36,8 @@ pub struct StudyArgs {
 }
 
 pub fn run(args: &StudyArgs) -> Result<()> {
+    // The figures' font, and the same start on a fresh machine as every other command.
+    crate::system::ensure_packages()?;
     let out = args
         .out
         .clone()

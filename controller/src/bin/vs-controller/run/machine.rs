@@ -938,11 +938,11 @@ mod tests {
         assert_eq!(m.state(), ControllerState::Converged);
     }
 
-    /// Heap allocations by the current thread (tests run on parallel threads): the binary's
-    /// counting allocator (`main.rs`) is also this test build's.
+    /// Heap allocations by the current thread (tests run on parallel threads; the counters are
+    /// per thread): the binary's counting allocator (`main.rs`) is also this test build's.
     mod counting {
         pub fn count() -> u64 {
-            ipc_types::alloc::thread_allocations()
+            ipc_types::alloc::allocations()
         }
     }
 
