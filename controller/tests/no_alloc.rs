@@ -1,7 +1,8 @@
-//! A steady-state control step allocates nothing: counted by a global allocator.
+//! A steady-state control step allocates nothing: counted by a global allocator, per thread
+//! (the test harness's own threads allocate while a slow, loaded run of this loop goes on).
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 use controller::depth::{DepthConfig, DepthEstimator};
 use controller::{
@@ -10,24 +11,45 @@ use controller::{
 use nalgebra::Vector3;
 
 struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    // Const-initialized, no destructor: usable inside the allocator at any point.
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count() {
+    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+}
+
+/// Allocations so far by the calling thread.
+fn allocations() -> usize {
+    ALLOCS.try_with(Cell::get).unwrap_or(0)
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
+
+#[test]
+fn the_counter_sees_this_threads_allocations() {
+    let before = allocations();
+    let v = std::hint::black_box(vec![0u8; 16]);
+    assert_eq!(allocations(), before + 1);
+    drop(v);
+}
 
 fn points(n: usize) -> Vec<[f64; 2]> {
     (0..n)
@@ -74,7 +96,7 @@ fn control_step_and_depth_update_do_not_allocate() {
         })
         .collect();
 
-        let before = ALLOCS.load(Ordering::Relaxed);
+        let before = allocations();
         let mut acc = 0.0;
         // 10,000 cycles at the common size, fewer at the larger ones (debug builds are slow).
         let cycles = if n == 4 { 10_000 } else { 1_000 };
@@ -91,7 +113,7 @@ fn control_step_and_depth_update_do_not_allocate() {
             }
             let _ = est.update(&f, &d, &motion);
         }
-        let after = ALLOCS.load(Ordering::Relaxed);
+        let after = allocations();
         assert_eq!(
             after - before,
             0,

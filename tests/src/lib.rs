@@ -452,12 +452,20 @@ impl Drop for System {
 }
 
 /// Watches RobotState and ControllerStatus of a system.
+///
+/// Besides the newest message of each stream it keeps, from the daemons' own stamps, when the
+/// current motion state and controller state began: the stamp of the first message of the run
+/// of messages with that state. Latencies measured from it are the daemons' (what a fault
+/// bound is about), not this observer's polling delay on a loaded machine; the streams' queues
+/// (16 states, 64 statuses) keep every message of a poll interval.
 pub struct Observer {
     _node: ipc::Node,
     states: Receiver<RobotState>,
     status: Receiver<ControllerStatus>,
     pub robot: Option<RobotState>,
     pub controller: Option<ControllerStatus>,
+    robot_since_ns: u64,
+    controller_since_ns: u64,
 }
 
 impl Observer {
@@ -471,17 +479,37 @@ impl Observer {
             status,
             robot: None,
             controller: None,
+            robot_since_ns: 0,
+            controller_since_ns: 0,
         }
     }
 
-    /// Drains both streams into `robot` / `controller`.
+    /// Drains both streams, in order, into `robot` / `controller` and the state-change stamps.
     pub fn poll(&mut self) {
-        if let Ok(Some(s)) = self.states.latest() {
-            self.robot = Some(s);
-        }
-        if let Ok(Some(s)) = self.status.latest() {
-            self.controller = Some(s);
-        }
+        let (robot, since) = (&mut self.robot, &mut self.robot_since_ns);
+        let _ = self.states.drain(|s| {
+            if robot.is_none_or(|r| r.motion_state() != s.motion_state()) {
+                *since = s.header.stamp_ns;
+            }
+            *robot = Some(*s);
+        });
+        let (controller, since) = (&mut self.controller, &mut self.controller_since_ns);
+        let _ = self.status.drain(|s| {
+            if controller.is_none_or(|c| c.state() != s.state()) {
+                *since = s.header.stamp_ns;
+            }
+            *controller = Some(*s);
+        });
+    }
+
+    /// The robot stamp (ns) of the first RobotState in the current motion state.
+    pub fn robot_state_since_ns(&self) -> u64 {
+        self.robot_since_ns
+    }
+
+    /// The controller stamp (ns) of the first ControllerStatus in the current state.
+    pub fn controller_state_since_ns(&self) -> u64 {
+        self.controller_since_ns
     }
 
     /// Polls until `pred` holds or `timeout` passes; returns whether it held.

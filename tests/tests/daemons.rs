@@ -2,9 +2,9 @@
 //! comparison transport), spawned as real processes. Every test runs its own isolated system
 //! (unique iceoryx2 prefix and root path).
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use ipc_types::ipc::{self, Receiver, Transport};
+use ipc_types::ipc::{self, Receiver, Transport, monotonic_ns};
 use ipc_types::{RobotState, services};
 use vservo_tests::{ControllerState, MotionState, System, base_config, distance, set};
 
@@ -218,18 +218,21 @@ fn camera_killed_holds_then_restart_resumes_and_converges() {
         "no servoing\n{}",
         sys.logs()
     );
+    let killed_ns = monotonic_ns();
     sys.kill("camera");
-    let killed = Instant::now();
     assert!(
         obs.wait_for(Duration::from_secs(3), |o| o.controller_state()
             == Some(ControllerState::Holding)),
         "controller did not hold\n{}",
         sys.logs()
     );
-    let held_after = killed.elapsed();
-    // Feature deadline 500 ms; the last motion may still have been executing.
+    // By the controller's stamp of its first Holding status. The feature deadline (500 ms)
+    // runs from the last valid frame, which is before the kill; the controller checks it on
+    // its 100 ms status tick; a step already computed may still be executing (300 ms motion).
+    let held_after =
+        Duration::from_nanos(obs.controller_state_since_ns().saturating_sub(killed_ns));
     assert!(
-        held_after < Duration::from_millis(900),
+        held_after < Duration::from_millis(500 + 100 + 300),
         "hold after {held_after:?}"
     );
     assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
@@ -286,15 +289,19 @@ fn controller_killed_robot_holds_after_the_controller_timeout() {
         "second controller: {second:?}"
     );
 
+    let killed_ns = monotonic_ns();
     sys.kill("controller");
-    let killed = Instant::now();
     assert!(
         obs.wait_for(Duration::from_secs(3), |o| o.robot_motion()
             == Some(MotionState::Holding)),
         "robot did not hold\n{}",
         sys.logs()
     );
-    let after = killed.elapsed();
+    // By the robot's stamp of its first Holding state: the controller timeout (400 ms) runs
+    // from the controller's last status or command, which came before the kill, and the watch
+    // checks it on every 10 ms state tick; the remaining 290 ms are the robot daemon's own
+    // scheduling allowance.
+    let after = Duration::from_nanos(obs.robot_state_since_ns().saturating_sub(killed_ns));
     assert!(
         after < Duration::from_millis(700),
         "robot held after {after:?} (controller timeout 400 ms)"

@@ -217,20 +217,17 @@ impl Rig {
         panic!("not servoing again within 20 s\n{}", self.sys.logs());
     }
 
-    /// Waits for a Holding RobotState stamped after `since_ns`; returns the latency.
+    /// Waits for a Holding RobotState stamped after `since_ns`; returns the latency from
+    /// `since_ns` to the stamp of the first state of that Holding run (the robot's own clock,
+    /// not this test's polling; 0 if it was holding already).
     fn holding_after(&mut self, since_ns: u64, timeout: Duration) -> Option<Duration> {
-        let mut stamp = 0;
         let held = self.wait(timeout, |o| {
             o.robot.is_some_and(|r| {
-                let h =
-                    r.motion_state() == Some(MotionState::Holding) && r.header.stamp_ns > since_ns;
-                if h {
-                    stamp = r.header.stamp_ns;
-                }
-                h
+                r.motion_state() == Some(MotionState::Holding) && r.header.stamp_ns > since_ns
             })
         });
-        held.then(|| Duration::from_nanos(stamp - since_ns))
+        let began = self.obs.robot_state_since_ns();
+        held.then(|| Duration::from_nanos(began.saturating_sub(since_ns)))
     }
 
     /// The end: converge, then stop cleanly and leave nothing behind.

@@ -219,6 +219,7 @@ fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
 
     // Only hostile frames from now on: no valid frame within the feature deadline → hold.
     let hostile_from = Instant::now();
+    let hostile_from_ns = monotonic_ns();
     let mut kind = 0;
     let mut held_after = None;
     while hostile_from.elapsed() < Duration::from_millis(1500) {
@@ -228,7 +229,9 @@ fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
         kind += 1;
         cam.send(&f);
         if held_after.is_none() && obs.controller_state() == Some(ControllerState::Holding) {
-            held_after = Some(hostile_from.elapsed());
+            // By the controller's stamp of its first Holding status, not this loop's clock.
+            let since = obs.controller_state_since_ns();
+            held_after = Some(Duration::from_nanos(since.saturating_sub(hostile_from_ns)));
         }
         std::thread::sleep(Duration::from_millis(40));
     }
