@@ -78,6 +78,11 @@ pub enum IpcError {
     },
     #[error("waiting for events failed: {reason}")]
     Wait { reason: String },
+    #[error(
+        "refusing the IPC root directory {path}: {reason} (it must be owned by this user and \
+         writable by nobody else; set [ipc] root_path or VSERVO_IPC_ROOT to a private directory)"
+    )]
+    UnsafeRoot { path: String, reason: String },
 }
 
 /// Which iceoryx2 instance a daemon joins: systems with different prefixes (or root paths)
@@ -86,8 +91,8 @@ pub enum IpcError {
 pub struct IpcSettings {
     /// File prefix of every shared-memory object and file (a plain file name, e.g. `vservo_`).
     pub prefix: String,
-    /// Directory for iceoryx2's service and node files (and the UDS sockets); `None` keeps
-    /// iceoryx2's default (`/tmp` for UDS).
+    /// Directory for iceoryx2's service and node files (and the UDS sockets); `None`: the
+    /// private default of [`default_root`].
     pub root_path: Option<String>,
     pub transport: Transport,
 }
@@ -123,6 +128,13 @@ impl IpcSettings {
         self.to_config().map(|_| ())
     }
 
+    /// The root directory in use: the configured one, or [`default_root`].
+    pub fn root(&self) -> std::path::PathBuf {
+        self.root_path
+            .as_ref()
+            .map_or_else(default_root, std::path::PathBuf::from)
+    }
+
     /// The iceoryx2 configuration for these settings.
     pub fn to_config(&self) -> Result<Config, IpcError> {
         let mut config = Config::default();
@@ -134,19 +146,88 @@ impl IpcSettings {
                 value: self.prefix.clone(),
                 reason: format!("{e:?} (a plain file name is needed)"),
             })?;
-        if let Some(root) = &self.root_path {
-            // iceoryx2 joins entries onto the root: keep exactly one trailing separator.
-            let mut r = root.trim_end_matches('/').to_owned();
-            r.push('/');
-            let path = Path::new(r.as_bytes()).map_err(|e| IpcError::InvalidName {
-                what: "root_path",
-                value: root.clone(),
-                reason: format!("{e:?} (an absolute directory path is needed)"),
-            })?;
-            config.global.set_root_path(&path);
-        }
+        // Never iceoryx2's shared default (/tmp/iceoryx2/): see `default_root`.
+        let root = self.root().display().to_string();
+        // iceoryx2 joins entries onto the root: keep exactly one trailing separator.
+        let mut r = root.trim_end_matches('/').to_owned();
+        r.push('/');
+        let path = Path::new(r.as_bytes()).map_err(|e| IpcError::InvalidName {
+            what: "root_path",
+            value: root.clone(),
+            reason: format!("{e:?} (an absolute directory path is needed)"),
+        })?;
+        config.global.set_root_path(&path);
         Ok(config)
     }
+}
+
+/// The root directory when none is configured, private to the user the process runs as:
+/// `$RUNTIME_DIRECTORY` (systemd's `RuntimeDirectory=vservo` in the shipped units:
+/// `/run/vservo`, 0700, owned by the service user), else `$XDG_RUNTIME_DIR/vservo` (a login
+/// session's `/run/user/<uid>`), else `/tmp/vservo-<uid>`. Never a directory shared between
+/// users such as iceoryx2's `/tmp/iceoryx2/`, where owner-only file modes protect nothing
+/// against a user who may replace the files.
+pub fn default_root() -> std::path::PathBuf {
+    let env_dir = |name: &str| {
+        std::env::var_os(name)
+            .map(std::path::PathBuf::from)
+            .filter(|p| p.is_absolute())
+    };
+    // systemd lists several directories separated by ':' when a unit has several.
+    if let Some(dir) = std::env::var("RUNTIME_DIRECTORY")
+        .ok()
+        .and_then(|v| v.split(':').next().map(std::path::PathBuf::from))
+        .filter(|p| p.is_absolute())
+    {
+        return dir;
+    }
+    if let Some(dir) = env_dir("XDG_RUNTIME_DIR") {
+        return dir.join("vservo");
+    }
+    // SAFETY: geteuid(2) cannot fail.
+    let uid = unsafe { libc::geteuid() };
+    std::path::PathBuf::from(format!("/tmp/vservo-{uid}"))
+}
+
+/// Makes sure the root directory is private before anything is created in it: a missing one
+/// is created `0700` (with any missing parents); an existing one must be a directory owned by
+/// this user that neither group nor others may write (they could delete or replace the
+/// system's files, or plant a socket the robot would take commands from).
+pub fn prepare_root(settings: &IpcSettings) -> Result<std::path::PathBuf, IpcError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+    let root = settings.root();
+    let refuse = |reason: String| IpcError::UnsafeRoot {
+        path: root.display().to_string(),
+        reason,
+    };
+    if std::fs::symlink_metadata(&root).is_err() {
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(&root)
+            .map_err(|e| refuse(format!("cannot create it: {e}")))?;
+    }
+    let meta = std::fs::symlink_metadata(&root).map_err(|e| refuse(e.to_string()))?;
+    if !meta.is_dir() {
+        return Err(refuse(
+            "not a directory (a symbolic link is refused too)".into(),
+        ));
+    }
+    // SAFETY: geteuid(2) cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if meta.uid() != me {
+        return Err(refuse(format!(
+            "owned by uid {}, not by this user (uid {me})",
+            meta.uid()
+        )));
+    }
+    if meta.mode() & 0o022 != 0 {
+        return Err(refuse(format!(
+            "mode {:o}: writable by group or others",
+            meta.mode() & 0o7777
+        )));
+    }
+    Ok(root)
 }
 
 /// A daemon's handle on its system: an iceoryx2 node, or the UDS socket directory.
@@ -159,12 +240,17 @@ enum NodeInner {
     Uds(UdsBus),
 }
 
-/// Creates a node, after removing the stale resources of dead nodes of the same system (see
-/// [`create_node`]). iceoryx2's own signal handling stays off: a daemon's
+/// Creates a node in a private root directory ([`prepare_root`]; an unsafe one is refused
+/// with [`IpcError::UnsafeRoot`]), after removing the stale resources of dead nodes of the
+/// same system (see [`create_node`]). iceoryx2's own signal handling stays off: a daemon's
 /// [`crate::wait::Waiter`] turns SIGINT/SIGTERM into a stop request, and a tool or test keeps
 /// the process's default handling. With the UDS transport: the system's socket directory.
 pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node, IpcError> {
-    owner_only_before(settings);
+    prepare_root(settings)?;
+    // Every file and shared-memory object this process creates from now on is owner-only
+    // (iceoryx2 0.10 asks for owner-only modes on its own files; the umask covers the rest).
+    // SAFETY: umask(2) only sets the process's file-mode creation mask; it cannot fail.
+    unsafe { libc::umask(0o077) };
     let inner = match settings.transport {
         Transport::Iceoryx2 => {
             NodeInner::Iceoryx2(create_node(name, settings, SignalHandlingMode::Disabled)?)
@@ -173,39 +259,6 @@ pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node, IpcError> {
     };
     owner_only_after(settings);
     Ok(Node { inner })
-}
-
-/// Access control, before any iceoryx2 resource exists: every file and shared-memory object
-/// this process creates from now on is owner-only (umask 0o077; iceoryx2 0.10 already asks for
-/// owner-only modes on its service, node and data files, the umask covers everything else),
-/// and a missing root directory is created `0700`. A root directory that group or others may
-/// write is reported: they could delete or replace the system's files.
-fn owner_only_before(settings: &IpcSettings) {
-    // SAFETY: umask(2) only sets the process's file-mode creation mask; it cannot fail.
-    unsafe { libc::umask(0o077) };
-    let Some(root) = &settings.root_path else {
-        return;
-    };
-    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
-    let path = std::path::Path::new(root);
-    if !path.exists()
-        && let Err(e) = std::fs::DirBuilder::new()
-            .recursive(true)
-            .mode(0o700)
-            .create(path)
-    {
-        tracing::warn!(root = %root, "cannot create the iceoryx2 root directory: {e}");
-    }
-    if let Ok(meta) = std::fs::metadata(path)
-        && meta.mode() & 0o022 != 0
-        && meta.mode() & 0o1000 == 0
-    {
-        tracing::warn!(
-            root = %root,
-            mode = format_args!("{:o}", meta.mode() & 0o7777),
-            "the iceoryx2 root directory is writable by group or others"
-        );
-    }
 }
 
 /// Access control, after the node exists. iceoryx2 0.10 creates its global management segment
@@ -218,8 +271,8 @@ fn owner_only_after(settings: &IpcSettings) {
     let me = unsafe { libc::geteuid() };
     // iceoryx2 creates its directories below the root (`services/`, `nodes/`, one per node)
     // `0750` explicitly: make the ones this user owns `0700`.
-    if let Some(root) = &settings.root_path {
-        let mut dirs = vec![(std::path::PathBuf::from(root), 0)];
+    {
+        let mut dirs = vec![(settings.root(), 0)];
         while let Some((dir, depth)) = dirs.pop() {
             let Ok(entries) = std::fs::read_dir(&dir) else {
                 continue;
@@ -668,6 +721,88 @@ mod tests {
         let a = monotonic_ns();
         let b = monotonic_ns();
         assert!(a > 0 && b >= a);
+    }
+
+    fn scratch(name: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("vservo-root-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    fn settings_at(root: &std::path::Path) -> IpcSettings {
+        IpcSettings {
+            root_path: Some(root.display().to_string()),
+            ..IpcSettings::default()
+        }
+    }
+
+    #[test]
+    fn a_missing_root_is_created_owner_only_with_its_parents() {
+        use std::os::unix::fs::PermissionsExt;
+        let base = scratch("create");
+        let root = base.join("a/b");
+        let got = prepare_root(&settings_at(&root)).expect("created");
+        assert_eq!(got, root);
+        for d in [&base, &base.join("a"), &root] {
+            let mode = std::fs::metadata(d).expect("exists").permissions().mode() & 0o777;
+            assert_eq!(mode, 0o700, "{}", d.display());
+        }
+        // Again: an existing private root is accepted as it is.
+        assert!(prepare_root(&settings_at(&root)).is_ok());
+        std::fs::remove_dir_all(&base).ok();
+    }
+
+    #[test]
+    fn a_root_others_may_write_a_file_or_a_link_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let base = scratch("refuse");
+        std::fs::create_dir_all(&base).expect("dir");
+        let open = base.join("open");
+        std::fs::create_dir(&open).expect("dir");
+        for mode in [0o777, 0o770, 0o1777, 0o702] {
+            std::fs::set_permissions(&open, std::fs::Permissions::from_mode(mode)).expect("chmod");
+            let e = prepare_root(&settings_at(&open)).expect_err("writable by others");
+            assert!(
+                matches!(&e, IpcError::UnsafeRoot { reason, .. } if reason.contains("writable")),
+                "{mode:o}: {e}"
+            );
+        }
+        // Readable by others but writable by the owner only: accepted.
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+        assert!(prepare_root(&settings_at(&open)).is_ok());
+        let file = base.join("file");
+        std::fs::write(&file, b"").expect("file");
+        assert!(matches!(
+            prepare_root(&settings_at(&file)),
+            Err(IpcError::UnsafeRoot { .. })
+        ));
+        let link = base.join("link");
+        std::os::unix::fs::symlink(&open, &link).expect("symlink");
+        assert!(matches!(
+            prepare_root(&settings_at(&link)),
+            Err(IpcError::UnsafeRoot { .. })
+        ));
+        std::fs::remove_dir_all(&base).ok();
+    }
+
+    #[test]
+    fn the_default_root_is_private_to_the_user_never_iceoryx2s_shared_one() {
+        let root = IpcSettings::default().root();
+        assert!(root.is_absolute());
+        assert!(!root.starts_with("/tmp/iceoryx2"), "{}", root.display());
+        // SAFETY: geteuid(2) cannot fail.
+        let uid = unsafe { libc::geteuid() };
+        let expected = if let Ok(d) = std::env::var("RUNTIME_DIRECTORY") {
+            std::path::PathBuf::from(d.split(':').next().unwrap_or_default())
+        } else if let Some(d) = std::env::var_os("XDG_RUNTIME_DIR") {
+            std::path::PathBuf::from(d).join("vservo")
+        } else {
+            std::path::PathBuf::from(format!("/tmp/vservo-{uid}"))
+        };
+        assert_eq!(root, expected);
+        let config = IpcSettings::default().to_config().expect("config");
+        let configured = config.global.root_path().to_string();
+        assert_eq!(configured.trim_end_matches('/'), root.display().to_string());
     }
 
     #[test]

@@ -22,7 +22,7 @@ use std::marker::PhantomData;
 use std::os::fd::{AsFd, BorrowedFd};
 use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
 use std::os::unix::net::UnixDatagram;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering};
 
 use bytemuck::Pod;
@@ -51,10 +51,10 @@ fn io_error(op: &'static str, service: &'static str, e: impl std::fmt::Display) 
 }
 
 impl UdsBus {
-    /// `<root_path or /tmp>/<prefix>uds`, created owner-only (0700).
+    /// `<root>/<prefix>uds` ([`IpcSettings::root`], checked private by
+    /// [`crate::ipc::prepare_root`]), created owner-only (0700).
     pub fn open(settings: &IpcSettings) -> Result<Self, IpcError> {
-        let root = settings.root_path.as_deref().unwrap_or("/tmp");
-        let dir = Path::new(root).join(format!("{}uds", settings.prefix));
+        let dir = settings.root().join(format!("{}uds", settings.prefix));
         std::fs::DirBuilder::new()
             .recursive(true)
             .mode(0o700)

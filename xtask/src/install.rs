@@ -380,6 +380,10 @@ mod tests {
                 "Group=vservo",
                 "UMask=0077",
                 "PartOf=vservo.target",
+                // The private IPC root every daemon defaults to (ipc::default_root).
+                "RuntimeDirectory=vservo",
+                "RuntimeDirectoryMode=0700",
+                "RuntimeDirectoryPreserve=yes",
             ] {
                 assert!(t.contains(key), "{u}: {key} missing");
             }
