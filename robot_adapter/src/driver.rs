@@ -68,6 +68,34 @@ pub trait RobotDriver {
     fn deactivate(&mut self) -> Result<(), DriverError>;
 }
 
+/// A boxed driver is a driver (`vs-robot` picks one at run time).
+impl<T: RobotDriver + ?Sized> RobotDriver for Box<T> {
+    fn name(&self) -> &'static str {
+        (**self).name()
+    }
+    fn lifecycle(&self) -> Lifecycle {
+        (**self).lifecycle()
+    }
+    fn configure(&mut self) -> Result<(), DriverError> {
+        (**self).configure()
+    }
+    fn activate(&mut self) -> Result<(), DriverError> {
+        (**self).activate()
+    }
+    fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
+        (**self).command(motion, now_ns)
+    }
+    fn hold(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        (**self).hold(now_ns)
+    }
+    fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
+        (**self).read_state(now_ns)
+    }
+    fn deactivate(&mut self) -> Result<(), DriverError> {
+        (**self).deactivate()
+    }
+}
+
 /// The robot's own per-step limits, on the camera increment, per axis (as the paper limits
 /// "each direction"), independent of whatever the controller's monitor did.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,9 +1,12 @@
 //! robot_adapter: the robot side of vservo. [`driver`] defines the driver lifecycle and the
 //! robot's own command checks; [`sim`] is a simulated robot; `hses` talks to a Yaskawa
-//! controller over UDP.
+//! controller over UDP. [`config`] is `robot.toml`, [`executor`] the robot daemon's command
+//! execution without IPC (`vs-robot` is its wiring).
 
 pub mod audit;
+pub mod config;
 pub mod driver;
+pub mod executor;
 pub mod hses;
 pub mod jog;
 pub mod sim;

@@ -1,0 +1,331 @@
+//! `robot.toml`: parsed with `deny_unknown_fields`, units in the key names, validated into
+//! [`Settings`] with errors naming the file, the key and the allowed range
+//! (`ipc_types::config::ConfigError`; `vs-robot` exits with code 2 on any of them).
+//! [`make_driver`] builds the configured driver, [`Settings::executor`] the executor's part
+//! (docs/DAEMONS.md, "robot.toml").
+
+use std::path::Path;
+use std::time::Duration;
+
+use controller::handeye::{HandEye, HandEyeError};
+use ipc_types::config::{Check, ConfigError, IpcSection, load};
+use ipc_types::ipc::IpcSettings;
+use ipc_types::realtime::RealtimeSection;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::Deserialize;
+
+use crate::driver::{RobotDriver, StepLimits};
+use crate::executor::ExecutorSettings;
+use crate::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
+use crate::sim::{SimConfig, SimDriver};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// `sim` or `hses`.
+    pub driver: String,
+    #[serde(default)]
+    pub ipc: IpcSection,
+    #[serde(default)]
+    pub limits: LimitsSection,
+    #[serde(default)]
+    pub hand_eye: HandEyeSection,
+    #[serde(default)]
+    pub state: StateSection,
+    #[serde(default)]
+    pub sim: SimSection,
+    #[serde(default)]
+    pub safety: SafetySection,
+    /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
+    #[serde(default)]
+    pub realtime: RealtimeSection,
+    /// Settings of the HSES driver (`HsesDriverConfig::from_table`), used with `driver = "hses"`.
+    #[serde(default)]
+    pub hses: Option<toml::Table>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsSection {
+    pub max_translation_step_mm: f64,
+    pub max_rotation_step_deg: f64,
+}
+
+impl Default for LimitsSection {
+    fn default() -> Self {
+        Self {
+            max_translation_step_mm: 200.0,
+            max_rotation_step_deg: 5.0,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandEyeSection {
+    /// M_ex's rotation block, row-major (camera frame in the end-effector frame).
+    pub rotation: [[f64; 3]; 3],
+    pub translation_mm: [f64; 3],
+    /// Largest Frobenius distance from the nearest rotation that is accepted.
+    pub orthonormal_tolerance: f64,
+}
+
+impl Default for HandEyeSection {
+    fn default() -> Self {
+        let t = HandEye::PAPER_TRANSLATION_M;
+        Self {
+            rotation: HandEye::PAPER_ROTATION,
+            translation_mm: [t[0] * 1e3, t[1] * 1e3, t[2] * 1e3],
+            orthonormal_tolerance: 0.1,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StateSection {
+    /// RobotState publication rate (also the motion and watchdog update rate).
+    pub rate_hz: f64,
+}
+
+impl Default for StateSection {
+    fn default() -> Self {
+        Self { rate_hz: 100.0 }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetySection {
+    /// A moving robot holds when its controller has sent no status and no command for this
+    /// long (`robot_adapter::watch`).
+    pub controller_timeout_ms: f64,
+}
+
+impl Default for SafetySection {
+    fn default() -> Self {
+        Self {
+            controller_timeout_ms: 500.0,
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimSection {
+    pub motion_time_ms: f64,
+    /// Initial end-effector position in the base frame.
+    pub initial_translation_mm: [f64; 3],
+    /// Initial end-effector orientation: roll, pitch, yaw about the base x, y, z axes
+    /// (R = Rz(yaw)·Ry(pitch)·Rx(roll)).
+    pub initial_rpy_deg: [f64; 3],
+    pub noise_translation_mm: f64,
+    pub noise_rotation_deg: f64,
+    pub seed: u64,
+}
+
+impl Default for SimSection {
+    fn default() -> Self {
+        // The scenario of config/robot.toml: 30° from the desired pose, all points in view.
+        Self {
+            motion_time_ms: 50.0,
+            initial_translation_mm: [725.440, 68.346, 936.153],
+            initial_rpy_deg: [-174.0019, 6.4271, 62.0714],
+            noise_translation_mm: 0.0,
+            noise_rotation_deg: 0.0,
+            seed: 1,
+        }
+    }
+}
+
+/// Everything the daemon needs, validated.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub ipc: IpcSettings,
+    pub limits: StepLimits,
+    pub hand_eye: HandEye,
+    pub state_period: Duration,
+    pub controller_timeout_ns: u64,
+    pub driver: DriverSettings,
+}
+
+/// The validated settings of the configured driver.
+#[derive(Debug, Clone)]
+pub enum DriverSettings {
+    Sim(SimConfig),
+    Hses(HsesDriverConfig),
+}
+
+/// The `[hses]` table (with `address` replaced by the `--address` override, if any), parsed and
+/// validated by the driver's own rules; errors name `hses.<key>` and the allowed range.
+fn hses_settings(
+    check: &Check,
+    table: Option<&toml::Table>,
+    address: Option<&str>,
+) -> Result<HsesDriverConfig, ConfigError> {
+    let mut t = table.cloned().unwrap_or_default();
+    if let Some(a) = address {
+        t.insert("address".into(), toml::Value::String(a.into()));
+    }
+    if !t.contains_key("address") {
+        return Err(check.invalid(
+            "hses.address",
+            &"(missing)",
+            "\"HOST:PORT\" of the controller (required with driver = \"hses\"; port 10040)",
+        ));
+    }
+    HsesDriverConfig::from_table(&t).map_err(|e| match e {
+        HsesConfigError::Invalid {
+            key,
+            value,
+            allowed,
+        } => check.invalid(&format!("hses.{key}"), &value, &allowed),
+        HsesConfigError::Parse(reason) => check.invalid(
+            "hses",
+            &reason,
+            "the keys address, timeout_ms, read_retries, translation_speed_mm_s, \
+             rotation_speed_deg_s, settle_timeout_ms, poll_interval_ms (docs/HSES.md)",
+        ),
+    })
+}
+
+/// Validates `c`; `address` is the `--address` override of `hses.address` (jog only).
+pub fn validate(
+    path: &Path,
+    c: &RobotConfig,
+    address: Option<&str>,
+) -> Result<Settings, ConfigError> {
+    let check = Check::new(path);
+    if c.driver != "sim" && c.driver != "hses" {
+        return Err(check.invalid("driver", &format!("{:?}", c.driver), "\"sim\", \"hses\""));
+    }
+    if let Some(a) = address
+        && c.driver != "hses"
+    {
+        return Err(check.invalid(
+            "--address",
+            &format!("{a:?}"),
+            "only with driver = \"hses\" (or --driver hses)",
+        ));
+    }
+    let ipc = c.ipc.settings(&check)?;
+    let limits = StepLimits {
+        max_translation_m: check.range_open_low(
+            "limits.max_translation_step_mm",
+            c.limits.max_translation_step_mm,
+            0.0,
+            1000.0,
+        )? * 1e-3,
+        max_rotation_rad: check
+            .range_open_low(
+                "limits.max_rotation_step_deg",
+                c.limits.max_rotation_step_deg,
+                0.0,
+                45.0,
+            )?
+            .to_radians(),
+    };
+    let he = &c.hand_eye;
+    let tol = check.range_open_low(
+        "hand_eye.orthonormal_tolerance",
+        he.orthonormal_tolerance,
+        0.0,
+        1.0,
+    )?;
+    check.finite("hand_eye.translation_mm", &he.translation_mm)?;
+    let t_m = he.translation_mm.map(|v| v * 1e-3);
+    let hand_eye = HandEye::from_matrix(he.rotation, t_m, tol).map_err(|e| match e {
+        HandEyeError::NotOrthonormal {
+            deviation,
+            tolerance,
+        } => check.invalid(
+            "hand_eye.rotation",
+            &format!("(deviation {deviation:.4} from the nearest rotation)"),
+            &format!("a deviation up to hand_eye.orthonormal_tolerance = {tolerance}"),
+        ),
+        other => check.invalid("hand_eye.rotation", &other, "a proper rotation matrix"),
+    })?;
+    let rate = check.range("state.rate_hz", c.state.rate_hz, 1.0, 1000.0)?;
+    let controller_timeout_ms = check.range(
+        "safety.controller_timeout_ms",
+        c.safety.controller_timeout_ms,
+        10.0,
+        60_000.0,
+    )?;
+    let s = &c.sim;
+    let motion_ms = check.range("sim.motion_time_ms", s.motion_time_ms, 1.0, 60_000.0)?;
+    check.finite("sim.initial_translation_mm", &s.initial_translation_mm)?;
+    check.finite("sim.initial_rpy_deg", &s.initial_rpy_deg)?;
+    let nt = check.range(
+        "sim.noise_translation_mm",
+        s.noise_translation_mm,
+        0.0,
+        10.0,
+    )?;
+    let nr = check.range("sim.noise_rotation_deg", s.noise_rotation_deg, 0.0, 5.0)?;
+    let [r, p, y] = s.initial_rpy_deg.map(f64::to_radians);
+    let initial_pose = Isometry3::from_parts(
+        Translation3::from(Vector3::from(s.initial_translation_mm.map(|v| v * 1e-3))),
+        UnitQuaternion::from_euler_angles(r, p, y),
+    );
+    let driver = if c.driver == "hses" {
+        DriverSettings::Hses(hses_settings(&check, c.hses.as_ref(), address)?)
+    } else {
+        DriverSettings::Sim(SimConfig {
+            initial_pose,
+            motion_time_ns: (motion_ms * 1e6) as u64,
+            noise_translation_m: nt * 1e-3,
+            noise_rotation_rad: nr.to_radians(),
+            seed: s.seed,
+        })
+    };
+    Ok(Settings {
+        ipc,
+        limits,
+        hand_eye,
+        state_period: Duration::from_secs_f64(1.0 / rate),
+        controller_timeout_ns: (controller_timeout_ms * 1e6) as u64,
+        driver,
+    })
+}
+
+/// The configured driver, not yet configured or activated (nothing is sent here).
+pub fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>, HsesConfigError> {
+    Ok(match d {
+        DriverSettings::Sim(c) => Box::new(SimDriver::new(*c)),
+        DriverSettings::Hses(c) => Box::new(HsesDriver::new(c.clone())?),
+    })
+}
+
+/// `vs-robot run`: `path` loaded, its `[realtime]` section checked first, then the rest.
+pub fn load_run(path: &Path) -> Result<(Settings, RealtimeSection), ConfigError> {
+    let file = path.display().to_string();
+    let c = load::<RobotConfig>(path)?;
+    c.realtime.validate(&file)?;
+    Ok((validate(path, &c, None)?, c.realtime))
+}
+
+/// `vs-robot jog`: `path` loaded with the command line's `--driver` and `--address` overrides
+/// (`[realtime]` is not used, and not checked).
+pub fn load_jog(
+    path: &Path,
+    driver: Option<String>,
+    address: Option<&str>,
+) -> Result<Settings, ConfigError> {
+    let mut c = load::<RobotConfig>(path)?;
+    if let Some(d) = driver {
+        c.driver = d;
+    }
+    validate(path, &c, address)
+}
+
+impl Settings {
+    /// What the executor needs of these settings.
+    pub fn executor(&self) -> ExecutorSettings {
+        ExecutorSettings {
+            limits: self.limits,
+            hand_eye: self.hand_eye,
+            controller_timeout_ns: self.controller_timeout_ns,
+        }
+    }
+}

@@ -1,0 +1,460 @@
+//! The robot daemon's command executor, free of IPC and of clocks so it can be driven by tests.
+//!
+//! `vs-robot` is its wiring: it feeds the executor the messages it drains and the time
+//! (CLOCK_MONOTONIC ns), and publishes the RobotStates the executor builds. The shape follows
+//! ros2_control's hardware interface (a lifecycle around a [`RobotDriver`]: [`Executor::activate`]
+//! … [`Executor::deactivate`]) and the controller's `Machine` (events in, messages out):
+//!
+//! ```text
+//! activate(now)                     configure + activate the driver, the session starts, first read
+//! per wake-up, at its stamp `now`:
+//!   on_status(status, now)          a sign of life for the controller watch
+//!   on_command(command, now)        admission: Accepted / Refused(reason), refusals counted
+//!   dispatch(now)                   the newest admitted command: hold, or stop a running motion
+//!   start_move(fresh now)           after MoveReady: the deadline on a fresh clock, then the move
+//!   on_tick(now)                    the controller watch: hold a move whose controller fell silent
+//!   read(fresh now)                 the driver's pose and motion state
+//!   needs_publish() / state(stamp)  the RobotState to publish (also on the state clock)
+//! stop(now), state(stamp), deactivate()
+//! ```
+//!
+//! The admission rules (docs/DAEMONS.md, "Robot daemon", and docs/SECURITY.md): a command is
+//! accepted only if its values are finite and it has a deadline, it comes from the current or a
+//! newer controller session with a larger sequence number, it arrives before its deadline, and
+//! every axis of its camera increment is within the robot's own `[limits]` (refused, never
+//! clamped). A hold is always obeyed. Refusals are counted by reason ([`RejectionCounts`], in
+//! every RobotState). Within one wake-up only the newest accepted command is executed.
+//!
+//! A command's deadline bounds when its move may *start*; a move that would preempt a running
+//! motion stops it first (the driver's `hold`, which blocks with hses), and the caller passes a
+//! fresh clock to [`Executor::start_move`], so a move that went stale while the robot stopped is
+//! not started (counted in `rejected_deadline`). A running move is stopped by a newer command, a
+//! hold, or the controller watch ([`crate::watch`]).
+//!
+//! No method reads a clock: every time is a parameter. Driver calls may block on their own I/O
+//! (hses). Nothing here allocates after construction (the daemons' zero-allocation test,
+//! `tests/tests/zero_alloc.rs`); tracing events are emitted only on refusals, failures and
+//! watch expiries.
+
+use controller::handeye::HandEye;
+use controller::pose::Increment;
+use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, RobotState};
+use nalgebra::Isometry3;
+use tracing::{error, info, warn};
+
+use crate::audit::ExecutionAudit;
+use crate::driver::{
+    Accepted, CommandGate, DriverError, Rejection, RejectionCounts, RobotDriver, StepLimits,
+};
+use crate::watch::ControllerWatch;
+
+/// What the executor needs of `robot.toml` (`crate::config::Settings::executor`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExecutorSettings {
+    /// The robot's own per-axis limits on the camera increment (`[limits]`).
+    pub limits: StepLimits,
+    /// The calibrated hand-eye matrix M_ex (`[hand_eye]`), for eq 16.
+    pub hand_eye: HandEye,
+    /// `safety.controller_timeout_ms` in ns.
+    pub controller_timeout_ns: u64,
+}
+
+/// Why the executor could not come up.
+#[derive(Debug, thiserror::Error)]
+pub enum ExecutorError {
+    #[error("configuring the driver")]
+    Configure(#[source] DriverError),
+    #[error("activating the driver")]
+    Activate(#[source] DriverError),
+    /// The first state read after activation.
+    #[error(transparent)]
+    Read(DriverError),
+}
+
+/// The outcome of [`Executor::on_command`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Admission {
+    /// Passed every check. It is executed by the next [`Executor::dispatch`] unless a newer
+    /// command is accepted before that.
+    Accepted(Accepted),
+    /// Refused, counted by reason in the next RobotState; the robot is not touched.
+    Refused(Rejection),
+}
+
+/// The outcome of [`Executor::dispatch`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dispatch {
+    /// No command was accepted since the last dispatch.
+    Idle,
+    /// The newest accepted command was a hold; the driver holds.
+    Held,
+    /// The newest accepted command is a move; a motion in progress has been stopped. Call
+    /// [`Executor::start_move`] with a fresh clock.
+    MoveReady,
+    /// The driver refused the hold (counted in `rejected_invalid`, logged).
+    DriverFailed,
+}
+
+/// The outcome of [`Executor::start_move`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Start {
+    /// No move was ready.
+    Nothing,
+    /// Handed to the driver; the controller watch is armed for its session.
+    Started,
+    /// Its deadline passed before it could start (counted in `rejected_deadline`); not sent.
+    Stale { late_ns: u64 },
+    /// The driver refused the move (counted in `rejected_invalid`, logged).
+    DriverFailed,
+}
+
+/// The outcome of [`Executor::on_tick`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tick {
+    Quiet,
+    /// The controller of the move in progress (or just ended) was silent for longer than
+    /// `safety.controller_timeout_ms`: the driver was told to hold.
+    HeldSilentController {
+        silent_ns: u64,
+    },
+}
+
+/// The newest command accepted since the last dispatch.
+#[derive(Debug, Clone, Copy)]
+struct Admitted {
+    accepted: Accepted,
+    deadline_ns: u64,
+    session_ns: u64,
+}
+
+/// A move through [`Executor::dispatch`], waiting for [`Executor::start_move`].
+#[derive(Debug, Clone, Copy)]
+struct ReadyMove {
+    increment: Increment,
+    /// The end-effector motion of eq 16.
+    motion: Isometry3<f64>,
+    deadline_ns: u64,
+    session_ns: u64,
+}
+
+/// What the next RobotState reports about the robot.
+#[derive(Debug, Clone, Copy)]
+struct Report {
+    pose: Isometry3<f64>,
+    motion: MotionState,
+    settled_ns: u64,
+}
+
+/// See the module docs.
+pub struct Executor<D> {
+    s: ExecutorSettings,
+    driver: D,
+    gate: CommandGate,
+    /// A dead or frozen controller must not leave the robot moving.
+    watch: ControllerWatch,
+    /// Moves that should never have reached the driver (must stay 0).
+    audit: ExecutionAudit,
+    session_ns: u64,
+    /// `header.seq` of the last RobotState built.
+    seq: u64,
+    /// Commands executed (holds included).
+    executed: u32,
+    admitted: Option<Admitted>,
+    ready: Option<ReadyMove>,
+    /// Pose and motion state of the last successful read (a move preempting a motion stops it
+    /// first).
+    last_pose: Isometry3<f64>,
+    last_read_motion: MotionState,
+    report: Report,
+    /// Motion state of the last RobotState built.
+    published_motion: Option<MotionState>,
+    /// Something the next RobotState must show happened (a refusal, an execution, a hold).
+    dirty: bool,
+}
+
+impl<D: RobotDriver> Executor<D> {
+    /// An executor around a driver that is not configured yet. Nothing is sent here.
+    pub fn new(settings: ExecutorSettings, driver: D) -> Self {
+        let pose = Isometry3::identity();
+        Self {
+            gate: CommandGate::new(settings.limits),
+            watch: ControllerWatch::new(settings.controller_timeout_ns),
+            s: settings,
+            driver,
+            audit: ExecutionAudit::default(),
+            session_ns: 0,
+            seq: 0,
+            executed: 0,
+            admitted: None,
+            ready: None,
+            last_pose: pose,
+            last_read_motion: MotionState::Settled,
+            report: Report {
+                pose,
+                motion: MotionState::Settled,
+                settled_ns: 0,
+            },
+            published_motion: None,
+            dirty: false,
+        }
+    }
+
+    /// Configures and activates the driver (servo on with hses) and reads the first state at
+    /// `now_ns`, which is also this robot session's `session_ns` (a restarted daemon's is larger).
+    pub fn activate(&mut self, now_ns: u64) -> Result<(), ExecutorError> {
+        self.driver.configure().map_err(ExecutorError::Configure)?;
+        self.driver.activate().map_err(ExecutorError::Activate)?;
+        info!(driver = self.driver.name(), "robot active");
+        self.session_ns = now_ns;
+        self.read(now_ns).map_err(ExecutorError::Read)?;
+        Ok(())
+    }
+
+    /// A ControllerStatus received at `now_ns`: its session is alive.
+    pub fn on_status(&mut self, status: &ControllerStatus, now_ns: u64) {
+        self.watch.heard(status.session_ns, now_ns);
+    }
+
+    /// A PoseCommand received at `now_ns`: checked (see the module docs), a refusal counted and
+    /// logged. Even a refused command shows its controller is alive.
+    pub fn on_command(&mut self, cmd: &PoseCommand, now_ns: u64) -> Admission {
+        self.watch.heard(cmd.session_ns, now_ns);
+        match self.gate.check(cmd, now_ns) {
+            Ok(accepted) => {
+                self.admitted = Some(Admitted {
+                    accepted,
+                    deadline_ns: cmd.deadline_ns,
+                    session_ns: cmd.session_ns,
+                });
+                Admission::Accepted(accepted)
+            }
+            Err(r) => {
+                self.dirty = true;
+                warn!(seq = cmd.header.seq, reason = r.name(), "command rejected");
+                Admission::Refused(r)
+            }
+        }
+    }
+
+    /// Executes the newest command accepted since the last dispatch, at `now_ns` (the wake-up's
+    /// stamp): a hold is sent; a move stops a motion in progress first and is then
+    /// [`Dispatch::MoveReady`] for [`Executor::start_move`].
+    pub fn dispatch(&mut self, now_ns: u64) -> Dispatch {
+        let Some(cmd) = self.admitted.take() else {
+            return Dispatch::Idle;
+        };
+        self.dirty = true;
+        match cmd.accepted {
+            Accepted::Hold => {
+                self.watch.disarm();
+                self.executed = self.executed.saturating_add(1);
+                match self.driver.hold(now_ns) {
+                    Ok(()) => Dispatch::Held,
+                    Err(e) => self.driver_refused(&e, Dispatch::DriverFailed),
+                }
+            }
+            Accepted::Move(increment) => {
+                // Eq 16: the camera increment becomes the end-effector motion
+                // T_e = M_ex · T_ca · M_ex⁻¹ through the calibrated hand-eye matrix.
+                let motion = self.s.hand_eye.end_effector_motion(&increment);
+                // A motion in progress is stopped first (instant for sim, up to
+                // `settle_timeout_ms` for hses).
+                if self.last_read_motion == MotionState::Moving {
+                    self.watch.disarm();
+                    if let Err(e) = self.driver.hold(now_ns) {
+                        return self.driver_refused(&e, Dispatch::DriverFailed);
+                    }
+                }
+                self.ready = Some(ReadyMove {
+                    increment,
+                    motion,
+                    deadline_ns: cmd.deadline_ns,
+                    session_ns: cmd.session_ns,
+                });
+                Dispatch::MoveReady
+            }
+        }
+    }
+
+    /// Starts the move [`Executor::dispatch`] made ready, unless its deadline has passed at
+    /// `now_ns`. Pass a fresh clock: the process may have been stopped (SIGSTOP, scheduling)
+    /// and the driver may have blocked stopping the previous motion since the wake-up; a move
+    /// that became stale meanwhile is counted as a deadline rejection and the robot stays
+    /// holding.
+    pub fn start_move(&mut self, now_ns: u64) -> Start {
+        let Some(m) = self.ready.take() else {
+            return Start::Nothing;
+        };
+        self.dirty = true;
+        if now_ns > m.deadline_ns {
+            let late_ns = now_ns - m.deadline_ns;
+            self.gate.counts.deadline = self.gate.counts.deadline.saturating_add(1);
+            warn!(
+                late_ms = late_ns as f64 * 1e-6,
+                "command past its deadline once the previous motion had stopped: not executed"
+            );
+            return Start::Stale { late_ns };
+        }
+        self.watch.arm(m.session_ns, now_ns);
+        self.executed = self.executed.saturating_add(1);
+        self.audit
+            .record(&m.increment, &self.s.limits, m.deadline_ns, now_ns);
+        match self.driver.command(&m.motion, now_ns) {
+            Ok(()) => Start::Started,
+            Err(e) => self.driver_refused(&e, Start::DriverFailed),
+        }
+    }
+
+    /// Time passes (call it on every wake-up, after the messages): the controller watch holds a
+    /// move whose controller has been silent for `safety.controller_timeout_ms` at `now_ns`.
+    pub fn on_tick(&mut self, now_ns: u64) -> Tick {
+        let Some(silent_ns) = self.watch.expired(now_ns) else {
+            return Tick::Quiet;
+        };
+        let silent_ms = silent_ns as f64 * 1e-6;
+        if self.last_read_motion == MotionState::Moving {
+            warn!(
+                silent_ms,
+                "the controller fell silent during a move: holding"
+            );
+        } else {
+            info!(
+                silent_ms,
+                "the controller fell silent after its last move: holding"
+            );
+        }
+        if let Err(e) = self.driver.hold(now_ns) {
+            error!("driver hold failed: {e}");
+        }
+        self.dirty = true;
+        Tick::HeldSilentController { silent_ns }
+    }
+
+    /// Reads the driver's state at `now_ns` for the next RobotState. On an error the next
+    /// RobotState reports `Fault` at the last pose read (and must be published).
+    pub fn read(&mut self, now_ns: u64) -> Result<MotionState, DriverError> {
+        match self.driver.read_state(now_ns) {
+            Ok(st) => {
+                self.last_pose = st.pose;
+                self.last_read_motion = st.motion;
+                self.report = Report {
+                    pose: st.pose,
+                    motion: st.motion,
+                    settled_ns: st.settled_ns,
+                };
+                Ok(st.motion)
+            }
+            Err(e) => {
+                self.report = Report {
+                    pose: self.last_pose,
+                    motion: MotionState::Fault,
+                    settled_ns: 0,
+                };
+                self.dirty = true;
+                Err(e)
+            }
+        }
+    }
+
+    /// Whether a RobotState is due regardless of the state clock: something happened since the
+    /// last one (a refusal, an execution, a hold, a failed read) or the motion state changed.
+    pub fn needs_publish(&self) -> bool {
+        self.dirty || self.published_motion != Some(self.report.motion)
+    }
+
+    /// The next RobotState, stamped `stamp_ns` and numbered; it counts as published.
+    pub fn state(&mut self, stamp_ns: u64) -> RobotState {
+        self.seq += 1;
+        let r = self.report;
+        let t = r.pose.translation.vector;
+        let q = r.pose.rotation.coords; // [x, y, z, w]
+        let c = self.gate.counts;
+        self.published_motion = Some(r.motion);
+        self.dirty = false;
+        RobotState {
+            header: Header {
+                seq: self.seq,
+                stamp_ns,
+            },
+            session_ns: self.session_ns,
+            translation_m: [t.x, t.y, t.z],
+            rotation_xyzw: [q.x, q.y, q.z, q.w],
+            last_command_seq: self.gate.last_seq(),
+            command_session_ns: self.gate.session_ns(),
+            settled_ns: r.settled_ns,
+            executed: self.executed,
+            rejected_deadline: c.deadline,
+            rejected_sequence: c.sequence,
+            rejected_limit: c.limit,
+            rejected_invalid: c.invalid,
+            executed_late: self.audit.late,
+            executed_over_limit: self.audit.over_limit,
+            motion_state: r.motion.as_u8(),
+            _pad: [0; 3],
+        }
+    }
+
+    /// Before [`Executor::deactivate`]: holds at `now_ns` and reads the pose. `true` when the
+    /// read succeeded; the next [`Executor::state`] then reports `Holding` there.
+    pub fn stop(&mut self, now_ns: u64) -> bool {
+        self.watch.disarm();
+        self.admitted = None;
+        self.ready = None;
+        self.driver.hold(now_ns).ok();
+        match self.driver.read_state(now_ns) {
+            Ok(st) => {
+                self.report = Report {
+                    pose: st.pose,
+                    motion: MotionState::Holding,
+                    settled_ns: st.settled_ns,
+                };
+                true
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// Deactivates the driver (servo off with hses).
+    pub fn deactivate(&mut self) -> Result<(), DriverError> {
+        self.driver.deactivate()
+    }
+
+    /// This robot session (`RobotState.session_ns`), set by [`Executor::activate`].
+    pub fn session_ns(&self) -> u64 {
+        self.session_ns
+    }
+
+    /// Commands executed, holds included (`RobotState.executed`).
+    pub fn executed(&self) -> u32 {
+        self.executed
+    }
+
+    /// Refusals by reason (`RobotState.rejected_*`).
+    pub fn rejections(&self) -> RejectionCounts {
+        self.gate.counts
+    }
+
+    /// Moves handed to the driver late or beyond the limits (must stay 0).
+    pub fn audit(&self) -> ExecutionAudit {
+        self.audit
+    }
+
+    /// The motion state of the last RobotState built, if any.
+    pub fn published_motion(&self) -> Option<MotionState> {
+        self.published_motion
+    }
+
+    pub fn driver(&self) -> &D {
+        &self.driver
+    }
+
+    pub fn driver_mut(&mut self) -> &mut D {
+        &mut self.driver
+    }
+
+    fn driver_refused<T>(&mut self, e: &DriverError, outcome: T) -> T {
+        error!("driver refused a command: {e}");
+        self.gate.counts.invalid = self.gate.counts.invalid.saturating_add(1);
+        outcome
+    }
+}
