@@ -185,6 +185,56 @@ pub struct JogReport {
     pub motion_time: Duration,
 }
 
+/// `translation [x, y, z] mm, rpy [r, p, y] deg` (R = Rz(yaw)·Ry(pitch)·Rx(roll)).
+struct PoseMmDeg<'a>(&'a Isometry3<f64>);
+
+impl fmt::Display for PoseMmDeg<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let t = self.0.translation.vector * 1e3;
+        let (r, p, y) = self.0.rotation.euler_angles();
+        write!(
+            f,
+            "translation [{:.3}, {:.3}, {:.3}] mm, rpy [{:.4}, {:.4}, {:.4}] deg",
+            t.x,
+            t.y,
+            t.z,
+            r.to_degrees(),
+            p.to_degrees(),
+            y.to_degrees()
+        )
+    }
+}
+
+/// The report `vs-robot jog` prints on stdout, one line each (docs/HSES.md, "Commissioning
+/// with jog").
+impl fmt::Display for JogReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let t = self.camera_increment.translation * 1e3;
+        let w = self.camera_increment.rotation.map(f64::to_degrees);
+        writeln!(f, "driver: {}", self.driver)?;
+        writeln!(
+            f,
+            "camera increment: [{:.3}, {:.3}, {:.3}] mm, rotation vector [{:.4}, {:.4}, {:.4}] deg",
+            t.x, t.y, t.z, w.x, w.y, w.z
+        )?;
+        writeln!(
+            f,
+            "end-effector motion (eq 16): {}",
+            PoseMmDeg(&self.end_effector_motion)
+        )?;
+        writeln!(f, "start pose:    {}", PoseMmDeg(&self.start_pose))?;
+        writeln!(f, "end pose:      {}", PoseMmDeg(&self.end_pose))?;
+        writeln!(f, "expected pose: {}", PoseMmDeg(&self.expected_end_pose))?;
+        writeln!(
+            f,
+            "end - expected: {:.4} mm, {:.5} deg; motion time {:.3} s",
+            self.translation_error_m * 1e3,
+            self.rotation_error_rad.to_degrees(),
+            self.motion_time.as_secs_f64()
+        )
+    }
+}
+
 /// `[TX, TY, TZ, RX, RY, RZ]` in mm and degrees (the rotation a rotation vector) → an
 /// [`Increment`] in m and rad. Values are not checked here ([`jog`] does).
 pub fn parse_camera_increment_mm_deg(v: [f64; 6]) -> Increment {

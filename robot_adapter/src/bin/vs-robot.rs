@@ -30,11 +30,10 @@ use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, MotionState, PoseCommand, RobotState, services};
-use nalgebra::Isometry3;
 use robot_adapter::config::{self, DriverSettings, Settings};
 use robot_adapter::driver::RobotDriver;
 use robot_adapter::executor::{Dispatch, Executor};
-use robot_adapter::jog::{self, JogReport, check_camera_increment, parse_camera_increment_mm_deg};
+use robot_adapter::jog::{self, check_camera_increment, parse_camera_increment_mm_deg};
 use tracing::{error, info};
 
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
@@ -161,7 +160,7 @@ fn jog_main(
     };
     match jog::jog(driver.as_mut(), &settings.hand_eye, &inc, &settings.limits) {
         Ok(report) => {
-            print_jog_report(&report);
+            print!("{report}");
             ExitCode::SUCCESS
         }
         Err(e) => {
@@ -171,43 +170,6 @@ fn jog_main(
     }
 }
 
-/// `translation [x, y, z] mm, rpy [r, p, y] deg` (R = Rz(yaw)·Ry(pitch)·Rx(roll)).
-fn fmt_pose(p: &Isometry3<f64>) -> String {
-    let t = p.translation.vector * 1e3;
-    let (r, pi, y) = p.rotation.euler_angles();
-    format!(
-        "translation [{:.3}, {:.3}, {:.3}] mm, rpy [{:.4}, {:.4}, {:.4}] deg",
-        t.x,
-        t.y,
-        t.z,
-        r.to_degrees(),
-        pi.to_degrees(),
-        y.to_degrees()
-    )
-}
-
-fn print_jog_report(r: &JogReport) {
-    let t = r.camera_increment.translation * 1e3;
-    let w = r.camera_increment.rotation.map(f64::to_degrees);
-    println!("driver: {}", r.driver);
-    println!(
-        "camera increment: [{:.3}, {:.3}, {:.3}] mm, rotation vector [{:.4}, {:.4}, {:.4}] deg",
-        t.x, t.y, t.z, w.x, w.y, w.z
-    );
-    println!(
-        "end-effector motion (eq 16): {}",
-        fmt_pose(&r.end_effector_motion)
-    );
-    println!("start pose:    {}", fmt_pose(&r.start_pose));
-    println!("end pose:      {}", fmt_pose(&r.end_pose));
-    println!("expected pose: {}", fmt_pose(&r.expected_end_pose));
-    println!(
-        "end - expected: {:.4} mm, {:.5} deg; motion time {:.3} s",
-        r.translation_error_m * 1e3,
-        r.rotation_error_rad.to_degrees(),
-        r.motion_time.as_secs_f64()
-    );
-}
 fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
     let mut latency = latency_out.map(|_| {
         LatencyLog::new(
