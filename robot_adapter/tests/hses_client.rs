@@ -173,10 +173,11 @@ fn a_dropped_move_reply_is_not_resent_and_the_motion_is_reported() {
         },
     );
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
-    // 40 mm at 100 mm/s = 0.4 s: still running when the client reads back.
+    // 40 mm at 20 mm/s = 2 s: still running when the client reads back after its 100 ms
+    // timeout, with close to 2 s to spare for a loaded machine.
     let units = [40_000, 0, 0, 0, 0, 0];
     let outcome = client
-        .move_straight_incremental_tool_units(units, speed(100.0))
+        .move_straight_incremental_tool_units(units, speed(20.0))
         .unwrap();
     let MoveOutcome::StartedReplyLost(report) = outcome else {
         panic!("expected StartedReplyLost, got {outcome:?}");
@@ -312,16 +313,17 @@ fn an_alarm_after_n_moves_is_a_typed_alarm_error() {
 fn late_replies_with_old_ids_are_discarded_and_counted() {
     let (fake, mut client) = setup(
         FakeConfig {
-            reply_delay: Duration::from_millis(80),
+            reply_delay: Duration::from_millis(400),
             ..FakeConfig::default()
         },
         ClientConfig {
-            timeout: Duration::from_millis(50),
+            timeout: Duration::from_millis(100),
             read_retries: 4,
             ..Default::default()
         },
     );
-    // The first attempt's reply arrives after the retry went out: same id, accepted.
+    // The first attempt's reply arrives after the retry went out (400 ms delay, 100 ms
+    // timeout: 300 ms to spare for a late client thread): same id, accepted.
     client.read_status().unwrap();
     fake.with_controller(|c| c.set_reply_delay(Duration::ZERO));
     // The reply to the retry arrives during the next request and must be discarded.

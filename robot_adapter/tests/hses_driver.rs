@@ -15,7 +15,7 @@ use robot_adapter::jog::{
     Axis, JogError, JogOptions, jog, jog_with, parse_camera_increment_mm_deg,
 };
 
-const WAIT: Duration = Duration::from_secs(2);
+const WAIT: Duration = Duration::from_secs(10);
 
 fn start_pose() -> Isometry3<f64> {
     Isometry3::from_parts(
@@ -32,9 +32,12 @@ fn fake(config: FakeConfig) -> FakeServer {
     .unwrap()
 }
 
+/// The driver for tests whose replies arrive: the reply timeout is a deadline generous enough for
+/// a loaded machine (the fake answers in microseconds when it runs). Tests that drop or delay a
+/// reply on purpose set their own short timeout.
 fn driver_config(fake: &FakeServer) -> HsesDriverConfig {
     HsesDriverConfig {
-        timeout_ms: 50,
+        timeout_ms: 1000,
         read_retries: 1,
         translation_speed_mm_s: 500.0,
         rotation_speed_deg_s: 180.0,
@@ -182,8 +185,9 @@ fn configure_refuses_not_remote_and_alarm() {
 
 #[test]
 fn no_reply_is_a_timeout() {
+    // The reply comes 1 s late: far after the 20 ms timeout, however late this thread runs.
     let fake = fake(FakeConfig {
-        reply_delay: Duration::from_millis(150),
+        reply_delay: Duration::from_millis(1000),
         ..FakeConfig::default()
     });
     let mut d = HsesDriver::new(HsesDriverConfig {
@@ -378,14 +382,16 @@ fn not_remote_is_refused() {
 fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
     let fake = fake(FakeConfig::default());
     let mut d = HsesDriver::new(HsesDriverConfig {
-        translation_speed_mm_s: 100.0,
+        translation_speed_mm_s: 20.0,
+        timeout_ms: 50,
         ..driver_config(&fake)
     })
     .unwrap();
     d.configure().unwrap();
     d.activate().unwrap();
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
-    // 40 mm at 100 mm/s: still running when the client reads back after its 50 ms timeout.
+    // 40 mm at 20 mm/s = 2 s: still running when the client reads back after its 50 ms
+    // timeout, with close to 2 s to spare for a loaded machine.
     let inc = motion([40.0, 0.0, 0.0], [0.0; 3]);
     match d.command(&inc, monotonic_ns()) {
         Err(DriverError::Communication(msg)) => {
@@ -410,7 +416,13 @@ fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
 #[test]
 fn a_lost_reply_with_no_motion_seen_is_reported_as_unknown_and_not_resent() {
     let fake = fake(FakeConfig::default());
-    let mut d = active(&fake);
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        timeout_ms: 50,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 5 µm at 500 mm/s ends long before the client reads back: no running bit seen, and the
     // client has no settled reference of its own, so the outcome is unknown.

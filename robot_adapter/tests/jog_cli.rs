@@ -6,7 +6,7 @@ use std::io::{BufRead, BufReader, Read};
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -83,6 +83,8 @@ struct Relay {
     addr: SocketAddr,
     requests: Arc<Mutex<Vec<u16>>>,
     stop: Arc<AtomicBool>,
+    /// Receive timeouts of the request side: each one means its queue was empty.
+    idle: Arc<AtomicU64>,
     threads: Vec<JoinHandle<()>>,
 }
 
@@ -103,7 +105,8 @@ impl Relay {
             front.try_clone().expect("clone"),
             back.try_clone().expect("clone"),
         );
-        let (r, s1, p1) = (requests.clone(), stop.clone(), peer.clone());
+        let idle = Arc::new(AtomicU64::new(0));
+        let (r, s1, p1, i1) = (requests.clone(), stop.clone(), peer.clone(), idle.clone());
         let up = std::thread::spawn(move || {
             let mut buf = [0u8; 2048];
             while !s1.load(Ordering::Relaxed) {
@@ -114,6 +117,8 @@ impl Relay {
                         .push(Request::decode(d).map_or(0, |q| q.command));
                     *p1.lock().unwrap() = Some(from);
                     back.send(d).ok();
+                } else {
+                    i1.fetch_add(1, Ordering::Relaxed);
                 }
             }
         });
@@ -133,13 +138,21 @@ impl Relay {
             addr,
             requests,
             stop,
+            idle,
             threads: vec![up, down],
         }
     }
 
-    /// The commands of all requests seen so far, after letting the relay catch up.
+    /// The commands of all requests sent so far (call once the client has exited): waits until
+    /// the relay has found its request queue empty twice since the call, however slowly its
+    /// thread runs on a loaded machine.
     fn requests(&self) -> Vec<u16> {
-        std::thread::sleep(Duration::from_millis(60));
+        let seen = self.idle.load(Ordering::Relaxed);
+        let t0 = Instant::now();
+        while self.idle.load(Ordering::Relaxed) < seen + 2 {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the relay stopped");
+            std::thread::sleep(Duration::from_millis(1));
+        }
         self.requests.lock().unwrap().clone()
     }
 }
