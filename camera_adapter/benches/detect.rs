@@ -4,11 +4,11 @@
 
 use camera_adapter::detector::{Detector, DetectorConfig, Hints, SearchMode, Status};
 use camera_adapter::render::{RenderOptions, Renderer, Target};
-use controller::camera::{Distortion, Intrinsics};
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::core::{Mat, Point2f, Vector, no_array};
 use opencv::imgproc;
+use servo::camera::{Distortion, Intrinsics};
 use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {

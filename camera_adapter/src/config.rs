@@ -11,13 +11,13 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use controller::camera::{Distortion, Intrinsics};
-use controller::handeye::HandEye;
 use ipc_types::MAX_POINTS;
 use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::ipc::IpcSettings;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::Deserialize;
+use servo::camera::{Distortion, Intrinsics};
+use servo::handeye::HandEye;
 
 use crate::detector::{DetectorConfig, SearchMode, ThresholdMode};
 use crate::sim_points::{SimPoints, SimPointsConfig};

@@ -13,7 +13,6 @@
 //! are supersampled (`S × S` samples, bilinear in the lattice, which is affine to ~1e-4 px
 //! over one pixel for this lens).
 
-use controller::camera::{Distortion, Intrinsics, project};
 use nalgebra::{Isometry3, Point3, Vector2};
 use opencv::boxed_ref::BoxedRef;
 use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Scalar, Size};
@@ -21,6 +20,7 @@ use opencv::imgproc;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
+use servo::camera::{Distortion, Intrinsics, project};
 
 /// Errors of the renderer.
 #[derive(Debug, thiserror::Error)]

@@ -6,12 +6,12 @@
 //! pixels with the intrinsics (eq 13), perturbed by pixel noise, checked against the image
 //! bounds, and then undistorted and normalized again, as a detector's output would be.
 
-use controller::camera::{self, Distortion, Intrinsics};
 use ipc_types::{FeatureFrame, FrameStatus, MAX_POINTS, RobotState};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector2, Vector3};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
+use servo::camera::{self, Distortion, Intrinsics};
 
 use crate::source::{FrameSource, SourceError};
 

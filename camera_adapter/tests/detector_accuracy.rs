@@ -7,10 +7,10 @@ use camera_adapter::detector::{
     Detection, Detector, DetectorConfig, Hints, SearchMode, Status, ThresholdMode,
 };
 use camera_adapter::render::{Lighting, Occluder, RenderOptions, Rendered, Renderer, Target};
-use controller::camera::{Distortion, Intrinsics};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2};
 use opencv::core::{CV_8UC1, CV_8UC3, Mat, Scalar};
 use proptest::prelude::*;
+use servo::camera::{Distortion, Intrinsics};
 
 fn renderer() -> &'static Renderer {
     static R: OnceLock<Renderer> = OnceLock::new();

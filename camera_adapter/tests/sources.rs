@@ -9,12 +9,12 @@ use std::time::Duration;
 use camera_adapter::config::{load_settings, open_source};
 use camera_adapter::render::{RenderOptions, Renderer, Target};
 use camera_adapter::source::{FrameSource, SourceError};
-use controller::camera::{Distortion, Intrinsics};
 use ipc_types::{FeatureFrame, FrameStatus};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use opencv::core::{Mat, Size};
 use opencv::prelude::{VideoWriterTrait, VideoWriterTraitConst};
 use opencv::videoio::VideoWriter;
+use servo::camera::{Distortion, Intrinsics};
 
 fn temp_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("vservo-src-{}-{name}", std::process::id()));

@@ -63,7 +63,7 @@ fn matches_the_library() {
     assert_eq!(v["k"].as_f64(), Some(0.0));
     assert_eq!(v["lambda_used"].as_f64(), Some(0.5));
     // Against the library on the same input.
-    use controller::{Depths, Features, Law, LawInput, LawKind};
+    use servo::{Depths, Features, Law, LawInput, LawKind};
     let f = Features::from_slice(&[[-0.30, -0.15], [0.35, -0.20], [0.30, 0.25], [-0.36, 0.20]])
         .unwrap();
     let d = Features::from_slice(&[

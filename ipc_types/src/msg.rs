@@ -15,7 +15,7 @@ use core::mem::{align_of, size_of};
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Largest number of feature points in a frame (equals `controller::MAX_POINTS`).
+/// Largest number of feature points in a frame (equals `servo::MAX_POINTS`).
 pub const MAX_POINTS: usize = 16;
 
 /// Largest accepted `|x|` or `|y|` of a normalized point: 10 is a half field of view of 84°,

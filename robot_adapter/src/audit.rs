@@ -3,7 +3,7 @@
 //! per-step limits, is counted. Both counts are published in `RobotState` and must stay 0; the
 //! fault-injection tests assert it while processes are stopped and killed at random.
 
-use controller::pose::Increment;
+use servo::pose::Increment;
 
 use crate::driver::StepLimits;
 

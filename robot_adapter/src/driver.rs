@@ -6,9 +6,9 @@
 //! typed [`DriverError`], because a driver that talks to hardware (the HSES UDP driver) can
 //! time out, lose the link or see a robot alarm at any call.
 
-use controller::Increment;
 use ipc_types::{MotionState, PoseCommand};
 use nalgebra::Isometry3;
+use servo::Increment;
 
 /// Where a driver is in its lifecycle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -9,11 +9,11 @@
 use std::fmt;
 use std::time::{Duration, Instant};
 
-use controller::Increment;
-use controller::handeye::HandEye;
 use ipc_types::MotionState;
 use ipc_types::ipc::monotonic_ns;
 use nalgebra::{Isometry3, Vector3};
+use servo::Increment;
+use servo::handeye::HandEye;
 
 use crate::driver::{DriverError, Lifecycle, RobotDriver, StepLimits};
 

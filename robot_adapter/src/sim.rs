@@ -1,12 +1,12 @@
 //! A simulated robot: executes end-effector increments as constant-velocity screw motions over a
 //! fixed motion time, with optional execution noise, and reports the interpolated pose.
 
-use controller::Increment;
 use ipc_types::MotionState;
 use nalgebra::{Isometry3, Vector3};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
+use servo::Increment;
 
 use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
 

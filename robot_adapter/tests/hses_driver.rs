@@ -3,8 +3,6 @@
 
 use std::time::{Duration, Instant};
 
-use controller::Increment;
-use controller::handeye::HandEye;
 use ipc_types::MotionState;
 use ipc_types::ipc::monotonic_ns;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -14,6 +12,8 @@ use robot_adapter::hses::{FakeConfig, FakeServer, HsesConfigError, HsesDriver, H
 use robot_adapter::jog::{
     Axis, JogError, JogOptions, jog, jog_with, parse_camera_increment_mm_deg,
 };
+use servo::Increment;
+use servo::handeye::HandEye;
 
 const WAIT: Duration = Duration::from_secs(2);
 

@@ -11,11 +11,11 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use controller::Increment;
-use controller::handeye::HandEye;
 use nalgebra::{Isometry3, Vector3};
 use robot_adapter::hses::codec::command;
 use robot_adapter::hses::{ClientConfig, HsesClient, Request};
+use servo::Increment;
+use servo::handeye::HandEye;
 
 const VS_ROBOT: &str = env!("CARGO_BIN_EXE_vs-robot");
 const VS_FAKE_HSES: &str = env!("CARGO_BIN_EXE_vs-fake-hses");

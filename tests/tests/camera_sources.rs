@@ -5,10 +5,10 @@
 use std::time::Duration;
 
 use camera_adapter::render::{RenderOptions, Renderer, Target};
-use controller::camera::{Distortion, Intrinsics};
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::{FeatureFrame, FrameStatus, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use servo::camera::{Distortion, Intrinsics};
 use vservo_tests::{System, set};
 
 #[test]

@@ -7,10 +7,10 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use camera_adapter::render::{RenderOptions, Renderer, Target};
-use controller::camera::{Distortion, Intrinsics};
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
+use servo::camera::{Distortion, Intrinsics};
 use vservo_tests::{MotionState, System, base_config, bin_dir, distance, ensure_built, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Build gen_visp_reference.cpp against the system ViSP (Debian bookworm:
 # `apt-get install -y libvisp-dev`, ViSP 3.5.0, pkg-config name `visp`) and
-# regenerate controller/tests/data/visp_vpservo.json.
+# regenerate servo/tests/data/visp_vpservo.json.
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
-out="$repo/controller/tests/data/visp_vpservo.json"
+out="$repo/servo/tests/data/visp_vpservo.json"
 if [ -n "${BUILD_DIR:-}" ]; then
   build="$BUILD_DIR"
 else

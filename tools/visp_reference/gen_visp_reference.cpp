@@ -1,5 +1,5 @@
 // Generate reference outputs of ViSP's classical IBVS law (vpServo) for the
-// vservo controller tests.
+// vservo servo crate's tests (servo/tests/visp_reference.rs).
 //
 // For a fixed, seeded set of cases this builds n (4..16) current point
 // features s = (x, y) with depth Z and desired features s* = (x*, y*) with

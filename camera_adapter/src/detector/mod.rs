@@ -14,7 +14,6 @@
 
 mod refine;
 
-use controller::camera::{Distortion, Intrinsics};
 use nalgebra::Vector2;
 use opencv::core::{
     self, CV_8UC1, CV_64F, CV_64FC2, Mat, MatTraitConst, MatTraitConstManual, MatTraitManual,
@@ -22,6 +21,7 @@ use opencv::core::{
 };
 use opencv::{calib3d, imgproc};
 use refine::{EdgeParams, Lens, PassSpec, Scratch, SideFit, View};
+use servo::camera::{Distortion, Intrinsics};
 
 type V2 = Vector2<f64>;
 

@@ -6,8 +6,8 @@
 //! image (where the pixels are) and its edge point moved to ideal pixels with the local
 //! Jacobian of the lens, which needs no iterative undistortion per point.
 
-use controller::camera::{Distortion, Intrinsics};
 use nalgebra::{Matrix2, Vector2};
+use servo::camera::{Distortion, Intrinsics};
 
 type V2 = Vector2<f64>;
 

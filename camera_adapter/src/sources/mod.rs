@@ -16,11 +16,11 @@ pub mod genicam;
 pub mod sim_image;
 pub mod video;
 
-use controller::camera::{Distortion, Intrinsics};
 use ipc_types::{FeatureFrame, FrameStatus};
 use nalgebra::Vector2;
 use opencv::core::{CV_8UC1, CV_8UC3, CV_8UC4, Mat, MatTraitConst, ToInputArray};
 use opencv::imgproc;
+use servo::camera::{Distortion, Intrinsics};
 use tracing::debug_span;
 
 use crate::detector::{Detection, Detector, DetectorConfig, Status};

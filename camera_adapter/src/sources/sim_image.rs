@@ -8,10 +8,10 @@
 //! the corners exactly as for a real camera image. Nothing about the points is taken from the
 //! simulation: validity and status are the detector's.
 
-use controller::camera::{Distortion, Intrinsics};
 use ipc_types::{FeatureFrame, RobotState};
 use nalgebra::{Isometry3, Point3, Vector2};
 use opencv::core::{Mat, MatTraitConst};
+use servo::camera::{Distortion, Intrinsics};
 use tracing::{debug, debug_span};
 
 use super::{ImagePipeline, frame_from_detection};
@@ -192,7 +192,7 @@ mod tests {
             .targets
             .iter()
             .map(|p| {
-                let xy = controller::camera::project(p).unwrap_or_default();
+                let xy = servo::camera::project(p).unwrap_or_default();
                 Vector2::new(xy.x, xy.y)
             })
             .collect();

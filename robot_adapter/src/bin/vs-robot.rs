@@ -28,8 +28,6 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use controller::handeye::{HandEye, HandEyeError};
-use controller::pose::Increment;
 use ipc_types::alloc::AllocArgs;
 use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, monotonic_ns};
@@ -45,6 +43,8 @@ use robot_adapter::jog::{self, JogReport, check_camera_increment, parse_camera_i
 use robot_adapter::sim::{SimConfig, SimDriver};
 use robot_adapter::watch::ControllerWatch;
 use serde::Deserialize;
+use servo::handeye::{HandEye, HandEyeError};
+use servo::pose::Increment;
 use tracing::{error, info, warn};
 
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).

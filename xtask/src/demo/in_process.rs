@@ -1,11 +1,11 @@
 //! The demo's in-process variant: the same servo core, no daemons.
 
 use anyhow::{Context, Result, bail};
-use controller::depth::DepthConfig;
-use controller::sim::{self, DepthSource, Scene, SimConfig};
-use controller::{Law, LawKind, ServoConfig, TranslationTerm};
 use nalgebra::{Isometry3, Vector3};
 use serde_json::json;
+use servo::depth::DepthConfig;
+use servo::sim::{self, DepthSource, Scene, SimConfig};
+use servo::{Law, LawKind, ServoConfig, TranslationTerm};
 
 use super::{Row, print_table, write_summary};
 

@@ -2,16 +2,16 @@
 //! random initial poses that start with every feature in view (rejected and redrawn if not).
 
 use anyhow::Result;
-use controller::InteractionChoice;
-use controller::convergence::PAPER_THRESHOLD;
-use controller::depth::DepthConfig;
-use controller::sim::{self, DepthSource, Outcome, Scene, SimConfig, SimRun};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde_json::json;
+use servo::InteractionChoice;
+use servo::convergence::PAPER_THRESHOLD;
+use servo::depth::DepthConfig;
+use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig, SimRun};
 
 use super::{INTERACTIONS, VARIANTS, percentile};
 
@@ -554,8 +554,8 @@ pub fn to_json(mc: &MonteCarlo) -> serde_json::Value {
         "settings": {
             "target": "Scene::rectangle(0.2, 0.14, 0.6)",
             "camera": "eq 13, 1626 x 1238, no distortion",
-            "threshold": controller::convergence::PAPER_THRESHOLD,
-            "lambda": controller::servo::PAPER_LAMBDA,
+            "threshold": servo::convergence::PAPER_THRESHOLD,
+            "lambda": servo::servo::PAPER_LAMBDA,
             "monitor": "5 deg and 200 mm per step, per axis (where on)",
             "noise_px": NOISE_PX,
             "max_commands": MAX_STEPS,

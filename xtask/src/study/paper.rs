@@ -5,12 +5,12 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use controller::InteractionChoice;
-use controller::depth::DepthConfig;
-use controller::sim::{self, DepthSource, Outcome, Scene, SimConfig, SimRun};
 use nalgebra::{Isometry3, Vector3};
 use rayon::prelude::*;
 use serde_json::json;
+use servo::InteractionChoice;
+use servo::depth::DepthConfig;
+use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig, SimRun};
 
 use super::{VARIANTS, Variant, end_effector_error, mm_deg, percentile, plot};
 
@@ -362,8 +362,8 @@ fn summary(s: &PaperStudy) -> serde_json::Value {
         "settings": {
             "camera": "eq 13, 1626 x 1238, no distortion",
             "target": "Scene::paper() (Table I at 0.6 m)",
-            "threshold": controller::convergence::PAPER_THRESHOLD,
-            "lambda": controller::servo::PAPER_LAMBDA,
+            "threshold": servo::convergence::PAPER_THRESHOLD,
+            "lambda": servo::servo::PAPER_LAMBDA,
             "monitor": "5 deg and 200 mm per step, per axis",
             "depth": "eq 4 (least squares) after a 14/14/0 mm probe, refined every step",
             "noise_px": NOISE_PX,

@@ -4,9 +4,9 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{Result, anyhow};
-use controller::sim::Scene;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
+use servo::sim::Scene;
 
 use super::paper::LawRun;
 

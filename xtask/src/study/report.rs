@@ -60,7 +60,7 @@ fn paper_section(s: &mut String, p: &PaperStudy) {
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|");
     for lr in &p.runs {
-        let (ps, pe) = if lr.variant.law == controller::LawKind::Traditional {
+        let (ps, pe) = if lr.variant.law == servo::LawKind::Traditional {
             paper::PAPER_TRADITIONAL
         } else {
             paper::PAPER_PROPOSED

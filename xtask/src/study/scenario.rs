@@ -4,16 +4,16 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use controller::camera::Intrinsics;
-use controller::convergence::Convergence;
-use controller::depth::DepthConfig;
-use controller::features::{MAX_POINTS, MIN_POINTS};
-use controller::monitor::{Monitor, Norm};
-use controller::sim::{self, DepthSource, Scene, SimConfig, SimRun};
-use controller::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Deserializer};
 use serde_json::json;
+use servo::camera::Intrinsics;
+use servo::convergence::Convergence;
+use servo::depth::DepthConfig;
+use servo::features::{MAX_POINTS, MIN_POINTS};
+use servo::monitor::{Monitor, Norm};
+use servo::sim::{self, DepthSource, Scene, SimConfig, SimRun};
+use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -96,10 +96,10 @@ pub struct Scenario {
 }
 
 fn default_lambda() -> f64 {
-    controller::servo::PAPER_LAMBDA
+    servo::servo::PAPER_LAMBDA
 }
 fn default_threshold() -> f64 {
-    controller::convergence::PAPER_THRESHOLD
+    servo::convergence::PAPER_THRESHOLD
 }
 fn default_max_steps() -> usize {
     200

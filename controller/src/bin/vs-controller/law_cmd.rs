@@ -5,10 +5,10 @@ use std::io::Read;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use controller::law::DEFAULT_MAX_CONDITION;
-use controller::monitor::{self, Monitor, Norm};
-use controller::{Depths, Features, InteractionChoice, Law, LawInput, LawKind, TranslationTerm};
 use serde::{Deserialize, Serialize};
+use servo::law::DEFAULT_MAX_CONDITION;
+use servo::monitor::{self, Monitor, Norm};
+use servo::{Depths, Features, InteractionChoice, Law, LawInput, LawKind, TranslationTerm};
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -127,12 +127,12 @@ fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
     let law = &s.servo.law;
     let summary = Summary {
         law: match law.kind {
-            controller::LawKind::Traditional => "traditional",
-            controller::LawKind::RotationalCompensation => "rotational-compensation",
+            servo::LawKind::Traditional => "traditional",
+            servo::LawKind::RotationalCompensation => "rotational-compensation",
         },
         translation_term: match law.translation_term {
-            controller::TranslationTerm::Full => "full",
-            controller::TranslationTerm::TranslationOnly => "translation-only",
+            servo::TranslationTerm::Full => "full",
+            servo::TranslationTerm::TranslationOnly => "translation-only",
         },
         mode: match s.mode {
             ipc_types::ServoMode::Step => "step",

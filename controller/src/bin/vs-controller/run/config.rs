@@ -3,18 +3,18 @@
 
 use std::path::Path;
 
-use controller::convergence::Convergence;
-use controller::depth::{DepthConfig, DepthMethod};
-use controller::law::DEFAULT_MAX_CONDITION;
-use controller::{
-    Depths, Features, Increment, InteractionChoice, Law, LawKind, Monitor, Norm, ServoConfig,
-    TranslationTerm,
-};
 use ipc_types::config::{Check, ConfigError, IpcSection};
 use ipc_types::ipc::IpcSettings;
 use ipc_types::{MAX_POINTS, ServoMode};
 use nalgebra::Vector3;
 use serde::Deserialize;
+use servo::convergence::Convergence;
+use servo::depth::{DepthConfig, DepthMethod};
+use servo::law::DEFAULT_MAX_CONDITION;
+use servo::{
+    Depths, Features, Increment, InteractionChoice, Law, LawKind, Monitor, Norm, ServoConfig,
+    TranslationTerm,
+};
 
 /// Table I of the paper: the desired features (normalized coordinates).
 pub const TABLE_I: [[f64; 2]; 4] = [
@@ -127,9 +127,9 @@ impl Default for LawSection {
             kind: LawKind::Traditional,
             translation_term: TranslationTerm::Full,
             interaction: InteractionChoice::Current,
-            lambda: controller::servo::PAPER_LAMBDA,
+            lambda: servo::servo::PAPER_LAMBDA,
             max_condition: DEFAULT_MAX_CONDITION,
-            threshold: controller::convergence::PAPER_THRESHOLD,
+            threshold: servo::convergence::PAPER_THRESHOLD,
             desired_depth_m: 0.6,
         }
     }
@@ -277,7 +277,7 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
         (None, None) => ("desired_features".into(), &TABLE_I),
     };
     let n = features.len();
-    if !(controller::features::MIN_POINTS..=MAX_POINTS).contains(&n) {
+    if !(servo::features::MIN_POINTS..=MAX_POINTS).contains(&n) {
         return Err(check.invalid(&dkey, &format!("{n} points"), "4 to 16 points"));
     }
     for (i, p) in features.iter().enumerate() {

@@ -8,8 +8,6 @@
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.
 
-use controller::depth::DepthEstimator;
-use controller::{Depths, Features, Increment, LawInput, Servo, ServoError};
 use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MIN_POINT_SEPARATION};
 use ipc_types::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, PoseCommand,
@@ -17,6 +15,8 @@ use ipc_types::{
 };
 use nalgebra::Vector2;
 use serde::Serialize;
+use servo::depth::DepthEstimator;
+use servo::{Depths, Features, Increment, LawInput, Servo, ServoError};
 use tracing::{debug, error, info, warn};
 
 use super::config::{DepthSource, Policy, Settings};

@@ -3,11 +3,11 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use controller::depth::{DepthConfig, DepthEstimator};
-use controller::{
+use nalgebra::Vector3;
+use servo::depth::{DepthConfig, DepthEstimator};
+use servo::{
     Depths, Features, Increment, Law, LawInput, LawKind, Servo, ServoConfig, TranslationTerm,
 };
-use nalgebra::Vector3;
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);

@@ -2,9 +2,9 @@
 //! CURRENT / DESIRED / MEAN) on the same inputs, to 1e-9. The reference values were produced by
 //! ViSP itself: tools/visp_reference/ (generator, build script and README).
 
-use controller::interaction::Interaction;
-use controller::{Depths, Features, InteractionChoice, Law, LawInput, LawKind};
 use serde::Deserialize;
+use servo::interaction::Interaction;
+use servo::{Depths, Features, InteractionChoice, Law, LawInput, LawKind};
 
 #[derive(Deserialize)]
 struct File {

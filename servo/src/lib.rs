@@ -7,6 +7,11 @@
 //! - [`depth`]: eq 4 and its exact least-squares form.
 //! - [`convergence`], [`servo`] (one control step), [`sim`] (in-process closed loop).
 //! - [`camera`] (eq 1, 13, 14), [`handeye`] (eq 15, 16), [`pose`] (SE(3) increments).
+//!
+//! Its only dependencies are nalgebra, serde, thiserror and rand: the processes around it
+//! (`controller`'s `vs-controller`, `robot_adapter`, `camera_adapter`) bring IPC, files and logs.
+
+#![forbid(unsafe_code)]
 
 pub mod camera;
 pub mod convergence;

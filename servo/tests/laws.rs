@@ -1,13 +1,13 @@
 //! Properties of the laws (eq 6, 7, 9), the monitor (eq 11, 12) and the rejection of bad input.
 
-use controller::interaction::{ErrorVector, Interaction};
-use controller::monitor::{self, Monitor, Norm};
-use controller::{
+use nalgebra::{Vector3, Vector6};
+use proptest::prelude::*;
+use servo::interaction::{ErrorVector, Interaction};
+use servo::monitor::{self, Monitor, Norm};
+use servo::{
     Depths, Features, Increment, InteractionChoice, Law, LawInput, LawKind, Servo, ServoConfig,
     ServoError, TranslationTerm,
 };
-use nalgebra::{Vector3, Vector6};
-use proptest::prelude::*;
 
 fn rectangle() -> (Features, Features, Depths) {
     let f = Features::from_slice(&[[-0.30, -0.15], [0.35, -0.20], [0.30, 0.25], [-0.36, 0.20]]);
@@ -221,7 +221,7 @@ fn monitor_check_reports_a_violation_as_an_error() {
     assert!(monitor::apply(Some(&m), 0.6, &nan).is_err());
 }
 
-fn step(f: &[[f64; 2]], d: &[[f64; 2]], z: &[f64]) -> Result<controller::Step, ServoError> {
+fn step(f: &[[f64; 2]], d: &[[f64; 2]], z: &[f64]) -> Result<servo::Step, ServoError> {
     let servo = Servo::new(ServoConfig::default())?;
     let f = Features::from_slice(f)?;
     let d = Features::from_slice(d)?;

@@ -1,10 +1,10 @@
 //! In-process closed loop: every law converges from a 30° / 100 mm offset with every feature
 //! inside the image at every step.
 
-use controller::depth::DepthConfig;
-use controller::sim::{self, DepthSource, Outcome, Scene, SimConfig};
-use controller::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 use nalgebra::Vector3;
+use servo::depth::DepthConfig;
+use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig};
+use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 /// A 0.2 × 0.14 m pattern at 0.6 m: it fills a third of the image, leaving room to rotate.
 fn scene() -> Scene {

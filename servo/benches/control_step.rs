@@ -1,13 +1,13 @@
 //! One full control step (interaction matrix, law, monitor) for 4 points, per law.
-//! `cargo bench -p controller --bench control_step`
+//! `cargo bench -p servo --bench control_step`
 
 use std::hint::black_box;
 
-use controller::{
+use criterion::{Criterion, criterion_group, criterion_main};
+use servo::{
     Depths, Features, InteractionChoice, Law, LawInput, LawKind, Servo, ServoConfig,
     TranslationTerm,
 };
-use criterion::{Criterion, criterion_group, criterion_main};
 
 fn bench(c: &mut Criterion) {
     let f = Features::from_slice(&[[-0.30, -0.15], [0.35, -0.20], [0.30, 0.25], [-0.36, 0.20]])
