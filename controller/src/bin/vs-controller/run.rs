@@ -5,18 +5,19 @@
 //! status period, and often enough that a dead camera's feature deadline or a robot timeout is
 //! noticed promptly). After each wake-up
 //! every queued sample is drained (notifications coalesce), the state machine
-//! ([`machine::Machine`]) acts, and its command and status are published.
+//! ([`controller::machine::Machine`]) acts, and its command and status are published. This file
+//! is the wiring only: what to do is decided in the `controller` library.
 //!
 //! Exit codes: 0 after convergence (with `exit_on_converged`) or on SIGINT/SIGTERM (a hold is
 //! sent first), 1 on a runtime failure or a fault, 2 on a bad configuration.
-
-mod config;
-mod machine;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, anyhow};
+use controller::config::{self, ControllerConfig, Settings};
+use controller::machine::Machine;
+use controller::summary::Summary;
 use ipc_types::alloc::AllocArgs;
 use ipc_types::config::load;
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
@@ -25,11 +26,7 @@ use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::services;
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
-use serde::Serialize;
 use tracing::{error, info};
-
-use config::{ControllerConfig, Settings};
-use machine::{Counts, Machine, Row};
 
 #[derive(clap::Args)]
 pub struct RunArgs {
@@ -84,86 +81,8 @@ struct Outputs<'a> {
     alloc: &'a AllocArgs,
 }
 
-/// The `--summary` file.
-#[derive(Serialize)]
-struct Summary<'a> {
-    law: &'static str,
-    translation_term: &'static str,
-    mode: &'static str,
-    converged: bool,
-    final_state: &'static str,
-    steps: u64,
-    final_error: f64,
-    threshold: f64,
-    rows: &'a [Row],
-    messages: Counts,
-    violations: Violations,
-    rejected_frames: Rejected,
-}
-
-#[derive(Serialize)]
-struct Violations {
-    monitor: u32,
-    compute_budget: u32,
-    cycle_time: u32,
-    frame_age: u32,
-    law_errors: u32,
-    holds: u32,
-}
-
-#[derive(Serialize)]
-struct Rejected {
-    non_finite: u32,
-    too_few_points: u32,
-    sequence: u32,
-    stamp: u32,
-    malformed: u32,
-    duplicate: u32,
-    out_of_range: u32,
-}
-
-fn write_summary(path: &Path, s: &Settings, m: &Machine) -> Result<()> {
-    let st: &ControllerStatus = m.status_snapshot();
-    let law = &s.servo.law;
-    let summary = Summary {
-        law: match law.kind {
-            servo::LawKind::Traditional => "traditional",
-            servo::LawKind::RotationalCompensation => "rotational-compensation",
-        },
-        translation_term: match law.translation_term {
-            servo::TranslationTerm::Full => "full",
-            servo::TranslationTerm::TranslationOnly => "translation-only",
-        },
-        mode: match s.mode {
-            ipc_types::ServoMode::Step => "step",
-            ipc_types::ServoMode::Stream => "stream",
-        },
-        converged: m.converged(),
-        final_state: m.state().name(),
-        steps: st.step,
-        final_error: st.feature_error,
-        threshold: s.servo.convergence.threshold,
-        rows: m.rows(),
-        messages: m.counts,
-        violations: Violations {
-            monitor: st.monitor_violations,
-            compute_budget: st.deadline_misses,
-            cycle_time: st.period_misses,
-            frame_age: st.frame_age_violations,
-            law_errors: st.law_errors,
-            holds: st.holds,
-        },
-        rejected_frames: Rejected {
-            non_finite: st.rejected_non_finite,
-            too_few_points: st.rejected_too_few_points,
-            sequence: st.rejected_sequence,
-            stamp: st.rejected_stamp,
-            malformed: st.rejected_malformed,
-            duplicate: st.rejected_duplicate,
-            out_of_range: st.rejected_out_of_range,
-        },
-    };
-    let json = serde_json::to_string_pretty(&summary)?;
+fn write_summary(path: &Path, m: &Machine) -> Result<()> {
+    let json = serde_json::to_string_pretty(&Summary::of(m))?;
     std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
@@ -191,19 +110,12 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
     waiter.add_receiver(&states)?;
     // `[realtime] spin_window_us`: the camera's frames are the periodic input.
     waiter.anticipate(frames_token);
-    // Frequent enough for the status rate and to notice a timeout promptly.
-    let tick_ns = s
-        .status_period_ns
-        .min(s.feature_deadline_ns / 5)
-        .clamp(1_000_000, 100_000_000);
-    waiter.add_timer(tick_ns)?;
+    waiter.add_timer(s.tick_ns())?;
 
     // systemd: services open, loop about to start.
     let mut sd = SdNotify::from_env();
     sd.ready("Idle, waiting for features and the robot", monotonic_ns());
 
-    let mut status_seq = 0u64;
-    let mut last_status_ns = 0u64;
     let mut terminated = false;
     let mut allocs = out.alloc.window();
     loop {
@@ -234,10 +146,8 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
             cmd.header.stamp_ns = monotonic_ns();
             commands.send(&cmd)?;
         }
-        if m.take_status_dirty() || now.saturating_sub(last_status_ns) >= s.status_period_ns {
-            status_seq += 1;
-            last_status_ns = now;
-            status_out.send(&m.status(status_seq, now))?;
+        if let Some(status) = m.status_due(now) {
+            status_out.send(&status)?;
         }
         // The watchdog is pinged from this loop only, and not once the machine has faulted.
         sd.tick(now, m.state() != ControllerState::Fault, |b| {
@@ -274,8 +184,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
             commands.send(&cmd).ok();
         }
     }
-    status_seq += 1;
-    status_out.send(&m.status(status_seq, monotonic_ns())).ok();
+    status_out.send(&m.status(monotonic_ns())).ok();
     if let Some(r) = alloc_report {
         r.publish("vs-controller", out.alloc.alloc_report.as_deref())
             .context("writing the allocation report")?;
@@ -286,7 +195,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
         info!(path = %path.display(), frames = log.len(), dropped = log.dropped(), "latency log written");
     }
     if let Some(path) = out.summary {
-        write_summary(path, &s, &m)?;
+        write_summary(path, &m)?;
         info!(path = %path.display(), "summary written");
     }
     waiter.log_spin_stats("vs-controller");

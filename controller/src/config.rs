@@ -244,6 +244,16 @@ pub struct Settings {
     pub policy: Policy,
 }
 
+impl Settings {
+    /// The period of the machine's time-driven checks ([`crate::machine::Machine::on_tick`]):
+    /// frequent enough for the status rate and to notice a missed feature deadline promptly.
+    pub fn tick_ns(&self) -> u64 {
+        self.status_period_ns
+            .min(self.feature_deadline_ns / 5)
+            .clamp(1_000_000, 100_000_000)
+    }
+}
+
 fn ms_to_ns(ms: f64) -> u64 {
     // Range-checked before: finite, positive and far below u64::MAX ns.
     (ms * 1e6) as u64

@@ -3,7 +3,8 @@
 //! Idle → DepthProbe → Servoing → Converged, with Holding (no valid frame within the feature
 //! deadline, a robot that does not execute, or a `hold` policy violation) and Fault (a `fault`
 //! policy violation, a failed probe, or too many steps). The run loop feeds it RobotStates,
-//! FeatureFrames and clock ticks, and sends what it puts in its outbox.
+//! FeatureFrames and clock ticks, and sends the command it puts in its outbox and the status
+//! it says is due.
 //!
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.
@@ -14,15 +15,15 @@ use ipc_types::{
     RobotState, ServoMode,
 };
 use nalgebra::Vector2;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use servo::depth::DepthEstimator;
 use servo::{Depths, Features, Increment, LawInput, Servo, ServoError};
 use tracing::{debug, error, info, warn};
 
-use super::config::{DepthSource, Policy, Settings};
+use crate::config::{DepthSource, Policy, Settings};
 
-/// One summary row per commanded step.
-#[derive(Debug, Clone, Copy, Serialize)]
+/// One summary row per commanded step (`--summary`, [`crate::summary::Summary::rows`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Row {
     pub step: u64,
     pub frame_seq: u64,
@@ -33,13 +34,14 @@ pub struct Row {
     pub k: f64,
     pub lambda: f64,
     pub limited: bool,
+    /// Valid points in the frame the step was computed from (a count, not a flag).
     pub features_in_view: u8,
     pub mean_depth_m: f64,
     pub compute_us: f64,
 }
 
 /// Message counts for the summary.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Counts {
     pub features: u64,
     pub commands: u64,
@@ -111,6 +113,9 @@ pub struct Machine {
     status: ControllerStatus,
     outbox: Option<PoseCommand>,
     status_dirty: bool,
+    /// `header.seq` of the last status handed out, and when.
+    status_seq: u64,
+    last_status_ns: u64,
     exit: bool,
     converged: bool,
 
@@ -160,6 +165,8 @@ impl Machine {
             status,
             outbox: None,
             status_dirty: true,
+            status_seq: 0,
+            last_status_ns: 0,
             exit: false,
             converged: false,
             frame_session: 0,
@@ -181,6 +188,9 @@ impl Machine {
         })
     }
 
+    pub fn settings(&self) -> &Settings {
+        &self.s
+    }
     pub fn state(&self) -> ControllerState {
         self.state
     }
@@ -203,14 +213,23 @@ impl Machine {
         }
         c
     }
-    pub fn take_status_dirty(&mut self) -> bool {
-        core::mem::take(&mut self.status_dirty)
+
+    /// The status to publish now, if one is due: after every change, and at least every
+    /// `status_period_ns` (the robot's controller watch and the status readers count on it).
+    pub fn status_due(&mut self, now_ns: u64) -> Option<ControllerStatus> {
+        let due = core::mem::take(&mut self.status_dirty)
+            || now_ns.saturating_sub(self.last_status_ns) >= self.s.status_period_ns;
+        due.then(|| {
+            self.last_status_ns = now_ns;
+            self.status(now_ns)
+        })
     }
 
-    /// The status message to publish now.
-    pub fn status(&mut self, seq: u64, now_ns: u64) -> ControllerStatus {
+    /// The status message to publish now, due or not (the last one, at exit).
+    pub fn status(&mut self, now_ns: u64) -> ControllerStatus {
+        self.status_seq += 1;
         self.status.header = Header {
-            seq,
+            seq: self.status_seq,
             stamp_ns: now_ns,
         };
         self.status.state = self.state.as_u8();
@@ -774,7 +793,7 @@ mod tests {
     use ipc_types::MotionState;
 
     use super::*;
-    use crate::run::config::{ControllerConfig, validate};
+    use crate::config::{ControllerConfig, validate};
 
     const SESSION: u64 = 1_000;
     /// A view near Table I, as seen from a little further away.
@@ -928,7 +947,7 @@ mod tests {
         let mut m = machine("depth = { constant_m = 0.6 }");
         m.on_robot_state(&state(1, 0, MotionState::Settled));
         let mut f = frame(1, 10, 1);
-        for (i, p) in crate::run::config::TABLE_I.iter().enumerate() {
+        for (i, p) in crate::config::TABLE_I.iter().enumerate() {
             f.normalized[i] = [p[0] + 0.001, p[1] - 0.001];
         }
         m.on_frame(&f, 10);
@@ -939,7 +958,7 @@ mod tests {
     }
 
     /// Heap allocations by the current thread (tests run on parallel threads; the counters are
-    /// per thread): the binary's counting allocator (`main.rs`) is also this test build's.
+    /// per thread): the daemon's counting allocator, installed for this test build in `lib.rs`.
     mod counting {
         pub fn count() -> u64 {
             ipc_types::alloc::allocations()
@@ -986,8 +1005,7 @@ mod tests {
             if let Some(c) = m.take_command() {
                 last_cmd = c.header.seq;
             }
-            let _ = m.take_status_dirty();
-            let _ = m.status(seq, t);
+            let _ = m.status_due(t);
         };
         for _ in 0..5 {
             run(&mut m, &mut view);

@@ -1,0 +1,19 @@
+//! The vservo controller process: everything `vs-controller run` decides, as a library free of
+//! IPC, so tests (and later the in-process simulation) can drive it.
+//!
+//! - [`config`]: `controller.toml`, validated into SI [`config::Settings`].
+//! - [`machine`]: the state machine [`machine::Machine`] (Idle → DepthProbe → Servoing →
+//!   Converged, Holding, Fault) around the servo math of the `servo` crate.
+//! - [`summary`]: the `--summary` file, written by the daemon and read back with the same types.
+//!
+//! The `vs-controller` binary wires them to the iceoryx2 streams (docs/DAEMONS.md).
+
+pub mod config;
+pub mod machine;
+pub mod summary;
+
+// The machine's tests count heap allocations as the daemon does (its `main.rs` installs the
+// same allocator): a test build of this library has no `main.rs`.
+#[cfg(test)]
+#[global_allocator]
+static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
