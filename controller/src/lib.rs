@@ -3,7 +3,8 @@
 //!
 //! - [`config`]: `controller.toml`, validated into SI [`config::Settings`].
 //! - [`machine`]: the state machine [`machine::Machine`] (Idle → DepthProbe → Servoing →
-//!   Converged, Holding, Fault) around the servo math of the `servo` crate.
+//!   Converged, Holding, Fault) around the servo math of the `servo` crate. It reads no clock:
+//!   every call is given the time.
 //! - [`summary`]: the `--summary` file, written by the daemon and read back with the same types.
 //!
 //! The `vs-controller` binary wires them to the iceoryx2 streams (docs/DAEMONS.md).

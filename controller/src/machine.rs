@@ -6,6 +6,11 @@
 //! FeatureFrames and clock ticks, and sends the command it puts in its outbox and the status
 //! it says is due.
 //!
+//! It reads no clock. Every call is given the time (`now_ns`, CLOCK_MONOTONIC ns as in the
+//! messages' stamps): the time of the wake-up that brought the input. The one measurement the
+//! machine makes of itself, a step's compute time against `compute_budget_ns`, reads the
+//! `clock` that [`Machine::decide`] is given; tests pass a fake one.
+//!
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.
 
@@ -287,7 +292,8 @@ impl Machine {
         self.set_state(next);
     }
 
-    pub fn on_robot_state(&mut self, st: &RobotState) {
+    /// A RobotState received at `now_ns`.
+    pub fn on_robot_state(&mut self, st: &RobotState, now_ns: u64) {
         self.counts.states += 1;
         // A restarted robot numbers its states from 1 again: a frame requirement expressed in
         // the old robot's numbering would never be met.
@@ -312,7 +318,7 @@ impl Machine {
                     | ControllerState::DepthProbe
                     | ControllerState::Converged
             ) {
-                self.hold(ipc_types::ipc::monotonic_ns(), ControllerState::Holding);
+                self.hold(now_ns, ControllerState::Holding);
             }
         }
         let mine = st.command_session_ns == self.session_ns;
@@ -341,13 +347,13 @@ impl Machine {
         {
             warn!("the robot reports a fault: holding");
             self.robot = Some(*st);
-            self.hold(ipc_types::ipc::monotonic_ns(), ControllerState::Holding);
+            self.hold(now_ns, ControllerState::Holding);
             return;
         }
         self.robot = Some(*st);
     }
 
-    /// Validates a frame; a valid one becomes the latest usable frame.
+    /// Validates a frame received at `now_ns`; a valid one becomes the latest usable frame.
     pub fn on_frame(&mut self, f: &FeatureFrame, now_ns: u64) {
         self.counts.features += 1;
         let st = &mut self.status;
@@ -533,8 +539,11 @@ impl Machine {
         self.robot.is_some_and(|r| r.at_rest())
     }
 
-    /// Acts on the current situation: starts a probe, takes a step, or waits.
-    pub fn decide(&mut self, now_ns: u64) {
+    /// Acts on the current situation at `now_ns`: starts a probe, takes a step, or waits.
+    /// `clock` is read once per step, after the law, for the step's compute time (from the
+    /// frame's receipt, [`Machine::on_frame`]'s `now_ns`); the daemon passes
+    /// `ipc_types::ipc::monotonic_ns`.
+    pub fn decide(&mut self, now_ns: u64, clock: impl FnOnce() -> u64) {
         if self.exit || self.outbox.is_some() {
             return;
         }
@@ -556,7 +565,7 @@ impl Machine {
                     self.start_probe(now_ns, f);
                 } else {
                     self.set_state(ControllerState::Servoing);
-                    self.step(now_ns, f);
+                    self.step(now_ns, f, clock);
                 }
             }
             ControllerState::DepthProbe => {
@@ -577,7 +586,7 @@ impl Machine {
                             "depth probe done"
                         );
                         self.set_state(ControllerState::Servoing);
-                        self.step(now_ns, f);
+                        self.step(now_ns, f, clock);
                     }
                     Err(e) if self.probes < 3 => {
                         warn!("depth probe failed ({e}): probing again");
@@ -595,7 +604,7 @@ impl Machine {
                     return;
                 }
                 if let Some(f) = self.usable_frame() {
-                    self.step(now_ns, f);
+                    self.step(now_ns, f, clock);
                 }
             }
             ControllerState::Converged => {
@@ -650,7 +659,7 @@ impl Machine {
         }
     }
 
-    fn step(&mut self, now_ns: u64, f: Frame) {
+    fn step(&mut self, now_ns: u64, f: Frame, clock: impl FnOnce() -> u64) {
         self.last_used_frame_seq = f.frame_seq;
         // Depth update from the last motion, if this frame was captured after it finished.
         if let Some(lm) = self.last_motion.take()
@@ -727,7 +736,7 @@ impl Machine {
                 return;
             }
         };
-        let compute = ipc_types::ipc::monotonic_ns().saturating_sub(f.received_ns);
+        let compute = clock().saturating_sub(f.received_ns);
         self.status.compute_ns = compute;
         if compute > self.s.compute_budget_ns {
             self.status.deadline_misses = self.status.deadline_misses.saturating_add(1);
@@ -891,19 +900,19 @@ mod tests {
     fn probe_then_step_then_hold_on_a_dead_camera() {
         let ms = 1_000_000;
         let mut m = machine("");
-        m.on_robot_state(&state(1, 0, MotionState::Settled));
+        m.on_robot_state(&state(1, 0, MotionState::Settled), 5 * ms);
         m.on_frame(&frame(1, 10 * ms, 1), 10 * ms);
-        m.decide(10 * ms);
+        m.decide(10 * ms, || 10 * ms);
         assert_eq!(m.state(), ControllerState::DepthProbe);
         let probe = m.take_command().expect("probe sent");
         assert_eq!(probe.header.seq, 1);
         assert!(!probe.is_hold() && probe.deadline_ns == 10 * ms + 1000 * ms);
         // Nothing more until the robot has executed the probe and a later frame arrived.
         m.on_frame(&frame(2, 20 * ms, 1), 20 * ms);
-        m.decide(20 * ms);
+        m.decide(20 * ms, || 20 * ms);
         assert!(m.take_command().is_none());
-        m.on_robot_state(&state(2, 1, MotionState::Moving));
-        m.on_robot_state(&state(3, 1, MotionState::Settled));
+        m.on_robot_state(&state(2, 1, MotionState::Moving), 30 * ms);
+        m.on_robot_state(&state(3, 1, MotionState::Settled), 80 * ms);
         // The probe moved the camera sideways: the points moved by the parallax.
         let mut after = frame(3, 90 * ms, 3);
         let z = 0.8;
@@ -912,7 +921,7 @@ mod tests {
             p[1] -= probe.translation_m[1] / z;
         }
         m.on_frame(&after, 90 * ms);
-        m.decide(90 * ms);
+        m.decide(90 * ms, || 90 * ms);
         assert_eq!(m.state(), ControllerState::Servoing);
         let step = m.take_command().expect("first step");
         assert_eq!((step.header.seq, step.frame_seq), (2, 3));
@@ -921,7 +930,7 @@ mod tests {
         assert!((z_est - z).abs() < 0.02, "depth {z_est}");
         // Step mode: no second command before the first was executed.
         m.on_frame(&frame(4, 100 * ms, 3), 100 * ms);
-        m.decide(100 * ms);
+        m.decide(100 * ms, || 100 * ms);
         assert!(m.take_command().is_none());
         // The camera dies: after the feature deadline the controller holds.
         m.on_tick(100 * ms + 400 * ms);
@@ -932,12 +941,12 @@ mod tests {
         assert_eq!(m.state(), ControllerState::Holding);
         assert_eq!(m.status_snapshot().holds, 1);
         // The camera is back: once the robot holds, servoing resumes from a fresh frame.
-        m.on_robot_state(&state(9, hold.header.seq, MotionState::Holding));
+        m.on_robot_state(&state(9, hold.header.seq, MotionState::Holding), 650 * ms);
         let t = 700 * ms;
         let mut back = frame(1, t, 9);
         back.session_ns = 6;
         m.on_frame(&back, t);
-        m.decide(t);
+        m.decide(t, || t);
         assert_eq!(m.state(), ControllerState::Servoing);
         assert!(m.take_command().is_some_and(|c| !c.is_hold()));
     }
@@ -945,16 +954,39 @@ mod tests {
     #[test]
     fn constant_depth_skips_the_probe_and_convergence_holds_and_exits() {
         let mut m = machine("depth = { constant_m = 0.6 }");
-        m.on_robot_state(&state(1, 0, MotionState::Settled));
+        m.on_robot_state(&state(1, 0, MotionState::Settled), 5);
         let mut f = frame(1, 10, 1);
         for (i, p) in crate::config::TABLE_I.iter().enumerate() {
             f.normalized[i] = [p[0] + 0.001, p[1] - 0.001];
         }
         m.on_frame(&f, 10);
-        m.decide(10);
+        m.decide(10, || 10);
         assert!(m.converged() && m.should_exit());
         assert!(m.take_command().is_some_and(|c| c.is_hold()));
         assert_eq!(m.state(), ControllerState::Converged);
+    }
+
+    #[test]
+    fn the_compute_budget_is_measured_on_the_given_clock() {
+        let ms = 1_000_000;
+        let cfg = "depth = { constant_m = 0.6 }\n[timing]\nviolation_policy = \"hold\"";
+        // Within the budget (20 ms): the step is commanded, its compute time recorded.
+        let mut m = machine(cfg);
+        m.on_robot_state(&state(1, 0, MotionState::Settled), 5 * ms);
+        m.on_frame(&frame(1, 10 * ms, 1), 10 * ms);
+        m.decide(10 * ms, || 13 * ms);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        assert_eq!(m.status_snapshot().compute_ns, 3 * ms);
+        assert_eq!(m.rows()[0].compute_us, 3000.0);
+        // Beyond it, with the `hold` policy: a hold instead of the step.
+        let mut m = machine(cfg);
+        m.on_robot_state(&state(1, 0, MotionState::Settled), 5 * ms);
+        m.on_frame(&frame(1, 10 * ms, 1), 10 * ms);
+        m.decide(10 * ms, || 35 * ms);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.status_snapshot().deadline_misses, 1);
+        assert!(m.rows().is_empty());
     }
 
     /// Heap allocations by the current thread (tests run on parallel threads; the counters are
@@ -970,11 +1002,11 @@ mod tests {
         let ms = 1_000_000;
         let mut m = machine("max_steps = 1000\n[law]\nlambda = 0.01");
         let mut state_seq = 1;
-        m.on_robot_state(&state(state_seq, 0, MotionState::Settled));
         let mut t = 10 * ms;
+        m.on_robot_state(&state(state_seq, 0, MotionState::Settled), t);
         let mut seq = 1;
         m.on_frame(&frame(seq, t, state_seq), t);
-        m.decide(t);
+        m.decide(t, || t);
         let probe = m.take_command().expect("probe");
         let mut last_cmd = probe.header.seq;
         // The frame after the probe shows its parallax (depth 0.8 m).
@@ -987,7 +1019,10 @@ mod tests {
         let mut run = |m: &mut Machine, view: &mut [[f64; 2]; 4]| {
             // The robot executes the last command and settles; a frame after it arrives.
             state_seq += 1;
-            m.on_robot_state(&state(state_seq, last_cmd, MotionState::Settled));
+            m.on_robot_state(
+                &state(state_seq, last_cmd, MotionState::Settled),
+                t + 50 * ms,
+            );
             seq += 1;
             t += 100 * ms;
             let mut f = frame(seq, t, state_seq);
@@ -1001,7 +1036,7 @@ mod tests {
             }
             m.on_frame(&f, t);
             m.on_tick(t);
-            m.decide(t);
+            m.decide(t, || t);
             if let Some(c) = m.take_command() {
                 last_cmd = c.header.seq;
             }

@@ -130,7 +130,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
         // Both queues are drained on every wake-up, not only after their own notification: a
         // publisher that restarted may take a moment to reach this listener, and the tick
         // then bounds the latency instead of the samples waiting for a wake-up forever.
-        states.drain(|st| m.on_robot_state(st))?;
+        states.drain(|st| m.on_robot_state(st, now))?;
         features.drain(|f| {
             if let Some(log) = latency.as_mut() {
                 log.record([f.frame_seq, f.header.seq, f.publish_ns, monotonic_ns()]);
@@ -138,7 +138,8 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
             m.on_frame(f, now)
         })?;
         m.on_tick(now);
-        m.decide(now);
+        // The clock measures the step's compute time (frame received → command computed).
+        m.decide(now, monotonic_ns);
         if let Some(mut cmd) = m.take_command() {
             // The header stamp is the publish time, taken after the inputs were read: a stamp
             // from the wake-up (`now`) could precede the frame this command answers, and
