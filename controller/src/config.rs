@@ -3,13 +3,14 @@
 
 use std::path::Path;
 
+use ipc_types::ServoMode;
 use ipc_types::config::{Check, ConfigError, IpcSection};
 use ipc_types::ipc::IpcSettings;
-use ipc_types::{MAX_POINTS, ServoMode};
 use nalgebra::Vector3;
 use serde::Deserialize;
 use servo::convergence::Convergence;
 use servo::depth::{DepthConfig, DepthMethod};
+use servo::features::{MAX_POINTS, MIN_POINTS};
 use servo::law::DEFAULT_MAX_CONDITION;
 use servo::{
     Depths, Features, Increment, InteractionChoice, Law, LawKind, Monitor, Norm, ServoConfig,
@@ -287,7 +288,7 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
         (None, None) => ("desired_features".into(), &TABLE_I),
     };
     let n = features.len();
-    if !(servo::features::MIN_POINTS..=MAX_POINTS).contains(&n) {
+    if !(MIN_POINTS..=MAX_POINTS).contains(&n) {
         return Err(check.invalid(&dkey, &format!("{n} points"), "4 to 16 points"));
     }
     for (i, p) in features.iter().enumerate() {

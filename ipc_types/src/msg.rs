@@ -15,8 +15,13 @@ use core::mem::{align_of, size_of};
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Largest number of feature points in a frame (equals `servo::MAX_POINTS`).
-pub const MAX_POINTS: usize = 16;
+/// Largest number of feature points in a frame: the servo math's capacity, defined once in
+/// `servo` (its static matrices are sized for it) and only re-exported here. That direction,
+/// because `servo` must stay free of IPC (it cannot depend on this crate, whose iceoryx2 it
+/// would pull in), while this crate may depend on the pure math; and a frame must never carry
+/// more points than the law can take. A change there changes `FeatureFrame`'s layout: the size
+/// assertions below then fail, and the type name's layout version must be raised.
+pub use servo::MAX_POINTS;
 
 /// Largest accepted `|x|` or `|y|` of a normalized point: 10 is a half field of view of 84°,
 /// beyond any lens the detector is used with; larger values are hostile or corrupt.

@@ -4,7 +4,8 @@ use nalgebra::Vector2;
 
 use crate::error::ServoError;
 
-/// Largest number of points a feature set holds (the stack capacity of every matrix).
+/// Largest number of points a feature set holds (the stack capacity of every matrix). The one
+/// definition: `ipc_types::MAX_POINTS`, the capacity of a `FeatureFrame`, re-exports it.
 pub const MAX_POINTS: usize = 16;
 /// Rows of a stacked interaction matrix at capacity.
 pub const MAX_ROWS: usize = 2 * MAX_POINTS;
