@@ -26,6 +26,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use controller::summary::Summary;
 use hdrhistogram::Histogram;
 use serde_json::{Value, json};
 
@@ -126,7 +127,7 @@ impl Run<'_> {
     }
 }
 
-fn read_json(path: &Path) -> Result<Value> {
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
@@ -207,8 +208,8 @@ struct Logs {
     commands: Vec<[u64; 4]>,
     /// Camera (image sources): frame_seq, stage, detect start and end (ns) per frame.
     detections: Vec<[u64; 4]>,
-    /// The controller's `--summary`.
-    summary: Value,
+    /// The controller's `--summary`, read with the type that writes it.
+    summary: Summary,
 }
 
 /// The robot and controller configurations of every run; the camera's is the caller's.
@@ -417,14 +418,9 @@ fn one_rate(
     let lost = gaps(&mut frame_seqs) + gaps(&mut command_seqs);
     let unanswered = publish_of.len().saturating_sub(answered.len());
     let mut step = histogram()?;
-    if let Some(rows) = summary["rows"].as_array() {
-        for r in rows {
-            if let Some(us) = r["compute_us"].as_f64()
-                && us.is_finite()
-                && us >= 0.0
-            {
-                step.saturating_record(((us * 1000.0) as u64).max(1));
-            }
+    for us in summary.rows.iter().map(|r| r.compute_us) {
+        if us.is_finite() && us >= 0.0 {
+            step.saturating_record(((us * 1000.0) as u64).max(1));
         }
     }
     Ok(json!({

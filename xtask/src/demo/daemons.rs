@@ -5,11 +5,13 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use controller::config::{ControllerConfig, validate};
+use controller::summary::Summary;
 use ipc_types::ipc::{self, IpcSettings, Receiver};
 use ipc_types::{RobotState, services};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
-use serde_json::{Value, json};
+use serde_json::json;
 
 use super::{DemoArgs, Row, print_table, write_summary};
 use crate::procs::{Daemon, build, load_table, section};
@@ -59,16 +61,6 @@ fn state_pose(s: &RobotState) -> Isometry3<f64> {
     )
 }
 
-fn f64s(v: &Value) -> [f64; 3] {
-    let a = v.as_array();
-    let g = |i: usize| {
-        a.and_then(|a| a.get(i))
-            .and_then(Value::as_f64)
-            .unwrap_or(f64::NAN)
-    };
-    [g(0), g(1), g(2)]
-}
-
 pub fn run(args: &DemoArgs) -> Result<()> {
     let bins = build(false)?;
     let scenario: Scenario = {
@@ -103,6 +95,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         law.insert("kind".into(), kind.into());
         law.insert("translation_term".into(), term.into());
         let c_cfg = write_config(&dir, "controller.toml", controller, &ipc)?;
+        // The pattern's points, as the controller reads them: every step must see them all.
+        let points = ipc_types::config::load::<ControllerConfig>(&c_cfg)
+            .and_then(|c| validate(&c_cfg, &c))
+            .with_context(|| format!("{kind}: the controller's configuration"))?
+            .desired
+            .len();
         let r_cfg = write_config(&dir, "robot.toml", load_table("robot.toml")?, &ipc)?;
         let k_cfg = write_config(&dir, "camera.toml", load_table(&args.camera)?, &ipc)?;
         let summary_path = dir.join("summary.json");
@@ -175,32 +173,30 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
         let text = std::fs::read_to_string(&summary_path)
             .with_context(|| format!("{kind}: controller exited {code:?} without a summary"))?;
-        let summary: Value = serde_json::from_str(&text)?;
-        let rows: Vec<Row> = summary["rows"]
-            .as_array()
-            .map(|rows| {
-                rows.iter()
-                    .map(|r| Row {
-                        label: r["step"].as_u64().map_or("?".into(), |s| {
-                            if s == 0 {
-                                "probe".into()
-                            } else {
-                                s.to_string()
-                            }
-                        }),
-                        error: r["error"].as_f64().unwrap_or(f64::NAN),
-                        translation_m: f64s(&r["translation_m"]),
-                        rotation_rad: f64s(&r["rotation_rad"]),
-                        k: r["k"].as_f64().unwrap_or(f64::NAN),
-                        lambda: r["lambda"].as_f64().unwrap_or(f64::NAN),
-                    })
-                    .collect()
+        // Read with the type vs-controller writes it with (controller::summary).
+        let summary: Summary = serde_json::from_str(&text)
+            .with_context(|| format!("{kind}: parsing {}", summary_path.display()))?;
+        let rows: Vec<Row> = summary
+            .rows
+            .iter()
+            .map(|r| Row {
+                label: if r.step == 0 {
+                    "probe".into()
+                } else {
+                    r.step.to_string()
+                },
+                error: r.error,
+                translation_m: r.translation_m,
+                rotation_rad: r.rotation_rad,
+                k: r.k,
+                lambda: r.lambda,
             })
-            .unwrap_or_default();
-        let in_view = summary["rows"].as_array().is_some_and(|rows| {
-            rows.iter()
-                .all(|r| r["features_in_view"].as_bool() == Some(true))
-        });
+            .collect();
+        // `features_in_view` is a count of valid points, not a flag.
+        let in_view = summary
+            .rows
+            .iter()
+            .all(|r| usize::from(r.features_in_view) == points);
         let (t_mm, r_deg) = match &last {
             Some(s) => {
                 let e = desired.inverse() * state_pose(s);
@@ -212,7 +208,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         };
         println!("== {kind} (translation term: {term}) ==");
         print_table(&rows);
-        let converged = summary["converged"].as_bool() == Some(true);
+        let converged = summary.converged;
         println!(
             "  {} after {} steps (controller exit {code:?}, camera {camera_code:?}, robot \
              {robot_code:?}); final end-effector pose error ({:.2} mm, {:.2} mm, {:.2} mm, \
@@ -222,7 +218,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             } else {
                 "NOT converged"
             },
-            summary["steps"],
+            summary.steps,
             t_mm[0],
             t_mm[1],
             t_mm[2],
@@ -234,11 +230,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             "law": kind,
             "translation_term": term,
             "converged": converged,
-            "steps": summary["steps"],
+            "steps": summary.steps,
             "final_pose_error": {"translation_mm": t_mm, "rotation_deg": r_deg},
             "features_in_view_every_step": in_view,
             "pids": pids,
-            "messages": summary["messages"],
+            "messages": summary.messages,
         }));
         let _ = std::fs::remove_dir_all(dir.join("ipc"));
     }
