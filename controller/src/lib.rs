@@ -1,29 +1,20 @@
-//! vservo servo math: the blocks of the paper "A New Image-Based Visual Servoing Method with
-//! Rotational Compensation" as a pure library (no IPC, no I/O, no heap in a control step).
+//! The vservo controller process: everything `vs-controller run` decides, as a library free of
+//! IPC, so tests (and later the in-process simulation) can drive it.
 //!
-//! - [`interaction`]: eq 3, 5, 8, 10 and the least-squares solves.
-//! - [`law`]: traditional (eq 6) and rotational compensation (eq 6, 7, 9).
-//! - [`monitor`]: eq 11, 12.
-//! - [`depth`]: eq 4 and its exact least-squares form.
-//! - [`convergence`], [`servo`] (one control step), [`sim`] (in-process closed loop).
-//! - [`camera`] (eq 1, 13, 14), [`handeye`] (eq 15, 16), [`pose`] (SE(3) increments).
+//! - [`config`]: `controller.toml`, validated into SI [`config::Settings`].
+//! - [`machine`]: the state machine [`machine::Machine`] (Idle → DepthProbe → Servoing →
+//!   Converged, Holding, Fault) around the servo math of the `servo` crate. It reads no clock:
+//!   every call is given the time.
+//! - [`summary`]: the `--summary` file, written by the daemon and read back with the same types.
+//!
+//! The `vs-controller` binary wires them to the iceoryx2 streams (docs/DAEMONS.md).
 
-pub mod camera;
-pub mod convergence;
-pub mod depth;
-pub mod error;
-pub mod features;
-pub mod handeye;
-pub mod interaction;
-pub mod law;
-pub mod monitor;
-pub mod pose;
-pub mod servo;
-pub mod sim;
+pub mod config;
+pub mod machine;
+pub mod summary;
 
-pub use error::ServoError;
-pub use features::{Depths, Features, MAX_POINTS};
-pub use law::{InteractionChoice, Law, LawInput, LawKind, TranslationTerm};
-pub use monitor::{Monitor, Norm};
-pub use pose::Increment;
-pub use servo::{Servo, ServoConfig, Step};
+// The machine's tests count heap allocations as the daemon does (its `main.rs` installs the
+// same allocator): a test build of this library has no `main.rs`.
+#[cfg(test)]
+#[global_allocator]
+static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;

@@ -7,12 +7,12 @@
 use std::path::Path;
 use std::time::Duration;
 
-use controller::handeye::{HandEye, HandEyeError};
 use ipc_types::config::{Check, ConfigError, IpcSection, load};
 use ipc_types::ipc::IpcSettings;
 use ipc_types::realtime::RealtimeSection;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
+use servo::handeye::{HandEye, HandEyeError};
 
 use crate::driver::{RobotDriver, StepLimits};
 use crate::executor::ExecutorSettings;

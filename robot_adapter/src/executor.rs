@@ -36,10 +36,10 @@
 //! `tests/tests/zero_alloc.rs`); tracing events are emitted only on refusals, failures and
 //! watch expiries.
 
-use controller::handeye::HandEye;
-use controller::pose::Increment;
 use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, RobotState};
 use nalgebra::Isometry3;
+use servo::handeye::HandEye;
+use servo::pose::Increment;
 use tracing::{error, info, warn};
 
 use crate::audit::ExecutionAudit;

@@ -1,8 +1,6 @@
 //! The robot daemon's executor without processes: the sim driver, fake time (every `now_ns` is
 //! a number the test chooses), and the RobotStates the executor would have published.
 
-use controller::handeye::HandEye;
-use controller::pose::Increment;
 use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, RobotState};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::driver::{
@@ -13,6 +11,8 @@ use robot_adapter::executor::{
     Admission, Dispatch, Executor, ExecutorError, ExecutorSettings, Start, Tick,
 };
 use robot_adapter::sim::{SimConfig, SimDriver};
+use servo::handeye::HandEye;
+use servo::pose::Increment;
 
 /// Counts this test binary's allocations (per thread), for the steady-state test.
 #[global_allocator]
