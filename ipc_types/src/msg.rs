@@ -172,7 +172,7 @@ pub struct PoseCommand {
 /// Robot → all: the robot's state.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::RobotState.v2")]
+#[type_name("vservo::RobotState.v3")]
 pub struct RobotState {
     pub header: Header,
     /// The robot daemon's start stamp.
@@ -195,8 +195,14 @@ pub struct RobotState {
     pub rejected_sequence: u32,
     /// Rejected: beyond the robot's own per-step limits.
     pub rejected_limit: u32,
-    /// Rejected: non-finite values or refused by the driver.
+    /// Rejected: non-finite values, a stamp or session from the future, or refused by the
+    /// driver.
     pub rejected_invalid: u32,
+    /// Rejected: older than the robot's `safety.max_command_age_ms` on arrival, or stamped
+    /// before this robot session started.
+    pub rejected_stale: u32,
+    /// Rejected: the flange motion breaks the robot's safety envelope.
+    pub rejected_envelope: u32,
     /// Audit, must stay 0: moves handed to the driver after their deadline had passed
     /// (checked on a fresh clock right before the driver call, independently of the gate).
     pub executed_late: u32,
@@ -271,7 +277,7 @@ pub struct ControllerStatus {
 const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
 const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
-const _: () = assert!(size_of::<RobotState>() == 136 && align_of::<RobotState>() == 8);
+const _: () = assert!(size_of::<RobotState>() == 144 && align_of::<RobotState>() == 8);
 const _: () = assert!(size_of::<ControllerStatus>() == 200 && align_of::<ControllerStatus>() == 8);
 
 impl FeatureFrame {

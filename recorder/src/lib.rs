@@ -312,6 +312,8 @@ impl Recordable for RobotState {
                 ("rejected_sequence", U64),
                 ("rejected_limit", U64),
                 ("rejected_invalid", U64),
+                ("rejected_stale", U64),
+                ("rejected_envelope", U64),
                 ("executed_late", U64),
                 ("executed_over_limit", U64),
                 ("motion_state", U64),
@@ -330,7 +332,8 @@ impl Recordable for RobotState {
             "command_session_ns": self.command_session_ns, "settled_ns": self.settled_ns,
             "executed": self.executed, "rejected_deadline": self.rejected_deadline,
             "rejected_sequence": self.rejected_sequence, "rejected_limit": self.rejected_limit,
-            "rejected_invalid": self.rejected_invalid, "executed_late": self.executed_late,
+            "rejected_invalid": self.rejected_invalid, "rejected_stale": self.rejected_stale,
+            "rejected_envelope": self.rejected_envelope, "executed_late": self.executed_late,
             "executed_over_limit": self.executed_over_limit, "motion_state": self.motion_state,
         })
     }
@@ -348,6 +351,9 @@ impl Recordable for RobotState {
             rejected_sequence: small(v, "rejected_sequence")?,
             rejected_limit: small(v, "rejected_limit")?,
             rejected_invalid: small(v, "rejected_invalid")?,
+            // Absent in recordings made before these counters existed.
+            rejected_stale: small(v, "rejected_stale").unwrap_or(0),
+            rejected_envelope: small(v, "rejected_envelope").unwrap_or(0),
             executed_late: small(v, "executed_late")?,
             executed_over_limit: small(v, "executed_over_limit")?,
             motion_state: small(v, "motion_state")?,

@@ -15,6 +15,7 @@ use serde::Deserialize;
 use servo::handeye::{HandEye, HandEyeError};
 
 use crate::driver::{RobotDriver, StepLimits};
+use crate::envelope::{Envelope, MotionTiming};
 use crate::executor::ExecutorSettings;
 use crate::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
 use crate::sim::{SimConfig, SimDriver};
@@ -34,7 +35,7 @@ pub struct RobotConfig {
     pub state: StateSection,
     #[serde(default)]
     pub sim: SimSection,
-    #[serde(default)]
+    /// Required, every key: the robot's own envelope (`crate::envelope`) and time bounds.
     pub safety: SafetySection,
     /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
     #[serde(default)]
@@ -94,20 +95,30 @@ impl Default for StateSection {
     }
 }
 
+/// `[safety]`: no defaults, every key is required (a cell's envelope is a decision of its
+/// integrator, not of this program).
 #[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct SafetySection {
     /// A moving robot holds when its controller has sent no status and no command for this
     /// long (`robot_adapter::watch`).
     pub controller_timeout_ms: f64,
-}
-
-impl Default for SafetySection {
-    fn default() -> Self {
-        Self {
-            controller_timeout_ms: 500.0,
-        }
-    }
+    /// Largest flange translation of one step (norm of the end-effector increment sent).
+    pub max_step_translation_mm: f64,
+    /// Largest flange rotation of one step (its rotation angle).
+    pub max_step_rotation_deg: f64,
+    /// The box, in the robot's base frame, the flange position must stay in.
+    pub workspace_min_mm: [f64; 3],
+    pub workspace_max_mm: [f64; 3],
+    /// Largest distance of the flange from its position when the robot session started.
+    pub max_distance_from_start_mm: f64,
+    /// Largest flange speed: a step's translation over the driver's time for it.
+    pub max_speed_mm_s: f64,
+    /// Largest hand-eye offset `|hand_eye.translation_mm|` accepted (a config error beyond).
+    pub max_hand_eye_translation_mm: f64,
+    /// A move must start within this long of its stamp, by the robot's clock: older on
+    /// arrival is refused, and the sender's deadline is capped at stamp + this.
+    pub max_command_age_ms: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -146,6 +157,8 @@ pub struct Settings {
     pub hand_eye: HandEye,
     pub state_period: Duration,
     pub controller_timeout_ns: u64,
+    pub envelope: Envelope,
+    pub max_command_age_ns: u64,
     pub driver: DriverSettings,
 }
 
@@ -233,6 +246,21 @@ pub fn validate(
         1.0,
     )?;
     check.finite("hand_eye.translation_mm", &he.translation_mm)?;
+    let max_offset_mm = check.range_open_low(
+        "safety.max_hand_eye_translation_mm",
+        c.safety.max_hand_eye_translation_mm,
+        0.0,
+        2000.0,
+    )?;
+    let offset_mm = Vector3::from(he.translation_mm).norm();
+    if offset_mm > max_offset_mm {
+        // A lever arm this long turns each allowed camera rotation into a large flange move.
+        return Err(check.invalid(
+            "hand_eye.translation_mm",
+            &format!("{:?} (|t| = {offset_mm:.1} mm)", he.translation_mm),
+            &format!("|t| up to safety.max_hand_eye_translation_mm = {max_offset_mm} mm"),
+        ));
+    }
     let t_m = he.translation_mm.map(|v| v * 1e-3);
     let hand_eye = HandEye::from_matrix(he.rotation, t_m, tol).map_err(|e| match e {
         HandEyeError::NotOrthonormal {
@@ -252,6 +280,43 @@ pub fn validate(
         10.0,
         60_000.0,
     )?;
+    let sf = &c.safety;
+    let max_step_translation_m = check.range_open_low(
+        "safety.max_step_translation_mm",
+        sf.max_step_translation_mm,
+        0.0,
+        1000.0,
+    )? * 1e-3;
+    let max_step_rotation_rad = check
+        .range_open_low(
+            "safety.max_step_rotation_deg",
+            sf.max_step_rotation_deg,
+            0.0,
+            45.0,
+        )?
+        .to_radians();
+    check.finite("safety.workspace_min_mm", &sf.workspace_min_mm)?;
+    check.finite("safety.workspace_max_mm", &sf.workspace_max_mm)?;
+    if (0..3).any(|i| sf.workspace_min_mm[i] >= sf.workspace_max_mm[i]) {
+        return Err(check.invalid(
+            "safety.workspace_max_mm",
+            &format!("{:?}", sf.workspace_max_mm),
+            &format!(
+                "every axis above safety.workspace_min_mm = {:?}",
+                sf.workspace_min_mm
+            ),
+        ));
+    }
+    let max_distance_from_start_m = check.range_open_low(
+        "safety.max_distance_from_start_mm",
+        sf.max_distance_from_start_mm,
+        0.0,
+        5000.0,
+    )? * 1e-3;
+    let max_speed_mm_s =
+        check.range_open_low("safety.max_speed_mm_s", sf.max_speed_mm_s, 0.0, 10_000.0)?;
+    let max_command_age_ms =
+        check.range("safety.max_command_age_ms", sf.max_command_age_ms, 1.0, 60_000.0)?;
     let s = &c.sim;
     let motion_ms = check.range("sim.motion_time_ms", s.motion_time_ms, 1.0, 60_000.0)?;
     check.finite("sim.initial_translation_mm", &s.initial_translation_mm)?;
@@ -269,7 +334,15 @@ pub fn validate(
         UnitQuaternion::from_euler_angles(r, p, y),
     );
     let driver = if c.driver == "hses" {
-        DriverSettings::Hses(hses_settings(&check, c.hses.as_ref(), address)?)
+        let h = hses_settings(&check, c.hses.as_ref(), address)?;
+        if h.translation_speed_mm_s > max_speed_mm_s {
+            return Err(check.invalid(
+                "hses.translation_speed_mm_s",
+                &h.translation_speed_mm_s,
+                &format!("up to safety.max_speed_mm_s = {max_speed_mm_s}"),
+            ));
+        }
+        DriverSettings::Hses(h)
     } else {
         DriverSettings::Sim(SimConfig {
             initial_pose,
@@ -279,14 +352,40 @@ pub fn validate(
             seed: s.seed,
         })
     };
+    let envelope = Envelope {
+        max_step_translation_m,
+        max_step_rotation_rad,
+        workspace_min_m: Vector3::from(sf.workspace_min_mm) * 1e-3,
+        workspace_max_m: Vector3::from(sf.workspace_max_mm) * 1e-3,
+        max_distance_from_start_m,
+        max_speed_m_s: max_speed_mm_s * 1e-3,
+        timing: driver.timing(),
+    };
     Ok(Settings {
         ipc,
         limits,
         hand_eye,
         state_period: Duration::from_secs_f64(1.0 / rate),
         controller_timeout_ns: (controller_timeout_ms * 1e6) as u64,
+        envelope,
+        max_command_age_ns: (max_command_age_ms * 1e6) as u64,
         driver,
     })
+}
+
+impl DriverSettings {
+    /// How long the driver takes for a motion (the envelope's speed bound).
+    pub fn timing(&self) -> MotionTiming {
+        match self {
+            Self::Sim(c) => MotionTiming::Fixed {
+                ns: c.motion_time_ns,
+            },
+            Self::Hses(c) => MotionTiming::Speeds {
+                translation_m_s: c.translation_speed_mm_s * 1e-3,
+                rotation_rad_s: c.rotation_speed_deg_s.to_radians(),
+            },
+        }
+    }
 }
 
 /// The configured driver, not yet configured or activated (nothing is sent here).
@@ -326,6 +425,8 @@ impl Settings {
             limits: self.limits,
             hand_eye: self.hand_eye,
             controller_timeout_ns: self.controller_timeout_ns,
+            envelope: self.envelope,
+            max_command_age_ns: self.max_command_age_ns,
         }
     }
 }

@@ -111,10 +111,16 @@ pub enum Rejection {
     Deadline,
     /// Sequence number not after the last accepted one, or from an older controller session.
     Sequence,
-    /// An axis beyond the robot's own per-step limits.
+    /// An axis of the camera increment beyond the robot's own per-step `[limits]`.
     Limit,
-    /// Non-finite values or a missing deadline.
+    /// Non-finite values, a missing deadline, or a stamp or session from the future (every
+    /// stamp is CLOCK_MONOTONIC of this machine, so no honest sender's is later than now).
     Invalid,
+    /// Older than `safety.max_command_age_ms` on arrival, by the robot's clock, or stamped
+    /// before this robot session started.
+    Stale,
+    /// The flange motion it asks for breaks the robot's envelope (`crate::envelope`).
+    Envelope,
 }
 
 impl Rejection {
@@ -124,6 +130,8 @@ impl Rejection {
             Self::Sequence => "sequence",
             Self::Limit => "limit",
             Self::Invalid => "invalid",
+            Self::Stale => "stale",
+            Self::Envelope => "envelope",
         }
     }
 }
@@ -142,25 +150,68 @@ pub struct RejectionCounts {
     pub sequence: u32,
     pub limit: u32,
     pub invalid: u32,
+    pub stale: u32,
+    pub envelope: u32,
 }
 
-/// The checks a robot applies to every command before a driver sees it.
+impl RejectionCounts {
+    /// Counts one rejection.
+    pub fn count(&mut self, r: Rejection) {
+        let c = match r {
+            Rejection::Deadline => &mut self.deadline,
+            Rejection::Sequence => &mut self.sequence,
+            Rejection::Limit => &mut self.limit,
+            Rejection::Invalid => &mut self.invalid,
+            Rejection::Stale => &mut self.stale,
+            Rejection::Envelope => &mut self.envelope,
+        };
+        *c = c.saturating_add(1);
+    }
+
+    /// All of them.
+    pub fn total(&self) -> u32 {
+        [
+            self.deadline,
+            self.sequence,
+            self.limit,
+            self.invalid,
+            self.stale,
+            self.envelope,
+        ]
+        .iter()
+        .fold(0u32, |a, b| a.saturating_add(*b))
+    }
+}
+
+/// The checks a robot applies to every command before a driver sees it, judged by the robot's
+/// own clock (`now_ns`) and its own session start, never by what the sender claims alone.
 #[derive(Debug, Clone)]
 pub struct CommandGate {
     limits: StepLimits,
+    /// `safety.max_command_age_ms` in ns.
+    max_age_ns: u64,
+    /// When this robot session started: anything stamped earlier was meant for another robot.
+    robot_session_ns: u64,
     session_ns: u64,
     last_seq: u64,
     pub counts: RejectionCounts,
 }
 
 impl CommandGate {
-    pub fn new(limits: StepLimits) -> Self {
+    pub fn new(limits: StepLimits, max_age_ns: u64) -> Self {
         Self {
             limits,
+            max_age_ns,
+            robot_session_ns: 0,
             session_ns: 0,
             last_seq: 0,
             counts: RejectionCounts::default(),
         }
+    }
+
+    /// The robot session starts at `ns` (the executor's activation).
+    pub fn start_session(&mut self, ns: u64) {
+        self.robot_session_ns = ns;
     }
 
     /// `header.seq` of the last accepted command.
@@ -173,39 +224,46 @@ impl CommandGate {
         self.session_ns
     }
 
-    /// Checks one command at time `now_ns`, counting a rejection by reason.
+    /// The latest time `cmd` may start: its own deadline, capped at its stamp plus the robot's
+    /// `max_command_age` (a sender cannot extend how long its command stays valid).
+    pub fn deadline_ns(&self, cmd: &PoseCommand) -> u64 {
+        cmd.deadline_ns
+            .min(cmd.header.stamp_ns.saturating_add(self.max_age_ns))
+    }
+
+    /// Checks one command received at `now_ns` (take it when the command is read, so an
+    /// honest stamp is never later), counting a rejection by reason.
     pub fn check(&mut self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
         let r = self.classify(cmd, now_ns);
         match r {
-            // An older session's hold is obeyed but must not move the numbering.
-            Ok(_) if cmd.session_ns >= self.session_ns => {
+            Ok(Accepted::Move(_)) => {
+                // Only a move moves the numbering: a hold (obeyed whatever it says) must not
+                // let a forged session lock out the real controller's.
                 self.session_ns = cmd.session_ns;
-                self.last_seq = self.last_seq.max(cmd.header.seq);
+                self.last_seq = cmd.header.seq;
             }
-            Ok(_) => {}
-            Err(Rejection::Deadline) => {
-                self.counts.deadline = self.counts.deadline.saturating_add(1)
-            }
-            Err(Rejection::Sequence) => {
-                self.counts.sequence = self.counts.sequence.saturating_add(1)
-            }
-            Err(Rejection::Limit) => self.counts.limit = self.counts.limit.saturating_add(1),
-            Err(Rejection::Invalid) => self.counts.invalid = self.counts.invalid.saturating_add(1),
+            Ok(Accepted::Hold) => {}
+            Err(reason) => self.counts.count(reason),
         }
         r
     }
 
-    fn classify(&mut self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
-        // A hold is always safe to obey, whatever its age or order.
+    fn classify(&self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
+        // A hold is always safe to obey, whatever its age, order or origin.
         if cmd.is_hold() {
-            if cmd.session_ns > self.session_ns {
-                self.last_seq = 0;
-            }
             return Ok(Accepted::Hold);
         }
         let values = cmd.translation_m.iter().chain(cmd.rotation_rad.iter());
         if !values.clone().all(|v| v.is_finite()) || cmd.deadline_ns == 0 {
             return Err(Rejection::Invalid);
+        }
+        if cmd.header.stamp_ns > now_ns || cmd.session_ns > now_ns {
+            return Err(Rejection::Invalid);
+        }
+        if cmd.header.stamp_ns < self.robot_session_ns
+            || now_ns - cmd.header.stamp_ns > self.max_age_ns
+        {
+            return Err(Rejection::Stale);
         }
         if cmd.session_ns < self.session_ns {
             return Err(Rejection::Sequence);
@@ -219,7 +277,7 @@ impl CommandGate {
         if cmd.header.seq <= last {
             return Err(Rejection::Sequence);
         }
-        if now_ns > cmd.deadline_ns {
+        if now_ns > self.deadline_ns(cmd) {
             return Err(Rejection::Deadline);
         }
         // Relative slack: a monitor that scaled exactly to the limit must pass.
@@ -234,9 +292,6 @@ impl CommandGate {
         {
             return Err(Rejection::Limit);
         }
-        if cmd.session_ns > self.session_ns {
-            self.last_seq = 0;
-        }
         Ok(Accepted::Move(Increment::new(
             cmd.translation_m.into(),
             cmd.rotation_rad.into(),
@@ -249,9 +304,14 @@ mod tests {
     use super::*;
     use ipc_types::Header;
 
+    const AGE: u64 = 1_000;
+
     fn cmd(seq: u64, session: u64, deadline: u64, t: f64) -> PoseCommand {
         PoseCommand {
-            header: Header { seq, stamp_ns: 1 },
+            header: Header {
+                seq,
+                stamp_ns: session + 1,
+            },
             session_ns: session,
             deadline_ns: deadline,
             translation_m: [t, 0.0, 0.0],
@@ -260,10 +320,13 @@ mod tests {
     }
 
     fn gate() -> CommandGate {
-        CommandGate::new(StepLimits {
-            max_translation_m: 0.2,
-            max_rotation_rad: 0.1,
-        })
+        CommandGate::new(
+            StepLimits {
+                max_translation_m: 0.2,
+                max_rotation_rad: 0.1,
+            },
+            AGE,
+        )
     }
 
     #[test]
@@ -290,7 +353,8 @@ mod tests {
                 deadline: 1,
                 sequence: 2,
                 limit: 1,
-                invalid: 1
+                invalid: 1,
+                ..RejectionCounts::default()
             }
         );
         assert_eq!(g.last_seq(), 1);
@@ -299,9 +363,9 @@ mod tests {
     #[test]
     fn a_new_session_restarts_numbering_and_holds_always_pass() {
         let mut g = gate();
-        assert!(g.check(&cmd(7, 10, 100, 0.0), 0).is_ok());
-        assert!(g.check(&cmd(1, 20, 100, 0.0), 0).is_ok());
-        assert_eq!(g.check(&cmd(1, 20, 100, 0.0), 0), Err(Rejection::Sequence));
+        assert!(g.check(&cmd(7, 10, 100, 0.0), 20).is_ok());
+        assert!(g.check(&cmd(1, 20, 100, 0.0), 30).is_ok());
+        assert_eq!(g.check(&cmd(1, 20, 100, 0.0), 30), Err(Rejection::Sequence));
         let mut hold = cmd(1, 5, 1, 0.0);
         hold.hold = 1;
         assert_eq!(g.check(&hold, 1000), Ok(Accepted::Hold));
@@ -310,7 +374,51 @@ mod tests {
     #[test]
     fn a_rejected_command_does_not_consume_its_sequence_number() {
         let mut g = gate();
-        assert_eq!(g.check(&cmd(1, 10, 100, 0.5), 0), Err(Rejection::Limit));
-        assert!(g.check(&cmd(1, 10, 100, 0.1), 0).is_ok());
+        assert_eq!(g.check(&cmd(1, 10, 100, 0.5), 20), Err(Rejection::Limit));
+        assert!(g.check(&cmd(1, 10, 100, 0.1), 20).is_ok());
+    }
+
+    #[test]
+    fn age_and_session_are_judged_by_the_robots_clock() {
+        let mut g = gate();
+        g.start_session(10_000);
+        // Stamped 1 ns after boot with a deadline at the end of time: from before this robot
+        // session, refused whatever its deadline says.
+        let mut old = cmd(1, 0, u64::MAX, 0.1);
+        old.header.stamp_ns = 1;
+        assert_eq!(g.check(&old, 20_000), Err(Rejection::Stale));
+        // Older than the robot's own maximum age on arrival.
+        let mut late = cmd(1, 10_000, u64::MAX, 0.1);
+        late.header.stamp_ns = 10_500;
+        assert_eq!(g.check(&late, 10_500 + AGE + 1), Err(Rejection::Stale));
+        // Within the age, its far deadline is capped at stamp + age.
+        assert_eq!(g.deadline_ns(&late), 10_500 + AGE);
+        assert!(g.check(&late, 10_500 + AGE).is_ok());
+        // A stamp or a session from the future is a lie on one machine's clock.
+        let mut future = cmd(2, 10_000, u64::MAX, 0.1);
+        future.header.stamp_ns = 30_000;
+        assert_eq!(g.check(&future, 20_000), Err(Rejection::Invalid));
+        let mut jump = cmd(1, u64::MAX - 1, u64::MAX, 0.1);
+        jump.header.stamp_ns = 19_000;
+        assert_eq!(g.check(&jump, 20_000), Err(Rejection::Invalid));
+        assert_eq!(
+            (g.counts.stale, g.counts.invalid),
+            (2, 2),
+            "{:?}",
+            g.counts
+        );
+    }
+
+    #[test]
+    fn a_forged_hold_is_obeyed_but_cannot_lock_out_the_controllers_session() {
+        let mut g = gate();
+        g.start_session(10);
+        assert!(g.check(&cmd(5, 100, 10_000, 0.1), 200).is_ok());
+        let mut hold = cmd(1, u64::MAX, 0, 0.0);
+        hold.hold = 1;
+        assert_eq!(g.check(&hold, 300), Ok(Accepted::Hold));
+        // The numbering is the real controller's still: its next command passes.
+        assert_eq!(g.session_ns(), 100);
+        assert!(g.check(&cmd(6, 100, 10_000, 0.1), 400).is_ok());
     }
 }

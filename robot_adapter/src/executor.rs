@@ -18,12 +18,18 @@
 //! stop(now), state(stamp), deactivate()
 //! ```
 //!
-//! The admission rules (docs/DAEMONS.md, "Robot daemon", and docs/SECURITY.md): a command is
-//! accepted only if its values are finite and it has a deadline, it comes from the current or a
-//! newer controller session with a larger sequence number, it arrives before its deadline, and
-//! every axis of its camera increment is within the robot's own `[limits]` (refused, never
-//! clamped). A hold is always obeyed. Refusals are counted by reason ([`RejectionCounts`], in
-//! every RobotState). Within one wake-up only the newest accepted command is executed.
+//! The admission rules (docs/SAFETY.md, docs/DAEMONS.md "Robot daemon"): a command is accepted
+//! only if its values are finite and it has a deadline; its stamp and its controller session
+//! are not later than the robot's clock (`now`), the stamp is not before this robot session
+//! and not older than `safety.max_command_age_ms`; it comes from the current or a newer
+//! controller session with a larger sequence number; it arrives before its deadline, itself
+//! capped at stamp + `max_command_age_ms`; every axis of its camera increment is within the
+//! robot's own `[limits]`. At dispatch the end-effector motion it becomes (eq 16) is judged
+//! against the `[safety]` envelope ([`crate::envelope`]: step, workspace box, distance from
+//! the session's start pose, speed) from the pose the robot is at. Anything beyond is refused
+//! whole (never clamped) and the robot holds. A hold is always obeyed, and never changes the
+//! session or the numbering. Refusals are counted by reason ([`RejectionCounts`], in every
+//! RobotState). Within one wake-up only the newest accepted command is executed.
 //!
 //! A command's deadline bounds when its move may *start*; a move that would preempt a running
 //! motion stops it first (the driver's `hold`, which blocks with hses), and the caller passes a
@@ -43,6 +49,7 @@ use servo::pose::Increment;
 use tracing::{error, info, warn};
 
 use crate::audit::ExecutionAudit;
+use crate::envelope::{Breach, Envelope};
 use crate::driver::{
     Accepted, CommandGate, DriverError, Rejection, RejectionCounts, RobotDriver, StepLimits,
 };
@@ -57,6 +64,10 @@ pub struct ExecutorSettings {
     pub hand_eye: HandEye,
     /// `safety.controller_timeout_ms` in ns.
     pub controller_timeout_ns: u64,
+    /// The flange envelope every move is judged against (`[safety]`).
+    pub envelope: Envelope,
+    /// `safety.max_command_age_ms` in ns.
+    pub max_command_age_ns: u64,
 }
 
 /// Why the executor could not come up.
@@ -82,7 +93,7 @@ pub enum Admission {
 }
 
 /// The outcome of [`Executor::dispatch`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Dispatch {
     /// No command was accepted since the last dispatch.
     Idle,
@@ -93,6 +104,9 @@ pub enum Dispatch {
     MoveReady,
     /// The driver refused the hold (counted in `rejected_invalid`, logged).
     DriverFailed,
+    /// The move's flange motion breaks the envelope: refused (counted in `rejected_envelope`,
+    /// logged with the numbers), not clamped, and the robot holds.
+    Refused(Breach),
 }
 
 /// The outcome of [`Executor::start_move`].
@@ -164,6 +178,8 @@ pub struct Executor<D> {
     /// Pose and motion state of the last successful read (a move preempting a motion stops it
     /// first).
     last_pose: Isometry3<f64>,
+    /// The flange pose when this session started (`safety.max_distance_from_start_mm`).
+    start_pose: Isometry3<f64>,
     last_read_motion: MotionState,
     report: Report,
     /// Motion state of the last RobotState built.
@@ -177,7 +193,7 @@ impl<D: RobotDriver> Executor<D> {
     pub fn new(settings: ExecutorSettings, driver: D) -> Self {
         let pose = Isometry3::identity();
         Self {
-            gate: CommandGate::new(settings.limits),
+            gate: CommandGate::new(settings.limits, settings.max_command_age_ns),
             watch: ControllerWatch::new(settings.controller_timeout_ns),
             s: settings,
             driver,
@@ -188,6 +204,7 @@ impl<D: RobotDriver> Executor<D> {
             admitted: None,
             ready: None,
             last_pose: pose,
+            start_pose: pose,
             last_read_motion: MotionState::Settled,
             report: Report {
                 pose,
@@ -206,7 +223,9 @@ impl<D: RobotDriver> Executor<D> {
         self.driver.activate().map_err(ExecutorError::Activate)?;
         info!(driver = self.driver.name(), "robot active");
         self.session_ns = now_ns;
+        self.gate.start_session(now_ns);
         self.read(now_ns).map_err(ExecutorError::Read)?;
+        self.start_pose = self.last_pose;
         Ok(())
     }
 
@@ -215,15 +234,16 @@ impl<D: RobotDriver> Executor<D> {
         self.watch.heard(status.session_ns, now_ns);
     }
 
-    /// A PoseCommand received at `now_ns`: checked (see the module docs), a refusal counted and
-    /// logged. Even a refused command shows its controller is alive.
+    /// A PoseCommand received at `now_ns` (read the clock when the command is read: an honest
+    /// stamp is never later): checked (see the module docs), a refusal counted and logged.
+    /// Even a refused command shows its controller is alive.
     pub fn on_command(&mut self, cmd: &PoseCommand, now_ns: u64) -> Admission {
         self.watch.heard(cmd.session_ns, now_ns);
         match self.gate.check(cmd, now_ns) {
             Ok(accepted) => {
                 self.admitted = Some(Admitted {
                     accepted,
-                    deadline_ns: cmd.deadline_ns,
+                    deadline_ns: self.gate.deadline_ns(cmd),
                     session_ns: cmd.session_ns,
                 });
                 Admission::Accepted(accepted)
@@ -258,12 +278,33 @@ impl<D: RobotDriver> Executor<D> {
                 // T_e = M_ex · T_ca · M_ex⁻¹ through the calibrated hand-eye matrix.
                 let motion = self.s.hand_eye.end_effector_motion(&increment);
                 // A motion in progress is stopped first (instant for sim, up to
-                // `settle_timeout_ms` for hses).
+                // `settle_timeout_ms` for hses), and the pose read where it stopped: the
+                // envelope judges the move from there.
                 if self.last_read_motion == MotionState::Moving {
                     self.watch.disarm();
                     if let Err(e) = self.driver.hold(now_ns) {
                         return self.driver_refused(&e, Dispatch::DriverFailed);
                     }
+                    if let Err(e) = self.read(now_ns) {
+                        return self.driver_refused(&e, Dispatch::DriverFailed);
+                    }
+                }
+                if let Err(breach) =
+                    self.s
+                        .envelope
+                        .check(&self.last_pose, &motion, &self.start_pose)
+                {
+                    self.gate.counts.count(Rejection::Envelope);
+                    warn!(
+                        reason = breach.name(),
+                        detail = ?breach,
+                        "move refused: beyond the robot's safety envelope; holding"
+                    );
+                    self.watch.disarm();
+                    if let Err(e) = self.driver.hold(now_ns) {
+                        error!("driver hold failed: {e}");
+                    }
+                    return Dispatch::Refused(breach);
                 }
                 self.ready = Some(ReadyMove {
                     increment,
@@ -387,6 +428,8 @@ impl<D: RobotDriver> Executor<D> {
             rejected_sequence: c.sequence,
             rejected_limit: c.limit,
             rejected_invalid: c.invalid,
+            rejected_stale: c.stale,
+            rejected_envelope: c.envelope,
             executed_late: self.audit.late,
             executed_over_limit: self.audit.over_limit,
             motion_state: r.motion.as_u8(),

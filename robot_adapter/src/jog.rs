@@ -15,6 +15,7 @@ use nalgebra::{Isometry3, Vector3};
 use servo::Increment;
 use servo::handeye::HandEye;
 
+use crate::envelope::{Breach, Envelope};
 use crate::driver::{DriverError, Lifecycle, RobotDriver, StepLimits};
 
 /// One axis of a camera increment.
@@ -123,6 +124,8 @@ pub enum JogError {
     },
     #[error("the robot is {0:?} before the jog; nothing was sent")]
     NotReady(MotionState),
+    #[error("the flange motion breaks the robot's safety envelope ({}: {:?}); nothing was sent", .0.name(), .0)]
+    Envelope(Breach),
     #[error("the robot reported {0:?} before the motion finished")]
     Stopped(MotionState),
     #[error("the robot did not settle within {0:?}")]
@@ -138,6 +141,7 @@ impl JogError {
             JogError::NonFinite { .. }
                 | JogError::BeyondLimits { .. }
                 | JogError::InvalidLimits { .. }
+                | JogError::Envelope(_)
         )
     }
 
@@ -303,6 +307,37 @@ pub fn jog_with(
     limits: &StepLimits,
     options: &JogOptions,
 ) -> Result<JogReport, JogError> {
+    jog_checked(driver, hand_eye, camera_increment, limits, None, options)
+}
+
+/// [`jog_with`], and the flange motion judged against the robot's `[safety]` envelope from the
+/// pose read right before the command (`vs-robot jog` uses this): beyond it, nothing is sent.
+pub fn jog_in_envelope(
+    driver: &mut dyn RobotDriver,
+    hand_eye: &HandEye,
+    camera_increment: &Increment,
+    limits: &StepLimits,
+    envelope: &Envelope,
+    options: &JogOptions,
+) -> Result<JogReport, JogError> {
+    jog_checked(
+        driver,
+        hand_eye,
+        camera_increment,
+        limits,
+        Some(envelope),
+        options,
+    )
+}
+
+fn jog_checked(
+    driver: &mut dyn RobotDriver,
+    hand_eye: &HandEye,
+    camera_increment: &Increment,
+    limits: &StepLimits,
+    envelope: Option<&Envelope>,
+    options: &JogOptions,
+) -> Result<JogReport, JogError> {
     check_camera_increment(camera_increment, limits)?;
     let motion = hand_eye.end_effector_motion(camera_increment);
     if driver.lifecycle() == Lifecycle::Unconfigured {
@@ -316,7 +351,7 @@ pub fn jog_with(
             .activate()
             .map_err(JogError::driver(JogStage::Activate))?;
     }
-    let result = move_once(driver, camera_increment, &motion, options);
+    let result = move_once(driver, camera_increment, &motion, envelope, options);
     if activated {
         let deactivated = driver
             .deactivate()
@@ -330,6 +365,7 @@ fn move_once(
     driver: &mut dyn RobotDriver,
     camera_increment: &Increment,
     motion: &Isometry3<f64>,
+    envelope: Option<&Envelope>,
     options: &JogOptions,
 ) -> Result<JogReport, JogError> {
     let start = driver
@@ -337,6 +373,11 @@ fn move_once(
         .map_err(JogError::driver(JogStage::ReadState))?;
     if !matches!(start.motion, MotionState::Settled | MotionState::Holding) {
         return Err(JogError::NotReady(start.motion));
+    }
+    if let Some(e) = envelope {
+        // One jog is its own session: the distance from start is the step itself.
+        e.check(&start.pose, motion, &start.pose)
+            .map_err(JogError::Envelope)?;
     }
     let t0 = Instant::now();
     driver

@@ -6,6 +6,7 @@
 pub mod audit;
 pub mod config;
 pub mod driver;
+pub mod envelope;
 pub mod executor;
 pub mod hses;
 pub mod jog;

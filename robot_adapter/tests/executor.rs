@@ -7,6 +7,7 @@ use robot_adapter::driver::{
     Accepted, DriverError, DriverState, Lifecycle, Rejection, RejectionCounts, RobotDriver,
     StepLimits,
 };
+use robot_adapter::envelope::{Breach, Envelope, MotionTiming};
 use robot_adapter::executor::{
     Admission, Dispatch, Executor, ExecutorError, ExecutorSettings, Start, Tick,
 };
@@ -36,6 +37,26 @@ fn settings() -> ExecutorSettings {
         hand_eye: HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
             .expect("the paper's hand-eye matrix"),
         controller_timeout_ns: TIMEOUT_MS * MS,
+        // Wide: these tests are about admission and execution; the envelope and the age have
+        // tests of their own below, with tight ones.
+        envelope: wide_envelope(),
+        max_command_age_ns: MAX_AGE_MS * MS,
+    }
+}
+
+const MAX_AGE_MS: u64 = 60_000;
+
+fn wide_envelope() -> Envelope {
+    Envelope {
+        max_step_translation_m: 0.5,
+        max_step_rotation_rad: 45f64.to_radians(),
+        workspace_min_m: Vector3::new(-2.0, -2.0, -2.0),
+        workspace_max_m: Vector3::new(2.0, 2.0, 2.0),
+        max_distance_from_start_m: 2.0,
+        max_speed_m_s: 100.0,
+        timing: MotionTiming::Fixed {
+            ns: MOTION_MS * MS,
+        },
     }
 }
 
@@ -63,12 +84,13 @@ fn executor(motion_ms: u64) -> Executor<SimDriver> {
 }
 
 /// A move of `t_m` / `r_rad` (camera frame) from `session`, numbered `seq`, valid until
-/// `deadline_ns`.
+/// `deadline_ns`, stamped when the robot session started (never later than any `now` here, and
+/// within the age bound of every test's times).
 fn mv(seq: u64, session: u64, deadline_ns: u64, t_m: [f64; 3], r_rad: [f64; 3]) -> PoseCommand {
     PoseCommand {
         header: Header {
             seq,
-            stamp_ns: deadline_ns.saturating_sub(100 * MS),
+            stamp_ns: T0,
         },
         session_ns: session,
         frame_seq: seq,
@@ -679,4 +701,147 @@ fn the_steady_state_command_path_does_not_allocate() {
     assert_eq!(allocated, 0, "allocations in 1000 steady cycles");
     assert_eq!(e.executed(), 1100);
     assert_eq!(e.rejections(), RejectionCounts::default());
+}
+
+fn executor_with(s: ExecutorSettings, motion_ms: u64) -> Executor<SimDriver> {
+    let mut e = Executor::new(s, sim(motion_ms));
+    e.activate(T0).expect("activating the sim");
+    e
+}
+
+/// One refused move: counted as `envelope`, the robot holding where it was.
+fn assert_envelope_refusal(e: &mut Executor<SimDriver>, c: PoseCommand, now: u64, what: &str) {
+    let before = sim_pose(e, now).pose;
+    let refused_before = e.rejections().envelope;
+    let (adm, dispatch, start) = wake(e, &[c], now);
+    assert!(matches!(adm[0], Admission::Accepted(_)), "{what}: {adm:?}");
+    assert!(matches!(dispatch, Dispatch::Refused(_)), "{what}: {dispatch:?}");
+    assert_eq!(start, Start::Nothing, "{what}");
+    assert_eq!(e.rejections().envelope, refused_before + 1, "{what}");
+    let after = sim_pose(e, now + 500 * MS);
+    assert_same_pose(&before, &after.pose, what);
+    let s = e.state(now + 1);
+    assert_eq!(s.rejected_envelope, refused_before + 1, "{what}");
+    assert_eq!(s.executed_over_limit, 0, "{what}");
+}
+
+#[test]
+fn the_envelope_judges_the_flange_motion_after_eq_16_not_the_camera_increment() {
+    // 5 deg about the camera's z axis is within [limits] (no camera translation at all), but
+    // the 167 mm hand-eye lever turns it into a flange translation of about 15 mm.
+    let mut s = settings();
+    s.envelope.max_step_translation_m = 0.010;
+    let mut e = executor_with(s, MOTION_MS);
+    let r = 5f64.to_radians();
+    let c = mv(1, CONTROLLER, T0 + 500 * MS, [0.0; 3], [0.0, 0.0, r]);
+    let motion = s.hand_eye.end_effector_motion(&Increment::new(Vector3::zeros(), Vector3::new(0.0, 0.0, r)));
+    assert!(motion.translation.vector.norm() > 0.012, "{motion:?}");
+    assert_envelope_refusal(&mut e, c, T0 + 10 * MS, "rotation's lever arm");
+    // The same rotation with the lever allowed for passes.
+    let mut s = settings();
+    s.envelope.max_step_translation_m = 0.020;
+    let mut e = executor_with(s, MOTION_MS);
+    let c = mv(1, CONTROLLER, T0 + 500 * MS, [0.0; 3], [0.0, 0.0, r]);
+    let (_, dispatch, start) = wake(&mut e, &[c], T0 + 10 * MS);
+    assert_eq!((dispatch, start), (Dispatch::MoveReady, Start::Started));
+}
+
+#[test]
+fn workspace_distance_and_speed_each_refuse_a_move_whole() {
+    let p = initial_pose().translation.vector;
+    // A box 5 mm around the start: a 10 mm move leaves it.
+    let mut s = settings();
+    s.envelope.workspace_min_m = p - Vector3::repeat(0.005);
+    s.envelope.workspace_max_m = p + Vector3::repeat(0.005);
+    let mut e = executor_with(s, MOTION_MS);
+    assert_envelope_refusal(&mut e, small(1, CONTROLLER, T0 + 500 * MS), T0 + 10 * MS, "workspace");
+
+    // 25 mm from the start at most: two 10 mm moves pass, the third is refused.
+    let mut s = settings();
+    s.envelope.max_distance_from_start_m = 0.025;
+    let mut e = executor_with(s, MOTION_MS);
+    let mut t = T0 + 10 * MS;
+    for seq in 1..=2 {
+        let (_, d, st) = wake(&mut e, &[small(seq, CONTROLLER, t + 500 * MS)], t);
+        assert_eq!((d, st), (Dispatch::MoveReady, Start::Started), "move {seq}");
+        t += 100 * MS;
+        e.read(t).unwrap();
+    }
+    assert_envelope_refusal(&mut e, small(3, CONTROLLER, t + 500 * MS), t, "distance");
+
+    // 10 mm in a 1 ms motion is 10 m/s; the bound is 1 m/s.
+    let mut s = settings();
+    s.envelope.max_speed_m_s = 1.0;
+    s.envelope.timing = MotionTiming::Fixed { ns: MS };
+    let mut e = executor_with(s, 1);
+    assert_envelope_refusal(&mut e, small(1, CONTROLLER, T0 + 500 * MS), T0 + 10 * MS, "speed");
+}
+
+#[test]
+fn a_refused_envelope_move_stops_a_motion_in_progress() {
+    let mut s = settings();
+    s.envelope.max_step_translation_m = 0.05;
+    let mut e = executor_with(s, 1000);
+    let t = T0 + 10 * MS;
+    let (_, _, st) = wake(&mut e, &[small(1, CONTROLLER, t + 500 * MS)], t);
+    assert_eq!(st, Start::Started);
+    assert_eq!(e.read(t + 100 * MS).unwrap(), MotionState::Moving);
+    let big = mv(2, CONTROLLER, t + 900 * MS, [0.1, 0.0, 0.0], [0.0; 3]);
+    let (_, d, _) = wake(&mut e, &[big], t + 200 * MS);
+    assert!(matches!(d, Dispatch::Refused(Breach::Step { .. })), "{d:?}");
+    let held = sim_pose(&mut e, t + 300 * MS);
+    let later = sim_pose(&mut e, t + 2000 * MS);
+    assert_same_pose(&held.pose, &later.pose, "holding after the refusal");
+    assert_ne!(held.motion, MotionState::Moving);
+}
+
+#[test]
+fn age_future_stamps_and_forged_sessions_are_judged_on_the_robots_clock() {
+    let mut s = settings();
+    s.max_command_age_ns = 100 * MS;
+    let mut e = executor_with(s, MOTION_MS);
+    let start = sim_pose(&mut e, T0).pose;
+    let t = T0 + 1000 * MS;
+    // Stamped 1 ns after boot, deadline at the end of time: before this robot session.
+    let mut ancient = small(1, 1, u64::MAX);
+    ancient.header.stamp_ns = 1;
+    // Stamped 150 ms ago, still "valid" by its own deadline: older than the robot allows.
+    let mut old = small(2, CONTROLLER, u64::MAX);
+    old.header.stamp_ns = t - 150 * MS;
+    // From the future.
+    let mut future = small(3, CONTROLLER, u64::MAX);
+    future.header.stamp_ns = t + MS;
+    // A session far in the future, the seq jump of a forged controller.
+    let mut jump = small(1, u64::MAX - 1, u64::MAX);
+    jump.header.stamp_ns = t - MS;
+    let (adm, d, _) = wake(&mut e, &[ancient, old, future, jump], t);
+    assert_eq!(
+        adm,
+        vec![
+            Admission::Refused(Rejection::Stale),
+            Admission::Refused(Rejection::Stale),
+            Admission::Refused(Rejection::Invalid),
+            Admission::Refused(Rejection::Invalid),
+        ]
+    );
+    assert_eq!(d, Dispatch::Idle);
+    assert_same_pose(&start, &sim_pose(&mut e, t + 500 * MS).pose, "nothing moved");
+    // A forged hold from a far-future session is obeyed but does not lock the real one out.
+    let mut forged = hold(1, u64::MAX);
+    forged.header.stamp_ns = t;
+    wake(&mut e, &[forged], t + MS);
+    let mut real = small(1, CONTROLLER, u64::MAX);
+    real.header.stamp_ns = t + 2 * MS;
+    let (adm, d, st) = wake(&mut e, &[real], t + 3 * MS);
+    assert!(matches!(adm[0], Admission::Accepted(_)), "{adm:?}");
+    assert_eq!((d, st), (Dispatch::MoveReady, Start::Started));
+    // The sender's deadline (the end of time) was capped at stamp + 100 ms: a move made
+    // ready but started after that is stale.
+    let mut capped = small(2, CONTROLLER, u64::MAX);
+    capped.header.stamp_ns = t + 4 * MS;
+    e.on_command(&capped, t + 5 * MS);
+    assert_eq!(e.dispatch(t + 5 * MS), Dispatch::MoveReady);
+    assert!(matches!(e.start_move(t + 105 * MS), Start::Stale { .. }));
+    let s = e.state(t + 106 * MS);
+    assert_eq!((s.rejected_stale, s.rejected_invalid), (2, 2));
 }

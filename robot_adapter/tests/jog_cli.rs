@@ -324,6 +324,36 @@ fn jog_beyond_limits_exits_2_naming_the_axis_and_sends_nothing() {
 }
 
 #[test]
+fn jog_refuses_a_camera_increment_whose_flange_motion_breaks_the_envelope() {
+    // 200 mm and 5 deg on every camera axis is within [limits], but the flange would move
+    // about 350 mm (eq 16): beyond safety.max_step_translation_mm = 200.
+    let fake = Fake::spawn(&["--servo-on"]);
+    let relay = Relay::new(fake.addr);
+    let mut client = fake.client();
+    let before = client.read_cartesian_position().expect("position").units;
+    let address = relay.addr.to_string();
+    let out = jog(
+        &["--driver", "hses", "--address", &address],
+        &["200", "200", "200", "5", "5", "5"],
+    );
+    let stderr = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("safety envelope") && stderr.contains("nothing was sent"),
+        "{stderr}"
+    );
+    let sent = relay.requests();
+    assert!(
+        !sent.contains(&command::MOVE_CARTESIAN),
+        "a move reached the robot: {sent:x?}"
+    );
+    assert_eq!(client.read_cartesian_position().expect("position").units, before);
+    // The sim driver: refused the same way.
+    let out = jog(&[], &["200", "200", "200", "5", "5", "5"]);
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+}
+
+#[test]
 fn jog_with_the_sim_driver_and_bad_overrides() {
     let out = jog(&[], &["1", "0", "0", "0", "0", "0.5"]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));

@@ -410,13 +410,47 @@ fn bad_configs_of_every_daemon_exit_2_naming_the_key() {
         },
         "desired_features",
     );
+    // The robot's [safety] envelope: every key required, the hand-eye lever bounded, a box
+    // that is one.
+    add(
+        "vs-robot",
+        "robot.toml",
+        "safetymissing",
+        &|t| {
+            t["safety"]
+                .as_table_mut()
+                .expect("[safety]")
+                .remove("max_command_age_ms");
+        },
+        "max_command_age_ms",
+    );
+    add(
+        "vs-robot",
+        "robot.toml",
+        "lever",
+        &|t| {
+            let v = toml::Value::try_from([0.0, 0.0, 5000.0]).expect("vector");
+            set(t, "hand_eye", "translation_mm", v);
+        },
+        "hand_eye.translation_mm",
+    );
+    add(
+        "vs-robot",
+        "robot.toml",
+        "box",
+        &|t| {
+            let v = toml::Value::try_from([1200.0, -600.0, 200.0]).expect("vector");
+            set(t, "safety", "workspace_max_mm", v);
+        },
+        "safety.workspace_max_mm",
+    );
     // Missing files: the message names the file.
     for bin in ["vs-controller", "vs-robot", "vs-camera"] {
         let path = sys.dir.join(format!("{bin}-missing.toml"));
         let key = path.display().to_string();
         cases.push((bin, path, key));
     }
-    assert_eq!(cases.len(), 12);
+    assert_eq!(cases.len(), 15);
     for (bin, path, key) in &cases {
         let (code, err) = run_config(bin, path);
         assert_eq!(code, Some(2), "{bin} {}: {err}", path.display());

@@ -158,7 +158,14 @@ fn jog_main(
             return ExitCode::from(2);
         }
     };
-    match jog::jog(driver.as_mut(), &settings.hand_eye, &inc, &settings.limits) {
+    match jog::jog_in_envelope(
+        driver.as_mut(),
+        &settings.hand_eye,
+        &inc,
+        &settings.limits,
+        &settings.envelope,
+        &jog::JogOptions::default(),
+    ) {
         Ok(report) => {
             print!("{report}");
             ExitCode::SUCCESS
@@ -225,10 +232,13 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         // controller's notifier has not reached this listener yet.
         statuses.drain(|st| exec.on_status(st, now))?;
         commands.drain(|c| {
+            // Read when the command is read: its stamp (the sender's publish time) is never
+            // later, so the executor can refuse a stamp from the future.
+            let received = monotonic_ns();
             if let Some(log) = latency.as_mut() {
-                log.record([c.frame_seq, c.header.seq, c.header.stamp_ns, monotonic_ns()]);
+                log.record([c.frame_seq, c.header.seq, c.header.stamp_ns, received]);
             }
-            exec.on_command(c, now);
+            exec.on_command(c, received);
         })?;
         // Within one wake-up only the newest accepted command is executed; a move is started
         // on a fresh clock (the process may have been stopped, a preempting hold may block).
@@ -250,7 +260,7 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         // The watchdog is pinged from this loop only, and not while the driver faults.
         sd.tick(now, healthy, |b| {
             let c = exec.rejections();
-            let rejected = c.deadline + c.sequence + c.limit + c.invalid;
+            let rejected = c.total();
             let motion = exec.published_motion().map_or("Unknown", MotionState::name);
             let executed = exec.executed();
             write_status(
