@@ -315,8 +315,12 @@ pub fn validate(
     )? * 1e-3;
     let max_speed_mm_s =
         check.range_open_low("safety.max_speed_mm_s", sf.max_speed_mm_s, 0.0, 10_000.0)?;
-    let max_command_age_ms =
-        check.range("safety.max_command_age_ms", sf.max_command_age_ms, 1.0, 60_000.0)?;
+    let max_command_age_ms = check.range(
+        "safety.max_command_age_ms",
+        sf.max_command_age_ms,
+        1.0,
+        60_000.0,
+    )?;
     let s = &c.sim;
     let motion_ms = check.range("sim.motion_time_ms", s.motion_time_ms, 1.0, 60_000.0)?;
     check.finite("sim.initial_translation_mm", &s.initial_translation_mm)?;

@@ -236,27 +236,21 @@ impl CommandGate {
     pub fn check(&mut self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
         let r = self.classify(cmd, now_ns);
         match r {
-            Ok(Accepted::Move(_)) => {
-                // Only a move moves the numbering: a hold (obeyed whatever it says) must not
-                // let a forged session lock out the real controller's.
+            // A hold is obeyed whatever it says, but it moves the numbering (and so shows the
+            // controller it was executed) only if it would pass as a move's header would: a
+            // forged session from the future cannot lock out the real controller's.
+            Ok(Accepted::Hold) if self.numbering(cmd, now_ns).is_err() => {}
+            Ok(_) => {
                 self.session_ns = cmd.session_ns;
                 self.last_seq = cmd.header.seq;
             }
-            Ok(Accepted::Hold) => {}
             Err(reason) => self.counts.count(reason),
         }
         r
     }
 
-    fn classify(&self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
-        // A hold is always safe to obey, whatever its age, order or origin.
-        if cmd.is_hold() {
-            return Ok(Accepted::Hold);
-        }
-        let values = cmd.translation_m.iter().chain(cmd.rotation_rad.iter());
-        if !values.clone().all(|v| v.is_finite()) || cmd.deadline_ns == 0 {
-            return Err(Rejection::Invalid);
-        }
+    /// The checks of a command's stamp, session and sequence number, by the robot's clock.
+    fn numbering(&self, cmd: &PoseCommand, now_ns: u64) -> Result<(), Rejection> {
         if cmd.header.stamp_ns > now_ns || cmd.session_ns > now_ns {
             return Err(Rejection::Invalid);
         }
@@ -277,6 +271,19 @@ impl CommandGate {
         if cmd.header.seq <= last {
             return Err(Rejection::Sequence);
         }
+        Ok(())
+    }
+
+    fn classify(&self, cmd: &PoseCommand, now_ns: u64) -> Result<Accepted, Rejection> {
+        // A hold is always safe to obey, whatever its age, order or origin.
+        if cmd.is_hold() {
+            return Ok(Accepted::Hold);
+        }
+        let values = cmd.translation_m.iter().chain(cmd.rotation_rad.iter());
+        if !values.clone().all(|v| v.is_finite()) || cmd.deadline_ns == 0 {
+            return Err(Rejection::Invalid);
+        }
+        self.numbering(cmd, now_ns)?;
         if now_ns > self.deadline_ns(cmd) {
             return Err(Rejection::Deadline);
         }
@@ -310,7 +317,7 @@ mod tests {
         PoseCommand {
             header: Header {
                 seq,
-                stamp_ns: session + 1,
+                stamp_ns: session.saturating_add(1),
             },
             session_ns: session,
             deadline_ns: deadline,
@@ -401,12 +408,7 @@ mod tests {
         let mut jump = cmd(1, u64::MAX - 1, u64::MAX, 0.1);
         jump.header.stamp_ns = 19_000;
         assert_eq!(g.check(&jump, 20_000), Err(Rejection::Invalid));
-        assert_eq!(
-            (g.counts.stale, g.counts.invalid),
-            (2, 2),
-            "{:?}",
-            g.counts
-        );
+        assert_eq!((g.counts.stale, g.counts.invalid), (2, 2), "{:?}", g.counts);
     }
 
     #[test]

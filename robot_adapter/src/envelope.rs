@@ -15,7 +15,10 @@ pub enum MotionTiming {
     Fixed { ns: u64 },
     /// The translation and the rotation each at their configured speed; the slower one sets
     /// the time (the HSES driver's `translation_speed_mm_s`, `rotation_speed_deg_s`).
-    Speeds { translation_m_s: f64, rotation_rad_s: f64 },
+    Speeds {
+        translation_m_s: f64,
+        rotation_rad_s: f64,
+    },
 }
 
 impl MotionTiming {
@@ -29,7 +32,8 @@ impl MotionTiming {
             } => {
                 let t = motion.translation.vector.norm() / translation_m_s;
                 let r = motion.rotation.angle() / rotation_rad_s;
-                ((t.max(r) * 1e9) as u64).max(1)
+                // Rounded up: a step at exactly the configured speed is not judged faster.
+                ((t.max(r) * 1e9).ceil() as u64).max(1)
             }
         }
     }
@@ -57,10 +61,19 @@ pub struct Envelope {
 pub enum Breach {
     /// Not a finite rigid motion.
     NonFinite,
-    Step { translation_m: f64, rotation_rad: f64 },
-    Workspace { position_m: [f64; 3] },
-    Distance { distance_m: f64 },
-    Speed { speed_m_s: f64 },
+    Step {
+        translation_m: f64,
+        rotation_rad: f64,
+    },
+    Workspace {
+        position_m: [f64; 3],
+    },
+    Distance {
+        distance_m: f64,
+    },
+    Speed {
+        speed_m_s: f64,
+    },
 }
 
 impl Breach {
@@ -116,7 +129,8 @@ impl Envelope {
             return Err(Breach::Distance { distance_m });
         }
         let speed_m_s = translation_m / (self.timing.duration_ns(motion) as f64 * 1e-9);
-        if speed_m_s > self.max_speed_m_s * SLACK {
+        // ns rounding of the duration: a relative 1e-6 is far below any physical margin.
+        if speed_m_s > self.max_speed_m_s * (1.0 + 1e-6) {
             return Err(Breach::Speed { speed_m_s });
         }
         Ok(())
@@ -152,7 +166,10 @@ mod tests {
     fn each_bound_refuses_what_is_beyond_it_and_passes_what_is_within() {
         let e = envelope();
         let here = at(0.7, 0.0, 0.9);
-        assert_eq!(e.check(&here, &step([0.1, 0.1, 0.1], [0.0; 3]), &here), Ok(()));
+        assert_eq!(
+            e.check(&here, &step([0.1, 0.1, 0.1], [0.0; 3]), &here),
+            Ok(())
+        );
         // 0.2 m per axis is 0.35 m of flange motion: beyond the 0.2 m step.
         assert!(matches!(
             e.check(&here, &step([0.2, 0.2, 0.2], [0.0; 3]), &here),
@@ -207,7 +224,10 @@ mod tests {
             e.check(&turned, &step([0.1, 0.0, 0.0], [0.0; 3]), &turned),
             Err(Breach::Workspace { position_m }) if (position_m[0] - 0.15).abs() < 1e-9
         ));
-        assert_eq!(e.check(&turned, &step([-0.1, 0.0, 0.0], [0.0; 3]), &turned), Ok(()));
+        assert_eq!(
+            e.check(&turned, &step([-0.1, 0.0, 0.0], [0.0; 3]), &turned),
+            Ok(())
+        );
     }
 
     #[test]
@@ -217,7 +237,10 @@ mod tests {
             rotation_rad_s: 30f64.to_radians(),
         };
         // 50 mm at 100 mm/s: 0.5 s; 30° at 30°/s: 1 s.
-        assert_eq!(t.duration_ns(&step([0.05, 0.0, 0.0], [0.0; 3])), 500_000_000);
+        assert_eq!(
+            t.duration_ns(&step([0.05, 0.0, 0.0], [0.0; 3])),
+            500_000_000
+        );
         let both = step([0.05, 0.0, 0.0], [0.0, 0.0, 30f64.to_radians()]);
         assert!((t.duration_ns(&both) as f64 - 1e9).abs() < 1e3);
     }

@@ -49,10 +49,10 @@ use servo::pose::Increment;
 use tracing::{error, info, warn};
 
 use crate::audit::ExecutionAudit;
-use crate::envelope::{Breach, Envelope};
 use crate::driver::{
     Accepted, CommandGate, DriverError, Rejection, RejectionCounts, RobotDriver, StepLimits,
 };
+use crate::envelope::{Breach, Envelope};
 use crate::watch::ControllerWatch;
 
 /// What the executor needs of `robot.toml` (`crate::config::Settings::executor`).

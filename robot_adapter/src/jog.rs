@@ -15,8 +15,8 @@ use nalgebra::{Isometry3, Vector3};
 use servo::Increment;
 use servo::handeye::HandEye;
 
-use crate::envelope::{Breach, Envelope};
 use crate::driver::{DriverError, Lifecycle, RobotDriver, StepLimits};
+use crate::envelope::{Breach, Envelope};
 
 /// One axis of a camera increment.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -54,9 +54,7 @@ fn wide_envelope() -> Envelope {
         workspace_max_m: Vector3::new(2.0, 2.0, 2.0),
         max_distance_from_start_m: 2.0,
         max_speed_m_s: 100.0,
-        timing: MotionTiming::Fixed {
-            ns: MOTION_MS * MS,
-        },
+        timing: MotionTiming::Fixed { ns: MOTION_MS * MS },
     }
 }
 
@@ -88,10 +86,7 @@ fn executor(motion_ms: u64) -> Executor<SimDriver> {
 /// within the age bound of every test's times).
 fn mv(seq: u64, session: u64, deadline_ns: u64, t_m: [f64; 3], r_rad: [f64; 3]) -> PoseCommand {
     PoseCommand {
-        header: Header {
-            seq,
-            stamp_ns: T0,
-        },
+        header: Header { seq, stamp_ns: T0 },
         session_ns: session,
         frame_seq: seq,
         deadline_ns,
@@ -106,9 +101,11 @@ fn small(seq: u64, session: u64, deadline_ns: u64) -> PoseCommand {
     mv(seq, session, deadline_ns, [0.01, 0.0, 0.0], [0.0; 3])
 }
 
+/// A hold stamped when the robot session started (a plausible header: it moves the numbering
+/// if its session and sequence number would).
 fn hold(seq: u64, session: u64) -> PoseCommand {
     PoseCommand {
-        header: Header { seq, stamp_ns: 1 },
+        header: Header { seq, stamp_ns: T0 },
         session_ns: session,
         hold: 1,
         ..Default::default()
@@ -552,9 +549,15 @@ fn every_refusal_leaves_the_sim_pose_unchanged() {
             Rejection::Sequence => s.rejected_sequence,
             Rejection::Limit => s.rejected_limit,
             Rejection::Invalid => s.rejected_invalid,
+            Rejection::Stale => s.rejected_stale,
+            Rejection::Envelope => s.rejected_envelope,
         };
-        let total =
-            s.rejected_deadline + s.rejected_sequence + s.rejected_limit + s.rejected_invalid;
+        let total = s.rejected_deadline
+            + s.rejected_sequence
+            + s.rejected_limit
+            + s.rejected_invalid
+            + s.rejected_stale
+            + s.rejected_envelope;
         assert_eq!((counted, total, s.executed), (1, 1, 0), "{what}");
     }
 }
@@ -715,7 +718,10 @@ fn assert_envelope_refusal(e: &mut Executor<SimDriver>, c: PoseCommand, now: u64
     let refused_before = e.rejections().envelope;
     let (adm, dispatch, start) = wake(e, &[c], now);
     assert!(matches!(adm[0], Admission::Accepted(_)), "{what}: {adm:?}");
-    assert!(matches!(dispatch, Dispatch::Refused(_)), "{what}: {dispatch:?}");
+    assert!(
+        matches!(dispatch, Dispatch::Refused(_)),
+        "{what}: {dispatch:?}"
+    );
     assert_eq!(start, Start::Nothing, "{what}");
     assert_eq!(e.rejections().envelope, refused_before + 1, "{what}");
     let after = sim_pose(e, now + 500 * MS);
@@ -727,21 +733,27 @@ fn assert_envelope_refusal(e: &mut Executor<SimDriver>, c: PoseCommand, now: u64
 
 #[test]
 fn the_envelope_judges_the_flange_motion_after_eq_16_not_the_camera_increment() {
-    // 5 deg about the camera's z axis is within [limits] (no camera translation at all), but
-    // the 167 mm hand-eye lever turns it into a flange translation of about 15 mm.
-    let mut s = settings();
-    s.envelope.max_step_translation_m = 0.010;
-    let mut e = executor_with(s, MOTION_MS);
+    // 5 deg about the camera's x axis is within [limits] (no camera translation at all), but
+    // the paper's 167 mm hand-eye lever turns it into a flange translation of about 13 mm.
     let r = 5f64.to_radians();
-    let c = mv(1, CONTROLLER, T0 + 500 * MS, [0.0; 3], [0.0, 0.0, r]);
-    let motion = s.hand_eye.end_effector_motion(&Increment::new(Vector3::zeros(), Vector3::new(0.0, 0.0, r)));
-    assert!(motion.translation.vector.norm() > 0.012, "{motion:?}");
+    let rotation = Increment::new(Vector3::zeros(), Vector3::new(r, 0.0, 0.0));
+    let flange_m = settings()
+        .hand_eye
+        .end_effector_motion(&rotation)
+        .translation
+        .vector
+        .norm();
+    assert!(flange_m > 0.010, "{flange_m} m");
+    let mut s = settings();
+    s.envelope.max_step_translation_m = flange_m / 2.0;
+    let mut e = executor_with(s, MOTION_MS);
+    let c = mv(1, CONTROLLER, T0 + 500 * MS, [0.0; 3], [r, 0.0, 0.0]);
     assert_envelope_refusal(&mut e, c, T0 + 10 * MS, "rotation's lever arm");
     // The same rotation with the lever allowed for passes.
     let mut s = settings();
-    s.envelope.max_step_translation_m = 0.020;
+    s.envelope.max_step_translation_m = flange_m * 1.01;
     let mut e = executor_with(s, MOTION_MS);
-    let c = mv(1, CONTROLLER, T0 + 500 * MS, [0.0; 3], [0.0, 0.0, r]);
+    let c = mv(1, CONTROLLER, T0 + 500 * MS, [0.0; 3], [r, 0.0, 0.0]);
     let (_, dispatch, start) = wake(&mut e, &[c], T0 + 10 * MS);
     assert_eq!((dispatch, start), (Dispatch::MoveReady, Start::Started));
 }
@@ -754,7 +766,12 @@ fn workspace_distance_and_speed_each_refuse_a_move_whole() {
     s.envelope.workspace_min_m = p - Vector3::repeat(0.005);
     s.envelope.workspace_max_m = p + Vector3::repeat(0.005);
     let mut e = executor_with(s, MOTION_MS);
-    assert_envelope_refusal(&mut e, small(1, CONTROLLER, T0 + 500 * MS), T0 + 10 * MS, "workspace");
+    assert_envelope_refusal(
+        &mut e,
+        small(1, CONTROLLER, T0 + 500 * MS),
+        T0 + 10 * MS,
+        "workspace",
+    );
 
     // 25 mm from the start at most: two 10 mm moves pass, the third is refused.
     let mut s = settings();
@@ -774,7 +791,12 @@ fn workspace_distance_and_speed_each_refuse_a_move_whole() {
     s.envelope.max_speed_m_s = 1.0;
     s.envelope.timing = MotionTiming::Fixed { ns: MS };
     let mut e = executor_with(s, 1);
-    assert_envelope_refusal(&mut e, small(1, CONTROLLER, T0 + 500 * MS), T0 + 10 * MS, "speed");
+    assert_envelope_refusal(
+        &mut e,
+        small(1, CONTROLLER, T0 + 500 * MS),
+        T0 + 10 * MS,
+        "speed",
+    );
 }
 
 #[test]
@@ -825,7 +847,11 @@ fn age_future_stamps_and_forged_sessions_are_judged_on_the_robots_clock() {
         ]
     );
     assert_eq!(d, Dispatch::Idle);
-    assert_same_pose(&start, &sim_pose(&mut e, t + 500 * MS).pose, "nothing moved");
+    assert_same_pose(
+        &start,
+        &sim_pose(&mut e, t + 500 * MS).pose,
+        "nothing moved",
+    );
     // A forged hold from a far-future session is obeyed but does not lock the real one out.
     let mut forged = hold(1, u64::MAX);
     forged.header.stamp_ns = t;

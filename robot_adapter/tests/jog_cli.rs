@@ -347,7 +347,10 @@ fn jog_refuses_a_camera_increment_whose_flange_motion_breaks_the_envelope() {
         !sent.contains(&command::MOVE_CARTESIAN),
         "a move reached the robot: {sent:x?}"
     );
-    assert_eq!(client.read_cartesian_position().expect("position").units, before);
+    assert_eq!(
+        client.read_cartesian_position().expect("position").units,
+        before
+    );
     // The sim driver: refused the same way.
     let out = jog(&[], &["200", "200", "200", "5", "5", "5"]);
     assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));

@@ -40,6 +40,8 @@ fn hses_closed_loop_converges() {
     assert_eq!(robot["driver"].as_str(), Some("hses"));
     set(&mut robot, "hses", "address", addr.to_string());
     set(&mut robot, "hses", "translation_speed_mm_s", 500.0);
+    // The envelope must allow that speed (vs-robot refuses a driver faster than it).
+    set(&mut robot, "safety", "max_speed_mm_s", 500.0);
     set(&mut robot, "hses", "rotation_speed_deg_s", 180.0);
     let robot = sys.config("robot.toml", robot);
     let mut camera = base_config("camera.toml");
