@@ -18,5 +18,5 @@ pub use iceoryx2;
 
 pub use msg::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, MotionState,
-    PoseCommand, RobotState, ServoMode,
+    PoseCommand, ResetRequest, RobotState, ServoMode,
 };

@@ -203,6 +203,8 @@ pub struct RobotState {
     pub rejected_stale: u32,
     /// Rejected: the flange motion breaks the robot's safety envelope.
     pub rejected_envelope: u32,
+    /// Rejected: a move while the robot's fault is latched (until `vs-robot reset`).
+    pub rejected_faulted: u32,
     /// Audit, must stay 0: moves handed to the driver after their deadline had passed
     /// (checked on a fresh clock right before the driver call, independently of the gate).
     pub executed_late: u32,
@@ -210,7 +212,24 @@ pub struct RobotState {
     pub executed_over_limit: u32,
     /// A [`MotionState`] byte.
     pub motion_state: u8,
-    pub _pad: [u8; 3],
+    /// 1 while a fault is latched: the robot refuses every move and reports `Fault` until a
+    /// person resets it (`vs-robot reset`); the latch survives a restart of vs-robot.
+    pub fault_latched: u8,
+    pub _pad: [u8; 6],
+}
+
+/// Operator → robot: reset a latched fault (`vs-robot reset`). Only a deliberate act of a
+/// person sends it; the robot logs and counts it, and answers in its RobotState.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
+#[type_name("vservo::ResetRequest.v1")]
+pub struct ResetRequest {
+    pub header: Header,
+    /// The requesting process's uid and pid (for the robot's log).
+    pub uid: u32,
+    pub pid: u32,
+    /// Why, as the operator typed it (UTF-8, zero-padded).
+    pub reason: [u8; 64],
 }
 
 /// Controller → all: what the controller is doing, after every step and periodically.
@@ -277,7 +296,8 @@ pub struct ControllerStatus {
 const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
 const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
-const _: () = assert!(size_of::<RobotState>() == 144 && align_of::<RobotState>() == 8);
+const _: () = assert!(size_of::<RobotState>() == 152 && align_of::<RobotState>() == 8);
+const _: () = assert!(size_of::<ResetRequest>() == 88 && align_of::<ResetRequest>() == 8);
 const _: () = assert!(size_of::<ControllerStatus>() == 200 && align_of::<ControllerStatus>() == 8);
 
 impl FeatureFrame {
@@ -296,6 +316,34 @@ impl FeatureFrame {
 impl PoseCommand {
     pub fn is_hold(&self) -> bool {
         self.hold != 0
+    }
+}
+
+impl Default for ResetRequest {
+    fn default() -> Self {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
+impl ResetRequest {
+    /// The reason as text (up to the first zero byte; invalid UTF-8 replaced).
+    pub fn reason(&self) -> std::borrow::Cow<'_, str> {
+        let n = self
+            .reason
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(self.reason.len());
+        String::from_utf8_lossy(&self.reason[..n])
+    }
+
+    /// `text` cut to fit on a character boundary.
+    pub fn set_reason(&mut self, text: &str) {
+        let mut n = text.len().min(self.reason.len());
+        while !text.is_char_boundary(n) {
+            n -= 1;
+        }
+        self.reason = [0; 64];
+        self.reason[..n].copy_from_slice(&text.as_bytes()[..n]);
     }
 }
 

@@ -51,5 +51,21 @@ pub const CONTROLLER_STATUS: StreamSpec = StreamSpec {
     buffer: 64,
 };
 
+/// Operator → robot: `ResetRequest` (`vs-robot reset`). No history: a reset is an act at one
+/// moment, never replayed to a robot that starts later.
+pub const ROBOT_RESET: StreamSpec = StreamSpec {
+    name: "vservo/robot_reset",
+    max_publishers: 2,
+    max_subscribers: 2,
+    history: 0,
+    buffer: 4,
+};
+
 /// All streams, for documentation and tools.
-pub const ALL: [StreamSpec; 4] = [FEATURES, COMMAND, ROBOT_STATE, CONTROLLER_STATUS];
+pub const ALL: [StreamSpec; 5] = [
+    FEATURES,
+    COMMAND,
+    ROBOT_STATE,
+    CONTROLLER_STATUS,
+    ROBOT_RESET,
+];

@@ -314,6 +314,8 @@ impl Recordable for RobotState {
                 ("rejected_invalid", U64),
                 ("rejected_stale", U64),
                 ("rejected_envelope", U64),
+                ("rejected_faulted", U64),
+                ("fault_latched", U64),
                 ("executed_late", U64),
                 ("executed_over_limit", U64),
                 ("motion_state", U64),
@@ -333,7 +335,9 @@ impl Recordable for RobotState {
             "executed": self.executed, "rejected_deadline": self.rejected_deadline,
             "rejected_sequence": self.rejected_sequence, "rejected_limit": self.rejected_limit,
             "rejected_invalid": self.rejected_invalid, "rejected_stale": self.rejected_stale,
-            "rejected_envelope": self.rejected_envelope, "executed_late": self.executed_late,
+            "rejected_envelope": self.rejected_envelope,
+            "rejected_faulted": self.rejected_faulted, "fault_latched": self.fault_latched,
+            "executed_late": self.executed_late,
             "executed_over_limit": self.executed_over_limit, "motion_state": self.motion_state,
         })
     }
@@ -354,6 +358,8 @@ impl Recordable for RobotState {
             // Absent in recordings made before these counters existed.
             rejected_stale: small(v, "rejected_stale").unwrap_or(0),
             rejected_envelope: small(v, "rejected_envelope").unwrap_or(0),
+            rejected_faulted: small(v, "rejected_faulted").unwrap_or(0),
+            fault_latched: small(v, "fault_latched").unwrap_or(0),
             executed_late: small(v, "executed_late")?,
             executed_over_limit: small(v, "executed_over_limit")?,
             motion_state: small(v, "motion_state")?,

@@ -66,6 +66,10 @@ pub trait RobotDriver {
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError>;
     /// Active → Inactive (stops any motion first).
     fn deactivate(&mut self) -> Result<(), DriverError>;
+    /// An operator's deliberate reset: clears the driver's latched fault and the robot
+    /// controller's alarm; servo power is switched on again only by the next activate/command
+    /// path as today.
+    fn reset(&mut self, now_ns: u64) -> Result<(), DriverError>;
 }
 
 /// A boxed driver is a driver (`vs-robot` picks one at run time).
@@ -94,6 +98,9 @@ impl<T: RobotDriver + ?Sized> RobotDriver for Box<T> {
     fn deactivate(&mut self) -> Result<(), DriverError> {
         (**self).deactivate()
     }
+    fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        (**self).reset(now_ns)
+    }
 }
 
 /// The robot's own per-step limits, on the camera increment, per axis (as the paper limits
@@ -121,6 +128,8 @@ pub enum Rejection {
     Stale,
     /// The flange motion it asks for breaks the robot's envelope (`crate::envelope`).
     Envelope,
+    /// A move while the robot's fault is latched (until a reset).
+    Faulted,
 }
 
 impl Rejection {
@@ -132,6 +141,7 @@ impl Rejection {
             Self::Invalid => "invalid",
             Self::Stale => "stale",
             Self::Envelope => "envelope",
+            Self::Faulted => "fault latched",
         }
     }
 }
@@ -152,6 +162,7 @@ pub struct RejectionCounts {
     pub invalid: u32,
     pub stale: u32,
     pub envelope: u32,
+    pub faulted: u32,
 }
 
 impl RejectionCounts {
@@ -164,6 +175,7 @@ impl RejectionCounts {
             Rejection::Invalid => &mut self.invalid,
             Rejection::Stale => &mut self.stale,
             Rejection::Envelope => &mut self.envelope,
+            Rejection::Faulted => &mut self.faulted,
         };
         *c = c.saturating_add(1);
     }
@@ -177,6 +189,7 @@ impl RejectionCounts {
             self.invalid,
             self.stale,
             self.envelope,
+            self.faulted,
         ]
         .iter()
         .fold(0u32, |a, b| a.saturating_add(*b))

@@ -42,7 +42,7 @@
 //! `tests/tests/zero_alloc.rs`); tracing events are emitted only on refusals, failures and
 //! watch expiries.
 
-use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, RobotState};
+use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, ResetRequest, RobotState};
 use nalgebra::Isometry3;
 use servo::handeye::HandEye;
 use servo::pose::Increment;
@@ -133,6 +133,49 @@ pub enum Tick {
     },
 }
 
+/// Why the robot's fault latched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultCause {
+    /// The driver reported the robot in Fault (alarm, error, protective stop, …).
+    RobotFault,
+    /// A state read failed (the link, a timeout).
+    ReadFailed,
+    /// The driver refused or failed a command or a hold.
+    DriverFailed,
+    /// Latched before this process started (the latch file): a restarted robot stays latched.
+    Restored,
+}
+
+impl FaultCause {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::RobotFault => "the robot reported a fault",
+            Self::ReadFailed => "reading the robot state failed",
+            Self::DriverFailed => "the driver failed a command",
+            Self::Restored => "latched before this vs-robot started",
+        }
+    }
+}
+
+/// A change of the latch, for the daemon to persist ([`Executor::take_latch_event`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LatchEvent {
+    Latched(FaultCause),
+    Cleared,
+}
+
+/// The outcome of [`Executor::on_reset`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reset {
+    /// Nothing was latched; nothing changed.
+    NotLatched,
+    /// The latch is cleared: the driver is reset (and active again); moves are admitted.
+    Cleared,
+    /// The reset failed (the driver refused it, or the robot still reports a fault): still
+    /// latched.
+    Refused(String),
+}
+
 /// The newest command accepted since the last dispatch.
 #[derive(Debug, Clone, Copy)]
 struct Admitted {
@@ -186,6 +229,12 @@ pub struct Executor<D> {
     published_motion: Option<MotionState>,
     /// Something the next RobotState must show happened (a refusal, an execution, a hold).
     dirty: bool,
+    /// A latched fault: every move refused until [`Executor::on_reset`].
+    latched: Option<FaultCause>,
+    latch_event: Option<LatchEvent>,
+    /// Whether the driver was activated (a robot restored latched is only configured).
+    driver_active: bool,
+    resets: u32,
 }
 
 impl<D: RobotDriver> Executor<D> {
@@ -213,6 +262,92 @@ impl<D: RobotDriver> Executor<D> {
             },
             published_motion: None,
             dirty: false,
+            latched: None,
+            latch_event: None,
+            driver_active: false,
+            resets: 0,
+        }
+    }
+
+    /// Call before [`Executor::activate`] when a fault was latched before this process (the
+    /// daemon's latch file): the driver is then only configured, never activated (no servo
+    /// power), and every move is refused until a reset.
+    pub fn restore_latch(&mut self) {
+        self.latched = Some(FaultCause::Restored);
+    }
+
+    /// The latched fault, if any.
+    pub fn latched(&self) -> Option<FaultCause> {
+        self.latched
+    }
+
+    /// Resets received (`vs-robot reset`), successful or not.
+    pub fn resets(&self) -> u32 {
+        self.resets
+    }
+
+    /// The latch changed since the last call (persist it: a restarted robot must stay latched).
+    pub fn take_latch_event(&mut self) -> Option<LatchEvent> {
+        self.latch_event.take()
+    }
+
+    fn latch(&mut self, cause: FaultCause) {
+        if self.latched.is_none() {
+            error!(
+                cause = cause.name(),
+                "fault latched: every move is refused until `vs-robot reset`"
+            );
+            self.latched = Some(cause);
+            self.latch_event = Some(LatchEvent::Latched(cause));
+            self.watch.disarm();
+            self.admitted = None;
+            self.ready = None;
+            self.dirty = true;
+        }
+    }
+
+    /// A reset request (an operator's `vs-robot reset`) at `now_ns`: resets the driver (HSES:
+    /// the robot controller's alarm), activates it if this process never did, and reads the
+    /// robot; only a robot that then reports no fault is unlatched. Logged and counted.
+    pub fn on_reset(&mut self, req: &ResetRequest, now_ns: u64) -> Reset {
+        self.resets = self.resets.saturating_add(1);
+        self.dirty = true;
+        let (uid, pid, reason) = (req.uid, req.pid, req.reason());
+        let Some(cause) = self.latched else {
+            info!(uid, pid, %reason, "reset requested, but no fault is latched");
+            return Reset::NotLatched;
+        };
+        warn!(uid, pid, %reason, was = cause.name(), "reset requested");
+        let attempt = self.driver.reset(now_ns).and_then(|()| {
+            if !self.driver_active {
+                self.driver.activate()?;
+                self.driver_active = true;
+            }
+            self.driver.read_state(now_ns)
+        });
+        match attempt {
+            Ok(st) if st.motion != MotionState::Fault => {
+                self.latched = None;
+                self.latch_event = Some(LatchEvent::Cleared);
+                self.last_pose = st.pose;
+                self.last_read_motion = st.motion;
+                self.report = Report {
+                    pose: st.pose,
+                    motion: st.motion,
+                    settled_ns: st.settled_ns,
+                };
+                info!("reset: fault cleared, moves are admitted again");
+                Reset::Cleared
+            }
+            Ok(_) => {
+                let why = "the robot still reports a fault".to_owned();
+                warn!("reset refused: {why}");
+                Reset::Refused(why)
+            }
+            Err(e) => {
+                warn!("reset refused: {e}");
+                Reset::Refused(e.to_string())
+            }
         }
     }
 
@@ -220,8 +355,18 @@ impl<D: RobotDriver> Executor<D> {
     /// `now_ns`, which is also this robot session's `session_ns` (a restarted daemon's is larger).
     pub fn activate(&mut self, now_ns: u64) -> Result<(), ExecutorError> {
         self.driver.configure().map_err(ExecutorError::Configure)?;
-        self.driver.activate().map_err(ExecutorError::Activate)?;
-        info!(driver = self.driver.name(), "robot active");
+        if let Some(cause) = self.latched {
+            // No servo power for a robot whose fault nobody has reset.
+            warn!(
+                driver = self.driver.name(),
+                cause = cause.name(),
+                "fault latched: the driver is configured but not activated until `vs-robot reset`"
+            );
+        } else {
+            self.driver.activate().map_err(ExecutorError::Activate)?;
+            self.driver_active = true;
+            info!(driver = self.driver.name(), "robot active");
+        }
         self.session_ns = now_ns;
         self.gate.start_session(now_ns);
         self.read(now_ns).map_err(ExecutorError::Read)?;
@@ -239,6 +384,16 @@ impl<D: RobotDriver> Executor<D> {
     /// Even a refused command shows its controller is alive.
     pub fn on_command(&mut self, cmd: &PoseCommand, now_ns: u64) -> Admission {
         self.watch.heard(cmd.session_ns, now_ns);
+        if self.latched.is_some() && !cmd.is_hold() {
+            self.gate.counts.count(Rejection::Faulted);
+            self.dirty = true;
+            warn!(
+                seq = cmd.header.seq,
+                reason = Rejection::Faulted.name(),
+                "command rejected"
+            );
+            return Admission::Refused(Rejection::Faulted);
+        }
         match self.gate.check(cmd, now_ns) {
             Ok(accepted) => {
                 self.admitted = Some(Admitted {
@@ -268,6 +423,10 @@ impl<D: RobotDriver> Executor<D> {
             Accepted::Hold => {
                 self.watch.disarm();
                 self.executed = self.executed.saturating_add(1);
+                if !self.driver_active {
+                    // Restored latched: never powered, nothing to stop.
+                    return Dispatch::Held;
+                }
                 match self.driver.hold(now_ns) {
                     Ok(()) => Dispatch::Held,
                     Err(e) => self.driver_refused(&e, Dispatch::DriverFailed),
@@ -373,19 +532,30 @@ impl<D: RobotDriver> Executor<D> {
 
     /// Reads the driver's state at `now_ns` for the next RobotState. On an error the next
     /// RobotState reports `Fault` at the last pose read (and must be published).
+    /// A robot that reports Fault, or a failed read, latches the fault; while latched the
+    /// RobotState reports `Fault` whatever the driver says. The returned state is the
+    /// driver's own (the daemon's watchdog follows it, not the latch).
     pub fn read(&mut self, now_ns: u64) -> Result<MotionState, DriverError> {
         match self.driver.read_state(now_ns) {
             Ok(st) => {
                 self.last_pose = st.pose;
                 self.last_read_motion = st.motion;
+                if st.motion == MotionState::Fault {
+                    self.latch(FaultCause::RobotFault);
+                }
                 self.report = Report {
                     pose: st.pose,
-                    motion: st.motion,
+                    motion: if self.latched.is_some() {
+                        MotionState::Fault
+                    } else {
+                        st.motion
+                    },
                     settled_ns: st.settled_ns,
                 };
                 Ok(st.motion)
             }
             Err(e) => {
+                self.latch(FaultCause::ReadFailed);
                 self.report = Report {
                     pose: self.last_pose,
                     motion: MotionState::Fault,
@@ -430,10 +600,12 @@ impl<D: RobotDriver> Executor<D> {
             rejected_invalid: c.invalid,
             rejected_stale: c.stale,
             rejected_envelope: c.envelope,
+            rejected_faulted: c.faulted,
             executed_late: self.audit.late,
             executed_over_limit: self.audit.over_limit,
             motion_state: r.motion.as_u8(),
-            _pad: [0; 3],
+            fault_latched: u8::from(self.latched.is_some()),
+            _pad: [0; 6],
         }
     }
 
@@ -443,12 +615,18 @@ impl<D: RobotDriver> Executor<D> {
         self.watch.disarm();
         self.admitted = None;
         self.ready = None;
-        self.driver.hold(now_ns).ok();
+        if self.driver_active {
+            self.driver.hold(now_ns).ok();
+        }
         match self.driver.read_state(now_ns) {
             Ok(st) => {
                 self.report = Report {
                     pose: st.pose,
-                    motion: MotionState::Holding,
+                    motion: if self.latched.is_some() {
+                        MotionState::Fault
+                    } else {
+                        MotionState::Holding
+                    },
                     settled_ns: st.settled_ns,
                 };
                 true
@@ -459,6 +637,10 @@ impl<D: RobotDriver> Executor<D> {
 
     /// Deactivates the driver (servo off with hses).
     pub fn deactivate(&mut self) -> Result<(), DriverError> {
+        if !self.driver_active {
+            return Ok(());
+        }
+        self.driver_active = false;
         self.driver.deactivate()
     }
 
@@ -498,6 +680,7 @@ impl<D: RobotDriver> Executor<D> {
     fn driver_refused<T>(&mut self, e: &DriverError, outcome: T) -> T {
         error!("driver refused a command: {e}");
         self.gate.counts.invalid = self.gate.counts.invalid.saturating_add(1);
+        self.latch(FaultCause::DriverFailed);
         outcome
     }
 }

@@ -10,5 +10,6 @@ pub mod envelope;
 pub mod executor;
 pub mod hses;
 pub mod jog;
+pub mod latch;
 pub mod sim;
 pub mod watch;

@@ -161,6 +161,11 @@ impl RobotDriver for SimDriver {
         Ok(())
     }
 
+    /// The simulated arm has no alarms: nothing to clear.
+    fn reset(&mut self, _now_ns: u64) -> Result<(), DriverError> {
+        Ok(())
+    }
+
     fn hold(&mut self, now_ns: u64) -> Result<(), DriverError> {
         self.require_active("hold")?;
         self.advance(now_ns);

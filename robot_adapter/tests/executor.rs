@@ -1,7 +1,7 @@
 //! The robot daemon's executor without processes: the sim driver, fake time (every `now_ns` is
 //! a number the test chooses), and the RobotStates the executor would have published.
 
-use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, RobotState};
+use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, ResetRequest, RobotState};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::driver::{
     Accepted, DriverError, DriverState, Lifecycle, Rejection, RejectionCounts, RobotDriver,
@@ -9,7 +9,8 @@ use robot_adapter::driver::{
 };
 use robot_adapter::envelope::{Breach, Envelope, MotionTiming};
 use robot_adapter::executor::{
-    Admission, Dispatch, Executor, ExecutorError, ExecutorSettings, Start, Tick,
+    Admission, Dispatch, Executor, ExecutorError, ExecutorSettings, FaultCause, LatchEvent, Reset,
+    Start, Tick,
 };
 use robot_adapter::sim::{SimConfig, SimDriver};
 use servo::handeye::HandEye;
@@ -551,13 +552,15 @@ fn every_refusal_leaves_the_sim_pose_unchanged() {
             Rejection::Invalid => s.rejected_invalid,
             Rejection::Stale => s.rejected_stale,
             Rejection::Envelope => s.rejected_envelope,
+            Rejection::Faulted => s.rejected_faulted,
         };
         let total = s.rejected_deadline
             + s.rejected_sequence
             + s.rejected_limit
             + s.rejected_invalid
             + s.rejected_stale
-            + s.rejected_envelope;
+            + s.rejected_envelope
+            + s.rejected_faulted;
         assert_eq!((counted, total, s.executed), (1, 1, 0), "{what}");
     }
 }
@@ -597,6 +600,11 @@ impl RobotDriver for Flaky {
         }
         self.sim.read_state(now_ns)
     }
+    fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        self.fail_read = false;
+        self.fail_command = false;
+        self.sim.reset(now_ns)
+    }
     fn deactivate(&mut self) -> Result<(), DriverError> {
         self.sim.deactivate()
     }
@@ -621,9 +629,11 @@ fn driver_failures_are_counted_and_a_failed_read_reports_fault_at_the_last_pose(
         (Dispatch::MoveReady, Start::DriverFailed)
     );
     let s = e.state(now);
-    // Handed to the driver (executed), refused by it (invalid); never resent.
+    // Handed to the driver (executed), refused by it (invalid); never resent. A driver that
+    // fails a move latches the robot's fault (docs/SAFETY.md): Fault until a reset.
     assert_eq!((s.executed, s.rejected_invalid), (1, 1));
-    assert_eq!(s.motion_state(), Some(MotionState::Settled));
+    assert_eq!(s.motion_state(), Some(MotionState::Fault));
+    assert_eq!(s.fault_latched, 1);
 
     e.driver_mut().fail_read = true;
     assert_eq!(e.read(now + MS), Err(DriverError::Timeout(600)));
@@ -870,4 +880,107 @@ fn age_future_stamps_and_forged_sessions_are_judged_on_the_robots_clock() {
     assert!(matches!(e.start_move(t + 105 * MS), Start::Stale { .. }));
     let s = e.state(t + 106 * MS);
     assert_eq!((s.rejected_stale, s.rejected_invalid), (2, 2));
+}
+
+fn reset_request() -> ResetRequest {
+    let mut r = ResetRequest::default();
+    r.set_reason("test");
+    r
+}
+
+#[test]
+fn a_fault_latches_refuses_every_move_and_only_a_reset_clears_it() {
+    let mut e = Executor::new(
+        settings(),
+        Flaky {
+            sim: sim(MOTION_MS),
+            fail_command: false,
+            fail_read: false,
+        },
+    );
+    e.activate(T0).expect("activate");
+    let t = T0 + 10 * MS;
+    // A failed read (the link) latches.
+    e.driver_mut().fail_read = true;
+    assert!(e.read(t).is_err());
+    assert_eq!(e.latched(), Some(FaultCause::ReadFailed));
+    assert_eq!(
+        e.take_latch_event(),
+        Some(LatchEvent::Latched(FaultCause::ReadFailed))
+    );
+    // The link is back by itself: still latched, moves refused and counted, nothing moves.
+    e.driver_mut().fail_read = false;
+    let before = sim_pose(&mut e, t).pose;
+    let (adm, d, _) = wake(&mut e, &[small(1, CONTROLLER, t + 500 * MS)], t + MS);
+    assert_eq!(adm, [Admission::Refused(Rejection::Faulted)]);
+    assert_eq!(d, Dispatch::Idle);
+    assert_same_pose(&before, &sim_pose(&mut e, t + 600 * MS).pose, "latched");
+    let s = e.state(t + 2 * MS);
+    assert_eq!((s.fault_latched, s.rejected_faulted), (1, 1));
+    assert_eq!(s.motion_state(), Some(MotionState::Fault));
+    // A hold is still obeyed.
+    let (adm, d, _) = wake(&mut e, &[hold(2, CONTROLLER)], t + 3 * MS);
+    assert_eq!(
+        (adm[0], d),
+        (Admission::Accepted(Accepted::Hold), Dispatch::Held)
+    );
+    // The reset clears it; the next move is admitted and executed.
+    assert_eq!(e.on_reset(&reset_request(), t + 4 * MS), Reset::Cleared);
+    assert_eq!(e.take_latch_event(), Some(LatchEvent::Cleared));
+    assert_eq!((e.latched(), e.resets()), (None, 1));
+    let (adm, d, st) = wake(&mut e, &[small(3, CONTROLLER, t + 500 * MS)], t + 5 * MS);
+    assert!(matches!(adm[0], Admission::Accepted(_)), "{adm:?}");
+    assert_eq!((d, st), (Dispatch::MoveReady, Start::Started));
+    assert_eq!(e.state(t + 6 * MS).fault_latched, 0);
+    // A reset with nothing latched changes nothing.
+    assert_eq!(e.on_reset(&reset_request(), t + 7 * MS), Reset::NotLatched);
+    assert_eq!(e.take_latch_event(), None);
+}
+
+#[test]
+fn a_driver_failure_latches_and_a_failed_reset_leaves_it_latched() {
+    let mut e = Executor::new(
+        settings(),
+        Flaky {
+            sim: sim(MOTION_MS),
+            fail_command: true,
+            fail_read: false,
+        },
+    );
+    e.activate(T0).expect("activate");
+    let t = T0 + 10 * MS;
+    let (_, _, st) = wake(&mut e, &[small(1, CONTROLLER, t + 500 * MS)], t);
+    assert_eq!(st, Start::DriverFailed);
+    assert_eq!(e.latched(), Some(FaultCause::DriverFailed));
+    assert_eq!(e.state(t + MS).fault_latched, 1);
+}
+
+#[test]
+fn a_robot_restored_latched_is_never_activated_until_reset() {
+    let mut e = executor_restored();
+    assert_eq!(
+        e.driver().lifecycle(),
+        Lifecycle::Inactive,
+        "no servo power"
+    );
+    let t = T0 + 10 * MS;
+    let s = e.state(t);
+    assert_eq!(
+        (s.fault_latched, s.motion_state()),
+        (1, Some(MotionState::Fault))
+    );
+    let (adm, _, _) = wake(&mut e, &[small(1, CONTROLLER, t + 500 * MS)], t);
+    assert_eq!(adm, [Admission::Refused(Rejection::Faulted)]);
+    assert_eq!(e.driver().lifecycle(), Lifecycle::Inactive);
+    assert_eq!(e.on_reset(&reset_request(), t + MS), Reset::Cleared);
+    assert_eq!(e.driver().lifecycle(), Lifecycle::Active);
+    let (_, d, st) = wake(&mut e, &[small(2, CONTROLLER, t + 500 * MS)], t + 2 * MS);
+    assert_eq!((d, st), (Dispatch::MoveReady, Start::Started));
+}
+
+fn executor_restored() -> Executor<SimDriver> {
+    let mut e = Executor::new(settings(), sim(MOTION_MS));
+    e.restore_latch();
+    e.activate(T0).expect("configure only");
+    e
 }

@@ -10,8 +10,13 @@
 //! --camera-increment TX_MM TY_MM TZ_MM RX_DEG RY_DEG RZ_DEG`: one small camera move for
 //! commissioning (`robot_adapter::jog`), checked against `[limits]` before the driver exists.
 //!
-//! Exit codes: 0 on SIGINT/SIGTERM (jog: moved and settled), 1 on a runtime failure, 2 on a bad
-//! configuration (jog: also an increment beyond the limits; nothing was sent).
+//! `vs-robot reset --config robot.toml [--reason TEXT]`: a person's deliberate reset of a
+//! latched fault (docs/SAFETY.md): sent to the running daemon, which resets the driver and
+//! answers in its RobotState; with no daemon running, the latch file is removed.
+//!
+//! Exit codes: 0 on SIGINT/SIGTERM (jog: moved and settled; reset: not latched any more), 1 on
+//! a runtime failure (reset: still latched), 2 on a bad configuration (jog: also an increment
+//! beyond the limits or the envelope; nothing was sent).
 //!
 //! The loop is single-threaded and the driver calls block: with `hses` a `read_state` is two
 //! UDP round trips (up to `timeout_ms × (1 + read_retries)` each when replies are lost), a hold
@@ -29,11 +34,12 @@ use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::{self, LatencyLog};
 use ipc_types::notify::{SdNotify, write_status};
 use ipc_types::wait::{Waiter, Wake};
-use ipc_types::{ControllerStatus, MotionState, PoseCommand, RobotState, services};
+use ipc_types::{ControllerStatus, MotionState, PoseCommand, ResetRequest, RobotState, services};
 use robot_adapter::config::{self, DriverSettings, Settings};
 use robot_adapter::driver::RobotDriver;
-use robot_adapter::executor::{Dispatch, Executor};
+use robot_adapter::executor::{Dispatch, Executor, LatchEvent};
 use robot_adapter::jog::{self, check_camera_increment, parse_camera_increment_mm_deg};
+use robot_adapter::latch::LatchFile;
 use tracing::{error, info};
 
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
@@ -84,6 +90,18 @@ enum Command {
         )]
         camera_increment: Vec<f64>,
     },
+    /// Reset a latched fault (a person's deliberate act; logged and counted by the robot).
+    Reset {
+        /// The robot's TOML configuration (its `[ipc]` finds the running daemon).
+        #[arg(long)]
+        config: PathBuf,
+        /// Why, for the robot's log.
+        #[arg(long, default_value = "")]
+        reason: String,
+        /// How long to wait for the running robot's answer.
+        #[arg(long, default_value_t = 10)]
+        timeout_s: u64,
+    },
 }
 
 fn main() -> ExitCode {
@@ -100,6 +118,11 @@ fn main() -> ExitCode {
             address,
             camera_increment,
         } => return jog_main(&config, driver, address.as_deref(), &camera_increment),
+        Command::Reset {
+            config,
+            reason,
+            timeout_s,
+        } => return reset_main(&config, &reason, timeout_s),
     };
     let (settings, realtime) = match config::load_run(&config) {
         Ok(s) => s,
@@ -177,6 +200,99 @@ fn jog_main(
     }
 }
 
+/// Writes or removes the latch file; a failure is logged loudly (the in-memory latch holds).
+fn persist(latch: &LatchFile, event: LatchEvent) {
+    let now = monotonic_ns();
+    let r = match event {
+        LatchEvent::Latched(cause) => latch.store(cause.name(), now),
+        LatchEvent::Cleared => latch.clear(),
+    };
+    if let Err(e) = r {
+        error!(file = %latch.path().display(), "cannot update the fault latch file: {e}");
+    }
+}
+
+/// `vs-robot reset`: asks the running daemon to reset its latched fault and waits for its
+/// answer in RobotState; with no daemon answering, removes the latch file.
+fn reset_main(config: &Path, reason: &str, timeout_s: u64) -> ExitCode {
+    let settings = match config::load_jog(config, None, None) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("vs-robot: configuration error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match reset(&settings, reason, std::time::Duration::from_secs(timeout_s)) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(1),
+        Err(e) => {
+            eprintln!("vs-robot reset: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn reset(s: &Settings, reason: &str, timeout: std::time::Duration) -> Result<bool> {
+    let node = ipc::open_node("vs-robot-reset", &s.ipc)?;
+    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
+    let requests = Sender::<ResetRequest>::open(&node, services::ROBOT_RESET)?;
+    let mut req = ResetRequest::default();
+    // SAFETY: getuid(2) and getpid(2) cannot fail.
+    let (uid, pid) = unsafe { (libc_getuid(), std::process::id()) };
+    req.uid = uid;
+    req.pid = pid;
+    req.set_reason(reason);
+    req.header.seq = 1;
+    req.header.stamp_ns = monotonic_ns();
+    requests.send(&req)?;
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < timeout {
+        let mut answer = None;
+        states.drain(|st| {
+            // A state built after the request was handled: stamped later and counting it.
+            if st.header.stamp_ns > req.header.stamp_ns {
+                answer = Some(*st);
+            }
+        })?;
+        if let Some(st) = answer {
+            if st.fault_latched == 0 {
+                println!(
+                    "vs-robot reset: the robot is not latched (motion {:?})",
+                    st.motion_state()
+                );
+                return Ok(true);
+            }
+            // The robot answers every wake-up; give it the rest of the time to clear.
+            if t0.elapsed() > timeout / 2 {
+                eprintln!(
+                    "vs-robot reset: the robot is still latched: the reset was refused (its log \
+                     says why: journalctl -u vservo-robot)"
+                );
+                return Ok(false);
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // Nobody answered: no daemon of this system runs. A person asked: unlatch on disk.
+    let latch = LatchFile::for_system(&s.ipc);
+    if latch.load()?.is_some() {
+        latch.clear()?;
+        println!(
+            "vs-robot reset: no running vs-robot answered; removed the latch file {} (the next \
+             start activates the robot)",
+            latch.path().display()
+        );
+    } else {
+        println!("vs-robot reset: no running vs-robot answered, and no fault is latched");
+    }
+    Ok(true)
+}
+
+unsafe extern "C" {
+    #[link_name = "getuid"]
+    fn libc_getuid() -> u32;
+}
+
 fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
     let mut latency = latency_out.map(|_| {
         LatencyLog::new(
@@ -192,15 +308,25 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     let commands = Receiver::<PoseCommand>::open(&node, services::COMMAND)?;
     // The controller's heartbeat for the controller watch.
     let statuses = Receiver::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
+    let resets = Receiver::<ResetRequest>::open(&node, services::ROBOT_RESET)?;
     let sender = Sender::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let publish = |st: &RobotState| sender.send(st).context("publishing RobotState");
     // The executor only sees the driver trait.
     let mut exec = Executor::new(s.executor(), make_driver(&s.driver)?);
+    let latch = LatchFile::for_system(&s.ipc);
+    let stored = latch
+        .load()
+        .with_context(|| format!("reading the fault latch {}", latch.path().display()))?;
+    if let Some(text) = stored {
+        error!(file = %latch.path().display(), latched = %text.trim(), "a fault is latched");
+        exec.restore_latch();
+    }
     exec.activate(monotonic_ns())?;
 
     let mut waiter = Waiter::new()?;
     let commands_token = waiter.add_receiver(&commands)?;
     waiter.add_receiver(&statuses)?;
+    waiter.add_receiver(&resets)?;
     // `[realtime] spin_window_us`: the controller's commands are the periodic input.
     waiter.anticipate(commands_token);
     // The state clock: a timerfd on absolute deadlines (drift-free, not rounded to ms).
@@ -231,6 +357,9 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         // Drained on every wake-up (see vs-camera): the tick bounds the delay if a restarted
         // controller's notifier has not reached this listener yet.
         statuses.drain(|st| exec.on_status(st, now))?;
+        resets.drain(|r| {
+            exec.on_reset(r, monotonic_ns());
+        })?;
         commands.drain(|c| {
             // Read when the command is read: its stamp (the sender's publish time) is never
             // later, so the executor can refuse a stamp from the future.
@@ -254,6 +383,10 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
                 false
             }
         };
+        // A latch change is on disk before the RobotState that shows it goes out.
+        if let Some(event) = exec.take_latch_event() {
+            persist(&latch, event);
+        }
         if tick || exec.needs_publish() {
             publish(&exec.state(monotonic_ns()))?;
         }
@@ -263,10 +396,20 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
             let rejected = c.total();
             let motion = exec.published_motion().map_or("Unknown", MotionState::name);
             let executed = exec.executed();
-            write_status(
-                b,
-                format_args!("{motion}, executed {executed}, rejected {rejected}"),
-            );
+            match exec.latched() {
+                Some(cause) => write_status(
+                    b,
+                    format_args!(
+                        "FAULT LATCHED ({}): run vs-robot reset; executed {executed}, \
+                         rejected {rejected}",
+                        cause.name()
+                    ),
+                ),
+                None => write_status(
+                    b,
+                    format_args!("{motion}, executed {executed}, rejected {rejected}"),
+                ),
+            }
         });
         // Once the window is complete the report goes out while the system still runs.
         allocs

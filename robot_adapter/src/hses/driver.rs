@@ -733,6 +733,15 @@ impl RobotDriver for HsesDriver {
         Ok(state)
     }
 
+    /// Refused until the HSES alarm reset is implemented: a latched fault on an HSES robot
+    /// stays latched (the safe direction).
+    fn reset(&mut self, _now_ns: u64) -> Result<(), DriverError> {
+        Err(DriverError::Refused(
+            "this HSES driver cannot reset a robot alarm; clear it on the pendant and restart"
+                .into(),
+        ))
+    }
+
     fn deactivate(&mut self) -> Result<(), DriverError> {
         self.require_active("deactivate")?;
         // Whatever fails, the driver stops accepting motion.

@@ -1,0 +1,131 @@
+//! A latched fault: a vs-robot that finds its latch file (left by a faulted predecessor) starts
+//! with no servo power, refuses every move and reports Fault; a kill -9 and a restart leave it
+//! latched; only `vs-robot reset` (a person's act, through the running daemon) clears it, after
+//! which moves execute again. With no daemon running, `vs-robot reset` removes the file.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Duration;
+
+use ipc_types::ipc::{self, Sender, monotonic_ns};
+use ipc_types::{Header, PoseCommand, services};
+use vservo_tests::{MotionState, Observer, System, base_config, bin_dir, distance};
+
+fn latch_file(sys: &System) -> PathBuf {
+    sys.root().join(format!("{}robot-fault.json", sys.prefix))
+}
+
+/// A 5 mm camera move, stamped now, from a controller session that started just before.
+fn small_move(seq: u64, session: u64) -> PoseCommand {
+    let now = monotonic_ns();
+    PoseCommand {
+        header: Header { seq, stamp_ns: now },
+        session_ns: session,
+        deadline_ns: now + 500_000_000,
+        translation_m: [0.005, 0.0, 0.0],
+        ..Default::default()
+    }
+}
+
+fn reset(config: &std::path::Path, timeout_s: &str) -> (Option<i32>, String) {
+    let out = Command::new(bin_dir().join("vs-robot"))
+        .args(["reset", "--config"])
+        .arg(config)
+        .args(["--reason", "latch test", "--timeout-s", timeout_s])
+        .env_remove("VSERVO_IPC_PREFIX")
+        .env_remove("VSERVO_IPC_ROOT")
+        .env_remove("STATE_DIRECTORY")
+        .output()
+        .expect("running vs-robot reset");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.code(), text)
+}
+
+fn latched_state(obs: &mut Observer, session_other_than: u64) -> bool {
+    obs.wait_for(Duration::from_secs(10), |o| {
+        o.robot.is_some_and(|r| {
+            r.session_ns != session_other_than
+                && r.fault_latched == 1
+                && r.motion_state() == Some(MotionState::Fault)
+        })
+    })
+}
+
+#[test]
+fn a_latched_fault_survives_a_restart_and_only_a_reset_clears_it() {
+    let mut sys = System::new("latch");
+    let robot = sys.config("robot.toml", base_config("robot.toml"));
+    std::fs::write(latch_file(&sys), "{\"cause\": \"test\"}\n").expect("latch file");
+    let mut obs = sys.observer();
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    assert!(latched_state(&mut obs, 0), "not latched\n{}", sys.logs());
+    let first = obs.robot.expect("state");
+    let start = first.translation_m;
+
+    let node = ipc::open_node("vs-test-commander", &sys.ipc()).expect("node");
+    let commands = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("commands");
+    let session = monotonic_ns();
+    commands.send(&small_move(1, session)).expect("send");
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o
+            .robot
+            .is_some_and(|r| r.rejected_faulted >= 1)),
+        "the move was not refused as faulted\n{}",
+        sys.logs()
+    );
+    let s = obs.robot.expect("state");
+    assert_eq!((s.executed, s.fault_latched), (0, 1), "{s:?}");
+    assert!(
+        distance(s.translation_m, start) < 1e-12,
+        "the latched robot moved"
+    );
+
+    // kill -9 and a restart: the new process is latched too.
+    sys.kill("robot");
+    sys.spawn("robot2", "vs-robot", &robot, &[]);
+    assert!(
+        latched_state(&mut obs, first.session_ns),
+        "the restarted robot is not latched\n{}",
+        sys.logs()
+    );
+    let log = std::fs::read_to_string(sys.dir.join("robot2.log")).unwrap_or_default();
+    assert!(
+        log.contains("configured but not activated"),
+        "the restarted robot powered its driver: {log}"
+    );
+
+    // The reset, through the running daemon.
+    let (code, text) = reset(&robot, "10");
+    assert_eq!(code, Some(0), "{text}\n{}", sys.logs());
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o
+            .robot
+            .is_some_and(|r| r.fault_latched == 0)),
+        "still latched after the reset\n{}",
+        sys.logs()
+    );
+    assert!(!latch_file(&sys).exists(), "the latch file is still there");
+    let log = std::fs::read_to_string(sys.dir.join("robot2.log")).unwrap_or_default();
+    assert!(log.contains("reset requested"), "{log}");
+    // Moves execute again.
+    commands.send(&small_move(2, session)).expect("send");
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o
+            .robot
+            .is_some_and(
+                |r| r.executed >= 1 && distance(r.translation_m, start) > 1e-3
+            )),
+        "no move after the reset\n{}",
+        sys.logs()
+    );
+    drop(commands);
+    sys.stop("robot2", Duration::from_secs(5));
+
+    // No daemon: the reset removes the file itself.
+    std::fs::write(latch_file(&sys), "{\"cause\": \"test\"}\n").expect("latch file");
+    let (code, text) = reset(&robot, "1");
+    assert_eq!(code, Some(0), "{text}");
+    assert!(text.contains("removed the latch file"), "{text}");
+    assert!(!latch_file(&sys).exists());
+}
