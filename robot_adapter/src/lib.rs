@@ -11,5 +11,6 @@ pub mod executor;
 pub mod hses;
 pub mod jog;
 pub mod latch;
+pub mod reset;
 pub mod sim;
 pub mod watch;

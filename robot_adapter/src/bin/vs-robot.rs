@@ -222,75 +222,21 @@ fn reset_main(config: &Path, reason: &str, timeout_s: u64) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    match reset(&settings, reason, std::time::Duration::from_secs(timeout_s)) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::from(1),
+    let timeout = std::time::Duration::from_secs(timeout_s);
+    match robot_adapter::reset::request(&settings.ipc, reason, timeout) {
+        Ok(outcome) => {
+            println!("vs-robot reset: {outcome}");
+            if outcome.unlatched() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
         Err(e) => {
-            eprintln!("vs-robot reset: {e:#}");
+            eprintln!("vs-robot reset: {e}");
             ExitCode::from(1)
         }
     }
-}
-
-fn reset(s: &Settings, reason: &str, timeout: std::time::Duration) -> Result<bool> {
-    let node = ipc::open_node("vs-robot-reset", &s.ipc)?;
-    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
-    let requests = Sender::<ResetRequest>::open(&node, services::ROBOT_RESET)?;
-    let mut req = ResetRequest::default();
-    // SAFETY: getuid(2) and getpid(2) cannot fail.
-    let (uid, pid) = unsafe { (libc_getuid(), std::process::id()) };
-    req.uid = uid;
-    req.pid = pid;
-    req.set_reason(reason);
-    req.header.seq = 1;
-    req.header.stamp_ns = monotonic_ns();
-    requests.send(&req)?;
-    let t0 = std::time::Instant::now();
-    while t0.elapsed() < timeout {
-        let mut answer = None;
-        states.drain(|st| {
-            // A state built after the request was handled: stamped later and counting it.
-            if st.header.stamp_ns > req.header.stamp_ns {
-                answer = Some(*st);
-            }
-        })?;
-        if let Some(st) = answer {
-            if st.fault_latched == 0 {
-                println!(
-                    "vs-robot reset: the robot is not latched (motion {:?})",
-                    st.motion_state()
-                );
-                return Ok(true);
-            }
-            // The robot answers every wake-up; give it the rest of the time to clear.
-            if t0.elapsed() > timeout / 2 {
-                eprintln!(
-                    "vs-robot reset: the robot is still latched: the reset was refused (its log \
-                     says why: journalctl -u vservo-robot)"
-                );
-                return Ok(false);
-            }
-        }
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    // Nobody answered: no daemon of this system runs. A person asked: unlatch on disk.
-    let latch = LatchFile::for_system(&s.ipc);
-    if latch.load()?.is_some() {
-        latch.clear()?;
-        println!(
-            "vs-robot reset: no running vs-robot answered; removed the latch file {} (the next \
-             start activates the robot)",
-            latch.path().display()
-        );
-    } else {
-        println!("vs-robot reset: no running vs-robot answered, and no fault is latched");
-    }
-    Ok(true)
-}
-
-unsafe extern "C" {
-    #[link_name = "getuid"]
-    fn libc_getuid() -> u32;
 }
 
 fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
