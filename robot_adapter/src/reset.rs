@@ -69,13 +69,17 @@ pub fn request(ipc: &IpcSettings, reason: &str, timeout: Duration) -> Result<Out
     let node = ipc::open_node("vs-robot-reset", ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let requests = Sender::<ResetRequest>::open(&node, services::ROBOT_RESET)?;
-    let mut req = ResetRequest::default();
-    // SAFETY: getuid(2) cannot fail.
-    req.uid = unsafe { getuid() };
-    req.pid = std::process::id();
+    let mut req = ResetRequest {
+        header: ipc_types::Header {
+            seq: 1,
+            stamp_ns: monotonic_ns(),
+        },
+        // SAFETY: getuid(2) cannot fail.
+        uid: unsafe { getuid() },
+        pid: std::process::id(),
+        ..ResetRequest::default()
+    };
     req.set_reason(reason);
-    req.header.seq = 1;
-    req.header.stamp_ns = monotonic_ns();
     requests.send(&req)?;
     let t0 = Instant::now();
     while t0.elapsed() < timeout {
