@@ -9,7 +9,7 @@ use robot_adapter::hses::codec::{
 };
 use robot_adapter::hses::{
     ClientConfig, FakeConfig, FakeServer, HsesClient, HsesError, MotionEvidence, MoveOutcome,
-    MoveSpeed, tool_increment_from_isometry,
+    MoveSpeed, ReplyFault, tool_increment_from_isometry,
 };
 
 const SETTLE: Duration = Duration::from_secs(3);
@@ -413,4 +413,76 @@ fn the_fake_stops_on_request_and_the_client_then_times_out() {
         matches!(err, HsesError::Timeout { .. } | HsesError::Io(_)),
         "{err:?}"
     );
+}
+
+/// Sends `req` with `id` from `sock` to the fake.
+fn raw_send(sock: &UdpSocket, fake: &FakeServer, mut req: Request, id: u8) {
+    req.request_id = id;
+    sock.send_to(&req.encode().unwrap(), fake.local_addr())
+        .unwrap();
+}
+
+fn raw_recv(sock: &UdpSocket) -> Reply {
+    let mut buf = [0u8; 600];
+    let n = sock.recv(&mut buf).unwrap();
+    Reply::decode(&buf[..n]).unwrap()
+}
+
+#[test]
+fn the_fakes_wire_faults_do_what_they_say() {
+    let fake = FakeServer::spawn_local(FakeConfig::default()).unwrap();
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(3))).unwrap();
+    let status = || codec::read_status_request(codec::StatusPart::All);
+    let position = || codec::read_position_request(101);
+
+    // A delayed reply does not hold up the next request's.
+    fake.with_controller(|c| {
+        c.inject_reply_fault(
+            command::READ_STATUS,
+            ReplyFault::Delay(Duration::from_millis(300)),
+        )
+    });
+    let t0 = std::time::Instant::now();
+    raw_send(&sock, &fake, status(), 1);
+    raw_send(&sock, &fake, position(), 2);
+    assert_eq!(raw_recv(&sock).request_id, 2);
+    assert_eq!(raw_recv(&sock).request_id, 1);
+    assert!(t0.elapsed() >= Duration::from_millis(300));
+
+    // Duplicated: two copies.
+    fake.with_controller(|c| c.inject_reply_fault(command::READ_STATUS, ReplyFault::Duplicate));
+    raw_send(&sock, &fake, status(), 3);
+    assert_eq!(raw_recv(&sock).request_id, 3);
+    assert_eq!(raw_recv(&sock).request_id, 3);
+
+    // Reordered: held back until after the next reply.
+    fake.with_controller(|c| c.inject_reply_fault(command::READ_STATUS, ReplyFault::Reorder));
+    raw_send(&sock, &fake, status(), 4);
+    raw_send(&sock, &fake, position(), 5);
+    assert_eq!(raw_recv(&sock).request_id, 5);
+    assert_eq!(raw_recv(&sock).request_id, 4);
+
+    // A request processed late: the next one is answered first.
+    fake.with_controller(|c| {
+        c.delay_next_request(command::READ_STATUS, Duration::from_millis(300))
+    });
+    raw_send(&sock, &fake, status(), 6);
+    raw_send(&sock, &fake, position(), 7);
+    assert_eq!(raw_recv(&sock).request_id, 7);
+    assert_eq!(raw_recv(&sock).request_id, 6);
+
+    let log = fake.with_controller(|c| c.log().to_vec());
+    let faults: Vec<_> = log.iter().filter_map(|r| r.fault).collect();
+    assert_eq!(
+        faults,
+        [
+            ReplyFault::Delay(Duration::from_millis(300)),
+            ReplyFault::Duplicate,
+            ReplyFault::Reorder
+        ]
+    );
+    // The late-processed request is logged when it was processed, after the one behind it.
+    let ids: Vec<u8> = log.iter().map(|r| r.request_id).collect();
+    assert_eq!(ids, [1, 2, 3, 4, 5, 7, 6]);
 }

@@ -26,13 +26,20 @@
 //!   `HsesResponseSubHeader` / `HsesCommonHeader::new`.
 //! - Status 0x08 / 0x09 / 0x1F / 0x28 and added status 0x2060, 0x2070, 0x2100, ...: manual,
 //!   transcribed in moto-hses `docs/specs/hses-protocol.md`.
+//! - 0x70 alarm data read: `fs100.py` `get_last_alarm()` sends (0x70, instance 1, attribute 0,
+//!   service 0x01, no data) and unpacks code, data, type (u32 each), time (bytes 12..28) and
+//!   name (bytes 28..60) of the 60-byte reply; moto-hses `commands/alarm.rs` agrees.
+//! - 0x82 alarm reset / error cancel: `fs100.py` `reset_alarm(alarm_type)` sends (0x82, type,
+//!   0x01, 0x10, struct.pack('<I', 1)), type 1 = RESET (alarm), 2 = CANCEL (error); moto-hses
+//!   `AlarmReset::serialize` gives the payload `[1, 0, 0, 0]`.
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use proptest::prelude::*;
 use robot_adapter::hses::codec::{
-    self, CartesianMove, CartesianPosition, MoveKind, MoveSpeed, PowerSwitch, Reply, Request,
-    RobotStatus, StatusPart, hold_servo_request, isometry_from_units, read_position_request,
-    read_status_request, tool_increment_from_isometry,
+    self, AlarmData, CartesianMove, CartesianPosition, MoveKind, MoveSpeed, PowerSwitch, Reply,
+    Request, ResetKind, RobotStatus, StatusPart, alarm_reset_request, hold_servo_request,
+    isometry_from_units, read_alarm_request, read_position_request, read_status_request,
+    tool_increment_from_isometry,
 };
 use robot_adapter::hses::{CodecError, FakeConfig, FakeController, HsesError};
 
@@ -413,6 +420,113 @@ fn increment_conversion_refuses_bad_values() {
     assert_eq!(MoveSpeed::rotation_deg_per_s(12.34).unwrap().value, 123);
 }
 
+#[test]
+fn alarm_read_and_reset_requests_are_byte_exact() {
+    // fs100.py get_last_alarm(): FS100ReqPacket(1, 0, 0x70, 1, 0, 0x01, bytearray(0), 0)
+    let mut expected = request_header(0, 9);
+    expected.extend(hex("70 00 01 00 00 01 00 00"));
+    assert_eq!(encode_with_id(read_alarm_request(1), 9), expected);
+    // fs100.py reset_alarm(t): FS100ReqPacket(1, 0, 0x82, t, 1, 0x10, struct.pack('<I', 1), 4)
+    for (kind, sub) in [
+        (ResetKind::AlarmReset, "82 00 01 00 01 10 00 00 01 00 00 00"),
+        (
+            ResetKind::ErrorCancel,
+            "82 00 02 00 01 10 00 00 01 00 00 00",
+        ),
+    ] {
+        let mut expected = request_header(4, 3);
+        expected.extend(hex(sub));
+        assert_eq!(
+            encode_with_id(alarm_reset_request(kind), 3),
+            expected,
+            "{kind:?}"
+        );
+    }
+}
+
+#[test]
+fn alarm_data_decodes_the_60_byte_reply() {
+    // fs100.py get_last_alarm(): code = data[0:4], data = [4:8], type = [8:12],
+    // time = [12:28] (ASCII), name = [28:60], NUL-padded.
+    let mut payload = Vec::new();
+    payload.extend_from_slice(&4107u32.to_le_bytes());
+    payload.extend_from_slice(&3u32.to_le_bytes());
+    payload.extend_from_slice(&1u32.to_le_bytes());
+    let mut time = b"2024/05/06 07:08".to_vec();
+    time.resize(16, 0);
+    payload.extend_from_slice(&time);
+    let mut name = b"OUT OF RANGE (ABSO DATA)".to_vec();
+    name.resize(32, 0);
+    payload.extend_from_slice(&name);
+    let a = AlarmData::decode(&payload).unwrap();
+    assert_eq!(
+        a,
+        AlarmData {
+            code: 4107,
+            data: 3,
+            kind: 1,
+            time: "2024/05/06 07:08".into(),
+            name: "OUT OF RANGE (ABSO DATA)".into(),
+        }
+    );
+    assert_eq!(a.encode().to_vec(), payload);
+    assert_eq!(
+        a.to_string(),
+        "alarm 4107 (data 3, type 1) \"OUT OF RANGE (ABSO DATA)\" at 2024/05/06 07:08"
+    );
+    assert!(matches!(
+        AlarmData::decode(&payload[..59]),
+        Err(CodecError::PayloadLength { expected: 60, .. })
+    ));
+    // Not UTF-8 (a Shift-JIS name): decoded lossily, never an error.
+    let mut sjis = payload.clone();
+    sjis[28] = 0x82;
+    sjis[29] = 0xa0;
+    assert!(AlarmData::decode(&sjis).unwrap().name.contains('\u{fffd}'));
+}
+
+#[test]
+fn a_reply_answers_only_the_request_whose_id_division_service_and_size_it_carries() {
+    let with_id = |mut r: Request, id: u8| {
+        r.request_id = id;
+        r
+    };
+    let status = with_id(read_status_request(StatusPart::All), 5);
+    let position = with_id(read_position_request(101), 5);
+    let hold = with_id(hold_servo_request(PowerSwitch::Hold, true), 5);
+    let mv = with_id(
+        CartesianMove::tool_increment(
+            [1, 0, 0, 0, 0, 0],
+            MoveSpeed::translation_mm_per_s(10.0).unwrap(),
+        )
+        .request(MoveKind::StraightIncremental),
+        5,
+    );
+    let status_ok = Reply::ok(&status, RobotStatus::default().encode().to_vec());
+    let position_ok = Reply::ok(&position, CartesianPosition::default().encode().to_vec());
+    let move_ok = Reply::ok(&mv, Vec::new());
+    assert!(status_ok.answers(&status));
+    assert!(position_ok.answers(&position));
+    assert!(move_ok.answers(&mv));
+    // Same id, same service 0x81, but the size of the other read's data.
+    assert!(!status_ok.answers(&position));
+    assert!(!position_ok.answers(&status));
+    // Same id, another service: a move's reply (0x82) is never a read's (0x81) or a hold's (0x90).
+    assert!(!move_ok.answers(&status) && !move_ok.answers(&hold));
+    assert!(!Reply::ok(&hold, Vec::new()).answers(&mv));
+    // Another id.
+    assert!(!status_ok.answers(&with_id(read_status_request(StatusPart::All), 6)));
+    // An error reply has no payload: id, division and service decide.
+    let refused = Reply::error(1, 5, mv.service, 0x1F, 0x2010);
+    assert!(refused.answers(&mv) && !refused.answers(&status));
+    let refused_read = Reply::error(1, 5, status.service, 0x28, 0);
+    assert!(refused_read.answers(&status) && refused_read.answers(&position));
+    // Another division.
+    let mut file = status_ok.clone();
+    file.division = codec::DIVISION_FILE;
+    assert!(!file.answers(&status));
+}
+
 proptest! {
     #[test]
     fn random_bytes_never_panic_the_decoders(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
@@ -421,6 +535,7 @@ proptest! {
         let _ = RobotStatus::decode(&bytes);
         let _ = CartesianPosition::decode(&bytes);
         let _ = CartesianMove::decode(&bytes);
+        let _ = AlarmData::decode(&bytes);
         let mut fake = FakeController::new(FakeConfig::default());
         let _ = fake.handle(&bytes, std::time::Instant::now());
     }
@@ -430,7 +545,9 @@ proptest! {
         id in any::<u8>(),
         sub in proptest::array::uniform8(any::<u8>()),
         payload in proptest::collection::vec(any::<u8>(), 0..200),
-        cmd in prop_oneof![Just(0x72u16), Just(0x75), Just(0x83), Just(0x8A), any::<u16>()],
+        cmd in prop_oneof![
+            Just(0x70u16), Just(0x72), Just(0x75), Just(0x82), Just(0x83), Just(0x8A), any::<u16>()
+        ],
         instance in prop_oneof![Just(1u16), Just(2), Just(3), Just(101), any::<u16>()],
     ) {
         let mut reply = reply_bytes(id, "00 00 00 00 00 00 00 00", &payload);

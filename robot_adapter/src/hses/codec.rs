@@ -6,6 +6,10 @@
 //! - hsinkoyu/fs100 `fs100.py` (MIT; header/sub-header packing, 0x72/0x75/0x83/0x8A payloads).
 //! - masayuki-kono/moto-hses `docs/specs/hses-protocol.md` and `moto-hses-proto` (Rust).
 //! - HighSpeedDX200 `RequestPackageHandler.cs` (C#; 0x8A instance 2/3 payload of 26 words).
+//! - 0x70 alarm data read and 0x82 alarm reset / error cancel: `fs100.py` `get_last_alarm()`
+//!   (0x70, instance 1, attribute 0, service 0x01; 60-byte reply: code, data, type, 16-byte time,
+//!   32-byte name) and `reset_alarm()` (0x82, instance 1 reset / 2 cancel, attribute 1, service
+//!   0x10, u32 1); moto-hses `commands/alarm.rs` (the same fields).
 //!
 //! All multi-byte fields are little-endian. A datagram is a 32-byte header followed by at most
 //! 479 payload bytes:
@@ -20,6 +24,10 @@
 //!         reply:    service u8 (request service + 0x80), status u8, added status size u8,
 //!                   padding u8, added status u16, padding u16
 //! ```
+//!
+//! A reply does not repeat the request's command, instance or attribute: what ties it to its
+//! request is the request id, the division and the service (+ 0x80), and, for a normal reply
+//! to a read, the payload size that command returns. [`Reply::answers`] checks all of these.
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -45,9 +53,11 @@ pub const REPLY_SERVICE_FLAG: u8 = 0x80;
 
 /// Command numbers (request sub-header bytes 24..26).
 pub mod command {
+    pub const READ_ALARM: u16 = 0x70;
     pub const READ_STATUS: u16 = 0x72;
     pub const READ_POSITION: u16 = 0x75;
     pub const HOLD_SERVO: u16 = 0x83;
+    pub const ALARM_RESET: u16 = 0x82;
     pub const MOVE_CARTESIAN: u16 = 0x8A;
 }
 
@@ -265,6 +275,20 @@ impl Request {
         Ok(out)
     }
 
+    /// The payload size of a normal (status 0) reply to this request, where the command
+    /// defines one: 0x72 (8 bytes for "get all", 4 for one word), 0x75 (52), 0x70 (60 for
+    /// "get all"). `None`: not checked (0x83, 0x82 and 0x8A replies carry no data, but a
+    /// firmware that added some would still be understood).
+    pub fn expected_reply_len(&self) -> Option<usize> {
+        match (self.command, self.service) {
+            (command::READ_STATUS, service::GET_ALL) => Some(8),
+            (command::READ_STATUS, service::GET_SINGLE) => Some(4),
+            (command::READ_POSITION, service::GET_ALL) => Some(CartesianPosition::LEN),
+            (command::READ_ALARM, service::GET_ALL) => Some(AlarmData::LEN),
+            _ => None,
+        }
+    }
+
     /// Strict decode, as a controller would: every fixed header field is checked.
     pub fn decode(b: &[u8]) -> Result<Self, CodecError> {
         let h = parse_common(b)?;
@@ -388,6 +412,24 @@ impl Reply {
             added_status: u16_at(b, 28).ok_or(CodecError::TooShort { len: b.len() })?,
             payload: b[HEADER_LEN..].to_vec(),
         })
+    }
+
+    /// Whether this reply answers `req`: the same request id and division, the service
+    /// `req.service + 0x80`, and (status 0 only) the payload size `req`'s command returns
+    /// ([`Request::expected_reply_len`]). The header carries nothing else of the request (no
+    /// command, instance or attribute), so a reply to another request with the same id and
+    /// service (e.g. a late 0x72 reply after the 8-bit id wrapped) cannot be told apart here;
+    /// the client never reuses the id of a request whose reply is still out
+    /// ([`super::client`]). An error reply (status ≠ 0) carries no payload and matches on id,
+    /// division and service alone.
+    pub fn answers(&self, req: &Request) -> bool {
+        self.request_id == req.request_id
+            && self.division == req.division
+            && self.service == req.service.wrapping_add(REPLY_SERVICE_FLAG)
+            && (self.status != status::OK
+                || req
+                    .expected_reply_len()
+                    .is_none_or(|n| n == self.payload.len()))
     }
 
     /// `Ok(())` for status 0, else the typed controller error.
@@ -634,6 +676,118 @@ pub fn hold_servo_request(which: PowerSwitch, on: bool) -> Request {
         1,
         service::SET_SINGLE,
         value.to_le_bytes().to_vec(),
+    )
+}
+
+// ---------------------------------------------------------------------------------------------
+// 0x70 alarm data read, 0x82 alarm reset / error cancel
+
+/// Instance of 0x70 for the most recent of the (up to four) current alarms.
+pub const ALARM_INSTANCE_LATEST: u16 = 1;
+
+/// 0x70, attribute 0, service 0x01 (get all): the alarm in slot `instance` (1 = the latest of
+/// the current alarms, up to 4).
+pub fn read_alarm_request(instance: u16) -> Request {
+    Request::robot(
+        command::READ_ALARM,
+        instance,
+        0,
+        service::GET_ALL,
+        Vec::new(),
+    )
+}
+
+/// One alarm as 0x70 returns it (60 bytes): code, data, type (u32 each), the time it occurred
+/// (16 bytes, "YYYY/MM/DD HH:MM") and its name (32 bytes). Code 0: no alarm in that slot.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct AlarmData {
+    pub code: u32,
+    /// The alarm's sub-code data.
+    pub data: u32,
+    /// The alarm type (sub-code kind; 0 = none).
+    pub kind: u32,
+    pub time: String,
+    /// The alarm's text as the pendant shows it (ASCII here; a Japanese-language controller
+    /// sends Shift-JIS, which is shown with replacement characters).
+    pub name: String,
+}
+
+impl AlarmData {
+    pub const LEN: usize = 60;
+
+    pub fn decode(payload: &[u8]) -> Result<Self, CodecError> {
+        if payload.len() != Self::LEN {
+            return Err(CodecError::PayloadLength {
+                what: "alarm data",
+                len: payload.len(),
+                expected: Self::LEN,
+            });
+        }
+        let w = |i: usize| u32_at(payload, 4 * i).unwrap_or(0);
+        let text = |r: std::ops::Range<usize>| {
+            let b = payload.get(r).unwrap_or(&[]);
+            let end = b.iter().position(|&c| c == 0).unwrap_or(b.len());
+            String::from_utf8_lossy(b.get(..end).unwrap_or(&[]))
+                .trim_end()
+                .to_owned()
+        };
+        Ok(Self {
+            code: w(0),
+            data: w(1),
+            kind: w(2),
+            time: text(12..28),
+            name: text(28..60),
+        })
+    }
+
+    /// The 60-byte payload (texts cut to 16 / 32 bytes, NUL-padded).
+    pub fn encode(&self) -> [u8; 60] {
+        let mut out = [0u8; 60];
+        out[0..4].copy_from_slice(&self.code.to_le_bytes());
+        out[4..8].copy_from_slice(&self.data.to_le_bytes());
+        out[8..12].copy_from_slice(&self.kind.to_le_bytes());
+        for (range, text) in [(12..28, &self.time), (28..60, &self.name)] {
+            let dst = &mut out[range];
+            let n = text.len().min(dst.len());
+            dst[..n].copy_from_slice(&text.as_bytes()[..n]);
+        }
+        out
+    }
+}
+
+impl std::fmt::Display for AlarmData {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "alarm {}", self.code)?;
+        if self.data != 0 || self.kind != 0 {
+            write!(f, " (data {}, type {})", self.data, self.kind)?;
+        }
+        if !self.name.is_empty() {
+            write!(f, " \"{}\"", self.name)?;
+        }
+        if !self.time.is_empty() {
+            write!(f, " at {}", self.time)?;
+        }
+        Ok(())
+    }
+}
+
+/// Instance of 0x82.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResetKind {
+    /// Alarm reset (the pendant's RESET).
+    AlarmReset = 1,
+    /// Error cancel (clears an operation error, status Data 2 bit 5).
+    ErrorCancel = 2,
+}
+
+/// 0x82, attribute 1, service 0x10 (set single), payload one u32 = 1.
+pub fn alarm_reset_request(kind: ResetKind) -> Request {
+    Request::robot(
+        command::ALARM_RESET,
+        kind as u16,
+        1,
+        service::SET_SINGLE,
+        1u32.to_le_bytes().to_vec(),
     )
 }
 

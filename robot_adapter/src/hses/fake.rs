@@ -9,6 +9,20 @@
 //! where it is (the remainder is discarded). Error replies follow the manual's codes; which
 //! code a real controller picks for each malformed case is a guess and is listed in
 //! docs/HSES.md.
+//!
+//! Alarms: [`FakeController::raise_alarm`] (or `alarm_after_moves`) stops the motion, turns
+//! the servo off and refuses moves with 0x2060 until the alarm is cleared, either by an HSES
+//! 0x82 alarm reset (refused while [`FakeController::set_alarm_persistent`] says the cause is
+//! still there) or by [`FakeController::clear_alarm`] (the operator at the pendant). 0x70 reads
+//! the current alarm's code and text.
+//!
+//! Fault injection on the wire: besides `drop_every` / [`FakeController::drop_next_reply_to`]
+//! and the serial `reply_delay`, a reply can be delayed without holding up later requests,
+//! duplicated, or held back until after the next reply ([`ReplyFault`], one at a time with
+//! [`FakeController::inject_reply_fault`] or at random with [`FakeController::set_chaos`]),
+//! and a request can be processed only some time after it arrived
+//! ([`FakeController::delay_next_request`]): a move that then executes after the client gave
+//! up on it.
 
 use std::collections::VecDeque;
 use std::io;
@@ -19,12 +33,14 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use tracing::{debug, info, warn};
 
 use super::codec::{
-    CartesianMove, CartesianPosition, DIVISION_FILE, DIVISION_ROBOT, MoveKind,
-    POSITION_INSTANCE_R1_CARTESIAN, Reply, Request, RobotStatus, SpeedClass, added, command,
-    coordinate, isometry_from_units, service, status, units_from_isometry,
+    AlarmData, CartesianMove, CartesianPosition, DIVISION_FILE, DIVISION_ROBOT, MoveKind,
+    POSITION_INSTANCE_R1_CARTESIAN, Reply, Request, ResetKind, RobotStatus, SpeedClass, added,
+    command, coordinate, isometry_from_units, service, status, units_from_isometry,
 };
 use super::error::CodecError;
 
@@ -67,7 +83,47 @@ impl Default for FakeConfig {
     }
 }
 
-/// One datagram the fake received and what it did with it.
+/// The alarm the fake raises when no other is given (`raise_alarm`, `alarm_after_moves`).
+pub const FAKE_ALARM_CODE: u32 = 4999;
+/// Its text.
+pub const FAKE_ALARM_TEXT: &str = "FAKE CONTROLLER ALARM";
+
+/// What fault injection does to one reply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReplyFault {
+    /// Not sent.
+    Drop,
+    /// Sent this long after it was produced; later requests are answered meanwhile.
+    Delay(Duration),
+    /// Sent twice.
+    Duplicate,
+    /// Held back, and sent right after the next reply that is sent.
+    Reorder,
+}
+
+/// Random wire faults (probabilities per reply, or per request for `delay_request`), from a
+/// seeded generator: the same seed gives the same sequence of decisions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Chaos {
+    pub seed: u64,
+    pub drop: f64,
+    /// Probability of [`ReplyFault::Delay`] by `delay_by`.
+    pub delay: f64,
+    pub delay_by: Duration,
+    pub duplicate: f64,
+    pub reorder: f64,
+    /// Probability that a request is processed only `delay_by` after it arrived.
+    pub delay_request: f64,
+}
+
+/// A datagram the server is to send `after` the request was handled.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Outgoing {
+    pub after: Duration,
+    pub bytes: Vec<u8>,
+}
+
+/// One datagram the fake processed and what it did with it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RequestRecord {
     pub request_id: u8,
@@ -79,6 +135,12 @@ pub struct RequestRecord {
     pub added_status: u16,
     /// The reply was produced but deliberately not sent.
     pub dropped: bool,
+    /// The reply's injected fault, if any (a `Drop` also sets `dropped`).
+    pub fault: Option<ReplyFault>,
+    /// 0x83 / 0x82: the value switched (true = on / 1).
+    pub switch: Option<bool>,
+    /// 0x8A: the increment requested (µm, 0.0001°), accepted or not.
+    pub move_units: Option<[i32; 6]>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -123,10 +185,19 @@ pub struct FakeController {
     remote: bool,
     hold: bool,
     hlock: bool,
-    alarm: bool,
+    alarm: Option<AlarmData>,
+    /// An 0x82 alarm reset does not clear the alarm (its cause is still there).
+    alarm_persistent: bool,
+    /// An operation error (status Data 2 bit 5), cleared by 0x82 error cancel.
+    error: bool,
     accepted_moves: u32,
     replies: u64,
     drop_next: VecDeque<u16>,
+    reply_faults: VecDeque<(u16, ReplyFault)>,
+    request_delays: VecDeque<(u16, Duration)>,
+    chaos: Option<(Chaos, StdRng)>,
+    /// Replies held back by [`ReplyFault::Reorder`].
+    held: Vec<Vec<u8>>,
     log: Vec<RequestRecord>,
 }
 
@@ -139,10 +210,16 @@ impl FakeController {
             remote: config.remote,
             hold: false,
             hlock: false,
-            alarm: false,
+            alarm: None,
+            alarm_persistent: false,
+            error: false,
             accepted_moves: 0,
             replies: 0,
             drop_next: VecDeque::new(),
+            reply_faults: VecDeque::new(),
+            request_delays: VecDeque::new(),
+            chaos: None,
+            held: Vec::new(),
             log: Vec::new(),
             config,
         }
@@ -170,15 +247,61 @@ impl FakeController {
         self.remote = on;
     }
 
-    /// Raises an alarm now: motion stops, servo goes off.
+    /// The next reply to `command` suffers `fault` (queued: one per call, in order).
+    pub fn inject_reply_fault(&mut self, command: u16, fault: ReplyFault) {
+        self.reply_faults.push_back((command, fault));
+    }
+
+    /// The next request for `command` is processed only `delay` after it arrived (a move then
+    /// starts that late); requests arriving meanwhile are answered as usual.
+    pub fn delay_next_request(&mut self, command: u16, delay: Duration) {
+        self.request_delays.push_back((command, delay));
+    }
+
+    /// Random faults on every reply and request from now on (`None`: off).
+    pub fn set_chaos(&mut self, chaos: Option<Chaos>) {
+        self.chaos = chaos.map(|c| (c, StdRng::seed_from_u64(c.seed)));
+    }
+
+    /// Raises the default alarm ([`FAKE_ALARM_CODE`]) now: motion stops, servo goes off.
     pub fn raise_alarm(&mut self, now: Instant) {
+        self.raise_alarm_with(now, FAKE_ALARM_CODE, FAKE_ALARM_TEXT);
+    }
+
+    /// Raises alarm `code` with `text` now: motion stops, servo goes off.
+    pub fn raise_alarm_with(&mut self, now: Instant, code: u32, text: &str) {
         self.stop_motion(now);
-        self.alarm = true;
+        self.alarm = Some(AlarmData {
+            code,
+            data: 0,
+            kind: 0,
+            time: "2024/01/01 00:00".into(),
+            name: text.into(),
+        });
         self.servo_on = false;
     }
 
-    pub fn reset_alarm(&mut self) {
-        self.alarm = false;
+    /// Raises an operation error (status bit "error"): motion stops.
+    pub fn raise_error(&mut self, now: Instant) {
+        self.stop_motion(now);
+        self.error = true;
+    }
+
+    /// While `true`, an HSES 0x82 alarm reset leaves the alarm on (its cause persists).
+    pub fn set_alarm_persistent(&mut self, on: bool) {
+        self.alarm_persistent = on;
+    }
+
+    /// The operator clears the alarm and the error at the pendant (no HSES request). The servo
+    /// stays off.
+    pub fn clear_alarm(&mut self) {
+        self.alarm = None;
+        self.error = false;
+    }
+
+    /// The current alarm, if any.
+    pub fn alarm(&self) -> Option<&AlarmData> {
+        self.alarm.as_ref()
     }
 
     pub fn accepted_moves(&self) -> u32 {
@@ -203,18 +326,110 @@ impl FakeController {
             play: self.remote,
             remote: self.remote,
             hold_command: self.hold,
-            alarm: self.alarm,
+            alarm: self.alarm.is_some(),
+            error: self.error,
             servo_on: self.servo_on,
             ..RobotStatus::default()
         }
     }
 
     /// Handles one datagram; returns the reply to send, or `None` (too short to answer, or
-    /// dropped by fault injection).
+    /// dropped by `drop_every` / `drop_next_reply_to`). The [`ReplyFault`]s and delayed requests
+    /// are applied only by [`Self::respond`] (what the server uses).
     pub fn handle(&mut self, datagram: &[u8], now: Instant) -> Option<Vec<u8>> {
+        self.process(datagram, now).map(|(bytes, _)| bytes)
+    }
+
+    /// Handles one datagram as the server does: [`Self::handle`], then the injected
+    /// [`ReplyFault`] of its reply, if any. Returns what to send and when.
+    pub fn respond(&mut self, datagram: &[u8], now: Instant) -> Vec<Outgoing> {
+        let Some((bytes, command)) = self.process(datagram, now) else {
+            return Vec::new();
+        };
+        let fault = self.take_reply_fault(command);
+        if let Some(rec) = self.log.last_mut() {
+            rec.fault = fault;
+            rec.dropped |= fault == Some(ReplyFault::Drop);
+        }
+        let mut out = Vec::new();
+        match fault {
+            None => out.push(Outgoing {
+                after: Duration::ZERO,
+                bytes,
+            }),
+            Some(ReplyFault::Drop) => {}
+            Some(ReplyFault::Delay(after)) => out.push(Outgoing { after, bytes }),
+            Some(ReplyFault::Duplicate) => {
+                for _ in 0..2 {
+                    out.push(Outgoing {
+                        after: Duration::ZERO,
+                        bytes: bytes.clone(),
+                    });
+                }
+            }
+            Some(ReplyFault::Reorder) => self.held.push(bytes),
+        }
+        // Held-back replies go out right after the next reply that is sent.
+        if let Some(after) = out.last().map(|o| o.after)
+            && fault != Some(ReplyFault::Reorder)
+        {
+            out.extend(self.held.drain(..).map(|bytes| Outgoing { after, bytes }));
+        }
+        if let Some(f) = fault {
+            debug!(command, fault = ?f, "fake HSES: reply fault injected");
+        }
+        out
+    }
+
+    /// How long to hold `datagram` before processing it (an injected request delay), if at all.
+    pub fn take_request_delay(&mut self, datagram: &[u8]) -> Option<Duration> {
+        let command = datagram
+            .get(24..26)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))?;
+        if let Some(i) = self.request_delays.iter().position(|&(c, _)| c == command) {
+            return self.request_delays.remove(i).map(|(_, d)| d);
+        }
+        let (chaos, rng) = self.chaos.as_mut()?;
+        (rng.random::<f64>() < chaos.delay_request).then_some(chaos.delay_by)
+    }
+
+    fn take_reply_fault(&mut self, command: u16) -> Option<ReplyFault> {
+        if let Some(i) = self.reply_faults.iter().position(|&(c, _)| c == command) {
+            return self.reply_faults.remove(i).map(|(_, f)| f);
+        }
+        let (c, rng) = self.chaos.as_mut()?;
+        let x = rng.random::<f64>();
+        let mut edge = c.drop;
+        if x < edge {
+            return Some(ReplyFault::Drop);
+        }
+        edge += c.delay;
+        if x < edge {
+            return Some(ReplyFault::Delay(c.delay_by));
+        }
+        edge += c.duplicate;
+        if x < edge {
+            return Some(ReplyFault::Duplicate);
+        }
+        edge += c.reorder;
+        (x < edge).then_some(ReplyFault::Reorder)
+    }
+
+    /// [`Self::handle`], also returning the request's command (0 if it did not decode).
+    fn process(&mut self, datagram: &[u8], now: Instant) -> Option<(Vec<u8>, u16)> {
         self.advance(now);
+        let mut switch = None;
+        let mut move_units = None;
         let (reply, command, instance) = match Request::decode(datagram) {
             Ok(req) => {
+                switch = match (req.command, req.payload.as_slice()) {
+                    (command::HOLD_SERVO | command::ALARM_RESET, [1, 0, 0, 0]) => Some(true),
+                    (command::HOLD_SERVO | command::ALARM_RESET, [2, 0, 0, 0]) => Some(false),
+                    _ => None,
+                };
+                if req.command == command::MOVE_CARTESIAN {
+                    move_units = CartesianMove::decode(&req.payload).ok().map(|m| m.units);
+                }
                 let reply = match self.dispatch(&req, now) {
                     Ok(payload) => Reply::ok(&req, payload),
                     Err((st, add)) => {
@@ -234,6 +449,9 @@ impl FakeController {
                         reply_status: None,
                         added_status: 0,
                         dropped: false,
+                        fault: None,
+                        switch: None,
+                        move_units: None,
                     });
                     return None;
                 };
@@ -265,6 +483,9 @@ impl FakeController {
             reply_status: Some(reply.status),
             added_status: reply.added_status,
             dropped,
+            fault: None,
+            switch,
+            move_units,
         });
         if dropped {
             debug!(
@@ -273,7 +494,7 @@ impl FakeController {
             );
             return None;
         }
-        reply.encode().ok()
+        reply.encode().ok().map(|b| (b, command))
     }
 
     fn advance(&mut self, now: Instant) {
@@ -298,8 +519,10 @@ impl FakeController {
             return Err(refuse_added(added::FORMAT_DIVISION));
         }
         match req.command {
+            command::READ_ALARM => self.read_alarm(req),
             command::READ_STATUS => self.read_status(req, now),
             command::READ_POSITION => self.read_position(req, now),
+            command::ALARM_RESET => self.alarm_reset(req),
             command::HOLD_SERVO => self.hold_servo(req, now),
             command::MOVE_CARTESIAN => self.cartesian_move(req, now),
             _ => Err((status::UNDEFINED_COMMAND, 0)),
@@ -324,6 +547,72 @@ impl FakeController {
             }
             _ => Err((status::UNDEFINED_COMMAND, 0)),
         }
+    }
+
+    /// 0x70: instance 1 is the current alarm (the fake has at most one), 2–4 are empty slots.
+    fn read_alarm(&mut self, req: &Request) -> Result<Vec<u8>, Refusal> {
+        if !(1..=4).contains(&req.instance) {
+            return Err((status::NO_SUCH_INSTANCE, 0));
+        }
+        if !req.payload.is_empty() {
+            return Err(refuse_added(added::DATA_SIZE_ERROR));
+        }
+        let empty = AlarmData::default();
+        let alarm = match (req.instance, &self.alarm) {
+            (1, Some(a)) => a,
+            _ => &empty,
+        };
+        let all = alarm.encode();
+        let field = |r: std::ops::Range<usize>| all.get(r).unwrap_or(&[]).to_vec();
+        match (req.service, req.attribute) {
+            (service::GET_ALL, 0) => Ok(all.to_vec()),
+            (service::GET_SINGLE, 1) => Ok(field(0..4)),
+            (service::GET_SINGLE, 2) => Ok(field(4..8)),
+            (service::GET_SINGLE, 3) => Ok(field(8..12)),
+            (service::GET_SINGLE, 4) => Ok(field(12..28)),
+            (service::GET_SINGLE, 5) => Ok(field(28..60)),
+            (service::GET_ALL | service::GET_SINGLE, _) => {
+                Err(refuse_added(added::ATTRIBUTE_ERROR))
+            }
+            _ => Err((status::UNDEFINED_COMMAND, 0)),
+        }
+    }
+
+    /// 0x82: instance 1 alarm reset (kept while the alarm is persistent), 2 error cancel.
+    fn alarm_reset(&mut self, req: &Request) -> Result<Vec<u8>, Refusal> {
+        let kind = match req.instance {
+            1 => ResetKind::AlarmReset,
+            2 => ResetKind::ErrorCancel,
+            _ => return Err((status::NO_SUCH_INSTANCE, 0)),
+        };
+        if req.service != service::SET_SINGLE {
+            return Err((status::UNDEFINED_COMMAND, 0));
+        }
+        if req.attribute != 1 {
+            return Err(refuse_added(added::ATTRIBUTE_ERROR));
+        }
+        match req.payload.as_slice() {
+            [1, 0, 0, 0] => {}
+            [_, _, _, _] => return Err(refuse_added(added::DATA_OUT_OF_RANGE)),
+            _ => return Err(refuse_added(added::DATA_SIZE_ERROR)),
+        }
+        if !self.remote {
+            return Err(refuse_added(added::COMMAND_REMOTE_NOT_SET));
+        }
+        match kind {
+            ResetKind::AlarmReset if self.alarm_persistent => {
+                warn!("fake HSES: alarm reset, but the alarm persists");
+            }
+            ResetKind::AlarmReset => {
+                self.alarm = None;
+                info!("fake HSES: alarm reset");
+            }
+            ResetKind::ErrorCancel => {
+                self.error = false;
+                info!("fake HSES: error cancelled");
+            }
+        }
+        Ok(Vec::new())
     }
 
     fn read_position(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
@@ -375,7 +664,9 @@ impl FakeController {
                 self.hold = true;
             }
             (1, false) => self.hold = false,
-            (2, true) if self.alarm => return Err(refuse_added(added::SERVO_POWER_CANNOT_BE_ON)),
+            (2, true) if self.alarm.is_some() || self.error => {
+                return Err(refuse_added(added::SERVO_POWER_CANNOT_BE_ON));
+            }
             (2, true) => self.servo_on = true,
             (2, false) => {
                 self.stop_motion(now);
@@ -406,7 +697,7 @@ impl FakeController {
             CodecError::BadField { .. } => refuse_added(added::SPEED_SETTING_ERROR),
             _ => refuse_added(added::DATA_SIZE_ERROR),
         })?;
-        if self.alarm {
+        if self.alarm.is_some() || self.error {
             return Err(refuse_added(added::ALARM_OR_ERROR));
         }
         if !self.remote {
@@ -504,6 +795,48 @@ fn lock(m: &Mutex<FakeController>) -> MutexGuard<'_, FakeController> {
     m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
+/// Work the server does later: a delayed reply, or a request processed late.
+#[derive(Debug)]
+enum Job {
+    Send(Vec<u8>),
+    Process(Vec<u8>),
+}
+
+/// Handles one datagram now and sends (or schedules) what it produces.
+fn process_now(
+    socket: &UdpSocket,
+    controller: &Mutex<FakeController>,
+    datagram: &[u8],
+    from: SocketAddr,
+    jobs: &mut Vec<(Instant, SocketAddr, Job)>,
+) {
+    let (out, delay) = {
+        let mut c = lock(controller);
+        (c.respond(datagram, Instant::now()), c.config.reply_delay)
+    };
+    if out.is_empty() {
+        return;
+    }
+    // The serial delay: a slow controller answers nothing else meanwhile.
+    if !delay.is_zero() {
+        std::thread::sleep(delay);
+    }
+    let now = Instant::now();
+    for o in out {
+        if o.after.is_zero() {
+            send(socket, &o.bytes, from);
+        } else {
+            jobs.push((now + o.after, from, Job::Send(o.bytes)));
+        }
+    }
+}
+
+fn send(socket: &UdpSocket, bytes: &[u8], to: SocketAddr) {
+    if let Err(e) = socket.send_to(bytes, to) {
+        warn!(error = %e, %to, "fake HSES: send failed");
+    }
+}
+
 /// Serves HSES on `socket` until `stop` is set. Used by [`FakeServer`] and the binary.
 pub fn serve(
     socket: &UdpSocket,
@@ -511,23 +844,43 @@ pub fn serve(
     stop: &AtomicBool,
 ) -> io::Result<()> {
     // Short receive timeout so the stop flag is seen promptly.
-    socket.set_read_timeout(Some(Duration::from_millis(20)))?;
+    const IDLE: Duration = Duration::from_millis(20);
     let mut buf = [0u8; 2048];
+    let mut jobs: Vec<(Instant, SocketAddr, Job)> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
+        // Due jobs first, in the order they fall due.
+        let now = Instant::now();
+        if jobs.iter().any(|(at, _, _)| *at <= now) {
+            let (mut due, later): (Vec<_>, Vec<_>) =
+                jobs.drain(..).partition(|(at, _, _)| *at <= now);
+            jobs = later;
+            due.sort_by_key(|(at, _, _)| *at);
+            for (_, to, job) in due {
+                match job {
+                    Job::Send(bytes) => send(socket, &bytes, to),
+                    Job::Process(datagram) => {
+                        process_now(socket, controller, &datagram, to, &mut jobs);
+                    }
+                }
+            }
+        }
+        let wait = jobs
+            .iter()
+            .map(|(at, _, _)| at.saturating_duration_since(Instant::now()))
+            .min()
+            .unwrap_or(IDLE)
+            .clamp(Duration::from_millis(1), IDLE);
+        socket.set_read_timeout(Some(wait))?;
         match socket.recv_from(&mut buf) {
             Ok((n, from)) => {
                 let datagram = buf.get(..n).unwrap_or(&[]);
-                let (reply, delay) = {
-                    let mut c = lock(controller);
-                    (c.handle(datagram, Instant::now()), c.config.reply_delay)
-                };
-                if let Some(bytes) = reply {
-                    if !delay.is_zero() {
-                        std::thread::sleep(delay);
+                let delay = lock(controller).take_request_delay(datagram);
+                match delay {
+                    Some(d) => {
+                        debug!(delay = ?d, "fake HSES: request held back (fault injection)");
+                        jobs.push((Instant::now() + d, from, Job::Process(datagram.to_vec())));
                     }
-                    if let Err(e) = socket.send_to(&bytes, from) {
-                        warn!(error = %e, %from, "fake HSES: send failed");
-                    }
+                    None => process_now(socket, controller, datagram, from, &mut jobs),
                 }
             }
             Err(e)

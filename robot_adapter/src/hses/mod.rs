@@ -14,9 +14,9 @@ pub use client::{
     ClientConfig, ClientStats, HsesClient, LostMoveReport, MotionEvidence, MoveOutcome,
 };
 pub use codec::{
-    CartesianMove, CartesianPosition, MoveKind, MoveSpeed, Reply, Request, RobotStatus, SpeedClass,
-    isometry_from_units, tool_increment_from_isometry,
+    AlarmData, CartesianMove, CartesianPosition, MoveKind, MoveSpeed, Reply, Request, ResetKind,
+    RobotStatus, SpeedClass, isometry_from_units, tool_increment_from_isometry,
 };
 pub use driver::{HsesConfigError, HsesDriver, HsesDriverConfig};
 pub use error::{CodecError, HsesError};
-pub use fake::{FakeConfig, FakeController, FakeServer};
+pub use fake::{Chaos, FakeConfig, FakeController, FakeServer, ReplyFault};
