@@ -5,11 +5,11 @@ use std::time::Duration;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use robot_adapter::hses::codec::{
-    self, Reply, Request, command, isometry_from_units, units_from_isometry,
+    self, Reply, Request, RobotStatus, command, isometry_from_units, units_from_isometry,
 };
 use robot_adapter::hses::{
     ClientConfig, FakeConfig, FakeServer, HsesClient, HsesError, MotionEvidence, MoveOutcome,
-    MoveSpeed, ReplyFault, tool_increment_from_isometry,
+    MoveSpeed, ReplyFault, ResetKind, tool_increment_from_isometry,
 };
 
 const SETTLE: Duration = Duration::from_secs(3);
@@ -485,4 +485,215 @@ fn the_fakes_wire_faults_do_what_they_say() {
     // The late-processed request is logged when it was processed, after the one behind it.
     let ids: Vec<u8> = log.iter().map(|r| r.request_id).collect();
     assert_eq!(ids, [1, 2, 3, 4, 5, 7, 6]);
+}
+
+/// A scripted controller: answers each request it receives with `script(request)` (in order),
+/// from its own thread, for as long as the test runs.
+fn scripted(
+    script: impl Fn(&Request) -> Vec<Reply> + Send + 'static,
+) -> (std::net::SocketAddr, std::thread::JoinHandle<()>) {
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let addr = sock.local_addr().unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let t = std::thread::spawn(move || {
+        let mut buf = [0u8; 600];
+        while let Ok((n, from)) = sock.recv_from(&mut buf) {
+            let Ok(req) = Request::decode(&buf[..n]) else {
+                continue;
+            };
+            for r in script(&req) {
+                sock.send_to(&r.encode().unwrap(), from).unwrap();
+            }
+        }
+    });
+    (addr, t)
+}
+
+#[test]
+fn a_reply_with_the_right_id_that_does_not_answer_the_request_is_discarded() {
+    // Before each true reply, the controller sends two impostors with the request's id: a move's
+    // reply (service 0x82) and a reply of the other read (the size of the other payload).
+    let (addr, _t) = scripted(|req| {
+        let st = RobotStatus {
+            servo_on: true,
+            ..RobotStatus::default()
+        };
+        let status = st.encode().to_vec();
+        let position = codec::CartesianPosition {
+            data_type: 16,
+            units: [1, 2, 3, 4, 5, 6],
+            ..Default::default()
+        }
+        .encode()
+        .to_vec();
+        let mut as_move = Reply::ok(req, Vec::new());
+        as_move.service = 0x82;
+        let (wrong, right) = if req.command == command::READ_STATUS {
+            (position, status)
+        } else {
+            (status, position)
+        };
+        vec![as_move, Reply::ok(req, wrong), Reply::ok(req, right)]
+    });
+    let mut client = HsesClient::connect(
+        addr,
+        ClientConfig {
+            timeout: Duration::from_secs(1),
+            read_retries: 0,
+            ..ClientConfig::default()
+        },
+    )
+    .unwrap();
+    assert!(client.read_status().unwrap().servo_on);
+    assert_eq!(
+        client.read_cartesian_position().unwrap().units,
+        [1, 2, 3, 4, 5, 6]
+    );
+    assert_eq!(client.stats().mismatched_replies, 4, "{:?}", client.stats());
+    assert_eq!(client.stats().malformed_replies, 0);
+}
+
+#[test]
+fn the_id_of_a_move_whose_reply_is_still_out_is_not_reused_and_its_late_reply_is_recognised() {
+    let (fake, mut client) = setup(
+        servo_on(),
+        ClientConfig {
+            timeout: Duration::from_millis(100),
+            ..ClientConfig::default()
+        },
+    );
+    // The move's reply comes 3 s late (2.9 s after the client's timeout); the move takes 2 s,
+    // so the read-back right after the timeout sees it running.
+    fake.with_controller(|c| {
+        c.inject_reply_fault(
+            command::MOVE_CARTESIAN,
+            ReplyFault::Delay(Duration::from_millis(3000)),
+        )
+    });
+    let t_move = std::time::Instant::now();
+    let outcome = client
+        .move_straight_incremental_tool_units([40_000, 0, 0, 0, 0, 0], speed(20.0))
+        .unwrap();
+    let MoveOutcome::StartedReplyLost(report) = outcome else {
+        panic!("{outcome:?}");
+    };
+    let move_id = report.request_id;
+    // More than a full turn of the 8-bit id before the late reply arrives.
+    for _ in 0..260 {
+        client.read_status().unwrap();
+    }
+    assert!(
+        t_move.elapsed() < Duration::from_millis(2900),
+        "the reads took {:?}: the test needs them done before the late reply",
+        t_move.elapsed()
+    );
+    assert_eq!(client.stats().late_move_replies, 0);
+    let log = fake.with_controller(|c| c.log().to_vec());
+    let at = log
+        .iter()
+        .position(|r| r.command == command::MOVE_CARTESIAN)
+        .unwrap();
+    let reused: Vec<_> = log[at + 1..]
+        .iter()
+        .filter(|r| r.request_id == move_id)
+        .collect();
+    assert!(reused.is_empty(), "id {move_id} reused: {reused:?}");
+    // The late reply, read during a later exchange, is recognised as the move's, not taken for
+    // that exchange's reply.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while client.stats().late_move_replies == 0 {
+        assert!(std::time::Instant::now() < deadline, "{:?}", client.stats());
+        client.read_status().unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let late = client.take_late_move_reply().expect("late move reply kept");
+    assert_eq!(
+        (late.request_id, late.command, late.status),
+        (move_id, 0x8A, 0)
+    );
+    assert!(
+        late.after_giving_up >= Duration::from_millis(2000),
+        "{late:?}"
+    );
+    assert_eq!(client.take_late_move_reply(), None, "taken once");
+    assert_eq!(client.stats().late_replies, 1);
+}
+
+#[test]
+fn a_late_move_reply_waiting_in_the_socket_is_found_by_drain() {
+    let (fake, mut client) = setup(
+        servo_on(),
+        ClientConfig {
+            timeout: Duration::from_millis(100),
+            ..ClientConfig::default()
+        },
+    );
+    // Refused (not remote) and its reply 1 s late: nothing moves, the read-back sees nothing.
+    fake.with_controller(|c| {
+        c.inject_reply_fault(
+            command::MOVE_CARTESIAN,
+            ReplyFault::Delay(Duration::from_millis(1000)),
+        );
+    });
+    client.wait_settled(SETTLE).unwrap();
+    fake.with_controller(|c| c.set_remote(false));
+    let err = client.move_straight_incremental_tool_units([1000, 0, 0, 0, 0, 0], speed(50.0));
+    assert!(
+        matches!(err, Err(HsesError::MoveOutcomeUnknown(_))),
+        "{err:?}"
+    );
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        client.drain().unwrap();
+        if let Some(late) = client.take_late_move_reply() {
+            // The late reply says what became of it: refused, command remote not set.
+            assert_eq!((late.status, late.added_status), (0x1F, 0x2100));
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // Nothing else was sent to find it.
+    let sent = client.stats().sent;
+    client.drain().unwrap();
+    assert_eq!(client.stats().sent, sent);
+}
+
+#[test]
+fn alarms_are_read_and_reset() {
+    let (fake, mut client) = setup(servo_on(), ClientConfig::default());
+    assert_eq!(client.read_alarm(1).unwrap().code, 0, "no alarm");
+    fake.with_controller(|c| c.raise_alarm_with(std::time::Instant::now(), 4107, "OUT OF RANGE"));
+    let a = client.read_alarm(1).unwrap();
+    assert_eq!((a.code, a.name.as_str()), (4107, "OUT OF RANGE"));
+    assert_eq!(client.read_alarm(2).unwrap().code, 0, "one alarm only");
+    assert!(matches!(
+        client.read_alarm(5),
+        Err(HsesError::NoSuchInstance)
+    ));
+    // A persistent cause: the reset is answered, the alarm stays.
+    fake.with_controller(|c| c.set_alarm_persistent(true));
+    client.reset_alarm(ResetKind::AlarmReset).unwrap();
+    assert!(client.read_status().unwrap().alarm);
+    fake.with_controller(|c| c.set_alarm_persistent(false));
+    client.reset_alarm(ResetKind::AlarmReset).unwrap();
+    let st = client.read_status().unwrap();
+    assert!(!st.alarm && !st.servo_on, "reset, servo still off: {st:?}");
+    // An error is cancelled by 0x82 instance 2, not by an alarm reset.
+    fake.with_controller(|c| c.raise_error(std::time::Instant::now()));
+    client.reset_alarm(ResetKind::AlarmReset).unwrap();
+    assert!(client.read_status().unwrap().error);
+    client.reset_alarm(ResetKind::ErrorCancel).unwrap();
+    assert!(!client.read_status().unwrap().error);
+    let resets: Vec<_> = fake.with_controller(|c| {
+        c.log()
+            .iter()
+            .filter(|r| r.command == 0x82)
+            .map(|r| (r.instance, r.reply_status))
+            .collect()
+    });
+    assert_eq!(
+        resets,
+        [(1, Some(0)), (1, Some(0)), (1, Some(0)), (2, Some(0))]
+    );
 }

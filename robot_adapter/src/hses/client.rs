@@ -2,7 +2,19 @@
 //!
 //! Request ids: every new request takes the next id (wrapping u8). A retry re-sends the same
 //! bytes with the same id, so a late reply to the first attempt is as good as the reply to the
-//! retry. Replies whose id does not match the outstanding request are discarded and counted.
+//! retry.
+//!
+//! Reply matching: a reply is taken for the outstanding request only if it answers it
+//! ([`Reply::answers`]: request id, division, service + 0x80 and, for a normal reply to a read,
+//! the payload size of that read). Anything else is discarded and counted in
+//! `mismatched_replies`. The HSES header does not repeat the command, instance or attribute,
+//! so two requests with the same id and service could not be told apart; therefore the id of a
+//! request that was given up (no reply after all attempts, or a move's single attempt) stays
+//! reserved and is not reused while its reply may still come (at most [`MAX_GIVEN_UP`] such ids
+//! are kept; the oldest is forgotten first). A reply to a request that was given up is a *late
+//! reply* (`late_replies`); a late reply to a move (`late_move_replies`, kept for
+//! [`HsesClient::take_late_move_reply`]) means the controller processed the move after the
+//! client stopped waiting for it: the driver treats that as a fault.
 //!
 //! Retries are only done for idempotent requests: status and position reads, and servo/hold
 //! switching (setting the same state twice is harmless).
@@ -17,8 +29,9 @@
 //!   action is to re-measure and compute a fresh increment, not to resend the old one (that
 //!   could double the motion).
 //!
-//! The reference position is the one returned by the last [`HsesClient::wait_settled`], and
-//! only if no move was sent since (any move invalidates it).
+//! The reference position is the one returned by the last [`HsesClient::wait_settled`] (or set
+//! by [`HsesClient::set_settled_reference`]), and only if no move was sent since (any move
+//! invalidates it).
 
 use std::net::{SocketAddr, UdpSocket};
 use std::time::{Duration, Instant};
@@ -28,8 +41,9 @@ use serde::{Deserialize, Serialize};
 use tracing::{debug, warn};
 
 use super::codec::{
-    CartesianMove, CartesianPosition, MoveKind, MoveSpeed, POSITION_INSTANCE_R1_CARTESIAN,
-    PowerSwitch, Reply, Request, RobotStatus, StatusPart, hold_servo_request,
+    AlarmData, CartesianMove, CartesianPosition, MoveKind, MoveSpeed,
+    POSITION_INSTANCE_R1_CARTESIAN, PowerSwitch, REPLY_SERVICE_FLAG, Reply, Request, ResetKind,
+    RobotStatus, StatusPart, alarm_reset_request, command, hold_servo_request, read_alarm_request,
     read_position_request, read_status_request, tool_increment_from_isometry,
 };
 use super::error::HsesError;
@@ -66,10 +80,41 @@ pub struct ClientStats {
     pub retries: u64,
     /// Attempts that saw no matching reply in time.
     pub timeouts: u64,
-    /// Well-formed replies discarded because their request id did not match.
+    /// Well-formed replies discarded because they did not answer the outstanding request
+    /// (another id, division or service, or the payload size of another read); late replies
+    /// included.
     pub mismatched_replies: u64,
     /// Datagrams discarded because they did not decode as a reply.
     pub malformed_replies: u64,
+    /// Replies to requests the client had given up on (no reply after all attempts).
+    pub late_replies: u64,
+    /// Of those, replies to moves: the controller processed a move after its timeout.
+    pub late_move_replies: u64,
+}
+
+/// How many given-up request ids stay reserved (half the id space, so a free id always exists).
+pub const MAX_GIVEN_UP: usize = 128;
+
+/// A request whose reply did not come in time.
+#[derive(Debug, Clone, Copy)]
+struct GivenUp {
+    id: u8,
+    division: u8,
+    service: u8,
+    command: u16,
+    at: Instant,
+}
+
+/// A reply that arrived after the client had given up on its request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LateReply {
+    pub request_id: u8,
+    pub command: u16,
+    /// The reply's status and added status (0 / 0: the controller accepted the request).
+    pub status: u8,
+    pub added_status: u16,
+    /// How long after the client gave up it was read.
+    pub after_giving_up: Duration,
 }
 
 /// Why the client believes a move whose reply was lost did (or did not visibly) start.
@@ -114,6 +159,10 @@ pub struct HsesClient {
     next_id: u8,
     stats: ClientStats,
     settled: Option<CartesianPosition>,
+    /// Requests given up on, oldest first (never more than [`MAX_GIVEN_UP`]).
+    given_up: Vec<GivenUp>,
+    /// The first late move reply not yet taken.
+    late_move: Option<LateReply>,
 }
 
 impl HsesClient {
@@ -134,6 +183,8 @@ impl HsesClient {
             next_id: 0,
             stats: ClientStats::default(),
             settled: None,
+            given_up: Vec::with_capacity(MAX_GIVEN_UP),
+            late_move: None,
         })
     }
 
@@ -158,6 +209,52 @@ impl HsesClient {
         self.settled.as_ref()
     }
 
+    /// Declares `p` the position the robot is at rest at (the caller read it with the robot
+    /// still): the next move's lost reply is judged against it, as after [`Self::wait_settled`].
+    pub fn set_settled_reference(&mut self, p: CartesianPosition) {
+        self.settled = Some(p);
+    }
+
+    /// The first reply to a move that arrived after the client had given up on the move (the
+    /// controller processed it late), if one came since the last call. Later ones are counted
+    /// in `late_move_replies` only.
+    pub fn take_late_move_reply(&mut self) -> Option<LateReply> {
+        self.late_move.take()
+    }
+
+    /// Reads every datagram already waiting on the socket without blocking, sorting out late
+    /// replies (see the module docs). Returns how many were read. Call it before a move so that
+    /// a late move reply that came in while nothing was being exchanged is seen first.
+    pub fn drain(&mut self) -> Result<usize, HsesError> {
+        self.socket.set_nonblocking(true)?;
+        let mut buf = [0u8; 1024];
+        let mut read = 0;
+        let result = loop {
+            match self.socket.recv(&mut buf) {
+                Ok(n) => {
+                    read += 1;
+                    match Reply::decode(buf.get(..n).unwrap_or(&[])) {
+                        Ok(reply) => self.stray(&reply, None),
+                        Err(e) => {
+                            self.stats.malformed_replies += 1;
+                            warn!(error = %e, "HSES malformed reply discarded");
+                        }
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break Ok(read),
+                // A pending ICMP error from an earlier datagram, or a signal: keep draining.
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::Interrupted | std::io::ErrorKind::ConnectionRefused
+                    ) => {}
+                Err(e) => break Err(HsesError::Io(e)),
+            }
+        };
+        self.socket.set_nonblocking(false)?;
+        result
+    }
+
     /// Reads status (0x72, get all).
     pub fn read_status(&mut self) -> Result<RobotStatus, HsesError> {
         let reply = self.exchange_idempotent(read_status_request(StatusPart::All))?;
@@ -180,6 +277,19 @@ impl HsesClient {
     /// Hold on/off (0x83 instance 1).
     pub fn set_hold(&mut self, on: bool) -> Result<(), HsesError> {
         self.exchange_idempotent(hold_servo_request(PowerSwitch::Hold, on))
+            .map(|_| ())
+    }
+
+    /// Reads alarm slot `instance` (0x70; 1 = the latest current alarm). Code 0: none.
+    pub fn read_alarm(&mut self, instance: u16) -> Result<AlarmData, HsesError> {
+        let reply = self.exchange_idempotent(read_alarm_request(instance))?;
+        Ok(AlarmData::decode(&reply.payload)?)
+    }
+
+    /// Alarm reset or error cancel (0x82). Resetting twice is harmless, so it is retried like a
+    /// read. Whether the alarm is gone shows only in the next status.
+    pub fn reset_alarm(&mut self, kind: ResetKind) -> Result<(), HsesError> {
+        self.exchange_idempotent(alarm_reset_request(kind))
             .map(|_| ())
     }
 
@@ -218,13 +328,14 @@ impl HsesClient {
         // A send error means the datagram never left: nothing can have moved.
         self.socket.send(&bytes)?;
         self.stats.sent += 1;
-        match self.await_reply(req.request_id) {
+        match self.await_reply(&req) {
             Ok(Some(reply)) => {
                 reply.check()?;
                 Ok(MoveOutcome::Accepted)
             }
             Ok(None) => {
                 self.stats.timeouts += 1;
+                self.give_up(&req);
                 warn!(
                     id = req.request_id,
                     "HSES move reply lost; reading back, not resending"
@@ -232,6 +343,7 @@ impl HsesClient {
                 self.resolve_lost_move(req.request_id, mv.units, reference)
             }
             Err(e) => {
+                self.give_up(&req);
                 warn!(id = req.request_id, error = %e, "HSES move reply failed; reading back");
                 self.resolve_lost_move(req.request_id, mv.units, reference)
             }
@@ -268,10 +380,70 @@ impl HsesClient {
         }
     }
 
+    /// The next id that is not reserved by a request given up on (there is always one: at
+    /// most [`MAX_GIVEN_UP`] of the 256 are reserved).
     fn take_id(&mut self) -> u8 {
-        let id = self.next_id;
-        self.next_id = self.next_id.wrapping_add(1);
-        id
+        loop {
+            let id = self.next_id;
+            self.next_id = self.next_id.wrapping_add(1);
+            if !self.given_up.iter().any(|g| g.id == id) {
+                return id;
+            }
+        }
+    }
+
+    /// Remembers `req` as given up on: its reply, if it still comes, is a late reply.
+    fn give_up(&mut self, req: &Request) {
+        if self.given_up.len() >= MAX_GIVEN_UP {
+            let oldest = self.given_up.remove(0);
+            debug!(
+                id = oldest.id,
+                "HSES: forgetting the oldest request given up on"
+            );
+        }
+        self.given_up.push(GivenUp {
+            id: req.request_id,
+            division: req.division,
+            service: req.service,
+            command: req.command,
+            at: Instant::now(),
+        });
+    }
+
+    /// A well-formed reply that does not answer `current`: discarded, counted, and recognised
+    /// if it is the late reply to a request given up on.
+    fn stray(&mut self, reply: &Reply, current: Option<&Request>) {
+        self.stats.mismatched_replies += 1;
+        let late = self.given_up.iter().position(|g| {
+            g.id == reply.request_id
+                && g.division == reply.division
+                && g.service.wrapping_add(REPLY_SERVICE_FLAG) == reply.service
+        });
+        let Some(i) = late else {
+            debug!(
+                want = current.map(|r| r.request_id),
+                got = reply.request_id,
+                service = reply.service,
+                "HSES reply does not answer the outstanding request: discarded"
+            );
+            return;
+        };
+        let g = self.given_up.remove(i);
+        self.stats.late_replies += 1;
+        let late = LateReply {
+            request_id: g.id,
+            command: g.command,
+            status: reply.status,
+            added_status: reply.added_status,
+            after_giving_up: g.at.elapsed(),
+        };
+        if g.command == command::MOVE_CARTESIAN {
+            self.stats.late_move_replies += 1;
+            warn!(?late, "HSES: a move's reply arrived after its timeout");
+            self.late_move.get_or_insert(late);
+        } else {
+            debug!(?late, "HSES: late reply to a request given up on");
+        }
     }
 
     fn exchange_idempotent(&mut self, mut req: Request) -> Result<Reply, HsesError> {
@@ -290,20 +462,28 @@ impl HsesClient {
             }
             self.socket.send(&bytes)?;
             self.stats.sent += 1;
-            if let Some(reply) = self.await_reply(req.request_id)? {
-                reply.check()?;
-                return Ok(reply);
+            match self.await_reply(&req) {
+                Ok(Some(reply)) => {
+                    reply.check()?;
+                    return Ok(reply);
+                }
+                Ok(None) => self.stats.timeouts += 1,
+                Err(e) => {
+                    // Sent, but the wait failed: a reply may still come.
+                    self.give_up(&req);
+                    return Err(e.into());
+                }
             }
-            self.stats.timeouts += 1;
         }
+        self.give_up(&req);
         Err(HsesError::Timeout {
             attempts,
             timeout: self.config.timeout,
         })
     }
 
-    /// Waits up to one timeout for the reply with `id`; `None` if none came.
-    fn await_reply(&mut self, id: u8) -> Result<Option<Reply>, std::io::Error> {
+    /// Waits up to one timeout for the reply that answers `req`; `None` if none came.
+    fn await_reply(&mut self, req: &Request) -> Result<Option<Reply>, std::io::Error> {
         let deadline = Instant::now() + self.config.timeout;
         // Larger than the largest legal datagram (32 + 479) so oversize ones fail to decode.
         let mut buf = [0u8; 1024];
@@ -316,13 +496,8 @@ impl HsesClient {
             self.socket.set_read_timeout(Some(wait))?;
             match self.socket.recv(&mut buf) {
                 Ok(n) => match Reply::decode(buf.get(..n).unwrap_or(&[])) {
-                    // The request id is the session key (manual); the service is not checked
-                    // so that error replies of any form are still matched.
-                    Ok(reply) if reply.request_id == id => return Ok(Some(reply)),
-                    Ok(reply) => {
-                        self.stats.mismatched_replies += 1;
-                        debug!(want = id, got = reply.request_id, "HSES reply id mismatch");
-                    }
+                    Ok(reply) if reply.answers(req) => return Ok(Some(reply)),
+                    Ok(reply) => self.stray(&reply, Some(req)),
                     Err(e) => {
                         self.stats.malformed_replies += 1;
                         warn!(error = %e, "HSES malformed reply discarded");
