@@ -697,3 +697,38 @@ fn alarms_are_read_and_reset() {
         [(1, Some(0)), (1, Some(0)), (1, Some(0)), (2, Some(0))]
     );
 }
+
+#[test]
+fn the_fake_keeps_its_pose_exact_over_many_moves() {
+    // Rounding in the quaternions must not accumulate: 300 moves there and back end where they
+    // started (the drift used to triple with every move and show after a few dozen).
+    let start = Isometry3::from_parts(
+        Translation3::new(0.45, -0.1, 0.35),
+        UnitQuaternion::from_euler_angles(3.0, 0.2, -1.0),
+    );
+    let mut fake = codec_fake(start);
+    let mut now = std::time::Instant::now();
+    for k in 0..300u32 {
+        let sign = if k.is_multiple_of(2) { 1 } else { -1 };
+        let mut req = codec::CartesianMove::tool_increment(
+            [sign * 1000, sign * -700, sign * 300, 0, 0, 0],
+            speed(500.0),
+        )
+        .request(codec::MoveKind::StraightIncremental);
+        req.request_id = k as u8;
+        let reply = fake.handle(&req.encode().unwrap(), now).unwrap();
+        assert_eq!(Reply::decode(&reply).unwrap().status, 0, "move {k}");
+        now += Duration::from_secs(1);
+    }
+    let end = fake.pose(now);
+    assert!((end.translation.vector - start.translation.vector).norm() < 1e-9);
+    assert!(end.rotation.angle_to(&start.rotation) < 1e-12);
+    assert!((end.rotation.norm() - 1.0).abs() < 1e-12);
+}
+
+fn codec_fake(start_pose: Isometry3<f64>) -> robot_adapter::hses::FakeController {
+    robot_adapter::hses::FakeController::new(FakeConfig {
+        start_pose,
+        ..servo_on()
+    })
+}

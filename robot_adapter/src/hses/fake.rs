@@ -169,6 +169,14 @@ impl Motion {
     }
 }
 
+/// `p` with its rotation renormalized. Unit quaternions drift off norm 1 by rounding, and the
+/// drift triples with every move (`from · (from⁻¹ · target)` uses the conjugate as inverse):
+/// without this the pose visibly drifts after a few dozen moves.
+fn normalized(mut p: Isometry3<f64>) -> Isometry3<f64> {
+    p.rotation.renormalize();
+    p
+}
+
 type Refusal = (u8, u16);
 
 fn refuse_added(code: u16) -> Refusal {
@@ -501,7 +509,7 @@ impl FakeController {
         if let Some(m) = &self.motion {
             let (pose, done) = m.at(now);
             if done {
-                self.pose = pose;
+                self.pose = normalized(pose);
                 self.motion = None;
             }
         }
@@ -509,7 +517,7 @@ impl FakeController {
 
     fn stop_motion(&mut self, now: Instant) {
         if let Some(m) = self.motion.take() {
-            self.pose = m.at(now).0;
+            self.pose = normalized(m.at(now).0);
         }
     }
 
@@ -742,7 +750,7 @@ impl FakeController {
             (MoveKind::StraightAbsolute, coordinate::BASE | coordinate::ROBOT) => inc,
             _ => return Err(refuse_added(added::COORDINATE_SETTING_ERROR)),
         };
-        let local = from.inverse() * target;
+        let local = from.inverse() * normalized(target);
         let duration = self.move_duration(&local, mv.speed.class, mv.speed.value);
         self.motion = Some(Motion {
             from,
