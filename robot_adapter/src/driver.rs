@@ -66,6 +66,27 @@ pub trait RobotDriver {
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError>;
     /// Active → Inactive (stops any motion first).
     fn deactivate(&mut self) -> Result<(), DriverError>;
+    /// An operator's deliberate reset: clears the driver's latched fault and the robot
+    /// controller's alarm; servo power is switched on again only by the next activate/command
+    /// path as today.
+    ///
+    /// A driver latches a fault (a robot alarm, an error status, a move whose outcome is
+    /// unknown, a reply that came too late): from then on `command` returns
+    /// [`DriverError::Fault`] without sending anything and `read_state` reports
+    /// [`MotionState::Fault`], until this is called. Nothing calls it on its own: not the
+    /// driver, not a timer, not the robot controller clearing its alarm. It fails, and the
+    /// fault stays latched, if the alarm persists. Allowed once configured (Inactive or Active);
+    /// the lifecycle does not change.
+    ///
+    /// The default (a driver that has nothing to reset) refuses, so nothing is cleared by
+    /// accident; the sim and hses drivers implement it.
+    fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        let _ = now_ns;
+        Err(DriverError::Refused(format!(
+            "the {} driver has no reset",
+            self.name()
+        )))
+    }
 }
 
 /// A boxed driver is a driver (`vs-robot` picks one at run time).
@@ -93,6 +114,9 @@ impl<T: RobotDriver + ?Sized> RobotDriver for Box<T> {
     }
     fn deactivate(&mut self) -> Result<(), DriverError> {
         (**self).deactivate()
+    }
+    fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        (**self).reset(now_ns)
     }
 }
 

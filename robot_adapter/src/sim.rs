@@ -1,5 +1,9 @@
 //! A simulated robot: executes end-effector increments as constant-velocity screw motions over a
 //! fixed motion time, with optional execution noise, and reports the interpolated pose.
+//!
+//! For tests of what uses a driver, [`SimDriver::inject_fault`] stands in for a robot alarm:
+//! the motion stops, `read_state` reports `Fault` and `command` returns `Fault` without
+//! moving, until [`RobotDriver::reset`] (as the hses driver's latched faults).
 
 use controller::Increment;
 use ipc_types::MotionState;
@@ -41,6 +45,8 @@ pub struct SimDriver {
     motion: Option<Motion>,
     holding: bool,
     settled_ns: u64,
+    /// An injected fault, latched until `reset`.
+    fault: Option<String>,
     rng: StdRng,
     noise_t: Option<Normal<f64>>,
     noise_r: Option<Normal<f64>>,
@@ -61,11 +67,27 @@ impl SimDriver {
             motion: None,
             holding: false,
             settled_ns: 0,
+            fault: None,
             rng: StdRng::seed_from_u64(config.seed),
             noise_t: normal(config.noise_translation_m),
             noise_r: normal(config.noise_rotation_rad),
             config,
         }
+    }
+
+    /// Latches a fault at `now_ns`, as a robot alarm would: the motion stops where it is,
+    /// `read_state` reports `Fault`, `command` fails with `Fault`, until `reset`.
+    pub fn inject_fault(&mut self, message: impl Into<String>, now_ns: u64) {
+        self.advance(now_ns);
+        if self.motion.take().is_some() {
+            self.settled_ns = now_ns.max(1);
+        }
+        self.fault = Some(message.into());
+    }
+
+    /// The latched fault, if any.
+    pub fn fault(&self) -> Option<&str> {
+        self.fault.as_deref()
     }
 
     /// Advances the interpolation to `now_ns`.
@@ -144,6 +166,11 @@ impl RobotDriver for SimDriver {
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
         self.require_active("command")?;
+        if let Some(f) = &self.fault {
+            return Err(DriverError::Fault(format!(
+                "command refused: the driver is in Fault until reset() ({f})"
+            )));
+        }
         let twist = Increment::log(motion);
         if !twist.is_finite() {
             return Err(DriverError::Refused("non-finite motion".into()));
@@ -179,7 +206,9 @@ impl RobotDriver for SimDriver {
             });
         }
         self.advance(now_ns);
-        let motion = if self.motion.is_some() {
+        let motion = if self.fault.is_some() {
+            MotionState::Fault
+        } else if self.motion.is_some() {
             MotionState::Moving
         } else if self.holding {
             MotionState::Holding
@@ -197,6 +226,18 @@ impl RobotDriver for SimDriver {
         self.require_active("deactivate")?;
         self.motion = None;
         self.lifecycle = Lifecycle::Inactive;
+        Ok(())
+    }
+
+    /// The sim has no alarm of its own: this clears an injected fault, nothing else.
+    fn reset(&mut self, _now_ns: u64) -> Result<(), DriverError> {
+        if self.lifecycle == Lifecycle::Unconfigured {
+            return Err(DriverError::WrongState {
+                call: "reset",
+                state: self.lifecycle,
+            });
+        }
+        self.fault = None;
         Ok(())
     }
 }
@@ -247,6 +288,63 @@ mod tests {
         assert!((end.pose.translation.vector - m.translation.vector).norm() < 1e-12);
         assert!(end.pose.rotation.angle_to(&m.rotation) < 1e-12);
         assert_eq!(end.settled_ns, 1100);
+    }
+
+    #[test]
+    fn an_injected_fault_blocks_commands_until_reset_also_through_a_box() {
+        let mut d: Box<dyn RobotDriver> = Box::new(sim());
+        let m = Increment::new(Vector3::new(0.1, 0.0, 0.0), Vector3::zeros()).exp();
+        assert_eq!(d.reset(0), Ok(()), "nothing to reset is fine");
+        d.command(&m, 0).unwrap();
+        let mut s = sim();
+        s.command(&m, 0).unwrap();
+        s.inject_fault("injected", 50);
+        assert_eq!(s.read_state(60).unwrap().motion, MotionState::Fault);
+        assert!(matches!(s.command(&m, 60), Err(DriverError::Fault(_))));
+        let st = s.read_state(500).unwrap();
+        assert!(
+            (st.pose.translation.vector.x - 0.05).abs() < 1e-12,
+            "stopped"
+        );
+        assert!(s.hold(70).is_ok(), "a hold is always obeyed");
+        let mut boxed: Box<dyn RobotDriver> = Box::new(s);
+        boxed.reset(80).unwrap();
+        assert_eq!(boxed.read_state(90).unwrap().motion, MotionState::Holding);
+        boxed.command(&m, 100).unwrap();
+        assert_eq!(boxed.read_state(150).unwrap().motion, MotionState::Moving);
+    }
+
+    #[test]
+    fn the_default_reset_refuses() {
+        struct NoReset(SimDriver);
+        impl RobotDriver for NoReset {
+            fn name(&self) -> &'static str {
+                "noreset"
+            }
+            fn lifecycle(&self) -> Lifecycle {
+                self.0.lifecycle()
+            }
+            fn configure(&mut self) -> Result<(), DriverError> {
+                self.0.configure()
+            }
+            fn activate(&mut self) -> Result<(), DriverError> {
+                self.0.activate()
+            }
+            fn command(&mut self, m: &Isometry3<f64>, t: u64) -> Result<(), DriverError> {
+                self.0.command(m, t)
+            }
+            fn hold(&mut self, t: u64) -> Result<(), DriverError> {
+                self.0.hold(t)
+            }
+            fn read_state(&mut self, t: u64) -> Result<DriverState, DriverError> {
+                self.0.read_state(t)
+            }
+            fn deactivate(&mut self) -> Result<(), DriverError> {
+                self.0.deactivate()
+            }
+        }
+        let mut d: Box<dyn RobotDriver> = Box::new(NoReset(sim()));
+        assert!(matches!(d.reset(0), Err(DriverError::Refused(_))));
     }
 
     #[test]

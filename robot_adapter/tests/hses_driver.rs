@@ -10,7 +10,9 @@ use ipc_types::ipc::monotonic_ns;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::driver::{DriverError, DriverState, Lifecycle, RobotDriver, StepLimits};
 use robot_adapter::hses::codec::command;
-use robot_adapter::hses::{FakeConfig, FakeServer, HsesConfigError, HsesDriver, HsesDriverConfig};
+use robot_adapter::hses::{
+    FakeConfig, FakeServer, HsesConfigError, HsesDriver, HsesDriverConfig, MoveFate,
+};
 use robot_adapter::jog::{
     Axis, JogError, JogOptions, jog, jog_with, parse_camera_increment_mm_deg,
 };
@@ -269,42 +271,6 @@ fn read_state_polls_at_most_once_per_poll_interval() {
 }
 
 #[test]
-fn hold_stops_the_motion_and_the_next_command_is_accepted() {
-    let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
-        translation_speed_mm_s: 50.0,
-        ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
-    // 50 mm at 50 mm/s: 1 s; held after ~100 ms.
-    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(100));
-    d.hold(monotonic_ns()).unwrap();
-    let held = fake_pose(&fake);
-    let travelled = (start_pose().inverse() * held).translation.vector.x;
-    assert!(
-        travelled > 0.001 && travelled < 0.04,
-        "travelled {travelled} m"
-    );
-    std::thread::sleep(Duration::from_millis(100));
-    let (dt, _) = pose_error(&fake_pose(&fake), &held);
-    assert!(dt < 1e-9, "moved {dt} m after the hold");
-    let st = d.read_state(monotonic_ns()).unwrap();
-    assert_eq!(st.motion, MotionState::Holding);
-    assert_ne!(st.settled_ns, 0);
-    // The hold was released on the controller: the next command is one accepted move.
-    assert!(!fake.with_controller(|c| c.status(Instant::now()).hold_command));
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
-    wait_for(&mut d, MotionState::Settled);
-    assert_eq!(accepted_moves(&fake), 2);
-    assert_eq!(move_requests(&fake), 2);
-}
-
-#[test]
 fn a_command_replaces_a_motion_in_progress() {
     let fake = fake(FakeConfig::default());
     let mut d = HsesDriver::new(HsesDriverConfig {
@@ -414,7 +380,7 @@ fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
 }
 
 #[test]
-fn a_lost_reply_with_no_motion_seen_is_reported_as_unknown_and_not_resent() {
+fn a_lost_reply_of_a_move_done_before_the_read_back_is_judged_against_the_rest_position() {
     let fake = fake(FakeConfig::default());
     let mut d = HsesDriver::new(HsesDriverConfig {
         timeout_ms: 50,
@@ -424,22 +390,69 @@ fn a_lost_reply_with_no_motion_seen_is_reported_as_unknown_and_not_resent() {
     d.configure().unwrap();
     d.activate().unwrap();
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
-    // 5 µm at 500 mm/s ends long before the client reads back: no running bit seen, and the
-    // client has no settled reference of its own, so the outcome is unknown.
+    // 5 µm at 500 mm/s ends long before the client reads back: no running bit, but the
+    // position moved away from where the driver saw the robot at rest: it executed.
     let inc = motion([0.005, 0.0, 0.0], [0.0; 3]);
     match d.command(&inc, monotonic_ns()) {
         Err(DriverError::Communication(msg)) => {
-            assert!(msg.contains("outcome unknown"), "{msg}");
+            assert!(msg.contains("moved away"), "{msg}");
             assert!(msg.contains("NOT resent"), "{msg}");
         }
         other => panic!("expected a communication error, got {other:?}"),
     }
-    // The driver compares with the position before the move: it moved, so it is settled.
     let st = wait_for(&mut d, MotionState::Settled);
     let (dt, _) = pose_error(&st.pose, &(start_pose() * inc));
     assert!(dt < 1.5e-6, "{dt} m");
     assert_eq!(move_requests(&fake), 1);
     assert_eq!(d.moves_sent(), 1);
+    assert_eq!(d.last_move().unwrap().fate, MoveFate::StartedReplyLost);
+    assert_eq!(d.fault(), None);
+}
+
+#[test]
+fn a_lost_reply_with_no_motion_seen_latches_fault_and_is_not_resent() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        timeout_ms: 50,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Settled
+    );
+    // The controller refuses the move (teach mode) and that refusal is lost: nothing moves,
+    // and nothing tells the driver whether the move will still execute.
+    fake.with_controller(|c| {
+        c.set_remote(false);
+        c.drop_next_reply_to(command::MOVE_CARTESIAN);
+    });
+    match d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()) {
+        Err(DriverError::Fault(msg)) => {
+            assert!(msg.contains("outcome unknown"), "{msg}");
+            assert!(msg.contains("NOT resent"), "{msg}");
+        }
+        other => panic!("expected a fault, got {other:?}"),
+    }
+    assert_eq!(d.last_move().unwrap().fate, MoveFate::Unknown);
+    fake.with_controller(|c| c.set_remote(true));
+    let t = monotonic_ns();
+    assert_eq!(d.read_state(t).unwrap().motion, MotionState::Fault);
+    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), t);
+    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_eq!(move_requests(&fake), 1);
+    // The operator's reset lets moves through again.
+    d.reset(monotonic_ns()).unwrap();
+    assert_eq!(
+        d.read_state(monotonic_ns() + 1_000_000_000).unwrap().motion,
+        MotionState::Settled
+    );
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    wait_for(&mut d, MotionState::Settled);
+    assert_eq!((move_requests(&fake), accepted_moves(&fake)), (2, 1));
 }
 
 #[test]
@@ -671,4 +684,510 @@ fn jog_reports_a_fault_and_still_deactivates() {
     assert!(!e.is_input_error());
     assert_eq!(d.lifecycle(), Lifecycle::Inactive);
     assert_eq!(accepted_moves(&fake), 0);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Safety (issue 14): hold, latched faults, reply matching, alarms
+
+/// 0x8A requests the fake logged after the first `skip` log entries.
+fn moves_after(fake: &FakeServer, skip: usize) -> usize {
+    fake.with_controller(|c| {
+        c.log()
+            .iter()
+            .skip(skip)
+            .filter(|r| r.command == command::MOVE_CARTESIAN)
+            .count()
+    })
+}
+
+fn log_len(fake: &FakeServer) -> usize {
+    fake.with_controller(|c| c.log().len())
+}
+
+fn hold_command_on(fake: &FakeServer) -> bool {
+    fake.with_controller(|c| c.status(Instant::now()).hold_command)
+}
+
+/// A driver whose timeouts are meant to expire: 100 ms per attempt against replies delayed by
+/// 1 s or more (≥ 900 ms to spare), two retries for reads.
+fn short_timeout_driver(fake: &FakeServer, translation_speed_mm_s: f64) -> HsesDriver {
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        timeout_ms: 100,
+        read_retries: 2,
+        translation_speed_mm_s,
+        settle_timeout_ms: 5000,
+        ..driver_config(fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    d
+}
+
+fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + WAIT;
+    while !f() {
+        assert!(Instant::now() < deadline, "never {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn a_hold_keeps_the_hses_hold_on_until_the_next_command_releases_it() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(HsesDriverConfig {
+        translation_speed_mm_s: 50.0,
+        ..driver_config(&fake)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
+    // 50 mm at 50 mm/s: 1 s; held after ~100 ms.
+    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    d.hold(monotonic_ns()).unwrap();
+    // The controller is left held (0x83 hold on), servo on, not moving, mid-way.
+    let st = fake.with_controller(|c| c.status(Instant::now()));
+    assert!(st.hold_command && st.servo_on && !st.running, "{st:?}");
+    let held = fake_pose(&fake);
+    let travelled = (start_pose().inverse() * held).translation.vector.x;
+    assert!(
+        travelled > 0.001 && travelled < 0.04,
+        "travelled {travelled} m"
+    );
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(hold_command_on(&fake), "the hold was released by itself");
+    let st = d.read_state(monotonic_ns()).unwrap();
+    assert_eq!(st.motion, MotionState::Holding);
+    assert_ne!(st.settled_ns, 0);
+    let (dt, _) = pose_error(&fake_pose(&fake), &held);
+    assert!(dt < 1e-9, "moved {dt} m while held");
+    // The next command switches the hold off, then moves.
+    let before = log_len(&fake);
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    let log = fake.with_controller(|c| c.log()[before..].to_vec());
+    let release = log
+        .iter()
+        .position(|r| {
+            r.command == command::HOLD_SERVO && r.instance == 1 && r.switch == Some(false)
+        })
+        .expect("hold off sent");
+    let mv = log
+        .iter()
+        .position(|r| r.command == command::MOVE_CARTESIAN)
+        .expect("move sent");
+    assert!(release < mv, "{log:?}");
+    assert_eq!(log[mv].reply_status, Some(0), "{log:?}");
+    assert!(!hold_command_on(&fake));
+    wait_for(&mut d, MotionState::Settled);
+    let (dt, _) = pose_error(
+        &fake_pose(&fake),
+        &(held * motion([1.0, 0.0, 0.0], [0.0; 3])),
+    );
+    assert!(dt < 2e-6, "{dt} m");
+    assert_eq!((accepted_moves(&fake), move_requests(&fake)), (2, 2));
+    // Held while at rest (the controller watch, a hold command): the same.
+    d.hold(monotonic_ns()).unwrap();
+    assert!(hold_command_on(&fake));
+    d.command(&motion([0.0, 1.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    assert!(!hold_command_on(&fake));
+    assert_eq!((accepted_moves(&fake), move_requests(&fake)), (3, 3));
+}
+
+#[test]
+fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    fake.with_controller(|c| c.raise_alarm(Instant::now()));
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Fault
+    );
+    // The operator clears the alarm at the pendant: the robot controller would accept moves
+    // again (servo on), but the driver stays in Fault until an explicit reset.
+    fake.with_controller(|c| c.clear_alarm());
+    let mut client_side = robot_adapter::hses::HsesClient::connect(
+        fake.local_addr(),
+        robot_adapter::hses::ClientConfig::default(),
+    )
+    .unwrap();
+    client_side.set_servo(true).unwrap();
+    let t = monotonic_ns() + 1_000_000_000;
+    assert_eq!(d.read_state(t).unwrap().motion, MotionState::Fault);
+    let before = log_len(&fake);
+    for k in 0..3 {
+        let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), t + k);
+        assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    }
+    assert_eq!(
+        moves_after(&fake, before),
+        0,
+        "a move was sent while in Fault"
+    );
+    assert_eq!(accepted_moves(&fake), 0);
+    assert_eq!(resets_sent(&fake), 0, "only reset() sends 0x82");
+    // The operator's reset: nothing left to reset on the controller, the latch is cleared.
+    d.reset(monotonic_ns()).unwrap();
+    assert_eq!(resets_sent(&fake), 0, "no alarm left: no 0x82");
+    assert_eq!(d.fault(), None);
+    let t = monotonic_ns() + 2_000_000_000;
+    assert_eq!(d.read_state(t).unwrap().motion, MotionState::Settled);
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    wait_for(&mut d, MotionState::Settled);
+    assert_eq!(accepted_moves(&fake), 1);
+}
+
+/// 0x82 requests the fake received.
+fn resets_sent(fake: &FakeServer) -> usize {
+    fake.with_controller(|c| {
+        c.log()
+            .iter()
+            .filter(|r| r.command == command::ALARM_RESET)
+            .count()
+    })
+}
+
+#[test]
+fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activate() {
+    let fake = fake(FakeConfig::default());
+    let mut d = active(&fake);
+    fake.with_controller(|c| {
+        c.raise_alarm_with(Instant::now(), 4107, "OUT OF RANGE (ABSO DATA)");
+        c.set_alarm_persistent(true);
+    });
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Fault
+    );
+    let latched = d.fault().expect("latched").to_owned();
+    assert!(
+        latched.contains("4107") && latched.contains("OUT OF RANGE"),
+        "{latched}"
+    );
+    // The cause is still there: the reset is sent, the alarm stays, the fault stays latched.
+    let e = d.reset(monotonic_ns()).unwrap_err();
+    let DriverError::Fault(msg) = &e else {
+        panic!("{e:?}");
+    };
+    assert!(msg.contains("persists") && msg.contains("4107"), "{msg}");
+    assert_eq!(resets_sent(&fake), 1);
+    assert!(d.fault().is_some());
+    let before = log_len(&fake);
+    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
+    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_eq!(moves_after(&fake, before), 0);
+    // Cause removed: the reset clears the alarm and the latch. The alarm turned the servo off;
+    // reset does not turn it on (read_state: Fault, servo off while active), activate does.
+    fake.with_controller(|c| c.set_alarm_persistent(false));
+    d.reset(monotonic_ns()).unwrap();
+    assert_eq!(resets_sent(&fake), 2);
+    assert_eq!(d.fault(), None);
+    let st = fake.with_controller(|c| c.status(Instant::now()));
+    assert!(!st.alarm && !st.servo_on, "{st:?}");
+    assert_eq!(
+        d.read_state(monotonic_ns() + 1_000_000_000).unwrap().motion,
+        MotionState::Fault
+    );
+    d.deactivate().unwrap();
+    d.activate().unwrap();
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    wait_for(&mut d, MotionState::Settled);
+    assert_eq!(accepted_moves(&fake), 1);
+    // An operation error (status bit "error") is cancelled with 0x82 instance 2.
+    fake.with_controller(|c| c.raise_error(Instant::now()));
+    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
+    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    d.reset(monotonic_ns()).unwrap();
+    let instances: Vec<u16> = fake.with_controller(|c| {
+        c.log()
+            .iter()
+            .filter(|r| r.command == command::ALARM_RESET)
+            .map(|r| r.instance)
+            .collect()
+    });
+    assert_eq!(instances, [1, 1, 2]);
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+}
+
+#[test]
+fn activate_and_reset_follow_the_lifecycle_and_the_latch() {
+    let fake = fake(FakeConfig::default());
+    let mut d = HsesDriver::new(driver_config(&fake)).unwrap();
+    assert_eq!(
+        d.reset(0),
+        Err(DriverError::WrongState {
+            call: "reset",
+            state: Lifecycle::Unconfigured
+        })
+    );
+    d.configure().unwrap();
+    d.activate().unwrap();
+    fake.with_controller(|c| c.raise_alarm(Instant::now()));
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Fault
+    );
+    d.deactivate().unwrap();
+    fake.with_controller(|c| c.clear_alarm());
+    // Deactivating does not clear the latch, and activation is refused while it is latched.
+    assert!(matches!(d.activate(), Err(DriverError::Fault(_))));
+    assert_eq!(d.lifecycle(), Lifecycle::Inactive);
+    assert!(!fake.with_controller(|c| c.status(Instant::now()).servo_on));
+    d.reset(monotonic_ns()).unwrap();
+    d.activate().unwrap();
+    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    wait_for(&mut d, MotionState::Settled);
+}
+
+#[test]
+fn a_move_refused_for_an_alarm_reports_the_alarm_code_and_text() {
+    let fake = fake_with_alarm_on_first_move();
+    let mut d = active(&fake);
+    let e = d
+        .command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap_err();
+    let DriverError::Fault(msg) = &e else {
+        panic!("{e:?}");
+    };
+    assert!(
+        msg.contains(&robot_adapter::hses::fake::FAKE_ALARM_CODE.to_string()),
+        "{msg}"
+    );
+    assert!(
+        msg.contains(robot_adapter::hses::fake::FAKE_ALARM_TEXT),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_move_reply_after_its_timeout_latches_fault() {
+    let fake = fake(FakeConfig::default());
+    // 40 mm at 20 mm/s = 2 s: still running when the client reads back after its 100 ms
+    // timeout; the reply itself comes 1 s late.
+    let mut d = short_timeout_driver(&fake, 20.0);
+    fake.with_controller(|c| {
+        c.inject_reply_fault(
+            command::MOVE_CARTESIAN,
+            robot_adapter::hses::ReplyFault::Delay(Duration::from_millis(1000)),
+        )
+    });
+    let inc = motion([40.0, 0.0, 0.0], [0.0; 3]);
+    let r = d.command(&inc, monotonic_ns());
+    assert!(r.is_err(), "{r:?}");
+    // Once the late reply is in, the driver is in Fault, and stays there.
+    wait_until("Fault after the late reply", || {
+        d.read_state(monotonic_ns()).unwrap().motion == MotionState::Fault
+    });
+    let before = log_len(&fake);
+    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
+    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_eq!(moves_after(&fake, before), 0);
+    // The one move executed once.
+    wait_until("the fake at rest", || {
+        !fake.with_controller(|c| c.status(Instant::now()).running)
+    });
+    let (dt, _) = pose_error(&fake_pose(&fake), &(start_pose() * inc));
+    assert!(dt < 1e-6, "{dt} m");
+    assert_eq!(accepted_moves(&fake), 1);
+}
+
+#[test]
+fn a_move_that_executes_after_its_timeout_latches_fault_and_nothing_more_is_sent() {
+    let fake = fake(FakeConfig::default());
+    let mut d = short_timeout_driver(&fake, 100.0);
+    // The controller processes the move 1 s after it arrived: the client's read-back (after
+    // its 100 ms timeout) sees no motion, and the robot moves long after.
+    fake.with_controller(|c| {
+        c.delay_next_request(command::MOVE_CARTESIAN, Duration::from_millis(1000))
+    });
+    let inc = motion([10.0, 0.0, 0.0], [0.0; 3]);
+    let r = d.command(&inc, monotonic_ns());
+    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_eq!(
+        d.read_state(monotonic_ns()).unwrap().motion,
+        MotionState::Fault
+    );
+    // The move executes late; the driver stays in Fault and sends nothing more.
+    wait_until("the late move executed", || accepted_moves(&fake) == 1);
+    let before = log_len(&fake);
+    for _ in 0..20 {
+        let st = d.read_state(monotonic_ns()).unwrap();
+        assert_eq!(st.motion, MotionState::Fault);
+        let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
+        assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(moves_after(&fake, before), 0);
+    wait_until("the fake at rest", || {
+        !fake.with_controller(|c| c.status(Instant::now()).running)
+    });
+    let (dt, _) = pose_error(&fake_pose(&fake), &(start_pose() * inc));
+    assert!(dt < 1e-6, "{dt} m");
+}
+
+/// Polls until the robot is at rest (`Settled`) or the driver is in `Fault`; read errors (replies
+/// lost to fault injection) are retried.
+fn settle_or_fault(d: &mut HsesDriver) -> MotionState {
+    let deadline = Instant::now() + WAIT;
+    loop {
+        if let Ok(st) = d.read_state(monotonic_ns())
+            && matches!(st.motion, MotionState::Settled | MotionState::Fault)
+        {
+            return st.motion;
+        }
+        assert!(Instant::now() < deadline, "never settled");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// The fake's displacement from the start, in the start tool frame (m).
+fn displacement(fake: &FakeServer) -> Vector3<f64> {
+    (start_pose().inverse() * fake_pose(fake))
+        .translation
+        .vector
+}
+
+#[test]
+fn many_small_moves_through_a_lossy_link_execute_exactly_as_reported() {
+    use robot_adapter::hses::{Chaos, ReplyFault};
+    const MOVES: usize = 60;
+    // Every injected delay is 300 ms beyond the 100 ms timeout.
+    const LATE: Duration = Duration::from_millis(400);
+    let fake = fake(FakeConfig::default());
+    let mut d = short_timeout_driver(&fake, 500.0);
+    fake.with_controller(|c| {
+        c.set_chaos(Some(Chaos {
+            seed: 14,
+            drop: 0.03,
+            delay: 0.03,
+            delay_by: LATE,
+            duplicate: 0.03,
+            reorder: 0.03,
+            delay_request: 0.02,
+        }))
+    });
+    // Pure translations (tool frame, constant orientation): executed moves add up in any order.
+    let increment = |i: usize| {
+        let mut t = [0.0; 3];
+        t[i % 3] = if i.is_multiple_of(2) { 1.0 } else { -0.6 } * (1.0 + 0.1 * (i % 7) as f64);
+        Vector3::from(t) * 1e-3
+    };
+    let mut executed = Vector3::zeros();
+    let mut executed_count = 0u32;
+    let mut unknown: Vec<Vector3<f64>> = Vec::new();
+    let mut episodes = 0;
+    for i in 0..MOVES {
+        // Besides the random faults, each kind once on a move for certain.
+        fake.with_controller(|c| match i {
+            10 => c.delay_next_request(command::MOVE_CARTESIAN, LATE),
+            20 => c.inject_reply_fault(command::MOVE_CARTESIAN, ReplyFault::Delay(LATE)),
+            30 => c.inject_reply_fault(command::MOVE_CARTESIAN, ReplyFault::Reorder),
+            40 => c.inject_reply_fault(command::MOVE_CARTESIAN, ReplyFault::Duplicate),
+            50 => c.inject_reply_fault(command::MOVE_CARTESIAN, ReplyFault::Drop),
+            _ => {}
+        });
+        let inc = increment(i);
+        let sent = d.moves_sent();
+        let r = d.command(
+            &Isometry3::from_parts(Translation3::from(inc), UnitQuaternion::identity()),
+            monotonic_ns(),
+        );
+        if d.moves_sent() > sent {
+            let m = d.last_move().unwrap();
+            assert_eq!(m.seq, d.moves_sent());
+            match m.fate {
+                MoveFate::Accepted | MoveFate::StartedReplyLost => {
+                    executed += inc;
+                    executed_count += 1;
+                }
+                MoveFate::Unknown => {
+                    // The outcome-unknown case: Fault, latched, at once.
+                    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+                    assert!(d.fault().is_some());
+                    unknown.push(inc);
+                }
+                MoveFate::Refused => {}
+            }
+        } else {
+            // Not sent (a read before it timed out): nothing to account for.
+            assert!(r.is_err(), "{r:?}");
+        }
+        if settle_or_fault(&mut d) != MotionState::Fault && d.fault().is_none() {
+            continue;
+        }
+        // A fault: nothing more is sent, whatever is asked.
+        episodes += 1;
+        let sent = d.moves_sent();
+        for _ in 0..3 {
+            let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
+            assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+        }
+        assert_eq!(d.moves_sent(), sent);
+        // A move the fake held back executes now, late: wait until every move sent has
+        // reached it (and none more) and it is at rest.
+        wait_until("every move sent processed, the fake at rest", || {
+            move_requests(&fake) as u64 == sent
+                && !fake.with_controller(|c| c.status(Instant::now()).running)
+        });
+        // An unknown move executed either once or not at all; everything else as reported.
+        assert!(unknown.len() <= 1, "{unknown:?}");
+        let residual = displacement(&fake) - executed;
+        if let Some(u) = unknown.pop() {
+            if (residual - u).norm() < 3e-6 {
+                executed += u;
+                executed_count += 1;
+            } else {
+                assert!(
+                    residual.norm() < 3e-6,
+                    "residual {residual:?}, unknown {u:?}"
+                );
+            }
+        } else {
+            assert!(residual.norm() < 3e-6, "residual {residual:?} (move {i})");
+        }
+        // The operator's reset (its own requests may be lost too: retried).
+        let deadline = Instant::now() + WAIT;
+        while let Err(e) = d.reset(monotonic_ns()) {
+            assert!(
+                matches!(e, DriverError::Timeout(_) | DriverError::Communication(_)),
+                "{e:?}"
+            );
+            assert!(Instant::now() < deadline, "reset never succeeded: {e:?}");
+        }
+    }
+    fake.with_controller(|c| c.set_chaos(None));
+    let sent = d.moves_sent();
+    wait_until("every move sent processed, the fake at rest", || {
+        move_requests(&fake) as u64 == sent
+            && !fake.with_controller(|c| c.status(Instant::now()).running)
+    });
+    // Nothing executed twice, nothing lost silently, nothing resent.
+    let residual = displacement(&fake) - executed;
+    assert!(residual.norm() < 3e-6, "residual {residual:?}");
+    assert_eq!(accepted_moves(&fake), executed_count);
+    assert_eq!(move_requests(&fake) as u64, d.moves_sent());
+    // The faults did happen.
+    let log = fake.with_controller(|c| c.log().to_vec());
+    for kind in [
+        ReplyFault::Drop,
+        ReplyFault::Delay(LATE),
+        ReplyFault::Duplicate,
+        ReplyFault::Reorder,
+    ] {
+        assert!(log.iter().any(|r| r.fault == Some(kind)), "no {kind:?}");
+    }
+    let stats = d.client_stats().unwrap();
+    assert!(stats.late_move_replies >= 2, "{stats:?}");
+    assert!(episodes >= 3, "{episodes} fault episodes");
+    assert!(
+        executed_count as usize > MOVES / 2,
+        "{executed_count} executed"
+    );
 }

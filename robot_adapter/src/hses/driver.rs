@@ -1,22 +1,34 @@
 //! [`HsesDriver`]: the [`RobotDriver`] lifecycle on a Yaskawa controller over HSES.
 //!
-//! - `configure`: opens the UDP client, reads status (alarm/error → `Fault`, not play mode with
-//!   command remote → `Refused`) and the Cartesian position.
-//! - `activate`: releases a leftover command hold, servo on (0x83), waits until the status shows
-//!   the servo on.
-//! - `command`: exactly one 0x8A straight incremental move in the TOOL frame per call, never
-//!   resent. A motion still in progress is stopped first (hold on, wait, hold off) because the
-//!   controller refuses a move while the manipulator operates.
-//! - `hold`: hold on (the controller stops the motion), wait until `running` clears, hold off,
-//!   so the robot stays where it stopped and the next `command` is one datagram again. The
-//!   driver remembers it held and reports `Holding` until the next command.
+//! - `configure`: opens the UDP client, reads status (alarm/error → `Fault` with the alarm's
+//!   code and text, not play mode with command remote → `Refused`) and the Cartesian position.
+//! - `activate`: refused while a fault is latched; releases a leftover command hold, servo on
+//!   (0x83), waits until the status shows the servo on.
+//! - `command`: refused with `Fault` while a fault is latched, without sending anything.
+//!   Otherwise exactly one 0x8A straight incremental move in the TOOL frame per call, never
+//!   resent. The HSES hold left by `hold` is switched off first; a motion still in progress is
+//!   stopped first (hold on, wait, hold off) because the controller refuses a move while the
+//!   manipulator operates.
+//! - `hold`: hold on (the controller stops the motion), wait until `running` clears. The hold
+//!   stays on: the robot stays stopped, servo on, until the next `command` switches it off.
 //! - `read_state`: status + position (two round trips), at most once per `poll_interval_ms`;
-//!   faster calls return the cached state.
+//!   faster calls return the cached state. `Fault` while a fault is latched.
+//! - `reset`: the operator's reset: 0x82 alarm reset / error cancel if the status shows one,
+//!   then the status again; clears the latched fault only if no alarm or error remains.
 //! - `deactivate`: hold on, wait until stopped, servo off, hold off.
 //!
-//! A lost move reply is reported as [`DriverError::Communication`] with the client's evidence;
-//! the move is never resent, and the driver keeps reporting `Moving` while the robot may still
-//! execute it. See docs/HSES.md, "Using the hses driver".
+//! **Latched faults.** A robot alarm or error, a controller refusal that `map_err` calls a
+//! fault (servo power unavailable, home position), a move whose outcome is unknown (no reply,
+//! no motion seen), a reply to a move that arrives after its timeout, a move the controller
+//! accepted that never shows motion, and a controller that resumes a move when the hold is
+//! released all latch the driver in Fault: from then on `command` and `activate` return
+//! `Fault` without sending anything, and `read_state` reports `MotionState::Fault`, until
+//! [`RobotDriver::reset`]. Clearing the alarm on the controller alone does not unlatch it.
+//! `hold` and `deactivate` always work.
+//!
+//! A lost move reply with motion seen is reported as [`DriverError::Communication`] with the
+//! client's evidence; the move is never resent, and the driver keeps reporting `Moving` while
+//! the robot executes it. See docs/HSES.md, "Using the hses driver" and "Safety".
 
 use std::net::{SocketAddr, ToSocketAddrs};
 use std::ops::RangeInclusive;
@@ -28,9 +40,12 @@ use serde::Deserialize;
 use tracing::{info, warn};
 
 use super::client::MoveOutcome;
-use super::client::{ClientConfig, ClientStats, HsesClient, LostMoveReport, MotionEvidence};
+use super::client::{
+    ClientConfig, ClientStats, HsesClient, LateReply, LostMoveReport, MotionEvidence,
+};
 use super::codec::{
-    CartesianPosition, MoveSpeed, RobotStatus, coordinate, tool_increment_from_isometry,
+    ALARM_INSTANCE_LATEST, CartesianPosition, MoveSpeed, ResetKind, RobotStatus, added, coordinate,
+    tool_increment_from_isometry,
 };
 use super::error::HsesError;
 use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
@@ -245,7 +260,7 @@ fn describe_lost(r: &LostMoveReport) -> String {
     let evidence = match r.evidence {
         MotionEvidence::Running => "the robot was seen running (the move started)",
         MotionEvidence::MovedFromReference => {
-            "the position moved away from the settled reference (the move started)"
+            "the position moved away from where the robot was at rest (the move started)"
         }
         MotionEvidence::NoneSeen => "no motion seen (outcome unknown: it may still execute)",
     };
@@ -268,6 +283,26 @@ fn describe_lost(r: &LostMoveReport) -> String {
     )
 }
 
+fn describe_late(l: &LateReply) -> String {
+    let answer = if l.status == 0 {
+        "accepted".to_owned()
+    } else {
+        format!(
+            "status {:#04x}, added status {:#06x} ({})",
+            l.status,
+            l.added_status,
+            added::describe(l.added_status).unwrap_or("undocumented code")
+        )
+    };
+    format!(
+        "the reply to 0x8A move request {} arrived {} ms after the driver had given up on it \
+         ({answer}): the controller processed the move late, so it may have executed after \
+         its outcome was reported",
+        l.request_id,
+        ms(l.after_giving_up)
+    )
+}
+
 fn within(a: &[i32; 6], b: &[i32; 6], tol: i32) -> bool {
     const FULL_TURN: i64 = 360 * 10_000;
     a.iter().zip(b.iter()).enumerate().all(|(i, (x, y))| {
@@ -284,14 +319,38 @@ fn within(a: &[i32; 6], b: &[i32; 6], tol: i32) -> bool {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct PendingMove {
     sent_ns: u64,
-    /// Position before the move, if known.
-    before: Option<[i32; 6]>,
+    /// Position before the move.
+    before: [i32; 6],
     /// Large enough (beyond the still tolerance) that its motion must be visible.
     visible: bool,
     /// The controller replied that it accepted the move (false: reply lost).
     confirmed: bool,
     /// `running` or a displacement has been seen since it was sent.
     started: bool,
+}
+
+/// What became of a 0x8A the driver sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MoveFate {
+    /// The controller replied that it accepted the move.
+    Accepted,
+    /// The reply was lost, but the robot was seen running or moved away from where it was at
+    /// rest: the move is executing (or done).
+    StartedReplyLost,
+    /// No reply and no motion seen: it may or may not execute. The driver is in Fault.
+    Unknown,
+    /// The controller answered with a refusal: it does not execute.
+    Refused,
+}
+
+/// The last 0x8A the driver sent ([`HsesDriver::last_move`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SentMove {
+    /// Its number: [`HsesDriver::moves_sent`] right after it was sent.
+    pub seq: u64,
+    /// The increment (µm, 0.0001°).
+    pub units: [i32; 6],
+    pub fate: MoveFate,
 }
 
 /// The Yaskawa HSES robot driver.
@@ -303,14 +362,16 @@ pub struct HsesDriver {
     /// Time (the caller's `now_ns`) and result of the last poll.
     cache: Option<(u64, DriverState)>,
     pending: Option<PendingMove>,
-    /// Set by `hold`, cleared by the next command.
-    holding: bool,
+    /// The driver switched the HSES hold on (`hold`, or a stop) and has not switched it off
+    /// again: the next command does.
+    hold_on: bool,
     settled_ns: u64,
-    /// A fault the driver itself detected (kept until the next command).
+    /// The latched fault: set by any fault (see the module docs), cleared only by `reset`.
     fault: Option<String>,
     /// Position of the last poll that saw the robot still with no move pending.
-    still_units: Option<[i32; 6]>,
+    still: Option<CartesianPosition>,
     moves_sent: u64,
+    last_move: Option<SentMove>,
 }
 
 impl HsesDriver {
@@ -323,11 +384,12 @@ impl HsesDriver {
             client: None,
             cache: None,
             pending: None,
-            holding: false,
+            hold_on: false,
             settled_ns: 0,
             fault: None,
-            still_units: None,
+            still: None,
             moves_sent: 0,
+            last_move: None,
         })
     }
 
@@ -338,6 +400,16 @@ impl HsesDriver {
     /// 0x8A datagrams sent so far (each at most once).
     pub fn moves_sent(&self) -> u64 {
         self.moves_sent
+    }
+
+    /// The last 0x8A sent and what became of it, as far as the driver knows.
+    pub fn last_move(&self) -> Option<SentMove> {
+        self.last_move
+    }
+
+    /// The latched fault, if any (cleared only by [`RobotDriver::reset`]).
+    pub fn fault(&self) -> Option<&str> {
+        self.fault.as_deref()
     }
 
     /// The client's counters, once configured.
@@ -368,6 +440,46 @@ impl HsesDriver {
         }
     }
 
+    /// Latches `msg` as the driver's fault (the first cause is kept) and returns it as the
+    /// error of the call that found it.
+    fn latch(&mut self, msg: String) -> DriverError {
+        if self.fault.is_none() {
+            warn!(fault = %msg, "HSES driver in Fault until reset()");
+            self.fault = Some(msg.clone());
+        }
+        self.cache = None;
+        DriverError::Fault(msg)
+    }
+
+    /// Latches a `Fault` result.
+    fn latch_faults<T>(&mut self, r: Result<T, DriverError>) -> Result<T, DriverError> {
+        match r {
+            Err(DriverError::Fault(msg)) => Err(self.latch(msg)),
+            other => other,
+        }
+    }
+
+    /// The error every move gets while a fault is latched.
+    fn latched_error(&self, call: &str) -> Option<DriverError> {
+        self.fault.as_ref().map(|f| {
+            DriverError::Fault(format!(
+                "{call} refused: the driver is in Fault until reset() ({f})"
+            ))
+        })
+    }
+
+    /// Latches a late move reply the client has seen, if any.
+    fn check_late(&mut self) -> Result<(), DriverError> {
+        match self
+            .client
+            .as_mut()
+            .and_then(HsesClient::take_late_move_reply)
+        {
+            Some(late) => Err(self.latch(describe_late(&late))),
+            None => Ok(()),
+        }
+    }
+
     fn client(&mut self) -> Result<&mut HsesClient, DriverError> {
         self.client
             .as_mut()
@@ -393,14 +505,37 @@ impl HsesDriver {
         self.client()?.set_hold(on).map_err(map_err)
     }
 
+    /// The controller's current alarm (0x70) as text; if it cannot be read, why.
+    fn alarm_text(&mut self, st: &RobotStatus) -> String {
+        let alarm = self
+            .client()
+            .and_then(|c| c.read_alarm(ALARM_INSTANCE_LATEST).map_err(map_err));
+        let what = match alarm {
+            Ok(a) if a.code != 0 => a.to_string(),
+            Ok(_) => "no alarm code reported".to_owned(),
+            Err(e) => format!("alarm data unreadable: {e}"),
+        };
+        if st.error && !st.alarm {
+            format!("operation error (status bit \"error\"); {what}")
+        } else {
+            what
+        }
+    }
+
+    /// Reads the alarm and latches the fault `context: alarm`.
+    fn alarm_fault(&mut self, context: &str, st: &RobotStatus) -> DriverError {
+        let text = self.alarm_text(st);
+        self.latch(format!("{context}: the robot controller reports {text}"))
+    }
+
     /// Polls status until `running` is clear, up to the settle timeout. An alarm stops the
-    /// robot too; it is an error unless `alarm_ok`.
+    /// robot too; it is a (latched) fault unless `alarm_ok`.
     fn wait_stopped(&mut self, alarm_ok: bool) -> Result<(), DriverError> {
         let deadline = Instant::now() + self.settle_timeout();
         loop {
             let st = self.read_status()?;
             if (st.alarm || st.error) && !alarm_ok {
-                return Err(DriverError::Fault("alarm/error while stopping".into()));
+                return Err(self.alarm_fault("while stopping", &st));
             }
             if !st.running {
                 return Ok(());
@@ -413,21 +548,55 @@ impl HsesDriver {
         }
     }
 
-    /// Hold on, wait until stopped, hold off; returns the position where the robot stopped.
-    /// On failure the hold is left on (nothing moves until the next command releases it).
-    fn stop_here(&mut self) -> Result<CartesianPosition, DriverError> {
+    /// Hold on and wait until the robot has stopped; the hold stays on. On a timeout the hold
+    /// is on too (nothing moves until a command releases it).
+    fn stop(&mut self) -> Result<(), DriverError> {
         self.set_hold(true)?;
+        self.hold_on = true;
         self.pending = None;
-        self.wait_stopped(false)?;
+        self.wait_stopped(false)
+    }
+
+    /// Hold off (a move has been admitted), then checks that the robot stays still: a
+    /// controller that resumes the interrupted move is held again and latches a fault.
+    fn release_hold(&mut self) -> Result<(), DriverError> {
         self.set_hold(false)?;
+        self.hold_on = false;
         let st = self.read_status()?;
+        if st.alarm || st.error {
+            return Err(self.alarm_fault("after releasing the hold", &st));
+        }
         if st.running {
-            // Releasing the hold resumed the interrupted move: stop it again and stay held.
-            self.set_hold(true).ok();
-            return Err(DriverError::Fault(
-                "the controller resumed the interrupted move when hold was released; hold left on"
-                    .into(),
-            ));
+            let rehold = self.set_hold(true);
+            self.hold_on = rehold.is_ok();
+            return Err(self.latch(format!(
+                "the controller resumed the interrupted move when the hold was released; hold \
+                 switched on again ({})",
+                match rehold {
+                    Ok(()) => "ok".to_owned(),
+                    Err(e) => format!("failed: {e}"),
+                }
+            )));
+        }
+        Ok(())
+    }
+
+    /// Where the robot is at rest before a move, with the hold off: the still position of the
+    /// last poll if nothing changed since, else status and position read now, releasing the
+    /// driver's hold or stopping a motion in progress first.
+    fn prepare_move(&mut self) -> Result<CartesianPosition, DriverError> {
+        if let (None, Some(p), false) = (self.pending, self.still, self.hold_on) {
+            return Ok(p);
+        }
+        let st = self.read_status()?;
+        if st.alarm || st.error {
+            return Err(self.alarm_fault("before a move", &st));
+        }
+        if st.running {
+            self.stop()?;
+        }
+        if self.hold_on || st.hold_command {
+            self.release_hold()?;
         }
         self.read_position()
     }
@@ -446,10 +615,99 @@ impl HsesDriver {
         speed.map_err(map_err)
     }
 
+    fn command_inner(
+        &mut self,
+        motion: &Isometry3<f64>,
+        units: [i32; 6],
+        speed: MoveSpeed,
+        now_ns: u64,
+    ) -> Result<(), DriverError> {
+        self.cache = None;
+        // A late move reply that came in while the socket was idle forbids this move.
+        self.client()?.drain().map_err(map_err)?;
+        self.check_late()?;
+        let before = self.prepare_move()?;
+        self.check_late()?;
+        self.still = None;
+        self.moves_sent += 1;
+        let client = self.client()?;
+        // The lost-reply rule judges the move against where the robot was at rest.
+        client.set_settled_reference(before);
+        let outcome = client.move_straight_incremental_tool(motion, speed);
+        let visible = units.iter().any(|u| u.abs() > STILL_TOLERANCE);
+        let mut pending = PendingMove {
+            sent_ns: now_ns,
+            before: before.units,
+            visible,
+            confirmed: true,
+            started: false,
+        };
+        let (fate, result) = match outcome {
+            Ok(MoveOutcome::Accepted) => {
+                self.pending = Some(pending);
+                self.settled_ns = 0;
+                (MoveFate::Accepted, Ok(()))
+            }
+            Ok(MoveOutcome::StartedReplyLost(report)) => {
+                pending.confirmed = false;
+                pending.started = true;
+                self.pending = Some(pending);
+                self.settled_ns = 0;
+                let e = DriverError::Communication(describe_lost(&report));
+                (MoveFate::StartedReplyLost, Err(e))
+            }
+            Err(HsesError::MoveOutcomeUnknown(report)) => {
+                // It may still execute, at any time: nothing more may be sent.
+                let e = self.latch(describe_lost(&report));
+                (MoveFate::Unknown, Err(e))
+            }
+            Err(HsesError::Alarm) => {
+                let st = RobotStatus {
+                    alarm: true,
+                    ..RobotStatus::default()
+                };
+                let e = self.alarm_fault("the controller refused the move", &st);
+                (MoveFate::Refused, Err(e))
+            }
+            // Refused before the datagram left (encoding, the socket's send): nothing was sent.
+            Err(
+                e @ (HsesError::Io(_)
+                | HsesError::Codec(_)
+                | HsesError::NonFinite { .. }
+                | HsesError::OutOfRange { .. }),
+            ) => {
+                self.moves_sent -= 1;
+                self.still = Some(before);
+                return Err(map_err(e));
+            }
+            Err(e) => {
+                // The controller answered and refused: the robot is where it was.
+                let e = map_err(e);
+                if !matches!(e, DriverError::Fault(_)) {
+                    self.still = Some(before);
+                }
+                (MoveFate::Refused, Err(e))
+            }
+        };
+        self.last_move = Some(SentMove {
+            seq: self.moves_sent,
+            units,
+            fate,
+        });
+        // An earlier move's late reply read during this exchange: this move's own result stands
+        // (it may well be executing), and the fault shows from the next call on.
+        self.check_late().ok();
+        result
+    }
+
     /// Reads status and position and derives the motion state.
     fn poll(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
         let status = self.read_status()?;
+        if (status.alarm || status.error) && self.fault.is_none() {
+            self.alarm_fault("robot controller alarm", &status);
+        }
         let pos = self.read_position()?;
+        self.check_late().ok();
         let motion = self.classify(&status, &pos, now_ns);
         if motion == MotionState::Moving {
             self.settled_ns = 0;
@@ -457,10 +715,8 @@ impl HsesDriver {
             self.settled_ns = now_ns.max(1);
         }
         // The next command may skip its status read only after a still, fault-free poll.
-        self.still_units = match motion {
-            MotionState::Settled | MotionState::Holding if self.pending.is_none() => {
-                Some(pos.units)
-            }
+        self.still = match motion {
+            MotionState::Settled | MotionState::Holding if self.pending.is_none() => Some(pos),
             _ => None,
         };
         Ok(DriverState {
@@ -489,9 +745,7 @@ impl HsesDriver {
             return MotionState::Moving;
         }
         if let Some(p) = self.pending {
-            let moved = p
-                .before
-                .is_some_and(|b| !within(&b, &pos.units, STILL_TOLERANCE));
+            let moved = !within(&p.before, &pos.units, STILL_TOLERANCE);
             let waited_ns = now_ns.saturating_sub(p.sent_ns);
             let limit_ns = self.config.settle_timeout_ms.saturating_mul(1_000_000);
             if p.started || moved || !p.visible {
@@ -499,25 +753,81 @@ impl HsesDriver {
             } else if waited_ns <= limit_ns {
                 // The running bit may lag the reply: not settled before motion was seen.
                 return MotionState::Moving;
-            } else if p.confirmed {
-                self.pending = None;
-                let msg = format!(
-                    "the controller accepted a move but no motion was seen within {} ms",
-                    self.config.settle_timeout_ms
-                );
-                warn!("{msg}");
-                self.fault = Some(msg);
-                return MotionState::Fault;
             } else {
-                warn!("the move whose reply was lost never showed motion: assuming it was lost");
                 self.pending = None;
+                self.latch(format!(
+                    "the controller {} a move but no motion was seen within {} ms",
+                    if p.confirmed {
+                        "accepted"
+                    } else {
+                        "may have received"
+                    },
+                    self.config.settle_timeout_ms
+                ));
+                return MotionState::Fault;
             }
         }
-        if st.held() || self.holding {
+        if st.held() || self.hold_on {
             MotionState::Holding
         } else {
             MotionState::Settled
         }
+    }
+
+    fn hold_inner(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        let t0 = Instant::now();
+        self.cache = None;
+        self.still = None;
+        self.stop()?;
+        let pos = self.read_position()?;
+        self.still = Some(pos);
+        if self.settled_ns == 0 {
+            let elapsed = u64::try_from(t0.elapsed().as_nanos()).unwrap_or(u64::MAX);
+            self.settled_ns = now_ns.saturating_add(elapsed).max(1);
+        }
+        Ok(())
+    }
+
+    fn reset_inner(&mut self) -> Result<(), DriverError> {
+        // Late replies that came in before the reset are part of what is being reset.
+        self.client()?.drain().map_err(map_err)?;
+        let late = self
+            .client
+            .as_mut()
+            .and_then(HsesClient::take_late_move_reply);
+        if let Some(l) = late {
+            info!(late = %describe_late(&l), "reset: acknowledging a late move reply");
+        }
+        let st = self.read_status()?;
+        if st.alarm {
+            self.client()?
+                .reset_alarm(ResetKind::AlarmReset)
+                .map_err(map_err)?;
+        }
+        if st.error {
+            self.client()?
+                .reset_alarm(ResetKind::ErrorCancel)
+                .map_err(map_err)?;
+        }
+        let st = self.read_status()?;
+        if st.alarm || st.error {
+            let text = self.alarm_text(&st);
+            let msg = format!("the alarm persists after the reset: the controller reports {text}");
+            warn!("{msg}");
+            return Err(DriverError::Fault(msg));
+        }
+        if st.running {
+            return Err(DriverError::Refused(
+                "the robot is moving: hold and let it stop before the reset".into(),
+            ));
+        }
+        // Anything that arrived late meanwhile is acknowledged by this reset as well.
+        self.client()?.drain().map_err(map_err)?;
+        let _ = self
+            .client
+            .as_mut()
+            .and_then(HsesClient::take_late_move_reply);
+        Ok(())
     }
 }
 
@@ -550,8 +860,9 @@ impl RobotDriver for HsesDriver {
         let result = (|| {
             let st = self.read_status()?;
             if st.alarm || st.error {
+                let text = self.alarm_text(&st);
                 return Err(DriverError::Fault(format!(
-                    "controller at {addr} reports an alarm/error (alarm={}, error={})",
+                    "controller at {addr} reports {text} (alarm={}, error={})",
                     st.alarm, st.error
                 )));
             }
@@ -567,7 +878,7 @@ impl RobotDriver for HsesDriver {
         })();
         match result {
             Ok((st, pos)) => {
-                self.still_units = (!st.running).then_some(pos.units);
+                self.still = (!st.running).then_some(pos);
                 self.cache = None;
                 self.lifecycle = Lifecycle::Inactive;
                 info!(%addr, units = ?pos.units, "HSES driver configured");
@@ -584,50 +895,52 @@ impl RobotDriver for HsesDriver {
         if self.lifecycle != Lifecycle::Inactive {
             return Err(self.wrong_state("activate"));
         }
-        let st = self.read_status()?;
-        if st.alarm || st.error {
-            return Err(DriverError::Fault(
-                "controller reports an alarm/error".into(),
-            ));
+        if let Some(e) = self.latched_error("activate") {
+            return Err(e);
         }
-        if !(st.play && st.remote) {
-            return Err(DriverError::Refused(
-                "controller is not in play mode with command remote".into(),
-            ));
-        }
-        if st.hold_pendant || st.hold_external {
-            return Err(DriverError::Refused(
-                "controller is held by the pendant or an external hold".into(),
-            ));
-        }
-        if st.hold_command {
-            // A command hold left by an earlier session.
-            self.set_hold(false)?;
-        }
-        self.client()?.set_servo(true).map_err(map_err)?;
-        let deadline = Instant::now() + self.settle_timeout();
-        loop {
+        let r = (|| {
             let st = self.read_status()?;
             if st.alarm || st.error {
-                return Err(DriverError::Fault(
-                    "alarm/error while turning servo on".into(),
+                return Err(self.alarm_fault("activate", &st));
+            }
+            if !(st.play && st.remote) {
+                return Err(DriverError::Refused(
+                    "controller is not in play mode with command remote".into(),
                 ));
             }
-            if st.servo_on {
-                break;
+            if st.hold_pendant || st.hold_external {
+                return Err(DriverError::Refused(
+                    "controller is held by the pendant or an external hold".into(),
+                ));
             }
-            let now = Instant::now();
-            if now >= deadline {
-                return Err(DriverError::Fault(format!(
-                    "servo power did not come on within {} ms",
-                    self.config.settle_timeout_ms
-                )));
+            if st.hold_command {
+                // A command hold left by an earlier session (or by our own hold): activation is
+                // deliberate, so it is released.
+                self.set_hold(false)?;
             }
-            std::thread::sleep(self.poll_interval().min(deadline - now));
-        }
+            self.hold_on = false;
+            self.client()?.set_servo(true).map_err(map_err)?;
+            let deadline = Instant::now() + self.settle_timeout();
+            loop {
+                let st = self.read_status()?;
+                if st.alarm || st.error {
+                    return Err(self.alarm_fault("while turning servo on", &st));
+                }
+                if st.servo_on {
+                    return Ok(());
+                }
+                let now = Instant::now();
+                if now >= deadline {
+                    return Err(DriverError::Fault(format!(
+                        "servo power did not come on within {} ms",
+                        self.config.settle_timeout_ms
+                    )));
+                }
+                std::thread::sleep(self.poll_interval().min(deadline - now));
+            }
+        })();
+        self.latch_faults(r)?;
         self.cache = None;
-        self.holding = false;
-        self.fault = None;
         self.lifecycle = Lifecycle::Active;
         info!("HSES driver active (servo on)");
         Ok(())
@@ -635,87 +948,21 @@ impl RobotDriver for HsesDriver {
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
         self.require_active("command")?;
+        if let Some(e) = self.latched_error("command") {
+            return Err(e);
+        }
         let units = tool_increment_from_isometry(motion).map_err(map_err)?;
         let speed = self.speed_for(motion)?;
-        self.fault = None;
-        self.cache = None;
-        // Where the robot is before the move, and stop it first if it may still be moving.
-        let before = match (self.pending, self.still_units) {
-            (None, Some(u)) => u,
-            _ => {
-                let st = self.read_status()?;
-                if st.alarm || st.error {
-                    return Err(DriverError::Fault(
-                        "controller reports an alarm/error".into(),
-                    ));
-                }
-                if st.running || st.hold_command {
-                    self.stop_here()?.units
-                } else {
-                    self.read_position()?.units
-                }
-            }
-        };
-        self.still_units = None;
-        self.moves_sent += 1;
-        let outcome = self.client()?.move_straight_incremental_tool(motion, speed);
-        let visible = units.iter().any(|u| u.abs() > STILL_TOLERANCE);
-        let mut pending = PendingMove {
-            sent_ns: now_ns,
-            before: Some(before),
-            visible,
-            confirmed: true,
-            started: false,
-        };
-        match outcome {
-            Ok(MoveOutcome::Accepted) => {
-                self.pending = Some(pending);
-                self.holding = false;
-                self.settled_ns = 0;
-                Ok(())
-            }
-            Ok(MoveOutcome::StartedReplyLost(report)) => {
-                pending.confirmed = false;
-                pending.started = true;
-                self.pending = Some(pending);
-                self.holding = false;
-                self.settled_ns = 0;
-                Err(DriverError::Communication(describe_lost(&report)))
-            }
-            Err(HsesError::MoveOutcomeUnknown(report)) => {
-                // It may still execute: report Moving until motion is seen or the settle
-                // timeout shows it did not start.
-                pending.confirmed = false;
-                self.pending = Some(pending);
-                self.holding = false;
-                self.settled_ns = 0;
-                Err(DriverError::Communication(describe_lost(&report)))
-            }
-            Err(e) => {
-                // The controller answered and refused (or the datagram never left): the robot
-                // is where it was. After a fault the next command reads the status first.
-                let e = map_err(e);
-                if !matches!(e, DriverError::Fault(_)) {
-                    self.still_units = Some(before);
-                }
-                Err(e)
-            }
-        }
+        let r = self.command_inner(motion, units, speed, now_ns);
+        self.latch_faults(r)
     }
 
     fn hold(&mut self, now_ns: u64) -> Result<(), DriverError> {
         self.require_active("hold")?;
-        let t0 = Instant::now();
-        self.holding = true;
-        self.cache = None;
-        self.still_units = None;
-        let pos = self.stop_here()?;
-        self.still_units = Some(pos.units);
-        if self.settled_ns == 0 {
-            let elapsed = u64::try_from(t0.elapsed().as_nanos()).unwrap_or(u64::MAX);
-            self.settled_ns = now_ns.saturating_add(elapsed).max(1);
-        }
-        Ok(())
+        let r = self.hold_inner(now_ns);
+        let r = self.latch_faults(r);
+        self.check_late().ok();
+        r
     }
 
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
@@ -739,15 +986,35 @@ impl RobotDriver for HsesDriver {
         self.lifecycle = Lifecycle::Inactive;
         self.cache = None;
         self.pending = None;
-        self.holding = false;
-        self.still_units = None;
+        self.still = None;
         let stopped = self.set_hold(true).and_then(|()| self.wait_stopped(true));
         let servo = self
             .client()
             .and_then(|c| c.set_servo(false).map_err(map_err));
         let released = self.set_hold(false);
+        self.hold_on = released.is_err();
         info!("HSES driver inactive (servo off)");
+        self.check_late().ok();
         stopped.and(servo).and(released)
+    }
+
+    fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
+        if self.lifecycle == Lifecycle::Unconfigured {
+            return Err(self.wrong_state("reset"));
+        }
+        self.cache = None;
+        self.reset_inner()?;
+        let cleared = self.fault.take();
+        // Nothing about earlier moves is assumed: the next command reads status and position.
+        self.pending = None;
+        self.still = None;
+        self.settled_ns = 0;
+        info!(
+            now_ns,
+            cleared = cleared.as_deref().unwrap_or("nothing latched"),
+            "HSES driver reset"
+        );
+        Ok(())
     }
 }
 

@@ -11,12 +11,12 @@ pub mod error;
 pub mod fake;
 
 pub use client::{
-    ClientConfig, ClientStats, HsesClient, LostMoveReport, MotionEvidence, MoveOutcome,
+    ClientConfig, ClientStats, HsesClient, LateReply, LostMoveReport, MotionEvidence, MoveOutcome,
 };
 pub use codec::{
     AlarmData, CartesianMove, CartesianPosition, MoveKind, MoveSpeed, Reply, Request, ResetKind,
     RobotStatus, SpeedClass, isometry_from_units, tool_increment_from_isometry,
 };
-pub use driver::{HsesConfigError, HsesDriver, HsesDriverConfig};
+pub use driver::{HsesConfigError, HsesDriver, HsesDriverConfig, MoveFate, SentMove};
 pub use error::{CodecError, HsesError};
 pub use fake::{Chaos, FakeConfig, FakeController, FakeServer, ReplyFault};
