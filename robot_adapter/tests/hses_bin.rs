@@ -49,3 +49,19 @@ fn the_binary_serves_hses_with_injected_faults() {
         std::panic::resume_unwind(panic);
     }
 }
+
+#[test]
+fn chaos_beyond_its_range_is_refused_before_binding() {
+    let out = Command::new(env!("CARGO_BIN_EXE_vs-fake-hses"))
+        .args(["--bind", "127.0.0.1:0", "--chaos-percent", "30"])
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(out.stdout.is_empty(), "nothing listened");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--chaos-percent 30 is outside [0, 25]"),
+        "{err}"
+    );
+}

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use robot_adapter::hses::fake::{FakeConfig, FakeController, parse_pose_mm_deg, serve};
+use robot_adapter::hses::fake::{Chaos, FakeConfig, FakeController, parse_pose_mm_deg, serve};
 use tracing::info;
 
 /// Fake Yaskawa High-Speed Ethernet Server (robot-control division).
@@ -35,12 +35,25 @@ struct Args {
     /// Start in teach mode (no command remote): servo and move commands are refused.
     #[arg(long)]
     no_remote: bool,
+    /// Random wire faults: each reply is dropped, delayed, duplicated or reordered with this
+    /// probability in percent (each), and a request processed late with half of it.
+    #[arg(long, default_value_t = 0.0)]
+    chaos_percent: f64,
+    /// How late a delayed reply or request is, in milliseconds.
+    #[arg(long, default_value_t = 400)]
+    chaos_delay_ms: u64,
+    /// Seed of the random faults (the same seed, the same decisions).
+    #[arg(long, default_value_t = 0)]
+    chaos_seed: u64,
 }
 
 fn main() -> Result<()> {
     // Logs on stderr: stdout carries only the "listening on ADDR" line for scripts.
     ipc_types::logging::init();
     let args = Args::parse();
+    if !(0.0..=25.0).contains(&args.chaos_percent) {
+        anyhow::bail!("--chaos-percent {} is outside [0, 25]", args.chaos_percent);
+    }
     let start_pose = parse_pose_mm_deg(&args.start)
         .map_err(anyhow::Error::msg)
         .context("invalid --start")?;
@@ -58,7 +71,20 @@ fn main() -> Result<()> {
     info!(%addr, ?config, "vs-fake-hses listening");
     // Plain line on stdout so scripts and tests can learn the port when binding port 0.
     println!("listening on {addr}");
-    let controller = Mutex::new(FakeController::new(config));
+    let mut fake = FakeController::new(config);
+    if args.chaos_percent > 0.0 {
+        let p = args.chaos_percent / 100.0;
+        fake.set_chaos(Some(Chaos {
+            seed: args.chaos_seed,
+            drop: p,
+            delay: p,
+            delay_by: Duration::from_millis(args.chaos_delay_ms),
+            duplicate: p,
+            reorder: p,
+            delay_request: p / 2.0,
+        }));
+    }
+    let controller = Mutex::new(fake);
     // Never set: the process runs until it is killed.
     let stop = AtomicBool::new(false);
     serve(&socket, &controller, &stop).context("serving HSES")
