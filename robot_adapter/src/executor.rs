@@ -307,8 +307,8 @@ impl<D: RobotDriver> Executor<D> {
     }
 
     /// A reset request (an operator's `vs-robot reset`) at `now_ns`: resets the driver (HSES:
-    /// the robot controller's alarm), activates it if this process never did, and reads the
-    /// robot; only a robot that then reports no fault is unlatched. Logged and counted.
+    /// the robot controller's alarm), (re)activates it (servo power), and reads the robot; only
+    /// a robot that then reports no fault is unlatched. Logged and counted.
     pub fn on_reset(&mut self, req: &ResetRequest, now_ns: u64) -> Reset {
         self.resets = self.resets.saturating_add(1);
         self.dirty = true;
@@ -318,11 +318,15 @@ impl<D: RobotDriver> Executor<D> {
             return Reset::NotLatched;
         };
         warn!(uid, pid, %reason, was = cause.name(), "reset requested");
+        // Servo power comes back only through activate (an alarm switches it off; the HSES
+        // driver's reset never switches it on): an active driver is cycled.
         let attempt = self.driver.reset(now_ns).and_then(|()| {
-            if !self.driver_active {
-                self.driver.activate()?;
-                self.driver_active = true;
+            if self.driver_active {
+                self.driver_active = false;
+                self.driver.deactivate()?;
             }
+            self.driver.activate()?;
+            self.driver_active = true;
             self.driver.read_state(now_ns)
         });
         match attempt {
