@@ -501,6 +501,30 @@ fn open_pair<T: Message>(
             "opening publish-subscribe service",
             spec.name,
         ))?;
+    // iceoryx2 opens an existing service that offers at least what is asked: one created first
+    // by another process with two publisher slots would let two controllers command the robot.
+    // Exactly the configured settings, or nothing.
+    let c = iceoryx2::service::port_factory::PortFactory::static_config(&ps);
+    let found = [
+        ("max_publishers", c.max_publishers(), spec.max_publishers),
+        ("max_subscribers", c.max_subscribers(), spec.max_subscribers),
+        ("history", c.history_size(), spec.history),
+        ("buffer", c.subscriber_max_buffer_size(), spec.buffer),
+    ];
+    if let Some((key, got, want)) = found.into_iter().find(|(_, got, want)| got != want) {
+        return Err(IpcError::Service {
+            op: "refusing the existing service",
+            service: spec.name,
+            reason: format!("it was created with {key} = {got}, vservo's is {want}"),
+        });
+    }
+    if !c.has_safe_overflow() {
+        return Err(IpcError::Service {
+            op: "refusing the existing service",
+            service: spec.name,
+            reason: "it was created without safe overflow".into(),
+        });
+    }
     let ev = node
         .service_builder(&name)
         .event()
