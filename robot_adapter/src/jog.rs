@@ -16,6 +16,8 @@ use servo::Increment;
 use servo::handeye::HandEye;
 
 use crate::driver::{DriverError, Lifecycle, RobotDriver, StepLimits};
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use crate::envelope::{Breach, Envelope};
 
 /// One axis of a camera increment.
@@ -130,6 +132,8 @@ pub enum JogError {
     Stopped(MotionState),
     #[error("the robot did not settle within {0:?}")]
     SettleTimeout(Duration),
+    #[error("interrupted (SIGINT/SIGTERM) while the robot moved: hold sent")]
+    Interrupted,
 }
 
 impl JogError {
@@ -312,6 +316,9 @@ pub fn jog_with(
 
 /// [`jog_with`], and the flange motion judged against the robot's `[safety]` envelope from the
 /// pose read right before the command (`vs-robot jog` uses this): beyond it, nothing is sent.
+///
+/// `stop` is polled while the robot moves (set it from SIGINT/SIGTERM): once set, the robot is
+/// told to hold and the jog ends with [`JogError::Interrupted`].
 pub fn jog_in_envelope(
     driver: &mut dyn RobotDriver,
     hand_eye: &HandEye,
@@ -319,13 +326,14 @@ pub fn jog_in_envelope(
     limits: &StepLimits,
     envelope: &Envelope,
     options: &JogOptions,
+    stop: &AtomicBool,
 ) -> Result<JogReport, JogError> {
     jog_checked(
         driver,
         hand_eye,
         camera_increment,
         limits,
-        Some(envelope),
+        Some((envelope, stop)),
         options,
     )
 }
@@ -335,7 +343,7 @@ fn jog_checked(
     hand_eye: &HandEye,
     camera_increment: &Increment,
     limits: &StepLimits,
-    envelope: Option<&Envelope>,
+    checked: Option<(&Envelope, &AtomicBool)>,
     options: &JogOptions,
 ) -> Result<JogReport, JogError> {
     check_camera_increment(camera_increment, limits)?;
@@ -351,7 +359,7 @@ fn jog_checked(
             .activate()
             .map_err(JogError::driver(JogStage::Activate))?;
     }
-    let result = move_once(driver, camera_increment, &motion, envelope, options);
+    let result = move_once(driver, camera_increment, &motion, checked, options);
     if activated {
         let deactivated = driver
             .deactivate()
@@ -365,7 +373,7 @@ fn move_once(
     driver: &mut dyn RobotDriver,
     camera_increment: &Increment,
     motion: &Isometry3<f64>,
-    envelope: Option<&Envelope>,
+    checked: Option<(&Envelope, &AtomicBool)>,
     options: &JogOptions,
 ) -> Result<JogReport, JogError> {
     let start = driver
@@ -374,7 +382,7 @@ fn move_once(
     if !matches!(start.motion, MotionState::Settled | MotionState::Holding) {
         return Err(JogError::NotReady(start.motion));
     }
-    if let Some(e) = envelope {
+    if let Some((e, _)) = checked {
         // One jog is its own session: the distance from start is the step itself.
         e.check(&start.pose, motion, &start.pose)
             .map_err(JogError::Envelope)?;
@@ -392,6 +400,12 @@ fn move_once(
             MotionState::Settled => break st,
             MotionState::Moving => {}
             other => return Err(JogError::Stopped(other)),
+        }
+        if checked.is_some_and(|(_, stop)| stop.load(Ordering::Relaxed)) {
+            driver
+                .hold(monotonic_ns())
+                .map_err(JogError::driver(JogStage::Command))?;
+            return Err(JogError::Interrupted);
         }
         let now = Instant::now();
         if now >= deadline {

@@ -357,6 +357,73 @@ fn jog_refuses_a_camera_increment_whose_flange_motion_breaks_the_envelope() {
 }
 
 #[test]
+fn ctrl_c_during_a_jog_holds_the_robot_and_exits_1() {
+    let fake = Fake::spawn(&["--servo-on"]);
+    let mut client = fake.client();
+    let before = client.read_cartesian_position().expect("position").units;
+    let address = fake.addr.to_string();
+    // 150 mm along the camera's z axis at the driver's default 100 mm/s: 1.5 s of motion.
+    let mut child = Command::new(VS_ROBOT)
+        .arg("jog")
+        .arg("--config")
+        .arg(shipped_config())
+        .args(["--driver", "hses", "--address", &address])
+        .arg("--camera-increment")
+        .args(["0", "0", "150", "0", "0", "0"])
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawning vs-robot jog");
+    // Once the fake reports motion, interrupt.
+    let t0 = Instant::now();
+    while !client.read_status().expect("status").running {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the jog never moved"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc_kill(i32::try_from(child.id()).expect("pid"), 2) };
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("try_wait") {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "jog did not exit on SIGINT"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let mut stderr = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        e.read_to_string(&mut stderr).ok();
+    }
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    // Held part-way: short of the full move, and not moving any more.
+    let a = client.read_cartesian_position().expect("position").units;
+    std::thread::sleep(Duration::from_millis(300));
+    let b = client.read_cartesian_position().expect("position").units;
+    assert_eq!(a, b, "still moving after the hold");
+    let moved_um = (0..3)
+        .map(|i| (f64::from(a[i]) - f64::from(before[i])).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(
+        moved_um > 0.0 && moved_um < 140_000.0,
+        "moved {moved_um} µm of 150 mm"
+    );
+}
+
+unsafe extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}
+
+#[test]
 fn jog_with_the_sim_driver_and_bad_overrides() {
     let out = jog(&[], &["1", "0", "0", "0", "0", "0.5"]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));

@@ -181,6 +181,14 @@ fn jog_main(
             return ExitCode::from(2);
         }
     };
+    // Ctrl-C or SIGTERM while the robot moves: hold, then exit 1.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(sig, std::sync::Arc::clone(&stop)) {
+            eprintln!("vs-robot jog: cannot handle signal {sig}: {e}");
+            return ExitCode::from(1);
+        }
+    }
     match jog::jog_in_envelope(
         driver.as_mut(),
         &settings.hand_eye,
@@ -188,6 +196,7 @@ fn jog_main(
         &settings.limits,
         &settings.envelope,
         &jog::JogOptions::default(),
+        &stop,
     ) {
         Ok(report) => {
             print!("{report}");
