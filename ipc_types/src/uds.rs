@@ -13,13 +13,20 @@
 //! (counted, [`UdsSender::dropped`]) where iceoryx2 would drop the oldest. A datagram of the
 //! wrong size is discarded and counted ([`UdsReceiver::malformed`]). Both counts are logged as
 //! warnings when the stream closes.
+//!
+//! Who sent a datagram is checked on every datagram, from the kernel's credentials
+//! (`SO_PASSCRED`, `SCM_CREDENTIALS`: they cannot be forged by the sender): another user's
+//! datagram is discarded, and on a single-publisher stream so is one from any process but the
+//! one that holds `publisher.lock` (its pid as the kernel lists the flock in `/proc/locks`,
+//! looked up again only when a datagram comes from a pid other than the known holder's). Both
+//! are counted ([`UdsReceiver::foreign`]) and logged when the stream closes.
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;
 use std::fmt::Debug;
 use std::io::ErrorKind;
 use std::marker::PhantomData;
-use std::os::fd::{AsFd, BorrowedFd};
+use std::os::fd::{AsFd, AsRawFd, BorrowedFd};
 use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
 use std::os::unix::net::UnixDatagram;
 use std::path::PathBuf;
@@ -214,7 +221,37 @@ pub struct UdsReceiver<T: Pod> {
     path: PathBuf,
     socket: UnixDatagram,
     malformed: Cell<u64>,
+    /// Datagrams from another user, or from a process not holding the publisher lock.
+    foreign: Cell<u64>,
+    /// The publisher lock of a single-publisher stream.
+    lock_path: Option<PathBuf>,
+    /// The pid the kernel last listed as the lock's holder.
+    holder: Cell<Option<i32>>,
+    /// This process's effective uid.
+    me: u32,
     _t: PhantomData<T>,
+}
+
+/// The pid holding the flock on `path`, from `/proc/locks` (the kernel's own record; a file's
+/// content could be written by anyone who may write it). Allocates: called only when a
+/// datagram comes from a pid other than the known holder's.
+fn flock_holder(path: &std::path::Path) -> Option<i32> {
+    use std::os::unix::fs::MetadataExt;
+    let meta = std::fs::metadata(path).ok()?;
+    let dev = meta.dev();
+    // /proc/locks writes the device as major:minor in hex and the inode in decimal.
+    let key = format!(
+        "{:02x}:{:02x}:{}",
+        libc::major(dev),
+        libc::minor(dev),
+        meta.ino()
+    );
+    let locks = std::fs::read_to_string("/proc/locks").ok()?;
+    locks.lines().find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        // "1: FLOCK  ADVISORY  WRITE 1234 fd:00:56789 0 EOF"
+        (f.len() >= 6 && f[1] == "FLOCK" && f[5] == key).then(|| f[4].parse().ok())?
+    })
 }
 
 impl<T: Pod + Debug> UdsReceiver<T> {
@@ -239,11 +276,34 @@ impl<T: Pod + Debug> UdsReceiver<T> {
         socket
             .set_nonblocking(true)
             .map_err(|e| io_error("configuring the receiver socket of", spec.name, e))?;
+        let on: libc::c_int = 1;
+        // SAFETY: a valid socket and a c_int option of the size passed.
+        let rc = unsafe {
+            libc::setsockopt(
+                socket.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_PASSCRED,
+                (&raw const on).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if rc != 0 {
+            return Err(io_error(
+                "asking for sender credentials on",
+                spec.name,
+                std::io::Error::last_os_error(),
+            ));
+        }
         Ok(Self {
             spec,
             path,
             socket,
             malformed: Cell::new(0),
+            foreign: Cell::new(0),
+            lock_path: (spec.max_publishers == 1).then(|| dir.join("publisher.lock")),
+            holder: Cell::new(None),
+            // SAFETY: geteuid(2) cannot fail.
+            me: unsafe { libc::geteuid() },
             _t: PhantomData,
         })
     }
@@ -258,6 +318,64 @@ impl<T: Pod + Debug> UdsReceiver<T> {
         self.malformed.get()
     }
 
+    /// Datagrams discarded for their sender: another user, or (single-publisher streams) a
+    /// process that does not hold the publisher lock.
+    pub fn foreign(&self) -> u64 {
+        self.foreign.get()
+    }
+
+    /// Whether a datagram with these kernel credentials may be taken.
+    fn sender_allowed(&self, cred: Option<libc::ucred>) -> bool {
+        let Some(c) = cred else { return false };
+        if c.uid != self.me {
+            return false;
+        }
+        let Some(lock) = &self.lock_path else {
+            return true;
+        };
+        if self.holder.get() == Some(c.pid) {
+            return true;
+        }
+        self.holder.set(flock_holder(lock));
+        self.holder.get() == Some(c.pid)
+    }
+
+    /// One datagram into `buf` with its sender's kernel credentials.
+    fn recv_with_credentials(
+        &self,
+        buf: &mut [u8],
+    ) -> std::io::Result<(usize, Option<libc::ucred>)> {
+        // Room for one SCM_CREDENTIALS message, aligned for cmsghdr.
+        let mut control = [0u64; 8];
+        let mut iov = libc::iovec {
+            iov_base: buf.as_mut_ptr().cast(),
+            iov_len: buf.len(),
+        };
+        // SAFETY: a zeroed msghdr is "no name, no control"; the fields are set below.
+        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+        msg.msg_iov = &raw mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = control.as_mut_ptr().cast();
+        msg.msg_controllen = std::mem::size_of_val(&control);
+        // SAFETY: msg points at live buffers of the lengths it states.
+        let n = unsafe { libc::recvmsg(self.socket.as_raw_fd(), &raw mut msg, 0) };
+        let n = usize::try_from(n).map_err(|_| std::io::Error::last_os_error())?;
+        let mut cred = None;
+        // SAFETY: walking the control buffer the kernel filled, with the libc cmsg helpers.
+        unsafe {
+            let mut c = libc::CMSG_FIRSTHDR(&raw const msg);
+            while !c.is_null() {
+                if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_CREDENTIALS {
+                    cred = Some(std::ptr::read_unaligned(
+                        libc::CMSG_DATA(c).cast::<libc::ucred>(),
+                    ));
+                }
+                c = libc::CMSG_NXTHDR(&raw const msg, c);
+            }
+        }
+        Ok((n, cred))
+    }
+
     /// Hands every queued message, oldest first, to `f`; returns how many there were.
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, IpcError> {
         // One byte more than a message, so a longer datagram shows as too long.
@@ -266,8 +384,11 @@ impl<T: Pod + Debug> UdsReceiver<T> {
         let cap = (size + 1).min(buf.len());
         let mut n = 0;
         loop {
-            match self.socket.recv(&mut buf[..cap]) {
-                Ok(len) if len == size => {
+            match self.recv_with_credentials(&mut buf[..cap]) {
+                Ok((_, cred)) if !self.sender_allowed(cred) => {
+                    self.foreign.set(self.foreign.get() + 1);
+                }
+                Ok((len, _)) if len == size => {
                     n += 1;
                     f(&bytemuck::pod_read_unaligned::<T>(&buf[..size]));
                 }
@@ -293,6 +414,13 @@ impl<T: Pod> Drop for UdsReceiver<T> {
                 service = self.spec.name,
                 discarded = self.malformed.get(),
                 "datagrams of the wrong size discarded"
+            );
+        }
+        if self.foreign.get() > 0 {
+            tracing::warn!(
+                service = self.spec.name,
+                discarded = self.foreign.get(),
+                "datagrams from a sender that may not publish discarded"
             );
         }
         std::fs::remove_file(&self.path).ok();
@@ -369,12 +497,45 @@ mod tests {
     fn a_datagram_of_the_wrong_size_is_discarded_and_counted() {
         let (bus, root) = bus("size");
         let rx = UdsReceiver::<RobotState>::open(&bus, services::ROBOT_STATE).expect("rx");
+        // This process holds the stream's publisher lock, so its raw datagrams pass the
+        // credential check and reach the size check.
+        let _tx = UdsSender::<RobotState>::open(&bus, services::ROBOT_STATE).expect("tx");
         let s = UnixDatagram::unbound().expect("socket");
         s.send_to(&[1, 2, 3], &rx.path).expect("send");
         s.send_to(&vec![0u8; std::mem::size_of::<RobotState>() + 8], &rx.path)
             .expect("send");
         let n = rx.drain(|_| panic!("not a message")).expect("drain");
         assert_eq!((n, rx.malformed()), (0, 2));
+        std::fs::remove_dir_all(root).ok();
+    }
+
+    #[test]
+    fn a_command_from_a_process_without_the_publisher_lock_is_discarded_and_counted() {
+        let (bus, root) = bus("foreign");
+        let rx = UdsReceiver::<PoseCommand>::open(&bus, services::COMMAND).expect("rx");
+        // Another process of the same user, holding no lock, writes a well-formed command
+        // straight into the robot's socket.
+        let size = std::mem::size_of::<PoseCommand>();
+        let script = format!(
+            "import socket; s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM); \
+             s.sendto(bytes({size}), {:?})",
+            rx.path.display().to_string()
+        );
+        let status = std::process::Command::new("python3")
+            .args(["-c", &script])
+            .status()
+            .expect("running python3");
+        assert!(status.success());
+        let n = rx
+            .drain(|_| panic!("a foreign command was taken"))
+            .expect("drain");
+        assert_eq!((n, rx.foreign(), rx.malformed()), (0, 1, 0));
+        // The lock holder's command is taken.
+        let tx = UdsSender::<PoseCommand>::open(&bus, services::COMMAND).expect("tx");
+        tx.send(&PoseCommand::default()).expect("send");
+        let n = rx.drain(|_| {}).expect("drain");
+        assert_eq!((n, rx.foreign()), (1, 1));
+        drop((tx, rx));
         std::fs::remove_dir_all(root).ok();
     }
 }
