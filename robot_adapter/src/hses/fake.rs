@@ -726,6 +726,9 @@ impl FakeController {
             .is_some_and(|n| self.accepted_moves >= n)
         {
             warn!(moves = self.accepted_moves, "fake HSES: injected alarm");
+            // One alarm, on the move that follows N accepted moves (as the option says): after a
+            // reset the robot moves again.
+            self.config.alarm_after_moves = None;
             self.raise_alarm(now);
             return Err(refuse_added(added::ALARM_OR_ERROR));
         }

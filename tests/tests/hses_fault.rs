@@ -1,0 +1,120 @@
+//! A robot alarm during the HSES closed loop: vs-fake-hses raises an alarm on the 4th move.
+//! vs-robot latches the fault (RobotState `fault_latched`, motion Fault), executes nothing
+//! more, and stops its systemd watchdog pings while its driver reports the fault; the
+//! controller holds. `vs-robot reset` (the fake's alarm reset succeeds) unlatches it, the
+//! pings come back, and the loop servoes again.
+
+use std::os::unix::net::UnixDatagram;
+use std::time::{Duration, Instant};
+
+use vservo_tests::{System, base_config, bin_dir, set};
+
+/// The fake watchdog period: pings every 100 ms while healthy.
+const WATCHDOG_USEC: u64 = 200_000;
+
+/// WATCHDOG=1 datagrams received during `window`.
+fn pings_during(sock: &UnixDatagram, window: Duration) -> usize {
+    let mut buf = [0u8; 4096];
+    let mut n = 0;
+    let t0 = Instant::now();
+    while t0.elapsed() < window {
+        while let Ok(len) = sock.recv(&mut buf) {
+            if String::from_utf8_lossy(&buf[..len])
+                .lines()
+                .any(|l| l == "WATCHDOG=1")
+            {
+                n += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    n
+}
+
+#[test]
+fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
+    let mut sys = System::new("hsesfault");
+    let start = "725.44,68.346,936.153,-174.0019,6.4271,62.0714";
+    let addr = sys.spawn_fake_hses("fake", &["--start", start, "--alarm-after", "3"]);
+    let mut robot = base_config("robot-hses.toml");
+    set(&mut robot, "hses", "address", addr.to_string());
+    set(&mut robot, "hses", "translation_speed_mm_s", 500.0);
+    set(&mut robot, "hses", "rotation_speed_deg_s", 180.0);
+    set(&mut robot, "safety", "max_speed_mm_s", 500.0);
+    let robot = sys.config("robot.toml", robot);
+    let notify_path = sys.dir.join("robot.notify");
+    let notify = UnixDatagram::bind(&notify_path).expect("notify socket");
+    notify.set_nonblocking(true).expect("non-blocking");
+    let env = [
+        ("NOTIFY_SOCKET", notify_path.display().to_string()),
+        ("WATCHDOG_USEC", WATCHDOG_USEC.to_string()),
+    ];
+    let mut obs = sys.observer();
+    sys.spawn_env("robot", "vs-robot", &robot, &[], &env);
+    let mut camera = base_config("camera.toml");
+    set(&mut camera, "trigger", "mode", "settled");
+    let camera = sys.config("camera.toml", camera);
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    let ctl = sys.config("controller.toml", ctl);
+    sys.spawn("controller", "vs-controller", &ctl, &[]);
+
+    assert!(
+        obs.wait_for(Duration::from_secs(30), |o| o
+            .robot
+            .is_some_and(|r| r.fault_latched == 1)),
+        "the alarm did not latch\n{}",
+        sys.logs()
+    );
+    let latched = obs.robot.expect("state");
+    // Pings already queued before the fault was seen are drained first.
+    pings_during(&notify, Duration::from_millis(50));
+    let pings = pings_during(&notify, Duration::from_secs(1));
+    assert_eq!(
+        pings,
+        0,
+        "watchdog pings while the driver faults\n{}",
+        sys.logs()
+    );
+    obs.poll();
+    let now = obs.robot.expect("state");
+    assert_eq!(now.executed, latched.executed, "executed after the fault");
+    assert_eq!(
+        now.translation_m, latched.translation_m,
+        "moved after the fault"
+    );
+
+    let out = std::process::Command::new(bin_dir().join("vs-robot"))
+        .args(["reset", "--config"])
+        .arg(&robot)
+        .args(["--reason", "alarm cleared (test)"])
+        .env_remove("VSERVO_IPC_PREFIX")
+        .env_remove("VSERVO_IPC_ROOT")
+        .env_remove("STATE_DIRECTORY")
+        .output()
+        .expect("vs-robot reset");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{text}\n{}", sys.logs());
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o
+            .robot
+            .is_some_and(|r| r.fault_latched == 0)),
+        "still latched after the reset\n{}",
+        sys.logs()
+    );
+    assert!(
+        pings_during(&notify, Duration::from_secs(1)) >= 5,
+        "no watchdog pings after the reset\n{}",
+        sys.logs()
+    );
+    // The loop servoes again: moves execute after the reset.
+    assert!(
+        obs.wait_for(Duration::from_secs(20), |o| o
+            .robot
+            .is_some_and(|r| r.executed > now.executed)),
+        "nothing executed after the reset\n{}",
+        sys.logs()
+    );
+}
