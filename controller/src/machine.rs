@@ -109,6 +109,38 @@ impl Violation {
     }
 }
 
+/// Why a frame was rejected (each reason has its counter in ControllerStatus).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Rejection {
+    /// Unknown status byte, or a point count above capacity.
+    Malformed,
+    /// An older camera session, or a seq not after the last accepted one.
+    Sequence,
+    /// A stamp not after the last accepted one, captured after publication, or a stamp or
+    /// session later than the controller's clock.
+    Stamp,
+    NonFinite(usize),
+    TooFewPoints,
+    OutOfRange(usize),
+    Duplicate(usize, usize),
+}
+
+impl Rejection {
+    fn why(self) -> &'static str {
+        match self {
+            Self::Malformed => "unknown status byte or point count above capacity",
+            Self::Sequence => "older camera session or sequence not after the last",
+            Self::Stamp => {
+                "stamp not after the last, captured after publication, or later than now"
+            }
+            Self::NonFinite(_) => "non-finite point",
+            Self::TooFewPoints => "too few points",
+            Self::OutOfRange(_) => "coordinate out of range",
+            Self::Duplicate(..) => "duplicated point",
+        }
+    }
+}
+
 pub struct Machine {
     s: Settings,
     servo: Servo,
@@ -353,61 +385,112 @@ impl Machine {
         self.robot = Some(*st);
     }
 
-    /// Validates a frame received at `now_ns`; a valid one becomes the latest usable frame.
+    /// Validates a frame received at `now_ns` (read the clock when the frame is read, so an
+    /// honest stamp is never later); a valid one becomes the latest usable frame.
+    ///
+    /// Every check runs before anything of the frame is stored: a rejected frame changes
+    /// nothing but its rejection counter (and `counts.features`), so a hostile frame cannot
+    /// move the camera session, the sequence number or the stamp the next frames are judged
+    /// against. A `lost` frame is a valid report of no pattern: it moves the numbering only.
     pub fn on_frame(&mut self, f: &FeatureFrame, now_ns: u64) {
         self.counts.features += 1;
+        match self.check_frame(f, now_ns) {
+            Err(reason) => self.count_rejection(reason, f.header.seq),
+            Ok(accepted) => {
+                // Numbering: only a frame that passed every check gets here.
+                if f.session_ns > self.frame_session && self.frame_session != 0 {
+                    info!("camera session changed (camera restarted)");
+                }
+                self.frame_session = f.session_ns;
+                self.last_frame_seq = f.header.seq;
+                self.last_frame_stamp = f.header.stamp_ns;
+                let Some((features, n_valid)) = accepted else {
+                    debug!(seq = f.header.seq, "pattern lost");
+                    return;
+                };
+                self.status.features_in_view = n_valid;
+                self.status.feature_error = features.max_abs_error(&self.s.desired);
+                self.latest = Some(Frame {
+                    features,
+                    frame_seq: f.frame_seq,
+                    robot_state_seq: f.robot_state_seq,
+                    capture_ns: f.capture_ns,
+                    received_ns: now_ns,
+                    n_valid,
+                });
+                self.last_valid_ns = now_ns;
+            }
+        }
+    }
+
+    fn count_rejection(&mut self, r: Rejection, seq: u64) {
         let st = &mut self.status;
-        let Some(status) = f.status() else {
-            st.rejected_malformed = st.rejected_malformed.saturating_add(1);
-            warn!(status = f.status, "frame rejected: unknown status byte");
-            return;
+        let counter = match r {
+            Rejection::Malformed => &mut st.rejected_malformed,
+            Rejection::Sequence => &mut st.rejected_sequence,
+            Rejection::Stamp => &mut st.rejected_stamp,
+            Rejection::NonFinite(_) => &mut st.rejected_non_finite,
+            Rejection::TooFewPoints => &mut st.rejected_too_few_points,
+            Rejection::OutOfRange(_) => &mut st.rejected_out_of_range,
+            Rejection::Duplicate(..) => &mut st.rejected_duplicate,
         };
+        *counter = counter.saturating_add(1);
+        match r {
+            // Partial views are routine (the pattern leaving the image): not a warning.
+            Rejection::TooFewPoints => debug!(seq, "frame rejected: {}", r.why()),
+            Rejection::NonFinite(i) | Rejection::OutOfRange(i) => {
+                warn!(seq, point = i, "frame rejected: {}", r.why())
+            }
+            Rejection::Duplicate(i, j) => {
+                warn!(seq, first = i, second = j, "frame rejected: {}", r.why())
+            }
+            _ => warn!(
+                seq,
+                last_seq = self.last_frame_seq,
+                "frame rejected: {}",
+                r.why()
+            ),
+        }
+    }
+
+    /// Every check of a frame, storing nothing: `Ok(None)` for a valid `lost` frame,
+    /// `Ok(Some((features, valid points)))` for a usable one.
+    fn check_frame(
+        &self,
+        f: &FeatureFrame,
+        now_ns: u64,
+    ) -> Result<Option<(Features, u8)>, Rejection> {
+        let status = f.status().ok_or(Rejection::Malformed)?;
         if usize::from(f.point_count) > MAX_POINTS {
-            st.rejected_malformed = st.rejected_malformed.saturating_add(1);
-            warn!(
-                count = f.point_count,
-                "frame rejected: point count above capacity"
-            );
-            return;
+            return Err(Rejection::Malformed);
+        }
+        // All stamps are this machine's CLOCK_MONOTONIC: a frame published, captured or of a
+        // session started later than now is a lie (a session of 2^64 − 1 would lock the real
+        // camera out as "older").
+        if f.header.stamp_ns > now_ns
+            || f.capture_ns > now_ns
+            || f.session_ns > now_ns
+            || f.capture_ns > f.header.stamp_ns
+        {
+            return Err(Rejection::Stamp);
         }
         if f.session_ns < self.frame_session {
-            st.rejected_sequence = st.rejected_sequence.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                "frame rejected: from an older camera session"
-            );
-            return;
+            return Err(Rejection::Sequence);
         }
-        if f.session_ns > self.frame_session {
-            if self.frame_session != 0 {
-                info!("camera session changed (camera restarted)");
-            }
-            self.frame_session = f.session_ns;
-            self.last_frame_seq = 0;
-            self.last_frame_stamp = 0;
+        // A restarted camera (a newer session) numbers its frames from 1 again.
+        let (last_seq, last_stamp) = if f.session_ns > self.frame_session {
+            (0, 0)
+        } else {
+            (self.last_frame_seq, self.last_frame_stamp)
+        };
+        if f.header.seq <= last_seq {
+            return Err(Rejection::Sequence);
         }
-        if f.header.seq <= self.last_frame_seq {
-            st.rejected_sequence = st.rejected_sequence.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                last = self.last_frame_seq,
-                "frame rejected: sequence"
-            );
-            return;
+        if f.header.stamp_ns <= last_stamp {
+            return Err(Rejection::Stamp);
         }
-        if f.header.stamp_ns <= self.last_frame_stamp || f.capture_ns > f.header.stamp_ns {
-            st.rejected_stamp = st.rejected_stamp.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                "frame rejected: stamp not after the previous one"
-            );
-            return;
-        }
-        self.last_frame_seq = f.header.seq;
-        self.last_frame_stamp = f.header.stamp_ns;
         if status == FrameStatus::Lost {
-            debug!(seq = f.header.seq, "pattern lost");
-            return;
+            return Ok(None);
         }
         let n = self.s.desired.len();
         let mut xy = [Vector2::zeros(); MAX_POINTS];
@@ -417,27 +500,13 @@ impl Machine {
             if f.valid[i] != 0
                 && !(x.is_finite() && y.is_finite() && u.is_finite() && v.is_finite())
             {
-                st.rejected_non_finite = st.rejected_non_finite.saturating_add(1);
-                warn!(
-                    seq = f.header.seq,
-                    point = i,
-                    "frame rejected: non-finite point"
-                );
-                return;
+                return Err(Rejection::NonFinite(i));
             }
             *p = Vector2::new(x, y);
         }
-        let n_valid = f.valid_count();
         // The law pairs point i with desired point i: every desired point must be seen.
         if usize::from(f.point_count) < n || f.valid[..n].contains(&0) {
-            st.rejected_too_few_points = st.rejected_too_few_points.saturating_add(1);
-            debug!(
-                seq = f.header.seq,
-                valid = n_valid,
-                needed = n,
-                "frame rejected: too few points"
-            );
-            return;
+            return Err(Rejection::TooFewPoints);
         }
         // Finite but physically impossible: a corrupt or hostile frame, not a detection.
         if let Some(i) = (0..n).find(|&i| {
@@ -447,44 +516,19 @@ impl Machine {
                 || u.abs() > MAX_ABS_PIXEL
                 || v.abs() > MAX_ABS_PIXEL
         }) {
-            st.rejected_out_of_range = st.rejected_out_of_range.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                point = i,
-                "frame rejected: coordinate out of range"
-            );
-            return;
+            return Err(Rejection::OutOfRange(i));
         }
         // The same point twice makes the interaction matrix rank-deficient.
         if let Some((i, j)) = (0..n)
             .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
             .find(|&(i, j)| (xy[i] - xy[j]).amax() < MIN_POINT_SEPARATION)
         {
-            st.rejected_duplicate = st.rejected_duplicate.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                first = i,
-                second = j,
-                "frame rejected: duplicated point"
-            );
-            return;
+            return Err(Rejection::Duplicate(i, j));
         }
-        let Ok(features) = Features::from_iter_checked("frame", xy[..n].iter().copied()) else {
-            st.rejected_non_finite = st.rejected_non_finite.saturating_add(1);
-            return;
-        };
+        let features = Features::from_iter_checked("frame", xy[..n].iter().copied())
+            .map_err(|_| Rejection::NonFinite(0))?;
         // Bounded by MAX_POINTS.
-        self.status.features_in_view = n_valid as u8;
-        self.status.feature_error = features.max_abs_error(&self.s.desired);
-        self.latest = Some(Frame {
-            features,
-            frame_seq: f.frame_seq,
-            robot_state_seq: f.robot_state_seq,
-            capture_ns: f.capture_ns,
-            received_ns: now_ns,
-            n_valid: n_valid as u8,
-        });
-        self.last_valid_ns = now_ns;
+        Ok(Some((features, f.valid_count() as u8)))
     }
 
     /// Time-driven checks: the feature deadline and the robot timeout.
@@ -987,6 +1031,117 @@ mod tests {
         assert_eq!(m.state(), ControllerState::Holding);
         assert_eq!(m.status_snapshot().deadline_misses, 1);
         assert!(m.rows().is_empty());
+    }
+
+    const MS: u64 = 1_000_000;
+    /// What on_frame keeps of the frame stream, besides the rejection counters.
+    fn frame_state(m: &Machine) -> (u64, u64, u64, Option<u64>, u64, u8, u64) {
+        (
+            m.frame_session,
+            m.last_frame_seq,
+            m.last_frame_stamp,
+            m.latest.map(|f| f.frame_seq),
+            m.last_valid_ns,
+            m.status.features_in_view,
+            m.status.feature_error.to_bits(),
+        )
+    }
+
+    fn rejected(s: &ControllerStatus) -> u32 {
+        s.rejected_non_finite
+            + s.rejected_too_few_points
+            + s.rejected_sequence
+            + s.rejected_stamp
+            + s.rejected_malformed
+            + s.rejected_duplicate
+            + s.rejected_out_of_range
+    }
+
+    /// Issue 14: the seq and stamp of a frame were stored before its points were checked, so
+    /// one NaN frame numbered u64::MAX locked the camera out (the next 20 valid frames were
+    /// refused as "sequence").
+    #[test]
+    fn a_hostile_frame_changes_nothing_but_its_rejection_counter() {
+        type Edit = fn(&mut FeatureFrame);
+        type Counter = fn(&ControllerStatus) -> u32;
+        let hostile: [(Edit, Counter); 7] = [
+            (|f| f.normalized[2][0] = f64::NAN, |s| s.rejected_non_finite),
+            (
+                |f| f.pixels[1][1] = f64::INFINITY,
+                |s| s.rejected_non_finite,
+            ),
+            (|f| f.normalized[0][1] = 1e300, |s| s.rejected_out_of_range),
+            (|f| f.pixels[0][0] = -1e12, |s| s.rejected_out_of_range),
+            (|f| f.point_count = 200, |s| s.rejected_malformed),
+            (
+                |f| f.normalized[3] = f.normalized[1],
+                |s| s.rejected_duplicate,
+            ),
+            (|f| f.valid[3] = 0, |s| s.rejected_too_few_points),
+        ];
+        for (kind, (edit, counter)) in hostile.iter().enumerate() {
+            let mut m = machine("");
+            let mut t = 100 * MS;
+            m.on_frame(&frame(1, t, 0), t);
+            // (seq, stamp, session): the current camera session at its largest seq with a
+            // plausible stamp; the same stamped u64::MAX (refused as from the future, or for
+            // its points); a newer session (which must not reset the current one's numbering).
+            let future = kind != 4; // a malformed frame is refused before its stamps are read
+            for (seq, stamp, session) in [
+                (u64::MAX, None, 5),
+                (u64::MAX, Some(u64::MAX), 5),
+                (1, None, 50 * MS),
+            ] {
+                t += MS;
+                let mut f = frame(seq, stamp.unwrap_or(t), 0);
+                f.session_ns = session;
+                edit(&mut f);
+                let before = frame_state(&m);
+                let (n, all) = (counter(m.status_snapshot()), rejected(m.status_snapshot()));
+                m.on_frame(&f, t);
+                let s = m.status_snapshot();
+                assert_eq!(rejected(s), all + 1, "kind {kind}: {s:?}");
+                if stamp.is_some() && future {
+                    assert_eq!(s.rejected_stamp, 1, "kind {kind}: {s:?}");
+                } else {
+                    assert_eq!(counter(s), n + 1, "kind {kind}: {s:?}");
+                }
+                assert_eq!(
+                    frame_state(&m),
+                    before,
+                    "kind {kind}: a rejected frame was kept"
+                );
+            }
+            // The real camera goes on numbering where it was: every frame is accepted.
+            for seq in 2..22 {
+                t += 10 * MS;
+                m.on_frame(&frame(seq, t, 0), t);
+                assert_eq!(m.latest.map(|f| f.frame_seq), Some(seq), "kind {kind}");
+                assert_eq!(m.frame_session, 5);
+            }
+            assert_eq!(rejected(m.status_snapshot()), 3, "kind {kind}");
+        }
+    }
+
+    #[test]
+    fn stamps_and_sessions_later_than_the_controllers_clock_are_refused() {
+        let mut m = machine("");
+        let t = 100 * MS;
+        let mut f = frame(1, t + 1, 0); // published after "now"
+        f.capture_ns = t;
+        m.on_frame(&f, t);
+        let mut f = frame(1, t, 0);
+        f.capture_ns = t + 1; // captured after "now"
+        m.on_frame(&f, t);
+        let mut f = frame(1, t, 0);
+        f.session_ns = u64::MAX; // a session not started yet
+        m.on_frame(&f, t);
+        assert_eq!(m.status_snapshot().rejected_stamp, 3);
+        assert!(m.latest.is_none());
+        // The honest camera, session 5, seq 1, is then accepted.
+        m.on_frame(&frame(1, t, 0), t);
+        assert_eq!(m.latest.map(|f| f.frame_seq), Some(1));
+        assert_eq!(m.frame_session, 5);
     }
 
     /// Heap allocations by the current thread (tests run on parallel threads; the counters are

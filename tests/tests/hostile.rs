@@ -25,8 +25,8 @@ struct StubCamera {
     out: Sender<FeatureFrame>,
     session: u64,
     seq: u64,
-    last_stamp: u64,
     last_valid_seq: u64,
+    last_valid_stamp: u64,
 }
 
 impl StubCamera {
@@ -38,8 +38,8 @@ impl StubCamera {
             out,
             session: monotonic_ns(),
             seq: 0,
-            last_stamp: 0,
             last_valid_seq: 0,
+            last_valid_stamp: 0,
         }
     }
 
@@ -71,9 +71,9 @@ impl StubCamera {
     }
 
     fn send(&mut self, f: &FeatureFrame) {
-        self.last_stamp = self.last_stamp.max(f.header.stamp_ns);
         if f.frame_seq < HOSTILE_FRAME_SEQ {
             self.last_valid_seq = f.header.seq;
+            self.last_valid_stamp = f.header.stamp_ns;
         }
         self.out.send(f).expect("publishing a frame");
     }
@@ -104,8 +104,10 @@ impl StubCamera {
                 "duplicate"
             }
             5 => {
-                // A new seq, but a stamp before the previous frame's.
-                f.header.stamp_ns = self.last_stamp.saturating_sub(1_000_000);
+                // A new seq, but a stamp before the last valid frame's. (Not before the last
+                // frame's: the controller judges a frame against the frames it accepted, and
+                // a frame stamped between the last valid one and a rejected one is valid.)
+                f.header.stamp_ns = self.last_valid_stamp.saturating_sub(1_000_000);
                 f.capture_ns = f.header.stamp_ns;
                 "stamp"
             }
@@ -460,4 +462,100 @@ fn bad_configs_of_every_daemon_exit_2_naming_the_key() {
             path.display()
         );
     }
+}
+
+/// Issue 14: the controller stored a frame's seq and stamp before checking its points, so one
+/// NaN frame numbered u64::MAX (or stamped u64::MAX) made it refuse every later frame of the
+/// real camera. A rejected frame now changes nothing but its rejection counter.
+#[test]
+fn a_hostile_frame_numbered_u64_max_does_not_lock_the_camera_out() {
+    let mut sys = System::new("hostilemax");
+    let robot = sys.config("robot.toml", base_config("robot.toml"));
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "stream");
+    set(
+        &mut ctl,
+        "",
+        "depth",
+        toml::Table::from_iter([("constant_m".to_owned(), 0.6.into())]),
+    );
+    set(&mut ctl, "law", "lambda", 0.02); // small motions: the robot stays near its start
+    set(&mut ctl, "timing", "cycle_time_ms", 5000.0);
+    let ctl = sys.config("controller.toml", ctl);
+    let mut obs = sys.observer();
+    let mut cam = StubCamera::new(&sys);
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("controller", "vs-controller", &ctl, &[]);
+    let t0 = Instant::now();
+    while obs.controller.is_none_or(|c| c.step < 2) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no servoing on valid frames\n{}",
+            sys.logs()
+        );
+        obs.poll();
+        let f = cam.next(obs.robot.map_or(0, |r| r.header.seq));
+        cam.send(&f);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    obs.poll();
+    let before = obs.controller.expect("status");
+    // A NaN point numbered u64::MAX, once with a plausible stamp and once stamped u64::MAX
+    // (published directly: the stub's own stamp bookkeeping must not see it).
+    for stamped_max in [false, true] {
+        let state_seq = obs.robot.map_or(0, |r| r.header.seq);
+        let mut f = cam.next(state_seq);
+        f.frame_seq = HOSTILE_FRAME_SEQ + f.header.seq;
+        f.header.seq = u64::MAX;
+        f.normalized[2][0] = f64::NAN;
+        if stamped_max {
+            f.header.stamp_ns = u64::MAX;
+            f.capture_ns = u64::MAX;
+        }
+        cam.out.send(&f).expect("publishing a frame");
+        let counted = obs.wait_for(Duration::from_secs(2), |o| {
+            o.controller.is_some_and(|c| {
+                c.rejected_non_finite + c.rejected_stamp
+                    == before.rejected_non_finite
+                        + before.rejected_stamp
+                        + 1
+                        + u32::from(stamped_max)
+            })
+        });
+        assert!(counted, "hostile frame not counted\n{}", sys.logs());
+    }
+    // 20 valid frames of the real camera, numbered on from where it was: all accepted, and the
+    // controller keeps servoing on them.
+    let mut last = 0;
+    for _ in 0..20 {
+        obs.poll();
+        let f = cam.next(obs.robot.map_or(0, |r| r.header.seq));
+        last = f.frame_seq;
+        cam.send(&f);
+        std::thread::sleep(Duration::from_millis(40));
+    }
+    assert!(
+        obs.wait_for(Duration::from_secs(2), |o| o
+            .controller
+            .is_some_and(|c| c.frame_seq == last)),
+        "the last valid frame was not used\n{}",
+        sys.logs()
+    );
+    let s = obs.controller.expect("status");
+    assert_eq!(
+        (s.rejected_non_finite, s.rejected_stamp, s.rejected_sequence),
+        (
+            before.rejected_non_finite + 1,
+            before.rejected_stamp + 1,
+            before.rejected_sequence
+        ),
+        "{s:?}"
+    );
+    assert_eq!(s.state(), Some(ControllerState::Servoing), "{s:?}");
+    assert_eq!(s.holds, 0, "{s:?}");
+    assert!(
+        s.step >= before.step + 10,
+        "{} steps on 20 frames",
+        s.step - before.step
+    );
 }

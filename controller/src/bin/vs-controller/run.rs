@@ -132,11 +132,16 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
         // then bounds the latency instead of the samples waiting for a wake-up forever.
         states.drain(|st| m.on_robot_state(st, now))?;
         features.drain(|f| {
+            // Each frame is judged at the time it is read: a frame published after `now`
+            // was read would otherwise look stamped in the future, and be refused.
+            let received = monotonic_ns();
             if let Some(log) = latency.as_mut() {
-                log.record([f.frame_seq, f.header.seq, f.publish_ns, monotonic_ns()]);
+                log.record([f.frame_seq, f.header.seq, f.publish_ns, received]);
             }
-            m.on_frame(f, now)
+            m.on_frame(f, received)
         })?;
+        // The decisions are taken after every input was read.
+        let now = monotonic_ns();
         m.on_tick(now);
         // The clock measures the step's compute time (frame received → command computed).
         m.decide(now, monotonic_ns);
