@@ -36,10 +36,11 @@ pub enum ModeKey {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Policy {
-    /// Count and log; go on.
-    #[default]
+    /// Count and log, and command the step anyway: the arm moves on a step that failed its
+    /// check (a stale frame, a late cycle, a blown compute budget). For experiments only.
     Warn,
-    /// Count, log, command a hold and wait for the next good frame.
+    /// Count, log, command a hold instead of the step and wait for the next good frame.
+    #[default]
     Hold,
     /// Count, log, command a hold and stop servoing until restarted.
     Fault,
@@ -199,6 +200,7 @@ pub struct TimingSection {
     pub robot_timeout_ms: f64,
     /// ControllerStatus publication rate (also published after every step).
     pub status_rate_hz: f64,
+    /// What a step that fails a check does (default: hold instead of moving).
     pub violation_policy: Policy,
 }
 
@@ -212,7 +214,8 @@ impl Default for TimingSection {
             command_deadline_ms: 1000.0,
             robot_timeout_ms: 3000.0,
             status_rate_hz: 10.0,
-            violation_policy: Policy::Warn,
+            // A check that lets the arm move anyway is no check (issue 14).
+            violation_policy: Policy::Hold,
         }
     }
 }
@@ -491,6 +494,17 @@ mod tests {
         assert!((m.max_translation_m - 0.2).abs() < 1e-15);
         assert_eq!(s.desired.points()[0].x, -0.3442);
         assert!(matches!(s.depth, DepthSource::Estimated(_)));
+    }
+
+    /// Issue 14: the code's default and the shipped file both hold on a failed check.
+    #[test]
+    fn a_failed_check_holds_by_default_and_in_the_shipped_config() {
+        assert_eq!(parse("mode = \"step\"").unwrap().policy, Policy::Hold);
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/controller.toml");
+        let c: ControllerConfig = ipc_types::config::load(&shipped).unwrap();
+        assert_eq!(validate(&shipped, &c).unwrap().policy, Policy::Hold);
+        let warn = "mode = \"step\"\n[timing]\nviolation_policy = \"warn\"";
+        assert_eq!(parse(warn).unwrap().policy, Policy::Warn);
     }
 
     #[test]

@@ -174,6 +174,10 @@ pub struct Machine {
     probe_before: Option<Features>,
     probes: u32,
     last_step_ns: u64,
+    /// `now_ns` of the last [`Machine::decide`] and of the one before it: a frame received
+    /// before the previous decision waited (for the robot), and is not charged that wait.
+    last_decide_ns: u64,
+    prev_decide_ns: u64,
 
     rows: Vec<Row>,
     pub counts: Counts,
@@ -220,6 +224,8 @@ impl Machine {
             probe_before: None,
             probes: 0,
             last_step_ns: 0,
+            last_decide_ns: 0,
+            prev_decide_ns: 0,
             rows,
             counts: Counts::default(),
         })
@@ -584,10 +590,13 @@ impl Machine {
     }
 
     /// Acts on the current situation at `now_ns`: starts a probe, takes a step, or waits.
-    /// `clock` is read once per step, after the law, for the step's compute time (from the
-    /// frame's receipt, [`Machine::on_frame`]'s `now_ns`); the daemon passes
-    /// `ipc_types::ipc::monotonic_ns`.
+    /// `clock` is read once per step, after the law, for the step's compute time: from the
+    /// frame's receipt ([`Machine::on_frame`]'s `now_ns`), or, for a frame that was already
+    /// there at the previous decision and had to wait (for the robot to execute or report),
+    /// from this decision's `now_ns` (the wait is the frame age's to judge, not the compute
+    /// budget's). The daemon passes `ipc_types::ipc::monotonic_ns`.
     pub fn decide(&mut self, now_ns: u64, clock: impl FnOnce() -> u64) {
+        self.prev_decide_ns = core::mem::replace(&mut self.last_decide_ns, now_ns);
         if self.exit || self.outbox.is_some() {
             return;
         }
@@ -780,7 +789,12 @@ impl Machine {
                 return;
             }
         };
-        let compute = clock().saturating_sub(f.received_ns);
+        let start = if f.received_ns > self.prev_decide_ns {
+            f.received_ns
+        } else {
+            now_ns.max(f.received_ns)
+        };
+        let compute = clock().saturating_sub(start);
         self.status.compute_ns = compute;
         if compute > self.s.compute_budget_ns {
             self.status.deadline_misses = self.status.deadline_misses.saturating_add(1);
@@ -1033,7 +1047,112 @@ mod tests {
         assert!(m.rows().is_empty());
     }
 
+    /// A RobotState stamped `stamp_ns` by the robot.
+    fn state_at(seq: u64, last_cmd: u64, motion: MotionState, stamp_ns: u64) -> RobotState {
+        RobotState {
+            header: Header { seq, stamp_ns },
+            ..state(seq, last_cmd, motion)
+        }
+    }
+
     const MS: u64 = 1_000_000;
+    const CONSTANT: &str = "depth = { constant_m = 0.6 }";
+
+    /// Servoing in step mode (constant depth: no probe) with step 1 commanded from frame 1 at
+    /// 10 ms and executed (RobotState 2, settled, at 60 ms); returns step 1's command.
+    fn servoing_after_one_step(m: &mut Machine) -> PoseCommand {
+        m.on_robot_state(&state_at(1, 0, MotionState::Settled, 5 * MS), 5 * MS);
+        m.on_frame(&frame(1, 10 * MS, 1), 10 * MS);
+        m.decide(10 * MS, || 10 * MS);
+        let c = m.take_command().expect("step 1");
+        assert!(!c.is_hold());
+        assert_eq!(m.state(), ControllerState::Servoing);
+        m.on_robot_state(
+            &state_at(2, c.header.seq, MotionState::Settled, 60 * MS),
+            60 * MS,
+        );
+        c
+    }
+
+    /// Issue 14: with the shipped policy a frame captured 5 s earlier produced a motion.
+    #[test]
+    fn by_default_a_stale_frame_gets_a_hold_not_a_motion() {
+        // The cycle time out of the way: only the frame's age is judged here.
+        let mut m = machine(&format!("{CONSTANT}\n[timing]\ncycle_time_ms = 60000.0"));
+        servoing_after_one_step(&mut m);
+        let now = 5_100 * MS;
+        let mut old = frame(2, now, 2);
+        old.capture_ns = now - 5_000 * MS;
+        m.on_frame(&old, now);
+        m.decide(now, || now);
+        let c = m.take_command().expect("a command");
+        assert!(c.is_hold(), "a motion from a frame captured 5 s ago: {c:?}");
+        assert_eq!(m.state(), ControllerState::Holding);
+        let s = m.status_snapshot();
+        assert_eq!((s.frame_age_violations, s.holds, s.step), (1, 1, 1));
+        assert_eq!(m.rows().len(), 1);
+    }
+
+    #[test]
+    fn by_default_a_late_cycle_or_a_blown_compute_budget_gets_a_hold() {
+        // Cycle time 1000 ms: the next step 1.5 s after the first.
+        let mut m = machine(CONSTANT);
+        servoing_after_one_step(&mut m);
+        let now = 1_510 * MS;
+        m.on_frame(&frame(2, now, 2), now);
+        m.decide(now, || now);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.status_snapshot().period_misses, 1);
+        assert_eq!(m.rows().len(), 1);
+        // Compute budget 20 ms: the law's result is 25 ms after the frame's receipt.
+        let mut m = machine(CONSTANT);
+        servoing_after_one_step(&mut m);
+        m.on_frame(&frame(2, 100 * MS, 2), 100 * MS);
+        m.decide(100 * MS, || 125 * MS);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.status_snapshot().deadline_misses, 1);
+        assert_eq!(m.rows().len(), 1);
+    }
+
+    /// A frame that arrived before the robot was ready is stepped on later: its wait is the
+    /// frame age's to judge, not counted as compute time (a spurious hold at every start).
+    #[test]
+    fn a_frame_that_waited_for_the_robot_is_not_charged_the_wait() {
+        let mut m = machine(CONSTANT);
+        m.on_robot_state(&state_at(1, 0, MotionState::Moving, 5 * MS), 5 * MS);
+        m.on_frame(&frame(1, 10 * MS, 1), 10 * MS);
+        m.decide(10 * MS, || 10 * MS);
+        assert!(m.take_command().is_none(), "the robot is moving");
+        m.on_robot_state(&state_at(2, 0, MotionState::Settled, 50 * MS), 50 * MS);
+        m.decide(50 * MS, || 51 * MS);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        let s = m.status_snapshot();
+        assert_eq!((s.compute_ns, s.deadline_misses, s.holds), (MS, 0, 0));
+    }
+
+    /// `warn` stays selectable for experiments, and does what the docs say: the arm moves.
+    #[test]
+    fn warn_counts_a_violation_and_lets_the_arm_move() {
+        let mut m = machine(&format!(
+            "{CONSTANT}\n[timing]\nviolation_policy = \"warn\""
+        ));
+        servoing_after_one_step(&mut m);
+        let now = 5_100 * MS;
+        let mut old = frame(2, now, 2);
+        old.capture_ns = now - 5_000 * MS;
+        m.on_frame(&old, now);
+        m.decide(now, || now);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Servoing);
+        let s = m.status_snapshot();
+        assert_eq!(
+            (s.frame_age_violations, s.period_misses, s.holds),
+            (1, 1, 0)
+        );
+    }
+
     /// What on_frame keeps of the frame stream, besides the rejection counters.
     fn frame_state(m: &Machine) -> (u64, u64, u64, Option<u64>, u64, u8, u64) {
         (

@@ -232,6 +232,10 @@ fn write_robot_and_controller(run: &Run, period_ms: f64) -> Result<(PathBuf, Pat
     section(&mut controller, "law").insert("threshold".into(), 1e-6.into());
     section(&mut controller, "timing")
         .insert("cycle_time_ms".into(), (10.0 * period_ms).max(150.0).into());
+    // The bench measures the loop's latency, including its worst cases: a late frame or step
+    // must be measured, not turned into a hold that stops commanding (the shipped default is
+    // "hold", docs/SAFETY.md "The controller's checks"). The violations are still counted.
+    section(&mut controller, "timing").insert("violation_policy".into(), "warn".into());
     let c_cfg = run.write("controller.toml", controller)?;
     Ok((r_cfg, c_cfg))
 }
