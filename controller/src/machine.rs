@@ -237,8 +237,20 @@ impl Machine {
     pub fn state(&self) -> ControllerState {
         self.state
     }
+    /// The daemon should stop: converged (with `exit_on_converged`) or faulted. The hold that
+    /// goes with either is in the outbox first ([`Machine::take_command`]).
     pub fn should_exit(&self) -> bool {
         self.exit
+    }
+    /// The exit code once [`Machine::should_exit`]: 0 converged, 1 faulted (so systemd's
+    /// `Restart=on-failure` and an operator see it); `None` while running.
+    pub fn exit_code(&self) -> Option<u8> {
+        self.exit
+            .then_some(if self.state == ControllerState::Fault {
+                1
+            } else {
+                0
+            })
     }
     pub fn converged(&self) -> bool {
         self.converged
@@ -314,7 +326,8 @@ impl Machine {
         self.cmd_seq
     }
 
-    /// Commands a hold and waits in `next` (Holding or Fault).
+    /// Commands a hold and waits in `next` (Holding or Fault). Fault is final: the daemon sends
+    /// the hold and exits with code 1 ([`Machine::exit_code`]).
     pub fn hold(&mut self, now_ns: u64, next: ControllerState) {
         let seq = self.command(now_ns, 0, &Increment::ZERO, true);
         self.awaiting = Some(Awaiting {
@@ -326,6 +339,10 @@ impl Machine {
         self.last_step_ns = 0;
         if next == ControllerState::Holding && self.state != ControllerState::Holding {
             self.status.holds = self.status.holds.saturating_add(1);
+        }
+        if next == ControllerState::Fault {
+            self.converged = false;
+            self.exit = true;
         }
         self.set_state(next);
     }
@@ -1261,6 +1278,74 @@ mod tests {
         m.on_frame(&frame(1, t, 0), t);
         assert_eq!(m.latest.map(|f| f.frame_seq), Some(1));
         assert_eq!(m.frame_session, 5);
+    }
+
+    /// Issue 14: a faulted controller never exited (only convergence set the exit flag).
+    #[test]
+    fn too_many_steps_fault_holds_and_exits_with_code_1() {
+        let mut m = machine(&format!("{CONSTANT}\nmax_steps = 1"));
+        servoing_after_one_step(&mut m);
+        assert!(!m.should_exit());
+        m.on_frame(&frame(2, 100 * MS, 2), 100 * MS);
+        m.decide(100 * MS, || 100 * MS);
+        assert_eq!(m.state(), ControllerState::Fault);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert!(m.should_exit());
+        assert_eq!(m.exit_code(), Some(1));
+    }
+
+    #[test]
+    fn a_fault_policy_violation_and_three_failed_probes_exit_with_code_1() {
+        let mut m = machine(&format!(
+            "{CONSTANT}\n[timing]\nviolation_policy = \"fault\""
+        ));
+        servoing_after_one_step(&mut m);
+        let mut old = frame(2, 900 * MS, 2);
+        old.capture_ns = 100 * MS;
+        m.on_frame(&old, 900 * MS);
+        m.decide(900 * MS, || 900 * MS);
+        assert_eq!(m.state(), ControllerState::Fault);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!((m.should_exit(), m.exit_code()), (true, Some(1)));
+
+        // Estimated depth: every probe shows no parallax (the same view before and after).
+        let mut m = machine("");
+        let mut t = 10 * MS;
+        let mut state_seq = 1;
+        m.on_robot_state(&state_at(state_seq, 0, MotionState::Settled, t), t);
+        for seq in 1..=4 {
+            m.on_frame(&frame(seq, t, state_seq), t);
+            m.decide(t, || t);
+            if let Some(c) = m.take_command() {
+                state_seq += 1;
+                t += 50 * MS;
+                let motion = if c.is_hold() {
+                    MotionState::Holding
+                } else {
+                    MotionState::Settled
+                };
+                m.on_robot_state(&state_at(state_seq, c.header.seq, motion, t), t);
+            }
+            t += 50 * MS;
+        }
+        assert_eq!(m.state(), ControllerState::Fault);
+        assert_eq!((m.should_exit(), m.exit_code()), (true, Some(1)));
+    }
+
+    #[test]
+    fn convergence_exits_with_code_0_and_running_has_no_exit_code() {
+        let mut m = machine(CONSTANT);
+        assert_eq!(m.exit_code(), None);
+        servoing_after_one_step(&mut m);
+        assert_eq!(m.exit_code(), None);
+        let mut f = frame(2, 100 * MS, 2);
+        for (i, p) in crate::config::TABLE_I.iter().enumerate() {
+            f.normalized[i] = *p;
+        }
+        m.on_frame(&f, 100 * MS);
+        m.decide(100 * MS, || 100 * MS);
+        assert_eq!(m.state(), ControllerState::Converged);
+        assert_eq!((m.should_exit(), m.exit_code()), (true, Some(0)));
     }
 
     /// Heap allocations by the current thread (tests run on parallel threads; the counters are

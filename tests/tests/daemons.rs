@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use ipc_types::ipc::{self, Receiver, Transport, monotonic_ns};
-use ipc_types::{RobotState, services};
+use ipc_types::{PoseCommand, RobotState, services};
 use vservo_tests::{ControllerState, MotionState, System, base_config, distance, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
@@ -420,6 +420,79 @@ fn sigterm_sends_a_hold_and_exits_zero() {
     let s = summary(&summary_path);
     assert_eq!(s["converged"], false);
     assert!(s["steps"].as_u64().unwrap() >= 2);
+}
+
+/// Issue 14: a faulted controller never exited (only convergence ended its loop), so neither
+/// systemd's Restart=on-failure nor an operator saw the fault. `max_steps = 1` from the far
+/// start faults deterministically on the first frame after step 1.
+#[test]
+fn a_faulted_controller_holds_the_robot_and_exits_1() {
+    let mut sys = System::new("fault1");
+    start(&mut sys, 50.0, "settled");
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    set(&mut ctl, "", "max_steps", 1);
+    let ctl = sys.config("controller.toml", ctl);
+    let summary_path = sys.dir.join("summary.json");
+    // Every command the controller sends, and its systemd notifications.
+    let node = ipc::open_node("vs-test-cmdtap", &sys.ipc()).expect("tap node");
+    let cmd_rx = Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("command tap");
+    let notify_path = sys.dir.join("controller.notify");
+    let notify = std::os::unix::net::UnixDatagram::bind(&notify_path).expect("notify socket");
+    notify.set_nonblocking(true).expect("non-blocking");
+    let mut obs = sys.observer();
+    sys.spawn_env(
+        "controller",
+        "vs-controller",
+        &ctl,
+        &["--summary", summary_path.to_str().unwrap()],
+        &[("NOTIFY_SOCKET", notify_path.display().to_string())],
+    );
+    let (commands, status) = sys.drain_until_exit(&cmd_rx, "controller", Duration::from_secs(20));
+    assert_eq!(
+        status.and_then(|s| s.code()),
+        Some(1),
+        "controller: {status:?}\n{}",
+        sys.logs()
+    );
+    // Its normal teardown: the summary and STOPPING=1, the last notification.
+    let s = summary(&summary_path);
+    assert_eq!(s["final_state"], "Fault", "{s}");
+    assert_eq!(
+        (s["converged"].as_bool(), s["steps"].as_u64()),
+        (Some(false), Some(1))
+    );
+    let mut notes = Vec::new();
+    let mut buf = [0u8; 4096];
+    while let Ok(n) = notify.recv(&mut buf) {
+        notes.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    assert!(
+        notes
+            .last()
+            .is_some_and(|m| m.lines().any(|l| l == "STOPPING=1")),
+        "{notes:?}"
+    );
+    // The probe, step 1, then the hold; nothing after the hold.
+    let last = *commands.last().expect("commands");
+    assert!(
+        last.is_hold(),
+        "the last command is not a hold: {commands:?}"
+    );
+    assert!(commands.len() >= 3, "{commands:?}");
+    // The robot executed that hold last: it is the last command it accepted, and it holds.
+    assert!(
+        obs.wait_for(Duration::from_secs(2), |o| o.robot.is_some_and(|r| {
+            r.last_command_seq == last.header.seq
+                && r.command_session_ns == last.session_ns
+                && r.motion_state() == Some(MotionState::Holding)
+        })),
+        "the robot did not execute the hold last: {:?}\n{}",
+        obs.robot,
+        sys.logs()
+    );
+    let log = std::fs::read_to_string(sys.dir.join("controller.log")).unwrap_or_default();
+    assert!(log.contains("no convergence within max_steps"), "{log}");
 }
 
 #[test]

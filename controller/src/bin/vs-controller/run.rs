@@ -9,7 +9,9 @@
 //! is the wiring only: what to do is decided in the `controller` library.
 //!
 //! Exit codes: 0 after convergence (with `exit_on_converged`) or on SIGINT/SIGTERM (a hold is
-//! sent first), 1 on a runtime failure or a fault, 2 on a bad configuration.
+//! sent first), 1 on a runtime failure or once the machine faults (a fault-policy violation,
+//! three failed probes, `max_steps` without convergence: the machine's hold is sent first, then
+//! the normal teardown: status, summary, STOPPING=1), 2 on a bad configuration.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -178,8 +180,11 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
     }
     // Before anything at exit allocates.
     let alloc_report = allocs.finish();
+    let faulted = m.state() == ControllerState::Fault;
     sd.stopping(if terminated {
         "Stopping: holding the robot"
+    } else if faulted {
+        "Stopping: fault (the robot was told to hold)"
     } else {
         "Stopping: done"
     });
@@ -215,9 +220,14 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
         states = m.counts.states,
         "controller done"
     );
-    if terminated || m.converged() {
-        Ok(ExitCode::SUCCESS)
-    } else {
-        Ok(ExitCode::from(1))
+    if terminated {
+        return Ok(ExitCode::SUCCESS);
     }
+    // The loop ends otherwise only when the machine says so: converged (0) or faulted (1,
+    // after the hold it sent), so that systemd's Restart=on-failure and an operator see it.
+    let code = m.exit_code().unwrap_or(1);
+    if faulted {
+        error!("the controller faulted (a hold was sent): exit {code}");
+    }
+    Ok(ExitCode::from(code))
 }
