@@ -182,6 +182,12 @@ impl Default for ProbeSection {
     }
 }
 
+/// `timing.max_robot_state_age_ms` by default: ten periods of the shipped robot's 100 Hz state
+/// stream (robot.toml `state.rate_hz`). A robot that stopped publishing is noticed within one
+/// or two camera frames (14 Hz); a robot daemon delayed a few periods by a loaded machine, or
+/// a RobotState sent on change between two ticks, is not taken for a dead one.
+pub const DEFAULT_MAX_ROBOT_STATE_AGE_MS: f64 = 100.0;
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TimingSection {
@@ -198,6 +204,9 @@ pub struct TimingSection {
     pub command_deadline_ms: f64,
     /// A command not executed within this long: hold (step mode, probe, resume).
     pub robot_timeout_ms: f64,
+    /// Stream mode: no motion is commanded when the newest RobotState (by its stamp) is
+    /// older than this; a step then becomes a hold (counted).
+    pub max_robot_state_age_ms: f64,
     /// ControllerStatus publication rate (also published after every step).
     pub status_rate_hz: f64,
     /// What a step that fails a check does (default: hold instead of moving).
@@ -213,6 +222,7 @@ impl Default for TimingSection {
             max_frame_age_ms: 300.0,
             command_deadline_ms: 1000.0,
             robot_timeout_ms: 3000.0,
+            max_robot_state_age_ms: DEFAULT_MAX_ROBOT_STATE_AGE_MS,
             status_rate_hz: 10.0,
             // A check that lets the arm move anyway is no check (issue 14).
             violation_policy: Policy::Hold,
@@ -244,6 +254,7 @@ pub struct Settings {
     pub max_frame_age_ns: u64,
     pub command_deadline_ns: u64,
     pub robot_timeout_ns: u64,
+    pub max_robot_state_age_ns: u64,
     pub status_period_ns: u64,
     pub policy: Policy,
 }
@@ -446,6 +457,12 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
             10.0,
             600_000.0,
         )?),
+        max_robot_state_age_ns: ms_to_ns(check.range(
+            "timing.max_robot_state_age_ms",
+            t.max_robot_state_age_ms,
+            1.0,
+            60_000.0,
+        )?),
         status_period_ns: (1e9 / status_hz) as u64,
         policy: t.violation_policy,
     })
@@ -515,6 +532,15 @@ mod tests {
         assert!(e.contains("depth.constant_m"), "{e}");
         let e = parse("mode = \"step\"\ndepth = \"guess\"").unwrap_err();
         assert!(e.contains("`depth`"), "{e}");
+        let e = parse("mode = \"stream\"\n[timing]\nmax_robot_state_age_ms = 0.5").unwrap_err();
+        assert!(
+            e.contains("timing.max_robot_state_age_ms")
+                && e.contains("[1, 60000]")
+                && e.contains("controller.toml"),
+            "{e}"
+        );
+        let s = parse("mode = \"stream\"").unwrap();
+        assert_eq!(s.max_robot_state_age_ns, 100_000_000);
         let e = parse("mode = \"step\"\nbogus = 1").unwrap_err();
         assert!(e.contains("bogus"), "{e}");
         assert!(matches!(

@@ -174,6 +174,9 @@ pub struct Machine {
     probe_before: Option<Features>,
     probes: u32,
     last_step_ns: u64,
+    /// Stream-mode steps not commanded (a hold instead) because the newest RobotState was
+    /// older than `max_robot_state_age_ns` (the summary's `violations.robot_state_age`).
+    robot_state_age_violations: u32,
     /// `now_ns` of the last [`Machine::decide`] and of the one before it: a frame received
     /// before the previous decision waited (for the robot), and is not charged that wait.
     last_decide_ns: u64,
@@ -224,6 +227,7 @@ impl Machine {
             probe_before: None,
             probes: 0,
             last_step_ns: 0,
+            robot_state_age_violations: 0,
             last_decide_ns: 0,
             prev_decide_ns: 0,
             rows,
@@ -254,6 +258,10 @@ impl Machine {
     }
     pub fn converged(&self) -> bool {
         self.converged
+    }
+    /// Stream-mode steps turned into a hold because the newest RobotState was too old.
+    pub fn robot_state_age_violations(&self) -> u32 {
+        self.robot_state_age_violations
     }
     pub fn rows(&self) -> &[Row] {
         &self.rows
@@ -606,6 +614,20 @@ impl Machine {
         self.robot.is_some_and(|r| r.at_rest())
     }
 
+    /// Stream mode: the age (by its stamp, the robot's CLOCK_MONOTONIC) of the newest
+    /// RobotState if it is older than `max_robot_state_age_ns`, or `u64::MAX` without one.
+    /// Step mode waits for a RobotState showing each command executed instead (and
+    /// `robot_timeout_ns` when none comes), so it has no such bound.
+    fn stale_robot_state(&self, now_ns: u64) -> Option<u64> {
+        if self.s.mode != ServoMode::Stream {
+            return None;
+        }
+        let age = self
+            .robot
+            .map_or(u64::MAX, |r| now_ns.saturating_sub(r.header.stamp_ns));
+        (age > self.s.max_robot_state_age_ns).then_some(age)
+    }
+
     /// Acts on the current situation at `now_ns`: starts a probe, takes a step, or waits.
     /// `clock` is read once per step, after the law, for the step's compute time: from the
     /// frame's receipt ([`Machine::on_frame`]'s `now_ns`), or, for a frame that was already
@@ -620,7 +642,11 @@ impl Machine {
         match self.state {
             ControllerState::Fault => {}
             ControllerState::Idle | ControllerState::Holding => {
-                if self.awaiting.is_some() || !self.robot_at_rest() {
+                // Nothing moves yet: wait (uncounted) for a RobotState fresh enough to move on.
+                if self.awaiting.is_some()
+                    || !self.robot_at_rest()
+                    || self.stale_robot_state(now_ns).is_some()
+                {
                     return;
                 }
                 let Some(f) = self.usable_frame() else { return };
@@ -774,6 +800,17 @@ impl Machine {
                 error, "no convergence within max_steps: fault"
             );
             self.hold(now_ns, ControllerState::Fault);
+            return;
+        }
+        // Stream mode commands while the robot moves: only on a recent view of it.
+        if let Some(age) = self.stale_robot_state(now_ns) {
+            self.robot_state_age_violations = self.robot_state_age_violations.saturating_add(1);
+            warn!(
+                age_ms = age / 1_000_000,
+                bound_ms = self.s.max_robot_state_age_ns / 1_000_000,
+                "the newest RobotState is too old to move on: holding"
+            );
+            self.hold(now_ns, ControllerState::Holding);
             return;
         }
         let mut refused = false;
@@ -1064,6 +1101,12 @@ mod tests {
         assert!(m.rows().is_empty());
     }
 
+    fn machine_in(mode: &str, extra: &str) -> Machine {
+        let text = format!("mode = \"{mode}\"\n{extra}");
+        let c: ControllerConfig = toml::from_str(&text).unwrap();
+        Machine::new(validate(Path::new("t.toml"), &c).unwrap(), SESSION).unwrap()
+    }
+
     /// A RobotState stamped `stamp_ns` by the robot.
     fn state_at(seq: u64, last_cmd: u64, motion: MotionState, stamp_ns: u64) -> RobotState {
         RobotState {
@@ -1346,6 +1389,67 @@ mod tests {
         m.decide(100 * MS, || 100 * MS);
         assert_eq!(m.state(), ControllerState::Converged);
         assert_eq!((m.should_exit(), m.exit_code()), (true, Some(0)));
+    }
+
+    /// Issue 14: in stream mode the controller commanded whatever the age of the newest
+    /// RobotState. `timing.max_robot_state_age_ms` defaults to 100 ms.
+    #[test]
+    fn stream_mode_holds_instead_of_moving_on_a_stale_robot_state() {
+        let mut m = machine_in("stream", CONSTANT);
+        m.on_robot_state(&state_at(1, 0, MotionState::Settled, 0), 0);
+        m.on_frame(&frame(1, 10 * MS, 1), 10 * MS);
+        m.decide(10 * MS, || 10 * MS);
+        let c1 = m.take_command().expect("step 1");
+        assert!(!c1.is_hold());
+        m.on_robot_state(
+            &state_at(2, c1.header.seq, MotionState::Moving, 20 * MS),
+            20 * MS,
+        );
+        // 100 ms after the newest state: still fresh.
+        m.on_frame(&frame(2, 120 * MS, 2), 120 * MS);
+        m.decide(120 * MS, || 120 * MS);
+        let c2 = m.take_command().expect("step 2");
+        assert!(!c2.is_hold());
+        // 101 ms after it: a hold instead of step 3, counted.
+        m.on_frame(&frame(3, 121 * MS, 2), 121 * MS);
+        m.decide(121 * MS, || 121 * MS);
+        let h = m.take_command().expect("a command");
+        assert!(h.is_hold(), "a motion on a stale RobotState: {h:?}");
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.robot_state_age_violations(), 1);
+        assert_eq!(m.status_snapshot().holds, 1);
+        assert_eq!(m.rows().len(), 2);
+        // The robot shows the hold executed; a later frame, but the state is stale again by
+        // then: no motion (and no second count: nothing was about to move).
+        m.on_robot_state(
+            &state_at(3, h.header.seq, MotionState::Holding, 130 * MS),
+            130 * MS,
+        );
+        m.on_frame(&frame(4, 300 * MS, 3), 300 * MS);
+        m.decide(300 * MS, || 300 * MS);
+        assert!(m.take_command().is_none());
+        assert_eq!(m.state(), ControllerState::Holding);
+        // A fresh state: servoing resumes.
+        m.on_robot_state(
+            &state_at(4, h.header.seq, MotionState::Holding, 310 * MS),
+            310 * MS,
+        );
+        m.on_frame(&frame(5, 320 * MS, 4), 320 * MS);
+        m.decide(320 * MS, || 320 * MS);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Servoing);
+        assert_eq!(m.robot_state_age_violations(), 1);
+    }
+
+    /// Step mode waits for a RobotState showing each command executed, so the age bound is
+    /// stream mode's: a step-mode controller steps on a frame long after the settled state.
+    #[test]
+    fn the_robot_state_age_bound_is_stream_modes() {
+        let mut m = machine(CONSTANT);
+        servoing_after_one_step(&mut m);
+        m.on_frame(&frame(2, 400 * MS, 2), 400 * MS);
+        m.decide(400 * MS, || 400 * MS);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
     }
 
     /// Heap allocations by the current thread (tests run on parallel threads; the counters are

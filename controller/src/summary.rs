@@ -35,6 +35,11 @@ pub struct Violations {
     pub frame_age: u32,
     pub law_errors: u32,
     pub holds: u32,
+    /// Stream-mode steps turned into a hold because the newest RobotState was older than
+    /// `timing.max_robot_state_age_ms` (not in ControllerStatus, whose layout has no room;
+    /// each such hold is in `holds`).
+    #[serde(default)]
+    pub robot_state_age: u32,
 }
 
 /// Rejected frames by reason, as counted in `ControllerStatus`.
@@ -76,6 +81,7 @@ impl Summary {
                 frame_age: st.frame_age_violations,
                 law_errors: st.law_errors,
                 holds: st.holds,
+                robot_state_age: m.robot_state_age_violations(),
             },
             rejected_frames: Rejected {
                 non_finite: st.rejected_non_finite,
