@@ -1,13 +1,16 @@
 //! The controller's state machine, free of IPC so it can be driven by tests.
 //!
 //! Idle → DepthProbe → Servoing → Converged, with Holding (no valid frame within the feature
-//! deadline, a robot that does not execute, or a `hold` policy violation) and Fault (a `fault`
-//! policy violation, a failed probe, or too many steps). The run loop feeds it RobotStates,
-//! FeatureFrames and clock ticks, and sends the command it puts in its outbox and the status
-//! it says is due.
+//! deadline, a robot that does not execute, a step that fails a check with the default `hold`
+//! policy, or, in stream mode, a RobotState too old to move on) and Fault (a `fault` policy
+//! violation, a failed probe, or too many steps; final: [`Machine::exit_code`] 1). A step that
+//! fails a check never becomes a motion unless `violation_policy = "warn"` says so. The run
+//! loop feeds it RobotStates, FeatureFrames and clock ticks, sends the command it puts in its
+//! outbox and the status it says is due, and exits when [`Machine::should_exit`].
 //!
 //! It reads no clock. Every call is given the time (`now_ns`, CLOCK_MONOTONIC ns as in the
-//! messages' stamps): the time of the wake-up that brought the input. The one measurement the
+//! messages' stamps): the time the input was read (a frame's, for [`Machine::on_frame`]) or
+//! of the decision. The one measurement the
 //! machine makes of itself, a step's compute time against `compute_budget_ns`, reads the
 //! `clock` that [`Machine::decide`] is given; tests pass a fake one.
 //!

@@ -135,5 +135,13 @@ mod tests {
         assert_eq!(v["translation_term"], "full");
         assert_eq!(v["rows"][0]["features_in_view"], 4);
         assert_eq!(serde_json::from_str::<Summary>(&json).unwrap(), s);
+        // A summary written before `violations.robot_state_age` existed still reads.
+        let mut old = v.clone();
+        old["violations"]
+            .as_object_mut()
+            .unwrap()
+            .remove("robot_state_age");
+        let old: Summary = serde_json::from_value(old).unwrap();
+        assert_eq!(old.violations.robot_state_age, 0);
     }
 }
