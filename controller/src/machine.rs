@@ -1,13 +1,16 @@
 //! The controller's state machine, free of IPC so it can be driven by tests.
 //!
 //! Idle → DepthProbe → Servoing → Converged, with Holding (no valid frame within the feature
-//! deadline, a robot that does not execute, or a `hold` policy violation) and Fault (a `fault`
-//! policy violation, a failed probe, or too many steps). The run loop feeds it RobotStates,
-//! FeatureFrames and clock ticks, and sends the command it puts in its outbox and the status
-//! it says is due.
+//! deadline, a robot that does not execute, a step that fails a check with the default `hold`
+//! policy, or, in stream mode, a RobotState too old to move on) and Fault (a `fault` policy
+//! violation, a failed probe, or too many steps; final: [`Machine::exit_code`] 1). A step that
+//! fails a check never becomes a motion unless `violation_policy = "warn"` says so. The run
+//! loop feeds it RobotStates, FeatureFrames and clock ticks, sends the command it puts in its
+//! outbox and the status it says is due, and exits when [`Machine::should_exit`].
 //!
 //! It reads no clock. Every call is given the time (`now_ns`, CLOCK_MONOTONIC ns as in the
-//! messages' stamps): the time of the wake-up that brought the input. The one measurement the
+//! messages' stamps): the time the input was read (a frame's, for [`Machine::on_frame`]) or
+//! of the decision. The one measurement the
 //! machine makes of itself, a step's compute time against `compute_budget_ns`, reads the
 //! `clock` that [`Machine::decide`] is given; tests pass a fake one.
 //!
@@ -109,6 +112,38 @@ impl Violation {
     }
 }
 
+/// Why a frame was rejected (each reason has its counter in ControllerStatus).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Rejection {
+    /// Unknown status byte, or a point count above capacity.
+    Malformed,
+    /// An older camera session, or a seq not after the last accepted one.
+    Sequence,
+    /// A stamp not after the last accepted one, captured after publication, or a stamp or
+    /// session later than the controller's clock.
+    Stamp,
+    NonFinite(usize),
+    TooFewPoints,
+    OutOfRange(usize),
+    Duplicate(usize, usize),
+}
+
+impl Rejection {
+    fn why(self) -> &'static str {
+        match self {
+            Self::Malformed => "unknown status byte or point count above capacity",
+            Self::Sequence => "older camera session or sequence not after the last",
+            Self::Stamp => {
+                "stamp not after the last, captured after publication, or later than now"
+            }
+            Self::NonFinite(_) => "non-finite point",
+            Self::TooFewPoints => "too few points",
+            Self::OutOfRange(_) => "coordinate out of range",
+            Self::Duplicate(..) => "duplicated point",
+        }
+    }
+}
+
 pub struct Machine {
     s: Settings,
     servo: Servo,
@@ -142,6 +177,13 @@ pub struct Machine {
     probe_before: Option<Features>,
     probes: u32,
     last_step_ns: u64,
+    /// Stream-mode steps not commanded (a hold instead) because the newest RobotState was
+    /// older than `max_robot_state_age_ns` (the summary's `violations.robot_state_age`).
+    robot_state_age_violations: u32,
+    /// `now_ns` of the last [`Machine::decide`] and of the one before it: a frame received
+    /// before the previous decision waited (for the robot), and is not charged that wait.
+    last_decide_ns: u64,
+    prev_decide_ns: u64,
 
     rows: Vec<Row>,
     pub counts: Counts,
@@ -188,6 +230,9 @@ impl Machine {
             probe_before: None,
             probes: 0,
             last_step_ns: 0,
+            robot_state_age_violations: 0,
+            last_decide_ns: 0,
+            prev_decide_ns: 0,
             rows,
             counts: Counts::default(),
         })
@@ -199,11 +244,27 @@ impl Machine {
     pub fn state(&self) -> ControllerState {
         self.state
     }
+    /// The daemon should stop: converged (with `exit_on_converged`) or faulted. The hold that
+    /// goes with either is in the outbox first ([`Machine::take_command`]).
     pub fn should_exit(&self) -> bool {
         self.exit
     }
+    /// The exit code once [`Machine::should_exit`]: 0 converged, 1 faulted (so systemd's
+    /// `Restart=on-failure` and an operator see it); `None` while running.
+    pub fn exit_code(&self) -> Option<u8> {
+        self.exit
+            .then_some(if self.state == ControllerState::Fault {
+                1
+            } else {
+                0
+            })
+    }
     pub fn converged(&self) -> bool {
         self.converged
+    }
+    /// Stream-mode steps turned into a hold because the newest RobotState was too old.
+    pub fn robot_state_age_violations(&self) -> u32 {
+        self.robot_state_age_violations
     }
     pub fn rows(&self) -> &[Row] {
         &self.rows
@@ -276,7 +337,8 @@ impl Machine {
         self.cmd_seq
     }
 
-    /// Commands a hold and waits in `next` (Holding or Fault).
+    /// Commands a hold and waits in `next` (Holding or Fault). Fault is final: the daemon sends
+    /// the hold and exits with code 1 ([`Machine::exit_code`]).
     pub fn hold(&mut self, now_ns: u64, next: ControllerState) {
         let seq = self.command(now_ns, 0, &Increment::ZERO, true);
         self.awaiting = Some(Awaiting {
@@ -288,6 +350,10 @@ impl Machine {
         self.last_step_ns = 0;
         if next == ControllerState::Holding && self.state != ControllerState::Holding {
             self.status.holds = self.status.holds.saturating_add(1);
+        }
+        if next == ControllerState::Fault {
+            self.converged = false;
+            self.exit = true;
         }
         self.set_state(next);
     }
@@ -353,61 +419,112 @@ impl Machine {
         self.robot = Some(*st);
     }
 
-    /// Validates a frame received at `now_ns`; a valid one becomes the latest usable frame.
+    /// Validates a frame received at `now_ns` (read the clock when the frame is read, so an
+    /// honest stamp is never later); a valid one becomes the latest usable frame.
+    ///
+    /// Every check runs before anything of the frame is stored: a rejected frame changes
+    /// nothing but its rejection counter (and `counts.features`), so a hostile frame cannot
+    /// move the camera session, the sequence number or the stamp the next frames are judged
+    /// against. A `lost` frame is a valid report of no pattern: it moves the numbering only.
     pub fn on_frame(&mut self, f: &FeatureFrame, now_ns: u64) {
         self.counts.features += 1;
+        match self.check_frame(f, now_ns) {
+            Err(reason) => self.count_rejection(reason, f.header.seq),
+            Ok(accepted) => {
+                // Numbering: only a frame that passed every check gets here.
+                if f.session_ns > self.frame_session && self.frame_session != 0 {
+                    info!("camera session changed (camera restarted)");
+                }
+                self.frame_session = f.session_ns;
+                self.last_frame_seq = f.header.seq;
+                self.last_frame_stamp = f.header.stamp_ns;
+                let Some((features, n_valid)) = accepted else {
+                    debug!(seq = f.header.seq, "pattern lost");
+                    return;
+                };
+                self.status.features_in_view = n_valid;
+                self.status.feature_error = features.max_abs_error(&self.s.desired);
+                self.latest = Some(Frame {
+                    features,
+                    frame_seq: f.frame_seq,
+                    robot_state_seq: f.robot_state_seq,
+                    capture_ns: f.capture_ns,
+                    received_ns: now_ns,
+                    n_valid,
+                });
+                self.last_valid_ns = now_ns;
+            }
+        }
+    }
+
+    fn count_rejection(&mut self, r: Rejection, seq: u64) {
         let st = &mut self.status;
-        let Some(status) = f.status() else {
-            st.rejected_malformed = st.rejected_malformed.saturating_add(1);
-            warn!(status = f.status, "frame rejected: unknown status byte");
-            return;
+        let counter = match r {
+            Rejection::Malformed => &mut st.rejected_malformed,
+            Rejection::Sequence => &mut st.rejected_sequence,
+            Rejection::Stamp => &mut st.rejected_stamp,
+            Rejection::NonFinite(_) => &mut st.rejected_non_finite,
+            Rejection::TooFewPoints => &mut st.rejected_too_few_points,
+            Rejection::OutOfRange(_) => &mut st.rejected_out_of_range,
+            Rejection::Duplicate(..) => &mut st.rejected_duplicate,
         };
+        *counter = counter.saturating_add(1);
+        match r {
+            // Partial views are routine (the pattern leaving the image): not a warning.
+            Rejection::TooFewPoints => debug!(seq, "frame rejected: {}", r.why()),
+            Rejection::NonFinite(i) | Rejection::OutOfRange(i) => {
+                warn!(seq, point = i, "frame rejected: {}", r.why())
+            }
+            Rejection::Duplicate(i, j) => {
+                warn!(seq, first = i, second = j, "frame rejected: {}", r.why())
+            }
+            _ => warn!(
+                seq,
+                last_seq = self.last_frame_seq,
+                "frame rejected: {}",
+                r.why()
+            ),
+        }
+    }
+
+    /// Every check of a frame, storing nothing: `Ok(None)` for a valid `lost` frame,
+    /// `Ok(Some((features, valid points)))` for a usable one.
+    fn check_frame(
+        &self,
+        f: &FeatureFrame,
+        now_ns: u64,
+    ) -> Result<Option<(Features, u8)>, Rejection> {
+        let status = f.status().ok_or(Rejection::Malformed)?;
         if usize::from(f.point_count) > MAX_POINTS {
-            st.rejected_malformed = st.rejected_malformed.saturating_add(1);
-            warn!(
-                count = f.point_count,
-                "frame rejected: point count above capacity"
-            );
-            return;
+            return Err(Rejection::Malformed);
+        }
+        // All stamps are this machine's CLOCK_MONOTONIC: a frame published, captured or of a
+        // session started later than now is a lie (a session of 2^64 − 1 would lock the real
+        // camera out as "older").
+        if f.header.stamp_ns > now_ns
+            || f.capture_ns > now_ns
+            || f.session_ns > now_ns
+            || f.capture_ns > f.header.stamp_ns
+        {
+            return Err(Rejection::Stamp);
         }
         if f.session_ns < self.frame_session {
-            st.rejected_sequence = st.rejected_sequence.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                "frame rejected: from an older camera session"
-            );
-            return;
+            return Err(Rejection::Sequence);
         }
-        if f.session_ns > self.frame_session {
-            if self.frame_session != 0 {
-                info!("camera session changed (camera restarted)");
-            }
-            self.frame_session = f.session_ns;
-            self.last_frame_seq = 0;
-            self.last_frame_stamp = 0;
+        // A restarted camera (a newer session) numbers its frames from 1 again.
+        let (last_seq, last_stamp) = if f.session_ns > self.frame_session {
+            (0, 0)
+        } else {
+            (self.last_frame_seq, self.last_frame_stamp)
+        };
+        if f.header.seq <= last_seq {
+            return Err(Rejection::Sequence);
         }
-        if f.header.seq <= self.last_frame_seq {
-            st.rejected_sequence = st.rejected_sequence.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                last = self.last_frame_seq,
-                "frame rejected: sequence"
-            );
-            return;
+        if f.header.stamp_ns <= last_stamp {
+            return Err(Rejection::Stamp);
         }
-        if f.header.stamp_ns <= self.last_frame_stamp || f.capture_ns > f.header.stamp_ns {
-            st.rejected_stamp = st.rejected_stamp.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                "frame rejected: stamp not after the previous one"
-            );
-            return;
-        }
-        self.last_frame_seq = f.header.seq;
-        self.last_frame_stamp = f.header.stamp_ns;
         if status == FrameStatus::Lost {
-            debug!(seq = f.header.seq, "pattern lost");
-            return;
+            return Ok(None);
         }
         let n = self.s.desired.len();
         let mut xy = [Vector2::zeros(); MAX_POINTS];
@@ -417,27 +534,13 @@ impl Machine {
             if f.valid[i] != 0
                 && !(x.is_finite() && y.is_finite() && u.is_finite() && v.is_finite())
             {
-                st.rejected_non_finite = st.rejected_non_finite.saturating_add(1);
-                warn!(
-                    seq = f.header.seq,
-                    point = i,
-                    "frame rejected: non-finite point"
-                );
-                return;
+                return Err(Rejection::NonFinite(i));
             }
             *p = Vector2::new(x, y);
         }
-        let n_valid = f.valid_count();
         // The law pairs point i with desired point i: every desired point must be seen.
         if usize::from(f.point_count) < n || f.valid[..n].contains(&0) {
-            st.rejected_too_few_points = st.rejected_too_few_points.saturating_add(1);
-            debug!(
-                seq = f.header.seq,
-                valid = n_valid,
-                needed = n,
-                "frame rejected: too few points"
-            );
-            return;
+            return Err(Rejection::TooFewPoints);
         }
         // Finite but physically impossible: a corrupt or hostile frame, not a detection.
         if let Some(i) = (0..n).find(|&i| {
@@ -447,44 +550,19 @@ impl Machine {
                 || u.abs() > MAX_ABS_PIXEL
                 || v.abs() > MAX_ABS_PIXEL
         }) {
-            st.rejected_out_of_range = st.rejected_out_of_range.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                point = i,
-                "frame rejected: coordinate out of range"
-            );
-            return;
+            return Err(Rejection::OutOfRange(i));
         }
         // The same point twice makes the interaction matrix rank-deficient.
         if let Some((i, j)) = (0..n)
             .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
             .find(|&(i, j)| (xy[i] - xy[j]).amax() < MIN_POINT_SEPARATION)
         {
-            st.rejected_duplicate = st.rejected_duplicate.saturating_add(1);
-            warn!(
-                seq = f.header.seq,
-                first = i,
-                second = j,
-                "frame rejected: duplicated point"
-            );
-            return;
+            return Err(Rejection::Duplicate(i, j));
         }
-        let Ok(features) = Features::from_iter_checked("frame", xy[..n].iter().copied()) else {
-            st.rejected_non_finite = st.rejected_non_finite.saturating_add(1);
-            return;
-        };
+        let features = Features::from_iter_checked("frame", xy[..n].iter().copied())
+            .map_err(|_| Rejection::NonFinite(0))?;
         // Bounded by MAX_POINTS.
-        self.status.features_in_view = n_valid as u8;
-        self.status.feature_error = features.max_abs_error(&self.s.desired);
-        self.latest = Some(Frame {
-            features,
-            frame_seq: f.frame_seq,
-            robot_state_seq: f.robot_state_seq,
-            capture_ns: f.capture_ns,
-            received_ns: now_ns,
-            n_valid: n_valid as u8,
-        });
-        self.last_valid_ns = now_ns;
+        Ok(Some((features, f.valid_count() as u8)))
     }
 
     /// Time-driven checks: the feature deadline and the robot timeout.
@@ -539,18 +617,39 @@ impl Machine {
         self.robot.is_some_and(|r| r.at_rest())
     }
 
+    /// Stream mode: the age (by its stamp, the robot's CLOCK_MONOTONIC) of the newest
+    /// RobotState if it is older than `max_robot_state_age_ns`, or `u64::MAX` without one.
+    /// Step mode waits for a RobotState showing each command executed instead (and
+    /// `robot_timeout_ns` when none comes), so it has no such bound.
+    fn stale_robot_state(&self, now_ns: u64) -> Option<u64> {
+        if self.s.mode != ServoMode::Stream {
+            return None;
+        }
+        let age = self
+            .robot
+            .map_or(u64::MAX, |r| now_ns.saturating_sub(r.header.stamp_ns));
+        (age > self.s.max_robot_state_age_ns).then_some(age)
+    }
+
     /// Acts on the current situation at `now_ns`: starts a probe, takes a step, or waits.
-    /// `clock` is read once per step, after the law, for the step's compute time (from the
-    /// frame's receipt, [`Machine::on_frame`]'s `now_ns`); the daemon passes
-    /// `ipc_types::ipc::monotonic_ns`.
+    /// `clock` is read once per step, after the law, for the step's compute time: from the
+    /// frame's receipt ([`Machine::on_frame`]'s `now_ns`), or, for a frame that was already
+    /// there at the previous decision and had to wait (for the robot to execute or report),
+    /// from this decision's `now_ns` (the wait is the frame age's to judge, not the compute
+    /// budget's). The daemon passes `ipc_types::ipc::monotonic_ns`.
     pub fn decide(&mut self, now_ns: u64, clock: impl FnOnce() -> u64) {
+        self.prev_decide_ns = core::mem::replace(&mut self.last_decide_ns, now_ns);
         if self.exit || self.outbox.is_some() {
             return;
         }
         match self.state {
             ControllerState::Fault => {}
             ControllerState::Idle | ControllerState::Holding => {
-                if self.awaiting.is_some() || !self.robot_at_rest() {
+                // Nothing moves yet: wait (uncounted) for a RobotState fresh enough to move on.
+                if self.awaiting.is_some()
+                    || !self.robot_at_rest()
+                    || self.stale_robot_state(now_ns).is_some()
+                {
                     return;
                 }
                 let Some(f) = self.usable_frame() else { return };
@@ -706,6 +805,17 @@ impl Machine {
             self.hold(now_ns, ControllerState::Fault);
             return;
         }
+        // Stream mode commands while the robot moves: only on a recent view of it.
+        if let Some(age) = self.stale_robot_state(now_ns) {
+            self.robot_state_age_violations = self.robot_state_age_violations.saturating_add(1);
+            warn!(
+                age_ms = age / 1_000_000,
+                bound_ms = self.s.max_robot_state_age_ns / 1_000_000,
+                "the newest RobotState is too old to move on: holding"
+            );
+            self.hold(now_ns, ControllerState::Holding);
+            return;
+        }
         let mut refused = false;
         if self.last_step_ns != 0 {
             let period = now_ns.saturating_sub(self.last_step_ns);
@@ -736,7 +846,12 @@ impl Machine {
                 return;
             }
         };
-        let compute = clock().saturating_sub(f.received_ns);
+        let start = if f.received_ns > self.prev_decide_ns {
+            f.received_ns
+        } else {
+            now_ns.max(f.received_ns)
+        };
+        let compute = clock().saturating_sub(start);
         self.status.compute_ns = compute;
         if compute > self.s.compute_budget_ns {
             self.status.deadline_misses = self.status.deadline_misses.saturating_add(1);
@@ -987,6 +1102,357 @@ mod tests {
         assert_eq!(m.state(), ControllerState::Holding);
         assert_eq!(m.status_snapshot().deadline_misses, 1);
         assert!(m.rows().is_empty());
+    }
+
+    fn machine_in(mode: &str, extra: &str) -> Machine {
+        let text = format!("mode = \"{mode}\"\n{extra}");
+        let c: ControllerConfig = toml::from_str(&text).unwrap();
+        Machine::new(validate(Path::new("t.toml"), &c).unwrap(), SESSION).unwrap()
+    }
+
+    /// A RobotState stamped `stamp_ns` by the robot.
+    fn state_at(seq: u64, last_cmd: u64, motion: MotionState, stamp_ns: u64) -> RobotState {
+        RobotState {
+            header: Header { seq, stamp_ns },
+            ..state(seq, last_cmd, motion)
+        }
+    }
+
+    const MS: u64 = 1_000_000;
+    const CONSTANT: &str = "depth = { constant_m = 0.6 }";
+
+    /// Servoing in step mode (constant depth: no probe) with step 1 commanded from frame 1 at
+    /// 10 ms and executed (RobotState 2, settled, at 60 ms); returns step 1's command.
+    fn servoing_after_one_step(m: &mut Machine) -> PoseCommand {
+        m.on_robot_state(&state_at(1, 0, MotionState::Settled, 5 * MS), 5 * MS);
+        m.on_frame(&frame(1, 10 * MS, 1), 10 * MS);
+        m.decide(10 * MS, || 10 * MS);
+        let c = m.take_command().expect("step 1");
+        assert!(!c.is_hold());
+        assert_eq!(m.state(), ControllerState::Servoing);
+        m.on_robot_state(
+            &state_at(2, c.header.seq, MotionState::Settled, 60 * MS),
+            60 * MS,
+        );
+        c
+    }
+
+    /// Issue 14: with the shipped policy a frame captured 5 s earlier produced a motion.
+    #[test]
+    fn by_default_a_stale_frame_gets_a_hold_not_a_motion() {
+        // The cycle time out of the way: only the frame's age is judged here.
+        let mut m = machine(&format!("{CONSTANT}\n[timing]\ncycle_time_ms = 60000.0"));
+        servoing_after_one_step(&mut m);
+        let now = 5_100 * MS;
+        let mut old = frame(2, now, 2);
+        old.capture_ns = now - 5_000 * MS;
+        m.on_frame(&old, now);
+        m.decide(now, || now);
+        let c = m.take_command().expect("a command");
+        assert!(c.is_hold(), "a motion from a frame captured 5 s ago: {c:?}");
+        assert_eq!(m.state(), ControllerState::Holding);
+        let s = m.status_snapshot();
+        assert_eq!((s.frame_age_violations, s.holds, s.step), (1, 1, 1));
+        assert_eq!(m.rows().len(), 1);
+    }
+
+    #[test]
+    fn by_default_a_late_cycle_or_a_blown_compute_budget_gets_a_hold() {
+        // Cycle time 1000 ms: the next step 1.5 s after the first.
+        let mut m = machine(CONSTANT);
+        servoing_after_one_step(&mut m);
+        let now = 1_510 * MS;
+        m.on_frame(&frame(2, now, 2), now);
+        m.decide(now, || now);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.status_snapshot().period_misses, 1);
+        assert_eq!(m.rows().len(), 1);
+        // Compute budget 20 ms: the law's result is 25 ms after the frame's receipt.
+        let mut m = machine(CONSTANT);
+        servoing_after_one_step(&mut m);
+        m.on_frame(&frame(2, 100 * MS, 2), 100 * MS);
+        m.decide(100 * MS, || 125 * MS);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.status_snapshot().deadline_misses, 1);
+        assert_eq!(m.rows().len(), 1);
+    }
+
+    /// A frame that arrived before the robot was ready is stepped on later: its wait is the
+    /// frame age's to judge, not counted as compute time (a spurious hold at every start).
+    #[test]
+    fn a_frame_that_waited_for_the_robot_is_not_charged_the_wait() {
+        let mut m = machine(CONSTANT);
+        m.on_robot_state(&state_at(1, 0, MotionState::Moving, 5 * MS), 5 * MS);
+        m.on_frame(&frame(1, 10 * MS, 1), 10 * MS);
+        m.decide(10 * MS, || 10 * MS);
+        assert!(m.take_command().is_none(), "the robot is moving");
+        m.on_robot_state(&state_at(2, 0, MotionState::Settled, 50 * MS), 50 * MS);
+        m.decide(50 * MS, || 51 * MS);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        let s = m.status_snapshot();
+        assert_eq!((s.compute_ns, s.deadline_misses, s.holds), (MS, 0, 0));
+    }
+
+    /// `warn` stays selectable for experiments, and does what the docs say: the arm moves.
+    #[test]
+    fn warn_counts_a_violation_and_lets_the_arm_move() {
+        let mut m = machine(&format!(
+            "{CONSTANT}\n[timing]\nviolation_policy = \"warn\""
+        ));
+        servoing_after_one_step(&mut m);
+        let now = 5_100 * MS;
+        let mut old = frame(2, now, 2);
+        old.capture_ns = now - 5_000 * MS;
+        m.on_frame(&old, now);
+        m.decide(now, || now);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Servoing);
+        let s = m.status_snapshot();
+        assert_eq!(
+            (s.frame_age_violations, s.period_misses, s.holds),
+            (1, 1, 0)
+        );
+    }
+
+    /// What on_frame keeps of the frame stream, besides the rejection counters.
+    fn frame_state(m: &Machine) -> (u64, u64, u64, Option<u64>, u64, u8, u64) {
+        (
+            m.frame_session,
+            m.last_frame_seq,
+            m.last_frame_stamp,
+            m.latest.map(|f| f.frame_seq),
+            m.last_valid_ns,
+            m.status.features_in_view,
+            m.status.feature_error.to_bits(),
+        )
+    }
+
+    fn rejected(s: &ControllerStatus) -> u32 {
+        s.rejected_non_finite
+            + s.rejected_too_few_points
+            + s.rejected_sequence
+            + s.rejected_stamp
+            + s.rejected_malformed
+            + s.rejected_duplicate
+            + s.rejected_out_of_range
+    }
+
+    /// Issue 14: the seq and stamp of a frame were stored before its points were checked, so
+    /// one NaN frame numbered u64::MAX locked the camera out (the next 20 valid frames were
+    /// refused as "sequence").
+    #[test]
+    fn a_hostile_frame_changes_nothing_but_its_rejection_counter() {
+        type Edit = fn(&mut FeatureFrame);
+        type Counter = fn(&ControllerStatus) -> u32;
+        let hostile: [(Edit, Counter); 7] = [
+            (|f| f.normalized[2][0] = f64::NAN, |s| s.rejected_non_finite),
+            (
+                |f| f.pixels[1][1] = f64::INFINITY,
+                |s| s.rejected_non_finite,
+            ),
+            (|f| f.normalized[0][1] = 1e300, |s| s.rejected_out_of_range),
+            (|f| f.pixels[0][0] = -1e12, |s| s.rejected_out_of_range),
+            (|f| f.point_count = 200, |s| s.rejected_malformed),
+            (
+                |f| f.normalized[3] = f.normalized[1],
+                |s| s.rejected_duplicate,
+            ),
+            (|f| f.valid[3] = 0, |s| s.rejected_too_few_points),
+        ];
+        for (kind, (edit, counter)) in hostile.iter().enumerate() {
+            let mut m = machine("");
+            let mut t = 100 * MS;
+            m.on_frame(&frame(1, t, 0), t);
+            // (seq, stamp, session): the current camera session at its largest seq with a
+            // plausible stamp; the same stamped u64::MAX (refused as from the future, or for
+            // its points); a newer session (which must not reset the current one's numbering).
+            let future = kind != 4; // a malformed frame is refused before its stamps are read
+            for (seq, stamp, session) in [
+                (u64::MAX, None, 5),
+                (u64::MAX, Some(u64::MAX), 5),
+                (1, None, 50 * MS),
+            ] {
+                t += MS;
+                let mut f = frame(seq, stamp.unwrap_or(t), 0);
+                f.session_ns = session;
+                edit(&mut f);
+                let before = frame_state(&m);
+                let (n, all) = (counter(m.status_snapshot()), rejected(m.status_snapshot()));
+                m.on_frame(&f, t);
+                let s = m.status_snapshot();
+                assert_eq!(rejected(s), all + 1, "kind {kind}: {s:?}");
+                if stamp.is_some() && future {
+                    assert_eq!(s.rejected_stamp, 1, "kind {kind}: {s:?}");
+                } else {
+                    assert_eq!(counter(s), n + 1, "kind {kind}: {s:?}");
+                }
+                assert_eq!(
+                    frame_state(&m),
+                    before,
+                    "kind {kind}: a rejected frame was kept"
+                );
+            }
+            // The real camera goes on numbering where it was: every frame is accepted.
+            for seq in 2..22 {
+                t += 10 * MS;
+                m.on_frame(&frame(seq, t, 0), t);
+                assert_eq!(m.latest.map(|f| f.frame_seq), Some(seq), "kind {kind}");
+                assert_eq!(m.frame_session, 5);
+            }
+            assert_eq!(rejected(m.status_snapshot()), 3, "kind {kind}");
+        }
+    }
+
+    #[test]
+    fn stamps_and_sessions_later_than_the_controllers_clock_are_refused() {
+        let mut m = machine("");
+        let t = 100 * MS;
+        let mut f = frame(1, t + 1, 0); // published after "now"
+        f.capture_ns = t;
+        m.on_frame(&f, t);
+        let mut f = frame(1, t, 0);
+        f.capture_ns = t + 1; // captured after "now"
+        m.on_frame(&f, t);
+        let mut f = frame(1, t, 0);
+        f.session_ns = u64::MAX; // a session not started yet
+        m.on_frame(&f, t);
+        assert_eq!(m.status_snapshot().rejected_stamp, 3);
+        assert!(m.latest.is_none());
+        // The honest camera, session 5, seq 1, is then accepted.
+        m.on_frame(&frame(1, t, 0), t);
+        assert_eq!(m.latest.map(|f| f.frame_seq), Some(1));
+        assert_eq!(m.frame_session, 5);
+    }
+
+    /// Issue 14: a faulted controller never exited (only convergence set the exit flag).
+    #[test]
+    fn too_many_steps_fault_holds_and_exits_with_code_1() {
+        let mut m = machine(&format!("{CONSTANT}\nmax_steps = 1"));
+        servoing_after_one_step(&mut m);
+        assert!(!m.should_exit());
+        m.on_frame(&frame(2, 100 * MS, 2), 100 * MS);
+        m.decide(100 * MS, || 100 * MS);
+        assert_eq!(m.state(), ControllerState::Fault);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert!(m.should_exit());
+        assert_eq!(m.exit_code(), Some(1));
+    }
+
+    #[test]
+    fn a_fault_policy_violation_and_three_failed_probes_exit_with_code_1() {
+        let mut m = machine(&format!(
+            "{CONSTANT}\n[timing]\nviolation_policy = \"fault\""
+        ));
+        servoing_after_one_step(&mut m);
+        let mut old = frame(2, 900 * MS, 2);
+        old.capture_ns = 100 * MS;
+        m.on_frame(&old, 900 * MS);
+        m.decide(900 * MS, || 900 * MS);
+        assert_eq!(m.state(), ControllerState::Fault);
+        assert!(m.take_command().is_some_and(|c| c.is_hold()));
+        assert_eq!((m.should_exit(), m.exit_code()), (true, Some(1)));
+
+        // Estimated depth: every probe shows no parallax (the same view before and after).
+        let mut m = machine("");
+        let mut t = 10 * MS;
+        let mut state_seq = 1;
+        m.on_robot_state(&state_at(state_seq, 0, MotionState::Settled, t), t);
+        for seq in 1..=4 {
+            m.on_frame(&frame(seq, t, state_seq), t);
+            m.decide(t, || t);
+            if let Some(c) = m.take_command() {
+                state_seq += 1;
+                t += 50 * MS;
+                let motion = if c.is_hold() {
+                    MotionState::Holding
+                } else {
+                    MotionState::Settled
+                };
+                m.on_robot_state(&state_at(state_seq, c.header.seq, motion, t), t);
+            }
+            t += 50 * MS;
+        }
+        assert_eq!(m.state(), ControllerState::Fault);
+        assert_eq!((m.should_exit(), m.exit_code()), (true, Some(1)));
+    }
+
+    #[test]
+    fn convergence_exits_with_code_0_and_running_has_no_exit_code() {
+        let mut m = machine(CONSTANT);
+        assert_eq!(m.exit_code(), None);
+        servoing_after_one_step(&mut m);
+        assert_eq!(m.exit_code(), None);
+        let mut f = frame(2, 100 * MS, 2);
+        for (i, p) in crate::config::TABLE_I.iter().enumerate() {
+            f.normalized[i] = *p;
+        }
+        m.on_frame(&f, 100 * MS);
+        m.decide(100 * MS, || 100 * MS);
+        assert_eq!(m.state(), ControllerState::Converged);
+        assert_eq!((m.should_exit(), m.exit_code()), (true, Some(0)));
+    }
+
+    /// Issue 14: in stream mode the controller commanded whatever the age of the newest
+    /// RobotState. `timing.max_robot_state_age_ms` defaults to 100 ms.
+    #[test]
+    fn stream_mode_holds_instead_of_moving_on_a_stale_robot_state() {
+        let mut m = machine_in("stream", CONSTANT);
+        m.on_robot_state(&state_at(1, 0, MotionState::Settled, 0), 0);
+        m.on_frame(&frame(1, 10 * MS, 1), 10 * MS);
+        m.decide(10 * MS, || 10 * MS);
+        let c1 = m.take_command().expect("step 1");
+        assert!(!c1.is_hold());
+        m.on_robot_state(
+            &state_at(2, c1.header.seq, MotionState::Moving, 20 * MS),
+            20 * MS,
+        );
+        // 100 ms after the newest state: still fresh.
+        m.on_frame(&frame(2, 120 * MS, 2), 120 * MS);
+        m.decide(120 * MS, || 120 * MS);
+        let c2 = m.take_command().expect("step 2");
+        assert!(!c2.is_hold());
+        // 101 ms after it: a hold instead of step 3, counted.
+        m.on_frame(&frame(3, 121 * MS, 2), 121 * MS);
+        m.decide(121 * MS, || 121 * MS);
+        let h = m.take_command().expect("a command");
+        assert!(h.is_hold(), "a motion on a stale RobotState: {h:?}");
+        assert_eq!(m.state(), ControllerState::Holding);
+        assert_eq!(m.robot_state_age_violations(), 1);
+        assert_eq!(m.status_snapshot().holds, 1);
+        assert_eq!(m.rows().len(), 2);
+        // The robot shows the hold executed; a later frame, but the state is stale again by
+        // then: no motion (and no second count: nothing was about to move).
+        m.on_robot_state(
+            &state_at(3, h.header.seq, MotionState::Holding, 130 * MS),
+            130 * MS,
+        );
+        m.on_frame(&frame(4, 300 * MS, 3), 300 * MS);
+        m.decide(300 * MS, || 300 * MS);
+        assert!(m.take_command().is_none());
+        assert_eq!(m.state(), ControllerState::Holding);
+        // A fresh state: servoing resumes.
+        m.on_robot_state(
+            &state_at(4, h.header.seq, MotionState::Holding, 310 * MS),
+            310 * MS,
+        );
+        m.on_frame(&frame(5, 320 * MS, 4), 320 * MS);
+        m.decide(320 * MS, || 320 * MS);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
+        assert_eq!(m.state(), ControllerState::Servoing);
+        assert_eq!(m.robot_state_age_violations(), 1);
+    }
+
+    /// Step mode waits for a RobotState showing each command executed, so the age bound is
+    /// stream mode's: a step-mode controller steps on a frame long after the settled state.
+    #[test]
+    fn the_robot_state_age_bound_is_stream_modes() {
+        let mut m = machine(CONSTANT);
+        servoing_after_one_step(&mut m);
+        m.on_frame(&frame(2, 400 * MS, 2), 400 * MS);
+        m.decide(400 * MS, || 400 * MS);
+        assert!(m.take_command().is_some_and(|c| !c.is_hold()));
     }
 
     /// Heap allocations by the current thread (tests run on parallel threads; the counters are

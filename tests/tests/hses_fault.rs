@@ -7,7 +7,7 @@
 use std::os::unix::net::UnixDatagram;
 use std::time::{Duration, Instant};
 
-use vservo_tests::{System, base_config, bin_dir, set};
+use vservo_tests::{System, base_config, bin_dir, distance, set};
 
 /// The fake watchdog period: pings every 100 ms while healthy.
 const WATCHDOG_USEC: u64 = 200_000;
@@ -79,7 +79,7 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
     );
     obs.poll();
     let now = obs.robot.expect("state");
-    assert_eq!(now.executed, latched.executed, "executed after the fault");
+    // (Not `executed`: it counts holds too, and the controller's hold after the fault is one.)
     assert_eq!(
         now.translation_m, latched.translation_m,
         "moved after the fault"
@@ -109,12 +109,12 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
         "no watchdog pings after the reset\n{}",
         sys.logs()
     );
-    // The loop servoes again: moves execute after the reset.
+    // The loop servoes again: the robot moves after the reset.
     assert!(
         obs.wait_for(Duration::from_secs(20), |o| o
             .robot
-            .is_some_and(|r| r.executed > now.executed)),
-        "nothing executed after the reset\n{}",
+            .is_some_and(|r| distance(r.translation_m, now.translation_m) > 1e-3)),
+        "no motion after the reset\n{}",
         sys.logs()
     );
 }
