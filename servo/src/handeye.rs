@@ -82,6 +82,19 @@ impl HandEye {
     }
 
     /// Camera increment (twist) → end-effector rigid motion via the exponential map and eq 16.
+    ///
+    /// ```
+    /// use nalgebra::Vector3;
+    /// use servo::{Increment, handeye::HandEye};
+    /// // The paper's M_ex (eq 15): a pure camera rotation moves the flange too, through the
+    /// // 167 mm offset between camera and flange.
+    /// let m = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
+    ///     .expect("the paper's matrix is a rotation within the tolerance");
+    /// let turn = Increment::new(Vector3::zeros(), Vector3::new(5f64.to_radians(), 0.0, 0.0));
+    /// let flange = m.end_effector_motion(&turn);
+    /// assert!(flange.translation.vector.norm() > 0.01);
+    /// assert!((flange.rotation.angle() - 5f64.to_radians()).abs() < 1e-9);
+    /// ```
     pub fn end_effector_motion(&self, camera: &Increment) -> Isometry3<f64> {
         self.camera_to_end_effector(&camera.exp())
     }

@@ -14,6 +14,15 @@ pub type Stacked = SMatrix<f64, MAX_ROWS, 6>;
 pub type ErrorVector = SVector<f64, MAX_ROWS>;
 
 /// Interaction matrix of one point (eq 3): `[ẋ, ẏ]ᵀ = L_p1 [v; ω]`.
+///
+/// ```
+/// // A point on the optical axis, 0.5 m ahead: moving the camera along x moves the point the
+/// // other way at 1/z, and turning about y moves it by -(1 + x²) = -1.
+/// let l = servo::interaction::point(0.0, 0.0, 0.5);
+/// assert_eq!(l[(0, 0)], -2.0);
+/// assert_eq!(l[(0, 4)], -1.0);
+/// assert_eq!(l[(1, 5)], 0.0); // no rotation about z seen at the centre
+/// ```
 #[inline]
 pub fn point(x: f64, y: f64, z: f64) -> Matrix2x6<f64> {
     let iz = 1.0 / z;

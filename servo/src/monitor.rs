@@ -65,6 +65,14 @@ impl Monitor {
     }
 
     /// `k` of eq 11 for a command.
+    ///
+    /// ```
+    /// use nalgebra::Vector3;
+    /// use servo::{Increment, Monitor};
+    /// // 400 mm along x with the paper's 200 mm limit: k = 2, so eq 12 halves the gain.
+    /// let cmd = Increment::new(Vector3::new(0.4, 0.0, 0.0), Vector3::zeros());
+    /// assert!((Monitor::PAPER.k(&cmd) - 2.0).abs() < 1e-12);
+    /// ```
     #[inline]
     pub fn k(&self, cmd: &Increment) -> f64 {
         (self.norm.of(&cmd.translation) / self.max_translation_m)
