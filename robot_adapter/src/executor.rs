@@ -50,7 +50,8 @@ use tracing::{error, info, warn};
 
 use crate::audit::ExecutionAudit;
 use crate::driver::{
-    Accepted, CommandGate, DriverError, Rejection, RejectionCounts, RobotDriver, StepLimits,
+    Accepted, CommandGate, DriverError, Lifecycle, Rejection, RejectionCounts, RobotDriver,
+    StepLimits,
 };
 use crate::envelope::{Breach, Envelope};
 use crate::watch::ControllerWatch;
@@ -232,8 +233,6 @@ pub struct Executor<D> {
     /// A latched fault: every move refused until [`Executor::on_reset`].
     latched: Option<FaultCause>,
     latch_event: Option<LatchEvent>,
-    /// Whether the driver was activated (a robot restored latched is only configured).
-    driver_active: bool,
     resets: u32,
 }
 
@@ -264,7 +263,6 @@ impl<D: RobotDriver> Executor<D> {
             dirty: false,
             latched: None,
             latch_event: None,
-            driver_active: false,
             resets: 0,
         }
     }
@@ -321,12 +319,10 @@ impl<D: RobotDriver> Executor<D> {
         // Servo power comes back only through activate (an alarm switches it off; the HSES
         // driver's reset never switches it on): an active driver is cycled.
         let attempt = self.driver.reset(now_ns).and_then(|()| {
-            if self.driver_active {
-                self.driver_active = false;
+            if self.driver_active() {
                 self.driver.deactivate()?;
             }
             self.driver.activate()?;
-            self.driver_active = true;
             self.driver.read_state(now_ns)
         });
         match attempt {
@@ -368,7 +364,6 @@ impl<D: RobotDriver> Executor<D> {
             );
         } else {
             self.driver.activate().map_err(ExecutorError::Activate)?;
-            self.driver_active = true;
             info!(driver = self.driver.name(), "robot active");
         }
         self.session_ns = now_ns;
@@ -427,7 +422,7 @@ impl<D: RobotDriver> Executor<D> {
             Accepted::Hold => {
                 self.watch.disarm();
                 self.executed = self.executed.saturating_add(1);
-                if !self.driver_active {
+                if !self.driver_active() {
                     // Restored latched: never powered, nothing to stop.
                     return Dispatch::Held;
                 }
@@ -619,7 +614,7 @@ impl<D: RobotDriver> Executor<D> {
         self.watch.disarm();
         self.admitted = None;
         self.ready = None;
-        if self.driver_active {
+        if self.driver_active() {
             self.driver.hold(now_ns).ok();
         }
         match self.driver.read_state(now_ns) {
@@ -641,10 +636,9 @@ impl<D: RobotDriver> Executor<D> {
 
     /// Deactivates the driver (servo off with hses).
     pub fn deactivate(&mut self) -> Result<(), DriverError> {
-        if !self.driver_active {
+        if !self.driver_active() {
             return Ok(());
         }
-        self.driver_active = false;
         self.driver.deactivate()
     }
 
@@ -679,6 +673,11 @@ impl<D: RobotDriver> Executor<D> {
 
     pub fn driver_mut(&mut self) -> &mut D {
         &mut self.driver
+    }
+
+    /// Whether the driver has servo power (a robot restored latched is only configured).
+    fn driver_active(&self) -> bool {
+        self.driver.lifecycle() == Lifecycle::Active
     }
 
     fn driver_refused<T>(&mut self, e: &DriverError, outcome: T) -> T {

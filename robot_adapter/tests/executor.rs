@@ -572,6 +572,20 @@ struct Flaky {
     fail_read: bool,
 }
 
+/// An activated executor around a sim that fails every command (`fail_command`) or not.
+fn flaky_executor(fail_command: bool) -> Executor<Flaky> {
+    let mut e = Executor::new(
+        settings(),
+        Flaky {
+            sim: sim(MOTION_MS),
+            fail_command,
+            fail_read: false,
+        },
+    );
+    e.activate(T0).expect("activating the sim");
+    e
+}
+
 impl RobotDriver for Flaky {
     fn name(&self) -> &'static str {
         "flaky"
@@ -612,15 +626,7 @@ impl RobotDriver for Flaky {
 
 #[test]
 fn driver_failures_are_counted_and_a_failed_read_reports_fault_at_the_last_pose() {
-    let mut e = Executor::new(
-        settings(),
-        Flaky {
-            sim: sim(MOTION_MS),
-            fail_command: true,
-            fail_read: false,
-        },
-    );
-    e.activate(T0).unwrap();
+    let mut e = flaky_executor(true);
     let initial = e.state(T0);
     let now = T0 + 10 * MS;
     let (_, dispatch, start) = wake(&mut e, &[small(1, CONTROLLER, now + 1000 * MS)], now);
@@ -890,15 +896,7 @@ fn reset_request() -> ResetRequest {
 
 #[test]
 fn a_fault_latches_refuses_every_move_and_only_a_reset_clears_it() {
-    let mut e = Executor::new(
-        settings(),
-        Flaky {
-            sim: sim(MOTION_MS),
-            fail_command: false,
-            fail_read: false,
-        },
-    );
-    e.activate(T0).expect("activate");
+    let mut e = flaky_executor(false);
     let t = T0 + 10 * MS;
     // A failed read (the link) latches.
     e.driver_mut().fail_read = true;
@@ -939,15 +937,7 @@ fn a_fault_latches_refuses_every_move_and_only_a_reset_clears_it() {
 
 #[test]
 fn a_driver_failure_latches_and_a_failed_reset_leaves_it_latched() {
-    let mut e = Executor::new(
-        settings(),
-        Flaky {
-            sim: sim(MOTION_MS),
-            fail_command: true,
-            fail_read: false,
-        },
-    );
-    e.activate(T0).expect("activate");
+    let mut e = flaky_executor(true);
     let t = T0 + 10 * MS;
     let (_, _, st) = wake(&mut e, &[small(1, CONTROLLER, t + 500 * MS)], t);
     assert_eq!(st, Start::DriverFailed);
