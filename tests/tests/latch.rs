@@ -129,3 +129,54 @@ fn a_latched_fault_survives_a_restart_and_only_a_reset_clears_it() {
     assert!(text.contains("removed the latch file"), "{text}");
     assert!(!latch_file(&sys).exists());
 }
+
+#[test]
+fn a_hostile_reset_request_moves_nothing_and_the_robot_runs_on() {
+    use ipc_types::ResetRequest;
+    let mut sys = System::new("badreset");
+    let robot = sys.config("robot.toml", base_config("robot.toml"));
+    let mut obs = sys.observer();
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    assert!(
+        obs.wait_for(Duration::from_secs(10), |o| o
+            .robot
+            .is_some_and(|r| r.motion_state() == Some(MotionState::Settled))),
+        "the robot did not come up\n{}",
+        sys.logs()
+    );
+    let before = obs.robot.expect("state");
+    let node = ipc::open_node("vs-test-resetter", &sys.ipc()).expect("node");
+    let resets = Sender::<ResetRequest>::open(&node, services::ROBOT_RESET).expect("resets");
+    // Not UTF-8, numbered and stamped at the ends of the range, a forged uid.
+    let mut bad = ResetRequest {
+        header: Header {
+            seq: u64::MAX,
+            stamp_ns: u64::MAX,
+        },
+        uid: u32::MAX,
+        pid: 0,
+        ..ResetRequest::default()
+    };
+    bad.reason = [0xFF; 64];
+    for _ in 0..3 {
+        resets.send(&bad).expect("send");
+    }
+    // The robot answers on its state clock, unlatched and unmoved, and still runs.
+    let t = monotonic_ns();
+    assert!(
+        obs.wait_for(Duration::from_secs(5), |o| o
+            .robot
+            .is_some_and(|r| r.header.stamp_ns > t)),
+        "the robot stopped publishing\n{}",
+        sys.logs()
+    );
+    let after = obs.robot.expect("state");
+    assert_eq!(after.fault_latched, 0);
+    assert_eq!(after.executed, before.executed);
+    assert!(distance(after.translation_m, before.translation_m) < 1e-12);
+    assert_eq!(after.session_ns, before.session_ns, "the robot restarted");
+    let log = std::fs::read_to_string(sys.dir.join("robot.log")).unwrap_or_default();
+    assert!(log.contains("no fault is latched"), "{log}");
+    drop((resets, node));
+    sys.stop("robot", Duration::from_secs(5));
+}

@@ -46,12 +46,17 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("xtask: {e:#}");
-            if e.downcast_ref::<system::NeedsRoot>().is_some() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::FAILURE
-            }
+            ExitCode::from(exit_status(&e))
         }
+    }
+}
+
+/// 2 for a setup problem the operator must fix (packages missing, not root), 1 otherwise.
+fn exit_status(e: &anyhow::Error) -> u8 {
+    if e.downcast_ref::<system::NeedsRoot>().is_some() {
+        2
+    } else {
+        1
     }
 }
 
@@ -107,4 +112,24 @@ fn test() -> Result<()> {
         .env("VSERVO_TESTS_NO_BUILD", "1");
     run_step("cargo test", test)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn missing_packages_as_non_root_print_the_sudo_line_and_exit_2() {
+        let e: anyhow::Error = system::NeedsRoot {
+            missing: vec!["libaravis-dev".into(), "fonts-dejavu-core".into()],
+        }
+        .into();
+        assert!(
+            e.to_string()
+                .contains("sudo apt-get install -y libaravis-dev fonts-dejavu-core"),
+            "{e}"
+        );
+        assert_eq!(exit_status(&e), 2);
+        assert_eq!(exit_status(&anyhow::anyhow!("cargo test failed")), 1);
+    }
 }
