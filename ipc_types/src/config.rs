@@ -1,5 +1,12 @@
 //! What every daemon's configuration shares: loading a TOML file with errors that name the file,
-//! the `[ipc]` section, and range checks whose errors name the key and the allowed range.
+//! range checks whose errors name the key and the allowed range, and the sections several
+//! daemons have: `[ipc]` ([`IpcSection`]), `[realtime]` ([`crate::realtime::RealtimeSection`]),
+//! the hand-eye matrix ([`hand_eye`]), per-step limits in mm/deg ([`limits`]) and the desired
+//! features ([`desired`]).
+
+pub mod desired;
+pub mod hand_eye;
+pub mod limits;
 
 use std::path::Path;
 
@@ -7,6 +14,10 @@ use serde::Deserialize;
 use serde::de::DeserializeOwned;
 
 use crate::ipc::{DEFAULT_PREFIX, IpcSettings, Transport};
+
+pub use desired::{Desired, DesiredFile, desired_features};
+pub use hand_eye::HandEyeSection;
+pub use limits::{MaxStep, StepLimitsSection};
 
 /// A configuration error. The daemons exit with code 2 on any of these.
 #[derive(Debug, thiserror::Error)]

@@ -1,8 +1,11 @@
 //! vservo IPC: the fixed-layout messages the daemons exchange ([`msg`]), the service names and
-//! their settings ([`services`]), and the shared iceoryx2 plumbing ([`ipc`]).
+//! their settings ([`services`]), the shared iceoryx2 plumbing ([`ipc`]), and what every daemon
+//! shares around it: the configuration vocabulary ([`config`], [`realtime`]) and the daemon
+//! skeleton ([`daemon`]: exit codes, sd-notify, latency and allocation reports).
 
 pub mod alloc;
 pub mod config;
+pub mod daemon;
 pub mod ipc;
 pub mod latency;
 pub mod logging;
