@@ -7,12 +7,13 @@
 use std::path::Path;
 use std::time::Duration;
 
-use ipc_types::config::{Check, ConfigError, IpcSection, load};
+use ipc_types::config::{Check, ConfigError, HandEyeSection, IpcSection, StepLimitsSection, load};
+use ipc_types::daemon::DaemonConfig;
 use ipc_types::ipc::IpcSettings;
 use ipc_types::realtime::RealtimeSection;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
-use servo::handeye::{HandEye, HandEyeError};
+use servo::handeye::HandEye;
 
 use crate::driver::{RobotDriver, StepLimits};
 use crate::envelope::{Envelope, MotionTiming};
@@ -23,12 +24,12 @@ use crate::sim::{SimConfig, SimDriver};
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
-    /// `sim` or `hses`.
-    pub driver: String,
+    pub driver: DriverKind,
     #[serde(default)]
     pub ipc: IpcSection,
+    /// The robot's own per-step limits on the camera increment.
     #[serde(default)]
-    pub limits: LimitsSection,
+    pub limits: StepLimitsSection,
     #[serde(default)]
     pub hand_eye: HandEyeSection,
     #[serde(default)]
@@ -45,41 +46,13 @@ pub struct RobotConfig {
     pub hses: Option<toml::Table>,
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LimitsSection {
-    pub max_translation_step_mm: f64,
-    pub max_rotation_step_deg: f64,
-}
-
-impl Default for LimitsSection {
-    fn default() -> Self {
-        Self {
-            max_translation_step_mm: 200.0,
-            max_rotation_step_deg: 5.0,
-        }
-    }
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct HandEyeSection {
-    /// M_ex's rotation block, row-major (camera frame in the end-effector frame).
-    pub rotation: [[f64; 3]; 3],
-    pub translation_mm: [f64; 3],
-    /// Largest Frobenius distance from the nearest rotation that is accepted.
-    pub orthonormal_tolerance: f64,
-}
-
-impl Default for HandEyeSection {
-    fn default() -> Self {
-        let t = HandEye::PAPER_TRANSLATION_M;
-        Self {
-            rotation: HandEye::PAPER_ROTATION,
-            translation_mm: [t[0] * 1e3, t[1] * 1e3, t[2] * 1e3],
-            orthonormal_tolerance: 0.1,
-        }
-    }
+/// `driver = "sim"` (the built-in simulated arm) or `"hses"` (a Yaskawa controller over UDP,
+/// docs/HSES.md); also `vs-robot jog --driver`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DriverKind {
+    Sim,
+    Hses,
 }
 
 #[derive(Debug, Deserialize)]
@@ -209,11 +182,8 @@ pub fn validate(
     address: Option<&str>,
 ) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
-    if c.driver != "sim" && c.driver != "hses" {
-        return Err(check.invalid("driver", &format!("{:?}", c.driver), "\"sim\", \"hses\""));
-    }
     if let Some(a) = address
-        && c.driver != "hses"
+        && c.driver != DriverKind::Hses
     {
         return Err(check.invalid(
             "--address",
@@ -222,36 +192,19 @@ pub fn validate(
         ));
     }
     let ipc = c.ipc.settings(&check)?;
+    let max = c.limits.validate(&check, "limits")?;
     let limits = StepLimits {
-        max_translation_m: check.range_open_low(
-            "limits.max_translation_step_mm",
-            c.limits.max_translation_step_mm,
-            0.0,
-            1000.0,
-        )? * 1e-3,
-        max_rotation_rad: check
-            .range_open_low(
-                "limits.max_rotation_step_deg",
-                c.limits.max_rotation_step_deg,
-                0.0,
-                45.0,
-            )?
-            .to_radians(),
+        max_translation_m: max.translation_m,
+        max_rotation_rad: max.rotation_rad,
     };
-    let he = &c.hand_eye;
-    let tol = check.range_open_low(
-        "hand_eye.orthonormal_tolerance",
-        he.orthonormal_tolerance,
-        0.0,
-        1.0,
-    )?;
-    check.finite("hand_eye.translation_mm", &he.translation_mm)?;
+    let hand_eye = c.hand_eye.validate(&check, "hand_eye")?;
     let max_offset_mm = check.range_open_low(
         "safety.max_hand_eye_translation_mm",
         c.safety.max_hand_eye_translation_mm,
         0.0,
         2000.0,
     )?;
+    let he = &c.hand_eye;
     let offset_mm = Vector3::from(he.translation_mm).norm();
     if offset_mm > max_offset_mm {
         // A lever arm this long turns each allowed camera rotation into a large flange move.
@@ -261,18 +214,6 @@ pub fn validate(
             &format!("|t| up to safety.max_hand_eye_translation_mm = {max_offset_mm} mm"),
         ));
     }
-    let t_m = he.translation_mm.map(|v| v * 1e-3);
-    let hand_eye = HandEye::from_matrix(he.rotation, t_m, tol).map_err(|e| match e {
-        HandEyeError::NotOrthonormal {
-            deviation,
-            tolerance,
-        } => check.invalid(
-            "hand_eye.rotation",
-            &format!("(deviation {deviation:.4} from the nearest rotation)"),
-            &format!("a deviation up to hand_eye.orthonormal_tolerance = {tolerance}"),
-        ),
-        other => check.invalid("hand_eye.rotation", &other, "a proper rotation matrix"),
-    })?;
     let rate = check.range("state.rate_hz", c.state.rate_hz, 1.0, 1000.0)?;
     let controller_timeout_ms = check.range(
         "safety.controller_timeout_ms",
@@ -337,7 +278,7 @@ pub fn validate(
         Translation3::from(Vector3::from(s.initial_translation_mm.map(|v| v * 1e-3))),
         UnitQuaternion::from_euler_angles(r, p, y),
     );
-    let driver = if c.driver == "hses" {
+    let driver = if c.driver == DriverKind::Hses {
         let h = hses_settings(&check, c.hses.as_ref(), address)?;
         if h.translation_speed_mm_s > max_speed_mm_s {
             return Err(check.invalid(
@@ -400,19 +341,23 @@ pub fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>, HsesConfi
     })
 }
 
-/// `vs-robot run`: `path` loaded, its `[realtime]` section checked first, then the rest.
-pub fn load_run(path: &Path) -> Result<(Settings, RealtimeSection), ConfigError> {
-    let file = path.display().to_string();
-    let c = load::<RobotConfig>(path)?;
-    c.realtime.validate(&file)?;
-    Ok((validate(path, &c, None)?, c.realtime))
+impl DaemonConfig for RobotConfig {
+    type Settings = Settings;
+
+    fn realtime(&self) -> &RealtimeSection {
+        &self.realtime
+    }
+
+    fn validate(&self, path: &Path) -> Result<Settings, ConfigError> {
+        validate(path, self, None)
+    }
 }
 
-/// `vs-robot jog`: `path` loaded with the command line's `--driver` and `--address` overrides
-/// (`[realtime]` is not used, and not checked).
+/// `vs-robot jog` and `reset`: `path` loaded with the command line's `--driver` and
+/// `--address` overrides (`[realtime]` is not used, and not checked).
 pub fn load_jog(
     path: &Path,
-    driver: Option<String>,
+    driver: Option<DriverKind>,
     address: Option<&str>,
 ) -> Result<Settings, ConfigError> {
     let mut c = load::<RobotConfig>(path)?;
@@ -432,5 +377,53 @@ impl Settings {
             envelope: self.envelope,
             max_command_age_ns: self.max_command_age_ns,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> String {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/robot.toml");
+        std::fs::read_to_string(p).unwrap()
+    }
+
+    fn parse(text: &str) -> Result<Settings, String> {
+        let c: RobotConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        validate(Path::new("robot.toml"), &c, None).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn an_unknown_driver_is_a_parse_error_naming_the_key_and_the_choices() {
+        let s = parse(&shipped()).unwrap();
+        assert!(matches!(s.driver, DriverSettings::Sim(_)));
+        let text = shipped().replacen("driver = \"sim\"", "driver = \"ur\"", 1);
+        let e = parse(&text).unwrap_err();
+        assert!(
+            e.contains("driver = \"ur\"") && e.contains("`sim`") && e.contains("`hses`"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_shared_sections_keep_their_keys_in_robot_toml() {
+        let text = shipped().replacen(
+            "max_rotation_step_deg = 5.0",
+            "max_rotation_step_deg = 46.0",
+            1,
+        );
+        let e = parse(&text).unwrap_err();
+        assert!(
+            e.contains("`limits.max_rotation_step_deg`") && e.contains("(0, 45]"),
+            "{e}"
+        );
+        let text = shipped().replacen(
+            "orthonormal_tolerance = 0.1",
+            "orthonormal_tolerance = 0.001",
+            1,
+        );
+        let e = parse(&text).unwrap_err();
+        assert!(e.contains("`hand_eye.rotation`"), "{e}");
     }
 }

@@ -3,12 +3,14 @@
 //! end-effector motion with the hand-eye matrix (eq 16), drives the robot (`driver = "sim"` or
 //! `"hses"`), and publishes RobotState at a fixed rate and on every change. The rules live in
 //! `robot_adapter::executor` (and `robot_adapter::config` for robot.toml); this file is the
-//! wiring: command line, IPC, the wait loop feeding the executor with messages and the clock,
-//! systemd notifications, realtime settings, logs and exit codes.
+//! wiring: command line, IPC, the wait loop feeding the executor with messages and the clock;
+//! the configuration → exit 2, realtime, systemd notifications and reports skeleton is
+//! `ipc_types::daemon`'s.
 //!
 //! `vs-robot jog --config robot.toml [--driver hses|sim] [--address HOST:PORT]
 //! --camera-increment TX_MM TY_MM TZ_MM RX_DEG RY_DEG RZ_DEG`: one small camera move for
-//! commissioning (`robot_adapter::jog`), checked against `[limits]` before the driver exists.
+//! commissioning (`robot_adapter::jog`), checked against `[limits]` before the driver exists
+//! (`vs-robot/commands.rs`, with `reset`).
 //!
 //! `vs-robot reset --config robot.toml [--reason TEXT]`: a person's deliberate reset of a
 //! latched fault (docs/SAFETY.md): sent to the running daemon, which resets the driver and
@@ -24,21 +26,23 @@
 //! while a call blocks; commands arriving meanwhile queue (8 deep) and are checked against their
 //! deadlines when the call returns.
 
+#[path = "vs-robot/commands.rs"]
+mod commands;
+
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ipc_types::alloc::AllocArgs;
+use ipc_types::daemon::{self, Lifecycle};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
-use ipc_types::latency::{self, LatencyLog};
-use ipc_types::notify::{SdNotify, write_status};
+use ipc_types::notify::write_status;
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, MotionState, PoseCommand, ResetRequest, RobotState, services};
-use robot_adapter::config::{self, DriverSettings, Settings};
+use robot_adapter::config::{self, DriverKind, DriverSettings, RobotConfig, Settings};
 use robot_adapter::driver::RobotDriver;
 use robot_adapter::executor::{Dispatch, Executor, LatchEvent};
-use robot_adapter::jog::{self, check_camera_increment, parse_camera_increment_mm_deg};
 use robot_adapter::latch::LatchFile;
 use tracing::{error, info};
 
@@ -75,8 +79,8 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
         /// Overrides the configuration's `driver`.
-        #[arg(long, value_parser = ["sim", "hses"])]
-        driver: Option<String>,
+        #[arg(long, value_enum)]
+        driver: Option<DriverKind>,
         /// Overrides `hses.address` (HOST:PORT of the controller); hses only.
         #[arg(long, value_name = "HOST:PORT")]
         address: Option<String>,
@@ -106,107 +110,33 @@ enum Command {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    let (config, latency_out, alloc) = match Cli::parse().command {
+    match Cli::parse().command {
         Command::Run {
             config,
             latency_out,
             alloc,
-        } => (config, latency_out, alloc),
+        } => daemon::run::<RobotConfig, _, _>(NAME, &config, |s| {
+            run(&s, latency_out.as_deref(), &alloc)
+        }),
         Command::Jog {
             config,
             driver,
             address,
             camera_increment,
-        } => return jog_main(&config, driver, address.as_deref(), &camera_increment),
+        } => commands::jog(&config, driver, address.as_deref(), &camera_increment),
         Command::Reset {
             config,
             reason,
             timeout_s,
-        } => return reset_main(&config, &reason, timeout_s),
-    };
-    let (settings, realtime) = match config::load_run(&config) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("vs-robot: configuration error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    // Before the services and the loop: threads and memory created later inherit it.
-    ipc_types::realtime::apply("vs-robot", &realtime);
-    match run(&settings, latency_out.as_deref(), &alloc) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            error!("vs-robot: {e:#}");
-            ExitCode::from(1)
-        }
+        } => commands::reset(&config, &reason, timeout_s),
     }
 }
+
+pub(crate) const NAME: &str = "vs-robot";
 
 /// The configured driver, with the error the daemon reports for it.
-fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
+pub(crate) fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
     config::make_driver(d).context("the [hses] settings")
-}
-
-/// `vs-robot jog`: limits first (exit 2, nothing sent), then the driver, one command, report.
-fn jog_main(
-    config: &Path,
-    driver: Option<String>,
-    address: Option<&str>,
-    increment: &[f64],
-) -> ExitCode {
-    let settings = match config::load_jog(config, driver, address) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("vs-robot: configuration error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    let Ok(values) = <[f64; 6]>::try_from(increment) else {
-        eprintln!(
-            "vs-robot jog: --camera-increment takes 6 values (TX TY TZ mm, RX RY RZ deg), got {}",
-            increment.len()
-        );
-        return ExitCode::from(2);
-    };
-    let inc = parse_camera_increment_mm_deg(values);
-    // Before the driver even exists: nothing can be sent for a refused increment.
-    if let Err(e) = check_camera_increment(&inc, &settings.limits) {
-        eprintln!("vs-robot jog: {e}");
-        return ExitCode::from(2);
-    }
-    let mut driver = match make_driver(&settings.driver) {
-        Ok(d) => d,
-        Err(e) => {
-            eprintln!("vs-robot: configuration error: {e:#}");
-            return ExitCode::from(2);
-        }
-    };
-    // Ctrl-C or SIGTERM while the robot moves: hold, then exit 1.
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(sig, std::sync::Arc::clone(&stop)) {
-            eprintln!("vs-robot jog: cannot handle signal {sig}: {e}");
-            return ExitCode::from(1);
-        }
-    }
-    match jog::jog_in_envelope(
-        driver.as_mut(),
-        &settings.hand_eye,
-        &inc,
-        &settings.limits,
-        &settings.envelope,
-        &jog::JogOptions::default(),
-        &stop,
-    ) {
-        Ok(report) => {
-            print!("{report}");
-            ExitCode::SUCCESS
-        }
-        Err(e) => {
-            eprintln!("vs-robot jog: {e}");
-            ExitCode::from(if e.is_input_error() { 2 } else { 1 })
-        }
-    }
 }
 
 /// Writes or removes the latch file; a failure is logged loudly (the in-memory latch holds).
@@ -221,45 +151,20 @@ fn persist(latch: &LatchFile, event: LatchEvent) {
     }
 }
 
-/// `vs-robot reset`: asks the running daemon to reset its latched fault and waits for its
-/// answer in RobotState; with no daemon answering, removes the latch file.
-fn reset_main(config: &Path, reason: &str, timeout_s: u64) -> ExitCode {
-    let settings = match config::load_jog(config, None, None) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("vs-robot: configuration error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    let timeout = std::time::Duration::from_secs(timeout_s);
-    match robot_adapter::reset::request(&settings.ipc, reason, timeout) {
-        Ok(outcome) => {
-            println!("vs-robot reset: {outcome}");
-            if outcome.unlatched() {
-                ExitCode::SUCCESS
-            } else {
-                ExitCode::from(1)
-            }
-        }
-        Err(e) => {
-            eprintln!("vs-robot reset: {e}");
-            ExitCode::from(1)
-        }
-    }
-}
-
 fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
-    let mut latency = latency_out.map(|_| {
-        LatencyLog::new(
-            ["frame_seq", "seq", "stamp_ns", "recv_ns"],
-            latency::DEFAULT_CAPACITY,
-        )
-    });
+    // (frame_seq, header.seq, stamp_ns, receive time) per received command.
+    let mut life = Lifecycle::new(
+        NAME,
+        alloc,
+        latency_out,
+        ["frame_seq", "seq", "stamp_ns", "recv_ns"],
+        "commands",
+    );
     info!(
         deviation = s.hand_eye.deviation,
         "hand-eye rotation orthonormalized (Frobenius distance to the given matrix)"
     );
-    let node = ipc::open_node("vs-robot", &s.ipc)?;
+    let node = ipc::open_node(NAME, &s.ipc)?;
     let commands = Receiver::<PoseCommand>::open(&node, services::COMMAND)?;
     // The controller's heartbeat for the controller watch.
     let statuses = Receiver::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
@@ -287,13 +192,11 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
     // The state clock: a timerfd on absolute deadlines (drift-free, not rounded to ms).
     let tick_token =
         waiter.add_timer(u64::try_from(s.state_period.as_nanos()).unwrap_or(u64::MAX))?;
-    let mut allocs = alloc.window();
 
     publish(&exec.state(monotonic_ns()))?;
     // systemd: services open, driver active.
-    let mut sd = SdNotify::from_env();
     let motion = exec.published_motion().map_or("Unknown", MotionState::name);
-    sd.ready(
+    life.ready(
         &format!("{motion}, driver {}", exec.driver().name()),
         monotonic_ns(),
     );
@@ -319,7 +222,7 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
             // Read when the command is read: its stamp (the sender's publish time) is never
             // later, so the executor can refuse a stamp from the future.
             let received = monotonic_ns();
-            if let Some(log) = latency.as_mut() {
+            if let Some(log) = life.latency() {
                 log.record([c.frame_seq, c.header.seq, c.header.stamp_ns, received]);
             }
             exec.on_command(c, received);
@@ -346,48 +249,36 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
             publish(&exec.state(monotonic_ns()))?;
         }
         // The watchdog is pinged from this loop only, and not while the driver faults.
-        sd.tick(now, healthy, |b| {
-            let c = exec.rejections();
-            let rejected = c.total();
-            let motion = exec.published_motion().map_or("Unknown", MotionState::name);
-            let executed = exec.executed();
-            match exec.latched() {
-                Some(cause) => write_status(
-                    b,
-                    format_args!(
-                        "FAULT LATCHED ({}): run vs-robot reset; executed {executed}, \
-                         rejected {rejected}",
-                        cause.name()
-                    ),
-                ),
-                None => write_status(
-                    b,
-                    format_args!("{motion}, executed {executed}, rejected {rejected}"),
-                ),
-            }
-        });
-        // Once the window is complete the report goes out while the system still runs.
-        allocs
-            .cycle_and_report("vs-robot", alloc.alloc_report.as_deref())
-            .context("writing the allocation report")?;
+        life.cycle(now, healthy, |b| status_line(&exec, b))?;
     }
-    // Before anything at exit allocates.
-    let alloc_report_data = allocs.finish();
-    sd.stopping("Stopping: holding and deactivating the driver");
+    life.stopping("Stopping: holding and deactivating the driver");
     info!("termination requested: holding and deactivating");
-    waiter.log_spin_stats("vs-robot");
     if exec.stop(monotonic_ns()) {
         publish(&exec.state(monotonic_ns())).ok();
     }
     exec.deactivate().ok();
-    if let (Some(path), Some(log)) = (latency_out, latency.as_ref()) {
-        log.write(path)
-            .with_context(|| format!("writing {}", path.display()))?;
-        info!(path = %path.display(), commands = log.len(), dropped = log.dropped(), "latency log written");
-    }
-    if let Some(r) = alloc_report_data {
-        r.publish("vs-robot", alloc.alloc_report.as_deref())
-            .context("writing the allocation report")?;
-    }
+    life.finish(&waiter)?;
     Ok(())
+}
+
+/// The systemd status line.
+fn status_line<D: RobotDriver>(exec: &Executor<D>, b: &mut String) {
+    let rejected = exec.rejections().total();
+    let executed = exec.executed();
+    match exec.latched() {
+        Some(cause) => write_status(
+            b,
+            format_args!(
+                "FAULT LATCHED ({}): run vs-robot reset; executed {executed}, rejected {rejected}",
+                cause.name()
+            ),
+        ),
+        None => {
+            let motion = exec.published_motion().map_or("Unknown", MotionState::name);
+            write_status(
+                b,
+                format_args!("{motion}, executed {executed}, rejected {rejected}"),
+            );
+        }
+    }
 }
