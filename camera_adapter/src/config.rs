@@ -8,16 +8,18 @@
 //! `detector.desired_file`, e.g. written by `vs-camera teach`), so point i pairs with the
 //! controller's desired point i; without them it is the detector's default order.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use ipc_types::MAX_POINTS;
-use ipc_types::config::{Check, ConfigError, IpcSection, load};
+use ipc_types::config::desired::relative_to;
+use ipc_types::config::{Check, ConfigError, HandEyeSection, IpcSection, desired_features, load};
+use ipc_types::daemon::DaemonConfig;
 use ipc_types::ipc::IpcSettings;
+use ipc_types::realtime::RealtimeSection;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::Deserialize;
 use servo::camera::{Distortion, Intrinsics};
-use servo::handeye::HandEye;
 
 use crate::detector::{DetectorConfig, SearchMode, ThresholdMode};
 use crate::sim_points::{SimPoints, SimPointsConfig};
@@ -27,14 +29,28 @@ use crate::sources::sim_image::{SimImage, SimImageConfig};
 use crate::sources::video::{Device, Video, VideoConfig};
 use crate::sources::{ImagePipeline, features_to_pixels};
 
-/// The names `source` accepts.
-pub const SOURCES: &str =
-    "\"sim-points\", \"sim-image\", \"files\", \"video\", \"v4l2\", \"genicam\"";
+/// `source = ...`: where the frames come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SourceKind {
+    /// The simulated scene's points projected (no image, no detector).
+    SimPoints,
+    /// The simulated scene rendered and detected.
+    SimImage,
+    /// Image files (`[files]`).
+    Files,
+    /// A video file (`[video]`).
+    Video,
+    /// A V4L2 device (`[v4l2]`).
+    V4l2,
+    /// A GigE Vision / USB3 Vision camera through Aravis (`[genicam]`).
+    Genicam,
+}
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
-    pub source: String,
+    pub source: SourceKind,
     #[serde(default)]
     pub ipc: IpcSection,
     #[serde(default)]
@@ -61,7 +77,19 @@ pub struct CameraConfig {
     pub teach: TeachSection,
     /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
     #[serde(default)]
-    pub realtime: ipc_types::realtime::RealtimeSection,
+    pub realtime: RealtimeSection,
+}
+
+impl DaemonConfig for CameraConfig {
+    type Settings = Settings;
+
+    fn realtime(&self) -> &RealtimeSection {
+        &self.realtime
+    }
+
+    fn validate(&self, path: &Path) -> Result<Settings, ConfigError> {
+        validate(path, self)
+    }
 }
 
 fn paper_intrinsics() -> Intrinsics {
@@ -108,10 +136,9 @@ pub struct SimPointsSection {
     /// Target points in the robot base frame (m), at most 16 (`sim-image`: exactly the 4
     /// pattern corners).
     pub target_points_m: Vec<[f64; 3]>,
-    /// The TRUE hand-eye transform (camera frame in the end-effector frame).
-    pub hand_eye_rotation: [[f64; 3]; 3],
-    pub hand_eye_translation_mm: [f64; 3],
-    pub hand_eye_orthonormal_tolerance: f64,
+    /// `[sim_points.hand_eye]`: the TRUE hand-eye transform (camera frame in the end-effector
+    /// frame), the one the simulated camera is mounted with.
+    pub hand_eye: HandEyeSection,
     pub pixel_noise_px: f64,
     pub margin_px: f64,
     pub seed: u64,
@@ -128,12 +155,9 @@ pub const SCENARIO_TARGETS: [[f64; 3]; 4] = [
 
 impl Default for SimPointsSection {
     fn default() -> Self {
-        let t = HandEye::PAPER_TRANSLATION_M;
         Self {
             target_points_m: SCENARIO_TARGETS.to_vec(),
-            hand_eye_rotation: HandEye::PAPER_ROTATION,
-            hand_eye_translation_mm: [t[0] * 1e3, t[1] * 1e3, t[2] * 1e3],
-            hand_eye_orthonormal_tolerance: 0.1,
+            hand_eye: HandEyeSection::default(),
             pixel_noise_px: 0.1,
             margin_px: 2.0,
             seed: 7,
@@ -297,14 +321,6 @@ pub struct TeachSection {
     pub attempts: Option<u32>,
 }
 
-/// The desired-features file (`vs-camera teach` output, also read by vs-controller's
-/// `desired_file`).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DesiredFile {
-    pub desired_features: Vec<[f64; 2]>,
-}
-
 /// A validated source.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SourceSettings {
@@ -357,29 +373,6 @@ pub fn load_settings(path: &Path) -> Result<Settings, ConfigError> {
     load::<CameraConfig>(path).and_then(|c| validate(path, &c))
 }
 
-/// A path from a config file, relative to that file's directory.
-fn relative_to(config: &Path, p: &str) -> PathBuf {
-    let p = Path::new(p);
-    if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        config.parent().unwrap_or(Path::new(".")).join(p)
-    }
-}
-
-/// Checks 4 desired features (the detector orders exactly four corners).
-fn desired4(check: &Check, key: &str, f: &[[f64; 2]]) -> Result<[[f64; 2]; 4], ConfigError> {
-    if f.len() != 4 {
-        return Err(check.invalid(key, &format!("{} points", f.len()), "exactly 4 points"));
-    }
-    let mut out = [[0.0; 2]; 4];
-    for (i, p) in f.iter().enumerate() {
-        check.finite(&format!("{key}[{i}]"), p)?;
-        out[i] = *p;
-    }
-    Ok(out)
-}
-
 pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
     let ipc = c.ipc.settings(&check)?;
@@ -410,34 +403,21 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
     check.finite("distortion", &[d.k1, d.k2, d.p1, d.p2])?;
 
     let detector = detector_config(&check, &c.detector)?;
-    let desired = match (&c.detector.desired_features, &c.detector.desired_file) {
-        (Some(_), Some(_)) => {
-            return Err(check.invalid(
-                "detector.desired_file",
-                &"given with detector.desired_features",
-                "one of detector.desired_features and detector.desired_file",
-            ));
-        }
-        (Some(f), None) => Some(desired4(&check, "detector.desired_features", f)?),
-        (None, Some(file)) => {
-            let p = relative_to(path, file);
-            let d: DesiredFile = load(&p).map_err(|e| {
-                check.invalid(
-                    "detector.desired_file",
-                    &e,
-                    "a readable desired-features TOML",
-                )
-            })?;
-            let key = format!("{}: desired_features", p.display());
-            Some(desired4(&check, &key, &d.desired_features)?)
-        }
-        (None, None) => None,
-    };
+    // The detector orders exactly four corners.
+    let desired = desired_features(
+        &check,
+        path,
+        "detector.",
+        c.detector.desired_features.as_deref(),
+        c.detector.desired_file.as_deref(),
+        4..=4,
+    )?
+    .map(|d| std::array::from_fn(|i| d.points[i]));
 
-    let source = match c.source.as_str() {
-        "sim-points" => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
-        "sim-image" => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
-        "files" => {
+    let source = match c.source {
+        SourceKind::SimPoints => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
+        SourceKind::SimImage => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
+        SourceKind::Files => {
             let f = c
                 .files
                 .as_ref()
@@ -451,7 +431,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
                 looping: f.looping,
             })
         }
-        "video" => {
+        SourceKind::Video => {
             let v = c
                 .video
                 .as_ref()
@@ -470,7 +450,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
                 looping: v.looping,
             })
         }
-        "v4l2" => {
+        SourceKind::V4l2 => {
             let v = c
                 .v4l2
                 .as_ref()
@@ -518,8 +498,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
                 exposure_us,
             })
         }
-        "genicam" => genicam(&check, c)?,
-        other => return Err(check.invalid("source", &format!("{other:?}"), SOURCES)),
+        SourceKind::Genicam => genicam(&check, c)?,
     };
 
     let t = &c.teach;
@@ -610,7 +589,7 @@ fn sim_points(check: &Check, c: &CameraConfig) -> Result<SimPointsConfig, Config
         return Err(check.invalid(
             "sim_points.target_points_m",
             &format!("{n} points"),
-            "4 to 16 points",
+            &format!("4 to {MAX_POINTS} points"),
         ));
     }
     let mut targets = [Point3::origin(); MAX_POINTS];
@@ -618,28 +597,7 @@ fn sim_points(check: &Check, c: &CameraConfig) -> Result<SimPointsConfig, Config
         check.finite(&format!("sim_points.target_points_m[{k}]"), p)?;
         targets[k] = Point3::new(p[0], p[1], p[2]);
     }
-    let tol = check.range_open_low(
-        "sim_points.hand_eye_orthonormal_tolerance",
-        s.hand_eye_orthonormal_tolerance,
-        0.0,
-        1.0,
-    )?;
-    check.finite(
-        "sim_points.hand_eye_translation_mm",
-        &s.hand_eye_translation_mm,
-    )?;
-    let he = HandEye::from_matrix(
-        s.hand_eye_rotation,
-        s.hand_eye_translation_mm.map(|v| v * 1e-3),
-        tol,
-    )
-    .map_err(|e| {
-        check.invalid(
-            "sim_points.hand_eye_rotation",
-            &e,
-            "a rotation within the tolerance",
-        )
-    })?;
+    let he = s.hand_eye.validate(check, "sim_points.hand_eye")?;
     let noise = check.range("sim_points.pixel_noise_px", s.pixel_noise_px, 0.0, 20.0)?;
     let margin = check.range("sim_points.margin_px", s.margin_px, 0.0, 200.0)?;
     Ok(SimPointsConfig {

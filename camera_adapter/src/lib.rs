@@ -5,3 +5,4 @@ pub mod render;
 pub mod sim_points;
 pub mod source;
 pub mod sources;
+pub mod trigger;

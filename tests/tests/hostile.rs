@@ -394,10 +394,13 @@ fn bad_configs_of_every_daemon_exit_2_naming_the_key() {
         "camera.toml",
         "handeye",
         &|t| {
-            let m = scaled(&t["sim_points"]["hand_eye_rotation"], 1.2);
-            set(t, "sim_points", "hand_eye_rotation", m);
+            let m = scaled(&t["sim_points"]["hand_eye"]["rotation"], 1.2);
+            t["sim_points"]["hand_eye"]
+                .as_table_mut()
+                .expect("[sim_points.hand_eye]")
+                .insert("rotation".into(), m);
         },
-        "sim_points.hand_eye_rotation",
+        "sim_points.hand_eye.rotation",
     );
     // The controller has no hand-eye matrix; its geometric check is the desired pattern
     // (three collinear points).

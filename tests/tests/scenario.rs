@@ -50,9 +50,9 @@ fn scenario_is_consistent_and_converges_in_process() {
         UnitQuaternion::from_euler_angles(rpy[0], rpy[1], rpy[2]),
     );
     let sp = &camera["sim_points"];
-    let ht = f64s(&sp["hand_eye_translation_mm"]);
+    let ht = f64s(&sp["hand_eye"]["translation_mm"]);
     let he = HandEye::from_matrix(
-        matrix(&sp["hand_eye_rotation"]),
+        matrix(&sp["hand_eye"]["rotation"]),
         [ht[0] * 1e-3, ht[1] * 1e-3, ht[2] * 1e-3],
         0.1,
     )

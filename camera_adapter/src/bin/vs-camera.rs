@@ -7,6 +7,10 @@
 //! `vs-camera detect --config camera.toml IMAGE...`: one JSON line per image.
 //! `vs-camera teach --config camera.toml --out desired.toml`: the desired-features file.
 //!
+//! This file is the wiring: when to take a frame is `camera_adapter::trigger`, the
+//! configuration → exit 2, realtime, systemd notifications and reports skeleton is
+//! `ipc_types::daemon`'s.
+//!
 //! Exit codes: 0 on SIGINT/SIGTERM (or when a non-looping replay ends), 1 on a runtime
 //! failure, 2 on a bad configuration (detect: also an unreadable image).
 
@@ -16,18 +20,20 @@ mod commands;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::{Context, Result, anyhow};
-use camera_adapter::config::{Settings, TriggerMode, open_source};
+use anyhow::{Result, anyhow};
+use camera_adapter::config::{CameraConfig, Settings, open_source};
 use camera_adapter::detector::SearchMode;
 use camera_adapter::source::{FrameSource, SourceError};
+use camera_adapter::trigger::Trigger;
 use clap::{Parser, Subcommand};
 use ipc_types::alloc::AllocArgs;
+use ipc_types::daemon::{self, Lifecycle};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
-use ipc_types::latency::{self, LatencyLog};
-use ipc_types::notify::{SdNotify, write_status};
+use ipc_types::latency::LatencyLog;
+use ipc_types::notify::write_status;
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{FeatureFrame, FrameStatus, Header, RobotState, services};
-use tracing::{debug, debug_span, error, info, warn};
+use tracing::{debug, debug_span, info, warn};
 
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
 #[global_allocator]
@@ -77,38 +83,20 @@ enum Command {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    let (config, latency_out, alloc) = match Cli::parse().command {
+    match Cli::parse().command {
         Command::Run {
             config,
             latency_out,
             alloc,
-        } => (config, latency_out, alloc),
-        Command::Detect { config, images } => return commands::detect(&config, &images),
-        Command::Teach { config, out } => return commands::teach(&config, &out),
-    };
-    let file = config.display().to_string();
-    let loaded =
-        ipc_types::config::load::<camera_adapter::config::CameraConfig>(&config).and_then(|c| {
-            c.realtime.validate(&file)?;
-            Ok((camera_adapter::config::validate(&config, &c)?, c.realtime))
-        });
-    let (settings, realtime) = match loaded {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("vs-camera: configuration error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    // Before the services and the loop: threads and memory created later inherit it.
-    ipc_types::realtime::apply("vs-camera", &realtime);
-    match run(&settings, latency_out.as_deref(), &alloc) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            error!("vs-camera: {e:#}");
-            ExitCode::from(1)
-        }
+        } => daemon::run::<CameraConfig, _, _>(NAME, &config, |s| {
+            run(&s, latency_out.as_deref(), &alloc)
+        }),
+        Command::Detect { config, images } => commands::detect(&config, &images),
+        Command::Teach { config, out } => commands::teach(&config, &out),
     }
 }
+
+const NAME: &str = "vs-camera";
 
 /// Numbers and publishes frames.
 struct FrameOut {
@@ -125,8 +113,6 @@ struct FrameOut {
     partial: u64,
     /// A replayed source ran out of frames.
     ended: bool,
-    /// `--latency-out`: the detector timing per published frame.
-    latency: Option<LatencyLog>,
     /// Periodic log: last report and the counters then.
     report_ns: u64,
     reported: [u64; 4],
@@ -136,7 +122,13 @@ struct FrameOut {
 const REPORT_PERIOD_NS: u64 = 10_000_000_000;
 
 impl FrameOut {
-    fn capture(&mut self, source: &mut dyn FrameSource, latest: Option<&RobotState>) -> Result<()> {
+    /// `latency`: `--latency-out`'s log of the detector timing per published frame.
+    fn capture(
+        &mut self,
+        source: &mut dyn FrameSource,
+        latest: Option<&RobotState>,
+        latency: Option<&mut LatencyLog>,
+    ) -> Result<()> {
         let now = monotonic_ns();
         let _frame = debug_span!("frame", seq = self.seq + 1, source = source.name()).entered();
         match source.next_frame(latest, now) {
@@ -158,7 +150,7 @@ impl FrameOut {
                 self.last_ns = now;
                 self.failing = false;
                 self.sender.send(&frame)?;
-                if let (Some(log), Some(t)) = (self.latency.as_mut(), source.last_detection()) {
+                if let (Some(log), Some(t)) = (latency, source.last_detection()) {
                     let stage = match t.mode {
                         SearchMode::Track => 1,
                         SearchMode::Roi => 2,
@@ -213,7 +205,15 @@ impl FrameOut {
 }
 
 fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
-    let node = ipc::open_node("vs-camera", &s.ipc)?;
+    // (frame_seq, stage: 1 track / 2 roi / 3 full-frame, detection start, end) per frame.
+    let mut life = Lifecycle::new(
+        NAME,
+        alloc,
+        latency_out,
+        ["frame_seq", "stage", "detect_start_ns", "detect_end_ns"],
+        "frames",
+    );
+    let node = ipc::open_node(NAME, &s.ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let sender = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
     let mut source = open_source(s, s.order_reference())
@@ -234,40 +234,26 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         lost: 0,
         partial: 0,
         ended: false,
-        latency: latency_out.map(|_| {
-            LatencyLog::new(
-                ["frame_seq", "stage", "detect_start_ns", "detect_end_ns"],
-                latency::DEFAULT_CAPACITY,
-            )
-        }),
         report_ns: monotonic_ns(),
         reported: [0; 4],
     };
 
     let mut waiter = Waiter::new()?;
     waiter.add_receiver(&states)?;
-    let tick_period = match s.mode {
-        // A replayed source (files, video) sets its own pace.
-        TriggerMode::Rate => source.frame_period().unwrap_or(s.frame_period),
-        // Checked often enough to keep the keep-alive period.
-        TriggerMode::Settled => std::time::Duration::from_nanos(s.keepalive_ns / 4),
-    };
+    let mut trigger = Trigger::new(s.mode, s.keepalive_ns);
+    let tick_period = trigger.tick_period(s.frame_period, source.frame_period());
     // The frame clock: a timerfd on absolute deadlines, so the frame rate does not drift and
     // is not rounded to milliseconds.
     let tick_token = waiter.add_timer(u64::try_from(tick_period.as_nanos()).unwrap_or(u64::MAX))?;
     // `[realtime] spin_window_us`: in rate mode the frame clock is the periodic input.
-    if s.mode == TriggerMode::Rate {
+    if trigger.clocked() {
         waiter.anticipate(tick_token);
     }
 
     // systemd: services open, loop about to start.
-    let mut sd = SdNotify::from_env();
-    sd.ready("Waiting for the robot state", monotonic_ns());
+    life.ready("Waiting for the robot state", monotonic_ns());
 
     let mut latest: Option<RobotState> = None;
-    // (controller session, command seq) the last settled-trigger frame was taken for.
-    let mut triggered_for: Option<(u64, u64)> = None;
-    let mut allocs = alloc.window();
     loop {
         let mut tick = false;
         let wake = waiter.wait(None, |t| {
@@ -283,46 +269,23 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         if let Some(st) = states.latest()? {
             latest = Some(st);
         }
-        match s.mode {
-            TriggerMode::Rate => {
-                if tick {
-                    out.capture(source.as_mut(), latest.as_ref())?;
-                }
-            }
-            TriggerMode::Settled => {
-                let now = monotonic_ns();
-                let settled_on = latest
-                    .filter(|st| st.at_rest())
-                    .map(|st| (st.command_session_ns, st.last_command_seq));
-                if settled_on.is_some() && settled_on != triggered_for {
-                    triggered_for = settled_on;
-                    out.capture(source.as_mut(), latest.as_ref())?;
-                } else if tick && now.saturating_sub(out.last_ns) >= s.keepalive_ns {
-                    out.capture(source.as_mut(), latest.as_ref())?;
-                }
-            }
+        if trigger.due(tick, latest.as_ref(), monotonic_ns(), out.last_ns) {
+            out.capture(source.as_mut(), latest.as_ref(), life.latency())?;
         }
         if out.ended {
             break;
         }
         out.report(monotonic_ns());
         // The watchdog is pinged from this loop only, and not while the source fails.
-        sd.tick(monotonic_ns(), !out.failing, |b| {
+        life.cycle(monotonic_ns(), !out.failing, |b| {
             if latest.is_none() {
                 b.push_str("Waiting for the robot state");
             } else {
                 write_status(b, format_args!("Publishing, frame {}", out.seq));
             }
-        });
-        // Once the window is complete the report goes out while the system still runs.
-        allocs
-            .cycle_and_report("vs-camera", alloc.alloc_report.as_deref())
-            .context("writing the allocation report")?;
+        })?;
     }
-    // Before anything at exit allocates.
-    let alloc_report_data = allocs.finish();
-    sd.stopping("Stopping");
-    waiter.log_spin_stats("vs-camera");
+    life.stopping("Stopping");
     info!(
         frames = out.seq,
         failed = out.failed,
@@ -332,14 +295,6 @@ fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()
         missed_ticks = waiter.missed(tick_token),
         "camera stopped"
     );
-    if let (Some(path), Some(log)) = (latency_out, out.latency.as_ref()) {
-        log.write(path)
-            .with_context(|| format!("writing {}", path.display()))?;
-        info!(path = %path.display(), frames = log.len(), dropped = log.dropped(), "latency log written");
-    }
-    if let Some(r) = alloc_report_data {
-        r.publish("vs-camera", alloc.alloc_report.as_deref())
-            .context("writing the allocation report")?;
-    }
+    life.finish(&waiter)?;
     Ok(())
 }

@@ -10,6 +10,7 @@ use camera_adapter::config::{Settings, load_settings, open_source};
 use camera_adapter::detector::{Detection, Status};
 use camera_adapter::source::SourceError;
 use camera_adapter::sources::ImagePipeline;
+use ipc_types::daemon;
 use ipc_types::ipc::{self, Receiver, monotonic_ns};
 use ipc_types::{FeatureFrame, FrameStatus, RobotState, services};
 use nalgebra::Isometry3;
@@ -19,10 +20,7 @@ use serde_json::{Value, json};
 use tracing::{info, warn};
 
 fn settings_or_exit(config: &Path, cmd: &str) -> Result<Settings, ExitCode> {
-    load_settings(config).map_err(|e| {
-        eprintln!("vs-camera {cmd}: configuration error: {e}");
-        ExitCode::from(2)
-    })
+    load_settings(config).map_err(|e| daemon::config_error(&format!("vs-camera {cmd}"), &e))
 }
 
 fn point(p: nalgebra::Vector2<f64>, valid: bool) -> Value {
@@ -60,7 +58,7 @@ pub fn detect(config: &Path, images: &[PathBuf]) -> ExitCode {
         Ok(p) => p,
         Err(e) => {
             eprintln!("vs-camera detect: {e}");
-            return ExitCode::from(1);
+            return ExitCode::from(daemon::EXIT_FAILURE);
         }
     };
     let mut unreadable = 0usize;
@@ -89,12 +87,12 @@ pub fn detect(config: &Path, images: &[PathBuf]) -> ExitCode {
             }
             Err(e) => {
                 eprintln!("vs-camera detect: {}: {e}", file.display());
-                return ExitCode::from(1);
+                return ExitCode::from(daemon::EXIT_FAILURE);
             }
         }
     }
     if unreadable > 0 {
-        ExitCode::from(2)
+        ExitCode::from(daemon::EXIT_CONFIG)
     } else {
         ExitCode::SUCCESS
     }
@@ -209,7 +207,7 @@ pub fn teach(config: &Path, out: &Path) -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("vs-camera teach: {e:#}");
-            ExitCode::from(1)
+            ExitCode::from(daemon::EXIT_FAILURE)
         }
     }
 }
