@@ -717,3 +717,54 @@ pub fn open_source(
         }
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Settings, String> {
+        // One file per text: the tests run in parallel.
+        let mut h = std::hash::DefaultHasher::new();
+        std::hash::Hash::hash(text, &mut h);
+        let n = std::hash::Hasher::finish(&h);
+        let dir = std::env::temp_dir().join(format!("vs-camera-cfg-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("camera.toml");
+        std::fs::write(&path, text).unwrap();
+        let r = load_settings(&path).map_err(|e| e.to_string());
+        std::fs::remove_dir_all(&dir).ok();
+        r
+    }
+
+    #[test]
+    fn an_unknown_source_is_a_parse_error_naming_the_key_and_the_choices() {
+        assert!(parse("source = \"sim-points\"").unwrap().is_sim());
+        let e = parse("source = \"webcam\"").unwrap_err();
+        assert!(
+            e.contains("source = \"webcam\"")
+                && [
+                    "sim-points",
+                    "sim-image",
+                    "files",
+                    "video",
+                    "v4l2",
+                    "genicam"
+                ]
+                .iter()
+                .all(|s| e.contains(&format!("`{s}`"))),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_true_hand_eye_is_the_shared_section() {
+        let bad = "source = \"sim-points\"\n[sim_points.hand_eye]\n\
+                   rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 2.0]]\n";
+        let e = parse(bad).unwrap_err();
+        assert!(e.contains("`sim_points.hand_eye.rotation`"), "{e}");
+        // The keys before the shared section are refused by name.
+        let old = "source = \"sim-points\"\n[sim_points]\nhand_eye_orthonormal_tolerance = 0.1\n";
+        let e = parse(old).unwrap_err();
+        assert!(e.contains("hand_eye_orthonormal_tolerance"), "{e}");
+    }
+}
