@@ -4,8 +4,10 @@
 use std::path::Path;
 
 use ipc_types::ServoMode;
-use ipc_types::config::{Check, ConfigError, IpcSection};
+use ipc_types::config::{Check, ConfigError, IpcSection, StepLimitsSection, desired_features};
+use ipc_types::daemon::DaemonConfig;
 use ipc_types::ipc::IpcSettings;
+use ipc_types::realtime::RealtimeSection;
 use nalgebra::Vector3;
 use serde::Deserialize;
 use servo::convergence::Convergence;
@@ -89,7 +91,19 @@ pub struct ControllerConfig {
     pub timing: TimingSection,
     /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
     #[serde(default)]
-    pub realtime: ipc_types::realtime::RealtimeSection,
+    pub realtime: RealtimeSection,
+}
+
+impl DaemonConfig for ControllerConfig {
+    type Settings = Settings;
+
+    fn realtime(&self) -> &RealtimeSection {
+        &self.realtime
+    }
+
+    fn validate(&self, path: &Path) -> Result<Settings, ConfigError> {
+        validate(path, self)
+    }
 }
 
 fn yes() -> bool {
@@ -97,12 +111,6 @@ fn yes() -> bool {
 }
 fn estimated() -> DepthKey {
     DepthKey::Named("estimated".into())
-}
-/// The file `desired_file` names (`vs-camera teach` output; comments carry the rest).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct DesiredFile {
-    desired_features: Vec<[f64; 2]>,
 }
 fn default_max_steps() -> u32 {
     500
@@ -137,6 +145,9 @@ impl Default for LawSection {
     }
 }
 
+/// `[monitor]`: the step limits are the keys of the shared
+/// [`ipc_types::config::StepLimitsSection`] (robot.toml's `[limits]`), written out here because
+/// serde cannot flatten a section with `deny_unknown_fields`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MonitorSection {
@@ -148,11 +159,22 @@ pub struct MonitorSection {
 
 impl Default for MonitorSection {
     fn default() -> Self {
+        let l = StepLimitsSection::default();
         Self {
             enabled: true,
-            max_translation_step_mm: 200.0,
-            max_rotation_step_deg: 5.0,
+            max_translation_step_mm: l.max_translation_step_mm,
+            max_rotation_step_deg: l.max_rotation_step_deg,
             norm: Norm::PerAxis,
+        }
+    }
+}
+
+impl MonitorSection {
+    /// The step limits, as the shared section.
+    pub fn limits(&self) -> StepLimitsSection {
+        StepLimitsSection {
+            max_translation_step_mm: self.max_translation_step_mm,
+            max_rotation_step_deg: self.max_rotation_step_deg,
         }
     }
 }
@@ -277,42 +299,24 @@ fn ms_to_ns(ms: f64) -> u64 {
 pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
     let ipc = c.ipc.settings(&check)?;
-    let from_file: DesiredFile;
-    let (dkey, features): (String, &[[f64; 2]]) = match (&c.desired_features, &c.desired_file) {
-        (Some(_), Some(_)) => {
-            let why = "given together with desired_features";
-            return Err(check.invalid("desired_file", &why, "one of the two"));
-        }
-        (Some(f), None) => ("desired_features".into(), f),
-        (None, Some(file)) => {
-            let p = Path::new(file);
-            let p = if p.is_absolute() {
-                p.to_path_buf()
-            } else {
-                path.parent().unwrap_or(Path::new(".")).join(p)
-            };
-            from_file = ipc_types::config::load(&p).map_err(|e| {
-                check.invalid("desired_file", &e, "a TOML file with desired_features")
-            })?;
-            (
-                format!("desired_file {}: desired_features", p.display()),
-                &from_file.desired_features,
-            )
-        }
-        (None, None) => ("desired_features".into(), &TABLE_I),
+    let given = desired_features(
+        &check,
+        path,
+        "",
+        c.desired_features.as_deref(),
+        c.desired_file.as_deref(),
+        MIN_POINTS..=MAX_POINTS,
+    )?;
+    let (dkey, features): (&str, &[[f64; 2]]) = match &given {
+        Some(d) => (&d.key, &d.points),
+        None => ("desired_features", &TABLE_I),
     };
     let n = features.len();
-    if !(MIN_POINTS..=MAX_POINTS).contains(&n) {
-        return Err(check.invalid(&dkey, &format!("{n} points"), "4 to 16 points"));
-    }
-    for (i, p) in features.iter().enumerate() {
-        check.finite(&format!("{dkey}[{i}]"), p)?;
-    }
     let desired =
-        Features::from_slice(features).map_err(|e| check.invalid(&dkey, &e, "finite points"))?;
+        Features::from_slice(features).map_err(|e| check.invalid(dkey, &e, "finite points"))?;
     desired
         .check_geometry()
-        .map_err(|e| check.invalid(&dkey, &e, "points with no three collinear"))?;
+        .map_err(|e| check.invalid(dkey, &e, "points with no three collinear"))?;
 
     let l = &c.law;
     let lambda = check.range_open_low("law.lambda", l.lambda, 0.0, 1.0)?;
@@ -332,21 +336,10 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
     }
     let m = &c.monitor;
     let monitor = if m.enabled {
+        let max = m.limits().validate(&check, "monitor")?;
         Some(Monitor {
-            max_translation_m: check.range_open_low(
-                "monitor.max_translation_step_mm",
-                m.max_translation_step_mm,
-                0.0,
-                1000.0,
-            )? * 1e-3,
-            max_rotation_rad: check
-                .range_open_low(
-                    "monitor.max_rotation_step_deg",
-                    m.max_rotation_step_deg,
-                    0.0,
-                    45.0,
-                )?
-                .to_radians(),
+            max_translation_m: max.translation_m,
+            max_rotation_rad: max.rotation_rad,
             norm: m.norm,
         })
     } else {

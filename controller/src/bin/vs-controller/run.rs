@@ -6,7 +6,9 @@
 //! noticed promptly). After each wake-up
 //! every queued sample is drained (notifications coalesce), the state machine
 //! ([`controller::machine::Machine`]) acts, and its command and status are published. This file
-//! is the wiring only: what to do is decided in the `controller` library.
+//! is the wiring only: what to do is decided in the `controller` library, and the
+//! configuration → exit 2, realtime, systemd notifications and reports skeleton is
+//! `ipc_types::daemon`'s.
 //!
 //! Exit codes: 0 after convergence (with `exit_on_converged`) or on SIGINT/SIGTERM (a hold is
 //! sent first), 1 on a runtime failure or once the machine faults (a fault-policy violation,
@@ -17,14 +19,13 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, anyhow};
-use controller::config::{self, ControllerConfig, Settings};
+use controller::config::{ControllerConfig, Settings};
 use controller::machine::Machine;
 use controller::summary::Summary;
 use ipc_types::alloc::AllocArgs;
-use ipc_types::config::load;
+use ipc_types::daemon::{self, EXIT_FAILURE, Lifecycle};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
-use ipc_types::latency::{self, LatencyLog};
-use ipc_types::notify::{SdNotify, write_status};
+use ipc_types::notify::write_status;
 use ipc_types::services;
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
@@ -47,33 +48,16 @@ pub struct RunArgs {
     pub alloc: AllocArgs,
 }
 
+const NAME: &str = "vs-controller";
+
 pub fn main(args: RunArgs) -> ExitCode {
     ipc_types::logging::init();
-    let file = args.config.display().to_string();
-    let (settings, realtime) = match load::<ControllerConfig>(&args.config).and_then(|c| {
-        c.realtime.validate(&file)?;
-        Ok((config::validate(&args.config, &c)?, c.realtime))
-    }) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("vs-controller: configuration error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    // Before the services and the loop: threads and memory created later inherit it.
-    ipc_types::realtime::apply("vs-controller", &realtime);
     let out = Outputs {
         summary: args.summary.as_deref(),
         latency: args.latency_out.as_deref(),
         alloc: &args.alloc,
     };
-    match run(settings, &out) {
-        Ok(code) => code,
-        Err(e) => {
-            error!("vs-controller: {e:#}");
-            ExitCode::from(1)
-        }
-    }
+    daemon::run::<ControllerConfig, _, _>(NAME, &args.config, |s| run(s, &out))
 }
 
 /// The files written on exit.
@@ -89,13 +73,15 @@ fn write_summary(path: &Path, m: &Machine) -> Result<()> {
 }
 
 fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
-    let mut latency = out.latency.map(|_| {
-        LatencyLog::new(
-            ["frame_seq", "seq", "publish_ns", "recv_ns"],
-            latency::DEFAULT_CAPACITY,
-        )
-    });
-    let node = ipc::open_node("vs-controller", &s.ipc)?;
+    // (frame_seq, header.seq, publish_ns, receive time) per received frame.
+    let mut life = Lifecycle::new(
+        NAME,
+        out.alloc,
+        out.latency,
+        ["frame_seq", "seq", "publish_ns", "recv_ns"],
+        "frames",
+    );
+    let node = ipc::open_node(NAME, &s.ipc)?;
     let features = Receiver::<FeatureFrame>::open(&node, services::FEATURES)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     // max_publishers(1): fails while another controller owns the robot.
@@ -115,11 +101,9 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
     waiter.add_timer(s.tick_ns())?;
 
     // systemd: services open, loop about to start.
-    let mut sd = SdNotify::from_env();
-    sd.ready("Idle, waiting for features and the robot", monotonic_ns());
+    life.ready("Idle, waiting for features and the robot", monotonic_ns());
 
     let mut terminated = false;
-    let mut allocs = out.alloc.window();
     loop {
         // Which source woke the loop does not matter: both queues are drained below, and the
         // tick runs the time-driven checks.
@@ -137,7 +121,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
             // Each frame is judged at the time it is read: a frame published after `now`
             // was read would otherwise look stamped in the future, and be refused.
             let received = monotonic_ns();
-            if let Some(log) = latency.as_mut() {
+            if let Some(log) = life.latency() {
                 log.record([f.frame_seq, f.header.seq, f.publish_ns, received]);
             }
             m.on_frame(f, received)
@@ -158,7 +142,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
             status_out.send(&status)?;
         }
         // The watchdog is pinged from this loop only, and not once the machine has faulted.
-        sd.tick(now, m.state() != ControllerState::Fault, |b| {
+        life.cycle(now, m.state() != ControllerState::Fault, |b| {
             let st = m.status_snapshot();
             write_status(
                 b,
@@ -169,19 +153,13 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
                     st.feature_error
                 ),
             );
-        });
-        // Once the window is complete the report goes out while the system still runs.
-        allocs
-            .cycle_and_report("vs-controller", out.alloc.alloc_report.as_deref())
-            .context("writing the allocation report")?;
+        })?;
         if m.should_exit() {
             break;
         }
     }
-    // Before anything at exit allocates.
-    let alloc_report = allocs.finish();
     let faulted = m.state() == ControllerState::Fault;
-    sd.stopping(if terminated {
+    life.stopping(if terminated {
         "Stopping: holding the robot"
     } else if faulted {
         "Stopping: fault (the robot was told to hold)"
@@ -196,20 +174,11 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
         }
     }
     status_out.send(&m.status(monotonic_ns())).ok();
-    if let Some(r) = alloc_report {
-        r.publish("vs-controller", out.alloc.alloc_report.as_deref())
-            .context("writing the allocation report")?;
-    }
-    if let (Some(path), Some(log)) = (out.latency, latency.as_ref()) {
-        log.write(path)
-            .with_context(|| format!("writing {}", path.display()))?;
-        info!(path = %path.display(), frames = log.len(), dropped = log.dropped(), "latency log written");
-    }
+    life.finish(&waiter)?;
     if let Some(path) = out.summary {
         write_summary(path, &m)?;
         info!(path = %path.display(), "summary written");
     }
-    waiter.log_spin_stats("vs-controller");
     let st = m.status_snapshot();
     info!(
         converged = m.converged(),
@@ -225,7 +194,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
     }
     // The loop ends otherwise only when the machine says so: converged (0) or faulted (1,
     // after the hold it sent), so that systemd's Restart=on-failure and an operator see it.
-    let code = m.exit_code().unwrap_or(1);
+    let code = m.exit_code().unwrap_or(EXIT_FAILURE);
     if faulted {
         error!("the controller faulted (a hold was sent): exit {code}");
     }
