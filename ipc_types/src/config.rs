@@ -114,6 +114,35 @@ impl IpcSection {
     }
 }
 
+/// The `[ipc]` section as command-line options, for the tools that join a system without a
+/// configuration file (`vs-record`, `vs-replay`; `#[command(flatten)]`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct IpcArgs {
+    /// The system's iceoryx2 prefix (`[ipc] prefix` of its daemons).
+    #[arg(long)]
+    pub ipc_prefix: String,
+    /// The system's iceoryx2 root directory (absent: iceoryx2's default).
+    #[arg(long)]
+    pub ipc_root: Option<String>,
+    /// The system's transport (`[ipc] transport` of its daemons).
+    #[arg(long, value_enum, default_value = "iceoryx2")]
+    pub transport: Transport,
+}
+
+impl IpcArgs {
+    /// The settings these options give, validated (no environment overrides: the command
+    /// line names the system).
+    pub fn settings(&self) -> Result<IpcSettings, crate::ipc::IpcError> {
+        let s = IpcSettings {
+            prefix: self.ipc_prefix.clone(),
+            root_path: self.ipc_root.clone(),
+            transport: self.transport,
+        };
+        s.validate()?;
+        Ok(s)
+    }
+}
+
 /// Range checks for one file; every error names the file, the key and what is allowed.
 #[derive(Debug, Clone)]
 pub struct Check {

@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use ipc_types::ipc::{self, IpcSettings, Receiver};
+use ipc_types::config::IpcArgs;
+use ipc_types::ipc::{self, Receiver};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use recorder::{MESSAGE_ENCODING, Recordable, SCHEMA_ENCODING, channel_metadata};
@@ -27,15 +28,8 @@ use tracing::{info, warn};
     about = "record the vservo streams to MCAP"
 )]
 struct Cli {
-    /// The system's iceoryx2 prefix.
-    #[arg(long)]
-    ipc_prefix: String,
-    /// The system's iceoryx2 root directory (absent: iceoryx2's default).
-    #[arg(long)]
-    ipc_root: Option<String>,
-    /// The system's transport (`[ipc] transport` of its daemons).
-    #[arg(long, value_enum, default_value = "iceoryx2")]
-    transport: ipc_types::ipc::Transport,
+    #[command(flatten)]
+    ipc: IpcArgs,
     /// The MCAP file to write.
     #[arg(long)]
     out: PathBuf,
@@ -46,13 +40,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!("vs-record: {e:#}");
-            ExitCode::from(1)
-        }
-    }
+    ipc_types::daemon::exit("vs-record", run(Cli::parse()))
 }
 
 /// One recorded stream: its receiver, MCAP channel and sequence bookkeeping.
@@ -122,12 +110,7 @@ where
 }
 
 fn run(cli: Cli) -> Result<()> {
-    let settings = IpcSettings {
-        prefix: cli.ipc_prefix.clone(),
-        root_path: cli.ipc_root.clone(),
-        transport: cli.transport,
-    };
-    settings.validate()?;
+    let settings = cli.ipc.settings()?;
     let file = File::create(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
     let mut w = mcap::WriteOptions::new()
         .compression(None)

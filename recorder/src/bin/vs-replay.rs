@@ -22,7 +22,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
-use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, monotonic_ns};
+use ipc_types::config::IpcArgs;
+use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use recorder::{Entry, Recorded};
 use tracing::{info, warn};
@@ -49,13 +50,8 @@ struct Cli {
     /// The MCAP recording (from vs-record).
     #[arg(long = "in")]
     input: PathBuf,
-    #[arg(long)]
-    ipc_prefix: String,
-    #[arg(long)]
-    ipc_root: Option<String>,
-    /// The system's transport (`[ipc] transport` of its daemons).
-    #[arg(long, value_enum, default_value = "iceoryx2")]
-    transport: ipc_types::ipc::Transport,
+    #[command(flatten)]
+    ipc: IpcArgs,
     #[arg(long, value_enum, default_value = "realtime")]
     rate: Rate,
     #[arg(long, value_enum, default_value = "controller")]
@@ -68,13 +64,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!("vs-replay: {e:#}");
-            ExitCode::from(1)
-        }
-    }
+    ipc_types::daemon::exit("vs-replay", run(Cli::parse()))
 }
 
 /// `t` moved by `offset` ns (0 stays 0: "never").
@@ -160,12 +150,7 @@ fn run(cli: Cli) -> Result<()> {
             cli.input.display()
         );
     }
-    let settings = IpcSettings {
-        prefix: cli.ipc_prefix.clone(),
-        root_path: cli.ipc_root.clone(),
-        transport: cli.transport,
-    };
-    settings.validate()?;
+    let settings = cli.ipc.settings()?;
     let node = ipc::open_node("vs-replay", &settings)?;
     let frames = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
     let states = Sender::<RobotState>::open(&node, services::ROBOT_STATE)
