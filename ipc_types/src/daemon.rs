@@ -94,6 +94,22 @@ where
     exit(name, run(settings))
 }
 
+/// The options of every daemon's `run` command (`#[command(flatten)]`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// The daemon's TOML configuration.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Benchmarks: record the timing of every message of the daemon's main stream
+    /// (CLOCK_MONOTONIC ns; each daemon's columns: docs/BENCHMARKS.md) into a buffer reserved
+    /// at start, written to this JSON file on exit (`ipc_types::latency`, read by
+    /// `cargo xtask bench`).
+    #[arg(long)]
+    pub latency_out: Option<PathBuf>,
+    #[command(flatten)]
+    pub alloc: AllocArgs,
+}
+
 /// Writing a file at exit failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -121,22 +137,21 @@ pub struct Lifecycle {
 }
 
 impl Lifecycle {
-    /// `latency_out` (`--latency-out`) reserves a log of [`latency::DEFAULT_CAPACITY`] rows
-    /// with `columns`; `rows` names what a row is in the log line at exit.
+    /// `--latency-out` reserves a log of [`latency::DEFAULT_CAPACITY`] rows with `columns`;
+    /// `rows` names what a row is in the log line at exit.
     pub fn new(
         name: &'static str,
-        alloc: &AllocArgs,
-        latency_out: Option<&Path>,
+        args: &RunArgs,
         columns: [&'static str; latency::WIDTH],
         rows: &'static str,
     ) -> Self {
         Self {
             name,
             sd: SdNotify::from_env(),
-            allocs: alloc.window(),
-            alloc_report: alloc.alloc_report.clone(),
+            allocs: args.alloc.window(),
+            alloc_report: args.alloc.alloc_report.clone(),
             unpublished: None,
-            latency: latency_out.map(|p| {
+            latency: args.latency_out.as_deref().map(|p| {
                 (
                     p.to_path_buf(),
                     LatencyLog::new(columns, latency::DEFAULT_CAPACITY),
@@ -292,10 +307,14 @@ mod tests {
     fn the_latency_log_is_written_at_finish() {
         let d = dir("latency");
         let path = d.join("lat.json");
+        let args = |latency_out| RunArgs {
+            config: PathBuf::from("x.toml"),
+            latency_out,
+            alloc: AllocArgs::default(),
+        };
         let mut lc = Lifecycle::new(
             "test",
-            &AllocArgs::default(),
-            Some(&path),
+            &args(Some(path.clone())),
             ["a", "b", "c", "d"],
             "rows",
         );
@@ -306,7 +325,7 @@ mod tests {
         lc.finish(&Waiter::new().unwrap()).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         assert!(text.contains("[1, 2, 3, 4]"), "{text}");
-        let mut none = Lifecycle::new("test", &AllocArgs::default(), None, ["a"; 4], "rows");
+        let mut none = Lifecycle::new("test", &args(None), ["a"; 4], "rows");
         assert!(none.latency().is_none());
         std::fs::remove_dir_all(&d).ok();
     }

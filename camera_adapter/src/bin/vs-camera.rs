@@ -17,7 +17,7 @@
 #[path = "vs-camera/commands.rs"]
 mod commands;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Result, anyhow};
@@ -26,8 +26,7 @@ use camera_adapter::detector::SearchMode;
 use camera_adapter::source::{FrameSource, SourceError};
 use camera_adapter::trigger::Trigger;
 use clap::{Parser, Subcommand};
-use ipc_types::alloc::AllocArgs;
-use ipc_types::daemon::{self, Lifecycle};
+use ipc_types::daemon::{self, Lifecycle, RunArgs};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::LatencyLog;
 use ipc_types::notify::write_status;
@@ -48,20 +47,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the camera daemon.
-    Run {
-        /// The camera's TOML configuration.
-        #[arg(long)]
-        config: PathBuf,
-        /// Benchmarks: record the detector timing of every published frame (frame_seq, stage:
-        /// 1 track / 2 roi / 3 full-frame, detection start and end; CLOCK_MONOTONIC ns) into a
-        /// buffer reserved at start, written to this JSON file on exit (`ipc_types::latency`,
-        /// read by `cargo xtask bench`). Image sources only: sim-points has no detector.
-        #[arg(long)]
-        latency_out: Option<PathBuf>,
-        #[command(flatten)]
-        alloc: AllocArgs,
-    },
+    /// Run the camera daemon. `--latency-out`: the detector timing of every published frame
+    /// (frame_seq, stage: 1 track / 2 roi / 3 full-frame, detection start and end); image
+    /// sources only, sim-points has no detector.
+    Run(RunArgs),
     /// Detect the pattern in image files: one JSON line per image on stdout
     /// (`{"file", "status", "corners_px", "normalized"}`, invalid corners null; default
     /// order: first corner nearest the top-left, then clockwise). Exit 2 on an unreadable file.
@@ -84,13 +73,9 @@ enum Command {
 fn main() -> ExitCode {
     ipc_types::logging::init();
     match Cli::parse().command {
-        Command::Run {
-            config,
-            latency_out,
-            alloc,
-        } => daemon::run::<CameraConfig, _, _>(NAME, &config, |s| {
-            run(&s, latency_out.as_deref(), &alloc)
-        }),
+        Command::Run(args) => {
+            daemon::run::<CameraConfig, _, _>(NAME, &args.config, |s| run(&s, &args))
+        }
         Command::Detect { config, images } => commands::detect(&config, &images),
         Command::Teach { config, out } => commands::teach(&config, &out),
     }
@@ -204,12 +189,11 @@ impl FrameOut {
     }
 }
 
-fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
+fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     // (frame_seq, stage: 1 track / 2 roi / 3 full-frame, detection start, end) per frame.
     let mut life = Lifecycle::new(
         NAME,
-        alloc,
-        latency_out,
+        args,
         ["frame_seq", "stage", "detect_start_ns", "detect_end_ns"],
         "frames",
     );

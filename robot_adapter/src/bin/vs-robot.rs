@@ -29,13 +29,12 @@
 #[path = "vs-robot/commands.rs"]
 mod commands;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use ipc_types::alloc::AllocArgs;
-use ipc_types::daemon::{self, Lifecycle};
+use ipc_types::daemon::{self, Lifecycle, RunArgs};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::notify::write_status;
 use ipc_types::wait::{Waiter, Wake};
@@ -59,19 +58,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the robot daemon.
-    Run {
-        /// The robot's TOML configuration.
-        #[arg(long)]
-        config: PathBuf,
-        /// Benchmarks: record every received command (frame_seq, header.seq, stamp_ns, receive
-        /// time; CLOCK_MONOTONIC ns) into a buffer reserved at start, written to this JSON file
-        /// on exit (`ipc_types::latency`, read by `cargo xtask bench`).
-        #[arg(long)]
-        latency_out: Option<PathBuf>,
-        #[command(flatten)]
-        alloc: AllocArgs,
-    },
+    /// Run the robot daemon. `--latency-out`: every received command (frame_seq, header.seq,
+    /// stamp_ns, receive time).
+    Run(RunArgs),
     /// Move the camera once by a small increment (commissioning): exactly one driver command,
     /// refused (exit 2, nothing sent) beyond the `[limits]` of the configuration.
     Jog {
@@ -111,13 +100,9 @@ enum Command {
 fn main() -> ExitCode {
     ipc_types::logging::init();
     match Cli::parse().command {
-        Command::Run {
-            config,
-            latency_out,
-            alloc,
-        } => daemon::run::<RobotConfig, _, _>(NAME, &config, |s| {
-            run(&s, latency_out.as_deref(), &alloc)
-        }),
+        Command::Run(args) => {
+            daemon::run::<RobotConfig, _, _>(NAME, &args.config, |s| run(&s, &args))
+        }
         Command::Jog {
             config,
             driver,
@@ -151,12 +136,11 @@ fn persist(latch: &LatchFile, event: LatchEvent) {
     }
 }
 
-fn run(s: &Settings, latency_out: Option<&Path>, alloc: &AllocArgs) -> Result<()> {
+fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     // (frame_seq, header.seq, stamp_ns, receive time) per received command.
     let mut life = Lifecycle::new(
         NAME,
-        alloc,
-        latency_out,
+        args,
         ["frame_seq", "seq", "stamp_ns", "recv_ns"],
         "commands",
     );

@@ -22,7 +22,6 @@ use anyhow::{Context, Result, anyhow};
 use controller::config::{ControllerConfig, Settings};
 use controller::machine::Machine;
 use controller::summary::Summary;
-use ipc_types::alloc::AllocArgs;
 use ipc_types::daemon::{self, EXIT_FAILURE, Lifecycle};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::notify::write_status;
@@ -31,40 +30,21 @@ use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
 use tracing::{error, info};
 
+/// `--latency-out`: every received frame (frame_seq, header.seq, publish_ns, receive time).
 #[derive(clap::Args)]
 pub struct RunArgs {
-    /// The controller's TOML configuration.
-    #[arg(long)]
-    pub config: PathBuf,
+    #[command(flatten)]
+    pub daemon: daemon::RunArgs,
     /// Write a JSON summary of every step to this file on exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
-    /// Benchmarks: record every received frame (frame_seq, header.seq, publish_ns, receive
-    /// time; CLOCK_MONOTONIC ns) into a buffer reserved at start, written to this JSON file on
-    /// exit (`ipc_types::latency`, read by `cargo xtask bench`).
-    #[arg(long)]
-    pub latency_out: Option<PathBuf>,
-    #[command(flatten)]
-    pub alloc: AllocArgs,
 }
 
 const NAME: &str = "vs-controller";
 
 pub fn main(args: RunArgs) -> ExitCode {
     ipc_types::logging::init();
-    let out = Outputs {
-        summary: args.summary.as_deref(),
-        latency: args.latency_out.as_deref(),
-        alloc: &args.alloc,
-    };
-    daemon::run::<ControllerConfig, _, _>(NAME, &args.config, |s| run(s, &out))
-}
-
-/// The files written on exit.
-struct Outputs<'a> {
-    summary: Option<&'a Path>,
-    latency: Option<&'a Path>,
-    alloc: &'a AllocArgs,
+    daemon::run::<ControllerConfig, _, _>(NAME, &args.daemon.config, |s| run(s, &args))
 }
 
 fn write_summary(path: &Path, m: &Machine) -> Result<()> {
@@ -72,12 +52,11 @@ fn write_summary(path: &Path, m: &Machine) -> Result<()> {
     std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
+fn run(s: Settings, args: &RunArgs) -> Result<ExitCode> {
     // (frame_seq, header.seq, publish_ns, receive time) per received frame.
     let mut life = Lifecycle::new(
         NAME,
-        out.alloc,
-        out.latency,
+        &args.daemon,
         ["frame_seq", "seq", "publish_ns", "recv_ns"],
         "frames",
     );
@@ -175,7 +154,7 @@ fn run(s: Settings, out: &Outputs<'_>) -> Result<ExitCode> {
     }
     status_out.send(&m.status(monotonic_ns())).ok();
     life.finish(&waiter)?;
-    if let Some(path) = out.summary {
+    if let Some(path) = &args.summary {
         write_summary(path, &m)?;
         info!(path = %path.display(), "summary written");
     }
