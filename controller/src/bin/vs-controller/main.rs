@@ -23,7 +23,7 @@ enum Command {
     /// Read one JSON law request on stdin, print the command it gives as JSON on stdout.
     Law,
     /// Run the controller daemon.
-    Run(run::RunArgs),
+    Run(run::RunCommand),
 }
 
 fn main() -> ExitCode {
@@ -31,5 +31,13 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Law => law_cmd::main(),
         Command::Run(args) => run::main(args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_command_line_is_consistent() {
+        <super::Cli as clap::CommandFactory>::command().debug_assert();
     }
 }

@@ -32,7 +32,7 @@ use tracing::{error, info};
 
 /// `--latency-out`: every received frame (frame_seq, header.seq, publish_ns, receive time).
 #[derive(clap::Args)]
-pub struct RunArgs {
+pub struct RunCommand {
     #[command(flatten)]
     pub daemon: daemon::RunArgs,
     /// Write a JSON summary of every step to this file on exit.
@@ -42,7 +42,7 @@ pub struct RunArgs {
 
 const NAME: &str = "vs-controller";
 
-pub fn main(args: RunArgs) -> ExitCode {
+pub fn main(args: RunCommand) -> ExitCode {
     ipc_types::logging::init();
     daemon::run::<ControllerConfig, _, _>(NAME, &args.daemon.config, |s| run(s, &args))
 }
@@ -52,7 +52,7 @@ fn write_summary(path: &Path, m: &Machine) -> Result<()> {
     std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-fn run(s: Settings, args: &RunArgs) -> Result<ExitCode> {
+fn run(s: Settings, args: &RunCommand) -> Result<ExitCode> {
     // (frame_seq, header.seq, publish_ns, receive time) per received frame.
     let mut life = Lifecycle::new(
         NAME,
