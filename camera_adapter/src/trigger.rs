@@ -74,11 +74,12 @@ mod tests {
     use super::*;
 
     fn state(motion: MotionState, seq: u64) -> RobotState {
-        let mut st = RobotState::default();
-        st.motion_state = motion as u8;
-        st.command_session_ns = 7;
-        st.last_command_seq = seq;
-        st
+        RobotState {
+            motion_state: motion as u8,
+            command_session_ns: 7,
+            last_command_seq: seq,
+            ..RobotState::default()
+        }
     }
 
     #[test]
