@@ -25,7 +25,7 @@ use std::process::{ExitCode, Termination};
 use serde::de::DeserializeOwned;
 
 use crate::alloc::{AllocArgs, AllocReport, AllocWindow};
-use crate::config::{ConfigError, load};
+use crate::config::{Check, ConfigError, load};
 use crate::latency::{self, LatencyLog};
 use crate::notify::SdNotify;
 use crate::realtime::{self, RealtimeSection};
@@ -52,7 +52,7 @@ pub fn load_config<C: DaemonConfig>(
     path: &Path,
 ) -> Result<(C::Settings, RealtimeSection), ConfigError> {
     let c = load::<C>(path)?;
-    c.realtime().validate(&path.display().to_string())?;
+    c.realtime().validate(&Check::new(path))?;
     Ok((c.validate(path)?, c.realtime().clone()))
 }
 

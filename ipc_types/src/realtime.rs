@@ -27,7 +27,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::Deserialize;
 
-use crate::config::ConfigError;
+use crate::config::{Check, ConfigError};
 
 /// Highest SCHED_FIFO priority on Linux.
 pub const MAX_FIFO_PRIORITY: u8 = 99;
@@ -77,13 +77,10 @@ impl Applied {
 }
 
 impl RealtimeSection {
-    /// Range checks; `file` names the configuration in the error.
-    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
-        let bad = |key: &str, value: String, allowed: &str| ConfigError::Invalid {
-            file: file.to_string(),
-            key: format!("realtime.{key}"),
-            value,
-            allowed: allowed.to_string(),
+    /// Range checks; errors name the file, `realtime.<key>` and what is allowed.
+    pub fn validate(&self, check: &Check) -> Result<(), ConfigError> {
+        let bad = |key: &str, value: String, allowed: &str| {
+            check.invalid(&format!("realtime.{key}"), &value, allowed)
         };
         if self.sched_fifo_priority > MAX_FIFO_PRIORITY {
             return Err(bad(
@@ -239,6 +236,10 @@ pub fn apply(daemon: &str, r: &RealtimeSection) -> Applied {
 mod tests {
     use super::*;
 
+    fn check() -> Check {
+        Check::new(std::path::Path::new("x.toml"))
+    }
+
     fn parse(text: &str) -> Result<RealtimeSection, toml::de::Error> {
         #[derive(Deserialize)]
         struct F {
@@ -252,7 +253,7 @@ mod tests {
     fn absent_section_is_off() {
         let r = parse("").unwrap();
         assert!(r.is_off());
-        assert!(r.validate("x.toml").is_ok());
+        assert!(r.validate(&check()).is_ok());
         assert_eq!(apply("test", &r), Applied::default());
     }
 
@@ -267,11 +268,11 @@ mod tests {
         let w = parse("[realtime]\nspin_window_us = 150\n").unwrap();
         assert_eq!(w.spin_window_us, 150);
         assert!(!w.is_off());
-        assert!(w.validate("x.toml").is_ok());
+        assert!(w.validate(&check()).is_ok());
         assert_eq!(r.sched_fifo_priority, 80);
         assert!(r.mlockall);
         assert_eq!(r.cpu_affinity, vec![1]);
-        assert!(r.validate("x.toml").is_ok());
+        assert!(r.validate(&check()).is_ok());
     }
 
     #[test]
@@ -283,17 +284,17 @@ mod tests {
         assert!(parse("[realtime]\nsched_fifo_priority = -1\n").is_err());
         assert!(parse("[realtime]\ncpu_affinity = [-1]\n").is_err());
         let high = parse("[realtime]\nsched_fifo_priority = 100\n").unwrap();
-        let e = high.validate("x.toml").unwrap_err().to_string();
+        let e = high.validate(&check()).unwrap_err().to_string();
         assert!(e.contains("realtime.sched_fifo_priority"), "{e}");
         let far = parse("[realtime]\ncpu_affinity = [4096]\n").unwrap();
-        assert!(far.validate("x.toml").is_err());
+        assert!(far.validate(&check()).is_err());
         let twice = parse("[realtime]\ncpu_affinity = [0, 0]\n").unwrap();
-        assert!(twice.validate("x.toml").is_err());
+        assert!(twice.validate(&check()).is_err());
         let wide = parse("[realtime]\nspin_window_us = 100001\n").unwrap();
-        let e = wide.validate("x.toml").unwrap_err().to_string();
+        let e = wide.validate(&check()).unwrap_err().to_string();
         assert!(e.contains("realtime.spin_window_us"), "{e}");
         let both = parse("[realtime]\nspin_window_us = 100\nbusy_poll = true\n").unwrap();
-        let e = both.validate("x.toml").unwrap_err().to_string();
+        let e = both.validate(&check()).unwrap_err().to_string();
         assert!(e.contains("busy_poll"), "{e}");
     }
 
