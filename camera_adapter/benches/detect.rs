@@ -55,13 +55,13 @@ fn bench(c: &mut Criterion) {
 
     let mut g = c.benchmark_group("detect_1626x1238");
     g.bench_function("full_frame", |b| {
-        b.iter(|| black_box(det.detect(&mat).unwrap()))
+        b.iter(|| black_box(det.detect(&mat).unwrap()));
     });
     g.bench_function("tracked_edge_band", |b| {
-        b.iter(|| black_box(det.detect_with(&mat, &tracked).unwrap()))
+        b.iter(|| black_box(det.detect_with(&mat, &tracked).unwrap()));
     });
     g.bench_function("roi_search", |b| {
-        b.iter(|| black_box(det.detect_with(&mat, &roi).unwrap()))
+        b.iter(|| black_box(det.detect_with(&mat, &roi).unwrap()));
     });
     let mut corners: Vector<Point2f> = Vector::new();
     g.bench_function("good_features_to_track_baseline", |b| {
@@ -79,14 +79,14 @@ fn bench(c: &mut Criterion) {
             )
             .unwrap();
             black_box(corners.len())
-        })
+        });
     });
     g.finish();
 
     let mut r = c.benchmark_group("render_1626x1238");
     r.sample_size(10);
     r.bench_function("blur_noise", |b| {
-        b.iter(|| black_box(renderer.render(&target, &opts).unwrap()))
+        b.iter(|| black_box(renderer.render(&target, &opts).unwrap()));
     });
     r.finish();
     let _ = Mat::default();

@@ -90,7 +90,7 @@ fn accuracy(
             "{label}: pose {k} not found: {det:?}"
         );
         let e = errors(&det, &img);
-        eprintln!("{label}: pose {k}: errors px {:.3?}", e);
+        eprintln!("{label}: pose {k}: errors px {e:.3?}");
         all.extend(e);
     }
     let mean = all.iter().sum::<f64>() / all.len() as f64;

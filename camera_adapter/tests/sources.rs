@@ -204,7 +204,7 @@ fn detector_first_stage_is_read_from_the_config() {
         assert_eq!(s.detector.first_stage, want, "{value:?}");
         match &s.source {
             camera_adapter::config::SourceSettings::SimImage(c) => {
-                assert_eq!(c.detector.first_stage, want, "{value:?}")
+                assert_eq!(c.detector.first_stage, want, "{value:?}");
             }
             other => panic!("{other:?}"),
         }

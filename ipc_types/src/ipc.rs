@@ -184,8 +184,7 @@ pub fn default_root() -> std::path::PathBuf {
     if let Some(dir) = env_dir("XDG_RUNTIME_DIR") {
         return dir.join("vservo");
     }
-    // SAFETY: geteuid(2) cannot fail.
-    let uid = unsafe { libc::geteuid() };
+    let uid = rustix::process::geteuid().as_raw();
     std::path::PathBuf::from(format!("/tmp/vservo-{uid}"))
 }
 
@@ -213,8 +212,7 @@ pub fn prepare_root(settings: &IpcSettings) -> Result<std::path::PathBuf, IpcErr
             "not a directory (a symbolic link is refused too)".into(),
         ));
     }
-    // SAFETY: geteuid(2) cannot fail.
-    let me = unsafe { libc::geteuid() };
+    let me = rustix::process::geteuid().as_raw();
     if meta.uid() != me {
         return Err(refuse(format!(
             "owned by uid {}, not by this user (uid {me})",
@@ -249,8 +247,7 @@ pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node, IpcError> {
     prepare_root(settings)?;
     // Every file and shared-memory object this process creates from now on is owner-only
     // (iceoryx2 0.10 asks for owner-only modes on its own files; the umask covers the rest).
-    // SAFETY: umask(2) only sets the process's file-mode creation mask; it cannot fail.
-    unsafe { libc::umask(0o077) };
+    rustix::process::umask(rustix::fs::Mode::from_raw_mode(0o077));
     let inner = match settings.transport {
         Transport::Iceoryx2 => {
             NodeInner::Iceoryx2(create_node(name, settings, SignalHandlingMode::Disabled)?)
@@ -267,8 +264,7 @@ pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node, IpcError> {
 /// owner-only (`0600`). Only segments of this system's prefix owned by this user are touched.
 fn owner_only_after(settings: &IpcSettings) {
     use std::os::unix::fs::{MetadataExt, PermissionsExt};
-    // SAFETY: geteuid(2) cannot fail.
-    let me = unsafe { libc::geteuid() };
+    let me = rustix::process::geteuid().as_raw();
     // iceoryx2 creates its directories below the root (`services/`, `nodes/`, one per node)
     // `0750` explicitly: make the ones this user owns `0700`.
     {
@@ -722,15 +718,7 @@ impl<T: Message> Receiver<T> {
 /// CLOCK_MONOTONIC in nanoseconds: the time base of every stamp, shared by all processes on
 /// the machine (unlike `std::time::Instant`, whose value cannot leave the process).
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    if rc != 0 {
-        return 0;
-    }
+    let ts = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
     let secs = u64::try_from(ts.tv_sec).unwrap_or(0);
     let nanos = u64::try_from(ts.tv_nsec).unwrap_or(0);
     secs.saturating_mul(1_000_000_000).saturating_add(nanos)
@@ -814,8 +802,7 @@ mod tests {
         let root = IpcSettings::default().root();
         assert!(root.is_absolute());
         assert!(!root.starts_with("/tmp/iceoryx2"), "{}", root.display());
-        // SAFETY: geteuid(2) cannot fail.
-        let uid = unsafe { libc::geteuid() };
+        let uid = rustix::process::geteuid().as_raw();
         let expected = if let Ok(d) = std::env::var("RUNTIME_DIRECTORY") {
             std::path::PathBuf::from(d.split(':').next().unwrap_or_default())
         } else if let Some(d) = std::env::var_os("XDG_RUNTIME_DIR") {

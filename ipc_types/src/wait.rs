@@ -446,7 +446,7 @@ impl Waiter {
             }
         }
         let mut terminate = false;
-        for ev in ready.iter() {
+        for ev in ready {
             let data = ev.data.u64();
             if data == SIGNAL_DATA {
                 terminate = true;
@@ -464,7 +464,7 @@ impl Waiter {
                         timer.missed = timer.missed.saturating_add(n.saturating_sub(1));
                     }
                     // Already consumed or spurious: not a tick.
-                    Ok(_) | Err(Errno::AGAIN) | Err(Errno::INTR) => continue,
+                    Ok(_) | Err(Errno::AGAIN | Errno::INTR) => continue,
                     Err(e) => return Err(wait_error("reading a timerfd", e)),
                 }
             }

@@ -166,7 +166,7 @@ pub struct JogOptions {
 impl Default for JogOptions {
     fn default() -> Self {
         Self {
-            settle_timeout: Duration::from_secs(60),
+            settle_timeout: Duration::from_mins(1),
             poll_interval: Duration::from_millis(10),
         }
     }

@@ -74,8 +74,7 @@ pub fn request(ipc: &IpcSettings, reason: &str, timeout: Duration) -> Result<Out
             seq: 1,
             stamp_ns: monotonic_ns(),
         },
-        // SAFETY: getuid(2) cannot fail.
-        uid: unsafe { getuid() },
+        uid: rustix::process::getuid().as_raw(),
         pid: std::process::id(),
         ..ResetRequest::default()
     };
@@ -112,8 +111,4 @@ pub fn request(ipc: &IpcSettings, reason: &str, timeout: Duration) -> Result<Out
         return Ok(Outcome::RemovedFile(latch.path().display().to_string()));
     }
     Ok(Outcome::NothingLatched)
-}
-
-unsafe extern "C" {
-    fn getuid() -> u32;
 }

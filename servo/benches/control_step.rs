@@ -55,7 +55,7 @@ fn bench(c: &mut Criterion) {
                     desired_depths: Some(&dz),
                 };
                 black_box(servo.step(&input))
-            })
+            });
         });
     }
     group.finish();

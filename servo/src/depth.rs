@@ -208,7 +208,7 @@ impl DepthEstimator {
         for (i, (pb, pa)) in before.points().iter().zip(after.points()).enumerate() {
             let b = (pb.x, pb.y);
             let a = (pa.x, pa.y);
-            match estimate_point(
+            if let Some(zi) = estimate_point(
                 self.config.method,
                 self.config.min_parallax,
                 &m,
@@ -216,20 +216,17 @@ impl DepthEstimator {
                 b,
                 a,
             ) {
-                Some(zi) => {
-                    z[i] = zi;
-                    out.estimated += 1;
-                }
-                None => {
-                    let prev = self.depths.as_ref().map(|d| d.as_slice()[i]);
-                    let zi = prev.map(|z0| propagate(&m, b, z0));
-                    match zi {
-                        Some(zi) if zi.is_finite() && zi > 0.0 => {
-                            z[i] = zi;
-                            out.propagated += 1;
-                        }
-                        _ => return Err(ServoError::DepthUnavailable { index: i }),
+                z[i] = zi;
+                out.estimated += 1;
+            } else {
+                let prev = self.depths.as_ref().map(|d| d.as_slice()[i]);
+                let zi = prev.map(|z0| propagate(&m, b, z0));
+                match zi {
+                    Some(zi) if zi.is_finite() && zi > 0.0 => {
+                        z[i] = zi;
+                        out.propagated += 1;
                     }
+                    _ => return Err(ServoError::DepthUnavailable { index: i }),
                 }
             }
         }

@@ -109,7 +109,8 @@ fn control_step_and_depth_update_do_not_allocate() {
                     desired_depths: Some(&z),
                 };
                 let step = servo.step(&input).unwrap();
-                acc += step.increment.translation.x + servo.is_converged(&input) as u8 as f64;
+                acc +=
+                    step.increment.translation.x + f64::from(u8::from(servo.is_converged(&input)));
             }
             let _ = est.update(&f, &d, &motion);
         }

@@ -288,9 +288,7 @@ mod tests {
     fn temp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("vservo-install-{}-{name}", std::process::id()));
         let _ = fs::remove_dir_all(&d);
-        fs::create_dir_all(&d)
-            .map(|_| d)
-            .unwrap_or_else(|e| panic!("temp dir: {e}"))
+        fs::create_dir_all(&d).map_or_else(|e| panic!("temp dir: {e}"), |()| d)
     }
 
     fn sources(bins: &Path) -> Sources {
@@ -390,8 +388,7 @@ mod tests {
         }
         use std::os::unix::fs::PermissionsExt;
         let mode = fs::metadata(dest.join("opt/vservo/bin/vs-controller"))
-            .map(|m| m.permissions().mode() & 0o777)
-            .unwrap_or(0);
+            .map_or(0, |m| m.permissions().mode() & 0o777);
         assert_eq!(mode, 0o755);
         assert!(
             dest.join("opt/vservo/share/doc/vservo/OPERATIONS.md")

@@ -69,8 +69,7 @@ pub fn root() -> std::path::PathBuf {
 /// Cargo's target directory (`CARGO_TARGET_DIR` or `<root>/target`).
 pub fn target_dir() -> std::path::PathBuf {
     std::env::var_os("CARGO_TARGET_DIR")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| root().join("target"))
+        .map_or_else(|| root().join("target"), std::path::PathBuf::from)
 }
 
 pub fn cargo() -> Command {
