@@ -16,6 +16,10 @@
 //!
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.
+//!
+//! The in-process simulation (`crate::sim`: the study, the demo's `--in-process`) drives this
+//! same machine against a simulated plant; its one extra, [`Machine::with_depth_oracle`] (true
+//! depths given with each frame), is not reachable from controller.toml.
 
 use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MIN_POINT_SEPARATION};
 use ipc_types::{
@@ -112,6 +116,17 @@ impl Violation {
     }
 }
 
+/// Why the machine went to Fault ([`Machine::fault_reason`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FaultReason {
+    /// `max_steps` steps without convergence.
+    MaxSteps,
+    /// The depth probe failed three times; the last failure.
+    ProbeFailed(ServoError),
+    /// A step failed a check with `violation_policy = "fault"`.
+    Violation(Violation),
+}
+
 /// Why a frame was rejected (each reason has its counter in ControllerStatus).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Rejection {
@@ -185,6 +200,15 @@ pub struct Machine {
     last_decide_ns: u64,
     prev_decide_ns: u64,
 
+    fault: Option<FaultReason>,
+    /// The error the servo core last refused a step with (law or monitor), until a step is
+    /// commanded again.
+    refusal: Option<ServoError>,
+    /// Depths come with the frames ([`Machine::with_depth_oracle`]), not from `s.depth`.
+    depth_oracle: bool,
+    /// The oracle's depths for the frame `frame_seq` (the first field).
+    oracle_depths: Option<(u64, Depths)>,
+
     rows: Vec<Row>,
     pub counts: Counts,
 }
@@ -233,9 +257,24 @@ impl Machine {
             robot_state_age_violations: 0,
             last_decide_ns: 0,
             prev_decide_ns: 0,
+            fault: None,
+            refusal: None,
+            depth_oracle: false,
+            oracle_depths: None,
             rows,
             counts: Counts::default(),
         })
+    }
+
+    /// Simulation only (`controller::sim`, the study's true depths); no controller.toml
+    /// selects it. A machine whose depths are the ones given with each frame
+    /// ([`Machine::on_frame_with_depths`]) instead of `s.depth`: no probe, no estimate, and no
+    /// step on a frame that came without them. Everything else is [`Machine::new`]'s.
+    pub fn with_depth_oracle(s: Settings, session_ns: u64) -> Result<Self, ServoError> {
+        let mut m = Self::new(s, session_ns)?;
+        m.estimator = None;
+        m.depth_oracle = true;
+        Ok(m)
     }
 
     pub fn settings(&self) -> &Settings {
@@ -261,6 +300,27 @@ impl Machine {
     }
     pub fn converged(&self) -> bool {
         self.converged
+    }
+    /// Why the machine faulted; `None` unless it is in Fault.
+    pub fn fault_reason(&self) -> Option<&FaultReason> {
+        self.fault.as_ref()
+    }
+    /// The error the servo core (law or monitor) last refused a step with, if no step has
+    /// been commanded since.
+    pub fn last_refusal(&self) -> Option<&ServoError> {
+        self.refusal.as_ref()
+    }
+    /// The depths a step on the current frame uses (the last step's, right after it): the
+    /// estimate, the constant or the oracle's; `None` before the first estimate.
+    pub fn depths(&self) -> Option<&Depths> {
+        if self.depth_oracle {
+            return self.oracle_depths.as_ref().map(|(_, d)| d);
+        }
+        match (&self.estimator, &self.s.depth) {
+            (Some(e), _) => e.depths(),
+            (None, DepthSource::Constant(d)) => Some(d),
+            (None, DepthSource::Estimated(_)) => None,
+        }
     }
     /// Stream-mode steps turned into a hold because the newest RobotState was too old.
     pub fn robot_state_age_violations(&self) -> u32 {
@@ -454,6 +514,15 @@ impl Machine {
                 });
                 self.last_valid_ns = now_ns;
             }
+        }
+    }
+
+    /// [`Machine::on_frame`] with the true depths of the frame's points, for a machine built
+    /// [`Machine::with_depth_oracle`] (otherwise the depths are ignored). Simulation only.
+    pub fn on_frame_with_depths(&mut self, f: &FeatureFrame, depths: &Depths, now_ns: u64) {
+        self.on_frame(f, now_ns);
+        if self.depth_oracle && self.latest.is_some_and(|l| l.frame_seq == f.frame_seq) {
+            self.oracle_depths = Some((f.frame_seq, *depths));
         }
     }
 
@@ -694,6 +763,7 @@ impl Machine {
                     Err(e) => {
                         error!("depth probe failed three times ({e}): fault");
                         self.last_used_frame_seq = f.frame_seq;
+                        self.fault = Some(FaultReason::ProbeFailed(e));
                         self.hold(now_ns, ControllerState::Fault);
                     }
                 }
@@ -752,6 +822,7 @@ impl Machine {
                 true
             }
             Policy::Fault => {
+                self.fault = Some(FaultReason::Violation(v));
                 self.hold(now_ns, ControllerState::Fault);
                 true
             }
@@ -770,6 +841,10 @@ impl Machine {
             debug!("depth update skipped: {e}");
         }
         let depths: Depths = match (&self.estimator, &self.s.depth) {
+            _ if self.depth_oracle => match self.oracle_depths {
+                Some((seq, d)) if seq == f.frame_seq => d,
+                _ => return,
+            },
             (Some(e), _) => match e.depths() {
                 Some(d) => *d,
                 None => return,
@@ -802,6 +877,7 @@ impl Machine {
                 steps = self.status.step,
                 error, "no convergence within max_steps: fault"
             );
+            self.fault = Some(FaultReason::MaxSteps);
             self.hold(now_ns, ControllerState::Fault);
             return;
         }
@@ -837,12 +913,14 @@ impl Machine {
             Err(e @ ServoError::MonitorViolation { .. }) => {
                 self.status.monitor_violations = self.status.monitor_violations.saturating_add(1);
                 warn!("{e}");
+                self.refusal = Some(e);
                 self.violation(now_ns, Violation::Monitor);
                 return;
             }
             Err(e) => {
                 self.status.law_errors = self.status.law_errors.saturating_add(1);
                 warn!("the law refused the step: {e}");
+                self.refusal = Some(e);
                 return;
             }
         };
@@ -866,6 +944,7 @@ impl Machine {
         self.status.translation_m = [inc.translation.x, inc.translation.y, inc.translation.z];
         self.status.rotation_rad = [inc.rotation.x, inc.rotation.y, inc.rotation.z];
         let seq = self.command(now_ns, f.frame_seq, &inc, false);
+        self.refusal = None;
         self.status.step += 1;
         self.last_step_ns = now_ns;
         self.last_motion = Some(LastMotion {

@@ -5,7 +5,8 @@
 //! - [`law`]: traditional (eq 6) and rotational compensation (eq 6, 7, 9).
 //! - [`monitor`]: eq 11, 12.
 //! - [`depth`]: eq 4 and its exact least-squares form.
-//! - [`convergence`], [`servo`] (one control step), [`sim`] (in-process closed loop).
+//! - [`convergence`], [`servo`] (one control step), [`sim`] (the simulated plant: scene,
+//!   camera noise, the robot's executed motion; the closed loop is `controller::sim`).
 //! - [`camera`] (eq 1, 13, 14), [`handeye`] (eq 15, 16), [`pose`] (SE(3) increments).
 //!
 //! Its only dependencies are nalgebra, serde, thiserror and rand: the processes around it

@@ -1,6 +1,9 @@
-//! In-process closed-loop simulation: an ideal pinhole camera (eq 13, 1626 × 1238) looking at
-//! target points, moved by each commanded increment (the SE(3) exponential map), with
-//! field-of-view and behind-camera checks on every step. Used by tests, the study and the demo.
+//! The simulated plant, pure math: an ideal pinhole camera (eq 13, 1626 × 1238) looking at
+//! target points ([`Scene`]), its feature noise, and the robot that moves it by each commanded
+//! increment (the SE(3) exponential map, through a hand-eye error: [`Plant::execute`]), with
+//! field-of-view and behind-camera checks on every view. The closed loop around it is
+//! `controller::sim`, which drives the controller's state machine (the daemon's logic) against
+//! this plant: one orchestrator, in one place.
 //!
 //! Frames: the world frame is the desired camera frame; `pose` is the current camera frame
 //! expressed in it, so the run has converged in pose when `pose` is the identity.
@@ -10,23 +13,9 @@ use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, Normal};
 
 use crate::camera::{Intrinsics, project};
-use crate::depth::{DepthConfig, DepthEstimator};
 use crate::error::ServoError;
 use crate::features::{Depths, Features, MAX_POINTS};
-use crate::law::LawInput;
 use crate::pose::Increment;
-use crate::servo::{Servo, ServoConfig};
-
-/// Where the law's depths come from.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum DepthSource {
-    /// The true depths (an oracle).
-    True,
-    /// Eq 4 after the initial probe motion, then refined on every step.
-    Estimated(DepthConfig),
-    /// One constant depth for every point.
-    Constant(f64),
-}
 
 /// A scene: target points in the desired camera frame, seen by a camera.
 #[derive(Debug, Clone, PartialEq)]
@@ -91,107 +80,94 @@ impl Scene {
     }
 }
 
-/// Settings of one simulated run.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SimConfig {
-    pub servo: ServoConfig,
-    pub depth: DepthSource,
-    /// Gaussian feature noise, in pixels (each coordinate).
-    pub noise_px: f64,
-    /// Commands sent at most (the probe counts as one).
-    pub max_steps: usize,
-    pub seed: u64,
-    /// A hand-eye calibration error `E = M_cal⁻¹ M_true` (eq 15's calibrated matrix against
-    /// the true one). The robot turns a commanded camera increment `T` into a flange motion
-    /// with `M_cal` (eq 16), which moves the real camera by `M_true⁻¹ M_cal T M_cal⁻¹ M_true =
-    /// E⁻¹ T E`. The controller (depth estimation included) still believes `T` was executed.
-    /// `None`: perfect calibration.
-    pub execution: Option<Isometry3<f64>>,
-}
-
-impl Default for SimConfig {
-    fn default() -> Self {
-        Self {
-            servo: ServoConfig::default(),
-            depth: DepthSource::Estimated(DepthConfig::default()),
-            noise_px: 0.0,
-            max_steps: 200,
-            seed: 0,
-            execution: None,
-        }
-    }
-}
-
-/// One commanded step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepRecord {
-    /// 0 for the probe, then 1, 2, … for servo steps.
-    pub step: usize,
-    pub probe: bool,
-    /// The (noisy) features the command was computed from.
-    pub features: Vec<[f64; 2]>,
-    /// Max coordinate error of those features.
-    pub error: f64,
-    pub increment: Increment,
-    pub k: f64,
-    pub lambda: f64,
-    pub limited: bool,
-    /// The depths the law used.
-    pub depths: Vec<f64>,
-    /// Camera pose in the desired frame after the step.
-    pub pose_after: Isometry3<f64>,
-}
-
-/// How a run ended.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Outcome {
-    Converged,
-    /// `max_steps` commands were sent without converging.
-    StepLimit,
-    /// A feature left the image.
+/// Why the plant has no view to give.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ViewLost {
+    #[error("a feature left the image")]
     LeftImage,
-    /// A point went behind the camera.
+    #[error("a point went behind the camera")]
     BehindCamera,
-    /// The servo core refused to command.
-    Refused(ServoError),
+    #[error("the noisy features are not a feature set: {0}")]
+    Invalid(ServoError),
 }
 
-/// The trace of a run.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SimRun {
-    pub outcome: Outcome,
-    pub records: Vec<StepRecord>,
-    /// Commands sent (including the probe).
-    pub commands: usize,
-    pub features_in_view_every_step: bool,
-    /// Final camera pose in the desired camera frame.
-    pub final_pose: Isometry3<f64>,
-    /// Final (noisy) features.
-    pub final_features: Vec<[f64; 2]>,
-    /// Largest mean depth of the points over the run (camera retreat).
-    pub max_mean_depth: f64,
+/// What the camera sees from the current pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// The features with the camera's noise (normalized coordinates).
+    pub features: Features,
+    /// The true depths of the points (an oracle's knowledge; the controller estimates them).
+    pub depths: Depths,
 }
 
-impl SimRun {
-    pub fn converged(&self) -> bool {
-        self.outcome == Outcome::Converged
+/// The camera motion the robot really executes for a commanded increment `inc`.
+///
+/// `error` is a hand-eye calibration error `E = M_cal⁻¹ M_true` (eq 15's calibrated matrix
+/// against the true one). The robot turns a commanded camera increment `T` into a flange
+/// motion with `M_cal` (eq 16), which moves the real camera by
+/// `M_true⁻¹ M_cal T M_cal⁻¹ M_true = E⁻¹ T E`. `None`: perfect calibration, `T` itself.
+pub fn executed(inc: &Increment, error: Option<&Isometry3<f64>>) -> Isometry3<f64> {
+    let t = inc.exp();
+    match error {
+        Some(e) => e.inverse() * t * e,
+        None => t,
     }
 }
 
-struct Camera<'a> {
+/// The camera on the robot in front of a scene: where it is, what it sees (with seeded
+/// Gaussian pixel noise) and how a commanded increment moves it ([`executed`]).
+#[derive(Debug, Clone)]
+pub struct Plant<'a> {
     scene: &'a Scene,
+    pose: Isometry3<f64>,
+    execution: Option<Isometry3<f64>>,
     rng: StdRng,
     noise: Option<Normal<f64>>,
 }
 
-impl Camera<'_> {
-    fn observe(&mut self, pose: &Isometry3<f64>) -> Result<(Features, Depths), Outcome> {
-        let (f, d) = self.scene.view(pose).ok_or(Outcome::BehindCamera)?;
+impl<'a> Plant<'a> {
+    /// The camera at `pose` (in the desired frame); `noise_px` is the standard deviation of
+    /// each pixel coordinate (0: none), drawn from a generator seeded with `seed`;
+    /// `execution` is the hand-eye error of [`executed`].
+    pub fn new(
+        scene: &'a Scene,
+        pose: Isometry3<f64>,
+        noise_px: f64,
+        seed: u64,
+        execution: Option<Isometry3<f64>>,
+    ) -> Self {
+        let noise = (noise_px > 0.0)
+            .then(|| Normal::new(0.0, noise_px).ok())
+            .flatten();
+        Self {
+            scene,
+            pose,
+            execution,
+            rng: StdRng::seed_from_u64(seed),
+            noise,
+        }
+    }
+
+    pub fn scene(&self) -> &'a Scene {
+        self.scene
+    }
+
+    /// The camera pose in the desired frame.
+    pub fn pose(&self) -> Isometry3<f64> {
+        self.pose
+    }
+
+    /// One camera image: every point in front of the camera and inside the image, or why not.
+    pub fn observe(&mut self) -> Result<Observation, ViewLost> {
+        let (f, depths) = self.scene.view(&self.pose).ok_or(ViewLost::BehindCamera)?;
         if !self.scene.in_view(&f) {
-            return Err(Outcome::LeftImage);
+            return Err(ViewLost::LeftImage);
         }
         let Some(noise) = self.noise else {
-            return Ok((f, d));
+            return Ok(Observation {
+                features: f,
+                depths,
+            });
         };
         let k = &self.scene.intrinsics;
         let rng = &mut self.rng;
@@ -201,171 +177,13 @@ impl Camera<'_> {
                 p.y + noise.sample(rng) / k.ky,
             )
         });
-        let f = Features::from_iter_checked("features", noisy).map_err(Outcome::Refused)?;
-        Ok((f, d))
+        let features = Features::from_iter_checked("features", noisy).map_err(ViewLost::Invalid)?;
+        Ok(Observation { features, depths })
     }
-}
 
-/// The camera motion the robot really executes for a commanded increment.
-fn executed(inc: &Increment, error: Option<&Isometry3<f64>>) -> Isometry3<f64> {
-    let t = inc.exp();
-    match error {
-        Some(e) => e.inverse() * t * e,
-        None => t,
-    }
-}
-
-fn to_vec(f: &Features) -> Vec<[f64; 2]> {
-    f.points().iter().map(|p| [p.x, p.y]).collect()
-}
-
-/// Runs the closed loop from `initial_pose` (the camera in the desired frame).
-pub fn run(scene: &Scene, initial_pose: Isometry3<f64>, cfg: &SimConfig) -> SimRun {
-    let mut out = SimRun {
-        outcome: Outcome::StepLimit,
-        records: Vec::new(),
-        commands: 0,
-        features_in_view_every_step: true,
-        final_pose: initial_pose,
-        final_features: Vec::new(),
-        max_mean_depth: 0.0,
-    };
-    let servo = match Servo::new(cfg.servo) {
-        Ok(s) => s,
-        Err(e) => {
-            out.outcome = Outcome::Refused(e);
-            return out;
-        }
-    };
-    let noise = (cfg.noise_px > 0.0)
-        .then(|| Normal::new(0.0, cfg.noise_px).ok())
-        .flatten();
-    let mut cam = Camera {
-        scene,
-        rng: StdRng::seed_from_u64(cfg.seed),
-        noise,
-    };
-    let (desired, desired_depths) = match scene.view(&Isometry3::identity()) {
-        Some(v) => v,
-        None => {
-            out.outcome = Outcome::BehindCamera;
-            return out;
-        }
-    };
-    out.outcome = simulate(&servo, &mut cam, &desired, &desired_depths, cfg, &mut out);
-    if !matches!(
-        out.outcome,
-        Outcome::Converged | Outcome::StepLimit | Outcome::Refused(_)
-    ) {
-        out.features_in_view_every_step = false;
-    }
-    out
-}
-
-fn simulate(
-    servo: &Servo,
-    cam: &mut Camera<'_>,
-    desired: &Features,
-    desired_depths: &Depths,
-    cfg: &SimConfig,
-    out: &mut SimRun,
-) -> Outcome {
-    let mut pose = out.final_pose;
-    let mut estimator = None;
-    let mut last: Option<(Features, Increment)> = None;
-    let track_depth = |d: &Depths, out: &mut SimRun| {
-        let mean = d.as_slice().iter().sum::<f64>() / d.len().max(1) as f64;
-        out.max_mean_depth = out.max_mean_depth.max(mean);
-    };
-    if let DepthSource::Estimated(dc) = cfg.depth {
-        match DepthEstimator::new(dc) {
-            Ok(e) => estimator = Some(e),
-            Err(e) => return Outcome::Refused(e),
-        }
-        let (f0, d0) = match cam.observe(&pose) {
-            Ok(v) => v,
-            Err(o) => return o,
-        };
-        track_depth(&d0, out);
-        pose *= executed(&dc.probe, cfg.execution.as_ref());
-        out.commands += 1;
-        out.records.push(StepRecord {
-            step: 0,
-            probe: true,
-            error: f0.max_abs_error(desired),
-            features: to_vec(&f0),
-            increment: dc.probe,
-            k: 0.0,
-            lambda: 0.0,
-            limited: false,
-            depths: Vec::new(),
-            pose_after: pose,
-        });
-        out.final_pose = pose;
-        last = Some((f0, dc.probe));
-    }
-    loop {
-        let (f, true_depths) = match cam.observe(&pose) {
-            Ok(v) => v,
-            Err(o) => return o,
-        };
-        track_depth(&true_depths, out);
-        out.final_features = to_vec(&f);
-        if let (Some(est), Some((before, inc))) = (estimator.as_mut(), last.as_ref())
-            && let Err(e) = est.update(before, &f, inc)
-        {
-            return Outcome::Refused(e);
-        }
-        let input_depths = match cfg.depth {
-            DepthSource::True => true_depths,
-            DepthSource::Estimated(_) => match estimator.as_ref().and_then(|e| e.depths()) {
-                Some(d) => *d,
-                None => return Outcome::Refused(ServoError::DepthUnavailable { index: 0 }),
-            },
-            DepthSource::Constant(z) => match Depths::constant("depths", f.len(), z) {
-                Ok(d) => d,
-                Err(e) => return Outcome::Refused(e),
-            },
-        };
-        let dz = match cfg.depth {
-            DepthSource::Constant(z) => match Depths::constant("desired_depths", f.len(), z) {
-                Ok(d) => d,
-                Err(e) => return Outcome::Refused(e),
-            },
-            _ => *desired_depths,
-        };
-        let input = LawInput {
-            features: &f,
-            desired,
-            depths: &input_depths,
-            desired_depths: Some(&dz),
-        };
-        if servo.is_converged(&input) {
-            return Outcome::Converged;
-        }
-        if out.commands >= cfg.max_steps {
-            return Outcome::StepLimit;
-        }
-        let step = match servo.step(&input) {
-            Ok(s) => s,
-            Err(e) => return Outcome::Refused(e),
-        };
-        pose *= executed(&step.increment, cfg.execution.as_ref());
-        out.commands += 1;
-        out.records.push(StepRecord {
-            step: out.records.iter().filter(|r| !r.probe).count() + 1,
-            probe: false,
-            features: to_vec(&f),
-            error: f.max_abs_error(desired),
-            increment: step.increment,
-            k: step.k,
-            lambda: step.lambda,
-            limited: step.limited,
-            depths: input_depths.as_slice().to_vec(),
-            pose_after: pose,
-        });
-        out.final_pose = pose;
-        last = Some((f, step.increment));
+    /// The robot executes the commanded camera increment `inc` (through the hand-eye error).
+    pub fn execute(&mut self, inc: &Increment) {
+        self.pose *= executed(inc, self.execution.as_ref());
     }
 }
 
@@ -389,21 +207,6 @@ pub fn offset_pose(
 mod tests {
     use super::*;
     use crate::handeye::HandEye;
-    use crate::law::{Law, LawKind};
-
-    fn cfg(execution: Option<Isometry3<f64>>) -> SimConfig {
-        SimConfig {
-            servo: ServoConfig {
-                law: Law {
-                    kind: LawKind::Traditional,
-                    ..Law::default()
-                },
-                ..ServoConfig::default()
-            },
-            execution,
-            ..SimConfig::default()
-        }
-    }
 
     fn start() -> Isometry3<f64> {
         offset_pose(
@@ -413,14 +216,25 @@ mod tests {
         )
     }
 
+    fn probe() -> Increment {
+        crate::depth::DepthConfig::default().probe
+    }
+
     #[test]
     fn an_exact_execution_transform_changes_nothing() {
         let scene = Scene::rectangle(0.2, 0.14, 0.6);
-        let a = run(&scene, start(), &cfg(None));
-        let b = run(&scene, start(), &cfg(Some(Isometry3::identity())));
-        assert!(a.converged());
-        assert_eq!(a.commands, b.commands);
-        assert!((a.final_pose.translation.vector - b.final_pose.translation.vector).norm() < 1e-12);
+        let mut a = Plant::new(&scene, start(), 0.0, 0, None);
+        let mut b = Plant::new(&scene, start(), 0.0, 0, Some(Isometry3::identity()));
+        let inc = Increment::new(
+            Vector3::new(0.01, -0.02, 0.03),
+            Vector3::new(0.05, 0.0, -0.1),
+        );
+        a.execute(&inc);
+        b.execute(&inc);
+        let want = start() * inc.exp();
+        assert!((a.pose().translation.vector - want.translation.vector).norm() < 1e-15);
+        assert!((a.pose().translation.vector - b.pose().translation.vector).norm() < 1e-12);
+        assert!(a.pose().rotation.angle_to(&b.pose().rotation) < 1e-12);
     }
 
     #[test]
@@ -436,23 +250,67 @@ mod tests {
         let truth = cal * perturb;
         let err = cal.inverse() * truth;
         let scene = Scene::rectangle(0.2, 0.14, 0.6);
-        let r = run(&scene, start(), &cfg(Some(err)));
+        let mut plant = Plant::new(&scene, start(), 0.0, 0, Some(err));
+        plant.execute(&probe());
         // Replay the probe through the robot: flange F, true camera F·M_true, flange motion from
         // the calibrated matrix (eq 16).
-        let probe = DepthConfig::default().probe;
         let flange =
             Increment::new(Vector3::new(0.4, 0.1, 0.6), Vector3::new(0.2, -1.0, 0.3)).exp();
-        let t_e = cal * probe.exp() * cal.inverse();
+        let t_e = cal * probe().exp() * cal.inverse();
         let c0 = flange * truth;
         let c1 = flange * t_e * truth;
         let want = start() * (c0.inverse() * c1);
-        let got = r.records[0].pose_after;
+        let got = plant.pose();
         assert!((got.translation.vector - want.translation.vector).norm() < 1e-12);
         assert!(got.rotation.angle_to(&want.rotation) < 1e-12);
         // The error is real: the executed probe differs from the commanded one by millimetres.
-        let nominal = start() * probe.exp();
+        let nominal = start() * probe().exp();
         assert!((got.translation.vector - nominal.translation.vector).norm() > 1e-4);
-        // IBVS still converges through a 1° / 5 mm hand-eye error.
-        assert!(r.converged(), "{:?}", r.outcome);
+    }
+
+    #[test]
+    fn the_noise_is_seeded_and_of_the_stated_size() {
+        let scene = Scene::rectangle(0.2, 0.14, 0.6);
+        let exact = scene.view(&start()).map(|v| v.0);
+        let exact = exact.unwrap_or_else(|| panic!("in front"));
+        let draws = |seed| {
+            let mut p = Plant::new(&scene, start(), 0.5, seed, None);
+            (0..500)
+                .map(|_| p.observe().unwrap_or_else(|e| panic!("{e}")).features)
+                .collect::<Vec<_>>()
+        };
+        let (a, b, c) = (draws(7), draws(7), draws(8));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        // The pixel residuals' standard deviation is the configured 0.5 px.
+        let k = scene.intrinsics;
+        let mut sq = 0.0;
+        let mut n = 0.0;
+        for f in &a {
+            for (p, q) in f.points().iter().zip(exact.points()) {
+                sq += ((p.x - q.x) * k.kx).powi(2) + ((p.y - q.y) * k.ky).powi(2);
+                n += 2.0;
+            }
+        }
+        let sd = (sq / n).sqrt();
+        assert!((sd - 0.5).abs() < 0.03, "{sd}");
+        // And none without noise.
+        let mut quiet = Plant::new(&scene, start(), 0.0, 7, None);
+        assert_eq!(quiet.observe().map(|o| o.features), Ok(exact));
+    }
+
+    #[test]
+    fn a_view_out_of_the_image_or_behind_the_camera_is_lost() {
+        let scene = Scene::rectangle(0.2, 0.14, 0.6);
+        let aside = Isometry3::translation(0.6, 0.0, 0.0);
+        let mut p = Plant::new(&scene, aside, 0.0, 0, None);
+        assert_eq!(p.observe(), Err(ViewLost::LeftImage));
+        let turned = offset_pose(
+            Vector3::new(0.0, std::f64::consts::PI, 0.0),
+            Vector3::zeros(),
+            0.0,
+        );
+        let mut p = Plant::new(&scene, turned, 0.0, 0, None);
+        assert_eq!(p.observe(), Err(ViewLost::BehindCamera));
     }
 }

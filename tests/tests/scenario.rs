@@ -1,12 +1,14 @@
 //! The shipped scenario (config/*.toml) is consistent and feasible: the desired camera pose
 //! sees Table I at 0.6 m, the start is ≥ 25° away with every point in view, and the
-//! in-process loop converges from it with the paper's settings.
+//! in-process loop (`controller::sim`, the daemon's state machine) converges from it with the
+//! paper's settings.
 
+use controller::sim::{self, DepthSource, SimConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use servo::ServoConfig;
 use servo::camera::{Distortion, Intrinsics, project};
 use servo::handeye::HandEye;
-use servo::sim::{self, DepthSource, Scene, SimConfig};
+use servo::sim::Scene;
 use vservo_tests::base_config;
 
 fn f64s(v: &toml::Value) -> Vec<f64> {

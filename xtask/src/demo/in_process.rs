@@ -1,10 +1,12 @@
-//! The demo's in-process variant: the same servo core, no daemons.
+//! The demo's in-process variant: the controller's state machine (the daemon's logic) against
+//! the simulated plant, in this process (`controller::sim`), no daemons.
 
 use anyhow::{Context, Result, bail};
+use controller::sim::{self, DepthSource, SimConfig};
 use nalgebra::{Isometry3, Vector3};
 use serde_json::json;
 use servo::depth::DepthConfig;
-use servo::sim::{self, DepthSource, Scene, SimConfig};
+use servo::sim::{Scene, offset_pose};
 use servo::{Law, LawKind, ServoConfig, TranslationTerm};
 
 use super::{Row, print_table, write_summary};
@@ -13,7 +15,7 @@ use super::{Row, print_table, write_summary};
 /// optical axis, some tilt) from the desired pose, every corner in view.
 pub fn initial_pose() -> Isometry3<f64> {
     let rot = Vector3::new(6.0f64, -8.0, 26.0).map(f64::to_radians);
-    sim::offset_pose(rot, Vector3::new(0.03, -0.02, -0.25), 0.6)
+    offset_pose(rot, Vector3::new(0.03, -0.02, -0.25), 0.6)
 }
 
 pub fn laws() -> [(&'static str, &'static str, Law); 3] {

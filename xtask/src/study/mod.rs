@@ -138,7 +138,7 @@ pub fn hand_eye_cal() -> Result<Isometry3<f64>> {
 
 /// `M_true = M_cal · δ` with `δ` a rotation of `deg` about `axis` and a translation of `mm`
 /// along `dir` (end-effector frame); returns the execution error `E = M_cal⁻¹ M_true = δ`
-/// in the form servo::sim expects, and `M_true`.
+/// in the form `controller::sim::SimConfig::execution` expects, and `M_true`.
 pub fn hand_eye_error(
     cal: &Isometry3<f64>,
     axis: Vector3<f64>,

@@ -2,6 +2,7 @@
 //! random initial poses that start with every feature in view (rejected and redrawn if not).
 
 use anyhow::Result;
+use controller::sim::{self, DepthSource, Outcome, SimConfig, SimRun};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
@@ -11,7 +12,7 @@ use serde_json::json;
 use servo::InteractionChoice;
 use servo::convergence::PAPER_THRESHOLD;
 use servo::depth::DepthConfig;
-use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig, SimRun};
+use servo::sim::{Scene, offset_pose};
 
 use super::{INTERACTIONS, VARIANTS, percentile};
 
@@ -210,7 +211,7 @@ fn draw(sampler: Sampler, rng: &mut StdRng) -> Isometry3<f64> {
             let deg = rng.random_range(min_deg..=max_deg);
             let axis = unit_vector(rng);
             let t = unit_vector(rng) * rng.random_range(0.0..=max_mm) * 1e-3;
-            sim::offset_pose(axis * deg.to_radians(), t, DESIRED_DEPTH)
+            offset_pose(axis * deg.to_radians(), t, DESIRED_DEPTH)
         }
         Sampler::RotZ { deg } => {
             let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
@@ -281,15 +282,18 @@ pub enum Kind {
     BehindCamera,
     StepLimit,
     Refused,
+    /// The controller faulted on a check or stopped commanding with no refusal to name.
+    Stalled,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 5] = [
+    pub const ALL: [Kind; 6] = [
         Kind::Converged,
         Kind::LeftImage,
         Kind::BehindCamera,
         Kind::StepLimit,
         Kind::Refused,
+        Kind::Stalled,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -298,6 +302,7 @@ impl Kind {
             Kind::BehindCamera => "behind_camera",
             Kind::StepLimit => "step_limit",
             Kind::Refused => "refused",
+            Kind::Stalled => "stalled",
         }
     }
 }
@@ -309,6 +314,7 @@ fn reduce(r: &SimRun, initial_mean_depth: f64) -> RunResult {
         Outcome::BehindCamera => Kind::BehindCamera,
         Outcome::StepLimit => Kind::StepLimit,
         Outcome::Refused(_) => Kind::Refused,
+        Outcome::Fault(_) | Outcome::Stalled(_) => Kind::Stalled,
     };
     RunResult {
         outcome,
@@ -558,10 +564,10 @@ pub fn to_json(mc: &MonteCarlo) -> serde_json::Value {
             "lambda": servo::servo::PAPER_LAMBDA,
             "monitor": "5 deg and 200 mm per step, per axis (where on)",
             "noise_px": NOISE_PX,
-            "max_commands": MAX_STEPS,
+            "max_servo_steps": MAX_STEPS,
             "runs_per_case": mc.runs_per_case,
             "success": "converged and every feature inside the image at every step and no point behind the camera",
-            "commands": "commands sent, the depth probe included",
+            "commands": "motions commanded, the depth probe included, holds not",
             "final_error": "camera pose in the desired camera frame, successful runs",
             "depth_ratio": "max over the run of mean point depth / initial mean depth, all runs",
         },

@@ -5,12 +5,13 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use controller::sim::{self, DepthSource, Outcome, SimConfig, SimRun};
 use nalgebra::{Isometry3, Vector3};
 use rayon::prelude::*;
 use serde_json::json;
 use servo::InteractionChoice;
 use servo::depth::DepthConfig;
-use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig, SimRun};
+use servo::sim::Scene;
 
 use super::{VARIANTS, Variant, end_effector_error, mm_deg, percentile, plot};
 

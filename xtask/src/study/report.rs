@@ -124,7 +124,8 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
         "{} seeded starts per case (every feature in view at the start and after the depth \
          probe; redrawn otherwise), the same starts for every law. Target \
          `Scene::rectangle(0.2, 0.14, 0.6)`, paper camera, threshold 0.02, λ = 0.6, 0.3 px \
-         noise, depths by eq 4 unless stated, at most {} commands. Success = converged and every \
+         noise, depths by eq 4 unless stated, at most {} servo steps (the controller's \
+         `max_steps`; the probe not counted). Success = converged and every \
          feature inside the image at every step and no point behind the camera. Suite time \
          {:.1} s.\n",
         mc.runs_per_case,
@@ -165,8 +166,8 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
         let _ = writeln!(
             s,
             "#### {} — {}\n\n| law | matrix | success | conv | left image | behind | step limit | \
-             refused | commands median | p90 | final error median (mm / °) | depth ratio median | max |\n\
-             |---|---|---|---|---|---|---|---|---|---|---|---|---|",
+             refused | stalled | commands median | p90 | final error median (mm / °) | depth ratio median | max |\n\
+             |---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
             cr.case.id, cr.case.description
         );
         for c in &cr.cells {
@@ -175,7 +176,7 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
             let (d50, dmax) = c.depth_ratio();
             let _ = writeln!(
                 s,
-                "| {} | {} | {:.0} % | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} |",
+                "| {} | {} | {:.0} % | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} |",
                 c.variant,
                 c.interaction.name(),
                 100.0 * c.success_rate(),
@@ -184,6 +185,7 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
                 c.count(Kind::BehindCamera),
                 c.count(Kind::StepLimit),
                 c.count(Kind::Refused),
+                c.count(Kind::Stalled),
                 opt(s50, 0),
                 opt(s90, 0),
                 opt(t, 1),

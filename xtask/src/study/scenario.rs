@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use controller::sim::{self, DepthSource, SimConfig, SimRun};
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Deserializer};
 use serde_json::json;
@@ -12,7 +13,7 @@ use servo::convergence::Convergence;
 use servo::depth::DepthConfig;
 use servo::features::{MAX_POINTS, MIN_POINTS};
 use servo::monitor::{Monitor, Norm};
-use servo::sim::{self, DepthSource, Scene, SimConfig, SimRun};
+use servo::sim::Scene;
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 #[derive(Debug, Clone, Deserialize)]

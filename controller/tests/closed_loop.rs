@@ -1,9 +1,11 @@
-//! In-process closed loop: every law converges from a 30° / 100 mm offset with every feature
-//! inside the image at every step.
+//! In-process closed loop (`controller::sim`: the daemon's state machine against the simulated
+//! plant): every law converges from a 30° / 100 mm offset with every feature inside the image
+//! at every step.
 
+use controller::sim::{self, DepthSource, Outcome, SimConfig};
 use nalgebra::Vector3;
 use servo::depth::DepthConfig;
-use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig};
+use servo::sim::{Scene, offset_pose};
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 /// A 0.2 × 0.14 m pattern at 0.6 m: it fills a third of the image, leaving room to rotate.
@@ -61,7 +63,7 @@ fn offsets() -> Vec<nalgebra::Isometry3<f64>> {
     ];
     cases
         .iter()
-        .map(|(ax, t)| sim::offset_pose(ax.normalize() * a, t.normalize() * 0.1, 0.6))
+        .map(|(ax, t)| offset_pose(ax.normalize() * a, t.normalize() * 0.1, 0.6))
         .collect()
 }
 

@@ -1,15 +1,17 @@
-//! A closed loop in simulation: the paper's scene, a start 20° about a tilted axis and 0.2 m
-//! back, depths estimated from a probe motion (eq 4), the default law and monitor; prints
-//! every step's image error and the final pose error.
+//! A closed loop in simulation: the controller's state machine (the daemon's logic) against the
+//! simulated plant, the paper's scene, a start 20° about a tilted axis and 0.2 m back, depths
+//! estimated from a probe motion (eq 4), the default law and monitor; prints every step's gain
+//! and the final pose error.
 //!
-//! `cargo run -p servo --example closed_loop`
+//! `cargo run -p controller --example closed_loop`
 
+use controller::sim::{self, SimConfig};
 use nalgebra::Vector3;
-use servo::sim::{self, Scene, SimConfig};
+use servo::sim::{Scene, offset_pose};
 
 fn main() {
     let scene = Scene::paper();
-    let start = sim::offset_pose(
+    let start = offset_pose(
         Vector3::new(0.1, -0.1, 1.0).normalize() * 20f64.to_radians(),
         Vector3::new(0.02, -0.01, -0.2),
         0.6,
