@@ -262,53 +262,87 @@ pub fn run(scene: &Scene, start_pose: Isometry3<f64>, cfg: &SimConfig) -> SimRun
     out
 }
 
-fn simulate(
-    scene: &Scene,
-    start_pose: Isometry3<f64>,
-    cfg: &SimConfig,
-    out: &mut SimRun,
-) -> Outcome {
-    let Some((desired, desired_depths)) = scene.view(&Isometry3::identity()) else {
-        return Outcome::BehindCamera;
-    };
-    let s = match settings(desired, desired_depths, cfg) {
-        Ok(s) => s,
-        Err(e) => return Outcome::Refused(e),
-    };
-    let oracle = cfg.depth == DepthSource::True;
-    let made = if oracle {
-        Machine::with_depth_oracle(s, CONTROLLER_SESSION)
-    } else {
-        Machine::new(s, CONTROLLER_SESSION)
-    };
-    let mut m = match made {
-        Ok(m) => m,
-        Err(e) => return Outcome::Refused(e),
-    };
-    let mut plant = Plant::new(scene, start_pose, cfg.noise_px, cfg.seed, cfg.execution);
-    // The features of every frame, by frame_seq − 1 (a command names the frame it answers).
-    let mut seen: Vec<Features> = Vec::new();
-    let mut last: Option<PoseCommand> = None;
-    let mut idle = 0;
-    let mut t = T0_NS;
-    let mut cycle = 0;
-    loop {
-        cycle += 1;
-        m.on_robot_state(&robot_state(cycle, last.as_ref(), t), t);
-        let o = match plant.observe() {
-            Ok(o) => o,
-            Err(ViewLost::LeftImage) => return Outcome::LeftImage,
-            Err(ViewLost::BehindCamera) => return Outcome::BehindCamera,
-            Err(ViewLost::Invalid(e)) => return Outcome::Refused(e),
-        };
-        let z = o.depths.as_slice();
-        let mean = z.iter().sum::<f64>() / z.len().max(1) as f64;
-        out.max_mean_depth = out.max_mean_depth.max(mean);
-        out.final_features = to_vec(&o.features);
-        seen.push(o.features);
-        let f = frame(scene, &o, cycle, cycle, t);
+/// A motion the machine commanded in a cycle and the robot executed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    pub command: PoseCommand,
+    pub increment: Increment,
+    /// The depth probe (else a servo step).
+    pub probe: bool,
+}
+
+/// What one cycle did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cycle {
+    /// The camera's view the machine was given.
+    pub observation: Observation,
+    pub motion: Option<Motion>,
+    /// The machine commanded a hold.
+    pub held: bool,
+}
+
+/// The closed loop cycle by cycle ([`run`] records it): the machine, the plant, the clock. A
+/// cycle allocates nothing (`controller/tests/sim_no_alloc.rs`).
+pub struct Loop<'a> {
+    machine: Machine,
+    plant: Plant<'a>,
+    oracle: bool,
+    last: Option<PoseCommand>,
+    cycle: u64,
+    t: u64,
+}
+
+impl<'a> Loop<'a> {
+    /// The machine for `cfg` and the plant at `start_pose`; the outcome if there is no run.
+    pub fn new(
+        scene: &'a Scene,
+        start_pose: Isometry3<f64>,
+        cfg: &SimConfig,
+    ) -> Result<Self, Outcome> {
+        let (desired, desired_depths) = scene
+            .view(&Isometry3::identity())
+            .ok_or(Outcome::BehindCamera)?;
+        let s = settings(desired, desired_depths, cfg).map_err(Outcome::Refused)?;
+        let oracle = cfg.depth == DepthSource::True;
+        let machine = if oracle {
+            Machine::with_depth_oracle(s, CONTROLLER_SESSION)
+        } else {
+            Machine::new(s, CONTROLLER_SESSION)
+        }
+        .map_err(Outcome::Refused)?;
+        Ok(Self {
+            machine,
+            plant: Plant::new(scene, start_pose, cfg.noise_px, cfg.seed, cfg.execution),
+            oracle,
+            last: None,
+            cycle: 0,
+            t: T0_NS,
+        })
+    }
+
+    pub fn machine(&self) -> &Machine {
+        &self.machine
+    }
+
+    pub fn plant(&self) -> &Plant<'a> {
+        &self.plant
+    }
+
+    /// One cycle: RobotState, frame, tick, decision, execution. `Err` when the plant has no
+    /// view to give (the run is over).
+    pub fn cycle(&mut self) -> Result<Cycle, Outcome> {
+        self.cycle += 1;
+        let (m, t) = (&mut self.machine, self.t);
+        self.t += CYCLE_NS;
+        m.on_robot_state(&robot_state(self.cycle, self.last.as_ref(), t), t);
+        let o = self.plant.observe().map_err(|e| match e {
+            ViewLost::LeftImage => Outcome::LeftImage,
+            ViewLost::BehindCamera => Outcome::BehindCamera,
+            ViewLost::Invalid(e) => Outcome::Refused(e),
+        })?;
+        let f = frame(self.plant.scene(), &o, self.cycle, self.cycle, t);
         let received = f.header.stamp_ns;
-        if oracle {
+        if self.oracle {
             m.on_frame_with_depths(&f, &o.depths, received);
         } else {
             m.on_frame(&f, received);
@@ -316,66 +350,114 @@ fn simulate(
         let now = received + 1_000_000;
         m.on_tick(now);
         m.decide(now, || now);
-        let cmd = m.take_command();
-        let mut moved = false;
-        if let Some(c) = cmd {
+        let mut out = Cycle {
+            observation: o,
+            motion: None,
+            held: false,
+        };
+        if let Some(c) = m.take_command() {
             if c.is_hold() {
-                out.holds += 1;
+                out.held = true;
             } else {
-                let probe = m.state() == ControllerState::DepthProbe;
-                let inc = Increment::new(
+                let increment = Increment::new(
                     Vector3::from(c.translation_m),
                     Vector3::from(c.rotation_rad),
                 );
-                plant.execute(&inc);
-                out.commands += 1;
-                moved = true;
-                let features = usize::try_from(c.frame_seq)
-                    .ok()
-                    .and_then(|i| seen.get(i.wrapping_sub(1)))
-                    .unwrap_or(&o.features);
-                let st = m.status_snapshot();
-                out.records.push(StepRecord {
-                    step: if probe { 0 } else { st.step as usize },
-                    probe,
-                    features: to_vec(features),
-                    error: features.max_abs_error(&desired),
-                    increment: inc,
-                    k: c.k,
-                    lambda: c.lambda,
-                    limited: !probe && st.limit_bound != 0,
-                    depths: if probe {
-                        Vec::new()
-                    } else {
-                        m.depths()
-                            .map(|d| d.as_slice().to_vec())
-                            .unwrap_or_default()
-                    },
-                    pose_after: plant.pose(),
+                self.plant.execute(&increment);
+                out.motion = Some(Motion {
+                    command: c,
+                    increment,
+                    probe: m.state() == ControllerState::DepthProbe,
                 });
             }
-            last = Some(c);
+            self.last = Some(c);
         }
-        out.final_pose = plant.pose();
-        if m.should_exit() {
-            if m.converged() {
-                return Outcome::Converged;
-            }
-            return match m.fault_reason() {
+        Ok(out)
+    }
+
+    /// How the machine ended the run, once it has ([`Machine::should_exit`]).
+    pub fn ended(&self) -> Option<Outcome> {
+        let m = &self.machine;
+        if !m.should_exit() {
+            return None;
+        }
+        Some(if m.converged() {
+            Outcome::Converged
+        } else {
+            match m.fault_reason() {
                 Some(FaultReason::MaxSteps) => Outcome::StepLimit,
                 Some(FaultReason::ProbeFailed(e)) => Outcome::Refused(e.clone()),
                 Some(FaultReason::Violation(v)) => Outcome::Fault(*v),
                 None => Outcome::Stalled(m.state()),
-            };
+            }
+        })
+    }
+}
+
+fn simulate(
+    scene: &Scene,
+    start_pose: Isometry3<f64>,
+    cfg: &SimConfig,
+    out: &mut SimRun,
+) -> Outcome {
+    let mut lp = match Loop::new(scene, start_pose, cfg) {
+        Ok(l) => l,
+        Err(o) => return o,
+    };
+    let desired = lp.machine().settings().desired;
+    // The features of every frame, by frame_seq − 1 (a command names the frame it answers).
+    let mut seen: Vec<Features> = Vec::new();
+    let mut idle = 0;
+    loop {
+        let c = match lp.cycle() {
+            Ok(c) => c,
+            Err(o) => return o,
+        };
+        let o = &c.observation;
+        let z = o.depths.as_slice();
+        let mean = z.iter().sum::<f64>() / z.len().max(1) as f64;
+        out.max_mean_depth = out.max_mean_depth.max(mean);
+        out.final_features = to_vec(&o.features);
+        seen.push(o.features);
+        out.holds += usize::from(c.held);
+        if let Some(mv) = &c.motion {
+            out.commands += 1;
+            let features = usize::try_from(mv.command.frame_seq)
+                .ok()
+                .and_then(|i| seen.get(i.wrapping_sub(1)))
+                .unwrap_or(&o.features);
+            let m = lp.machine();
+            let st = m.status_snapshot();
+            out.records.push(StepRecord {
+                step: if mv.probe { 0 } else { st.step as usize },
+                probe: mv.probe,
+                features: to_vec(features),
+                error: features.max_abs_error(&desired),
+                increment: mv.increment,
+                k: mv.command.k,
+                lambda: mv.command.lambda,
+                limited: !mv.probe && st.limit_bound != 0,
+                depths: if mv.probe {
+                    Vec::new()
+                } else {
+                    m.depths()
+                        .map(|d| d.as_slice().to_vec())
+                        .unwrap_or_default()
+                },
+                pose_after: lp.plant().pose(),
+            });
         }
-        idle = if moved { 0 } else { idle + 1 };
+        out.final_pose = lp.plant().pose();
+        if let Some(end) = lp.ended() {
+            return end;
+        }
+        idle = if c.motion.is_some() { 0 } else { idle + 1 };
         if idle >= STALL_CYCLES {
-            return match m.last_refusal() {
+            return match lp.machine().last_refusal() {
                 Some(e) => Outcome::Refused(e.clone()),
-                None => Outcome::Stalled(m.state()),
+                None => Outcome::Stalled(lp.machine().state()),
             };
         }
-        t += CYCLE_NS;
     }
 }
 
