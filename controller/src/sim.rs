@@ -58,8 +58,9 @@ pub struct SimConfig {
     pub depth: DepthSource,
     /// Gaussian feature noise, in pixels (each coordinate).
     pub noise_px: f64,
-    /// The machine's `max_steps`: servo steps at most (the probe does not count); one more
-    /// frame without convergence faults the machine ([`Outcome::StepLimit`]).
+    /// The machine's `max_steps` (1 to 100 000, as in controller.toml): servo steps at most
+    /// (the probe does not count); one more frame without convergence faults the machine
+    /// ([`Outcome::StepLimit`]).
     pub max_steps: usize,
     pub seed: u64,
     /// A hand-eye calibration error `E = M_cal⁻¹ M_true`, executed as `servo::sim::executed`
@@ -173,6 +174,15 @@ pub fn settings(
             desired_depths,
         ),
     };
+    // controller.toml's range: the machine reserves a summary row per step up front.
+    let max_steps = u32::try_from(cfg.max_steps)
+        .ok()
+        .filter(|n| (1..=100_000).contains(n))
+        .ok_or(ServoError::InvalidParameter {
+            key: "max_steps",
+            value: cfg.max_steps as f64,
+            allowed: "[1, 100000]",
+        })?;
     let t = TimingSection::default();
     Ok(Settings {
         mode: ServoMode::Step,
@@ -183,7 +193,7 @@ pub fn settings(
         desired,
         desired_depths: Some(desired_depths),
         depth,
-        max_steps: u32::try_from(cfg.max_steps).unwrap_or(u32::MAX),
+        max_steps,
         cycle_time_ns: ms(t.cycle_time_ms),
         compute_budget_ns: ms(t.compute_budget_ms),
         feature_deadline_ns: ms(t.feature_deadline_ms),
@@ -478,5 +488,18 @@ mod tests {
         // Every cycle of the virtual clock passes the daemon's timing checks.
         assert!(CYCLE_NS < s.cycle_time_ns && 2 * CYCLE_NS < s.max_frame_age_ns);
         assert!(CYCLE_NS < s.feature_deadline_ns);
+        for bad in [0, 100_001] {
+            let cfg = SimConfig {
+                max_steps: bad,
+                ..SimConfig::default()
+            };
+            assert!(matches!(
+                settings(d, z, &cfg),
+                Err(ServoError::InvalidParameter {
+                    key: "max_steps",
+                    ..
+                })
+            ));
+        }
     }
 }
