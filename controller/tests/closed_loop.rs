@@ -71,7 +71,7 @@ fn check(depth: DepthSource, noise_px: f64) {
     let scene = scene();
     for (name, law) in laws() {
         for (i, pose) in offsets().into_iter().enumerate() {
-            let start = scene.view(&pose).expect("in front");
+            let start = scene.view(&pose).unwrap_or_else(|| panic!("in front"));
             assert!(scene.in_view(&start.0), "offset {i} must start in view");
             let cfg = SimConfig {
                 servo: ServoConfig {

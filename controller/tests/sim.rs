@@ -19,8 +19,7 @@ fn paper_start() -> Isometry3<f64> {
 fn desired(scene: &Scene) -> Features {
     scene
         .view(&Isometry3::identity())
-        .map(|v| v.0)
-        .unwrap_or_else(|| panic!("desired view"))
+        .map_or_else(|| panic!("desired view"), |v| v.0)
 }
 
 #[test]
@@ -56,8 +55,7 @@ fn the_paper_start_converges_through_the_probe_and_the_monitor() {
 #[test]
 fn a_hand_eye_error_moves_the_plant_as_the_robot_would_and_ibvs_still_converges() {
     let cal = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
-        .map(|h| h.m_ex)
-        .unwrap_or_else(|e| panic!("paper hand-eye: {e}"));
+        .map_or_else(|e| panic!("paper hand-eye: {e}"), |h| h.m_ex);
     let delta = Isometry3::new(
         Vector3::new(1.0, 1.0, 1.0).normalize() * 5e-3,
         Vector3::new(1.0, -1.0, 1.0).normalize() * 1f64.to_radians(),
@@ -107,10 +105,7 @@ fn the_oracle_gives_the_law_the_true_depths_and_needs_no_probe() {
     assert!(r.records.iter().all(|rec| !rec.probe));
     let mut before = start;
     for rec in &r.records {
-        let truth = scene
-            .view(&before)
-            .map(|v| v.1)
-            .unwrap_or_else(|| panic!("view"));
+        let truth = scene.view(&before).map_or_else(|| panic!("view"), |v| v.1);
         assert_eq!(rec.depths, truth.as_slice(), "step {}", rec.step);
         before = rec.pose_after;
     }
@@ -132,8 +127,7 @@ fn estimated_depths_come_from_the_probe() {
     let step1 = &r.records[1];
     let truth = scene
         .view(&r.records[0].pose_after)
-        .map(|v| v.1)
-        .unwrap_or_else(|| panic!("view"));
+        .map_or_else(|| panic!("view"), |v| v.1);
     for (z, t) in step1.depths.iter().zip(truth.as_slice()) {
         assert!((z - t).abs() < 1e-3 * t, "{z} vs {t}");
     }

@@ -240,8 +240,7 @@ mod tests {
     #[test]
     fn a_wrong_hand_eye_moves_the_camera_as_the_flange_dictates() {
         let cal = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
-            .map(|h| h.m_ex)
-            .unwrap_or_else(|e| panic!("paper hand-eye: {e}"));
+            .map_or_else(|e| panic!("paper hand-eye: {e}"), |h| h.m_ex);
         let perturb = Increment::new(
             Vector3::new(0.005, 0.0, 0.0),
             Vector3::new(0.0, 1f64.to_radians(), 0.0),

@@ -7,24 +7,30 @@ use controller::sim::{self, DepthSource, SimConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use servo::ServoConfig;
 use servo::camera::{Distortion, Intrinsics, project};
+use servo::depth::DepthConfig;
 use servo::handeye::HandEye;
 use servo::sim::Scene;
 use vservo_tests::base_config;
 
 fn f64s(v: &toml::Value) -> Vec<f64> {
     v.as_array()
-        .expect("array")
+        .unwrap_or_else(|| panic!("array"))
         .iter()
         .map(|x| {
             x.as_float()
                 .or_else(|| x.as_integer().map(|i| i as f64))
-                .expect("number")
+                .unwrap_or_else(|| panic!("number"))
         })
         .collect()
 }
 
 fn matrix(v: &toml::Value) -> [[f64; 3]; 3] {
-    let rows: Vec<Vec<f64>> = v.as_array().expect("rows").iter().map(f64s).collect();
+    let rows: Vec<Vec<f64>> = v
+        .as_array()
+        .unwrap_or_else(|| panic!("rows"))
+        .iter()
+        .map(f64s)
+        .collect();
     [0, 1, 2].map(|r| [rows[r][0], rows[r][1], rows[r][2]])
 }
 
@@ -112,7 +118,7 @@ fn scenario_is_consistent_and_converges_in_process() {
     // The paper's settings converge from there, with the 5° limit binding.
     let cfg = SimConfig {
         servo: ServoConfig::default(),
-        depth: DepthSource::Estimated(Default::default()),
+        depth: DepthSource::Estimated(DepthConfig::default()),
         noise_px: 0.1,
         max_steps: 300,
         seed: 1,

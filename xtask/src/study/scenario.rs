@@ -301,7 +301,7 @@ mod tests {
         assert!((2..50).contains(&steps), "steps {steps}");
         let t: Vec<f64> = easy["final_pose"]["translation_m"]
             .as_array()
-            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
             .unwrap_or_default();
         assert_eq!(t.len(), 3);
         assert!(t.iter().map(|v| v * v).sum::<f64>().sqrt() < 0.05, "{t:?}");
