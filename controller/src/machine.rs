@@ -17,10 +17,10 @@
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.
 
-use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MIN_POINT_SEPARATION};
+use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MAX_FRAME_RATE_HZ, MIN_POINT_SEPARATION};
 use ipc_types::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, PoseCommand,
-    RobotState, ServoMode,
+    RobotState, ServoMode, services,
 };
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -117,7 +117,8 @@ impl Violation {
 enum Rejection {
     /// Unknown status byte, or a point count above capacity.
     Malformed,
-    /// An older camera session, or a seq not after the last accepted one.
+    /// An older camera session, a seq not after the last accepted one, or one further
+    /// ahead than a camera can have published since ([`max_seq_jump`]).
     Sequence,
     /// A stamp not after the last accepted one, captured after publication, or a stamp or
     /// session later than the controller's clock.
@@ -132,7 +133,10 @@ impl Rejection {
     fn why(self) -> &'static str {
         match self {
             Self::Malformed => "unknown status byte or point count above capacity",
-            Self::Sequence => "older camera session or sequence not after the last",
+            Self::Sequence => {
+                "older camera session, sequence not after the last, or jumping further ahead \
+                 than the camera can have published"
+            }
             Self::Stamp => {
                 "stamp not after the last, captured after publication, or later than now"
             }
@@ -177,9 +181,6 @@ pub struct Machine {
     probe_before: Option<Features>,
     probes: u32,
     last_step_ns: u64,
-    /// Stream-mode steps not commanded (a hold instead) because the newest RobotState was
-    /// older than `max_robot_state_age_ns` (the summary's `violations.robot_state_age`).
-    robot_state_age_violations: u32,
     /// `now_ns` of the last [`Machine::decide`] and of the one before it: a frame received
     /// before the previous decision waited (for the robot), and is not charged that wait.
     last_decide_ns: u64,
@@ -230,7 +231,6 @@ impl Machine {
             probe_before: None,
             probes: 0,
             last_step_ns: 0,
-            robot_state_age_violations: 0,
             last_decide_ns: 0,
             prev_decide_ns: 0,
             rows,
@@ -263,8 +263,9 @@ impl Machine {
         self.converged
     }
     /// Stream-mode steps turned into a hold because the newest RobotState was too old.
+    /// (`ControllerStatus.robot_state_age_holds`, the summary's `violations.robot_state_age`.)
     pub fn robot_state_age_violations(&self) -> u32 {
-        self.robot_state_age_violations
+        self.status.robot_state_age_holds
     }
     pub fn rows(&self) -> &[Row] {
         &self.rows
@@ -511,13 +512,22 @@ impl Machine {
         if f.session_ns < self.frame_session {
             return Err(Rejection::Sequence);
         }
-        // A restarted camera (a newer session) numbers its frames from 1 again.
-        let (last_seq, last_stamp) = if f.session_ns > self.frame_session {
+        // A restarted camera (a newer session) numbers its frames from 1 again, from its start.
+        let new_session = f.session_ns > self.frame_session;
+        let (last_seq, last_stamp) = if new_session {
             (0, 0)
         } else {
             (self.last_frame_seq, self.last_frame_stamp)
         };
         if f.header.seq <= last_seq {
+            return Err(Rejection::Sequence);
+        }
+        let since_ns = if new_session {
+            f.session_ns
+        } else {
+            last_stamp
+        };
+        if f.header.seq - last_seq > max_seq_jump(f.header.stamp_ns.saturating_sub(since_ns)) {
             return Err(Rejection::Sequence);
         }
         if f.header.stamp_ns <= last_stamp {
@@ -807,7 +817,7 @@ impl Machine {
         }
         // Stream mode commands while the robot moves: only on a recent view of it.
         if let Some(age) = self.stale_robot_state(now_ns) {
-            self.robot_state_age_violations = self.robot_state_age_violations.saturating_add(1);
+            self.status.robot_state_age_holds = self.status.robot_state_age_holds.saturating_add(1);
             warn!(
                 age_ms = age / 1_000_000,
                 bound_ms = self.s.max_robot_state_age_ns / 1_000_000,
@@ -899,6 +909,18 @@ impl Machine {
         }
         debug!(step = self.status.step, error, k = step.k, "step");
     }
+}
+
+/// The largest step of `header.seq` from the last accepted frame of a camera session (or from
+/// its start, seq 0 at `session_ns`) to a frame stamped `elapsed_ns` later. A real camera
+/// numbers its publications 1, 2, 3 …; the controller misses only frames published meanwhile:
+/// at most one per `1 / MAX_FRAME_RATE_HZ` of stamp time, plus the subscriber queue's worth
+/// (`services::FEATURES.buffer`) for a camera that scheduling made publish a few back to back.
+/// So a real camera never jumps further, and a forged frame numbered far ahead (2^64 − 1,
+/// which would end the session's numbering) is refused.
+fn max_seq_jump(elapsed_ns: u64) -> u64 {
+    let published = elapsed_ns / (1_000_000_000 / MAX_FRAME_RATE_HZ);
+    1 + published + services::FEATURES.buffer as u64
 }
 
 fn mean(d: &Depths) -> f64 {
@@ -1266,9 +1288,10 @@ mod tests {
             let mut t = 100 * MS;
             m.on_frame(&frame(1, t, 0), t);
             // (seq, stamp, session): the current camera session at its largest seq with a
-            // plausible stamp; the same stamped u64::MAX (refused as from the future, or for
-            // its points); a newer session (which must not reset the current one's numbering).
-            let future = kind != 4; // a malformed frame is refused before its stamps are read
+            // plausible stamp (refused for the jump, or for being malformed); the same stamped
+            // u64::MAX (refused as from the future, or malformed); a newer session (which must
+            // not reset the current one's numbering).
+            let checked = kind != 4; // a malformed frame is refused before its numbering is read
             for (seq, stamp, session) in [
                 (u64::MAX, None, 5),
                 (u64::MAX, Some(u64::MAX), 5),
@@ -1283,8 +1306,10 @@ mod tests {
                 m.on_frame(&f, t);
                 let s = m.status_snapshot();
                 assert_eq!(rejected(s), all + 1, "kind {kind}: {s:?}");
-                if stamp.is_some() && future {
+                if stamp.is_some() && checked {
                     assert_eq!(s.rejected_stamp, 1, "kind {kind}: {s:?}");
+                } else if seq == u64::MAX && checked {
+                    assert_eq!(s.rejected_sequence, 1, "kind {kind}: {s:?}");
                 } else {
                     assert_eq!(counter(s), n + 1, "kind {kind}: {s:?}");
                 }
@@ -1324,6 +1349,46 @@ mod tests {
         m.on_frame(&frame(1, t, 0), t);
         assert_eq!(m.latest.map(|f| f.frame_seq), Some(1));
         assert_eq!(m.frame_session, 5);
+    }
+
+    /// Issue 14: a forged frame with valid points and honest stamps, numbered 2^64 − 1, was
+    /// accepted and ended its camera session's numbering: every later real frame was "not
+    /// after the last". A seq may now jump only as far as a camera can have published since.
+    #[test]
+    fn a_plausible_frame_numbered_far_ahead_is_refused_and_the_camera_goes_on() {
+        let mut m = machine("");
+        let mut t = 100 * MS;
+        m.on_frame(&frame(1, t, 0), t);
+        // The bound: 1 + 1 per ms of stamp time (MAX_FRAME_RATE_HZ) + the queue's 8.
+        assert_eq!(max_seq_jump(0), 9);
+        assert_eq!(max_seq_jump(10 * MS), 19);
+        t += 10 * MS;
+        for seq in [u64::MAX, 1 + 20, 1 + 1_000_000] {
+            let before = frame_state(&m);
+            m.on_frame(&frame(seq, t, 0), t);
+            assert_eq!(frame_state(&m), before, "seq {seq} was kept");
+        }
+        assert_eq!(m.status_snapshot().rejected_sequence, 3);
+        assert_eq!(rejected(m.status_snapshot()), 3);
+        // The real camera, 10 ms on, having published 2..=19 of which the controller missed
+        // all but the last: within the bound, accepted; and it numbers on from there.
+        m.on_frame(&frame(19, t, 0), t);
+        assert_eq!(m.latest.map(|f| f.frame_seq), Some(19));
+        for seq in 20..40 {
+            t += 70 * MS;
+            m.on_frame(&frame(seq, t, 0), t);
+            assert_eq!(m.latest.map(|f| f.frame_seq), Some(seq));
+        }
+        // A new camera session is judged from its start: seq 1 at once, not 10^6.
+        let mut f = frame(1_000_000, t, 0);
+        f.session_ns = t - MS;
+        m.on_frame(&f, t);
+        assert_eq!(m.status_snapshot().rejected_sequence, 4);
+        assert_eq!(m.frame_session, 5);
+        f.header.seq = 1;
+        m.on_frame(&f, t);
+        assert_eq!(m.frame_session, t - MS);
+        assert_eq!(rejected(m.status_snapshot()), 4);
     }
 
     /// Issue 14: a faulted controller never exited (only convergence set the exit flag).
@@ -1420,7 +1485,10 @@ mod tests {
         assert!(h.is_hold(), "a motion on a stale RobotState: {h:?}");
         assert_eq!(m.state(), ControllerState::Holding);
         assert_eq!(m.robot_state_age_violations(), 1);
-        assert_eq!(m.status_snapshot().holds, 1);
+        // In the published ControllerStatus, not only in the summary.
+        let published = m.status(121 * MS);
+        assert_eq!(published.robot_state_age_holds, 1);
+        assert_eq!(published.holds, 1);
         assert_eq!(m.rows().len(), 2);
         // The robot shows the hold executed; a later frame, but the state is stale again by
         // then: no motion (and no second count: nothing was about to move).
@@ -1442,6 +1510,7 @@ mod tests {
         assert!(m.take_command().is_some_and(|c| !c.is_hold()));
         assert_eq!(m.state(), ControllerState::Servoing);
         assert_eq!(m.robot_state_age_violations(), 1);
+        assert_eq!(m.status(320 * MS).robot_state_age_holds, 1);
     }
 
     /// Step mode waits for a RobotState showing each command executed, so the age bound is

@@ -36,8 +36,8 @@ pub struct Violations {
     pub law_errors: u32,
     pub holds: u32,
     /// Stream-mode steps turned into a hold because the newest RobotState was older than
-    /// `timing.max_robot_state_age_ms` (not in ControllerStatus, whose layout has no room;
-    /// each such hold is in `holds`).
+    /// `timing.max_robot_state_age_ms` (ControllerStatus `robot_state_age_holds`; each such
+    /// hold is in `holds`).
     #[serde(default)]
     pub robot_state_age: u32,
 }

@@ -32,6 +32,13 @@ pub const MAX_ABS_PIXEL: f64 = 1.0e6;
 /// same point twice: the interaction matrix would be rank-deficient.
 pub const MIN_POINT_SEPARATION: f64 = 1.0e-6;
 
+/// Fastest a camera publishes frames: the top of vs-camera's `trigger.frame_rate_hz` and the
+/// replay sources' `rate_hz` range. The controller bounds how far a frame's `header.seq` may
+/// jump by it: a real camera numbers 1, 2, 3 … and the controller can only have missed the
+/// frames published meanwhile, so a plausible frame numbered 2^64 − 1 is a forgery (it would
+/// end the numbering of its camera session).
+pub const MAX_FRAME_RATE_HZ: u64 = 1000;
+
 /// The start of every message.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
@@ -235,7 +242,7 @@ pub struct ResetRequest {
 /// Controller → all: what the controller is doing, after every step and periodically.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::ControllerStatus.v2")]
+#[type_name("vservo::ControllerStatus.v3")]
 pub struct ControllerStatus {
     pub header: Header,
     pub session_ns: u64,
@@ -282,6 +289,9 @@ pub struct ControllerStatus {
     pub rejected_duplicate: u32,
     /// A coordinate beyond any physical camera (see `MAX_ABS_NORMALIZED`, `MAX_ABS_PIXEL`).
     pub rejected_out_of_range: u32,
+    /// Stream-mode steps turned into a hold because the newest RobotState was older than
+    /// `timing.max_robot_state_age_ms` (the robot may be dead or frozen).
+    pub robot_state_age_holds: u32,
     /// A [`ControllerState`] byte.
     pub state: u8,
     /// A [`ServoMode`] byte.
@@ -290,6 +300,7 @@ pub struct ControllerStatus {
     pub limit_bound: u8,
     /// Valid points in the last valid frame.
     pub features_in_view: u8,
+    pub _pad: [u8; 4],
 }
 
 // The layouts are a wire contract: a change must bump the `.vN` in the type name.
@@ -298,7 +309,7 @@ const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFram
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
 const _: () = assert!(size_of::<RobotState>() == 152 && align_of::<RobotState>() == 8);
 const _: () = assert!(size_of::<ResetRequest>() == 88 && align_of::<ResetRequest>() == 8);
-const _: () = assert!(size_of::<ControllerStatus>() == 200 && align_of::<ControllerStatus>() == 8);
+const _: () = assert!(size_of::<ControllerStatus>() == 208 && align_of::<ControllerStatus>() == 8);
 
 impl FeatureFrame {
     /// The decoded status, `None` for an unknown byte.

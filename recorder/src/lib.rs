@@ -393,7 +393,7 @@ impl Recordable for ControllerStatus {
     }
     fn to_json(&self) -> Value {
         let s = self;
-        let ints: [u64; 21] = [
+        let ints: [u64; 22] = [
             s.compute_ns,
             s.period_ns,
             s.deadline_misses.into(),
@@ -409,6 +409,7 @@ impl Recordable for ControllerStatus {
             s.rejected_malformed.into(),
             s.rejected_duplicate.into(),
             s.rejected_out_of_range.into(),
+            s.robot_state_age_holds.into(),
             s.state.into(),
             s.mode.into(),
             s.limit_bound.into(),
@@ -446,7 +447,7 @@ impl Recordable for ControllerStatus {
 }
 
 /// ControllerStatus's integer fields after `mean_depth_m`, in wire order.
-const STATUS_U64: [&str; 19] = [
+const STATUS_U64: [&str; 20] = [
     "compute_ns",
     "period_ns",
     "deadline_misses",
@@ -462,6 +463,7 @@ const STATUS_U64: [&str; 19] = [
     "rejected_malformed",
     "rejected_duplicate",
     "rejected_out_of_range",
+    "robot_state_age_holds",
     "state",
     "mode",
     "limit_bound",
