@@ -11,7 +11,7 @@ use ipc_types::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MotionState, PoseCommand,
     services,
 };
-use vservo_tests::{System, base_config, set};
+use vservo_tests::{Observer, System, base_config, set};
 
 /// A view near Table I (error ≈ 0.09 > the 0.02 threshold): the controller keeps servoing.
 const VIEW: [[f64; 2]; 4] = [[-0.25, -0.13], [0.24, -0.14], [0.24, 0.16], [-0.24, 0.17]];
@@ -142,45 +142,86 @@ fn drain_commands(rx: &Receiver<PoseCommand>, into: &mut Vec<PoseCommand>) {
     rx.drain(|c| into.push(*c)).expect("draining commands");
 }
 
+/// The hostile-frame rig: a robot and a stream-mode controller (constant depth, a small gain so
+/// the robot stays near its start, a long cycle time), the test as their camera, and a tap on
+/// the command stream (opened before the controller starts: the service keeps no history).
+struct StubRig {
+    // Dropped in this order: the system (which removes its directory) last.
+    cmd_rx: Receiver<PoseCommand>,
+    _tap_node: ipc::Node,
+    cam: StubCamera,
+    obs: Observer,
+    sys: System,
+}
+
+impl StubRig {
+    /// Starts the rig and sends valid frames until the controller has stepped twice on them.
+    fn servoing(name: &str) -> Self {
+        let mut sys = System::new(name);
+        let robot = sys.config("robot.toml", base_config("robot.toml"));
+        let mut ctl = base_config("controller.toml");
+        set(&mut ctl, "", "mode", "stream");
+        set(
+            &mut ctl,
+            "",
+            "depth",
+            toml::Table::from_iter([("constant_m".to_owned(), 0.6.into())]),
+        );
+        set(&mut ctl, "law", "lambda", 0.02);
+        set(&mut ctl, "timing", "cycle_time_ms", 5000.0);
+        let ctl = sys.config("controller.toml", ctl);
+        let obs = sys.observer();
+        let tap_node = ipc::open_node("vs-test-cmdtap", &sys.ipc()).expect("tap node");
+        let cmd_rx = Receiver::<PoseCommand>::open(&tap_node, services::COMMAND).expect("tap");
+        let cam = StubCamera::new(&sys);
+        sys.spawn("robot", "vs-robot", &robot, &[]);
+        sys.spawn("controller", "vs-controller", &ctl, &[]);
+        let mut rig = Self {
+            cmd_rx,
+            _tap_node: tap_node,
+            cam,
+            obs,
+            sys,
+        };
+        let t0 = Instant::now();
+        while rig.obs.controller.is_none_or(|c| c.step < 2) {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "no servoing on valid frames\n{}",
+                rig.sys.logs()
+            );
+            rig.send_valid();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        rig
+    }
+
+    /// The robot's newest state seq (what a frame captured now follows).
+    fn state_seq(&mut self) -> u64 {
+        self.obs.poll();
+        self.obs.robot.map_or(0, |r| r.header.seq)
+    }
+
+    /// The next valid frame of the stub camera, sent; returns its frame_seq.
+    fn send_valid(&mut self) -> u64 {
+        let state_seq = self.state_seq();
+        let f = self.cam.next(state_seq);
+        self.cam.send(&f);
+        f.frame_seq
+    }
+}
+
 #[test]
 fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
-    let mut sys = System::new("hostile");
-    let robot = sys.config("robot.toml", base_config("robot.toml"));
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "stream");
-    set(
-        &mut ctl,
-        "",
-        "depth",
-        toml::Table::from_iter([("constant_m".to_owned(), 0.6.into())]),
-    );
-    set(&mut ctl, "law", "lambda", 0.02); // small motions: the robot stays near its start
-    set(&mut ctl, "timing", "cycle_time_ms", 5000.0);
-    let ctl = sys.config("controller.toml", ctl);
-    let mut obs = sys.observer();
-    let node = ipc::open_node("vs-test-cmdtap", &sys.ipc()).expect("tap node");
-    let cmd_rx = Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("command tap");
-    let mut cam = StubCamera::new(&sys);
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("controller", "vs-controller", &ctl, &[]);
+    // (Bindings drop in reverse: the system last.)
+    let StubRig {
+        mut sys,
+        mut obs,
+        mut cam,
+        _tap_node,
+        cmd_rx,
+    } = StubRig::servoing("hostile");
     let mut commands = Vec::new();
-
-    // Valid frames until the controller servoes.
-    let t0 = Instant::now();
-    let servoing = loop {
-        obs.poll();
-        let state_seq = obs.robot.map_or(0, |r| r.header.seq);
-        let f = cam.next(state_seq);
-        cam.send(&f);
-        std::thread::sleep(Duration::from_millis(50));
-        if obs.controller.is_some_and(|c| c.step >= 2) {
-            break true;
-        }
-        if t0.elapsed() > Duration::from_secs(10) {
-            break false;
-        }
-    };
-    assert!(servoing, "no servoing on valid frames\n{}", sys.logs());
 
     // Each hostile kind once, between valid frames: rejected and counted by its reason.
     for kind in 0..8 {
@@ -466,88 +507,68 @@ fn bad_configs_of_every_daemon_exit_2_naming_the_key() {
 
 /// Issue 14: the controller stored a frame's seq and stamp before checking its points, so one
 /// NaN frame numbered u64::MAX (or stamped u64::MAX) made it refuse every later frame of the
-/// real camera. A rejected frame now changes nothing but its rejection counter.
+/// real camera; and a forged frame with valid points and an honest stamp, numbered u64::MAX,
+/// was accepted and ended the session's numbering the same way. A rejected frame now changes
+/// nothing but its rejection counter, and a seq may jump only as far as a camera can have
+/// published since the last accepted frame.
 #[test]
 fn a_hostile_frame_numbered_u64_max_does_not_lock_the_camera_out() {
-    let mut sys = System::new("hostilemax");
-    let robot = sys.config("robot.toml", base_config("robot.toml"));
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "stream");
-    set(
-        &mut ctl,
-        "",
-        "depth",
-        toml::Table::from_iter([("constant_m".to_owned(), 0.6.into())]),
-    );
-    set(&mut ctl, "law", "lambda", 0.02); // small motions: the robot stays near its start
-    set(&mut ctl, "timing", "cycle_time_ms", 5000.0);
-    let ctl = sys.config("controller.toml", ctl);
-    let mut obs = sys.observer();
-    let mut cam = StubCamera::new(&sys);
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("controller", "vs-controller", &ctl, &[]);
-    let t0 = Instant::now();
-    while obs.controller.is_none_or(|c| c.step < 2) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(10),
-            "no servoing on valid frames\n{}",
-            sys.logs()
-        );
-        obs.poll();
-        let f = cam.next(obs.robot.map_or(0, |r| r.header.seq));
-        cam.send(&f);
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    obs.poll();
-    let before = obs.controller.expect("status");
-    // A NaN point numbered u64::MAX, once with a plausible stamp and once stamped u64::MAX
-    // (published directly: the stub's own stamp bookkeeping must not see it).
-    for stamped_max in [false, true] {
-        let state_seq = obs.robot.map_or(0, |r| r.header.seq);
-        let mut f = cam.next(state_seq);
+    let mut rig = StubRig::servoing("hostilemax");
+    rig.obs.poll();
+    let before = rig.obs.controller.expect("status");
+    // Numbered u64::MAX (published directly: the stub's own bookkeeping must not see them):
+    // a NaN point with a plausible stamp (refused for the jump), the same stamped u64::MAX
+    // (refused as from the future), and valid points with a plausible stamp (the forgery:
+    // only the jump gives it away).
+    let forged: [(bool, bool, &str); 3] = [
+        (true, false, "sequence"),
+        (true, true, "stamp"),
+        (false, false, "sequence"),
+    ];
+    for (nan, stamped_max, reason) in forged {
+        let state_seq = rig.state_seq();
+        let mut f = rig.cam.next(state_seq);
         f.frame_seq = HOSTILE_FRAME_SEQ + f.header.seq;
         f.header.seq = u64::MAX;
-        f.normalized[2][0] = f64::NAN;
+        if nan {
+            f.normalized[2][0] = f64::NAN;
+        }
         if stamped_max {
             f.header.stamp_ns = u64::MAX;
             f.capture_ns = u64::MAX;
         }
-        cam.out.send(&f).expect("publishing a frame");
-        let counted = obs.wait_for(Duration::from_secs(2), |o| {
-            o.controller.is_some_and(|c| {
-                c.rejected_non_finite + c.rejected_stamp
-                    == before.rejected_non_finite
-                        + before.rejected_stamp
-                        + 1
-                        + u32::from(stamped_max)
-            })
+        let was = rig.obs.controller.map_or(0, |c| counter(&c, reason));
+        rig.cam.out.send(&f).expect("publishing a frame");
+        let counted = rig.obs.wait_for(Duration::from_secs(2), |o| {
+            o.controller.is_some_and(|c| counter(&c, reason) == was + 1)
         });
-        assert!(counted, "hostile frame not counted\n{}", sys.logs());
+        assert!(
+            counted,
+            "forged frame (nan {nan}, stamp max {stamped_max}) not counted as `{reason}`\n{}",
+            rig.sys.logs()
+        );
     }
     // 20 valid frames of the real camera, numbered on from where it was: all accepted, and the
     // controller keeps servoing on them.
     let mut last = 0;
     for _ in 0..20 {
-        obs.poll();
-        let f = cam.next(obs.robot.map_or(0, |r| r.header.seq));
-        last = f.frame_seq;
-        cam.send(&f);
+        last = rig.send_valid();
         std::thread::sleep(Duration::from_millis(40));
     }
     assert!(
-        obs.wait_for(Duration::from_secs(2), |o| o
+        rig.obs.wait_for(Duration::from_secs(2), |o| o
             .controller
             .is_some_and(|c| c.frame_seq == last)),
         "the last valid frame was not used\n{}",
-        sys.logs()
+        rig.sys.logs()
     );
-    let s = obs.controller.expect("status");
+    let s = rig.obs.controller.expect("status");
     assert_eq!(
         (s.rejected_non_finite, s.rejected_stamp, s.rejected_sequence),
         (
-            before.rejected_non_finite + 1,
+            before.rejected_non_finite,
             before.rejected_stamp + 1,
-            before.rejected_sequence
+            before.rejected_sequence + 2
         ),
         "{s:?}"
     );
@@ -557,5 +578,11 @@ fn a_hostile_frame_numbered_u64_max_does_not_lock_the_camera_out() {
         s.step >= before.step + 10,
         "{} steps on 20 frames",
         s.step - before.step
+    );
+    let mut commands = Vec::new();
+    drain_commands(&rig.cmd_rx, &mut commands);
+    assert!(
+        commands.iter().all(|c| c.frame_seq < HOSTILE_FRAME_SEQ),
+        "a command answered a forged frame"
     );
 }
