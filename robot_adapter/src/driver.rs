@@ -120,6 +120,11 @@ impl<T: RobotDriver + ?Sized> RobotDriver for Box<T> {
     }
 }
 
+/// Relative slack on every step bound (the per-axis limits here, the envelope's step, the jog's
+/// check, the audit): a controller whose monitor scaled a step exactly to a limit must pass
+/// despite rounding (through eq 16, for the envelope).
+pub const LIMIT_SLACK: f64 = 1.0 + 1e-9;
+
 /// The robot's own per-step limits, on the camera increment, per axis (as the paper limits
 /// "each direction"), independent of whatever the controller's monitor did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -317,15 +322,13 @@ impl CommandGate {
         if now_ns > self.deadline_ns(cmd) {
             return Err(Rejection::Deadline);
         }
-        // Relative slack: a monitor that scaled exactly to the limit must pass.
-        const SLACK: f64 = 1.0 + 1e-9;
         let t_max = cmd
             .translation_m
             .iter()
             .fold(0.0_f64, |m, v| m.max(v.abs()));
         let r_max = cmd.rotation_rad.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
-        if t_max > self.limits.max_translation_m * SLACK
-            || r_max > self.limits.max_rotation_rad * SLACK
+        if t_max > self.limits.max_translation_m * LIMIT_SLACK
+            || r_max > self.limits.max_rotation_rad * LIMIT_SLACK
         {
             return Err(Rejection::Limit);
         }

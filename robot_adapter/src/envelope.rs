@@ -8,6 +8,8 @@
 
 use nalgebra::{Isometry3, Vector3};
 
+use crate::driver::LIMIT_SLACK;
+
 /// How long the driver takes for a motion, so a step's speed can be judged before it is sent.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum MotionTiming {
@@ -88,10 +90,6 @@ impl Breach {
     }
 }
 
-/// Relative slack on the step bounds: a controller whose monitor scaled exactly to the robot's
-/// limit must pass (rounding through eq 16).
-const SLACK: f64 = 1.0 + 1e-9;
-
 impl Envelope {
     /// Judges the flange `motion` (in the current flange frame) from the flange pose `current`
     /// in the base frame, for a session that started at `start`.
@@ -108,8 +106,8 @@ impl Envelope {
         }
         let translation_m = t.norm();
         let rotation_rad = motion.rotation.angle();
-        if translation_m > self.max_step_translation_m * SLACK
-            || rotation_rad > self.max_step_rotation_rad * SLACK
+        if translation_m > self.max_step_translation_m * LIMIT_SLACK
+            || rotation_rad > self.max_step_rotation_rad * LIMIT_SLACK
         {
             return Err(Breach::Step {
                 translation_m,

@@ -15,7 +15,7 @@ use nalgebra::{Isometry3, Vector3};
 use servo::Increment;
 use servo::handeye::HandEye;
 
-use crate::driver::{DriverError, Lifecycle, RobotDriver, StepLimits};
+use crate::driver::{DriverError, LIMIT_SLACK, Lifecycle, RobotDriver, StepLimits};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::envelope::{Breach, Envelope};
@@ -269,7 +269,6 @@ pub fn check_camera_increment(inc: &Increment, limits: &StepLimits) -> Result<()
             value: axis.value(inc),
         });
     }
-    const SLACK: f64 = 1.0 + 1e-9;
     for axis in Axis::ALL {
         let limit = if axis.is_rotation() {
             limits.max_rotation_rad
@@ -277,7 +276,7 @@ pub fn check_camera_increment(inc: &Increment, limits: &StepLimits) -> Result<()
             limits.max_translation_m
         };
         let value = axis.value(inc);
-        if value.abs() > limit * SLACK {
+        if value.abs() > limit * LIMIT_SLACK {
             return Err(JogError::BeyondLimits { axis, value, limit });
         }
     }

@@ -1,25 +1,16 @@
 //! The closed loop with `driver = "hses"`: vs-robot drives a `vs-fake-hses` process over UDP
 //! (HSES), with vs-camera (sim-points) and vs-controller in step mode, in an isolated system.
 
+mod hses_rig;
+
 use std::time::{Duration, Instant};
 
+use hses_rig::{hses_rig, sim_initial_pose};
 use nalgebra::{Quaternion, UnitQuaternion};
-use vservo_tests::{MotionState, System, base_config, distance, set};
+use vservo_tests::{MotionState, System, distance};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
 const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
-
-/// The sim driver's initial pose in the shipped robot.toml: translation (mm), rpy (deg).
-fn sim_initial_pose() -> ([f64; 3], [f64; 3]) {
-    let robot = base_config("robot.toml");
-    let sim = robot["sim"].as_table().expect("[sim] in robot.toml");
-    let three = |key: &str| {
-        let a = sim[key].as_array().expect("array");
-        let v: Vec<f64> = a.iter().map(|x| x.as_float().expect("number")).collect();
-        [v[0], v[1], v[2]]
-    };
-    (three("initial_translation_mm"), three("initial_rpy_deg"))
-}
 
 #[test]
 fn hses_closed_loop_converges() {
@@ -29,26 +20,9 @@ fn hses_closed_loop_converges() {
     // The fake starts where the sim driver would: the same scenario (same --start convention:
     // mm and degrees, R = Rz·Ry·Rx, as sim.initial_rpy_deg).
     let (t_mm, rpy_deg) = sim_initial_pose();
-    let start = format!(
-        "{},{},{},{},{},{}",
-        t_mm[0], t_mm[1], t_mm[2], rpy_deg[0], rpy_deg[1], rpy_deg[2]
-    );
-    let addr = sys.spawn_fake_hses("fake", &["--start", &start]);
-
-    // The shipped example, pointed at this fake, with fast moves so the test stays short.
-    let mut robot = base_config("robot-hses.toml");
-    assert_eq!(robot["driver"].as_str(), Some("hses"));
-    set(&mut robot, "hses", "address", addr.to_string());
-    set(&mut robot, "hses", "translation_speed_mm_s", 500.0);
-    // The envelope must allow that speed (vs-robot refuses a driver faster than it).
-    set(&mut robot, "safety", "max_speed_mm_s", 500.0);
-    set(&mut robot, "hses", "rotation_speed_deg_s", 180.0);
-    let robot = sys.config("robot.toml", robot);
-    let mut camera = base_config("camera.toml");
-    set(&mut camera, "trigger", "mode", "settled");
-    let camera = sys.config("camera.toml", camera);
+    let rig = hses_rig(&mut sys, &[]);
     let mut obs = sys.observer();
-    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("robot", "vs-robot", &rig.robot, &[]);
 
     // The pose read back from the fake is the scenario's initial pose.
     assert!(
@@ -70,15 +44,12 @@ fn hses_closed_loop_converges() {
     let angle = q.angle_to(&UnitQuaternion::from_euler_angles(r, p, yaw));
     assert!(angle < 1e-5, "initial orientation {angle} rad off");
 
-    sys.spawn("camera", "vs-camera", &camera, &[]);
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "step");
-    let ctl = sys.config("controller.toml", ctl);
+    sys.spawn("camera", "vs-camera", &rig.camera, &[]);
     let summary_path = sys.dir.join("summary.json");
     sys.spawn(
         "controller",
         "vs-controller",
-        &ctl,
+        &rig.controller,
         &["--summary", summary_path.to_str().expect("utf-8 path")],
     );
     let status = sys.wait_exit("controller", Duration::from_secs(25));

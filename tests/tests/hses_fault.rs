@@ -4,10 +4,13 @@
 //! controller holds. `vs-robot reset` (the fake's alarm reset succeeds) unlatches it, the
 //! pings come back, and the loop servoes again.
 
+mod hses_rig;
+
 use std::os::unix::net::UnixDatagram;
 use std::time::{Duration, Instant};
 
-use vservo_tests::{System, base_config, bin_dir, distance, set};
+use hses_rig::{hses_rig, vs_robot_reset};
+use vservo_tests::{System, distance};
 
 /// The fake watchdog period: pings every 100 ms while healthy.
 const WATCHDOG_USEC: u64 = 200_000;
@@ -34,14 +37,7 @@ fn pings_during(sock: &UnixDatagram, window: Duration) -> usize {
 #[test]
 fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
     let mut sys = System::new("hsesfault");
-    let start = "725.44,68.346,936.153,-174.0019,6.4271,62.0714";
-    let addr = sys.spawn_fake_hses("fake", &["--start", start, "--alarm-after", "3"]);
-    let mut robot = base_config("robot-hses.toml");
-    set(&mut robot, "hses", "address", addr.to_string());
-    set(&mut robot, "hses", "translation_speed_mm_s", 500.0);
-    set(&mut robot, "hses", "rotation_speed_deg_s", 180.0);
-    set(&mut robot, "safety", "max_speed_mm_s", 500.0);
-    let robot = sys.config("robot.toml", robot);
+    let rig = hses_rig(&mut sys, &["--alarm-after", "3"]);
     let notify_path = sys.dir.join("robot.notify");
     let notify = UnixDatagram::bind(&notify_path).expect("notify socket");
     notify.set_nonblocking(true).expect("non-blocking");
@@ -50,15 +46,9 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
         ("WATCHDOG_USEC", WATCHDOG_USEC.to_string()),
     ];
     let mut obs = sys.observer();
-    sys.spawn_env("robot", "vs-robot", &robot, &[], &env);
-    let mut camera = base_config("camera.toml");
-    set(&mut camera, "trigger", "mode", "settled");
-    let camera = sys.config("camera.toml", camera);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "step");
-    let ctl = sys.config("controller.toml", ctl);
-    sys.spawn("controller", "vs-controller", &ctl, &[]);
+    sys.spawn_env("robot", "vs-robot", &rig.robot, &[], &env);
+    sys.spawn("camera", "vs-camera", &rig.camera, &[]);
+    sys.spawn("controller", "vs-controller", &rig.controller, &[]);
 
     assert!(
         obs.wait_for(Duration::from_secs(30), |o| o
@@ -85,18 +75,8 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
         "moved after the fault"
     );
 
-    let out = std::process::Command::new(bin_dir().join("vs-robot"))
-        .args(["reset", "--config"])
-        .arg(&robot)
-        .args(["--reason", "alarm cleared (test)"])
-        .env_remove("VSERVO_IPC_PREFIX")
-        .env_remove("VSERVO_IPC_ROOT")
-        .env_remove("STATE_DIRECTORY")
-        .output()
-        .expect("vs-robot reset");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(0), "{text}\n{}", sys.logs());
+    let (code, text) = vs_robot_reset(&rig.robot, "alarm cleared (test)");
+    assert_eq!(code, Some(0), "{text}\n{}", sys.logs());
     assert!(
         obs.wait_for(Duration::from_secs(5), |o| o
             .robot

@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use robot_adapter::hses::fake::{Chaos, FakeConfig, FakeController, parse_pose_mm_deg, serve};
+use robot_adapter::hses::fake::{
+    Chaos, FakeConfig, FakeController, parse_pose_mm_deg, serve_logged,
+};
 use tracing::info;
 
 /// Fake Yaskawa High-Speed Ethernet Server (robot-control division).
@@ -45,6 +47,11 @@ struct Args {
     /// Seed of the random faults (the same seed, the same decisions).
     #[arg(long, default_value_t = 0)]
     chaos_seed: u64,
+    /// Append what the fake does to its robot here, one JSON line each: every move accepted
+    /// (its increment), every move cut short (the fraction executed), every request held back
+    /// and released (MotionEvent in robot_adapter::hses::fake).
+    #[arg(long)]
+    move_log: Option<std::path::PathBuf>,
 }
 
 fn main() -> Result<()> {
@@ -87,5 +94,16 @@ fn main() -> Result<()> {
     let controller = Mutex::new(fake);
     // Never set: the process runs until it is killed.
     let stop = AtomicBool::new(false);
-    serve(&socket, &controller, &stop).context("serving HSES")
+    let mut log = match &args.move_log {
+        Some(path) => Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .with_context(|| format!("opening --move-log {}", path.display()))?,
+        ),
+        None => None,
+    };
+    let events = log.as_mut().map(|f| f as &mut dyn std::io::Write);
+    serve_logged(&socket, &controller, &stop, events).context("serving HSES")
 }

@@ -116,6 +116,27 @@ pub struct Chaos {
     pub delay_request: f64,
 }
 
+/// What the fake did to its robot, in order ([`FakeController::events`]; `vs-fake-hses
+/// --move-log` writes each as a JSON line): the test's own record of the motion, independent of
+/// what the driver or vs-robot report.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum MotionEvent {
+    /// Move `n` (accepted moves, from 1) accepted and started: the tool-frame increment
+    /// (µm, 0.0001°) it executes.
+    Move { n: u32, units: [i32; 6] },
+    /// Move `n` stopped (hold, servo off, alarm) at `fraction` ∈ [0, 1) of its duration; the
+    /// fake's motion is linear in time, so that fraction of its translation and of its
+    /// rotation vector was executed.
+    Cut { n: u32, fraction: f64 },
+    /// A request held back by fault injection (processed later: [`MotionEvent::Released`]).
+    Held { command: u16 },
+    /// A held-back request is processed now.
+    Released { command: u16 },
+    /// The reply to a request for `command` was dropped, delayed, duplicated or reordered.
+    ReplyFault { command: u16 },
+}
+
 /// A datagram the server is to send `after` the request was handled.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Outgoing {
@@ -207,6 +228,7 @@ pub struct FakeController {
     /// Replies held back by [`ReplyFault::Reorder`].
     held: Vec<Vec<u8>>,
     log: Vec<RequestRecord>,
+    events: Vec<MotionEvent>,
 }
 
 impl FakeController {
@@ -229,6 +251,7 @@ impl FakeController {
             chaos: None,
             held: Vec::new(),
             log: Vec::new(),
+            events: Vec::new(),
             config,
         }
     }
@@ -240,6 +263,11 @@ impl FakeController {
     /// Every datagram received so far, in order.
     pub fn log(&self) -> &[RequestRecord] {
         &self.log
+    }
+
+    /// Everything the fake did to its robot so far, in order.
+    pub fn events(&self) -> &[MotionEvent] {
+        &self.events
     }
 
     /// Drops the next reply to `command` (in addition to `drop_every`).
@@ -385,6 +413,7 @@ impl FakeController {
         }
         if let Some(f) = fault {
             debug!(command, fault = ?f, "fake HSES: reply fault injected");
+            self.events.push(MotionEvent::ReplyFault { command });
         }
         out
     }
@@ -394,11 +423,16 @@ impl FakeController {
         let command = datagram
             .get(24..26)
             .map(|b| u16::from_le_bytes([b[0], b[1]]))?;
-        if let Some(i) = self.request_delays.iter().position(|&(c, _)| c == command) {
-            return self.request_delays.remove(i).map(|(_, d)| d);
+        let delay = if let Some(i) = self.request_delays.iter().position(|&(c, _)| c == command) {
+            self.request_delays.remove(i).map(|(_, d)| d)
+        } else {
+            let (chaos, rng) = self.chaos.as_mut()?;
+            (rng.random::<f64>() < chaos.delay_request).then_some(chaos.delay_by)
+        };
+        if delay.is_some() {
+            self.events.push(MotionEvent::Held { command });
         }
-        let (chaos, rng) = self.chaos.as_mut()?;
-        (rng.random::<f64>() < chaos.delay_request).then_some(chaos.delay_by)
+        delay
     }
 
     fn take_reply_fault(&mut self, command: u16) -> Option<ReplyFault> {
@@ -517,7 +551,15 @@ impl FakeController {
 
     fn stop_motion(&mut self, now: Instant) {
         if let Some(m) = self.motion.take() {
-            self.pose = normalized(m.at(now).0);
+            let (pose, done) = m.at(now);
+            self.pose = normalized(pose);
+            if !done {
+                let elapsed = now.saturating_duration_since(m.started);
+                self.events.push(MotionEvent::Cut {
+                    n: self.accepted_moves,
+                    fraction: elapsed.as_secs_f64() / m.duration.as_secs_f64(),
+                });
+            }
         }
     }
 
@@ -762,6 +804,10 @@ impl FakeController {
             duration,
         });
         self.accepted_moves += 1;
+        self.events.push(MotionEvent::Move {
+            n: self.accepted_moves,
+            units: mv.units,
+        });
         info!(kind = ?kind, units = ?mv.units, ?duration, "fake HSES: move accepted");
         Ok(Vec::new())
     }
@@ -848,12 +894,24 @@ fn send(socket: &UdpSocket, bytes: &[u8], to: SocketAddr) {
     }
 }
 
-/// Serves HSES on `socket` until `stop` is set. Used by [`FakeServer`] and the binary.
+/// Serves HSES on `socket` until `stop` is set. Used by [`FakeServer`].
 pub fn serve(
     socket: &UdpSocket,
     controller: &Mutex<FakeController>,
     stop: &AtomicBool,
 ) -> io::Result<()> {
+    serve_logged(socket, controller, stop, None)
+}
+
+/// [`serve`], writing every [`MotionEvent`] as one JSON line to `events` as it happens
+/// (flushed: a reader sees it at once). Used by the binary (`--move-log`).
+pub fn serve_logged(
+    socket: &UdpSocket,
+    controller: &Mutex<FakeController>,
+    stop: &AtomicBool,
+    mut events: Option<&mut dyn io::Write>,
+) -> io::Result<()> {
+    let mut written = 0;
     // Short receive timeout so the stop flag is seen promptly.
     const IDLE: Duration = Duration::from_millis(20);
     let mut buf = [0u8; 2048];
@@ -870,6 +928,14 @@ pub fn serve(
                 match job {
                     Job::Send(bytes) => send(socket, &bytes, to),
                     Job::Process(datagram) => {
+                        if let Some(command) = datagram
+                            .get(24..26)
+                            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                        {
+                            lock(controller)
+                                .events
+                                .push(MotionEvent::Released { command });
+                        }
                         process_now(socket, controller, &datagram, to, &mut jobs);
                     }
                 }
@@ -904,6 +970,15 @@ pub fn serve(
                         | io::ErrorKind::Interrupted
                 ) => {}
             Err(e) => return Err(e),
+        }
+        if let Some(out) = events.as_deref_mut() {
+            let c = lock(controller);
+            for e in c.events.get(written..).unwrap_or(&[]) {
+                serde_json::to_writer(&mut *out, e).map_err(io::Error::other)?;
+                out.write_all(b"\n")?;
+            }
+            written = c.events.len();
+            out.flush()?;
         }
     }
     Ok(())

@@ -19,4 +19,4 @@ pub use codec::{
 };
 pub use driver::{HsesConfigError, HsesDriver, HsesDriverConfig, MoveFate, SentMove};
 pub use error::{CodecError, HsesError};
-pub use fake::{Chaos, FakeConfig, FakeController, FakeServer, ReplyFault};
+pub use fake::{Chaos, FakeConfig, FakeController, FakeServer, MotionEvent, ReplyFault};
