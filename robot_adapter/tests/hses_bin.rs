@@ -1,53 +1,29 @@
 //! `vs-fake-hses` as a separate process, driven by the client.
 
-use std::io::{BufRead, BufReader};
-use std::net::SocketAddr;
-use std::process::{Command, Stdio};
+mod support;
 
-use robot_adapter::hses::{ClientConfig, HsesClient, HsesError, MoveSpeed};
+use std::process::Command;
+
+use robot_adapter::hses::{HsesError, MoveSpeed};
+use support::Fake;
 
 #[test]
 fn the_binary_serves_hses_with_injected_faults() {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_vs-fake-hses"))
-        .args([
-            "--bind",
-            "127.0.0.1:0",
-            "--servo-on",
-            "--alarm-after",
-            "0",
-            "--start",
-        ])
-        .arg("400,-50,300,180,0,-90")
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let result = std::panic::catch_unwind(move || {
-        let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).unwrap();
-        let addr: SocketAddr = line
-            .trim()
-            .strip_prefix("listening on ")
-            .unwrap()
-            .parse()
-            .unwrap();
-        let mut client = HsesClient::connect(addr, ClientConfig::default()).unwrap();
-        let st = client.read_status().unwrap();
-        assert!(st.servo_on && st.remote && !st.alarm);
-        let p = client.read_cartesian_position().unwrap();
-        assert_eq!(p.units, [400_000, -50_000, 300_000, 1_800_000, 0, -900_000]);
-        let speed = MoveSpeed::translation_mm_per_s(10.0).unwrap();
-        let err = client.move_straight_incremental_tool_units([1, 0, 0, 0, 0, 0], speed);
-        assert!(matches!(err, Err(HsesError::Alarm)), "{err:?}");
-    });
-    // Our own child, by handle.
-    child.kill().ok();
-    child.wait().ok();
-    if let Err(panic) = result {
-        std::panic::resume_unwind(panic);
-    }
+    let fake = Fake::spawn(&[
+        "--servo-on",
+        "--alarm-after",
+        "0",
+        "--start",
+        "400,-50,300,180,0,-90",
+    ]);
+    let mut client = fake.client();
+    let st = client.read_status().unwrap();
+    assert!(st.servo_on && st.remote && !st.alarm);
+    let p = client.read_cartesian_position().unwrap();
+    assert_eq!(p.units, [400_000, -50_000, 300_000, 1_800_000, 0, -900_000]);
+    let speed = MoveSpeed::translation_mm_per_s(10.0).unwrap();
+    let err = client.move_straight_incremental_tool_units([1, 0, 0, 0, 0, 0], speed);
+    assert!(matches!(err, Err(HsesError::Alarm)), "{err:?}");
 }
 
 #[test]

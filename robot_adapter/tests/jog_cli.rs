@@ -2,80 +2,28 @@
 //! `vs-fake-hses` processes. Every datagram vs-robot sends goes through a counting UDP relay in
 //! front of the fake, so "nothing was sent" and "exactly one 0x8A" are observed on the wire.
 
-use std::io::{BufRead, BufReader, Read};
+mod support;
+
+use std::io::Read;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Vector3};
+use robot_adapter::hses::Request;
 use robot_adapter::hses::codec::command;
-use robot_adapter::hses::{ClientConfig, HsesClient, Request};
 use servo::Increment;
 use servo::handeye::HandEye;
+use support::Fake;
 
 const VS_ROBOT: &str = env!("CARGO_BIN_EXE_vs-robot");
-const VS_FAKE_HSES: &str = env!("CARGO_BIN_EXE_vs-fake-hses");
 
 fn shipped_config() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/robot.toml")
-}
-
-/// A `vs-fake-hses` process on 127.0.0.1 with an ephemeral port; killed on drop.
-struct Fake {
-    child: Child,
-    addr: SocketAddr,
-}
-
-impl Fake {
-    fn spawn(extra: &[&str]) -> Fake {
-        let mut child = Command::new(VS_FAKE_HSES)
-            .args(["--bind", "127.0.0.1:0"])
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawning vs-fake-hses");
-        let stdout = child.stdout.take().expect("piped stdout");
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut lines = BufReader::new(stdout).lines();
-            if let Some(Ok(line)) = lines.next() {
-                tx.send(line).ok();
-            }
-            // Keep draining so the fake never writes into a closed pipe.
-            for _ in lines {}
-        });
-        let line = match rx.recv_timeout(Duration::from_secs(10)) {
-            Ok(l) => l,
-            Err(e) => {
-                child.kill().ok();
-                child.wait().ok();
-                panic!("vs-fake-hses printed no address: {e}");
-            }
-        };
-        let addr = line
-            .strip_prefix("listening on ")
-            .and_then(|a| a.trim().parse().ok())
-            .unwrap_or_else(|| panic!("unexpected first line {line:?}"));
-        Fake { child, addr }
-    }
-
-    fn client(&self) -> HsesClient {
-        HsesClient::connect(self.addr, ClientConfig::default()).expect("client")
-    }
-}
-
-impl Drop for Fake {
-    fn drop(&mut self) {
-        self.child.kill().ok();
-        self.child.wait().ok();
-    }
 }
 
 /// Forwards datagrams between vs-robot and a fake, recording the command of every request.

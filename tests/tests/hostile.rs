@@ -215,7 +215,7 @@ impl StubRig {
 fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
     // (Bindings drop in reverse: the system last.)
     let StubRig {
-        mut sys,
+        sys,
         mut obs,
         mut cam,
         _tap_node,
