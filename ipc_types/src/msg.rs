@@ -212,10 +212,11 @@ pub struct RobotState {
     pub rejected_envelope: u32,
     /// Rejected: a move while the robot's fault is latched (until `vs-robot reset`).
     pub rejected_faulted: u32,
-    /// Audit, must stay 0: moves handed to the driver after their deadline had passed
-    /// (checked on a fresh clock right before the driver call, independently of the gate).
+    /// Audit, must stay 0: moves handed to the driver after the command's own deadline or
+    /// `safety.max_command_age_ms` after its own stamp, as received (not the gate's values).
     pub executed_late: u32,
-    /// Audit, must stay 0: moves handed to the driver beyond the robot's per-step limits.
+    /// Audit, must stay 0: moves whose command as received breaks the per-axis `[limits]`, or
+    /// whose flange motion handed to the driver breaks the envelope's step bounds.
     pub executed_over_limit: u32,
     /// A [`MotionState`] byte.
     pub motion_state: u8,

@@ -45,10 +45,9 @@
 use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, ResetRequest, RobotState};
 use nalgebra::Isometry3;
 use servo::handeye::HandEye;
-use servo::pose::Increment;
 use tracing::{error, info, warn};
 
-use crate::audit::ExecutionAudit;
+use crate::audit::{AuditLimits, ExecutionAudit};
 use crate::driver::{
     Accepted, CommandGate, DriverError, Lifecycle, Rejection, RejectionCounts, RobotDriver,
     StepLimits,
@@ -183,16 +182,18 @@ struct Admitted {
     accepted: Accepted,
     deadline_ns: u64,
     session_ns: u64,
+    /// The command as it was received, for the audit.
+    received: PoseCommand,
 }
 
 /// A move through [`Executor::dispatch`], waiting for [`Executor::start_move`].
 #[derive(Debug, Clone, Copy)]
 struct ReadyMove {
-    increment: Increment,
     /// The end-effector motion of eq 16.
     motion: Isometry3<f64>,
     deadline_ns: u64,
     session_ns: u64,
+    received: PoseCommand,
 }
 
 /// What the next RobotState reports about the robot.
@@ -212,6 +213,7 @@ pub struct Executor<D> {
     watch: ControllerWatch,
     /// Moves that should never have reached the driver (must stay 0).
     audit: ExecutionAudit,
+    audit_limits: AuditLimits,
     session_ns: u64,
     /// `header.seq` of the last RobotState built.
     seq: u64,
@@ -246,6 +248,11 @@ impl<D: RobotDriver> Executor<D> {
             s: settings,
             driver,
             audit: ExecutionAudit::default(),
+            audit_limits: AuditLimits::new(
+                settings.limits,
+                &settings.envelope,
+                settings.max_command_age_ns,
+            ),
             session_ns: 0,
             seq: 0,
             executed: 0,
@@ -399,6 +406,7 @@ impl<D: RobotDriver> Executor<D> {
                     accepted,
                     deadline_ns: self.gate.deadline_ns(cmd),
                     session_ns: cmd.session_ns,
+                    received: *cmd,
                 });
                 Admission::Accepted(accepted)
             }
@@ -465,10 +473,10 @@ impl<D: RobotDriver> Executor<D> {
                     return Dispatch::Refused(breach);
                 }
                 self.ready = Some(ReadyMove {
-                    increment,
                     motion,
                     deadline_ns: cmd.deadline_ns,
                     session_ns: cmd.session_ns,
+                    received: cmd.received,
                 });
                 Dispatch::MoveReady
             }
@@ -497,7 +505,7 @@ impl<D: RobotDriver> Executor<D> {
         self.watch.arm(m.session_ns, now_ns);
         self.executed = self.executed.saturating_add(1);
         self.audit
-            .record(&m.increment, &self.s.limits, m.deadline_ns, now_ns);
+            .record(&m.received, &m.motion, &self.audit_limits, now_ns);
         match self.driver.command(&m.motion, now_ns) {
             Ok(()) => Start::Started,
             Err(e) => self.driver_refused(&e, Start::DriverFailed),
