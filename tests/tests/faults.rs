@@ -1,7 +1,10 @@
 //! Fault injection while servoing: each process is killed (SIGKILL, then restarted) or frozen
 //! (SIGSTOP, then SIGCONT) at seeded random moments, 20 trials per process, one system per
 //! process. Asserted throughout: the robot never hands the driver a move past its deadline or
-//! beyond its limits (RobotState audit counters `executed_late`, `executed_over_limit` stay 0);
+//! beyond its limits, by the robot's own audit (RobotState `executed_late`,
+//! `executed_over_limit` stay 0) and, at the end, from outside the robot ([`Outside`]: the
+//! commands as the controller sent them, from the test's own subscriber, against the motion
+//! seen in the poses of consecutive RobotStates);
 //! when the controller or the camera dies or freezes, the robot is Holding within the
 //! configured timeout (the robot's `safety.controller_timeout_ms`, the controller's
 //! `timing.feature_deadline_ms`; from the fault to the stamp of the first Holding RobotState);
@@ -12,7 +15,11 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use ipc_types::ipc::monotonic_ns;
+use ipc_types::ipc::{self, Receiver, monotonic_ns};
+use ipc_types::{PoseCommand, RobotState, services};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use servo::Increment;
+use servo::handeye::HandEye;
 use vservo_tests::{ControllerState, MotionState, Observer, System, set};
 
 const TRIALS: usize = 20;
@@ -61,9 +68,147 @@ fn seed(which: &str) -> u64 {
     s
 }
 
+/// The audit from outside the robot: every command as the controller sent it (the test's own
+/// subscriber on the command stream) and every RobotState, judged at the end against the
+/// robot's configuration (`safety.max_command_age_ms`, the envelope's step, eq 16 with its
+/// hand-eye matrix), not against any value the robot computed.
+///
+/// **Late.** The robot starts a move (`start_move`, the sim's motion start) after it published
+/// the state before and before it publishes the first state that shows it Moving: the start
+/// `u` is in `(T₀, T₁)` of those two stamps, however loaded the machine (states lost by the
+/// subscriber only widen it: an earlier T₀). The command it executes was stamped before `u`
+/// and, if not late, has `u ≤ min(deadline, stamp + max_command_age)`; so some command sent
+/// before `T₁` must be valid after `T₀`. None such: a move started late. (It cannot see a
+/// move started late while another command was still valid: the robot's own audit does.)
+///
+/// **Over limit.** Between two states at rest with Moving between them, the moves that ran
+/// started in that interval, from commands sent before its end and valid after its start; each
+/// moved the flange by at most its eq 16 motion (less if cut short), and by at most the
+/// envelope's step if the robot obeys it. The flange displacement between the two rest poses
+/// is then at most the sum of those (translation norms and rotation angles add up at most, for
+/// a composition of rigid motions). More: a move beyond the limits, or one executed twice.
+struct Outside {
+    _node: ipc::Node,
+    commands_rx: Receiver<PoseCommand>,
+    states_rx: Receiver<RobotState>,
+    commands: Vec<PoseCommand>,
+    states: Vec<RobotState>,
+    hand_eye: HandEye,
+    max_age_ns: u64,
+    max_step_m: f64,
+    max_step_rad: f64,
+}
+
+fn pose_of(s: &RobotState) -> Isometry3<f64> {
+    let [x, y, z, w] = s.rotation_xyzw;
+    Isometry3::from_parts(
+        Translation3::from(nalgebra::Vector3::from(s.translation_m)),
+        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+    )
+}
+
+impl Outside {
+    fn new(sys: &System, robot: &std::path::Path) -> Self {
+        let settings = robot_adapter::config::load_run(robot)
+            .expect("robot config")
+            .0;
+        let node = ipc::open_node("vs-test-outside", &sys.ipc()).expect("audit node");
+        let commands_rx =
+            Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("command tap");
+        let states_rx = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
+        Self {
+            _node: node,
+            commands_rx,
+            states_rx,
+            commands: Vec::new(),
+            states: Vec::new(),
+            hand_eye: settings.hand_eye,
+            max_age_ns: settings.max_command_age_ns,
+            max_step_m: settings.envelope.max_step_translation_m,
+            max_step_rad: settings.envelope.max_step_rotation_rad,
+        }
+    }
+
+    fn drain(&mut self) {
+        let (c, s) = (&mut self.commands, &mut self.states);
+        self.commands_rx.drain(|m| c.push(*m)).expect("commands");
+        self.states_rx.drain(|m| s.push(*m)).expect("states");
+    }
+
+    /// The moves that may have started in `(t0, t1)`.
+    fn candidates(&self, t0: u64, t1: u64) -> impl Iterator<Item = &PoseCommand> {
+        self.commands.iter().filter(move |c| {
+            let valid_until = c
+                .deadline_ns
+                .min(c.header.stamp_ns.saturating_add(self.max_age_ns));
+            !c.is_hold() && c.header.stamp_ns < t1 && valid_until > t0
+        })
+    }
+
+    /// Judges everything seen; returns (move starts, rest-to-rest motions) checked.
+    fn judge(&mut self, logs: &str) -> (usize, usize) {
+        self.drain();
+        let at_rest = |s: &RobotState| s.at_rest();
+        let moving = |s: &RobotState| s.motion_state() == Some(MotionState::Moving);
+        let mut starts = 0;
+        for w in self.states.windows(2) {
+            let (a, b) = (&w[0], &w[1]);
+            if a.session_ns != b.session_ns || !(at_rest(a) && moving(b)) {
+                continue;
+            }
+            starts += 1;
+            let (t0, t1) = (a.header.stamp_ns, b.header.stamp_ns);
+            assert!(
+                self.candidates(t0, t1).next().is_some(),
+                "a move started in ({t0}, {t1}) ns with no command valid then: executed late\n{logs}"
+            );
+        }
+        let mut motions = 0;
+        let mut rest: Option<usize> = None;
+        let mut moved = false;
+        for (i, s) in self.states.iter().enumerate() {
+            if rest.is_some_and(|r| self.states[r].session_ns != s.session_ns) {
+                rest = None;
+            }
+            if moving(s) {
+                moved = true;
+                continue;
+            }
+            if !at_rest(s) {
+                rest = None;
+                continue;
+            }
+            if let (Some(r), true) = (rest, moved) {
+                let a = &self.states[r];
+                let (t0, t1) = (a.header.stamp_ns, s.header.stamp_ns);
+                let (mut bound_m, mut bound_rad) = (0.0, 0.0);
+                for c in self.candidates(t0, t1) {
+                    let inc = Increment::new(c.translation_m.into(), c.rotation_rad.into());
+                    let m = self.hand_eye.end_effector_motion(&inc);
+                    bound_m += m.translation.vector.norm().min(self.max_step_m);
+                    bound_rad += m.rotation.angle().min(self.max_step_rad);
+                }
+                let d = pose_of(a).inverse() * pose_of(s);
+                let (dm, drad) = (d.translation.vector.norm(), d.rotation.angle());
+                // Rounding only: the sim has no execution noise in the base robot.toml.
+                assert!(
+                    dm <= bound_m + 1e-9 && drad <= bound_rad + 1e-9,
+                    "the flange moved {dm} m / {drad} rad in ({t0}, {t1}) ns, more than the \
+                     commands then allowed ({bound_m} m / {bound_rad} rad): over the limit\n{logs}"
+                );
+                motions += 1;
+            }
+            rest = Some(i);
+            moved = false;
+        }
+        (starts, motions)
+    }
+}
+
 struct Rig {
     sys: System,
     obs: Observer,
+    outside: Outside,
     robot: PathBuf,
     camera: PathBuf,
     ctl: PathBuf,
@@ -83,6 +228,8 @@ impl Rig {
             CONTROLLER_TIMEOUT_MS as f64,
         );
         let robot = sys.config("robot.toml", robot);
+        // Before any daemon: the command stream keeps no history.
+        let outside = Outside::new(&sys, &robot);
         set(
             &mut ctl,
             "timing",
@@ -105,6 +252,7 @@ impl Rig {
         Self {
             sys,
             obs,
+            outside,
             robot,
             camera,
             ctl,
@@ -129,6 +277,7 @@ impl Rig {
     /// Polls, checking the audit on every observed RobotState.
     fn poll(&mut self) {
         self.obs.poll();
+        self.outside.drain();
         if let Some(r) = self.obs.robot {
             assert!(
                 r.executed_late == 0 && r.executed_over_limit == 0,
@@ -241,7 +390,19 @@ impl Rig {
         for name in ["controller", "camera", "robot"] {
             self.sys.stop(name, Duration::from_secs(5));
         }
-        let Rig { sys, obs, .. } = self;
+        let (starts, motions) = self.outside.judge(&self.sys.logs());
+        eprintln!(
+            "judged from outside the robot: {starts} move starts, {motions} rest-to-rest motions"
+        );
+        // Not vacuous: the loop servoed throughout (20 trials, each servoing again).
+        assert!(
+            starts >= 20 && motions >= 20,
+            "{starts} starts, {motions} motions"
+        );
+        let Rig {
+            sys, obs, outside, ..
+        } = self;
+        drop(outside);
         drop(obs);
         let left: Vec<String> = sys
             .ipc_leftovers()
