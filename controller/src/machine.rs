@@ -117,8 +117,9 @@ impl Violation {
 enum Rejection {
     /// Unknown status byte, or a point count above capacity.
     Malformed,
-    /// An older camera session, a seq not after the last accepted one, or one further
-    /// ahead than a camera can have published since ([`max_seq_jump`]).
+    /// An older camera session, a newer one while the current one still sends, a seq not
+    /// after the last accepted one, or one further ahead than a camera can have published
+    /// since ([`max_seq_jump`]).
     Sequence,
     /// A stamp not after the last accepted one, captured after publication, or a stamp or
     /// session later than the controller's clock.
@@ -134,8 +135,8 @@ impl Rejection {
         match self {
             Self::Malformed => "unknown status byte or point count above capacity",
             Self::Sequence => {
-                "older camera session, sequence not after the last, or jumping further ahead \
-                 than the camera can have published"
+                "older camera session, a newer one while the current one still sends, sequence \
+                 not after the last, or jumping further ahead than the camera can have published"
             }
             Self::Stamp => {
                 "stamp not after the last, captured after publication, or later than now"
@@ -167,6 +168,8 @@ pub struct Machine {
     frame_session: u64,
     last_frame_seq: u64,
     last_frame_stamp: u64,
+    /// When the last accepted frame was received (`now_ns` of its `on_frame`).
+    last_frame_ns: u64,
     latest: Option<Frame>,
     last_used_frame_seq: u64,
     last_valid_ns: u64,
@@ -220,6 +223,7 @@ impl Machine {
             frame_session: 0,
             last_frame_seq: 0,
             last_frame_stamp: 0,
+            last_frame_ns: 0,
             latest: None,
             last_used_frame_seq: 0,
             last_valid_ns: 0,
@@ -439,6 +443,7 @@ impl Machine {
                 self.frame_session = f.session_ns;
                 self.last_frame_seq = f.header.seq;
                 self.last_frame_stamp = f.header.stamp_ns;
+                self.last_frame_ns = now_ns;
                 let Some((features, n_valid)) = accepted else {
                     debug!(seq = f.header.seq, "pattern lost");
                     return;
@@ -514,6 +519,16 @@ impl Machine {
         }
         // A restarted camera (a newer session) numbers its frames from 1 again, from its start.
         let new_session = f.session_ns > self.frame_session;
+        // A camera's session ends when the camera dies: a newer session while the current one
+        // still sends (a frame accepted within the feature deadline) is a forgery that would
+        // make every later frame of the real camera "an older session". A restarted camera is
+        // taken once its predecessor has been silent that long (the controller holds by then).
+        if new_session
+            && self.frame_session != 0
+            && now_ns.saturating_sub(self.last_frame_ns) <= self.s.feature_deadline_ns
+        {
+            return Err(Rejection::Sequence);
+        }
         let (last_seq, last_stamp) = if new_session {
             (0, 0)
         } else {
@@ -1026,9 +1041,10 @@ mod tests {
         assert_eq!(s.rejected_malformed, 2);
         assert_eq!(m.counts.features, 12);
         // A restarted camera (newer session) may start its numbering again.
+        // (Once the old one has been silent beyond the feature deadline, 500 ms.)
         let mut restarted = frame(1, 1200, 0);
         restarted.session_ns = 9;
-        m.on_frame(&restarted, 1200);
+        m.on_frame(&restarted, 501 * MS + 1200);
         assert_eq!(m.status_snapshot().rejected_sequence, 3);
         assert!(m.latest.is_some_and(|f| f.frame_seq == 1));
     }
@@ -1289,15 +1305,16 @@ mod tests {
             m.on_frame(&frame(1, t, 0), t);
             // (seq, stamp, session): the current camera session at its largest seq with a
             // plausible stamp (refused for the jump, or for being malformed); the same stamped
-            // u64::MAX (refused as from the future, or malformed); a newer session (which must
-            // not reset the current one's numbering).
+            // u64::MAX (refused as from the future, or malformed); a newer session, once the
+            // current one has been silent beyond the feature deadline (refused for its points:
+            // it must not reset the current one's numbering).
             let checked = kind != 4; // a malformed frame is refused before its numbering is read
             for (seq, stamp, session) in [
                 (u64::MAX, None, 5),
                 (u64::MAX, Some(u64::MAX), 5),
                 (1, None, 50 * MS),
             ] {
-                t += MS;
+                t += if session == 5 { MS } else { 600 * MS };
                 let mut f = frame(seq, stamp.unwrap_or(t), 0);
                 f.session_ns = session;
                 edit(&mut f);
@@ -1353,9 +1370,10 @@ mod tests {
 
     /// Issue 14: a forged frame with valid points and honest stamps, numbered 2^64 − 1, was
     /// accepted and ended its camera session's numbering: every later real frame was "not
-    /// after the last". A seq may now jump only as far as a camera can have published since.
+    /// after the last". A seq may now jump only as far as a camera can have published since;
+    /// and a newer session is taken only once the current one has fallen silent.
     #[test]
-    fn a_plausible_frame_numbered_far_ahead_is_refused_and_the_camera_goes_on() {
+    fn a_plausible_frame_numbered_far_ahead_or_of_a_newer_session_is_refused() {
         let mut m = machine("");
         let mut t = 100 * MS;
         m.on_frame(&frame(1, t, 0), t);
@@ -1379,16 +1397,25 @@ mod tests {
             m.on_frame(&frame(seq, t, 0), t);
             assert_eq!(m.latest.map(|f| f.frame_seq), Some(seq));
         }
-        // A new camera session is judged from its start: seq 1 at once, not 10^6.
+        // A forged newer session while the real camera still sends: refused (else every real
+        // frame after it would be "an older session").
+        let mut forged = frame(1, t, 0);
+        forged.session_ns = t - MS;
+        m.on_frame(&forged, t);
+        assert_eq!(m.status_snapshot().rejected_sequence, 4);
+        assert_eq!(m.frame_session, 5);
+        // The real camera dies; its restart, once it has been silent beyond the feature
+        // deadline (500 ms), is judged from its start: seq 1 at once, not 10^6.
+        t += 501 * MS;
         let mut f = frame(1_000_000, t, 0);
         f.session_ns = t - MS;
         m.on_frame(&f, t);
-        assert_eq!(m.status_snapshot().rejected_sequence, 4);
+        assert_eq!(m.status_snapshot().rejected_sequence, 5);
         assert_eq!(m.frame_session, 5);
         f.header.seq = 1;
         m.on_frame(&f, t);
         assert_eq!(m.frame_session, t - MS);
-        assert_eq!(rejected(m.status_snapshot()), 4);
+        assert_eq!(rejected(m.status_snapshot()), 5);
     }
 
     /// Issue 14: a faulted controller never exited (only convergence set the exit flag).

@@ -507,29 +507,36 @@ fn bad_configs_of_every_daemon_exit_2_naming_the_key() {
 
 /// Issue 14: the controller stored a frame's seq and stamp before checking its points, so one
 /// NaN frame numbered u64::MAX (or stamped u64::MAX) made it refuse every later frame of the
-/// real camera; and a forged frame with valid points and an honest stamp, numbered u64::MAX,
-/// was accepted and ended the session's numbering the same way. A rejected frame now changes
-/// nothing but its rejection counter, and a seq may jump only as far as a camera can have
-/// published since the last accepted frame.
+/// real camera; and a forged frame with valid points and an honest stamp, numbered u64::MAX
+/// or of a newer camera session, was accepted and ended the real camera's numbering the same
+/// way. A rejected frame now changes nothing but its rejection counter, a seq may jump only as
+/// far as a camera can have published since the last accepted frame, and a newer session is
+/// taken only once the current one has been silent for the feature deadline.
 #[test]
 fn a_hostile_frame_numbered_u64_max_does_not_lock_the_camera_out() {
     let mut rig = StubRig::servoing("hostilemax");
     rig.obs.poll();
     let before = rig.obs.controller.expect("status");
-    // Numbered u64::MAX (published directly: the stub's own bookkeeping must not see them):
-    // a NaN point with a plausible stamp (refused for the jump), the same stamped u64::MAX
-    // (refused as from the future), and valid points with a plausible stamp (the forgery:
-    // only the jump gives it away).
-    let forged: [(bool, bool, &str); 3] = [
-        (true, false, "sequence"),
-        (true, true, "stamp"),
-        (false, false, "sequence"),
+    // Published directly (the stub's own bookkeeping must not see them), numbered u64::MAX: a
+    // NaN point with a plausible stamp (refused for the jump), the same stamped u64::MAX
+    // (refused as from the future), and valid points with a plausible stamp (the forgery: only
+    // the jump gives it away); and valid points numbered 1 in a camera session started now
+    // (refused: the real camera's session still sends).
+    let forged: [(bool, bool, bool, &str); 4] = [
+        (true, false, false, "sequence"),
+        (true, true, false, "stamp"),
+        (false, false, false, "sequence"),
+        (false, false, true, "sequence"),
     ];
-    for (nan, stamped_max, reason) in forged {
+    for (nan, stamped_max, new_session, reason) in forged {
         let state_seq = rig.state_seq();
         let mut f = rig.cam.next(state_seq);
         f.frame_seq = HOSTILE_FRAME_SEQ + f.header.seq;
         f.header.seq = u64::MAX;
+        if new_session {
+            f.session_ns = monotonic_ns();
+            f.header.seq = 1;
+        }
         if nan {
             f.normalized[2][0] = f64::NAN;
         }
@@ -568,7 +575,7 @@ fn a_hostile_frame_numbered_u64_max_does_not_lock_the_camera_out() {
         (
             before.rejected_non_finite,
             before.rejected_stamp + 1,
-            before.rejected_sequence + 2
+            before.rejected_sequence + 3
         ),
         "{s:?}"
     );
