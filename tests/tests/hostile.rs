@@ -487,13 +487,21 @@ fn bad_configs_of_every_daemon_exit_2_naming_the_key() {
         },
         "safety.workspace_max_mm",
     );
+    // An HSES driver faster than the envelope's speed bound (robot-hses.toml: 250 mm/s).
+    add(
+        "vs-robot",
+        "robot-hses.toml",
+        "speed",
+        &|t| set(t, "hses", "translation_speed_mm_s", 400.0),
+        "hses.translation_speed_mm_s",
+    );
     // Missing files: the message names the file.
     for bin in ["vs-controller", "vs-robot", "vs-camera"] {
         let path = sys.dir.join(format!("{bin}-missing.toml"));
         let key = path.display().to_string();
         cases.push((bin, path, key));
     }
-    assert_eq!(cases.len(), 15);
+    assert_eq!(cases.len(), 16);
     for (bin, path, key) in &cases {
         let (code, err) = run_config(bin, path);
         assert_eq!(code, Some(2), "{bin} {}: {err}", path.display());
