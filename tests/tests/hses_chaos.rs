@@ -164,10 +164,15 @@ fn chaos_on_the_hses_link_moves_the_robot_by_exactly_the_moves_admitted() {
             resets += 1;
             // A reset the chaos made fail leaves the robot latched: the next round tries again.
             eprintln!("reset {resets}: exit {code:?}: {}", text.trim());
+            // States published before the reset was handled may still be queued: wait for
+            // the unlatched one (exit 0), or for fresh ones (a refused reset).
             let from = states.len();
             wait_until("a RobotState after the reset", &sys, || {
                 drain(&mut commands, &mut states);
-                states.len() > from + 2
+                match code {
+                    Some(0) => states[from..].iter().any(|s| s.fault_latched == 0),
+                    _ => states.len() > from + 2,
+                }
             });
         }
     }

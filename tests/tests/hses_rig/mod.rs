@@ -4,7 +4,6 @@
 #![allow(dead_code)] // each test binary uses its part
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use vservo_tests::{System, base_config, bin_dir, set};
 
@@ -77,6 +76,3 @@ pub fn vs_robot_reset(robot: &std::path::Path, reason: &str) -> (Option<i32>, St
         String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
     (out.status.code(), text)
 }
-
-/// A generous bound for start-up on a loaded machine (a condition is polled until then).
-pub const START_TIMEOUT: Duration = Duration::from_secs(10);
