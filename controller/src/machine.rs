@@ -16,11 +16,15 @@
 //!
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.
+//!
+//! The in-process simulation (`crate::sim`: the study, the demo's `--in-process`) drives this
+//! same machine against a simulated plant; its one extra, [`Machine::with_depth_oracle`] (true
+//! depths given with each frame), is not reachable from controller.toml.
 
-use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MIN_POINT_SEPARATION};
+use ipc_types::msg::{MAX_ABS_NORMALIZED, MAX_ABS_PIXEL, MAX_FRAME_RATE_HZ, MIN_POINT_SEPARATION};
 use ipc_types::{
     ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, PoseCommand,
-    RobotState, ServoMode,
+    RobotState, ServoMode, services,
 };
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -112,12 +116,25 @@ impl Violation {
     }
 }
 
+/// Why the machine went to Fault ([`Machine::fault_reason`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FaultReason {
+    /// `max_steps` steps without convergence.
+    MaxSteps,
+    /// The depth probe failed three times; the last failure.
+    ProbeFailed(ServoError),
+    /// A step failed a check with `violation_policy = "fault"`.
+    Violation(Violation),
+}
+
 /// Why a frame was rejected (each reason has its counter in ControllerStatus).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Rejection {
     /// Unknown status byte, or a point count above capacity.
     Malformed,
-    /// An older camera session, or a seq not after the last accepted one.
+    /// An older camera session, a newer one while the current one still sends, a seq not
+    /// after the last accepted one, or one further ahead than a camera can have published
+    /// since ([`max_seq_jump`]).
     Sequence,
     /// A stamp not after the last accepted one, captured after publication, or a stamp or
     /// session later than the controller's clock.
@@ -132,7 +149,10 @@ impl Rejection {
     fn why(self) -> &'static str {
         match self {
             Self::Malformed => "unknown status byte or point count above capacity",
-            Self::Sequence => "older camera session or sequence not after the last",
+            Self::Sequence => {
+                "older camera session, a newer one while the current one still sends, sequence \
+                 not after the last, or jumping further ahead than the camera can have published"
+            }
             Self::Stamp => {
                 "stamp not after the last, captured after publication, or later than now"
             }
@@ -163,6 +183,8 @@ pub struct Machine {
     frame_session: u64,
     last_frame_seq: u64,
     last_frame_stamp: u64,
+    /// When the last accepted frame was received (`now_ns` of its `on_frame`).
+    last_frame_ns: u64,
     latest: Option<Frame>,
     last_used_frame_seq: u64,
     last_valid_ns: u64,
@@ -177,13 +199,19 @@ pub struct Machine {
     probe_before: Option<Features>,
     probes: u32,
     last_step_ns: u64,
-    /// Stream-mode steps not commanded (a hold instead) because the newest RobotState was
-    /// older than `max_robot_state_age_ns` (the summary's `violations.robot_state_age`).
-    robot_state_age_violations: u32,
     /// `now_ns` of the last [`Machine::decide`] and of the one before it: a frame received
     /// before the previous decision waited (for the robot), and is not charged that wait.
     last_decide_ns: u64,
     prev_decide_ns: u64,
+
+    fault: Option<FaultReason>,
+    /// The error the servo core last refused a step with (law or monitor), until a step is
+    /// commanded again.
+    refusal: Option<ServoError>,
+    /// Depths come with the frames ([`Machine::with_depth_oracle`]), not from `s.depth`.
+    depth_oracle: bool,
+    /// The oracle's depths for the frame `frame_seq` (the first field).
+    oracle_depths: Option<(u64, Depths)>,
 
     rows: Vec<Row>,
     pub counts: Counts,
@@ -219,6 +247,7 @@ impl Machine {
             frame_session: 0,
             last_frame_seq: 0,
             last_frame_stamp: 0,
+            last_frame_ns: 0,
             latest: None,
             last_used_frame_seq: 0,
             last_valid_ns: 0,
@@ -230,12 +259,26 @@ impl Machine {
             probe_before: None,
             probes: 0,
             last_step_ns: 0,
-            robot_state_age_violations: 0,
             last_decide_ns: 0,
             prev_decide_ns: 0,
+            fault: None,
+            refusal: None,
+            depth_oracle: false,
+            oracle_depths: None,
             rows,
             counts: Counts::default(),
         })
+    }
+
+    /// Simulation only (`controller::sim`, the study's true depths); no controller.toml
+    /// selects it. A machine whose depths are the ones given with each frame
+    /// ([`Machine::on_frame_with_depths`]) instead of `s.depth`: no probe, no estimate, and no
+    /// step on a frame that came without them. Everything else is [`Machine::new`]'s.
+    pub fn with_depth_oracle(s: Settings, session_ns: u64) -> Result<Self, ServoError> {
+        let mut m = Self::new(s, session_ns)?;
+        m.estimator = None;
+        m.depth_oracle = true;
+        Ok(m)
     }
 
     pub fn settings(&self) -> &Settings {
@@ -262,9 +305,31 @@ impl Machine {
     pub fn converged(&self) -> bool {
         self.converged
     }
+    /// Why the machine faulted; `None` unless it is in Fault.
+    pub fn fault_reason(&self) -> Option<&FaultReason> {
+        self.fault.as_ref()
+    }
+    /// The error the servo core (law or monitor) last refused a step with, if no step has
+    /// been commanded since.
+    pub fn last_refusal(&self) -> Option<&ServoError> {
+        self.refusal.as_ref()
+    }
+    /// The depths a step on the current frame uses (the last step's, right after it): the
+    /// estimate, the constant or the oracle's; `None` before the first estimate.
+    pub fn depths(&self) -> Option<&Depths> {
+        if self.depth_oracle {
+            return self.oracle_depths.as_ref().map(|(_, d)| d);
+        }
+        match (&self.estimator, &self.s.depth) {
+            (Some(e), _) => e.depths(),
+            (None, DepthSource::Constant(d)) => Some(d),
+            (None, DepthSource::Estimated(_)) => None,
+        }
+    }
     /// Stream-mode steps turned into a hold because the newest RobotState was too old.
+    /// (`ControllerStatus.robot_state_age_holds`, the summary's `violations.robot_state_age`.)
     pub fn robot_state_age_violations(&self) -> u32 {
-        self.robot_state_age_violations
+        self.status.robot_state_age_holds
     }
     pub fn rows(&self) -> &[Row] {
         &self.rows
@@ -438,6 +503,7 @@ impl Machine {
                 self.frame_session = f.session_ns;
                 self.last_frame_seq = f.header.seq;
                 self.last_frame_stamp = f.header.stamp_ns;
+                self.last_frame_ns = now_ns;
                 let Some((features, n_valid)) = accepted else {
                     debug!(seq = f.header.seq, "pattern lost");
                     return;
@@ -454,6 +520,15 @@ impl Machine {
                 });
                 self.last_valid_ns = now_ns;
             }
+        }
+    }
+
+    /// [`Machine::on_frame`] with the true depths of the frame's points, for a machine built
+    /// [`Machine::with_depth_oracle`] (otherwise the depths are ignored). Simulation only.
+    pub fn on_frame_with_depths(&mut self, f: &FeatureFrame, depths: &Depths, now_ns: u64) {
+        self.on_frame(f, now_ns);
+        if self.depth_oracle && self.latest.is_some_and(|l| l.frame_seq == f.frame_seq) {
+            self.oracle_depths = Some((f.frame_seq, *depths));
         }
     }
 
@@ -511,13 +586,32 @@ impl Machine {
         if f.session_ns < self.frame_session {
             return Err(Rejection::Sequence);
         }
-        // A restarted camera (a newer session) numbers its frames from 1 again.
-        let (last_seq, last_stamp) = if f.session_ns > self.frame_session {
+        // A restarted camera (a newer session) numbers its frames from 1 again, from its start.
+        let new_session = f.session_ns > self.frame_session;
+        // A camera's session ends when the camera dies: a newer session while the current one
+        // still sends (a frame accepted within the feature deadline) is a forgery that would
+        // make every later frame of the real camera "an older session". A restarted camera is
+        // taken once its predecessor has been silent that long (the controller holds by then).
+        if new_session
+            && self.frame_session != 0
+            && now_ns.saturating_sub(self.last_frame_ns) <= self.s.feature_deadline_ns
+        {
+            return Err(Rejection::Sequence);
+        }
+        let (last_seq, last_stamp) = if new_session {
             (0, 0)
         } else {
             (self.last_frame_seq, self.last_frame_stamp)
         };
         if f.header.seq <= last_seq {
+            return Err(Rejection::Sequence);
+        }
+        let since_ns = if new_session {
+            f.session_ns
+        } else {
+            last_stamp
+        };
+        if f.header.seq - last_seq > max_seq_jump(f.header.stamp_ns.saturating_sub(since_ns)) {
             return Err(Rejection::Sequence);
         }
         if f.header.stamp_ns <= last_stamp {
@@ -694,6 +788,7 @@ impl Machine {
                     Err(e) => {
                         error!("depth probe failed three times ({e}): fault");
                         self.last_used_frame_seq = f.frame_seq;
+                        self.fault = Some(FaultReason::ProbeFailed(e));
                         self.hold(now_ns, ControllerState::Fault);
                     }
                 }
@@ -752,6 +847,7 @@ impl Machine {
                 true
             }
             Policy::Fault => {
+                self.fault = Some(FaultReason::Violation(v));
                 self.hold(now_ns, ControllerState::Fault);
                 true
             }
@@ -770,6 +866,10 @@ impl Machine {
             debug!("depth update skipped: {e}");
         }
         let depths: Depths = match (&self.estimator, &self.s.depth) {
+            _ if self.depth_oracle => match self.oracle_depths {
+                Some((seq, d)) if seq == f.frame_seq => d,
+                _ => return,
+            },
             (Some(e), _) => match e.depths() {
                 Some(d) => *d,
                 None => return,
@@ -802,12 +902,13 @@ impl Machine {
                 steps = self.status.step,
                 error, "no convergence within max_steps: fault"
             );
+            self.fault = Some(FaultReason::MaxSteps);
             self.hold(now_ns, ControllerState::Fault);
             return;
         }
         // Stream mode commands while the robot moves: only on a recent view of it.
         if let Some(age) = self.stale_robot_state(now_ns) {
-            self.robot_state_age_violations = self.robot_state_age_violations.saturating_add(1);
+            self.status.robot_state_age_holds = self.status.robot_state_age_holds.saturating_add(1);
             warn!(
                 age_ms = age / 1_000_000,
                 bound_ms = self.s.max_robot_state_age_ns / 1_000_000,
@@ -837,12 +938,14 @@ impl Machine {
             Err(e @ ServoError::MonitorViolation { .. }) => {
                 self.status.monitor_violations = self.status.monitor_violations.saturating_add(1);
                 warn!("{e}");
+                self.refusal = Some(e);
                 self.violation(now_ns, Violation::Monitor);
                 return;
             }
             Err(e) => {
                 self.status.law_errors = self.status.law_errors.saturating_add(1);
                 warn!("the law refused the step: {e}");
+                self.refusal = Some(e);
                 return;
             }
         };
@@ -866,6 +969,7 @@ impl Machine {
         self.status.translation_m = [inc.translation.x, inc.translation.y, inc.translation.z];
         self.status.rotation_rad = [inc.rotation.x, inc.rotation.y, inc.rotation.z];
         let seq = self.command(now_ns, f.frame_seq, &inc, false);
+        self.refusal = None;
         self.status.step += 1;
         self.last_step_ns = now_ns;
         self.last_motion = Some(LastMotion {
@@ -899,6 +1003,18 @@ impl Machine {
         }
         debug!(step = self.status.step, error, k = step.k, "step");
     }
+}
+
+/// The largest step of `header.seq` from the last accepted frame of a camera session (or from
+/// its start, seq 0 at `session_ns`) to a frame stamped `elapsed_ns` later. A real camera
+/// numbers its publications 1, 2, 3 …; the controller misses only frames published meanwhile:
+/// at most one per `1 / MAX_FRAME_RATE_HZ` of stamp time, plus the subscriber queue's worth
+/// (`services::FEATURES.buffer`) for a camera that scheduling made publish a few back to back.
+/// So a real camera never jumps further, and a forged frame numbered far ahead (2^64 − 1,
+/// which would end the session's numbering) is refused.
+fn max_seq_jump(elapsed_ns: u64) -> u64 {
+    let published = elapsed_ns / (1_000_000_000 / MAX_FRAME_RATE_HZ);
+    1 + published + services::FEATURES.buffer as u64
 }
 
 fn mean(d: &Depths) -> f64 {
@@ -1004,9 +1120,10 @@ mod tests {
         assert_eq!(s.rejected_malformed, 2);
         assert_eq!(m.counts.features, 12);
         // A restarted camera (newer session) may start its numbering again.
+        // (Once the old one has been silent beyond the feature deadline, 500 ms.)
         let mut restarted = frame(1, 1200, 0);
         restarted.session_ns = 9;
-        m.on_frame(&restarted, 1200);
+        m.on_frame(&restarted, 501 * MS + 1200);
         assert_eq!(m.status_snapshot().rejected_sequence, 3);
         assert!(m.latest.is_some_and(|f| f.frame_seq == 1));
     }
@@ -1266,15 +1383,17 @@ mod tests {
             let mut t = 100 * MS;
             m.on_frame(&frame(1, t, 0), t);
             // (seq, stamp, session): the current camera session at its largest seq with a
-            // plausible stamp; the same stamped u64::MAX (refused as from the future, or for
-            // its points); a newer session (which must not reset the current one's numbering).
-            let future = kind != 4; // a malformed frame is refused before its stamps are read
+            // plausible stamp (refused for the jump, or for being malformed); the same stamped
+            // u64::MAX (refused as from the future, or malformed); a newer session, once the
+            // current one has been silent beyond the feature deadline (refused for its points:
+            // it must not reset the current one's numbering).
+            let checked = kind != 4; // a malformed frame is refused before its numbering is read
             for (seq, stamp, session) in [
                 (u64::MAX, None, 5),
                 (u64::MAX, Some(u64::MAX), 5),
                 (1, None, 50 * MS),
             ] {
-                t += MS;
+                t += if session == 5 { MS } else { 600 * MS };
                 let mut f = frame(seq, stamp.unwrap_or(t), 0);
                 f.session_ns = session;
                 edit(&mut f);
@@ -1283,8 +1402,10 @@ mod tests {
                 m.on_frame(&f, t);
                 let s = m.status_snapshot();
                 assert_eq!(rejected(s), all + 1, "kind {kind}: {s:?}");
-                if stamp.is_some() && future {
+                if stamp.is_some() && checked {
                     assert_eq!(s.rejected_stamp, 1, "kind {kind}: {s:?}");
+                } else if seq == u64::MAX && checked {
+                    assert_eq!(s.rejected_sequence, 1, "kind {kind}: {s:?}");
                 } else {
                     assert_eq!(counter(s), n + 1, "kind {kind}: {s:?}");
                 }
@@ -1324,6 +1445,56 @@ mod tests {
         m.on_frame(&frame(1, t, 0), t);
         assert_eq!(m.latest.map(|f| f.frame_seq), Some(1));
         assert_eq!(m.frame_session, 5);
+    }
+
+    /// Issue 14: a forged frame with valid points and honest stamps, numbered 2^64 − 1, was
+    /// accepted and ended its camera session's numbering: every later real frame was "not
+    /// after the last". A seq may now jump only as far as a camera can have published since;
+    /// and a newer session is taken only once the current one has fallen silent.
+    #[test]
+    fn a_plausible_frame_numbered_far_ahead_or_of_a_newer_session_is_refused() {
+        let mut m = machine("");
+        let mut t = 100 * MS;
+        m.on_frame(&frame(1, t, 0), t);
+        // The bound: 1 + 1 per ms of stamp time (MAX_FRAME_RATE_HZ) + the queue's 8.
+        assert_eq!(max_seq_jump(0), 9);
+        assert_eq!(max_seq_jump(10 * MS), 19);
+        t += 10 * MS;
+        for seq in [u64::MAX, 1 + 20, 1 + 1_000_000] {
+            let before = frame_state(&m);
+            m.on_frame(&frame(seq, t, 0), t);
+            assert_eq!(frame_state(&m), before, "seq {seq} was kept");
+        }
+        assert_eq!(m.status_snapshot().rejected_sequence, 3);
+        assert_eq!(rejected(m.status_snapshot()), 3);
+        // The real camera, 10 ms on, having published 2..=19 of which the controller missed
+        // all but the last: within the bound, accepted; and it numbers on from there.
+        m.on_frame(&frame(19, t, 0), t);
+        assert_eq!(m.latest.map(|f| f.frame_seq), Some(19));
+        for seq in 20..40 {
+            t += 70 * MS;
+            m.on_frame(&frame(seq, t, 0), t);
+            assert_eq!(m.latest.map(|f| f.frame_seq), Some(seq));
+        }
+        // A forged newer session while the real camera still sends: refused (else every real
+        // frame after it would be "an older session").
+        let mut forged = frame(1, t, 0);
+        forged.session_ns = t - MS;
+        m.on_frame(&forged, t);
+        assert_eq!(m.status_snapshot().rejected_sequence, 4);
+        assert_eq!(m.frame_session, 5);
+        // The real camera dies; its restart, once it has been silent beyond the feature
+        // deadline (500 ms), is judged from its start: seq 1 at once, not 10^6.
+        t += 501 * MS;
+        let mut f = frame(1_000_000, t, 0);
+        f.session_ns = t - MS;
+        m.on_frame(&f, t);
+        assert_eq!(m.status_snapshot().rejected_sequence, 5);
+        assert_eq!(m.frame_session, 5);
+        f.header.seq = 1;
+        m.on_frame(&f, t);
+        assert_eq!(m.frame_session, t - MS);
+        assert_eq!(rejected(m.status_snapshot()), 5);
     }
 
     /// Issue 14: a faulted controller never exited (only convergence set the exit flag).
@@ -1420,7 +1591,10 @@ mod tests {
         assert!(h.is_hold(), "a motion on a stale RobotState: {h:?}");
         assert_eq!(m.state(), ControllerState::Holding);
         assert_eq!(m.robot_state_age_violations(), 1);
-        assert_eq!(m.status_snapshot().holds, 1);
+        // In the published ControllerStatus, not only in the summary.
+        let published = m.status(121 * MS);
+        assert_eq!(published.robot_state_age_holds, 1);
+        assert_eq!(published.holds, 1);
         assert_eq!(m.rows().len(), 2);
         // The robot shows the hold executed; a later frame, but the state is stale again by
         // then: no motion (and no second count: nothing was about to move).
@@ -1442,6 +1616,7 @@ mod tests {
         assert!(m.take_command().is_some_and(|c| !c.is_hold()));
         assert_eq!(m.state(), ControllerState::Servoing);
         assert_eq!(m.robot_state_age_violations(), 1);
+        assert_eq!(m.status(320 * MS).robot_state_age_holds, 1);
     }
 
     /// Step mode waits for a RobotState showing each command executed, so the age bound is

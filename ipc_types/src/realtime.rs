@@ -133,7 +133,7 @@ fn errno_text() -> String {
     let e = std::io::Error::last_os_error();
     match e.raw_os_error() {
         Some(libc::EPERM) => format!("{e} (needs CAP_SYS_NICE / RLIMIT_RTPRIO or root)"),
-        Some(libc::ENOMEM) | Some(libc::EAGAIN) => {
+        Some(libc::ENOMEM | libc::EAGAIN) => {
             format!("{e} (needs CAP_IPC_LOCK or a larger RLIMIT_MEMLOCK)")
         }
         _ => e.to_string(),
@@ -177,7 +177,9 @@ pub fn apply(daemon: &str, r: &RealtimeSection) -> Applied {
                     libc::CPU_SET(c, &mut set);
                 }
             }
-            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &raw const set)
+                == 0
+            {
                 Ok(())
             } else {
                 Err(errno_text())
@@ -214,7 +216,8 @@ pub fn apply(daemon: &str, r: &RealtimeSection) -> Applied {
             sched_priority: i32::from(r.sched_fifo_priority.min(MAX_FIFO_PRIORITY)),
         };
         // SAFETY: `param` is a valid sched_param for the duration of the call.
-        let res = if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+        let res = if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &raw const param) } == 0
+        {
             Ok(r.sched_fifo_priority)
         } else {
             Err(errno_text())
@@ -313,7 +316,7 @@ mod tests {
         assert!(a.cpu_affinity.is_some());
         assert!(a.sched_fifo.is_none() && a.mlockall.is_none());
         // Restore: every core again, for the other tests in this process.
-        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let n = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
         let all = RealtimeSection {
             cpu_affinity: (0..n.min(MAX_CPU + 1)).collect(),
             ..RealtimeSection::default()

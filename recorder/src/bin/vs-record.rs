@@ -40,7 +40,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    ipc_types::daemon::exit("vs-record", run(Cli::parse()))
+    ipc_types::daemon::exit("vs-record", run(&Cli::parse()))
 }
 
 /// One recorded stream: its receiver, MCAP channel and sequence bookkeeping.
@@ -109,7 +109,7 @@ where
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: &Cli) -> Result<()> {
     let settings = cli.ipc.settings()?;
     let file = File::create(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
     let mut w = mcap::WriteOptions::new()

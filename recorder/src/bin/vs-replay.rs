@@ -64,7 +64,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    ipc_types::daemon::exit("vs-replay", run(Cli::parse()))
+    ipc_types::daemon::exit("vs-replay", run(&Cli::parse()))
 }
 
 /// `t` moved by `offset` ns (0 stays 0: "never").
@@ -141,7 +141,7 @@ fn plan(entries: &[Entry], start: Start) -> (Vec<Entry>, Vec<u64>, Option<u64>) 
     (play, cmds, session)
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: &Cli) -> Result<()> {
     let entries = recorder::read(&cli.input)?;
     let (play, cmds, recorded_session) = plan(&entries, cli.start);
     if play.is_empty() {

@@ -249,21 +249,20 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
 fn status_line<D: RobotDriver>(exec: &Executor<D>, b: &mut String) {
     let rejected = exec.rejections().total();
     let executed = exec.executed();
-    match exec.latched() {
-        Some(cause) => write_status(
+    if let Some(cause) = exec.latched() {
+        write_status(
             b,
             format_args!(
                 "FAULT LATCHED ({}): run vs-robot reset; executed {executed}, rejected {rejected}",
                 cause.name()
             ),
-        ),
-        None => {
-            let motion = exec.published_motion().map_or("Unknown", MotionState::name);
-            write_status(
-                b,
-                format_args!("{motion}, executed {executed}, rejected {rejected}"),
-            );
-        }
+        );
+    } else {
+        let motion = exec.published_motion().map_or("Unknown", MotionState::name);
+        write_status(
+            b,
+            format_args!("{motion}, executed {executed}, rejected {rejected}"),
+        );
     }
 }
 

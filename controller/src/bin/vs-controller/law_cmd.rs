@@ -50,7 +50,7 @@ pub fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("vs-controller law: {:#}", e);
+            eprintln!("vs-controller law: {e:#}");
             ExitCode::from(2)
         }
     }

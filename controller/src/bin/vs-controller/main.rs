@@ -30,7 +30,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Law => law_cmd::main(),
-        Command::Run(args) => run::main(args),
+        Command::Run(args) => run::main(&args),
     }
 }
 

@@ -42,9 +42,9 @@ pub struct RunCommand {
 
 const NAME: &str = "vs-controller";
 
-pub fn main(args: RunCommand) -> ExitCode {
+pub fn main(args: &RunCommand) -> ExitCode {
     ipc_types::logging::init();
-    daemon::run::<ControllerConfig, _, _>(NAME, &args.daemon.config, |s| run(s, &args))
+    daemon::run::<ControllerConfig, _, _>(NAME, &args.daemon.config, |s| run(&s, args))
 }
 
 fn write_summary(path: &Path, m: &Machine) -> Result<()> {
@@ -52,7 +52,7 @@ fn write_summary(path: &Path, m: &Machine) -> Result<()> {
     std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-fn run(s: Settings, args: &RunCommand) -> Result<ExitCode> {
+fn run(s: &Settings, args: &RunCommand) -> Result<ExitCode> {
     // (frame_seq, header.seq, publish_ns, receive time) per received frame.
     let mut life = Lifecycle::new(
         NAME,
@@ -103,7 +103,7 @@ fn run(s: Settings, args: &RunCommand) -> Result<ExitCode> {
             if let Some(log) = life.latency() {
                 log.record([f.frame_seq, f.header.seq, f.publish_ns, received]);
             }
-            m.on_frame(f, received)
+            m.on_frame(f, received);
         })?;
         // The decisions are taken after every input was read.
         let now = monotonic_ns();
