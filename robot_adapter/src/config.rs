@@ -353,6 +353,11 @@ impl DaemonConfig for RobotConfig {
     }
 }
 
+/// `vs-robot run`'s loading: `path` with its `[realtime]` section checked first, then the rest.
+pub fn load_run(path: &Path) -> Result<(Settings, RealtimeSection), ConfigError> {
+    ipc_types::daemon::load_config::<RobotConfig>(path)
+}
+
 /// `vs-robot jog` and `reset`: `path` loaded with the command line's `--driver` and
 /// `--address` overrides (`[realtime]` is not used, and not checked).
 pub fn load_jog(
