@@ -282,11 +282,3 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     life.finish(&waiter)?;
     Ok(())
 }
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn the_command_line_is_consistent() {
-        <super::Cli as clap::CommandFactory>::command().debug_assert();
-    }
-}

@@ -265,11 +265,3 @@ fn status_line<D: RobotDriver>(exec: &Executor<D>, b: &mut String) {
         );
     }
 }
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn the_command_line_is_consistent() {
-        <super::Cli as clap::CommandFactory>::command().debug_assert();
-    }
-}

@@ -37,6 +37,8 @@ fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     #[test]
+    /// clap checks a command line only when it is built: a flattened `RunArgs` beside one of
+    /// the same name once broke `vs-controller run` at start.
     fn the_command_line_is_consistent() {
         <super::Cli as clap::CommandFactory>::command().debug_assert();
     }
