@@ -71,3 +71,41 @@ fn another_threads_allocations_are_not_counted_in_this_threads_window() {
         assert_eq!((r.allocations, r.first_alloc_cycle), (0, None), "{r:?}");
     });
 }
+
+/// Watchdog pings and status lines under systemd: one socket and reused buffers, so the
+/// steady loop's notifications allocate nothing (the sd-notify crate's `notify` allocates a
+/// message and a socket per call).
+#[test]
+fn notifications_to_a_service_manager_allocate_nothing_once_running() {
+    use ipc_types::notify::{SdNotify, write_status};
+    use std::os::unix::net::UnixDatagram;
+    use std::time::Duration;
+
+    let dir = std::env::temp_dir().join(format!("vservo-notify-alloc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let path = dir.join("notify");
+    let _ = std::fs::remove_file(&path);
+    let manager = UnixDatagram::bind(&path).expect("bind");
+    manager.set_nonblocking(true).expect("non-blocking");
+    let mut n = SdNotify::to_socket(&path, Some(Duration::from_millis(200)));
+    n.ready("up", 0);
+    let mut buf = [0u8; 512];
+    let mut received = 0u64;
+    let mut w = AllocWindow::new(10, None);
+    for i in 1..=1_000u64 {
+        // A ping every cycle (100 ms of given time) and a status line that changes.
+        n.tick(i * 100_000_000, true, |b| {
+            write_status(b, format_args!("step {i}"))
+        });
+        while manager.recv(&mut buf).is_ok() {
+            received += 1;
+        }
+        w.cycle();
+    }
+    let r = w.report();
+    assert_eq!((r.allocations, r.first_alloc_cycle), (0, None), "{r:?}");
+    assert_eq!(n.dropped(), 0);
+    // READY, then a status line and a ping on every cycle.
+    assert_eq!(received, 1 + 2 * 1_000);
+    let _ = std::fs::remove_dir_all(&dir);
+}
