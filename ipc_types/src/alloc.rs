@@ -20,7 +20,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 // Per thread, so a loop's window sees only what its own thread allocates: another thread of
 // the process (a test harness's, a library's) cannot make a clean loop look dirty. The
@@ -148,8 +148,9 @@ pub struct AllocWindow {
     counting: bool,
 }
 
-/// What an [`AllocWindow`] saw, for the log and `--alloc-report`.
-#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+/// What an [`AllocWindow`] saw, for the log and `--alloc-report` (the file is this type in
+/// JSON; the zero-allocation test reads it back with it).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 pub struct AllocReport {
     /// False when the counting allocator is not installed: the numbers mean nothing.
     pub counting: bool,
@@ -309,5 +310,31 @@ mod tests {
             w.cycle();
         }
         assert_eq!(w.report().steady_cycles, 4);
+    }
+
+    #[test]
+    fn the_report_file_reads_back_as_written() {
+        let mut w = AllocWindow::new(1, None);
+        for _ in 0..3 {
+            w.cycle();
+        }
+        let dir = std::env::temp_dir().join(format!("vs-alloc-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("report.json");
+        let r = AllocReport {
+            first_alloc_cycle: Some(2),
+            other: 1,
+            ..w.report()
+        };
+        r.publish("test", Some(&path)).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(serde_json::from_str::<AllocReport>(&text).unwrap(), r);
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(
+            (v["steady_cycles"].clone(), v["other"].clone()),
+            (2.into(), 1.into())
+        );
+        assert_eq!(v["first_alloc_cycle"], 2);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

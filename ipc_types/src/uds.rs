@@ -232,6 +232,69 @@ pub struct UdsReceiver<T: Pod> {
     _t: PhantomData<T>,
 }
 
+/// Data the kernel attaches to a datagram as a `SOL_SOCKET` control message.
+///
+/// # Safety
+/// `TYPE` must be a `SOL_SOCKET` control message whose data is one `Self`, and every bit
+/// pattern must be a valid `Self` (plain C structs of integers).
+pub unsafe trait ControlData: Copy {
+    const TYPE: libc::c_int;
+}
+
+// SAFETY: SCM_CREDENTIALS carries one `struct ucred` (three integers).
+unsafe impl ControlData for libc::ucred {
+    const TYPE: libc::c_int = libc::SCM_CREDENTIALS;
+}
+
+// SAFETY: SCM_TIMESTAMPNS (with SO_TIMESTAMPNS) carries one `struct timespec` (two integers).
+unsafe impl ControlData for libc::timespec {
+    const TYPE: libc::c_int = libc::SCM_TIMESTAMPNS;
+}
+
+/// One datagram from `fd` into `buf` (its length) and the `C` the kernel attached to it, if
+/// any: the sender's credentials ([`libc::ucred`], with `SO_PASSCRED`) or the receive stamp
+/// ([`libc::timespec`], with `SO_TIMESTAMPNS`). Errors are `recvmsg`'s (`WouldBlock` on an
+/// empty non-blocking socket).
+pub fn recv_with<C: ControlData>(
+    fd: BorrowedFd<'_>,
+    buf: &mut [u8],
+) -> std::io::Result<(usize, Option<C>)> {
+    // Room for one small control message, aligned for cmsghdr.
+    let mut control = [0u64; 8];
+    let mut iov = libc::iovec {
+        iov_base: buf.as_mut_ptr().cast(),
+        iov_len: buf.len(),
+    };
+    // SAFETY: a zeroed msghdr is "no name, no control"; the fields are set below.
+    let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
+    msg.msg_iov = &raw mut iov;
+    msg.msg_iovlen = 1;
+    msg.msg_control = control.as_mut_ptr().cast();
+    msg.msg_controllen = std::mem::size_of_val(&control);
+    // SAFETY: msg points at live buffers of the lengths it states.
+    let n = unsafe { libc::recvmsg(fd.as_raw_fd(), &raw mut msg, 0) };
+    let n = usize::try_from(n).map_err(|_| std::io::Error::last_os_error())?;
+    let mut data = None;
+    // The length a control message holding one `C` has.
+    // SAFETY: CMSG_LEN is arithmetic on its argument.
+    let len = unsafe { libc::CMSG_LEN(std::mem::size_of::<C>() as u32) } as usize;
+    // SAFETY: walking the control buffer the kernel filled, with the libc cmsg helpers; a
+    // message is read as `C` only if it is of C's type and long enough (ControlData's contract).
+    unsafe {
+        let mut c = libc::CMSG_FIRSTHDR(&raw const msg);
+        while !c.is_null() {
+            if (*c).cmsg_level == libc::SOL_SOCKET
+                && (*c).cmsg_type == C::TYPE
+                && (*c).cmsg_len >= len
+            {
+                data = Some(std::ptr::read_unaligned(libc::CMSG_DATA(c).cast::<C>()));
+            }
+            c = libc::CMSG_NXTHDR(&raw const msg, c);
+        }
+    }
+    Ok((n, data))
+}
+
 /// The pid holding the flock on `path`, from `/proc/locks` (the kernel's own record; a file's
 /// content could be written by anyone who may write it). Allocates: called only when a
 /// datagram comes from a pid other than the known holder's.
@@ -340,42 +403,6 @@ impl<T: Pod + Debug> UdsReceiver<T> {
         self.holder.get() == Some(c.pid)
     }
 
-    /// One datagram into `buf` with its sender's kernel credentials.
-    fn recv_with_credentials(
-        &self,
-        buf: &mut [u8],
-    ) -> std::io::Result<(usize, Option<libc::ucred>)> {
-        // Room for one SCM_CREDENTIALS message, aligned for cmsghdr.
-        let mut control = [0u64; 8];
-        let mut iov = libc::iovec {
-            iov_base: buf.as_mut_ptr().cast(),
-            iov_len: buf.len(),
-        };
-        // SAFETY: a zeroed msghdr is "no name, no control"; the fields are set below.
-        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
-        msg.msg_iov = &raw mut iov;
-        msg.msg_iovlen = 1;
-        msg.msg_control = control.as_mut_ptr().cast();
-        msg.msg_controllen = std::mem::size_of_val(&control);
-        // SAFETY: msg points at live buffers of the lengths it states.
-        let n = unsafe { libc::recvmsg(self.socket.as_raw_fd(), &raw mut msg, 0) };
-        let n = usize::try_from(n).map_err(|_| std::io::Error::last_os_error())?;
-        let mut cred = None;
-        // SAFETY: walking the control buffer the kernel filled, with the libc cmsg helpers.
-        unsafe {
-            let mut c = libc::CMSG_FIRSTHDR(&raw const msg);
-            while !c.is_null() {
-                if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_CREDENTIALS {
-                    cred = Some(std::ptr::read_unaligned(
-                        libc::CMSG_DATA(c).cast::<libc::ucred>(),
-                    ));
-                }
-                c = libc::CMSG_NXTHDR(&raw const msg, c);
-            }
-        }
-        Ok((n, cred))
-    }
-
     /// Hands every queued message, oldest first, to `f`; returns how many there were.
     pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, IpcError> {
         // One byte more than a message, so a longer datagram shows as too long.
@@ -384,7 +411,7 @@ impl<T: Pod + Debug> UdsReceiver<T> {
         let cap = (size + 1).min(buf.len());
         let mut n = 0;
         loop {
-            match self.recv_with_credentials(&mut buf[..cap]) {
+            match recv_with::<libc::ucred>(self.socket.as_fd(), &mut buf[..cap]) {
                 Ok((_, cred)) if !self.sender_allowed(cred) => {
                     self.foreign.set(self.foreign.get() + 1);
                 }

@@ -3,11 +3,12 @@
 //! WATCHDOG=1 at about half the watchdog period and STATUS= lines with its state, and STOPPING=1
 //! after SIGTERM, nothing after it.
 
-use std::os::fd::AsRawFd;
+use std::os::fd::{AsFd, AsRawFd};
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use ipc_types::uds::recv_with;
 use vservo_tests::System;
 
 /// The fake watchdog period: pings are expected every 100 ms.
@@ -46,36 +47,13 @@ impl FakeSystemd {
     /// One datagram and its kernel receive stamp, or `None` when none is queued.
     fn recv_stamped(&self) -> Option<(Duration, String)> {
         let mut buf = [0u8; 4096];
-        // Room for one cmsg holding a timespec, aligned for cmsghdr.
-        let mut control = [0u64; 8];
-        let mut iov = libc::iovec {
-            iov_base: buf.as_mut_ptr().cast(),
-            iov_len: buf.len(),
-        };
-        // SAFETY: zeroed msghdr is a valid "no name, no control" header; fields set below.
-        let mut msg: libc::msghdr = unsafe { std::mem::zeroed() };
-        msg.msg_iov = &raw mut iov;
-        msg.msg_iovlen = 1;
-        msg.msg_control = control.as_mut_ptr().cast();
-        msg.msg_controllen = std::mem::size_of_val(&control);
-        // SAFETY: msg points at live buffers of the lengths it states.
-        let n = unsafe { libc::recvmsg(self.sock.as_raw_fd(), &raw mut msg, 0) };
-        let n = usize::try_from(n).ok()?;
-        let mut stamp = None;
-        // SAFETY: walking the control buffer the kernel filled, with the libc cmsg helpers.
-        unsafe {
-            let mut c = libc::CMSG_FIRSTHDR(&raw const msg);
-            while !c.is_null() {
-                if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_TIMESTAMPNS {
-                    let ts: libc::timespec = std::ptr::read_unaligned(libc::CMSG_DATA(c).cast());
-                    stamp = Some(Duration::new(
-                        u64::try_from(ts.tv_sec).unwrap_or(0),
-                        u32::try_from(ts.tv_nsec).unwrap_or(0),
-                    ));
-                }
-                c = libc::CMSG_NXTHDR(&raw const msg, c);
-            }
-        }
+        let (n, ts) = recv_with::<libc::timespec>(self.sock.as_fd(), &mut buf).ok()?;
+        let stamp = ts.map(|ts| {
+            Duration::new(
+                u64::try_from(ts.tv_sec).unwrap_or(0),
+                u32::try_from(ts.tv_nsec).unwrap_or(0),
+            )
+        });
         let stamp = stamp.expect("the kernel stamps every datagram (SO_TIMESTAMPNS)");
         Some((stamp, String::from_utf8_lossy(&buf[..n]).into_owned()))
     }
