@@ -3,7 +3,7 @@
 //! configs), observes their streams over iceoryx2, and cleans everything up on drop.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, ExitStatus, Stdio};
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
@@ -13,12 +13,9 @@ use ipc_types::{ControllerStatus, RobotState, services};
 
 pub use ipc_types::{ControllerState, MotionState};
 
-/// The workspace root (this crate lives in `<root>/tests`).
-pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .map_or_else(|| PathBuf::from("."), Path::to_path_buf)
-}
+pub mod procs;
+
+pub use procs::{Daemon, read_json, set, workspace_root};
 
 /// The directory holding the binaries of the profile these tests were built with
 /// (`target/<profile>/deps/<test>` → `target/<profile>`).
@@ -28,17 +25,7 @@ pub fn bin_dir() -> PathBuf {
     deps.parent().expect("profile directory").to_path_buf()
 }
 
-/// The binaries the tests spawn from other packages.
-const DAEMON_BINARIES: [&str; 6] = [
-    "vs-controller",
-    "vs-robot",
-    "vs-camera",
-    "vs-fake-hses",
-    "vs-record",
-    "vs-replay",
-];
-
-/// Builds [`DAEMON_BINARIES`] once per test process. `cargo test -p vservo-tests` does not
+/// Builds [`procs::BINARIES`] once per test process. `cargo test -p vservo-tests` does not
 /// build other packages' binaries for an integration-test crate, so the harness asks cargo
 /// (`$CARGO`, set by cargo for the tests it runs) for exactly those. `cargo test --workspace`
 /// does build them (every one of those packages has integration tests): `cargo xtask test`
@@ -46,23 +33,16 @@ const DAEMON_BINARIES: [&str; 6] = [
 pub fn ensure_built() {
     static BUILT: OnceLock<()> = OnceLock::new();
     BUILT.get_or_init(|| {
+        let bins = procs::BINARIES.map(|(b, _)| b);
         if std::env::var_os("VSERVO_TESTS_NO_BUILD").is_none() {
             let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
-            let mut cmd = Command::new(cargo);
-            cmd.current_dir(workspace_root()).arg("build");
-            for pkg in ["controller", "robot_adapter", "camera_adapter", "recorder"] {
-                cmd.args(["-p", pkg]);
-            }
-            for bin in DAEMON_BINARIES {
-                cmd.args(["--bin", bin]);
-            }
-            if bin_dir().file_name().is_some_and(|n| n == "release") {
-                cmd.arg("--release");
-            }
-            let status = cmd.status().expect("running cargo build");
+            let release = bin_dir().file_name().is_some_and(|n| n == "release");
+            let status = procs::build_command(cargo, &bins, release)
+                .status()
+                .expect("running cargo build");
             assert!(status.success(), "building the daemons failed");
         }
-        for bin in DAEMON_BINARIES {
+        for bin in bins {
             let path = bin_dir().join(bin);
             assert!(path.is_file(), "{} is not built", path.display());
         }
@@ -71,29 +51,12 @@ pub fn ensure_built() {
 
 /// A base configuration from `config/`, as an editable TOML table.
 pub fn base_config(name: &str) -> toml::Table {
-    let path = workspace_root().join("config").join(name);
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+    procs::load_config(name).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// Sets `section.key` (or a top-level `key` when `section` is empty).
-pub fn set(table: &mut toml::Table, section: &str, key: &str, value: impl Into<toml::Value>) {
-    let t = if section.is_empty() {
-        table
-    } else {
-        table
-            .entry(section)
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-            .as_table_mut()
-            .expect("section is a table")
-    };
-    t.insert(key.to_owned(), value.into());
-}
-
-struct Daemon {
-    name: String,
-    child: Child,
-    log: PathBuf,
+/// A JSON file a daemon wrote (its `--summary`, `--alloc-report`), read with its type.
+pub fn read<T: serde::de::DeserializeOwned>(path: &Path) -> T {
+    read_json(path).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// One isolated system of daemons. Dropping it kills every child and removes its files.
@@ -142,21 +105,9 @@ impl System {
     }
 
     /// Writes `table` as `name` into the system's directory, with this system's `[ipc]`.
-    pub fn config(&self, name: &str, mut table: toml::Table) -> PathBuf {
-        set(&mut table, "ipc", "prefix", self.prefix.clone());
-        set(
-            &mut table,
-            "ipc",
-            "root_path",
-            self.root.display().to_string(),
-        );
-        if self.transport == Transport::Uds {
-            set(&mut table, "ipc", "transport", "uds");
-        }
-        let path = self.dir.join(name);
-        std::fs::write(&path, toml::to_string(&table).expect("serializing config"))
-            .expect("writing config");
-        path
+    pub fn config(&self, name: &str, table: toml::Table) -> PathBuf {
+        procs::write_config(&self.dir.join(name), table, &self.ipc())
+            .unwrap_or_else(|e| panic!("{e}"))
     }
 
     /// Starts `bin run --config <config> <extra…>` as daemon `name`.
@@ -181,26 +132,12 @@ impl System {
         env: &[(&str, String)],
     ) {
         let log = self.dir.join(format!("{name}.log"));
-        let file = std::fs::File::create(&log).expect("creating log");
-        let child = Command::new(bin_dir().join(bin))
-            .args(args)
-            .env_remove("VSERVO_IPC_PREFIX")
-            .env_remove("VSERVO_IPC_ROOT")
-            .env(
-                "RUST_LOG",
-                std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
-            )
-            .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .unwrap_or_else(|e| panic!("spawning {bin}: {e}"));
-        self.daemons.push(Daemon {
-            name: name.to_owned(),
-            child,
-            log,
-        });
+        let mut cmd = Command::new(bin_dir().join(bin));
+        cmd.args(args)
+            .env("RUST_LOG", test_log())
+            .envs(env.iter().map(|(k, v)| (*k, v.as_str())));
+        let d = Daemon::spawn(name, cmd, &log).unwrap_or_else(|e| panic!("{e}"));
+        self.daemons.push(d);
     }
 
     fn daemon(&mut self, name: &str) -> &mut Daemon {
@@ -213,17 +150,13 @@ impl System {
 
     /// Sends `sig` to daemon `name` (e.g. SIGSTOP / SIGCONT).
     pub fn signal(&mut self, name: &str, sig: i32) {
-        let pid = self.daemon(name).child.id();
-        // SAFETY: kill(2) on our own child's pid.
-        let pid = i32::try_from(pid).expect("pid fits i32");
-        unsafe { libc::kill(pid, sig) };
+        self.daemon(name).signal(sig);
     }
 
     /// SIGKILL: the daemon dies without any clean-up, as in a crash.
     pub fn kill(&mut self, name: &str) {
-        self.signal(name, libc::SIGKILL);
         let d = self.daemon(name);
-        d.child.wait().ok();
+        d.kill();
         d.name.push_str("(killed)");
     }
 
@@ -234,10 +167,9 @@ impl System {
 
     /// SIGTERM to daemon `name`; asserts it exits 0 within `timeout` (else the logs).
     pub fn stop(&mut self, name: &str, timeout: Duration) {
-        self.terminate(name);
-        let status = self.wait_exit(name, timeout);
+        let status = self.daemon(name).terminate(timeout);
         assert!(
-            status.is_some_and(|s| s.success()),
+            status.as_ref().is_ok_and(ExitStatus::success),
             "{name}: {status:?}\n{}",
             self.logs()
         );
@@ -245,17 +177,7 @@ impl System {
 
     /// Waits up to `timeout` for daemon `name` to exit.
     pub fn wait_exit(&mut self, name: &str, timeout: Duration) -> Option<ExitStatus> {
-        let t0 = Instant::now();
-        let d = self.daemon(name);
-        loop {
-            if let Ok(Some(s)) = d.child.try_wait() {
-                return Some(s);
-            }
-            if t0.elapsed() > timeout {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        self.daemon(name).wait_exit(timeout)
     }
 
     /// Every message of `rx`, in order, until daemon `name` exits (its status) or `timeout`
@@ -389,21 +311,14 @@ impl System {
         let mut child = Command::new(bin_dir().join("vs-fake-hses"))
             .args(["--bind", "127.0.0.1:0"])
             .args(extra)
-            .env(
-                "RUST_LOG",
-                std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into()),
-            )
+            .env("RUST_LOG", test_log())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(file)
             .spawn()
             .unwrap_or_else(|e| panic!("spawning vs-fake-hses: {e}"));
         let stdout = child.stdout.take().expect("piped stdout");
-        self.daemons.push(Daemon {
-            name: name.to_owned(),
-            child,
-            log,
-        });
+        self.daemons.push(Daemon::from_child(name, child, &log));
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             // Drained until the fake exits, so it never writes into a closed pipe.
@@ -431,8 +346,7 @@ impl Drop for System {
             eprintln!("{}", self.logs());
         }
         for d in &mut self.daemons {
-            d.child.kill().ok();
-            d.child.wait().ok();
+            d.kill();
         }
         // Shared-memory objects are named after the prefix; killed daemons leave some behind.
         if let Ok(entries) = std::fs::read_dir("/dev/shm") {
@@ -539,6 +453,11 @@ impl Observer {
     pub fn robot_position(&self) -> Option<[f64; 3]> {
         self.robot.map(|r| r.translation_m)
     }
+}
+
+/// The daemons' log level: `VSERVO_TEST_LOG`, else `info`.
+fn test_log() -> String {
+    std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into())
 }
 
 /// Euclidean distance between two positions.

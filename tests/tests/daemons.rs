@@ -4,16 +4,18 @@
 
 use std::time::Duration;
 
+use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver, Transport, monotonic_ns};
+use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{PoseCommand, RobotState, services};
-use vservo_tests::{ControllerState, MotionState, System, base_config, distance, set};
+use vservo_tests::{ControllerState, MotionState, System, base_config, distance, read, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
 const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
 
-fn summary(path: &std::path::Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).expect("summary written");
-    serde_json::from_str(&text).expect("summary is JSON")
+/// The controller's `--summary`, read with the type that writes it.
+fn summary(path: &std::path::Path) -> Summary {
+    read(path)
 }
 
 /// Starts robot and camera (camera `trigger.mode` = `trigger`) with `robot_motion_ms`,
@@ -68,25 +70,24 @@ fn converges(mode: &str, transport: Transport) {
         sys.logs()
     );
     let s = summary(&summary_path);
-    assert_eq!(s["converged"], true, "{s}");
-    assert_eq!(s["mode"], mode);
-    let rows = s["rows"].as_array().expect("rows");
+    assert!(s.converged, "{s:?}");
+    assert_eq!(s.mode, mode);
+    let rows = &s.rows;
     assert!(
         rows.len() >= 6,
         "the 5° limit must bind for several steps: {}",
         rows.len()
     );
-    assert_eq!(rows[0]["limited"], true);
-    assert!(rows[0]["k"].as_f64().unwrap() > 1.0);
-    assert!(s["final_error"].as_f64().unwrap() < 0.02);
-    assert!(s["messages"]["features"].as_u64().unwrap() >= rows.len() as u64);
-    assert!(s["messages"]["commands"].as_u64().unwrap() >= rows.len() as u64);
-    assert!(s["messages"]["states"].as_u64().unwrap() > 0);
+    assert!(rows[0].limited);
+    assert!(rows[0].k > 1.0);
+    assert!(s.final_error < 0.02);
+    assert!(s.messages.features >= rows.len() as u64);
+    assert!(s.messages.commands >= rows.len() as u64);
+    assert!(s.messages.states > 0);
     for r in rows {
-        assert_eq!(r["features_in_view"], 4);
-        let rot = r["rotation_rad"].as_array().unwrap();
-        for c in rot {
-            assert!(c.as_f64().unwrap().abs() <= 5f64.to_radians() * (1.0 + 1e-9));
+        assert_eq!(r.features_in_view, 4);
+        for c in r.rotation_rad {
+            assert!(c.abs() <= 5f64.to_radians() * (1.0 + 1e-9));
         }
     }
     // The robot ends near the desired pose and holds.
@@ -104,16 +105,11 @@ fn converges(mode: &str, transport: Transport) {
     );
 }
 
-/// `[frame_seq, seq, stamp_ns, recv_ns]` rows of a `--latency-out` file (`ipc_types::latency`).
-fn latency_rows(path: &std::path::Path) -> Vec<[u64; 4]> {
-    let log = summary(path);
-    assert_eq!(log["dropped"], 0, "{log}");
-    log["rows"]
-        .as_array()
-        .expect("rows")
-        .iter()
-        .map(|r| std::array::from_fn(|i| r[i].as_u64().expect("u64")))
-        .collect()
+/// The rows of a `--latency-out` file with `columns` (`ipc_types::latency`), none dropped.
+fn latency_rows(path: &std::path::Path, columns: [&'static str; 4]) -> Vec<[u64; 4]> {
+    let log = LatencyFile::read(path, columns).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(log.dropped, 0, "{log:?}");
+    log.rows
 }
 
 /// What `cargo xtask bench` measures from: the controller's log of received frames and the
@@ -148,8 +144,8 @@ fn latency_logs_pair_every_command_with_an_earlier_frame() {
     assert!(status.is_some_and(|s| s.success()), "{}", sys.logs());
     // The robot writes its log when it stops.
     sys.stop("robot", Duration::from_secs(5));
-    let frames = latency_rows(&c_log);
-    let commands = latency_rows(&r_log);
+    let frames = latency_rows(&c_log, latency::CONTROLLER_FRAMES);
+    let commands = latency_rows(&r_log, latency::ROBOT_COMMANDS);
     assert!(
         frames.len() >= 6 && commands.len() >= 6,
         "{frames:?} {commands:?}"
@@ -254,8 +250,8 @@ fn camera_killed_holds_then_restart_resumes_and_converges() {
         sys.logs()
     );
     let s = summary(&summary_path);
-    assert_eq!(s["converged"], true, "{s}");
-    assert!(s["violations"]["holds"].as_u64().unwrap() >= 1);
+    assert!(s.converged, "{s:?}");
+    assert!(s.violations.holds >= 1);
 }
 
 #[test]
@@ -418,8 +414,8 @@ fn sigterm_sends_a_hold_and_exits_zero() {
         sys.logs()
     );
     let s = summary(&summary_path);
-    assert_eq!(s["converged"], false);
-    assert!(s["steps"].as_u64().unwrap() >= 2);
+    assert!(!s.converged);
+    assert!(s.steps >= 2);
 }
 
 /// Issue 14: a faulted controller never exited (only convergence ended its loop), so neither
@@ -457,11 +453,8 @@ fn a_faulted_controller_holds_the_robot_and_exits_1() {
     );
     // Its normal teardown: the summary and STOPPING=1, the last notification.
     let s = summary(&summary_path);
-    assert_eq!(s["final_state"], "Fault", "{s}");
-    assert_eq!(
-        (s["converged"].as_bool(), s["steps"].as_u64()),
-        (Some(false), Some(1))
-    );
+    assert_eq!(s.final_state, "Fault", "{s:?}");
+    assert_eq!((s.converged, s.steps), (false, 1));
     let mut notes = Vec::new();
     let mut buf = [0u8; 4096];
     while let Ok(n) = notify.recv(&mut buf) {

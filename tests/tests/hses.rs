@@ -3,8 +3,9 @@
 
 use std::time::{Duration, Instant};
 
+use controller::summary::Summary;
 use nalgebra::{Quaternion, UnitQuaternion};
-use vservo_tests::{MotionState, System, base_config, distance, set};
+use vservo_tests::{MotionState, System, base_config, distance, read, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
 const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
@@ -87,14 +88,13 @@ fn hses_closed_loop_converges() {
         "controller: {status:?}\n{}",
         sys.logs()
     );
-    let text = std::fs::read_to_string(&summary_path).expect("summary written");
-    let s: serde_json::Value = serde_json::from_str(&text).expect("summary is JSON");
-    assert_eq!(s["converged"], true, "{s}");
-    assert_eq!(s["mode"], "step");
-    let rows = s["rows"].as_array().expect("rows");
+    let s: Summary = read(&summary_path);
+    assert!(s.converged, "{s:?}");
+    assert_eq!(s.mode, "step");
+    let rows = &s.rows;
     assert!(rows.len() >= 6, "{} steps", rows.len());
-    assert_eq!(rows[0]["limited"], true);
-    assert!(s["final_error"].as_f64().expect("final_error") < 0.02);
+    assert!(rows[0].limited);
+    assert!(s.final_error < 0.02);
 
     // The robot holds near the desired pose; every command went through, none was late.
     assert!(

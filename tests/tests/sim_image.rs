@@ -7,11 +7,13 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use camera_adapter::render::{RenderOptions, Renderer, Target};
+use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver};
+use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{MotionState, System, base_config, bin_dir, distance, ensure_built, set};
+use vservo_tests::{MotionState, System, base_config, bin_dir, distance, ensure_built, read, set};
 
 /// The desired end-effector position of the scenario (m), see config/robot.toml.
 const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
@@ -23,11 +25,6 @@ const TABLE_I: [[f64; 2]; 4] = [
     [-0.3356, 0.2335],
 ];
 
-fn summary(path: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).expect("summary written");
-    serde_json::from_str(&text).expect("summary is JSON")
-}
-
 fn sim_image_camera(trigger: &str) -> toml::Table {
     let mut camera = base_config("camera-sim-image.toml");
     assert_eq!(camera["source"].as_str(), Some("sim-image"));
@@ -37,7 +34,7 @@ fn sim_image_camera(trigger: &str) -> toml::Table {
 
 /// Runs robot + sim-image camera + controller in step mode until the controller exits;
 /// checks convergence, the end pose and the per-frame timing stamps. Returns the summary.
-fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> serde_json::Value {
+fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> Summary {
     let mut robot = base_config("robot.toml");
     set(&mut robot, "sim", "motion_time_ms", 50.0);
     let robot = sys.config("robot.toml", robot);
@@ -89,15 +86,15 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
         min_render_ns > 2_000_000,
         "capture→detect only {min_render_ns} ns: not rendered?"
     );
-    let s = summary(&summary_path);
-    assert_eq!(s["converged"], true, "{s}");
-    let rows = s["rows"].as_array().expect("rows");
+    let s: Summary = read(&summary_path);
+    assert!(s.converged, "{s:?}");
+    let rows = &s.rows;
     assert!(rows.len() >= 6, "{} steps", rows.len());
-    assert_eq!(rows[0]["limited"], true);
+    assert!(rows[0].limited);
     for r in rows {
-        assert_eq!(r["features_in_view"], 4, "{r}");
+        assert_eq!(r.features_in_view, 4, "{r:?}");
     }
-    assert!(s["final_error"].as_f64().expect("error") < 0.02);
+    assert!(s.final_error < 0.02);
     assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
         == Some(MotionState::Holding)));
     let end = obs.robot_position().expect("robot state");
@@ -117,14 +114,9 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
 /// Rows `[frame_seq, stage, start_ns, end_ns]`: increasing frames, stages 1 track / 2 roi /
 /// 3 full-frame, the first (no previous corners) a full-frame search, tracking used later.
 fn check_detection_log(path: &Path) {
-    let log = summary(path);
-    assert_eq!(log["dropped"], 0, "{log}");
-    let rows: Vec<[u64; 4]> = log["rows"]
-        .as_array()
-        .expect("rows")
-        .iter()
-        .map(|r| std::array::from_fn(|i| r[i].as_u64().expect("u64")))
-        .collect();
+    let log = LatencyFile::read(path, latency::CAMERA_DETECTIONS).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(log.dropped, 0, "{log:?}");
+    let rows = log.rows;
     assert!(rows.len() >= 6, "{} detections", rows.len());
     assert_eq!(rows[0][1], 3, "first detection: {:?}", rows[0]);
     assert!(rows.iter().any(|r| r[1] == 1), "never tracked: {rows:?}");
@@ -147,7 +139,7 @@ fn sim_image_loop_converges() {
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
     let s = run_loop(&mut sys, sim_image_camera("settled"), ctl);
-    assert_eq!(s["mode"], "step");
+    assert_eq!(s.mode, "step");
 }
 
 /// A camera pose 0.6 m in front of a 0.3 × 0.2 m pattern (with a white board), rotated

@@ -13,24 +13,14 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use ipc_types::ControllerState;
-use vservo_tests::{System, base_config, set};
-
-#[derive(Debug, serde::Deserialize)]
-struct Report {
-    counting: bool,
-    steady_cycles: u64,
-    allocations: u64,
-    in_publish: u64,
-    published: u64,
-    other: u64,
-    first_alloc_cycle: Option<u64>,
-}
+use ipc_types::alloc::AllocReport;
+use vservo_tests::{System, base_config, read_json, set};
 
 const CYCLES: u64 = 10_000;
 
-fn read(path: &Path) -> Option<Report> {
-    let text = std::fs::read_to_string(path).ok()?;
-    serde_json::from_str(&text).ok()
+/// The report, once the daemon has written it whole (read with the type that writes it).
+fn read(path: &Path) -> Option<AllocReport> {
+    read_json(path).ok()
 }
 
 #[test]

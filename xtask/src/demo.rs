@@ -8,6 +8,8 @@ mod in_process;
 pub use in_process::initial_pose;
 
 use anyhow::{Context, Result};
+use controller::machine::Counts;
+use serde::{Deserialize, Serialize};
 
 #[derive(clap::Args)]
 pub struct DemoArgs {
@@ -56,7 +58,47 @@ pub fn print_table(rows: &[Row]) {
     }
 }
 
-pub fn write_summary(v: &serde_json::Value) -> Result<()> {
+/// `target/demo/summary.json`: one entry per law.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoSummary {
+    pub runs: Vec<DemoRun>,
+}
+
+/// One law's run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DemoRun {
+    /// `law.kind` and `law.translation_term` as in controller.toml.
+    pub law: String,
+    pub translation_term: String,
+    pub converged: bool,
+    pub steps: u64,
+    pub final_pose_error: PoseError,
+    /// Every step saw every point of the pattern.
+    pub features_in_view_every_step: bool,
+    /// The daemons' process ids (absent in-process).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pids: Option<Pids>,
+    /// The controller's message counts (absent in-process).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub messages: Option<Counts>,
+}
+
+/// The final end-effector pose relative to the desired one.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseError {
+    pub translation_mm: [f64; 3],
+    /// As a rotation vector (degrees).
+    pub rotation_deg: [f64; 3],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Pids {
+    pub camera: u32,
+    pub controller: u32,
+    pub robot: u32,
+}
+
+pub fn write_summary(v: &impl Serialize) -> Result<()> {
     let dir = crate::target_dir().join("demo");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let path = dir.join("summary.json");
@@ -64,4 +106,40 @@ pub fn write_summary(v: &serde_json::Value) -> Result<()> {
         .with_context(|| format!("writing {}", path.display()))?;
     println!("summary written to {}", path.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_demo_summary_has_the_documented_fields_and_reads_back() {
+        let s = DemoSummary {
+            runs: vec![DemoRun {
+                law: "traditional".into(),
+                translation_term: "full".into(),
+                converged: true,
+                steps: 6,
+                final_pose_error: PoseError {
+                    translation_mm: [-1.0, 2.74, -26.03],
+                    rotation_deg: [0.18, 0.13, 1.27],
+                },
+                features_in_view_every_step: true,
+                pids: Some(Pids {
+                    camera: 1,
+                    controller: 2,
+                    robot: 3,
+                }),
+                messages: None,
+            }],
+        };
+        let text = serde_json::to_string(&s).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let r = &v["runs"][0];
+        assert_eq!(r["features_in_view_every_step"], true);
+        assert_eq!(r["final_pose_error"]["translation_mm"][2], -26.03);
+        assert_eq!(r["pids"]["controller"], 2);
+        assert!(r.get("messages").is_none());
+        assert_eq!(serde_json::from_str::<DemoSummary>(&text).unwrap(), s);
+    }
 }

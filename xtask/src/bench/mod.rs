@@ -19,7 +19,9 @@
 //!   camera recording each detection's start and end and the stage that produced it
 //!   (`vs-camera run --latency-out`).
 //!
-//! Writes `target/bench/latency.json` and prints a table.
+//! Writes `target/bench/latency.json` ([`report::BenchReport`]) and prints a table.
+
+mod report;
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -28,10 +30,14 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use controller::summary::Summary;
 use hdrhistogram::Histogram;
-use serde_json::{Value, json};
+use ipc_types::ipc::{IpcSettings, Transport};
+use ipc_types::latency::{self, LatencyFile};
 
-use crate::procs::{Daemon, build, load_table, section};
-use ipc_types::ipc::Transport;
+use crate::procs::{Daemon, build, load_config, read_json, section, write_config};
+use report::{
+    BenchReport, ByStage, DetectRun, Detection, Machine, Percentiles, RateRun, Ratios,
+    print_detection, print_runs,
+};
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -81,12 +87,6 @@ struct Run<'a> {
 
 impl Run<'_> {
     fn write(&self, name: &str, mut t: toml::Table) -> Result<PathBuf> {
-        let s = section(&mut t, "ipc");
-        s.insert("prefix".into(), self.prefix.clone().into());
-        s.insert("root_path".into(), self.root.clone().into());
-        if self.transport == Transport::Uds {
-            s.insert("transport".into(), "uds".into());
-        }
         let daemon = name.trim_end_matches(".toml");
         if self.args.sched_fifo > 0 || self.args.mlockall {
             let mut priority = i64::from(self.args.sched_fifo);
@@ -120,54 +120,18 @@ impl Run<'_> {
             };
             section(&mut t, "realtime").insert("cpu_affinity".into(), cores.into());
         }
-        let path = self.dir.join(name);
-        std::fs::write(&path, toml::to_string(&t)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-        Ok(path)
+        let ipc = IpcSettings {
+            prefix: self.prefix.clone(),
+            root_path: Some(self.root.clone()),
+            transport: self.transport,
+        };
+        Ok(write_config(&self.dir.join(name), t, &ipc)?)
     }
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
-}
-
-/// The `rows` of a latency log as 4-tuples (malformed rows skipped).
-fn log_rows(v: &Value) -> Vec<[u64; 4]> {
-    v["rows"]
-        .as_array()
-        .map(|rows| {
-            rows.iter()
-                .filter_map(|r| {
-                    let a = r.as_array()?;
-                    let g = |i: usize| a.get(i).and_then(Value::as_u64);
-                    Some([g(0)?, g(1)?, g(2)?, g(3)?])
-                })
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 fn histogram() -> Result<Histogram<u64>> {
     // 1 ns .. 100 s, 3 significant digits.
     Histogram::new_with_bounds(1, 100_000_000_000, 3).context("histogram bounds")
-}
-
-fn summary_us(h: &Histogram<u64>) -> Value {
-    if h.is_empty() {
-        return json!({"count": 0});
-    }
-    let us = |ns: u64| (ns as f64 / 1000.0 * 100.0).round() / 100.0;
-    json!({
-        "min": us(h.min()),
-        "p50": us(h.value_at_quantile(0.5)),
-        "p90": us(h.value_at_quantile(0.9)),
-        "p99": us(h.value_at_quantile(0.99)),
-        "p999": us(h.value_at_quantile(0.999)),
-        "max": us(h.max()),
-        "count": h.len(),
-    })
 }
 
 /// Missing values in a sorted, deduplicated sequence between its first and last element.
@@ -180,7 +144,7 @@ fn gaps(seqs: &mut Vec<u64>) -> u64 {
     }
 }
 
-fn machine() -> Value {
+fn machine() -> Machine {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {
@@ -197,7 +161,13 @@ fn machine() -> Value {
         .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
         .unwrap_or_else(|_| "unknown".into());
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    json!({"cpu": cpu, "cores": cores, "kernel": kernel, "load": load})
+    Machine {
+        cpu,
+        cores,
+        kernel,
+        load,
+        load_before: None,
+    }
 }
 
 /// The logs of one run of the three daemons.
@@ -214,14 +184,14 @@ struct Logs {
 
 /// The robot and controller configurations of every run; the camera's is the caller's.
 fn write_robot_and_controller(run: &Run, period_ms: f64) -> Result<(PathBuf, PathBuf)> {
-    let mut robot = load_table("robot.toml")?;
+    let mut robot = load_config("robot.toml")?;
     section(&mut robot, "sim").insert(
         "motion_time_ms".into(),
         (0.5 * period_ms).clamp(1.0, 5.0).into(),
     );
     let r_cfg = run.write("robot.toml", robot)?;
 
-    let mut controller = load_table("controller.toml")?;
+    let mut controller = load_config("controller.toml")?;
     controller.insert("mode".into(), "stream".into());
     controller.insert("exit_on_converged".into(), false.into());
     controller.insert("max_steps".into(), 100_000i64.into());
@@ -272,51 +242,36 @@ fn run_daemons(run: &Run, bins: &Path, label: &str, duration_s: f64) -> Result<L
     let r_log = dir.join("robot-latency.json");
     let k_log = dir.join("camera-latency.json");
     let summary = dir.join("summary.json");
-    let path = |p: &Path| p.to_string_lossy().into_owned();
 
-    let mut robot = Daemon::spawn(
+    let out = |p: &Path| ["--latency-out".into(), p.as_os_str().to_owned()];
+    let mut robot = Daemon::run(
         "vs-robot",
         &bins.join("vs-robot"),
-        &[
-            "run",
-            "--config",
-            &path(&r_cfg),
-            "--latency-out",
-            &path(&r_log),
-        ],
+        &r_cfg,
+        &out(&r_log),
         &dir.join("robot.log"),
     )?;
-    let mut camera = Daemon::spawn(
+    let mut camera = Daemon::run(
         "vs-camera",
         &bins.join("vs-camera"),
-        &[
-            "run",
-            "--config",
-            &path(&k_cfg),
-            "--latency-out",
-            &path(&k_log),
-        ],
+        &k_cfg,
+        &out(&k_log),
         &dir.join("camera.log"),
     )?;
-    let mut controller = Daemon::spawn(
+    let mut c_args: Vec<std::ffi::OsString> = vec!["--summary".into(), summary.clone().into()];
+    c_args.extend(out(&c_log));
+    let mut controller = Daemon::run(
         "vs-controller",
         &bins.join("vs-controller"),
-        &[
-            "run",
-            "--config",
-            &path(&c_cfg),
-            "--summary",
-            &path(&summary),
-            "--latency-out",
-            &path(&c_log),
-        ],
+        &c_cfg,
+        &c_args,
         &dir.join("controller.log"),
     )?;
     eprintln!("==> {label}: {duration_s} s (logs in {})", dir.display());
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs_f64(duration_s) {
         for d in [&mut robot, &mut camera, &mut controller] {
-            if let Some(s) = d.child.try_wait()? {
+            if let Some(s) = d.try_wait() {
                 bail!(
                     "{} exited early ({s}); see {}",
                     d.name,
@@ -326,9 +281,9 @@ fn run_daemons(run: &Run, bins: &Path, label: &str, duration_s: f64) -> Result<L
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    let c_code = controller.terminate(Duration::from_secs(5))?;
-    let k_code = camera.terminate(Duration::from_secs(5))?;
-    let r_code = robot.terminate(Duration::from_secs(5))?;
+    let c_code = controller.terminate(Duration::from_secs(5))?.code();
+    let k_code = camera.terminate(Duration::from_secs(5))?.code();
+    let r_code = robot.terminate(Duration::from_secs(5))?.code();
     let _ = std::fs::remove_dir_all(dir.join("ipc"));
     if c_code != Some(0) || r_code != Some(0) || k_code != Some(0) {
         bail!(
@@ -338,9 +293,9 @@ fn run_daemons(run: &Run, bins: &Path, label: &str, duration_s: f64) -> Result<L
         );
     }
     Ok(Logs {
-        frames: log_rows(&read_json(&c_log)?),
-        commands: log_rows(&read_json(&r_log)?),
-        detections: log_rows(&read_json(&k_log)?),
+        frames: LatencyFile::read(&c_log, latency::CONTROLLER_FRAMES)?.rows,
+        commands: LatencyFile::read(&r_log, latency::ROBOT_COMMANDS)?.rows,
+        detections: LatencyFile::read(&k_log, latency::CAMERA_DETECTIONS)?.rows,
         summary: read_json(&summary)?,
     })
 }
@@ -364,7 +319,7 @@ fn one_rate(
     index: usize,
     rate_hz: f64,
     transport: Transport,
-) -> Result<Value> {
+) -> Result<RateRun> {
     let period_ms = 1000.0 / rate_hz;
     let period_ns = (period_ms * 1e6) as u64;
     let duration_s = duration_s(args);
@@ -373,7 +328,7 @@ fn one_rate(
         Transport::Uds => format!("{rate_hz:.0}hz-uds"),
     };
     let run = new_run(args, index, &name, transport)?;
-    let mut camera = load_table("camera.toml")?;
+    let mut camera = load_config("camera.toml")?;
     let trigger = section(&mut camera, "trigger");
     trigger.insert("mode".into(), "rate".into());
     trigger.insert("frame_rate_hz".into(), rate_hz.into());
@@ -427,38 +382,36 @@ fn one_rate(
             step.saturating_record(((us * 1000.0) as u64).max(1));
         }
     }
-    Ok(json!({
-        "rate_hz": rate_hz,
-        "transport": match transport {
+    Ok(RateRun {
+        rate_hz,
+        transport: match transport {
             Transport::Iceoryx2 => "iceoryx2",
             Transport::Uds => "uds",
-        },
-        "duration_s": duration_s,
-        "sched_fifo_priority": args.sched_fifo,
-        "mlockall": args.mlockall,
-        "busy_poll": args.busy_poll,
-        "spin_window_us": args.spin_window_us,
-        "pin_controller": args.pin_controller,
-        "hop_us": summary_us(&hop),
-        "e2e_us": summary_us(&e2e),
-        "step_us": summary_us(&step),
-        "late": late,
-        "late_threshold_us": late_ns as f64 / 1000.0,
-        "too_late": too_late,
-        "lost": lost,
-        "unanswered": unanswered,
-        "frames_received": frames.len(),
-        "commands_received": commands.len(),
-    }))
+        }
+        .into(),
+        duration_s,
+        sched_fifo_priority: args.sched_fifo,
+        mlockall: args.mlockall,
+        busy_poll: args.busy_poll.clone(),
+        spin_window_us: args.spin_window_us,
+        pin_controller: args.pin_controller,
+        hop_us: Percentiles::of(&hop),
+        e2e_us: Percentiles::of(&e2e),
+        step_us: Percentiles::of(&step),
+        late,
+        late_threshold_us: late_ns as f64 / 1000.0,
+        too_late,
+        lost,
+        unanswered,
+        frames_received: frames.len(),
+        commands_received: commands.len(),
+        iceoryx2_over_uds: None,
+    })
 }
 
-/// The detector's stages: `detector.first_stage` value and JSON key. A stage's code in the
-/// camera's latency log (`vs-camera run --latency-out`) is its index + 1.
-const STAGES: [(&str, &str); 3] = [
-    ("track", "track"),
-    ("roi", "roi"),
-    ("full-frame", "full_frame"),
-];
+/// The detector's stages (`detector.first_stage` values). A stage's code in the camera's
+/// latency log (`vs-camera run --latency-out`) is its index + 1.
+const STAGES: [&str; 3] = ["track", "roi", "full-frame"];
 
 /// The paper's camera rate; the sim-image renderer (~40 ms a frame) allows no more.
 const DETECT_RATE_HZ: f64 = 14.0;
@@ -466,15 +419,15 @@ const DETECT_RATE_HZ: f64 = 14.0;
 /// Corner detection in the camera daemon, on rendered images (`camera-sim-image.toml`) in
 /// the closed loop: one run per `detector.first_stage`, so each stage is timed on its own
 /// (later stages are fallbacks and are reported separately).
-fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Value> {
+fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detection> {
     let period_ms = 1000.0 / DETECT_RATE_HZ;
     let duration_s = duration_s(args);
     let mut runs = Vec::new();
-    let mut out = serde_json::Map::new();
-    let mut camera_base = load_table("camera-sim-image.toml")?;
+    let mut headline = [Percentiles::default(); 3];
+    let mut camera_base = load_config("camera-sim-image.toml")?;
     let intr = section(&mut camera_base, "intrinsics");
-    let image_px = json!([intr.get("width"), intr.get("height")]);
-    for (i, (stage, key)) in STAGES.into_iter().enumerate() {
+    let image_px = ["width", "height"].map(|k| intr.get(k).and_then(toml::Value::as_integer));
+    for (i, stage) in STAGES.into_iter().enumerate() {
         let run = new_run(
             args,
             first_index + i,
@@ -511,125 +464,26 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Value>
                 h.saturating_record(end.saturating_sub(start).max(1));
             }
         }
-        let stages: serde_json::Map<String, Value> = STAGES
-            .iter()
-            .zip(&by_stage)
-            .map(|(s, h)| (s.1.to_string(), summary_us(h)))
-            .collect();
-        out.insert(format!("{key}_us"), summary_us(&by_stage[i]));
-        runs.push(json!({
-            "first_stage": stage,
-            "frames": frames,
-            "frames_received": logs.frames.len(),
-            "commands_received": logs.commands.len(),
-            "by_stage_us": stages,
-        }));
+        headline[i] = Percentiles::of(&by_stage[i]);
+        runs.push(DetectRun {
+            first_stage: stage.into(),
+            frames,
+            frames_received: logs.frames.len(),
+            commands_received: logs.commands.len(),
+            by_stage_us: ByStage::of(&by_stage),
+        });
     }
-    out.extend([
-        ("source".into(), json!("sim-image")),
-        ("rate_hz".into(), json!(DETECT_RATE_HZ)),
-        ("image_px".into(), image_px),
-        ("duration_s".into(), json!(duration_s)),
-        ("runs".into(), Value::Array(runs)),
-    ]);
-    Ok(Value::Object(out))
-}
-
-fn print_detection(d: &Value) {
-    println!(
-        "\ncorner detection in vs-camera ({} at {} Hz, image {}):",
-        d["source"].as_str().unwrap_or("?"),
-        d["rate_hz"],
-        d["image_px"]
-    );
-    println!(
-        "{:>11}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
-        "stage", "min µs", "p50", "p90", "p99", "p99.9", "max", "count"
-    );
-    for (_, key) in STAGES {
-        println!("{key:>11}  {}", percentile_cells(&d[format!("{key}_us")]));
-    }
-}
-
-/// A histogram summary's min, percentiles, max (µs) and count, as table cells.
-fn percentile_cells(h: &Value) -> String {
-    let f = |k: &str| h[k].as_f64().map_or("-".into(), |v| format!("{v:.1}"));
-    format!(
-        "{:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
-        f("min"),
-        f("p50"),
-        f("p90"),
-        f("p99"),
-        f("p999"),
-        f("max"),
-        h["count"].as_u64().unwrap_or(0)
-    )
-}
-
-fn ratio(ice: &Value, uds: &Value) -> Value {
-    let mut out = serde_json::Map::new();
-    for key in ["hop_us", "e2e_us"] {
-        let mut m = serde_json::Map::new();
-        for p in ["p50", "p90", "p99", "p999", "max"] {
-            if let (Some(a), Some(b)) = (ice[key][p].as_f64(), uds[key][p].as_f64())
-                && b > 0.0
-            {
-                m.insert(p.into(), json!((a / b * 100.0).round() / 100.0));
-            }
-        }
-        out.insert(key[..key.len() - 3].to_string(), Value::Object(m));
-    }
-    Value::Object(out)
-}
-
-fn print_table(runs: &[Value]) {
-    println!(
-        "\n{:>11}  {:>5}  {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}  {:>5} {:>8} {:>5} {:>10}",
-        "rate",
-        "what",
-        "min µs",
-        "p50",
-        "p90",
-        "p99",
-        "p99.9",
-        "max",
-        "count",
-        "late",
-        "too late",
-        "lost",
-        "unanswered"
-    );
-    for r in runs {
-        for (i, key) in ["hop_us", "e2e_us", "step_us"].iter().enumerate() {
-            let h = &r[*key];
-            let tail = if i == 0 {
-                let n = |k: &str| r[k].as_u64().map_or("-".into(), |v| v.to_string());
-                format!(
-                    "  {:>5} {:>8} {:>5} {:>10}",
-                    n("late"),
-                    n("too_late"),
-                    n("lost"),
-                    n("unanswered")
-                )
-            } else {
-                String::new()
-            };
-            println!(
-                "{:>11}  {:>5}  {}{tail}",
-                if i == 0 {
-                    format!(
-                        "{} Hz{}",
-                        r["rate_hz"].as_f64().unwrap_or(0.0),
-                        if r["transport"] == "uds" { " UDS" } else { "" }
-                    )
-                } else {
-                    String::new()
-                },
-                &key[..key.len() - 3],
-                percentile_cells(h),
-            );
-        }
-    }
+    let [track_us, roi_us, full_frame_us] = headline;
+    Ok(Detection {
+        source: "sim-image".into(),
+        rate_hz: DETECT_RATE_HZ,
+        image_px,
+        duration_s,
+        track_us,
+        roi_us,
+        full_frame_us,
+        runs,
+    })
 }
 
 /// Shortest `--duration-s`: start-up, the unmeasured first second and last 0.3 s, and enough
@@ -657,37 +511,47 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             let u = one_rate(args, &bins, RATES_HZ.len() + i, rate, Transport::Uds)?;
             if let Some(ice) = runs
                 .iter_mut()
-                .find(|r| r["transport"] == "iceoryx2" && r["rate_hz"].as_f64() == Some(rate))
+                .find(|r| r.transport == "iceoryx2" && r.rate_hz == rate)
             {
-                ice["iceoryx2_over_uds"] = ratio(ice, &u);
+                ice.iceoryx2_over_uds = Some(Ratios::of(ice, &u));
             }
             runs.push(u);
         }
     }
     let detect = detection(args, &bins, 2 * RATES_HZ.len())?;
-    let mut machine = machine();
-    machine["load_before"] = before["load"].clone();
-    let out = json!({"machine": machine, "quick": args.quick, "runs": runs, "detect": detect});
+    let out = BenchReport {
+        machine: Machine {
+            load_before: Some(before.load),
+            ..machine()
+        },
+        quick: args.quick,
+        runs,
+        detect,
+    };
     let dir = crate::target_dir().join("bench");
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("latency.json");
     std::fs::write(&path, serde_json::to_string_pretty(&out)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
-    print_table(&runs);
-    print_detection(&out["detect"]);
-    for r in runs.iter().filter(|r| r.get("iceoryx2_over_uds").is_some()) {
-        println!(
-            "iceoryx2 / UDS at {} Hz: {}",
-            r["rate_hz"], r["iceoryx2_over_uds"]
-        );
+    print_runs(&out.runs);
+    print_detection(&out.detect);
+    for r in &out.runs {
+        if let Some(ratio) = &r.iceoryx2_over_uds {
+            println!(
+                "iceoryx2 / UDS at {} Hz: {}",
+                r.rate_hz,
+                serde_json::to_string(ratio)?
+            );
+        }
     }
+    let m = &out.machine;
     println!(
         "\nmachine: {} ({} cores), kernel {}, load {} (before: {})\nwritten: {}",
-        out["machine"]["cpu"],
-        out["machine"]["cores"],
-        out["machine"]["kernel"],
-        out["machine"]["load"],
-        out["machine"]["load_before"],
+        m.cpu,
+        m.cores,
+        m.kernel,
+        m.load,
+        m.load_before.as_deref().unwrap_or("?"),
         path.display()
     );
     Ok(())
@@ -703,25 +567,5 @@ mod tests {
         assert_eq!(gaps(&mut vec![5]), 0);
         assert_eq!(gaps(&mut vec![3, 1, 2, 2]), 0);
         assert_eq!(gaps(&mut vec![1, 4, 2, 7]), 3);
-    }
-
-    #[test]
-    fn log_rows_skip_malformed_rows() {
-        let v = json!({"rows": [[1, 2, 3, 4], [1, 2, 3], "x", [1, 2, 3, -4], [5, 6, 7, 8]]});
-        assert_eq!(log_rows(&v), vec![[1, 2, 3, 4], [5, 6, 7, 8]]);
-        assert!(log_rows(&json!({})).is_empty());
-    }
-
-    #[test]
-    fn summaries_are_in_microseconds() {
-        let mut h = histogram().unwrap();
-        for ns in [1_000u64, 2_000, 3_000] {
-            h.record(ns).unwrap();
-        }
-        let s = summary_us(&h);
-        assert_eq!(s["count"], 3);
-        assert_eq!(s["min"], 1.0);
-        assert_eq!(s["max"], 3.0);
-        assert_eq!(summary_us(&histogram().unwrap())["count"], 0);
     }
 }

@@ -11,10 +11,9 @@ use ipc_types::ipc::{self, IpcSettings, Receiver};
 use ipc_types::{RobotState, services};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
-use serde_json::json;
 
-use super::{DemoArgs, Row, print_table, write_summary};
-use crate::procs::{Daemon, build, load_table, section};
+use super::{DemoArgs, DemoRun, DemoSummary, Pids, PoseError, Row, print_table, write_summary};
+use crate::procs::{Daemon, build, load_config, read_json, section};
 
 /// The laws the demo compares: (kind, translation_term) as in controller.toml.
 const LAWS: [(&str, &str); 2] = [("traditional", "full"), ("rotational-compensation", "full")];
@@ -41,16 +40,8 @@ impl PoseMmDeg {
     }
 }
 
-fn write_config(dir: &Path, name: &str, mut t: toml::Table, ipc: &IpcSettings) -> Result<PathBuf> {
-    let s = section(&mut t, "ipc");
-    s.insert("prefix".into(), ipc.prefix.clone().into());
-    if let Some(root) = &ipc.root_path {
-        s.insert("root_path".into(), root.clone().into());
-    }
-    let path = dir.join(name);
-    std::fs::write(&path, toml::to_string(&t)?)
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(path)
+fn write_config(dir: &Path, name: &str, t: toml::Table, ipc: &IpcSettings) -> Result<PathBuf> {
+    Ok(crate::procs::write_config(&dir.join(name), t, ipc)?)
 }
 
 fn state_pose(s: &RobotState) -> Isometry3<f64> {
@@ -70,7 +61,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
     };
     let desired = scenario.desired_end_effector.isometry();
-    let source = load_table(&args.camera)?
+    let source = load_config(&args.camera)?
         .get("source")
         .and_then(|v| v.as_str())
         .unwrap_or("?")
@@ -90,7 +81,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             root_path: Some(format!("{}/", dir.join("ipc").display())),
             ..IpcSettings::default()
         };
-        let mut controller = load_table("controller.toml")?;
+        let mut controller = load_config("controller.toml")?;
         let law = section(&mut controller, "law");
         law.insert("kind".into(), kind.into());
         law.insert("translation_term".into(), term.into());
@@ -101,22 +92,25 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             .with_context(|| format!("{kind}: the controller's configuration"))?
             .desired
             .len();
-        let r_cfg = write_config(&dir, "robot.toml", load_table("robot.toml")?, &ipc)?;
-        let k_cfg = write_config(&dir, "camera.toml", load_table(&args.camera)?, &ipc)?;
+        let r_cfg = write_config(&dir, "robot.toml", load_config("robot.toml")?, &ipc)?;
+        let k_cfg = write_config(&dir, "camera.toml", load_config(&args.camera)?, &ipc)?;
         let summary_path = dir.join("summary.json");
         let _ = std::fs::remove_file(&summary_path);
 
         let node = ipc::open_node("vs-demo", &ipc).context("opening the demo's node")?;
-        let mut robot = Daemon::spawn(
+        let no_args: &[&str] = &[];
+        let mut robot = Daemon::run(
             "vs-robot",
             &bins.join("vs-robot"),
-            &["run", "--config", &r_cfg.to_string_lossy()],
+            &r_cfg,
+            no_args,
             &dir.join("robot.log"),
         )?;
-        let mut camera = Daemon::spawn(
+        let mut camera = Daemon::run(
             "vs-camera",
             &bins.join("vs-camera"),
-            &["run", "--config", &k_cfg.to_string_lossy()],
+            &k_cfg,
+            no_args,
             &dir.join("camera.log"),
         )?;
         let states = {
@@ -131,26 +125,21 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 }
             }
         };
-        let mut controller = Daemon::spawn(
+        let mut controller = Daemon::run(
             "vs-controller",
             &bins.join("vs-controller"),
-            &[
-                "run",
-                "--config",
-                &c_cfg.to_string_lossy(),
-                "--summary",
-                &summary_path.to_string_lossy(),
-            ],
+            &c_cfg,
+            &[std::ffi::OsStr::new("--summary"), summary_path.as_os_str()],
             &dir.join("controller.log"),
         )?;
-        let pids = json!({
-            "camera": camera.child.id(),
-            "controller": controller.child.id(),
-            "robot": robot.child.id(),
-        });
+        let pids = Pids {
+            camera: camera.id(),
+            controller: controller.id(),
+            robot: robot.id(),
+        };
         let start = Instant::now();
         let code = loop {
-            if let Some(s) = controller.child.try_wait()? {
+            if let Some(s) = controller.try_wait() {
                 break s.code();
             }
             if start.elapsed() > Duration::from_secs(args.timeout_s) {
@@ -166,16 +155,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         // The robot's final pose, once it has settled after the last command.
         std::thread::sleep(Duration::from_millis(300));
         let last = states.latest().ok().flatten();
-        let camera_code = camera.terminate(Duration::from_secs(5))?;
-        let robot_code = robot.terminate(Duration::from_secs(5))?;
+        let camera_code = camera.terminate(Duration::from_secs(5))?.code();
+        let robot_code = robot.terminate(Duration::from_secs(5))?.code();
         drop(states);
         drop(node);
 
-        let text = std::fs::read_to_string(&summary_path)
-            .with_context(|| format!("{kind}: controller exited {code:?} without a summary"))?;
         // Read with the type vs-controller writes it with (controller::summary).
-        let summary: Summary = serde_json::from_str(&text)
-            .with_context(|| format!("{kind}: parsing {}", summary_path.display()))?;
+        let summary: Summary = read_json(&summary_path)
+            .with_context(|| format!("{kind}: controller exited {code:?} without a summary"))?;
         let rows: Vec<Row> = summary
             .rows
             .iter()
@@ -226,20 +213,24 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             r_deg[1],
             r_deg[2]
         );
-        runs.push(json!({
-            "law": kind,
-            "translation_term": term,
-            "converged": converged,
-            "steps": summary.steps,
-            "final_pose_error": {"translation_mm": t_mm, "rotation_deg": r_deg},
-            "features_in_view_every_step": in_view,
-            "pids": pids,
-            "messages": summary.messages,
-        }));
+        runs.push(DemoRun {
+            law: kind.into(),
+            translation_term: term.into(),
+            converged,
+            steps: summary.steps,
+            final_pose_error: PoseError {
+                translation_mm: t_mm,
+                rotation_deg: r_deg,
+            },
+            features_in_view_every_step: in_view,
+            pids: Some(pids),
+            messages: Some(summary.messages),
+        });
         let _ = std::fs::remove_dir_all(dir.join("ipc"));
     }
-    write_summary(&json!({ "runs": runs }))?;
-    if runs.iter().any(|r| r["converged"] != json!(true)) {
+    let all_converged = runs.iter().all(|r| r.converged);
+    write_summary(&DemoSummary { runs })?;
+    if !all_converged {
         bail!("a run did not converge");
     }
     Ok(())
