@@ -2,7 +2,8 @@
 //! ControllerStatus) as MCAP channels with JSON messages and a JSON schema per channel, which
 //! Foxglove opens. Every field of every message is kept, so a recording can be played back
 //! into the services exactly (`vs-replay`). The message types are `ipc_types`'s; this crate
-//! only maps them to and from JSON.
+//! maps them to and from JSON with one serde type each (`*Def`, serde's remote derive), which
+//! both writes and reads, and makes each channel's schema.
 //!
 //! Floats are JSON numbers (shortest round-trip form; parsed back bit-identically), except
 //! non-finite values, which JSON cannot represent: `"NaN"`, `"inf"`, `"-inf"` (a hostile
@@ -12,6 +13,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use ipc_types::{ControllerStatus, FeatureFrame, Header, MAX_POINTS, PoseCommand, RobotState};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use serde_json::{Map, Value, json};
 
 /// Why reading or decoding a recording failed.
@@ -39,434 +41,315 @@ pub const TOPIC_CONTROLLER_STATUS: &str = "/vservo/controller_status";
 pub const SCHEMA_ENCODING: &str = "jsonschema";
 pub const MESSAGE_ENCODING: &str = "json";
 
-/// A field's JSON shape, for the schema.
-#[derive(Clone, Copy)]
-enum Kind {
-    U64,
-    F64,
-    F64s(usize),
-    Points,
-    Bytes(usize),
-}
-
-fn number_schema() -> Value {
-    // A string carries NaN / inf / -inf.
-    json!({ "type": ["number", "string"] })
-}
-
-fn field_schema(k: Kind) -> Value {
-    match k {
-        Kind::U64 => json!({ "type": "integer", "minimum": 0 }),
-        Kind::F64 => number_schema(),
-        Kind::F64s(n) => json!({ "type": "array", "items": number_schema(),
-                                  "minItems": n, "maxItems": n }),
-        Kind::Points => json!({ "type": "array", "items": {
-            "type": "array", "items": number_schema(), "minItems": 2, "maxItems": 2 },
-            "minItems": MAX_POINTS, "maxItems": MAX_POINTS }),
-        Kind::Bytes(n) => json!({ "type": "array", "items": { "type": "integer",
-            "minimum": 0, "maximum": 255 }, "minItems": n, "maxItems": n }),
+/// The JSON schema of a message, made from its serialized default value, so it names exactly
+/// the fields the message's serde type writes: unsigned integers, numbers (a string carries
+/// NaN / inf / -inf), fixed-length arrays of them, and the header object.
+fn schema_of(v: &Value) -> Value {
+    match v {
+        Value::Number(n) if n.is_f64() => json!({ "type": ["number", "string"] }),
+        Value::Number(_) => json!({ "type": "integer", "minimum": 0 }),
+        Value::Array(a) => {
+            let items = a.first().map_or_else(|| json!({}), schema_of);
+            json!({ "type": "array", "items": items, "minItems": a.len(), "maxItems": a.len() })
+        }
+        Value::Object(m) => {
+            let props: Map<String, Value> =
+                m.iter().map(|(k, v)| (k.clone(), schema_of(v))).collect();
+            json!({ "type": "object", "properties": props })
+        }
+        _ => json!({}),
     }
 }
 
-fn schema(title: &str, fields: &[(&str, Kind)]) -> Vec<u8> {
-    let mut props = Map::new();
-    props.insert(
-        "header".into(),
-        json!({ "type": "object", "properties": {
-            "seq": field_schema(Kind::U64), "stamp_ns": field_schema(Kind::U64) } }),
-    );
-    for (name, k) in fields {
-        props.insert((*name).into(), field_schema(*k));
-    }
-    let s = json!({ "$schema": "https://json-schema.org/draft/2020-12/schema",
-                    "title": title, "type": "object", "properties": props });
-    s.to_string().into_bytes()
-}
-
-/// One of the four messages, and how it maps to JSON.
-pub trait Recordable: Sized + Copy {
+/// One of the four messages, and its JSON form (one serde type per message, below).
+pub trait Recordable: Sized + Copy + Default {
     const TOPIC: &'static str;
     const SCHEMA_NAME: &'static str;
-    fn schema() -> Vec<u8>;
     fn header(&self) -> Header;
-    fn to_json(&self) -> Value;
-    fn from_json(v: &Value) -> Result<Self, String>;
-}
+    fn serialize_json<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error>;
+    fn deserialize_json<'de, D: Deserializer<'de>>(d: D) -> Result<Self, D::Error>;
 
-fn num(x: f64) -> Value {
-    if x.is_finite() {
-        json!(x)
-    } else if x.is_nan() {
-        json!("NaN")
-    } else if x > 0.0 {
-        json!("inf")
-    } else {
-        json!("-inf")
-    }
-}
-
-fn nums(xs: &[f64]) -> Value {
-    Value::Array(xs.iter().map(|&x| num(x)).collect())
-}
-
-fn get<'a>(v: &'a Value, key: &str) -> Result<&'a Value, String> {
-    v.get(key).ok_or_else(|| format!("missing `{key}`"))
-}
-
-fn as_f64(v: &Value, key: &str) -> Result<f64, String> {
-    match v {
-        Value::Number(n) => n.as_f64().ok_or_else(|| format!("`{key}`: not a number")),
-        Value::String(s) if s == "NaN" => Ok(f64::NAN),
-        Value::String(s) if s == "inf" => Ok(f64::INFINITY),
-        Value::String(s) if s == "-inf" => Ok(f64::NEG_INFINITY),
-        _ => Err(format!("`{key}`: not a number")),
-    }
-}
-
-fn f(v: &Value, key: &str) -> Result<f64, String> {
-    as_f64(get(v, key)?, key)
-}
-
-fn u(v: &Value, key: &str) -> Result<u64, String> {
-    get(v, key)?
-        .as_u64()
-        .ok_or_else(|| format!("`{key}`: not an unsigned integer"))
-}
-
-fn small<T: TryFrom<u64>>(v: &Value, key: &str) -> Result<T, String> {
-    T::try_from(u(v, key)?).map_err(|_| format!("`{key}`: out of range"))
-}
-
-fn fa<const N: usize>(v: &Value, key: &str) -> Result<[f64; N], String> {
-    let a = get(v, key)?
-        .as_array()
-        .filter(|a| a.len() == N)
-        .ok_or_else(|| format!("`{key}`: not an array of {N}"))?;
-    let mut out = [0.0; N];
-    for (o, x) in out.iter_mut().zip(a) {
-        *o = as_f64(x, key)?;
-    }
-    Ok(out)
-}
-
-fn points(v: &Value, key: &str) -> Result<[[f64; 2]; MAX_POINTS], String> {
-    let a = get(v, key)?
-        .as_array()
-        .filter(|a| a.len() == MAX_POINTS)
-        .ok_or_else(|| format!("`{key}`: not an array of {MAX_POINTS}"))?;
-    let mut out = [[0.0; 2]; MAX_POINTS];
-    for (o, p) in out.iter_mut().zip(a) {
-        let p = p
-            .as_array()
-            .filter(|p| p.len() == 2)
-            .ok_or_else(|| format!("`{key}`: a point is not [x, y]"))?;
-        *o = [as_f64(&p[0], key)?, as_f64(&p[1], key)?];
-    }
-    Ok(out)
-}
-
-fn bytes<const N: usize>(v: &Value, key: &str) -> Result<[u8; N], String> {
-    let a = get(v, key)?
-        .as_array()
-        .filter(|a| a.len() == N)
-        .ok_or_else(|| format!("`{key}`: not an array of {N}"))?;
-    let mut out = [0u8; N];
-    for (o, x) in out.iter_mut().zip(a) {
-        *o = x
-            .as_u64()
-            .and_then(|b| u8::try_from(b).ok())
-            .ok_or_else(|| format!("`{key}`: not a byte"))?;
-    }
-    Ok(out)
-}
-
-fn header_json(h: &Header) -> Value {
-    json!({ "seq": h.seq, "stamp_ns": h.stamp_ns })
-}
-
-fn header_of(v: &Value) -> Result<Header, String> {
-    let h = get(v, "header")?;
-    Ok(Header {
-        seq: u(h, "seq")?,
-        stamp_ns: u(h, "stamp_ns")?,
-    })
-}
-
-impl Recordable for FeatureFrame {
-    const TOPIC: &'static str = TOPIC_FEATURES;
-    const SCHEMA_NAME: &'static str = "vservo.FeatureFrame";
+    /// The channel's JSON schema (Foxglove shows the fields with it).
     fn schema() -> Vec<u8> {
-        use Kind::*;
-        schema(
-            Self::SCHEMA_NAME,
-            &[
-                ("session_ns", U64),
-                ("frame_seq", U64),
-                ("robot_state_seq", U64),
-                ("capture_ns", U64),
-                ("detect_ns", U64),
-                ("publish_ns", U64),
-                ("normalized", Points),
-                ("pixels", Points),
-                ("valid", Bytes(MAX_POINTS)),
-                ("point_count", U64),
-                ("status", U64),
-            ],
-        )
+        let mut s = schema_of(&Self::default().to_json());
+        s["$schema"] = json!("https://json-schema.org/draft/2020-12/schema");
+        s["title"] = json!(Self::SCHEMA_NAME);
+        s.to_string().into_bytes()
     }
-    fn header(&self) -> Header {
-        self.header
-    }
+
     fn to_json(&self) -> Value {
-        let pts = |p: &[[f64; 2]; MAX_POINTS]| Value::Array(p.iter().map(|q| nums(q)).collect());
-        json!({
-            "header": header_json(&self.header), "session_ns": self.session_ns,
-            "frame_seq": self.frame_seq, "robot_state_seq": self.robot_state_seq,
-            "capture_ns": self.capture_ns, "detect_ns": self.detect_ns,
-            "publish_ns": self.publish_ns, "normalized": pts(&self.normalized),
-            "pixels": pts(&self.pixels), "valid": self.valid.to_vec(),
-            "point_count": self.point_count, "status": self.status,
-        })
+        serde_json::to_value(AsJson(self)).expect("a message's fields are all numbers")
     }
+
     fn from_json(v: &Value) -> Result<Self, String> {
-        Ok(Self {
-            header: header_of(v)?,
-            session_ns: u(v, "session_ns")?,
-            frame_seq: u(v, "frame_seq")?,
-            robot_state_seq: u(v, "robot_state_seq")?,
-            capture_ns: u(v, "capture_ns")?,
-            detect_ns: u(v, "detect_ns")?,
-            publish_ns: u(v, "publish_ns")?,
-            normalized: points(v, "normalized")?,
-            pixels: points(v, "pixels")?,
-            valid: bytes(v, "valid")?,
-            point_count: small(v, "point_count")?,
-            status: small(v, "status")?,
-            _pad: [0; 6],
-        })
+        Self::deserialize_json(v).map_err(|e| e.to_string())
+    }
+
+    /// A recorded message's bytes.
+    fn decode(bytes: &[u8]) -> Result<Self, String> {
+        let mut de = serde_json::Deserializer::from_slice(bytes);
+        let m = Self::deserialize_json(&mut de).map_err(|e| e.to_string())?;
+        de.end().map_err(|e| e.to_string())?;
+        Ok(m)
     }
 }
 
-impl Recordable for PoseCommand {
-    const TOPIC: &'static str = TOPIC_COMMAND;
-    const SCHEMA_NAME: &'static str = "vservo.PoseCommand";
-    fn schema() -> Vec<u8> {
-        use Kind::*;
-        schema(
-            Self::SCHEMA_NAME,
-            &[
-                ("session_ns", U64),
-                ("frame_seq", U64),
-                ("deadline_ns", U64),
-                ("translation_m", F64s(3)),
-                ("rotation_rad", F64s(3)),
-                ("k", F64),
-                ("lambda", F64),
-                ("hold", U64),
-            ],
-        )
-    }
-    fn header(&self) -> Header {
-        self.header
-    }
-    fn to_json(&self) -> Value {
-        json!({
-            "header": header_json(&self.header), "session_ns": self.session_ns,
-            "frame_seq": self.frame_seq, "deadline_ns": self.deadline_ns,
-            "translation_m": nums(&self.translation_m), "rotation_rad": nums(&self.rotation_rad),
-            "k": num(self.k), "lambda": num(self.lambda), "hold": self.hold,
-        })
-    }
-    fn from_json(v: &Value) -> Result<Self, String> {
-        Ok(Self {
-            header: header_of(v)?,
-            session_ns: u(v, "session_ns")?,
-            frame_seq: u(v, "frame_seq")?,
-            deadline_ns: u(v, "deadline_ns")?,
-            translation_m: fa(v, "translation_m")?,
-            rotation_rad: fa(v, "rotation_rad")?,
-            k: f(v, "k")?,
-            lambda: f(v, "lambda")?,
-            hold: small(v, "hold")?,
-            _pad: [0; 7],
-        })
+/// A message as its serde type sees it.
+struct AsJson<'a, T>(&'a T);
+
+impl<T: Recordable> Serialize for AsJson<'_, T> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        self.0.serialize_json(s)
     }
 }
 
-impl Recordable for RobotState {
-    const TOPIC: &'static str = TOPIC_ROBOT_STATE;
-    const SCHEMA_NAME: &'static str = "vservo.RobotState";
-    fn schema() -> Vec<u8> {
-        use Kind::*;
-        schema(
-            Self::SCHEMA_NAME,
-            &[
-                ("session_ns", U64),
-                ("translation_m", F64s(3)),
-                ("rotation_xyzw", F64s(4)),
-                ("last_command_seq", U64),
-                ("command_session_ns", U64),
-                ("settled_ns", U64),
-                ("executed", U64),
-                ("rejected_deadline", U64),
-                ("rejected_sequence", U64),
-                ("rejected_limit", U64),
-                ("rejected_invalid", U64),
-                ("rejected_stale", U64),
-                ("rejected_envelope", U64),
-                ("rejected_faulted", U64),
-                ("fault_latched", U64),
-                ("executed_late", U64),
-                ("executed_over_limit", U64),
-                ("motion_state", U64),
-            ],
-        )
-    }
-    fn header(&self) -> Header {
-        self.header
-    }
-    fn to_json(&self) -> Value {
-        json!({
-            "header": header_json(&self.header), "session_ns": self.session_ns,
-            "translation_m": nums(&self.translation_m),
-            "rotation_xyzw": nums(&self.rotation_xyzw),
-            "last_command_seq": self.last_command_seq,
-            "command_session_ns": self.command_session_ns, "settled_ns": self.settled_ns,
-            "executed": self.executed, "rejected_deadline": self.rejected_deadline,
-            "rejected_sequence": self.rejected_sequence, "rejected_limit": self.rejected_limit,
-            "rejected_invalid": self.rejected_invalid, "rejected_stale": self.rejected_stale,
-            "rejected_envelope": self.rejected_envelope,
-            "rejected_faulted": self.rejected_faulted, "fault_latched": self.fault_latched,
-            "executed_late": self.executed_late,
-            "executed_over_limit": self.executed_over_limit, "motion_state": self.motion_state,
-        })
-    }
-    fn from_json(v: &Value) -> Result<Self, String> {
-        Ok(Self {
-            header: header_of(v)?,
-            session_ns: u(v, "session_ns")?,
-            translation_m: fa(v, "translation_m")?,
-            rotation_xyzw: fa(v, "rotation_xyzw")?,
-            last_command_seq: u(v, "last_command_seq")?,
-            command_session_ns: u(v, "command_session_ns")?,
-            settled_ns: u(v, "settled_ns")?,
-            executed: small(v, "executed")?,
-            rejected_deadline: small(v, "rejected_deadline")?,
-            rejected_sequence: small(v, "rejected_sequence")?,
-            rejected_limit: small(v, "rejected_limit")?,
-            rejected_invalid: small(v, "rejected_invalid")?,
-            // Absent in recordings made before these counters existed.
-            rejected_stale: small(v, "rejected_stale").unwrap_or(0),
-            rejected_envelope: small(v, "rejected_envelope").unwrap_or(0),
-            rejected_faulted: small(v, "rejected_faulted").unwrap_or(0),
-            fault_latched: small(v, "fault_latched").unwrap_or(0),
-            executed_late: small(v, "executed_late")?,
-            executed_over_limit: small(v, "executed_over_limit")?,
-            motion_state: small(v, "motion_state")?,
-            ..Default::default()
-        })
-    }
-}
+/// An f64 as a JSON number, or `"NaN"`, `"inf"`, `"-inf"`.
+#[derive(Clone, Copy, Serialize, Deserialize)]
+#[serde(transparent)]
+struct Num(#[serde(with = "num")] f64);
 
-impl Recordable for ControllerStatus {
-    const TOPIC: &'static str = TOPIC_CONTROLLER_STATUS;
-    const SCHEMA_NAME: &'static str = "vservo.ControllerStatus";
-    fn schema() -> Vec<u8> {
-        use Kind::*;
-        let mut fields = vec![
-            ("session_ns", U64),
-            ("step", U64),
-            ("frame_seq", U64),
-            ("command_seq", U64),
-            ("feature_error", F64),
-            ("lambda", F64),
-            ("k", F64),
-            ("translation_m", F64s(3)),
-            ("rotation_rad", F64s(3)),
-            ("mean_depth_m", F64),
-        ];
-        fields.extend(STATUS_U64.iter().map(|n| (*n, U64)));
-        schema(Self::SCHEMA_NAME, &fields)
-    }
-    fn header(&self) -> Header {
-        self.header
-    }
-    fn to_json(&self) -> Value {
-        let s = self;
-        let ints: [u64; 21] = [
-            s.compute_ns,
-            s.period_ns,
-            s.deadline_misses.into(),
-            s.period_misses.into(),
-            s.monitor_violations.into(),
-            s.frame_age_violations.into(),
-            s.law_errors.into(),
-            s.holds.into(),
-            s.rejected_non_finite.into(),
-            s.rejected_too_few_points.into(),
-            s.rejected_sequence.into(),
-            s.rejected_stamp.into(),
-            s.rejected_malformed.into(),
-            s.rejected_duplicate.into(),
-            s.rejected_out_of_range.into(),
-            s.state.into(),
-            s.mode.into(),
-            s.limit_bound.into(),
-            s.features_in_view.into(),
-            s.step,
-            s.command_seq,
-        ];
-        let mut m = Map::new();
-        m.insert("header".into(), header_json(&s.header));
-        m.insert("session_ns".into(), json!(s.session_ns));
-        m.insert("frame_seq".into(), json!(s.frame_seq));
-        m.insert("feature_error".into(), num(s.feature_error));
-        m.insert("lambda".into(), num(s.lambda));
-        m.insert("k".into(), num(s.k));
-        m.insert("translation_m".into(), nums(&s.translation_m));
-        m.insert("rotation_rad".into(), nums(&s.rotation_rad));
-        m.insert("mean_depth_m".into(), num(s.mean_depth_m));
-        for (name, v) in STATUS_U64
-            .iter()
-            .chain(["step", "command_seq"].iter())
-            .zip(ints)
-        {
-            m.insert((*name).into(), json!(v));
+mod num {
+    use serde::{Deserialize, Deserializer, Serializer, de::Error};
+
+    pub fn serialize<S: Serializer>(x: &f64, s: S) -> Result<S::Ok, S::Error> {
+        match *x {
+            x if x.is_finite() => s.serialize_f64(x),
+            x if x.is_nan() => s.serialize_str("NaN"),
+            x if x > 0.0 => s.serialize_str("inf"),
+            _ => s.serialize_str("-inf"),
         }
-        Value::Object(m)
     }
-    /// Only what replay needs: the header and the controller's session.
-    fn from_json(v: &Value) -> Result<Self, String> {
-        Ok(Self {
-            header: header_of(v)?,
-            session_ns: u(v, "session_ns")?,
-            ..Default::default()
-        })
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Repr<'a> {
+        Number(f64),
+        Text(&'a str),
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        match Repr::deserialize(d)? {
+            Repr::Number(x) => Ok(x),
+            Repr::Text("NaN") => Ok(f64::NAN),
+            Repr::Text("inf") => Ok(f64::INFINITY),
+            Repr::Text("-inf") => Ok(f64::NEG_INFINITY),
+            Repr::Text(t) => Err(D::Error::custom(format!("not a number: {t:?}"))),
+        }
     }
 }
 
-/// ControllerStatus's integer fields after `mean_depth_m`, in wire order.
-const STATUS_U64: [&str; 19] = [
-    "compute_ns",
-    "period_ns",
-    "deadline_misses",
-    "period_misses",
-    "monitor_violations",
-    "frame_age_violations",
-    "law_errors",
-    "holds",
-    "rejected_non_finite",
-    "rejected_too_few_points",
-    "rejected_sequence",
-    "rejected_stamp",
-    "rejected_malformed",
-    "rejected_duplicate",
-    "rejected_out_of_range",
-    "state",
-    "mode",
-    "limit_bound",
-    "features_in_view",
-];
+/// `[f64; N]` of [`Num`]s.
+mod nums {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use super::Num;
+
+    pub fn serialize<S: Serializer, const N: usize>(x: &[f64; N], s: S) -> Result<S::Ok, S::Error> {
+        x.map(Num).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(
+        d: D,
+    ) -> Result<[f64; N], D::Error> {
+        let v = Vec::<Num>::deserialize(d)?;
+        let n = v.len();
+        let a: [Num; N] = v.try_into().map_err(|_| {
+            serde::de::Error::invalid_length(n, &format!("an array of {N}").as_str())
+        })?;
+        Ok(a.map(|x| x.0))
+    }
+}
+
+/// `[[f64; 2]; MAX_POINTS]` of [`Num`]s.
+mod points {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use super::{MAX_POINTS, Num};
+
+    pub fn serialize<S: Serializer>(p: &[[f64; 2]; MAX_POINTS], s: S) -> Result<S::Ok, S::Error> {
+        p.map(|q| q.map(Num)).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(
+        d: D,
+    ) -> Result<[[f64; 2]; MAX_POINTS], D::Error> {
+        let v = Vec::<[Num; 2]>::deserialize(d)?;
+        let n = v.len();
+        let a: [[Num; 2]; MAX_POINTS] = v.try_into().map_err(|_| {
+            serde::de::Error::invalid_length(n, &format!("{MAX_POINTS} points").as_str())
+        })?;
+        Ok(a.map(|q| q.map(|x| x.0)))
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(remote = "Header")]
+struct HeaderDef {
+    seq: u64,
+    stamp_ns: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(remote = "FeatureFrame")]
+struct FeatureFrameDef {
+    #[serde(with = "HeaderDef")]
+    header: Header,
+    session_ns: u64,
+    frame_seq: u64,
+    robot_state_seq: u64,
+    capture_ns: u64,
+    detect_ns: u64,
+    publish_ns: u64,
+    #[serde(with = "points")]
+    normalized: [[f64; 2]; MAX_POINTS],
+    #[serde(with = "points")]
+    pixels: [[f64; 2]; MAX_POINTS],
+    valid: [u8; MAX_POINTS],
+    point_count: u8,
+    status: u8,
+    #[serde(skip)]
+    _pad: [u8; 6],
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(remote = "PoseCommand")]
+struct PoseCommandDef {
+    #[serde(with = "HeaderDef")]
+    header: Header,
+    session_ns: u64,
+    frame_seq: u64,
+    deadline_ns: u64,
+    #[serde(with = "nums")]
+    translation_m: [f64; 3],
+    #[serde(with = "nums")]
+    rotation_rad: [f64; 3],
+    #[serde(with = "num")]
+    k: f64,
+    #[serde(with = "num")]
+    lambda: f64,
+    hold: u8,
+    #[serde(skip)]
+    _pad: [u8; 7],
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(remote = "RobotState")]
+struct RobotStateDef {
+    #[serde(with = "HeaderDef")]
+    header: Header,
+    session_ns: u64,
+    #[serde(with = "nums")]
+    translation_m: [f64; 3],
+    #[serde(with = "nums")]
+    rotation_xyzw: [f64; 4],
+    last_command_seq: u64,
+    command_session_ns: u64,
+    settled_ns: u64,
+    executed: u32,
+    rejected_deadline: u32,
+    rejected_sequence: u32,
+    rejected_limit: u32,
+    rejected_invalid: u32,
+    // Absent in recordings made before these counters existed.
+    #[serde(default)]
+    rejected_stale: u32,
+    #[serde(default)]
+    rejected_envelope: u32,
+    #[serde(default)]
+    rejected_faulted: u32,
+    executed_late: u32,
+    executed_over_limit: u32,
+    motion_state: u8,
+    #[serde(default)]
+    fault_latched: u8,
+    #[serde(skip)]
+    _pad: [u8; 6],
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(remote = "ControllerStatus")]
+struct ControllerStatusDef {
+    #[serde(with = "HeaderDef")]
+    header: Header,
+    session_ns: u64,
+    step: u64,
+    frame_seq: u64,
+    command_seq: u64,
+    #[serde(with = "num")]
+    feature_error: f64,
+    #[serde(with = "num")]
+    lambda: f64,
+    #[serde(with = "num")]
+    k: f64,
+    #[serde(with = "nums")]
+    translation_m: [f64; 3],
+    #[serde(with = "nums")]
+    rotation_rad: [f64; 3],
+    #[serde(with = "num")]
+    mean_depth_m: f64,
+    compute_ns: u64,
+    period_ns: u64,
+    deadline_misses: u32,
+    period_misses: u32,
+    monitor_violations: u32,
+    frame_age_violations: u32,
+    law_errors: u32,
+    holds: u32,
+    rejected_non_finite: u32,
+    rejected_too_few_points: u32,
+    rejected_sequence: u32,
+    rejected_stamp: u32,
+    rejected_malformed: u32,
+    rejected_duplicate: u32,
+    rejected_out_of_range: u32,
+    state: u8,
+    mode: u8,
+    limit_bound: u8,
+    features_in_view: u8,
+}
+
+macro_rules! recordable {
+    ($t:ty, $def:ident, $topic:expr, $name:literal) => {
+        impl Recordable for $t {
+            const TOPIC: &'static str = $topic;
+            const SCHEMA_NAME: &'static str = $name;
+            fn header(&self) -> Header {
+                self.header
+            }
+            fn serialize_json<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                $def::serialize(self, s)
+            }
+            fn deserialize_json<'de, D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                $def::deserialize(d)
+            }
+        }
+    };
+}
+
+recordable!(
+    FeatureFrame,
+    FeatureFrameDef,
+    TOPIC_FEATURES,
+    "vservo.FeatureFrame"
+);
+recordable!(
+    PoseCommand,
+    PoseCommandDef,
+    TOPIC_COMMAND,
+    "vservo.PoseCommand"
+);
+recordable!(
+    RobotState,
+    RobotStateDef,
+    TOPIC_ROBOT_STATE,
+    "vservo.RobotState"
+);
+recordable!(
+    ControllerStatus,
+    ControllerStatusDef,
+    TOPIC_CONTROLLER_STATUS,
+    "vservo.ControllerStatus"
+);
 
 /// One recorded message (by value: a recording is read once, and replay copies each message).
 #[derive(Debug, Clone, Copy)]
@@ -508,13 +391,13 @@ pub fn read(path: &Path) -> Result<Vec<Entry>, RecordingError> {
             sequence: m.sequence,
             reason,
         };
-        let v: Value = serde_json::from_slice(&m.data).map_err(|e| decode_err(e.to_string()))?;
+        let data = &m.data;
         let msg = match topic {
-            TOPIC_FEATURES => Recorded::Frame(FeatureFrame::from_json(&v).map_err(decode_err)?),
-            TOPIC_COMMAND => Recorded::Command(PoseCommand::from_json(&v).map_err(decode_err)?),
-            TOPIC_ROBOT_STATE => Recorded::State(RobotState::from_json(&v).map_err(decode_err)?),
+            TOPIC_FEATURES => Recorded::Frame(FeatureFrame::decode(data).map_err(decode_err)?),
+            TOPIC_COMMAND => Recorded::Command(PoseCommand::decode(data).map_err(decode_err)?),
+            TOPIC_ROBOT_STATE => Recorded::State(RobotState::decode(data).map_err(decode_err)?),
             TOPIC_CONTROLLER_STATUS => {
-                Recorded::Status(ControllerStatus::from_json(&v).map_err(decode_err)?)
+                Recorded::Status(ControllerStatus::decode(data).map_err(decode_err)?)
             }
             _ => continue,
         };
@@ -540,9 +423,14 @@ mod tests {
 
     fn roundtrip<T: Recordable + PartialEq + core::fmt::Debug>(x: T) {
         let text = x.to_json().to_string();
-        let v: Value = serde_json::from_str(&text).unwrap();
-        assert_eq!(T::from_json(&v).unwrap(), x);
-        let _: Value = serde_json::from_slice(&T::schema()).unwrap();
+        assert_eq!(T::decode(text.as_bytes()).unwrap(), x);
+        // The schema names every field the message writes, and only those.
+        let schema: Value = serde_json::from_slice(&T::schema()).unwrap();
+        assert_eq!(schema["title"], T::SCHEMA_NAME);
+        let keys = |m: &Value| -> Vec<String> {
+            m.as_object().unwrap().keys().cloned().collect::<Vec<_>>()
+        };
+        assert_eq!(keys(&schema["properties"]), keys(&x.to_json()));
     }
 
     #[test]
@@ -560,7 +448,7 @@ mod tests {
         f.pixels[1] = [f64::INFINITY, f64::NEG_INFINITY];
         f.valid[2] = 1;
         let text = f.to_json().to_string();
-        let back = FeatureFrame::from_json(&serde_json::from_str(&text).unwrap()).unwrap();
+        let back = FeatureFrame::decode(text.as_bytes()).unwrap();
         assert_eq!(back.normalized[0][0].to_bits(), (0.1f64 + 0.2).to_bits());
         assert_eq!(back.pixels[1], [f64::INFINITY, f64::NEG_INFINITY]);
         roundtrip(f);
@@ -578,9 +466,64 @@ mod tests {
         roundtrip(RobotState {
             rotation_xyzw: [0.1, 0.2, 0.3, 0.9],
             executed: 7,
+            rejected_envelope: 2,
+            fault_latched: 1,
             motion_state: 2,
             ..Default::default()
         });
-        assert!(ControllerStatus::from_json(&ControllerStatus::default().to_json()).is_ok());
+        roundtrip(ControllerStatus {
+            session_ns: 11,
+            step: 4,
+            feature_error: f64::NEG_INFINITY,
+            translation_m: [0.01, -0.02, 0.03],
+            rejected_out_of_range: 5,
+            features_in_view: 4,
+            state: 3,
+            ..Default::default()
+        });
+    }
+
+    #[test]
+    fn the_documented_json_form_and_a_wrong_field_is_an_error() {
+        let c = PoseCommand {
+            k: f64::INFINITY,
+            hold: 1,
+            ..Default::default()
+        };
+        let v = c.to_json();
+        assert_eq!(v["k"], "inf");
+        assert_eq!(v["hold"], 1);
+        assert_eq!(v["header"]["stamp_ns"], 0);
+        assert!(v.get("_pad").is_none());
+        let schema: Value = serde_json::from_slice(&PoseCommand::schema()).unwrap();
+        assert_eq!(
+            schema["properties"]["k"]["type"],
+            json!(["number", "string"])
+        );
+        assert_eq!(schema["properties"]["translation_m"]["maxItems"], 3);
+        assert_eq!(schema["properties"]["hold"]["type"], "integer");
+        let frame: Value = serde_json::from_slice(&FeatureFrame::schema()).unwrap();
+        assert_eq!(frame["properties"]["normalized"]["minItems"], MAX_POINTS);
+        assert_eq!(frame["properties"]["normalized"]["items"]["maxItems"], 2);
+
+        let renamed = v.to_string().replace("\"lambda\"", "\"gain\"");
+        let e = PoseCommand::decode(renamed.as_bytes()).unwrap_err();
+        assert!(e.contains("lambda"), "{e}");
+        let mut bad = v.clone();
+        bad["hold"] = json!(256);
+        assert!(PoseCommand::from_json(&bad).is_err(), "a u8 out of range");
+        bad["hold"] = json!("x");
+        assert!(PoseCommand::from_json(&bad).is_err());
+        // A RobotState recorded before the later counters existed still reads.
+        let mut old = RobotState::default().to_json();
+        for k in [
+            "rejected_stale",
+            "rejected_envelope",
+            "rejected_faulted",
+            "fault_latched",
+        ] {
+            old.as_object_mut().unwrap().remove(k);
+        }
+        assert_eq!(RobotState::from_json(&old).unwrap(), RobotState::default());
     }
 }
