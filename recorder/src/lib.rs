@@ -417,6 +417,146 @@ pub fn channel_metadata(service: &str, type_name: &str) -> BTreeMap<String, Stri
     ])
 }
 
+/// Declares `T`'s schema and channel in `w`, recorded from the iceoryx2 service `service`;
+/// returns the channel id.
+pub fn add_channel<T, W>(w: &mut mcap::Writer<W>, service: &str) -> mcap::McapResult<u16>
+where
+    T: Recordable + ipc_types::ipc::Message,
+    W: std::io::Write + std::io::Seek,
+{
+    let schema = w.add_schema(T::SCHEMA_NAME, SCHEMA_ENCODING, &T::schema())?;
+    // SAFETY: type_name only returns the pinned type name string.
+    let type_name = unsafe { <T as ipc_types::iceoryx2::prelude::ZeroCopySend>::type_name() };
+    w.add_channel(
+        schema,
+        T::TOPIC,
+        MESSAGE_ENCODING,
+        &channel_metadata(service, type_name),
+    )
+}
+
+/// Writes `entries` as a recording (the four channels, as vs-record declares them): for
+/// recordings made by a program rather than from a running system.
+pub fn write(path: &Path, entries: &[Entry]) -> Result<(), RecordingError> {
+    use ipc_types::services;
+    let p = path.display().to_string();
+    let mcap_err = |e: mcap::McapError| RecordingError::Mcap {
+        path: p.clone(),
+        reason: e.to_string(),
+    };
+    let file = std::fs::File::create(path).map_err(|e| RecordingError::Io {
+        path: p.clone(),
+        reason: e.to_string(),
+    })?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .create(std::io::BufWriter::new(file))
+        .map_err(mcap_err)?;
+    let channels = [
+        add_channel::<FeatureFrame, _>(&mut w, services::FEATURES.name),
+        add_channel::<PoseCommand, _>(&mut w, services::COMMAND.name),
+        add_channel::<RobotState, _>(&mut w, services::ROBOT_STATE.name),
+        add_channel::<ControllerStatus, _>(&mut w, services::CONTROLLER_STATUS.name),
+    ]
+    .map(|c| c.map_err(mcap_err));
+    let mut ids = [0u16; 4];
+    for (id, c) in ids.iter_mut().zip(channels) {
+        *id = c?;
+    }
+    let mut sequence = [0u32; 4];
+    for e in entries {
+        let (i, json) = match &e.msg {
+            Recorded::Frame(m) => (0, m.to_json()),
+            Recorded::Command(m) => (1, m.to_json()),
+            Recorded::State(m) => (2, m.to_json()),
+            Recorded::Status(m) => (3, m.to_json()),
+        };
+        sequence[i] += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: ids[i],
+            sequence: sequence[i],
+            log_time: e.log_time,
+            publish_time: e.log_time,
+        };
+        w.write_to_known_channel(&header, json.to_string().as_bytes())
+            .map_err(mcap_err)?;
+    }
+    w.finish().map_err(mcap_err)?;
+    Ok(())
+}
+
+/// `t` moved by `offset` ns (0 stays 0: "never"), at least 1.
+fn shift(t: u64, offset: i128) -> u64 {
+    if t == 0 {
+        return 0;
+    }
+    u64::try_from((i128::from(t) + offset).max(1)).unwrap_or(u64::MAX)
+}
+
+/// Moves recorded messages onto this boot's CLOCK_MONOTONIC for replay. A recording may come
+/// from a machine up for longer than this one (stamps and sessions later than now, which a
+/// controller refuses as lies) or shorter.
+///
+/// - Stamps (`header.stamp_ns`, capture, detect, publish, settled) move by `now − log_time`
+///   of their message, so ages and spacing hold as recorded.
+/// - Sessions (`session_ns`, `command_session_ns`) move by one offset for the whole replay, so
+///   a daemon's session stays one session and a later session stays later; it puts the newest
+///   session (or the first message, if later) at the replay's start, so no session is ever
+///   in the future of a message that carries it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Retime {
+    session_offset: i128,
+}
+
+impl Retime {
+    /// For playing `play`, in order, from `now_ns` on.
+    pub fn new(play: &[Entry], now_ns: u64) -> Self {
+        let first = play.first().map_or(0, |e| e.log_time);
+        let newest = play
+            .iter()
+            .filter_map(|e| match e.msg {
+                Recorded::Frame(f) => Some(f.session_ns),
+                Recorded::State(s) => Some(s.session_ns.max(s.command_session_ns)),
+                Recorded::Command(c) => Some(c.session_ns),
+                Recorded::Status(s) => Some(s.session_ns),
+            })
+            .max()
+            .unwrap_or(0);
+        Self {
+            session_offset: i128::from(now_ns) - i128::from(first.max(newest)),
+        }
+    }
+
+    /// A recorded session as replayed.
+    pub fn session(&self, recorded_ns: u64) -> u64 {
+        shift(recorded_ns, self.session_offset)
+    }
+
+    /// `e`'s message as sent at `now_ns`. Commands and statuses are not replayed: unchanged.
+    pub fn apply(&self, e: &Entry, now_ns: u64) -> Recorded {
+        let offset = i128::from(now_ns) - i128::from(e.log_time);
+        match e.msg {
+            Recorded::Frame(mut f) => {
+                f.header.stamp_ns = shift(f.header.stamp_ns, offset);
+                f.capture_ns = shift(f.capture_ns, offset);
+                f.detect_ns = shift(f.detect_ns, offset);
+                f.publish_ns = shift(f.publish_ns, offset);
+                f.session_ns = self.session(f.session_ns);
+                Recorded::Frame(f)
+            }
+            Recorded::State(mut s) => {
+                s.header.stamp_ns = shift(s.header.stamp_ns, offset);
+                s.settled_ns = shift(s.settled_ns, offset);
+                s.session_ns = self.session(s.session_ns);
+                s.command_session_ns = self.session(s.command_session_ns);
+                Recorded::State(s)
+            }
+            other => other,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -525,5 +665,97 @@ mod tests {
             old.as_object_mut().unwrap().remove(k);
         }
         assert_eq!(RobotState::from_json(&old).unwrap(), RobotState::default());
+    }
+
+    #[test]
+    fn a_recording_from_a_longer_uptime_replays_with_nothing_in_the_future() {
+        const DAY: u64 = 86_400_000_000_000;
+        const MS: u64 = 1_000_000;
+        // Recorded 10 days after that machine's boot; the camera restarted mid-way.
+        let t0 = 10 * DAY;
+        let (camera1, camera2, robot, controller) =
+            (t0 - 60_000 * MS, t0 + 40 * MS, t0 - DAY, t0 - 5_000 * MS);
+        let frame = |i: u64, session: u64| {
+            let t = t0 + i * 20 * MS;
+            Entry {
+                log_time: t,
+                msg: Recorded::Frame(FeatureFrame {
+                    header: Header {
+                        seq: i + 1,
+                        stamp_ns: t,
+                    },
+                    session_ns: session,
+                    capture_ns: t - 3 * MS,
+                    detect_ns: t - MS,
+                    publish_ns: t,
+                    ..Default::default()
+                }),
+            }
+        };
+        let state = |i: u64| {
+            let t = t0 + i * 20 * MS + 5 * MS;
+            Entry {
+                log_time: t,
+                msg: Recorded::State(RobotState {
+                    header: Header {
+                        seq: i + 1,
+                        stamp_ns: t,
+                    },
+                    session_ns: robot,
+                    command_session_ns: controller,
+                    settled_ns: t - 2 * MS,
+                    ..Default::default()
+                }),
+            }
+        };
+        let play = vec![
+            frame(0, camera1),
+            state(0),
+            frame(1, camera1),
+            state(1),
+            frame(2, camera2),
+            frame(3, camera2),
+        ];
+        // This machine has been up for an hour; "fast" replay sends each message 1 ms apart.
+        let now0 = 3_600_000 * MS;
+        let r = Retime::new(&play, now0);
+        let mut last_stamp = 0;
+        let mut sessions = std::collections::BTreeMap::new();
+        for (i, e) in play.iter().enumerate() {
+            let now = now0 + i as u64 * MS;
+            match r.apply(e, now) {
+                Recorded::Frame(f) => {
+                    assert!(
+                        f.header.stamp_ns <= now && f.session_ns <= now,
+                        "{f:?} at {now}"
+                    );
+                    assert!(f.capture_ns < f.detect_ns && f.detect_ns < f.publish_ns);
+                    assert_eq!(f.publish_ns - f.capture_ns, 3 * MS, "ages as recorded");
+                    assert!(f.header.stamp_ns > last_stamp);
+                    last_stamp = f.header.stamp_ns;
+                    sessions
+                        .entry(("camera", f.header.seq > 2))
+                        .or_insert(f.session_ns);
+                    assert_eq!(
+                        sessions[&("camera", f.header.seq > 2)],
+                        f.session_ns,
+                        "one session stays one"
+                    );
+                }
+                Recorded::State(s) => {
+                    assert!(s.header.stamp_ns <= now && s.session_ns <= now);
+                    assert_eq!(s.header.stamp_ns - s.settled_ns, 2 * MS);
+                    assert_eq!(s.session_ns, r.session(robot));
+                    assert_eq!(s.command_session_ns, r.session(controller));
+                }
+                _ => unreachable!(),
+            }
+        }
+        // The restarted camera's session is still the later one, by as much as recorded.
+        assert_eq!(
+            sessions[&("camera", true)] - sessions[&("camera", false)],
+            camera2 - camera1
+        );
+        assert!(r.session(controller) < r.session(camera2));
     }
 }

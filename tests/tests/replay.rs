@@ -1,11 +1,13 @@
 //! Recording and replay: a controller re-run on a recording (vs-replay feeding it the recorded
-//! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands.
+//! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands, also when
+//! the recording comes from a machine that had been up far longer (stamps and sessions later
+//! than this machine's now).
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use ipc_types::PoseCommand;
-use recorder::Recorded;
+use recorder::{Entry, Recorded};
 use vservo_tests::{System, base_config, set};
 
 fn ipc_args(sys: &System) -> Vec<String> {
@@ -77,6 +79,55 @@ fn commands(path: &Path) -> Vec<PoseCommand> {
         .collect()
 }
 
+/// `t` + `by` (0 stays 0: "never").
+fn later(t: u64, by: u64) -> u64 {
+    if t == 0 { 0 } else { t + by }
+}
+
+/// The recording at `path` as if made `by_ns` later in a machine's uptime: every stamp and
+/// session moved by `by_ns`, written to `out`.
+fn shifted(path: &Path, out: &Path, by_ns: u64) {
+    let entries: Vec<Entry> = recorder::read(path)
+        .expect("reading the recording")
+        .into_iter()
+        .map(|e| {
+            let msg = match e.msg {
+                Recorded::Frame(mut f) => {
+                    f.header.stamp_ns = later(f.header.stamp_ns, by_ns);
+                    f.session_ns = later(f.session_ns, by_ns);
+                    f.capture_ns = later(f.capture_ns, by_ns);
+                    f.detect_ns = later(f.detect_ns, by_ns);
+                    f.publish_ns = later(f.publish_ns, by_ns);
+                    Recorded::Frame(f)
+                }
+                Recorded::Command(mut c) => {
+                    c.header.stamp_ns = later(c.header.stamp_ns, by_ns);
+                    c.session_ns = later(c.session_ns, by_ns);
+                    c.deadline_ns = later(c.deadline_ns, by_ns);
+                    Recorded::Command(c)
+                }
+                Recorded::State(mut s) => {
+                    s.header.stamp_ns = later(s.header.stamp_ns, by_ns);
+                    s.session_ns = later(s.session_ns, by_ns);
+                    s.command_session_ns = later(s.command_session_ns, by_ns);
+                    s.settled_ns = later(s.settled_ns, by_ns);
+                    Recorded::State(s)
+                }
+                Recorded::Status(mut s) => {
+                    s.header.stamp_ns = later(s.header.stamp_ns, by_ns);
+                    s.session_ns = later(s.session_ns, by_ns);
+                    Recorded::Status(s)
+                }
+            };
+            Entry {
+                log_time: e.log_time + by_ns,
+                msg,
+            }
+        })
+        .collect();
+    recorder::write(out, &entries).expect("writing the shifted recording");
+}
+
 /// What must be bit-identical: the increment, k, lambda, hold.
 fn bits(c: &PoseCommand) -> ([u64; 3], [u64; 3], u64, u64, u8) {
     (
@@ -111,7 +162,8 @@ fn replay(recording: &Path, rate: &str) -> (Vec<PoseCommand>, String) {
 #[test]
 fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     let mut sys = System::new("record");
-    let recording = std::env::temp_dir().join(format!("{}recording.mcap", sys.prefix));
+    let prefix = sys.prefix.clone();
+    let recording = std::env::temp_dir().join(format!("{prefix}recording.mcap"));
     let mut robot = base_config("robot.toml");
     set(&mut robot, "sim", "motion_time_ms", 50.0);
     let robot = sys.config("robot.toml", robot);
@@ -134,8 +186,23 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
         "probe, steps and the final hold: {}",
         original.len()
     );
-    for rate in ["realtime", "fast"] {
-        let (replayed, logs) = replay(&recording, rate);
+    // The same run recorded on a machine up for 30 days (this one has been up for less, or
+    // the test is meaningless): every stamp and session is in this machine's future.
+    let future = std::env::temp_dir().join(format!("{}future.mcap", prefix));
+    let month_ns = 30 * 86_400 * 1_000_000_000;
+    assert!(
+        ipc_types::ipc::monotonic_ns() < month_ns,
+        "up for more than 30 days"
+    );
+    shifted(&recording, &future, month_ns);
+    assert_eq!(commands(&future).len(), original.len());
+    for (file, rate) in [
+        (&recording, "realtime"),
+        (&recording, "fast"),
+        (&future, "fast"),
+    ] {
+        let (replayed, logs) = replay(file, rate);
+        let rate = format!("{rate} ({})", file.display());
         for (i, (a, b)) in original.iter().zip(&replayed).enumerate() {
             assert_eq!(
                 bits(a),
@@ -150,4 +217,5 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
         );
     }
     std::fs::remove_file(&recording).ok();
+    std::fs::remove_file(&future).ok();
 }

@@ -17,7 +17,7 @@ use clap::Parser;
 use ipc_types::ipc::{self, IpcSettings, Receiver};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
-use recorder::{MESSAGE_ENCODING, Recordable, SCHEMA_ENCODING, channel_metadata};
+use recorder::Recordable;
 use tracing::{info, warn};
 
 #[derive(Parser)]
@@ -77,19 +77,7 @@ where
         w: &mut mcap::Writer<BufWriter<File>>,
     ) -> Result<Self> {
         let rx = Receiver::<T>::open(node, spec)?;
-        let schema = w
-            .add_schema(T::SCHEMA_NAME, SCHEMA_ENCODING, &T::schema())
-            .context("adding a schema")?;
-        // SAFETY: type_name only returns the pinned type name string.
-        let type_name = unsafe { <T as ipc_types::iceoryx2::prelude::ZeroCopySend>::type_name() };
-        let channel = w
-            .add_channel(
-                schema,
-                T::TOPIC,
-                MESSAGE_ENCODING,
-                &channel_metadata(spec.name, type_name),
-            )
-            .context("adding a channel")?;
+        let channel = recorder::add_channel::<T, _>(w, spec.name).context("adding a channel")?;
         Ok(Self {
             rx,
             channel,

@@ -6,10 +6,13 @@
 //! - `--start controller` (default): playback starts at the frame the recorded controller's
 //!   first command answered (with the newest robot state before it), then everything after:
 //!   what the controller had received before that frame did not influence it.
-//! - Stamps are moved to now (each message's time fields shifted by now − its log_time), so
-//!   frame ages and deadlines hold as they did; `RobotState.command_session_ns` of the
-//!   recorded controller is rewritten to the live controller's session (read from its
-//!   ControllerStatus), so the live controller sees its own commands executed.
+//! - Times are moved onto this boot's clock ([`recorder::Retime`]): each message's stamps by
+//!   now − its log_time, so frame ages and deadlines hold as they did, and every session by
+//!   one offset that puts the newest at the start of the replay, so a recording from a
+//!   machine with a longer uptime has no stamp or session in the future.
+//!   `RobotState.command_session_ns` of the recorded controller is rewritten to the live
+//!   controller's session (read from its ControllerStatus), so the live controller sees its
+//!   own commands executed.
 //! - Pacing: before a message recorded after the recorded controller's n-th command, wait
 //!   until the live controller has sent its n-th command (so it reacts to the same inputs);
 //!   `realtime` also keeps the recorded spacing, `fast` does not sleep.
@@ -24,7 +27,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender, monotonic_ns};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
-use recorder::{Entry, Recorded};
+use recorder::{Entry, Recorded, Retime};
 use tracing::{info, warn};
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -75,14 +78,6 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
-}
-
-/// `t` moved by `offset` ns (0 stays 0: "never").
-fn shift(t: u64, offset: i128) -> u64 {
-    if t == 0 {
-        return 0;
-    }
-    u64::try_from((i128::from(t) + offset).max(1)).unwrap_or(u64::MAX)
 }
 
 /// The messages to play and the recorded controller's commands (log times).
@@ -200,6 +195,7 @@ fn run(cli: Cli) -> Result<()> {
         })?;
         Ok(())
     };
+    let retime = Retime::new(&play, monotonic_ns());
     let mut prev: Option<(u64, Instant)> = None;
     let mut diverged = false;
     for e in &play {
@@ -231,20 +227,11 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         prev = Some((e.log_time, Instant::now()));
-        let offset = i128::from(monotonic_ns()) - i128::from(e.log_time);
-        match e.msg {
-            Recorded::Frame(mut f) => {
-                f.header.stamp_ns = shift(f.header.stamp_ns, offset);
-                f.capture_ns = shift(f.capture_ns, offset);
-                f.detect_ns = shift(f.detect_ns, offset);
-                f.publish_ns = shift(f.publish_ns, offset);
-                frames.send(&f)?;
-            }
+        match retime.apply(e, monotonic_ns()) {
+            Recorded::Frame(f) => frames.send(&f)?,
             Recorded::State(mut s) => {
-                s.header.stamp_ns = shift(s.header.stamp_ns, offset);
-                s.settled_ns = shift(s.settled_ns, offset);
                 if let (Some(live), Some(rec)) = (live_session, recorded_session)
-                    && s.command_session_ns == rec
+                    && s.command_session_ns == retime.session(rec)
                 {
                     s.command_session_ns = live;
                 }
