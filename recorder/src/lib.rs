@@ -515,11 +515,11 @@ impl Retime {
         let first = play.first().map_or(0, |e| e.log_time);
         let newest = play
             .iter()
-            .filter_map(|e| match e.msg {
-                Recorded::Frame(f) => Some(f.session_ns),
-                Recorded::State(s) => Some(s.session_ns.max(s.command_session_ns)),
-                Recorded::Command(c) => Some(c.session_ns),
-                Recorded::Status(s) => Some(s.session_ns),
+            .map(|e| match e.msg {
+                Recorded::Frame(f) => f.session_ns,
+                Recorded::State(s) => s.session_ns.max(s.command_session_ns),
+                Recorded::Command(c) => c.session_ns,
+                Recorded::Status(s) => s.session_ns,
             })
             .max()
             .unwrap_or(0);
