@@ -232,23 +232,47 @@ pub struct UdsReceiver<T: Pod> {
     _t: PhantomData<T>,
 }
 
-/// Data the kernel attaches to a datagram as a `SOL_SOCKET` control message.
+/// Data the kernel attaches to a datagram as a `SOL_SOCKET` control message once the socket
+/// option `OPTION` is on ([`enable`]).
 ///
 /// # Safety
 /// `TYPE` must be a `SOL_SOCKET` control message whose data is one `Self`, and every bit
 /// pattern must be a valid `Self` (plain C structs of integers).
 pub unsafe trait ControlData: Copy {
+    const OPTION: libc::c_int;
     const TYPE: libc::c_int;
 }
 
 // SAFETY: SCM_CREDENTIALS carries one `struct ucred` (three integers).
 unsafe impl ControlData for libc::ucred {
+    const OPTION: libc::c_int = libc::SO_PASSCRED;
     const TYPE: libc::c_int = libc::SCM_CREDENTIALS;
 }
 
-// SAFETY: SCM_TIMESTAMPNS (with SO_TIMESTAMPNS) carries one `struct timespec` (two integers).
+// SAFETY: SCM_TIMESTAMPNS carries one `struct timespec` (two integers).
 unsafe impl ControlData for libc::timespec {
+    const OPTION: libc::c_int = libc::SO_TIMESTAMPNS;
     const TYPE: libc::c_int = libc::SCM_TIMESTAMPNS;
+}
+
+/// Asks the kernel to attach a `C` to every datagram `fd` receives.
+pub fn enable<C: ControlData>(fd: BorrowedFd<'_>) -> std::io::Result<()> {
+    let on: libc::c_int = 1;
+    // SAFETY: a valid socket and a c_int option of the size passed.
+    let rc = unsafe {
+        libc::setsockopt(
+            fd.as_raw_fd(),
+            libc::SOL_SOCKET,
+            C::OPTION,
+            (&raw const on).cast(),
+            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        )
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
 }
 
 /// One datagram from `fd` into `buf` (its length) and the `C` the kernel attached to it, if
@@ -339,24 +363,8 @@ impl<T: Pod + Debug> UdsReceiver<T> {
         socket
             .set_nonblocking(true)
             .map_err(|e| io_error("configuring the receiver socket of", spec.name, e))?;
-        let on: libc::c_int = 1;
-        // SAFETY: a valid socket and a c_int option of the size passed.
-        let rc = unsafe {
-            libc::setsockopt(
-                socket.as_raw_fd(),
-                libc::SOL_SOCKET,
-                libc::SO_PASSCRED,
-                (&raw const on).cast(),
-                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-            )
-        };
-        if rc != 0 {
-            return Err(io_error(
-                "asking for sender credentials on",
-                spec.name,
-                std::io::Error::last_os_error(),
-            ));
-        }
+        enable::<libc::ucred>(socket.as_fd())
+            .map_err(|e| io_error("asking for sender credentials on", spec.name, e))?;
         Ok(Self {
             spec,
             path,

@@ -166,19 +166,14 @@ mod points {
 
     use super::{MAX_POINTS, Num};
 
-    pub fn serialize<S: Serializer>(p: &[[f64; 2]; MAX_POINTS], s: S) -> Result<S::Ok, S::Error> {
+    type Points<T> = [[T; 2]; MAX_POINTS];
+
+    pub fn serialize<S: Serializer>(p: &Points<f64>, s: S) -> Result<S::Ok, S::Error> {
         p.map(|q| q.map(Num)).serialize(s)
     }
 
-    pub fn deserialize<'de, D: Deserializer<'de>>(
-        d: D,
-    ) -> Result<[[f64; 2]; MAX_POINTS], D::Error> {
-        let v = Vec::<[Num; 2]>::deserialize(d)?;
-        let n = v.len();
-        let a: [[Num; 2]; MAX_POINTS] = v.try_into().map_err(|_| {
-            serde::de::Error::invalid_length(n, &format!("{MAX_POINTS} points").as_str())
-        })?;
-        Ok(a.map(|q| q.map(|x| x.0)))
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Points<f64>, D::Error> {
+        Points::<Num>::deserialize(d).map(|p| p.map(|q| q.map(|x| x.0)))
     }
 }
 

@@ -182,6 +182,20 @@ impl Daemon {
         Self::spawn(name, cmd, log)
     }
 
+    /// `vs-NAME` from `bins` with the config `dir/NAME.toml` and `extra`, logging to
+    /// `dir/NAME.log` (the layout of a run directory of `cargo xtask demo` and `bench`).
+    pub fn start_in<S: AsRef<OsStr>>(
+        bins: &Path,
+        dir: &Path,
+        name: &str,
+        extra: &[S],
+    ) -> Result<Self, ProcError> {
+        let bin = format!("vs-{name}");
+        let config = dir.join(format!("{name}.toml"));
+        let log = dir.join(format!("{name}.log"));
+        Self::run(&bin, &bins.join(&bin), &config, extra, &log)
+    }
+
     /// A child started elsewhere (e.g. with a piped stdout), managed from now on.
     pub fn from_child(name: &str, child: Child, log: &Path) -> Self {
         Self {

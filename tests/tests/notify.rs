@@ -3,12 +3,12 @@
 //! WATCHDOG=1 at about half the watchdog period and STATUS= lines with its state, and STOPPING=1
 //! after SIGTERM, nothing after it.
 
-use std::os::fd::{AsFd, AsRawFd};
+use std::os::fd::AsFd;
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use ipc_types::uds::recv_with;
+use ipc_types::uds::{enable, recv_with};
 use vservo_tests::System;
 
 /// The fake watchdog period: pings are expected every 100 ms.
@@ -26,18 +26,7 @@ impl FakeSystemd {
     fn bind(path: &Path) -> Self {
         let sock = UnixDatagram::bind(path).expect("binding the notify socket");
         sock.set_nonblocking(true).expect("non-blocking socket");
-        let on: libc::c_int = 1;
-        // SAFETY: a valid socket and a c_int option of the size passed.
-        let rc = unsafe {
-            libc::setsockopt(
-                sock.as_raw_fd(),
-                libc::SOL_SOCKET,
-                libc::SO_TIMESTAMPNS,
-                (&raw const on).cast(),
-                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-            )
-        };
-        assert_eq!(rc, 0, "SO_TIMESTAMPNS: {}", std::io::Error::last_os_error());
+        enable::<libc::timespec>(sock.as_fd()).expect("SO_TIMESTAMPNS");
         Self {
             sock,
             messages: Vec::new(),

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use ipc_types::PoseCommand;
-use recorder::{Entry, Recorded};
+use recorder::Recorded;
 use vservo_tests::{System, base_config, set};
 
 fn ipc_args(sys: &System) -> Vec<String> {
@@ -79,52 +79,40 @@ fn commands(path: &Path) -> Vec<PoseCommand> {
         .collect()
 }
 
-/// `t` + `by` (0 stays 0: "never").
-fn later(t: u64, by: u64) -> u64 {
-    if t == 0 { 0 } else { t + by }
-}
-
 /// The recording at `path` as if made `by_ns` later in a machine's uptime: every stamp and
 /// session moved by `by_ns`, written to `out`.
 fn shifted(path: &Path, out: &Path, by_ns: u64) {
-    let entries: Vec<Entry> = recorder::read(path)
-        .expect("reading the recording")
-        .into_iter()
-        .map(|e| {
-            let msg = match e.msg {
-                Recorded::Frame(mut f) => {
-                    f.header.stamp_ns = later(f.header.stamp_ns, by_ns);
-                    f.session_ns = later(f.session_ns, by_ns);
-                    f.capture_ns = later(f.capture_ns, by_ns);
-                    f.detect_ns = later(f.detect_ns, by_ns);
-                    f.publish_ns = later(f.publish_ns, by_ns);
-                    Recorded::Frame(f)
-                }
-                Recorded::Command(mut c) => {
-                    c.header.stamp_ns = later(c.header.stamp_ns, by_ns);
-                    c.session_ns = later(c.session_ns, by_ns);
-                    c.deadline_ns = later(c.deadline_ns, by_ns);
-                    Recorded::Command(c)
-                }
-                Recorded::State(mut s) => {
-                    s.header.stamp_ns = later(s.header.stamp_ns, by_ns);
-                    s.session_ns = later(s.session_ns, by_ns);
-                    s.command_session_ns = later(s.command_session_ns, by_ns);
-                    s.settled_ns = later(s.settled_ns, by_ns);
-                    Recorded::State(s)
-                }
-                Recorded::Status(mut s) => {
-                    s.header.stamp_ns = later(s.header.stamp_ns, by_ns);
-                    s.session_ns = later(s.session_ns, by_ns);
-                    Recorded::Status(s)
-                }
-            };
-            Entry {
-                log_time: e.log_time + by_ns,
-                msg,
-            }
-        })
-        .collect();
+    // 0 stays 0 ("never").
+    let later = |times: &mut [&mut u64]| {
+        for t in times.iter_mut().filter(|t| ***t != 0) {
+            **t += by_ns;
+        }
+    };
+    let mut entries = recorder::read(path).expect("reading the recording");
+    for e in &mut entries {
+        e.log_time += by_ns;
+        match &mut e.msg {
+            Recorded::Frame(f) => later(&mut [
+                &mut f.header.stamp_ns,
+                &mut f.session_ns,
+                &mut f.capture_ns,
+                &mut f.detect_ns,
+                &mut f.publish_ns,
+            ]),
+            Recorded::Command(c) => later(&mut [
+                &mut c.header.stamp_ns,
+                &mut c.session_ns,
+                &mut c.deadline_ns,
+            ]),
+            Recorded::State(s) => later(&mut [
+                &mut s.header.stamp_ns,
+                &mut s.session_ns,
+                &mut s.command_session_ns,
+                &mut s.settled_ns,
+            ]),
+            Recorded::Status(s) => later(&mut [&mut s.header.stamp_ns, &mut s.session_ns]),
+        }
+    }
     recorder::write(out, &entries).expect("writing the shifted recording");
 }
 

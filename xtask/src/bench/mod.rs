@@ -233,40 +233,17 @@ fn new_run<'a>(
 /// their logs.
 fn run_daemons(run: &Run, bins: &Path, label: &str, duration_s: f64) -> Result<Logs> {
     let dir = &run.dir;
-    let (k_cfg, r_cfg, c_cfg) = (
-        dir.join("camera.toml"),
-        dir.join("robot.toml"),
-        dir.join("controller.toml"),
-    );
     let c_log = dir.join("controller-latency.json");
     let r_log = dir.join("robot-latency.json");
     let k_log = dir.join("camera-latency.json");
     let summary = dir.join("summary.json");
 
     let out = |p: &Path| ["--latency-out".into(), p.as_os_str().to_owned()];
-    let mut robot = Daemon::run(
-        "vs-robot",
-        &bins.join("vs-robot"),
-        &r_cfg,
-        &out(&r_log),
-        &dir.join("robot.log"),
-    )?;
-    let mut camera = Daemon::run(
-        "vs-camera",
-        &bins.join("vs-camera"),
-        &k_cfg,
-        &out(&k_log),
-        &dir.join("camera.log"),
-    )?;
+    let mut robot = Daemon::start_in(bins, dir, "robot", &out(&r_log))?;
+    let mut camera = Daemon::start_in(bins, dir, "camera", &out(&k_log))?;
     let mut c_args: Vec<std::ffi::OsString> = vec!["--summary".into(), summary.clone().into()];
     c_args.extend(out(&c_log));
-    let mut controller = Daemon::run(
-        "vs-controller",
-        &bins.join("vs-controller"),
-        &c_cfg,
-        &c_args,
-        &dir.join("controller.log"),
-    )?;
+    let mut controller = Daemon::start_in(bins, dir, "controller", &c_args)?;
     eprintln!("==> {label}: {duration_s} s (logs in {})", dir.display());
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs_f64(duration_s) {

@@ -92,27 +92,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             .with_context(|| format!("{kind}: the controller's configuration"))?
             .desired
             .len();
-        let r_cfg = write_config(&dir, "robot.toml", load_config("robot.toml")?, &ipc)?;
-        let k_cfg = write_config(&dir, "camera.toml", load_config(&args.camera)?, &ipc)?;
+        write_config(&dir, "robot.toml", load_config("robot.toml")?, &ipc)?;
+        write_config(&dir, "camera.toml", load_config(&args.camera)?, &ipc)?;
         let summary_path = dir.join("summary.json");
         let _ = std::fs::remove_file(&summary_path);
 
         let node = ipc::open_node("vs-demo", &ipc).context("opening the demo's node")?;
         let no_args: &[&str] = &[];
-        let mut robot = Daemon::run(
-            "vs-robot",
-            &bins.join("vs-robot"),
-            &r_cfg,
-            no_args,
-            &dir.join("robot.log"),
-        )?;
-        let mut camera = Daemon::run(
-            "vs-camera",
-            &bins.join("vs-camera"),
-            &k_cfg,
-            no_args,
-            &dir.join("camera.log"),
-        )?;
+        let mut robot = Daemon::start_in(&bins, &dir, "robot", no_args)?;
+        let mut camera = Daemon::start_in(&bins, &dir, "camera", no_args)?;
         let states = {
             let start = Instant::now();
             loop {
@@ -125,12 +113,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 }
             }
         };
-        let mut controller = Daemon::run(
-            "vs-controller",
-            &bins.join("vs-controller"),
-            &c_cfg,
+        let mut controller = Daemon::start_in(
+            &bins,
+            &dir,
+            "controller",
             &[std::ffi::OsStr::new("--summary"), summary_path.as_os_str()],
-            &dir.join("controller.log"),
         )?;
         let pids = Pids {
             camera: camera.id(),
