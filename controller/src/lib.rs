@@ -6,10 +6,12 @@
 //!   Converged, Holding, Fault) around the servo math of the `servo` crate. It reads no clock:
 //!   every call is given the time.
 //! - [`summary`]: the `--summary` file, written by the daemon and read back with the same types.
+//! - [`law_reply`]: the answer of `vs-controller law`, likewise.
 //!
 //! The `vs-controller` binary wires them to the iceoryx2 streams (docs/DAEMONS.md).
 
 pub mod config;
+pub mod law_reply;
 pub mod machine;
 pub mod summary;
 

@@ -3,6 +3,8 @@
 use std::io::Write;
 use std::process::{Command, Stdio};
 
+use controller::law_reply::LawReply;
+
 fn law(request: &str) -> (i32, String, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_vs-controller"))
         .arg("law")
@@ -38,20 +40,11 @@ fn prints_the_monitored_command() {
     );
     let (code, out, err) = law(&req);
     assert_eq!(code, 0, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let k = v["k"].as_f64().unwrap();
-    let lambda = v["lambda_used"].as_f64().unwrap();
-    assert!(k > 1.0, "the 5° limit binds on this input");
-    assert!((lambda - 0.6 / k).abs() < 1e-12);
-    let rot: Vec<f64> = v["rotation_rad"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
-    let max = rot.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let v: LawReply = serde_json::from_str(&out).unwrap();
+    assert!(v.k > 1.0, "the 5° limit binds on this input");
+    assert!((v.lambda_used - 0.6 / v.k).abs() < 1e-12);
+    let max = v.rotation_rad.iter().fold(0.0f64, |m, x| m.max(x.abs()));
     assert!((max - 5f64.to_radians()).abs() < 1e-12 || max < 5f64.to_radians());
-    assert_eq!(v["translation_m"].as_array().unwrap().len(), 3);
 }
 
 #[test]
@@ -59,9 +52,8 @@ fn matches_the_library() {
     let req = format!(r#"{{"law": "traditional", "lambda": 0.5, "monitor": null, {FEATURES}}}"#);
     let (code, out, err) = law(&req);
     assert_eq!(code, 0, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    assert_eq!(v["k"].as_f64(), Some(0.0));
-    assert_eq!(v["lambda_used"].as_f64(), Some(0.5));
+    let v: LawReply = serde_json::from_str(&out).unwrap();
+    assert_eq!((v.k, v.lambda_used), (0.0, 0.5));
     // Against the library on the same input.
     use servo::{Depths, Features, Law, LawInput, LawKind};
     let f = Features::from_slice(&[[-0.30, -0.15], [0.35, -0.20], [0.30, 0.25], [-0.36, 0.20]])
@@ -88,10 +80,9 @@ fn matches_the_library() {
         .unwrap()
         .per_unit_gain
         .scaled(0.5);
-    let t = v["translation_m"].as_array().unwrap();
-    for (got, want) in t.iter().zip(u.translation.iter()) {
+    for (got, want) in v.translation_m.iter().zip(u.translation.iter()) {
         // serde_json parses to within one ulp (no float_roundtrip feature).
-        assert!((got.as_f64().unwrap() - want).abs() <= 1e-15);
+        assert!((got - want).abs() <= 1e-15);
     }
 }
 

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use camera_adapter::detector::{DetectLine, LineStatus};
 use camera_adapter::render::{RenderOptions, Renderer, Target};
 use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver};
@@ -200,30 +201,23 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     ]);
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let lines: Vec<serde_json::Value> = stdout
+    let lines: Vec<DetectLine> = stdout
         .lines()
-        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .map(|l| serde_json::from_str(l).expect("a DetectLine"))
         .collect();
     assert_eq!(lines.len(), 2, "{stdout}");
     let ok = &lines[0];
-    assert_eq!(ok["status"], "ok", "{ok}");
-    assert!(
-        ok["file"]
-            .as_str()
-            .is_some_and(|f| f.ends_with("tilted.png"))
-    );
+    assert_eq!(ok.status, LineStatus::Ok, "{ok:?}");
+    assert!(ok.file.ends_with("tilted.png"), "{ok:?}");
     let expect = default_order(&truth);
-    let px = ok["corners_px"].as_array().expect("corners_px");
-    let n = ok["normalized"].as_array().expect("normalized");
-    assert_eq!((px.len(), n.len()), (4, 4));
     for (k, e) in expect.iter().enumerate() {
-        let (u, v) = (px[k][0].as_f64().expect("u"), px[k][1].as_f64().expect("v"));
+        let [u, v] = ok.corners_px[k].expect("every corner found");
         let err = ((u - e.x).powi(2) + (v - e.y).powi(2)).sqrt();
         assert!(err < 0.2, "corner {k}: ({u}, {v}) vs {e:?}");
-        assert!(n[k][0].as_f64().expect("x").abs() < 1.0);
+        assert!(ok.normalized[k].expect("normalized")[0].abs() < 1.0);
     }
-    assert_eq!(lines[1]["status"], "lost", "{}", lines[1]);
-    assert!(lines[1]["corners_px"][0].is_null());
+    assert_eq!(lines[1].status, LineStatus::Lost, "{:?}", lines[1]);
+    assert_eq!(lines[1].corners_px, [None; 4]);
 
     let out = vs_camera(&[
         "detect",

@@ -12,7 +12,10 @@
 //!
 //! Nothing is guessed: a corner that fails its checks is reported invalid (NaN coordinates).
 
+mod detect_line;
 mod refine;
+
+pub use detect_line::{DetectLine, LineStatus};
 
 use nalgebra::Vector2;
 use opencv::core::{

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use camera_adapter::config::{Settings, load_settings, open_source};
-use camera_adapter::detector::{Detection, Status};
+use camera_adapter::detector::DetectLine;
 use camera_adapter::source::SourceError;
 use camera_adapter::sources::ImagePipeline;
 use ipc_types::ipc::{self, Receiver, monotonic_ns};
@@ -15,7 +15,7 @@ use ipc_types::{FeatureFrame, FrameStatus, RobotState, services};
 use nalgebra::Isometry3;
 use opencv::core::MatTraitConst;
 use opencv::imgcodecs;
-use serde_json::{Value, json};
+use serde_json::json;
 use tracing::{info, warn};
 
 fn settings_or_exit(config: &Path, cmd: &str) -> Result<Settings, ExitCode> {
@@ -23,30 +23,6 @@ fn settings_or_exit(config: &Path, cmd: &str) -> Result<Settings, ExitCode> {
         eprintln!("vs-camera {cmd}: configuration error: {e}");
         ExitCode::from(2)
     })
-}
-
-fn point(p: nalgebra::Vector2<f64>, valid: bool) -> Value {
-    if valid && p.x.is_finite() && p.y.is_finite() {
-        json!([p.x, p.y])
-    } else {
-        Value::Null
-    }
-}
-
-/// One JSON line of `detect`; invalid corners are `null`.
-fn detection_json(file: &Path, det: &Detection) -> Value {
-    let status = match det.status {
-        Status::Ok => "ok",
-        Status::Partial => "partial",
-        Status::Lost => "lost",
-    };
-    let px: Vec<Value> = (0..4)
-        .map(|i| point(det.corners_px[i], det.valid[i]))
-        .collect();
-    let n: Vec<Value> = (0..4)
-        .map(|i| point(det.normalized[i], det.valid[i]))
-        .collect();
-    json!({ "file": file.display().to_string(), "status": status, "corners_px": px, "normalized": n })
 }
 
 /// `detect --config camera.toml IMAGE...`: one JSON line per readable image on stdout, in
@@ -82,7 +58,7 @@ pub fn detect(config: &Path, images: &[PathBuf]) -> ExitCode {
             }
         };
         match pipeline.detect_once(&image) {
-            Ok(det) => println!("{}", detection_json(file, &det)),
+            Ok(det) => println!("{}", json!(DetectLine::new(file, &det))),
             Err(SourceError::Decode(m)) => {
                 eprintln!("vs-camera detect: {}: {m}", file.display());
                 unreadable += 1;

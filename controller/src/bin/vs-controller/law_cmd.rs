@@ -5,7 +5,8 @@ use std::io::Read;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use serde::{Deserialize, Serialize};
+use controller::law_reply::LawReply;
+use serde::Deserialize;
 use servo::law::DEFAULT_MAX_CONDITION;
 use servo::monitor::{self, Monitor, Norm};
 use servo::{Depths, Features, InteractionChoice, Law, LawInput, LawKind, TranslationTerm};
@@ -33,14 +34,6 @@ struct MonitorRequest {
     max_rotation_step_deg: f64,
     #[serde(default)]
     norm: Norm,
-}
-
-#[derive(Serialize)]
-struct Response {
-    translation_m: [f64; 3],
-    rotation_rad: [f64; 3],
-    k: f64,
-    lambda_used: f64,
 }
 
 pub fn main() -> ExitCode {
@@ -105,7 +98,7 @@ fn respond() -> Result<String> {
     let m = monitor::apply(monitor.as_ref(), req.lambda, &unit.per_unit_gain)?;
     let t = m.command.translation;
     let r = m.command.rotation;
-    let resp = Response {
+    let resp = LawReply {
         translation_m: [t.x, t.y, t.z],
         rotation_rad: [r.x, r.y, r.z],
         k: m.k,
