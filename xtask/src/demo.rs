@@ -75,6 +75,10 @@ pub struct DemoRun {
     pub final_pose_error: PoseError,
     /// Every step saw every point of the pattern.
     pub features_in_view_every_step: bool,
+    /// `"in-process"` for `--in-process` (there the pose error is the camera's); absent for
+    /// the daemons.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode: Option<String>,
     /// The daemons' process ids (absent in-process).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pids: Option<Pids>,
@@ -98,7 +102,7 @@ pub struct Pids {
     pub robot: u32,
 }
 
-pub fn write_summary(v: &impl Serialize) -> Result<()> {
+pub fn write_summary(v: &DemoSummary) -> Result<()> {
     let dir = crate::target_dir().join("demo");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let path = dir.join("summary.json");
@@ -125,6 +129,7 @@ mod tests {
                     rotation_deg: [0.18, 0.13, 1.27],
                 },
                 features_in_view_every_step: true,
+                mode: None,
                 pids: Some(Pids {
                     camera: 1,
                     controller: 2,

@@ -210,6 +210,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 rotation_deg: r_deg,
             },
             features_in_view_every_step: in_view,
+            mode: None,
             pids: Some(pids),
             messages: Some(summary.messages),
         });

@@ -2,12 +2,11 @@
 
 use anyhow::{Context, Result, bail};
 use nalgebra::{Isometry3, Vector3};
-use serde_json::json;
 use servo::depth::DepthConfig;
 use servo::sim::{self, DepthSource, Scene, SimConfig};
 use servo::{Law, LawKind, ServoConfig, TranslationTerm};
 
-use super::{Row, print_table, write_summary};
+use super::{DemoRun, DemoSummary, PoseError, Row, print_table, write_summary};
 
 /// The in-process starting pose: the camera backed off 0.25 m and turned 28° (mostly about the
 /// optical axis, some tilt) from the desired pose, every corner in view.
@@ -105,15 +104,20 @@ pub fn run() -> Result<()> {
              ({:.2} mm, {:.2} mm, {:.2} mm, {:.2}°, {:.2}°, {:.2}°)\n",
             run.outcome, run.commands, t[0], t[1], t[2], r[0], r[1], r[2]
         );
-        runs.push(json!({
-            "law": law_name,
-            "translation_term": term,
-            "converged": run.converged(),
-            "steps": run.commands,
-            "final_pose_error": {"translation_mm": t, "rotation_deg": r},
-            "features_in_view_every_step": run.features_in_view_every_step,
-            "mode": "in-process",
-        }));
+        runs.push(DemoRun {
+            law: law_name.into(),
+            translation_term: term.into(),
+            converged: run.converged(),
+            steps: run.commands as u64,
+            final_pose_error: PoseError {
+                translation_mm: t,
+                rotation_deg: r,
+            },
+            features_in_view_every_step: run.features_in_view_every_step,
+            mode: Some("in-process".into()),
+            pids: None,
+            messages: None,
+        });
     }
-    write_summary(&json!({ "runs": runs }))
+    write_summary(&DemoSummary { runs })
 }
