@@ -238,24 +238,31 @@ pub struct UdsReceiver<T: Pod> {
 /// # Safety
 /// `TYPE` must be a `SOL_SOCKET` control message whose data is one `Self`, and every bit
 /// pattern must be a valid `Self` (plain C structs of integers).
+#[allow(
+    unsafe_code,
+    reason = "the contract recv_with's read of kernel data relies on"
+)]
 pub unsafe trait ControlData: Copy {
     const OPTION: libc::c_int;
     const TYPE: libc::c_int;
 }
 
 // SAFETY: SCM_CREDENTIALS carries one `struct ucred` (three integers).
+#[allow(unsafe_code, reason = "a C struct of integers")]
 unsafe impl ControlData for libc::ucred {
     const OPTION: libc::c_int = libc::SO_PASSCRED;
     const TYPE: libc::c_int = libc::SCM_CREDENTIALS;
 }
 
 // SAFETY: SCM_TIMESTAMPNS carries one `struct timespec` (two integers).
+#[allow(unsafe_code, reason = "a C struct of integers")]
 unsafe impl ControlData for libc::timespec {
     const OPTION: libc::c_int = libc::SO_TIMESTAMPNS;
     const TYPE: libc::c_int = libc::SCM_TIMESTAMPNS;
 }
 
 /// Asks the kernel to attach a `C` to every datagram `fd` receives.
+#[allow(unsafe_code, reason = "FFI: setsockopt(2)")]
 pub fn enable<C: ControlData>(fd: BorrowedFd<'_>) -> std::io::Result<()> {
     let on: libc::c_int = 1;
     // SAFETY: a valid socket and a c_int option of the size passed.
@@ -279,6 +286,7 @@ pub fn enable<C: ControlData>(fd: BorrowedFd<'_>) -> std::io::Result<()> {
 /// any: the sender's credentials ([`libc::ucred`], with `SO_PASSCRED`) or the receive stamp
 /// ([`libc::timespec`], with `SO_TIMESTAMPNS`). Errors are `recvmsg`'s (`WouldBlock` on an
 /// empty non-blocking socket).
+#[allow(unsafe_code, reason = "FFI: recvmsg(2) and the cmsg macros")]
 pub fn recv_with<C: ControlData>(
     fd: BorrowedFd<'_>,
     buf: &mut [u8],

@@ -77,6 +77,10 @@ pub trait Recordable: Sized + Copy + Default {
         s.to_string().into_bytes()
     }
 
+    #[allow(
+        clippy::expect_used,
+        reason = "serializing numbers into a Value cannot fail"
+    )]
     fn to_json(&self) -> Value {
         serde_json::to_value(AsJson(self)).expect("a message's fields are all numbers")
     }
@@ -111,6 +115,10 @@ struct Num(#[serde(with = "num")] f64);
 mod num {
     use serde::{Deserialize, Deserializer, Serializer, de::Error};
 
+    #[allow(
+        clippy::trivially_copy_pass_by_ref,
+        reason = "serde's `with` passes a reference"
+    )]
     pub fn serialize<S: Serializer>(x: &f64, s: S) -> Result<S::Ok, S::Error> {
         match *x {
             x if x.is_finite() => s.serialize_f64(x),
@@ -297,10 +305,15 @@ struct ControllerStatusDef {
     rejected_malformed: u32,
     rejected_duplicate: u32,
     rejected_out_of_range: u32,
+    // Absent in recordings made before ControllerStatus.v3.
+    #[serde(default)]
+    robot_state_age_holds: u32,
     state: u8,
     mode: u8,
     limit_bound: u8,
     features_in_view: u8,
+    #[serde(skip)]
+    _pad: [u8; 4],
 }
 
 macro_rules! recordable {
@@ -414,6 +427,7 @@ pub fn channel_metadata(service: &str, type_name: &str) -> BTreeMap<String, Stri
 
 /// Declares `T`'s schema and channel in `w`, recorded from the iceoryx2 service `service`;
 /// returns the channel id.
+#[allow(unsafe_code, reason = "iceoryx2's type_name is an unsafe trait method")]
 pub fn add_channel<T, W>(w: &mut mcap::Writer<W>, service: &str) -> mcap::McapResult<u16>
 where
     T: Recordable + ipc_types::ipc::Message,

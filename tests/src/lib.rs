@@ -1,7 +1,14 @@
 //! Harness for the daemon integration tests: builds the three binaries once, runs them as
 //! child processes of one isolated "system" (unique iceoryx2 prefix and root path, temporary
 //! configs), observes their streams over iceoryx2, and cleans everything up on drop.
+//! [`procs`] is the process layer underneath (shared with xtask), which returns errors; the
+//! test-facing layer here panics with the context instead, as a failed test should.
+#![allow(
+    clippy::expect_used,
+    reason = "the tests' harness fails the test with the context"
+)]
 
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus, Stdio};
 use std::sync::OnceLock;
@@ -289,7 +296,7 @@ impl System {
         for d in &self.daemons {
             let text = std::fs::read_to_string(&d.log).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(40).collect();
-            out.push_str(&format!("--- {} (last lines) ---\n", d.name));
+            let _ = writeln!(out, "--- {} (last lines) ---", d.name);
             for l in tail.iter().rev() {
                 out.push_str(l);
                 out.push('\n');

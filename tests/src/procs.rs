@@ -210,6 +210,7 @@ impl Daemon {
     }
 
     /// Sends `sig` (e.g. SIGSTOP / SIGCONT / SIGTERM).
+    #[allow(unsafe_code, reason = "FFI: kill(2)")]
     pub fn signal(&self, sig: i32) {
         if let Ok(pid) = i32::try_from(self.child.id()) {
             // SAFETY: kill(2) on our own child's pid (not yet reaped while `self.child` lives).

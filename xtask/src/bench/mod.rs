@@ -109,7 +109,7 @@ impl Run<'_> {
             section(&mut t, "realtime").insert("busy_poll".into(), true.into());
         }
         if self.args.pin_controller {
-            let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let n = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
             if n < 2 {
                 bail!("--pin-controller needs at least 2 cores, this machine has {n}");
             }
@@ -155,12 +155,12 @@ fn machine() -> Machine {
         })
         .unwrap_or_else(|| "unknown".into());
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease")
-        .map(|s| s.trim().to_string())
-        .unwrap_or_else(|_| "unknown".into());
-    let load = std::fs::read_to_string("/proc/loadavg")
-        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_else(|_| "unknown".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+        .map_or_else(|_| "unknown".into(), |s| s.trim().to_string());
+    let load = std::fs::read_to_string("/proc/loadavg").map_or_else(
+        |_| "unknown".into(),
+        |s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
+    );
+    let cores = std::thread::available_parallelism().map_or(0, std::num::NonZero::get);
     Machine {
         cpu,
         cores,

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use controller::sim::{self, DepthSource, SimConfig, SimRun};
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Deserializer};
 use serde_json::json;
@@ -12,7 +13,7 @@ use servo::convergence::Convergence;
 use servo::depth::DepthConfig;
 use servo::features::{MAX_POINTS, MIN_POINTS};
 use servo::monitor::{Monitor, Norm};
-use servo::sim::{self, DepthSource, Scene, SimConfig, SimRun};
+use servo::sim::Scene;
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -300,7 +301,7 @@ mod tests {
         assert!((2..50).contains(&steps), "steps {steps}");
         let t: Vec<f64> = easy["final_pose"]["translation_m"]
             .as_array()
-            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
             .unwrap_or_default();
         assert_eq!(t.len(), 3);
         assert!(t.iter().map(|v| v * v).sum::<f64>().sqrt() < 0.05, "{t:?}");

@@ -1,9 +1,11 @@
-//! In-process closed loop: every law converges from a 30° / 100 mm offset with every feature
-//! inside the image at every step.
+//! In-process closed loop (`controller::sim`: the daemon's state machine against the simulated
+//! plant): every law converges from a 30° / 100 mm offset with every feature inside the image
+//! at every step.
 
+use controller::sim::{self, DepthSource, Outcome, SimConfig};
 use nalgebra::Vector3;
 use servo::depth::DepthConfig;
-use servo::sim::{self, DepthSource, Outcome, Scene, SimConfig};
+use servo::sim::{Scene, offset_pose};
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 /// A 0.2 × 0.14 m pattern at 0.6 m: it fills a third of the image, leaving room to rotate.
@@ -61,7 +63,7 @@ fn offsets() -> Vec<nalgebra::Isometry3<f64>> {
     ];
     cases
         .iter()
-        .map(|(ax, t)| sim::offset_pose(ax.normalize() * a, t.normalize() * 0.1, 0.6))
+        .map(|(ax, t)| offset_pose(ax.normalize() * a, t.normalize() * 0.1, 0.6))
         .collect()
 }
 
@@ -69,7 +71,7 @@ fn check(depth: DepthSource, noise_px: f64) {
     let scene = scene();
     for (name, law) in laws() {
         for (i, pose) in offsets().into_iter().enumerate() {
-            let start = scene.view(&pose).expect("in front");
+            let start = scene.view(&pose).unwrap_or_else(|| panic!("in front"));
             assert!(scene.in_view(&start.0), "offset {i} must start in view");
             let cfg = SimConfig {
                 servo: ServoConfig {
