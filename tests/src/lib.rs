@@ -467,6 +467,19 @@ fn test_log() -> String {
     std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into())
 }
 
+/// The scenario's desired end-effector position (m), see config/robot.toml.
+pub const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
+
+impl Observer {
+    /// Waits up to `timeout` for the robot to hold; then its distance (m) from
+    /// [`DESIRED_EE_M`] (`None`: it did not hold).
+    pub fn held_distance_from_desired(&mut self, timeout: Duration) -> Option<f64> {
+        self.wait_for(timeout, |o| o.robot_motion() == Some(MotionState::Holding))
+            .then(|| self.robot_position().map(|p| distance(p, DESIRED_EE_M)))
+            .flatten()
+    }
+}
+
 /// Euclidean distance between two positions.
 pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()

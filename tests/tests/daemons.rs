@@ -10,9 +10,6 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{PoseCommand, RobotState, services};
 use vservo_tests::{ControllerState, MotionState, System, base_config, distance, read, set};
 
-/// The desired end-effector position of the scenario (m), see config/robot.toml.
-const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
-
 /// The controller's `--summary`, read with the type that writes it.
 fn summary(path: &std::path::Path) -> Summary {
     read(path)
@@ -91,13 +88,10 @@ fn converges(mode: &str, transport: Transport) {
         }
     }
     // The robot ends near the desired pose and holds.
-    assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
-        == Some(MotionState::Holding)));
-    let end = obs.robot_position().expect("robot state");
-    let err = distance(end, DESIRED_EE_M);
+    let err = obs.held_distance_from_desired(Duration::from_secs(2));
     assert!(
-        err < 0.03,
-        "end effector {err:.4} m from the desired position"
+        err.is_some_and(|e| e < 0.03),
+        "end effector {err:?} m from the desired position"
     );
     assert_eq!(
         obs.robot.unwrap().rejected_limit + obs.robot.unwrap().rejected_sequence,

@@ -8,10 +8,7 @@ use std::time::{Duration, Instant};
 use controller::summary::Summary;
 use hses_rig::{hses_rig, sim_initial_pose};
 use nalgebra::{Quaternion, UnitQuaternion};
-use vservo_tests::{MotionState, System, distance, read};
-
-/// The desired end-effector position of the scenario (m), see config/robot.toml.
-const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
+use vservo_tests::{DESIRED_EE_M, MotionState, System, distance, read};
 
 #[test]
 fn hses_closed_loop_converges() {

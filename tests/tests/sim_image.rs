@@ -14,10 +14,8 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{MotionState, System, base_config, bin_dir, distance, ensure_built, read, set};
+use vservo_tests::{System, base_config, bin_dir, ensure_built, read, set};
 
-/// The desired end-effector position of the scenario (m), see config/robot.toml.
-const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
 const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
 const TABLE_I: [[f64; 2]; 4] = [
     [-0.3442, -0.1831],
@@ -96,13 +94,11 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> S
         assert_eq!(r.features_in_view, 4, "{r:?}");
     }
     assert!(s.final_error < 0.02);
-    assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
-        == Some(MotionState::Holding)));
-    let end = obs.robot_position().expect("robot state");
-    let err = distance(end, DESIRED_EE_M);
+    // The robot ends near the desired pose and holds.
+    let err = obs.held_distance_from_desired(Duration::from_secs(2));
     assert!(
-        err < 0.03,
-        "end effector {err:.4} m from the desired position"
+        err.is_some_and(|e| e < 0.03),
+        "end effector {err:?} m from the desired position"
     );
     let log = std::fs::read_to_string(sys.dir.join("camera.log")).unwrap_or_default();
     assert!(log.contains("sim-image"), "camera log:\n{log}");
@@ -261,7 +257,7 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
         &mut camera,
         "teach",
         "ee_translation_mm",
-        toml::Value::try_from(DESIRED_EE_M.map(|v| v * 1e3)).expect("value"),
+        toml::Value::try_from(vservo_tests::DESIRED_EE_M.map(|v| v * 1e3)).expect("value"),
     );
     set(
         &mut camera,
