@@ -8,10 +8,12 @@
 //! - [`summary`]: the `--summary` file, written by the daemon and read back with the same types.
 //! - [`sim`]: the in-process closed loop, the same [`machine::Machine`] against the simulated
 //!   plant of `servo::sim` on a virtual clock (the study, the demo's `--in-process`, tests).
+//! - [`law_reply`]: the answer of `vs-controller law`, likewise.
 //!
 //! The `vs-controller` binary wires them to the iceoryx2 streams (docs/DAEMONS.md).
 
 pub mod config;
+pub mod law_reply;
 pub mod machine;
 pub mod sim;
 pub mod summary;

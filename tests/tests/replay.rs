@@ -1,5 +1,7 @@
 //! Recording and replay: a controller re-run on a recording (vs-replay feeding it the recorded
-//! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands.
+//! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands, also when
+//! the recording comes from a machine that had been up far longer (stamps and sessions later
+//! than this machine's now).
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -77,6 +79,43 @@ fn commands(path: &Path) -> Vec<PoseCommand> {
         .collect()
 }
 
+/// The recording at `path` as if made `by_ns` later in a machine's uptime: every stamp and
+/// session moved by `by_ns`, written to `out`.
+fn shifted(path: &Path, out: &Path, by_ns: u64) {
+    // 0 stays 0 ("never").
+    let later = |times: &mut [&mut u64]| {
+        for t in times.iter_mut().filter(|t| ***t != 0) {
+            **t += by_ns;
+        }
+    };
+    let mut entries = recorder::read(path).expect("reading the recording");
+    for e in &mut entries {
+        e.log_time += by_ns;
+        match &mut e.msg {
+            Recorded::Frame(f) => later(&mut [
+                &mut f.header.stamp_ns,
+                &mut f.session_ns,
+                &mut f.capture_ns,
+                &mut f.detect_ns,
+                &mut f.publish_ns,
+            ]),
+            Recorded::Command(c) => later(&mut [
+                &mut c.header.stamp_ns,
+                &mut c.session_ns,
+                &mut c.deadline_ns,
+            ]),
+            Recorded::State(s) => later(&mut [
+                &mut s.header.stamp_ns,
+                &mut s.session_ns,
+                &mut s.command_session_ns,
+                &mut s.settled_ns,
+            ]),
+            Recorded::Status(s) => later(&mut [&mut s.header.stamp_ns, &mut s.session_ns]),
+        }
+    }
+    recorder::write(out, &entries).expect("writing the shifted recording");
+}
+
 /// What must be bit-identical: the increment, k, lambda, hold.
 fn bits(c: &PoseCommand) -> ([u64; 3], [u64; 3], u64, u64, u8) {
     (
@@ -111,7 +150,8 @@ fn replay(recording: &Path, rate: &str) -> (Vec<PoseCommand>, String) {
 #[test]
 fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     let mut sys = System::new("record");
-    let recording = std::env::temp_dir().join(format!("{}recording.mcap", sys.prefix));
+    let prefix = sys.prefix.clone();
+    let recording = std::env::temp_dir().join(format!("{prefix}recording.mcap"));
     let mut robot = base_config("robot.toml");
     set(&mut robot, "sim", "motion_time_ms", 50.0);
     let robot = sys.config("robot.toml", robot);
@@ -134,8 +174,23 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
         "probe, steps and the final hold: {}",
         original.len()
     );
-    for rate in ["realtime", "fast"] {
-        let (replayed, logs) = replay(&recording, rate);
+    // The same run recorded on a machine up for 30 days (this one has been up for less, or
+    // the test is meaningless): every stamp and session is in this machine's future.
+    let future = std::env::temp_dir().join(format!("{}future.mcap", prefix));
+    let month_ns = 30 * 86_400 * 1_000_000_000;
+    assert!(
+        ipc_types::ipc::monotonic_ns() < month_ns,
+        "up for more than 30 days"
+    );
+    shifted(&recording, &future, month_ns);
+    assert_eq!(commands(&future).len(), original.len());
+    for (file, rate) in [
+        (&recording, "realtime"),
+        (&recording, "fast"),
+        (&future, "fast"),
+    ] {
+        let (replayed, logs) = replay(file, rate);
+        let rate = format!("{rate} ({})", file.display());
         for (i, (a, b)) in original.iter().zip(&replayed).enumerate() {
             assert_eq!(
                 bits(a),
@@ -150,4 +205,5 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
         );
     }
     std::fs::remove_file(&recording).ok();
+    std::fs::remove_file(&future).ok();
 }

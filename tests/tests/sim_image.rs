@@ -6,15 +6,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use camera_adapter::detector::{DetectLine, LineStatus};
 use camera_adapter::render::{RenderOptions, Renderer, Target};
+use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver};
+use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{MotionState, System, base_config, bin_dir, distance, ensure_built, set};
+use vservo_tests::{System, base_config, bin_dir, ensure_built, read, set};
 
-/// The desired end-effector position of the scenario (m), see config/robot.toml.
-const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
 const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
 const TABLE_I: [[f64; 2]; 4] = [
     [-0.3442, -0.1831],
@@ -22,11 +23,6 @@ const TABLE_I: [[f64; 2]; 4] = [
     [0.3359, 0.2154],
     [-0.3356, 0.2335],
 ];
-
-fn summary(path: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).expect("summary written");
-    serde_json::from_str(&text).expect("summary is JSON")
-}
 
 fn sim_image_camera(trigger: &str) -> toml::Table {
     let mut camera = base_config("camera-sim-image.toml");
@@ -37,7 +33,7 @@ fn sim_image_camera(trigger: &str) -> toml::Table {
 
 /// Runs robot + sim-image camera + controller in step mode until the controller exits;
 /// checks convergence, the end pose and the per-frame timing stamps. Returns the summary.
-fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> serde_json::Value {
+fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> Summary {
     let mut robot = base_config("robot.toml");
     set(&mut robot, "sim", "motion_time_ms", 50.0);
     let robot = sys.config("robot.toml", robot);
@@ -89,22 +85,20 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
         min_render_ns > 2_000_000,
         "capture→detect only {min_render_ns} ns: not rendered?"
     );
-    let s = summary(&summary_path);
-    assert_eq!(s["converged"], true, "{s}");
-    let rows = s["rows"].as_array().expect("rows");
+    let s: Summary = read(&summary_path);
+    assert!(s.converged, "{s:?}");
+    let rows = &s.rows;
     assert!(rows.len() >= 6, "{} steps", rows.len());
-    assert_eq!(rows[0]["limited"], true);
+    assert!(rows[0].limited);
     for r in rows {
-        assert_eq!(r["features_in_view"], 4, "{r}");
+        assert_eq!(r.features_in_view, 4, "{r:?}");
     }
-    assert!(s["final_error"].as_f64().expect("error") < 0.02);
-    assert!(obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
-        == Some(MotionState::Holding)));
-    let end = obs.robot_position().expect("robot state");
-    let err = distance(end, DESIRED_EE_M);
+    assert!(s.final_error < 0.02);
+    // The robot ends near the desired pose and holds.
+    let err = obs.held_distance_from_desired(Duration::from_secs(2));
     assert!(
-        err < 0.03,
-        "end effector {err:.4} m from the desired position"
+        err.is_some_and(|e| e < 0.03),
+        "end effector {err:?} m from the desired position"
     );
     let log = std::fs::read_to_string(sys.dir.join("camera.log")).unwrap_or_default();
     assert!(log.contains("sim-image"), "camera log:\n{log}");
@@ -117,14 +111,9 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> s
 /// Rows `[frame_seq, stage, start_ns, end_ns]`: increasing frames, stages 1 track / 2 roi /
 /// 3 full-frame, the first (no previous corners) a full-frame search, tracking used later.
 fn check_detection_log(path: &Path) {
-    let log = summary(path);
-    assert_eq!(log["dropped"], 0, "{log}");
-    let rows: Vec<[u64; 4]> = log["rows"]
-        .as_array()
-        .expect("rows")
-        .iter()
-        .map(|r| std::array::from_fn(|i| r[i].as_u64().expect("u64")))
-        .collect();
+    let log = LatencyFile::read(path, latency::CAMERA_DETECTIONS).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(log.dropped, 0, "{log:?}");
+    let rows = log.rows;
     assert!(rows.len() >= 6, "{} detections", rows.len());
     assert_eq!(rows[0][1], 3, "first detection: {:?}", rows[0]);
     assert!(rows.iter().any(|r| r[1] == 1), "never tracked: {rows:?}");
@@ -147,7 +136,7 @@ fn sim_image_loop_converges() {
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
     let s = run_loop(&mut sys, sim_image_camera("settled"), ctl);
-    assert_eq!(s["mode"], "step");
+    assert_eq!(s.mode, "step");
 }
 
 /// A camera pose 0.6 m in front of a 0.3 × 0.2 m pattern (with a white board), rotated
@@ -208,30 +197,23 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     ]);
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let lines: Vec<serde_json::Value> = stdout
+    let lines: Vec<DetectLine> = stdout
         .lines()
-        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .map(|l| serde_json::from_str(l).expect("a DetectLine"))
         .collect();
     assert_eq!(lines.len(), 2, "{stdout}");
     let ok = &lines[0];
-    assert_eq!(ok["status"], "ok", "{ok}");
-    assert!(
-        ok["file"]
-            .as_str()
-            .is_some_and(|f| f.ends_with("tilted.png"))
-    );
+    assert_eq!(ok.status, LineStatus::Ok, "{ok:?}");
+    assert!(ok.file.ends_with("tilted.png"), "{ok:?}");
     let expect = default_order(&truth);
-    let px = ok["corners_px"].as_array().expect("corners_px");
-    let n = ok["normalized"].as_array().expect("normalized");
-    assert_eq!((px.len(), n.len()), (4, 4));
     for (k, e) in expect.iter().enumerate() {
-        let (u, v) = (px[k][0].as_f64().expect("u"), px[k][1].as_f64().expect("v"));
+        let [u, v] = ok.corners_px[k].expect("every corner found");
         let err = ((u - e.x).powi(2) + (v - e.y).powi(2)).sqrt();
         assert!(err < 0.2, "corner {k}: ({u}, {v}) vs {e:?}");
-        assert!(n[k][0].as_f64().expect("x").abs() < 1.0);
+        assert!(ok.normalized[k].expect("normalized")[0].abs() < 1.0);
     }
-    assert_eq!(lines[1]["status"], "lost", "{}", lines[1]);
-    assert!(lines[1]["corners_px"][0].is_null());
+    assert_eq!(lines[1].status, LineStatus::Lost, "{:?}", lines[1]);
+    assert_eq!(lines[1].corners_px, [None; 4]);
 
     let out = vs_camera(&[
         "detect",
@@ -275,7 +257,7 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
         &mut camera,
         "teach",
         "ee_translation_mm",
-        toml::Value::try_from(DESIRED_EE_M.map(|v| v * 1e3)).expect("value"),
+        toml::Value::try_from(vservo_tests::DESIRED_EE_M.map(|v| v * 1e3)).expect("value"),
     );
     set(
         &mut camera,
