@@ -1,6 +1,7 @@
 //! Detector speed on a 1626 × 1238 rendered frame (blur σ 1.5 px, noise σ 5): full-frame
 //! search, tracked detection, the ROI search alone, and OpenCV goodFeaturesToTrack as the
 //! naive baseline; plus the renderer itself.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use camera_adapter::detector::{Detector, DetectorConfig, Hints, SearchMode, Status};
 use camera_adapter::render::{RenderOptions, Renderer, Target};

@@ -1,5 +1,6 @@
 //! Accuracy and robustness of the detector on rendered images with known ground truth.
 //! Run with `--nocapture` to see the measured numbers (they are quoted in docs/DETECTOR.md).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::sync::OnceLock;
 

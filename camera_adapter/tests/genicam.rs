@@ -4,6 +4,7 @@
 //! path (region, pixel format, buffers, timing) and that a size mismatch is a counted decode
 //! error, not a silent drop.
 #![cfg(feature = "genicam")]
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use camera_adapter::config::{load_settings, open_source};
 use camera_adapter::source::SourceError;

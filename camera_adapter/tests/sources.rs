@@ -2,6 +2,7 @@
 //! builds them: `files` (directory and glob, bad files reported, end of stream, looping),
 //! `video` (an MJPG AVI written with OpenCV's VideoWriter), `v4l2` (a missing device is an
 //! open error), and the configuration errors.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -296,11 +296,7 @@ impl Machine {
     /// `Restart=on-failure` and an operator see it); `None` while running.
     pub fn exit_code(&self) -> Option<u8> {
         self.exit
-            .then_some(if self.state == ControllerState::Fault {
-                1
-            } else {
-                0
-            })
+            .then_some(u8::from(self.state == ControllerState::Fault))
     }
     pub fn converged(&self) -> bool {
         self.converged
@@ -548,10 +544,10 @@ impl Machine {
             // Partial views are routine (the pattern leaving the image): not a warning.
             Rejection::TooFewPoints => debug!(seq, "frame rejected: {}", r.why()),
             Rejection::NonFinite(i) | Rejection::OutOfRange(i) => {
-                warn!(seq, point = i, "frame rejected: {}", r.why())
+                warn!(seq, point = i, "frame rejected: {}", r.why());
             }
             Rejection::Duplicate(i, j) => {
-                warn!(seq, first = i, second = j, "frame rejected: {}", r.why())
+                warn!(seq, first = i, second = j, "frame rejected: {}", r.why());
             }
             _ => warn!(
                 seq,
@@ -755,10 +751,10 @@ impl Machine {
                     .as_ref()
                     .is_some_and(|e| e.depths().is_none());
                 if needs_probe {
-                    self.start_probe(now_ns, f);
+                    self.start_probe(now_ns, &f);
                 } else {
                     self.set_state(ControllerState::Servoing);
-                    self.step(now_ns, f, clock);
+                    self.step(now_ns, &f, clock);
                 }
             }
             ControllerState::DepthProbe => {
@@ -779,11 +775,11 @@ impl Machine {
                             "depth probe done"
                         );
                         self.set_state(ControllerState::Servoing);
-                        self.step(now_ns, f, clock);
+                        self.step(now_ns, &f, clock);
                     }
                     Err(e) if self.probes < 3 => {
                         warn!("depth probe failed ({e}): probing again");
-                        self.start_probe(now_ns, f);
+                        self.start_probe(now_ns, &f);
                     }
                     Err(e) => {
                         error!("depth probe failed three times ({e}): fault");
@@ -798,7 +794,7 @@ impl Machine {
                     return;
                 }
                 if let Some(f) = self.usable_frame() {
-                    self.step(now_ns, f, clock);
+                    self.step(now_ns, &f, clock);
                 }
             }
             ControllerState::Converged => {
@@ -817,7 +813,7 @@ impl Machine {
         }
     }
 
-    fn start_probe(&mut self, now_ns: u64, f: Frame) {
+    fn start_probe(&mut self, now_ns: u64, f: &Frame) {
         let Some(est) = &self.estimator else { return };
         let probe = est.config().probe;
         self.probes += 1;
@@ -854,7 +850,7 @@ impl Machine {
         }
     }
 
-    fn step(&mut self, now_ns: u64, f: Frame, clock: impl FnOnce() -> u64) {
+    fn step(&mut self, now_ns: u64, f: &Frame, clock: impl FnOnce() -> u64) {
         self.last_used_frame_seq = f.frame_seq;
         // Depth update from the last motion, if this frame was captured after it finished.
         if let Some(lm) = self.last_motion.take()

@@ -1,4 +1,5 @@
 //! `vs-controller law`: JSON in, JSON out; bad input → exit 2, one line on stderr, no stdout.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::io::Write;
 use std::process::{Command, Stdio};

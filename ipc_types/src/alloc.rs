@@ -15,6 +15,7 @@
 //! publisher loans, so `send_copy` is not allocation-free (upstream iceoryx2 issue #101, "Rc
 //! with custom allocator"). [`crate::ipc::Sender::send`] attributes what happens inside it to
 //! [`AllocReport::in_publish`]; everything else the loop does is [`AllocReport::other`].
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;

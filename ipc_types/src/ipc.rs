@@ -7,6 +7,7 @@
 //! plus an event service of the same name: [`Sender::send`] publishes and then notifies; a
 //! [`Receiver`]'s listener is what a [`crate::wait::Waiter`] waits on. Notifications coalesce,
 //! so after a wake-up a receiver must drain every queued sample ([`Receiver::drain`]).
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use core::fmt::Debug;
 use std::os::fd::BorrowedFd;
@@ -109,6 +110,7 @@ impl Default for IpcSettings {
 
 impl IpcSettings {
     /// Applies [`ENV_PREFIX`] and [`ENV_ROOT`] over the configured values (empty means unset).
+    #[must_use]
     pub fn with_env_overrides(mut self) -> Self {
         if let Ok(p) = std::env::var(ENV_PREFIX)
             && !p.is_empty()

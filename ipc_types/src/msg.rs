@@ -9,6 +9,8 @@
 //! processes on one machine. `session_ns` is the publisher's start stamp: a restarted publisher
 //! begins a new, larger session, so its sequence numbers may restart without being mistaken
 //! for a replay.
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
+#![allow(clippy::pub_underscore_fields)] // explicit wire padding, public for struct literals
 
 use core::mem::{align_of, size_of};
 

@@ -22,6 +22,7 @@
 //! Each knob is applied independently; one refused for lack of privilege (CAP_SYS_NICE /
 //! RLIMIT_RTPRIO, CAP_IPC_LOCK / RLIMIT_MEMLOCK) or an unavailable core logs a warning and the
 //! daemon goes on without it (never a crash). Invalid values are configuration errors (exit 2).
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 

@@ -20,6 +20,7 @@
 //! one that holds `publisher.lock` (its pid as the kernel lists the flock in `/proc/locks`,
 //! looked up again only when a datagram comes from a pid other than the known holder's). Both
 //! are counted ([`UdsReceiver::foreign`]) and logged when the stream closes.
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashSet;

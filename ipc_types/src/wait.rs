@@ -17,6 +17,7 @@
 //!
 //! A source stays ready until it is consumed: a listener by
 //! [`crate::ipc::Receiver::drain`], a timer by this module (before the callback).
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::io::Read;
 use std::mem::MaybeUninit;

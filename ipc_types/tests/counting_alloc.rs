@@ -1,4 +1,5 @@
 //! The counting allocator, installed as this test binary's allocator (as in every daemon).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -95,7 +96,7 @@ fn notifications_to_a_service_manager_allocate_nothing_once_running() {
     for i in 1..=1_000u64 {
         // A ping every cycle (100 ms of given time) and a status line that changes.
         n.tick(i * 100_000_000, true, |b| {
-            write_status(b, format_args!("step {i}"))
+            write_status(b, format_args!("step {i}"));
         });
         while manager.recv(&mut buf).is_ok() {
             received += 1;

@@ -1,6 +1,7 @@
 //! A stream whose service was created first, by someone else, with settings other than vservo's
 //! (more publisher slots, history) is refused at open: a pre-created `vservo/command` with two
 //! publisher slots would let two controllers command one robot.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use ipc_types::iceoryx2::prelude::*;
 use ipc_types::ipc::{self, IpcError, IpcSettings, Receiver, Sender};

@@ -2,6 +2,7 @@
 //! allocation per message; publishing makes exactly iceoryx2 0.10's one per loaned sample
 //! (upstream issue #101), all attributed to the publish (the counting allocator is this
 //! binary's allocator).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use ipc_types::alloc::{AllocWindow, CountingAlloc, allocations};
 use ipc_types::ipc::{self, IpcSettings, Receiver, Sender};

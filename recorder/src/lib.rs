@@ -8,6 +8,7 @@
 //! Floats are JSON numbers (shortest round-trip form; parsed back bit-identically), except
 //! non-finite values, which JSON cannot represent: `"NaN"`, `"inf"`, `"-inf"` (a hostile
 //! frame is recorded as it was received).
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -1,6 +1,7 @@
 //! vs-record and vs-replay refuse bad input with an error naming the file (and, since this
 //! package has an integration test, `cargo test --workspace` builds both binaries for the
 //! daemon tests in tests/, which spawn them).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::process::Command;
 

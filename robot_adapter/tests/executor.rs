@@ -1,5 +1,6 @@
 //! The robot daemon's executor without processes: the sim driver, fake time (every `now_ns` is
 //! a number the test chooses), and the RobotStates the executor would have published.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use ipc_types::{ControllerStatus, Header, MotionState, PoseCommand, ResetRequest, RobotState};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};

@@ -1,4 +1,5 @@
 //! `vs-fake-hses` as a separate process, driven by the client.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 mod support;
 

@@ -1,4 +1,5 @@
 //! The HSES client against the in-process fake controller (127.0.0.1, ephemeral ports).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::net::UdpSocket;
 use std::time::Duration;
@@ -441,7 +442,7 @@ fn the_fakes_wire_faults_do_what_they_say() {
         c.inject_reply_fault(
             command::READ_STATUS,
             ReplyFault::Delay(Duration::from_millis(300)),
-        )
+        );
     });
     let t0 = std::time::Instant::now();
     raw_send(&sock, &fake, status(), 1);
@@ -465,7 +466,7 @@ fn the_fakes_wire_faults_do_what_they_say() {
 
     // A request processed late: the next one is answered first.
     fake.with_controller(|c| {
-        c.delay_next_request(command::READ_STATUS, Duration::from_millis(300))
+        c.delay_next_request(command::READ_STATUS, Duration::from_millis(300));
     });
     raw_send(&sock, &fake, status(), 6);
     raw_send(&sock, &fake, position(), 7);
@@ -567,8 +568,8 @@ fn the_id_of_a_move_whose_reply_is_still_out_is_not_reused_and_its_late_reply_is
     fake.with_controller(|c| {
         c.inject_reply_fault(
             command::MOVE_CARTESIAN,
-            ReplyFault::Delay(Duration::from_millis(3000)),
-        )
+            ReplyFault::Delay(Duration::from_secs(3)),
+        );
     });
     let t_move = std::time::Instant::now();
     let outcome = client
@@ -611,10 +612,7 @@ fn the_id_of_a_move_whose_reply_is_still_out_is_not_reused_and_its_late_reply_is
         (late.request_id, late.command, late.status),
         (move_id, 0x8A, 0)
     );
-    assert!(
-        late.after_giving_up >= Duration::from_millis(2000),
-        "{late:?}"
-    );
+    assert!(late.after_giving_up >= Duration::from_secs(2), "{late:?}");
     assert_eq!(client.take_late_move_reply(), None, "taken once");
     assert_eq!(client.stats().late_replies, 1);
 }
@@ -632,7 +630,7 @@ fn a_late_move_reply_waiting_in_the_socket_is_found_by_drain() {
     fake.with_controller(|c| {
         c.inject_reply_fault(
             command::MOVE_CARTESIAN,
-            ReplyFault::Delay(Duration::from_millis(1000)),
+            ReplyFault::Delay(Duration::from_secs(1)),
         );
     });
     client.wait_settled(SETTLE).unwrap();

@@ -32,6 +32,7 @@
 //! - 0x82 alarm reset / error cancel: `fs100.py` `reset_alarm(alarm_type)` sends (0x82, type,
 //!   0x01, 0x10, struct.pack('<I', 1)), type 1 = RESET (alarm), 2 = CANCEL (error); moto-hses
 //!   `AlarmReset::serialize` gives the payload `[1, 0, 0, 0]`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use proptest::prelude::*;

@@ -1,5 +1,6 @@
 //! The HSES driver and the jog function against the in-process fake controller (127.0.0.1,
 //! ephemeral ports, short timeouts).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::time::{Duration, Instant};
 
@@ -26,12 +27,9 @@ fn start_pose() -> Isometry3<f64> {
     )
 }
 
-fn fake(config: FakeConfig) -> FakeServer {
-    FakeServer::spawn_local(FakeConfig {
-        start_pose: start_pose(),
-        ..config
-    })
-    .unwrap()
+fn fake(mut config: FakeConfig) -> FakeServer {
+    config.start_pose = start_pose();
+    FakeServer::spawn_local(config).unwrap()
 }
 
 /// The driver for tests whose replies arrive: the reply timeout is a deadline generous enough for
@@ -189,7 +187,7 @@ fn configure_refuses_not_remote_and_alarm() {
 fn no_reply_is_a_timeout() {
     // The reply comes 1 s late: far after the 20 ms timeout, however late this thread runs.
     let fake = fake(FakeConfig {
-        reply_delay: Duration::from_millis(1000),
+        reply_delay: Duration::from_secs(1),
         ..FakeConfig::default()
     });
     let mut d = HsesDriver::new(HsesDriverConfig {
@@ -808,7 +806,7 @@ fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
     );
     // The operator clears the alarm at the pendant: the robot controller would accept moves
     // again (servo on), but the driver stays in Fault until an explicit reset.
-    fake.with_controller(|c| c.clear_alarm());
+    fake.with_controller(robot_adapter::hses::FakeController::clear_alarm);
     let mut client_side = robot_adapter::hses::HsesClient::connect(
         fake.local_addr(),
         robot_adapter::hses::ClientConfig::default(),
@@ -934,7 +932,7 @@ fn activate_and_reset_follow_the_lifecycle_and_the_latch() {
         MotionState::Fault
     );
     d.deactivate().unwrap();
-    fake.with_controller(|c| c.clear_alarm());
+    fake.with_controller(robot_adapter::hses::FakeController::clear_alarm);
     // Deactivating does not clear the latch, and activation is refused while it is latched.
     assert!(matches!(d.activate(), Err(DriverError::Fault(_))));
     assert_eq!(d.lifecycle(), Lifecycle::Inactive);
@@ -975,8 +973,8 @@ fn a_move_reply_after_its_timeout_latches_fault() {
     fake.with_controller(|c| {
         c.inject_reply_fault(
             command::MOVE_CARTESIAN,
-            robot_adapter::hses::ReplyFault::Delay(Duration::from_millis(1000)),
-        )
+            robot_adapter::hses::ReplyFault::Delay(Duration::from_secs(1)),
+        );
     });
     let inc = motion([40.0, 0.0, 0.0], [0.0; 3]);
     let r = d.command(&inc, monotonic_ns());
@@ -1005,7 +1003,7 @@ fn a_move_that_executes_after_its_timeout_latches_fault_and_nothing_more_is_sent
     // The controller processes the move 1 s after it arrived: the client's read-back (after
     // its 100 ms timeout) sees no motion, and the robot moves long after.
     fake.with_controller(|c| {
-        c.delay_next_request(command::MOVE_CARTESIAN, Duration::from_millis(1000))
+        c.delay_next_request(command::MOVE_CARTESIAN, Duration::from_secs(1));
     });
     let inc = motion([10.0, 0.0, 0.0], [0.0; 3]);
     let r = d.command(&inc, monotonic_ns());
@@ -1071,7 +1069,7 @@ fn many_small_moves_through_a_lossy_link_execute_exactly_as_reported() {
             duplicate: 0.03,
             reorder: 0.03,
             delay_request: 0.02,
-        }))
+        }));
     });
     // Pure translations (tool frame, constant orientation): executed moves add up in any order.
     let increment = |i: usize| {

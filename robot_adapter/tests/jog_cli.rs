@@ -1,6 +1,8 @@
 //! `vs-robot jog` (and the `[hses]` checks of `vs-robot run`) as processes, against
 //! `vs-fake-hses` processes. Every datagram vs-robot sends goes through a counting UDP relay in
 //! front of the fake, so "nothing was sent" and "exactly one 0x8A" are observed on the wire.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 mod support;
 

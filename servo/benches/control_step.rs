@@ -1,5 +1,6 @@
 //! One full control step (interaction matrix, law, monitor) for 4 points, per law.
 //! `cargo bench -p servo --bench control_step`
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::hint::black_box;
 

@@ -26,6 +26,7 @@ impl Increment {
 
     /// `self * s`.
     #[inline]
+    #[must_use]
     pub fn scaled(&self, s: f64) -> Self {
         Self {
             translation: self.translation * s,

@@ -1,4 +1,5 @@
 //! Properties of the laws (eq 6, 7, 9), the monitor (eq 11, 12) and the rejection of bad input.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use nalgebra::{Vector3, Vector6};
 use proptest::prelude::*;

@@ -1,5 +1,7 @@
 //! A steady-state control step allocates nothing: counted by a global allocator, per thread
 //! (the test harness's own threads allocate while a slow, loaded run of this loop goes on).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;

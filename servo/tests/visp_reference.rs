@@ -1,6 +1,7 @@
 //! The traditional law (eq 6) against ViSP 3.5's vpServo (EYEINHAND_CAMERA, PSEUDO_INVERSE,
 //! CURRENT / DESIRED / MEAN) on the same inputs, to 1e-9. The reference values were produced by
 //! ViSP itself: tools/visp_reference/ (generator, build script and README).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use serde::Deserialize;
 use servo::interaction::Interaction;

@@ -4,6 +4,7 @@
 //! [`procs`] is the process layer underneath (shared with xtask), which returns errors; the
 //! test-facing layer here panics with the context instead, as a failed test should.
 #![allow(
+    clippy::unwrap_used,
     clippy::expect_used,
     reason = "the tests' harness fails the test with the context"
 )]

@@ -2,6 +2,8 @@
 //! and `cargo xtask demo` / `bench`: building them, writing their configurations into an
 //! isolated system, starting them with a log each, stopping them (SIGTERM, then SIGKILL), and
 //! reading the files they write. Errors are returned, never panicked: xtask reports them.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};

@@ -1,5 +1,7 @@
 //! Access control: a vservo system's iceoryx2 resources belong to the user the daemons run as,
 //! and nobody else can read, write or inject into them.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::Path;

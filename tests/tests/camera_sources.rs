@@ -1,6 +1,7 @@
 //! vs-camera with a real-image source (`files`): frames are published with the detector's
 //! status, an undecodable file is counted and logged (never silently dropped), and a
 //! non-looping replay ends with exit 0 and the counters in the last log line.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::time::Duration;
 

@@ -1,6 +1,7 @@
 //! The three daemons closing the loop over iceoryx2 (and over Unix domain sockets, the
 //! comparison transport), spawned as real processes. Every test runs its own isolated system
 //! (unique iceoryx2 prefix and root path).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::time::Duration;
 
@@ -338,7 +339,7 @@ fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives(
     set(&mut ctl, "timing", "command_deadline_ms", 300.0);
     let ctl = sys.config("controller.toml", ctl);
     sys.spawn("controller", "vs-controller", &ctl, &[]);
-    let (seen, status) = sys.drain_until_exit(&states, "controller", Duration::from_secs(60));
+    let (seen, status) = sys.drain_until_exit(&states, "controller", Duration::from_mins(1));
     assert!(
         status.is_some_and(|s| s.success()),
         "controller: {status:?}\n{}",

@@ -10,6 +10,7 @@
 //! `timing.feature_deadline_ms`; from the fault to the stamp of the first Holding RobotState);
 //! after each fault the loop servoes again; at the end it converges, and after a clean stop no
 //! iceoryx2 file is left. Seed: `VSERVO_FAULT_SEED` (printed; default from the clock).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::PathBuf;
 use std::sync::Mutex;

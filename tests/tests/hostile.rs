@@ -3,6 +3,7 @@
 //!
 //! The test itself plays the camera: it is a publisher on the feature service of the test's
 //! system (no vs-camera runs, so the service's two publisher slots are free).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::time::{Duration, Instant};
 
@@ -295,14 +296,22 @@ fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
     assert_eq!(s.state(), Some(ControllerState::Holding));
     assert_eq!(s.holds, 1, "{s:?}");
     drain_commands(&cmd_rx, &mut commands);
-    assert!(commands.iter().any(|c| c.is_hold()), "no hold command");
+    assert!(
+        commands.iter().any(ipc_types::PoseCommand::is_hold),
+        "no hold command"
+    );
     assert!(
         commands.iter().all(|c| c.frame_seq < HOSTILE_FRAME_SEQ),
         "a command answered a hostile frame"
     );
-    let first_hold = commands.iter().position(|c| c.is_hold()).expect("hold");
+    let first_hold = commands
+        .iter()
+        .position(ipc_types::PoseCommand::is_hold)
+        .expect("hold");
     assert!(
-        commands[first_hold..].iter().all(|c| c.is_hold()),
+        commands[first_hold..]
+            .iter()
+            .all(ipc_types::PoseCommand::is_hold),
         "a motion command after the hold, on hostile input only"
     );
 }

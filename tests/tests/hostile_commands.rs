@@ -3,6 +3,7 @@
 //! the workspace box, a replayed sequence number, a far deadline on an old stamp, a stamp from
 //! before the robot session, a session from the future. Each is refused by its reason (its
 //! RobotState counter goes up by one) and the robot's pose does not change.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::time::Duration;
 

@@ -1,5 +1,6 @@
 //! The closed loop with `driver = "hses"`: vs-robot drives a `vs-fake-hses` process over UDP
 //! (HSES), with vs-camera (sim-points) and vs-controller in step mode, in an isolated system.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 mod hses_rig;
 

@@ -18,6 +18,7 @@
 //!
 //! No bound here depends on the machine's speed: every wait is for a condition, with a
 //! deadline that only catches a hang.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 mod hses_rig;
 
@@ -44,7 +45,7 @@ const CHAOS_DELAY_MS: &str = "400";
 const MAX_MOVES: usize = 25;
 const MAX_RESETS: usize = 8;
 /// Only catches a hang: a run takes about 10 s.
-const HANG: Duration = Duration::from_secs(120);
+const HANG: Duration = Duration::from_mins(2);
 
 fn events(path: &Path) -> Vec<MotionEvent> {
     std::fs::read_to_string(path)
@@ -191,7 +192,7 @@ fn chaos_on_the_hses_link_moves_the_robot_by_exactly_the_moves_admitted() {
     let mut client = HsesClient::connect(
         fake_addr,
         ClientConfig {
-            timeout: Duration::from_millis(1000),
+            timeout: Duration::from_secs(1),
             read_retries: 5,
             ..ClientConfig::default()
         },

@@ -3,6 +3,7 @@
 //! more, and stops its systemd watchdog pings while its driver reports the fault; the
 //! controller holds. `vs-robot reset` (the fake's alarm reset succeeds) unlatches it, the
 //! pings come back, and the loop servoes again.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 mod hses_rig;
 

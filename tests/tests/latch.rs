@@ -2,6 +2,7 @@
 //! with no servo power, refuses every move and reports Fault; a kill -9 and a restart leave it
 //! latched; only `vs-robot reset` (a person's act, through the running daemon) clears it, after
 //! which moves execute again. With no daemon running, `vs-robot reset` removes the file.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::PathBuf;
 use std::process::Command;

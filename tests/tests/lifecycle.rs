@@ -84,7 +84,7 @@ fn robot_killed_and_restarted_rejoins_and_the_loop_converges() {
         "no servoing\n{}",
         sys.logs()
     );
-    let old_session = obs.robot.map(|r| r.session_ns).unwrap_or(0);
+    let old_session = obs.robot.map_or(0, |r| r.session_ns);
     sys.kill("robot");
     sys.spawn("robot2", "vs-robot", &robot, &[]);
     // The new robot publishes (its single-publisher RobotState slot was freed by the dead-node

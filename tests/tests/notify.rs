@@ -2,7 +2,9 @@
 //! this test binds) and `WATCHDOG_USEC`, sends READY=1 once its services are open, then repeated
 //! WATCHDOG=1 at about half the watchdog period and STATUS= lines with its state, and STOPPING=1
 //! after SIGTERM, nothing after it.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
+use std::fmt::Write as _;
 use std::os::fd::AsFd;
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
@@ -77,7 +79,7 @@ impl FakeSystemd {
         let mut out = String::new();
         for (t, m) in &self.messages {
             let dt = t0.map_or(0.0, |t0| t.saturating_sub(t0).as_secs_f64());
-            out.push_str(&format!("  {dt:7.3} {m:?}\n"));
+            let _ = writeln!(out, "  {dt:7.3} {m:?}");
         }
         out
     }

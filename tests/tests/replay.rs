@@ -2,6 +2,7 @@
 //! FeatureFrames and RobotStates, no robot, no camera) sends bit-identical commands, also when
 //! the recording comes from a machine that had been up far longer (stamps and sessions later
 //! than this machine's now).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -176,7 +177,7 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     );
     // The same run recorded on a machine up for 30 days (this one has been up for less, or
     // the test is meaningless): every stamp and session is in this machine's future.
-    let future = std::env::temp_dir().join(format!("{}future.mcap", prefix));
+    let future = std::env::temp_dir().join(format!("{prefix}future.mcap"));
     let month_ns = 30 * 86_400 * 1_000_000_000;
     assert!(
         ipc_types::ipc::monotonic_ns() < month_ns,

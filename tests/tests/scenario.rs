@@ -2,6 +2,7 @@
 //! sees Table I at 0.6 m, the start is ≥ 25° away with every point in view, and the
 //! in-process loop (`controller::sim`, the daemon's state machine) converges from it with the
 //! paper's settings.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use controller::sim::{self, DepthSource, SimConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};

@@ -1,6 +1,7 @@
 //! `source = "sim-image"`: the loop closed through rendered images and the real corner
 //! detector; `vs-camera detect` on rendered PNGs; `vs-camera teach` writing a desired file
 //! that the controller and the camera use.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -8,6 +8,7 @@
 //! Asserted: none outside iceoryx2's publish. Inside it, iceoryx2 0.10 allocates one small block
 //! per loaned sample (upstream issue #101); that is asserted to be at most one per sample, so
 //! a regression there is caught too.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -90,7 +91,7 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
                 break r;
             }
             assert!(
-                t0.elapsed() < Duration::from_secs(120),
+                t0.elapsed() < Duration::from_mins(2),
                 "{name}: no allocation report after 120 s\n{}",
                 sys.logs()
             );

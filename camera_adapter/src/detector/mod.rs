@@ -259,14 +259,14 @@ impl std::fmt::Debug for Detector {
 /// The best result so far: corners (clockwise, distorted px), validity, stage.
 type Found = ([V2; 4], [bool; 4], SearchMode);
 
-fn count(v: &[bool; 4]) -> usize {
+fn count(v: [bool; 4]) -> usize {
     v.iter().filter(|&&x| x).count()
 }
 
 /// Keeps the result with most valid corners; true once all four are.
 fn keep(best: &mut Option<Found>, found: Found) -> bool {
-    let n = count(&found.1);
-    if best.as_ref().is_none_or(|b| count(&b.1) < n) {
+    let n = count(found.1);
+    if best.as_ref().is_none_or(|b| count(b.1) < n) {
         *best = Some(found);
     }
     n == 4
@@ -530,7 +530,7 @@ impl Detector {
                 px[i] = corners[i];
             }
         }
-        let status = match count(&valid) {
+        let status = match count(valid) {
             4 => Status::Ok,
             0 => Status::Lost,
             _ => Status::Partial,
@@ -861,7 +861,7 @@ fn refine_quad(
                 params,
             );
     }
-    if count(&valid) == 0 {
+    if count(valid) == 0 {
         return None;
     }
     Some((corners, valid))

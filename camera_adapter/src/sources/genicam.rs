@@ -3,6 +3,7 @@
 //! of buffers; each `next_frame` takes the newest completed buffer (older ones are returned
 //! to the pool, so a frame is never older than the call), converts Mono8 to a `Mat` and runs
 //! the detector. Only `Mono8` is accepted (`PixelFormat` is set to it at start).
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::time::Duration;
 

@@ -129,7 +129,7 @@ pub enum HsesConfigError {
 
 fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), HsesConfigError>
 where
-    T: PartialOrd + std::fmt::Display,
+    T: PartialOrd + Copy + std::fmt::Display,
 {
     if r.contains(&v) {
         Ok(())

@@ -732,10 +732,11 @@ impl FakeController {
     }
 
     fn cartesian_move(&mut self, req: &Request, now: Instant) -> Result<Vec<u8>, Refusal> {
-        let kind = match MoveKind::from_instance(req.instance) {
-            Some(k @ (MoveKind::StraightAbsolute | MoveKind::StraightIncremental)) => k,
-            // Link (joint-interpolated) moves are not simulated.
-            _ => return Err((status::NO_SUCH_INSTANCE, 0)),
+        // Link (joint-interpolated) moves are not simulated.
+        let Some(kind @ (MoveKind::StraightAbsolute | MoveKind::StraightIncremental)) =
+            MoveKind::from_instance(req.instance)
+        else {
+            return Err((status::NO_SUCH_INSTANCE, 0));
         };
         if req.service != service::SET_ALL {
             return Err((status::UNDEFINED_COMMAND, 0));
@@ -825,7 +826,7 @@ impl FakeController {
         let dist_mm = local.translation.vector.norm() * 1000.0;
         let angle_deg = local.rotation.angle().to_degrees();
         let secs = (dist_mm / v_mm_s.max(1e-3)).max(angle_deg / w_deg_s.max(1e-3));
-        Duration::try_from_secs_f64(secs).unwrap_or(Duration::from_secs(3600))
+        Duration::try_from_secs_f64(secs).unwrap_or(Duration::from_hours(1))
     }
 }
 

@@ -1,6 +1,7 @@
 //! What the robot_adapter integration tests share: `vs-fake-hses` as a process (`hses_bin.rs`,
 //! `jog_cli.rs`; the daemon tests in `tests/` have the harness's `System::spawn_fake_hses`).
 #![allow(dead_code)] // each test binary uses its part
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;

@@ -2,6 +2,7 @@
 //! `hses_chaos.rs`): vs-fake-hses at the scenario's start pose, vs-robot with the shipped
 //! robot-hses.toml pointed at it, a settled-trigger camera and a step-mode controller.
 #![allow(dead_code)] // each test binary uses its part
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::PathBuf;
 
