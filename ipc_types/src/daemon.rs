@@ -323,8 +323,8 @@ mod tests {
         lc.cycle(2, true, |_| {}).unwrap();
         lc.stopping("bye");
         lc.finish(&Waiter::new().unwrap()).unwrap();
-        let text = std::fs::read_to_string(&path).unwrap();
-        assert!(text.contains("[1, 2, 3, 4]"), "{text}");
+        let file = crate::latency::LatencyFile::read(&path, ["a", "b", "c", "d"]).unwrap();
+        assert_eq!((file.rows, file.dropped), (vec![[1, 2, 3, 4]], 0));
         let mut none = Lifecycle::new("test", &args(None), ["a"; 4], "rows");
         assert!(none.latency().is_none());
         std::fs::remove_dir_all(&d).ok();

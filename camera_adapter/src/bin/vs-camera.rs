@@ -191,12 +191,7 @@ impl FrameOut {
 
 fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     // (frame_seq, stage: 1 track / 2 roi / 3 full-frame, detection start, end) per frame.
-    let mut life = Lifecycle::new(
-        NAME,
-        args,
-        ["frame_seq", "stage", "detect_start_ns", "detect_end_ns"],
-        "frames",
-    );
+    let mut life = Lifecycle::new(NAME, args, ipc_types::latency::CAMERA_DETECTIONS, "frames");
     let node = ipc::open_node(NAME, &s.ipc)?;
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let sender = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;

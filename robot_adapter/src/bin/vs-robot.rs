@@ -138,12 +138,7 @@ fn persist(latch: &LatchFile, event: LatchEvent) {
 
 fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     // (frame_seq, header.seq, stamp_ns, receive time) per received command.
-    let mut life = Lifecycle::new(
-        NAME,
-        args,
-        ["frame_seq", "seq", "stamp_ns", "recv_ns"],
-        "commands",
-    );
+    let mut life = Lifecycle::new(NAME, args, ipc_types::latency::ROBOT_COMMANDS, "commands");
     info!(
         deviation = s.hand_eye.deviation,
         "hand-eye rotation orthonormalized (Frobenius distance to the given matrix)"

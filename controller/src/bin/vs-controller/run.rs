@@ -57,7 +57,7 @@ fn run(s: &Settings, args: &RunCommand) -> Result<ExitCode> {
     let mut life = Lifecycle::new(
         NAME,
         &args.daemon,
-        ["frame_seq", "seq", "publish_ns", "recv_ns"],
+        ipc_types::latency::CONTROLLER_FRAMES,
         "frames",
     );
     let node = ipc::open_node(NAME, &s.ipc)?;
