@@ -48,10 +48,45 @@ fn driver_config(fake: &FakeServer) -> HsesDriverConfig {
 }
 
 fn active(fake: &FakeServer) -> HsesDriver {
-    let mut d = HsesDriver::new(driver_config(fake)).unwrap();
+    active_with(driver_config(fake))
+}
+
+/// A driver configured and activated (servo on) with `config`.
+fn active_with(config: HsesDriverConfig) -> HsesDriver {
+    let mut d = HsesDriver::new(config).unwrap();
     d.configure().unwrap();
     d.activate().unwrap();
     d
+}
+
+/// The motion state the driver reads now.
+fn motion_now(d: &mut HsesDriver) -> MotionState {
+    d.read_state(monotonic_ns()).unwrap().motion
+}
+
+/// A small valid move (1 mm along tool x), for tests that only care whether it is sent.
+fn nudge() -> Isometry3<f64> {
+    motion([1.0, 0.0, 0.0], [0.0; 3])
+}
+
+/// The driver refused the command as a fault.
+#[track_caller]
+fn assert_fault(r: Result<(), DriverError>) {
+    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+}
+
+/// The command failed as the error `kind` names ("communication" or "fault"), with a message
+/// that says each of `wants`.
+#[track_caller]
+fn assert_error_says(r: Result<(), DriverError>, kind: &str, wants: &[&str]) {
+    let msg = match (&r, kind) {
+        (Err(DriverError::Communication(msg)), "communication")
+        | (Err(DriverError::Fault(msg)), "fault") => msg,
+        _ => panic!("expected a {kind} error, got {r:?}"),
+    };
+    for want in wants {
+        assert!(msg.contains(want), "{msg}");
+    }
 }
 
 fn accepted_moves(fake: &FakeServer) -> u32 {
@@ -131,10 +166,7 @@ fn lifecycle_order_is_enforced() {
     ));
     assert!(matches!(d.configure(), Err(DriverError::WrongState { .. })));
     // Reading is allowed while inactive.
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Settled
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Settled);
     d.activate().unwrap();
     assert_eq!(d.lifecycle(), Lifecycle::Active);
     assert!(matches!(d.activate(), Err(DriverError::WrongState { .. })));
@@ -221,13 +253,10 @@ fn a_command_moves_the_fake_by_exactly_the_tool_frame_increment() {
 #[test]
 fn read_state_reports_moving_then_settled() {
     let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    let mut d = active_with(HsesDriverConfig {
         translation_speed_mm_s: 100.0,
         ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
+    });
     let before = d.read_state(monotonic_ns()).unwrap();
     assert_eq!(before.motion, MotionState::Settled);
     assert_ne!(before.settled_ns, 0);
@@ -271,13 +300,10 @@ fn read_state_polls_at_most_once_per_poll_interval() {
 #[test]
 fn a_command_replaces_a_motion_in_progress() {
     let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    let mut d = active_with(HsesDriverConfig {
         translation_speed_mm_s: 50.0,
         ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
+    });
     d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();
     std::thread::sleep(Duration::from_millis(50));
@@ -299,12 +325,9 @@ fn an_alarm_is_a_fault() {
     let fake = fake(FakeConfig::default());
     let mut d = active(&fake);
     fake.with_controller(|c| c.raise_alarm(Instant::now()));
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Fault
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
     assert!(matches!(
-        d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()),
+        d.command(&nudge(), monotonic_ns()),
         Err(DriverError::Fault(_))
     ));
     assert_eq!(move_requests(&fake), 0);
@@ -313,7 +336,7 @@ fn an_alarm_is_a_fault() {
     let fake = fake_with_alarm_on_first_move();
     let mut d = active(&fake);
     assert!(matches!(
-        d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()),
+        d.command(&nudge(), monotonic_ns()),
         Err(DriverError::Fault(_))
     ));
     assert_eq!(accepted_moves(&fake), 0);
@@ -332,44 +355,32 @@ fn not_remote_is_refused() {
     let mut d = active(&fake);
     fake.with_controller(|c| c.set_remote(false));
     assert!(matches!(
-        d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()),
+        d.command(&nudge(), monotonic_ns()),
         Err(DriverError::Refused(_))
     ));
     assert_eq!(accepted_moves(&fake), 0);
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Fault
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
 }
 
 #[test]
 fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
     let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    let mut d = active_with(HsesDriverConfig {
         translation_speed_mm_s: 20.0,
         timeout_ms: 50,
         ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
+    });
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 40 mm at 20 mm/s = 2 s: still running when the client reads back after its 50 ms
     // timeout, with close to 2 s to spare for a loaded machine.
     let inc = motion([40.0, 0.0, 0.0], [0.0; 3]);
-    match d.command(&inc, monotonic_ns()) {
-        Err(DriverError::Communication(msg)) => {
-            assert!(msg.contains("reply lost"), "{msg}");
-            assert!(msg.contains("seen running"), "{msg}");
-            assert!(msg.contains("NOT resent"), "{msg}");
-        }
-        other => panic!("expected a communication error, got {other:?}"),
-    }
-    // The robot executes it; the driver reports Moving, then Settled, and never resends.
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Moving
+    assert_error_says(
+        d.command(&inc, monotonic_ns()),
+        "communication",
+        &["reply lost", "seen running", "NOT resent"],
     );
+    // The robot executes it; the driver reports Moving, then Settled, and never resends.
+    assert_eq!(motion_now(&mut d), MotionState::Moving);
     wait_for(&mut d, MotionState::Settled);
     assert_eq!(accepted_moves(&fake), 1);
     assert_eq!(move_requests(&fake), 1);
@@ -380,24 +391,19 @@ fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
 #[test]
 fn a_lost_reply_of_a_move_done_before_the_read_back_is_judged_against_the_rest_position() {
     let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    let mut d = active_with(HsesDriverConfig {
         timeout_ms: 50,
         ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
+    });
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 5 µm at 500 mm/s ends long before the client reads back: no running bit, but the
     // position moved away from where the driver saw the robot at rest: it executed.
     let inc = motion([0.005, 0.0, 0.0], [0.0; 3]);
-    match d.command(&inc, monotonic_ns()) {
-        Err(DriverError::Communication(msg)) => {
-            assert!(msg.contains("moved away"), "{msg}");
-            assert!(msg.contains("NOT resent"), "{msg}");
-        }
-        other => panic!("expected a communication error, got {other:?}"),
-    }
+    assert_error_says(
+        d.command(&inc, monotonic_ns()),
+        "communication",
+        &["moved away", "NOT resent"],
+    );
     let st = wait_for(&mut d, MotionState::Settled);
     let (dt, _) = pose_error(&st.pose, &(start_pose() * inc));
     assert!(dt < 1.5e-6, "{dt} m");
@@ -410,36 +416,27 @@ fn a_lost_reply_of_a_move_done_before_the_read_back_is_judged_against_the_rest_p
 #[test]
 fn a_lost_reply_with_no_motion_seen_latches_fault_and_is_not_resent() {
     let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    let mut d = active_with(HsesDriverConfig {
         timeout_ms: 50,
         ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Settled
-    );
+    });
+    assert_eq!(motion_now(&mut d), MotionState::Settled);
     // The controller refuses the move (teach mode) and that refusal is lost: nothing moves,
     // and nothing tells the driver whether the move will still execute.
     fake.with_controller(|c| {
         c.set_remote(false);
         c.drop_next_reply_to(command::MOVE_CARTESIAN);
     });
-    match d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns()) {
-        Err(DriverError::Fault(msg)) => {
-            assert!(msg.contains("outcome unknown"), "{msg}");
-            assert!(msg.contains("NOT resent"), "{msg}");
-        }
-        other => panic!("expected a fault, got {other:?}"),
-    }
+    assert_error_says(
+        d.command(&nudge(), monotonic_ns()),
+        "fault",
+        &["outcome unknown", "NOT resent"],
+    );
     assert_eq!(d.last_move().unwrap().fate, MoveFate::Unknown);
     fake.with_controller(|c| c.set_remote(true));
     let t = monotonic_ns();
     assert_eq!(d.read_state(t).unwrap().motion, MotionState::Fault);
-    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), t);
-    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_fault(d.command(&nudge(), t));
     assert_eq!(move_requests(&fake), 1);
     // The operator's reset lets moves through again.
     d.reset(monotonic_ns()).unwrap();
@@ -447,8 +444,7 @@ fn a_lost_reply_with_no_motion_seen_latches_fault_and_is_not_resent() {
         d.read_state(monotonic_ns() + 1_000_000_000).unwrap().motion,
         MotionState::Settled
     );
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    d.command(&nudge(), monotonic_ns()).unwrap();
     wait_for(&mut d, MotionState::Settled);
     assert_eq!((move_requests(&fake), accepted_moves(&fake)), (2, 1));
 }
@@ -709,17 +705,13 @@ fn hold_command_on(fake: &FakeServer) -> bool {
 /// A driver whose timeouts are meant to expire: 100 ms per attempt against replies delayed by
 /// 1 s or more (≥ 900 ms to spare), two retries for reads.
 fn short_timeout_driver(fake: &FakeServer, translation_speed_mm_s: f64) -> HsesDriver {
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    active_with(HsesDriverConfig {
         timeout_ms: 100,
         read_retries: 2,
         translation_speed_mm_s,
         settle_timeout_ms: 5000,
         ..driver_config(fake)
     })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
-    d
 }
 
 fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
@@ -733,13 +725,10 @@ fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
 #[test]
 fn a_hold_keeps_the_hses_hold_on_until_the_next_command_releases_it() {
     let fake = fake(FakeConfig::default());
-    let mut d = HsesDriver::new(HsesDriverConfig {
+    let mut d = active_with(HsesDriverConfig {
         translation_speed_mm_s: 50.0,
         ..driver_config(&fake)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
+    });
     // 50 mm at 50 mm/s: 1 s; held after ~100 ms.
     d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();
@@ -763,8 +752,7 @@ fn a_hold_keeps_the_hses_hold_on_until_the_next_command_releases_it() {
     assert!(dt < 1e-9, "moved {dt} m while held");
     // The next command switches the hold off, then moves.
     let before = log_len(&fake);
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    d.command(&nudge(), monotonic_ns()).unwrap();
     let log = fake.with_controller(|c| c.log()[before..].to_vec());
     let release = log
         .iter()
@@ -800,10 +788,7 @@ fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
     let fake = fake(FakeConfig::default());
     let mut d = active(&fake);
     fake.with_controller(|c| c.raise_alarm(Instant::now()));
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Fault
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
     // The operator clears the alarm at the pendant: the robot controller would accept moves
     // again (servo on), but the driver stays in Fault until an explicit reset.
     fake.with_controller(robot_adapter::hses::FakeController::clear_alarm);
@@ -817,8 +802,7 @@ fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
     assert_eq!(d.read_state(t).unwrap().motion, MotionState::Fault);
     let before = log_len(&fake);
     for k in 0..3 {
-        let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), t + k);
-        assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+        assert_fault(d.command(&nudge(), t + k));
     }
     assert_eq!(
         moves_after(&fake, before),
@@ -833,8 +817,7 @@ fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
     assert_eq!(d.fault(), None);
     let t = monotonic_ns() + 2_000_000_000;
     assert_eq!(d.read_state(t).unwrap().motion, MotionState::Settled);
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    d.command(&nudge(), monotonic_ns()).unwrap();
     wait_for(&mut d, MotionState::Settled);
     assert_eq!(accepted_moves(&fake), 1);
 }
@@ -857,10 +840,7 @@ fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activa
         c.raise_alarm_with(Instant::now(), 4107, "OUT OF RANGE (ABSO DATA)");
         c.set_alarm_persistent(true);
     });
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Fault
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
     let latched = d.fault().expect("latched").to_owned();
     assert!(
         latched.contains("4107") && latched.contains("OUT OF RANGE"),
@@ -875,8 +855,7 @@ fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activa
     assert_eq!(resets_sent(&fake), 1);
     assert!(d.fault().is_some());
     let before = log_len(&fake);
-    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
-    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_fault(d.command(&nudge(), monotonic_ns()));
     assert_eq!(moves_after(&fake, before), 0);
     // Cause removed: the reset clears the alarm and the latch. The alarm turned the servo off;
     // reset does not turn it on (read_state: Fault, servo off while active), activate does.
@@ -892,14 +871,12 @@ fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activa
     );
     d.deactivate().unwrap();
     d.activate().unwrap();
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    d.command(&nudge(), monotonic_ns()).unwrap();
     wait_for(&mut d, MotionState::Settled);
     assert_eq!(accepted_moves(&fake), 1);
     // An operation error (status bit "error") is cancelled with 0x82 instance 2.
     fake.with_controller(|c| c.raise_error(Instant::now()));
-    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
-    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_fault(d.command(&nudge(), monotonic_ns()));
     d.reset(monotonic_ns()).unwrap();
     let instances: Vec<u16> = fake.with_controller(|c| {
         c.log()
@@ -909,8 +886,7 @@ fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activa
             .collect()
     });
     assert_eq!(instances, [1, 1, 2]);
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    d.command(&nudge(), monotonic_ns()).unwrap();
 }
 
 #[test]
@@ -927,10 +903,7 @@ fn activate_and_reset_follow_the_lifecycle_and_the_latch() {
     d.configure().unwrap();
     d.activate().unwrap();
     fake.with_controller(|c| c.raise_alarm(Instant::now()));
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Fault
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
     d.deactivate().unwrap();
     fake.with_controller(robot_adapter::hses::FakeController::clear_alarm);
     // Deactivating does not clear the latch, and activation is refused while it is latched.
@@ -939,8 +912,7 @@ fn activate_and_reset_follow_the_lifecycle_and_the_latch() {
     assert!(!fake.with_controller(|c| c.status(Instant::now()).servo_on));
     d.reset(monotonic_ns()).unwrap();
     d.activate().unwrap();
-    d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    d.command(&nudge(), monotonic_ns()).unwrap();
     wait_for(&mut d, MotionState::Settled);
 }
 
@@ -948,9 +920,7 @@ fn activate_and_reset_follow_the_lifecycle_and_the_latch() {
 fn a_move_refused_for_an_alarm_reports_the_alarm_code_and_text() {
     let fake = fake_with_alarm_on_first_move();
     let mut d = active(&fake);
-    let e = d
-        .command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap_err();
+    let e = d.command(&nudge(), monotonic_ns()).unwrap_err();
     let DriverError::Fault(msg) = &e else {
         panic!("{e:?}");
     };
@@ -981,11 +951,10 @@ fn a_move_reply_after_its_timeout_latches_fault() {
     assert!(r.is_err(), "{r:?}");
     // Once the late reply is in, the driver is in Fault, and stays there.
     wait_until("Fault after the late reply", || {
-        d.read_state(monotonic_ns()).unwrap().motion == MotionState::Fault
+        motion_now(&mut d) == MotionState::Fault
     });
     let before = log_len(&fake);
-    let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
-    assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+    assert_fault(d.command(&nudge(), monotonic_ns()));
     assert_eq!(moves_after(&fake, before), 0);
     // The one move executed once.
     wait_until("the fake at rest", || {
@@ -1008,18 +977,14 @@ fn a_move_that_executes_after_its_timeout_latches_fault_and_nothing_more_is_sent
     let inc = motion([10.0, 0.0, 0.0], [0.0; 3]);
     let r = d.command(&inc, monotonic_ns());
     assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
-    assert_eq!(
-        d.read_state(monotonic_ns()).unwrap().motion,
-        MotionState::Fault
-    );
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
     // The move executes late; the driver stays in Fault and sends nothing more.
     wait_until("the late move executed", || accepted_moves(&fake) == 1);
     let before = log_len(&fake);
     for _ in 0..20 {
         let st = d.read_state(monotonic_ns()).unwrap();
         assert_eq!(st.motion, MotionState::Fault);
-        let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
-        assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+        assert_fault(d.command(&nudge(), monotonic_ns()));
         std::thread::sleep(Duration::from_millis(10));
     }
     assert_eq!(moves_after(&fake, before), 0);
@@ -1124,8 +1089,7 @@ fn many_small_moves_through_a_lossy_link_execute_exactly_as_reported() {
         episodes += 1;
         let sent = d.moves_sent();
         for _ in 0..3 {
-            let r = d.command(&motion([1.0, 0.0, 0.0], [0.0; 3]), monotonic_ns());
-            assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
+            assert_fault(d.command(&nudge(), monotonic_ns()));
         }
         assert_eq!(d.moves_sent(), sent);
         // A move the fake held back executes now, late: wait until every move sent has
