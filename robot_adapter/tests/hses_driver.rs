@@ -59,6 +59,49 @@ fn active_with(config: HsesDriverConfig) -> HsesDriver {
     d
 }
 
+/// An active driver that has just sent a 50 mm move at 50 mm/s: 1 s in motion.
+fn driver_in_a_long_move(fake: &FakeServer) -> HsesDriver {
+    let mut d = active_with(HsesDriverConfig {
+        translation_speed_mm_s: 50.0,
+        ..driver_config(fake)
+    });
+    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+        .unwrap();
+    d
+}
+
+/// An active driver for replies lost on purpose: a 50 ms timeout, moving at
+/// `translation_speed_mm_s`.
+fn lost_reply_driver(fake: &FakeServer, translation_speed_mm_s: f64) -> HsesDriver {
+    active_with(HsesDriverConfig {
+        translation_speed_mm_s,
+        timeout_ms: 50,
+        ..driver_config(fake)
+    })
+}
+
+/// A `lost_reply_driver` moving at `translation_speed_mm_s` that has sent
+/// `inc` and lost its reply (the fake dropped it): a communication error saying each of `wants`.
+fn command_losing_its_reply(
+    fake: &FakeServer,
+    translation_speed_mm_s: f64,
+    inc: &Isometry3<f64>,
+    wants: &[&str],
+) -> HsesDriver {
+    let mut d = lost_reply_driver(fake, translation_speed_mm_s);
+    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
+    assert_error_says(d.command(inc, monotonic_ns()), "communication", wants);
+    d
+}
+
+/// An active driver that has read the alarm the fake raised: in Fault.
+fn faulted_by_an_alarm(fake: &FakeServer) -> HsesDriver {
+    let mut d = active(fake);
+    fake.with_controller(|c| c.raise_alarm(Instant::now()));
+    assert_eq!(motion_now(&mut d), MotionState::Fault);
+    d
+}
+
 /// The motion state the driver reads now.
 fn motion_now(d: &mut HsesDriver) -> MotionState {
     d.read_state(monotonic_ns()).unwrap().motion
@@ -93,14 +136,20 @@ fn accepted_moves(fake: &FakeServer) -> u32 {
     fake.with_controller(|c| c.accepted_moves())
 }
 
-/// 0x8A datagrams the fake received (accepted or not).
-fn move_requests(fake: &FakeServer) -> usize {
+/// Requests for `command` the fake logged after its first `skip` log entries.
+fn requests_after(fake: &FakeServer, skip: usize, command: u16) -> usize {
     fake.with_controller(|c| {
         c.log()
             .iter()
-            .filter(|r| r.command == command::MOVE_CARTESIAN)
+            .skip(skip)
+            .filter(|r| r.command == command)
             .count()
     })
+}
+
+/// 0x8A datagrams the fake received (accepted or not).
+fn move_requests(fake: &FakeServer) -> usize {
+    requests_after(fake, 0, command::MOVE_CARTESIAN)
 }
 
 fn fake_pose(fake: &FakeServer) -> Isometry3<f64> {
@@ -300,12 +349,7 @@ fn read_state_polls_at_most_once_per_poll_interval() {
 #[test]
 fn a_command_replaces_a_motion_in_progress() {
     let fake = fake(FakeConfig::default());
-    let mut d = active_with(HsesDriverConfig {
-        translation_speed_mm_s: 50.0,
-        ..driver_config(&fake)
-    });
-    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    let mut d = driver_in_a_long_move(&fake);
     std::thread::sleep(Duration::from_millis(50));
     d.command(&motion([0.0, 2.0, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();
@@ -323,22 +367,14 @@ fn a_command_replaces_a_motion_in_progress() {
 #[test]
 fn an_alarm_is_a_fault() {
     let fake = fake(FakeConfig::default());
-    let mut d = active(&fake);
-    fake.with_controller(|c| c.raise_alarm(Instant::now()));
-    assert_eq!(motion_now(&mut d), MotionState::Fault);
-    assert!(matches!(
-        d.command(&nudge(), monotonic_ns()),
-        Err(DriverError::Fault(_))
-    ));
+    let mut d = faulted_by_an_alarm(&fake);
+    assert_fault(d.command(&nudge(), monotonic_ns()));
     assert_eq!(move_requests(&fake), 0);
 
     // An alarm raised by the move request itself.
     let fake = fake_with_alarm_on_first_move();
     let mut d = active(&fake);
-    assert!(matches!(
-        d.command(&nudge(), monotonic_ns()),
-        Err(DriverError::Fault(_))
-    ));
+    assert_fault(d.command(&nudge(), monotonic_ns()));
     assert_eq!(accepted_moves(&fake), 0);
 }
 
@@ -365,18 +401,13 @@ fn not_remote_is_refused() {
 #[test]
 fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
     let fake = fake(FakeConfig::default());
-    let mut d = active_with(HsesDriverConfig {
-        translation_speed_mm_s: 20.0,
-        timeout_ms: 50,
-        ..driver_config(&fake)
-    });
-    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 40 mm at 20 mm/s = 2 s: still running when the client reads back after its 50 ms
     // timeout, with close to 2 s to spare for a loaded machine.
     let inc = motion([40.0, 0.0, 0.0], [0.0; 3]);
-    assert_error_says(
-        d.command(&inc, monotonic_ns()),
-        "communication",
+    let mut d = command_losing_its_reply(
+        &fake,
+        20.0,
+        &inc,
         &["reply lost", "seen running", "NOT resent"],
     );
     // The robot executes it; the driver reports Moving, then Settled, and never resends.
@@ -391,19 +422,10 @@ fn a_lost_move_reply_is_a_communication_error_and_the_move_is_not_resent() {
 #[test]
 fn a_lost_reply_of_a_move_done_before_the_read_back_is_judged_against_the_rest_position() {
     let fake = fake(FakeConfig::default());
-    let mut d = active_with(HsesDriverConfig {
-        timeout_ms: 50,
-        ..driver_config(&fake)
-    });
-    fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 5 µm at 500 mm/s ends long before the client reads back: no running bit, but the
     // position moved away from where the driver saw the robot at rest: it executed.
     let inc = motion([0.005, 0.0, 0.0], [0.0; 3]);
-    assert_error_says(
-        d.command(&inc, monotonic_ns()),
-        "communication",
-        &["moved away", "NOT resent"],
-    );
+    let mut d = command_losing_its_reply(&fake, 500.0, &inc, &["moved away", "NOT resent"]);
     let st = wait_for(&mut d, MotionState::Settled);
     let (dt, _) = pose_error(&st.pose, &(start_pose() * inc));
     assert!(dt < 1.5e-6, "{dt} m");
@@ -416,10 +438,7 @@ fn a_lost_reply_of_a_move_done_before_the_read_back_is_judged_against_the_rest_p
 #[test]
 fn a_lost_reply_with_no_motion_seen_latches_fault_and_is_not_resent() {
     let fake = fake(FakeConfig::default());
-    let mut d = active_with(HsesDriverConfig {
-        timeout_ms: 50,
-        ..driver_config(&fake)
-    });
+    let mut d = lost_reply_driver(&fake, 500.0);
     assert_eq!(motion_now(&mut d), MotionState::Settled);
     // The controller refuses the move (teach mode) and that refusal is lost: nothing moves,
     // and nothing tells the driver whether the move will still execute.
@@ -685,13 +704,7 @@ fn jog_reports_a_fault_and_still_deactivates() {
 
 /// 0x8A requests the fake logged after the first `skip` log entries.
 fn moves_after(fake: &FakeServer, skip: usize) -> usize {
-    fake.with_controller(|c| {
-        c.log()
-            .iter()
-            .skip(skip)
-            .filter(|r| r.command == command::MOVE_CARTESIAN)
-            .count()
-    })
+    requests_after(fake, skip, command::MOVE_CARTESIAN)
 }
 
 fn log_len(fake: &FakeServer) -> usize {
@@ -725,13 +738,8 @@ fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
 #[test]
 fn a_hold_keeps_the_hses_hold_on_until_the_next_command_releases_it() {
     let fake = fake(FakeConfig::default());
-    let mut d = active_with(HsesDriverConfig {
-        translation_speed_mm_s: 50.0,
-        ..driver_config(&fake)
-    });
-    // 50 mm at 50 mm/s: 1 s; held after ~100 ms.
-    d.command(&motion([50.0, 0.0, 0.0], [0.0; 3]), monotonic_ns())
-        .unwrap();
+    // Held after ~100 ms of the 1 s move.
+    let mut d = driver_in_a_long_move(&fake);
     std::thread::sleep(Duration::from_millis(100));
     d.hold(monotonic_ns()).unwrap();
     // The controller is left held (0x83 hold on), servo on, not moving, mid-way.
@@ -786,9 +794,7 @@ fn a_hold_keeps_the_hses_hold_on_until_the_next_command_releases_it() {
 #[test]
 fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
     let fake = fake(FakeConfig::default());
-    let mut d = active(&fake);
-    fake.with_controller(|c| c.raise_alarm(Instant::now()));
-    assert_eq!(motion_now(&mut d), MotionState::Fault);
+    let mut d = faulted_by_an_alarm(&fake);
     // The operator clears the alarm at the pendant: the robot controller would accept moves
     // again (servo on), but the driver stays in Fault until an explicit reset.
     fake.with_controller(robot_adapter::hses::FakeController::clear_alarm);
@@ -824,12 +830,7 @@ fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
 
 /// 0x82 requests the fake received.
 fn resets_sent(fake: &FakeServer) -> usize {
-    fake.with_controller(|c| {
-        c.log()
-            .iter()
-            .filter(|r| r.command == command::ALARM_RESET)
-            .count()
-    })
+    requests_after(fake, 0, command::ALARM_RESET)
 }
 
 #[test]
