@@ -28,6 +28,24 @@ fn servo_on() -> FakeConfig {
     }
 }
 
+/// The default client with a reply timeout of `ms`.
+fn timeout_ms(ms: u64) -> ClientConfig {
+    ClientConfig {
+        timeout: Duration::from_millis(ms),
+        ..ClientConfig::default()
+    }
+}
+
+/// The fake answers its next move request `by` late.
+fn delay_move_reply(fake: &FakeServer, by: Duration) {
+    fake.with_controller(|c| c.inject_reply_fault(command::MOVE_CARTESIAN, ReplyFault::Delay(by)));
+}
+
+/// Requests for `command` the fake received.
+fn logged(fake: &FakeServer, command: u16) -> usize {
+    fake.with_controller(|c| c.log().iter().filter(|r| r.command == command).count())
+}
+
 fn speed(mm_s: f64) -> MoveSpeed {
     MoveSpeed::translation_mm_per_s(mm_s).unwrap()
 }
@@ -116,13 +134,7 @@ fn incremental_tool_move_lands_on_start_composed_with_increment() {
 
 #[test]
 fn a_dropped_read_reply_is_retried_with_the_same_request_id() {
-    let (fake, mut client) = setup(
-        FakeConfig::default(),
-        ClientConfig {
-            timeout: Duration::from_millis(100),
-            ..ClientConfig::default()
-        },
-    );
+    let (fake, mut client) = setup(FakeConfig::default(), timeout_ms(100));
     client.read_status().unwrap();
     fake.with_controller(|c| c.drop_next_reply_to(command::READ_POSITION));
     let p = client.read_cartesian_position().unwrap();
@@ -166,13 +178,7 @@ fn every_reply_dropped_means_a_timeout_after_bounded_attempts() {
 
 #[test]
 fn a_dropped_move_reply_is_not_resent_and_the_motion_is_reported() {
-    let (fake, mut client) = setup(
-        servo_on(),
-        ClientConfig {
-            timeout: Duration::from_millis(100),
-            ..ClientConfig::default()
-        },
-    );
+    let (fake, mut client) = setup(servo_on(), timeout_ms(100));
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 40 mm at 20 mm/s = 2 s: still running when the client reads back after its 100 ms
     // timeout, with close to 2 s to spare for a loaded machine.
@@ -187,12 +193,7 @@ fn a_dropped_move_reply_is_not_resent_and_the_motion_is_reported() {
     assert_eq!(report.units, units);
     assert!(report.status.unwrap().running);
     assert!(report.position.is_some());
-    let moves = fake.with_controller(|c| {
-        c.log()
-            .iter()
-            .filter(|r| r.command == command::MOVE_CARTESIAN)
-            .count()
-    });
+    let moves = logged(&fake, command::MOVE_CARTESIAN);
     assert_eq!(moves, 1, "a move must never be resent");
     // And the robot ends where one (not two) increments take it.
     let end = client.wait_settled(SETTLE).unwrap();
@@ -204,13 +205,7 @@ fn a_dropped_move_reply_is_not_resent_and_the_motion_is_reported() {
 
 #[test]
 fn a_lost_reply_of_a_short_move_is_judged_against_the_settled_reference() {
-    let (fake, mut client) = setup(
-        servo_on(),
-        ClientConfig {
-            timeout: Duration::from_millis(150),
-            ..ClientConfig::default()
-        },
-    );
+    let (fake, mut client) = setup(servo_on(), timeout_ms(150));
     let reference = client.wait_settled(SETTLE).unwrap();
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     // 1 mm at 100 mm/s = 10 ms: finished before the client reads back.
@@ -229,13 +224,7 @@ fn a_lost_reply_of_a_short_move_is_judged_against_the_settled_reference() {
 #[test]
 fn a_lost_reply_with_no_motion_is_an_unknown_outcome() {
     // Servo off: the fake refuses the move, and that refusal is lost.
-    let (fake, mut client) = setup(
-        FakeConfig::default(),
-        ClientConfig {
-            timeout: Duration::from_millis(100),
-            ..ClientConfig::default()
-        },
-    );
+    let (fake, mut client) = setup(FakeConfig::default(), timeout_ms(100));
     client.wait_settled(SETTLE).unwrap();
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
     let err = client.move_straight_incremental_tool_units([1000, 0, 0, 0, 0, 0], speed(50.0));
@@ -341,9 +330,7 @@ fn raw_exchange(fake: &FakeServer, datagram: &[u8]) -> Reply {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     sock.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
     sock.send_to(datagram, fake.local_addr()).unwrap();
-    let mut buf = [0u8; 600];
-    let n = sock.recv(&mut buf).unwrap();
-    Reply::decode(&buf[..n]).unwrap()
+    raw_recv(&sock)
 }
 
 #[test]
@@ -556,21 +543,10 @@ fn a_reply_with_the_right_id_that_does_not_answer_the_request_is_discarded() {
 
 #[test]
 fn the_id_of_a_move_whose_reply_is_still_out_is_not_reused_and_its_late_reply_is_recognised() {
-    let (fake, mut client) = setup(
-        servo_on(),
-        ClientConfig {
-            timeout: Duration::from_millis(100),
-            ..ClientConfig::default()
-        },
-    );
+    let (fake, mut client) = setup(servo_on(), timeout_ms(100));
     // The move's reply comes 3 s late (2.9 s after the client's timeout); the move takes 2 s,
     // so the read-back right after the timeout sees it running.
-    fake.with_controller(|c| {
-        c.inject_reply_fault(
-            command::MOVE_CARTESIAN,
-            ReplyFault::Delay(Duration::from_secs(3)),
-        );
-    });
+    delay_move_reply(&fake, Duration::from_secs(3));
     let t_move = std::time::Instant::now();
     let outcome = client
         .move_straight_incremental_tool_units([40_000, 0, 0, 0, 0, 0], speed(20.0))
@@ -619,20 +595,9 @@ fn the_id_of_a_move_whose_reply_is_still_out_is_not_reused_and_its_late_reply_is
 
 #[test]
 fn a_late_move_reply_waiting_in_the_socket_is_found_by_drain() {
-    let (fake, mut client) = setup(
-        servo_on(),
-        ClientConfig {
-            timeout: Duration::from_millis(100),
-            ..ClientConfig::default()
-        },
-    );
+    let (fake, mut client) = setup(servo_on(), timeout_ms(100));
     // Refused (not remote) and its reply 1 s late: nothing moves, the read-back sees nothing.
-    fake.with_controller(|c| {
-        c.inject_reply_fault(
-            command::MOVE_CARTESIAN,
-            ReplyFault::Delay(Duration::from_secs(1)),
-        );
-    });
+    delay_move_reply(&fake, Duration::from_secs(1));
     client.wait_settled(SETTLE).unwrap();
     fake.with_controller(|c| c.set_remote(false));
     let err = client.move_straight_incremental_tool_units([1000, 0, 0, 0, 0, 0], speed(50.0));
