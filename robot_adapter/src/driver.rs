@@ -19,6 +19,39 @@ pub enum Lifecycle {
     Active,
 }
 
+impl Lifecycle {
+    /// `Ok` in state `want`; otherwise the `WrongState` error of `call`.
+    pub fn require(self, want: Lifecycle, call: &'static str) -> Result<(), DriverError> {
+        if self == want {
+            Ok(())
+        } else {
+            Err(DriverError::WrongState { call, state: self })
+        }
+    }
+
+    /// `Ok` once configured (inactive or active); otherwise the `WrongState` error of `call`.
+    pub fn require_configured(self, call: &'static str) -> Result<(), DriverError> {
+        if self == Lifecycle::Unconfigured {
+            Err(DriverError::WrongState { call, state: self })
+        } else {
+            Ok(())
+        }
+    }
+
+    /// Moves from `from` to `to`; in any other state it stays and `call` fails with
+    /// `WrongState`.
+    pub fn advance(
+        &mut self,
+        call: &'static str,
+        from: Lifecycle,
+        to: Lifecycle,
+    ) -> Result<(), DriverError> {
+        self.require(from, call)?;
+        *self = to;
+        Ok(())
+    }
+}
+
 /// Why a driver call failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DriverError {

@@ -122,14 +122,7 @@ impl SimDriver {
     }
 
     fn require_active(&self, call: &'static str) -> Result<(), DriverError> {
-        if self.lifecycle == Lifecycle::Active {
-            Ok(())
-        } else {
-            Err(DriverError::WrongState {
-                call,
-                state: self.lifecycle,
-            })
-        }
+        self.lifecycle.require(Lifecycle::Active, call)
     }
 }
 
@@ -143,25 +136,13 @@ impl RobotDriver for SimDriver {
     }
 
     fn configure(&mut self) -> Result<(), DriverError> {
-        if self.lifecycle != Lifecycle::Unconfigured {
-            return Err(DriverError::WrongState {
-                call: "configure",
-                state: self.lifecycle,
-            });
-        }
-        self.lifecycle = Lifecycle::Inactive;
-        Ok(())
+        self.lifecycle
+            .advance("configure", Lifecycle::Unconfigured, Lifecycle::Inactive)
     }
 
     fn activate(&mut self) -> Result<(), DriverError> {
-        if self.lifecycle != Lifecycle::Inactive {
-            return Err(DriverError::WrongState {
-                call: "activate",
-                state: self.lifecycle,
-            });
-        }
-        self.lifecycle = Lifecycle::Active;
-        Ok(())
+        self.lifecycle
+            .advance("activate", Lifecycle::Inactive, Lifecycle::Active)
     }
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
@@ -199,12 +180,7 @@ impl RobotDriver for SimDriver {
     }
 
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
-        if self.lifecycle == Lifecycle::Unconfigured {
-            return Err(DriverError::WrongState {
-                call: "read_state",
-                state: self.lifecycle,
-            });
-        }
+        self.lifecycle.require_configured("read_state")?;
         self.advance(now_ns);
         let motion = if self.fault.is_some() {
             MotionState::Fault
@@ -231,12 +207,7 @@ impl RobotDriver for SimDriver {
 
     /// The sim has no alarm of its own: this clears an injected fault, nothing else.
     fn reset(&mut self, _now_ns: u64) -> Result<(), DriverError> {
-        if self.lifecycle == Lifecycle::Unconfigured {
-            return Err(DriverError::WrongState {
-                call: "reset",
-                state: self.lifecycle,
-            });
-        }
+        self.lifecycle.require_configured("reset")?;
         self.fault = None;
         Ok(())
     }

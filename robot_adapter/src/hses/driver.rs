@@ -425,19 +425,8 @@ impl HsesDriver {
         Duration::from_millis(self.config.poll_interval_ms)
     }
 
-    fn wrong_state(&self, call: &'static str) -> DriverError {
-        DriverError::WrongState {
-            call,
-            state: self.lifecycle,
-        }
-    }
-
     fn require_active(&self, call: &'static str) -> Result<(), DriverError> {
-        if self.lifecycle == Lifecycle::Active {
-            Ok(())
-        } else {
-            Err(self.wrong_state(call))
-        }
+        self.lifecycle.require(Lifecycle::Active, call)
     }
 
     /// Latches `msg` as the driver's fault (the first cause is kept) and returns it as the
@@ -841,9 +830,8 @@ impl RobotDriver for HsesDriver {
     }
 
     fn configure(&mut self) -> Result<(), DriverError> {
-        if self.lifecycle != Lifecycle::Unconfigured {
-            return Err(self.wrong_state("configure"));
-        }
+        self.lifecycle
+            .require(Lifecycle::Unconfigured, "configure")?;
         let addr = self
             .config
             .address
@@ -892,9 +880,7 @@ impl RobotDriver for HsesDriver {
     }
 
     fn activate(&mut self) -> Result<(), DriverError> {
-        if self.lifecycle != Lifecycle::Inactive {
-            return Err(self.wrong_state("activate"));
-        }
+        self.lifecycle.require(Lifecycle::Inactive, "activate")?;
         if let Some(e) = self.latched_error("activate") {
             return Err(e);
         }
@@ -966,9 +952,7 @@ impl RobotDriver for HsesDriver {
     }
 
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
-        if self.lifecycle == Lifecycle::Unconfigured {
-            return Err(self.wrong_state("read_state"));
-        }
+        self.lifecycle.require_configured("read_state")?;
         let interval_ns = self.config.poll_interval_ms.saturating_mul(1_000_000);
         if let Some((t, state)) = self.cache
             && now_ns.saturating_sub(t) < interval_ns
@@ -999,9 +983,7 @@ impl RobotDriver for HsesDriver {
     }
 
     fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
-        if self.lifecycle == Lifecycle::Unconfigured {
-            return Err(self.wrong_state("reset"));
-        }
+        self.lifecycle.require_configured("reset")?;
         self.cache = None;
         self.reset_inner()?;
         let cleared = self.fault.take();
