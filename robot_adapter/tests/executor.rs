@@ -78,9 +78,16 @@ fn sim(motion_ms: u64) -> SimDriver {
 }
 
 fn executor(motion_ms: u64) -> Executor<SimDriver> {
-    let mut e = Executor::new(settings(), sim(motion_ms));
-    e.activate(T0).expect("activating the sim");
-    e
+    executor_with(settings(), motion_ms)
+}
+
+/// An executor (1 s motions) that started a move at the returned time, T0 + 10 ms, on a
+/// command due 1 s later.
+fn executor_in_a_1s_move() -> (Executor<SimDriver>, u64) {
+    let mut e = executor(1000);
+    let now = T0 + 10 * MS;
+    wake(&mut e, &[small(1, CONTROLLER, now + 1000 * MS)], now);
+    (e, now)
 }
 
 /// A move of `t_m` / `r_rad` (camera frame) from `session`, numbered `seq`, valid until
@@ -283,9 +290,7 @@ fn a_command_past_its_deadline_is_refused_and_does_not_move() {
 
 #[test]
 fn a_move_that_goes_stale_while_the_previous_motion_stops_is_not_started() {
-    let mut e = executor(1000);
-    let now = T0 + 10 * MS;
-    wake(&mut e, &[small(1, CONTROLLER, now + 1000 * MS)], now);
+    let (mut e, now) = executor_in_a_1s_move();
     let t1 = now + 100 * MS;
     assert_eq!(e.read(t1), Ok(MotionState::Moving));
     // The second command is on time when it arrives, so it is accepted, and the running
@@ -396,9 +401,7 @@ fn a_command_from_an_older_session_is_refused_and_a_newer_session_restarts_numbe
 
 #[test]
 fn hold_commands_hold_whatever_their_age_or_session() {
-    let mut e = executor(1000);
-    let now = T0 + 10 * MS;
-    wake(&mut e, &[small(1, CONTROLLER, now + 1000 * MS)], now);
+    let (mut e, now) = executor_in_a_1s_move();
     let t = now + 300 * MS;
     assert_eq!(e.read(t), Ok(MotionState::Moving));
     let (adm, dispatch, start) = wake(&mut e, &[hold(2, CONTROLLER)], t);
@@ -665,9 +668,7 @@ fn activation_errors_name_the_step() {
 
 #[test]
 fn stop_reports_holding_and_deactivate_powers_down() {
-    let mut e = executor(1000);
-    let now = T0 + 10 * MS;
-    wake(&mut e, &[small(1, CONTROLLER, now + 1000 * MS)], now);
+    let (mut e, now) = executor_in_a_1s_move();
     assert!(e.stop(now + 100 * MS));
     let s = e.state(now + 100 * MS);
     assert_eq!(s.motion_state(), Some(MotionState::Holding));
