@@ -20,7 +20,7 @@ use robot_adapter::hses::Request;
 use robot_adapter::hses::codec::command;
 use servo::Increment;
 use servo::handeye::HandEye;
-use support::Fake;
+use support::{Fake, spawn_piped};
 
 const VS_ROBOT: &str = env!("CARGO_BIN_EXE_vs-robot");
 
@@ -118,13 +118,7 @@ impl Drop for Relay {
 
 /// Runs a process to completion within `timeout` (killed and failed otherwise).
 fn run(cmd: &mut Command, timeout: Duration) -> Output {
-    let mut child = cmd
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawning vs-robot");
+    let mut child = spawn_piped(cmd, Stdio::piped(), "vs-robot");
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().expect("try_wait") {
@@ -313,19 +307,17 @@ fn ctrl_c_during_a_jog_holds_the_robot_and_exits_1() {
     let before = client.read_cartesian_position().expect("position").units;
     let address = fake.addr.to_string();
     // 150 mm along the camera's z axis at the driver's default 100 mm/s: 1.5 s of motion.
-    let mut child = Command::new(VS_ROBOT)
-        .arg("jog")
-        .arg("--config")
-        .arg(shipped_config())
-        .args(["--driver", "hses", "--address", &address])
-        .arg("--camera-increment")
-        .args(["0", "0", "150", "0", "0", "0"])
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawning vs-robot jog");
+    let mut child = spawn_piped(
+        Command::new(VS_ROBOT)
+            .arg("jog")
+            .arg("--config")
+            .arg(shipped_config())
+            .args(["--driver", "hses", "--address", &address])
+            .arg("--camera-increment")
+            .args(["0", "0", "150", "0", "0", "0"]),
+        Stdio::piped(),
+        "vs-robot jog",
+    );
     // Once the fake reports motion, interrupt.
     let t0 = Instant::now();
     while !client.read_status().expect("status").running {

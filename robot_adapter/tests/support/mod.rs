@@ -12,6 +12,17 @@ use robot_adapter::hses::{ClientConfig, HsesClient};
 
 const VS_FAKE_HSES: &str = env!("CARGO_BIN_EXE_vs-fake-hses");
 
+/// Spawns `cmd` logging warnings only, with no stdin, its stdout piped to the test and its
+/// stderr to `stderr`; `what` names it if it cannot start.
+pub fn spawn_piped(cmd: &mut Command, stderr: Stdio, what: &str) -> Child {
+    cmd.env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .unwrap_or_else(|e| panic!("spawning {what}: {e:?}"))
+}
+
 /// A `vs-fake-hses` process on 127.0.0.1 with an ephemeral port; killed on drop.
 pub struct Fake {
     child: Child,
@@ -20,15 +31,13 @@ pub struct Fake {
 
 impl Fake {
     pub fn spawn(extra: &[&str]) -> Fake {
-        let mut child = Command::new(VS_FAKE_HSES)
-            .args(["--bind", "127.0.0.1:0"])
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawning vs-fake-hses");
+        let mut child = spawn_piped(
+            Command::new(VS_FAKE_HSES)
+                .args(["--bind", "127.0.0.1:0"])
+                .args(extra),
+            Stdio::null(),
+            "vs-fake-hses",
+        );
         let stdout = child.stdout.take().expect("piped stdout");
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
