@@ -526,9 +526,8 @@ fn a_reply_with_the_right_id_that_does_not_answer_the_request_is_discarded() {
     let mut client = HsesClient::connect(
         addr,
         ClientConfig {
-            timeout: Duration::from_secs(1),
             read_retries: 0,
-            ..ClientConfig::default()
+            ..timeout_ms(1000)
         },
     )
     .unwrap();

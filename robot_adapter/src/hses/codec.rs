@@ -170,6 +170,49 @@ struct CommonHeader {
     reserved_ok: bool,
 }
 
+impl CommonHeader {
+    /// The ACK byte is `ack` (request or reply) and the division is robot or file control.
+    fn check_ack_and_division(&self, ack: u8) -> Result<(), CodecError> {
+        if self.ack != ack {
+            return Err(CodecError::BadAck {
+                found: self.ack,
+                expected: ack,
+            });
+        }
+        if self.division != DIVISION_ROBOT && self.division != DIVISION_FILE {
+            return Err(CodecError::BadDivision(self.division));
+        }
+        Ok(())
+    }
+}
+
+/// A fixed-size payload (`what`) is exactly `expected` bytes long.
+fn check_payload_len(
+    payload: &[u8],
+    what: &'static str,
+    expected: usize,
+) -> Result<(), CodecError> {
+    if payload.len() == expected {
+        Ok(())
+    } else {
+        Err(CodecError::PayloadLength {
+            what,
+            len: payload.len(),
+            expected,
+        })
+    }
+}
+
+/// `N` words as `B = 4·N` little-endian bytes (the layout of every fixed HSES payload).
+fn le_words<const N: usize, const B: usize>(words: [u32; N]) -> [u8; B] {
+    const { assert!(B == 4 * N) };
+    let mut out = [0u8; B];
+    for (chunk, w) in out.chunks_exact_mut(4).zip(words) {
+        chunk.copy_from_slice(&w.to_le_bytes());
+    }
+    out
+}
+
 fn push_common(out: &mut Vec<u8>, payload_len: u16, division: u8, ack: u8, id: u8, block: u32) {
     out.extend_from_slice(&IDENTIFIER);
     out.extend_from_slice(&HEADER_SIZE.to_le_bytes());
@@ -180,6 +223,21 @@ fn push_common(out: &mut Vec<u8>, payload_len: u16, division: u8, ack: u8, id: u
     out.push(id);
     out.extend_from_slice(&block.to_le_bytes());
     out.extend_from_slice(&RESERVED);
+}
+
+/// A whole datagram: the common header from `(division, ack, request id, block number)`, the
+/// 8-byte sub-header `sub` (bytes 24..32, request and reply lay it out differently), `payload`.
+fn encode_datagram(
+    (division, ack, id, block): (u8, u8, u8, u32),
+    sub: [u8; 8],
+    payload: &[u8],
+) -> Result<Vec<u8>, CodecError> {
+    let len = payload_len_u16(payload.len())?;
+    let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
+    push_common(&mut out, len, division, ack, id, block);
+    out.extend_from_slice(&sub);
+    out.extend_from_slice(payload);
+    Ok(out)
 }
 
 /// Checks identifier, header size and payload size (the fields needed to frame a datagram).
@@ -255,24 +313,17 @@ impl Request {
         }
     }
 
+    /// A get-all (service 0x01) read of attribute 0 of `instance`, no payload.
+    pub fn get_all(command: u16, instance: u16) -> Self {
+        Self::robot(command, instance, 0, service::GET_ALL, Vec::new())
+    }
+
     pub fn encode(&self) -> Result<Vec<u8>, CodecError> {
-        let len = payload_len_u16(self.payload.len())?;
-        let mut out = Vec::with_capacity(HEADER_LEN + self.payload.len());
-        push_common(
-            &mut out,
-            len,
-            self.division,
-            ACK_REQUEST,
-            self.request_id,
-            0,
-        );
-        out.extend_from_slice(&self.command.to_le_bytes());
-        out.extend_from_slice(&self.instance.to_le_bytes());
-        out.push(self.attribute);
-        out.push(self.service);
-        out.extend_from_slice(&[0, 0]);
-        out.extend_from_slice(&self.payload);
-        Ok(out)
+        let [c0, c1] = self.command.to_le_bytes();
+        let [i0, i1] = self.instance.to_le_bytes();
+        let sub = [c0, c1, i0, i1, self.attribute, self.service, 0, 0];
+        let head = (self.division, ACK_REQUEST, self.request_id, 0);
+        encode_datagram(head, sub, &self.payload)
     }
 
     /// The payload size of a normal (status 0) reply to this request, where the command
@@ -298,15 +349,7 @@ impl Request {
         if !h.reserved_ok {
             return Err(CodecError::BadReserved);
         }
-        if h.ack != ACK_REQUEST {
-            return Err(CodecError::BadAck {
-                found: h.ack,
-                expected: ACK_REQUEST,
-            });
-        }
-        if h.division != DIVISION_ROBOT && h.division != DIVISION_FILE {
-            return Err(CodecError::BadDivision(h.division));
-        }
+        h.check_ack_and_division(ACK_REQUEST)?;
         if h.block_number != 0 {
             return Err(CodecError::BadBlockNumber(h.block_number));
         }
@@ -369,39 +412,26 @@ impl Reply {
     }
 
     pub fn encode(&self) -> Result<Vec<u8>, CodecError> {
-        let len = payload_len_u16(self.payload.len())?;
-        let mut out = Vec::with_capacity(HEADER_LEN + self.payload.len());
-        push_common(
-            &mut out,
-            len,
-            self.division,
-            ACK_REPLY,
-            self.request_id,
-            self.block_number,
-        );
-        out.push(self.service);
-        out.push(self.status);
-        out.push(self.added_status_size);
-        out.push(0);
-        out.extend_from_slice(&self.added_status.to_le_bytes());
-        out.extend_from_slice(&[0, 0]);
-        out.extend_from_slice(&self.payload);
-        Ok(out)
+        let [a0, a1] = self.added_status.to_le_bytes();
+        let sub = [
+            self.service,
+            self.status,
+            self.added_status_size,
+            0,
+            a0,
+            a1,
+            0,
+            0,
+        ];
+        let head = (self.division, ACK_REPLY, self.request_id, self.block_number);
+        encode_datagram(head, sub, &self.payload)
     }
 
     /// Decodes a reply. Framing fields (identifier, header size, payload size, ACK, division)
     /// are checked; the reserved bytes are not, to stay tolerant of firmware variants.
     pub fn decode(b: &[u8]) -> Result<Self, CodecError> {
         let h = parse_common(b)?;
-        if h.ack != ACK_REPLY {
-            return Err(CodecError::BadAck {
-                found: h.ack,
-                expected: ACK_REPLY,
-            });
-        }
-        if h.division != DIVISION_ROBOT && h.division != DIVISION_FILE {
-            return Err(CodecError::BadDivision(h.division));
-        }
+        h.check_ack_and_division(ACK_REPLY)?;
         Ok(Self {
             division: h.division,
             request_id: h.request_id,
@@ -570,13 +600,7 @@ impl RobotStatus {
 pub const POSITION_INSTANCE_R1_CARTESIAN: u16 = 101;
 
 pub fn read_position_request(instance: u16) -> Request {
-    Request::robot(
-        command::READ_POSITION,
-        instance,
-        0,
-        service::GET_ALL,
-        Vec::new(),
-    )
+    Request::get_all(command::READ_POSITION, instance)
 }
 
 /// Coordinate numbers shared by the 0x75 "data type" and the 0x8A "operation coordinate".
@@ -608,13 +632,7 @@ impl CartesianPosition {
     pub const LEN: usize = 52;
 
     pub fn decode(payload: &[u8]) -> Result<Self, CodecError> {
-        if payload.len() != Self::LEN {
-            return Err(CodecError::PayloadLength {
-                what: "cartesian position",
-                len: payload.len(),
-                expected: Self::LEN,
-            });
-        }
+        check_payload_len(payload, "cartesian position", Self::LEN)?;
         let w = |i: usize| i32_at(payload, 4 * i).unwrap_or(0);
         Ok(Self {
             data_type: w(0) as u32,
@@ -643,11 +661,7 @@ impl CartesianPosition {
             self.extra[0] as u32,
             self.extra[1] as u32,
         ];
-        let mut out = [0u8; 52];
-        for (chunk, w) in out.chunks_exact_mut(4).zip(words) {
-            chunk.copy_from_slice(&w.to_le_bytes());
-        }
-        out
+        le_words(words)
     }
 
     /// The pose as a rigid transform (m, rad), rotation R = Rz·Ry·Rx.
@@ -688,13 +702,7 @@ pub const ALARM_INSTANCE_LATEST: u16 = 1;
 /// 0x70, attribute 0, service 0x01 (get all): the alarm in slot `instance` (1 = the latest of
 /// the current alarms, up to 4).
 pub fn read_alarm_request(instance: u16) -> Request {
-    Request::robot(
-        command::READ_ALARM,
-        instance,
-        0,
-        service::GET_ALL,
-        Vec::new(),
-    )
+    Request::get_all(command::READ_ALARM, instance)
 }
 
 /// One alarm as 0x70 returns it (60 bytes): code, data, type (u32 each), the time it occurred
@@ -716,13 +724,7 @@ impl AlarmData {
     pub const LEN: usize = 60;
 
     pub fn decode(payload: &[u8]) -> Result<Self, CodecError> {
-        if payload.len() != Self::LEN {
-            return Err(CodecError::PayloadLength {
-                what: "alarm data",
-                len: payload.len(),
-                expected: Self::LEN,
-            });
-        }
+        check_payload_len(payload, "alarm data", Self::LEN)?;
         let w = |i: usize| u32_at(payload, 4 * i).unwrap_or(0);
         let text = |r: std::ops::Range<usize>| {
             let b = payload.get(r).unwrap_or(&[]);
@@ -920,22 +922,12 @@ impl CartesianMove {
         for (w, u) in words[20..26].iter_mut().zip(self.station_axes) {
             *w = u as u32;
         }
-        let mut out = [0u8; 104];
-        for (chunk, w) in out.chunks_exact_mut(4).zip(words) {
-            chunk.copy_from_slice(&w.to_le_bytes());
-        }
-        out
+        le_words(words)
     }
 
     /// Decodes the payload. An unknown speed class is an error (the fake answers 0xB009).
     pub fn decode(payload: &[u8]) -> Result<Self, CodecError> {
-        if payload.len() != Self::LEN {
-            return Err(CodecError::PayloadLength {
-                what: "cartesian move",
-                len: payload.len(),
-                expected: Self::LEN,
-            });
-        }
+        check_payload_len(payload, "cartesian move", Self::LEN)?;
         let w = |i: usize| i32_at(payload, 4 * i).unwrap_or(0);
         let class = match w(2) {
             0 => SpeedClass::Link,
