@@ -90,7 +90,7 @@ fn command_losing_its_reply(
 ) -> HsesDriver {
     let mut d = lost_reply_driver(fake, translation_speed_mm_s);
     fake.with_controller(|c| c.drop_next_reply_to(command::MOVE_CARTESIAN));
-    assert_error_says(d.command(inc, monotonic_ns()), "communication", wants);
+    assert_error_says(&d.command(inc, monotonic_ns()), "communication", wants);
     d
 }
 
@@ -114,18 +114,18 @@ fn nudge() -> Isometry3<f64> {
 
 /// The driver refused the command as a fault.
 #[track_caller]
-fn assert_fault(r: Result<(), DriverError>) {
+fn assert_fault(r: &Result<(), DriverError>) {
     assert!(matches!(r, Err(DriverError::Fault(_))), "{r:?}");
 }
 
 /// The command failed as the error `kind` names ("communication" or "fault"), with a message
 /// that says each of `wants`.
 #[track_caller]
-fn assert_error_says(r: Result<(), DriverError>, kind: &str, wants: &[&str]) {
-    let msg = match (&r, kind) {
-        (Err(DriverError::Communication(msg)), "communication")
-        | (Err(DriverError::Fault(msg)), "fault") => msg,
-        _ => panic!("expected a {kind} error, got {r:?}"),
+fn assert_error_says(r: &Result<(), DriverError>, kind: &str, wants: &[&str]) {
+    let ((Err(DriverError::Communication(msg)), "communication")
+    | (Err(DriverError::Fault(msg)), "fault")) = (r, kind)
+    else {
+        panic!("expected a {kind} error, got {r:?}");
     };
     for want in wants {
         assert!(msg.contains(want), "{msg}");
@@ -368,13 +368,13 @@ fn a_command_replaces_a_motion_in_progress() {
 fn an_alarm_is_a_fault() {
     let fake = fake(FakeConfig::default());
     let mut d = faulted_by_an_alarm(&fake);
-    assert_fault(d.command(&nudge(), monotonic_ns()));
+    assert_fault(&d.command(&nudge(), monotonic_ns()));
     assert_eq!(move_requests(&fake), 0);
 
     // An alarm raised by the move request itself.
     let fake = fake_with_alarm_on_first_move();
     let mut d = active(&fake);
-    assert_fault(d.command(&nudge(), monotonic_ns()));
+    assert_fault(&d.command(&nudge(), monotonic_ns()));
     assert_eq!(accepted_moves(&fake), 0);
 }
 
@@ -447,7 +447,7 @@ fn a_lost_reply_with_no_motion_seen_latches_fault_and_is_not_resent() {
         c.drop_next_reply_to(command::MOVE_CARTESIAN);
     });
     assert_error_says(
-        d.command(&nudge(), monotonic_ns()),
+        &d.command(&nudge(), monotonic_ns()),
         "fault",
         &["outcome unknown", "NOT resent"],
     );
@@ -455,7 +455,7 @@ fn a_lost_reply_with_no_motion_seen_latches_fault_and_is_not_resent() {
     fake.with_controller(|c| c.set_remote(true));
     let t = monotonic_ns();
     assert_eq!(d.read_state(t).unwrap().motion, MotionState::Fault);
-    assert_fault(d.command(&nudge(), t));
+    assert_fault(&d.command(&nudge(), t));
     assert_eq!(move_requests(&fake), 1);
     // The operator's reset lets moves through again.
     d.reset(monotonic_ns()).unwrap();
@@ -808,7 +808,7 @@ fn an_alarm_latches_fault_even_after_the_pendant_clears_it() {
     assert_eq!(d.read_state(t).unwrap().motion, MotionState::Fault);
     let before = log_len(&fake);
     for k in 0..3 {
-        assert_fault(d.command(&nudge(), t + k));
+        assert_fault(&d.command(&nudge(), t + k));
     }
     assert_eq!(
         moves_after(&fake, before),
@@ -856,7 +856,7 @@ fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activa
     assert_eq!(resets_sent(&fake), 1);
     assert!(d.fault().is_some());
     let before = log_len(&fake);
-    assert_fault(d.command(&nudge(), monotonic_ns()));
+    assert_fault(&d.command(&nudge(), monotonic_ns()));
     assert_eq!(moves_after(&fake, before), 0);
     // Cause removed: the reset clears the alarm and the latch. The alarm turned the servo off;
     // reset does not turn it on (read_state: Fault, servo off while active), activate does.
@@ -877,7 +877,7 @@ fn reset_fails_while_the_alarm_persists_and_servo_comes_back_only_through_activa
     assert_eq!(accepted_moves(&fake), 1);
     // An operation error (status bit "error") is cancelled with 0x82 instance 2.
     fake.with_controller(|c| c.raise_error(Instant::now()));
-    assert_fault(d.command(&nudge(), monotonic_ns()));
+    assert_fault(&d.command(&nudge(), monotonic_ns()));
     d.reset(monotonic_ns()).unwrap();
     let instances: Vec<u16> = fake.with_controller(|c| {
         c.log()
@@ -955,7 +955,7 @@ fn a_move_reply_after_its_timeout_latches_fault() {
         motion_now(&mut d) == MotionState::Fault
     });
     let before = log_len(&fake);
-    assert_fault(d.command(&nudge(), monotonic_ns()));
+    assert_fault(&d.command(&nudge(), monotonic_ns()));
     assert_eq!(moves_after(&fake, before), 0);
     // The one move executed once.
     wait_until("the fake at rest", || {
@@ -985,7 +985,7 @@ fn a_move_that_executes_after_its_timeout_latches_fault_and_nothing_more_is_sent
     for _ in 0..20 {
         let st = d.read_state(monotonic_ns()).unwrap();
         assert_eq!(st.motion, MotionState::Fault);
-        assert_fault(d.command(&nudge(), monotonic_ns()));
+        assert_fault(&d.command(&nudge(), monotonic_ns()));
         std::thread::sleep(Duration::from_millis(10));
     }
     assert_eq!(moves_after(&fake, before), 0);
@@ -1090,7 +1090,7 @@ fn many_small_moves_through_a_lossy_link_execute_exactly_as_reported() {
         episodes += 1;
         let sent = d.moves_sent();
         for _ in 0..3 {
-            assert_fault(d.command(&nudge(), monotonic_ns()));
+            assert_fault(&d.command(&nudge(), monotonic_ns()));
         }
         assert_eq!(d.moves_sent(), sent);
         // A move the fake held back executes now, late: wait until every move sent has
