@@ -208,6 +208,15 @@ impl System {
         (got, status)
     }
 
+    /// Starts vs-controller with `ctl` as daemon `controller`, writing its `--summary` into the
+    /// system's directory; returns that summary's path.
+    pub fn spawn_controller_with_summary(&mut self, ctl: &Path) -> PathBuf {
+        let summary = self.dir.join("summary.json");
+        let arg = summary.display().to_string();
+        self.spawn("controller", "vs-controller", ctl, &["--summary", &arg]);
+        summary
+    }
+
     /// [`System::spawn`] with extra environment variables (e.g. `NOTIFY_SOCKET`).
     pub fn spawn_env(
         &mut self,
@@ -289,6 +298,46 @@ impl System {
         }
         out.sort();
         out
+    }
+
+    /// Asserts that nothing of the system is left after a clean stop but iceoryx2's per-domain
+    /// global management segment (`<prefix>…_node.<version>.global_mgmt`: a node counter that
+    /// iceoryx2 0.10 keeps persistent by design, removable only when no process of the domain
+    /// can run). Every node of the test (observers too) must be dropped first.
+    pub fn assert_no_ipc_leftovers(&self) {
+        let left: Vec<String> = self
+            .ipc_leftovers()
+            .into_iter()
+            .filter(|f| !f.ends_with(".global_mgmt"))
+            .collect();
+        assert!(
+            left.is_empty(),
+            "iceoryx2 files left after a clean stop:\n{}",
+            left.join("\n")
+        );
+    }
+
+    /// Polls `obs` until `pred` holds; fails the test with `what` and the logs if it does not
+    /// within `timeout`.
+    pub fn wait_until(
+        &self,
+        obs: &mut Observer,
+        timeout: Duration,
+        what: &str,
+        pred: impl FnMut(&Observer) -> bool,
+    ) {
+        assert!(obs.wait_for(timeout, pred), "{what}\n{}", self.logs());
+    }
+
+    /// Waits up to `timeout` for daemon `name` to exit; fails the test (its status and the
+    /// logs) unless it exited 0.
+    pub fn wait_exit_ok(&mut self, name: &str, timeout: Duration) {
+        let status = self.wait_exit(name, timeout);
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "{name}: {status:?}\n{}",
+            self.logs()
+        );
     }
 
     /// Every daemon's log, for failure messages.
@@ -484,4 +533,22 @@ impl Observer {
 /// Euclidean distance between two positions.
 pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// `vs-robot reset --config <robot> --reason <reason> <extra…>` against the running daemon
+/// (its IPC from the config, not the environment): its exit code and output.
+pub fn vs_robot_reset(robot: &Path, reason: &str, extra: &[&str]) -> (Option<i32>, String) {
+    let out = Command::new(bin_dir().join("vs-robot"))
+        .args(["reset", "--config"])
+        .arg(robot)
+        .args(["--reason", reason])
+        .args(extra)
+        .env_remove("VSERVO_IPC_PREFIX")
+        .env_remove("VSERVO_IPC_ROOT")
+        .env_remove("STATE_DIRECTORY")
+        .output()
+        .expect("running vs-robot reset");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.code(), text)
 }

@@ -180,12 +180,11 @@ fn another_user_can_neither_open_nor_inject_commands() {
     };
     let (code, err) = run_probe(false);
     assert_eq!(code, Some(0), "owner probe: {err}");
-    assert!(
-        obs.wait_for(Duration::from_secs(3), |o| o
-            .robot
-            .is_some_and(|r| r.executed > executed)),
-        "the owner's command was not executed\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(3),
+        "the owner's command was not executed",
+        |o| o.robot.is_some_and(|r| r.executed > executed),
     );
     // The intruder still cannot, with the slot free.
     let executed = obs.robot.expect("robot state").executed;

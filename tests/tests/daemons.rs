@@ -53,20 +53,9 @@ fn converges(mode: &str, transport: Transport) {
         set(&mut ctl, "timing", "cycle_time_ms", 200.0);
     }
     let ctl = sys.config("controller.toml", ctl);
-    let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &ctl,
-        &["--summary", summary_path.to_str().unwrap()],
-    );
-    let status = sys.wait_exit("controller", Duration::from_secs(20));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "controller: {status:?}\n{}",
-        sys.logs()
-    );
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
+    sys.wait_exit_ok("controller", Duration::from_secs(20));
     let s = summary(&summary_path);
     assert!(s.converged, "{s:?}");
     assert_eq!(s.mode, mode);
@@ -135,8 +124,7 @@ fn latency_logs_pair_every_command_with_an_earlier_frame() {
         &ctl,
         &["--latency-out", c_log.to_str().expect("utf-8 path")],
     );
-    let status = sys.wait_exit("controller", Duration::from_secs(20));
-    assert!(status.is_some_and(|s| s.success()), "{}", sys.logs());
+    sys.wait_exit_ok("controller", Duration::from_secs(20));
     // The robot writes its log when it stops.
     sys.stop("robot", Duration::from_secs(5));
     let frames = latency_rows(&c_log, latency::CONTROLLER_FRAMES);
@@ -194,28 +182,18 @@ fn camera_killed_holds_then_restart_resumes_and_converges() {
     // Slow motions so the run lasts long enough to kill the camera mid-way.
     let camera_cfg = start(&mut sys, 300.0, "rate");
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
-    let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &ctl,
-        &["--summary", summary_path.to_str().unwrap()],
-    );
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o
-            .controller
-            .is_some_and(|c| c.step >= 2)),
-        "no servoing\n{}",
-        sys.logs()
-    );
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
+    sys.wait_until(&mut obs, Duration::from_secs(10), "no servoing", |o| {
+        o.controller.is_some_and(|c| c.step >= 2)
+    });
     let killed_ns = monotonic_ns();
     sys.kill("camera");
-    assert!(
-        obs.wait_for(Duration::from_secs(3), |o| o.controller_state()
-            == Some(ControllerState::Holding)),
-        "controller did not hold\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(3),
+        "controller did not hold",
+        |o| o.controller_state() == Some(ControllerState::Holding),
     );
     // By the controller's stamp of its first Holding status. The feature deadline (500 ms)
     // runs from the last valid frame, which is before the kill; the controller checks it on
@@ -238,12 +216,7 @@ fn camera_killed_holds_then_restart_resumes_and_converges() {
     assert_eq!(obs.controller_state(), Some(ControllerState::Holding));
 
     sys.spawn("camera2", "vs-camera", &camera_cfg, &[]);
-    let status = sys.wait_exit("controller", Duration::from_secs(20));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "controller: {status:?}\n{}",
-        sys.logs()
-    );
+    sys.wait_exit_ok("controller", Duration::from_secs(20));
     let s = summary(&summary_path);
     assert!(s.converged, "{s:?}");
     assert!(s.violations.holds >= 1);
@@ -265,13 +238,9 @@ fn controller_killed_robot_holds_after_the_controller_timeout() {
     let ctl = sys.config("controller.toml", ctl);
     let mut obs = sys.observer();
     sys.spawn("controller", "vs-controller", &ctl, &[]);
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o
-            .controller
-            .is_some_and(|c| c.step >= 3)),
-        "no servoing\n{}",
-        sys.logs()
-    );
+    sys.wait_until(&mut obs, Duration::from_secs(10), "no servoing", |o| {
+        o.controller.is_some_and(|c| c.step >= 3)
+    });
     // A second controller cannot take the command stream (max_publishers = 1).
     sys.spawn("controller2", "vs-controller", &ctl, &[]);
     let second = sys.wait_exit("controller2", Duration::from_secs(5));
@@ -282,11 +251,11 @@ fn controller_killed_robot_holds_after_the_controller_timeout() {
 
     let killed_ns = monotonic_ns();
     sys.kill("controller");
-    assert!(
-        obs.wait_for(Duration::from_secs(3), |o| o.robot_motion()
-            == Some(MotionState::Holding)),
-        "robot did not hold\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(3),
+        "robot did not hold",
+        |o| o.robot_motion() == Some(MotionState::Holding),
     );
     // By the robot's stamp of its first Holding state: the controller timeout (400 ms) runs
     // from the controller's last status or command, which came before the kill, and the watch
@@ -314,14 +283,15 @@ fn controller_killed_robot_holds_after_the_controller_timeout() {
     // up the dead node), and the robot accepts its new session's commands.
     let old_session = obs.controller.unwrap().session_ns;
     sys.spawn("controller3", "vs-controller", &ctl, &[]);
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| {
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(10),
+        "a restarted controller did not take over",
+        |o| {
             o.controller
                 .is_some_and(|c| c.session_ns != old_session && c.step >= 1)
                 && o.robot.is_some_and(|r| r.command_session_ns != old_session)
-        }),
-        "a restarted controller did not take over\n{}",
-        sys.logs()
+        },
     );
 }
 
@@ -390,23 +360,17 @@ fn sigterm_sends_a_hold_and_exits_zero() {
     set(&mut ctl, "timing", "cycle_time_ms", 200.0);
     set(&mut ctl, "timing", "command_deadline_ms", 5000.0); // the watchdog must not be what stops it
     let ctl = sys.config("controller.toml", ctl);
-    let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &ctl,
-        &["--summary", summary_path.to_str().unwrap()],
-    );
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
     assert!(obs.wait_for(Duration::from_secs(10), |o| {
         o.controller.is_some_and(|c| c.step >= 2)
     }));
     sys.stop("controller", Duration::from_secs(3));
-    assert!(
-        obs.wait_for(Duration::from_secs(1), |o| o.robot_motion()
-            == Some(MotionState::Holding)),
-        "no hold after SIGTERM\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(1),
+        "no hold after SIGTERM",
+        |o| o.robot_motion() == Some(MotionState::Holding),
     );
     let s = summary(&summary_path);
     assert!(!s.converged);

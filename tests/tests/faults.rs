@@ -405,16 +405,7 @@ impl Rig {
         } = self;
         drop(outside);
         drop(obs);
-        let left: Vec<String> = sys
-            .ipc_leftovers()
-            .into_iter()
-            .filter(|f| !f.ends_with(".global_mgmt"))
-            .collect();
-        assert!(
-            left.is_empty(),
-            "left after a clean stop:\n{}",
-            left.join("\n")
-        );
+        sys.assert_no_ipc_leftovers();
     }
 }
 

@@ -285,11 +285,11 @@ fn hostile_frames_are_rejected_by_reason_and_persistent_ones_hold() {
         held_after < Duration::from_millis(900),
         "held after {held_after:?}"
     );
-    assert!(
-        obs.wait_for(Duration::from_secs(2), |o| o.robot_motion()
-            == Some(MotionState::Holding)),
-        "the robot did not hold\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(2),
+        "the robot did not hold",
+        |o| o.robot_motion() == Some(MotionState::Holding),
     );
     obs.poll();
     let s = obs.controller.expect("status");
@@ -582,12 +582,11 @@ fn a_hostile_frame_numbered_u64_max_does_not_lock_the_camera_out() {
         last = rig.send_valid();
         std::thread::sleep(Duration::from_millis(40));
     }
-    assert!(
-        rig.obs.wait_for(Duration::from_secs(2), |o| o
-            .controller
-            .is_some_and(|c| c.frame_seq == last)),
-        "the last valid frame was not used\n{}",
-        rig.sys.logs()
+    rig.sys.wait_until(
+        &mut rig.obs,
+        Duration::from_secs(2),
+        "the last valid frame was not used",
+        |o| o.controller.is_some_and(|c| c.frame_seq == last),
     );
     let s = rig.obs.controller.expect("status");
     assert_eq!(

@@ -78,12 +78,11 @@ fn hostile_commands_leave_the_pose_unchanged(transport: Transport) {
     commands
         .send(&command(1, session, [0.005, 0.0, 0.0], [0.0; 3]))
         .expect("send");
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o
-            .robot
-            .is_some_and(|r| r.executed > before.executed)),
-        "the valid move was not executed\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(5),
+        "the valid move was not executed",
+        |o| o.robot.is_some_and(|r| r.executed > before.executed),
     );
     let mut seq = 1;
     let mut next = || {

@@ -24,11 +24,11 @@ fn hses_closed_loop_converges() {
     sys.spawn("robot", "vs-robot", &rig.robot, &[]);
 
     // The pose read back from the fake is the scenario's initial pose.
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o.robot_motion()
-            == Some(MotionState::Settled)),
-        "vs-robot did not come up on the fake\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(10),
+        "vs-robot did not come up on the fake",
+        |o| o.robot_motion() == Some(MotionState::Settled),
     );
     let first = obs.robot.expect("robot state");
     let p0 = first.translation_m;
@@ -44,19 +44,8 @@ fn hses_closed_loop_converges() {
     assert!(angle < 1e-5, "initial orientation {angle} rad off");
 
     sys.spawn("camera", "vs-camera", &rig.camera, &[]);
-    let summary_path = sys.dir.join("summary.json");
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &rig.controller,
-        &["--summary", summary_path.to_str().expect("utf-8 path")],
-    );
-    let status = sys.wait_exit("controller", Duration::from_secs(25));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "controller: {status:?}\n{}",
-        sys.logs()
-    );
+    let summary_path = sys.spawn_controller_with_summary(&rig.controller);
+    sys.wait_exit_ok("controller", Duration::from_secs(25));
     let s: Summary = read(&summary_path);
     assert!(s.converged, "{s:?}");
     assert_eq!(s.mode, "step");
@@ -66,12 +55,9 @@ fn hses_closed_loop_converges() {
     assert!(s.final_error < 0.02);
 
     // The robot holds near the desired pose; every command went through, none was late.
-    assert!(
-        obs.wait_for(Duration::from_secs(3), |o| o.robot_motion()
-            == Some(MotionState::Holding)),
-        "robot not holding\n{}",
-        sys.logs()
-    );
+    sys.wait_until(&mut obs, Duration::from_secs(3), "robot not holding", |o| {
+        o.robot_motion() == Some(MotionState::Holding)
+    });
     let end = obs.robot.expect("robot state");
     let err = distance(end.translation_m, DESIRED_EE_M);
     assert!(

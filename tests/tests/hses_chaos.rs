@@ -25,7 +25,7 @@ mod hses_rig;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use hses_rig::{hses_rig, sim_initial_pose, vs_robot_reset};
+use hses_rig::{hses_rig, sim_initial_pose};
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::{PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -33,7 +33,7 @@ use robot_adapter::hses::codec::tool_increment_from_isometry;
 use robot_adapter::hses::{ClientConfig, HsesClient, MotionEvent};
 use servo::Increment;
 use servo::handeye::HandEye;
-use vservo_tests::System;
+use vservo_tests::{System, vs_robot_reset};
 
 /// Per reply: 3 % dropped, 3 % delayed, 3 % duplicated, 3 % reordered; 1.5 % of requests held
 /// back. A delay (400 ms) is longer than vs-robot's reply timeout (robot-hses.toml: 200 ms), so
@@ -161,7 +161,7 @@ fn chaos_on_the_hses_link_moves_the_robot_by_exactly_the_moves_admitted() {
             // A held-back move may still execute; a reset before the fake's log shows it
             // processed could let it run after a newer move (docs/SAFETY.md, "Not enforced").
             wait_until("held requests", &sys, || nothing_held(&events(&move_log)));
-            let (code, text) = vs_robot_reset(&rig.robot, "chaos test");
+            let (code, text) = vs_robot_reset(&rig.robot, "chaos test", &[]);
             resets += 1;
             // A reset the chaos made fail leaves the robot latched: the next round tries again.
             eprintln!("reset {resets}: exit {code:?}: {}", text.trim());

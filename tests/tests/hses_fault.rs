@@ -14,8 +14,8 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use hses_rig::{hses_rig, vs_robot_reset};
-use vservo_tests::{System, distance};
+use hses_rig::hses_rig;
+use vservo_tests::{System, distance, vs_robot_reset};
 
 /// The fake watchdog period: pings every 100 ms while healthy.
 const WATCHDOG_USEC: u64 = 200_000;
@@ -101,12 +101,11 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
     sys.spawn("camera", "vs-camera", &rig.camera, &[]);
     sys.spawn("controller", "vs-controller", &rig.controller, &[]);
 
-    assert!(
-        obs.wait_for(Duration::from_secs(30), |o| o
-            .robot
-            .is_some_and(|r| r.fault_latched == 1)),
-        "the alarm did not latch\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(30),
+        "the alarm did not latch",
+        |o| o.robot.is_some_and(|r| r.fault_latched == 1),
     );
     let latched = obs.robot.expect("state");
     // The driver faults for at least 1 s after the status line that reports the latch: no ping
@@ -152,14 +151,13 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
         "moved after the fault"
     );
 
-    let (code, text) = vs_robot_reset(&rig.robot, "alarm cleared (test)");
+    let (code, text) = vs_robot_reset(&rig.robot, "alarm cleared (test)", &[]);
     assert_eq!(code, Some(0), "{text}\n{}", sys.logs());
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o
-            .robot
-            .is_some_and(|r| r.fault_latched == 0)),
-        "still latched after the reset\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(5),
+        "still latched after the reset",
+        |o| o.robot.is_some_and(|r| r.fault_latched == 0),
     );
     let t0 = Instant::now();
     std::thread::sleep(Duration::from_secs(1));
@@ -170,11 +168,13 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
         sys.logs()
     );
     // The loop servoes again: the robot moves after the reset.
-    assert!(
-        obs.wait_for(Duration::from_secs(20), |o| o
-            .robot
-            .is_some_and(|r| distance(r.translation_m, now.translation_m) > 1e-3)),
-        "no motion after the reset\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(20),
+        "no motion after the reset",
+        |o| {
+            o.robot
+                .is_some_and(|r| distance(r.translation_m, now.translation_m) > 1e-3)
+        },
     );
 }

@@ -5,12 +5,11 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::PathBuf;
-use std::process::Command;
 use std::time::Duration;
 
 use ipc_types::ipc::{self, Sender, monotonic_ns};
 use ipc_types::{Header, PoseCommand, services};
-use vservo_tests::{MotionState, Observer, System, base_config, bin_dir, distance};
+use vservo_tests::{MotionState, Observer, System, base_config, distance, vs_robot_reset};
 
 fn latch_file(sys: &System) -> PathBuf {
     sys.root().join(format!("{}robot-fault.json", sys.prefix))
@@ -26,21 +25,6 @@ fn small_move(seq: u64, session: u64) -> PoseCommand {
         translation_m: [0.005, 0.0, 0.0],
         ..Default::default()
     }
-}
-
-fn reset(config: &std::path::Path, timeout_s: &str) -> (Option<i32>, String) {
-    let out = Command::new(bin_dir().join("vs-robot"))
-        .args(["reset", "--config"])
-        .arg(config)
-        .args(["--reason", "latch test", "--timeout-s", timeout_s])
-        .env_remove("VSERVO_IPC_PREFIX")
-        .env_remove("VSERVO_IPC_ROOT")
-        .env_remove("STATE_DIRECTORY")
-        .output()
-        .expect("running vs-robot reset");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.code(), text)
 }
 
 fn latched_state(obs: &mut Observer, session_other_than: u64) -> bool {
@@ -68,12 +52,11 @@ fn a_latched_fault_survives_a_restart_and_only_a_reset_clears_it() {
     let commands = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("commands");
     let session = monotonic_ns();
     commands.send(&small_move(1, session)).expect("send");
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o
-            .robot
-            .is_some_and(|r| r.rejected_faulted >= 1)),
-        "the move was not refused as faulted\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(5),
+        "the move was not refused as faulted",
+        |o| o.robot.is_some_and(|r| r.rejected_faulted >= 1),
     );
     let s = obs.robot.expect("state");
     assert_eq!((s.executed, s.fault_latched), (0, 1), "{s:?}");
@@ -97,35 +80,34 @@ fn a_latched_fault_survives_a_restart_and_only_a_reset_clears_it() {
     );
 
     // The reset, through the running daemon.
-    let (code, text) = reset(&robot, "10");
+    let (code, text) = vs_robot_reset(&robot, "latch test", &["--timeout-s", "10"]);
     assert_eq!(code, Some(0), "{text}\n{}", sys.logs());
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o
-            .robot
-            .is_some_and(|r| r.fault_latched == 0)),
-        "still latched after the reset\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(5),
+        "still latched after the reset",
+        |o| o.robot.is_some_and(|r| r.fault_latched == 0),
     );
     assert!(!latch_file(&sys).exists(), "the latch file is still there");
     let log = std::fs::read_to_string(sys.dir.join("robot2.log")).unwrap_or_default();
     assert!(log.contains("reset requested"), "{log}");
     // Moves execute again.
     commands.send(&small_move(2, session)).expect("send");
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o
-            .robot
-            .is_some_and(
-                |r| r.executed >= 1 && distance(r.translation_m, start) > 1e-3
-            )),
-        "no move after the reset\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(5),
+        "no move after the reset",
+        |o| {
+            o.robot
+                .is_some_and(|r| r.executed >= 1 && distance(r.translation_m, start) > 1e-3)
+        },
     );
     drop(commands);
     sys.stop("robot2", Duration::from_secs(5));
 
     // No daemon: the reset removes the file itself.
     std::fs::write(latch_file(&sys), "{\"cause\": \"test\"}\n").expect("latch file");
-    let (code, text) = reset(&robot, "1");
+    let (code, text) = vs_robot_reset(&robot, "latch test", &["--timeout-s", "1"]);
     assert_eq!(code, Some(0), "{text}");
     assert!(text.contains("removed the latch file"), "{text}");
     assert!(!latch_file(&sys).exists());
@@ -138,12 +120,14 @@ fn a_hostile_reset_request_moves_nothing_and_the_robot_runs_on() {
     let robot = sys.config("robot.toml", base_config("robot.toml"));
     let mut obs = sys.observer();
     sys.spawn("robot", "vs-robot", &robot, &[]);
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o
-            .robot
-            .is_some_and(|r| r.motion_state() == Some(MotionState::Settled))),
-        "the robot did not come up\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(10),
+        "the robot did not come up",
+        |o| {
+            o.robot
+                .is_some_and(|r| r.motion_state() == Some(MotionState::Settled))
+        },
     );
     let before = obs.robot.expect("state");
     let node = ipc::open_node("vs-test-resetter", &sys.ipc()).expect("node");
@@ -164,12 +148,11 @@ fn a_hostile_reset_request_moves_nothing_and_the_robot_runs_on() {
     }
     // The robot answers on its state clock, unlatched and unmoved, and still runs.
     let t = monotonic_ns();
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o
-            .robot
-            .is_some_and(|r| r.header.stamp_ns > t)),
-        "the robot stopped publishing\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(5),
+        "the robot stopped publishing",
+        |o| o.robot.is_some_and(|r| r.header.stamp_ns > t),
     );
     let after = obs.robot.expect("state");
     assert_eq!(after.fault_latched, 0);

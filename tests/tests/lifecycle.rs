@@ -17,13 +17,9 @@ fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
     sys.spawn("camera", "vs-camera", &camera, &[]);
     sys.spawn("controller", "vs-controller", &ctl, &[]);
     let mut obs = sys.observer();
-    assert!(
-        obs.wait_for(Duration::from_secs(15), |o| o
-            .controller
-            .is_some_and(|c| c.step >= 3)),
-        "no servoing\n{}",
-        sys.logs()
-    );
+    sys.wait_until(&mut obs, Duration::from_secs(15), "no servoing", |o| {
+        o.controller.is_some_and(|c| c.step >= 3)
+    });
     // The robot first, while it is moving: it must stop and hold by itself.
     sys.stop("robot", Duration::from_secs(5));
     obs.poll();
@@ -37,23 +33,7 @@ fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
         sys.stop(name, Duration::from_secs(5));
     }
     drop(obs);
-    assert_no_ipc_leftovers(&sys);
-}
-
-/// After a clean stop nothing of the system is left but iceoryx2's per-domain global management
-/// segment (`<prefix>…_node.<version>.global_mgmt`: a node counter that iceoryx2 0.10 keeps
-/// persistent by design, removable only when no process of the domain can run).
-pub fn assert_no_ipc_leftovers(sys: &System) {
-    let left: Vec<String> = sys
-        .ipc_leftovers()
-        .into_iter()
-        .filter(|f| !f.ends_with(".global_mgmt"))
-        .collect();
-    assert!(
-        left.is_empty(),
-        "iceoryx2 files left after a clean stop:\n{}",
-        left.join("\n")
-    );
+    sys.assert_no_ipc_leftovers();
 }
 
 #[test]
@@ -68,40 +48,26 @@ fn robot_killed_and_restarted_rejoins_and_the_loop_converges() {
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
     sys.spawn("robot", "vs-robot", &robot, &[]);
     sys.spawn("camera", "vs-camera", &camera, &[]);
-    let summary = sys.dir.join("summary.json");
-    let summary_arg = summary.display().to_string();
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &ctl,
-        &["--summary", &summary_arg],
-    );
+    sys.spawn_controller_with_summary(&ctl);
     let mut obs = sys.observer();
-    assert!(
-        obs.wait_for(Duration::from_secs(15), |o| o
-            .controller
-            .is_some_and(|c| c.step >= 2)),
-        "no servoing\n{}",
-        sys.logs()
-    );
+    sys.wait_until(&mut obs, Duration::from_secs(15), "no servoing", |o| {
+        o.controller.is_some_and(|c| c.step >= 2)
+    });
     let old_session = obs.robot.map_or(0, |r| r.session_ns);
     sys.kill("robot");
     sys.spawn("robot2", "vs-robot", &robot, &[]);
     // The new robot publishes (its single-publisher RobotState slot was freed by the dead-node
     // clean-up) and executes the controller's commands.
-    assert!(
-        obs.wait_for(Duration::from_secs(10), |o| o
-            .robot
-            .is_some_and(|r| r.session_ns != old_session && r.executed >= 1)),
-        "the restarted robot did not rejoin\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(10),
+        "the restarted robot did not rejoin",
+        |o| {
+            o.robot
+                .is_some_and(|r| r.session_ns != old_session && r.executed >= 1)
+        },
     );
-    let status = sys.wait_exit("controller", Duration::from_secs(40));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "controller: {status:?}\n{}",
-        sys.logs()
-    );
+    sys.wait_exit_ok("controller", Duration::from_secs(40));
     obs.poll();
     assert_eq!(obs.controller_state(), Some(ControllerState::Converged));
     let r = obs.robot.unwrap_or_default();

@@ -50,14 +50,8 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> S
         &camera,
         &["--latency-out", detect_log.to_str().expect("utf-8 path")],
     );
-    let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &ctl,
-        &["--summary", summary_path.to_str().expect("utf-8 path")],
-    );
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
     let t0 = Instant::now();
     let (got, status) = sys.drain_until_exit(&frames, "controller", Duration::from_secs(90));
     let elapsed = t0.elapsed();
@@ -180,6 +174,17 @@ fn vs_camera(args: &[&str]) -> std::process::Output {
         .expect("running vs-camera")
 }
 
+/// `vs-camera teach --config <config> --out <out>`.
+fn vs_camera_teach(config: &Path, out: &Path) -> std::process::Output {
+    vs_camera(&[
+        "teach",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ])
+}
+
 #[test]
 fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     let sys = System::new("detect");
@@ -268,13 +273,7 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
     );
     let cfg = sys.config("camera-teach.toml", camera);
     let desired = sys.dir.join("desired.toml");
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        cfg.to_str().expect("utf-8"),
-        "--out",
-        desired.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&cfg, &desired);
     assert!(out.status.success(), "{out:?}");
     let taught = features_of(&desired);
     assert_eq!(taught.len(), 4);
@@ -290,13 +289,7 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
     let plain = sys.config("camera-plain.toml", sim_image_camera("settled"));
     sys.spawn("robot-teach", "vs-robot", &robot, &[]);
     let start = sys.dir.join("start.toml");
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        plain.to_str().expect("utf-8"),
-        "--out",
-        start.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&plain, &start);
     assert!(out.status.success(), "{out:?}\n{}", sys.logs());
     let at_start = features_of(&start);
     let moved = at_start
@@ -336,26 +329,14 @@ fn teach_without_a_robot_or_with_a_bad_config_fails() {
     set(&mut camera, "teach", "robot_state_timeout_ms", 200.0);
     let cfg = sys.config("camera.toml", camera);
     let out_file = sys.dir.join("desired.toml");
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        cfg.to_str().expect("utf-8"),
-        "--out",
-        out_file.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&cfg, &out_file);
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("RobotState"));
     assert!(!out_file.exists());
     let mut bad = sim_image_camera("settled");
     set(&mut bad, "sim_image", "blur_sigma_px", 99.0);
     let bad = sys.config("bad.toml", bad);
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        bad.to_str().expect("utf-8"),
-        "--out",
-        out_file.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&bad, &out_file);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(

@@ -72,12 +72,11 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
         );
     }
     let mut obs = sys.observer();
-    assert!(
-        obs.wait_for(Duration::from_secs(20), |o| {
-            o.controller_state() == Some(ControllerState::Servoing)
-        }),
-        "the controller never servoed\n{}",
-        sys.logs()
+    sys.wait_until(
+        &mut obs,
+        Duration::from_secs(20),
+        "the controller never servoed",
+        |o| o.controller_state() == Some(ControllerState::Servoing),
     );
     let steps_at_start = obs.controller.map_or(0, |c| c.step);
 

@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use vservo_tests::{System, base_config, bin_dir, set};
+use vservo_tests::{System, base_config, set};
 
 /// The sim driver's initial pose in the shipped robot.toml: translation (mm), rpy (deg). The
 /// fake starts there, so the loop is the same scenario as with the sim driver.
@@ -59,21 +59,4 @@ pub fn hses_rig(sys: &mut System, fake_args: &[&str]) -> HsesRig {
         camera,
         controller,
     }
-}
-
-/// `vs-robot reset --config robot --reason …` against the running daemon: its exit code and
-/// output.
-pub fn vs_robot_reset(robot: &std::path::Path, reason: &str) -> (Option<i32>, String) {
-    let out = std::process::Command::new(bin_dir().join("vs-robot"))
-        .args(["reset", "--config"])
-        .arg(robot)
-        .args(["--reason", reason])
-        .env_remove("VSERVO_IPC_PREFIX")
-        .env_remove("VSERVO_IPC_ROOT")
-        .env_remove("STATE_DIRECTORY")
-        .output()
-        .expect("vs-robot reset");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.code(), text)
 }
