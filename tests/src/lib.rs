@@ -62,6 +62,13 @@ pub fn base_config(name: &str) -> toml::Table {
     procs::load_config(name).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// The base robot.toml with the sim driver's moves taking `motion_time_ms`.
+pub fn robot_config(motion_time_ms: f64) -> toml::Table {
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "sim", "motion_time_ms", motion_time_ms);
+    robot
+}
+
 /// A JSON file a daemon wrote (its `--summary`, `--alloc-report`), read with its type.
 pub fn read<T: serde::de::DeserializeOwned>(path: &Path) -> T {
     read_json(path).unwrap_or_else(|e| panic!("{e}"))
@@ -217,6 +224,23 @@ impl System {
         summary
     }
 
+    /// [`System::drain_until_exit`] that fails the test (the status and the logs) unless daemon
+    /// `name` exited 0 within `timeout`.
+    pub fn drain_until_exit_ok<T: ipc_types::ipc::Message>(
+        &mut self,
+        rx: &Receiver<T>,
+        name: &str,
+        timeout: Duration,
+    ) -> Vec<T> {
+        let (got, status) = self.drain_until_exit(rx, name, timeout);
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "{name}: {status:?}\n{}",
+            self.logs()
+        );
+        got
+    }
+
     /// [`System::spawn`] with extra environment variables (e.g. `NOTIFY_SOCKET`).
     pub fn spawn_env(
         &mut self,
@@ -249,14 +273,28 @@ impl System {
         obs
     }
 
+    /// Writes `robot` and the base camera with `trigger.mode` = `trigger` as robot.toml and
+    /// camera.toml and starts both; returns their config paths (robot, camera).
+    pub fn start_robot_and_camera(
+        &mut self,
+        robot: toml::Table,
+        trigger: &str,
+    ) -> (PathBuf, PathBuf) {
+        let robot = self.config("robot.toml", robot);
+        let mut camera = base_config("camera.toml");
+        set(&mut camera, "trigger", "mode", trigger);
+        let camera = self.config("camera.toml", camera);
+        self.spawn("robot", "vs-robot", &robot, &[]);
+        self.spawn("camera", "vs-camera", &camera, &[]);
+        (robot, camera)
+    }
+
     /// The streaming system of the lifecycle, notify and fault tests: robot configs with 60 ms
     /// motions, the base camera, and a stream-mode controller that does not exit on
     /// convergence, with gain `lambda` and `cycle_time_ms`. Returns the robot's and the
     /// camera's config paths and the controller's table for the test's own settings.
     pub fn stream_rig(&self, lambda: f64, cycle_time_ms: f64) -> (PathBuf, PathBuf, toml::Table) {
-        let mut robot = base_config("robot.toml");
-        set(&mut robot, "sim", "motion_time_ms", 60.0);
-        let robot = self.config("robot.toml", robot);
+        let robot = self.config("robot.toml", robot_config(60.0));
         let camera = self.config("camera.toml", base_config("camera.toml"));
         let mut ctl = base_config("controller.toml");
         set(&mut ctl, "", "mode", "stream");
@@ -327,6 +365,19 @@ impl System {
         pred: impl FnMut(&Observer) -> bool,
     ) {
         assert!(obs.wait_for(timeout, pred), "{what}\n{}", self.logs());
+    }
+
+    /// [`vs_robot_reset`] against the running robot: asserts it exits 0 and that the robot
+    /// reports its fault unlatched within 5 s.
+    pub fn reset_robot(&self, obs: &mut Observer, robot: &Path, reason: &str, extra: &[&str]) {
+        let (code, text) = vs_robot_reset(robot, reason, extra);
+        assert_eq!(code, Some(0), "{text}\n{}", self.logs());
+        self.wait_until(
+            obs,
+            Duration::from_secs(5),
+            "still latched after the reset",
+            |o| o.robot.is_some_and(|r| r.fault_latched == 0),
+        );
     }
 
     /// Waits up to `timeout` for daemon `name` to exit; fails the test (its status and the

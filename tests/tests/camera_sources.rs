@@ -55,12 +55,7 @@ fn files_source_publishes_counts_a_bad_file_and_exits_at_the_end() {
     let rx = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
     sys.spawn("camera", "vs-camera", &cfg, &[]);
     // Drained while the camera runs: its samples go with it.
-    let (got, status) = sys.drain_until_exit(&rx, "camera", Duration::from_secs(15));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "camera: {status:?}\n{}",
-        sys.logs()
-    );
+    let got = sys.drain_until_exit_ok(&rx, "camera", Duration::from_secs(15));
     let statuses: Vec<_> = got.iter().map(FeatureFrame::status).collect();
     assert_eq!(
         statuses,

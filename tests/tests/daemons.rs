@@ -9,42 +9,21 @@ use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver, Transport, monotonic_ns};
 use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{PoseCommand, RobotState, services};
-use vservo_tests::{ControllerState, MotionState, System, base_config, distance, read, set};
+use vservo_tests::{
+    ControllerState, MotionState, System, base_config, distance, read, robot_config, set,
+};
 
 /// The controller's `--summary`, read with the type that writes it.
 fn summary(path: &std::path::Path) -> Summary {
     read(path)
 }
 
-/// Starts robot and camera (camera `trigger.mode` = `trigger`) with `robot_motion_ms`,
-/// returning the camera's config path.
-fn start(sys: &mut System, robot_motion_ms: f64, trigger: &str) -> std::path::PathBuf {
-    start_with(sys, robot_config(robot_motion_ms), trigger)
-}
-
-fn robot_config(motion_ms: f64) -> toml::Table {
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", motion_ms);
-    robot
-}
-
-fn start_with(sys: &mut System, robot: toml::Table, trigger: &str) -> std::path::PathBuf {
-    let robot = sys.config("robot.toml", robot);
-    let mut camera = base_config("camera.toml");
-    set(&mut camera, "trigger", "mode", trigger);
-    let camera = sys.config("camera.toml", camera);
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
-    camera
-}
-
 fn converges(mode: &str, transport: Transport) {
     let mut sys = System::new(&format!("conv{mode}"));
     sys.set_transport(transport);
     // Step mode with the camera triggered by the robot settling; stream mode at the frame rate.
-    start(
-        &mut sys,
-        50.0,
+    sys.start_robot_and_camera(
+        robot_config(50.0),
         if mode == "step" { "settled" } else { "rate" },
     );
     let mut ctl = base_config("controller.toml");
@@ -180,7 +159,7 @@ fn stream_mode_converges_over_unix_domain_sockets() {
 fn camera_killed_holds_then_restart_resumes_and_converges() {
     let mut sys = System::new("camkill");
     // Slow motions so the run lasts long enough to kill the camera mid-way.
-    let camera_cfg = start(&mut sys, 300.0, "rate");
+    let (_, camera_cfg) = sys.start_robot_and_camera(robot_config(300.0), "rate");
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
     let mut obs = sys.observer();
     let summary_path = sys.spawn_controller_with_summary(&ctl);
@@ -228,7 +207,7 @@ fn controller_killed_robot_holds_after_the_controller_timeout() {
     // Moves outlast the kill-to-hold bound, so only the robot's controller watch can stop one.
     let mut robot = robot_config(2000.0);
     set(&mut robot, "safety", "controller_timeout_ms", 400.0);
-    start_with(&mut sys, robot, "rate");
+    sys.start_robot_and_camera(robot, "rate");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "stream");
     set(&mut ctl, "law", "lambda", 0.05); // slow, so the robot is still servoing when killed
@@ -303,18 +282,13 @@ fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives(
     let node = ipc::open_node("vs-test-states", &sys.ipc()).expect("node");
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
     // Every move takes 900 ms; a command only has to start within 300 ms.
-    start(&mut sys, 900.0, "settled");
+    sys.start_robot_and_camera(robot_config(900.0), "settled");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
     set(&mut ctl, "timing", "command_deadline_ms", 300.0);
     let ctl = sys.config("controller.toml", ctl);
     sys.spawn("controller", "vs-controller", &ctl, &[]);
-    let (seen, status) = sys.drain_until_exit(&states, "controller", Duration::from_mins(1));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "controller: {status:?}\n{}",
-        sys.logs()
-    );
+    let seen = sys.drain_until_exit_ok(&states, "controller", Duration::from_mins(1));
     // Every move seen from its first Moving state to the state that ended it (consecutive
     // sequence numbers, so nothing in between was missed) ended Settled after the full 900 ms.
     let moving = |st: &RobotState| st.motion_state() == Some(MotionState::Moving);
@@ -353,7 +327,7 @@ fn a_move_longer_than_the_command_deadline_completes_while_the_controller_lives(
 #[test]
 fn sigterm_sends_a_hold_and_exits_zero() {
     let mut sys = System::new("sigterm");
-    start(&mut sys, 60.0, "rate");
+    sys.start_robot_and_camera(robot_config(60.0), "rate");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "stream");
     set(&mut ctl, "law", "lambda", 0.05);
@@ -383,7 +357,7 @@ fn sigterm_sends_a_hold_and_exits_zero() {
 #[test]
 fn a_faulted_controller_holds_the_robot_and_exits_1() {
     let mut sys = System::new("fault1");
-    start(&mut sys, 50.0, "settled");
+    sys.start_robot_and_camera(robot_config(50.0), "settled");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
     set(&mut ctl, "", "max_steps", 1);

@@ -15,7 +15,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use hses_rig::hses_rig;
-use vservo_tests::{System, distance, vs_robot_reset};
+use vservo_tests::{System, distance};
 
 /// The fake watchdog period: pings every 100 ms while healthy.
 const WATCHDOG_USEC: u64 = 200_000;
@@ -151,14 +151,7 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
         "moved after the fault"
     );
 
-    let (code, text) = vs_robot_reset(&rig.robot, "alarm cleared (test)", &[]);
-    assert_eq!(code, Some(0), "{text}\n{}", sys.logs());
-    sys.wait_until(
-        &mut obs,
-        Duration::from_secs(5),
-        "still latched after the reset",
-        |o| o.robot.is_some_and(|r| r.fault_latched == 0),
-    );
+    sys.reset_robot(&mut obs, &rig.robot, "alarm cleared (test)", &[]);
     let t0 = Instant::now();
     std::thread::sleep(Duration::from_secs(1));
     let pings = notify.pings_between(t0, t0 + Duration::from_secs(1));

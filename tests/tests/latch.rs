@@ -80,14 +80,7 @@ fn a_latched_fault_survives_a_restart_and_only_a_reset_clears_it() {
     );
 
     // The reset, through the running daemon.
-    let (code, text) = vs_robot_reset(&robot, "latch test", &["--timeout-s", "10"]);
-    assert_eq!(code, Some(0), "{text}\n{}", sys.logs());
-    sys.wait_until(
-        &mut obs,
-        Duration::from_secs(5),
-        "still latched after the reset",
-        |o| o.robot.is_some_and(|r| r.fault_latched == 0),
-    );
+    sys.reset_robot(&mut obs, &robot, "latch test", &["--timeout-s", "10"]);
     assert!(!latch_file(&sys).exists(), "the latch file is still there");
     let log = std::fs::read_to_string(sys.dir.join("robot2.log")).unwrap_or_default();
     assert!(log.contains("reset requested"), "{log}");

@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use vservo_tests::{ControllerState, MotionState, System, base_config, set};
+use vservo_tests::{ControllerState, MotionState, System, base_config, robot_config, set};
 
 #[test]
 fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
@@ -39,15 +39,8 @@ fn sigterm_stops_everything_holding_and_leaves_no_ipc_files() {
 #[test]
 fn robot_killed_and_restarted_rejoins_and_the_loop_converges() {
     let mut sys = System::new("robotkill");
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 200.0);
-    let robot = sys.config("robot.toml", robot);
-    let mut camera = base_config("camera.toml");
-    set(&mut camera, "trigger", "mode", "settled");
-    let camera = sys.config("camera.toml", camera);
+    let (robot, _) = sys.start_robot_and_camera(robot_config(200.0), "settled");
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
     sys.spawn_controller_with_summary(&ctl);
     let mut obs = sys.observer();
     sys.wait_until(&mut obs, Duration::from_secs(15), "no servoing", |o| {

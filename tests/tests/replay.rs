@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use ipc_types::PoseCommand;
 use recorder::Recorded;
-use vservo_tests::{System, base_config, set};
+use vservo_tests::{System, base_config, robot_config, set};
 
 fn ipc_args(sys: &System) -> Vec<String> {
     let ipc = sys.ipc();
@@ -153,14 +153,7 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     let mut sys = System::new("record");
     let prefix = sys.prefix.clone();
     let recording = std::env::temp_dir().join(format!("{prefix}recording.mcap"));
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 50.0);
-    let robot = sys.config("robot.toml", robot);
-    let mut camera = base_config("camera.toml");
-    set(&mut camera, "trigger", "mode", "settled");
-    let camera = sys.config("camera.toml", camera);
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
+    sys.start_robot_and_camera(robot_config(50.0), "settled");
     start_recorder(&mut sys, "recorder", &recording);
     std::thread::sleep(Duration::from_millis(300)); // frames and states before the controller
     run_controller(&mut sys, "controller");

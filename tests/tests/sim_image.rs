@@ -15,7 +15,7 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{System, base_config, bin_dir, ensure_built, read, set};
+use vservo_tests::{System, base_config, bin_dir, ensure_built, read, robot_config, set};
 
 const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
 const TABLE_I: [[f64; 2]; 4] = [
@@ -35,9 +35,7 @@ fn sim_image_camera(trigger: &str) -> toml::Table {
 /// Runs robot + sim-image camera + controller in step mode until the controller exits;
 /// checks convergence, the end pose and the per-frame timing stamps. Returns the summary.
 fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> Summary {
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 50.0);
-    let robot = sys.config("robot.toml", robot);
+    let robot = sys.config("robot.toml", robot_config(50.0));
     let camera = sys.config("camera.toml", camera);
     let ctl = sys.config("controller.toml", controller);
     let node = ipc::open_node("vs-test-frames", &sys.ipc()).expect("node");
@@ -283,9 +281,7 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
     }
 
     // At the robot's current pose: needs a RobotState.
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 50.0);
-    let robot = sys.config("robot-teach.toml", robot);
+    let robot = sys.config("robot-teach.toml", robot_config(50.0));
     let plain = sys.config("camera-plain.toml", sim_image_camera("settled"));
     sys.spawn("robot-teach", "vs-robot", &robot, &[]);
     let start = sys.dir.join("start.toml");
