@@ -183,6 +183,13 @@ fn vs_camera_teach(config: &Path, out: &Path) -> std::process::Output {
     ])
 }
 
+/// `vs-camera detect --config <config> <images…>`.
+fn vs_camera_detect(config: &str, images: &[&Path]) -> std::process::Output {
+    let mut args = vec!["detect", "--config", config];
+    args.extend(images.iter().map(|p| p.to_str().expect("utf-8")));
+    vs_camera(&args)
+}
+
 #[test]
 fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     let sys = System::new("detect");
@@ -192,13 +199,7 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     let broken = sys.dir.join("broken.png");
     std::fs::write(&broken, b"not a PNG").expect("writing");
     let cfg = config.to_str().expect("utf-8");
-    let out = vs_camera(&[
-        "detect",
-        "--config",
-        cfg,
-        tilted.to_str().expect("utf-8"),
-        away.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_detect(cfg, &[&tilted, &away]);
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8_lossy(&out.stdout);
     let lines: Vec<DetectLine> = stdout
@@ -219,19 +220,13 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     assert_eq!(lines[1].status, LineStatus::Lost, "{:?}", lines[1]);
     assert_eq!(lines[1].corners_px, [None; 4]);
 
-    let out = vs_camera(&[
-        "detect",
-        "--config",
-        cfg,
-        broken.to_str().expect("utf-8"),
-        tilted.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_detect(cfg, &[&broken, &tilted]);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("broken.png"), "{stderr}");
     // The readable image is still reported.
     assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 1);
-    let out = vs_camera(&["detect", "--config", "/nonexistent/camera.toml", cfg]);
+    let out = vs_camera_detect("/nonexistent/camera.toml", &[&config]);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
 }
 
