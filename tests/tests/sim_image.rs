@@ -15,7 +15,7 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{System, base_config, bin_dir, ensure_built, read, set};
+use vservo_tests::{System, base_config, bin_dir, ensure_built, read, robot_config, set};
 
 const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
 const TABLE_I: [[f64; 2]; 4] = [
@@ -35,9 +35,7 @@ fn sim_image_camera(trigger: &str) -> toml::Table {
 /// Runs robot + sim-image camera + controller in step mode until the controller exits;
 /// checks convergence, the end pose and the per-frame timing stamps. Returns the summary.
 fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> Summary {
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 50.0);
-    let robot = sys.config("robot.toml", robot);
+    let robot = sys.config("robot.toml", robot_config(50.0));
     let camera = sys.config("camera.toml", camera);
     let ctl = sys.config("controller.toml", controller);
     let node = ipc::open_node("vs-test-frames", &sys.ipc()).expect("node");
@@ -50,14 +48,8 @@ fn run_loop(sys: &mut System, camera: toml::Table, controller: toml::Table) -> S
         &camera,
         &["--latency-out", detect_log.to_str().expect("utf-8 path")],
     );
-    let summary_path = sys.dir.join("summary.json");
     let mut obs = sys.observer();
-    sys.spawn(
-        "controller",
-        "vs-controller",
-        &ctl,
-        &["--summary", summary_path.to_str().expect("utf-8 path")],
-    );
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
     let t0 = Instant::now();
     let (got, status) = sys.drain_until_exit(&frames, "controller", Duration::from_secs(90));
     let elapsed = t0.elapsed();
@@ -180,6 +172,24 @@ fn vs_camera(args: &[&str]) -> std::process::Output {
         .expect("running vs-camera")
 }
 
+/// `vs-camera teach --config <config> --out <out>`.
+fn vs_camera_teach(config: &Path, out: &Path) -> std::process::Output {
+    vs_camera(&[
+        "teach",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ])
+}
+
+/// `vs-camera detect --config <config> <images…>`.
+fn vs_camera_detect(config: &str, images: &[&Path]) -> std::process::Output {
+    let mut args = vec!["detect", "--config", config];
+    args.extend(images.iter().map(|p| p.to_str().expect("utf-8")));
+    vs_camera(&args)
+}
+
 #[test]
 fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     let sys = System::new("detect");
@@ -189,13 +199,7 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     let broken = sys.dir.join("broken.png");
     std::fs::write(&broken, b"not a PNG").expect("writing");
     let cfg = config.to_str().expect("utf-8");
-    let out = vs_camera(&[
-        "detect",
-        "--config",
-        cfg,
-        tilted.to_str().expect("utf-8"),
-        away.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_detect(cfg, &[&tilted, &away]);
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8_lossy(&out.stdout);
     let lines: Vec<DetectLine> = stdout
@@ -216,19 +220,13 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     assert_eq!(lines[1].status, LineStatus::Lost, "{:?}", lines[1]);
     assert_eq!(lines[1].corners_px, [None; 4]);
 
-    let out = vs_camera(&[
-        "detect",
-        "--config",
-        cfg,
-        broken.to_str().expect("utf-8"),
-        tilted.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_detect(cfg, &[&broken, &tilted]);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("broken.png"), "{stderr}");
     // The readable image is still reported.
     assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 1);
-    let out = vs_camera(&["detect", "--config", "/nonexistent/camera.toml", cfg]);
+    let out = vs_camera_detect("/nonexistent/camera.toml", &[&config]);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
 }
 
@@ -268,13 +266,7 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
     );
     let cfg = sys.config("camera-teach.toml", camera);
     let desired = sys.dir.join("desired.toml");
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        cfg.to_str().expect("utf-8"),
-        "--out",
-        desired.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&cfg, &desired);
     assert!(out.status.success(), "{out:?}");
     let taught = features_of(&desired);
     assert_eq!(taught.len(), 4);
@@ -284,19 +276,11 @@ fn teach_writes_the_desired_file_and_the_loop_converges_on_it() {
     }
 
     // At the robot's current pose: needs a RobotState.
-    let mut robot = base_config("robot.toml");
-    set(&mut robot, "sim", "motion_time_ms", 50.0);
-    let robot = sys.config("robot-teach.toml", robot);
+    let robot = sys.config("robot-teach.toml", robot_config(50.0));
     let plain = sys.config("camera-plain.toml", sim_image_camera("settled"));
     sys.spawn("robot-teach", "vs-robot", &robot, &[]);
     let start = sys.dir.join("start.toml");
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        plain.to_str().expect("utf-8"),
-        "--out",
-        start.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&plain, &start);
     assert!(out.status.success(), "{out:?}\n{}", sys.logs());
     let at_start = features_of(&start);
     let moved = at_start
@@ -336,26 +320,14 @@ fn teach_without_a_robot_or_with_a_bad_config_fails() {
     set(&mut camera, "teach", "robot_state_timeout_ms", 200.0);
     let cfg = sys.config("camera.toml", camera);
     let out_file = sys.dir.join("desired.toml");
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        cfg.to_str().expect("utf-8"),
-        "--out",
-        out_file.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&cfg, &out_file);
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("RobotState"));
     assert!(!out_file.exists());
     let mut bad = sim_image_camera("settled");
     set(&mut bad, "sim_image", "blur_sigma_px", 99.0);
     let bad = sys.config("bad.toml", bad);
-    let out = vs_camera(&[
-        "teach",
-        "--config",
-        bad.to_str().expect("utf-8"),
-        "--out",
-        out_file.to_str().expect("utf-8"),
-    ]);
+    let out = vs_camera_teach(&bad, &out_file);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
