@@ -72,12 +72,15 @@ fn errors(det: &Detection, truth: &Rendered) -> [f64; 4] {
     std::array::from_fn(|i| (det.corners_px[i] - truth.corners_px[i]).norm())
 }
 
-/// Runs `opts(seed)` over all poses, asserts Ok, returns (mean, max) corner error.
-fn accuracy(
+/// Runs `opts(seed)` over all poses and asserts each is Ok and the corner error's mean and
+/// max (px) are within the limits.
+fn assert_accuracy(
     label: &str,
     config: DetectorConfig,
     opts: impl Fn(u64) -> RenderOptions,
-) -> (f64, f64) {
+    mean_limit_px: f64,
+    max_limit_px: f64,
+) {
     let mut d = Detector::new(Intrinsics::PAPER, Distortion::PAPER, config).unwrap();
     let mut all = Vec::new();
     for (k, iso) in poses().iter().enumerate() {
@@ -100,41 +103,48 @@ fn accuracy(
         "{label}: {} corners, mean {mean:.3} px, max {max:.3} px",
         all.len()
     );
-    (mean, max)
+    assert!(mean <= mean_limit_px, "{label}: mean {mean}");
+    assert!(max <= max_limit_px, "{label}: max {max}");
+}
+
+/// [`noisy`] under a lighting gradient, with clutter.
+fn lit(min_gain: f64, angle_rad: f64, clutter: usize) -> impl Fn(u64) -> RenderOptions {
+    move |seed| RenderOptions {
+        lighting: Some(Lighting {
+            min_gain,
+            angle_rad,
+        }),
+        clutter,
+        ..noisy(seed)
+    }
 }
 
 #[test]
 fn accuracy_blur_1_5_noise_5() {
-    let (mean, max) = accuracy("blur1.5+noise5", DetectorConfig::default(), noisy);
-    assert!(mean <= 0.25, "mean {mean}");
-    assert!(max <= 0.5, "max {max}");
+    assert_accuracy(
+        "blur1.5+noise5",
+        DetectorConfig::default(),
+        noisy,
+        0.25,
+        0.5,
+    );
 }
 
 #[test]
 fn accuracy_with_lighting_gradient_and_clutter() {
-    let opts = |seed| RenderOptions {
-        lighting: Some(Lighting {
-            min_gain: 0.55,
-            angle_rad: 0.6,
-        }),
-        clutter: 30,
-        ..noisy(seed)
-    };
-    let (mean, max) = accuracy("lighting+clutter", DetectorConfig::default(), opts);
-    assert!(mean <= 0.3, "mean {mean}");
-    assert!(max <= 0.6, "max {max}");
+    let opts = lit(0.55, 0.6, 30);
+    assert_accuracy(
+        "lighting+clutter",
+        DetectorConfig::default(),
+        opts,
+        0.3,
+        0.6,
+    );
 }
 
 #[test]
 fn accuracy_adaptive_threshold_under_strong_gradient() {
-    let opts = |seed| RenderOptions {
-        lighting: Some(Lighting {
-            min_gain: 0.35,
-            angle_rad: 2.0,
-        }),
-        clutter: 20,
-        ..noisy(seed)
-    };
+    let opts = lit(0.35, 2.0, 20);
     let config = DetectorConfig {
         threshold: ThresholdMode::Adaptive {
             block_size: 51,
@@ -142,9 +152,7 @@ fn accuracy_adaptive_threshold_under_strong_gradient() {
         },
         ..DetectorConfig::default()
     };
-    let (mean, max) = accuracy("adaptive+gradient0.35", config, opts);
-    assert!(mean <= 0.3, "mean {mean}");
-    assert!(max <= 0.6, "max {max}");
+    assert_accuracy("adaptive+gradient0.35", config, opts, 0.3, 0.6);
 }
 
 #[test]

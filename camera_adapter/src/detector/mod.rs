@@ -416,14 +416,18 @@ impl Detector {
             image.copy_to(contiguous)?;
             contiguous.data_bytes()?
         };
-        let view = View {
-            data,
-            width: w as usize,
-            height: h as usize,
-        };
-        let params = EdgeParams {
-            sigma: config.blur_sigma_px,
-            min_contrast: config.min_contrast as f32,
+        let search = Search {
+            view: View {
+                data,
+                width: w as usize,
+                height: h as usize,
+            },
+            lens,
+            config,
+            params: EdgeParams {
+                sigma: config.blur_sigma_px,
+                min_contrast: config.min_contrast as f32,
+            },
         };
         let mut best: Option<Found> = None;
         let mut done = false;
@@ -432,15 +436,7 @@ impl Detector {
         let previous_for = |stage: SearchMode| previous.filter(|_| first_stage <= stage);
         if let Some(prev) = previous_for(SearchMode::Track) {
             let seeds = order_cw(prev);
-            if let Some((c, v)) = refine_quad(
-                &view,
-                lens,
-                config,
-                &params,
-                seeds,
-                config.track_search_px,
-                scratch,
-            ) {
+            if let Some((c, v)) = search.refine_quad(seeds, config.track_search_px, scratch) {
                 done = keep(&mut best, (c, v, SearchMode::Track));
             }
         }
@@ -449,33 +445,11 @@ impl Detector {
             && let Some(roi) = roi_rect(config, &prev, w, h)
         {
             let cands = search_coarse(config, cv, image, roi, Some(&prev))?;
-            done = try_candidates(
-                &view,
-                lens,
-                config,
-                &params,
-                cv,
-                image,
-                &cands,
-                SearchMode::Roi,
-                scratch,
-                &mut best,
-            )?;
+            done = search.try_candidates(cv, image, &cands, SearchMode::Roi, scratch, &mut best)?;
         }
         if !done {
             let cands = search_coarse(config, cv, image, Rect::new(0, 0, w, h), None)?;
-            try_candidates(
-                &view,
-                lens,
-                config,
-                &params,
-                cv,
-                image,
-                &cands,
-                SearchMode::FullFrame,
-                scratch,
-                &mut best,
-            )?;
+            search.try_candidates(cv, image, &cands, SearchMode::FullFrame, scratch, &mut best)?;
         }
         let Some((corners, valid, mode)) = best else {
             let mode = if previous_for(SearchMode::Roi).is_some() {
@@ -727,142 +701,153 @@ fn search_coarse(
     Ok(out)
 }
 
-/// cornerSubPix then edge refinement of the first few candidates.
-#[allow(clippy::too_many_arguments)]
-fn try_candidates(
-    view: &View<'_>,
-    lens: &Lens,
-    config: &DetectorConfig,
-    params: &EdgeParams,
-    cv: &mut CvBuffers,
-    image: &(impl MatTraitConst + ToInputArray),
-    cands: &[Candidate],
-    mode: SearchMode,
-    scratch: &mut Scratch,
-    best: &mut Option<Found>,
-) -> Result<bool, DetectorError> {
-    let half_win = config
-        .subpix_half_window
-        .unwrap_or_else(|| ((3.0 * config.blur_sigma_px + 2.0).ceil() as i32).clamp(3, 12));
-    for cand in cands.iter().take(3) {
-        cv.subpix.clear();
-        for c in &cand.corners {
-            cv.subpix.push(Point2f::new(c.x as f32, c.y as f32));
-        }
-        imgproc::corner_sub_pix(
-            image,
-            &mut cv.subpix,
-            Size::new(half_win, half_win),
-            Size::new(-1, -1),
-            TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 0.01)?,
-        )?;
-        let mut seeds = cand.corners;
-        for (s, p) in seeds.iter_mut().zip(cv.subpix.iter()) {
-            let q = V2::new(f64::from(p.x), f64::from(p.y));
-            // cornerSubPix can wander off a blunt or occluded corner; keep the coarse seed then.
-            if q.x.is_finite() && q.y.is_finite() && (q - *s).norm() <= f64::from(half_win) {
-                *s = q;
-            }
-        }
-        // cornerSubPix seeds are within a pixel or so, but a coarse seed it rejected can be
-        // off by a couple of coarse pixels at a blurred corner.
-        let search = f64::from(1u32 << config.coarse_levels) + 2.0;
-        // The highest-ranked candidate that refines at all is the answer, even if only
-        // Partial: falling through to a smaller quad that happens to verify fully would swap
-        // a partly occluded pattern for a decoy.
-        if let Some((c, v)) = refine_quad(view, lens, config, params, seeds, search, scratch) {
-            return Ok(keep(best, (c, v, mode)));
-        }
-    }
-    Ok(false)
+/// What the refinement stages of one `detect` call share: the image, the lens and the
+/// settings.
+struct Search<'a> {
+    view: View<'a>,
+    lens: &'a Lens,
+    config: &'a DetectorConfig,
+    params: EdgeParams,
 }
 
-/// Two-pass side fitting from clockwise seeds (distorted px) searched ±`search` px, then
-/// corner verification. Returns clockwise corners (distorted px) and their validity.
-fn refine_quad(
-    view: &View<'_>,
-    lens: &Lens,
-    config: &DetectorConfig,
-    params: &EdgeParams,
-    seeds: [V2; 4],
-    search: f64,
-    scratch: &mut Scratch,
-) -> Option<([V2; 4], [bool; 4])> {
-    let blur_reach = 3.0 * params.sigma + 3.0;
-    let mut ideal = seeds.map(|p| lens.undistort_px(p));
-    let mut sides: [Option<SideFit>; 4] = [None, None, None, None];
-    // Pass 1 only has to find each line near the seeds (sparse, single-tap, long profiles);
-    // pass 2 measures it (dense, three taps, short profiles centred on pass 1's line).
-    let passes = [
-        PassSpec {
-            half: search + blur_reach,
-            fine_half: search + blur_reach,
-            step: 1.0,
-            max_profiles: 24,
-            three_taps: false,
-        },
-        PassSpec {
-            half: blur_reach.max(5.0),
-            fine_half: params.sigma + 2.0,
-            step: 0.5,
-            max_profiles: 48,
-            three_taps: true,
-        },
-    ];
-    for (pass, spec) in passes.iter().enumerate() {
-        for (s, side) in sides.iter_mut().enumerate() {
-            *side = refine::fit_side(
-                view,
-                lens,
-                ideal[s],
-                ideal[(s + 1) % 4],
-                spec,
-                params,
-                scratch,
-            );
-        }
-        let mut next = ideal;
-        for (c, n) in next.iter_mut().enumerate() {
-            let (Some(a), Some(b)) = (&sides[(c + 3) % 4], &sides[c]) else {
-                // Without both sides this corner cannot be located; first pass gives up.
-                if pass == 0 {
-                    return None;
+impl Search<'_> {
+    /// cornerSubPix then edge refinement of the first few candidates.
+    fn try_candidates(
+        &self,
+        cv: &mut CvBuffers,
+        image: &(impl MatTraitConst + ToInputArray),
+        cands: &[Candidate],
+        mode: SearchMode,
+        scratch: &mut Scratch,
+        best: &mut Option<Found>,
+    ) -> Result<bool, DetectorError> {
+        let config = self.config;
+        let half_win = config
+            .subpix_half_window
+            .unwrap_or_else(|| ((3.0 * config.blur_sigma_px + 2.0).ceil() as i32).clamp(3, 12));
+        for cand in cands.iter().take(3) {
+            cv.subpix.clear();
+            for c in &cand.corners {
+                cv.subpix.push(Point2f::new(c.x as f32, c.y as f32));
+            }
+            imgproc::corner_sub_pix(
+                image,
+                &mut cv.subpix,
+                Size::new(half_win, half_win),
+                Size::new(-1, -1),
+                TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 0.01)?,
+            )?;
+            let mut seeds = cand.corners;
+            for (s, p) in seeds.iter_mut().zip(cv.subpix.iter()) {
+                let q = V2::new(f64::from(p.x), f64::from(p.y));
+                // cornerSubPix can wander off a blunt or occluded corner; keep the coarse seed then.
+                if q.x.is_finite() && q.y.is_finite() && (q - *s).norm() <= f64::from(half_win) {
+                    *s = q;
                 }
-                continue;
-            };
-            if let Some(p) = refine::intersect(a.point, a.dir, b.point, b.dir) {
-                *n = p;
+            }
+            // cornerSubPix seeds are within a pixel or so, but a coarse seed it rejected can be
+            // off by a couple of coarse pixels at a blurred corner.
+            let search = f64::from(1u32 << config.coarse_levels) + 2.0;
+            // The highest-ranked candidate that refines at all is the answer, even if only
+            // Partial: falling through to a smaller quad that happens to verify fully would swap
+            // a partly occluded pattern for a decoy.
+            if let Some((c, v)) = self.refine_quad(seeds, search, scratch) {
+                return Ok(keep(best, (c, v, mode)));
             }
         }
-        ideal = next;
+        Ok(false)
     }
-    let corners = ideal.map(|q| lens.distort_px(q));
-    if signed_area2(&corners) <= 0.0 {
-        return None;
+
+    /// Two-pass side fitting from clockwise seeds (distorted px) searched ±`search` px, then
+    /// corner verification. Returns clockwise corners (distorted px) and their validity.
+    fn refine_quad(
+        &self,
+        seeds: [V2; 4],
+        search: f64,
+        scratch: &mut Scratch,
+    ) -> Option<([V2; 4], [bool; 4])> {
+        let Self {
+            view,
+            lens,
+            config,
+            params,
+        } = self;
+        let blur_reach = 3.0 * params.sigma + 3.0;
+        let mut ideal = seeds.map(|p| lens.undistort_px(p));
+        let mut sides: [Option<SideFit>; 4] = [None, None, None, None];
+        // Pass 1 only has to find each line near the seeds (sparse, single-tap, long profiles);
+        // pass 2 measures it (dense, three taps, short profiles centred on pass 1's line).
+        let passes = [
+            PassSpec {
+                half: search + blur_reach,
+                fine_half: search + blur_reach,
+                step: 1.0,
+                max_profiles: 24,
+                three_taps: false,
+            },
+            PassSpec {
+                half: blur_reach.max(5.0),
+                fine_half: params.sigma + 2.0,
+                step: 0.5,
+                max_profiles: 48,
+                three_taps: true,
+            },
+        ];
+        for (pass, spec) in passes.iter().enumerate() {
+            for (s, side) in sides.iter_mut().enumerate() {
+                *side = refine::fit_side(
+                    view,
+                    lens,
+                    ideal[s],
+                    ideal[(s + 1) % 4],
+                    spec,
+                    params,
+                    scratch,
+                );
+            }
+            let mut next = ideal;
+            for (c, n) in next.iter_mut().enumerate() {
+                let (Some(a), Some(b)) = (&sides[(c + 3) % 4], &sides[c]) else {
+                    // Without both sides this corner cannot be located; first pass gives up.
+                    if pass == 0 {
+                        return None;
+                    }
+                    continue;
+                };
+                if let Some(p) = refine::intersect(a.point, a.dir, b.point, b.dir) {
+                    *n = p;
+                }
+            }
+            ideal = next;
+        }
+        let corners = ideal.map(|q| lens.distort_px(q));
+        if signed_area2(&corners) <= 0.0 {
+            return None;
+        }
+        let intr = &lens.intrinsics;
+        let mut valid = [false; 4];
+        for c in 0..4 {
+            let (Some(a), Some(b)) = (&sides[(c + 3) % 4], &sides[c]) else {
+                continue;
+            };
+            let p = corners[c];
+            valid[c] = p.x.is_finite()
+                && p.y.is_finite()
+                && intr.contains(p, config.border_margin_px)
+                && (p - seeds[c]).norm() <= 2.0 * search + 4.0
+                && refine::verify_corner(
+                    view,
+                    p,
+                    corners[(c + 3) % 4],
+                    corners[(c + 1) % 4],
+                    a,
+                    b,
+                    params,
+                );
+        }
+        if count(valid) == 0 {
+            return None;
+        }
+        Some((corners, valid))
     }
-    let intr = &lens.intrinsics;
-    let mut valid = [false; 4];
-    for c in 0..4 {
-        let (Some(a), Some(b)) = (&sides[(c + 3) % 4], &sides[c]) else {
-            continue;
-        };
-        let p = corners[c];
-        valid[c] = p.x.is_finite()
-            && p.y.is_finite()
-            && intr.contains(p, config.border_margin_px)
-            && (p - seeds[c]).norm() <= 2.0 * search + 4.0
-            && refine::verify_corner(
-                view,
-                p,
-                corners[(c + 3) % 4],
-                corners[(c + 1) % 4],
-                a,
-                b,
-                params,
-            );
-    }
-    if count(valid) == 0 {
-        return None;
-    }
-    Some((corners, valid))
 }

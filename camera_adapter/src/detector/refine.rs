@@ -57,16 +57,21 @@ impl View<'_> {
         f32::from(self.data[y * self.width + x])
     }
 
-    /// Bilinear intensity at (x, y) (pixel centres at integers); `None` off the image.
+    /// The whole pixel (x, y) truncates to, when `x, y >= min` and its right and lower
+    /// neighbours are inside the image.
     #[inline]
-    pub fn bilinear(&self, x: f64, y: f64) -> Option<f32> {
-        if !(x >= 0.0 && y >= 0.0) {
+    fn cell(&self, x: f64, y: f64, min: f64) -> Option<(usize, usize)> {
+        if !(x >= min && y >= min) {
             return None;
         }
         let (x0, y0) = (x as usize, y as usize);
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
-            return None;
-        }
+        (x0 + 1 < self.width && y0 + 1 < self.height).then_some((x0, y0))
+    }
+
+    /// Bilinear intensity at (x, y) (pixel centres at integers); `None` off the image.
+    #[inline]
+    pub fn bilinear(&self, x: f64, y: f64) -> Option<f32> {
+        let (x0, y0) = self.cell(x, y, 0.0)?;
         let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
         let top = self.at(x0, y0) * (1.0 - fx) + self.at(x0 + 1, y0) * fx;
         let bot = self.at(x0, y0 + 1) * (1.0 - fx) + self.at(x0 + 1, y0 + 1) * fx;
@@ -75,13 +80,7 @@ impl View<'_> {
 
     /// Mean of the 3 × 3 pixels centred on whole pixel (x, y); `None` near or off the border.
     pub fn mean3_px(&self, x: f64, y: f64) -> Option<f32> {
-        if !(x >= 1.0 && y >= 1.0) {
-            return None;
-        }
-        let (x, y) = (x as usize, y as usize);
-        if x + 1 >= self.width || y + 1 >= self.height {
-            return None;
-        }
+        let (x, y) = self.cell(x, y, 1.0)?;
         let mut acc = 0u32;
         for row in self
             .data

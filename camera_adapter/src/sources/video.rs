@@ -148,21 +148,13 @@ impl Video {
                         )?;
                     }
                 }
-                if let Some(w) = width_px {
-                    set_prop(
-                        &mut capture,
-                        "width_px",
-                        videoio::CAP_PROP_FRAME_WIDTH,
-                        f64::from(*w),
-                    )?;
-                }
-                if let Some(h) = height_px {
-                    set_prop(
-                        &mut capture,
-                        "height_px",
-                        videoio::CAP_PROP_FRAME_HEIGHT,
-                        f64::from(*h),
-                    )?;
+                for (key, prop, value) in [
+                    ("width_px", videoio::CAP_PROP_FRAME_WIDTH, width_px),
+                    ("height_px", videoio::CAP_PROP_FRAME_HEIGHT, height_px),
+                ] {
+                    if let Some(v) = value {
+                        set_prop(&mut capture, key, prop, f64::from(*v))?;
+                    }
                 }
                 if let Some(us) = exposure_us {
                     // V4L2: auto_exposure 1 = manual; exposure_time_absolute in 100 µs units.
