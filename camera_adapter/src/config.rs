@@ -65,13 +65,9 @@ pub struct CameraConfig {
     pub sim_image: SimImageSection,
     #[serde(default)]
     pub detector: DetectorSection,
-    #[serde(default)]
     pub files: Option<FilesSection>,
-    #[serde(default)]
     pub video: Option<VideoSection>,
-    #[serde(default)]
     pub v4l2: Option<V4l2Section>,
-    #[serde(default)]
     pub genicam: Option<GenicamSection>,
     #[serde(default)]
     pub teach: TeachSection,
@@ -251,7 +247,6 @@ pub struct VideoSection {
     /// A video file; relative to this file.
     pub path: String,
     /// Replay rate; absent = the file's own frame rate.
-    #[serde(default)]
     pub rate_hz: Option<f64>,
     #[serde(default, rename = "loop")]
     pub looping: bool,
@@ -269,13 +264,9 @@ pub enum DeviceKey {
 #[serde(deny_unknown_fields)]
 pub struct V4l2Section {
     pub device: DeviceKey,
-    #[serde(default)]
     pub width_px: Option<u32>,
-    #[serde(default)]
     pub height_px: Option<u32>,
-    #[serde(default)]
     pub fourcc: Option<String>,
-    #[serde(default)]
     pub exposure_us: Option<f64>,
 }
 
@@ -284,16 +275,11 @@ pub struct V4l2Section {
 pub struct GenicamSection {
     /// Camera id as Aravis lists it (`arv-tool-0.8`, e.g. `"Basler-21234567"`); absent = the
     /// first camera found.
-    #[serde(default)]
     pub camera: Option<String>,
-    #[serde(default)]
     pub exposure_us: Option<f64>,
-    #[serde(default)]
     pub gain_db: Option<f64>,
     /// Region of interest (offset 0, 0); absent = the camera's current one.
-    #[serde(default)]
     pub width_px: Option<u32>,
-    #[serde(default)]
     pub height_px: Option<u32>,
     #[serde(default = "default_timeout")]
     pub timeout_ms: f64,
@@ -418,10 +404,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
         SourceKind::SimPoints => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
         SourceKind::SimImage => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
         SourceKind::Files => {
-            let f = c
-                .files
-                .as_ref()
-                .ok_or_else(|| check.invalid("files", &"missing", "a [files] section"))?;
+            let f = required_section(&check, "files", &c.files)?;
             let spec = relative_to(path, &f.path);
             let paths = list_images(&spec.to_string_lossy())
                 .map_err(|e| check.invalid("files.path", &e, "a directory or glob with images"))?;
@@ -432,10 +415,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
             })
         }
         SourceKind::Video => {
-            let v = c
-                .video
-                .as_ref()
-                .ok_or_else(|| check.invalid("video", &"missing", "a [video] section"))?;
+            let v = required_section(&check, "video", &c.video)?;
             let p = relative_to(path, &v.path);
             if !p.is_file() {
                 return Err(check.invalid("video.path", &p.display(), "an existing video file"));
@@ -451,10 +431,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
             })
         }
         SourceKind::V4l2 => {
-            let v = c
-                .v4l2
-                .as_ref()
-                .ok_or_else(|| check.invalid("v4l2", &"missing", "a [v4l2] section"))?;
+            let v = required_section(&check, "v4l2", &c.v4l2)?;
             let device = match &v.device {
                 DeviceKey::Index(n) => Device::Index(
                     i32::try_from(*n)
@@ -545,6 +522,17 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
         teach_timeout: Duration::from_secs_f64(teach_timeout * 1e-3),
         teach_attempts: attempts,
     })
+}
+
+/// The `[name]` section the configured source reads.
+fn required_section<'a, T>(
+    check: &Check,
+    name: &str,
+    section: &'a Option<T>,
+) -> Result<&'a T, ConfigError> {
+    section
+        .as_ref()
+        .ok_or_else(|| check.invalid(name, &"missing", &format!("a [{name}] section")))
 }
 
 fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig, ConfigError> {
@@ -656,10 +644,7 @@ fn sim_image(
 
 #[cfg(feature = "genicam")]
 fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigError> {
-    let g = c
-        .genicam
-        .as_ref()
-        .ok_or_else(|| check.invalid("genicam", &"missing", "a [genicam] section"))?;
+    let g = required_section(check, "genicam", &c.genicam)?;
     let size = |key: &str, v: Option<u32>| match v {
         Some(v) if !(16..=16384).contains(&v) => Err(check.invalid(key, &v, "[16, 16384]")),
         v => Ok(v),

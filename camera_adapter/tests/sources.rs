@@ -50,8 +50,9 @@ fn write_config(dir: &Path, body: &str) -> PathBuf {
     p
 }
 
-fn open(config: &Path) -> Box<dyn FrameSource> {
-    let s = load_settings(config).expect("valid config");
+/// Writes `body` as the config in `dir` and opens its source.
+fn open(dir: &Path, body: &str) -> Box<dyn FrameSource> {
+    let s = load_settings(&write_config(dir, body)).expect("valid config");
     open_source(&s, None).expect("source opens")
 }
 
@@ -84,11 +85,10 @@ fn files_source_replays_in_name_order_reports_bad_files_and_ends() {
     std::fs::write(frames.join("002.png"), b"this is not a PNG").expect("write");
     std::fs::write(frames.join("notes.txt"), b"ignored: not an image").expect("write");
 
-    let cfg = write_config(
+    let mut src = open(
         &dir,
         "source = \"files\"\n[detector]\nblur_sigma_px = 1.5\n[files]\npath = \"frames\"\nrate_hz = 50.0\n",
     );
-    let mut src = open(&cfg);
     assert_eq!(src.name(), "files");
     assert_eq!(src.frame_period(), Some(Duration::from_millis(20)));
     assert_corners(&src.next_frame(None, 1).expect("frame 0"), &truth[0], 0.2);
@@ -104,11 +104,10 @@ fn files_source_replays_in_name_order_reports_bad_files_and_ends() {
     );
 
     // A glob, looping: after the last image the first comes again.
-    let cfg = write_config(
+    let mut src = open(
         &dir,
         "source = \"files\"\n[files]\npath = \"frames/00[013].png\"\nloop = true\n",
     );
-    let mut src = open(&cfg);
     for k in 0..3 {
         src.next_frame(None, k).expect("frame");
     }
@@ -144,11 +143,10 @@ fn video_source_reads_an_mjpg_avi_at_its_frame_rate_and_loops() {
     w.release().expect("close");
     drop(w);
 
-    let cfg = write_config(
+    let mut src = open(
         &dir,
         "source = \"video\"\n[video]\npath = \"clip.avi\"\nloop = true\n",
     );
-    let mut src = open(&cfg);
     assert_eq!(src.name(), "video");
     assert_eq!(src.frame_period(), Some(Duration::from_millis(100)));
     // JPEG compression costs some accuracy.
@@ -157,11 +155,10 @@ fn video_source_reads_an_mjpg_avi_at_its_frame_rate_and_loops() {
     }
     assert_corners(&src.next_frame(None, 2).expect("rewound"), &truth[0], 0.5);
 
-    let cfg = write_config(
+    let mut src = open(
         &dir,
         "source = \"video\"\n[video]\npath = \"clip.avi\"\nrate_hz = 5.0\n",
     );
-    let mut src = open(&cfg);
     assert_eq!(src.frame_period(), Some(Duration::from_millis(200)));
     for _ in 0..3 {
         src.next_frame(None, 1).expect("frame");
