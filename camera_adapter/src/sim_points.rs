@@ -79,6 +79,14 @@ impl SimPoints {
         ))
     }
 
+    /// The latest RobotState and its end-effector pose: what a simulated camera renders from.
+    pub fn latest_pose(
+        latest: Option<&RobotState>,
+    ) -> Result<(&RobotState, Isometry3<f64>), SourceError> {
+        let state = latest.ok_or(SourceError::NoRobotState)?;
+        Ok((state, Self::pose_of(state)?))
+    }
+
     /// Renders the frame a camera at `camera_pose` (in the base frame) sees.
     pub fn render(&mut self, camera_pose: &Isometry3<f64>, out: &mut FeatureFrame) {
         let c = &self.config;
@@ -130,8 +138,8 @@ impl FrameSource for SimPoints {
         latest: Option<&RobotState>,
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError> {
-        let state = latest.ok_or(SourceError::NoRobotState)?;
-        let camera_pose = Self::pose_of(state)? * self.config.hand_eye;
+        let (state, ee) = Self::latest_pose(latest)?;
+        let camera_pose = ee * self.config.hand_eye;
         let mut frame = FeatureFrame {
             capture_ns: now_ns,
             robot_state_seq: state.header.seq,

@@ -9,7 +9,7 @@ use ipc_types::{FeatureFrame, RobotState};
 use opencv::imgcodecs;
 use tracing::debug_span;
 
-use super::{ImagePipeline, frame_from_detection};
+use super::ImagePipeline;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// File extensions a directory listing picks up (case-insensitive).
@@ -107,15 +107,12 @@ impl FrameSource for Files {
                 path.display()
             )));
         }
-        let det = self.pipeline.track(&image).map_err(|e| match e {
-            SourceError::Decode(m) => SourceError::Decode(format!("{}: {m}", path.display())),
-            other => other,
-        })?;
-        Ok(frame_from_detection(
-            &det,
-            now_ns,
-            latest.map_or(0, |s| s.header.seq),
-        ))
+        self.pipeline
+            .frame(&image, now_ns, latest)
+            .map_err(|e| match e {
+                SourceError::Decode(m) => SourceError::Decode(format!("{}: {m}", path.display())),
+                other => other,
+            })
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {

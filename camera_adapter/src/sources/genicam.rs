@@ -13,7 +13,7 @@ use ipc_types::{FeatureFrame, RobotState};
 use opencv::core::{CV_8UC1, Mat, MatTraitConst, MatTraitManual};
 use tracing::{debug_span, info, warn};
 
-use super::{ImagePipeline, frame_from_detection};
+use super::ImagePipeline;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// Buffers in the acquisition pool.
@@ -188,7 +188,6 @@ impl FrameSource for GenICam {
         latest: Option<&RobotState>,
         _now_ns: u64,
     ) -> Result<FeatureFrame, SourceError> {
-        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
         let (buffer, capture_ns) = {
             let _span = debug_span!("capture", source = "genicam").entered();
             let b = self.newest()?;
@@ -197,8 +196,7 @@ impl FrameSource for GenICam {
         let copied = self.copy_into_image(&buffer);
         self.stream.push_buffer(buffer);
         copied?;
-        let det = self.pipeline.track(&self.image)?;
-        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+        self.pipeline.frame(&self.image, capture_ns, latest)
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {

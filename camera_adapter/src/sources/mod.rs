@@ -16,7 +16,7 @@ pub mod genicam;
 pub mod sim_image;
 pub mod video;
 
-use ipc_types::{FeatureFrame, FrameStatus};
+use ipc_types::{FeatureFrame, FrameStatus, RobotState};
 use nalgebra::Vector2;
 use opencv::core::{CV_8UC1, CV_8UC3, CV_8UC4, Mat, MatTraitConst, ToInputArray};
 use opencv::imgproc;
@@ -147,6 +147,19 @@ impl ImagePipeline {
     pub fn track(&mut self, image: &Mat) -> Result<Detection, SourceError> {
         let _span = debug_span!("detect").entered();
         self.detect_on(image, true)
+    }
+
+    /// The frame of one captured image ([`ImagePipeline::track`]), captured at `capture_ns`
+    /// after the robot state `latest` (`robot_state_seq` 0 before the first).
+    pub fn frame(
+        &mut self,
+        image: &Mat,
+        capture_ns: u64,
+        latest: Option<&RobotState>,
+    ) -> Result<FeatureFrame, SourceError> {
+        let det = self.track(image)?;
+        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
+        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
     }
 
     /// Detection of a grey `CV_8UC1` image without any conversion (the renderer's output).

@@ -14,7 +14,7 @@ use opencv::core::{Mat, MatTraitConst};
 use servo::camera::{Distortion, Intrinsics};
 use tracing::{debug, debug_span};
 
-use super::{ImagePipeline, frame_from_detection};
+use super::ImagePipeline;
 use crate::detector::DetectorConfig;
 use crate::render::{RenderError, RenderOptions, Renderer, Target};
 use crate::sim_points::SimPoints;
@@ -43,20 +43,12 @@ pub struct SimImageConfig {
 }
 
 /// The rendering camera.
+#[derive(Debug)]
 pub struct SimImage {
     config: SimImageConfig,
     renderer: Renderer,
     pipeline: ImagePipeline,
     frames: u64,
-}
-
-impl std::fmt::Debug for SimImage {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SimImage")
-            .field("config", &self.config)
-            .field("frames", &self.frames)
-            .finish_non_exhaustive()
-    }
 }
 
 impl SimImage {
@@ -132,14 +124,12 @@ impl FrameSource for SimImage {
         latest: Option<&RobotState>,
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError> {
-        let state = latest.ok_or(SourceError::NoRobotState)?;
-        let ee = SimPoints::pose_of(state)?;
+        let (_, ee) = SimPoints::latest_pose(latest)?;
         let image = {
             let _span = debug_span!("capture", source = "sim-image").entered();
             self.render_at_ee(&ee)?
         };
-        let det = self.pipeline.track(&image)?;
-        Ok(frame_from_detection(&det, now_ns, state.header.seq))
+        self.pipeline.frame(&image, now_ns, latest)
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {

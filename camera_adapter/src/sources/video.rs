@@ -12,7 +12,7 @@ use opencv::prelude::{VideoCaptureTrait, VideoCaptureTraitConst};
 use opencv::videoio::{self, VideoCapture};
 use tracing::{debug_span, info, warn};
 
-use super::{ImagePipeline, frame_from_detection};
+use super::ImagePipeline;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// A V4L2 device: an index (`/dev/video<index>`) or a device path.
@@ -209,7 +209,6 @@ impl FrameSource for Video {
         latest: Option<&RobotState>,
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError> {
-        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
         let got = {
             let _span = debug_span!("capture", source = self.name).entered();
             let mut got = self.read()?;
@@ -234,8 +233,7 @@ impl FrameSource for Video {
                 SourceError::EndOfStream
             });
         }
-        let det = self.pipeline.track(&self.frame)?;
-        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+        self.pipeline.frame(&self.frame, capture_ns, latest)
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {
