@@ -404,7 +404,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
         SourceKind::SimPoints => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
         SourceKind::SimImage => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
         SourceKind::Files => {
-            let f = required_section(&check, "files", &c.files)?;
+            let f = required_section(&check, "files", c.files.as_ref())?;
             let spec = relative_to(path, &f.path);
             let paths = list_images(&spec.to_string_lossy())
                 .map_err(|e| check.invalid("files.path", &e, "a directory or glob with images"))?;
@@ -415,7 +415,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
             })
         }
         SourceKind::Video => {
-            let v = required_section(&check, "video", &c.video)?;
+            let v = required_section(&check, "video", c.video.as_ref())?;
             let p = relative_to(path, &v.path);
             if !p.is_file() {
                 return Err(check.invalid("video.path", &p.display(), "an existing video file"));
@@ -431,7 +431,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
             })
         }
         SourceKind::V4l2 => {
-            let v = required_section(&check, "v4l2", &c.v4l2)?;
+            let v = required_section(&check, "v4l2", c.v4l2.as_ref())?;
             let device = match &v.device {
                 DeviceKey::Index(n) => Device::Index(
                     i32::try_from(*n)
@@ -528,11 +528,9 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
 fn required_section<'a, T>(
     check: &Check,
     name: &str,
-    section: &'a Option<T>,
+    section: Option<&'a T>,
 ) -> Result<&'a T, ConfigError> {
-    section
-        .as_ref()
-        .ok_or_else(|| check.invalid(name, &"missing", &format!("a [{name}] section")))
+    section.ok_or_else(|| check.invalid(name, &"missing", &format!("a [{name}] section")))
 }
 
 fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig, ConfigError> {
@@ -644,7 +642,7 @@ fn sim_image(
 
 #[cfg(feature = "genicam")]
 fn genicam(check: &Check, c: &CameraConfig) -> Result<SourceSettings, ConfigError> {
-    let g = required_section(check, "genicam", &c.genicam)?;
+    let g = required_section(check, "genicam", c.genicam.as_ref())?;
     let size = |key: &str, v: Option<u32>| match v {
         Some(v) if !(16..=16384).contains(&v) => Err(check.invalid(key, &v, "[16, 16384]")),
         v => Ok(v),
