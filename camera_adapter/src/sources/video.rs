@@ -12,7 +12,7 @@ use opencv::prelude::{VideoCaptureTrait, VideoCaptureTraitConst};
 use opencv::videoio::{self, VideoCapture};
 use tracing::{debug_span, info, warn};
 
-use super::{ImagePipeline, frame_from_detection};
+use super::ImagePipeline;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
 /// A V4L2 device: an index (`/dev/video<index>`) or a device path.
@@ -148,21 +148,13 @@ impl Video {
                         )?;
                     }
                 }
-                if let Some(w) = width_px {
-                    set_prop(
-                        &mut capture,
-                        "width_px",
-                        videoio::CAP_PROP_FRAME_WIDTH,
-                        f64::from(*w),
-                    )?;
-                }
-                if let Some(h) = height_px {
-                    set_prop(
-                        &mut capture,
-                        "height_px",
-                        videoio::CAP_PROP_FRAME_HEIGHT,
-                        f64::from(*h),
-                    )?;
+                for (key, prop, value) in [
+                    ("width_px", videoio::CAP_PROP_FRAME_WIDTH, width_px),
+                    ("height_px", videoio::CAP_PROP_FRAME_HEIGHT, height_px),
+                ] {
+                    if let Some(v) = value {
+                        set_prop(&mut capture, key, prop, f64::from(*v))?;
+                    }
                 }
                 if let Some(us) = exposure_us {
                     // V4L2: auto_exposure 1 = manual; exposure_time_absolute in 100 µs units.
@@ -217,7 +209,6 @@ impl FrameSource for Video {
         latest: Option<&RobotState>,
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError> {
-        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
         let got = {
             let _span = debug_span!("capture", source = self.name).entered();
             let mut got = self.read()?;
@@ -242,8 +233,7 @@ impl FrameSource for Video {
                 SourceError::EndOfStream
             });
         }
-        let det = self.pipeline.track(&self.frame)?;
-        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+        self.pipeline.frame(&self.frame, capture_ns, latest)
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {
