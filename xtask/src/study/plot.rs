@@ -4,6 +4,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{Result, anyhow};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use servo::sim::Scene;
@@ -77,6 +78,48 @@ fn padded(values: impl Iterator<Item = f64>, min_half: f64) -> std::ops::Range<f
     (c - half)..(c + half)
 }
 
+type Chart2d<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The axes and grid every 2-D figure draws.
+fn mesh(chart: &mut Chart2d, x_desc: &str, y_desc: &str) -> Result<()> {
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(err("mesh"))
+}
+
+/// One labelled line and its markers' legend entry.
+fn labelled_line(
+    chart: &mut Chart2d,
+    pts: &[(f64, f64)],
+    style: ShapeStyle,
+    label: impl Into<String>,
+) -> Result<()> {
+    chart
+        .draw_series(LineSeries::new(pts.to_vec(), style))
+        .map_err(err("series"))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+    Ok(())
+}
+
+/// The legend box every 2-D figure draws, at `position`.
+fn legend<'a>(chart: &mut Chart2d<'a, 'a>, position: SeriesLabelPosition) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 13))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(position)
+        .draw()
+        .map_err(err("legend"))
+}
+
 pub fn paper_figures(
     out: &Path,
     lr: &LawRun,
@@ -114,14 +157,7 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
         .y_label_area_size(60)
         .build_cartesian_2d(0f64..(n.max(2) - 1) as f64, y)
         .map_err(err("chart"))?;
-    chart
-        .configure_mesh()
-        .x_desc("step (0 = before the probe)")
-        .y_desc("s - s*")
-        .label_style((FONT, 14))
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(err("mesh"))?;
+    mesh(&mut chart, "step (0 = before the probe)", "s - s*")?;
     for (i, c) in point_colors().into_iter().enumerate() {
         for (axis, name) in [(0, "x"), (1, "y")] {
             let pts: Vec<(f64, f64)> = errs
@@ -134,11 +170,7 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
             } else {
                 c.mix(0.6).stroke_width(1)
             };
-            chart
-                .draw_series(LineSeries::new(pts.clone(), style))
-                .map_err(err("series"))?
-                .label(format!("{name}{}", i + 1))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+            labelled_line(&mut chart, &pts, style, format!("{name}{}", i + 1))?;
             if axis == 0 {
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
@@ -150,14 +182,7 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(err("legend"))?;
+    legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(err("write"))?;
     Ok(())
 }
@@ -184,25 +209,19 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
         // Image rows grow downwards.
         .build_cartesian_2d(0f64..w, h..0f64)
         .map_err(err("chart"))?;
-    chart
-        .configure_mesh()
-        .x_desc("u (px)")
-        .y_desc("v (px)")
-        .label_style((FONT, 14))
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(err("mesh"))?;
+    mesh(&mut chart, "u (px)", "v (px)")?;
     for (i, c) in point_colors().into_iter().enumerate() {
         let pts: Vec<(f64, f64)> = lr
             .obs
             .iter()
             .filter_map(|o| o.pixels.get(i).map(|p| (p[0], p[1])))
             .collect();
-        chart
-            .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-            .map_err(err("series"))?
-            .label(format!("point {}", i + 1))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        labelled_line(
+            &mut chart,
+            &pts,
+            c.stroke_width(2),
+            format!("point {}", i + 1),
+        )?;
         chart
             .draw_series(pts.iter().map(|&p| Circle::new(p, 2, c.filled())))
             .map_err(err("markers"))?;
@@ -217,14 +236,7 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
                 .map_err(err("desired"))?;
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::MiddleMiddle)
-        .draw()
-        .map_err(err("legend"))?;
+    legend(&mut chart, SeriesLabelPosition::MiddleMiddle)?;
     root.present().map_err(err("write"))?;
     Ok(())
 }
@@ -263,14 +275,7 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
             .y_label_area_size(60)
             .build_cartesian_2d(0f64..(n.max(2) - 1) as f64, y)
             .map_err(err("chart"))?;
-        chart
-            .configure_mesh()
-            .x_desc("step (0 = before the probe)")
-            .y_desc(unit)
-            .label_style((FONT, 14))
-            .light_line_style(WHITE)
-            .draw()
-            .map_err(err("mesh"))?;
+        mesh(&mut chart, "step (0 = before the probe)", unit)?;
         for (j, c) in axis_colors().into_iter().enumerate() {
             let pts: Vec<(f64, f64)> = lr
                 .obs
@@ -278,25 +283,12 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
                 .enumerate()
                 .map(|(k, o)| (k as f64, o.ee_error[first + j]))
                 .collect();
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                .map_err(err("series"))?
-                .label(names[j])
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                });
+            labelled_line(&mut chart, &pts, c.stroke_width(2), names[j])?;
             chart
                 .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
                 .map_err(err("markers"))?;
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 13))
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(err("legend"))?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
     root.present().map_err(err("write"))?;
     Ok(())
