@@ -94,6 +94,21 @@ where
     exit(name, run(settings))
 }
 
+/// [`run`] for a daemon's `run` command: the configuration of `args`, then `run` with the
+/// settings and the command's options.
+pub fn run_command<C, R, E>(
+    name: &'static str,
+    args: &RunArgs,
+    run: impl FnOnce(&C::Settings, &RunArgs) -> Result<R, E>,
+) -> ExitCode
+where
+    C: DaemonConfig,
+    R: Termination,
+    E: Display,
+{
+    self::run::<C, R, E>(name, &args.config, |s| run(&s, args))
+}
+
 /// The options of every daemon's `run` command (`#[command(flatten)]`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {

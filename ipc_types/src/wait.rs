@@ -409,6 +409,14 @@ impl Waiter {
             .map_or(0, |t| t.missed)
     }
 
+    /// A daemon loop's wait on its clock `tick` (no timeout): `None` on SIGINT/SIGTERM (stop
+    /// the loop), otherwise whether `tick` expired during this wait.
+    pub fn wait_ticked(&mut self, tick: Token) -> Result<Option<bool>, IpcError> {
+        let mut ticked = false;
+        let wake = self.wait(None, |t| ticked |= t == tick)?;
+        Ok((wake == Wake::Continue).then_some(ticked))
+    }
+
     /// Waits until a source is ready or `timeout_ns` passed (`None`: no timeout), then calls
     /// `on_ready` once per ready source. EINTR (any signal, SIGCONT after SIGSTOP among them)
     /// is [`Wake::Continue`]; SIGINT/SIGTERM is [`Wake::Terminate`] (also on later calls).
@@ -487,20 +495,40 @@ impl Waiter {
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_timer_ticks_on_its_period_and_counts_missed_periods() {
-        let mut w = Waiter::new().expect("waiter");
-        let t = w.add_timer(2_000_000).expect("timer");
-        assert_eq!(w.period_ns(t), 2_000_000);
-        let start = monotonic_ns();
+    /// Waits until timer `t`, the only source of `w`, has ticked `n` times.
+    fn wait_ticks(w: &mut Waiter, t: Token, n: usize) {
         let mut ticks = 0;
-        while ticks < 5 {
+        while ticks < n {
             w.wait(Some(1_000_000_000), |tok| {
                 assert_eq!(tok, t);
                 ticks += 1;
             })
             .expect("wait");
         }
+    }
+
+    #[test]
+    fn wait_ticked_says_whether_the_clock_ticked() {
+        let mut w = Waiter::new().expect("waiter");
+        let t = w.add_timer(1_000_000).expect("timer");
+        // A wait without a tick is a signal's EINTR; the timer is the only source.
+        (0..100)
+            .find(|_| w.wait_ticked(t).expect("wait") == Some(true))
+            .expect("a 1 ms clock ticks within 100 waits");
+        // Woken by `t`, never by the 1 s clock in two 1 ms waits.
+        let slow = w.add_timer(1_000_000_000).expect("timer");
+        for _ in 0..2 {
+            assert_eq!(w.wait_ticked(slow).expect("wait"), Some(false));
+        }
+    }
+
+    #[test]
+    fn a_timer_ticks_on_its_period_and_counts_missed_periods() {
+        let mut w = Waiter::new().expect("waiter");
+        let t = w.add_timer(2_000_000).expect("timer");
+        assert_eq!(w.period_ns(t), 2_000_000);
+        let start = monotonic_ns();
+        wait_ticks(&mut w, t, 5);
         let elapsed = monotonic_ns() - start;
         // Five 2 ms periods: at least 10 ms (minus the part of the first period before `start`).
         assert!(elapsed >= 8_000_000, "{elapsed} ns");
@@ -527,14 +555,7 @@ mod tests {
         let mut w = Waiter::new().expect("waiter");
         w.set_busy_poll(true);
         let t = w.add_timer(1_000_000).expect("timer");
-        let mut ticks = 0;
-        while ticks < 3 {
-            w.wait(Some(1_000_000_000), |tok| {
-                assert_eq!(tok, t);
-                ticks += 1;
-            })
-            .expect("wait");
-        }
+        wait_ticks(&mut w, t, 3);
         let mut w = Waiter::new().expect("waiter");
         w.set_busy_poll(true);
         let t0 = monotonic_ns();

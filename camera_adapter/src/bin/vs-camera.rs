@@ -30,7 +30,7 @@ use ipc_types::daemon::{self, Lifecycle, RunArgs};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::LatencyLog;
 use ipc_types::notify::write_status;
-use ipc_types::wait::{Waiter, Wake};
+use ipc_types::wait::Waiter;
 use ipc_types::{FeatureFrame, FrameStatus, Header, RobotState, services};
 use tracing::{debug, debug_span, info, warn};
 
@@ -73,9 +73,7 @@ enum Command {
 fn main() -> ExitCode {
     ipc_types::logging::init();
     match Cli::parse().command {
-        Command::Run(args) => {
-            daemon::run::<CameraConfig, _, _>(NAME, &args.config, |s| run(&s, &args))
-        }
+        Command::Run(args) => daemon::run_command::<CameraConfig, _, _>(NAME, &args, run),
         Command::Detect { config, images } => commands::detect(&config, &images),
         Command::Teach { config, out } => commands::teach(&config, &out),
     }
@@ -234,15 +232,9 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
 
     let mut latest: Option<RobotState> = None;
     loop {
-        let mut tick = false;
-        let wake = waiter.wait(None, |t| {
-            if t == tick_token {
-                tick = true;
-            }
-        })?;
-        if wake == Wake::Terminate {
+        let Some(tick) = waiter.wait_ticked(tick_token)? else {
             break;
-        }
+        };
         // Drained on every wake-up, not only after a notification: a restarted publisher may
         // take a moment to reach this listener, and the tick then bounds the delay.
         if let Some(st) = states.latest()? {

@@ -37,7 +37,7 @@ use clap::{Parser, Subcommand};
 use ipc_types::daemon::{self, Lifecycle, RunArgs};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::notify::write_status;
-use ipc_types::wait::{Waiter, Wake};
+use ipc_types::wait::Waiter;
 use ipc_types::{ControllerStatus, MotionState, PoseCommand, ResetRequest, RobotState, services};
 use robot_adapter::config::{self, DriverKind, DriverSettings, RobotConfig, Settings};
 use robot_adapter::driver::RobotDriver;
@@ -100,9 +100,7 @@ enum Command {
 fn main() -> ExitCode {
     ipc_types::logging::init();
     match Cli::parse().command {
-        Command::Run(args) => {
-            daemon::run::<RobotConfig, _, _>(NAME, &args.config, |s| run(&s, &args))
-        }
+        Command::Run(args) => daemon::run_command::<RobotConfig, _, _>(NAME, &args, run),
         Command::Jog {
             config,
             driver,
@@ -181,15 +179,9 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     );
 
     loop {
-        let mut tick = false;
-        let wake = waiter.wait(None, |t| {
-            if t == tick_token {
-                tick = true;
-            }
-        })?;
-        if wake == Wake::Terminate {
+        let Some(tick) = waiter.wait_ticked(tick_token)? else {
             break;
-        }
+        };
         let now = monotonic_ns();
         // Drained on every wake-up (see vs-camera): the tick bounds the delay if a restarted
         // controller's notifier has not reached this listener yet.
