@@ -20,12 +20,7 @@ use servo::{
 };
 
 /// Table I of the paper: the desired features (normalized coordinates).
-pub const TABLE_I: [[f64; 2]; 4] = [
-    [-0.3442, -0.1831],
-    [0.3331, -0.1916],
-    [0.3359, 0.2154],
-    [-0.3356, 0.2335],
-];
+pub use servo::sim::TABLE_I;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]

@@ -59,13 +59,7 @@ fn matches_the_library() {
     use servo::{Depths, Features, Law, LawInput, LawKind};
     let f = Features::from_slice(&[[-0.30, -0.15], [0.35, -0.20], [0.30, 0.25], [-0.36, 0.20]])
         .unwrap();
-    let d = Features::from_slice(&[
-        [-0.3442, -0.1831],
-        [0.3331, -0.1916],
-        [0.3359, 0.2154],
-        [-0.3356, 0.2335],
-    ])
-    .unwrap();
+    let d = Features::from_slice(&servo::sim::TABLE_I).unwrap();
     let z = Depths::from_slice("depths", &[0.6; 4]).unwrap();
     let law = Law {
         kind: LawKind::Traditional,

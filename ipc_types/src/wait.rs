@@ -507,6 +507,17 @@ mod tests {
         }
     }
 
+    /// A wait of `timeout_ns` on `w`, which has no source: [`Wake::Continue`] after at least
+    /// `min_ns`.
+    fn times_out(w: &mut Waiter, timeout_ns: u64, min_ns: u64) {
+        let t0 = monotonic_ns();
+        let r = w
+            .wait(Some(timeout_ns), |_| panic!("no source"))
+            .expect("wait");
+        assert_eq!(r, Wake::Continue);
+        assert!(monotonic_ns() - t0 >= min_ns);
+    }
+
     #[test]
     fn wait_ticked_says_whether_the_clock_ticked() {
         let mut w = Waiter::new().expect("waiter");
@@ -541,13 +552,7 @@ mod tests {
 
     #[test]
     fn a_timeout_without_sources_returns_continue() {
-        let mut w = Waiter::new().expect("waiter");
-        let t0 = monotonic_ns();
-        let r = w
-            .wait(Some(5_000_000), |_| panic!("no source"))
-            .expect("wait");
-        assert_eq!(r, Wake::Continue);
-        assert!(monotonic_ns() - t0 >= 4_000_000);
+        times_out(&mut Waiter::new().expect("waiter"), 5_000_000, 4_000_000);
     }
 
     #[test]
@@ -558,12 +563,7 @@ mod tests {
         wait_ticks(&mut w, t, 3);
         let mut w = Waiter::new().expect("waiter");
         w.set_busy_poll(true);
-        let t0 = monotonic_ns();
-        let r = w
-            .wait(Some(2_000_000), |_| panic!("no source"))
-            .expect("wait");
-        assert_eq!(r, Wake::Continue);
-        assert!(monotonic_ns() - t0 >= 2_000_000);
+        times_out(&mut w, 2_000_000, 2_000_000);
     }
 
     #[test]

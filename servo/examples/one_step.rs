@@ -7,12 +7,7 @@ use servo::{Depths, Features, LawInput, Servo, ServoConfig, ServoError};
 
 fn main() -> Result<(), ServoError> {
     // Table I: the desired corners in normalized image coordinates (eq 1).
-    let desired = Features::from_slice(&[
-        [-0.3442, -0.1831],
-        [0.3331, -0.1916],
-        [0.3359, 0.2154],
-        [-0.3356, 0.2335],
-    ])?;
+    let desired = Features::from_slice(&servo::sim::TABLE_I)?;
     // The current view: shifted right and rotated a little about the optical axis.
     let current =
         Features::from_slice(&[[-0.30, -0.20], [0.37, -0.17], [0.36, 0.24], [-0.31, 0.21]])?;

@@ -17,6 +17,14 @@ use crate::error::ServoError;
 use crate::features::{Depths, Features, MAX_POINTS};
 use crate::pose::Increment;
 
+/// Table I of the paper: the desired features (normalized coordinates, eq 1).
+pub const TABLE_I: [[f64; 2]; 4] = [
+    [-0.3442, -0.1831],
+    [0.3331, -0.1916],
+    [0.3359, 0.2154],
+    [-0.3356, 0.2335],
+];
+
 /// A scene: target points in the desired camera frame, seen by a camera.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
@@ -27,12 +35,6 @@ pub struct Scene {
 impl Scene {
     /// The paper's scene: a rectangle whose desired view is Table I at 0.6 m depth.
     pub fn paper() -> Self {
-        const TABLE_I: [[f64; 2]; 4] = [
-            [-0.3442, -0.1831],
-            [0.3331, -0.1916],
-            [0.3359, 0.2154],
-            [-0.3356, 0.2335],
-        ];
         let z = 0.6;
         Self {
             points: TABLE_I

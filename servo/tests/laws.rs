@@ -12,12 +12,7 @@ use servo::{
 
 fn rectangle() -> (Features, Features, Depths) {
     let f = Features::from_slice(&[[-0.30, -0.15], [0.35, -0.20], [0.30, 0.25], [-0.36, 0.20]]);
-    let d = Features::from_slice(&[
-        [-0.3442, -0.1831],
-        [0.3331, -0.1916],
-        [0.3359, 0.2154],
-        [-0.3356, 0.2335],
-    ]);
+    let d = Features::from_slice(&servo::sim::TABLE_I);
     let z = Depths::from_slice("depths", &[0.61, 0.58, 0.63, 0.66]).unwrap();
     (f.unwrap(), d.unwrap(), z)
 }
@@ -28,6 +23,12 @@ fn law(kind: LawKind, tt: TranslationTerm) -> Law {
         translation_term: tt,
         ..Law::default()
     }
+}
+
+/// The per-unit-gain command of `kind`/`tt` on the [`rectangle`].
+fn rect_unit(kind: LawKind, tt: TranslationTerm) -> Increment {
+    let (f, d, z) = rectangle();
+    unit(law(kind, tt), &f, &d, &z)
 }
 
 fn unit(l: Law, f: &Features, d: &Features, z: &Depths) -> Increment {
@@ -42,10 +43,9 @@ fn unit(l: Law, f: &Features, d: &Features, z: &Depths) -> Increment {
 
 #[test]
 fn rotation_is_the_same_in_every_law() {
-    let (f, d, z) = rectangle();
-    let t = unit(law(LawKind::Traditional, TranslationTerm::Full), &f, &d, &z);
+    let t = rect_unit(LawKind::Traditional, TranslationTerm::Full);
     for tt in [TranslationTerm::Full, TranslationTerm::TranslationOnly] {
-        let r = unit(law(LawKind::RotationalCompensation, tt), &f, &d, &z);
+        let r = rect_unit(LawKind::RotationalCompensation, tt);
         assert!((r.rotation - t.rotation).norm() < 1e-15, "{tt:?}");
     }
 }
@@ -61,29 +61,19 @@ fn eq9_compensation_identities() {
         desired_depths: None,
     };
     let e = input.error();
-    let trad = unit(law(LawKind::Traditional, TranslationTerm::Full), &f, &d, &z);
+    let trad = rect_unit(LawKind::Traditional, TranslationTerm::Full);
     let w = trad.rotation;
     let lw_w = l.rotational_motion(&w);
     let v_caw = -l.solve_translational(&lw_w, 1e6).unwrap().x;
 
     // Full: v = v_cap (from eq 6) + v_caw.
-    let full = unit(
-        law(LawKind::RotationalCompensation, TranslationTerm::Full),
-        &f,
-        &d,
-        &z,
-    );
+    let full = rect_unit(LawKind::RotationalCompensation, TranslationTerm::Full);
     assert!((full.translation - (trad.translation + v_caw)).norm() < 1e-12);
 
     // Translation-only: v = −L_vn⁺ e − L_vn⁺ L_wn ω.
-    let only = unit(
-        law(
-            LawKind::RotationalCompensation,
-            TranslationTerm::TranslationOnly,
-        ),
-        &f,
-        &d,
-        &z,
+    let only = rect_unit(
+        LawKind::RotationalCompensation,
+        TranslationTerm::TranslationOnly,
     );
     let v_cap = -l.solve_translational(&e, 1e6).unwrap().x;
     assert!((only.translation - (v_cap + v_caw)).norm() < 1e-12);
@@ -103,24 +93,13 @@ fn eq9_compensation_identities() {
 /// adds the compensation on top of a translation that already contains it.
 #[test]
 fn translation_only_reading_equals_the_traditional_law() {
-    let (f, d, z) = rectangle();
-    let t = unit(law(LawKind::Traditional, TranslationTerm::Full), &f, &d, &z);
-    let only = unit(
-        law(
-            LawKind::RotationalCompensation,
-            TranslationTerm::TranslationOnly,
-        ),
-        &f,
-        &d,
-        &z,
+    let t = rect_unit(LawKind::Traditional, TranslationTerm::Full);
+    let only = rect_unit(
+        LawKind::RotationalCompensation,
+        TranslationTerm::TranslationOnly,
     );
     assert!((only.translation - t.translation).norm() < 1e-12 * t.translation.norm().max(1.0));
-    let full = unit(
-        law(LawKind::RotationalCompensation, TranslationTerm::Full),
-        &f,
-        &d,
-        &z,
-    );
+    let full = rect_unit(LawKind::RotationalCompensation, TranslationTerm::Full);
     assert!(
         (full.translation - t.translation).norm() > 1e-3,
         "full differs by v_caw"

@@ -108,6 +108,14 @@ fn labelled_line(
     Ok(())
 }
 
+/// A filled circle of `radius` at each of `pts`.
+fn dots(chart: &mut Chart2d, pts: &[(f64, f64)], radius: u32, c: RGBColor) -> Result<()> {
+    chart
+        .draw_series(pts.iter().map(|&p| Circle::new(p, radius, c.filled())))
+        .map_err(err("markers"))?;
+    Ok(())
+}
+
 /// The legend box every 2-D figure draws, at `position`.
 fn legend<'a>(chart: &mut Chart2d<'a, 'a>, position: SeriesLabelPosition) -> Result<()> {
     chart
@@ -172,9 +180,7 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
             };
             labelled_line(&mut chart, &pts, style, format!("{name}{}", i + 1))?;
             if axis == 0 {
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                    .map_err(err("markers"))?;
+                dots(&mut chart, &pts, 3, c)?;
             } else {
                 chart
                     .draw_series(pts.iter().map(|&p| TriangleMarker::new(p, 4, c)))
@@ -222,9 +228,7 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
             c.stroke_width(2),
             format!("point {}", i + 1),
         )?;
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, 2, c.filled())))
-            .map_err(err("markers"))?;
+        dots(&mut chart, &pts, 2, c)?;
         if let Some(&p0) = pts.first() {
             chart
                 .draw_series([Circle::new(p0, 7, c.stroke_width(2))])
@@ -284,9 +288,7 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
                 .map(|(k, o)| (k as f64, o.ee_error[first + j]))
                 .collect();
             labelled_line(&mut chart, &pts, c.stroke_width(2), names[j])?;
-            chart
-                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                .map_err(err("markers"))?;
+            dots(&mut chart, &pts, 3, c)?;
         }
         legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
