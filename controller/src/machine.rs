@@ -398,17 +398,23 @@ impl Machine {
         self.cmd_seq
     }
 
+    /// Awaits the reply to `seq`, a hold or the probe (no servo step): no motion of a step is
+    /// in flight, and the step clock starts afresh.
+    fn await_non_step(&mut self, seq: u64, now_ns: u64, kind: Pending) {
+        self.awaiting = Some(Awaiting {
+            seq,
+            sent_ns: now_ns,
+            kind,
+        });
+        self.last_motion = None;
+        self.last_step_ns = 0;
+    }
+
     /// Commands a hold and waits in `next` (Holding or Fault). Fault is final: the daemon sends
     /// the hold and exits with code 1 ([`Machine::exit_code`]).
     pub fn hold(&mut self, now_ns: u64, next: ControllerState) {
         let seq = self.command(now_ns, 0, &Increment::ZERO, true);
-        self.awaiting = Some(Awaiting {
-            seq,
-            sent_ns: now_ns,
-            kind: Pending::Hold,
-        });
-        self.last_motion = None;
-        self.last_step_ns = 0;
+        self.await_non_step(seq, now_ns, Pending::Hold);
         if next == ControllerState::Holding && self.state != ControllerState::Holding {
             self.status.holds = self.status.holds.saturating_add(1);
         }
@@ -822,13 +828,7 @@ impl Machine {
         self.status.k = 0.0;
         self.status.lambda = 0.0;
         let seq = self.command(now_ns, f.frame_seq, &probe, false);
-        self.awaiting = Some(Awaiting {
-            seq,
-            sent_ns: now_ns,
-            kind: Pending::Probe,
-        });
-        self.last_motion = None;
-        self.last_step_ns = 0;
+        self.await_non_step(seq, now_ns, Pending::Probe);
         info!(seq, "depth probe sent");
         self.set_state(ControllerState::DepthProbe);
     }
@@ -1250,17 +1250,22 @@ mod tests {
         c
     }
 
+    /// At 5.1 s, the next frame arrives captured 5 s earlier, and the machine decides.
+    fn decide_on_a_5_s_old_frame(m: &mut Machine) {
+        let now = 5_100 * MS;
+        let mut old = frame(2, now, 2);
+        old.capture_ns = now - 5_000 * MS;
+        m.on_frame(&old, now);
+        m.decide(now, || now);
+    }
+
     /// Issue 14: with the shipped policy a frame captured 5 s earlier produced a motion.
     #[test]
     fn by_default_a_stale_frame_gets_a_hold_not_a_motion() {
         // The cycle time out of the way: only the frame's age is judged here.
         let mut m = machine(&format!("{CONSTANT}\n[timing]\ncycle_time_ms = 60000.0"));
         servoing_after_one_step(&mut m);
-        let now = 5_100 * MS;
-        let mut old = frame(2, now, 2);
-        old.capture_ns = now - 5_000 * MS;
-        m.on_frame(&old, now);
-        m.decide(now, || now);
+        decide_on_a_5_s_old_frame(&mut m);
         let c = m.take_command().expect("a command");
         assert!(c.is_hold(), "a motion from a frame captured 5 s ago: {c:?}");
         assert_eq!(m.state(), ControllerState::Holding);
@@ -1315,11 +1320,7 @@ mod tests {
             "{CONSTANT}\n[timing]\nviolation_policy = \"warn\""
         ));
         servoing_after_one_step(&mut m);
-        let now = 5_100 * MS;
-        let mut old = frame(2, now, 2);
-        old.capture_ns = now - 5_000 * MS;
-        m.on_frame(&old, now);
-        m.decide(now, || now);
+        decide_on_a_5_s_old_frame(&mut m);
         assert!(m.take_command().is_some_and(|c| !c.is_hold()));
         assert_eq!(m.state(), ControllerState::Servoing);
         let s = m.status_snapshot();

@@ -16,6 +16,17 @@ fn paper_start() -> Isometry3<f64> {
     offset_pose(rot, Vector3::new(0.03, -0.02, -0.25), 0.6)
 }
 
+/// A 0.2 m × 0.14 m rectangle at 0.6 m in the desired view.
+fn rectangle() -> Scene {
+    Scene::rectangle(0.2, 0.14, 0.6)
+}
+
+/// A start rotated by `rot` (rotation vector, rad) and moved by `t` (m) from the desired pose,
+/// about the target 0.6 m away ([`offset_pose`]).
+fn start_at(rot: [f64; 3], t: [f64; 3]) -> Isometry3<f64> {
+    offset_pose(Vector3::from(rot), Vector3::from(t), 0.6)
+}
+
 fn desired(scene: &Scene) -> Features {
     scene
         .view(&Isometry3::identity())
@@ -61,12 +72,8 @@ fn a_hand_eye_error_moves_the_plant_as_the_robot_would_and_ibvs_still_converges(
         Vector3::new(1.0, -1.0, 1.0).normalize() * 1f64.to_radians(),
     );
     let err = cal.inverse() * (cal * delta);
-    let scene = Scene::rectangle(0.2, 0.14, 0.6);
-    let start = offset_pose(
-        Vector3::new(0.05, -0.1, 0.3),
-        Vector3::new(0.02, -0.01, -0.1),
-        0.6,
-    );
+    let scene = rectangle();
+    let start = start_at([0.05, -0.1, 0.3], [0.02, -0.01, -0.1]);
     let cfg = SimConfig {
         execution: Some(err),
         ..SimConfig::default()
@@ -90,12 +97,8 @@ fn a_hand_eye_error_moves_the_plant_as_the_robot_would_and_ibvs_still_converges(
 
 #[test]
 fn the_oracle_gives_the_law_the_true_depths_and_needs_no_probe() {
-    let scene = Scene::rectangle(0.2, 0.14, 0.6);
-    let start = offset_pose(
-        Vector3::new(0.0, 0.2, 0.3),
-        Vector3::new(0.0, 0.0, -0.15),
-        0.6,
-    );
+    let scene = rectangle();
+    let start = start_at([0.0, 0.2, 0.3], [0.0, 0.0, -0.15]);
     let cfg = SimConfig {
         depth: DepthSource::True,
         ..SimConfig::default()
@@ -115,12 +118,8 @@ fn the_oracle_gives_the_law_the_true_depths_and_needs_no_probe() {
 
 #[test]
 fn estimated_depths_come_from_the_probe() {
-    let scene = Scene::rectangle(0.2, 0.14, 0.6);
-    let start = offset_pose(
-        Vector3::new(0.0, 0.1, 0.0),
-        Vector3::new(0.0, 0.0, -0.2),
-        0.6,
-    );
+    let scene = rectangle();
+    let start = start_at([0.0, 0.1, 0.0], [0.0, 0.0, -0.2]);
     let r = sim::run(&scene, start, &SimConfig::default());
     assert_eq!(r.outcome, Outcome::Converged);
     // Without noise, eq 4 after the probe gives the true depths at the first step's pose.
@@ -142,7 +141,7 @@ fn estimated_depths_come_from_the_probe() {
 
 #[test]
 fn the_machines_max_steps_fault_is_a_step_limit() {
-    let scene = Scene::rectangle(0.2, 0.14, 0.6);
+    let scene = rectangle();
     let cfg = SimConfig {
         max_steps: 2,
         ..SimConfig::default()
@@ -158,7 +157,7 @@ fn the_machines_max_steps_fault_is_a_step_limit() {
 
 #[test]
 fn a_law_that_refuses_every_frame_ends_as_refused_with_its_reason() {
-    let scene = Scene::rectangle(0.2, 0.14, 0.6);
+    let scene = rectangle();
     let mut cfg = SimConfig {
         depth: DepthSource::True,
         ..SimConfig::default()

@@ -21,14 +21,7 @@ impl Default for Convergence {
 
 impl Convergence {
     pub fn validate(&self) -> Result<(), ServoError> {
-        if !(self.threshold.is_finite() && self.threshold > 0.0) {
-            return Err(ServoError::InvalidParameter {
-                key: "threshold",
-                value: self.threshold,
-                allowed: "> 0 and finite",
-            });
-        }
-        Ok(())
+        ServoError::check_positive("threshold", self.threshold)
     }
 
     /// Whether the sets are the same size and every coordinate error is below the threshold.

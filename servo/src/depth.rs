@@ -57,13 +57,7 @@ impl Default for DepthConfig {
 
 impl DepthConfig {
     pub fn validate(&self) -> Result<(), ServoError> {
-        if !(self.min_parallax.is_finite() && self.min_parallax > 0.0) {
-            return Err(ServoError::InvalidParameter {
-                key: "min_parallax",
-                value: self.min_parallax,
-                allowed: "> 0 and finite",
-            });
-        }
+        ServoError::check_positive("min_parallax", self.min_parallax)?;
         if !self.probe.is_finite() || self.probe.translation.norm() == 0.0 {
             return Err(ServoError::InvalidParameter {
                 key: "probe translation",

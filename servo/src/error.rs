@@ -62,3 +62,18 @@ pub enum ServoError {
         allowed: &'static str,
     },
 }
+
+impl ServoError {
+    /// `Ok` if parameter `key`'s `value` is positive and finite, else [`Self::InvalidParameter`].
+    pub fn check_positive(key: &'static str, value: f64) -> Result<(), Self> {
+        if value.is_finite() && value > 0.0 {
+            Ok(())
+        } else {
+            Err(Self::InvalidParameter {
+                key,
+                value,
+                allowed: "> 0 and finite",
+            })
+        }
+    }
+}

@@ -46,22 +46,8 @@ impl Monitor {
 
     /// Checks the limits are positive and finite.
     pub fn validate(&self) -> Result<(), ServoError> {
-        let ok = |v: f64| v.is_finite() && v > 0.0;
-        if !ok(self.max_translation_m) {
-            return Err(ServoError::InvalidParameter {
-                key: "max_translation_step",
-                value: self.max_translation_m,
-                allowed: "> 0 and finite",
-            });
-        }
-        if !ok(self.max_rotation_rad) {
-            return Err(ServoError::InvalidParameter {
-                key: "max_rotation_step",
-                value: self.max_rotation_rad,
-                allowed: "> 0 and finite",
-            });
-        }
-        Ok(())
+        ServoError::check_positive("max_translation_step", self.max_translation_m)?;
+        ServoError::check_positive("max_rotation_step", self.max_rotation_rad)
     }
 
     /// `k` of eq 11 for a command.
@@ -86,25 +72,28 @@ impl Monitor {
         if !cmd.is_finite() {
             return Err(ServoError::NonFiniteCommand);
         }
-        let t = self.norm.of(&cmd.translation);
-        if t > self.max_translation_m * SLACK {
-            return Err(ServoError::MonitorViolation {
-                what: "translation",
-                value: t,
-                limit: self.max_translation_m,
-                k,
-            });
-        }
-        let r = self.norm.of(&cmd.rotation);
-        if r > self.max_rotation_rad * SLACK {
-            return Err(ServoError::MonitorViolation {
-                what: "rotation",
-                value: r,
-                limit: self.max_rotation_rad,
-                k,
-            });
-        }
-        Ok(())
+        let within = |what, value: f64, limit: f64| {
+            if value > limit * SLACK {
+                Err(ServoError::MonitorViolation {
+                    what,
+                    value,
+                    limit,
+                    k,
+                })
+            } else {
+                Ok(())
+            }
+        };
+        within(
+            "translation",
+            self.norm.of(&cmd.translation),
+            self.max_translation_m,
+        )?;
+        within(
+            "rotation",
+            self.norm.of(&cmd.rotation),
+            self.max_rotation_rad,
+        )
     }
 }
 
