@@ -268,6 +268,14 @@ mod tests {
         d
     }
 
+    /// The error `load_config` must give for `path`.
+    fn config_error_text(path: &Path) -> String {
+        load_config::<Cfg>(path)
+            .map(|_| ())
+            .expect_err("a configuration error")
+            .to_string()
+    }
+
     #[test]
     fn a_bad_configuration_exits_2_before_run_and_realtime_is_checked_first() {
         let d = dir("bad");
@@ -280,25 +288,17 @@ mod tests {
         });
         assert_eq!(code, ExitCode::from(EXIT_CONFIG));
         assert!(!ran, "run must not start on a bad configuration");
-        let e = load_config::<Cfg>(&bad)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string();
+        let e = config_error_text(&bad);
         assert!(
             e.contains("bad.toml") && e.contains("`x`") && e.contains("[0, 1]"),
             "{e}"
         );
         // Both bad: the realtime section is reported (it is checked before the rest).
         std::fs::write(&bad, "x = 2.0\n[realtime]\nsched_fifo_priority = 100\n").unwrap();
-        let e = load_config::<Cfg>(&bad)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string();
+        let e = config_error_text(&bad);
         assert!(e.contains("realtime.sched_fifo_priority"), "{e}");
-        let e = load_config::<Cfg>(&d.join("missing.toml"))
-            .map(|_| ())
-            .unwrap_err();
-        assert!(e.to_string().contains("missing.toml"), "{e}");
+        let e = config_error_text(&d.join("missing.toml"));
+        assert!(e.contains("missing.toml"), "{e}");
         std::fs::remove_dir_all(&d).ok();
     }
 

@@ -611,17 +611,23 @@ mod tests {
         })
     }
 
+    /// One wait of `w` while `tx` is written to after `delay_ms`: it wakes exactly once.
+    fn one_wake_on_write(w: &mut Waiter, tx: UnixStream, delay_ms: u64) -> UnixStream {
+        let writer = write_after(tx, std::time::Duration::from_millis(delay_ms));
+        let mut woke = 0;
+        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
+        let tx = writer.join().expect("writer");
+        assert_eq!(woke, 1);
+        tx
+    }
+
     #[test]
     fn a_message_inside_the_spin_window_is_caught_spinning() {
         let mut w = Waiter::new().expect("waiter");
         // The window (±500 ms around a time 10 ms away) is already open: the wait spins.
         w.set_spin_window(500_000_000);
         let (_rx, tx) = anticipated_stream(&mut w, monotonic_ns() + 10_000_000);
-        let writer = write_after(tx, std::time::Duration::from_millis(10));
-        let mut woke = 0;
-        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
-        let _tx = writer.join().expect("writer");
-        assert_eq!(woke, 1);
+        let _tx = one_wake_on_write(&mut w, tx, 10);
         assert_eq!(
             w.spin_stats(),
             SpinStats {
@@ -641,11 +647,7 @@ mod tests {
         // Due in 400 ms, window from 380 ms; the message comes at 20 ms, while sleeping.
         let t0 = monotonic_ns();
         let (_rx, tx) = anticipated_stream(&mut w, t0 + 400_000_000);
-        let writer = write_after(tx, std::time::Duration::from_millis(20));
-        let mut woke = 0;
-        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
-        let tx = writer.join().expect("writer");
-        assert_eq!(woke, 1);
+        let tx = one_wake_on_write(&mut w, tx, 20);
         assert!(
             monotonic_ns() - t0 < 380_000_000,
             "woke in the sleep, not the window"

@@ -4,6 +4,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{Result, anyhow};
+use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
@@ -78,6 +79,13 @@ fn padded(values: impl Iterator<Item = f64>, min_half: f64) -> std::ops::Range<f
     (c - half)..(c + half)
 }
 
+/// A white figure of `size` pixels, written to `path` by `present`.
+fn canvas(path: &Path, size: (u32, u32)) -> Result<DrawingArea<BitMapBackend<'_>, Shift>> {
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(err("fill"))?;
+    Ok(root)
+}
+
 type Chart2d<'a, 'b> =
     ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
@@ -150,8 +158,7 @@ pub fn paper_figures(
 
 /// Fig 3 / 8: feature errors on the normalized image plane per observation.
 fn features(path: &Path, lr: &LawRun) -> Result<()> {
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, SIZE)?;
     let n = lr.obs.len();
     let errs: Vec<Vec<[f64; 2]>> = lr.obs.iter().map(|o| o.feature_error.clone()).collect();
     let y = padded(errs.iter().flatten().flat_map(|e| [e[0], e[1]]), 0.03);
@@ -199,8 +206,7 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
         f64::from(scene.intrinsics.width),
         f64::from(scene.intrinsics.height),
     );
-    let root = BitMapBackend::new(path, (900, 740)).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, (900, 740))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!(
@@ -247,8 +253,7 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
 
 /// Fig 5 / 10: end-effector position (a) and orientation (b) errors per observation.
 fn pose(path: &Path, lr: &LawRun) -> Result<()> {
-    let root = BitMapBackend::new(path, (900, 820)).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, (900, 820))?;
     let panels = root.split_evenly((2, 1));
     let n = lr.obs.len();
     let parts = [
@@ -298,8 +303,7 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
 
 /// Fig 6 / 11: the end-effector's trajectory in the desired end-effector frame (mm).
 fn trajectory(path: &Path, lr: &LawRun) -> Result<()> {
-    let root = BitMapBackend::new(path, (900, 760)).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, (900, 760))?;
     let pts: Vec<(f64, f64, f64)> = lr
         .obs
         .iter()
