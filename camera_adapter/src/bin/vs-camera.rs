@@ -231,10 +231,8 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     life.ready("Waiting for the robot state", monotonic_ns());
 
     let mut latest: Option<RobotState> = None;
-    loop {
-        let Some(tick) = waiter.wait_ticked(tick_token)? else {
-            break;
-        };
+    // Until SIGINT/SIGTERM.
+    while let Some(tick) = waiter.wait_ticked(tick_token)? {
         // Drained on every wake-up, not only after a notification: a restarted publisher may
         // take a moment to reach this listener, and the tick then bounds the delay.
         if let Some(st) = states.latest()? {

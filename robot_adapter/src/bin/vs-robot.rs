@@ -178,10 +178,8 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
         monotonic_ns(),
     );
 
-    loop {
-        let Some(tick) = waiter.wait_ticked(tick_token)? else {
-            break;
-        };
+    // Until SIGINT/SIGTERM.
+    while let Some(tick) = waiter.wait_ticked(tick_token)? {
         let now = monotonic_ns();
         // Drained on every wake-up (see vs-camera): the tick bounds the delay if a restarted
         // controller's notifier has not reached this listener yet.
