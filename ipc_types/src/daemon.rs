@@ -1,6 +1,7 @@
 //! The skeleton every vservo daemon shares, so each binary keeps only its own wiring.
 //!
-//! A daemon's `main` is [`run`] (or [`exit`] for a tool without a configuration file):
+//! A daemon's `main` is [`run`] ([`run_command`] for a `run` subcommand of [`RunArgs`];
+//! [`exit`] for a tool without a configuration file):
 //!
 //! 1. the configuration is loaded and validated ([`DaemonConfig`]); any error is printed as
 //!    `NAME: configuration error: …` on stderr and the process exits 2 ([`EXIT_CONFIG`]);
@@ -13,7 +14,8 @@
 //! Inside `run`, a [`Lifecycle`] carries what every loop repeats, in the order of the states
 //! of a ROS 2 managed node: created at start (the latency log's buffer is reserved then),
 //! [`Lifecycle::ready`] once the services are open (`READY=1`), [`Lifecycle::cycle`] at the end
-//! of every loop iteration (the watchdog ping and status line, the allocation window),
+//! of every loop iteration (the watchdog ping and status line, the allocation window; a clocked
+//! loop is `while let Some(tick) = waiter.wait_ticked(clock)?`),
 //! [`Lifecycle::stopping`] as soon as the loop ends (the allocation count is taken before
 //! anything at exit allocates; `STOPPING=1`), the daemon's own teardown, then
 //! [`Lifecycle::finish`]: the spin statistics, the latency log and the allocation report.
