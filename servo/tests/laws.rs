@@ -216,6 +216,24 @@ fn step(f: &[[f64; 2]], d: &[[f64; 2]], z: &[f64]) -> Result<servo::Step, ServoE
 
 const SQ: [[f64; 2]; 4] = [[-0.2, -0.15], [0.2, -0.15], [0.2, 0.15], [-0.2, 0.15]];
 
+/// `f` seen at the desired pose, with depths `z` and no desired depths.
+fn at_desired<'a>(f: &'a Features, z: &'a Depths) -> LawInput<'a> {
+    LawInput {
+        features: f,
+        desired: f,
+        depths: z,
+        desired_depths: None,
+    }
+}
+
+/// The [`SQ`] features, every point 0.6 m deep.
+fn square_at_0_6_m() -> (Features, Depths) {
+    (
+        Features::from_slice(&SQ).unwrap(),
+        Depths::from_slice("depths", &[0.6; 4]).unwrap(),
+    )
+}
+
 #[test]
 fn bad_input_gives_a_typed_error_and_no_command() {
     let z4 = [0.6; 4];
@@ -291,14 +309,8 @@ fn bad_input_gives_a_typed_error_and_no_command() {
 
 #[test]
 fn ill_conditioning_above_the_bound_is_refused() {
-    let f = Features::from_slice(&SQ).unwrap();
-    let z = Depths::from_slice("depths", &[0.6; 4]).unwrap();
-    let input = LawInput {
-        features: &f,
-        desired: &f,
-        depths: &z,
-        desired_depths: None,
-    };
+    let (f, z) = square_at_0_6_m();
+    let input = at_desired(&f, &z);
     let tight = Law {
         max_condition: 2.0,
         ..Law::default()
@@ -312,15 +324,9 @@ fn ill_conditioning_above_the_bound_is_refused() {
 
 #[test]
 fn desired_and_mean_need_desired_depths() {
-    let f = Features::from_slice(&SQ).unwrap();
-    let z = Depths::from_slice("depths", &[0.6; 4]).unwrap();
+    let (f, z) = square_at_0_6_m();
     for interaction in [InteractionChoice::Desired, InteractionChoice::Mean] {
-        let input = LawInput {
-            features: &f,
-            desired: &f,
-            depths: &z,
-            desired_depths: None,
-        };
+        let input = at_desired(&f, &z);
         let law = Law {
             interaction,
             ..Law::default()
