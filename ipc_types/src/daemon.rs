@@ -1,6 +1,7 @@
 //! The skeleton every vservo daemon shares, so each binary keeps only its own wiring.
 //!
-//! A daemon's `main` is [`run`] (or [`exit`] for a tool without a configuration file):
+//! A daemon's `main` is [`run`] ([`run_command`] for a `run` subcommand of [`RunArgs`];
+//! [`exit`] for a tool without a configuration file):
 //!
 //! 1. the configuration is loaded and validated ([`DaemonConfig`]); any error is printed as
 //!    `NAME: configuration error: …` on stderr and the process exits 2 ([`EXIT_CONFIG`]);
@@ -13,7 +14,8 @@
 //! Inside `run`, a [`Lifecycle`] carries what every loop repeats, in the order of the states
 //! of a ROS 2 managed node: created at start (the latency log's buffer is reserved then),
 //! [`Lifecycle::ready`] once the services are open (`READY=1`), [`Lifecycle::cycle`] at the end
-//! of every loop iteration (the watchdog ping and status line, the allocation window),
+//! of every loop iteration (the watchdog ping and status line, the allocation window; a clocked
+//! loop is `while let Some(tick) = waiter.wait_ticked(clock)?`),
 //! [`Lifecycle::stopping`] as soon as the loop ends (the allocation count is taken before
 //! anything at exit allocates; `STOPPING=1`), the daemon's own teardown, then
 //! [`Lifecycle::finish`]: the spin statistics, the latency log and the allocation report.
@@ -92,6 +94,21 @@ where
     };
     realtime::apply(name, &rt);
     exit(name, run(settings))
+}
+
+/// [`run`] for a daemon's `run` command: the configuration of `args`, then `run` with the
+/// settings and the command's options.
+pub fn run_command<C, R, E>(
+    name: &'static str,
+    args: &RunArgs,
+    run: impl FnOnce(&C::Settings, &RunArgs) -> Result<R, E>,
+) -> ExitCode
+where
+    C: DaemonConfig,
+    R: Termination,
+    E: Display,
+{
+    self::run::<C, R, E>(name, &args.config, |s| run(&s, args))
 }
 
 /// The options of every daemon's `run` command (`#[command(flatten)]`).
@@ -253,6 +270,14 @@ mod tests {
         d
     }
 
+    /// The error `load_config` must give for `path`.
+    fn config_error_text(path: &Path) -> String {
+        load_config::<Cfg>(path)
+            .map(|_| ())
+            .expect_err("a configuration error")
+            .to_string()
+    }
+
     #[test]
     fn a_bad_configuration_exits_2_before_run_and_realtime_is_checked_first() {
         let d = dir("bad");
@@ -265,25 +290,17 @@ mod tests {
         });
         assert_eq!(code, ExitCode::from(EXIT_CONFIG));
         assert!(!ran, "run must not start on a bad configuration");
-        let e = load_config::<Cfg>(&bad)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string();
+        let e = config_error_text(&bad);
         assert!(
             e.contains("bad.toml") && e.contains("`x`") && e.contains("[0, 1]"),
             "{e}"
         );
         // Both bad: the realtime section is reported (it is checked before the rest).
         std::fs::write(&bad, "x = 2.0\n[realtime]\nsched_fifo_priority = 100\n").unwrap();
-        let e = load_config::<Cfg>(&bad)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string();
+        let e = config_error_text(&bad);
         assert!(e.contains("realtime.sched_fifo_priority"), "{e}");
-        let e = load_config::<Cfg>(&d.join("missing.toml"))
-            .map(|_| ())
-            .unwrap_err();
-        assert!(e.to_string().contains("missing.toml"), "{e}");
+        let e = config_error_text(&d.join("missing.toml"));
+        assert!(e.contains("missing.toml"), "{e}");
         std::fs::remove_dir_all(&d).ok();
     }
 

@@ -409,6 +409,14 @@ impl Waiter {
             .map_or(0, |t| t.missed)
     }
 
+    /// A daemon loop's wait on its clock `tick` (no timeout): `None` on SIGINT/SIGTERM (stop
+    /// the loop), otherwise whether `tick` expired during this wait.
+    pub fn wait_ticked(&mut self, tick: Token) -> Result<Option<bool>, IpcError> {
+        let mut ticked = false;
+        let wake = self.wait(None, |t| ticked |= t == tick)?;
+        Ok((wake == Wake::Continue).then_some(ticked))
+    }
+
     /// Waits until a source is ready or `timeout_ns` passed (`None`: no timeout), then calls
     /// `on_ready` once per ready source. EINTR (any signal, SIGCONT after SIGSTOP among them)
     /// is [`Wake::Continue`]; SIGINT/SIGTERM is [`Wake::Terminate`] (also on later calls).
@@ -487,20 +495,51 @@ impl Waiter {
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_timer_ticks_on_its_period_and_counts_missed_periods() {
-        let mut w = Waiter::new().expect("waiter");
-        let t = w.add_timer(2_000_000).expect("timer");
-        assert_eq!(w.period_ns(t), 2_000_000);
-        let start = monotonic_ns();
+    /// Waits until timer `t`, the only source of `w`, has ticked `n` times.
+    fn wait_ticks(w: &mut Waiter, t: Token, n: usize) {
         let mut ticks = 0;
-        while ticks < 5 {
+        while ticks < n {
             w.wait(Some(1_000_000_000), |tok| {
                 assert_eq!(tok, t);
                 ticks += 1;
             })
             .expect("wait");
         }
+    }
+
+    /// A wait of `timeout_ns` on `w`, which has no source: [`Wake::Continue`] after at least
+    /// `min_ns`.
+    fn times_out(w: &mut Waiter, timeout_ns: u64, min_ns: u64) {
+        let t0 = monotonic_ns();
+        let r = w
+            .wait(Some(timeout_ns), |_| panic!("no source"))
+            .expect("wait");
+        assert_eq!(r, Wake::Continue);
+        assert!(monotonic_ns() - t0 >= min_ns);
+    }
+
+    #[test]
+    fn wait_ticked_says_whether_the_clock_ticked() {
+        let mut w = Waiter::new().expect("waiter");
+        let t = w.add_timer(1_000_000).expect("timer");
+        // A wait without a tick is a signal's EINTR; the timer is the only source.
+        (0..100)
+            .find(|_| w.wait_ticked(t).expect("wait") == Some(true))
+            .expect("a 1 ms clock ticks within 100 waits");
+        // Woken by `t`, never by the 1 s clock in two 1 ms waits.
+        let slow = w.add_timer(1_000_000_000).expect("timer");
+        for _ in 0..2 {
+            assert_eq!(w.wait_ticked(slow).expect("wait"), Some(false));
+        }
+    }
+
+    #[test]
+    fn a_timer_ticks_on_its_period_and_counts_missed_periods() {
+        let mut w = Waiter::new().expect("waiter");
+        let t = w.add_timer(2_000_000).expect("timer");
+        assert_eq!(w.period_ns(t), 2_000_000);
+        let start = monotonic_ns();
+        wait_ticks(&mut w, t, 5);
         let elapsed = monotonic_ns() - start;
         // Five 2 ms periods: at least 10 ms (minus the part of the first period before `start`).
         assert!(elapsed >= 8_000_000, "{elapsed} ns");
@@ -513,13 +552,7 @@ mod tests {
 
     #[test]
     fn a_timeout_without_sources_returns_continue() {
-        let mut w = Waiter::new().expect("waiter");
-        let t0 = monotonic_ns();
-        let r = w
-            .wait(Some(5_000_000), |_| panic!("no source"))
-            .expect("wait");
-        assert_eq!(r, Wake::Continue);
-        assert!(monotonic_ns() - t0 >= 4_000_000);
+        times_out(&mut Waiter::new().expect("waiter"), 5_000_000, 4_000_000);
     }
 
     #[test]
@@ -527,22 +560,10 @@ mod tests {
         let mut w = Waiter::new().expect("waiter");
         w.set_busy_poll(true);
         let t = w.add_timer(1_000_000).expect("timer");
-        let mut ticks = 0;
-        while ticks < 3 {
-            w.wait(Some(1_000_000_000), |tok| {
-                assert_eq!(tok, t);
-                ticks += 1;
-            })
-            .expect("wait");
-        }
+        wait_ticks(&mut w, t, 3);
         let mut w = Waiter::new().expect("waiter");
         w.set_busy_poll(true);
-        let t0 = monotonic_ns();
-        let r = w
-            .wait(Some(2_000_000), |_| panic!("no source"))
-            .expect("wait");
-        assert_eq!(r, Wake::Continue);
-        assert!(monotonic_ns() - t0 >= 2_000_000);
+        times_out(&mut w, 2_000_000, 2_000_000);
     }
 
     #[test]
@@ -590,17 +611,23 @@ mod tests {
         })
     }
 
+    /// One wait of `w` while `tx` is written to after `delay_ms`: it wakes exactly once.
+    fn one_wake_on_write(w: &mut Waiter, tx: UnixStream, delay_ms: u64) -> UnixStream {
+        let writer = write_after(tx, std::time::Duration::from_millis(delay_ms));
+        let mut woke = 0;
+        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
+        let tx = writer.join().expect("writer");
+        assert_eq!(woke, 1);
+        tx
+    }
+
     #[test]
     fn a_message_inside_the_spin_window_is_caught_spinning() {
         let mut w = Waiter::new().expect("waiter");
         // The window (±500 ms around a time 10 ms away) is already open: the wait spins.
         w.set_spin_window(500_000_000);
         let (_rx, tx) = anticipated_stream(&mut w, monotonic_ns() + 10_000_000);
-        let writer = write_after(tx, std::time::Duration::from_millis(10));
-        let mut woke = 0;
-        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
-        let _tx = writer.join().expect("writer");
-        assert_eq!(woke, 1);
+        let _tx = one_wake_on_write(&mut w, tx, 10);
         assert_eq!(
             w.spin_stats(),
             SpinStats {
@@ -620,11 +647,7 @@ mod tests {
         // Due in 400 ms, window from 380 ms; the message comes at 20 ms, while sleeping.
         let t0 = monotonic_ns();
         let (_rx, tx) = anticipated_stream(&mut w, t0 + 400_000_000);
-        let writer = write_after(tx, std::time::Duration::from_millis(20));
-        let mut woke = 0;
-        w.wait(Some(5_000_000_000), |_| woke += 1).expect("wait");
-        let tx = writer.join().expect("writer");
-        assert_eq!(woke, 1);
+        let tx = one_wake_on_write(&mut w, tx, 20);
         assert!(
             monotonic_ns() - t0 < 380_000_000,
             "woke in the sleep, not the window"

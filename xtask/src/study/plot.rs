@@ -4,6 +4,8 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{Result, anyhow};
+use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use servo::sim::Scene;
@@ -77,6 +79,63 @@ fn padded(values: impl Iterator<Item = f64>, min_half: f64) -> std::ops::Range<f
     (c - half)..(c + half)
 }
 
+/// A white figure of `size` pixels, written to `path` by `present`.
+fn canvas(path: &Path, size: (u32, u32)) -> Result<DrawingArea<BitMapBackend<'_>, Shift>> {
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(err("fill"))?;
+    Ok(root)
+}
+
+type Chart2d<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The axes and grid every 2-D figure draws.
+fn mesh(chart: &mut Chart2d, x_desc: &str, y_desc: &str) -> Result<()> {
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(err("mesh"))
+}
+
+/// One labelled line and its markers' legend entry.
+fn labelled_line(
+    chart: &mut Chart2d,
+    pts: &[(f64, f64)],
+    style: ShapeStyle,
+    label: impl Into<String>,
+) -> Result<()> {
+    chart
+        .draw_series(LineSeries::new(pts.to_vec(), style))
+        .map_err(err("series"))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+    Ok(())
+}
+
+/// A filled circle of `radius` at each of `pts`.
+fn dots(chart: &mut Chart2d, pts: &[(f64, f64)], radius: u32, c: RGBColor) -> Result<()> {
+    chart
+        .draw_series(pts.iter().map(|&p| Circle::new(p, radius, c.filled())))
+        .map_err(err("markers"))?;
+    Ok(())
+}
+
+/// The legend box every 2-D figure draws, at `position`.
+fn legend<'a>(chart: &mut Chart2d<'a, 'a>, position: SeriesLabelPosition) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 13))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(position)
+        .draw()
+        .map_err(err("legend"))
+}
+
 pub fn paper_figures(
     out: &Path,
     lr: &LawRun,
@@ -99,8 +158,7 @@ pub fn paper_figures(
 
 /// Fig 3 / 8: feature errors on the normalized image plane per observation.
 fn features(path: &Path, lr: &LawRun) -> Result<()> {
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, SIZE)?;
     let n = lr.obs.len();
     let errs: Vec<Vec<[f64; 2]>> = lr.obs.iter().map(|o| o.feature_error.clone()).collect();
     let y = padded(errs.iter().flatten().flat_map(|e| [e[0], e[1]]), 0.03);
@@ -114,14 +172,7 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
         .y_label_area_size(60)
         .build_cartesian_2d(0f64..(n.max(2) - 1) as f64, y)
         .map_err(err("chart"))?;
-    chart
-        .configure_mesh()
-        .x_desc("step (0 = before the probe)")
-        .y_desc("s - s*")
-        .label_style((FONT, 14))
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(err("mesh"))?;
+    mesh(&mut chart, "step (0 = before the probe)", "s - s*")?;
     for (i, c) in point_colors().into_iter().enumerate() {
         for (axis, name) in [(0, "x"), (1, "y")] {
             let pts: Vec<(f64, f64)> = errs
@@ -134,15 +185,9 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
             } else {
                 c.mix(0.6).stroke_width(1)
             };
-            chart
-                .draw_series(LineSeries::new(pts.clone(), style))
-                .map_err(err("series"))?
-                .label(format!("{name}{}", i + 1))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+            labelled_line(&mut chart, &pts, style, format!("{name}{}", i + 1))?;
             if axis == 0 {
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                    .map_err(err("markers"))?;
+                dots(&mut chart, &pts, 3, c)?;
             } else {
                 chart
                     .draw_series(pts.iter().map(|&p| TriangleMarker::new(p, 4, c)))
@@ -150,14 +195,7 @@ fn features(path: &Path, lr: &LawRun) -> Result<()> {
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(err("legend"))?;
+    legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(err("write"))?;
     Ok(())
 }
@@ -168,8 +206,7 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
         f64::from(scene.intrinsics.width),
         f64::from(scene.intrinsics.height),
     );
-    let root = BitMapBackend::new(path, (900, 740)).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, (900, 740))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!(
@@ -184,28 +221,20 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
         // Image rows grow downwards.
         .build_cartesian_2d(0f64..w, h..0f64)
         .map_err(err("chart"))?;
-    chart
-        .configure_mesh()
-        .x_desc("u (px)")
-        .y_desc("v (px)")
-        .label_style((FONT, 14))
-        .light_line_style(WHITE)
-        .draw()
-        .map_err(err("mesh"))?;
+    mesh(&mut chart, "u (px)", "v (px)")?;
     for (i, c) in point_colors().into_iter().enumerate() {
         let pts: Vec<(f64, f64)> = lr
             .obs
             .iter()
             .filter_map(|o| o.pixels.get(i).map(|p| (p[0], p[1])))
             .collect();
-        chart
-            .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-            .map_err(err("series"))?
-            .label(format!("point {}", i + 1))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, 2, c.filled())))
-            .map_err(err("markers"))?;
+        labelled_line(
+            &mut chart,
+            &pts,
+            c.stroke_width(2),
+            format!("point {}", i + 1),
+        )?;
+        dots(&mut chart, &pts, 2, c)?;
         if let Some(&p0) = pts.first() {
             chart
                 .draw_series([Circle::new(p0, 7, c.stroke_width(2))])
@@ -217,22 +246,14 @@ fn image(path: &Path, lr: &LawRun, desired_px: &[[f64; 2]], scene: &Scene) -> Re
                 .map_err(err("desired"))?;
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::MiddleMiddle)
-        .draw()
-        .map_err(err("legend"))?;
+    legend(&mut chart, SeriesLabelPosition::MiddleMiddle)?;
     root.present().map_err(err("write"))?;
     Ok(())
 }
 
 /// Fig 5 / 10: end-effector position (a) and orientation (b) errors per observation.
 fn pose(path: &Path, lr: &LawRun) -> Result<()> {
-    let root = BitMapBackend::new(path, (900, 820)).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, (900, 820))?;
     let panels = root.split_evenly((2, 1));
     let n = lr.obs.len();
     let parts = [
@@ -263,14 +284,7 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
             .y_label_area_size(60)
             .build_cartesian_2d(0f64..(n.max(2) - 1) as f64, y)
             .map_err(err("chart"))?;
-        chart
-            .configure_mesh()
-            .x_desc("step (0 = before the probe)")
-            .y_desc(unit)
-            .label_style((FONT, 14))
-            .light_line_style(WHITE)
-            .draw()
-            .map_err(err("mesh"))?;
+        mesh(&mut chart, "step (0 = before the probe)", unit)?;
         for (j, c) in axis_colors().into_iter().enumerate() {
             let pts: Vec<(f64, f64)> = lr
                 .obs
@@ -278,25 +292,10 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
                 .enumerate()
                 .map(|(k, o)| (k as f64, o.ee_error[first + j]))
                 .collect();
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                .map_err(err("series"))?
-                .label(names[j])
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                });
-            chart
-                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))
-                .map_err(err("markers"))?;
+            labelled_line(&mut chart, &pts, c.stroke_width(2), names[j])?;
+            dots(&mut chart, &pts, 3, c)?;
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 13))
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(err("legend"))?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
     root.present().map_err(err("write"))?;
     Ok(())
@@ -304,8 +303,7 @@ fn pose(path: &Path, lr: &LawRun) -> Result<()> {
 
 /// Fig 6 / 11: the end-effector's trajectory in the desired end-effector frame (mm).
 fn trajectory(path: &Path, lr: &LawRun) -> Result<()> {
-    let root = BitMapBackend::new(path, (900, 760)).into_drawing_area();
-    root.fill(&WHITE).map_err(err("fill"))?;
+    let root = canvas(path, (900, 760))?;
     let pts: Vec<(f64, f64, f64)> = lr
         .obs
         .iter()
