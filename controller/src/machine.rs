@@ -1051,15 +1051,9 @@ mod tests {
             frame_seq: seq,
             robot_state_seq: state_seq,
             capture_ns: stamp,
-            point_count: 4,
-            status: FrameStatus::Ok.as_u8(),
             ..Default::default()
         };
-        for (i, p) in VIEW.iter().enumerate() {
-            f.normalized[i] = *p;
-            f.pixels[i] = [800.0 + 1900.0 * p[0], 600.0 + 1900.0 * p[1]];
-            f.valid[i] = 1;
-        }
+        f.set_valid_points(VIEW.map(|p| (p, [800.0 + 1900.0 * p[0], 600.0 + 1900.0 * p[1]])));
         f
     }
 

@@ -15,8 +15,7 @@
 
 use ipc_types::ipc::IpcSettings;
 use ipc_types::{
-    ControllerState, FeatureFrame, FrameStatus, Header, MotionState, PoseCommand, RobotState,
-    ServoMode,
+    ControllerState, FeatureFrame, Header, MotionState, PoseCommand, RobotState, ServoMode,
 };
 use nalgebra::{Isometry3, Vector3};
 use servo::depth::DepthConfig;
@@ -219,17 +218,12 @@ fn frame(scene: &Scene, o: &Observation, seq: u64, state_seq: u64, t: u64) -> Fe
         capture_ns: t + 1_000_000,
         detect_ns: t + 2_000_000,
         publish_ns: t + 2_000_000,
-        // Bounded by MAX_POINTS (the scene's view).
-        point_count: o.features.len() as u8,
-        status: FrameStatus::Ok.as_u8(),
         ..Default::default()
     };
-    for (i, p) in o.features.points().iter().enumerate() {
+    f.set_valid_points(o.features.points().iter().map(|p| {
         let px = scene.intrinsics.to_pixel(*p);
-        f.normalized[i] = [p.x, p.y];
-        f.pixels[i] = [px.x, px.y];
-        f.valid[i] = 1;
-    }
+        ([p.x, p.y], [px.x, px.y])
+    }));
     f
 }
 

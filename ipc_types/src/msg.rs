@@ -320,6 +320,22 @@ impl FeatureFrame {
         FrameStatus::from_u8(self.status)
     }
 
+    /// A detection of every point: fills the first points with (normalized, pixel) pairs
+    /// marked valid, sets `point_count` and status Ok. Points beyond [`MAX_POINTS`] are
+    /// ignored.
+    pub fn set_valid_points(&mut self, points: impl IntoIterator<Item = ([f64; 2], [f64; 2])>) {
+        let mut n = 0;
+        for (i, (xy, px)) in points.into_iter().take(MAX_POINTS).enumerate() {
+            self.normalized[i] = xy;
+            self.pixels[i] = px;
+            self.valid[i] = 1;
+            n = i + 1;
+        }
+        // At most MAX_POINTS.
+        self.point_count = n as u8;
+        self.status = FrameStatus::Ok.as_u8();
+    }
+
     /// Number of valid points among the first `point_count` (a bad count is clamped).
     pub fn valid_count(&self) -> usize {
         let n = usize::from(self.point_count).min(MAX_POINTS);
@@ -384,6 +400,19 @@ impl ControllerStatus {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn set_valid_points_fills_marks_and_counts_at_most_max_points() {
+        let mut f = FeatureFrame::default();
+        f.set_valid_points((0..MAX_POINTS + 3).map(|i| ([i as f64, 0.5], [10.0 * i as f64, 7.0])));
+        assert_eq!(usize::from(f.point_count), MAX_POINTS);
+        assert_eq!(f.valid_count(), MAX_POINTS);
+        assert_eq!(f.status(), Some(FrameStatus::Ok));
+        assert_eq!((f.normalized[2], f.pixels[2]), ([2.0, 0.5], [20.0, 7.0]));
+        let mut g = FeatureFrame::default();
+        g.set_valid_points([([0.1, 0.2], [1.0, 2.0])]);
+        assert_eq!((g.point_count, g.valid[0], g.valid[1]), (1, 1, 0));
+    }
 
     #[test]
     fn enums_decode_every_byte_safely() {

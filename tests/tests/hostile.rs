@@ -9,8 +9,7 @@ use std::time::{Duration, Instant};
 
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::{
-    ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MotionState, PoseCommand,
-    services,
+    ControllerState, ControllerStatus, FeatureFrame, Header, MotionState, PoseCommand, services,
 };
 use vservo_tests::{Observer, System, base_config, set};
 
@@ -59,15 +58,9 @@ impl StubCamera {
             capture_ns: now,
             detect_ns: now,
             publish_ns: now,
-            point_count: 4,
-            status: FrameStatus::Ok.as_u8(),
             ..Default::default()
         };
-        for (i, p) in VIEW.iter().enumerate() {
-            f.normalized[i] = *p;
-            f.pixels[i] = [800.0 + 1900.0 * p[0], 600.0 + 1900.0 * p[1]];
-            f.valid[i] = 1;
-        }
+        f.set_valid_points(VIEW.map(|p| (p, [800.0 + 1900.0 * p[0], 600.0 + 1900.0 * p[1]])));
         f
     }
 
