@@ -21,13 +21,14 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3
 use serde::Deserialize;
 use servo::camera::{Distortion, Intrinsics};
 
+use crate::detector::aruco::{Dictionary, MAX_MARKERS, MarkerConfig};
 use crate::detector::{DetectorConfig, SearchMode, ThresholdMode};
 use crate::sim_points::{SimPoints, SimPointsConfig};
 use crate::source::{FrameSource, SourceError};
 use crate::sources::files::{Files, FilesConfig, list_images};
 use crate::sources::sim_image::{SimImage, SimImageConfig};
 use crate::sources::video::{Device, Video, VideoConfig};
-use crate::sources::{ImagePipeline, features_to_pixels};
+use crate::sources::{DetectorKind, ImagePipeline, features_to_pixels};
 
 /// `source = ...`: where the frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -168,6 +169,9 @@ pub struct SimImageSection {
     pub blur_sigma_px: f64,
     pub noise_sigma_grey: f64,
     pub supersample: u32,
+    /// `[sim_image.marker]`: render this marker on the four target points (its TL, TR, BR,
+    /// BL as printed) instead of the dark rectangle.
+    pub marker: Option<SimMarkerSection>,
 }
 
 impl Default for SimImageSection {
@@ -176,8 +180,25 @@ impl Default for SimImageSection {
             blur_sigma_px: 1.5,
             noise_sigma_grey: 2.0,
             supersample: 8,
+            marker: None,
         }
     }
+}
+
+/// The marker `sim-image` renders.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimMarkerSection {
+    pub dictionary: String,
+    pub id: u32,
+}
+
+/// `[detector] kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DetectorKindKey {
+    Rectangle,
+    Aruco,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -191,6 +212,12 @@ pub enum ThresholdKey {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DetectorSection {
+    /// `"rectangle"` (the dark rectangle's four corners) or `"aruco"` (fiducial markers).
+    pub kind: DetectorKindKey,
+    /// `kind = "aruco"`: OpenCV's predefined dictionary, e.g. `"apriltag_36h11"`.
+    pub dictionary: Option<String>,
+    /// `kind = "aruco"`: 1 to 4 marker ids; the features are their corners in this order.
+    pub marker_ids: Option<Vec<u32>>,
     /// Expected optics blur σ (px); should roughly match the lens (or `sim_image.blur_sigma_px`).
     pub blur_sigma_px: f64,
     pub threshold: ThresholdKey,
@@ -212,6 +239,9 @@ impl Default for DetectorSection {
     fn default() -> Self {
         let d = DetectorConfig::default();
         Self {
+            kind: DetectorKindKey::Rectangle,
+            dictionary: None,
+            marker_ids: None,
             blur_sigma_px: d.blur_sigma_px,
             threshold: ThresholdKey::Otsu,
             adaptive_block_px: 31,
@@ -329,8 +359,11 @@ pub struct Settings {
     pub keepalive_ns: u64,
     pub intrinsics: Intrinsics,
     pub distortion: Distortion,
+    /// The rectangle detector's settings (with `kind = "aruco"`: the refinement's).
     pub detector: DetectorConfig,
-    /// Desired features (normalized), when configured.
+    /// `kind = "aruco"`: the marker detector.
+    pub markers: Option<MarkerConfig>,
+    /// Desired features (normalized), when configured (the rectangle's order reference).
     pub desired: Option<[[f64; 2]; 4]>,
     pub source: SourceSettings,
     /// `[teach]`: a fixed end-effector pose for sim sources.
@@ -340,6 +373,12 @@ pub struct Settings {
 }
 
 impl Settings {
+    /// The configured detector.
+    pub fn detector_kind(&self) -> DetectorKind {
+        self.markers
+            .map_or(DetectorKind::Rectangle(self.detector), DetectorKind::Aruco)
+    }
+
     /// The order reference (pixels) of the desired features.
     pub fn order_reference(&self) -> Option<[Vector2<f64>; 4]> {
         self.desired
@@ -389,20 +428,26 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
     check.finite("distortion", &[d.k1, d.k2, d.p1, d.p2])?;
 
     let detector = detector_config(&check, &c.detector)?;
-    // The detector orders exactly four corners.
+    let markers = marker_config(&check, &c.detector, detector)?;
+    // The rectangle orders exactly four corners by the desired features; markers fix their
+    // own order, and a desired-features set is only checked to have their point count.
+    let points = markers.map_or(4, |m| m.point_count());
     let desired = desired_features(
         &check,
         path,
         "detector.",
         c.detector.desired_features.as_deref(),
         c.detector.desired_file.as_deref(),
-        4..=4,
+        points..=points,
     )?
+    .filter(|_| markers.is_none())
     .map(|d| std::array::from_fn(|i| d.points[i]));
 
     let source = match c.source {
         SourceKind::SimPoints => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
-        SourceKind::SimImage => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
+        SourceKind::SimImage => {
+            SourceSettings::SimImage(Box::new(sim_image(&check, c, detector, markers)?))
+        }
         SourceKind::Files => {
             let f = required_section(&check, "files", c.files.as_ref())?;
             let spec = relative_to(path, &f.path);
@@ -516,6 +561,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
         intrinsics: *i,
         distortion: *d,
         detector,
+        markers,
         desired,
         source,
         teach_pose,
@@ -568,6 +614,47 @@ fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig,
     })
 }
 
+fn marker_config(
+    check: &Check,
+    d: &DetectorSection,
+    refine: DetectorConfig,
+) -> Result<Option<MarkerConfig>, ConfigError> {
+    let names = || Dictionary::names().collect::<Vec<_>>().join(", ");
+    match d.kind {
+        DetectorKindKey::Rectangle => {
+            for (key, set) in [
+                ("detector.dictionary", d.dictionary.is_some()),
+                ("detector.marker_ids", d.marker_ids.is_some()),
+            ] {
+                if set {
+                    return Err(check.invalid(key, &"set", "only with kind = \"aruco\""));
+                }
+            }
+            Ok(None)
+        }
+        DetectorKindKey::Aruco => {
+            let name = d.dictionary.as_deref().ok_or_else(|| {
+                check.invalid(
+                    "detector.dictionary",
+                    &"missing",
+                    &format!("one of {}", names()),
+                )
+            })?;
+            let dict = Dictionary::from_name(name).ok_or_else(|| {
+                check.invalid("detector.dictionary", &name, &format!("one of {}", names()))
+            })?;
+            let ids = d.marker_ids.as_deref().unwrap_or(&[]);
+            let range = format!(
+                "1 to {MAX_MARKERS} distinct ids in [0, {}] ({name})",
+                dict.len() - 1
+            );
+            MarkerConfig::new(dict, ids, refine)
+                .map(Some)
+                .map_err(|_| check.invalid("detector.marker_ids", &format!("{ids:?}"), &range))
+        }
+    }
+}
+
 fn sim_points(check: &Check, c: &CameraConfig) -> Result<SimPointsConfig, ConfigError> {
     let s = &c.sim_points;
     let n = s.target_points_m.len();
@@ -602,16 +689,38 @@ fn sim_image(
     check: &Check,
     c: &CameraConfig,
     detector: DetectorConfig,
+    markers: Option<MarkerConfig>,
 ) -> Result<SimImageConfig, ConfigError> {
     let scene = sim_points(check, c)?;
     if scene.point_count != 4 {
         return Err(check.invalid(
             "sim_points.target_points_m",
             &format!("{} points", scene.point_count),
-            "exactly the 4 pattern corners for source = \"sim-image\"",
+            "exactly the 4 pattern (or marker) corners for source = \"sim-image\"",
         ));
     }
     let s = &c.sim_image;
+    let marker = match &s.marker {
+        None => None,
+        Some(m) => {
+            let names = || Dictionary::names().collect::<Vec<_>>().join(", ");
+            let dict = Dictionary::from_name(&m.dictionary).ok_or_else(|| {
+                check.invalid(
+                    "sim_image.marker.dictionary",
+                    &m.dictionary,
+                    &format!("one of {}", names()),
+                )
+            })?;
+            if m.id >= dict.len() {
+                return Err(check.invalid(
+                    "sim_image.marker.id",
+                    &m.id,
+                    &format!("[0, {}] ({})", dict.len() - 1, dict.name()),
+                ));
+            }
+            Some((dict, m.id))
+        }
+    };
     if !(1..=16).contains(&s.supersample) {
         return Err(check.invalid("sim_image.supersample", &s.supersample, "[1, 16]"));
     }
@@ -635,6 +744,8 @@ fn sim_image(
         supersample: s.supersample,
         seed: scene.seed,
         detector,
+        markers,
+        marker,
         // Filled by `open_source` from the settings' desired features.
         order_reference: None,
     })
@@ -684,7 +795,14 @@ pub fn open_source(
     s: &Settings,
     order_reference: Option<[Vector2<f64>; 4]>,
 ) -> Result<Box<dyn FrameSource>, SourceError> {
-    let pipeline = || ImagePipeline::new(s.intrinsics, s.distortion, s.detector, order_reference);
+    let pipeline = || {
+        ImagePipeline::new(
+            s.intrinsics,
+            s.distortion,
+            s.detector_kind(),
+            order_reference,
+        )
+    };
     Ok(match &s.source {
         SourceSettings::SimPoints(c) => Box::new(SimPoints::new(**c)),
         SourceSettings::SimImage(c) => {

@@ -22,6 +22,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use servo::camera::{Distortion, Intrinsics, project};
 
+pub mod marker;
+
 /// Errors of the renderer.
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -312,17 +314,6 @@ impl Renderer {
     /// Renders one frame.
     pub fn render(&self, target: &Target, opts: &RenderOptions) -> Result<Rendered, RenderError> {
         validate(opts)?;
-        let (w, h) = (
-            self.intrinsics.width as usize,
-            self.intrinsics.height as usize,
-        );
-        let ideal = |pts: &[Point3<f64>; 4]| -> Result<[Vector2<f64>; 4], RenderError> {
-            let mut out = [Vector2::zeros(); 4];
-            for (i, p) in pts.iter().enumerate() {
-                out[i] = project(p).ok_or(RenderError::BehindCamera { index: i, z: p.z })?;
-            }
-            Ok(out)
-        };
         let pattern_n = ideal(&target.pattern)?;
         let board_n = target.board.as_ref().map(ideal).transpose()?;
         let pattern_q = ConvexQuad::new(&pattern_n);
@@ -336,6 +327,47 @@ impl Renderer {
                 BACKGROUND
             }
         };
+        let corners_px = pattern_n.map(|n| self.ideal_to_px(n));
+        // Pixels holding a target vertex must be supersampled even if their corners agree.
+        let vertices: Vec<Vector2<f64>> = corners_px
+            .iter()
+            .copied()
+            .chain(board_n.iter().flatten().map(|&n| self.ideal_to_px(n)))
+            .collect();
+        let image = self.rasterize(classify, &vertices, &corners_px, opts)?;
+        let in_image = corners_px.map(|c| self.intrinsics.contains(c, 0.0));
+        let reach = 3.0 * opts.blur_sigma_px + 2.0;
+        let occluded =
+            corners_px.map(|c| opts.occluders.iter().any(|o| occluder_near(o, c, reach)));
+        Ok(Rendered {
+            image,
+            corners_px,
+            corners_normalized: pattern_n,
+            in_image,
+            occluded,
+        })
+    }
+
+    /// Distorted pixel position of an ideal normalized point (eq 14 then eq 1).
+    fn ideal_to_px(&self, n: Vector2<f64>) -> Vector2<f64> {
+        self.intrinsics.to_pixel(self.distortion.distort(n))
+    }
+
+    /// Rasterizes a planar scene: `classify` maps an ideal normalized point to its class
+    /// (`BACKGROUND`, `BOARD`, `PATTERN`); pixels whose lattice corners disagree, and those
+    /// around `vertices_px`, are supersampled. Then clutter (kept clear of `keep_out_px`'s
+    /// bounding box), occluders, lighting, blur and noise, as `opts` says.
+    fn rasterize(
+        &self,
+        classify: impl Fn(f64, f64) -> u8,
+        vertices_px: &[Vector2<f64>],
+        keep_out_px: &[Vector2<f64>],
+        opts: &RenderOptions,
+    ) -> Result<GrayImage, RenderError> {
+        let (w, h) = (
+            self.intrinsics.width as usize,
+            self.intrinsics.height as usize,
+        );
         let levels = [opts.background_level, opts.board_level, opts.pattern_level];
 
         // Class of every lattice point.
@@ -346,18 +378,8 @@ impl Renderer {
             .map(|n| classify(f64::from(n[0]), f64::from(n[1])))
             .collect();
 
-        // Pixels holding a target vertex must be supersampled even if their corners agree.
-        let to_px = |n: &Vector2<f64>| self.intrinsics.to_pixel(self.distortion.distort(*n));
-        let corners_px = pattern_n.map(|n| to_px(&n));
         let mut forced: Vec<(usize, usize)> = Vec::new();
-        for c in corners_px.iter().chain(
-            board_n
-                .iter()
-                .flatten()
-                .map(to_px)
-                .collect::<Vec<_>>()
-                .iter(),
-        ) {
+        for c in vertices_px {
             let (cu, cv) = (c.x.round() as i64, c.y.round() as i64);
             for dv in -1..=1 {
                 for du in -1..=1 {
@@ -416,7 +438,7 @@ impl Renderer {
         {
             let mut mat = Mat::new_rows_cols_with_data_mut(h as i32, w as i32, &mut canvas)?;
             if opts.clutter > 0 {
-                draw_clutter(&mut mat, &corners_px, opts, &mut rng)?;
+                draw_clutter(&mut mat, keep_out_px, opts, &mut rng)?;
             }
             for occ in &opts.occluders {
                 draw_occluder(&mut mat, occ)?;
@@ -471,22 +493,21 @@ impl Renderer {
             })
             .collect();
 
-        let in_image = corners_px.map(|c| self.intrinsics.contains(c, 0.0));
-        let reach = 3.0 * opts.blur_sigma_px + 2.0;
-        let occluded =
-            corners_px.map(|c| opts.occluders.iter().any(|o| occluder_near(o, c, reach)));
-        Ok(Rendered {
-            image: GrayImage {
-                width: w as u32,
-                height: h as u32,
-                data,
-            },
-            corners_px,
-            corners_normalized: pattern_n,
-            in_image,
-            occluded,
+        Ok(GrayImage {
+            width: w as u32,
+            height: h as u32,
+            data,
         })
     }
+}
+
+/// Ideal normalized projections of four camera-frame points.
+fn ideal(pts: &[Point3<f64>; 4]) -> Result<[Vector2<f64>; 4], RenderError> {
+    let mut out = [Vector2::zeros(); 4];
+    for (i, p) in pts.iter().enumerate() {
+        out[i] = project(p).ok_or(RenderError::BehindCamera { index: i, z: p.z })?;
+    }
+    Ok(out)
 }
 
 fn validate(opts: &RenderOptions) -> Result<(), RenderError> {
@@ -589,7 +610,7 @@ fn draw_occluder(mat: &mut impl core::ToInputOutputArray, o: &Occluder) -> Resul
 /// Draws text and shapes at random places whose bounding boxes stay clear of the pattern.
 fn draw_clutter(
     mat: &mut (impl MatTraitConst + core::ToInputOutputArray),
-    corners_px: &[Vector2<f64>; 4],
+    keep_out_px: &[Vector2<f64>],
     opts: &RenderOptions,
     rng: &mut StdRng,
 ) -> Result<(), RenderError> {
@@ -606,7 +627,7 @@ fn draw_clutter(
     let (w, h) = (mat.cols(), mat.rows());
     let clear = opts.clutter_clearance_px;
     let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-    for c in corners_px {
+    for c in keep_out_px {
         x0 = x0.min(c.x);
         y0 = y0.min(c.y);
         x1 = x1.max(c.x);

@@ -1,6 +1,8 @@
-//! Rectangle-pattern corner detector: the four visual-servoing features.
+//! Corner detectors: the rectangle pattern's four corners ([`Detector`], `kind = "rectangle"`)
+//! and fiducial markers' corners ([`aruco::MarkerDetector`], `kind = "aruco"`); both give
+//! [`Features`] to the image sources.
 //!
-//! Pipeline (see docs/DETECTOR.md):
+//! The rectangle pipeline (see docs/DETECTOR.md):
 //! 1. tracking: with the previous corners, refit the four sides directly from edge profiles
 //!    around the previous quad (a narrow band, the tightest ROI);
 //! 2. else a coarse search in the padded bounding box of the previous corners, else the full
@@ -12,6 +14,7 @@
 //!
 //! Nothing is guessed: a corner that fails its checks is reported invalid (NaN coordinates).
 
+pub mod aruco;
 mod detect_line;
 mod refine;
 
@@ -24,6 +27,7 @@ use opencv::core::{
 };
 use opencv::{calib3d, imgproc};
 use refine::{EdgeParams, Lens, PassSpec, Scratch, SideFit, View};
+use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
 
 type V2 = Vector2<f64>;
@@ -279,27 +283,7 @@ impl Detector {
         config: DetectorConfig,
     ) -> Result<Self, DetectorError> {
         config.validate()?;
-        let vals = [intrinsics.kx, intrinsics.ky, intrinsics.u0, intrinsics.v0];
-        if vals.iter().any(|v| !v.is_finite()) || intrinsics.kx <= 0.0 || intrinsics.ky <= 0.0 {
-            return Err(DetectorError::InvalidConfig(
-                "intrinsics must be finite, kx, ky > 0",
-            ));
-        }
-        let d = [distortion.k1, distortion.k2, distortion.p1, distortion.p2];
-        if d.iter().any(|v| !v.is_finite()) {
-            return Err(DetectorError::InvalidConfig("distortion must be finite"));
-        }
-        let mut camera_matrix = Mat::new_rows_cols_with_default(3, 3, CV_64F, 0.0.into())?;
-        {
-            let k = camera_matrix.data_typed_mut::<f64>()?;
-            k[0] = intrinsics.kx;
-            k[2] = intrinsics.u0;
-            k[4] = intrinsics.ky;
-            k[5] = intrinsics.v0;
-            k[8] = 1.0;
-        }
-        let mut dist_coeffs = Mat::new_rows_cols_with_default(1, 4, CV_64F, 0.0.into())?;
-        dist_coeffs.data_typed_mut::<f64>()?.copy_from_slice(&d);
+        let (camera_matrix, dist_coeffs) = camera_mats(&intrinsics, &distortion)?;
         Ok(Self {
             config,
             lens: Lens {
@@ -375,28 +359,8 @@ impl Detector {
         image: &(impl MatTraitConst + ToInputArray),
         hints: &Hints,
     ) -> Result<Detection, DetectorError> {
-        if image.empty() || image.typ() != CV_8UC1 || image.dims() != 2 {
-            return Err(DetectorError::InvalidImage(format!(
-                "need a non-empty 2-D CV_8UC1 image, got type {} dims {}",
-                image.typ(),
-                image.dims()
-            )));
-        }
+        check_image(image, &self.lens.intrinsics)?;
         let (w, h) = (image.cols(), image.rows());
-        let intr = &self.lens.intrinsics;
-        if i64::from(w) != i64::from(intr.width) || i64::from(h) != i64::from(intr.height) {
-            return Err(DetectorError::SizeMismatch {
-                got_w: w,
-                got_h: h,
-                want_w: intr.width,
-                want_h: intr.height,
-            });
-        }
-        if w < 64 || h < 64 {
-            return Err(DetectorError::InvalidImage(format!(
-                "image {w}x{h} is too small"
-            )));
-        }
         let finite4 = |c: &[V2; 4]| c.iter().all(|p| p.x.is_finite() && p.y.is_finite());
         let previous = hints.previous.filter(finite4);
         let order_ref = hints.order_reference.filter(finite4).or(previous);
@@ -516,6 +480,130 @@ impl Detector {
             valid,
             mode,
         })
+    }
+}
+
+/// The camera matrix and the 4 distortion coefficients as OpenCV wants them, after checking
+/// they are finite.
+fn camera_mats(
+    intrinsics: &Intrinsics,
+    distortion: &Distortion,
+) -> Result<(Mat, Mat), DetectorError> {
+    let vals = [intrinsics.kx, intrinsics.ky, intrinsics.u0, intrinsics.v0];
+    if vals.iter().any(|v| !v.is_finite()) || intrinsics.kx <= 0.0 || intrinsics.ky <= 0.0 {
+        return Err(DetectorError::InvalidConfig(
+            "intrinsics must be finite, kx, ky > 0",
+        ));
+    }
+    let d = [distortion.k1, distortion.k2, distortion.p1, distortion.p2];
+    if d.iter().any(|v| !v.is_finite()) {
+        return Err(DetectorError::InvalidConfig("distortion must be finite"));
+    }
+    let mut camera_matrix = Mat::new_rows_cols_with_default(3, 3, CV_64F, 0.0.into())?;
+    {
+        let k = camera_matrix.data_typed_mut::<f64>()?;
+        k[0] = intrinsics.kx;
+        k[2] = intrinsics.u0;
+        k[4] = intrinsics.ky;
+        k[5] = intrinsics.v0;
+        k[8] = 1.0;
+    }
+    let mut dist_coeffs = Mat::new_rows_cols_with_default(1, 4, CV_64F, 0.0.into())?;
+    dist_coeffs.data_typed_mut::<f64>()?.copy_from_slice(&d);
+    Ok((camera_matrix, dist_coeffs))
+}
+
+/// A non-empty 2-D `CV_8UC1` image of the intrinsics' size.
+fn check_image(image: &impl MatTraitConst, intr: &Intrinsics) -> Result<(), DetectorError> {
+    if image.empty() || image.typ() != CV_8UC1 || image.dims() != 2 {
+        return Err(DetectorError::InvalidImage(format!(
+            "need a non-empty 2-D CV_8UC1 image, got type {} dims {}",
+            image.typ(),
+            image.dims()
+        )));
+    }
+    let (w, h) = (image.cols(), image.rows());
+    if i64::from(w) != i64::from(intr.width) || i64::from(h) != i64::from(intr.height) {
+        return Err(DetectorError::SizeMismatch {
+            got_w: w,
+            got_h: h,
+            want_w: intr.width,
+            want_h: intr.height,
+        });
+    }
+    if w < 64 || h < 64 {
+        return Err(DetectorError::InvalidImage(format!(
+            "image {w}x{h} is too small"
+        )));
+    }
+    Ok(())
+}
+
+/// Which configured markers a [`Features`] found (`kind = "aruco"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MarkerIds {
+    /// The configured ids (`marker_ids`), first `count` entries.
+    pub ids: [u32; aruco::MAX_MARKERS],
+    pub found: [bool; aruco::MAX_MARKERS],
+    pub count: usize,
+}
+
+impl MarkerIds {
+    /// The ids found, in `marker_ids` order.
+    pub fn found_ids(&self) -> impl Iterator<Item = u32> + '_ {
+        (0..self.count.min(aruco::MAX_MARKERS))
+            .filter(|&k| self.found[k])
+            .map(|k| self.ids[k])
+    }
+}
+
+/// Any detector's output: `point_count` points in feature order (the rectangle: its four
+/// corners; markers: four per configured marker, in `marker_ids` order). Invalid points hold
+/// NaN in both coordinate arrays.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Features {
+    pub status: Status,
+    pub point_count: usize,
+    /// Distorted pixel coordinates.
+    pub corners_px: [V2; MAX_POINTS],
+    /// Undistorted normalized coordinates (`cv::undistortPoints`).
+    pub normalized: [V2; MAX_POINTS],
+    pub valid: [bool; MAX_POINTS],
+    pub mode: SearchMode,
+    /// Markers only: which configured markers were found.
+    pub markers: Option<MarkerIds>,
+}
+
+impl Features {
+    fn lost(point_count: usize, mode: SearchMode) -> Self {
+        let nan = V2::new(f64::NAN, f64::NAN);
+        Self {
+            status: Status::Lost,
+            point_count,
+            corners_px: [nan; MAX_POINTS],
+            normalized: [nan; MAX_POINTS],
+            valid: [false; MAX_POINTS],
+            mode,
+            markers: None,
+        }
+    }
+
+    pub fn valid_count(&self) -> usize {
+        self.valid[..self.point_count]
+            .iter()
+            .filter(|&&v| v)
+            .count()
+    }
+}
+
+impl From<&Detection> for Features {
+    fn from(d: &Detection) -> Self {
+        let mut f = Self::lost(4, d.mode);
+        f.status = d.status;
+        f.corners_px[..4].copy_from_slice(&d.corners_px);
+        f.normalized[..4].copy_from_slice(&d.normalized);
+        f.valid[..4].copy_from_slice(&d.valid);
+        f
     }
 }
 

@@ -23,13 +23,37 @@ use opencv::imgproc;
 use servo::camera::{Distortion, Intrinsics};
 use tracing::debug_span;
 
-use crate::detector::{Detection, Detector, DetectorConfig, Status};
+use crate::detector::aruco::{MarkerConfig, MarkerDetector};
+use crate::detector::{Detector, DetectorConfig, Features, Status};
 use crate::source::{DetectionTiming, SourceError};
 use ipc_types::ipc::monotonic_ns;
 
+/// Which detector an image source runs (`[detector] kind`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DetectorKind {
+    /// The dark rectangle's four corners.
+    Rectangle(DetectorConfig),
+    /// Fiducial markers, four corners each.
+    Aruco(MarkerConfig),
+}
+
+enum AnyDetector {
+    Rectangle(Detector),
+    Markers(MarkerDetector),
+}
+
+impl std::fmt::Debug for AnyDetector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Rectangle(d) => d.fmt(f),
+            Self::Markers(d) => d.fmt(f),
+        }
+    }
+}
+
 /// The corner detector with its order reference and a grey-conversion buffer.
 pub struct ImagePipeline {
-    detector: Detector,
+    detector: AnyDetector,
     intrinsics: Intrinsics,
     gray: Mat,
     last: Option<DetectionTiming>,
@@ -54,18 +78,27 @@ pub fn features_to_pixels(
 }
 
 impl ImagePipeline {
-    /// `order_reference` (pixels): the output order follows it (the desired features, so
-    /// point i pairs with desired point i); `None` keeps the detector's default order (first
-    /// corner nearest the image's top-left, then clockwise) and then the previous frame's.
+    /// `order_reference` (pixels, the rectangle only): the output order follows it (the
+    /// desired features, so point i pairs with desired point i); `None` keeps the detector's
+    /// default order (first corner nearest the image's top-left, then clockwise) and then the
+    /// previous frame's. Markers fix their own order (`marker_ids`, each TL, TR, BR, BL).
     pub fn new(
         intrinsics: Intrinsics,
         distortion: Distortion,
-        config: DetectorConfig,
+        kind: DetectorKind,
         order_reference: Option<[Vector2<f64>; 4]>,
     ) -> Result<Self, SourceError> {
-        let mut detector = Detector::new(intrinsics, distortion, config)
-            .map_err(|e| SourceError::Detector(e.to_string()))?;
-        detector.set_order_reference(order_reference);
+        let err = |e: crate::detector::DetectorError| SourceError::Detector(e.to_string());
+        let detector = match kind {
+            DetectorKind::Rectangle(config) => {
+                let mut d = Detector::new(intrinsics, distortion, config).map_err(err)?;
+                d.set_order_reference(order_reference);
+                AnyDetector::Rectangle(d)
+            }
+            DetectorKind::Aruco(config) => AnyDetector::Markers(
+                MarkerDetector::new(intrinsics, distortion, config).map_err(err)?,
+            ),
+        };
         Ok(Self {
             detector,
             intrinsics,
@@ -109,8 +142,8 @@ impl ImagePipeline {
     /// Times a detection and keeps its timing for [`ImagePipeline::last_detection`].
     fn timed(
         &mut self,
-        detect: impl FnOnce(&mut Self) -> Result<Detection, SourceError>,
-    ) -> Result<Detection, SourceError> {
+        detect: impl FnOnce(&mut Self) -> Result<Features, SourceError>,
+    ) -> Result<Features, SourceError> {
         let start_ns = monotonic_ns();
         let det = detect(self);
         self.last = det.as_ref().ok().map(|d| DetectionTiming {
@@ -122,11 +155,11 @@ impl ImagePipeline {
     }
 
     /// `image` as grey, converted into the reused buffer if needed.
-    fn detect_on(&mut self, image: &Mat, tracked: bool) -> Result<Detection, SourceError> {
+    fn detect_on(&mut self, image: &Mat, tracked: bool) -> Result<Features, SourceError> {
         self.timed(|p| p.detect_grey(image, tracked))
     }
 
-    fn detect_grey(&mut self, image: &Mat, tracked: bool) -> Result<Detection, SourceError> {
+    fn detect_grey(&mut self, image: &Mat, tracked: bool) -> Result<Features, SourceError> {
         let gray = match self.gray_code(image)? {
             None => image,
             Some(code) => {
@@ -135,16 +168,11 @@ impl ImagePipeline {
                 &self.gray
             }
         };
-        let det = if tracked {
-            self.detector.track(gray)
-        } else {
-            self.detector.detect(gray)
-        };
-        det.map_err(|e| SourceError::Detector(e.to_string()))
+        run(&mut self.detector, gray, tracked)
     }
 
     /// Closed-loop detection (tracking from the previous `Ok` frame) of one captured image.
-    pub fn track(&mut self, image: &Mat) -> Result<Detection, SourceError> {
+    pub fn track(&mut self, image: &Mat) -> Result<Features, SourceError> {
         let _span = debug_span!("detect").entered();
         self.detect_on(image, true)
     }
@@ -166,35 +194,44 @@ impl ImagePipeline {
     pub fn track_gray(
         &mut self,
         gray: &(impl MatTraitConst + ToInputArray),
-    ) -> Result<Detection, SourceError> {
+    ) -> Result<Features, SourceError> {
         let _span = debug_span!("detect").entered();
-        self.timed(|p| {
-            p.detector
-                .track(gray)
-                .map_err(|e| SourceError::Detector(e.to_string()))
-        })
+        self.timed(|p| run(&mut p.detector, gray, true))
     }
 
     /// A single full-frame detection in the detector's default order (no tracking state).
-    pub fn detect_once(&mut self, image: &Mat) -> Result<Detection, SourceError> {
+    pub fn detect_once(&mut self, image: &Mat) -> Result<Features, SourceError> {
         self.detect_on(image, false)
     }
 }
 
+/// One detection; `tracked`: the rectangle tracks from its previous frame (markers are found
+/// in the full frame every time).
+fn run(
+    detector: &mut AnyDetector,
+    gray: &(impl MatTraitConst + ToInputArray),
+    tracked: bool,
+) -> Result<Features, SourceError> {
+    let det = match detector {
+        AnyDetector::Rectangle(d) if tracked => d.track(gray).map(|d| Features::from(&d)),
+        AnyDetector::Rectangle(d) => d.detect(gray).map(|d| Features::from(&d)),
+        AnyDetector::Markers(d) => d.detect(gray),
+    };
+    det.map_err(|e| SourceError::Detector(e.to_string()))
+}
+
 /// Fills a FeatureFrame's points and status from a detection; `detect_ns` is now. Invalid
 /// corners carry zeros (never NaN: the controller rejects non-finite frames) and `valid = 0`.
-pub fn frame_from_detection(
-    det: &Detection,
-    capture_ns: u64,
-    robot_state_seq: u64,
-) -> FeatureFrame {
+pub fn frame_from_detection(det: &Features, capture_ns: u64, robot_state_seq: u64) -> FeatureFrame {
+    let n = det.point_count.min(ipc_types::MAX_POINTS);
     let mut f = FeatureFrame {
         capture_ns,
         robot_state_seq,
-        point_count: 4,
+        // At most MAX_POINTS (16).
+        point_count: n as u8,
         ..Default::default()
     };
-    for i in 0..4 {
+    for i in 0..n {
         let (px, n) = (det.corners_px[i], det.normalized[i]);
         let finite = [px.x, px.y, n.x, n.y].iter().all(|v| v.is_finite());
         if det.valid[i] && finite {
@@ -205,7 +242,7 @@ pub fn frame_from_detection(
     }
     let valid = f.valid_count();
     f.status = match det.status {
-        Status::Ok if valid == 4 => FrameStatus::Ok,
+        Status::Ok if valid == n => FrameStatus::Ok,
         Status::Lost => FrameStatus::Lost,
         _ if valid == 0 => FrameStatus::Lost,
         _ => FrameStatus::Partial,

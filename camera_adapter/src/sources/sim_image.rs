@@ -14,9 +14,11 @@ use opencv::core::{Mat, MatTraitConst};
 use servo::camera::{Distortion, Intrinsics};
 use tracing::{debug, debug_span};
 
-use super::ImagePipeline;
+use super::{DetectorKind, ImagePipeline};
 use crate::detector::DetectorConfig;
-use crate::render::{RenderError, RenderOptions, Renderer, Target};
+use crate::detector::aruco::{Dictionary, MarkerConfig};
+use crate::render::marker::{Marker, MarkerScene};
+use crate::render::{GrayImage, RenderError, RenderOptions, Renderer, Target};
 use crate::sim_points::SimPoints;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
@@ -27,8 +29,11 @@ pub struct SimImageConfig {
     pub distortion: Distortion,
     /// The true `M_ex`: camera frame in the end-effector frame.
     pub hand_eye: Isometry3<f64>,
-    /// The pattern's four corners in the robot base frame, in feature order.
+    /// The pattern's four corners in the robot base frame, in feature order (a marker's: its
+    /// TL, TR, BR, BL as printed).
     pub targets: [Point3<f64>; 4],
+    /// Render this marker (dictionary, id) on the target corners instead of the rectangle.
+    pub marker: Option<(Dictionary, u32)>,
     /// Optics blur, Gaussian σ (px), 0 = none.
     pub blur_sigma_px: f64,
     /// Sensor noise, Gaussian σ (grey levels), 0 = none.
@@ -38,6 +43,8 @@ pub struct SimImageConfig {
     /// Seeds the noise; frame k uses `seed + k`.
     pub seed: u64,
     pub detector: DetectorConfig,
+    /// `kind = "aruco"`: the marker detector (else the rectangle's `detector`).
+    pub markers: Option<MarkerConfig>,
     /// Pixels the detector's output order follows (the desired features).
     pub order_reference: Option<[Vector2<f64>; 4]>,
 }
@@ -55,10 +62,14 @@ impl SimImage {
     pub fn new(config: SimImageConfig) -> Result<Self, SourceError> {
         let renderer = Renderer::new(config.intrinsics, config.distortion)
             .map_err(|e| SourceError::Device(format!("renderer: {e}")))?;
+        let kind = config.markers.map_or(
+            DetectorKind::Rectangle(config.detector),
+            DetectorKind::Aruco,
+        );
         let pipeline = ImagePipeline::new(
             config.intrinsics,
             config.distortion,
-            config.detector,
+            kind,
             config.order_reference,
         )?;
         Ok(Self {
@@ -73,10 +84,7 @@ impl SimImage {
     /// camera gives a plain white frame (the detector then reports `Lost`).
     pub fn render(&mut self, camera_pose: &Isometry3<f64>) -> Result<Mat, SourceError> {
         let c = &self.config;
-        let target = Target {
-            pattern: c.targets.map(|p| camera_pose.inverse_transform_point(&p)),
-            board: None,
-        };
+        let corners = c.targets.map(|p| camera_pose.inverse_transform_point(&p));
         let opts = RenderOptions {
             supersample: c.supersample,
             blur_sigma_px: c.blur_sigma_px,
@@ -85,10 +93,30 @@ impl SimImage {
             ..Default::default()
         };
         self.frames += 1;
-        match self.renderer.render(&target, &opts) {
-            Ok(r) => {
-                let (w, h) = (r.image.width as i32, r.image.height as i32);
-                Mat::new_rows_cols_with_data(h, w, &r.image.data)
+        let image: Result<GrayImage, RenderError> = match c.marker {
+            None => {
+                let target = Target {
+                    pattern: corners,
+                    board: None,
+                };
+                self.renderer.render(&target, &opts).map(|r| r.image)
+            }
+            Some((dictionary, id)) => {
+                let scene = MarkerScene {
+                    markers: vec![Marker {
+                        dictionary,
+                        id,
+                        corners,
+                    }],
+                    board: None,
+                };
+                self.renderer.render_markers(&scene, &opts).map(|r| r.image)
+            }
+        };
+        match image {
+            Ok(image) => {
+                let (w, h) = (image.width as i32, image.height as i32);
+                Mat::new_rows_cols_with_data(h, w, &image.data)
                     .and_then(|m| m.try_clone())
                     .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
             }
@@ -159,7 +187,9 @@ mod tests {
             noise_sigma_grey: 3.0,
             supersample: 4,
             seed: 1,
+            marker: None,
             detector: DetectorConfig::default(),
+            markers: None,
             order_reference,
         }
     }

@@ -30,7 +30,8 @@ pub fn detect(config: &Path, images: &[PathBuf]) -> ExitCode {
         Ok(s) => s,
         Err(code) => return code,
     };
-    let mut pipeline = match ImagePipeline::new(s.intrinsics, s.distortion, s.detector, None) {
+    let mut pipeline = match ImagePipeline::new(s.intrinsics, s.distortion, s.detector_kind(), None)
+    {
         Ok(p) => p,
         Err(e) => {
             eprintln!("vs-camera detect: {e}");
