@@ -220,15 +220,16 @@ pub struct DetectorSection {
     pub marker_ids: Option<Vec<u32>>,
     /// Expected optics blur σ (px); should roughly match the lens (or `sim_image.blur_sigma_px`).
     pub blur_sigma_px: f64,
-    pub threshold: ThresholdKey,
-    pub adaptive_block_px: i32,
-    pub adaptive_c_grey: f64,
+    /// Rectangle only (as `adaptive_*`, `min_area_px`, `first_stage`); absent = the default.
+    pub threshold: Option<ThresholdKey>,
+    pub adaptive_block_px: Option<i32>,
+    pub adaptive_c_grey: Option<f64>,
     pub border_margin_px: f64,
-    pub min_area_px: f64,
+    pub min_area_px: Option<f64>,
     pub min_contrast_grey: f64,
     /// Where the search starts once the previous corners are known: `"track"` (edge band,
     /// then ROI, then full frame), `"roi"` or `"full-frame"`.
-    pub first_stage: SearchMode,
+    pub first_stage: Option<SearchMode>,
     /// Desired features (normalized, undistorted), the order reference.
     pub desired_features: Option<Vec<[f64; 2]>>,
     /// A TOML file with `desired_features` (as `vs-camera teach` writes); relative to this file.
@@ -243,13 +244,13 @@ impl Default for DetectorSection {
             dictionary: None,
             marker_ids: None,
             blur_sigma_px: d.blur_sigma_px,
-            threshold: ThresholdKey::Otsu,
-            adaptive_block_px: 31,
-            adaptive_c_grey: 10.0,
+            threshold: None,
+            adaptive_block_px: None,
+            adaptive_c_grey: None,
             border_margin_px: d.border_margin_px,
-            min_area_px: d.min_area_px,
+            min_area_px: None,
             min_contrast_grey: d.min_contrast,
-            first_stage: d.first_stage,
+            first_stage: None,
             desired_features: None,
             desired_file: None,
         }
@@ -580,16 +581,22 @@ fn required_section<'a, T>(
 }
 
 fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig, ConfigError> {
-    let threshold = match d.threshold {
+    let defaults = DetectorConfig::default();
+    let threshold = match d.threshold.unwrap_or(ThresholdKey::Otsu) {
         ThresholdKey::Otsu => ThresholdMode::Otsu,
         ThresholdKey::Adaptive => {
-            let b = d.adaptive_block_px;
+            let b = d.adaptive_block_px.unwrap_or(31);
             if !(3..=255).contains(&b) || b % 2 == 0 {
                 return Err(check.invalid("detector.adaptive_block_px", &b, "odd, [3, 255]"));
             }
             ThresholdMode::Adaptive {
                 block_size: b,
-                c: check.range("detector.adaptive_c_grey", d.adaptive_c_grey, -255.0, 255.0)?,
+                c: check.range(
+                    "detector.adaptive_c_grey",
+                    d.adaptive_c_grey.unwrap_or(10.0),
+                    -255.0,
+                    255.0,
+                )?,
             }
         }
     };
@@ -602,15 +609,20 @@ fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig,
             0.0,
             200.0,
         )?,
-        min_area_px: check.range("detector.min_area_px", d.min_area_px, 16.0, 1e9)?,
+        min_area_px: check.range(
+            "detector.min_area_px",
+            d.min_area_px.unwrap_or(defaults.min_area_px),
+            16.0,
+            1e9,
+        )?,
         min_contrast: check.range(
             "detector.min_contrast_grey",
             d.min_contrast_grey,
             1.0,
             255.0,
         )?,
-        first_stage: d.first_stage,
-        ..DetectorConfig::default()
+        first_stage: d.first_stage.unwrap_or(defaults.first_stage),
+        ..defaults
     })
 }
 
@@ -633,6 +645,17 @@ fn marker_config(
             Ok(None)
         }
         DetectorKindKey::Aruco => {
+            for (key, set) in [
+                ("detector.threshold", d.threshold.is_some()),
+                ("detector.adaptive_block_px", d.adaptive_block_px.is_some()),
+                ("detector.adaptive_c_grey", d.adaptive_c_grey.is_some()),
+                ("detector.min_area_px", d.min_area_px.is_some()),
+                ("detector.first_stage", d.first_stage.is_some()),
+            ] {
+                if set {
+                    return Err(check.invalid(key, &"set", "only with kind = \"rectangle\""));
+                }
+            }
             let name = d.dictionary.as_deref().ok_or_else(|| {
                 check.invalid(
                     "detector.dictionary",
@@ -867,5 +890,95 @@ mod tests {
         let old = "source = \"sim-points\"\n[sim_points]\nhand_eye_orthonormal_tolerance = 0.1\n";
         let e = parse(old).unwrap_err();
         assert!(e.contains("hand_eye_orthonormal_tolerance"), "{e}");
+    }
+
+    #[test]
+    fn aruco_needs_a_known_dictionary_and_ids_in_it_and_refuses_rectangle_keys() {
+        let base = "source = \"sim-points\"\n[detector]\n";
+        let ok = parse(&format!(
+            "{base}kind = \"aruco\"\ndictionary = \"apriltag_36h11\"\nmarker_ids = [0, 586]\n"
+        ))
+        .unwrap();
+        let m = ok.markers.expect("markers");
+        assert_eq!(
+            (m.dictionary.name(), m.ids()),
+            ("apriltag_36h11", &[0, 586][..])
+        );
+        assert!(matches!(ok.detector_kind(), DetectorKind::Aruco(_)));
+        assert!(matches!(
+            parse(base).unwrap().detector_kind(),
+            DetectorKind::Rectangle(_)
+        ));
+        for (extra, key, allowed) in [
+            (
+                "dictionary = \"aruco_4x4\"\nmarker_ids = [0]",
+                "detector.dictionary",
+                "aruco_6x6_250",
+            ),
+            ("marker_ids = [0]", "detector.dictionary", "apriltag_36h11"),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [50]",
+                "detector.marker_ids",
+                "[0, 49]",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [1, 1]",
+                "detector.marker_ids",
+                "distinct",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"",
+                "detector.marker_ids",
+                "1 to 4",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [0, 1, 2, 3, 4]",
+                "detector.marker_ids",
+                "1 to 4",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [0]\nfirst_stage = \"roi\"",
+                "detector.first_stage",
+                "rectangle",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [0]\ndesired_features = [[0.0, 0.0]]",
+                "detector.desired_features",
+                "4",
+            ),
+        ] {
+            let e = parse(&format!("{base}kind = \"aruco\"\n{extra}\n")).unwrap_err();
+            assert!(
+                e.contains(&format!("`{key}`")) && e.contains(allowed),
+                "{extra}: {e}"
+            );
+        }
+        let e = parse(&format!("{base}marker_ids = [0]\n")).unwrap_err();
+        assert!(
+            e.contains("`detector.marker_ids`") && e.contains("aruco"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn sim_image_renders_a_marker_of_a_known_dictionary() {
+        let base = "source = \"sim-image\"\n[sim_image.marker]\n";
+        let s = parse(&format!("{base}dictionary = \"aruco_6x6_250\"\nid = 249\n")).unwrap();
+        match s.source {
+            SourceSettings::SimImage(c) => {
+                assert_eq!(
+                    c.marker.map(|(d, id)| (d.name(), id)),
+                    Some(("aruco_6x6_250", 249))
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+        let e = parse(&format!("{base}dictionary = \"aruco_6x6_250\"\nid = 250\n")).unwrap_err();
+        assert!(
+            e.contains("`sim_image.marker.id`") && e.contains("[0, 249]"),
+            "{e}"
+        );
+        let e = parse(&format!("{base}dictionary = \"qr\"\nid = 0\n")).unwrap_err();
+        assert!(e.contains("`sim_image.marker.dictionary`"), "{e}");
     }
 }

@@ -113,3 +113,152 @@ fn corners_are_within_0_2_px_on_average_at_5_to_60_degrees_tilt_in_every_diction
     let mean = all.iter().sum::<f64>() / all.len() as f64;
     eprintln!("all: {} corners, mean {mean:.3} px", all.len());
 }
+
+/// The per-corner errors of configured marker `k` against rendered marker `m`.
+fn marker_errors(f: &Features, k: usize, img: &RenderedMarkers, m: usize) -> [f64; 4] {
+    std::array::from_fn(|i| (f.corners_px[4 * k + i] - img.corners_px[m][i]).norm())
+}
+
+#[test]
+fn several_markers_give_their_corners_in_the_order_of_marker_ids() {
+    let d = dict("apriltag_36h11");
+    // Four 0.08 m markers in a 2 × 2 grid on one tilted plane, spun by 180°.
+    let plane = pose([0.01, -0.01, 0.6], 30.0, 20.0, 180.0);
+    let at = |x: f64, y: f64, id| {
+        Marker::square(&(plane * Isometry3::translation(x, y, 0.0)), d, id, 0.08)
+    };
+    let scene = vec![
+        at(-0.06, -0.06, 10),
+        at(0.06, -0.06, 11),
+        at(0.06, 0.06, 12),
+        at(-0.06, 0.06, 13),
+    ];
+    let img = render(scene, 5);
+    // Configured order: 12, 10, 13, 11 (rendered indices 2, 0, 3, 1).
+    let mut det = detector(d, &[12, 10, 13, 11]);
+    let f = detect(&mut det, &img);
+    assert_eq!(
+        (f.status, f.point_count, f.valid_count()),
+        (Status::Ok, 16, 16)
+    );
+    assert_eq!(
+        f.markers.unwrap().found_ids().collect::<Vec<_>>(),
+        [12, 10, 13, 11]
+    );
+    for (k, m) in [2, 0, 3, 1].into_iter().enumerate() {
+        let e = marker_errors(&f, k, &img, m);
+        eprintln!("marker {k} (rendered {m}): errors px {e:.3?}");
+        assert!(e.iter().all(|&e| e < 0.2), "marker {k}: {e:?}");
+    }
+}
+
+#[test]
+fn a_marker_out_of_view_is_partial_and_none_in_view_is_lost() {
+    let d = dict("aruco_4x4_50");
+    let plane = pose([0.0, 0.0, 0.6], 10.0, 0.0, 0.0);
+    let at =
+        |x: f64, id| Marker::square(&(plane * Isometry3::translation(x, 0.0, 0.0)), d, id, 0.1);
+    // Marker 2 at x = +0.4 m is beyond the image's right edge (half-width ~0.26 m at 0.6 m).
+    let img = render(vec![at(-0.1, 1), at(0.4, 2)], 6);
+    assert!(img.in_image[0].iter().all(|&v| v) && img.in_image[1].iter().all(|&v| !v));
+    let mut det = detector(d, &[1, 2]);
+    let f = detect(&mut det, &img);
+    assert_eq!((f.status, f.valid_count()), (Status::Partial, 4));
+    assert_eq!(f.markers.unwrap().found_ids().collect::<Vec<_>>(), [1]);
+    assert!(marker_errors(&f, 0, &img, 0).iter().all(|&e| e < 0.2));
+    assert!(
+        (4..8).all(|i| !f.valid[i] && f.corners_px[i].x.is_nan() && f.normalized[i].x.is_nan())
+    );
+    // Only marker 2 configured: nothing.
+    let mut only2 = detector(d, &[2]);
+    let f = detect(&mut only2, &img);
+    assert_eq!((f.status, f.valid_count()), (Status::Lost, 0));
+    // The plain rectangle is no marker.
+    let rect = camera_adapter::render::Target::rectangle(&plane, 0.3, 0.2, Some(0.03));
+    let r = renderer().render(&rect, &opts(7)).unwrap();
+    let f = det.detect(&r.image.as_mat().unwrap()).unwrap();
+    assert_eq!(f.status, Status::Lost);
+}
+
+#[test]
+fn an_id_seen_twice_is_ambiguous_and_not_reported() {
+    let d = dict("apriltag_36h11");
+    let plane = pose([0.0, 0.0, 0.6], 15.0, 45.0, 0.0);
+    let at =
+        |x: f64, id| Marker::square(&(plane * Isometry3::translation(x, 0.0, 0.0)), d, id, 0.1);
+    let img = render(vec![at(-0.08, 4), at(0.08, 4)], 8);
+    let f = detect(&mut detector(d, &[4]), &img);
+    assert_eq!(f.status, Status::Lost, "{f:?}");
+}
+
+/// Across dictionaries, ids, poses and clutter: a marker is reported only where that marker
+/// is, and an id not in the image is never reported.
+#[test]
+fn no_wrong_marker_id_is_ever_reported() {
+    let names = ["apriltag_36h11", "aruco_4x4_50", "aruco_6x6_250"];
+    let mut checked = 0;
+    for (s, shown_name) in names.iter().enumerate() {
+        let shown = dict(shown_name);
+        for k in 0..6u32 {
+            let i = f64::from(k);
+            let plane = pose(
+                [0.02 * i.sin(), 0.0, 0.55 + 0.05 * i],
+                10.0 * i,
+                50.0 * i,
+                61.0 * i,
+            );
+            let ids = [k, (k + 1) % 30, (k + 7) % 30];
+            let scene: Vec<Marker> = ids
+                .iter()
+                .enumerate()
+                .map(|(j, &id)| {
+                    let x = -0.12 + 0.12 * j as f64;
+                    Marker::square(
+                        &(plane * Isometry3::translation(x, 0.0, 0.0)),
+                        shown,
+                        id,
+                        0.09,
+                    )
+                })
+                .collect();
+            let img = renderer()
+                .render_markers(
+                    &MarkerScene {
+                        markers: scene,
+                        board: None,
+                    },
+                    &RenderOptions {
+                        clutter: 12,
+                        ..opts(100 * s as u64 + u64::from(k))
+                    },
+                )
+                .unwrap();
+            for want_name in names {
+                let want = dict(want_name);
+                // Two ids in the image (if the dictionary is the one shown), two not.
+                let configured = [ids[0], ids[2], (k + 3) % 30, (k + 20) % 30];
+                let f = detect(&mut detector(want, &configured), &img);
+                for (c, &id) in configured.iter().enumerate() {
+                    let rendered = ids.iter().position(|&r| r == id).filter(|_| want == shown);
+                    let found = f.markers.unwrap().found[c];
+                    match rendered {
+                        Some(m) => {
+                            assert!(
+                                found,
+                                "{want_name} id {id} in {shown_name} scene {k}: missed"
+                            );
+                            let e = marker_errors(&f, c, &img, m);
+                            assert!(e.iter().all(|&e| e < 0.5), "{want_name} id {id}: {e:?}");
+                        }
+                        None => assert!(
+                            !found,
+                            "{want_name} id {id} reported in a {shown_name} scene {k} without it"
+                        ),
+                    }
+                    checked += 1;
+                }
+            }
+        }
+    }
+    eprintln!("{checked} (scene, configured id) pairs checked");
+}

@@ -256,4 +256,36 @@ mod tests {
         let f = s.next_frame(Some(&state(2, &side)), 2).expect("frame");
         assert_eq!(f.status(), Some(FrameStatus::Lost));
     }
+
+    #[test]
+    fn a_marker_gives_the_same_physical_corners_whatever_the_rotation() {
+        use crate::detector::aruco::{Dictionary, MarkerConfig};
+        let d = Dictionary::APRILTAG_36H11;
+        let mut c = config(None);
+        c.marker = Some((d, 0));
+        c.markers = Some(MarkerConfig::new(d, &[0], DetectorConfig::default()).expect("config"));
+        let truth: Vec<Vector2<f64>> = c
+            .targets
+            .iter()
+            .map(|p| servo::camera::project(p).unwrap_or_default())
+            .collect();
+        let mut s = SimImage::new(c).expect("source");
+        for (seq, angle) in [(1, 0.0), (2, 90.0f64), (3, 180.0)] {
+            // The camera rolled about its optical axis: the image turns, the corners keep their
+            // identity (the rectangle would reorder them by position).
+            let ee = Isometry3::from_parts(
+                Translation3::identity(),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle.to_radians()),
+            );
+            let f = s.next_frame(Some(&state(seq, &ee)), seq).expect("frame");
+            assert_eq!(f.status(), Some(FrameStatus::Ok), "{angle}°");
+            for (k, t) in truth.iter().enumerate() {
+                let t = ee.inverse_transform_point(&nalgebra::Point3::new(t.x, t.y, 1.0));
+                let (x, y) = (t.x / t.z, t.y / t.z);
+                let n = f.normalized[k];
+                let err = ((n[0] - x).powi(2) + (n[1] - y).powi(2)).sqrt();
+                assert!(err < 2e-4, "{angle}° corner {k}: {n:?} vs ({x}, {y})");
+            }
+        }
+    }
 }
