@@ -1,9 +1,12 @@
 //! Detector speed on a 1626 × 1238 rendered frame (blur σ 1.5 px, noise σ 5): full-frame
 //! search, tracked detection, the ROI search alone, and OpenCV goodFeaturesToTrack as the
-//! naive baseline; plus the renderer itself.
+//! naive baseline; the marker detector (`kind = "aruco"`, always full frame) on an AprilTag
+//! 36h11 marker (noise σ 2); plus the renderer itself.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
+use camera_adapter::detector::aruco::{Dictionary, MarkerConfig, MarkerDetector};
 use camera_adapter::detector::{Detector, DetectorConfig, Hints, SearchMode, Status};
+use camera_adapter::render::marker::{Marker, MarkerScene};
 use camera_adapter::render::{RenderOptions, Renderer, Target};
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -83,6 +86,45 @@ fn bench(c: &mut Criterion) {
         });
     });
     g.finish();
+
+    // A 0.15 m marker at 0.6 m, tilted 20° (~480 px across), and the demo's view of the marker
+    // stretched over the Table I quadrilateral (~1200 px across).
+    let mut m = c.benchmark_group("detect_markers_1626x1238");
+    let marker_opts = RenderOptions {
+        noise_sigma: 2.0,
+        ..opts.clone()
+    };
+    let tilted = Isometry3::from_parts(
+        Translation3::new(0.02, -0.01, 0.6),
+        UnitQuaternion::from_euler_angles(20f64.to_radians(), 0.0, 0.0),
+    );
+    let d = Dictionary::APRILTAG_36H11;
+    let small = Marker::square(&tilted, d, 0, 0.15);
+    let table_i = Marker {
+        corners: [
+            [-0.3442, -0.1831],
+            [0.3331, -0.1916],
+            [0.3359, 0.2154],
+            [-0.3356, 0.2335],
+        ]
+        .map(|[x, y]| nalgebra::Point3::new(0.6 * x, 0.6 * y, 0.6)),
+        ..small.clone()
+    };
+    for (name, marker) in [("apriltag_36h11_480px", small), ("apriltag_36h11_table_i", table_i)] {
+        let scene = MarkerScene {
+            markers: vec![marker],
+            board: None,
+        };
+        let frame = renderer.render_markers(&scene, &marker_opts).unwrap();
+        let mat = frame.image.as_mat().unwrap();
+        let config = MarkerConfig::new(d, &[0], DetectorConfig::default()).unwrap();
+        let mut det = MarkerDetector::new(Intrinsics::PAPER, Distortion::PAPER, config).unwrap();
+        assert_eq!(det.detect(&mat).unwrap().status, Status::Ok, "{name}");
+        m.bench_function(name, |b| {
+            b.iter(|| black_box(det.detect(&mat).unwrap()));
+        });
+    }
+    m.finish();
 
     let mut r = c.benchmark_group("render_1626x1238");
     r.sample_size(10);

@@ -193,7 +193,7 @@ fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
     let mut obs = sys.observer();
     let summary_path = sys.spawn_controller_with_summary(&ctl);
-    let got = sys.drain_until_exit_ok(&frames, "controller", Duration::from_secs(120));
+    let got = sys.drain_until_exit_ok(&frames, "controller", Duration::from_mins(2));
     let s: Summary = read(&summary_path);
     eprintln!(
         "marker loop: converged {} after {} steps, {} frames, final error {}",

@@ -53,7 +53,9 @@ enum Command {
     Run(RunArgs),
     /// Detect the pattern in image files: one JSON line per image on stdout
     /// (`{"file", "status", "corners_px", "normalized"}`, invalid corners null; default
-    /// order: first corner nearest the top-left, then clockwise). Exit 2 on an unreadable file.
+    /// order: first corner nearest the top-left, then clockwise; `kind = "aruco"`: plus
+    /// `"ids"` found, corners in `marker_ids` order, each TL, TR, BR, BL as printed). Exit 2
+    /// on an unreadable file.
     Detect {
         #[arg(long)]
         config: PathBuf,

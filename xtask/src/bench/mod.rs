@@ -451,7 +451,9 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detect
         });
     }
     let [track_us, roi_us, full_frame_us] = headline;
+    let aruco_full_frame_us = aruco_detection(args, bins, first_index + STAGES.len())?;
     Ok(Detection {
+        aruco_full_frame_us,
         source: "sim-image".into(),
         rate_hz: DETECT_RATE_HZ,
         image_px,
@@ -461,6 +463,29 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detect
         full_frame_us,
         runs,
     })
+}
+
+/// The marker detector (`camera-sim-aruco.toml`, `[detector] kind = "aruco"`) in the closed
+/// loop: it searches the full frame every time (stage 3 in the camera's log).
+fn aruco_detection(args: &BenchArgs, bins: &Path, index: usize) -> Result<Percentiles> {
+    let run = new_run(args, index, "detect-aruco", Transport::Iceoryx2)?;
+    let mut camera = load_config("camera-sim-aruco.toml")?;
+    let trigger = section(&mut camera, "trigger");
+    trigger.insert("mode".into(), "rate".into());
+    trigger.insert("frame_rate_hz".into(), DETECT_RATE_HZ.into());
+    run.write("camera.toml", camera)?;
+    write_robot_and_controller(&run, 1000.0 / DETECT_RATE_HZ)?;
+    let logs = run_daemons(&run, bins, "detection, markers", duration_s(args))?;
+    let Some((from, to)) = window(logs.detections.iter().map(|r| r[2])) else {
+        bail!("detection (aruco): the camera logged no detection");
+    };
+    let mut h = histogram()?;
+    for &[_seq, _stage, start, end] in &logs.detections {
+        if (from..=to).contains(&start) {
+            h.saturating_record(end.saturating_sub(start).max(1));
+        }
+    }
+    Ok(Percentiles::of(&h))
 }
 
 /// Shortest `--duration-s`: start-up, the unmeasured first second and last 0.3 s, and enough

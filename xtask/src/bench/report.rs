@@ -161,6 +161,9 @@ pub struct Detection {
     pub track_us: Percentiles,
     pub roi_us: Percentiles,
     pub full_frame_us: Percentiles,
+    /// The marker detector (`camera-sim-aruco.toml`), full frame every time.
+    #[serde(default)]
+    pub aruco_full_frame_us: Percentiles,
     pub runs: Vec<DetectRun>,
 }
 
@@ -240,6 +243,7 @@ pub fn print_detection(d: &Detection) {
         ("track", &d.track_us),
         ("roi", &d.roi_us),
         ("full_frame", &d.full_frame_us),
+        ("aruco", &d.aruco_full_frame_us),
     ] {
         println!("{key:>11}  {}", h.cells());
     }

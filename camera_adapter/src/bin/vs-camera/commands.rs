@@ -120,6 +120,7 @@ fn fmt_points(points: &[[f64; 2]]) -> String {
 fn desired_toml(
     config: &Path,
     source: &str,
+    markers: bool,
     state: Option<&RobotState>,
     f: &FeatureFrame,
 ) -> String {
@@ -135,14 +136,21 @@ fn desired_toml(
         "# (source \"{source}\", frame captured at CLOCK_MONOTONIC {} ns).",
         f.capture_ns
     );
-    let _ = writeln!(
-        out,
-        "# Order: the detector's default (first corner nearest the image's top-left, then"
-    );
-    let _ = writeln!(
-        out,
-        "# clockwise as seen in the image; sim-points: the target-point order)."
-    );
+    if markers {
+        let _ = writeln!(
+            out,
+            "# Order: the markers' (marker_ids order, each marker's TL, TR, BR, BL as printed)."
+        );
+    } else {
+        let _ = writeln!(
+            out,
+            "# Order: the detector's default (first corner nearest the image's top-left, then"
+        );
+        let _ = writeln!(
+            out,
+            "# clockwise as seen in the image; sim-points: the target-point order)."
+        );
+    }
     let _ = writeln!(
         out,
         "# Use: controller.toml `desired_file = \"<this file>\"`, camera.toml"
@@ -202,7 +210,8 @@ fn teach_run(config: &Path, s: &Settings, out: &Path) -> Result<()> {
     for attempt in 1..=s.teach_attempts {
         match source.next_frame(state.as_ref(), monotonic_ns()) {
             Ok(f) if f.status() == Some(FrameStatus::Ok) => {
-                let text = desired_toml(config, source.name(), state.as_ref(), &f);
+                let markers = s.markers.is_some() && source.name() != "sim-points";
+                let text = desired_toml(config, source.name(), markers, state.as_ref(), &f);
                 std::fs::write(out, &text).with_context(|| format!("writing {}", out.display()))?;
                 info!(file = %out.display(), attempt, "desired features written");
                 print!("{text}");
@@ -210,9 +219,10 @@ fn teach_run(config: &Path, s: &Settings, out: &Path) -> Result<()> {
             }
             Ok(f) => {
                 last = format!(
-                    "frame status {:?} ({} of 4 corners)",
+                    "frame status {:?} ({} of {} corners)",
                     f.status(),
-                    f.valid_count()
+                    f.valid_count(),
+                    f.point_count
                 );
                 warn!(attempt, "{last}");
             }
