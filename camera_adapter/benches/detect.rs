@@ -110,7 +110,10 @@ fn bench(c: &mut Criterion) {
         .map(|[x, y]| nalgebra::Point3::new(0.6 * x, 0.6 * y, 0.6)),
         ..small.clone()
     };
-    for (name, marker) in [("apriltag_36h11_480px", small), ("apriltag_36h11_table_i", table_i)] {
+    for (name, marker) in [
+        ("apriltag_36h11_480px", small),
+        ("apriltag_36h11_table_i", table_i),
+    ] {
         let scene = MarkerScene {
             markers: vec![marker],
             board: None,
