@@ -262,3 +262,21 @@ fn no_wrong_marker_id_is_ever_reported() {
     }
     eprintln!("{checked} (scene, configured id) pairs checked");
 }
+
+/// The search runs at quarter resolution: a marker ~140 px across (8 cells of ~18 px, 4.4 px
+/// at that scale) is still found, and its corners are refined at full resolution.
+#[test]
+fn a_marker_140_px_across_is_found() {
+    let d = dict("apriltag_36h11");
+    let mut det = detector(d, &[1]);
+    for (k, spin) in [0.0, 90.0, 200.0].into_iter().enumerate() {
+        let iso = pose([0.05, 0.03, 0.8], 15.0, 30.0 * k as f64, spin);
+        let img = render(vec![Marker::square(&iso, d, 1, 0.06)], 40 + k as u64);
+        let side = (img.corners_px[0][1] - img.corners_px[0][0]).norm();
+        let f = detect(&mut det, &img);
+        let e = marker_errors(&f, 0, &img, 0);
+        eprintln!("{side:.0} px marker, spin {spin}°: {:?}, errors px {e:.3?}", f.status);
+        assert_eq!(f.status, Status::Ok, "{side} px");
+        assert!(e.iter().all(|&e| e < 0.2), "{e:?}");
+    }
+}

@@ -148,7 +148,7 @@ impl MarkerConfig {
             dictionary,
             ids: out,
             count: ids.len(),
-            coarse_levels: 1,
+            coarse_levels: 2,
             refine,
         })
     }
