@@ -275,8 +275,47 @@ fn a_marker_140_px_across_is_found() {
         let side = (img.corners_px[0][1] - img.corners_px[0][0]).norm();
         let f = detect(&mut det, &img);
         let e = marker_errors(&f, 0, &img, 0);
-        eprintln!("{side:.0} px marker, spin {spin}°: {:?}, errors px {e:.3?}", f.status);
+        eprintln!(
+            "{side:.0} px marker, spin {spin}°: {:?}, errors px {e:.3?}",
+            f.status
+        );
         assert_eq!(f.status, Status::Ok, "{side} px");
         assert!(e.iter().all(|&e| e < 0.2), "{e:?}");
     }
+}
+
+/// Uneven light (gain 0.4–1 across the image) and clutter: still found, still accurate.
+#[test]
+fn markers_are_found_under_a_lighting_gradient_with_clutter() {
+    let d = dict("aruco_6x6_250");
+    let mut det = detector(d, &[5]);
+    let mut errs = Vec::new();
+    for k in 0..6u64 {
+        let iso = cases()[(4 * k as usize) % cases().len()];
+        let img = renderer()
+            .render_markers(
+                &MarkerScene {
+                    markers: vec![Marker::square(&iso, d, 5, 0.15)],
+                    board: None,
+                },
+                &RenderOptions {
+                    lighting: Some(camera_adapter::render::Lighting {
+                        min_gain: 0.4,
+                        angle_rad: 0.7 * k as f64,
+                    }),
+                    clutter: 20,
+                    ..opts(300 + k)
+                },
+            )
+            .unwrap();
+        let f = detect(&mut det, &img);
+        assert_eq!(f.status, Status::Ok, "case {k}: {f:?}");
+        errs.extend(marker_errors(&f, 0, &img, 0));
+    }
+    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+    eprintln!(
+        "lighting gradient + clutter: {} corners, mean {mean:.3} px",
+        errs.len()
+    );
+    assert!(mean <= 0.2, "{mean}");
 }

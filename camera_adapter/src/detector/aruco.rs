@@ -205,6 +205,11 @@ impl MarkerDetector {
         // The coarse corners only seed the full-resolution refinement.
         params.set_corner_refinement_method(aruco::CORNER_REFINE_SUBPIX);
         params.set_corner_refinement_win_size(3);
+        // Two adaptive-threshold windows (7 and 17 coarse px, OpenCV's default is 3, 13, 23):
+        // at quarter resolution a cell is >= 4 px, and the 3 px window mostly finds noise.
+        params.set_adaptive_thresh_win_size_min(7);
+        params.set_adaptive_thresh_win_size_max(17);
+        params.set_adaptive_thresh_win_size_step(10);
         Ok(Self {
             config,
             lens: Lens {
