@@ -20,6 +20,7 @@ use crate::envelope::{Envelope, MotionTiming};
 use crate::executor::ExecutorSettings;
 use crate::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
 use crate::sim::{SimConfig, SimDriver};
+use crate::ur::{UrConfigError, UrDriver, UrDriverConfig};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -44,15 +45,20 @@ pub struct RobotConfig {
     /// Settings of the HSES driver (`HsesDriverConfig::from_table`), used with `driver = "hses"`.
     #[serde(default)]
     pub hses: Option<toml::Table>,
+    /// Settings of the UR driver (`UrDriverConfig::from_table`), used with `driver = "ur"`.
+    #[serde(default)]
+    pub ur: Option<toml::Table>,
 }
 
-/// `driver = "sim"` (the built-in simulated arm) or `"hses"` (a Yaskawa controller over UDP,
-/// docs/HSES.md); also `vs-robot jog --driver`.
+/// `driver = "sim"` (the built-in simulated arm), `"hses"` (a Yaskawa controller over UDP,
+/// docs/HSES.md) or `"ur"` (a Universal Robots controller over RTDE, docs/UR.md); also
+/// `vs-robot jog --driver`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum DriverKind {
     Sim,
     Hses,
+    Ur,
 }
 
 #[derive(Debug, Deserialize)]
@@ -140,6 +146,7 @@ pub struct Settings {
 pub enum DriverSettings {
     Sim(SimConfig),
     Hses(HsesDriverConfig),
+    Ur(UrDriverConfig),
 }
 
 /// The `[hses]` table (with `address` replaced by the `--address` override, if any), parsed and
@@ -175,7 +182,42 @@ fn hses_settings(
     })
 }
 
-/// Validates `c`; `address` is the `--address` override of `hses.address` (jog only).
+/// The `[ur]` table (with `address` replaced by the `--address` override, if any), parsed and
+/// validated by the driver's own rules; errors name `ur.<key>` and the allowed range.
+fn ur_settings(
+    check: &Check,
+    table: Option<&toml::Table>,
+    address: Option<&str>,
+) -> Result<UrDriverConfig, ConfigError> {
+    let mut t = table.cloned().unwrap_or_default();
+    if let Some(a) = address {
+        t.insert("address".into(), toml::Value::String(a.into()));
+    }
+    if !t.contains_key("address") {
+        return Err(check.invalid(
+            "ur.address",
+            &"(missing)",
+            "the controller's host name or IP address (required with driver = \"ur\")",
+        ));
+    }
+    UrDriverConfig::from_table(&t).map_err(|e| match e {
+        UrConfigError::Invalid {
+            key,
+            value,
+            allowed,
+        } => check.invalid(&format!("ur.{key}"), &value, &allowed),
+        UrConfigError::Parse(reason) => check.invalid(
+            "ur",
+            &reason,
+            "the keys address, rtde_port, script_port, frequency_hz, connect_timeout_ms, \
+             stale_timeout_ms, translation_speed_mm_s, rotation_speed_deg_s, \
+             acceleration_mm_s2, stop_deceleration_mm_s2, settle_timeout_ms (docs/UR.md)",
+        ),
+    })
+}
+
+/// Validates `c`; `address` is the `--address` override of `hses.address` or `ur.address`
+/// (jog only).
 pub fn validate(
     path: &Path,
     c: &RobotConfig,
@@ -183,12 +225,12 @@ pub fn validate(
 ) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
     if let Some(a) = address
-        && c.driver != DriverKind::Hses
+        && c.driver == DriverKind::Sim
     {
         return Err(check.invalid(
             "--address",
             &format!("{a:?}"),
-            "only with driver = \"hses\" (or --driver hses)",
+            "only with driver = \"hses\" or \"ur\" (or --driver hses|ur)",
         ));
     }
     let ipc = c.ipc.settings(&check)?;
@@ -288,6 +330,16 @@ pub fn validate(
             ));
         }
         DriverSettings::Hses(h)
+    } else if c.driver == DriverKind::Ur {
+        let u = ur_settings(&check, c.ur.as_ref(), address)?;
+        if u.translation_speed_mm_s > max_speed_mm_s {
+            return Err(check.invalid(
+                "ur.translation_speed_mm_s",
+                &u.translation_speed_mm_s,
+                &format!("up to safety.max_speed_mm_s = {max_speed_mm_s}"),
+            ));
+        }
+        DriverSettings::Ur(u)
     } else {
         DriverSettings::Sim(SimConfig {
             initial_pose,
@@ -329,15 +381,26 @@ impl DriverSettings {
                 translation_m_s: c.translation_speed_mm_s * 1e-3,
                 rotation_rad_s: c.rotation_speed_deg_s.to_radians(),
             },
+            Self::Ur(c) => c.timing(),
         }
     }
 }
 
+/// Why the configured driver could not be built.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DriverConfigError {
+    #[error(transparent)]
+    Hses(#[from] HsesConfigError),
+    #[error(transparent)]
+    Ur(#[from] UrConfigError),
+}
+
 /// The configured driver, not yet configured or activated (nothing is sent here).
-pub fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>, HsesConfigError> {
+pub fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>, DriverConfigError> {
     Ok(match d {
         DriverSettings::Sim(c) => Box::new(SimDriver::new(*c)),
         DriverSettings::Hses(c) => Box::new(HsesDriver::new(c.clone())?),
+        DriverSettings::Ur(c) => Box::new(UrDriver::new(c.clone())?),
     })
 }
 
@@ -403,10 +466,13 @@ mod tests {
     fn an_unknown_driver_is_a_parse_error_naming_the_key_and_the_choices() {
         let s = parse(&shipped()).unwrap();
         assert!(matches!(s.driver, DriverSettings::Sim(_)));
-        let text = shipped().replacen("driver = \"sim\"", "driver = \"ur\"", 1);
+        let text = shipped().replacen("driver = \"sim\"", "driver = \"abb\"", 1);
         let e = parse(&text).unwrap_err();
         assert!(
-            e.contains("driver = \"ur\"") && e.contains("`sim`") && e.contains("`hses`"),
+            e.contains("driver = \"abb\"")
+                && e.contains("`sim`")
+                && e.contains("`hses`")
+                && e.contains("`ur`"),
             "{e}"
         );
     }

@@ -1,13 +1,13 @@
 //! `vs-robot run --config robot.toml`: the robot daemon. Receives PoseCommands, checks them
 //! against its own limits, deadline and sequence, converts each camera increment into an
-//! end-effector motion with the hand-eye matrix (eq 16), drives the robot (`driver = "sim"` or
-//! `"hses"`), and publishes RobotState at a fixed rate and on every change. The rules live in
+//! end-effector motion with the hand-eye matrix (eq 16), drives the robot (`driver = "sim"`,
+//! `"hses"` or `"ur"`), and publishes RobotState at a fixed rate and on every change. The rules live in
 //! `robot_adapter::executor` (and `robot_adapter::config` for robot.toml); this file is the
 //! wiring: command line, IPC, the wait loop feeding the executor with messages and the clock;
 //! the configuration → exit 2, realtime, systemd notifications and reports skeleton is
 //! `ipc_types::daemon`'s.
 //!
-//! `vs-robot jog --config robot.toml [--driver hses|sim] [--address HOST:PORT]
+//! `vs-robot jog --config robot.toml [--driver hses|ur|sim] [--address HOST:PORT | HOST]
 //! --camera-increment TX_MM TY_MM TZ_MM RX_DEG RY_DEG RZ_DEG`: one small camera move for
 //! commissioning (`robot_adapter::jog`), checked against `[limits]` before the driver exists
 //! (`vs-robot/commands.rs`, with `reset`).
@@ -70,8 +70,9 @@ enum Command {
         /// Overrides the configuration's `driver`.
         #[arg(long, value_enum)]
         driver: Option<DriverKind>,
-        /// Overrides `hses.address` (HOST:PORT of the controller); hses only.
-        #[arg(long, value_name = "HOST:PORT")]
+        /// Overrides `hses.address` (HOST:PORT of the controller) or `ur.address` (HOST); hses
+        /// and ur only.
+        #[arg(long, value_name = "ADDRESS")]
         address: Option<String>,
         /// Camera-frame increment: translation in mm, rotation vector in degrees.
         #[arg(
@@ -119,7 +120,7 @@ pub(crate) const NAME: &str = "vs-robot";
 
 /// The configured driver, with the error the daemon reports for it.
 pub(crate) fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
-    config::make_driver(d).context("the [hses] settings")
+    config::make_driver(d).context("the driver's settings")
 }
 
 /// Writes or removes the latch file; a failure is logged loudly (the in-memory latch holds).
