@@ -137,8 +137,10 @@ pub enum JogError {
 }
 
 impl JogError {
-    /// The increment or limits were refused before the driver was touched (`vs-robot jog` exits
-    /// with code 2 for these).
+    /// The increment or limits were refused before the driver was touched, or the controller
+    /// refused the driver's setup (a protocol version, a recipe, a mode a person must change):
+    /// nothing was sent to the arm and running again cannot help (`vs-robot jog` exits with
+    /// code 2 for these).
     pub fn is_input_error(&self) -> bool {
         matches!(
             self,
@@ -146,6 +148,10 @@ impl JogError {
                 | JogError::BeyondLimits { .. }
                 | JogError::InvalidLimits { .. }
                 | JogError::Envelope(_)
+                | JogError::Driver {
+                    stage: JogStage::Configure,
+                    source: DriverError::Refused(_),
+                }
         )
     }
 

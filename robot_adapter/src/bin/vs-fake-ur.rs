@@ -58,6 +58,9 @@ struct Args {
     /// After N data packages, a data package shorter than its recipe.
     #[arg(long)]
     truncate_after: Option<u32>,
+    /// A variable this controller does not have (NOT_FOUND in a recipe setup); repeatable.
+    #[arg(long, value_name = "NAME")]
+    missing_variable: Vec<String>,
 }
 
 fn parse_version(s: &str) -> Result<[u32; 4]> {
@@ -97,6 +100,7 @@ fn main() -> Result<()> {
         robot_mode: a.robot_mode,
         protective_stop_after_moves: a.protective_stop_after,
         wire_fault,
+        missing_variables: a.missing_variable,
     };
     let mut fake = FakeUr::spawn(
         SocketAddr::new(a.listen, a.rtde_port),

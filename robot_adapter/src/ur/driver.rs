@@ -822,6 +822,17 @@ impl RobotDriver for UrDriver {
                     Duration::from_millis(self.config.connect_timeout_ms),
                 )
                 .map_err(|e| DriverError::Communication(format!("secondary interface: {e}")))
+            })
+            .and_then(|()| {
+                if self.fault.is_some() {
+                    return Ok(());
+                }
+                self.wait_for(
+                    self.settle_timeout(),
+                    "the control program did not stop",
+                    |s| s.runtime_state != runtime_state::PLAYING,
+                )
+                .map(|_| ())
             });
         info!("UR driver inactive (control program stopped)");
         held.and(stopped)

@@ -69,6 +69,8 @@ pub struct FakeUrConfig {
     pub protective_stop_after_moves: Option<u32>,
     /// After this many data packages on a connection, this fault on it.
     pub wire_fault: Option<(u32, WireFault)>,
+    /// Variables this controller does not have (an older PolyScope): `NOT_FOUND` in a setup.
+    pub missing_variables: Vec<String>,
 }
 
 impl Default for FakeUrConfig {
@@ -84,6 +86,7 @@ impl Default for FakeUrConfig {
             robot_mode: robot_mode::RUNNING,
             protective_stop_after_moves: None,
             wire_fault: None,
+            missing_variables: Vec::new(),
         }
     }
 }
@@ -633,7 +636,11 @@ fn handle(
             let freq = f64::from_be_bytes(f);
             let text = String::from_utf8_lossy(&p[8..]).into_owned();
             let names = split_names(&text);
-            let types: Vec<Option<VarType>> = names.iter().map(|n| output_type(n)).collect();
+            let missing = lock(robot).config.missing_variables.clone();
+            let types: Vec<Option<VarType>> = names
+                .iter()
+                .map(|n| output_type(n).filter(|_| !missing.iter().any(|m| m == n)))
+                .collect();
             let listed: Vec<&str> = types
                 .iter()
                 .map(|t| t.map_or("NOT_FOUND", VarType::name))
@@ -664,6 +671,7 @@ fn handle(
                 .iter()
                 .map(|n| match input_type(n) {
                     None => "NOT_FOUND",
+                    Some(_) if rb.config.missing_variables.iter().any(|m| m == n) => "NOT_FOUND",
                     Some(_) if rb.input_owner.get(*n).is_some_and(|c| *c != conn) => "IN_USE",
                     Some(t) => t.name(),
                 })
