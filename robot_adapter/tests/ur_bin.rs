@@ -14,9 +14,9 @@ use std::time::Duration;
 use nalgebra::Isometry3;
 use robot_adapter::config::load_jog;
 use robot_adapter::jog::parse_camera_increment_mm_deg;
+use robot_adapter::ur::RtdeClient;
 use robot_adapter::ur::driver::isometry_from_pose_vector;
 use robot_adapter::ur::rtde::Value;
-use robot_adapter::ur::RtdeClient;
 use support::spawn_piped;
 
 const VS_ROBOT: &str = env!("CARGO_BIN_EXE_vs-robot");
@@ -53,10 +53,12 @@ impl FakeUr {
             }
             for _ in lines {}
         });
-        let line = rx.recv_timeout(Duration::from_secs(10)).unwrap_or_else(|e| {
-            child.kill().ok();
-            panic!("vs-fake-ur printed no address: {e}")
-        });
+        let line = rx
+            .recv_timeout(Duration::from_secs(10))
+            .unwrap_or_else(|e| {
+                child.kill().ok();
+                panic!("vs-fake-ur printed no address: {e}")
+            });
         // "listening on rtde ADDR script ADDR"
         let words: Vec<&str> = line.split_whitespace().collect();
         let (rtde, script) = match words.as_slice() {
@@ -149,7 +151,10 @@ fn jog_moves_the_fakes_tcp_by_eq_16() {
     let want = before * s.hand_eye.end_effector_motion(&increment);
     let dt = (after.translation.vector - want.translation.vector).norm();
     let dr = after.rotation.angle_to(&want.rotation);
-    assert!(dt < 1e-9 && dr < 1e-9, "{dt} m, {dr} rad from eq 16\n{report}");
+    assert!(
+        dt < 1e-9 && dr < 1e-9,
+        "{dt} m, {dr} rad from eq 16\n{report}"
+    );
     let moved = (after.translation.vector - before.translation.vector).norm();
     assert!(moved > 0.005, "moved {moved} m");
     std::fs::remove_dir_all(&dir).ok();
@@ -222,6 +227,9 @@ fn bad_input_at_start_is_a_clear_error_and_nothing_moves() {
     let out = jog(&config, &[], &["1", "0", "0", "0", "0", "0"]);
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("ur.frequency_hz") && err.contains("[1, 500]"), "{err}");
+    assert!(
+        err.contains("ur.frequency_hz") && err.contains("[1, 500]"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -44,11 +44,12 @@ pub fn workspace_root() -> PathBuf {
 }
 
 /// The workspace's binaries the harness and xtask start, with their packages.
-pub const BINARIES: [(&str, &str); 6] = [
+pub const BINARIES: [(&str, &str); 7] = [
     ("vs-controller", "controller"),
     ("vs-robot", "robot_adapter"),
     ("vs-camera", "camera_adapter"),
     ("vs-fake-hses", "robot_adapter"),
+    ("vs-fake-ur", "robot_adapter"),
     ("vs-record", "recorder"),
     ("vs-replay", "recorder"),
 ];
