@@ -22,6 +22,7 @@ use ipc_types::{ControllerStatus, RobotState, services};
 pub use ipc_types::{ControllerState, MotionState};
 
 pub mod procs;
+pub mod python;
 
 pub use procs::{Daemon, read_json, set, workspace_root};
 

@@ -102,6 +102,9 @@ fn test() -> Result<()> {
         "warnings",
     ]);
     run_step("cargo clippy", clippy)?;
+    // The cross-language tests' venv, prepared here so no test spends its time on pip.
+    let python = vservo_tests::python::ensure_venv(&target_dir())?;
+    eprintln!("==> Python test environment: {}", python.display());
     let mut test = cargo();
     // `cargo test --workspace` builds every package's binaries itself (each daemon's package
     // has integration tests), so the harness in tests/ must not build them again: its own
