@@ -68,7 +68,7 @@ fn wait_motion(d: &mut UrDriver, want: MotionState) -> DriverState {
 }
 
 fn pose_of(fake: &FakeUr) -> Isometry3<f64> {
-    fake.with_robot(|r, now| r.pose(now))
+    fake.with_robot(robot_adapter::ur::Robot::pose)
 }
 
 fn distance(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
@@ -166,7 +166,7 @@ fn a_protective_stop_latches_until_it_is_unlocked_and_reset() {
     d.command(&step([0.1, 0.0, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();
     std::thread::sleep(Duration::from_millis(100));
-    f.with_robot(|r, now| r.protective_stop(now));
+    f.with_robot(robot_adapter::ur::Robot::protective_stop);
     let st = wait_motion(&mut d, MotionState::Fault);
     assert!(
         d.fault().unwrap().contains("protective stop"),

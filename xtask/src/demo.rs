@@ -23,6 +23,10 @@ pub struct DemoArgs {
     /// `camera-sim-image.toml` (rendered images through the corner detector).
     #[arg(long, default_value = "camera.toml")]
     pub camera: String,
+    /// The robot configuration in config/: `robot.toml` (sim driver) or `robot-ur.toml`
+    /// (the UR driver, closing the loop through a vs-fake-ur started on its ports).
+    #[arg(long, default_value = "robot.toml")]
+    pub robot: String,
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {

@@ -251,7 +251,7 @@ impl RtdeClient {
         self.stream
             .set_nonblocking(true)
             .map_err(io_error("RTDE socket", self.addr))?;
-        let r = self.take_packages(out, false);
+        let r = self.take_packages(out);
         self.stream
             .set_nonblocking(false)
             .map_err(io_error("RTDE socket", self.addr))?;
@@ -283,7 +283,7 @@ impl RtdeClient {
         }
     }
 
-    fn take_packages(&mut self, out: &mut Vec<Value>, _blocking: bool) -> Result<usize, RtdeError> {
+    fn take_packages(&mut self, out: &mut Vec<Value>) -> Result<usize, RtdeError> {
         let mut n = 0;
         loop {
             while let Some(m) = self.deframer.next_message()? {

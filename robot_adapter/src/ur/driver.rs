@@ -508,7 +508,7 @@ impl UrDriver {
                     return Err(self.latch("RTDE data package does not match the recipe".into()));
                 };
                 if let Some(prev) = self.sample
-                    && !(s.timestamp > prev.timestamp)
+                    && s.timestamp.partial_cmp(&prev.timestamp) != Some(std::cmp::Ordering::Greater)
                 {
                     return Err(self.latch(format!(
                         "the controller's timestamp did not advance ({} s after {} s)",

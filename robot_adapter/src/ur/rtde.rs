@@ -166,9 +166,8 @@ impl VarType {
             Self::Bool | Self::Uint8 => 1,
             Self::Uint32 | Self::Int32 => 4,
             Self::Uint64 | Self::Double => 8,
-            Self::Vector3d => 24,
+            Self::Vector3d | Self::Vector6Int32 | Self::Vector6Uint32 => 24,
             Self::Vector6d => 48,
-            Self::Vector6Int32 | Self::Vector6Uint32 => 24,
         }
     }
 }
@@ -346,18 +345,25 @@ impl Value {
             Self::Uint64(v) => out.extend_from_slice(&v.to_be_bytes()),
             Self::Int32(v) => out.extend_from_slice(&v.to_be_bytes()),
             Self::Double(v) => out.extend_from_slice(&v.to_be_bytes()),
-            Self::Vector3d(v) => v
-                .iter()
-                .for_each(|x| out.extend_from_slice(&x.to_be_bytes())),
-            Self::Vector6d(v) => v
-                .iter()
-                .for_each(|x| out.extend_from_slice(&x.to_be_bytes())),
-            Self::Vector6Int32(v) => v
-                .iter()
-                .for_each(|x| out.extend_from_slice(&x.to_be_bytes())),
+            Self::Vector3d(v) => {
+                for x in v {
+                    out.extend_from_slice(&x.to_be_bytes());
+                }
+            }
+            Self::Vector6d(v) => {
+                for x in v {
+                    out.extend_from_slice(&x.to_be_bytes());
+                }
+            }
+            Self::Vector6Int32(v) => {
+                for x in v {
+                    out.extend_from_slice(&x.to_be_bytes());
+                }
+            }
             Self::Vector6Uint32(v) => {
-                v.iter()
-                    .for_each(|x| out.extend_from_slice(&x.to_be_bytes()));
+                for x in v {
+                    out.extend_from_slice(&x.to_be_bytes());
+                }
             }
         }
     }
@@ -501,7 +507,9 @@ impl Recipe {
         }
         let mut payload = Vec::with_capacity(1 + self.data_len());
         payload.push(self.id);
-        values.iter().for_each(|v| v.encode(&mut payload));
+        for v in values {
+            v.encode(&mut payload);
+        }
         Ok(Message::new(kind::DATA_PACKAGE, payload))
     }
 }
@@ -610,7 +618,7 @@ mod tests {
         d.push(&[2, 0, 3]);
         assert_eq!(d.next_message().unwrap(), Some(m));
         assert_eq!(d.pending(), 2);
-        d.push(&[b'S']);
+        d.push(b"S");
         assert_eq!(
             d.next_message().unwrap(),
             Some(Message::new(kind::CONTROL_PACKAGE_START, vec![]))

@@ -1,7 +1,9 @@
 //! The demo over the real daemons: vs-robot, vs-camera and vs-controller as separate processes
 //! in their own iceoryx2 system, once per law.
 
+use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -44,6 +46,52 @@ fn write_config(dir: &Path, name: &str, t: toml::Table, ipc: &IpcSettings) -> Re
     Ok(crate::procs::write_config(&dir.join(name), t, ipc)?)
 }
 
+/// With `driver = "ur"`: vs-fake-ur on the configuration's ports at the sim driver's initial
+/// pose (the same scenario), once its RTDE port accepts connections.
+fn start_fake_ur(bins: &Path, dir: &Path, robot: &toml::Table) -> Result<Option<Daemon>> {
+    if robot.get("driver").and_then(|v| v.as_str()) != Some("ur") {
+        return Ok(None);
+    }
+    let ur = robot.get("ur").and_then(|v| v.as_table());
+    let port = |key: &str, default: i64| {
+        ur.and_then(|t| t.get(key))
+            .and_then(toml::Value::as_integer)
+            .unwrap_or(default)
+    };
+    let (rtde, script) = (port("rtde_port", 30004), port("script_port", 30002));
+    let sim = load_config("robot.toml")?;
+    let three = |key: &str| -> Vec<String> {
+        sim.get("sim")
+            .and_then(|t| t.get(key))
+            .and_then(|v| v.as_array())
+            .map(|a| a.iter().map(ToString::to_string).collect())
+            .unwrap_or_default()
+    };
+    let mut start = three("initial_translation_mm");
+    start.extend(three("initial_rpy_deg"));
+    let mut cmd = Command::new(bins.join("vs-fake-ur"));
+    cmd.args([
+        "--rtde-port",
+        &rtde.to_string(),
+        "--script-port",
+        &script.to_string(),
+    ])
+    .args(["--start", &start.join(",")]);
+    let fake = Daemon::spawn("vs-fake-ur", cmd, &dir.join("fake-ur.log"))?;
+    let addr = SocketAddr::from(([127, 0, 0, 1], u16::try_from(rtde).unwrap_or(30004)));
+    let t0 = Instant::now();
+    while TcpStream::connect_timeout(&addr, Duration::from_millis(100)).is_err() {
+        if t0.elapsed() > Duration::from_secs(10) {
+            bail!(
+                "vs-fake-ur does not listen on {addr} (log in {})",
+                dir.display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(Some(fake))
+}
+
 fn state_pose(s: &RobotState) -> Isometry3<f64> {
     let [x, y, z, w] = s.rotation_xyzw;
     Isometry3::from_parts(
@@ -54,6 +102,19 @@ fn state_pose(s: &RobotState) -> Isometry3<f64> {
 
 pub fn run(args: &DemoArgs) -> Result<()> {
     let bins = build(false)?;
+    let robot_config = load_config(&args.robot)?;
+    let driver = robot_config
+        .get("driver")
+        .and_then(|v| v.as_str())
+        .unwrap_or("?")
+        .to_owned();
+    if driver == "ur" {
+        let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+        crate::run_step(
+            "building vs-fake-ur",
+            vservo_tests::procs::build_command(cargo, &["vs-fake-ur"], false),
+        )?;
+    }
     let scenario: Scenario = {
         let path = crate::root().join("config/scenario.toml");
         let text = std::fs::read_to_string(&path)
@@ -67,10 +128,17 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         .unwrap_or("?")
         .to_owned();
     println!(
-        "\nvservo demo: vs-robot (sim driver), vs-camera ({source}, config/{}) and vs-controller (step mode)\n\
-         as three processes over iceoryx2, with the configs in config/ (paper camera, Table I\n\
-         target, 5° / 200 mm per step, lambda 0.6, depths from eq 4 after a probe motion).\n",
-        args.camera
+        "\nvservo demo: vs-robot ({driver} driver, config/{}), vs-camera ({source}, config/{}) and\n\
+         vs-controller (step mode) as three processes over iceoryx2, with the configs in config/\n\
+         (paper camera, Table I target, 5° / 200 mm per step, lambda 0.6, depths from eq 4 after\n\
+         a probe motion).{}\n",
+        args.robot,
+        args.camera,
+        if driver == "ur" {
+            " vs-robot drives a vs-fake-ur over RTDE."
+        } else {
+            ""
+        }
     );
     let mut runs = Vec::new();
     for (kind, term) in LAWS {
@@ -92,13 +160,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             .with_context(|| format!("{kind}: the controller's configuration"))?
             .desired
             .len();
-        write_config(&dir, "robot.toml", load_config("robot.toml")?, &ipc)?;
+        write_config(&dir, "robot.toml", robot_config.clone(), &ipc)?;
         write_config(&dir, "camera.toml", load_config(&args.camera)?, &ipc)?;
         let summary_path = dir.join("summary.json");
         let _ = std::fs::remove_file(&summary_path);
 
         let node = ipc::open_node("vs-demo", &ipc).context("opening the demo's node")?;
         let no_args: &[&str] = &[];
+        let mut fake = start_fake_ur(&bins, &dir, &robot_config)?;
         let mut robot = Daemon::start_in(&bins, &dir, "robot", no_args)?;
         let mut camera = Daemon::start_in(&bins, &dir, "camera", no_args)?;
         let states = {
@@ -144,6 +213,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         let last = states.latest().ok().flatten();
         let camera_code = camera.terminate(Duration::from_secs(5))?.code();
         let robot_code = robot.terminate(Duration::from_secs(5))?.code();
+        if let Some(f) = fake.as_mut() {
+            f.terminate(Duration::from_secs(5))?;
+        }
         drop(states);
         drop(node);
 
