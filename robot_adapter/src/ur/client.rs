@@ -39,6 +39,8 @@ pub struct RtdeClient {
     /// Text messages the controller sent (the last few, for errors).
     texts: Vec<String>,
     packages: u64,
+    /// The input message being written (reused: no allocation per command).
+    out: Vec<u8>,
 }
 
 impl RtdeClient {
@@ -59,6 +61,7 @@ impl RtdeClient {
             buf: Box::new([0; 8192]),
             texts: Vec::new(),
             packages: 0,
+            out: Vec::with_capacity(512),
         })
     }
 
@@ -240,8 +243,10 @@ impl RtdeClient {
     /// Writes the input recipe's `values`.
     pub fn send_inputs(&mut self, values: &[Value]) -> Result<(), RtdeError> {
         let recipe = self.input.as_ref().ok_or(RtdeError::RecipeMismatch)?;
-        let m = recipe.encode(values)?;
-        self.send(&m)
+        recipe.encode_message_into(values, &mut self.out)?;
+        self.stream
+            .write_all(&self.out)
+            .map_err(io_error("writing to RTDE", self.addr))
     }
 
     /// Reads what has arrived without blocking; the newest data package's values go to `out`.
@@ -286,17 +291,20 @@ impl RtdeClient {
     fn take_packages(&mut self, out: &mut Vec<Value>) -> Result<usize, RtdeError> {
         let mut n = 0;
         loop {
-            while let Some(m) = self.deframer.next_message()? {
-                match m.kind {
+            while let Some((k, payload)) = self.deframer.next_frame()? {
+                match k {
                     kind::DATA_PACKAGE => {
                         let recipe = self.output.as_ref().ok_or(RtdeError::UnknownRecipe(
-                            m.payload.first().copied().unwrap_or(0),
+                            payload.first().copied().unwrap_or(0),
                         ))?;
-                        recipe.decode_into(&m.payload, out)?;
+                        recipe.decode_into(payload, out)?;
                         n += 1;
                         self.packages += 1;
                     }
-                    kind::TEXT_MESSAGE => self.note_text(&m),
+                    kind::TEXT_MESSAGE => {
+                        let m = Message::new(k, payload.to_vec());
+                        self.note_text(&m);
+                    }
                     other => {
                         return Err(RtdeError::UnexpectedMessage {
                             found: char::from(other),

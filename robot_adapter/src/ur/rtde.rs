@@ -419,38 +419,61 @@ impl Message {
 }
 
 /// Splits a byte stream into messages: feed it what the socket gave, take whole messages out.
+/// [`Deframer::next_frame`] borrows a message in place (no allocation once the buffer has
+/// grown to the stream's burst size); [`Deframer::next_message`] copies it out.
 #[derive(Debug, Default)]
 pub struct Deframer {
     buf: Vec<u8>,
+    /// Bytes before this are consumed.
+    start: usize,
 }
 
 impl Deframer {
     pub fn push(&mut self, bytes: &[u8]) {
+        if self.start == self.buf.len() {
+            self.buf.clear();
+            self.start = 0;
+        } else if self.start > 0 && self.buf.len() + bytes.len() > self.buf.capacity() {
+            // Compact rather than grow: the consumed front is reused.
+            self.buf.copy_within(self.start.., 0);
+            self.buf.truncate(self.buf.len() - self.start);
+            self.start = 0;
+        }
         self.buf.extend_from_slice(bytes);
     }
 
     /// Bytes held that are not yet a whole message.
     pub fn pending(&self) -> usize {
-        self.buf.len()
+        self.buf.len() - self.start
     }
 
-    /// The next whole message, if one is buffered. A size field below the header's 3 bytes is
-    /// an error (the stream cannot be resynchronised after it).
-    pub fn next_message(&mut self) -> Result<Option<Message>, RtdeError> {
-        if self.buf.len() < HEADER_LEN {
+    /// The next whole message in place: its type and payload. A size field below the header's
+    /// 3 bytes is an error (the stream cannot be resynchronised after it).
+    pub fn next_frame(&mut self) -> Result<Option<(u8, &[u8])>, RtdeError> {
+        let b = &self.buf[self.start..];
+        if b.len() < HEADER_LEN {
             return Ok(None);
         }
-        let size = usize::from(u16::from_be_bytes([self.buf[0], self.buf[1]]));
+        let size = usize::from(u16::from_be_bytes([b[0], b[1]]));
         if size < HEADER_LEN {
             return Err(RtdeError::BadSize(size));
         }
-        if self.buf.len() < size {
+        if b.len() < size {
             return Ok(None);
         }
-        let kind = self.buf[2];
-        let payload = self.buf[HEADER_LEN..size].to_vec();
-        self.buf.drain(..size);
-        Ok(Some(Message { kind, payload }))
+        let at = self.start;
+        self.start += size;
+        Ok(Some((
+            self.buf[at + 2],
+            &self.buf[at + HEADER_LEN..at + size],
+        )))
+    }
+
+    /// [`Deframer::next_frame`], copied into a [`Message`].
+    pub fn next_message(&mut self) -> Result<Option<Message>, RtdeError> {
+        Ok(self
+            .next_frame()?
+            .map(|(kind, p)| Message::new(kind, p.to_vec())))
     }
 }
 
@@ -497,6 +520,21 @@ impl Recipe {
 
     /// A DATA_PACKAGE message with `values` (which must match the recipe's types).
     pub fn encode(&self, values: &[Value]) -> Result<Message, RtdeError> {
+        let mut bytes = Vec::with_capacity(HEADER_LEN + 1 + self.data_len());
+        self.encode_message_into(values, &mut bytes)?;
+        Ok(Message::new(
+            kind::DATA_PACKAGE,
+            bytes.split_off(HEADER_LEN),
+        ))
+    }
+
+    /// The whole DATA_PACKAGE message (header included) with `values` into `out` (cleared
+    /// first; no allocation once `out` has the capacity).
+    pub fn encode_message_into(
+        &self,
+        values: &[Value],
+        out: &mut Vec<u8>,
+    ) -> Result<(), RtdeError> {
         if values.len() != self.types.len()
             || values
                 .iter()
@@ -505,12 +543,16 @@ impl Recipe {
         {
             return Err(RtdeError::RecipeMismatch);
         }
-        let mut payload = Vec::with_capacity(1 + self.data_len());
-        payload.push(self.id);
+        let len = HEADER_LEN + 1 + self.data_len();
+        let size = u16::try_from(len).map_err(|_| RtdeError::TooLong(len))?;
+        out.clear();
+        out.extend_from_slice(&size.to_be_bytes());
+        out.push(kind::DATA_PACKAGE);
+        out.push(self.id);
         for v in values {
-            v.encode(&mut payload);
+            v.encode(out);
         }
-        Ok(Message::new(kind::DATA_PACKAGE, payload))
+        Ok(())
     }
 }
 
@@ -623,7 +665,8 @@ mod tests {
             d.next_message().unwrap(),
             Some(Message::new(kind::CONTROL_PACKAGE_START, vec![]))
         );
-        d.push(&[0, 2, b'S']);
+        d.push(&[0, 4, b'M', 7, 0, 2, b'S']);
+        assert_eq!(d.next_frame().unwrap(), Some((b'M', &[7u8][..])));
         assert_eq!(d.next_message(), Err(RtdeError::BadSize(2)));
     }
 
