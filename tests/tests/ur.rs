@@ -110,3 +110,29 @@ fn a_protective_stop_in_the_run_latches_and_no_move_follows() {
         "{later:?}"
     );
 }
+
+#[test]
+fn a_setup_the_controller_refuses_ends_vs_robot_run_with_exit_2() {
+    for (fake_args, want) in [
+        (
+            &["--refuse-protocol"][..],
+            "refused RTDE protocol version 2",
+        ),
+        (
+            &["--missing-variable", "runtime_state"][..],
+            "runtime_state: NOT_FOUND",
+        ),
+    ] {
+        let mut sys = System::new("urrefused");
+        let rig = ur_rig(&mut sys, fake_args);
+        sys.spawn("robot", "vs-robot", &rig.robot, &[]);
+        let status = sys.wait_exit("robot", Duration::from_secs(10));
+        assert_eq!(
+            status.and_then(|s| s.code()),
+            Some(2),
+            "{fake_args:?}\n{}",
+            sys.logs()
+        );
+        assert!(sys.logs().contains(want), "{fake_args:?}\n{}", sys.logs());
+    }
+}

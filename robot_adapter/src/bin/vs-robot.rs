@@ -17,8 +17,9 @@
 //! answers in its RobotState; with no daemon running, the latch file is removed.
 //!
 //! Exit codes: 0 on SIGINT/SIGTERM (jog: moved and settled; reset: not latched any more), 1 on
-//! a runtime failure (reset: still latched), 2 on a bad configuration (jog: also an increment
-//! beyond the limits or the envelope; nothing was sent).
+//! a runtime failure (reset: still latched), 2 on a bad configuration, or a driver setup the
+//! controller refuses (jog: also an increment beyond the limits or the envelope; nothing was
+//! sent).
 //!
 //! The loop is single-threaded and the driver calls block: with `hses` a `read_state` is two
 //! UDP round trips (up to `timeout_ms × (1 + read_retries)` each when replies are lost), a hold
@@ -40,8 +41,8 @@ use ipc_types::notify::write_status;
 use ipc_types::wait::Waiter;
 use ipc_types::{ControllerStatus, MotionState, PoseCommand, ResetRequest, RobotState, services};
 use robot_adapter::config::{self, DriverKind, DriverSettings, RobotConfig, Settings};
-use robot_adapter::driver::RobotDriver;
-use robot_adapter::executor::{Dispatch, Executor, LatchEvent};
+use robot_adapter::driver::{DriverError, RobotDriver};
+use robot_adapter::executor::{Dispatch, Executor, ExecutorError, LatchEvent};
 use robot_adapter::latch::LatchFile;
 use tracing::{error, info};
 
@@ -135,7 +136,7 @@ fn persist(latch: &LatchFile, event: LatchEvent) {
     }
 }
 
-fn run(s: &Settings, args: &RunArgs) -> Result<()> {
+fn run(s: &Settings, args: &RunArgs) -> Result<ExitCode> {
     // (frame_seq, header.seq, stamp_ns, receive time) per received command.
     let mut life = Lifecycle::new(NAME, args, ipc_types::latency::ROBOT_COMMANDS, "commands");
     info!(
@@ -159,7 +160,15 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
         error!(file = %latch.path().display(), latched = %text.trim(), "a fault is latched");
         exec.restore_latch();
     }
-    exec.activate(monotonic_ns())?;
+    match exec.activate(monotonic_ns()) {
+        // The controller refused the driver's setup (a protocol version, a recipe, a mode a
+        // person must change): nothing was sent and a restart cannot help.
+        Err(e @ ExecutorError::Configure(DriverError::Refused(_))) => {
+            error!("{:#}", anyhow::Error::from(e));
+            return Ok(ExitCode::from(daemon::EXIT_CONFIG));
+        }
+        r => r?,
+    }
 
     let mut waiter = Waiter::new()?;
     let commands_token = waiter.add_receiver(&commands)?;
@@ -228,7 +237,7 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     }
     exec.deactivate().ok();
     life.finish(&waiter)?;
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The systemd status line.
