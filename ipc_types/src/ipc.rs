@@ -495,10 +495,22 @@ fn open_pair<T: Message>(
         .subscriber_max_buffer_size(spec.buffer)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(service_error(
-            "opening publish-subscribe service",
-            spec.name,
-        ))?;
+        .map_err(|e| {
+            let mut reason = format!("{e:?}");
+            if reason.contains("IncompatibleTypes") {
+                // SAFETY: type_name only returns the type's pinned name.
+                let ours = unsafe { <T as ZeroCopySend>::type_name() };
+                reason = format!(
+                    "{reason} (the existing service's payload type is not `{ours}`: a peer \
+                     built with another layout or version; see docs/INTERFACE.md)"
+                );
+            }
+            IpcError::Service {
+                op: "opening publish-subscribe service",
+                service: spec.name,
+                reason,
+            }
+        })?;
     // iceoryx2 opens an existing service that offers at least what is asked: one created first
     // by another process with two publisher slots would let two controllers command the robot.
     // Exactly the configured settings, or nothing.

@@ -8,6 +8,7 @@ pub mod config;
 pub mod daemon;
 pub mod ipc;
 pub mod latency;
+pub mod layout;
 pub mod logging;
 pub mod msg;
 pub mod notify;

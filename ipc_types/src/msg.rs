@@ -1,8 +1,11 @@
 //! Fixed-layout messages exchanged over shared memory.
 //!
-//! Every message is `#[repr(C)]`, `Copy`, holds no pointers, and carries a pinned iceoryx2 type
-//! name with a layout version (`vservo::FeatureFrame.v1`): a daemon built against another
-//! layout fails to open the service instead of misreading bytes. Enumerations travel as `u8`
+//! Every message is `#[repr(C)]`, `Copy`, holds no pointers, and states its fields with
+//! [`crate::wire_layout!`], which gives it the iceoryx2 type name
+//! `vservo::FeatureFrame.v1.<layout fingerprint>` ([`crate::layout`]): a daemon or peer built
+//! against another layout fails to open the service instead of misreading bytes. The byte
+//! layout of each message, and what a peer in another language must do: docs/INTERFACE.md.
+//! Enumerations travel as `u8`
 //! and are decoded with `from_u8`, never transmuted: a peer may write any byte.
 //!
 //! All stamps are CLOCK_MONOTONIC nanoseconds ([`crate::ipc::monotonic_ns`]), comparable across
@@ -15,14 +18,13 @@
 use core::mem::{align_of, size_of};
 
 use bytemuck::{Pod, Zeroable};
-use iceoryx2::prelude::ZeroCopySend;
 
 /// Largest number of feature points in a frame: the servo math's capacity, defined once in
 /// `servo` (its static matrices are sized for it) and only re-exported here. That direction,
 /// because `servo` must stay free of IPC (it cannot depend on this crate, whose iceoryx2 it
 /// would pull in), while this crate may depend on the pure math; and a frame must never carry
 /// more points than the law can take. A change there changes `FeatureFrame`'s layout: the size
-/// assertions below then fail, and the type name's layout version must be raised.
+/// assertions below then fail, and the type name's fingerprint changes with it.
 pub use servo::MAX_POINTS;
 
 /// Largest accepted `|x|` or `|y|` of a normalized point: 10 is a half field of view of 84°,
@@ -43,8 +45,7 @@ pub const MAX_FRAME_RATE_HZ: u64 = 1000;
 
 /// The start of every message.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::Header.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Pod, Zeroable)]
 pub struct Header {
     /// Publication counter of the sender, starting at 1 (0 means "never sent").
     pub seq: u64,
@@ -123,8 +124,7 @@ wire_enum!(
 
 /// Camera → controller: one detected frame.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::FeatureFrame.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
 pub struct FeatureFrame {
     pub header: Header,
     /// The camera daemon's start stamp (see module docs).
@@ -154,8 +154,7 @@ pub struct FeatureFrame {
 
 /// Controller → robot: one per-step camera increment.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::PoseCommand.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
 pub struct PoseCommand {
     /// `header.seq` is the command sequence number.
     pub header: Header,
@@ -180,8 +179,7 @@ pub struct PoseCommand {
 
 /// Robot → all: the robot's state.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::RobotState.v3")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
 pub struct RobotState {
     pub header: Header,
     /// The robot daemon's start stamp.
@@ -231,8 +229,7 @@ pub struct RobotState {
 /// Operator → robot: reset a latched fault (`vs-robot reset`). Only a deliberate act of a
 /// person sends it; the robot logs and counts it, and answers in its RobotState.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::ResetRequest.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct ResetRequest {
     pub header: Header,
     /// The requesting process's uid and pid (for the robot's log).
@@ -244,8 +241,7 @@ pub struct ResetRequest {
 
 /// Controller → all: what the controller is doing, after every step and periodically.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("vservo::ControllerStatus.v3")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
 pub struct ControllerStatus {
     pub header: Header,
     pub session_ns: u64,
@@ -306,7 +302,44 @@ pub struct ControllerStatus {
     pub _pad: [u8; 4],
 }
 
-// The layouts are a wire contract: a change must bump the `.vN` in the type name.
+// Every field of every message, in declaration order: the layout data behind the type names'
+// fingerprints, docs/INTERFACE.md, the C header and the Python structs (`crate::layout`).
+crate::wire_layout!(Header, "vservo::Header", 1, { seq, stamp_ns });
+crate::wire_layout!(FeatureFrame, "vservo::FeatureFrame", 1, {
+    header, session_ns, frame_seq, robot_state_seq, capture_ns, detect_ns, publish_ns,
+    normalized, pixels, valid, point_count, status, _pad,
+});
+crate::wire_layout!(PoseCommand, "vservo::PoseCommand", 1, {
+    header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, k, lambda, hold,
+    _pad,
+});
+crate::wire_layout!(RobotState, "vservo::RobotState", 3, {
+    header, session_ns, translation_m, rotation_xyzw, last_command_seq, command_session_ns,
+    settled_ns, executed, rejected_deadline, rejected_sequence, rejected_limit,
+    rejected_invalid, rejected_stale, rejected_envelope, rejected_faulted, executed_late,
+    executed_over_limit, motion_state, fault_latched, _pad,
+});
+crate::wire_layout!(ResetRequest, "vservo::ResetRequest", 1, { header, uid, pid, reason });
+crate::wire_layout!(ControllerStatus, "vservo::ControllerStatus", 3, {
+    header, session_ns, step, frame_seq, command_seq, feature_error, lambda, k, translation_m,
+    rotation_rad, mean_depth_m, compute_ns, period_ns, deadline_misses, period_misses,
+    monitor_violations, frame_age_violations, law_errors, holds, rejected_non_finite,
+    rejected_too_few_points, rejected_sequence, rejected_stamp, rejected_malformed,
+    rejected_duplicate, rejected_out_of_range, robot_state_age_holds, state, mode,
+    limit_bound, features_in_view, _pad,
+});
+
+/// Every message type's layout, for the generated documentation, C header and Python structs.
+pub const LAYOUTS: [&crate::layout::Layout; 6] = [
+    &<Header as crate::layout::WireRecord>::LAYOUT,
+    &<FeatureFrame as crate::layout::WireRecord>::LAYOUT,
+    &<PoseCommand as crate::layout::WireRecord>::LAYOUT,
+    &<RobotState as crate::layout::WireRecord>::LAYOUT,
+    &<ResetRequest as crate::layout::WireRecord>::LAYOUT,
+    &<ControllerStatus as crate::layout::WireRecord>::LAYOUT,
+];
+
+// The sizes, as a second check on the layout data.
 const _: () = assert!(size_of::<Header>() == 16 && align_of::<Header>() == 8);
 const _: () = assert!(size_of::<FeatureFrame>() == 600 && align_of::<FeatureFrame>() == 8);
 const _: () = assert!(size_of::<PoseCommand>() == 112 && align_of::<PoseCommand>() == 8);
@@ -432,20 +465,42 @@ mod tests {
     }
 
     #[test]
-    fn type_names_carry_a_layout_version() {
+    fn type_names_carry_version_and_the_fingerprint_of_their_layout() {
+        use crate::layout::WireRecord;
         use iceoryx2::prelude::ZeroCopySend;
         // SAFETY: type_name only returns the pinned string.
         let names = unsafe {
             [
+                <Header as ZeroCopySend>::type_name(),
                 <FeatureFrame as ZeroCopySend>::type_name(),
                 <PoseCommand as ZeroCopySend>::type_name(),
                 <RobotState as ZeroCopySend>::type_name(),
+                <ResetRequest as ZeroCopySend>::type_name(),
                 <ControllerStatus as ZeroCopySend>::type_name(),
             ]
         };
-        for n in names {
-            assert!(n.starts_with("vservo::") && n.contains(".v"), "{n}");
+        for (layout, name) in LAYOUTS.iter().zip(names) {
+            // The compile-time name is the run-time rendering of the same layout, and its
+            // fingerprint is the hash of the canonical description.
+            assert_eq!(layout.type_name(), name);
+            let text = layout.canonical();
+            let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+            for b in text.bytes() {
+                h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+            }
+            assert_eq!(h, layout.fingerprint(), "{text}");
+            assert!(
+                name.starts_with("vservo::") && name.contains(".v"),
+                "{name}"
+            );
+            assert!(layout.is_tiled(), "{name}");
         }
+        assert_eq!(Header::LAYOUT.canonical(), "16/8|seq:u64@0;stamp_ns:u64@8;",);
+        assert!(
+            PoseCommand::LAYOUT
+                .canonical()
+                .starts_with(&format!("112/8|header:{}@0;", Header::LAYOUT.type_name()))
+        );
     }
 
     #[test]
