@@ -311,6 +311,16 @@ fn owner_only_after(settings: &IpcSettings) {
     }
 }
 
+/// An iceoryx2 node in the system `settings` (private root checked, as [`open_node`]), for
+/// reading back what the services store ([`crate::interface`]).
+pub(crate) fn raw_node(
+    name: &str,
+    settings: &IpcSettings,
+) -> Result<iceoryx2::node::Node<Svc>, IpcError> {
+    prepare_root(settings)?;
+    create_node(name, settings, SignalHandlingMode::Disabled)
+}
+
 fn create_node(
     name: &str,
     settings: &IpcSettings,
@@ -474,14 +484,14 @@ fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
 }
 
 /// A stream's publish-subscribe and event port factories.
-type Pair<T> = (
+pub(crate) type Pair<T> = (
     publish_subscribe::PortFactory<Svc, T, ()>,
     event::PortFactory<Svc>,
 );
 
 /// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
 /// same spec, so whoever comes first creates the service and the others' opens are compatible.
-fn open_pair<T: Message>(
+pub(crate) fn open_pair<T: Message>(
     node: &iceoryx2::node::Node<Svc>,
     spec: &StreamSpec,
 ) -> Result<Pair<T>, IpcError> {

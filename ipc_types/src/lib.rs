@@ -6,6 +6,7 @@
 pub mod alloc;
 pub mod config;
 pub mod daemon;
+pub mod interface;
 pub mod ipc;
 pub mod latency;
 pub mod layout;

@@ -70,6 +70,8 @@ macro_rules! wire_enum {
             pub const fn name(self) -> &'static str {
                 match self { $(Self::$var => stringify!($var),)+ }
             }
+            /// Every variant's name and wire byte (for the generated interface files).
+            pub const VARIANTS: &'static [(&'static str, u8)] = &[$((stringify!($var), $val)),+];
         }
     };
 }
