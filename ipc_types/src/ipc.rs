@@ -643,7 +643,13 @@ impl<T: Message> Sender<T> {
 pub struct Receiver<T: Message> {
     spec: StreamSpec,
     inner: ReceiverInner<T>,
+    /// Samples found on a drain that consumed no notification of this stream (see
+    /// [`Receiver::unnotified`]).
+    unnotified: std::cell::Cell<u64>,
 }
+
+/// Unnotified samples after which a receiver warns (once) that its publisher does not notify.
+pub const UNNOTIFIED_WARNING: u64 = 10;
 
 // One per stream, made at start: its size does not matter, and a Box would cost an indirection
 // per message.
@@ -681,7 +687,20 @@ impl<T: Message> Receiver<T> {
                 }
             }
         };
-        Ok(Self { spec, inner })
+        Ok(Self {
+            spec,
+            inner,
+            unnotified: std::cell::Cell::new(0),
+        })
+    }
+
+    /// Samples found queued by a drain that consumed no notification of this stream: a
+    /// publisher that does not notify once per sample (docs/INTERFACE.md, "The event rule")
+    /// makes it follow the sample count, since its samples wait for a timer's wake-up. A
+    /// correct publisher can add one now and then (a sample drained between its publication
+    /// and its notification). Always 0 over UDS, where the datagram is the notification.
+    pub fn unnotified(&self) -> u64 {
+        self.unnotified.get()
     }
 
     /// What a [`crate::wait::Waiter`] waits on: readable when a message may be queued.
@@ -709,10 +728,13 @@ impl<T: Message> Receiver<T> {
         };
         // Consume the notifications first: a sample sent after this point re-arms the listener,
         // so nothing is left queued without a pending wake-up.
-        listener.try_wait(|_| {}).map_err(|e| IpcError::Receive {
-            service: self.spec.name,
-            reason: format!("{e:?}"),
-        })?;
+        let mut notified = false;
+        listener
+            .try_wait(|_| notified = true)
+            .map_err(|e| IpcError::Receive {
+                service: self.spec.name,
+                reason: format!("{e:?}"),
+            })?;
         let mut n = 0;
         loop {
             match subscriber.receive() {
@@ -720,7 +742,12 @@ impl<T: Message> Receiver<T> {
                     n += 1;
                     f(&*sample);
                 }
-                Ok(None) => return Ok(n),
+                Ok(None) => {
+                    if !notified && n > 0 {
+                        self.count_unnotified(n as u64);
+                    }
+                    return Ok(n);
+                }
                 Err(e) => {
                     return Err(IpcError::Receive {
                         service: self.spec.name,
@@ -728,6 +755,20 @@ impl<T: Message> Receiver<T> {
                     });
                 }
             }
+        }
+    }
+
+    fn count_unnotified(&self, n: u64) {
+        let before = self.unnotified.get();
+        let after = before.saturating_add(n);
+        self.unnotified.set(after);
+        if before < UNNOTIFIED_WARNING && after >= UNNOTIFIED_WARNING {
+            tracing::warn!(
+                service = self.spec.name,
+                unnotified = after,
+                "samples keep arriving without a notification: their publisher does not notify \
+                 once per sample (docs/INTERFACE.md, the event rule), so they wait for a timer"
+            );
         }
     }
 

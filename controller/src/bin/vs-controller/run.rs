@@ -166,6 +166,8 @@ fn run(s: &Settings, args: &RunCommand) -> Result<ExitCode> {
         features = m.counts.features,
         commands = m.counts.commands,
         states = m.counts.states,
+        unnotified_features = features.unnotified(),
+        unnotified_states = states.unnotified(),
         "controller done"
     );
     if terminated {
