@@ -336,10 +336,13 @@ def main():
         if robot:
             wait_ns = max(0, min(next_state, next_frame if camera else next_state) - now)
             # (iceoryx2 0.10's timed_wait(0) blocks for good: poll instead.)
-            if wait_ns > 0:
-                command_events.timed_wait(iox2.Duration.from_nanos(wait_ns))
-            else:
-                command_events.try_wait()
+            try:
+                if wait_ns > 0:
+                    command_events.timed_wait(iox2.Duration.from_nanos(wait_ns))
+                else:
+                    command_events.try_wait()
+            except iox2.ListenerWaitError:
+                pass  # a signal (SIGTERM: `stop` is set) interrupted the wait
             while (sample := commands.receive()) is not None:
                 c = msg.PoseCommand.from_buffer_copy(bytes(sample.payload().contents))
                 received += 1
