@@ -14,14 +14,28 @@ use crate::msg::{
 };
 use crate::services::{self, StreamSpec};
 
-/// Every stream and the layout of its payload.
-pub const STREAMS: [(StreamSpec, &Layout); 5] = [
-    (services::FEATURES, &FeatureFrame::LAYOUT),
-    (services::COMMAND, &PoseCommand::LAYOUT),
-    (services::ROBOT_STATE, &RobotState::LAYOUT),
-    (services::CONTROLLER_STATUS, &ControllerStatus::LAYOUT),
-    (services::ROBOT_RESET, &ResetRequest::LAYOUT),
-];
+/// Lists every stream once, with its payload type: [`STREAMS`] and the read-back of
+/// [`read_service_settings`] come from this one list.
+macro_rules! streams {
+    ($($spec:path => $ty:ty),+ $(,)?) => {
+        /// Every stream and the layout of its payload.
+        pub const STREAMS: &[(StreamSpec, &Layout)] = &[$(($spec, &<$ty as WireRecord>::LAYOUT)),+];
+
+        fn read_all(
+            node: &iceoryx2::node::Node<crate::ipc::Svc>,
+        ) -> Result<Vec<ServiceSettings>, IpcError> {
+            Ok(vec![$(read_one::<$ty>(node, $spec)?),+])
+        }
+    };
+}
+
+streams!(
+    services::FEATURES => FeatureFrame,
+    services::COMMAND => PoseCommand,
+    services::ROBOT_STATE => RobotState,
+    services::CONTROLLER_STATUS => ControllerStatus,
+    services::ROBOT_RESET => ResetRequest,
+);
 
 /// Every wire enumeration: its name and its variants' names and bytes.
 pub const ENUMS: [(&str, &[(&str, u8)]); 4] = [
@@ -167,13 +181,7 @@ pub struct ServiceSettings {
 /// daemons do and reads back what iceoryx2 stored: the settings a peer's services must have.
 pub fn read_service_settings(settings: &IpcSettings) -> Result<Vec<ServiceSettings>, IpcError> {
     let node = crate::ipc::raw_node("vs-interface", settings)?;
-    Ok(vec![
-        read_one::<FeatureFrame>(&node, STREAMS[0].0)?,
-        read_one::<PoseCommand>(&node, STREAMS[1].0)?,
-        read_one::<RobotState>(&node, STREAMS[2].0)?,
-        read_one::<ControllerStatus>(&node, STREAMS[3].0)?,
-        read_one::<ResetRequest>(&node, STREAMS[4].0)?,
-    ])
+    read_all(&node)
 }
 
 fn read_one<T: Message>(
@@ -350,7 +358,7 @@ pub fn c_header() -> String {
         s.push('\n');
     }
     s.push_str("/* Services: name, then the publish-subscribe settings a peer must use. */\n");
-    for (spec, l) in STREAMS {
+    for &(spec, l) in STREAMS {
         let up = upper_snake(short_name(l));
         let _ = writeln!(
             s,
@@ -415,7 +423,7 @@ pub fn python_module() -> String {
     s.push_str(
         "}\n\n# Service name and publish-subscribe settings of each payload type.\nSERVICES = {\n",
     );
-    for (spec, l) in STREAMS {
+    for &(spec, l) in STREAMS {
         let _ = writeln!(
             s,
             "    {}: dict(name=\"{}\", max_publishers={}, max_subscribers={}, history_size={}, \

@@ -15,6 +15,12 @@
 //! The same data generates the byte-offset tables of docs/INTERFACE.md, the C header
 //! `ipc_types/include/vservo.h` and the Python ctypes structs of `examples/python/`; a test
 //! fails when any of them disagrees with the types.
+//!
+//! A new message: a `#[repr(C)]`, `Pod` struct (not deriving `ZeroCopySend`), one
+//! `wire_layout!` line naming its fields, its layout in [`crate::msg::LAYOUTS`], its stream in
+//! `crate::interface`'s `streams!` list, and an empty `<!-- generated: layout Name -->` block
+//! in docs/INTERFACE.md; `VSERVO_BLESS=1 cargo test -p ipc_types --test interface` then
+//! writes the tables, the header and the Python structs (fill in the meanings).
 
 /// Most array dimensions a field may have (`[[f64; 2]; N]` has two).
 pub const MAX_RANK: usize = 3;

@@ -332,7 +332,7 @@ crate::wire_layout!(ControllerStatus, "vservo::ControllerStatus", 3, {
 });
 
 /// Every message type's layout, for the generated documentation, C header and Python structs.
-pub const LAYOUTS: [&crate::layout::Layout; 6] = [
+pub const LAYOUTS: &[&crate::layout::Layout] = &[
     &<Header as crate::layout::WireRecord>::LAYOUT,
     &<FeatureFrame as crate::layout::WireRecord>::LAYOUT,
     &<PoseCommand as crate::layout::WireRecord>::LAYOUT,
