@@ -1,6 +1,6 @@
 //! Wire layouts as data, and the layout fingerprint in every message's iceoryx2 type name.
 //!
-//! Each message type states its fields once, with [`wire_layout!`]; from the Rust type itself
+//! Each message type states its fields once, with [`crate::wire_layout!`]; from the Rust type itself
 //! (`offset_of!`, `size_of`, the field types) the macro builds a [`Layout`] at compile time and
 //! refuses to compile if the listed fields do not tile the struct exactly (a field left out,
 //! padding, a wrong order). From the layout, again at compile time, comes the iceoryx2 type
@@ -186,7 +186,7 @@ impl<T: Wire, const N: usize> Wire for [T; N] {
 }
 
 /// A message type (or a struct inside one) with a stated layout; implemented by
-/// [`wire_layout!`].
+/// [`crate::wire_layout!`].
 pub trait WireRecord: Wire {
     const LAYOUT: Layout;
 }
@@ -422,14 +422,14 @@ pub const fn ascii(bytes: &[u8]) -> &str {
     }
 }
 
-/// Something that can be a `Pod` iceoryx2 payload: used by [`wire_layout!`] to check it.
+/// Something that can be a `Pod` iceoryx2 payload: used by [`crate::wire_layout!`] to check it.
 pub const fn assert_pod<T: bytemuck::Pod>() {}
 
 /// States the layout of a `#[repr(C)]`, `Pod` struct whose fields are all [`Wire`], and gives
 /// it its iceoryx2 type name `<name>.v<version>.<fingerprint>` (the struct must not derive
 /// `ZeroCopySend`: this implements it). List every field in declaration order:
 ///
-/// ```ignore
+/// ```text
 /// wire_layout!(PoseCommand, "vservo::PoseCommand", 1, { header, session_ns, … });
 /// ```
 ///
