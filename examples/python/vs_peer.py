@@ -158,11 +158,15 @@ class Stream:
         return sub, self.ev.listener_builder().create()
 
 
+NOTIFY = True
+
+
 def send(port, value):
     """Publish, then notify once: docs/INTERFACE.md's event rule."""
     publisher, notifier = port
     publisher.send_copy(value)
-    notifier.notify()
+    if NOTIFY:
+        notifier.notify()
 
 
 def bits(x):
@@ -291,7 +295,11 @@ def main():
     ap.add_argument("--frame-period-ms", type=float, default=50.0)
     ap.add_argument("--state-period-ms", type=float, default=10.0)
     ap.add_argument("--max-seconds", type=float, default=120.0)
+    ap.add_argument("--no-notify", action="store_true",
+                    help="break the event rule (publish without notifying), to see it counted")
     args = ap.parse_args()
+    global NOTIFY
+    NOTIFY = not args.no_notify
     if not (args.camera or args.robot):
         ap.error("play --camera, --robot or both")
     check_layouts()

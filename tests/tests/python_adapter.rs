@@ -2,7 +2,8 @@
 //! real daemons: its ctypes structs have the Rust types' layouts and type names, a Python
 //! struct with two fields swapped is refused by the service, and a Python process playing
 //! camera and robot closes the loop with vs-controller: it converges, and every command the
-//! controller logged in its summary is the one Python decoded, bit for bit.
+//! controller logged in its summary is the one Python decoded, bit for bit; a peer breaking
+//! the event rule (no notifications) is counted in the controller's stop line.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::PathBuf;
@@ -245,4 +246,66 @@ fn a_python_camera_and_robot_converge_with_vs_controller_and_decode_its_commands
         assert_eq!(d.k, row.k.to_bits(), "step {}", row.step);
         assert_eq!(d.lambda, row.lambda.to_bits(), "step {}", row.step);
     }
+}
+
+/// `key=<integer>` in the controller's log ("controller done" line).
+fn logged_count(log: &str, key: &str) -> u64 {
+    let line = log
+        .lines()
+        .rfind(|l| l.contains("controller done"))
+        .unwrap_or_else(|| panic!("no stop line in\n{log}"));
+    let value = line
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix(&format!("{key}=")))
+        .unwrap_or_else(|| panic!("no {key} in {line}"));
+    value
+        .parse()
+        .unwrap_or_else(|e| panic!("{key}={value}: {e}"))
+}
+
+#[test]
+fn a_python_peer_that_does_not_notify_still_converges_and_every_sample_is_counted() {
+    let mut sys = System::new("python_silent");
+    let ctl = sys.config("controller.toml", base_config("controller.toml"));
+    let root = sys.root().display().to_string();
+    let mut cmd = Command::new(python::interpreter());
+    cmd.current_dir(examples())
+        .arg("vs_peer.py")
+        .args([
+            "--camera",
+            "--robot",
+            "--no-notify",
+            "--prefix",
+            &sys.prefix,
+        ])
+        .args(["--root", &root, "--max-seconds", "300"])
+        .arg("--config-dir")
+        .arg(workspace_root().join("config"));
+    let peer_log = sys.dir.join("python-peer.log");
+    let _peer = Daemon::spawn("python-peer", cmd, &peer_log).expect("python peer");
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
+    // Woken by its tick only, the controller is slower, but gets there.
+    let status = sys.wait_exit("controller", Duration::from_mins(3));
+    let logs = sys.logs();
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "controller: {status:?}\n{logs}"
+    );
+    let summary: Summary = read(&summary_path);
+    assert!(summary.converged, "{summary:?}");
+    // No notification ever came on these streams: every sample the controller read is counted.
+    let log = std::fs::read_to_string(sys.dir.join("controller.log")).expect("controller log");
+    assert_eq!(
+        logged_count(&log, "unnotified_features"),
+        summary.messages.features
+    );
+    assert_eq!(
+        logged_count(&log, "unnotified_states"),
+        summary.messages.states
+    );
+    assert!(summary.messages.features > 0 && summary.messages.states > 0);
+    assert!(
+        log.contains("samples keep arriving without a notification"),
+        "the warning\n{log}"
+    );
 }
