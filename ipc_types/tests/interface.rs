@@ -74,6 +74,9 @@ fn interface_md_tables_and_service_settings_are_those_of_the_types() {
     let path = workspace().join("docs/INTERFACE.md");
     let doc = std::fs::read_to_string(&path).expect("docs/INTERFACE.md");
     let rendered = interface::render_doc(&doc, &interface::services_table(&read));
+    // First the comparison (or, blessing, the rewrite: a new message's table then appears
+    // with empty meanings to fill in), then the completeness checks.
+    check_file(&path, &rendered);
     // Every generated block is present, and every field has a meaning.
     for l in ipc_types::msg::LAYOUTS {
         let (begin, _) = interface::markers(&format!("layout {}", interface::short_name(l)));
@@ -100,7 +103,6 @@ fn interface_md_tables_and_service_settings_are_those_of_the_types() {
     for block in ["services", "enums"] {
         assert!(rendered.contains(&interface::markers(block).0), "{block}");
     }
-    check_file(&path, &rendered);
 }
 
 fn compile(compiler: &str, args: &[&str], source: &Path) {
