@@ -6,8 +6,10 @@
 pub mod alloc;
 pub mod config;
 pub mod daemon;
+pub mod interface;
 pub mod ipc;
 pub mod latency;
+pub mod layout;
 pub mod logging;
 pub mod msg;
 pub mod notify;
