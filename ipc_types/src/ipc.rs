@@ -311,6 +311,16 @@ fn owner_only_after(settings: &IpcSettings) {
     }
 }
 
+/// An iceoryx2 node in the system `settings` (private root checked, as [`open_node`]), for
+/// reading back what the services store ([`crate::interface`]).
+pub(crate) fn raw_node(
+    name: &str,
+    settings: &IpcSettings,
+) -> Result<iceoryx2::node::Node<Svc>, IpcError> {
+    prepare_root(settings)?;
+    create_node(name, settings, SignalHandlingMode::Disabled)
+}
+
 fn create_node(
     name: &str,
     settings: &IpcSettings,
@@ -474,14 +484,14 @@ fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
 }
 
 /// A stream's publish-subscribe and event port factories.
-type Pair<T> = (
+pub(crate) type Pair<T> = (
     publish_subscribe::PortFactory<Svc, T, ()>,
     event::PortFactory<Svc>,
 );
 
 /// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
 /// same spec, so whoever comes first creates the service and the others' opens are compatible.
-fn open_pair<T: Message>(
+pub(crate) fn open_pair<T: Message>(
     node: &iceoryx2::node::Node<Svc>,
     spec: &StreamSpec,
 ) -> Result<Pair<T>, IpcError> {
@@ -495,10 +505,22 @@ fn open_pair<T: Message>(
         .subscriber_max_buffer_size(spec.buffer)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(service_error(
-            "opening publish-subscribe service",
-            spec.name,
-        ))?;
+        .map_err(|e| {
+            let mut reason = format!("{e:?}");
+            if reason.contains("IncompatibleTypes") {
+                // SAFETY: type_name only returns the type's pinned name.
+                let ours = unsafe { <T as ZeroCopySend>::type_name() };
+                reason = format!(
+                    "{reason} (the existing service's payload type is not `{ours}`: a peer \
+                     built with another layout or version; see docs/INTERFACE.md)"
+                );
+            }
+            IpcError::Service {
+                op: "opening publish-subscribe service",
+                service: spec.name,
+                reason,
+            }
+        })?;
     // iceoryx2 opens an existing service that offers at least what is asked: one created first
     // by another process with two publisher slots would let two controllers command the robot.
     // Exactly the configured settings, or nothing.
@@ -621,7 +643,13 @@ impl<T: Message> Sender<T> {
 pub struct Receiver<T: Message> {
     spec: StreamSpec,
     inner: ReceiverInner<T>,
+    /// Samples found on a drain that consumed no notification of this stream (see
+    /// [`Receiver::unnotified`]).
+    unnotified: std::cell::Cell<u64>,
 }
+
+/// Unnotified samples after which a receiver warns (once) that its publisher does not notify.
+pub const UNNOTIFIED_WARNING: u64 = 10;
 
 // One per stream, made at start: its size does not matter, and a Box would cost an indirection
 // per message.
@@ -659,7 +687,20 @@ impl<T: Message> Receiver<T> {
                 }
             }
         };
-        Ok(Self { spec, inner })
+        Ok(Self {
+            spec,
+            inner,
+            unnotified: std::cell::Cell::new(0),
+        })
+    }
+
+    /// Samples found queued by a drain that consumed no notification of this stream: a
+    /// publisher that does not notify once per sample (docs/INTERFACE.md, "The event rule")
+    /// makes it follow the sample count, since its samples wait for a timer's wake-up. A
+    /// correct publisher can add one now and then (a sample drained between its publication
+    /// and its notification). Always 0 over UDS, where the datagram is the notification.
+    pub fn unnotified(&self) -> u64 {
+        self.unnotified.get()
     }
 
     /// What a [`crate::wait::Waiter`] waits on: readable when a message may be queued.
@@ -687,10 +728,13 @@ impl<T: Message> Receiver<T> {
         };
         // Consume the notifications first: a sample sent after this point re-arms the listener,
         // so nothing is left queued without a pending wake-up.
-        listener.try_wait(|_| {}).map_err(|e| IpcError::Receive {
-            service: self.spec.name,
-            reason: format!("{e:?}"),
-        })?;
+        let mut notified = false;
+        listener
+            .try_wait(|_| notified = true)
+            .map_err(|e| IpcError::Receive {
+                service: self.spec.name,
+                reason: format!("{e:?}"),
+            })?;
         let mut n = 0;
         loop {
             match subscriber.receive() {
@@ -698,7 +742,12 @@ impl<T: Message> Receiver<T> {
                     n += 1;
                     f(&*sample);
                 }
-                Ok(None) => return Ok(n),
+                Ok(None) => {
+                    if !notified && n > 0 {
+                        self.count_unnotified(n as u64);
+                    }
+                    return Ok(n);
+                }
                 Err(e) => {
                     return Err(IpcError::Receive {
                         service: self.spec.name,
@@ -706,6 +755,20 @@ impl<T: Message> Receiver<T> {
                     });
                 }
             }
+        }
+    }
+
+    fn count_unnotified(&self, n: u64) {
+        let before = self.unnotified.get();
+        let after = before.saturating_add(n);
+        self.unnotified.set(after);
+        if before < UNNOTIFIED_WARNING && after >= UNNOTIFIED_WARNING {
+            tracing::warn!(
+                service = self.spec.name,
+                unnotified = after,
+                "samples keep arriving without a notification: their publisher does not notify \
+                 once per sample (docs/INTERFACE.md, the event rule), so they wait for a timer"
+            );
         }
     }
 
