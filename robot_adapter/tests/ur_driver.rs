@@ -131,9 +131,15 @@ fn a_move_is_pose_times_increment_in_the_tool_frame_and_settles() {
 #[test]
 fn a_hold_stops_the_motion_part_way_and_a_newer_command_replaces_a_running_one() {
     let f = fake(FakeUrConfig::default());
-    let mut d = up(&f);
+    // 100 mm at 50 mm/s: two seconds, far longer than the waits below even on a loaded machine.
+    let mut d = UrDriver::new(UrDriverConfig {
+        translation_speed_mm_s: 50.0,
+        ..driver_config(&f)
+    })
+    .unwrap();
+    d.configure().unwrap();
+    d.activate().unwrap();
     let start = read(&mut d).pose;
-    // 100 mm at 200 mm/s: half a second.
     d.command(&step([0.1, 0.0, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();
     std::thread::sleep(Duration::from_millis(150));
@@ -144,17 +150,21 @@ fn a_hold_stops_the_motion_part_way_and_a_newer_command_replaces_a_running_one()
     assert_eq!(b.motion, MotionState::Holding);
     assert!(distance(&a, &b.pose).0 < 1e-12, "moved after the hold");
     let moved = distance(&start, &a).0;
-    assert!(moved > 0.005 && moved < 0.095, "moved {moved} m of 0.1 m");
+    assert!(moved > 0.001 && moved < 0.099, "moved {moved} m of 0.1 m");
 
-    // A move replaced part-way: the second starts from where the first was stopped.
+    // A move replaced part-way: the second (10 mm down) starts from where the first was
+    // stopped, so the end is short of the first's 100 mm.
     d.command(&step([0.0, 0.1, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();
-    std::thread::sleep(Duration::from_millis(100));
+    std::thread::sleep(Duration::from_millis(200));
     let second = step([0.0, 0.0, -0.01], [0.0; 3]);
     d.command(&second, monotonic_ns()).unwrap();
     let end = wait_motion(&mut d, MotionState::Settled).pose;
-    let y = (end.translation.vector - b.pose.translation.vector).norm();
-    assert!(y > 0.005 && y < 0.1, "{y}");
+    let from_hold = distance(&b.pose, &end).0;
+    assert!(
+        from_hold > 0.0099 && from_hold < 0.099,
+        "{from_hold} m from the held pose"
+    );
     assert_eq!(f.with_robot(|r, _| r.moves()), 3);
     assert_eq!(d.commands_sent(), 4);
 }
