@@ -54,7 +54,8 @@ impl RtdeClient {
         Ok(Self {
             stream,
             addr,
-            deframer: Deframer::default(),
+            // Room for a read (8 KiB) beside a partial message (< 64 KiB): it never grows.
+            deframer: Deframer::with_capacity(80 * 1024),
             timeout,
             output: None,
             input: None,

@@ -429,6 +429,15 @@ pub struct Deframer {
 }
 
 impl Deframer {
+    /// A deframer that does not grow while whole messages are taken out between pushes of at
+    /// most `capacity` minus one message.
+    pub fn with_capacity(capacity: usize) -> Self {
+        Self {
+            buf: Vec::with_capacity(capacity),
+            start: 0,
+        }
+    }
+
     pub fn push(&mut self, bytes: &[u8]) {
         if self.start == self.buf.len() {
             self.buf.clear();
