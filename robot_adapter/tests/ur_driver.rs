@@ -380,6 +380,11 @@ fn garbage_on_the_stream_latches_a_fault() {
 }
 
 #[test]
+fn a_controller_clock_that_stops_latches_a_fault() {
+    assert_wire_fault_latches(WireFault::FrozenTimestamp, "timestamp did not advance");
+}
+
+#[test]
 fn a_truncated_package_latches_a_fault() {
     assert_wire_fault_latches(WireFault::Truncated, "data package");
 }

@@ -45,19 +45,22 @@ struct Args {
     #[arg(long)]
     protective_stop_after: Option<u32>,
     /// Close each RTDE connection after N data packages.
-    #[arg(long, conflicts_with_all = ["late_after", "garbage_after", "truncate_after"])]
+    #[arg(long, conflicts_with_all = ["late_after", "garbage_after", "truncate_after", "freeze_timestamp_after"])]
     drop_after: Option<u32>,
     /// After N data packages of a connection, send none for --late-ms (once).
-    #[arg(long, conflicts_with_all = ["garbage_after", "truncate_after"])]
+    #[arg(long, conflicts_with_all = ["garbage_after", "truncate_after", "freeze_timestamp_after"])]
     late_after: Option<u32>,
     #[arg(long, default_value_t = 500)]
     late_ms: u64,
     /// After N data packages, bytes that are no RTDE message.
-    #[arg(long, conflicts_with = "truncate_after")]
+    #[arg(long, conflicts_with_all = ["truncate_after", "freeze_timestamp_after"])]
     garbage_after: Option<u32>,
     /// After N data packages, a data package shorter than its recipe.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "freeze_timestamp_after")]
     truncate_after: Option<u32>,
+    /// After N data packages, the timestamp stops advancing.
+    #[arg(long)]
+    freeze_timestamp_after: Option<u32>,
     /// A variable this controller does not have (NOT_FOUND in a recipe setup); repeatable.
     #[arg(long, value_name = "NAME")]
     missing_variable: Vec<String>,
@@ -80,18 +83,19 @@ fn main() -> Result<()> {
     let start_pose = parse_pose_mm_deg(&a.start)
         .map_err(anyhow::Error::msg)
         .context("invalid --start")?;
-    let wire_fault = match (
-        a.drop_after,
-        a.late_after,
-        a.garbage_after,
-        a.truncate_after,
-    ) {
-        (Some(n), ..) => Some((n, WireFault::Drop)),
-        (_, Some(n), ..) => Some((n, WireFault::Late(Duration::from_millis(a.late_ms)))),
-        (_, _, Some(n), _) => Some((n, WireFault::Garbage)),
-        (.., Some(n)) => Some((n, WireFault::Truncated)),
-        _ => None,
-    };
+    // At most one: the flags conflict with each other.
+    let wire_fault = [
+        a.drop_after.map(|n| (n, WireFault::Drop)),
+        a.late_after
+            .map(|n| (n, WireFault::Late(Duration::from_millis(a.late_ms)))),
+        a.garbage_after.map(|n| (n, WireFault::Garbage)),
+        a.truncate_after.map(|n| (n, WireFault::Truncated)),
+        a.freeze_timestamp_after
+            .map(|n| (n, WireFault::FrozenTimestamp)),
+    ]
+    .into_iter()
+    .flatten()
+    .next();
     let config = FakeUrConfig {
         start_pose,
         controller_version: parse_version(&a.controller_version)?,

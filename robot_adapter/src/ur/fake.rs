@@ -51,6 +51,8 @@ pub enum WireFault {
     Garbage,
     /// A data package shorter than its recipe.
     Truncated,
+    /// From then on the `timestamp` stays where it was (a controller whose clock stopped).
+    FrozenTimestamp,
 }
 
 /// Fake controller settings and fault injection.
@@ -492,6 +494,7 @@ struct Session {
     next_recipe: u8,
     sent: u32,
     fault_done: bool,
+    frozen_timestamp: Option<f64>,
 }
 
 fn serve_rtde(
@@ -523,6 +526,7 @@ fn serve_rtde_inner(
         next_recipe: 1,
         sent: 0,
         fault_done: false,
+        frozen_timestamp: None,
     };
     let mut next_send = Instant::now();
     let mut values = Vec::new();
@@ -549,6 +553,10 @@ fn serve_rtde_inner(
                             send(s, kind::DATA_PACKAGE, p)?;
                         }
                     }
+                    WireFault::FrozenTimestamp => {
+                        let t = lock(robot).t0.elapsed().as_secs_f64();
+                        session.frozen_timestamp = Some(t);
+                    }
                 }
             }
             if let Some(r) = &session.output {
@@ -556,12 +564,12 @@ fn serve_rtde_inner(
                 let mut rb = lock(robot);
                 rb.advance(now);
                 values.clear();
-                values.extend(
-                    r.names
-                        .iter()
-                        .zip(&r.types)
-                        .map(|(n, t)| rb.value(n, *t, now)),
-                );
+                values.extend(r.names.iter().zip(&r.types).map(|(n, t)| {
+                    match (n.as_str(), session.frozen_timestamp) {
+                        ("timestamp", Some(ts)) => Value::Double(ts),
+                        _ => rb.value(n, *t, now),
+                    }
+                }));
                 drop(rb);
                 let m = r
                     .encode(&values)
