@@ -326,9 +326,13 @@ fn a_program_that_does_not_start_is_a_latched_fault_and_nothing_moves() {
 /// A wire fault after some packages: once active, the driver latches it; nothing moves and no
 /// command is written. Returns the driver (latched).
 fn assert_wire_fault_latches(fault: WireFault, want: &str) -> (FakeUr, UrDriver) {
+    assert_wire_fault_after(50, fault, want)
+}
+
+fn assert_wire_fault_after(packages: u32, fault: WireFault, want: &str) -> (FakeUr, UrDriver) {
     let f = fake(FakeUrConfig {
-        // 0.4 s at 125 Hz: after the activation.
-        wire_fault: Some((50, fault)),
+        // 0.4 s at 125 Hz for 50: after the activation.
+        wire_fault: Some((packages, fault)),
         ..FakeUrConfig::default()
     });
     let start = pose_of(&f);
@@ -350,8 +354,24 @@ fn assert_wire_fault_latches(fault: WireFault, want: &str) -> (FakeUr, UrDriver)
 }
 
 #[test]
-fn a_dropped_connection_latches_a_fault() {
-    assert_wire_fault_latches(WireFault::Drop, "closed the RTDE connection");
+fn a_dropped_connection_latches_a_fault_and_the_reset_reconnects() {
+    // 100 packages: 0.8 s of each connection.
+    let (f, mut d) = assert_wire_fault_after(100, WireFault::Drop, "closed the RTDE connection");
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(read(&mut d).motion, MotionState::Fault, "still latched");
+    // The reset opens a new RTDE session; the program kept running, so it is not restarted.
+    d.reset(monotonic_ns()).unwrap();
+    let st = read(&mut d);
+    assert_eq!(st.motion, MotionState::Holding, "{st:?}");
+    let programs = f.with_robot(|r, _| {
+        r.events()
+            .iter()
+            .filter(|e| matches!(e, FakeEvent::Program { .. }))
+            .count()
+    });
+    assert_eq!(programs, 1);
+    // The new connection drops as well: latched again.
+    wait_motion(&mut d, MotionState::Fault);
 }
 
 #[test]

@@ -851,6 +851,12 @@ impl RobotDriver for UrDriver {
             }
             self.sample = Sample::from_values(&self.values);
             self.last_package_ns = now_ns;
+            // The registers as this session left them (a rebooted controller has zeros): the
+            // last id again, so a running program sees no new command and a restarted one
+            // starts in sync with it.
+            let id = self.last_id;
+            self.write_command(id, KIND_HOLD, [0.0; 6], 0.0)
+                .map_err(|e| DriverError::Communication(format!("writing the inputs: {e}")))?;
         }
         let fault = self.fault.take();
         self.pending = None;
