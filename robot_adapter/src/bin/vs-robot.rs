@@ -1,13 +1,13 @@
 //! `vs-robot run --config robot.toml`: the robot daemon. Receives PoseCommands, checks them
 //! against its own limits, deadline and sequence, converts each camera increment into an
-//! end-effector motion with the hand-eye matrix (eq 16), drives the robot (`driver = "sim"` or
-//! `"hses"`), and publishes RobotState at a fixed rate and on every change. The rules live in
+//! end-effector motion with the hand-eye matrix (eq 16), drives the robot (`driver = "sim"`,
+//! `"hses"` or `"ur"`), and publishes RobotState at a fixed rate and on every change. The rules live in
 //! `robot_adapter::executor` (and `robot_adapter::config` for robot.toml); this file is the
 //! wiring: command line, IPC, the wait loop feeding the executor with messages and the clock;
 //! the configuration → exit 2, realtime, systemd notifications and reports skeleton is
 //! `ipc_types::daemon`'s.
 //!
-//! `vs-robot jog --config robot.toml [--driver hses|sim] [--address HOST:PORT]
+//! `vs-robot jog --config robot.toml [--driver hses|ur|sim] [--address HOST:PORT | HOST]
 //! --camera-increment TX_MM TY_MM TZ_MM RX_DEG RY_DEG RZ_DEG`: one small camera move for
 //! commissioning (`robot_adapter::jog`), checked against `[limits]` before the driver exists
 //! (`vs-robot/commands.rs`, with `reset`).
@@ -17,8 +17,9 @@
 //! answers in its RobotState; with no daemon running, the latch file is removed.
 //!
 //! Exit codes: 0 on SIGINT/SIGTERM (jog: moved and settled; reset: not latched any more), 1 on
-//! a runtime failure (reset: still latched), 2 on a bad configuration (jog: also an increment
-//! beyond the limits or the envelope; nothing was sent).
+//! a runtime failure (reset: still latched), 2 on a bad configuration, or a driver setup the
+//! controller refuses (jog: also an increment beyond the limits or the envelope; nothing was
+//! sent).
 //!
 //! The loop is single-threaded and the driver calls block: with `hses` a `read_state` is two
 //! UDP round trips (up to `timeout_ms × (1 + read_retries)` each when replies are lost), a hold
@@ -40,8 +41,8 @@ use ipc_types::notify::write_status;
 use ipc_types::wait::Waiter;
 use ipc_types::{ControllerStatus, MotionState, PoseCommand, ResetRequest, RobotState, services};
 use robot_adapter::config::{self, DriverKind, DriverSettings, RobotConfig, Settings};
-use robot_adapter::driver::RobotDriver;
-use robot_adapter::executor::{Dispatch, Executor, LatchEvent};
+use robot_adapter::driver::{DriverError, RobotDriver};
+use robot_adapter::executor::{Dispatch, Executor, ExecutorError, LatchEvent};
 use robot_adapter::latch::LatchFile;
 use tracing::{error, info};
 
@@ -70,8 +71,9 @@ enum Command {
         /// Overrides the configuration's `driver`.
         #[arg(long, value_enum)]
         driver: Option<DriverKind>,
-        /// Overrides `hses.address` (HOST:PORT of the controller); hses only.
-        #[arg(long, value_name = "HOST:PORT")]
+        /// Overrides `hses.address` (HOST:PORT of the controller) or `ur.address` (HOST); hses
+        /// and ur only.
+        #[arg(long, value_name = "ADDRESS")]
         address: Option<String>,
         /// Camera-frame increment: translation in mm, rotation vector in degrees.
         #[arg(
@@ -119,7 +121,7 @@ pub(crate) const NAME: &str = "vs-robot";
 
 /// The configured driver, with the error the daemon reports for it.
 pub(crate) fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>> {
-    config::make_driver(d).context("the [hses] settings")
+    config::make_driver(d).context("the driver's settings")
 }
 
 /// Writes or removes the latch file; a failure is logged loudly (the in-memory latch holds).
@@ -134,7 +136,7 @@ fn persist(latch: &LatchFile, event: LatchEvent) {
     }
 }
 
-fn run(s: &Settings, args: &RunArgs) -> Result<()> {
+fn run(s: &Settings, args: &RunArgs) -> Result<ExitCode> {
     // (frame_seq, header.seq, stamp_ns, receive time) per received command.
     let mut life = Lifecycle::new(NAME, args, ipc_types::latency::ROBOT_COMMANDS, "commands");
     info!(
@@ -158,7 +160,15 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
         error!(file = %latch.path().display(), latched = %text.trim(), "a fault is latched");
         exec.restore_latch();
     }
-    exec.activate(monotonic_ns())?;
+    match exec.activate(monotonic_ns()) {
+        // The controller refused the driver's setup (a protocol version, a recipe, a mode a
+        // person must change): nothing was sent and a restart cannot help.
+        Err(e @ ExecutorError::Configure(DriverError::Refused(_))) => {
+            error!("{:#}", anyhow::Error::from(e));
+            return Ok(ExitCode::from(daemon::EXIT_CONFIG));
+        }
+        r => r?,
+    }
 
     let mut waiter = Waiter::new()?;
     let commands_token = waiter.add_receiver(&commands)?;
@@ -227,7 +237,7 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     }
     exec.deactivate().ok();
     life.finish(&waiter)?;
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The systemd status line.
