@@ -15,7 +15,11 @@ use std::path::Path;
 
 use ipc_types::{ControllerStatus, FeatureFrame, Header, MAX_POINTS, PoseCommand, RobotState};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
-use serde_json::{Map, Value, json};
+use serde_json::{Value, json};
+
+pub mod form;
+pub mod wellknown;
+pub mod writer;
 
 /// Why reading or decoding a recording failed.
 #[derive(Debug, thiserror::Error)]
@@ -42,26 +46,6 @@ pub const TOPIC_CONTROLLER_STATUS: &str = "/vservo/controller_status";
 pub const SCHEMA_ENCODING: &str = "jsonschema";
 pub const MESSAGE_ENCODING: &str = "json";
 
-/// The JSON schema of a message, made from its serialized default value, so it names exactly
-/// the fields the message's serde type writes: unsigned integers, numbers (a string carries
-/// NaN / inf / -inf), fixed-length arrays of them, and the header object.
-fn schema_of(v: &Value) -> Value {
-    match v {
-        Value::Number(n) if n.is_f64() => json!({ "type": ["number", "string"] }),
-        Value::Number(_) => json!({ "type": "integer", "minimum": 0 }),
-        Value::Array(a) => {
-            let items = a.first().map_or_else(|| json!({}), schema_of);
-            json!({ "type": "array", "items": items, "minItems": a.len(), "maxItems": a.len() })
-        }
-        Value::Object(m) => {
-            let props: Map<String, Value> =
-                m.iter().map(|(k, v)| (k.clone(), schema_of(v))).collect();
-            json!({ "type": "object", "properties": props })
-        }
-        _ => json!({}),
-    }
-}
-
 /// One of the four messages, and its JSON form (one serde type per message, below).
 pub trait Recordable: Sized + Copy + Default {
     const TOPIC: &'static str;
@@ -70,32 +54,38 @@ pub trait Recordable: Sized + Copy + Default {
     fn serialize_json<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error>;
     fn deserialize_json<'de, D: Deserializer<'de>>(d: D) -> Result<Self, D::Error>;
 
-    /// The channel's JSON schema (Foxglove shows the fields with it).
+    /// The channel's JSON schema (Foxglove shows the fields with it): [`form::schema_of`].
     fn schema() -> Vec<u8> {
-        let mut s = schema_of(&Self::default().to_json());
+        let mut s = form::schema_of(&Self::default().serde_value());
         s["$schema"] = json!("https://json-schema.org/draft/2020-12/schema");
         s["title"] = json!(Self::SCHEMA_NAME);
         s.to_string().into_bytes()
     }
 
+    /// The message as its serde type writes it (float arrays, non-finite floats as strings).
     #[allow(
         clippy::expect_used,
         reason = "serializing numbers into a Value cannot fail"
     )]
-    fn to_json(&self) -> Value {
+    fn serde_value(&self) -> Value {
         serde_json::to_value(AsJson(self)).expect("a message's fields are all numbers")
     }
 
+    /// The message as recorded: the Foxglove form ([`form`]).
+    fn to_json(&self) -> Value {
+        form::to_form(self.serde_value(), &Self::default().serde_value())
+    }
+
+    /// A recorded message (the Foxglove form, or the older one).
     fn from_json(v: &Value) -> Result<Self, String> {
-        Self::deserialize_json(v).map_err(|e| e.to_string())
+        let v = form::from_form(v, &Self::default().serde_value())?;
+        Self::deserialize_json(&v).map_err(|e| e.to_string())
     }
 
     /// A recorded message's bytes.
     fn decode(bytes: &[u8]) -> Result<Self, String> {
-        let mut de = serde_json::Deserializer::from_slice(bytes);
-        let m = Self::deserialize_json(&mut de).map_err(|e| e.to_string())?;
-        de.end().map_err(|e| e.to_string())?;
-        Ok(m)
+        let v: Value = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
+        Self::from_json(&v)
     }
 }
 
@@ -370,30 +360,72 @@ pub enum Recorded {
     Status(ControllerStatus),
 }
 
-/// A message with its MCAP log time (the publisher's `header.stamp_ns`).
+/// A message with its times.
 #[derive(Debug, Clone, Copy)]
 pub struct Entry {
+    /// When it was published: the publisher's `header.stamp_ns` (CLOCK_MONOTONIC; MCAP
+    /// `publish_time`). Replay paces and moves stamps by it.
     pub log_time: u64,
     pub msg: Recorded,
 }
 
-/// Reads every message of a recording, in file order. Unknown topics are skipped.
-pub fn read(path: &Path) -> Result<Vec<Entry>, RecordingError> {
+/// A recording as read: its messages, and why reading stopped early if it did.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub entries: Vec<Entry>,
+    /// The file ends before its end (a recorder killed, a disk full, a copy cut short): the
+    /// messages up to its last complete chunk were read. The reason, as the reader gave it.
+    pub truncated: Option<String>,
+}
+
+/// The reader of every recording: in file order, chunk CRCs checked before a chunk's messages
+/// are taken (so a torn chunk yields nothing), and no summary needed (it is not read).
+fn reader(path: &Path) -> Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>, RecordingError> {
+    let file = std::fs::File::open(path).map_err(|e| RecordingError::Io {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(mcap::io::MessageReader::new_with_options(
+        std::io::BufReader::new(file),
+        mcap::sans_io::LinearReaderOptions::default().with_prevalidate_chunk_crcs(true),
+    ))
+}
+
+/// Reading `path` stopped at `e`: a file that starts as MCAP and is cut short (ends mid-record,
+/// or without its footer) is a truncation; anything else (a bad CRC, a malformed record, not
+/// MCAP at all) an error.
+fn truncation(path: &Path, e: mcap::McapError) -> Result<String, String> {
+    let starts_as_mcap = || {
+        let mut magic = [0u8; 8];
+        std::fs::File::open(path)
+            .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+            .is_ok_and(|()| magic[..] == *mcap::MAGIC)
+    };
+    match e {
+        mcap::McapError::UnexpectedEof if starts_as_mcap() => Ok(e.to_string()),
+        other => Err(other.to_string()),
+    }
+}
+
+/// Reads every vservo message of a recording, in file order (the well-known and unknown
+/// topics are skipped). A truncated file is read up to its last complete chunk
+/// ([`Recording::truncated`] says so); a file that is not a readable MCAP file, or is damaged
+/// other than by truncation, is an error.
+pub fn read_recording(path: &Path) -> Result<Recording, RecordingError> {
     let p = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| RecordingError::Io {
-        path: p.clone(),
-        reason: e.to_string(),
-    })?;
-    let stream = mcap::MessageStream::new(&bytes).map_err(|e| RecordingError::Mcap {
-        path: p.clone(),
-        reason: e.to_string(),
-    })?;
-    let mut out = Vec::new();
-    for m in stream {
-        let m = m.map_err(|e| RecordingError::Mcap {
-            path: p.clone(),
-            reason: e.to_string(),
-        })?;
+    let mut entries = Vec::new();
+    let mut truncated = None;
+    for m in reader(path)? {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => match truncation(path, e) {
+                Ok(reason) => {
+                    truncated = Some(reason);
+                    break;
+                }
+                Err(reason) => return Err(RecordingError::Mcap { path: p, reason }),
+            },
+        };
         let topic = m.channel.topic.as_str();
         let decode_err = |reason: String| RecordingError::Decode {
             topic: topic.to_owned(),
@@ -410,12 +442,82 @@ pub fn read(path: &Path) -> Result<Vec<Entry>, RecordingError> {
             }
             _ => continue,
         };
-        out.push(Entry {
-            log_time: m.log_time,
+        entries.push(Entry {
+            log_time: m.publish_time,
             msg,
         });
     }
-    Ok(out)
+    Ok(Recording { entries, truncated })
+}
+
+/// [`read_recording`]'s messages (a truncation is logged as a warning).
+pub fn read(path: &Path) -> Result<Vec<Entry>, RecordingError> {
+    let r = read_recording(path)?;
+    if let Some(reason) = &r.truncated {
+        tracing::warn!(
+            path = %path.display(),
+            messages = r.entries.len(),
+            "truncated recording, read up to its last complete chunk: {reason}"
+        );
+    }
+    Ok(r.entries)
+}
+
+/// What [`recover`] salvaged.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Recovered {
+    /// Messages copied (every topic).
+    pub messages: u64,
+    /// Why the input ended early (`None`: it was complete).
+    pub truncated: Option<String>,
+}
+
+/// Rewrites the recording `input` (possibly truncated, without summary or footer) into a
+/// complete MCAP file `out`: every message up to the input's last complete chunk, on every
+/// topic, with its schema and channel, then a summary and footer. Damage other than a
+/// truncation is an error, as for [`read_recording`].
+pub fn recover(input: &Path, out: &Path) -> Result<Recovered, RecordingError> {
+    let o = out.display().to_string();
+    let out_err = |e: mcap::McapError| RecordingError::Mcap {
+        path: o.clone(),
+        reason: e.to_string(),
+    };
+    let file = std::fs::File::create(out).map_err(|e| RecordingError::Io {
+        path: o.clone(),
+        reason: e.to_string(),
+    })?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .create(std::io::BufWriter::new(file))
+        .map_err(out_err)?;
+    let mut messages = 0;
+    let mut truncated = None;
+    for m in reader(input)? {
+        match m {
+            Ok(m) => {
+                w.write(&m).map_err(out_err)?;
+                messages += 1;
+            }
+            Err(e) => match truncation(input, e) {
+                Ok(reason) => {
+                    truncated = Some(reason);
+                    break;
+                }
+                Err(reason) => {
+                    return Err(RecordingError::Mcap {
+                        path: input.display().to_string(),
+                        reason,
+                    });
+                }
+            },
+        }
+    }
+    w.finish().map_err(out_err)?;
+    Ok(Recovered {
+        messages,
+        truncated,
+    })
 }
 
 /// Channel metadata: the iceoryx2 service and type a channel was recorded from.
@@ -445,10 +547,19 @@ where
     )
 }
 
-/// Writes `entries` as a recording (the four channels, as vs-record declares them): for
-/// recordings made by a program rather than from a running system.
+/// Writes `entries` as a recording, as vs-record does (the vservo channels and the well-known
+/// ones derived from them, [`writer::RecordingWriter`]): for recordings made by a program
+/// rather than from a running system.
 pub fn write(path: &Path, entries: &[Entry]) -> Result<(), RecordingError> {
-    use ipc_types::services;
+    write_with(path, entries, writer::Options::default())
+}
+
+/// [`write`] with writer options (overlay, chunk interval, clock offset).
+pub fn write_with(
+    path: &Path,
+    entries: &[Entry],
+    opts: writer::Options,
+) -> Result<(), RecordingError> {
     let p = path.display().to_string();
     let mcap_err = |e: mcap::McapError| RecordingError::Mcap {
         path: p.clone(),
@@ -458,39 +569,11 @@ pub fn write(path: &Path, entries: &[Entry]) -> Result<(), RecordingError> {
         path: p.clone(),
         reason: e.to_string(),
     })?;
-    let mut w = mcap::WriteOptions::new()
-        .compression(None)
-        .profile("")
-        .create(std::io::BufWriter::new(file))
+    let mut w = writer::RecordingWriter::new(std::io::BufWriter::new(file), opts)
         .map_err(mcap_err)?;
-    let channels = [
-        add_channel::<FeatureFrame, _>(&mut w, services::FEATURES.name),
-        add_channel::<PoseCommand, _>(&mut w, services::COMMAND.name),
-        add_channel::<RobotState, _>(&mut w, services::ROBOT_STATE.name),
-        add_channel::<ControllerStatus, _>(&mut w, services::CONTROLLER_STATUS.name),
-    ]
-    .map(|c| c.map_err(mcap_err));
-    let mut ids = [0u16; 4];
-    for (id, c) in ids.iter_mut().zip(channels) {
-        *id = c?;
-    }
-    let mut sequence = [0u32; 4];
     for e in entries {
-        let (i, json) = match &e.msg {
-            Recorded::Frame(m) => (0, m.to_json()),
-            Recorded::Command(m) => (1, m.to_json()),
-            Recorded::State(m) => (2, m.to_json()),
-            Recorded::Status(m) => (3, m.to_json()),
-        };
-        sequence[i] += 1;
-        let header = mcap::records::MessageHeader {
-            channel_id: ids[i],
-            sequence: sequence[i],
-            log_time: e.log_time,
-            publish_time: e.log_time,
-        };
-        w.write_to_known_channel(&header, json.to_string().as_bytes())
-            .map_err(mcap_err)?;
+        // Chunks by size only: a program's recording has no recorder clock.
+        w.write(&e.msg, e.log_time, 0).map_err(mcap_err)?;
     }
     w.finish().map_err(mcap_err)?;
     Ok(())
@@ -574,13 +657,16 @@ mod tests {
     fn roundtrip<T: Recordable + PartialEq + core::fmt::Debug>(x: T) {
         let text = x.to_json().to_string();
         assert_eq!(T::decode(text.as_bytes()).unwrap(), x);
-        // The schema names every field the message writes, and only those.
+        // The schema names every field the message writes (a non-finite float is left out),
+        // and only those.
         let schema: Value = serde_json::from_slice(&T::schema()).unwrap();
         assert_eq!(schema["title"], T::SCHEMA_NAME);
         let keys = |m: &Value| -> Vec<String> {
             m.as_object().unwrap().keys().cloned().collect::<Vec<_>>()
         };
-        assert_eq!(keys(&schema["properties"]), keys(&x.to_json()));
+        assert_eq!(keys(&schema["properties"]), keys(&T::default().to_json()));
+        let written = keys(&x.to_json());
+        assert!(written.iter().all(|k| schema["properties"].get(k).is_some()));
     }
 
     #[test]
@@ -641,20 +727,37 @@ mod tests {
             ..Default::default()
         };
         let v = c.to_json();
-        assert_eq!(v["k"], "inf");
+        // A non-finite float is left out and listed; the rest are plain numbers.
+        assert!(v.get("k").is_none(), "{v}");
+        assert_eq!(
+            v["non_finite"],
+            json!([{ "pointer": "/k", "value": "inf" }])
+        );
+        assert_eq!(v["lambda"], 0.0);
+        assert_eq!(v["translation_m"], json!({ "x": 0.0, "y": 0.0, "z": 0.0 }));
         assert_eq!(v["hold"], 1);
         assert_eq!(v["header"]["stamp_ns"], 0);
         assert!(v.get("_pad").is_none());
         let schema: Value = serde_json::from_slice(&PoseCommand::schema()).unwrap();
+        assert_eq!(schema["properties"]["k"]["type"], "number");
         assert_eq!(
-            schema["properties"]["k"]["type"],
-            json!(["number", "string"])
+            schema["properties"]["translation_m"]["properties"]["z"]["type"],
+            "number"
         );
-        assert_eq!(schema["properties"]["translation_m"]["maxItems"], 3);
         assert_eq!(schema["properties"]["hold"]["type"], "integer");
         let frame: Value = serde_json::from_slice(&FeatureFrame::schema()).unwrap();
         assert_eq!(frame["properties"]["normalized"]["minItems"], MAX_POINTS);
-        assert_eq!(frame["properties"]["normalized"]["items"]["maxItems"], 2);
+        assert_eq!(
+            frame["properties"]["normalized"]["items"]["properties"]["y"]["type"],
+            "number"
+        );
+        // A NaN inside a point: left out of that point, back in place on reading.
+        let mut f = FeatureFrame::default();
+        f.normalized[3][1] = f64::NAN;
+        let fv = f.to_json();
+        assert_eq!(fv["normalized"][3], json!({ "x": 0.0 }));
+        assert_eq!(fv["non_finite"][0]["pointer"], "/normalized/3/y");
+        assert!(FeatureFrame::from_json(&fv).unwrap().normalized[3][1].is_nan());
 
         let renamed = v.to_string().replace("\"lambda\"", "\"gain\"");
         let e = PoseCommand::decode(renamed.as_bytes()).unwrap_err();
@@ -675,6 +778,28 @@ mod tests {
             old.as_object_mut().unwrap().remove(k);
         }
         assert_eq!(RobotState::from_json(&old).unwrap(), RobotState::default());
+    }
+
+    #[test]
+    fn a_message_in_the_older_form_still_reads() {
+        // Float arrays and non-finite strings in place, as recordings were written before the
+        // Foxglove form.
+        let c = PoseCommand {
+            translation_m: [0.5, -1.0 / 3.0, 2.0],
+            k: f64::INFINITY,
+            lambda: 0.25,
+            ..Default::default()
+        };
+        let old = c.serde_value();
+        assert_eq!(old["translation_m"], json!([0.5, -1.0 / 3.0, 2.0]));
+        assert_eq!(old["k"], "inf");
+        let back = PoseCommand::from_json(&old).unwrap();
+        assert_eq!(back.translation_m, c.translation_m);
+        assert_eq!((back.k, back.lambda), (f64::INFINITY, 0.25));
+        let mut f = FeatureFrame::default();
+        f.pixels[1] = [12.5, f64::NEG_INFINITY];
+        let back = FeatureFrame::from_json(&f.serde_value()).unwrap();
+        assert_eq!(back.pixels[1], [12.5, f64::NEG_INFINITY]);
     }
 
     #[test]

@@ -1,8 +1,15 @@
-//! `vs-record --ipc-prefix P --ipc-root R --out FILE.mcap [--duration-s S]`: records the four
-//! vservo streams of one system into an MCAP file (JSON messages, a JSON schema per channel;
-//! Foxglove opens it). log_time and publish_time are the publisher's `header.stamp_ns`
-//! (CLOCK_MONOTONIC). Stops on SIGINT/SIGTERM or after `--duration-s`, then finishes the file.
-//! Exit codes: 0 done, 1 failure.
+//! `vs-record --ipc-prefix P --ipc-root R --out FILE.mcap [--duration-s S]
+//! [--chunk-interval-ms MS] [--camera-config C --controller-config C] [--robot-config R]`:
+//! records the four vservo streams of one system into an MCAP file (JSON messages, a JSON
+//! schema per channel, and Foxglove well-known channels derived from them; see
+//! `recorder::writer`). Chunks are closed at least every `--chunk-interval-ms`, so a killed
+//! recorder loses at most that. Stops on SIGINT/SIGTERM or after `--duration-s`, then
+//! finishes the file.
+//!
+//! `vs-record recover IN OUT`: rewrites a truncated recording (a killed recorder's, without
+//! summary or footer) into a complete file, up to its last complete chunk.
+//!
+//! Exit codes: 0 done, 1 failure, 2 a bad configuration file.
 
 use std::cell::Cell;
 use std::collections::BTreeMap;
@@ -13,34 +20,100 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use ipc_types::config::IpcArgs;
-use ipc_types::ipc::{self, Receiver};
+use ipc_types::ipc::{self, Receiver, monotonic_ns};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
-use recorder::Recordable;
-use tracing::{info, warn};
+use recorder::writer::{self, RecordingWriter};
+use recorder::{Recordable, Recorded};
+use tracing::{error, info, warn};
 
 #[derive(Parser)]
 #[command(
     name = "vs-record",
     version,
-    about = "record the vservo streams to MCAP"
+    about = "record the vservo streams to MCAP",
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true
 )]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
     #[command(flatten)]
     ipc: IpcArgs,
     /// The MCAP file to write.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required = true)]
+    out: Option<PathBuf>,
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     duration_s: Option<f64>,
+    /// Longest a chunk stays open, [10, 60000] ms: what a kill -9 can lose at most.
+    #[arg(long, default_value_t = 1000.0)]
+    chunk_interval_ms: f64,
+    /// The camera's configuration: `[intrinsics]` and `[distortion]`, to draw the desired
+    /// corners (with --controller-config).
+    #[arg(long)]
+    camera_config: Option<PathBuf>,
+    /// The controller's configuration: its desired features (with --camera-config).
+    #[arg(long)]
+    controller_config: Option<PathBuf>,
+    /// The robot's configuration: `[hand_eye]`, for the camera pose.
+    #[arg(long)]
+    robot_config: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Rewrite a truncated recording into a complete one (up to its last complete chunk).
+    Recover { input: PathBuf, out: PathBuf },
 }
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    ipc_types::daemon::exit("vs-record", run(&Cli::parse()))
+    let cli = Cli::parse();
+    if let Some(Command::Recover { input, out }) = &cli.command {
+        return ipc_types::daemon::exit("vs-record", recover(input, out));
+    }
+    let opts = match options(&cli) {
+        Ok(o) => o,
+        Err(e) => {
+            error!("{e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    ipc_types::daemon::exit("vs-record", run(&cli, opts))
+}
+
+fn recover(input: &std::path::Path, out: &std::path::Path) -> Result<()> {
+    let r = recorder::recover(input, out)?;
+    match &r.truncated {
+        Some(why) => info!(
+            messages = r.messages,
+            out = %out.display(),
+            "recovered a truncated recording: {why}"
+        ),
+        None => info!(messages = r.messages, out = %out.display(), "the recording was complete; copied"),
+    }
+    Ok(())
+}
+
+/// The writer's options from the command line: a bad value or file is a configuration error.
+fn options(cli: &Cli) -> Result<writer::Options> {
+    let ms = cli.chunk_interval_ms;
+    if !(10.0..=60_000.0).contains(&ms) {
+        anyhow::bail!("--chunk-interval-ms = {ms}: allowed [10, 60000]");
+    }
+    let overlay = recorder::wellknown::overlay_from(
+        cli.camera_config.as_deref(),
+        cli.controller_config.as_deref(),
+        cli.robot_config.as_deref(),
+    )?;
+    Ok(writer::Options {
+        chunk_interval_ns: (ms * 1e6) as u64,
+        overlay,
+        ..writer::Options::default()
+    })
 }
 
 /// One recorded stream: its receiver, MCAP channel and sequence bookkeeping.
@@ -49,7 +122,6 @@ where
     T: Recordable + ipc_types::ipc::Message,
 {
     rx: Receiver<T>,
-    channel: u16,
     count: Cell<u32>,
     last_seq: Cell<u64>,
     gaps: Cell<u64>,
@@ -59,24 +131,18 @@ impl<T> Stream<T>
 where
     T: Recordable + ipc_types::ipc::Message,
 {
-    fn open(
-        node: &ipc::Node,
-        spec: services::StreamSpec,
-        w: &mut mcap::Writer<BufWriter<File>>,
-    ) -> Result<Self> {
+    fn open(node: &ipc::Node, spec: services::StreamSpec) -> Result<Self> {
         let rx = Receiver::<T>::open(node, spec)?;
-        let channel = recorder::add_channel::<T, _>(w, spec.name).context("adding a channel")?;
         Ok(Self {
             rx,
-            channel,
             count: Cell::new(0),
             last_seq: Cell::new(0),
             gaps: Cell::new(0),
         })
     }
 
-    /// Drains the queue into `batch` (log_time, channel, sequence, JSON).
-    fn drain(&self, batch: &mut Vec<(u64, u16, u32, Vec<u8>)>) -> Result<()> {
+    /// Drains the queue into `batch` (stamp, message).
+    fn drain(&self, batch: &mut Vec<(u64, Recorded)>, wrap: fn(T) -> Recorded) -> Result<()> {
         self.rx.drain(|m| {
             let h = m.header();
             let last = self.last_seq.get();
@@ -86,63 +152,52 @@ where
             self.last_seq.set(h.seq);
             let n = self.count.get().wrapping_add(1);
             self.count.set(n);
-            batch.push((
-                h.stamp_ns,
-                self.channel,
-                n,
-                m.to_json().to_string().into_bytes(),
-            ));
+            batch.push((h.stamp_ns, wrap(*m)));
         })?;
         Ok(())
     }
 }
 
-fn run(cli: &Cli) -> Result<()> {
+fn run(cli: &Cli, opts: writer::Options) -> Result<()> {
     let settings = cli.ipc.settings()?;
-    let file = File::create(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
-    let mut w = mcap::WriteOptions::new()
-        .compression(None)
-        .profile("")
-        .create(BufWriter::new(file))
-        .context("starting the MCAP file")?;
+    let out = cli.out.as_deref().context("--out is required")?;
+    let file = File::create(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut w = RecordingWriter::new(BufWriter::new(file), opts)
+        .with_context(|| format!("starting the MCAP file {}", out.display()))?;
     let node = ipc::open_node("vs-record", &settings)?;
-    let frames = Stream::<FeatureFrame>::open(&node, services::FEATURES, &mut w)?;
-    let commands = Stream::<PoseCommand>::open(&node, services::COMMAND, &mut w)?;
-    let states = Stream::<RobotState>::open(&node, services::ROBOT_STATE, &mut w)?;
-    let status = Stream::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS, &mut w)?;
+    let frames = Stream::<FeatureFrame>::open(&node, services::FEATURES)?;
+    let commands = Stream::<PoseCommand>::open(&node, services::COMMAND)?;
+    let states = Stream::<RobotState>::open(&node, services::ROBOT_STATE)?;
+    let status = Stream::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
 
     let mut waiter = Waiter::new()?;
     waiter.add_receiver(&frames.rx)?;
     waiter.add_receiver(&commands.rx)?;
     waiter.add_receiver(&states.rx)?;
     waiter.add_receiver(&status.rx)?;
-    // Bounds the delay of a sample whose notification has not arrived, and checks the end.
+    // Bounds the delay of a sample whose notification has not arrived, closes chunks on time
+    // while the streams are quiet, and checks the end.
     waiter.add_timer(50_000_000)?;
     let end = cli
         .duration_s
         .filter(|d| d.is_finite() && *d >= 0.0)
         .map(|d| Instant::now() + Duration::from_secs_f64(d));
-    info!(out = %cli.out.display(), "recording");
+    info!(out = %out.display(), "recording");
     let mut batch = Vec::with_capacity(256);
     loop {
         let stop = waiter.wait(None, |_| {})? == Wake::Terminate;
         batch.clear();
-        frames.drain(&mut batch)?;
-        commands.drain(&mut batch)?;
-        states.drain(&mut batch)?;
-        status.drain(&mut batch)?;
+        frames.drain(&mut batch, Recorded::Frame)?;
+        commands.drain(&mut batch, Recorded::Command)?;
+        states.drain(&mut batch, Recorded::State)?;
+        status.drain(&mut batch, Recorded::Status)?;
         // Within a wake-up, in publication order across the streams.
         batch.sort_by_key(|b| b.0);
-        for (t, channel, sequence, data) in &batch {
-            let header = mcap::records::MessageHeader {
-                channel_id: *channel,
-                sequence: *sequence,
-                log_time: *t,
-                publish_time: *t,
-            };
-            w.write_to_known_channel(&header, data)
-                .context("writing a message")?;
+        let now = monotonic_ns();
+        for (stamp, msg) in &batch {
+            w.write(msg, *stamp, now).context("writing a message")?;
         }
+        w.tick(monotonic_ns()).context("closing a chunk")?;
         if stop || end.is_some_and(|e| Instant::now() >= e) {
             break;
         }

@@ -17,6 +17,9 @@
 //!   until the live controller has sent its n-th command (so it reacts to the same inputs);
 //!   `realtime` also keeps the recorded spacing, `fast` does not sleep.
 //!
+//! A truncated recording (a killed recorder's, without summary or footer) is played up to its
+//! last complete chunk, with a warning.
+//!
 //! Exit codes: 0 played, 1 failure.
 
 use std::path::PathBuf;
@@ -137,7 +140,15 @@ fn plan(entries: &[Entry], start: Start) -> (Vec<Entry>, Vec<u64>, Option<u64>) 
 }
 
 fn run(cli: &Cli) -> Result<()> {
-    let entries = recorder::read(&cli.input)?;
+    let recording = recorder::read_recording(&cli.input)?;
+    if let Some(why) = &recording.truncated {
+        warn!(
+            messages = recording.entries.len(),
+            "{}: truncated, playing it up to its last complete chunk: {why}",
+            cli.input.display()
+        );
+    }
+    let entries = recording.entries;
     let (play, cmds, recorded_session) = plan(&entries, cli.start);
     if play.is_empty() {
         bail!(
