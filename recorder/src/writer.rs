@@ -233,8 +233,13 @@ impl<W: Write + Seek> RecordingWriter<W> {
     }
 
     /// Closes the last chunk and writes the summary and footer.
-    pub fn finish(mut self) -> McapResult<()> {
+    pub fn finish(self) -> McapResult<()> {
+        self.finish_into().map(|_| ())
+    }
+
+    /// [`Self::finish`], handing the output back.
+    pub fn finish_into(mut self) -> McapResult<W> {
         self.w.finish()?;
-        Ok(())
+        Ok(self.w.into_inner())
     }
 }

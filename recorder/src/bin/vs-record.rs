@@ -20,7 +20,7 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::Parser;
 use ipc_types::config::IpcArgs;
 use ipc_types::ipc::{self, Receiver, monotonic_ns};
 use ipc_types::wait::{Waiter, Wake};
@@ -34,17 +34,15 @@ use tracing::{error, info, warn};
     name = "vs-record",
     version,
     about = "record the vservo streams to MCAP",
-    args_conflicts_with_subcommands = true,
-    subcommand_negates_reqs = true
+    after_help = "`vs-record recover IN OUT`: rewrite a truncated recording (a killed recorder's) \
+                  into a complete one, up to its last complete chunk."
 )]
 struct Cli {
-    #[command(subcommand)]
-    command: Option<Command>,
     #[command(flatten)]
     ipc: IpcArgs,
     /// The MCAP file to write.
-    #[arg(long, required = true)]
-    out: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     duration_s: Option<f64>,
@@ -63,18 +61,26 @@ struct Cli {
     robot_config: Option<PathBuf>,
 }
 
-#[derive(Subcommand)]
-enum Command {
-    /// Rewrite a truncated recording into a complete one (up to its last complete chunk).
-    Recover { input: PathBuf, out: PathBuf },
+/// `vs-record recover IN OUT` (its own parser: recording takes no subcommand).
+#[derive(Parser)]
+#[command(
+    name = "vs-record recover",
+    about = "rewrite a truncated recording into a complete one (up to its last complete chunk)"
+)]
+struct RecoverCli {
+    /// The truncated recording.
+    input: PathBuf,
+    /// The complete recording to write.
+    out: PathBuf,
 }
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    let cli = Cli::parse();
-    if let Some(Command::Recover { input, out }) = &cli.command {
-        return ipc_types::daemon::exit("vs-record", recover(input, out));
+    if std::env::args_os().nth(1).is_some_and(|a| a == "recover") {
+        let r = RecoverCli::parse_from(std::env::args_os().skip(1));
+        return ipc_types::daemon::exit("vs-record", recover(&r.input, &r.out));
     }
+    let cli = Cli::parse();
     let opts = match options(&cli) {
         Ok(o) => o,
         Err(e) => {
@@ -160,7 +166,7 @@ where
 
 fn run(cli: &Cli, opts: writer::Options) -> Result<()> {
     let settings = cli.ipc.settings()?;
-    let out = cli.out.as_deref().context("--out is required")?;
+    let out = cli.out.as_path();
     let file = File::create(out).with_context(|| format!("creating {}", out.display()))?;
     let mut w = RecordingWriter::new(BufWriter::new(file), opts)
         .with_context(|| format!("starting the MCAP file {}", out.display()))?;
