@@ -53,10 +53,12 @@ pub trait Recordable: Sized + Copy + Default {
     fn header(&self) -> Header;
     fn serialize_json<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error>;
     fn deserialize_json<'de, D: Deserializer<'de>>(d: D) -> Result<Self, D::Error>;
+    /// The serde value of the default message, made once: the template of [`form`].
+    fn template() -> &'static Value;
 
     /// The channel's JSON schema (Foxglove shows the fields with it): [`form::schema_of`].
     fn schema() -> Vec<u8> {
-        let mut s = form::schema_of(&Self::default().serde_value());
+        let mut s = form::schema_of(Self::template());
         s["$schema"] = json!("https://json-schema.org/draft/2020-12/schema");
         s["title"] = json!(Self::SCHEMA_NAME);
         s.to_string().into_bytes()
@@ -73,12 +75,12 @@ pub trait Recordable: Sized + Copy + Default {
 
     /// The message as recorded: the Foxglove form ([`form`]).
     fn to_json(&self) -> Value {
-        form::to_form(self.serde_value(), &Self::default().serde_value())
+        form::to_form(self.serde_value(), Self::template())
     }
 
     /// A recorded message (the Foxglove form, or the older one).
     fn from_json(v: &Value) -> Result<Self, String> {
-        let v = form::from_form(v, &Self::default().serde_value())?;
+        let v = form::from_form(v, Self::template())?;
         Self::deserialize_json(&v).map_err(|e| e.to_string())
     }
 
@@ -320,6 +322,10 @@ macro_rules! recordable {
             }
             fn deserialize_json<'de, D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
                 $def::deserialize(d)
+            }
+            fn template() -> &'static Value {
+                static T: std::sync::OnceLock<Value> = std::sync::OnceLock::new();
+                T.get_or_init(|| Self::default().serde_value())
             }
         }
     };

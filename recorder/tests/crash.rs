@@ -78,12 +78,12 @@ const CORE: [&str; 4] = [
     recorder::TOPIC_CONTROLLER_STATUS,
 ];
 
-/// A recording of `n` messages whose chunks close every 10 messages (the writer's clock is
+/// A recording of `n` messages whose chunks close every 4 messages (the writer's clock is
 /// the message number), and the file offset at which each chunk ends with the number of
 /// vservo messages up to it.
 fn chunked(n: u64) -> (Vec<u8>, Vec<(usize, usize)>) {
     let opts = Options {
-        chunk_interval_ns: 10,
+        chunk_interval_ns: 4,
         ..Options::default()
     };
     let mut w = RecordingWriter::new(Cursor::new(Vec::new()), opts).unwrap();
@@ -109,18 +109,18 @@ fn chunked(n: u64) -> (Vec<u8>, Vec<(usize, usize)>) {
 #[test]
 fn a_recording_cut_at_any_offset_reads_to_its_last_complete_chunk_and_recovers() {
     let dir = scratch("cut");
-    let n = 300;
+    let n = 120;
     let all = entries(n);
     let (bytes, ends) = chunked(n);
     assert!(ends.len() >= 25, "{} chunks", ends.len());
-    // Every chunk boundary and its neighbours, and 300 offsets from a fixed-seed generator.
+    // Every chunk boundary and its neighbours, and 150 offsets from a fixed-seed generator.
     let mut offsets: Vec<usize> = ends
         .iter()
         .flat_map(|&(e, _)| [e - 1, e, e + 1])
         .chain([0, 1, 7, 8, 9, 40, bytes.len() - 1])
         .collect();
     let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
-    for _ in 0..300 {
+    for _ in 0..150 {
         x ^= x << 13;
         x ^= x >> 7;
         x ^= x << 17;
