@@ -13,6 +13,8 @@
 //! strings) against a template, the serialized default message, which tells floats from
 //! integers. Recordings in the older form (float arrays, non-finite strings in place) read too.
 
+use std::fmt::Write as _;
+
 use serde_json::{Map, Value, json};
 
 /// The key of the list of non-finite floats.
@@ -32,8 +34,8 @@ fn is_vector(t: &Value) -> bool {
 /// `v` (the serde value) in the Foxglove form; non-finite floats go to `non_finite`.
 pub fn to_form(v: Value, template: &Value) -> Value {
     let mut non_finite = Vec::new();
-    let mut out = convert(v, template, &mut String::new(), &mut non_finite)
-        .unwrap_or_else(|| json!({}));
+    let mut out =
+        convert(v, template, &mut String::new(), &mut non_finite).unwrap_or_else(|| json!({}));
     if let Value::Object(m) = &mut out {
         m.insert(NON_FINITE.to_owned(), Value::Array(non_finite));
     }
@@ -65,7 +67,7 @@ fn convert(v: Value, t: &Value, path: &mut String, non_finite: &mut Vec<Value>) 
                 .enumerate()
                 .filter_map(|(i, x)| {
                     let len = path.len();
-                    path.push_str(&format!("/{i}"));
+                    let _ = write!(path, "/{i}");
                     let x = convert(x, &ta[0], path, non_finite);
                     path.truncate(len);
                     x

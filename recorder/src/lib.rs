@@ -386,7 +386,9 @@ pub struct Recording {
 
 /// The reader of every recording: in file order, chunk CRCs checked before a chunk's messages
 /// are taken (so a torn chunk yields nothing), and no summary needed (it is not read).
-fn reader(path: &Path) -> Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>, RecordingError> {
+fn reader(
+    path: &Path,
+) -> Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>, RecordingError> {
     let file = std::fs::File::open(path).map_err(|e| RecordingError::Io {
         path: path.display().to_string(),
         reason: e.to_string(),
@@ -575,8 +577,8 @@ pub fn write_with(
         path: p.clone(),
         reason: e.to_string(),
     })?;
-    let mut w = writer::RecordingWriter::new(std::io::BufWriter::new(file), opts)
-        .map_err(mcap_err)?;
+    let mut w =
+        writer::RecordingWriter::new(std::io::BufWriter::new(file), opts).map_err(mcap_err)?;
     for e in entries {
         // Chunks by size only: a program's recording has no recorder clock.
         w.write(&e.msg, e.log_time, 0).map_err(mcap_err)?;
@@ -672,7 +674,11 @@ mod tests {
         };
         assert_eq!(keys(&schema["properties"]), keys(&T::default().to_json()));
         let written = keys(&x.to_json());
-        assert!(written.iter().all(|k| schema["properties"].get(k).is_some()));
+        assert!(
+            written
+                .iter()
+                .all(|k| schema["properties"].get(k).is_some())
+        );
     }
 
     #[test]

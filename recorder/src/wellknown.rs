@@ -71,7 +71,10 @@ fn color(r: f64, g: f64, b: f64) -> Value {
 }
 
 fn points_annotation(wall_ns: u64, kind: u8, points: &[[f64; 2]], c: &Value) -> Value {
-    let pts: Vec<Value> = points.iter().map(|p| json!({ "x": p[0], "y": p[1] })).collect();
+    let pts: Vec<Value> = points
+        .iter()
+        .map(|p| json!({ "x": p[0], "y": p[1] }))
+        .collect();
     json!({
         "timestamp": time(wall_ns),
         "type": kind,
@@ -145,7 +148,12 @@ pub fn pose_in_frame(pose: &Isometry3<f64>, frame_id: &str, wall_ns: u64) -> Val
 }
 
 /// `child` in `parent`.
-pub fn frame_transform(child_in_parent: &Isometry3<f64>, parent: &str, child: &str, wall_ns: u64) -> Value {
+pub fn frame_transform(
+    child_in_parent: &Isometry3<f64>,
+    parent: &str,
+    child: &str,
+    wall_ns: u64,
+) -> Value {
     json!({
         "timestamp": time(wall_ns),
         "parent_frame_id": parent,
@@ -165,10 +173,12 @@ fn section<T: serde::de::DeserializeOwned>(
     table
         .get(key)
         .map(|v| {
-            v.clone().try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
-                file: path.display().to_string(),
-                reason: format!("[{key}]: {e}"),
-            })
+            v.clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    file: path.display().to_string(),
+                    reason: format!("[{key}]: {e}"),
+                })
         })
         .transpose()
 }

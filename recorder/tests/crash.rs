@@ -33,7 +33,7 @@ fn frame(seq: u64, t: u64) -> FeatureFrame {
         ..Default::default()
     };
     f.set_valid_points((0..4).map(|k| {
-        let x = k as f64 * 0.1 + seq as f64 * 1e-3;
+        let x = f64::from(k) * 0.1 + seq as f64 * 1e-3;
         ([x, -x], [800.0 + 1000.0 * x, 600.0 - 500.0 * x])
     }));
     f
@@ -46,12 +46,18 @@ fn entries(n: u64) -> Vec<Entry> {
             let msg = match i % 3 {
                 0 => Recorded::Frame(frame(i, t)),
                 1 => Recorded::Command(PoseCommand {
-                    header: Header { seq: i, stamp_ns: t },
+                    header: Header {
+                        seq: i,
+                        stamp_ns: t,
+                    },
                     k: 1.0 + i as f64,
                     ..Default::default()
                 }),
                 _ => Recorded::State(RobotState {
-                    header: Header { seq: i, stamp_ns: t },
+                    header: Header {
+                        seq: i,
+                        stamp_ns: t,
+                    },
                     translation_m: [0.5, 0.0, i as f64 * 1e-3],
                     rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
                     ..Default::default()
@@ -269,7 +275,10 @@ fn a_recorder_killed_with_sigkill_keeps_every_closed_chunk() {
         .unwrap();
     let rec_log = String::from_utf8_lossy(&rec.stderr);
     assert!(rec.status.success(), "{rec_log}");
-    assert!(rec_log.contains("recovered a truncated recording"), "{rec_log}");
+    assert!(
+        rec_log.contains("recovered a truncated recording"),
+        "{rec_log}"
+    );
     let bytes = std::fs::read(&fixed).unwrap();
     assert!(mcap::Summary::read(&bytes).unwrap().is_some());
     let (fixed_seqs, fixed_truncated) = frame_seqs(&fixed);
@@ -289,7 +298,10 @@ fn a_recorder_killed_with_sigkill_keeps_every_closed_chunk() {
     let replay = std::fs::read_to_string(&replay_log).unwrap_or_default();
     assert!(status.success(), "{replay}");
     assert!(replay.contains("truncated"), "{replay}");
-    assert!(replay.contains(&format!("played={}", seqs.len())), "{replay}");
+    assert!(
+        replay.contains(&format!("played={}", seqs.len())),
+        "{replay}"
+    );
     drop(tx);
     drop(node);
     std::fs::remove_dir_all(&dir).ok();

@@ -63,7 +63,10 @@ fn add_fields(
             p.join(".")
         };
         if let Some(one_of) = field.get("oneOf").and_then(Value::as_array) {
-            if one_of.iter().all(|a| a.get("const").is_some_and(Value::is_number)) {
+            if one_of
+                .iter()
+                .all(|a| a.get("const").is_some_and(Value::is_number))
+            {
                 for a in one_of {
                     let title = a.get("title").and_then(Value::as_str).unwrap_or_default();
                     fields.push(f(title, "uint32", false, false));
@@ -159,7 +162,9 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
             "contentEncoding",
         ];
         if !known.contains(&k.as_str()) {
-            return Err(format!("{path}: keyword {k} not supported by this validator"));
+            return Err(format!(
+                "{path}: keyword {k} not supported by this validator"
+            ));
         }
     }
     let bad = |what: &str| Err(format!("{path}: {what} (value {v})"));
@@ -194,17 +199,26 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
         }
     }
     if let Some(x) = v.as_f64() {
-        if s.get("minimum").and_then(Value::as_f64).is_some_and(|m| x < m) {
+        if s.get("minimum")
+            .and_then(Value::as_f64)
+            .is_some_and(|m| x < m)
+        {
             return bad("below minimum");
         }
-        if s.get("maximum").and_then(Value::as_f64).is_some_and(|m| x > m) {
+        if s.get("maximum")
+            .and_then(Value::as_f64)
+            .is_some_and(|m| x > m)
+        {
             return bad("above maximum");
         }
     }
     if s.get("contentEncoding") == Some(&json!("base64")) {
         use base64::Engine;
         let text = v.as_str().unwrap_or_default();
-        if base64::engine::general_purpose::STANDARD.decode(text).is_err() {
+        if base64::engine::general_purpose::STANDARD
+            .decode(text)
+            .is_err()
+        {
             return bad("not base64");
         }
     }
@@ -227,10 +241,16 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
     }
     if let Some(a) = v.as_array() {
         let n = a.len() as u64;
-        if s.get("minItems").and_then(Value::as_u64).is_some_and(|m| n < m) {
+        if s.get("minItems")
+            .and_then(Value::as_u64)
+            .is_some_and(|m| n < m)
+        {
             return bad("too few items");
         }
-        if s.get("maxItems").and_then(Value::as_u64).is_some_and(|m| n > m) {
+        if s.get("maxItems")
+            .and_then(Value::as_u64)
+            .is_some_and(|m| n > m)
+        {
             return bad("too many items");
         }
         if let Some(items) = s.get("items") {
@@ -259,7 +279,7 @@ fn entries() -> Vec<Entry> {
             ..Default::default()
         };
         f.set_valid_points((0..4).map(|k| {
-            let x = k as f64 * 0.1;
+            let x = f64::from(k) * 0.1;
             ([x, -x], [800.0 + 100.0 * x, 600.0 - 50.0 * x])
         }));
         if i == 2 {
@@ -348,7 +368,11 @@ fn channels(bytes: &[u8]) -> BTreeMap<String, (String, Value, Vec<Value>)> {
     // The strict reader: a complete file, end magic and all.
     for m in mcap::MessageStream::new(bytes).unwrap() {
         let m = m.unwrap();
-        let schema = m.channel.schema.as_ref().expect("every channel has a schema");
+        let schema = m
+            .channel
+            .schema
+            .as_ref()
+            .expect("every channel has a schema");
         assert_eq!(schema.encoding, "jsonschema");
         assert_eq!(m.channel.message_encoding, "json");
         let entry = out.entry(m.channel.topic.clone()).or_insert_with(|| {
@@ -439,7 +463,11 @@ fn every_channel_is_accepted_by_the_foxglove_importer_and_every_message_validate
             m.channel.topic
         );
     }
-    let first = mcap::MessageStream::new(&bytes).unwrap().next().unwrap().unwrap();
+    let first = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
     assert!(first.log_time > 1_600_000_000 * 1_000_000_000, "after 2020");
     let back = recorder::read(&path).unwrap();
     assert_eq!(back.len(), 20);
@@ -454,7 +482,9 @@ fn the_importer_port_refuses_what_foxglove_refuses_and_takes_foxgloves_own_schem
         // The schemas vservo wrote before: a union for floats that may be NaN, and points
         // as arrays of arrays.
         obj(json!({ "k": { "type": ["number", "string"] } })),
-        obj(json!({ "p": { "type": "array", "items": { "type": "array", "items": { "type": "number" } } } })),
+        obj(
+            json!({ "p": { "type": "array", "items": { "type": "array", "items": { "type": "number" } } } }),
+        ),
         obj(json!({ "n": { "type": "null" } })),
         obj(json!({ "n": {} })),
         obj(json!({ "e": { "oneOf": [{ "const": "a" }] } })),

@@ -93,13 +93,10 @@ fn main() -> ExitCode {
 
 fn recover(input: &std::path::Path, out: &std::path::Path) -> Result<()> {
     let r = recorder::recover(input, out)?;
-    match &r.truncated {
-        Some(why) => info!(
-            messages = r.messages,
-            out = %out.display(),
-            "recovered a truncated recording: {why}"
-        ),
-        None => info!(messages = r.messages, out = %out.display(), "the recording was complete; copied"),
+    if let Some(why) = &r.truncated {
+        info!(messages = r.messages, out = %out.display(), "recovered a truncated recording: {why}");
+    } else {
+        info!(messages = r.messages, out = %out.display(), "the recording was complete; copied");
     }
     Ok(())
 }
