@@ -235,6 +235,17 @@ pub struct Node {
     inner: NodeInner,
 }
 
+impl Node {
+    /// The iceoryx2 node (`None` with the UDS transport), for the loaned image stream
+    /// ([`crate::image`]).
+    pub(crate) fn iceoryx2(&self) -> Option<&iceoryx2::node::Node<Svc>> {
+        match &self.inner {
+            NodeInner::Iceoryx2(n) => Some(n),
+            NodeInner::Uds(_) => None,
+        }
+    }
+}
+
 enum NodeInner {
     Iceoryx2(iceoryx2::node::Node<Svc>),
     Uds(UdsBus),
@@ -474,14 +485,14 @@ fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
 }
 
 /// A stream's publish-subscribe and event port factories.
-type Pair<T> = (
+pub(crate) type Pair<T> = (
     publish_subscribe::PortFactory<Svc, T, ()>,
     event::PortFactory<Svc>,
 );
 
 /// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
 /// same spec, so whoever comes first creates the service and the others' opens are compatible.
-fn open_pair<T: Message>(
+pub(crate) fn open_pair<T: Message>(
     node: &iceoryx2::node::Node<Svc>,
     spec: &StreamSpec,
 ) -> Result<Pair<T>, IpcError> {
@@ -532,7 +543,7 @@ fn open_pair<T: Message>(
 }
 
 /// The error of iceoryx2 operation `op` on the stream named `service`.
-fn service_error<E: std::fmt::Debug>(
+pub(crate) fn service_error<E: std::fmt::Debug>(
     op: &'static str,
     service: &'static str,
 ) -> impl FnOnce(E) -> IpcError {

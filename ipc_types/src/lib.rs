@@ -6,6 +6,7 @@
 pub mod alloc;
 pub mod config;
 pub mod daemon;
+pub mod image;
 pub mod ipc;
 pub mod latency;
 pub mod logging;
@@ -20,6 +21,6 @@ pub mod wait;
 pub use iceoryx2;
 
 pub use msg::{
-    ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, MotionState,
-    PoseCommand, ResetRequest, RobotState, ServoMode,
+    CameraImage, ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS,
+    MotionState, PoseCommand, ResetRequest, RobotState, ServoMode,
 };

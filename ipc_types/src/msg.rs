@@ -314,6 +314,79 @@ const _: () = assert!(size_of::<RobotState>() == 152 && align_of::<RobotState>()
 const _: () = assert!(size_of::<ResetRequest>() == 88 && align_of::<ResetRequest>() == 8);
 const _: () = assert!(size_of::<ControllerStatus>() == 208 && align_of::<ControllerStatus>() == 8);
 
+// ---- Camera image (vs-camera → viewers, vs-record): `[image_stream]` of the camera ----------
+
+/// The image stream's sensor size: the paper's MER-200-14GX (1626 × 1238 grey).
+pub const IMAGE_MAX_WIDTH: usize = 1626;
+pub const IMAGE_MAX_HEIGHT: usize = 1238;
+/// Capacity of [`CameraImage::pixels`].
+pub const IMAGE_MAX_BYTES: usize = IMAGE_MAX_WIDTH * IMAGE_MAX_HEIGHT;
+
+wire_enum!(
+    /// How a [`CameraImage`]'s pixels are stored.
+    ImageEncoding {
+        /// 8-bit grey, one byte per pixel, rows `stride` bytes apart.
+        Mono8 = 1,
+    }
+);
+
+/// Camera → viewers, recorder: one captured grey image, written in place into a loaned
+/// shared-memory sample (never copied by IPC; about 2 MB).
+#[repr(C)]
+#[derive(Clone, Copy, ZeroCopySend, Pod, Zeroable)]
+#[type_name("vservo::CameraImage.v1")]
+pub struct CameraImage {
+    /// `header.seq` counts published images; `stamp_ns` is when it was published.
+    pub header: Header,
+    /// The camera daemon's start stamp.
+    pub session_ns: u64,
+    /// Exposure time stamp (CLOCK_MONOTONIC, ns): the `capture_ns` of the FeatureFrame
+    /// detected in this image.
+    pub capture_ns: u64,
+    /// Reserved (0).
+    pub reserved: u64,
+    pub width: u32,
+    pub height: u32,
+    /// Bytes from one row to the next (`width` for a packed image).
+    pub stride: u32,
+    /// An [`ImageEncoding`] byte.
+    pub encoding: u8,
+    pub _pad: [u8; 3],
+    /// The first `stride × height` bytes are the image.
+    pub pixels: [u8; IMAGE_MAX_BYTES],
+    pub _pad_end: [u8; 4],
+}
+
+const _: () =
+    assert!(size_of::<CameraImage>() == 56 + IMAGE_MAX_BYTES + 4 && align_of::<CameraImage>() == 8);
+
+impl core::fmt::Debug for CameraImage {
+    // Not the 2 MB of pixels.
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("CameraImage")
+            .field("header", &self.header)
+            .field("session_ns", &self.session_ns)
+            .field("capture_ns", &self.capture_ns)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("stride", &self.stride)
+            .field("encoding", &self.encoding)
+            .finish_non_exhaustive()
+    }
+}
+
+impl CameraImage {
+    /// The image's bytes (`stride × height`, clamped to the capacity).
+    pub fn data(&self) -> &[u8] {
+        let n = (self.stride as usize)
+            .saturating_mul(self.height as usize)
+            .min(IMAGE_MAX_BYTES);
+        &self.pixels[..n]
+    }
+}
+
+// ---- end of the camera image block ---------------------------------------------------------
+
 impl FeatureFrame {
     /// The decoded status, `None` for an unknown byte.
     pub fn status(&self) -> Option<FrameStatus> {

@@ -61,11 +61,23 @@ pub const ROBOT_RESET: StreamSpec = StreamSpec {
     buffer: 4,
 };
 
+/// Camera → viewers, vs-record: `CameraImage` (`[image_stream]` of vs-camera). A 2 MB
+/// sample per frame in shared memory, written in place: no history (a viewer wants the next
+/// frame, not an old one) and a short queue per subscriber (a slow viewer loses the oldest).
+pub const CAMERA_IMAGE: StreamSpec = StreamSpec {
+    name: "vservo/camera_image",
+    max_publishers: 1,
+    max_subscribers: 4,
+    history: 0,
+    buffer: 2,
+};
+
 /// All streams, for documentation and tools.
-pub const ALL: [StreamSpec; 5] = [
+pub const ALL: [StreamSpec; 6] = [
     FEATURES,
     COMMAND,
     ROBOT_STATE,
     CONTROLLER_STATUS,
     ROBOT_RESET,
+    CAMERA_IMAGE,
 ];

@@ -1,0 +1,229 @@
+//! The camera image stream ([`crate::services::CAMERA_IMAGE`], [`CameraImage`]): a ~2 MB grey
+//! image per frame, written by the publisher straight into a loaned iceoryx2 sample and read by
+//! subscribers in place, so IPC copies nothing. Only the iceoryx2 transport carries it (a UDS
+//! datagram holds 4 kB).
+//!
+//! Like every stream, a publish-subscribe service plus an event service of the same name: the
+//! sender notifies once per published image, a receiver's listener is what a
+//! [`crate::wait::Waiter`] waits on.
+#![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
+
+use core::mem::MaybeUninit;
+use std::os::fd::BorrowedFd;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::ipc::{IpcError, Node, Pair, Svc, open_pair, service_error};
+use crate::msg::{CameraImage, Header, IMAGE_MAX_BYTES, ImageEncoding};
+use crate::services::{CAMERA_IMAGE, StreamSpec};
+
+/// What a published image says about itself (the pixels are written in place).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageMeta {
+    pub session_ns: u64,
+    pub capture_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    pub stride: u32,
+}
+
+impl ImageMeta {
+    /// Bytes of the image (`stride × height`), if they fit a [`CameraImage`] and a row fits
+    /// its stride.
+    pub fn bytes(&self) -> Option<usize> {
+        let n = (self.stride as usize).checked_mul(self.height as usize)?;
+        (n <= IMAGE_MAX_BYTES && self.width <= self.stride && self.width > 0).then_some(n)
+    }
+}
+
+fn no_iceoryx2(spec: &StreamSpec) -> IpcError {
+    IpcError::Service {
+        op: "opening",
+        service: spec.name,
+        reason: "the image stream needs the iceoryx2 transport".into(),
+    }
+}
+
+/// The publishing end of the image stream.
+pub struct ImageSender {
+    seq: core::cell::Cell<u64>,
+    publisher: Publisher<Svc, CameraImage, ()>,
+    notifier: Notifier<Svc>,
+    _pair: Pair<CameraImage>,
+}
+
+impl ImageSender {
+    pub fn open(node: &Node) -> Result<Self, IpcError> {
+        let spec = CAMERA_IMAGE;
+        let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&spec))?;
+        let pair = open_pair::<CameraImage>(node, &spec)?;
+        let publisher = pair
+            .0
+            .publisher_builder()
+            // One image is written at a time.
+            .max_loaned_samples(1)
+            .create()
+            .map_err(service_error("creating a publisher on", spec.name))?;
+        let notifier = pair
+            .1
+            .notifier_builder()
+            .create()
+            .map_err(service_error("creating a notifier on", spec.name))?;
+        Ok(Self {
+            seq: core::cell::Cell::new(0),
+            publisher,
+            notifier,
+            _pair: pair,
+        })
+    }
+
+    /// Loans a sample, lets `fill` write the image's `meta.bytes()` bytes into it in place
+    /// (it must write every one of them and returns how many it wrote; the rest of the sample
+    /// is zeroed), then publishes it and notifies. Returns the image's `header.seq`.
+    ///
+    /// Allocation-free apart from iceoryx2's one small block per loan (the loan is attributed
+    /// to the publish, see [`crate::alloc`]).
+    pub fn publish(
+        &self,
+        meta: &ImageMeta,
+        fill: impl FnOnce(&mut [MaybeUninit<u8>]) -> usize,
+    ) -> Result<u64, IpcError> {
+        let name = CAMERA_IMAGE.name;
+        let send_err = |e: String| IpcError::Send {
+            service: name,
+            reason: e,
+        };
+        let Some(n) = meta.bytes() else {
+            return Err(send_err(format!(
+                "{}×{} (stride {}) does not fit the image stream's {IMAGE_MAX_BYTES} bytes",
+                meta.width, meta.height, meta.stride
+            )));
+        };
+        let mut sample = crate::alloc::attribute_publish(|| self.publisher.loan_uninit())
+            .map_err(|e| send_err(format!("{e:?}")))?;
+        let p: *mut CameraImage = sample.payload_mut().as_mut_ptr();
+        // SAFETY: `p` points to the loaned sample's payload, valid and exclusively ours for
+        // writes until it is sent; fields are written through raw pointers (no reference to
+        // uninitialised memory), and the pixels as `MaybeUninit<u8>`, which may be uninit.
+        let pixels: &mut [MaybeUninit<u8>] = unsafe {
+            core::slice::from_raw_parts_mut(
+                core::ptr::addr_of_mut!((*p).pixels).cast::<MaybeUninit<u8>>(),
+                IMAGE_MAX_BYTES,
+            )
+        };
+        let written = fill(&mut pixels[..n]);
+        if written != n {
+            return Err(send_err(format!("the image filled {written} of {n} bytes")));
+        }
+        for b in &mut pixels[n..] {
+            b.write(0);
+        }
+        let seq = self.seq.get() + 1;
+        let header = Header {
+            seq,
+            stamp_ns: crate::ipc::monotonic_ns(),
+        };
+        // SAFETY: as above; after these writes every field and every byte of the payload is
+        // initialised (pixels: `fill` wrote the first `n`, the loop the rest), which is what
+        // `assume_init` requires.
+        let sample = unsafe {
+            core::ptr::addr_of_mut!((*p).header).write(header);
+            core::ptr::addr_of_mut!((*p).session_ns).write(meta.session_ns);
+            core::ptr::addr_of_mut!((*p).capture_ns).write(meta.capture_ns);
+            core::ptr::addr_of_mut!((*p).reserved).write(0);
+            core::ptr::addr_of_mut!((*p).width).write(meta.width);
+            core::ptr::addr_of_mut!((*p).height).write(meta.height);
+            core::ptr::addr_of_mut!((*p).stride).write(meta.stride);
+            core::ptr::addr_of_mut!((*p).encoding).write(ImageEncoding::Mono8.as_u8());
+            // The wire padding, zeroed like every other byte.
+            #[allow(clippy::used_underscore_binding)]
+            {
+                core::ptr::addr_of_mut!((*p)._pad).write([0; 3]);
+                core::ptr::addr_of_mut!((*p)._pad_end).write([0; 4]);
+            }
+            sample.assume_init()
+        };
+        sample.send().map_err(|e| send_err(format!("{e:?}")))?;
+        self.seq.set(seq);
+        self.notifier
+            .notify()
+            .map_err(|e| send_err(format!("{e:?}")))?;
+        Ok(seq)
+    }
+}
+
+/// The receiving end of the image stream.
+pub struct ImageReceiver {
+    subscriber: Subscriber<Svc, CameraImage, ()>,
+    listener: Listener<Svc>,
+    _pair: Pair<CameraImage>,
+}
+
+impl ImageReceiver {
+    pub fn open(node: &Node) -> Result<Self, IpcError> {
+        let spec = CAMERA_IMAGE;
+        let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&spec))?;
+        let pair = open_pair::<CameraImage>(node, &spec)?;
+        let subscriber = pair
+            .0
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(service_error("creating a subscriber on", spec.name))?;
+        let listener = pair
+            .1
+            .listener_builder()
+            .create()
+            .map_err(service_error("creating a listener on", spec.name))?;
+        Ok(Self {
+            subscriber,
+            listener,
+            _pair: pair,
+        })
+    }
+
+    /// What a [`crate::wait::Waiter`] waits on.
+    pub fn fd(&self) -> BorrowedFd<'_> {
+        // SAFETY: the listener's descriptor stays open while `self` lives, which bounds the
+        // returned borrow.
+        unsafe { BorrowedFd::borrow_raw(self.listener.file_descriptor().native_handle()) }
+    }
+
+    /// Consumes pending notifications and hands every queued image, oldest first and in
+    /// place (in shared memory, not copied), to `f`. Returns how many there were.
+    pub fn drain(&self, mut f: impl FnMut(&CameraImage)) -> Result<usize, IpcError> {
+        let recv_err = |e: String| IpcError::Receive {
+            service: CAMERA_IMAGE.name,
+            reason: e,
+        };
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| recv_err(format!("{e:?}")))?;
+        let mut n = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| recv_err(format!("{e:?}")))?
+        {
+            n += 1;
+            f(&sample);
+        }
+        Ok(n)
+    }
+
+    /// Blocks until a notification arrives or `timeout` passes (for tools and benches; the
+    /// daemons wait with a [`crate::wait::Waiter`]).
+    pub fn wait(&self, timeout: core::time::Duration) -> Result<(), IpcError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| IpcError::Receive {
+                service: CAMERA_IMAGE.name,
+                reason: format!("{e:?}"),
+            })
+    }
+}
