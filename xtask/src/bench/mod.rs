@@ -19,8 +19,13 @@
 //!   camera recording each detection's start and end and the stage that produced it
 //!   (`vs-camera run --latency-out`).
 //!
-//! Writes `target/bench/latency.json` ([`report::BenchReport`]) and prints a table.
+//! - the camera image hop ([`image_hop`]): a 2 MB grey image over the zero-copy image stream
+//!   against a Unix-domain socket, same payload, same run (`--image-hop-only`: just this).
+//!
+//! Writes `target/bench/latency.json` ([`report::BenchReport`]) and `image_hop.json`, and
+//! prints tables.
 
+mod image_hop;
 mod report;
 
 use std::collections::{HashMap, HashSet};
@@ -65,6 +70,9 @@ pub struct BenchArgs {
     /// robot the others.
     #[arg(long)]
     pub pin_controller: bool,
+    /// Only the camera image hop (zero-copy image stream against UDS), no daemons.
+    #[arg(long)]
+    pub image_hop_only: bool,
     /// Also run the same daemons with `[ipc] transport = "uds"` (Unix domain sockets) at every
     /// rate and report the iceoryx2 / UDS ratio per percentile.
     #[arg(long)]
@@ -467,7 +475,24 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detect
 /// samples left at 14 Hz.
 const MIN_DURATION_S: f64 = 3.0;
 
+/// The camera image hop ([`image_hop`]): measured, written to `target/bench/image_hop.json`,
+/// printed.
+fn image_hop(args: &BenchArgs) -> Result<()> {
+    let r = image_hop::run(if args.quick { 100 } else { 500 })?;
+    let dir = crate::target_dir().join("bench");
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("image_hop.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&r)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    image_hop::print(&r);
+    println!("written: {}", path.display());
+    Ok(())
+}
+
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if args.image_hop_only {
+        return image_hop(args);
+    }
     let d = duration_s(args);
     if !(MIN_DURATION_S..=3600.0).contains(&d) {
         bail!(
@@ -531,7 +556,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         m.load_before.as_deref().unwrap_or("?"),
         path.display()
     );
-    Ok(())
+    image_hop(args)
 }
 
 #[cfg(test)]
