@@ -71,6 +71,8 @@ pub struct CameraConfig {
     pub genicam: Option<GenicamSection>,
     #[serde(default)]
     pub teach: TeachSection,
+    #[serde(default)]
+    pub image_stream: ImageStreamSection,
     /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
     #[serde(default)]
     pub realtime: RealtimeSection,
@@ -307,6 +309,14 @@ pub struct TeachSection {
     pub attempts: Option<u32>,
 }
 
+/// `[image_stream]`: publish every captured grey image on `vservo/camera_image`
+/// (`camera_adapter::image_out`), for viewers and vs-record. Image sources only, iceoryx2 only.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageStreamSection {
+    pub enabled: bool,
+}
+
 /// A validated source.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SourceSettings {
@@ -337,6 +347,8 @@ pub struct Settings {
     pub teach_pose: Option<Isometry3<f64>>,
     pub teach_timeout: Duration,
     pub teach_attempts: u32,
+    /// `[image_stream] enabled`.
+    pub image_stream: bool,
 }
 
 impl Settings {
@@ -508,6 +520,21 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
     if !(1..=1000).contains(&attempts) {
         return Err(check.invalid("teach.attempts", &attempts, "[1, 1000]"));
     }
+    let image_stream = c.image_stream.enabled;
+    if image_stream && matches!(c.source, SourceKind::SimPoints) {
+        return Err(check.invalid(
+            "image_stream.enabled",
+            &true,
+            "false with source = \"sim-points\" (it has no images)",
+        ));
+    }
+    if image_stream && ipc.transport != ipc_types::ipc::Transport::Iceoryx2 {
+        return Err(check.invalid(
+            "image_stream.enabled",
+            &true,
+            "false with [ipc] transport = \"uds\" (the image stream is iceoryx2 only)",
+        ));
+    }
     Ok(Settings {
         ipc,
         mode: c.trigger.mode,
@@ -521,6 +548,7 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
         teach_pose,
         teach_timeout: Duration::from_secs_f64(teach_timeout * 1e-3),
         teach_attempts: attempts,
+        image_stream,
     })
 }
 

@@ -1,6 +1,7 @@
 //! camera_adapter: the camera side of vservo: frame sources behind [`source::FrameSource`].
 pub mod config;
 pub mod detector;
+pub mod image_out;
 pub mod render;
 pub mod sim_points;
 pub mod source;

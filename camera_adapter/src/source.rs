@@ -44,6 +44,14 @@ pub enum SourceError {
     EndOfStream,
 }
 
+/// Where an image source hands every captured grey image (`[image_stream]` of vs-camera:
+/// [`crate::image_out::ImageOut`]), after detecting in it.
+pub trait ImageSink {
+    /// `grey`: the 8-bit grey image the detector ran on; `capture_ns`: its exposure stamp
+    /// (the frame's `capture_ns`).
+    fn image(&mut self, grey: &opencv::core::Mat, capture_ns: u64);
+}
+
 /// A producer of feature frames.
 pub trait FrameSource {
     /// A short name for logs (`sim-points`, `sim-image`, …).
@@ -72,5 +80,12 @@ pub trait FrameSource {
     /// without a detector (`sim-points`) or before the first detection.
     fn last_detection(&self) -> Option<DetectionTiming> {
         None
+    }
+
+    /// Hands every captured image to `sink` from now on. False for a source without images
+    /// (`sim-points`).
+    fn set_image_sink(&mut self, sink: Box<dyn ImageSink>) -> bool {
+        drop(sink);
+        false
     }
 }

@@ -7,6 +7,9 @@
 //! `vs-camera detect --config camera.toml IMAGE...`: one JSON line per image.
 //! `vs-camera teach --config camera.toml --out desired.toml`: the desired-features file.
 //!
+//! `[image_stream] enabled = true` (image sources): every captured grey image is also published
+//! on `vservo/camera_image`, written in place into a loaned sample (`camera_adapter::image_out`).
+//!
 //! This file is the wiring: when to take a frame is `camera_adapter::trigger`, the
 //! configuration → exit 2, realtime, systemd notifications and reports skeleton is
 //! `ipc_types::daemon`'s.
@@ -23,10 +26,12 @@ use std::process::ExitCode;
 use anyhow::{Result, anyhow};
 use camera_adapter::config::{CameraConfig, Settings, open_source};
 use camera_adapter::detector::SearchMode;
+use camera_adapter::image_out::ImageOut;
 use camera_adapter::source::{FrameSource, SourceError};
 use camera_adapter::trigger::Trigger;
 use clap::{Parser, Subcommand};
 use ipc_types::daemon::{self, Lifecycle, RunArgs};
+use ipc_types::image::ImageSender;
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::latency::LatencyLog;
 use ipc_types::notify::write_status;
@@ -195,15 +200,28 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     let sender = Sender::<FeatureFrame>::open(&node, services::FEATURES)?;
     let mut source = open_source(s, s.order_reference())
         .map_err(|e| anyhow!("opening the camera source: {e}"))?;
+    let session_ns = monotonic_ns();
+    // `[image_stream]`: every captured image, written in place into a loaned sample.
+    let images = if s.image_stream {
+        let out = ImageOut::new(ImageSender::open(&node)?, session_ns);
+        let counts = (out.published.clone(), out.failed.clone());
+        if !source.set_image_sink(Box::new(out)) {
+            anyhow::bail!("source {} has no images for [image_stream]", source.name());
+        }
+        Some(counts)
+    } else {
+        None
+    };
     info!(
         source = source.name(),
         mode = ?s.mode,
         ordered_by_desired = s.desired.is_some(),
+        image_stream = s.image_stream,
         "camera running"
     );
     let mut out = FrameOut {
         sender,
-        session_ns: monotonic_ns(),
+        session_ns,
         seq: 0,
         last_ns: 0,
         failing: false,
@@ -255,6 +273,13 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
         })?;
     }
     life.stopping("Stopping");
+    if let Some((published, failed)) = &images {
+        info!(
+            published = published.get(),
+            failed = failed.get(),
+            "image stream"
+        );
+    }
     info!(
         frames = out.seq,
         failed = out.failed,

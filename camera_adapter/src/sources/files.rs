@@ -118,4 +118,9 @@ impl FrameSource for Files {
     fn last_detection(&self) -> Option<DetectionTiming> {
         self.pipeline.last_detection()
     }
+
+    fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
+        self.pipeline.set_sink(sink);
+        true
+    }
 }

@@ -202,4 +202,9 @@ impl FrameSource for GenICam {
     fn last_detection(&self) -> Option<DetectionTiming> {
         self.pipeline.last_detection()
     }
+
+    fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
+        self.pipeline.set_sink(sink);
+        true
+    }
 }

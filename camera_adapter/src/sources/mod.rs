@@ -24,7 +24,7 @@ use servo::camera::{Distortion, Intrinsics};
 use tracing::debug_span;
 
 use crate::detector::{Detection, Detector, DetectorConfig, Status};
-use crate::source::{DetectionTiming, SourceError};
+use crate::source::{DetectionTiming, ImageSink, SourceError};
 use ipc_types::ipc::monotonic_ns;
 
 /// The corner detector with its order reference and a grey-conversion buffer.
@@ -33,6 +33,8 @@ pub struct ImagePipeline {
     intrinsics: Intrinsics,
     gray: Mat,
     last: Option<DetectionTiming>,
+    /// Gets every image [`ImagePipeline::frame`] detects in (`[image_stream]`).
+    sink: Option<Box<dyn ImageSink>>,
 }
 
 impl std::fmt::Debug for ImagePipeline {
@@ -71,6 +73,7 @@ impl ImagePipeline {
             intrinsics,
             gray: Mat::default(),
             last: None,
+            sink: None,
         })
     }
 
@@ -99,6 +102,11 @@ impl ImagePipeline {
                 "unsupported pixel type {t} (need 8-bit grey, BGR or BGRA)"
             ))),
         }
+    }
+
+    /// Hands every image [`ImagePipeline::frame`] detects in to `sink`.
+    pub fn set_sink(&mut self, sink: Box<dyn ImageSink>) {
+        self.sink = Some(sink);
     }
 
     /// The timing of the last successful detection.
@@ -158,6 +166,14 @@ impl ImagePipeline {
         latest: Option<&RobotState>,
     ) -> Result<FeatureFrame, SourceError> {
         let det = self.track(image)?;
+        if self.sink.is_some() {
+            // The image the detector ran on: the converted one, or the capture if grey.
+            let converted = self.gray_code(image)?.is_some();
+            let grey = if converted { &self.gray } else { image };
+            if let Some(sink) = self.sink.as_mut() {
+                sink.image(grey, capture_ns);
+            }
+        }
         let robot_state_seq = latest.map_or(0, |s| s.header.seq);
         Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
     }

@@ -135,6 +135,11 @@ impl FrameSource for SimImage {
     fn last_detection(&self) -> Option<DetectionTiming> {
         self.pipeline.last_detection()
     }
+
+    fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
+        self.pipeline.set_sink(sink);
+        true
+    }
 }
 
 #[cfg(test)]

@@ -239,4 +239,9 @@ impl FrameSource for Video {
     fn last_detection(&self) -> Option<DetectionTiming> {
         self.pipeline.last_detection()
     }
+
+    fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
+        self.pipeline.set_sink(sink);
+        true
+    }
 }
