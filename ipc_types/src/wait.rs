@@ -235,6 +235,14 @@ impl Waiter {
     }
 
     /// Wakes every `period_ns` (at least 1 µs) on the absolute grid `now + k · period_ns`.
+    /// Wakes on the image stream's notifications ([`crate::image::ImageReceiver`]).
+    pub fn add_image_receiver(
+        &mut self,
+        rx: &crate::image::ImageReceiver,
+    ) -> Result<Token, IpcError> {
+        self.add_fd(rx.fd(), "adding the image stream listener")
+    }
+
     pub fn add_timer(&mut self, period_ns: u64) -> Result<Token, IpcError> {
         let period_ns = period_ns.max(1_000);
         let fd = new_timerfd("creating a timerfd")?;

@@ -471,6 +471,26 @@ pub fn read(path: &Path) -> Result<Vec<Entry>, RecordingError> {
     Ok(r.entries)
 }
 
+/// Messages per topic, every topic (a truncated file up to its last complete chunk).
+pub fn topic_counts(path: &Path) -> Result<BTreeMap<String, u64>, RecordingError> {
+    let mut out = BTreeMap::new();
+    for m in reader(path)? {
+        match m {
+            Ok(m) => *out.entry(m.channel.topic.clone()).or_insert(0) += 1,
+            Err(e) => match truncation(path, e) {
+                Ok(_) => break,
+                Err(reason) => {
+                    return Err(RecordingError::Mcap {
+                        path: path.display().to_string(),
+                        reason,
+                    });
+                }
+            },
+        }
+    }
+    Ok(out)
+}
+
 /// What [`recover`] salvaged.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Recovered {

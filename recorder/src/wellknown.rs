@@ -12,7 +12,7 @@ use std::path::Path;
 use ipc_types::config::desired::desired_features;
 use ipc_types::config::hand_eye::HandEyeSection;
 use ipc_types::config::{Check, ConfigError, load};
-use ipc_types::{FeatureFrame, MAX_POINTS, RobotState};
+use ipc_types::{CameraImage, FeatureFrame, MAX_POINTS, RobotState};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector2};
 use serde_json::{Value, json};
 use servo::camera::{Distortion, Intrinsics};
@@ -20,6 +20,7 @@ use servo::camera::{Distortion, Intrinsics};
 pub const IMAGE_ANNOTATIONS: &str = "foxglove.ImageAnnotations";
 pub const POSE_IN_FRAME: &str = "foxglove.PoseInFrame";
 pub const FRAME_TRANSFORM: &str = "foxglove.FrameTransform";
+pub const RAW_IMAGE: &str = "foxglove.RawImage";
 
 /// The vendored schema of a well-known type.
 pub fn schema(name: &str) -> Option<&'static [u8]> {
@@ -27,6 +28,7 @@ pub fn schema(name: &str) -> Option<&'static [u8]> {
         IMAGE_ANNOTATIONS => Some(include_bytes!("../schemas/foxglove/ImageAnnotations.json")),
         POSE_IN_FRAME => Some(include_bytes!("../schemas/foxglove/PoseInFrame.json")),
         FRAME_TRANSFORM => Some(include_bytes!("../schemas/foxglove/FrameTransform.json")),
+        RAW_IMAGE => Some(include_bytes!("../schemas/foxglove/RawImage.json")),
         _ => None,
     }
 }
@@ -91,7 +93,8 @@ const POINTS: u8 = 1;
 const LINE_LOOP: u8 = 2;
 
 /// The frame's valid detected corners (green points, a closed outline when all are valid)
-/// and the desired ones (magenta outline).
+/// and the desired ones (magenta outline). `wall_ns`: the frame's capture time, as its image's
+/// (the Image panel pairs them by it).
 pub fn image_annotations(frame: &FeatureFrame, wall_ns: u64, overlay: &Overlay) -> Value {
     let n = usize::from(frame.point_count).min(MAX_POINTS);
     let detected: Vec<[f64; 2]> = (0..n)
@@ -113,6 +116,20 @@ pub fn image_annotations(frame: &FeatureFrame, wall_ns: u64, overlay: &Overlay) 
         ));
     }
     json!({ "circles": [], "points": points, "texts": [] })
+}
+
+/// A camera image as `foxglove.RawImage` (`mono8`), in frame `camera`, at its capture time.
+pub fn raw_image(img: &CameraImage, capture_wall_ns: u64) -> Value {
+    use base64::Engine;
+    json!({
+        "timestamp": time(capture_wall_ns),
+        "frame_id": FRAME_CAMERA,
+        "width": img.width,
+        "height": img.height,
+        "encoding": "mono8",
+        "step": img.stride,
+        "data": base64::engine::general_purpose::STANDARD.encode(img.data()),
+    })
 }
 
 /// The flange pose in the base frame, `None` if it is not finite or not a rotation.

@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 
-use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
+use ipc_types::{CameraImage, ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use mcap::McapResult;
 use serde_json::Value;
 
@@ -26,6 +26,7 @@ pub const TOPIC_CORNERS: &str = "/vservo/corners";
 pub const TOPIC_FLANGE_POSE: &str = "/vservo/flange_pose";
 pub const TOPIC_CAMERA_POSE: &str = "/vservo/camera_pose";
 pub const TOPIC_TF: &str = "/tf";
+pub const TOPIC_IMAGE: &str = "/vservo/image";
 
 /// The default for `--chunk-interval-ms`.
 pub const DEFAULT_CHUNK_INTERVAL_NS: u64 = 1_000_000_000;
@@ -39,6 +40,8 @@ pub struct Options {
     pub overlay: Overlay,
     /// realtime − monotonic (ns): log_time = stamp + this.
     pub wall_offset_ns: i128,
+    /// Record the camera images (`/vservo/image`, foxglove.RawImage).
+    pub images: bool,
 }
 
 impl Default for Options {
@@ -47,6 +50,7 @@ impl Default for Options {
             chunk_interval_ns: DEFAULT_CHUNK_INTERVAL_NS,
             overlay: Overlay::default(),
             wall_offset_ns: wall_offset_ns(),
+            images: false,
         }
     }
 }
@@ -81,6 +85,7 @@ pub struct RecordingWriter<W: Write + Seek> {
     flange_pose: Chan,
     camera_pose: Option<Chan>,
     tf: Chan,
+    image: Option<Chan>,
     opts: Options,
     /// When the open chunk got its first record (CLOCK_MONOTONIC), if one is open.
     chunk_since: Option<u64>,
@@ -133,6 +138,11 @@ impl<W: Write + Seek> RecordingWriter<W> {
             None => None,
         };
         let tf = known(TOPIC_TF, wellknown::FRAME_TRANSFORM)?;
+        let image = if opts.images {
+            Some(known(TOPIC_IMAGE, wellknown::RAW_IMAGE)?)
+        } else {
+            None
+        };
         Ok(Self {
             w,
             core,
@@ -140,6 +150,7 @@ impl<W: Write + Seek> RecordingWriter<W> {
             flange_pose,
             camera_pose,
             tf,
+            image,
             opts,
             chunk_since: None,
         })
@@ -178,7 +189,9 @@ impl<W: Write + Seek> RecordingWriter<W> {
         let wall = self.wall_ns(stamp_ns);
         match msg {
             Recorded::Frame(f) => {
-                let a = wellknown::image_annotations(f, wall, &self.opts.overlay);
+                // At the capture time, as the image it was detected in.
+                let captured = self.wall_ns(if f.capture_ns == 0 { stamp_ns } else { f.capture_ns });
+                let a = wellknown::image_annotations(f, captured, &self.opts.overlay);
                 self.corners.next();
                 self.put(self.corners, stamp_ns, &a, now_ns)?;
             }
@@ -217,6 +230,18 @@ impl<W: Write + Seek> RecordingWriter<W> {
             _ => {}
         }
         Ok(())
+    }
+
+    /// Writes a camera image (`/vservo/image`; nothing unless [`Options::images`]), published
+    /// at its `header.stamp_ns`.
+    pub fn write_image(&mut self, img: &CameraImage, now_ns: u64) -> McapResult<()> {
+        let Some(mut chan) = self.image else {
+            return Ok(());
+        };
+        let json = wellknown::raw_image(img, self.wall_ns(img.capture_ns));
+        chan.next();
+        self.image = Some(chan);
+        self.put(chan, img.header.stamp_ns, &json, now_ns)
     }
 
     /// Closes the open chunk (and hands it to the file) if it has been open for the chunk

@@ -476,6 +476,51 @@ fn every_channel_is_accepted_by_the_foxglove_importer_and_every_message_validate
 }
 
 #[test]
+fn a_recorded_camera_image_is_a_foxglove_raw_image() {
+    // A CameraImage is 2 MB: on the heap, 8-byte aligned.
+    let mut buf = vec![0u64; size_of::<ipc_types::CameraImage>() / 8];
+    let img: &mut ipc_types::CameraImage = bytemuck::from_bytes_mut(bytemuck::cast_slice_mut(&mut buf));
+    img.header = Header {
+        seq: 1,
+        stamp_ns: 2_000_000_000,
+    };
+    img.capture_ns = 1_990_000_000;
+    (img.width, img.height, img.stride) = (10, 3, 12);
+    for (i, p) in img.pixels[..36].iter_mut().enumerate() {
+        *p = i as u8 * 7;
+    }
+    let opts = writer::Options {
+        images: true,
+        ..writer::Options::default()
+    };
+    let offset = opts.wall_offset_ns;
+    let mut w = writer::RecordingWriter::new(std::io::Cursor::new(Vec::new()), opts).unwrap();
+    w.write_image(img, 0).unwrap();
+    let bytes = w.finish_into().unwrap().into_inner();
+    let chans = channels(&bytes);
+    let (name, schema, messages) = &chans["/vservo/image"];
+    assert_eq!(name, wellknown::RAW_IMAGE);
+    import(schema, name).unwrap();
+    let vendored: Value = serde_json::from_slice(wellknown::schema(name).unwrap()).unwrap();
+    assert_eq!(schema, &vendored);
+    let m = &messages[0];
+    validate(m, schema, "").unwrap();
+    assert_eq!((&m["encoding"], &m["width"], &m["step"]), (&json!("mono8"), &json!(10), &json!(12)));
+    use base64::Engine;
+    let data = base64::engine::general_purpose::STANDARD
+        .decode(m["data"].as_str().unwrap())
+        .unwrap();
+    assert_eq!(data, &img.pixels[..36]);
+    let wall = i128::from(img.capture_ns) + offset;
+    let t = &m["timestamp"];
+    assert_eq!(
+        i128::from(t["sec"].as_u64().unwrap()) * 1_000_000_000 + i128::from(t["nsec"].as_u64().unwrap()),
+        wall,
+        "the capture time, wall-clock"
+    );
+}
+
+#[test]
 fn the_importer_port_refuses_what_foxglove_refuses_and_takes_foxgloves_own_schemas() {
     let obj = |props: Value| json!({ "type": "object", "properties": props });
     let refused = [
@@ -495,6 +540,7 @@ fn the_importer_port_refuses_what_foxglove_refuses_and_takes_foxgloves_own_schem
         assert!(import(s, "t").is_err(), "accepted {s}");
     }
     for name in [
+        wellknown::RAW_IMAGE,
         wellknown::IMAGE_ANNOTATIONS,
         wellknown::POSE_IN_FRAME,
         wellknown::FRAME_TRANSFORM,

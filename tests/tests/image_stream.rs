@@ -1,6 +1,6 @@
 //! `[image_stream]`: vs-camera on rendered images publishes every captured grey image on
 //! `vservo/camera_image`, whole (1626 × 1238), with the capture stamp of the FeatureFrame
-//! detected in it, and none fails.
+//! detected in it, and none fails; `vs-record --image-every 2` records every second one.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::collections::HashSet;
@@ -24,6 +24,26 @@ fn the_camera_publishes_every_rendered_image_whole_with_its_frames_capture_stamp
     let node = ipc::open_node("vs-test-images", &sys.ipc()).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
     let images = ImageReceiver::open(&node).expect("image stream");
+    // vs-record takes every second image.
+    let recording = sys.dir.join("images.mcap");
+    let ipc = sys.ipc();
+    let rec_args: Vec<String> = vec![
+        "--ipc-prefix".into(),
+        ipc.prefix.clone(),
+        "--ipc-root".into(),
+        ipc.root_path.clone().expect("root"),
+        "--out".into(),
+        recording.display().to_string(),
+        "--image-every".into(),
+        "2".into(),
+    ];
+    sys.spawn_args("recorder", "vs-record", &rec_args);
+    let rec_log = sys.dir.join("recorder.log");
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(&rec_log).is_ok_and(|l| l.contains("recording")) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "no recorder\n{}", sys.logs());
+        std::thread::sleep(Duration::from_millis(10));
+    }
     sys.spawn("robot", "vs-robot", &robot, &[]);
     sys.spawn("camera", "vs-camera", &camera, &[]);
 
@@ -75,6 +95,15 @@ fn the_camera_publishes_every_rendered_image_whole_with_its_frames_capture_stamp
     }
     sys.stop("camera", Duration::from_secs(10));
     sys.stop("robot", Duration::from_secs(10));
+    sys.stop("recorder", Duration::from_secs(10));
+    let topics = recorder::topic_counts(&recording).unwrap();
+    let recorded = topics.get("/vservo/image").copied().unwrap_or(0);
+    let frames = topics.get("/vservo/features").copied().unwrap_or(0);
+    // Every second image, of as many images as frames (give or take the ends).
+    assert!(
+        recorded >= 2 && recorded * 2 <= frames + 2,
+        "{recorded} images, {frames} frames: {topics:?}"
+    );
     let logs = sys.logs();
     let line = logs
         .lines()

@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Parser;
 use ipc_types::config::IpcArgs;
+use ipc_types::image::ImageReceiver;
 use ipc_types::ipc::{self, Receiver, monotonic_ns};
 use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
@@ -59,6 +60,10 @@ struct Cli {
     /// The robot's configuration: `[hand_eye]`, for the camera pose.
     #[arg(long)]
     robot_config: Option<PathBuf>,
+    /// Record every N-th camera image of the image stream (vs-camera `[image_stream]`) as
+    /// `/vservo/image` (foxglove.RawImage, about 2.7 MB of JSON each); 0: no images.
+    #[arg(long, default_value_t = 0)]
+    image_every: u32,
 }
 
 /// `vs-record recover IN OUT` (its own parser: recording takes no subcommand).
@@ -115,6 +120,7 @@ fn options(cli: &Cli) -> Result<writer::Options> {
     Ok(writer::Options {
         chunk_interval_ns: (ms * 1e6) as u64,
         overlay,
+        images: cli.image_every > 0,
         ..writer::Options::default()
     })
 }
@@ -173,7 +179,18 @@ fn run(cli: &Cli, opts: writer::Options) -> Result<()> {
     let states = Stream::<RobotState>::open(&node, services::ROBOT_STATE)?;
     let status = Stream::<ControllerStatus>::open(&node, services::CONTROLLER_STATUS)?;
 
+    let images = if cli.image_every > 0 {
+        Some(ImageReceiver::open(&node).context("--image-every: the image stream")?)
+    } else {
+        None
+    };
+    let mut image_count = 0u64;
+    let mut images_recorded = 0u64;
+
     let mut waiter = Waiter::new()?;
+    if let Some(rx) = &images {
+        waiter.add_image_receiver(rx)?;
+    }
     waiter.add_receiver(&frames.rx)?;
     waiter.add_receiver(&commands.rx)?;
     waiter.add_receiver(&states.rx)?;
@@ -200,6 +217,18 @@ fn run(cli: &Cli, opts: writer::Options) -> Result<()> {
         for (stamp, msg) in &batch {
             w.write(msg, *stamp, now).context("writing a message")?;
         }
+        if let Some(rx) = &images {
+            let every = u64::from(cli.image_every);
+            let mut result = Ok(());
+            rx.drain(|img| {
+                image_count += 1;
+                if result.is_ok() && (image_count - 1) % every == 0 {
+                    images_recorded += 1;
+                    result = w.write_image(img, now);
+                }
+            })?;
+            result.context("writing an image")?;
+        }
         w.tick(monotonic_ns()).context("closing a chunk")?;
         if stop || end.is_some_and(|e| Instant::now() >= e) {
             break;
@@ -216,6 +245,6 @@ fn run(cli: &Cli, opts: writer::Options) -> Result<()> {
         ("robot_states", states.count.get()),
         ("controller_status", status.count.get()),
     ]);
-    info!(?counts, gaps, "recording finished");
+    info!(?counts, gaps, images_recorded, "recording finished");
     Ok(())
 }
