@@ -190,7 +190,11 @@ impl<W: Write + Seek> RecordingWriter<W> {
         match msg {
             Recorded::Frame(f) => {
                 // At the capture time, as the image it was detected in.
-                let captured = self.wall_ns(if f.capture_ns == 0 { stamp_ns } else { f.capture_ns });
+                let captured = self.wall_ns(if f.capture_ns == 0 {
+                    stamp_ns
+                } else {
+                    f.capture_ns
+                });
                 let a = wellknown::image_annotations(f, captured, &self.opts.overlay);
                 self.corners.next();
                 self.put(self.corners, stamp_ns, &a, now_ns)?;

@@ -479,7 +479,8 @@ fn every_channel_is_accepted_by_the_foxglove_importer_and_every_message_validate
 fn a_recorded_camera_image_is_a_foxglove_raw_image() {
     // A CameraImage is 2 MB: on the heap, 8-byte aligned.
     let mut buf = vec![0u64; size_of::<ipc_types::CameraImage>() / 8];
-    let img: &mut ipc_types::CameraImage = bytemuck::from_bytes_mut(bytemuck::cast_slice_mut(&mut buf));
+    let img: &mut ipc_types::CameraImage =
+        bytemuck::from_bytes_mut(bytemuck::cast_slice_mut(&mut buf));
     img.header = Header {
         seq: 1,
         stamp_ns: 2_000_000_000,
@@ -505,7 +506,10 @@ fn a_recorded_camera_image_is_a_foxglove_raw_image() {
     assert_eq!(schema, &vendored);
     let m = &messages[0];
     validate(m, schema, "").unwrap();
-    assert_eq!((&m["encoding"], &m["width"], &m["step"]), (&json!("mono8"), &json!(10), &json!(12)));
+    assert_eq!(
+        (&m["encoding"], &m["width"], &m["step"]),
+        (&json!("mono8"), &json!(10), &json!(12))
+    );
     use base64::Engine;
     let data = base64::engine::general_purpose::STANDARD
         .decode(m["data"].as_str().unwrap())
@@ -514,7 +518,8 @@ fn a_recorded_camera_image_is_a_foxglove_raw_image() {
     let wall = i128::from(img.capture_ns) + offset;
     let t = &m["timestamp"];
     assert_eq!(
-        i128::from(t["sec"].as_u64().unwrap()) * 1_000_000_000 + i128::from(t["nsec"].as_u64().unwrap()),
+        i128::from(t["sec"].as_u64().unwrap()) * 1_000_000_000
+            + i128::from(t["nsec"].as_u64().unwrap()),
         wall,
         "the capture time, wall-clock"
     );

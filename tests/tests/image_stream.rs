@@ -41,7 +41,11 @@ fn the_camera_publishes_every_rendered_image_whole_with_its_frames_capture_stamp
     let rec_log = sys.dir.join("recorder.log");
     let t0 = Instant::now();
     while !std::fs::read_to_string(&rec_log).is_ok_and(|l| l.contains("recording")) {
-        assert!(t0.elapsed() < Duration::from_secs(20), "no recorder\n{}", sys.logs());
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "no recorder\n{}",
+            sys.logs()
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
     sys.spawn("robot", "vs-robot", &robot, &[]);
