@@ -56,7 +56,7 @@ fn the_camera_publishes_every_rendered_image_whole_with_its_frames_capture_stamp
     let t0 = Instant::now();
     while image_captures.len() < 5 {
         assert!(
-            t0.elapsed() < Duration::from_secs(60),
+            t0.elapsed() < Duration::from_mins(1),
             "{} images after 60 s\n{}",
             image_captures.len(),
             sys.logs()

@@ -222,7 +222,7 @@ fn run(cli: &Cli, opts: writer::Options) -> Result<()> {
             let mut result = Ok(());
             rx.drain(|img| {
                 image_count += 1;
-                if result.is_ok() && (image_count - 1) % every == 0 {
+                if result.is_ok() && (image_count - 1).is_multiple_of(every) {
                     images_recorded += 1;
                     result = w.write_image(img, now);
                 }
