@@ -41,6 +41,9 @@ extern "C" {
 #define VSERVO_SERVO_MODE_STEP 1
 #define VSERVO_SERVO_MODE_STREAM 2
 
+/* ImageEncoding: a uint8_t field; any other byte is invalid. */
+#define VSERVO_IMAGE_ENCODING_MONO8 1
+
 /* Header: 16 bytes, alignment 8. */
 #define VSERVO_HEADER_TYPE_NAME "vservo::Header.v1.b26af1cbdfc7b197"
 #define VSERVO_HEADER_SIZE 16
@@ -251,6 +254,36 @@ VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, limit_bound) == 202, "vse
 VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, features_in_view) == 203, "vservo_ControllerStatus.features_in_view offset");
 VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, _pad) == 204, "vservo_ControllerStatus._pad offset");
 
+/* CameraImage: 2013048 bytes, alignment 8. */
+#define VSERVO_CAMERA_IMAGE_TYPE_NAME "vservo::CameraImage.v1.29701971cd5dd58f"
+#define VSERVO_CAMERA_IMAGE_SIZE 2013048
+typedef struct vservo_CameraImage {
+    vservo_Header header;
+    uint64_t session_ns;
+    uint64_t capture_ns;
+    uint64_t reserved;
+    uint32_t width;
+    uint32_t height;
+    uint32_t stride;
+    uint8_t encoding;
+    uint8_t _pad[3];
+    uint8_t pixels[2012988];
+    uint8_t _pad_end[4];
+} vservo_CameraImage;
+VSERVO_STATIC_ASSERT(sizeof(vservo_CameraImage) == 2013048, "vservo_CameraImage size");
+VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_CameraImage) == 8, "vservo_CameraImage alignment");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, header) == 0, "vservo_CameraImage.header offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, session_ns) == 16, "vservo_CameraImage.session_ns offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, capture_ns) == 24, "vservo_CameraImage.capture_ns offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, reserved) == 32, "vservo_CameraImage.reserved offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, width) == 40, "vservo_CameraImage.width offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, height) == 44, "vservo_CameraImage.height offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, stride) == 48, "vservo_CameraImage.stride offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, encoding) == 52, "vservo_CameraImage.encoding offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, _pad) == 53, "vservo_CameraImage._pad offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, pixels) == 56, "vservo_CameraImage.pixels offset");
+VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, _pad_end) == 2013044, "vservo_CameraImage._pad_end offset");
+
 /* Services: name, then the publish-subscribe settings a peer must use. */
 #define VSERVO_SERVICE_FEATURE_FRAME "vservo/features"
 #define VSERVO_SERVICE_FEATURE_FRAME_MAX_PUBLISHERS 2
@@ -282,6 +315,12 @@ VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, _pad) == 204, "vservo_Con
 #define VSERVO_SERVICE_RESET_REQUEST_HISTORY_SIZE 0
 #define VSERVO_SERVICE_RESET_REQUEST_SUBSCRIBER_MAX_BUFFER_SIZE 4
 #define VSERVO_SERVICE_RESET_REQUEST_SAFE_OVERFLOW 1
+#define VSERVO_SERVICE_CAMERA_IMAGE "vservo/camera_image"
+#define VSERVO_SERVICE_CAMERA_IMAGE_MAX_PUBLISHERS 1
+#define VSERVO_SERVICE_CAMERA_IMAGE_MAX_SUBSCRIBERS 4
+#define VSERVO_SERVICE_CAMERA_IMAGE_HISTORY_SIZE 0
+#define VSERVO_SERVICE_CAMERA_IMAGE_SUBSCRIBER_MAX_BUFFER_SIZE 2
+#define VSERVO_SERVICE_CAMERA_IMAGE_SAFE_OVERFLOW 1
 
 #ifdef __cplusplus
 }

@@ -235,6 +235,17 @@ pub struct Node {
     inner: NodeInner,
 }
 
+impl Node {
+    /// The iceoryx2 node (`None` with the UDS transport), for the loaned image stream
+    /// ([`crate::image`]).
+    pub(crate) fn iceoryx2(&self) -> Option<&iceoryx2::node::Node<Svc>> {
+        match &self.inner {
+            NodeInner::Iceoryx2(n) => Some(n),
+            NodeInner::Uds(_) => None,
+        }
+    }
+}
+
 enum NodeInner {
     Iceoryx2(iceoryx2::node::Node<Svc>),
     Uds(UdsBus),
@@ -554,7 +565,7 @@ pub(crate) fn open_pair<T: Message>(
 }
 
 /// The error of iceoryx2 operation `op` on the stream named `service`.
-fn service_error<E: std::fmt::Debug>(
+pub(crate) fn service_error<E: std::fmt::Debug>(
     op: &'static str,
     service: &'static str,
 ) -> impl FnOnce(E) -> IpcError {
