@@ -51,6 +51,8 @@ pub enum ServoError {
         limit: f64,
         k: f64,
     },
+    #[error("no scaling of the step keeps feature point {index} inside the image margin: hold")]
+    FieldOfView { index: usize },
     #[error("the law produced a non-finite command")]
     NonFiniteCommand,
     #[error("no depth estimate for point {index} yet: the motion gave too little parallax")]

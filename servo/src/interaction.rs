@@ -5,7 +5,10 @@
 //! Matrices are stored at capacity ([`MAX_ROWS`] rows, on the stack); rows past `2n` stay zero,
 //! which leaves `LᵀL`, `Lᵀe` and so the pseudo-inverse solution unchanged.
 
-use nalgebra::{Cholesky, Const, Matrix2x6, Matrix3, Matrix6, SMatrix, SVector, Vector3, Vector6};
+use nalgebra::{
+    Cholesky, Const, Matrix2x6, Matrix3, Matrix4, Matrix6, SMatrix, SVector, Vector2, Vector3,
+    Vector4, Vector6,
+};
 
 use crate::error::ServoError;
 use crate::features::{Depths, Features, MAX_ROWS};
@@ -184,6 +187,27 @@ impl Normal {
         self.h.fixed_rows::<3>(0).into_owned()
     }
 
+    /// Partitioned IBVS (Corke & Hutchinson 2001, eq 12): with `u_z = (v_z, ω_z)` chosen apart,
+    /// the least-squares `x = L_xy⁺ (e + L_z u_z)` over the other columns `(v_x, v_y, ω_x, ω_y)`;
+    /// the command is `−x` (for λ = 1). `G_xy = L_xyᵀL_xy` and `L_xyᵀ L_z` are sub-blocks of `G`.
+    pub fn solve_xy(
+        &self,
+        u_z: &Vector2<f64>,
+        max_condition: f64,
+    ) -> Result<Solved<4>, ServoError> {
+        const XY: [usize; 4] = [0, 1, 3, 4];
+        const Z: [usize; 2] = [2, 5];
+        let g = Matrix4::from_fn(|r, c| self.g[(XY[r], XY[c])]);
+        let b = Vector4::from_fn(|r, _| {
+            self.h[XY[r]] + self.g[(XY[r], Z[0])] * u_z.x + self.g[(XY[r], Z[1])] * u_z.y
+        });
+        let f = factor4(&g, max_condition, "partitioned x-y (Corke & Hutchinson)")?;
+        finite(f.chol.solve(&b), "partitioned x-y (Corke & Hutchinson)").map(|x| Solved {
+            x,
+            condition: f.condition,
+        })
+    }
+
     /// `L_vnᵀ L_wn ω`: the right-hand side of eq 9.
     pub fn rotation_coupling(&self, w: &Vector3<f64>) -> Vector3<f64> {
         self.g.fixed_view::<3, 3>(0, 3) * w
@@ -259,6 +283,7 @@ macro_rules! factor {
 }
 factor!(factor6, 6, condition_of_gram6);
 factor!(factor3, 3, condition_of_gram3);
+factor!(factor4, 4, condition_of_gram4);
 
 /// `√(λmax/λmin)` of a Gram matrix `AᵀA`: the exact 2-norm condition number of `A`.
 /// `None` when `A` is rank deficient to working precision.
@@ -275,6 +300,7 @@ macro_rules! condition_of_gram {
 }
 condition_of_gram!(condition_of_gram6, 6);
 condition_of_gram!(condition_of_gram3, 3);
+condition_of_gram!(condition_of_gram4, 4);
 
 #[cfg(test)]
 mod tests {

@@ -12,6 +12,7 @@ use crate::features::{Depths, Features};
 use crate::interaction::{ErrorVector, Interaction};
 
 use crate::pose::Increment;
+use crate::two_half_d::DesiredPlane;
 
 /// Which control law. The default is the traditional law: with the paper's monitor it matched
 /// or beat the paper's proposed law in every measured case but one (docs/STUDY.md).
@@ -23,6 +24,36 @@ pub enum LawKind {
     Traditional,
     /// The paper's law: ω from eq 6, `v = v_cap + v_caw` with `v_caw = −L_vn⁺ L_wn ω` (eq 9).
     RotationalCompensation,
+    /// 2½-D visual servoing (Malis, Chaumette, Boudet 1999): ω from the homography's rotation,
+    /// v from one point and its log depth ratio ([`crate::two_half_d`]). Needs a planar
+    /// target and its plane ([`Law::plane`]); ignores `interaction` and the depths.
+    TwoHalfD,
+    /// Partitioned IBVS (Corke & Hutchinson 2001): ω_z from the pattern's angle, v_z from its
+    /// area, the other four from eq 6 with the current matrix ([`crate::partitioned`]).
+    Partitioned,
+}
+
+impl LawKind {
+    /// Every law, by its configuration name.
+    pub const ALL: [LawKind; 4] = [
+        Self::Traditional,
+        Self::RotationalCompensation,
+        Self::TwoHalfD,
+        Self::Partitioned,
+    ];
+
+    /// The law `controller.toml` and scenario files select when they name none: chosen from
+    /// the study's measurements (docs/STUDY.md, "Which law to use").
+    pub const SHIPPED: LawKind = LawKind::TwoHalfD;
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Traditional => "traditional",
+            Self::RotationalCompensation => "rotational-compensation",
+            Self::TwoHalfD => "two-half-d",
+            Self::Partitioned => "partitioned",
+        }
+    }
 }
 
 /// What `v_cap` is in the rotational-compensation law.
@@ -69,8 +100,11 @@ pub struct Law {
     pub kind: LawKind,
     pub translation_term: TranslationTerm,
     pub interaction: InteractionChoice,
-    /// Condition-number bound above which the interaction matrix is refused.
+    /// Condition-number bound above which the interaction matrix (or, for 2½-D, the
+    /// homography's DLT) is refused.
     pub max_condition: f64,
+    /// The target's plane in the desired camera frame (2½-D only).
+    pub plane: DesiredPlane,
 }
 
 /// Default bound on the interaction matrix's condition number. A well-spread 4-point pattern
@@ -84,6 +118,7 @@ impl Default for Law {
             translation_term: TranslationTerm::default(),
             interaction: InteractionChoice::default(),
             max_condition: DEFAULT_MAX_CONDITION,
+            plane: DesiredPlane::default(),
         }
     }
 }
@@ -182,6 +217,26 @@ impl Law {
 
     /// The command for λ = 1.
     pub fn unit_command(&self, input: &LawInput<'_>) -> Result<UnitCommand, ServoError> {
+        match self.kind {
+            LawKind::TwoHalfD => {
+                input.validate(InteractionChoice::Current)?;
+                crate::two_half_d::unit_command(
+                    input.features,
+                    input.desired,
+                    &self.plane,
+                    self.max_condition,
+                )
+            }
+            LawKind::Partitioned => {
+                input.validate(InteractionChoice::Current)?;
+                crate::partitioned::unit_command(input, self.max_condition)
+            }
+            LawKind::Traditional | LawKind::RotationalCompensation => self.eq6(input),
+        }
+    }
+
+    /// The traditional (eq 6) and rotational-compensation (eq 6, 7, 9) laws.
+    fn eq6(&self, input: &LawInput<'_>) -> Result<UnitCommand, ServoError> {
         input.validate(self.interaction)?;
         let l = self.interaction(input)?;
         let e = input.error();
@@ -190,18 +245,17 @@ impl Law {
         // Eq 6 with λ = 1.
         let u: Vector6<f64> = -full.x;
         let w = Vector3::new(u[3], u[4], u[5]);
-        let (v, condition) = match self.kind {
-            LawKind::Traditional => (Vector3::new(u[0], u[1], u[2]), full.condition),
-            LawKind::RotationalCompensation => {
-                // Eq 7 and 9: v_caw = −L_vn⁺ (L_wn ω) = −(L_vnᵀL_vn)⁻¹ L_vnᵀL_wn ω.
-                let t = normal.translational(self.max_condition)?;
-                let v_caw = -t.solve(&normal.rotation_coupling(&w));
-                let v_cap = match self.translation_term {
-                    TranslationTerm::Full => Vector3::new(u[0], u[1], u[2]),
-                    TranslationTerm::TranslationOnly => -t.solve(&normal.h_translational()),
-                };
-                (v_cap + v_caw, full.condition.max(t.condition))
-            }
+        let (v, condition) = if self.kind == LawKind::RotationalCompensation {
+            // Eq 7 and 9: v_caw = −L_vn⁺ (L_wn ω) = −(L_vnᵀL_vn)⁻¹ L_vnᵀL_wn ω.
+            let t = normal.translational(self.max_condition)?;
+            let v_caw = -t.solve(&normal.rotation_coupling(&w));
+            let v_cap = match self.translation_term {
+                TranslationTerm::Full => Vector3::new(u[0], u[1], u[2]),
+                TranslationTerm::TranslationOnly => -t.solve(&normal.h_translational()),
+            };
+            (v_cap + v_caw, full.condition.max(t.condition))
+        } else {
+            (Vector3::new(u[0], u[1], u[2]), full.condition)
         };
         let per_unit_gain = Increment::new(v, w);
         if !per_unit_gain.is_finite() {

@@ -3,7 +3,9 @@
 //!
 //! - [`interaction`]: eq 3, 5, 8, 10 and the least-squares solves.
 //! - [`law`]: traditional (eq 6) and rotational compensation (eq 6, 7, 9).
-//! - [`monitor`]: eq 11, 12.
+//! - [`monitor`]: eq 11, 12; [`fov`]: the predictive field-of-view guard after it.
+//! - [`two_half_d`] (Malis et al. 1999) on [`homography`], and [`partitioned`] (Corke &
+//!   Hutchinson 2001): laws that take rotations about the optical axis up to 180°.
 //! - [`depth`]: eq 4 and its exact least-squares form.
 //! - [`convergence`], [`servo`] (one control step), [`sim`] (the simulated plant: scene,
 //!   camera noise, the robot's executed motion; the closed loop is `controller::sim`).
@@ -19,13 +21,17 @@ pub mod convergence;
 pub mod depth;
 pub mod error;
 pub mod features;
+pub mod fov;
 pub mod handeye;
+pub mod homography;
 pub mod interaction;
 pub mod law;
 pub mod monitor;
+pub mod partitioned;
 pub mod pose;
 pub mod servo;
 pub mod sim;
+pub mod two_half_d;
 
 pub use error::ServoError;
 pub use features::{Depths, Features, MAX_POINTS};

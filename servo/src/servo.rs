@@ -1,7 +1,9 @@
-//! One control step: law, then monitor, with every check the issue of a command needs.
+//! One control step: law, then monitor, then the field-of-view guard, with every check the
+//! issue of a command needs.
 
 use crate::convergence::Convergence;
 use crate::error::ServoError;
+use crate::fov::FovGuard;
 use crate::law::{Law, LawInput};
 use crate::monitor::{self, Monitor};
 use crate::pose::Increment;
@@ -17,6 +19,8 @@ pub struct ServoConfig {
     pub lambda: f64,
     /// Per-step limits; `None` runs the law unmonitored.
     pub monitor: Option<Monitor>,
+    /// The predictive field-of-view guard after the monitor; `None`: none.
+    pub fov: Option<FovGuard>,
     pub convergence: Convergence,
 }
 
@@ -26,6 +30,7 @@ impl Default for ServoConfig {
             law: Law::default(),
             lambda: PAPER_LAMBDA,
             monitor: Some(Monitor::PAPER),
+            fov: None,
             convergence: Convergence::default(),
         }
     }
@@ -51,6 +56,12 @@ impl ServoConfig {
         if let Some(m) = &self.monitor {
             m.validate()?;
         }
+        if let Some(g) = &self.fov {
+            g.validate()?;
+        }
+        if self.law.kind == crate::law::LawKind::TwoHalfD {
+            self.law.plane.validate()?;
+        }
         self.convergence.validate()
     }
 }
@@ -66,8 +77,10 @@ pub struct Step {
     pub lambda: f64,
     /// Whether a monitor limit bound.
     pub limited: bool,
-    /// Condition number of the interaction matrix.
+    /// Condition number of the interaction matrix (2½-D: of the homography's DLT).
     pub condition: f64,
+    /// The field-of-view guard's scale of the monitored step (1: not bound, or no guard).
+    pub fov_scale: f64,
 }
 
 /// A validated control step.
@@ -94,12 +107,18 @@ impl Servo {
             self.config.lambda,
             &unit.per_unit_gain,
         )?;
+        // The guard only shortens the monitored step, so the monitor's limits still hold.
+        let fov_scale = match &self.config.fov {
+            Some(g) => g.scale(input.features, input.depths, &m.command)?,
+            None => 1.0,
+        };
         Ok(Step {
-            increment: m.command,
+            increment: m.command.scaled(fov_scale),
             k: m.k,
-            lambda: m.lambda,
-            limited: m.limited,
+            lambda: m.lambda * fov_scale,
+            limited: m.limited || fov_scale < 1.0,
             condition: unit.condition,
+            fov_scale,
         })
     }
 

@@ -1,0 +1,453 @@
+//! The homography between the desired and the current view of a planar target, and its
+//! decomposition into the camera's rotation and scaled translation.
+//!
+//! For points on a plane `n*ᵀ P* = d*` (desired camera frame) seen at `m* = P*/Z*` and, after
+//! the rigid motion `P = R P* + t` (current camera frame, `R, t` the desired frame expressed in
+//! the current one), at `m = P/Z`: `Z m = Z* H m*` with the Euclidean homography
+//! `H = R + t n*ᵀ / d*` (Malis, Chaumette, Boudet, IEEE T-RA 15(2) 1999, eq 9–10; Ma, Soatto,
+//! Košecká, Sastry, *An Invitation to 3-D Vision* 2004, § 5.3).
+//!
+//! - [`estimate`]: `H` up to scale from 4+ point pairs by the normalized DLT (Hartley &
+//!   Zisserman, *Multiple View Geometry* 2nd ed., alg. 4.2): the right singular vector of the
+//!   stacked constraints for the smallest singular value, by nalgebra's SVD. Then scaled to the
+//!   Euclidean homography (middle singular value 1) and signed so that every `Z/Z* > 0`.
+//! - [`decompose`]: the four solutions `(R, t/d*, n)` of Ma et al. § 5.3.3 (Faugeras & Lustman
+//!   1988) from the SVD of `H`; the one with every desired point in front of the plane's
+//!   camera and the normal nearest the known `n*` is chosen.
+//!
+//! Everything is on the stack: no heap allocation (servo/tests/no_alloc.rs).
+
+use nalgebra::{Matrix3, SMatrix, Vector3};
+
+use crate::error::ServoError;
+use crate::features::Features;
+
+/// `AᵀA` of the DLT constraints: 9 × 9.
+type Gram9 = SMatrix<f64, 9, 9>;
+
+/// An estimated Euclidean homography `H = R + t n*ᵀ/d*`, with how well the points fixed it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Homography {
+    /// Scaled so its middle singular value is 1, signed so that `(H m*)_z > 0`.
+    pub h: Matrix3<f64>,
+    /// `√(σ₁/σ₈)` of the normalized DLT's `AᵀA` (i.e. `σ₁/σ₈` of `A`): large when the points
+    /// leave a second direction nearly free (near-degenerate geometry).
+    pub condition: f64,
+}
+
+impl Homography {
+    /// `Z/Z*` of the point seen at `m*` in the desired view: `(H m*)_z`.
+    #[inline]
+    pub fn depth_ratio(&self, m_star: &Vector3<f64>) -> f64 {
+        (self.h * m_star).z
+    }
+
+    /// The current image `m = H m* / (H m*)_z` of the point seen at `m*` in the desired view.
+    #[inline]
+    pub fn transfer(&self, m_star: &Vector3<f64>) -> Vector3<f64> {
+        let p = self.h * m_star;
+        p / p.z
+    }
+}
+
+/// Hartley's normalization of a point set: centroid to the origin, mean distance √2.
+/// Returns `(scale, cx, cy)`: `p' = scale · (p − c)`.
+fn normalization(f: &Features) -> (f64, f64, f64) {
+    let n = f.len() as f64;
+    let (sx, sy) = f
+        .points()
+        .iter()
+        .fold((0.0, 0.0), |(a, b), p| (a + p.x, b + p.y));
+    let (cx, cy) = (sx / n, sy / n);
+    let mean = f
+        .points()
+        .iter()
+        .map(|p| ((p.x - cx).powi(2) + (p.y - cy).powi(2)).sqrt())
+        .sum::<f64>()
+        / n;
+    (std::f64::consts::SQRT_2 / mean, cx, cy)
+}
+
+fn denormalizer(s: f64, cx: f64, cy: f64) -> Matrix3<f64> {
+    // T = [s 0 −s cx; 0 s −s cy; 0 0 1]
+    Matrix3::new(s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0)
+}
+
+/// `H` with `m ∝ H m*` from `desired` (`m*`) and `current` (`m`) point pairs, normalized
+/// coordinates, paired by index. Refuses fewer than 4 pairs, different sizes, and a geometry
+/// whose DLT null space is not one-dimensional to within `max_condition`.
+pub fn estimate(
+    desired: &Features,
+    current: &Features,
+    max_condition: f64,
+) -> Result<Homography, ServoError> {
+    const WHICH: &str = "homography (DLT)";
+    if current.len() != desired.len() {
+        return Err(ServoError::SizeMismatch {
+            what: "current",
+            got: current.len(),
+            expected: desired.len(),
+        });
+    }
+    desired.check_geometry()?;
+    current.check_geometry()?;
+    let (sd, dx, dy) = normalization(desired);
+    let (sc, cx, cy) = normalization(current);
+    let mut g = Gram9::zeros();
+    for (d, c) in desired.points().iter().zip(current.points()) {
+        let p = Vector3::new(sd * (d.x - dx), sd * (d.y - dy), 1.0);
+        let (qx, qy) = (sc * (c.x - cx), sc * (c.y - cy));
+        // The two rows of m × (H m*) = 0 (Hartley & Zisserman eq 4.3), h row-major.
+        let r1 = SMatrix::<f64, 9, 1>::from_column_slice(&[
+            0.0,
+            0.0,
+            0.0,
+            -p.x,
+            -p.y,
+            -p.z,
+            qy * p.x,
+            qy * p.y,
+            qy * p.z,
+        ]);
+        let r2 = SMatrix::<f64, 9, 1>::from_column_slice(&[
+            p.x,
+            p.y,
+            p.z,
+            0.0,
+            0.0,
+            0.0,
+            -qx * p.x,
+            -qx * p.y,
+            -qx * p.z,
+        ]);
+        g.ger(1.0, &r1, &r1, 1.0);
+        g.ger(1.0, &r2, &r2, 1.0);
+    }
+    if !g.iter().all(|v| v.is_finite()) {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    }
+    // AᵀA is symmetric positive semi-definite: its SVD is its eigen-decomposition, and its right
+    // singular vectors are A's.
+    let svd = g.svd(false, true);
+    let v_t = svd.v_t.ok_or(ServoError::RankDeficient { which: WHICH })?;
+    let s = svd.singular_values;
+    let mut order = [0usize, 1, 2, 3, 4, 5, 6, 7, 8];
+    order.sort_unstable_by(|&a, &b| s[b].total_cmp(&s[a]));
+    let (largest, second_smallest) = (s[order[0]], s[order[7]]);
+    if !(second_smallest > 0.0 && largest.is_finite()) {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    }
+    let condition = (largest / second_smallest).sqrt();
+    if condition > max_condition {
+        return Err(ServoError::IllConditioned {
+            which: WHICH,
+            condition,
+            max: max_condition,
+        });
+    }
+    let h_vec = v_t.row(order[8]);
+    let hn = Matrix3::new(
+        h_vec[0], h_vec[1], h_vec[2], h_vec[3], h_vec[4], h_vec[5], h_vec[6], h_vec[7], h_vec[8],
+    );
+    // Undo the normalization: H = T_c⁻¹ Hn T_d.
+    let t_c_inv = denormalizer(sc, cx, cy)
+        .try_inverse()
+        .ok_or(ServoError::RankDeficient { which: WHICH })?;
+    let h = t_c_inv * hn * denormalizer(sd, dx, dy);
+    // The Euclidean scale: σ₂(R + t nᵀ/d) = 1 (Ma et al. lemma 5.18).
+    let mut sv = h.singular_values();
+    sv.as_mut_slice().sort_unstable_by(|a, b| b.total_cmp(a));
+    if !(sv[1] > 0.0 && sv[1].is_finite()) {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    }
+    let mut h = h / sv[1];
+    // Sign: every point in front of both cameras, Z/Z* = (H m*)_z > 0.
+    let positive = desired
+        .points()
+        .iter()
+        .filter(|d| (h * Vector3::new(d.x, d.y, 1.0)).z > 0.0)
+        .count();
+    if 2 * positive < desired.len() {
+        h = -h;
+    }
+    if desired
+        .points()
+        .iter()
+        .any(|d| (h * Vector3::new(d.x, d.y, 1.0)).z <= 0.0)
+    {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    }
+    Ok(Homography { h, condition })
+}
+
+/// One solution of the decomposition: `H = R + t nᵀ` with `t` scaled by `1/d*`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    /// The desired camera frame's orientation in the current one (`P = R P* + t`).
+    pub rotation: Matrix3<f64>,
+    /// `t / d*`.
+    pub translation_over_d: Vector3<f64>,
+    /// The plane's normal in the desired frame.
+    pub normal: Vector3<f64>,
+}
+
+/// Below this gap between the largest and smallest singular value of `H` the motion is a pure
+/// rotation to working precision: `H = R`, `t = 0`, and the normal is unobservable.
+const PURE_ROTATION_GAP: f64 = 1e-9;
+
+/// The closest rotation to `m` (polar factor `U Vᵀ` of its SVD, det +1).
+fn nearest_rotation(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let svd = m.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut r = u * v_t;
+    if r.determinant() < 0.0 {
+        let mut u = u;
+        // Flip the column of the smallest singular value.
+        let k = svd.singular_values.imin();
+        u.column_mut(k).neg_mut();
+        r = u * v_t;
+    }
+    Some(r)
+}
+
+/// The four solutions `(R, t/d*, n)` of `H = R + (t/d*) nᵀ` (Ma et al. 2004, § 5.3.3, after
+/// Faugeras & Lustman 1988), from the SVD `HᵀH = V Σ² Vᵀ`; `None` for a pure rotation (`H`'s
+/// singular values equal: `t = 0`, the normal unobservable).
+pub fn solutions(h: &Homography) -> Result<Option<[Motion; 4]>, ServoError> {
+    const WHICH: &str = "homography decomposition";
+    let hm = h.h;
+    let svd = hm.svd(false, true);
+    let v_t = svd.v_t.ok_or(ServoError::RankDeficient { which: WHICH })?;
+    let s = svd.singular_values;
+    let mut idx = [0usize, 1, 2];
+    idx.sort_unstable_by(|&a, &b| s[b].total_cmp(&s[a]));
+    let (s1, s3) = (s[idx[0]], s[idx[2]]);
+    if s1 - s3 < PURE_ROTATION_GAP {
+        return Ok(None);
+    }
+    let v1: Vector3<f64> = v_t.row(idx[0]).transpose();
+    let v2: Vector3<f64> = v_t.row(idx[1]).transpose();
+    let mut v3: Vector3<f64> = v_t.row(idx[2]).transpose();
+    if v1.cross(&v2).dot(&v3) < 0.0 {
+        v3 = -v3;
+    }
+    // σ₂ = 1 after estimate()'s scaling; clamp the rounding.
+    let a = (1.0 - s3 * s3).max(0.0).sqrt();
+    let b = (s1 * s1 - 1.0).max(0.0).sqrt();
+    let c = (s1 * s1 - s3 * s3).sqrt();
+    let one = |sign: f64| -> Result<Motion, ServoError> {
+        // u = (√(1−σ₃²) v₁ ± √(σ₁²−1) v₃)/√(σ₁²−σ₃²); U = [v₂, u, v₂×u], W = [Hv₂, Hu, Hv₂×Hu].
+        let u = (v1 * a + v3 * (sign * b)) / c;
+        let (hv2, hu) = (hm * v2, hm * u);
+        let big_u = Matrix3::from_columns(&[v2, u, v2.cross(&u)]);
+        let big_w = Matrix3::from_columns(&[hv2, hu, hv2.cross(&hu)]);
+        // R = W Uᵀ is a rotation up to rounding; make it one exactly.
+        let rotation = nearest_rotation(&(big_w * big_u.transpose()))
+            .ok_or(ServoError::RankDeficient { which: WHICH })?;
+        let normal = v2.cross(&u);
+        Ok(Motion {
+            rotation,
+            translation_over_d: (hm - rotation) * normal,
+            normal,
+        })
+    };
+    let (m1, m2) = (one(1.0)?, one(-1.0)?);
+    let neg = |m: Motion| Motion {
+        translation_over_d: -m.translation_over_d,
+        normal: -m.normal,
+        ..m
+    };
+    Ok(Some([m1, neg(m1), m2, neg(m2)]))
+}
+
+/// The decomposition's solution for a target of known plane normal `n_star` (desired frame):
+/// of the four [`solutions`], the physically possible ones have every desired point `m*` in
+/// front of the plane (`nᵀ m* > 0`); of those, the one whose normal is nearest `n_star`. A pure
+/// rotation gives `H`'s nearest rotation, no translation and `n_star`.
+pub fn decompose(
+    h: &Homography,
+    desired: &Features,
+    n_star: &Vector3<f64>,
+) -> Result<Motion, ServoError> {
+    const WHICH: &str = "homography decomposition";
+    let Some(all) = solutions(h)? else {
+        let rotation = nearest_rotation(&h.h).ok_or(ServoError::RankDeficient { which: WHICH })?;
+        return Ok(Motion {
+            rotation,
+            translation_over_d: Vector3::zeros(),
+            normal: *n_star,
+        });
+    };
+    let mut best: Option<(f64, Motion)> = None;
+    for m in all {
+        let in_front = desired
+            .points()
+            .iter()
+            .all(|d| m.normal.dot(&Vector3::new(d.x, d.y, 1.0)) > 0.0);
+        let score = m.normal.dot(n_star);
+        if in_front && best.is_none_or(|(s, _)| score > s) {
+            best = Some((score, m));
+        }
+    }
+    best.map(|(_, m)| m)
+        .ok_or(ServoError::RankDeficient { which: WHICH })
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Isometry3, Point3, Rotation3, UnitQuaternion};
+
+    use super::*;
+
+    fn angle(r: &Matrix3<f64>) -> f64 {
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r)).angle()
+    }
+
+    /// A tilted planar target (not fronto-parallel, so the decomposition is not symmetric).
+    fn target() -> [Point3<f64>; 5] {
+        [
+            Point3::new(-0.1, -0.07, 0.58),
+            Point3::new(0.1, -0.07, 0.60),
+            Point3::new(0.1, 0.07, 0.62),
+            Point3::new(-0.1, 0.07, 0.60),
+            Point3::new(0.03, 0.01, 0.603),
+        ]
+    }
+
+    fn plane() -> (Vector3<f64>, f64) {
+        // Through the first three points.
+        let p = target();
+        let n = (p[1] - p[0]).cross(&(p[2] - p[0])).normalize();
+        let n = if n.z < 0.0 { -n } else { n };
+        (n, n.dot(&p[0].coords))
+    }
+
+    fn view(pose: &Isometry3<f64>, k: usize) -> Features {
+        let pts = target();
+        Features::from_iter_checked(
+            "view",
+            pts[..k].iter().map(|p| {
+                let c = pose.inverse_transform_point(p);
+                nalgebra::Vector2::new(c.x / c.z, c.y / c.z)
+            }),
+        )
+        .unwrap()
+    }
+
+    /// The fourth and fifth points lie on the plane of the first three only approximately:
+    /// project them onto it.
+    fn on_plane(pose: &Isometry3<f64>) -> Features {
+        let (n, d) = plane();
+        let pts = target().map(|p| {
+            let off = n.dot(&p.coords) - d;
+            Point3::from(p.coords - n * off)
+        });
+        Features::from_iter_checked(
+            "view",
+            pts.iter().map(|p| {
+                let c = pose.inverse_transform_point(p);
+                nalgebra::Vector2::new(c.x / c.z, c.y / c.z)
+            }),
+        )
+        .unwrap()
+    }
+
+    fn check(pose: Isometry3<f64>) {
+        let desired = on_plane(&Isometry3::identity());
+        let current = on_plane(&pose);
+        let h = estimate(&desired, &current, 1e8).unwrap();
+        let (n, d) = plane();
+        let m = decompose(&h, &desired, &n).unwrap();
+        // (R, t) of P = R P* + t is the inverse of the camera pose.
+        let inv = pose.inverse();
+        let r_true = inv.rotation.to_rotation_matrix();
+        let err = angle(&(m.rotation.transpose() * r_true.matrix()));
+        assert!(err < 1e-8, "rotation error {err} rad");
+        let t_true = inv.translation.vector / d;
+        assert!(
+            (m.translation_over_d - t_true).norm() < 1e-8,
+            "{:?} vs {t_true:?}",
+            m.translation_over_d
+        );
+        if t_true.norm() > 1e-6 {
+            assert!((m.normal - n).norm() < 1e-7, "{:?} vs {n:?}", m.normal);
+        }
+        // Z/Z* and the transfer of a desired point.
+        let p0 = target()[0];
+        let c0 = pose.inverse_transform_point(&p0);
+        let ms = Vector3::new(p0.x / p0.z, p0.y / p0.z, 1.0);
+        let (nn, dd) = plane();
+        let off = nn.dot(&p0.coords) - dd;
+        assert!(off.abs() < 1e-12);
+        assert!((h.depth_ratio(&ms) - c0.z / p0.z).abs() < 1e-9);
+        let m0 = h.transfer(&ms);
+        assert!((m0.x - c0.x / c0.z).abs() < 1e-9 && (m0.y - c0.y / c0.z).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_general_motion_is_recovered_exactly() {
+        check(Isometry3::new(
+            Vector3::new(0.05, -0.03, -0.12),
+            Vector3::new(0.2, -0.3, 0.5),
+        ));
+        check(Isometry3::new(
+            Vector3::new(-0.08, 0.02, 0.1),
+            Vector3::new(-0.4, 0.1, -1.2),
+        ));
+    }
+
+    #[test]
+    fn half_a_turn_about_the_optical_axis_is_recovered() {
+        for angle in [std::f64::consts::PI, 178f64.to_radians()] {
+            let r = UnitQuaternion::from_scaled_axis(Vector3::z() * angle);
+            check(Isometry3::from_parts(nalgebra::Translation3::identity(), r));
+            check(Isometry3::from_parts(
+                nalgebra::Translation3::new(0.01, -0.02, 0.03),
+                r,
+            ));
+        }
+    }
+
+    #[test]
+    fn no_motion_and_pure_rotation_need_no_normal() {
+        check(Isometry3::identity());
+        let desired = on_plane(&Isometry3::identity());
+        let h = estimate(&desired, &desired, 1e8).unwrap();
+        assert!((h.h - Matrix3::identity()).norm() < 1e-9);
+    }
+
+    #[test]
+    fn the_known_normal_chooses_between_the_two_physical_solutions() {
+        let pose = Isometry3::new(Vector3::new(0.1, 0.0, -0.05), Vector3::new(0.0, 0.4, 0.0));
+        let desired = on_plane(&Isometry3::identity());
+        let h = estimate(&desired, &on_plane(&pose), 1e8).unwrap();
+        let all = solutions(&h).unwrap().unwrap();
+        let physical: Vec<Motion> = all
+            .into_iter()
+            .filter(|m| {
+                desired
+                    .points()
+                    .iter()
+                    .all(|d| m.normal.dot(&Vector3::new(d.x, d.y, 1.0)) > 0.0)
+            })
+            .collect();
+        assert_eq!(physical.len(), 2);
+        // Each physical solution is chosen by its own normal, and they differ in rotation: the
+        // choice is the normal's, not chance's.
+        for m in &physical {
+            assert_eq!(decompose(&h, &desired, &m.normal).unwrap(), *m);
+        }
+        let diff = angle(&(physical[0].rotation.transpose() * physical[1].rotation));
+        assert!(diff > 0.05, "{diff}");
+    }
+
+    #[test]
+    fn bad_sets_are_refused() {
+        let d = view(&Isometry3::identity(), 4);
+        let three = Features::from_slice(&[[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]).unwrap();
+        assert!(estimate(&d, &three, 1e8).is_err());
+        let collinear =
+            Features::from_slice(&[[0.0, 0.0], [0.1, 0.1], [0.2, 0.2], [0.0, 0.3]]).unwrap();
+        assert!(estimate(&d, &collinear, 1e8).is_err());
+    }
+}
