@@ -10,10 +10,13 @@ use ipc_types::ipc::IpcSettings;
 use ipc_types::realtime::RealtimeSection;
 use nalgebra::Vector3;
 use serde::Deserialize;
-use servo::convergence::Convergence;
+use servo::camera::Intrinsics;
+use servo::convergence::{Convergence, FinePhase};
 use servo::depth::{DepthConfig, DepthMethod};
 use servo::features::{MAX_POINTS, MIN_POINTS};
+use servo::fov::FovGuard;
 use servo::law::DEFAULT_MAX_CONDITION;
+use servo::two_half_d::DesiredPlane;
 use servo::{
     Depths, Features, Increment, InteractionChoice, Law, LawKind, Monitor, Norm, ServoConfig,
     TranslationTerm,
@@ -43,12 +46,20 @@ pub enum Policy {
     Fault,
 }
 
-/// `depth = "estimated"` or `depth = { constant_m = 0.6 }`.
+/// `depth = "estimated"`, `depth = { start_m = 0.6 }` or `depth = { constant_m = 0.6 }`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(untagged)]
 pub enum DepthKey {
     Named(String),
     Constant(ConstantDepth),
+    Start(StartDepth),
+}
+
+/// Estimated from every executed motion, starting from this guess (no probe).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StartDepth {
+    pub start_m: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -80,6 +91,12 @@ pub struct ControllerConfig {
     pub law: LawSection,
     #[serde(default)]
     pub monitor: MonitorSection,
+    #[serde(default)]
+    pub fov_guard: FovGuardSection,
+    /// The camera's pinhole model (camera.toml's `[intrinsics]`, eq 13), for the field-of-view
+    /// guard and the fine threshold in pixels. Absent: the paper's camera.
+    #[serde(default)]
+    pub intrinsics: Option<Intrinsics>,
     #[serde(default)]
     pub depth_probe: ProbeSection,
     #[serde(default)]
@@ -123,19 +140,47 @@ pub struct LawSection {
     pub threshold: f64,
     /// Desired depth of every point (m), for the `desired` and `mean` interaction matrices.
     pub desired_depth_m: f64,
+    /// After `threshold`, servo on until the RMS image error is below this (px) or stops
+    /// improving; 0: converged at `threshold` (the paper's single phase).
+    pub fine_threshold_px: f64,
+    /// The target plane's unit normal in the desired camera frame (`two-half-d`).
+    pub plane_normal: [f64; 3],
+    /// The desired camera's distance to the target plane, m (`two-half-d`).
+    pub plane_distance_m: f64,
 }
 
 impl Default for LawSection {
     fn default() -> Self {
         Self {
             // The study's recommendation (docs/STUDY.md); the paper's law is one key away.
-            kind: LawKind::Traditional,
+            kind: LawKind::SHIPPED,
             translation_term: TranslationTerm::Full,
             interaction: InteractionChoice::Current,
             lambda: servo::servo::PAPER_LAMBDA,
             max_condition: DEFAULT_MAX_CONDITION,
             threshold: servo::convergence::PAPER_THRESHOLD,
             desired_depth_m: 0.6,
+            fine_threshold_px: servo::convergence::DEFAULT_FINE_THRESHOLD_PX,
+            plane_normal: [0.0, 0.0, 1.0],
+            plane_distance_m: 0.6,
+        }
+    }
+}
+
+/// `[fov_guard]`: the predictive field-of-view guard after the monitor (`servo::fov`).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FovGuardSection {
+    pub enabled: bool,
+    /// Distance (px) from the image border the predicted features must keep.
+    pub margin_px: f64,
+}
+
+impl Default for FovGuardSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            margin_px: FovGuard::PAPER.margin_px,
         }
     }
 }
@@ -171,6 +216,42 @@ impl MonitorSection {
             max_translation_step_mm: self.max_translation_step_mm,
             max_rotation_step_deg: self.max_rotation_step_deg,
         }
+    }
+}
+
+/// A monitor as JSON requests give it (`vs-controller law`, the study's scenario files): the
+/// shared step-limit keys ([`StepLimitsSection`], robot.toml's `[limits]`) and `norm`. serde
+/// cannot flatten a `deny_unknown_fields` section, so `norm` is taken out by hand and the rest
+/// must be exactly the shared section's keys.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MonitorSpec {
+    pub limits: StepLimitsSection,
+    pub norm: Norm,
+}
+
+impl<'de> Deserialize<'de> for MonitorSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut map = serde_json::Map::deserialize(d)?;
+        let norm = match map.remove("norm") {
+            Some(v) => serde_json::from_value(v).map_err(D::Error::custom)?,
+            None => Norm::default(),
+        };
+        let limits =
+            serde_json::from_value(serde_json::Value::Object(map)).map_err(D::Error::custom)?;
+        Ok(Self { limits, norm })
+    }
+}
+
+impl MonitorSpec {
+    /// The monitor, its limits checked like every config file's (errors name `section`'s keys).
+    pub fn monitor(&self, check: &Check, section: &str) -> Result<Monitor, ConfigError> {
+        let max = self.limits.validate(check, section)?;
+        Ok(Monitor {
+            max_translation_m: max.translation_m,
+            max_rotation_rad: max.rotation_rad,
+            norm: self.norm,
+        })
     }
 }
 
@@ -250,7 +331,14 @@ impl Default for TimingSection {
 /// Where the depths come from.
 #[derive(Debug, Clone, Copy)]
 pub enum DepthSource {
+    /// A probe motion, then eq 4 from every executed motion.
     Estimated(DepthConfig),
+    /// No probe: `start` at first, then eq 4 from every executed motion (`config.probe` only
+    /// if the estimate is lost, e.g. on a robot restart).
+    Tracked {
+        config: DepthConfig,
+        start: Depths,
+    },
     Constant(Depths),
 }
 
@@ -289,6 +377,31 @@ impl Settings {
 fn ms_to_ns(ms: f64) -> u64 {
     // Range-checked before: finite, positive and far below u64::MAX ns.
     (ms * 1e6) as u64
+}
+
+/// `[depth_probe]`, checked: the probe motion and the estimator's settings.
+fn probe_config(check: &Check, p: &ProbeSection) -> Result<DepthConfig, ConfigError> {
+    check.finite("depth_probe.translation_mm", &p.translation_mm)?;
+    check.finite("depth_probe.rotation_deg", &p.rotation_deg)?;
+    let t_max = p.translation_mm.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+    check.range_open_low(
+        "depth_probe.translation_mm (largest axis)",
+        t_max,
+        0.0,
+        100.0,
+    )?;
+    let r_max = p.rotation_deg.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+    check.range("depth_probe.rotation_deg (largest axis)", r_max, 0.0, 5.0)?;
+    let min_parallax =
+        check.range_open_low("depth_probe.min_parallax", p.min_parallax, 0.0, 0.5)?;
+    Ok(DepthConfig {
+        method: p.method,
+        min_parallax,
+        probe: Increment::new(
+            Vector3::from(p.translation_mm) * 1e-3,
+            Vector3::from(p.rotation_deg.map(f64::to_radians)),
+        ),
+    })
 }
 
 pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigError> {
@@ -340,49 +453,80 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
     } else {
         None
     };
+    let intrinsics = c.intrinsics.unwrap_or(Intrinsics::PAPER);
+    check.range_open_low("intrinsics.kx", intrinsics.kx, 0.0, 1e6)?;
+    check.range_open_low("intrinsics.ky", intrinsics.ky, 0.0, 1e6)?;
+    check.finite("intrinsics.u0, v0", &[intrinsics.u0, intrinsics.v0])?;
+    if intrinsics.width < 16 || intrinsics.height < 16 {
+        return Err(check.invalid(
+            "intrinsics.width, height",
+            &format!("{} x {}", intrinsics.width, intrinsics.height),
+            ">= 16 px each",
+        ));
+    }
+    let fov = if c.fov_guard.enabled {
+        let half = f64::from(intrinsics.width.min(intrinsics.height)) / 2.0;
+        let margin_px = check.range(
+            "fov_guard.margin_px",
+            c.fov_guard.margin_px,
+            0.0,
+            half - 1.0,
+        )?;
+        Some(FovGuard {
+            intrinsics,
+            margin_px,
+        })
+    } else {
+        None
+    };
+    let fine_px = check.range("law.fine_threshold_px", l.fine_threshold_px, 0.0, 100.0)?;
+    let fine =
+        (fine_px > 0.0).then(|| FinePhase::from_px(fine_px, intrinsics.pixel_in_normalized()));
+    check.finite("law.plane_normal", &l.plane_normal)?;
+    let normal = Vector3::from(l.plane_normal);
+    let plane = DesiredPlane {
+        normal: normal.try_normalize(1e-9).unwrap_or(normal),
+        distance_m: check.range_open_low("law.plane_distance_m", l.plane_distance_m, 0.0, 100.0)?,
+    };
+    plane.validate().map_err(|e| {
+        check.invalid(
+            "law.plane_normal",
+            &format!("{:?}", l.plane_normal),
+            &format!("a non-zero vector with z > 0 ({e})"),
+        )
+    })?;
     let servo = ServoConfig {
         law: Law {
             kind: l.kind,
             translation_term: l.translation_term,
             interaction: l.interaction,
             max_condition,
+            plane,
         },
         lambda,
         monitor,
-        convergence: Convergence { threshold },
+        fov,
+        convergence: Convergence { threshold, fine },
     };
 
     let depth = match &c.depth {
         DepthKey::Named(s) if s == "estimated" => {
-            let p = &c.depth_probe;
-            check.finite("depth_probe.translation_mm", &p.translation_mm)?;
-            check.finite("depth_probe.rotation_deg", &p.rotation_deg)?;
-            let t_max = p.translation_mm.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-            check.range_open_low(
-                "depth_probe.translation_mm (largest axis)",
-                t_max,
-                0.0,
-                100.0,
-            )?;
-            let r_max = p.rotation_deg.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-            check.range("depth_probe.rotation_deg (largest axis)", r_max, 0.0, 5.0)?;
-            let min_parallax =
-                check.range_open_low("depth_probe.min_parallax", p.min_parallax, 0.0, 0.5)?;
-            DepthSource::Estimated(DepthConfig {
-                method: p.method,
-                min_parallax,
-                probe: Increment::new(
-                    Vector3::from(p.translation_mm) * 1e-3,
-                    Vector3::from(p.rotation_deg.map(f64::to_radians)),
-                ),
-            })
+            DepthSource::Estimated(probe_config(&check, &c.depth_probe)?)
         }
         DepthKey::Named(s) => {
             return Err(check.invalid(
                 "depth",
                 &format!("{s:?}"),
-                "\"estimated\" or { constant_m = <m> }",
+                "\"estimated\", { start_m = <m> } or { constant_m = <m> }",
             ));
+        }
+        DepthKey::Start(sd) => {
+            let z = check.range_open_low("depth.start_m", sd.start_m, 0.0, 100.0)?;
+            DepthSource::Tracked {
+                config: probe_config(&check, &c.depth_probe)?,
+                start: Depths::constant("start depth", n, z)
+                    .map_err(|e| check.invalid("depth.start_m", &e, "> 0"))?,
+            }
         }
         DepthKey::Constant(cd) => {
             let z = check.range_open_low("depth.constant_m", cd.constant_m, 0.0, 100.0)?;

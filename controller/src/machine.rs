@@ -28,6 +28,7 @@ use ipc_types::{
 };
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
+use servo::convergence::{Phase, Tracker};
 use servo::depth::DepthEstimator;
 use servo::{Depths, Features, Increment, LawInput, Servo, ServoError};
 use tracing::{debug, error, info, warn};
@@ -213,6 +214,11 @@ pub struct Machine {
     /// The oracle's depths for the frame `frame_seq` (the first field).
     oracle_depths: Option<(u64, Depths)>,
 
+    /// Two-phase convergence (coarse: the paper's threshold; fine: `law.fine_threshold_px`).
+    tracker: Tracker,
+    /// Servo steps when the fine phase began (`None`: still coarse).
+    fine_from_step: Option<u64>,
+
     rows: Vec<Row>,
     pub counts: Counts,
 }
@@ -222,6 +228,11 @@ impl Machine {
         let servo = Servo::new(s.servo)?;
         let estimator = match s.depth {
             DepthSource::Estimated(cfg) => Some(DepthEstimator::new(cfg)?),
+            DepthSource::Tracked { config, start } => {
+                let mut e = DepthEstimator::new(config)?;
+                e.seed(start)?;
+                Some(e)
+            }
             DepthSource::Constant(_) => None,
         };
         let rows = Vec::with_capacity(s.max_steps as usize + 1);
@@ -265,6 +276,8 @@ impl Machine {
             refusal: None,
             depth_oracle: false,
             oracle_depths: None,
+            tracker: Tracker::default(),
+            fine_from_step: None,
             rows,
             counts: Counts::default(),
         })
@@ -319,13 +332,25 @@ impl Machine {
         match (&self.estimator, &self.s.depth) {
             (Some(e), _) => e.depths(),
             (None, DepthSource::Constant(d)) => Some(d),
-            (None, DepthSource::Estimated(_)) => None,
+            (None, DepthSource::Estimated(_) | DepthSource::Tracked { .. }) => None,
         }
     }
     /// Stream-mode steps turned into a hold because the newest RobotState was too old.
     /// (`ControllerStatus.robot_state_age_holds`, the summary's `violations.robot_state_age`.)
     pub fn robot_state_age_violations(&self) -> u32 {
         self.status.robot_state_age_holds
+    }
+    /// The convergence phase the last step's frame was in.
+    pub fn phase(&self) -> Phase {
+        self.tracker.phase()
+    }
+    /// Servo steps commanded in the coarse phase and in the fine phase (so far).
+    pub fn phase_steps(&self) -> (u64, u64) {
+        let n = self.status.step;
+        match self.fine_from_step {
+            Some(k) => (k, n - k),
+            None => (n, 0),
+        }
     }
     pub fn rows(&self) -> &[Row] {
         &self.rows
@@ -813,6 +838,8 @@ impl Machine {
                     {
                         self.set_state(ControllerState::Servoing);
                         self.converged = false;
+                        self.tracker.reset();
+                        self.fine_from_step = None;
                     }
                 }
             }
@@ -871,7 +898,7 @@ impl Machine {
                 None => return,
             },
             (None, DepthSource::Constant(d)) => *d,
-            (None, DepthSource::Estimated(_)) => return,
+            (None, DepthSource::Estimated(_) | DepthSource::Tracked { .. }) => return,
         };
         self.status.mean_depth_m = mean(&depths);
         // Stack copies, so the checks below may borrow `self` mutably.
@@ -885,7 +912,20 @@ impl Machine {
         let error = f.features.max_abs_error(&desired);
         self.status.feature_error = error;
         self.status.frame_seq = f.frame_seq;
-        if self.servo.is_converged(&input) {
+        let was_coarse = self.tracker.phase() == Phase::Coarse;
+        let phase = self
+            .tracker
+            .update(&self.s.servo.convergence, &f.features, &desired);
+        if was_coarse && phase != Phase::Coarse {
+            self.fine_from_step = Some(self.status.step);
+            if phase == Phase::Fine {
+                info!(
+                    steps = self.status.step,
+                    error, "coarse phase done: fine phase"
+                );
+            }
+        }
+        if phase == Phase::Done {
             info!(steps = self.status.step, error, "converged");
             self.converged = true;
             let exit = self.s.exit_on_converged;
@@ -929,8 +969,23 @@ impl Machine {
         if refused {
             return;
         }
-        let step = match self.servo.step(&input) {
+        let lambda = servo::convergence::gain(
+            phase,
+            &self.s.servo.convergence,
+            self.s.servo.lambda,
+            &f.features,
+            &desired,
+        );
+        let step = match self.servo.step_with_gain(&input, lambda) {
             Ok(s) => s,
+            Err(e @ ServoError::FieldOfView { .. }) => {
+                // No scale of the step keeps the view: hold (and try again on the next frame).
+                self.status.law_errors = self.status.law_errors.saturating_add(1);
+                warn!("{e}");
+                self.refusal = Some(e);
+                self.hold(now_ns, ControllerState::Holding);
+                return;
+            }
             Err(e @ ServoError::MonitorViolation { .. }) => {
                 self.status.monitor_violations = self.status.monitor_violations.saturating_add(1);
                 warn!("{e}");
@@ -1175,7 +1230,8 @@ mod tests {
 
     #[test]
     fn constant_depth_skips_the_probe_and_convergence_holds_and_exits() {
-        let mut m = machine("depth = { constant_m = 0.6 }");
+        // Single phase (the paper's): converged at the 0.02 threshold.
+        let mut m = machine("depth = { constant_m = 0.6 }\n[law]\nfine_threshold_px = 0.0");
         m.on_robot_state(&state(1, 0, MotionState::Settled), 5);
         let mut f = frame(1, 10, 1);
         for (i, p) in crate::config::TABLE_I.iter().enumerate() {
@@ -1186,6 +1242,19 @@ mod tests {
         assert!(m.converged() && m.should_exit());
         assert!(m.take_command().is_some_and(|c| c.is_hold()));
         assert_eq!(m.state(), ControllerState::Converged);
+        // Two phases (the default): 0.001 off is 2.7 px RMS, above 0.5 px: a fine step, at the
+        // fine gain.
+        let mut m = machine("depth = { constant_m = 0.6 }");
+        m.on_robot_state(&state(1, 0, MotionState::Settled), 5);
+        m.on_frame(&f, 10);
+        m.decide(10, || 10);
+        assert!(!m.converged());
+        assert_eq!(m.phase(), Phase::Fine);
+        let c = m.take_command().expect("a fine step");
+        assert!(!c.is_hold());
+        assert_eq!(m.phase_steps(), (0, 1));
+        // 2.7 px is within 3 x 0.5 px of the threshold? No: the coarse gain still applies.
+        assert!((c.lambda - 0.6).abs() < 1e-12, "{}", c.lambda);
     }
 
     #[test]

@@ -48,6 +48,9 @@ pub enum DepthSource {
     Estimated(DepthConfig),
     /// One constant depth for every point (`depth = { constant_m = … }`).
     Constant(f64),
+    /// No probe: `start_m` for every point at first, then eq 4 from every executed motion
+    /// (`depth = { start_m = … }`).
+    Tracked { start_m: f64, config: DepthConfig },
 }
 
 /// Settings of one simulated run.
@@ -138,6 +141,11 @@ pub struct SimRun {
     pub final_features: Vec<[f64; 2]>,
     /// Largest mean depth of the points over the run (camera retreat).
     pub max_mean_depth: f64,
+    /// RMS point error of the final (noisy) features, px (the camera's mean focal length).
+    pub final_image_error_px: f64,
+    /// Servo steps in the coarse phase (to the paper's threshold) and in the fine phase.
+    pub coarse_steps: usize,
+    pub fine_steps: usize,
 }
 
 impl SimRun {
@@ -167,6 +175,13 @@ pub fn settings(
             let d = Depths::constant("constant depth", n, z)?;
             (config::DepthSource::Constant(d), d)
         }
+        DepthSource::Tracked { start_m, config } => (
+            config::DepthSource::Tracked {
+                config,
+                start: Depths::constant("start depth", n, start_m)?,
+            },
+            desired_depths,
+        ),
         // The oracle's depths come with every frame; the constant is never read.
         DepthSource::True => (
             config::DepthSource::Constant(desired_depths),
@@ -258,6 +273,9 @@ pub fn run(scene: &Scene, start_pose: Isometry3<f64>, cfg: &SimConfig) -> SimRun
         final_pose: start_pose,
         final_features: Vec::new(),
         max_mean_depth: 0.0,
+        final_image_error_px: f64::NAN,
+        coarse_steps: 0,
+        fine_steps: 0,
     };
     out.outcome = simulate(scene, start_pose, cfg, &mut out);
     if matches!(out.outcome, Outcome::LeftImage | Outcome::BehindCamera) {
@@ -452,6 +470,10 @@ fn simulate(
             });
         }
         out.final_pose = lp.plant().pose();
+        out.final_image_error_px = servo::convergence::rms_error(&o.features, &desired)
+            / scene.intrinsics.pixel_in_normalized();
+        let (coarse, fine) = lp.machine().phase_steps();
+        (out.coarse_steps, out.fine_steps) = (coarse as usize, fine as usize);
         if let Some(end) = lp.ended() {
             return end;
         }

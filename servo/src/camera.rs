@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 /// Pinhole intrinsics (eq 1): `u = kx·x + u0`, `v = ky·y + v0`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Intrinsics {
     pub kx: f64,
     pub ky: f64,

@@ -10,6 +10,10 @@ pub const PAPER_THRESHOLD: f64 = 0.02;
 
 /// The fine phase's default RMS threshold (px).
 pub const DEFAULT_FINE_THRESHOLD_PX: f64 = 0.5;
+/// The fine phase's default gain.
+pub const DEFAULT_FINE_LAMBDA: f64 = 0.2;
+/// The fine phase's default minimum length (steps).
+pub const DEFAULT_FINE_MIN_STEPS: u32 = 0;
 /// Steps without a new best RMS error after which the fine phase ends anyway.
 pub const DEFAULT_FINE_PATIENCE: u32 = 3;
 
@@ -28,7 +32,18 @@ pub struct Convergence {
 pub struct FinePhase {
     pub threshold_rms: f64,
     pub patience: u32,
+    /// The set gain λ_pd in the fine phase once the RMS error is within [`SETTLE_FACTOR`] ×
+    /// `threshold_rms` (before that, the coarse gain): below the coarse one, the steps average
+    /// the feature noise instead of following it (a first-order loop of gain λ keeps
+    /// `λ/(2 − λ)` of the measurement's variance).
+    pub lambda: f64,
+    /// Fine steps taken before the thresholds are looked at: one noisy frame below the
+    /// threshold is no proof (the fine gain needs about `1/λ` steps to average the noise).
+    pub min_steps: u32,
 }
+
+/// Within this factor of the fine threshold the fine phase's gain applies.
+pub const SETTLE_FACTOR: f64 = 3.0;
 
 impl FinePhase {
     /// `threshold_px` for a camera with `pixel_in_normalized` normalized units per pixel.
@@ -36,6 +51,8 @@ impl FinePhase {
         Self {
             threshold_rms: threshold_px * pixel_in_normalized,
             patience: DEFAULT_FINE_PATIENCE,
+            lambda: DEFAULT_FINE_LAMBDA,
+            min_steps: DEFAULT_FINE_MIN_STEPS,
         }
     }
 }
@@ -54,6 +71,13 @@ impl Convergence {
         ServoError::check_positive("threshold", self.threshold)?;
         if let Some(f) = &self.fine {
             ServoError::check_positive("fine threshold", f.threshold_rms)?;
+            if !(f.lambda.is_finite() && f.lambda > 0.0 && f.lambda <= 1.0) {
+                return Err(ServoError::InvalidParameter {
+                    key: "fine lambda",
+                    value: f.lambda,
+                    allowed: "(0, 1]",
+                });
+            }
             if f.patience == 0 {
                 return Err(ServoError::InvalidParameter {
                     key: "fine patience",
@@ -85,6 +109,22 @@ pub fn rms_error(current: &Features, desired: &Features) -> f64 {
     (sq / n).sqrt()
 }
 
+/// The gain for a step on `current`: the fine phase's once it is settling, else `coarse`.
+pub fn gain(
+    phase: Phase,
+    c: &Convergence,
+    coarse: f64,
+    current: &Features,
+    desired: &Features,
+) -> f64 {
+    match (phase, &c.fine) {
+        (Phase::Fine, Some(f)) if rms_error(current, desired) < SETTLE_FACTOR * f.threshold_rms => {
+            f.lambda
+        }
+        _ => coarse,
+    }
+}
+
 /// Which phase a run is in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
@@ -102,6 +142,8 @@ pub struct Tracker {
     phase: Phase,
     best_rms: f64,
     stale: u32,
+    /// Frames seen in the fine phase.
+    fine_frames: u32,
 }
 
 impl Default for Tracker {
@@ -110,6 +152,7 @@ impl Default for Tracker {
             phase: Phase::Coarse,
             best_rms: f64::INFINITY,
             stale: 0,
+            fine_frames: 0,
         }
     }
 }
@@ -137,7 +180,11 @@ impl Tracker {
             && let Some(f) = &c.fine
         {
             let rms = rms_error(current, desired);
-            if rms < f.threshold_rms {
+            self.fine_frames += 1;
+            // The first fine frame is the one the coarse phase ended on: no fine step yet.
+            if self.fine_frames <= f.min_steps {
+                self.best_rms = self.best_rms.min(rms);
+            } else if rms < f.threshold_rms {
                 self.phase = Phase::Done;
             } else if rms < self.best_rms {
                 self.best_rms = rms;
@@ -167,6 +214,8 @@ mod tests {
             fine: Some(FinePhase {
                 threshold_rms: 1e-4,
                 patience: 2,
+                lambda: 0.3,
+                min_steps: 0,
             }),
         };
         let mut t = Tracker::default();
@@ -189,7 +238,9 @@ mod tests {
             Convergence {
                 fine: Some(FinePhase {
                     threshold_rms: 0.0,
-                    patience: 1
+                    patience: 1,
+                    lambda: 0.3,
+                    min_steps: 0,
                 }),
                 ..coarse
             }

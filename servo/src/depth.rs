@@ -162,6 +162,24 @@ impl DepthEstimator {
         self.depths.as_ref()
     }
 
+    /// Starts from a guess instead of a probe: every later [`DepthEstimator::update`] refines
+    /// it (a point without parallax keeps the guess, carried through the motion).
+    pub fn seed(&mut self, depths: Depths) -> Result<(), ServoError> {
+        if let Some(i) = depths
+            .as_slice()
+            .iter()
+            .position(|z| !(z.is_finite() && *z > 0.0))
+        {
+            return Err(ServoError::NonPositiveDepth {
+                what: "start depths",
+                index: i,
+                value: depths.as_slice()[i],
+            });
+        }
+        self.depths = Some(depths);
+        Ok(())
+    }
+
     /// Forgets all estimates (a new probe is needed).
     pub fn reset(&mut self) {
         self.depths = None;

@@ -101,12 +101,14 @@ impl Servo {
 
     /// Law and monitor for one step. Any bad input or violated limit is an error: no command.
     pub fn step(&self, input: &LawInput<'_>) -> Result<Step, ServoError> {
+        self.step_with_gain(input, self.config.lambda)
+    }
+
+    /// [`Servo::step`] with the set gain `lambda` instead of the configured one (the fine
+    /// phase's, [`crate::convergence::FinePhase::lambda`]).
+    pub fn step_with_gain(&self, input: &LawInput<'_>, lambda: f64) -> Result<Step, ServoError> {
         let unit = self.config.law.unit_command(input)?;
-        let m = monitor::apply(
-            self.config.monitor.as_ref(),
-            self.config.lambda,
-            &unit.per_unit_gain,
-        )?;
+        let m = monitor::apply(self.config.monitor.as_ref(), lambda, &unit.per_unit_gain)?;
         // The guard only shortens the monitored step, so the monitor's limits still hold.
         let fov_scale = match &self.config.fov {
             Some(g) => g.scale(input.features, input.depths, &m.command)?,

@@ -12,6 +12,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Vector3};
+use servo::convergence::{Convergence, FinePhase};
+use servo::fov::FovGuard;
 use servo::handeye::HandEye;
 use servo::monitor::Monitor;
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
@@ -69,7 +71,7 @@ pub(crate) fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-/// A law variant of the study: law, monitor on/off.
+/// A law variant of the study: law, monitor on/off, the issue-15 loop on/off.
 #[derive(Debug, Clone, Copy)]
 pub struct Variant {
     /// Stable identifier used in files, e.g. `traditional+monitor/current`.
@@ -77,6 +79,9 @@ pub struct Variant {
     pub law: LawKind,
     pub term: TranslationTerm,
     pub monitor: bool,
+    /// The predictive field-of-view guard (paper camera, 20 px margin) and the fine phase
+    /// (`law.fine_threshold_px` 0.5 px RMS): the loop the daemon ships.
+    pub guarded: bool,
 }
 
 /// The four laws compared (each then with three interaction matrices in the Monte-Carlo suite).
@@ -86,26 +91,70 @@ pub const VARIANTS: [Variant; 4] = [
         law: LawKind::Traditional,
         term: TranslationTerm::Full,
         monitor: false,
+        guarded: false,
     },
     Variant {
         id: "traditional+monitor",
         law: LawKind::Traditional,
         term: TranslationTerm::Full,
         monitor: true,
+        guarded: false,
     },
     Variant {
         id: "rc-full",
         law: LawKind::RotationalCompensation,
         term: TranslationTerm::Full,
         monitor: true,
+        guarded: false,
     },
     Variant {
         id: "rc-translation-only",
         law: LawKind::RotationalCompensation,
         term: TranslationTerm::TranslationOnly,
         monitor: true,
+        guarded: false,
     },
 ];
+
+/// The laws of issue 15, each with the monitor, the field-of-view guard and the fine phase
+/// (the current interaction matrix where a law has one); the classical law in the same loop,
+/// to separate what the law does from what the loop does.
+pub const GUARDED_VARIANTS: [Variant; 3] = [
+    Variant {
+        id: "two-half-d",
+        law: LawKind::TwoHalfD,
+        term: TranslationTerm::Full,
+        monitor: true,
+        guarded: true,
+    },
+    Variant {
+        id: "partitioned",
+        law: LawKind::Partitioned,
+        term: TranslationTerm::Full,
+        monitor: true,
+        guarded: true,
+    },
+    Variant {
+        id: "traditional+guard",
+        law: LawKind::Traditional,
+        term: TranslationTerm::Full,
+        monitor: true,
+        guarded: true,
+    },
+];
+
+/// Every variant: the classical ones, then the guarded ones.
+pub fn all_variants() -> impl Iterator<Item = Variant> {
+    VARIANTS.into_iter().chain(GUARDED_VARIANTS)
+}
+
+/// The fine phase's gain in the guarded loop (and the daemon's default).
+pub fn fine_phase() -> FinePhase {
+    FinePhase::from_px(
+        servo::convergence::DEFAULT_FINE_THRESHOLD_PX,
+        servo::camera::Intrinsics::PAPER.pixel_in_normalized(),
+    )
+}
 
 pub const INTERACTIONS: [InteractionChoice; 3] = [
     InteractionChoice::Current,
@@ -124,6 +173,11 @@ impl Variant {
                 ..Law::default()
             },
             monitor: self.monitor.then_some(Monitor::PAPER),
+            fov: self.guarded.then_some(FovGuard::PAPER),
+            convergence: Convergence {
+                fine: self.guarded.then(fine_phase),
+                ..Convergence::default()
+            },
             ..ServoConfig::default()
         }
     }

@@ -9,12 +9,12 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde_json::json;
-use servo::InteractionChoice;
 use servo::convergence::PAPER_THRESHOLD;
 use servo::depth::DepthConfig;
 use servo::sim::{Scene, offset_pose};
+use servo::{InteractionChoice, ServoError};
 
-use super::{INTERACTIONS, VARIANTS, percentile};
+use super::{GUARDED_VARIANTS, INTERACTIONS, VARIANTS, Variant, percentile};
 
 /// The random cases' target: 0.2 × 0.14 m at 0.6 m fills a third of the image, leaving room
 /// to rotate (the paper's Table I pattern fills most of it).
@@ -45,6 +45,9 @@ pub enum Depth {
     Estimated,
     /// A constant depth of `factor ×` the true desired depth for every point.
     Constant(f64),
+    /// No probe: `factor ×` the true desired depth at the start, then eq 4 from every executed
+    /// motion (controller.toml `depth = { start_m = … }`).
+    Start(f64),
 }
 
 #[derive(Debug, Clone)]
@@ -105,11 +108,26 @@ pub fn cases() -> Vec<Case> {
             threshold: PAPER_THRESHOLD,
         },
     ];
+    v.push(Case {
+        id: "general-90-150",
+        description: "90-150 deg about a random axis, <= 100 mm".into(),
+        sampler: Sampler::Random {
+            min_deg: 90.0,
+            max_deg: 150.0,
+            max_mm: 100.0,
+        },
+        pose_seed: 4,
+        depth: Depth::Estimated,
+        hand_eye: None,
+        threshold: PAPER_THRESHOLD,
+    });
     for (i, (id, deg)) in [
         ("rotz-90", 90.0),
         ("rotz-135", 135.0),
         ("rotz-160", 160.0),
         ("rotz-170", 170.0),
+        ("rotz-175", 175.0),
+        ("rotz-178", 178.0),
         ("rotz-180", 180.0),
     ]
     .into_iter()
@@ -119,7 +137,8 @@ pub fn cases() -> Vec<Case> {
             id,
             description: format!("pure rotation of {deg} deg about the optical axis"),
             sampler: Sampler::RotZ { deg },
-            pose_seed: 10 + i as u64,
+            // The seeds the suite had before 175° and 178° were added (180° kept 14).
+            pose_seed: [10, 11, 12, 13, 15, 16, 14][i],
             depth: Depth::Estimated,
             hand_eye: None,
             threshold: PAPER_THRESHOLD,
@@ -153,6 +172,24 @@ pub fn cases() -> Vec<Case> {
             sampler: MEDIUM,
             pose_seed: 2,
             depth: Depth::Constant(f),
+            hand_eye: None,
+            threshold: PAPER_THRESHOLD,
+        });
+    }
+    for (id, f) in [
+        ("medium-start-depth-x0.3", 0.3),
+        ("medium-start-depth-x3", 3.0),
+    ] {
+        v.push(Case {
+            id,
+            description: format!(
+                "medium poses, start depth {f} x the true desired depth ({:.2} m), no probe, \
+                 then eq 4 from every executed motion",
+                f * DESIRED_DEPTH
+            ),
+            sampler: MEDIUM,
+            pose_seed: 2,
+            depth: Depth::Start(f),
             hand_eye: None,
             threshold: PAPER_THRESHOLD,
         });
@@ -267,8 +304,16 @@ fn hand_eye(case: &Case, i: usize) -> Result<Option<Isometry3<f64>>> {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunResult {
     pub outcome: Kind,
+    /// Refused for an ill-conditioned matrix (the condition guard, `law.max_condition`).
+    pub condition_refusal: bool,
+    /// Refused (held) by the field-of-view guard.
+    pub fov_refusal: bool,
     pub success: bool,
     pub commands: usize,
+    /// Servo steps in the fine phase (0 without one); coarse commands = commands − this.
+    pub fine_steps: usize,
+    /// RMS point error of the last frame, px.
+    pub final_image_error_px: f64,
     pub t_err_mm: f64,
     pub r_err_deg: f64,
     /// Largest mean point depth over the run / initial mean depth.
@@ -318,8 +363,15 @@ fn reduce(r: &SimRun, initial_mean_depth: f64) -> RunResult {
     };
     RunResult {
         outcome,
+        condition_refusal: matches!(
+            r.outcome,
+            Outcome::Refused(ServoError::IllConditioned { .. })
+        ),
+        fov_refusal: matches!(r.outcome, Outcome::Refused(ServoError::FieldOfView { .. })),
         success: r.converged() && r.features_in_view_every_step,
         commands: r.commands,
+        fine_steps: r.fine_steps,
+        final_image_error_px: r.final_image_error_px,
         t_err_mm: r.final_pose.translation.vector.norm() * 1e3,
         r_err_deg: r.final_pose.rotation.angle().to_degrees(),
         depth_ratio: r.max_mean_depth / initial_mean_depth,
@@ -369,6 +421,22 @@ impl Cell {
         let a = self.sorted(|r| r.r_err_deg, true);
         (percentile(&t, 50.0), percentile(&a, 50.0))
     }
+    /// Median coarse (probe included) and fine commands of the successful runs.
+    pub fn phase_commands(&self) -> (Option<f64>, Option<f64>) {
+        let c = self.sorted(|r| (r.commands - r.fine_steps) as f64, true);
+        let f = self.sorted(|r| r.fine_steps as f64, true);
+        (percentile(&c, 50.0), percentile(&f, 50.0))
+    }
+    /// Median final RMS image error (px) of the successful runs.
+    pub fn final_image_error(&self) -> Option<f64> {
+        percentile(&self.sorted(|r| r.final_image_error_px, true), 50.0)
+    }
+    pub fn condition_refusals(&self) -> usize {
+        self.runs.iter().filter(|r| r.condition_refusal).count()
+    }
+    pub fn fov_refusals(&self) -> usize {
+        self.runs.iter().filter(|r| r.fov_refusal).count()
+    }
     /// Median and largest depth excursion over all runs.
     pub fn depth_ratio(&self) -> (Option<f64>, Option<f64>) {
         let v = self.sorted(|r| r.depth_ratio, false);
@@ -392,13 +460,25 @@ pub struct MonteCarlo {
     pub seconds: f64,
 }
 
+/// The (law, matrix) cells of every case: each classical variant with the three matrices
+/// (variant-major), then each guarded variant with the current matrix.
+pub fn cells() -> Vec<(Variant, InteractionChoice)> {
+    VARIANTS
+        .iter()
+        .flat_map(|&v| INTERACTIONS.iter().map(move |&i| (v, i)))
+        .chain(
+            GUARDED_VARIANTS
+                .iter()
+                .map(|&v| (v, InteractionChoice::Current)),
+        )
+        .collect()
+}
+
 pub fn run(runs_per_case: usize) -> Result<MonteCarlo> {
     let t0 = std::time::Instant::now();
     let scene = scene();
     let cases = cases();
-    let laws: Vec<(usize, usize)> = (0..VARIANTS.len())
-        .flat_map(|v| (0..INTERACTIONS.len()).map(move |i| (v, i)))
-        .collect();
+    let laws = cells();
     // Starts and hand-eye errors first, shared by every law (a paired comparison).
     let mut starts = Vec::new();
     for case in &cases {
@@ -413,8 +493,8 @@ pub fn run(runs_per_case: usize) -> Result<MonteCarlo> {
     }
     let jobs: Vec<(usize, usize, usize)> = (0..cases.len())
         .flat_map(|c| {
-            laws.iter()
-                .flat_map(move |&l| (0..runs_per_case).map(move |i| (c, l.0 * 3 + l.1, i)))
+            let n = laws.len();
+            (0..n).flat_map(move |l| (0..runs_per_case).map(move |i| (c, l, i)))
         })
         .collect();
     let pb = ProgressBar::new(jobs.len() as u64);
@@ -427,14 +507,18 @@ pub fn run(runs_per_case: usize) -> Result<MonteCarlo> {
     let results: Vec<(usize, usize, usize, RunResult, Isometry3<f64>)> = jobs
         .par_iter()
         .map(|&(c, l, i)| {
-            let (v, k) = (l / 3, l % 3);
+            let (variant, interaction) = laws[l];
             let case = &cases[c];
             let (pose, execution) = starts[c][i];
             let depth = match case.depth {
                 Depth::Estimated => DepthSource::Estimated(DepthConfig::default()),
                 Depth::Constant(f) => DepthSource::Constant(f * DESIRED_DEPTH),
+                Depth::Start(f) => DepthSource::Tracked {
+                    start_m: f * DESIRED_DEPTH,
+                    config: DepthConfig::default(),
+                },
             };
-            let mut servo = VARIANTS[v].servo(INTERACTIONS[k]);
+            let mut servo = variant.servo(interaction);
             servo.convergence.threshold = case.threshold;
             let cfg = SimConfig {
                 servo,
@@ -456,8 +540,7 @@ pub fn run(runs_per_case: usize) -> Result<MonteCarlo> {
     let mut out = Vec::new();
     for (c, case) in cases.into_iter().enumerate() {
         let mut cells = Vec::new();
-        for &(v, k) in &laws {
-            let l = v * 3 + k;
+        for (l, &(variant, interaction)) in laws.iter().enumerate() {
             let mut runs: Vec<(usize, RunResult)> = results
                 .iter()
                 .filter(|r| r.0 == c && r.1 == l)
@@ -465,17 +548,18 @@ pub fn run(runs_per_case: usize) -> Result<MonteCarlo> {
                 .collect();
             runs.sort_by_key(|r| r.0);
             cells.push(Cell {
-                variant: VARIANTS[v].id,
-                interaction: INTERACTIONS[k],
+                variant: variant.id,
+                interaction,
                 runs: runs.into_iter().map(|r| r.1).collect(),
             });
         }
         let mut identity = Vec::new();
         for (k, &inter) in INTERACTIONS.iter().enumerate() {
+            // The classical cells come first, variant-major (see `cells`).
             let pick = |v: usize| {
                 let mut x: Vec<_> = results
                     .iter()
-                    .filter(|r| r.0 == c && r.1 == v * 3 + k)
+                    .filter(|r| r.0 == c && r.1 == v * INTERACTIONS.len() + k)
                     .map(|r| (r.2, r.3, r.4))
                     .collect();
                 x.sort_by_key(|r| r.0);
@@ -519,6 +603,7 @@ pub fn to_json(mc: &MonteCarlo) -> serde_json::Value {
                     let (s50, s90) = c.steps();
                     let (t, a) = c.final_error();
                     let (d50, dmax) = c.depth_ratio();
+                    let (coarse, fine) = c.phase_commands();
                     let outcomes: serde_json::Map<String, serde_json::Value> = Kind::ALL
                         .iter()
                         .map(|k| (k.name().to_string(), json!(c.count(*k))))
@@ -536,6 +621,11 @@ pub fn to_json(mc: &MonteCarlo) -> serde_json::Value {
                         "final_rotation_error_deg_median": a,
                         "depth_ratio_median": d50,
                         "depth_ratio_max": dmax,
+                        "condition_refusals": c.condition_refusals(),
+                        "fov_refusals": c.fov_refusals(),
+                        "coarse_commands_median": coarse,
+                        "fine_commands_median": fine,
+                        "final_image_error_px_median": c.final_image_error(),
                     })
                 })
                 .collect();
@@ -570,6 +660,10 @@ pub fn to_json(mc: &MonteCarlo) -> serde_json::Value {
             "commands": "motions commanded, the depth probe included, holds not",
             "final_error": "camera pose in the desired camera frame, successful runs",
             "depth_ratio": "max over the run of mean point depth / initial mean depth, all runs",
+            "guarded": "two-half-d, partitioned, traditional+guard: monitor, field-of-view guard (20 px), fine phase to 0.5 px RMS",
+            "condition_refusals": "runs refused for an ill-conditioned matrix (law.max_condition)",
+            "fov_refusals": "runs held for good by the field-of-view guard",
+            "coarse_commands": "commands to the paper's threshold, probe included; fine = the rest",
         },
         "seconds": mc.seconds,
         "cases": cases,

@@ -13,7 +13,7 @@ use servo::InteractionChoice;
 use servo::depth::DepthConfig;
 use servo::sim::Scene;
 
-use super::{VARIANTS, Variant, end_effector_error, mm_deg, percentile, plot};
+use super::{Variant, all_variants, end_effector_error, mm_deg, percentile, plot};
 
 /// Sensor noise of the paper run (pixels, each coordinate).
 pub const NOISE_PX: f64 = 0.3;
@@ -173,7 +173,7 @@ pub fn run(out: &Path, figures: bool) -> Result<PaperStudy> {
         .collect();
     let desired_xy: Vec<[f64; 2]> = desired.points().iter().map(|p| [p.x, p.y]).collect();
     let mut runs = Vec::new();
-    for v in VARIANTS {
+    for v in all_variants() {
         let r = sim::run(&scene, start, &config(&v, SEED, execution));
         let obs = observations(&scene, &desired_xy, &r, &start, &truth);
         let ee_final = mm_deg(&end_effector_error(&r.final_pose, &truth));

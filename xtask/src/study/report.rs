@@ -2,9 +2,9 @@
 
 use std::fmt::Write as _;
 
+use super::mm_deg;
 use super::montecarlo::{Kind, MonteCarlo};
 use super::paper::{self, PaperStudy};
-use super::{INTERACTIONS, VARIANTS, mm_deg};
 
 fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or_else(|| "-".to_string(), |x| format!("{x:.digits$}"))
@@ -135,11 +135,9 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
     let _ = writeln!(s, "### Success rate (%)\n");
     let mut head = String::from("| case |");
     let mut rule = String::from("|---|");
-    for v in VARIANTS {
-        for i in INTERACTIONS {
-            let _ = write!(head, " {} / {} |", v.id, i.name());
-            rule.push_str("---|");
-        }
+    for (v, i) in super::montecarlo::cells() {
+        let _ = write!(head, " {} / {} |", v.id, i.name());
+        rule.push_str("---|");
     }
     let _ = writeln!(s, "{head}\n{rule}");
     for cr in &mc.cases {
@@ -166,17 +164,19 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
         let _ = writeln!(
             s,
             "#### {} — {}\n\n| law | matrix | success | conv | left image | behind | step limit | \
-             refused | stalled | commands median | p90 | final error median (mm / °) | depth ratio median | max |\n\
-             |---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+             refused (condition / fov) | stalled | commands median | p90 | coarse / fine median | \
+             final error median (mm / °) | final image error median (px) | depth ratio median | max |\n\
+             |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
             cr.case.id, cr.case.description
         );
         for c in &cr.cells {
             let (s50, s90) = c.steps();
             let (t, a) = c.final_error();
             let (d50, dmax) = c.depth_ratio();
+            let (coarse, fine) = c.phase_commands();
             let _ = writeln!(
                 s,
-                "| {} | {} | {:.0} % | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} |",
+                "| {} | {} | {:.0} % | {} | {} | {} | {} | {} ({} / {}) | {} | {} | {} | {} / {} | {} / {} | {} | {} | {} |",
                 c.variant,
                 c.interaction.name(),
                 100.0 * c.success_rate(),
@@ -185,11 +185,16 @@ fn mc_section(s: &mut String, mc: &MonteCarlo) {
                 c.count(Kind::BehindCamera),
                 c.count(Kind::StepLimit),
                 c.count(Kind::Refused),
+                c.condition_refusals(),
+                c.fov_refusals(),
                 c.count(Kind::Stalled),
                 opt(s50, 0),
                 opt(s90, 0),
-                opt(t, 1),
-                opt(a, 2),
+                opt(coarse, 0),
+                opt(fine, 0),
+                opt(t, 2),
+                opt(a, 3),
+                opt(c.final_image_error(), 2),
                 opt(d50, 2),
                 opt(dmax, 2),
             );

@@ -4,16 +4,19 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use controller::config::MonitorSpec;
 use controller::sim::{self, DepthSource, SimConfig, SimRun};
+use ipc_types::config::Check;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Deserializer};
 use serde_json::json;
 use servo::camera::Intrinsics;
-use servo::convergence::Convergence;
+use servo::convergence::{Convergence, FinePhase};
 use servo::depth::DepthConfig;
 use servo::features::{MAX_POINTS, MIN_POINTS};
-use servo::monitor::{Monitor, Norm};
+use servo::fov::FovGuard;
 use servo::sim::Scene;
+use servo::two_half_d::DesiredPlane;
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -23,12 +26,11 @@ pub struct Pose {
     pub rotation_vector_rad: [f64; 3],
 }
 
+/// `fov_guard`: `{"margin_px": m}` (the paper camera's image).
 #[derive(Debug, Clone, Copy, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct MonitorSpec {
-    pub max_translation_step_mm: f64,
-    pub max_rotation_step_deg: f64,
-    pub norm: Norm,
+pub struct FovSpec {
+    pub margin_px: f64,
 }
 
 /// `"true"`, `"estimated"` or `{"constant_m": z}`.
@@ -75,7 +77,10 @@ pub struct Scenario {
     pub target_points_m: Vec<[f64; 3]>,
     /// The initial camera frame expressed in the desired camera frame.
     pub initial_pose: Pose,
-    pub law: LawKind,
+    /// Absent: the shipped loop (the shipped law, the field-of-view guard and the fine phase,
+    /// unless `fov_guard` / `fine_threshold_px` say otherwise).
+    #[serde(default)]
+    pub law: Option<LawKind>,
     #[serde(default)]
     pub translation_term: TranslationTerm,
     #[serde(default)]
@@ -94,6 +99,50 @@ pub struct Scenario {
     /// Noise seed.
     #[serde(default)]
     pub seed: u64,
+    /// `null`: no guard. Absent: the shipped 20 px guard if `law` is absent, else none.
+    #[serde(default, deserialize_with = "present")]
+    pub fov_guard: Option<Option<FovSpec>>,
+    /// The fine phase's RMS threshold (px); 0: none. Absent: 0.5 if `law` is absent, else 0.
+    #[serde(default)]
+    pub fine_threshold_px: Option<f64>,
+}
+
+/// A key given as `null` is `Some(None)`; an absent one `None` (with `#[serde(default)]`).
+fn present<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
+    d: D,
+) -> Result<Option<Option<T>>, D::Error> {
+    Option::deserialize(d).map(Some)
+}
+
+/// The plane through the target points (desired camera frame): what teaching gives the
+/// 2½-D law. Refused unless the points are coplanar to 0.1 mm.
+fn plane_of(points: &[[f64; 3]]) -> Result<DesiredPlane> {
+    let n = points.len() as f64;
+    let c = points
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + Vector3::from(*p))
+        / n;
+    let m = nalgebra::DMatrix::from_fn(points.len(), 3, |r, k| points[r][k] - c[k]);
+    let svd = m.svd(false, true);
+    let v_t = svd.v_t.context("plane fit")?;
+    let k = svd.singular_values.imin();
+    let mut normal = Vector3::new(v_t[(k, 0)], v_t[(k, 1)], v_t[(k, 2)]);
+    if normal.z < 0.0 {
+        normal = -normal;
+    }
+    let off = points
+        .iter()
+        .map(|p| (Vector3::from(*p) - c).dot(&normal).abs())
+        .fold(0.0, f64::max);
+    if off > 1e-4 {
+        bail!(
+            "law two-half-d needs coplanar target_points_m (a point is {off:.2e} m off their plane)"
+        );
+    }
+    Ok(DesiredPlane {
+        normal,
+        distance_m: normal.dot(&c),
+    })
 }
 
 fn default_lambda() -> f64 {
@@ -167,17 +216,38 @@ impl Scenario {
                 self.max_steps
             );
         }
-        let monitor = match self.monitor {
-            None => None,
-            Some(m) => {
-                let m = Monitor {
-                    max_translation_m: m.max_translation_step_mm * 1e-3,
-                    max_rotation_rad: m.max_rotation_step_deg.to_radians(),
-                    norm: m.norm,
-                };
-                m.validate().map_err(|e| anyhow::anyhow!("monitor: {e}"))?;
-                Some(m)
-            }
+        let check = Check::new(Path::new("scenario"));
+        let monitor = self
+            .monitor
+            .map(|m| m.monitor(&check, "monitor"))
+            .transpose()?;
+        let shipped = self.law.is_none();
+        let kind = self.law.unwrap_or(LawKind::SHIPPED);
+        let fov = match self.fov_guard {
+            Some(None) => None,
+            Some(Some(f)) => Some(FovGuard {
+                margin_px: f.margin_px,
+                ..FovGuard::PAPER
+            }),
+            None => shipped.then_some(FovGuard::PAPER),
+        };
+        let default_fine = if shipped {
+            servo::convergence::DEFAULT_FINE_THRESHOLD_PX
+        } else {
+            0.0
+        };
+        let fine_px = self.fine_threshold_px.unwrap_or(default_fine);
+        if !(fine_px.is_finite() && fine_px >= 0.0) {
+            bail!("fine_threshold_px must be >= 0 and finite, got {fine_px}");
+        }
+        let fine = (fine_px > 0.0).then(|| FinePhase {
+            lambda: super::fine_phase().lambda,
+            ..FinePhase::from_px(fine_px, Intrinsics::PAPER.pixel_in_normalized())
+        });
+        let plane = if kind == LawKind::TwoHalfD {
+            plane_of(&self.target_points_m)?
+        } else {
+            DesiredPlane::default()
         };
         let depth = match self.depth {
             DepthSpec::True => DepthSource::True,
@@ -191,15 +261,18 @@ impl Scenario {
         };
         let servo = ServoConfig {
             law: Law {
-                kind: self.law,
+                kind,
                 translation_term: self.translation_term,
                 interaction: self.interaction,
+                plane,
                 ..Law::default()
             },
             lambda: self.lambda,
             monitor,
+            fov,
             convergence: Convergence {
                 threshold: self.threshold,
+                fine,
             },
         };
         servo.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -228,9 +301,17 @@ pub fn parse(text: &str) -> Result<Vec<Scenario>> {
     Ok(list)
 }
 
-pub fn result_json(s: &Scenario, r: &SimRun) -> serde_json::Value {
+pub fn result_json(
+    s: &Scenario,
+    scene: &Scene,
+    start: &Isometry3<f64>,
+    r: &SimRun,
+) -> serde_json::Value {
     let t = r.final_pose.translation.vector;
     let w = r.final_pose.rotation.scaled_axis();
+    let z0 = scene.view(start).map_or(f64::NAN, |(_, d)| {
+        d.as_slice().iter().sum::<f64>() / d.len() as f64
+    });
     json!({
         "name": s.name,
         "converged": r.converged(),
@@ -241,6 +322,10 @@ pub fn result_json(s: &Scenario, r: &SimRun) -> serde_json::Value {
             "rotation_vector_rad": [w.x, w.y, w.z],
         },
         "outcome": format!("{:?}", r.outcome),
+        "max_depth_ratio": r.max_mean_depth / z0,
+        "final_image_error_px": r.final_image_error_px,
+        "coarse_commands": r.commands - r.fine_steps,
+        "fine_commands": r.fine_steps,
     })
 }
 
@@ -253,7 +338,7 @@ pub fn run_all(list: &[Scenario]) -> Result<Vec<serde_json::Value>> {
             let (scene, pose, cfg) = s
                 .build()
                 .with_context(|| format!("scenario {i} ({:?})", s.name))?;
-            Ok(result_json(s, &sim::run(&scene, pose, &cfg)))
+            Ok(result_json(s, &scene, &pose, &sim::run(&scene, pose, &cfg)))
         })
         .collect()
 }
@@ -338,6 +423,7 @@ mod tests {
     #[test]
     fn defaults_and_the_minimal_form_parse() {
         let list = parse(&one("")).unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(list[0].law, Some(LawKind::Traditional));
         assert_eq!(list[0].lambda, 0.6);
         assert_eq!(list[0].threshold, 0.02);
         assert_eq!(list[0].depth, DepthSpec::True);

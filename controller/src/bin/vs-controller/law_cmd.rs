@@ -5,35 +5,41 @@ use std::io::Read;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
+use controller::config::MonitorSpec;
 use controller::law_reply::LawReply;
+use ipc_types::config::Check;
+use nalgebra::Vector3;
 use serde::Deserialize;
 use servo::law::DEFAULT_MAX_CONDITION;
-use servo::monitor::{self, Monitor, Norm};
+use servo::monitor;
+use servo::two_half_d::DesiredPlane;
 use servo::{Depths, Features, InteractionChoice, Law, LawInput, LawKind, TranslationTerm};
+use std::path::Path;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Request {
+    /// Absent: the shipped default law.
+    #[serde(default = "shipped")]
     law: LawKind,
     translation_term: Option<TranslationTerm>,
     #[serde(default)]
     interaction: InteractionChoice,
     lambda: f64,
-    monitor: Option<MonitorRequest>,
+    monitor: Option<MonitorSpec>,
     features: Vec<[f64; 2]>,
     desired: Vec<[f64; 2]>,
     depths: Vec<f64>,
     desired_depths: Option<Vec<f64>>,
     max_condition: Option<f64>,
+    /// `two-half-d`: the target plane in the desired camera frame (default: fronto-parallel
+    /// at 0.6 m).
+    plane_normal: Option<[f64; 3]>,
+    plane_distance_m: Option<f64>,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MonitorRequest {
-    max_translation_step_mm: f64,
-    max_rotation_step_deg: f64,
-    #[serde(default)]
-    norm: Norm,
+fn shipped() -> LawKind {
+    LawKind::SHIPPED
 }
 
 pub fn main() -> ExitCode {
@@ -61,20 +67,28 @@ fn respond() -> Result<String> {
     if !(req.lambda.is_finite() && req.lambda > 0.0) {
         anyhow::bail!("`lambda` = {} must be positive and finite", req.lambda);
     }
+    let plane = DesiredPlane {
+        normal: req.plane_normal.map_or(Vector3::z(), Vector3::from),
+        distance_m: req
+            .plane_distance_m
+            .unwrap_or(DesiredPlane::default().distance_m),
+    };
     let law = Law {
         kind: req.law,
         translation_term: req.translation_term.unwrap_or_default(),
         interaction: req.interaction,
         max_condition: req.max_condition.unwrap_or(DEFAULT_MAX_CONDITION),
+        plane,
     };
-    let monitor = req.monitor.map(|m| Monitor {
-        max_translation_m: m.max_translation_step_mm * 1e-3,
-        max_rotation_rad: m.max_rotation_step_deg.to_radians(),
-        norm: m.norm,
-    });
-    if let Some(m) = &monitor {
-        m.validate().context("invalid `monitor`")?;
+    if req.law == LawKind::TwoHalfD {
+        plane.validate().context("invalid plane")?;
     }
+    let check = Check::new(Path::new("stdin"));
+    let monitor = req
+        .monitor
+        .map(|m| m.monitor(&check, "monitor"))
+        .transpose()
+        .context("invalid `monitor`")?;
     let features = Features::from_slice(&req.features)?;
     let desired = Features::from_iter_checked(
         "desired",
