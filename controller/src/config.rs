@@ -656,6 +656,48 @@ mod tests {
         assert_eq!(parse(warn).unwrap().policy, Policy::Warn);
     }
 
+    /// Issue 15: the shipped loop is the 2½-D law with the FOV guard and the fine phase; every
+    /// part has its key, checked.
+    #[test]
+    fn the_shipped_loop_and_its_keys() {
+        let s = parse("mode = \"step\"").unwrap();
+        assert_eq!(s.servo.law.kind, LawKind::SHIPPED);
+        assert_eq!(s.servo.fov, Some(FovGuard::PAPER));
+        let fine = s.servo.convergence.fine.unwrap();
+        assert!((fine.threshold_rms - 0.5 * Intrinsics::PAPER.pixel_in_normalized()).abs() < 1e-15);
+        assert_eq!(s.servo.law.plane, DesiredPlane::default());
+        let s = parse(
+            "mode = \"step\"\ndepth = { start_m = 1.8 }\n[law]\nkind = \"partitioned\"\n\
+             fine_threshold_px = 0.0\n[fov_guard]\nenabled = false\n\
+             [intrinsics]\nkx = 1000.0\nky = 1000.0\nu0 = 320.0\nv0 = 240.0\nwidth = 640\nheight = 480",
+        )
+        .unwrap();
+        assert_eq!(s.servo.law.kind, LawKind::Partitioned);
+        assert!(s.servo.fov.is_none() && s.servo.convergence.fine.is_none());
+        assert!(
+            matches!(s.depth, DepthSource::Tracked { start, .. } if start.as_slice()[0] == 1.8)
+        );
+        let s =
+            parse("mode = \"step\"\n[law]\nplane_normal = [0.0, 0.6, 0.8]\nplane_distance_m = 0.7")
+                .unwrap();
+        assert!((s.servo.law.plane.normal - Vector3::new(0.0, 0.6, 0.8)).norm() < 1e-12);
+        for (text, key) in [
+            ("[law]\nplane_normal = [0.0, 0.0, -1.0]", "law.plane_normal"),
+            ("[law]\nplane_distance_m = 0.0", "law.plane_distance_m"),
+            ("[law]\nfine_threshold_px = -1.0", "law.fine_threshold_px"),
+            ("[fov_guard]\nmargin_px = 700.0", "fov_guard.margin_px"),
+            ("depth = { start_m = 0.0 }", "depth.start_m"),
+            (
+                "[intrinsics]\nkx = 0.0\nky = 1.0\nu0 = 1.0\nv0 = 1.0\nwidth = 64\nheight = 64",
+                "intrinsics.kx",
+            ),
+            ("[law]\nkind = \"2.5d\"", "unknown variant"),
+        ] {
+            let e = parse(&format!("mode = \"step\"\n{text}")).unwrap_err();
+            assert!(e.contains(key), "{key} not in {e}");
+        }
+    }
+
     #[test]
     fn errors_name_the_key_and_range() {
         let e = parse("mode = \"step\"\n[law]\nlambda = 1.5").unwrap_err();

@@ -81,6 +81,22 @@ fn matches_the_library() {
     }
 }
 
+/// `law` absent is the shipped default (the 2½-D law), which needs no depths beyond the
+/// request's form; named, it gives the same command.
+#[test]
+fn the_default_law_is_the_shipped_one() {
+    let monitor = r#""monitor": {"max_translation_step_mm": 200, "max_rotation_step_deg": 5}"#;
+    let (code, out, err) = law(&format!(r#"{{"lambda": 0.6, {monitor}, {FEATURES}}}"#));
+    assert_eq!(code, 0, "{err}");
+    let named = law(&format!(
+        r#"{{"law": "two-half-d", "lambda": 0.6, {monitor}, {FEATURES}}}"#
+    ));
+    assert_eq!((named.0, &named.1), (0, &out));
+    let v: LawReply = serde_json::from_str(&out).unwrap();
+    assert!(v.k > 1.0);
+    assert_eq!(servo::LawKind::SHIPPED, servo::LawKind::TwoHalfD);
+}
+
 #[test]
 fn bad_input_exits_2_with_one_line_and_no_stdout() {
     let cases = [
@@ -120,6 +136,26 @@ fn bad_input_exits_2_with_one_line_and_no_stdout() {
                 r#"{{"law": "traditional", "translation_term": "full", "lambda": 0.6, "monitor": null, {FEATURES}}}"#
             ),
             "rotational-compensation law only",
+        ),
+        // The step limits are robot.toml's `[limits]` keys (one shared section): a key of it
+        // misspelt is refused, and an out-of-range one is named like a config file's.
+        (
+            &format!(
+                r#"{{"law": "traditional", "lambda": 0.6, "monitor": {{"max_rotation_deg": 5}}, {FEATURES}}}"#
+            ),
+            "unknown field `max_rotation_deg`",
+        ),
+        (
+            &format!(
+                r#"{{"law": "traditional", "lambda": 0.6, "monitor": {{"max_rotation_step_deg": 50}}, {FEATURES}}}"#
+            ),
+            "`monitor.max_rotation_step_deg` = 50: allowed (0, 45]",
+        ),
+        (
+            &format!(
+                r#"{{"law": "two-half-d", "lambda": 0.6, "monitor": null, "plane_normal": [0, 0, -1], {FEATURES}}}"#
+            ),
+            "invalid plane",
         ),
     ];
     for (req, needle) in cases {

@@ -5,6 +5,7 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use servo::fov::FovGuard;
 use servo::{
     Depths, Features, InteractionChoice, Law, LawInput, LawKind, Servo, ServoConfig,
     TranslationTerm,
@@ -38,6 +39,32 @@ fn bench(c: &mut Criterion) {
         };
         let servo = Servo::new(ServoConfig {
             law,
+            ..ServoConfig::default()
+        })
+        .unwrap();
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let input = LawInput {
+                    features: black_box(&f),
+                    desired: black_box(&d),
+                    depths: black_box(&z),
+                    desired_depths: Some(&dz),
+                };
+                black_box(servo.step(&input))
+            });
+        });
+    }
+    // The laws of issue 15 in the loop the daemon ships: monitor, then the FOV guard.
+    for (name, kind) in [
+        ("two-half-d+fov", LawKind::TwoHalfD),
+        ("partitioned+fov", LawKind::Partitioned),
+    ] {
+        let servo = Servo::new(ServoConfig {
+            law: Law {
+                kind,
+                ..Law::default()
+            },
+            fov: Some(FovGuard::PAPER),
             ..ServoConfig::default()
         })
         .unwrap();

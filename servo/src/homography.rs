@@ -8,31 +8,32 @@
 //! Košecká, Sastry, *An Invitation to 3-D Vision* 2004, § 5.3).
 //!
 //! - [`estimate`]: `H` up to scale from 4+ point pairs by the normalized DLT (Hartley &
-//!   Zisserman, *Multiple View Geometry* 2nd ed., alg. 4.2): the right singular vector of the
-//!   stacked constraints for the smallest singular value, by nalgebra's SVD. Then scaled to the
-//!   Euclidean homography (middle singular value 1) and signed so that every `Z/Z* > 0`.
+//!   Zisserman, *Multiple View Geometry* 2nd ed., alg. 4.2; § 4.1.2 for `h₃₃ = 1`), solved in
+//!   least squares by nalgebra's Cholesky (checked against nalgebra's SVD of the full DLT in
+//!   the tests). Then scaled to the Euclidean homography (middle singular value 1) and signed
+//!   so that every `Z/Z* > 0`.
 //! - [`decompose`]: the four solutions `(R, t/d*, n)` of Ma et al. § 5.3.3 (Faugeras & Lustman
-//!   1988) from the SVD of `H`; the one with every desired point in front of the plane's
-//!   camera and the normal nearest the known `n*` is chosen.
+//!   1988) from nalgebra's symmetric eigen-decomposition of `HᵀH`; the one with every desired
+//!   point in front of the plane and the normal nearest the known `n*` is chosen.
 //!
 //! Everything is on the stack: no heap allocation (servo/tests/no_alloc.rs).
 
-use nalgebra::{Matrix3, SMatrix, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::error::ServoError;
 use crate::features::Features;
-
-/// `AᵀA` of the DLT constraints: 9 × 9.
-type Gram9 = SMatrix<f64, 9, 9>;
 
 /// An estimated Euclidean homography `H = R + t n*ᵀ/d*`, with how well the points fixed it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Homography {
     /// Scaled so its middle singular value is 1, signed so that `(H m*)_z > 0`.
     pub h: Matrix3<f64>,
-    /// `√(σ₁/σ₈)` of the normalized DLT's `AᵀA` (i.e. `σ₁/σ₈` of `A`): large when the points
-    /// leave a second direction nearly free (near-degenerate geometry).
+    /// The condition number (bound) of the DLT's normal equations' matrix `A`: large when the
+    /// points leave the homography nearly free in some direction (near-degenerate geometry).
     pub condition: f64,
+    /// `HᵀH = V diag(σ²) Vᵀ`: the eigenvalues `σ²` (unsorted) and `V`, for [`solutions`].
+    hth_values: Vector3<f64>,
+    hth_vectors: Matrix3<f64>,
 }
 
 impl Homography {
@@ -75,7 +76,14 @@ fn denormalizer(s: f64, cx: f64, cy: f64) -> Matrix3<f64> {
 
 /// `H` with `m ∝ H m*` from `desired` (`m*`) and `current` (`m`) point pairs, normalized
 /// coordinates, paired by index. Refuses fewer than 4 pairs, different sizes, and a geometry
-/// whose DLT null space is not one-dimensional to within `max_condition`.
+/// whose DLT is conditioned worse than `max_condition`.
+///
+/// The DLT's two rows per pair (Hartley & Zisserman eq 4.3) with `h₃₃ = 1` in Hartley's
+/// normalized coordinates (where `h₃₃` is the image of the desired centroid's ray: never 0
+/// for a plane in front of both cameras) are solved in least squares by nalgebra's Cholesky
+/// on the normal equations, with the interaction matrices' exact accept/refuse conditioning
+/// test. (An SVD of the 2n × 9 system gives the same `H` for 4 points and nearly the same for
+/// more; nalgebra's costs 10× the whole control step.)
 pub fn estimate(
     desired: &Features,
     current: &Features,
@@ -93,74 +101,46 @@ pub fn estimate(
     current.check_geometry()?;
     let (sd, dx, dy) = normalization(desired);
     let (sc, cx, cy) = normalization(current);
-    let mut g = Gram9::zeros();
+    let mut g = SMatrix::<f64, 8, 8>::zeros();
+    let mut b = SVector::<f64, 8>::zeros();
     for (d, c) in desired.points().iter().zip(current.points()) {
-        let p = Vector3::new(sd * (d.x - dx), sd * (d.y - dy), 1.0);
+        let (px, py) = (sd * (d.x - dx), sd * (d.y - dy));
         let (qx, qy) = (sc * (c.x - cx), sc * (c.y - cy));
-        // The two rows of m × (H m*) = 0 (Hartley & Zisserman eq 4.3), h row-major.
-        let r1 = SMatrix::<f64, 9, 1>::from_column_slice(&[
+        // m × (H m*) = 0, h row-major with h₃₃ = 1 moved to the right-hand side.
+        let r1 = SVector::<f64, 8>::from_column_slice(&[
             0.0,
             0.0,
             0.0,
-            -p.x,
-            -p.y,
-            -p.z,
-            qy * p.x,
-            qy * p.y,
-            qy * p.z,
+            -px,
+            -py,
+            -1.0,
+            qy * px,
+            qy * py,
         ]);
-        let r2 = SMatrix::<f64, 9, 1>::from_column_slice(&[
-            p.x,
-            p.y,
-            p.z,
-            0.0,
-            0.0,
-            0.0,
-            -qx * p.x,
-            -qx * p.y,
-            -qx * p.z,
-        ]);
+        let r2 =
+            SVector::<f64, 8>::from_column_slice(&[px, py, 1.0, 0.0, 0.0, 0.0, -qx * px, -qx * py]);
         g.ger(1.0, &r1, &r1, 1.0);
         g.ger(1.0, &r2, &r2, 1.0);
+        b.axpy(-qy, &r1, 1.0);
+        b.axpy(qx, &r2, 1.0);
     }
-    if !g.iter().all(|v| v.is_finite()) {
-        return Err(ServoError::RankDeficient { which: WHICH });
-    }
-    // AᵀA is symmetric positive semi-definite: its SVD is its eigen-decomposition, and its right
-    // singular vectors are A's.
-    let svd = g.svd(false, true);
-    let v_t = svd.v_t.ok_or(ServoError::RankDeficient { which: WHICH })?;
-    let s = svd.singular_values;
-    let mut order = [0usize, 1, 2, 3, 4, 5, 6, 7, 8];
-    order.sort_unstable_by(|&a, &b| s[b].total_cmp(&s[a]));
-    let (largest, second_smallest) = (s[order[0]], s[order[7]]);
-    if !(second_smallest > 0.0 && largest.is_finite()) {
-        return Err(ServoError::RankDeficient { which: WHICH });
-    }
-    let condition = (largest / second_smallest).sqrt();
-    if condition > max_condition {
-        return Err(ServoError::IllConditioned {
-            which: WHICH,
-            condition,
-            max: max_condition,
-        });
-    }
-    let h_vec = v_t.row(order[8]);
-    let hn = Matrix3::new(
-        h_vec[0], h_vec[1], h_vec[2], h_vec[3], h_vec[4], h_vec[5], h_vec[6], h_vec[7], h_vec[8],
-    );
+    let sol = crate::interaction::solve_gram8(&g, &b, max_condition, WHICH)?;
+    let x = sol.x;
+    let hn = Matrix3::new(x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], 1.0);
     // Undo the normalization: H = T_c⁻¹ Hn T_d.
-    let t_c_inv = denormalizer(sc, cx, cy)
-        .try_inverse()
-        .ok_or(ServoError::RankDeficient { which: WHICH })?;
+    let t_c_inv = Matrix3::new(1.0 / sc, 0.0, cx, 0.0, 1.0 / sc, cy, 0.0, 0.0, 1.0);
     let h = t_c_inv * hn * denormalizer(sd, dx, dy);
-    // The Euclidean scale: σ₂(R + t nᵀ/d) = 1 (Ma et al. lemma 5.18).
-    let mut sv = h.singular_values();
-    sv.as_mut_slice().sort_unstable_by(|a, b| b.total_cmp(a));
-    if !(sv[1] > 0.0 && sv[1].is_finite()) {
+    // The Euclidean scale: σ₂(R + t nᵀ/d) = 1 (Ma et al. lemma 5.18); σ² are the
+    // eigenvalues of HᵀH, whose eigenvectors the decomposition needs too.
+    let eig = (h.transpose() * h).symmetric_eigen();
+    let mut sorted = eig.eigenvalues;
+    sorted
+        .as_mut_slice()
+        .sort_unstable_by(|a, b| b.total_cmp(a));
+    if !(sorted[1] > 0.0 && sorted[1].is_finite()) {
         return Err(ServoError::RankDeficient { which: WHICH });
     }
-    let mut h = h / sv[1];
+    let mut h = h / sorted[1].sqrt();
     // Sign: every point in front of both cameras, Z/Z* = (H m*)_z > 0.
     let positive = desired
         .points()
@@ -177,7 +157,12 @@ pub fn estimate(
     {
         return Err(ServoError::RankDeficient { which: WHICH });
     }
-    Ok(Homography { h, condition })
+    Ok(Homography {
+        h,
+        condition: sol.condition,
+        hth_values: eig.eigenvalues / sorted[1],
+        hth_vectors: eig.eigenvectors,
+    })
 }
 
 /// One solution of the decomposition: `H = R + t nᵀ` with `t` scaled by `1/d*`.
@@ -214,20 +199,18 @@ fn nearest_rotation(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
 /// Faugeras & Lustman 1988), from the SVD `HᵀH = V Σ² Vᵀ`; `None` for a pure rotation (`H`'s
 /// singular values equal: `t = 0`, the normal unobservable).
 pub fn solutions(h: &Homography) -> Result<Option<[Motion; 4]>, ServoError> {
-    const WHICH: &str = "homography decomposition";
     let hm = h.h;
-    let svd = hm.svd(false, true);
-    let v_t = svd.v_t.ok_or(ServoError::RankDeficient { which: WHICH })?;
-    let s = svd.singular_values;
+    // HᵀH = V Σ² Vᵀ (estimate()'s symmetric eigen-decomposition).
+    let (e, vectors) = (h.hth_values, h.hth_vectors);
     let mut idx = [0usize, 1, 2];
-    idx.sort_unstable_by(|&a, &b| s[b].total_cmp(&s[a]));
-    let (s1, s3) = (s[idx[0]], s[idx[2]]);
+    idx.sort_unstable_by(|&a, &b| e[b].total_cmp(&e[a]));
+    let (s1, s3) = (e[idx[0]].max(0.0).sqrt(), e[idx[2]].max(0.0).sqrt());
     if s1 - s3 < PURE_ROTATION_GAP {
         return Ok(None);
     }
-    let v1: Vector3<f64> = v_t.row(idx[0]).transpose();
-    let v2: Vector3<f64> = v_t.row(idx[1]).transpose();
-    let mut v3: Vector3<f64> = v_t.row(idx[2]).transpose();
+    let v1: Vector3<f64> = vectors.column(idx[0]).into_owned();
+    let v2: Vector3<f64> = vectors.column(idx[1]).into_owned();
+    let mut v3: Vector3<f64> = vectors.column(idx[2]).into_owned();
     if v1.cross(&v2).dot(&v3) < 0.0 {
         v3 = -v3;
     }
@@ -236,14 +219,21 @@ pub fn solutions(h: &Homography) -> Result<Option<[Motion; 4]>, ServoError> {
     let b = (s1 * s1 - 1.0).max(0.0).sqrt();
     let c = (s1 * s1 - s3 * s3).sqrt();
     let one = |sign: f64| -> Result<Motion, ServoError> {
+        const WHICH: &str = "homography decomposition";
         // u = (√(1−σ₃²) v₁ ± √(σ₁²−1) v₃)/√(σ₁²−σ₃²); U = [v₂, u, v₂×u], W = [Hv₂, Hu, Hv₂×Hu].
         let u = (v1 * a + v3 * (sign * b)) / c;
         let (hv2, hu) = (hm * v2, hm * u);
         let big_u = Matrix3::from_columns(&[v2, u, v2.cross(&u)]);
-        let big_w = Matrix3::from_columns(&[hv2, hu, hv2.cross(&hu)]);
-        // R = W Uᵀ is a rotation up to rounding; make it one exactly.
-        let rotation = nearest_rotation(&(big_w * big_u.transpose()))
+        // |Hv₂| = |Hu| = 1 and Hv₂ ⊥ Hu for a Euclidean H; a measured one is so up to its
+        // noise: Gram–Schmidt makes W, and R = W Uᵀ, exactly orthonormal.
+        let w1 = hv2
+            .try_normalize(1e-12)
             .ok_or(ServoError::RankDeficient { which: WHICH })?;
+        let w2 = (hu - w1 * w1.dot(&hu))
+            .try_normalize(1e-12)
+            .ok_or(ServoError::RankDeficient { which: WHICH })?;
+        let big_w = Matrix3::from_columns(&[w1, w2, w1.cross(&w2)]);
+        let rotation = big_w * big_u.transpose();
         let normal = v2.cross(&u);
         Ok(Motion {
             rotation,
@@ -262,8 +252,9 @@ pub fn solutions(h: &Homography) -> Result<Option<[Motion; 4]>, ServoError> {
 
 /// The decomposition's solution for a target of known plane normal `n_star` (desired frame):
 /// of the four [`solutions`], the physically possible ones have every desired point `m*` in
-/// front of the plane (`nᵀ m* > 0`); of those, the one whose normal is nearest `n_star`. A pure
-/// rotation gives `H`'s nearest rotation, no translation and `n_star`.
+/// front of the plane (`nᵀ m* > 0`); of those, the one whose normal is nearest `n_star` (if
+/// none is, the nearest of all). A pure rotation gives `H`'s nearest rotation, no translation
+/// and `n_star`.
 pub fn decompose(
     h: &Homography,
     desired: &Features,
@@ -278,15 +269,20 @@ pub fn decompose(
             normal: *n_star,
         });
     };
-    let mut best: Option<(f64, Motion)> = None;
+    // Ranked by (in front of every desired point, nearest normal). Near the goal the
+    // translation is noise and so is the normal, which may then lie across the rays; the
+    // nearest normal still picks a rotation close to H's, and the in-front test is only a
+    // preference.
+    let mut best: Option<((bool, f64), Motion)> = None;
     for m in all {
         let in_front = desired
             .points()
             .iter()
             .all(|d| m.normal.dot(&Vector3::new(d.x, d.y, 1.0)) > 0.0);
-        let score = m.normal.dot(n_star);
-        if in_front && best.is_none_or(|(s, _)| score > s) {
-            best = Some((score, m));
+        let key = (in_front, m.normal.dot(n_star));
+        let better = best.is_none_or(|(k, _)| key.0 > k.0 || (key.0 == k.0 && key.1 > k.1));
+        if better && m.rotation.iter().all(|v| v.is_finite()) {
+            best = Some((key, m));
         }
     }
     best.map(|(_, m)| m)
@@ -439,6 +435,57 @@ mod tests {
         }
         let diff = angle(&(physical[0].rotation.transpose() * physical[1].rotation));
         assert!(diff > 0.05, "{diff}");
+    }
+
+    /// The Cholesky DLT against nalgebra's SVD of the homogeneous 2n × 9 system (the textbook
+    /// solver), with noise, for 4 and 8 points: the same homography.
+    #[test]
+    fn the_dlt_matches_the_svd_solution() {
+        use nalgebra::DMatrix;
+        let pose = Isometry3::new(
+            Vector3::new(0.04, -0.02, -0.08),
+            Vector3::new(0.1, -0.2, 2.0),
+        );
+        for n in [4usize, 8] {
+            let pts: Vec<[f64; 2]> = (0..n)
+                .map(|i| {
+                    let a = i as f64 / n as f64 * std::f64::consts::TAU + 0.3;
+                    [0.2 * a.cos(), 0.13 * a.sin()]
+                })
+                .collect();
+            let d = Features::from_slice(&pts).unwrap();
+            let c = Features::from_iter_checked(
+                "c",
+                d.points().iter().enumerate().map(|(i, p)| {
+                    let w = pose.inverse_transform_point(&Point3::new(p.x * 0.6, p.y * 0.6, 0.6));
+                    let noise = 1e-4 * ((i * 7 % 5) as f64 - 2.0);
+                    nalgebra::Vector2::new(w.x / w.z + noise, w.y / w.z - noise)
+                }),
+            )
+            .unwrap();
+            let got = estimate(&d, &c, 1e8).unwrap().h;
+            let mut a = DMatrix::zeros(2 * n, 9);
+            for (i, (p, q)) in d.points().iter().zip(c.points()).enumerate() {
+                let r1 = [0.0, 0.0, 0.0, -p.x, -p.y, -1.0, q.y * p.x, q.y * p.y, q.y];
+                let r2 = [p.x, p.y, 1.0, 0.0, 0.0, 0.0, -q.x * p.x, -q.x * p.y, -q.x];
+                for k in 0..9 {
+                    a[(2 * i, k)] = r1[k];
+                    a[(2 * i + 1, k)] = r2[k];
+                }
+            }
+            // Square it up for the SVD to return all 9 right singular vectors.
+            let ata = a.transpose() * &a;
+            let svd = ata.svd(false, true);
+            let k = svd.singular_values.imin();
+            let v = svd.v_t.unwrap().row(k).transpose();
+            let want = Matrix3::from_row_slice(v.as_slice());
+            // Compare up to scale and sign.
+            let want = want / want.norm() * got.norm();
+            let diff = (got - want).norm().min((got + want).norm());
+            // 4 points: exact fit, the same H; 8 noisy points: different objectives, close H.
+            let tol = if n == 4 { 1e-9 } else { 1e-3 };
+            assert!(diff < tol, "{n} points: {diff}");
+        }
     }
 
     #[test]

@@ -284,6 +284,22 @@ macro_rules! factor {
 factor!(factor6, 6, condition_of_gram6);
 factor!(factor3, 3, condition_of_gram3);
 factor!(factor4, 4, condition_of_gram4);
+factor!(factor8, 8, condition_of_gram8);
+
+/// `G⁻¹ b` for the 8 × 8 Gram matrix of the homography's DLT, and its condition bound
+/// (the same conditioning check as the interaction matrices').
+pub(crate) fn solve_gram8(
+    g: &SMatrix<f64, 8, 8>,
+    b: &SVector<f64, 8>,
+    max_condition: f64,
+    which: &'static str,
+) -> Result<Solved<8>, ServoError> {
+    let f = factor8(g, max_condition, which)?;
+    finite(f.chol.solve(b), which).map(|x| Solved {
+        x,
+        condition: f.condition,
+    })
+}
 
 /// `√(λmax/λmin)` of a Gram matrix `AᵀA`: the exact 2-norm condition number of `A`.
 /// `None` when `A` is rank deficient to working precision.
@@ -301,6 +317,7 @@ macro_rules! condition_of_gram {
 condition_of_gram!(condition_of_gram6, 6);
 condition_of_gram!(condition_of_gram3, 3);
 condition_of_gram!(condition_of_gram4, 4);
+condition_of_gram!(condition_of_gram8, 8);
 
 #[cfg(test)]
 mod tests {

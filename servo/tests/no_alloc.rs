@@ -7,7 +7,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use nalgebra::Vector3;
+use servo::convergence::{Convergence, FinePhase, Phase, Tracker};
 use servo::depth::{DepthConfig, DepthEstimator};
+use servo::fov::FovGuard;
 use servo::{
     Depths, Features, Increment, Law, LawInput, LawKind, Servo, ServoConfig, TranslationTerm,
 };
@@ -57,7 +59,8 @@ fn points(n: usize) -> Vec<[f64; 2]> {
     (0..n)
         .map(|i| {
             let a = i as f64 / n as f64 * std::f64::consts::TAU;
-            [0.3 * a.cos() + 0.01 * i as f64, 0.2 * a.sin()]
+            // Inside the image (the FOV guard refuses a point already out moving further out).
+            [0.25 * a.cos() + 0.005 * i as f64, 0.2 * a.sin()]
         })
         .collect()
 }
@@ -82,6 +85,8 @@ fn control_step_and_depth_update_do_not_allocate() {
                 LawKind::RotationalCompensation,
                 TranslationTerm::TranslationOnly,
             ),
+            (LawKind::TwoHalfD, TranslationTerm::Full),
+            (LawKind::Partitioned, TranslationTerm::Full),
         ]
         .iter()
         .map(|&(kind, translation_term)| {
@@ -90,13 +95,20 @@ fn control_step_and_depth_update_do_not_allocate() {
                 translation_term,
                 ..Law::default()
             };
+            // The issue-15 loop: the FOV guard after the monitor (its halvings included).
             Servo::new(ServoConfig {
                 law,
+                fov: Some(FovGuard::PAPER),
                 ..ServoConfig::default()
             })
             .unwrap()
         })
         .collect();
+        let fine = Convergence {
+            fine: Some(FinePhase::from_px(0.5, 1.0 / 1900.0)),
+            ..Convergence::default()
+        };
+        let mut tracker = Tracker::default();
 
         let before = allocations();
         let mut acc = 0.0;
@@ -113,6 +125,7 @@ fn control_step_and_depth_update_do_not_allocate() {
                 let step = servo.step(&input).unwrap();
                 acc +=
                     step.increment.translation.x + f64::from(u8::from(servo.is_converged(&input)));
+                acc += f64::from(u8::from(tracker.update(&fine, &f, &d) == Phase::Done));
             }
             let _ = est.update(&f, &d, &motion);
         }

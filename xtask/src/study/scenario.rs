@@ -33,12 +33,14 @@ pub struct FovSpec {
     pub margin_px: f64,
 }
 
-/// `"true"`, `"estimated"` or `{"constant_m": z}`.
+/// `"true"`, `"estimated"`, `{"constant_m": z}` or `{"start_m": z}`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum DepthSpec {
     True,
     Estimated,
     Constant(f64),
+    /// No probe: `z` at the start, then eq 4 from every executed motion.
+    Start(f64),
 }
 
 impl<'de> Deserialize<'de> for DepthSpec {
@@ -47,18 +49,33 @@ impl<'de> Deserialize<'de> for DepthSpec {
         #[derive(Deserialize)]
         #[serde(deny_unknown_fields)]
         struct Constant {
-            constant_m: f64,
+            constant_m: Option<f64>,
+            start_m: Option<f64>,
         }
         // An untagged enum would only say "did not match any variant": parse by hand.
         let v = serde_json::Value::deserialize(d)?;
         match &v {
             serde_json::Value::String(s) if s == "true" => Ok(Self::True),
             serde_json::Value::String(s) if s == "estimated" => Ok(Self::Estimated),
-            serde_json::Value::Object(_) => serde_json::from_value::<Constant>(v)
-                .map(|c| Self::Constant(c.constant_m))
-                .map_err(|e| D::Error::custom(format!("depth: {e}"))),
+            serde_json::Value::Object(_) => {
+                match serde_json::from_value::<Constant>(v)
+                    .map_err(|e| D::Error::custom(format!("depth: {e}")))?
+                {
+                    Constant {
+                        constant_m: Some(z),
+                        start_m: None,
+                    } => Ok(Self::Constant(z)),
+                    Constant {
+                        constant_m: None,
+                        start_m: Some(z),
+                    } => Ok(Self::Start(z)),
+                    _ => Err(D::Error::custom(
+                        "depth: exactly one of constant_m and start_m",
+                    )),
+                }
+            }
             other => Err(D::Error::custom(format!(
-                "depth must be \"true\", \"estimated\" or {{\"constant_m\": z}}, got {other}"
+                "depth must be \"true\", \"estimated\", {{\"constant_m\": z}} or {{\"start_m\": z}}, got {other}"
             ))),
         }
     }
@@ -258,6 +275,15 @@ impl Scenario {
                 }
                 DepthSource::Constant(z)
             }
+            DepthSpec::Start(z) => {
+                if !(z.is_finite() && z > 0.0) {
+                    bail!("depth.start_m must be > 0 and finite, got {z}");
+                }
+                DepthSource::Tracked {
+                    start_m: z,
+                    config: DepthConfig::default(),
+                }
+            }
         };
         let servo = ServoConfig {
             law: Law {
@@ -399,6 +425,37 @@ mod tests {
         // Deterministic with true depths and no noise.
         let again = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
         assert_eq!(results, again);
+    }
+
+    /// `law` absent: the shipped loop, which takes the classical laws' 180° failure; the
+    /// results carry the issue-15 fields.
+    #[test]
+    fn the_shipped_default_takes_half_a_turn_and_reports_the_new_fields() {
+        let list = parse(&example()).unwrap_or_else(|e| panic!("{e:#}"));
+        let results = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
+        for name in [
+            "rotz-180-shipped-default",
+            "tilted-plane-two-half-d-start-depth-x3",
+        ] {
+            let r = results
+                .iter()
+                .find(|r| r["name"] == name)
+                .unwrap_or_else(|| panic!("no {name}"));
+            assert_eq!(r["converged"], true, "{r}");
+            assert_eq!(r["features_in_view_every_step"], true, "{r}");
+            let ratio = r["max_depth_ratio"].as_f64().unwrap_or(f64::NAN);
+            assert!((0.9..1.1).contains(&ratio), "{r}");
+            assert!(
+                r["final_image_error_px"].as_f64().unwrap_or(f64::NAN) < 1.0,
+                "{r}"
+            );
+            let (c, f) = (r["coarse_commands"].as_u64(), r["fine_commands"].as_u64());
+            assert!(f.is_some_and(|f| f > 0), "{r}");
+            assert_eq!(c.zip(f).map(|(c, f)| c + f), r["steps"].as_u64(), "{r}");
+        }
+        let easy = results.iter().find(|r| r["name"] == "easy-traditional");
+        // A named law keeps the single phase: no fine commands.
+        assert_eq!(easy.map(|r| r["fine_commands"].clone()), Some(json!(0)));
     }
 
     #[test]
