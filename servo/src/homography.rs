@@ -280,7 +280,7 @@ pub fn decompose(
             .iter()
             .all(|d| m.normal.dot(&Vector3::new(d.x, d.y, 1.0)) > 0.0);
         let key = (in_front, m.normal.dot(n_star));
-        let better = best.is_none_or(|(k, _)| key.0 > k.0 || (key.0 == k.0 && key.1 > k.1));
+        let better = best.is_none_or(|(k, _)| (key.0 && !k.0) || (key.0 == k.0 && key.1 > k.1));
         if better && m.rotation.iter().all(|v| v.is_finite()) {
             best = Some((key, m));
         }

@@ -104,11 +104,9 @@ mod tests {
         let d = rect();
         for a in [0.3, -2.0, 3.0, std::f64::consts::PI] {
             let got = in_plane_angle(&turned(&d, a, 1.0), &d);
-            let diff = (got - a).rem_euclid(std::f64::consts::TAU);
-            assert!(
-                diff < 1e-12 || diff > std::f64::consts::TAU - 1e-12,
-                "{a}: {got}"
-            );
+            // The same angle modulo 2π (π and −π are one).
+            let diff = (got - a).sin().abs() + (1.0 - (got - a).cos());
+            assert!(diff < 1e-12, "{a}: {got}");
         }
         assert!((area(&d) - 0.08).abs() < 1e-15);
         assert!((area(&turned(&d, 1.0, 2.0)) - 0.32).abs() < 1e-12);

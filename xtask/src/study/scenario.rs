@@ -27,7 +27,7 @@ pub struct Pose {
 }
 
 /// `fov_guard`: `{"margin_px": m}` (the paper camera's image).
-#[derive(Debug, Clone, Copy, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FovSpec {
     pub margin_px: f64,
@@ -117,18 +117,27 @@ pub struct Scenario {
     #[serde(default)]
     pub seed: u64,
     /// `null`: no guard. Absent: the shipped 20 px guard if `law` is absent, else none.
-    #[serde(default, deserialize_with = "present")]
-    pub fov_guard: Option<Option<FovSpec>>,
+    #[serde(default)]
+    pub fov_guard: FovChoice,
     /// The fine phase's RMS threshold (px); 0: none. Absent: 0.5 if `law` is absent, else 0.
     #[serde(default)]
     pub fine_threshold_px: Option<f64>,
 }
 
-/// A key given as `null` is `Some(None)`; an absent one `None` (with `#[serde(default)]`).
-fn present<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
-    d: D,
-) -> Result<Option<Option<T>>, D::Error> {
-    Option::deserialize(d).map(Some)
+/// The `fov_guard` key: absent, `null` or a guard.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub enum FovChoice {
+    /// Absent: the shipped loop's guard if `law` is absent, else none.
+    #[default]
+    Default,
+    Off,
+    On(FovSpec),
+}
+
+impl<'de> Deserialize<'de> for FovChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Ok(Option::<FovSpec>::deserialize(d)?.map_or(Self::Off, Self::On))
+    }
 }
 
 /// The plane through the target points (desired camera frame): what teaching gives the
@@ -241,12 +250,12 @@ impl Scenario {
         let shipped = self.law.is_none();
         let kind = self.law.unwrap_or(LawKind::SHIPPED);
         let fov = match self.fov_guard {
-            Some(None) => None,
-            Some(Some(f)) => Some(FovGuard {
+            FovChoice::Off => None,
+            FovChoice::On(f) => Some(FovGuard {
                 margin_px: f.margin_px,
                 ..FovGuard::PAPER
             }),
-            None => shipped.then_some(FovGuard::PAPER),
+            FovChoice::Default => shipped.then_some(FovGuard::PAPER),
         };
         let default_fine = if shipped {
             servo::convergence::DEFAULT_FINE_THRESHOLD_PX
