@@ -15,8 +15,13 @@ use serde::Deserialize;
 use super::{DemoArgs, DemoRun, DemoSummary, Pids, PoseError, Row, print_table, write_summary};
 use crate::procs::{Daemon, build, load_config, read_json, section};
 
-/// The laws the demo compares: (kind, translation_term) as in controller.toml.
-const LAWS: [(&str, &str); 2] = [("traditional", "full"), ("rotational-compensation", "full")];
+/// The laws the demo compares: (kind, translation_term) as in controller.toml; the shipped
+/// default first.
+const LAWS: [(&str, &str); 3] = [
+    ("two-half-d", "full"),
+    ("traditional", "full"),
+    ("rotational-compensation", "full"),
+];
 
 #[derive(Deserialize)]
 struct Scenario {

@@ -46,6 +46,26 @@ pub fn laws() -> [(&'static str, &'static str, Law); 3] {
     ]
 }
 
+/// The loop `vs-controller` ships: the default law, the monitor, the field-of-view guard and
+/// the fine phase (controller.toml's defaults).
+fn shipped_servo() -> ServoConfig {
+    ServoConfig {
+        law: Law {
+            kind: LawKind::SHIPPED,
+            ..Law::default()
+        },
+        fov: Some(servo::fov::FovGuard::PAPER),
+        convergence: servo::convergence::Convergence {
+            fine: Some(servo::convergence::FinePhase::from_px(
+                servo::convergence::DEFAULT_FINE_THRESHOLD_PX,
+                servo::camera::Intrinsics::PAPER.pixel_in_normalized(),
+            )),
+            ..servo::convergence::Convergence::default()
+        },
+        ..ServoConfig::default()
+    }
+}
+
 fn pose_error(p: &Isometry3<f64>) -> ([f64; 3], [f64; 3]) {
     let t = p.translation.vector * 1e3;
     let r = p.rotation.scaled_axis().map(f64::to_degrees);
@@ -69,21 +89,43 @@ pub fn run() -> Result<()> {
         start.translation.vector.norm() * 1e3
     );
     let mut runs = Vec::new();
-    for (law_name, term, law) in laws() {
+    // The shipped loop (controller.toml's defaults), then the classical and the paper's laws
+    // from the same start; then all from 180° about the optical axis.
+    let shipped = ("two-half-d (shipped)", "-", shipped_servo());
+    let classical = laws().map(|(name, term, law)| {
+        let servo = ServoConfig {
+            law,
+            ..ServoConfig::default()
+        };
+        (name, term, servo)
+    });
+    let half_turn = Isometry3::from_parts(
+        nalgebra::Translation3::identity(),
+        nalgebra::UnitQuaternion::from_scaled_axis(Vector3::z() * std::f64::consts::PI),
+    );
+    // Table I fills the image: its corners cannot turn 180° in place without leaving it (the
+    // guard holds). The study's third-of-the-image pattern can.
+    let small = Scene::rectangle(0.2, 0.14, 0.6);
+    let what = ", 180° about the optical axis, 0.2 x 0.14 m pattern";
+    let starts = std::iter::once(shipped)
+        .chain(classical)
+        .map(|l| (l, &scene, start, ""))
+        .chain([
+            (shipped, &small, half_turn, what),
+            (classical[0], &small, half_turn, what),
+        ]);
+    for ((law_name, term, servo), scene, start, what) in starts {
         let cfg = SimConfig {
-            servo: ServoConfig {
-                law,
-                ..ServoConfig::default()
-            },
+            servo,
             depth: DepthSource::Estimated(DepthConfig::default()),
             noise_px: 0.3,
             max_steps: 200,
             seed: 1,
             execution: None,
         };
-        let run = sim::run(&scene, start, &cfg);
+        let run = sim::run(scene, start, &cfg);
         let (t, r) = pose_error(&run.final_pose);
-        println!("== {law_name} (translation term: {term}) ==");
+        println!("== {law_name} (translation term: {term}){what} ==");
         let rows: Vec<Row> = run
             .records
             .iter()
@@ -107,7 +149,7 @@ pub fn run() -> Result<()> {
             run.outcome, run.commands, t[0], t[1], t[2], r[0], r[1], r[2]
         );
         runs.push(DemoRun {
-            law: law_name.into(),
+            law: format!("{law_name}{what}"),
             translation_term: term.into(),
             converged: run.converged(),
             steps: run.commands as u64,
