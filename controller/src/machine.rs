@@ -2,7 +2,8 @@
 //!
 //! Idle → DepthProbe → Servoing → Converged, with Holding (no valid frame within the feature
 //! deadline, a robot that does not execute, a step that fails a check with the default `hold`
-//! policy, or, in stream mode, a RobotState too old to move on) and Fault (a `fault` policy
+//! policy, a step the field-of-view guard cannot make safe, or, in stream mode, a RobotState
+//! too old to move on) and Fault (a `fault` policy
 //! violation, a failed probe, or too many steps; final: [`Machine::exit_code`] 1). A step that
 //! fails a check never becomes a motion unless `violation_policy = "warn"` says so. The run
 //! loop feeds it RobotStates, FeatureFrames and clock ticks, sends the command it puts in its
@@ -13,6 +14,11 @@
 //! of the decision. The one measurement the
 //! machine makes of itself, a step's compute time against `compute_budget_ns`, reads the
 //! `clock` that [`Machine::decide`] is given; tests pass a fake one.
+//!
+//! Servoing has two phases ([`servo::convergence::Tracker`]): the paper's threshold ends the
+//! coarse one, the fine one goes on to `law.fine_threshold_px` at the fine gain. The depths
+//! come from the probe (or `depth = { start_m }`'s guess) and are re-estimated from every
+//! executed motion.
 //!
 //! Nothing here allocates after construction: features and depths live on the stack, and the
 //! summary rows go into a vector reserved for `max_steps` rows up front.

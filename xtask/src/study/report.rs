@@ -65,6 +65,12 @@ fn paper_section(s: &mut String, p: &PaperStudy) {
         } else {
             paper::PAPER_PROPOSED
         };
+        // The paper has no row for the issue-15 laws: its two rows are the reference for all.
+        let (ps, pe) = if lr.variant.guarded && lr.variant.law != servo::LawKind::Traditional {
+            ("-".to_string(), "-".to_string())
+        } else {
+            (ps.to_string(), six(&pe))
+        };
         let _ = writeln!(
             s,
             "| {} | {:?} | {} | {} | {} | {} |",
@@ -73,7 +79,7 @@ fn paper_section(s: &mut String, p: &PaperStudy) {
             lr.run.commands,
             six(&lr.ee_final),
             ps,
-            six(&pe)
+            pe
         );
     }
     let _ = writeln!(
