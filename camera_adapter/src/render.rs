@@ -13,6 +13,8 @@
 //! are supersampled (`S × S` samples, bilinear in the lattice, which is affine to ~1e-4 px
 //! over one pixel for this lens).
 
+pub mod board;
+
 use nalgebra::{Isometry3, Point3, Vector2};
 use opencv::boxed_ref::BoxedRef;
 use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Scalar, Size};

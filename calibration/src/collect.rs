@@ -1,0 +1,457 @@
+//! `vs-calibrate hand-eye --collect`: drive the robot through generated poses around the
+//! current one, take an image at each, and write samples.json.
+//!
+//! The poses tilt the camera about a point `board_distance_m` ahead of it (where the board
+//! is) about varied axes, and turn it about its optical axis, so the flange rotations between
+//! samples are about different axes (what hand-eye calibration needs). Every motion goes to
+//! the robot through its driver in steps, each judged by vs-robot's `[safety]` envelope
+//! ([`Envelope::check`], the session starting where the collection starts) before it is sent:
+//! a pose whose path would leave the envelope anywhere is skipped before anything moves, and
+//! a step the envelope refuses on the way (the robot drifted) holds the robot and ends the run.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use ipc_types::MotionState;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use opencv::core::{Mat, MatTraitConst};
+use robot_adapter::driver::{Lifecycle, RobotDriver};
+use robot_adapter::envelope::Envelope;
+
+use crate::CalibError;
+use crate::handeye::{PoseMmDeg, Sample};
+
+/// What poses to generate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CollectPlan {
+    pub poses: usize,
+    /// Distance from the camera to the board: the pivot of the tilts (m).
+    pub board_distance_m: f64,
+    pub max_tilt_rad: f64,
+    pub max_roll_rad: f64,
+}
+
+impl CollectPlan {
+    pub fn validate(&self) -> Result<(), CalibError> {
+        let bad = |option, value: f64, allowed| {
+            Err(CalibError::BadOption {
+                option,
+                value: format!("{value}"),
+                allowed,
+            })
+        };
+        if !(4..=200).contains(&self.poses) {
+            return bad("--poses", self.poses as f64, "4..=200");
+        }
+        if !(self.board_distance_m > 0.05 && self.board_distance_m < 5.0) {
+            return bad(
+                "--board-distance-mm",
+                self.board_distance_m * 1e3,
+                "(50, 5000) mm",
+            );
+        }
+        if !(self.max_tilt_rad > 1f64.to_radians() && self.max_tilt_rad <= 45f64.to_radians()) {
+            return bad(
+                "--max-tilt-deg",
+                self.max_tilt_rad.to_degrees(),
+                "(1, 45] deg",
+            );
+        }
+        if !(0.0..=90f64.to_radians()).contains(&self.max_roll_rad) {
+            return bad(
+                "--max-roll-deg",
+                self.max_roll_rad.to_degrees(),
+                "[0, 90] deg",
+            );
+        }
+        Ok(())
+    }
+
+    /// The camera poses, each relative to the start camera frame: tilts about axes spread
+    /// round the optical axis (golden angle), of varied size, through the point
+    /// `board_distance_m` ahead; and a roll about the optical axis.
+    pub fn camera_moves(&self) -> Vec<Isometry3<f64>> {
+        let pivot = Vector3::new(0.0, 0.0, self.board_distance_m);
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..self.poses)
+            .map(|i| {
+                let k = i as f64;
+                let phi = k * golden;
+                let frac = (k * 0.618_034).fract();
+                let tilt = self.max_tilt_rad * (0.35 + 0.65 * frac);
+                let axis = Vector3::new(phi.cos(), phi.sin(), 0.0);
+                let roll = self.max_roll_rad * (k * 2.4).sin();
+                let r = UnitQuaternion::from_scaled_axis(axis * tilt)
+                    * UnitQuaternion::from_scaled_axis(Vector3::z() * roll);
+                // Rotate about the pivot: x ↦ pivot + R·(x − pivot).
+                Isometry3::from_parts(Translation3::from(pivot - r * pivot), r)
+            })
+            .collect()
+    }
+}
+
+/// Time, passed in: the real clock in the binary, the same in tests (the sim driver's motion
+/// time is on it).
+pub trait Clock {
+    fn now_ns(&self) -> u64;
+    fn sleep(&self, d: Duration);
+}
+
+/// CLOCK_MONOTONIC.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct MonotonicClock;
+
+impl Clock for MonotonicClock {
+    fn now_ns(&self) -> u64 {
+        ipc_types::ipc::monotonic_ns()
+    }
+    fn sleep(&self, d: Duration) {
+        std::thread::sleep(d);
+    }
+}
+
+/// Takes an image at the flange pose the robot reports (a real camera ignores it; the
+/// simulated one renders the board from it).
+pub trait Capture {
+    fn capture(&mut self, base_from_flange: &Isometry3<f64>) -> Result<Mat, CalibError>;
+}
+
+/// Where each generated pose ended.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PoseOutcome {
+    pub index: usize,
+    /// `"captured"` or why not (`"skipped: …"`: the envelope refused its path, nothing moved).
+    pub outcome: String,
+}
+
+/// What `--collect` did.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct CollectReport {
+    pub samples: Vec<Sample>,
+    pub poses: Vec<PoseOutcome>,
+    pub samples_file: String,
+}
+
+/// Steps are kept to this fraction of the envelope's per-step bounds.
+const STEP_FRACTION: f64 = 0.8;
+
+/// The driver's and the envelope's settings a collection needs.
+pub struct Robot<'a> {
+    pub driver: &'a mut dyn RobotDriver,
+    pub envelope: Envelope,
+    /// The calibrated (or nominal) M_ex from robot.toml: where to put the flange so that the
+    /// camera tilts about the board point. Its error only changes the poses, not the samples.
+    pub hand_eye: Isometry3<f64>,
+    pub settle_timeout: Duration,
+}
+
+fn steps_to(envelope: &Envelope, from: &Isometry3<f64>, to: &Isometry3<f64>) -> usize {
+    let m = from.inverse() * to;
+    let t = m.translation.vector.norm() / (envelope.max_step_translation_m * STEP_FRACTION);
+    let r = m.rotation.angle() / (envelope.max_step_rotation_rad * STEP_FRACTION);
+    (t.max(r).ceil() as usize).max(1)
+}
+
+/// The interpolated path from `from` to `to` as flange motions (each in the flange frame it
+/// starts from), and the first envelope breach on it, if any.
+fn path(
+    envelope: &Envelope,
+    from: &Isometry3<f64>,
+    to: &Isometry3<f64>,
+    start: &Isometry3<f64>,
+) -> Result<(), String> {
+    let n = steps_to(envelope, from, to);
+    let mut cur = *from;
+    for k in 1..=n {
+        let next = from.lerp_slerp(to, k as f64 / n as f64);
+        let step = cur.inverse() * next;
+        envelope
+            .check(&cur, &step, start)
+            .map_err(|b| format!("{} ({b:?})", b.name()))?;
+        cur = next;
+    }
+    Ok(())
+}
+
+/// Moves the flange to `to` in envelope-checked steps; returns the pose the robot reports.
+fn move_to(
+    robot: &mut Robot<'_>,
+    clock: &dyn Clock,
+    to: &Isometry3<f64>,
+    start: &Isometry3<f64>,
+    stop: &AtomicBool,
+) -> Result<Isometry3<f64>, CalibError> {
+    let mut cur = read_settled(robot, clock)?;
+    let n = steps_to(&robot.envelope, &cur, to);
+    for k in 0..n {
+        if stop.load(Ordering::Relaxed) {
+            return Err(CalibError::Robot("interrupted".to_owned()));
+        }
+        // Re-planned from where the robot is: each step goes 1/(steps left) of the way.
+        let next = cur.lerp_slerp(to, 1.0 / (n - k) as f64);
+        let step = cur.inverse() * next;
+        robot.envelope.check(&cur, &step, start).map_err(|b| {
+            let _ = robot.driver.hold(clock.now_ns());
+            CalibError::Robot(format!(
+                "the envelope refused a step on the way: {}",
+                b.name()
+            ))
+        })?;
+        robot
+            .driver
+            .command(&step, clock.now_ns())
+            .map_err(|e| CalibError::Robot(e.to_string()))?;
+        cur = wait_settled(robot, clock, stop)?;
+    }
+    Ok(cur)
+}
+
+fn read_settled(robot: &mut Robot<'_>, clock: &dyn Clock) -> Result<Isometry3<f64>, CalibError> {
+    let st = robot
+        .driver
+        .read_state(clock.now_ns())
+        .map_err(|e| CalibError::Robot(e.to_string()))?;
+    match st.motion {
+        MotionState::Settled | MotionState::Holding => Ok(st.pose),
+        other => Err(CalibError::Robot(format!(
+            "the robot is not at rest ({other:?})"
+        ))),
+    }
+}
+
+fn wait_settled(
+    robot: &mut Robot<'_>,
+    clock: &dyn Clock,
+    stop: &AtomicBool,
+) -> Result<Isometry3<f64>, CalibError> {
+    let t0 = clock.now_ns();
+    loop {
+        let st = robot
+            .driver
+            .read_state(clock.now_ns())
+            .map_err(|e| CalibError::Robot(e.to_string()))?;
+        match st.motion {
+            MotionState::Settled => return Ok(st.pose),
+            MotionState::Moving => {}
+            other => return Err(CalibError::Robot(format!("the motion stopped: {other:?}"))),
+        }
+        if stop.load(Ordering::Relaxed) {
+            let _ = robot.driver.hold(clock.now_ns());
+            return Err(CalibError::Robot("interrupted".to_owned()));
+        }
+        if clock.now_ns().saturating_sub(t0) > robot.settle_timeout.as_nanos() as u64 {
+            let _ = robot.driver.hold(clock.now_ns());
+            return Err(CalibError::Robot(format!(
+                "the robot did not settle within {:?}",
+                robot.settle_timeout
+            )));
+        }
+        clock.sleep(Duration::from_millis(2));
+    }
+}
+
+/// Runs a collection: each planned pose whose path stays in the envelope is visited and
+/// captured (`save(index, image)` stores the image and returns the path samples.json names);
+/// at the end the robot goes back to where it started.
+pub fn collect(
+    robot: &mut Robot<'_>,
+    camera: &mut dyn Capture,
+    clock: &dyn Clock,
+    plan: &CollectPlan,
+    save: &mut dyn FnMut(usize, &Mat) -> Result<String, CalibError>,
+    stop: &AtomicBool,
+) -> Result<(Vec<Sample>, Vec<PoseOutcome>), CalibError> {
+    plan.validate()?;
+    let drv = |e: robot_adapter::driver::DriverError| CalibError::Robot(e.to_string());
+    if robot.driver.lifecycle() == Lifecycle::Unconfigured {
+        robot.driver.configure().map_err(drv)?;
+    }
+    if robot.driver.lifecycle() == Lifecycle::Inactive {
+        robot.driver.activate().map_err(drv)?;
+    }
+    let start = read_settled(robot, clock)?;
+    let start_camera = start * robot.hand_eye;
+    let mut samples = Vec::new();
+    let mut outcomes = Vec::new();
+    let result = (|| {
+        for (i, m) in plan.camera_moves().iter().enumerate() {
+            let target = start_camera * m * robot.hand_eye.inverse();
+            let here = read_settled(robot, clock)?;
+            if let Err(why) = path(&robot.envelope, &here, &target, &start) {
+                tracing::warn!(pose = i, "skipped: {why}");
+                outcomes.push(PoseOutcome {
+                    index: i,
+                    outcome: format!("skipped: {why}"),
+                });
+                continue;
+            }
+            let at = move_to(robot, clock, &target, &start, stop)?;
+            let image = camera.capture(&at)?;
+            let file = save(i, &image)?;
+            samples.push(Sample {
+                flange_pose: PoseMmDeg::from_isometry(&at),
+                image: file,
+            });
+            outcomes.push(PoseOutcome {
+                index: i,
+                outcome: "captured".to_owned(),
+            });
+            tracing::info!(pose = i, "captured");
+        }
+        Ok::<(), CalibError>(())
+    })();
+    // Back to the start (its path is the reverse of one already judged), also after an error
+    // that left the robot able to move.
+    let back = if stop.load(Ordering::Relaxed) {
+        Ok(start)
+    } else {
+        move_to(robot, clock, &start, &start, stop)
+    };
+    result?;
+    back?;
+    Ok((samples, outcomes))
+}
+
+/// A simulated camera on the flange looking at a board fixed in the base frame, rendered with
+/// exact ground truth (the true M_ex may differ from the robot's calibrated one).
+pub struct SimBoardCapture {
+    pub renderer: camera_adapter::render::Renderer,
+    pub board: camera_adapter::render::board::Board,
+    pub base_from_board: Isometry3<f64>,
+    /// The true camera frame in the flange frame.
+    pub m_ex: Isometry3<f64>,
+    pub options: camera_adapter::render::RenderOptions,
+    frames: u64,
+}
+
+impl SimBoardCapture {
+    pub fn new(
+        renderer: camera_adapter::render::Renderer,
+        board: camera_adapter::render::board::Board,
+        base_from_board: Isometry3<f64>,
+        m_ex: Isometry3<f64>,
+        options: camera_adapter::render::RenderOptions,
+    ) -> Self {
+        Self {
+            renderer,
+            board,
+            base_from_board,
+            m_ex,
+            options,
+            frames: 0,
+        }
+    }
+
+    /// The board centred `distance_m` ahead of the camera at `base_from_camera`, facing it.
+    pub fn board_ahead(
+        board: &camera_adapter::render::board::Board,
+        base_from_camera: &Isometry3<f64>,
+        distance_m: f64,
+    ) -> Isometry3<f64> {
+        let (w, h) = (
+            board.cols as f64 * board.square_m,
+            board.rows as f64 * board.square_m,
+        );
+        base_from_camera * Isometry3::translation(-w / 2.0, -h / 2.0, distance_m)
+    }
+}
+
+impl Capture for SimBoardCapture {
+    fn capture(&mut self, base_from_flange: &Isometry3<f64>) -> Result<Mat, CalibError> {
+        let camera_from_board = (base_from_flange * self.m_ex).inverse() * self.base_from_board;
+        let opts = camera_adapter::render::RenderOptions {
+            seed: self.options.seed.wrapping_add(self.frames),
+            ..self.options.clone()
+        };
+        self.frames += 1;
+        let out = self
+            .renderer
+            .render_board(&self.board, &camera_from_board, &opts)
+            .map_err(|e| CalibError::Robot(format!("sim camera: {e}")))?;
+        Ok(out.image.as_mat()?.try_clone()?)
+    }
+}
+
+/// `--collect` from the config files: robot.toml's driver and envelope, camera.toml's source
+/// (`sim-image`: the board is rendered, placed `board_distance_m` ahead of the start camera;
+/// real cameras are not captured by `--collect` yet: take the images with the camera's own
+/// tool and write samples.json by hand). Images go to `image_dir`, the samples to `samples`.
+pub fn run_from_configs(
+    robot_toml: &Path,
+    camera_toml: &Path,
+    detector: &crate::board::BoardDetector,
+    plan: &CollectPlan,
+    image_dir: &Path,
+    samples: &Path,
+    stop: &AtomicBool,
+) -> Result<CollectReport, CalibError> {
+    use camera_adapter::config::SourceSettings;
+    let robot_settings = robot_adapter::config::load_jog(robot_toml, None, None)?;
+    let camera = camera_adapter::config::load_settings(camera_toml)?;
+    let SourceSettings::SimImage(sim) = &camera.source else {
+        return Err(CalibError::File {
+            file: camera_toml.display().to_string(),
+            reason: "--collect captures from `source = \"sim-image\"` only; with a real camera \
+                     take the images with its own tool and write samples.json (docs/BRINGUP.md)"
+                .to_owned(),
+        });
+    };
+    let mut driver = robot_adapter::config::make_driver(&robot_settings.driver)
+        .map_err(|e| CalibError::Robot(e.to_string()))?;
+    let clock = MonotonicClock;
+    let start = driver
+        .configure()
+        .and_then(|()| driver.activate())
+        .and_then(|()| driver.read_state(clock.now_ns()))
+        .map_err(|e| CalibError::Robot(e.to_string()))?
+        .pose;
+    let board = detector.render_board(0.02)?;
+    let renderer = camera_adapter::render::Renderer::new(sim.intrinsics, sim.distortion)
+        .map_err(|e| CalibError::Robot(format!("sim camera: {e}")))?;
+    let base_from_board =
+        SimBoardCapture::board_ahead(&board, &(start * sim.hand_eye), plan.board_distance_m);
+    let mut capture = SimBoardCapture::new(
+        renderer,
+        board,
+        base_from_board,
+        sim.hand_eye,
+        camera_adapter::render::RenderOptions {
+            blur_sigma_px: sim.blur_sigma_px,
+            noise_sigma: sim.noise_sigma_grey,
+            supersample: sim.supersample,
+            ..camera_adapter::render::RenderOptions::default()
+        },
+    );
+    let mut robot = Robot {
+        driver: driver.as_mut(),
+        envelope: robot_settings.envelope,
+        hand_eye: robot_settings.hand_eye.m_ex,
+        settle_timeout: Duration::from_secs(30),
+    };
+    let samples_dir = samples.parent().unwrap_or(Path::new("."));
+    let mut save = |i: usize, image: &Mat| -> Result<String, CalibError> {
+        let path = image_dir.join(format!("sample_{i:03}.png"));
+        let name = path.display().to_string();
+        opencv::imgcodecs::imwrite(&name, image, &opencv::core::Vector::new())?;
+        // samples.json names images relative to its own directory when it can.
+        Ok(path
+            .strip_prefix(samples_dir)
+            .map_or(name.clone(), |p| p.display().to_string()))
+    };
+    let (list, poses) = collect(&mut robot, &mut capture, &clock, plan, &mut save, stop)?;
+    let _ = robot.driver.deactivate();
+    let text = serde_json::to_string_pretty(&list).map_err(|e| CalibError::File {
+        file: samples.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    std::fs::write(samples, text).map_err(|e| CalibError::File {
+        file: samples.display().to_string(),
+        reason: format!("cannot write: {e}"),
+    })?;
+    Ok(CollectReport {
+        samples: list,
+        poses,
+        samples_file: samples.display().to_string(),
+    })
+}

@@ -1,0 +1,101 @@
+//! Rendered board views with exact ground truth, for the calibration tests.
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
+
+use calibration::NamedImage;
+use calibration::board::BoardDetector;
+use camera_adapter::render::{RenderOptions, Renderer};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use opencv::core::{Mat, MatTraitConst};
+use servo::camera::{Distortion, Intrinsics};
+
+pub fn paper_renderer() -> Renderer {
+    Renderer::new(Intrinsics::PAPER, Distortion::PAPER).unwrap()
+}
+
+/// Blur 1.0 px, noise 2 grey levels: a sharp but real-looking image.
+pub fn options(seed: u64) -> RenderOptions {
+    RenderOptions {
+        blur_sigma_px: 1.0,
+        noise_sigma: 2.0,
+        supersample: 6,
+        seed,
+        ..RenderOptions::default()
+    }
+}
+
+/// The board (`w × h` m) centred at `centre` (camera frame) turned by `tilt_x`, `tilt_y`
+/// (deg, about the camera's x and y axes) and `roll` (deg, about its normal).
+pub fn view(
+    w: f64,
+    h: f64,
+    centre: [f64; 3],
+    tilt_x: f64,
+    tilt_y: f64,
+    roll: f64,
+) -> Isometry3<f64> {
+    let r = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt_x.to_radians())
+        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), tilt_y.to_radians())
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll.to_radians());
+    let c = Vector3::from(centre) - r * Vector3::new(w / 2.0, h / 2.0, 0.0);
+    Isometry3::from_parts(Translation3::from(c), r)
+}
+
+/// Fifteen views: tilts up to 40° about varied axes, the board in different parts of the image.
+pub fn calibration_views(w: f64, h: f64) -> Vec<Isometry3<f64>> {
+    let spec: [([f64; 3], f64, f64, f64); 15] = [
+        ([0.0, 0.0, 0.62], 0.0, 0.0, 0.0),
+        ([0.0, 0.0, 0.70], 35.0, 0.0, 5.0),
+        ([0.0, 0.0, 0.70], -35.0, 0.0, -5.0),
+        ([0.0, 0.0, 0.70], 0.0, 35.0, 3.0),
+        ([0.0, 0.0, 0.70], 0.0, -35.0, -3.0),
+        ([-0.08, -0.06, 0.75], 25.0, 25.0, 10.0),
+        ([0.08, -0.06, 0.75], 25.0, -25.0, -10.0),
+        ([-0.08, 0.06, 0.75], -25.0, 25.0, 15.0),
+        ([0.08, 0.06, 0.75], -25.0, -25.0, -15.0),
+        ([-0.12, -0.09, 0.9], 15.0, 10.0, 30.0),
+        ([0.12, -0.09, 0.9], -10.0, 15.0, -30.0),
+        ([-0.12, 0.09, 0.9], 10.0, -15.0, 20.0),
+        ([0.12, 0.09, 0.9], -15.0, -10.0, -20.0),
+        ([0.0, 0.0, 0.8], 40.0, 10.0, 90.0),
+        ([0.0, 0.0, 0.8], -10.0, 40.0, 45.0),
+    ];
+    spec.iter()
+        .map(|&(c, tx, ty, r)| view(w, h, c, tx, ty, r))
+        .collect()
+}
+
+pub fn named(name: &str, img: &camera_adapter::render::GrayImage) -> NamedImage {
+    let m = img.as_mat().unwrap().try_clone().unwrap();
+    assert_eq!(m.typ(), opencv::core::CV_8UC1);
+    NamedImage {
+        name: name.to_owned(),
+        image: m,
+    }
+}
+
+/// Renders `detector`'s board at every pose.
+pub fn render_views(
+    r: &Renderer,
+    detector: &BoardDetector,
+    poses: &[Isometry3<f64>],
+    seed: u64,
+) -> Vec<(NamedImage, camera_adapter::render::board::RenderedBoard)> {
+    let board = detector.render_board(0.02).unwrap();
+    poses
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let out = r
+                .render_board(&board, p, &options(seed + i as u64))
+                .unwrap();
+            (named(&format!("view{i:02}.png"), &out.image), out)
+        })
+        .collect()
+}
+
+pub fn blank(name: &str, w: i32, h: i32) -> NamedImage {
+    NamedImage {
+        name: name.to_owned(),
+        image: Mat::new_rows_cols_with_default(h, w, opencv::core::CV_8UC1, 180.into()).unwrap(),
+    }
+}
