@@ -175,6 +175,8 @@ pub struct HandEyeResult {
     pub translation_mm: [f64; 3],
     pub rotation_vector_deg: [f64; 3],
     pub methods: BTreeMap<&'static str, MethodResult>,
+    /// Methods that gave no result, and OpenCV's reason.
+    pub methods_failed: BTreeMap<&'static str, String>,
     pub chosen: &'static str,
     pub rule: &'static str,
     /// Largest distance of any method's M_ex from the chosen one.
@@ -316,13 +318,22 @@ pub fn calibrate(views: &[View], rejected: Vec<Rejected>) -> Result<HandEyeResul
         t_t2c.push(to_mat_vec(&v.camera_from_board.translation.vector)?);
     }
     let mut methods = BTreeMap::new();
+    let mut failed = BTreeMap::new();
     for (name, method) in METHODS {
         let mut r = Mat::default();
         let mut t = Mat::default();
-        calib3d::calibrate_hand_eye(&r_g2b, &t_g2b, &r_t2c, &t_t2c, &mut r, &mut t, method)?;
+        // One method failing (OpenCV 4.6 throws from some on some sets) leaves the others.
+        if let Err(e) =
+            calib3d::calibrate_hand_eye(&r_g2b, &t_g2b, &r_t2c, &t_t2c, &mut r, &mut t, method)
+        {
+            tracing::warn!(method = name, "calibrateHandEye failed: {e}");
+            failed.insert(name, e.message);
+            continue;
+        }
         let rot = Rotation3::from_matrix(&from_mat3(&r)?);
         let tr = vec3(&t)?;
         if !(tr.iter().all(|v| v.is_finite()) && rot.matrix().iter().all(|v| v.is_finite())) {
+            failed.insert(name, "a non-finite result".to_owned());
             continue;
         }
         let m_ex = Isometry3::from_parts(
@@ -373,5 +384,6 @@ pub fn calibrate(views: &[View], rejected: Vec<Rejected>) -> Result<HandEyeResul
         max_reprojection_rms_px: max_rms,
         m_ex: best.m_ex,
         methods,
+        methods_failed: failed,
     })
 }
