@@ -208,7 +208,7 @@ impl BoardDetector {
                 *c = Vector2::new(f64::from(p.x), f64::from(p.y));
             }
             let mut img = Mat::default();
-            aruco::draw_marker(&dict, id, cells as i32, &mut img, 1)?;
+            aruco::draw_marker(dict, id, cells as i32, &mut img, 1)?;
             let mut black = Vec::with_capacity(cells * cells);
             for r in 0..cells {
                 for c in 0..cells {
@@ -318,9 +318,9 @@ impl BoardDetector {
         // square is black: look at the square diagonally outside corner 0 and reverse if it is
         // the white one. (Decisive when cols + rows is odd: then the opposite corner square is
         // white; otherwise both orders are the same board and either is right.)
-        if let Some(outside) = self.outer_square_level(gray, &pts, 0, nx + 1)?
+        if let Some(outside) = Self::outer_square_level(gray, &pts, 0, nx + 1)?
             && let Some(opposite) =
-                self.outer_square_level(gray, &pts, nx * ny - 1, nx * ny - 2 - nx)?
+                Self::outer_square_level(gray, &pts, nx * ny - 1, nx * ny - 2 - nx)?
             && outside > opposite
         {
             pts.reverse();
@@ -337,7 +337,6 @@ impl BoardDetector {
     /// Mean grey level around the centre of the square diagonally outside corner `corner`
     /// (away from the corner `inner`, its diagonal neighbour inside the pattern).
     fn outer_square_level(
-        &self,
         gray: &Mat,
         pts: &[Vector2<f64>],
         corner: usize,

@@ -1,5 +1,5 @@
 //! `cargo xtask install [--prefix DIR] [--destdir DIR] [--dry-run] [--no-build]`: installs the
-//! three daemons as systemd services.
+//! three daemons as systemd services, and the `vs-calibrate` tool next to them.
 //!
 //! 1. builds the release binaries (`--no-build` uses the ones already in `target/release`);
 //! 2. installs them to `<prefix>/bin` (default `/usr/local/bin`);
@@ -20,11 +20,12 @@ use std::process::Command;
 
 use anyhow::{Context, Result, bail};
 
-/// The daemons, as (package, binary).
-const BINARIES: [(&str, &str); 3] = [
+/// The daemons and the bring-up tool (docs/BRINGUP.md), as (package, binary).
+const BINARIES: [(&str, &str); 4] = [
     ("robot_adapter", "vs-robot"),
     ("camera_adapter", "vs-camera"),
     ("controller", "vs-controller"),
+    ("calibration", "vs-calibrate"),
 ];
 const CONFIGS: [&str; 3] = ["robot.toml", "camera.toml", "controller.toml"];
 const UNITS: [&str; 4] = [
@@ -77,7 +78,8 @@ impl Step {
     fn describe(&self) -> String {
         match self {
             Step::Build => "build release binaries: cargo build --release -p robot_adapter \
-                 -p camera_adapter -p controller --bin vs-robot --bin vs-camera --bin vs-controller"
+                 -p camera_adapter -p controller -p calibration --bin vs-robot --bin vs-camera \
+                 --bin vs-controller --bin vs-calibrate"
                 .to_owned(),
             Step::Copy { src, dst, mode, .. } => {
                 format!("install -m {mode:o} {} {}", src.display(), dst.display())
@@ -320,6 +322,7 @@ mod tests {
             "stage/opt/vservo/bin/vs-robot",
             "stage/opt/vservo/bin/vs-camera",
             "stage/opt/vservo/bin/vs-controller",
+            "stage/opt/vservo/bin/vs-calibrate",
             "stage/etc/vservo/robot.toml",
             "stage/etc/vservo/controller.toml",
             "stage/etc/systemd/system/vservo.target",

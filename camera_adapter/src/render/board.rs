@@ -114,9 +114,11 @@ impl Board {
                 "board black_squares must have cols × rows entries",
             ));
         }
-        if !(self.square_m.is_finite() && self.square_m > 0.0)
-            || !(self.margin_m.is_finite() && self.margin_m >= 0.0)
-        {
+        let sizes_ok = self.square_m.is_finite()
+            && self.square_m > 0.0
+            && self.margin_m.is_finite()
+            && self.margin_m >= 0.0;
+        if !sizes_ok {
             return Err(RenderError::InvalidOption(
                 "board square_m must be > 0 and margin_m >= 0",
             ));
