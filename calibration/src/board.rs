@@ -33,7 +33,7 @@ pub enum Dictionary {
 }
 
 impl Dictionary {
-    fn opencv(self) -> aruco::PREDEFINED_DICTIONARY_NAME {
+    pub(crate) fn opencv(self) -> aruco::PREDEFINED_DICTIONARY_NAME {
         use aruco::PREDEFINED_DICTIONARY_NAME as D;
         match self {
             Self::Aruco4x4_50 => D::DICT_4X4_50,

@@ -9,6 +9,7 @@ pub mod board;
 pub mod collect;
 pub mod handeye;
 pub mod intrinsics;
+pub mod print;
 pub mod toml_out;
 
 /// Why a calibration was refused or failed. Every variant but [`CalibError::OpenCv`] and

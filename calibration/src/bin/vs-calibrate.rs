@@ -4,6 +4,8 @@
 //! vs-calibrate intrinsics --board chessboard --cols 10 --rows 7 --square-mm 30 [--out camera.toml] IMAGE...
 //! vs-calibrate hand-eye --intrinsics camera.toml --board charuco ... --samples samples.json [--out robot.toml]
 //! vs-calibrate hand-eye --collect --robot robot.toml --camera camera.toml --board ... --samples samples.json
+//! vs-calibrate print-board --board charuco ... --out board.png
+//! vs-calibrate print-marker --dictionary apriltag_36h11 --id 0 --side-mm 150 --out marker.png
 //! ```
 //! Prints one JSON object on stdout. Exit 0 on success, 2 on bad input (a refusal names the
 //! file and the problem), 1 on an internal failure.
@@ -19,6 +21,7 @@ use calibration::collect::{self, CollectPlan};
 use calibration::handeye::{self, View};
 use calibration::{CalibError, NamedImage, Rejected, intrinsics, toml_out};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use opencv::core::Mat;
 use opencv::imgcodecs;
 use opencv::prelude::*;
 
@@ -63,6 +66,34 @@ enum Command {
         collect: bool,
         #[command(flatten)]
         collect_args: CollectArgs,
+    },
+    /// A printable image of the board (PNG), as the detector expects it.
+    PrintBoard {
+        #[command(flatten)]
+        board: BoardArgs,
+        /// White margin around the squares (mm).
+        #[arg(long, default_value_t = 15.0)]
+        margin_mm: f64,
+        /// Image pixels per millimetre on paper (11.811 = 300 dpi).
+        #[arg(long, default_value_t = 11.811)]
+        px_per_mm: f64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// A printable image of one fiducial marker (PNG) with a white quiet zone.
+    PrintMarker {
+        #[arg(long, value_enum, default_value = "apriltag_36h11")]
+        dictionary: Dictionary,
+        #[arg(long, default_value_t = 0)]
+        id: i32,
+        /// Side of the marker's black square (mm).
+        #[arg(long, default_value_t = 150.0)]
+        side_mm: f64,
+        /// Image pixels per millimetre on paper (11.811 = 300 dpi).
+        #[arg(long, default_value_t = 11.811)]
+        px_per_mm: f64,
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -286,6 +317,23 @@ fn signal_hook_register(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn write_png(out: &Path, image: &Mat) -> anyhow::Result<()> {
+    let name = out.display().to_string();
+    let ok = imgcodecs::imwrite(&name, image, &opencv::core::Vector::new()).unwrap_or(false);
+    if !ok {
+        return Err(CalibError::File {
+            file: name,
+            reason: "cannot write the image (directory missing, or no image extension)".to_owned(),
+        }
+        .into());
+    }
+    println!(
+        "{}",
+        serde_json::json!({"file": name, "width_px": image.cols(), "height_px": image.rows()})
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -296,6 +344,26 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match &cli.command {
+        Command::PrintBoard {
+            board,
+            margin_mm,
+            px_per_mm,
+            out,
+        } => board
+            .detector()
+            .and_then(|d| d.render_board(margin_mm * 1e-3))
+            .and_then(|b| calibration::print::board_image(&b, *px_per_mm))
+            .map_err(anyhow::Error::from)
+            .and_then(|img| write_png(out, &img)),
+        Command::PrintMarker {
+            dictionary,
+            id,
+            side_mm,
+            px_per_mm,
+            out,
+        } => calibration::print::marker_image(*dictionary, *id, *side_mm, *px_per_mm)
+            .map_err(anyhow::Error::from)
+            .and_then(|img| write_png(out, &img)),
         Command::Intrinsics { board, out, images } => run_intrinsics(board, out.as_deref(), images),
         Command::HandEye {
             board,
