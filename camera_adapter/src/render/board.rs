@@ -468,7 +468,8 @@ mod tests {
             black: (0..16).map(|i| i == 0).collect(),
         };
         let board = Board::with_markers(2, 2, s, 0.0, vec![m]);
-        assert_eq!(board.black_squares, vec![true, false, false, true]);
+        // Squares without a marker are black.
+        assert_eq!(board.black_squares, vec![true, false, true, true]);
         let out = r
             .render_board(&board, &facing(&board, 0.5), &RenderOptions::default())
             .unwrap();
