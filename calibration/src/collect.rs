@@ -253,7 +253,7 @@ fn wait_settled(
 
 /// Runs a collection: each planned pose whose path stays in the envelope is visited and
 /// captured (`save(index, image)` stores the image and returns the path samples.json names);
-/// at the end the robot goes back to where it started.
+/// at the end the robot goes back to where it started (not after an error).
 pub fn collect(
     robot: &mut Robot<'_>,
     camera: &mut dyn Capture,
@@ -301,15 +301,10 @@ pub fn collect(
         }
         Ok::<(), CalibError>(())
     })();
-    // Back to the start (its path is the reverse of one already judged), also after an error
-    // that left the robot able to move.
-    let back = if stop.load(Ordering::Relaxed) {
-        Ok(start)
-    } else {
-        move_to(robot, clock, &start, &start, stop)
-    };
+    // Back to the start after a complete run; after an error the robot stays where it
+    // stopped (held), for a person to look at.
     result?;
-    back?;
+    move_to(robot, clock, &start, &start, stop)?;
     Ok((samples, outcomes))
 }
 
