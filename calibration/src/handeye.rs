@@ -88,6 +88,21 @@ pub fn parse_samples(file: &str, text: &str) -> Result<Vec<Sample>, CalibError> 
     Ok(samples)
 }
 
+/// Refuses a board whose pose can flip between images: a chessboard with `cols + rows` even
+/// looks the same turned by 180°, so its corner order (and the pose) is ambiguous.
+pub fn check_board(spec: &crate::board::BoardSpec) -> Result<(), CalibError> {
+    if spec.kind == crate::board::BoardKind::Chessboard && (spec.cols + spec.rows).is_multiple_of(2)
+    {
+        return Err(CalibError::BadOption {
+            option: "--cols/--rows",
+            value: format!("{} × {} squares", spec.cols, spec.rows),
+            allowed: "for hand-eye, a chessboard with cols + rows odd (e.g. 10 × 7; its 180° \
+                      turn is then told apart), or a ChArUco board",
+        });
+    }
+    Ok(())
+}
+
 /// One usable sample: the flange in the base frame and the board in the camera frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {

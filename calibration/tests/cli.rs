@@ -254,3 +254,91 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
         "{err}"
     );
 }
+
+#[test]
+fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
+    let dir = scratch("collect");
+    let samples = dir.join("samples.json");
+    let board_args = [
+        "--board",
+        "charuco",
+        "--cols",
+        "10",
+        "--rows",
+        "7",
+        "--square-mm",
+        "30",
+        "--marker-mm",
+        "22",
+        "--dictionary",
+        "aruco_4x4_50",
+    ];
+    let out = exe()
+        .args(["hand-eye", "--collect", "--poses", "12"])
+        .args(board_args)
+        .arg("--robot")
+        .arg(config("robot.toml"))
+        .arg("--camera")
+        .arg(config("camera-sim-image.toml"))
+        .arg("--samples")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["samples"].as_array().unwrap().len(), 12, "{report}");
+    let list: Vec<Sample> =
+        serde_json::from_str(&std::fs::read_to_string(&samples).unwrap()).unwrap();
+    assert_eq!(list.len(), 12);
+    assert!(dir.join(&list[0].image).exists());
+    let out = exe()
+        .arg("hand-eye")
+        .args(board_args)
+        .arg("--intrinsics")
+        .arg(config("camera-sim-image.toml"))
+        .arg("--samples")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // camera-sim-image.toml's true M_ex: the paper's (eq 15) translation.
+    let t: Vec<f64> = j["translation_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let truth = HandEye::PAPER_TRANSLATION_M.map(|v| v * 1e3);
+    let err =
+        ((t[0] - truth[0]).powi(2) + (t[1] - truth[1]).powi(2) + (t[2] - truth[2]).powi(2)).sqrt();
+    assert!(err < 2.0, "{err} mm: {j}");
+
+    // A chessboard that looks the same turned by 180° is refused for hand-eye.
+    let out = exe()
+        .args([
+            "hand-eye",
+            "--board",
+            "chessboard",
+            "--cols",
+            "9",
+            "--rows",
+            "7",
+        ])
+        .args(["--square-mm", "30", "--intrinsics"])
+        .arg(config("camera.toml"))
+        .arg("--samples")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cols + rows odd"));
+}

@@ -207,6 +207,7 @@ fn run_hand_eye(
     out: Option<&Path>,
 ) -> anyhow::Result<()> {
     let detector = board.detector()?;
+    handeye::check_board(detector.spec())?;
     let settings = camera_adapter::config::load_settings(camera)?;
     let file = samples_path.display().to_string();
     let text = std::fs::read_to_string(samples_path).map_err(|e| CalibError::File {
@@ -269,6 +270,7 @@ fn run_hand_eye(
 
 fn run_collect(board: &BoardArgs, samples_path: &Path, args: &CollectArgs) -> anyhow::Result<()> {
     let detector = board.detector()?;
+    handeye::check_board(detector.spec())?;
     let robot = args.robot.as_deref().ok_or(CalibError::BadOption {
         option: "--robot",
         value: "(missing)".to_owned(),
