@@ -194,3 +194,27 @@ fn bad_sets_are_refused_with_the_reason() {
     assert!(matches!(&e, CalibError::Degenerate(_)), "{e}");
     assert!(e.to_string().contains("tilt the board"), "{e}");
 }
+
+#[test]
+fn a_chessboard_turned_by_180_degrees_keeps_its_corner_order() {
+    // cols + rows odd: the turned board is told apart by its black top-left square, so the
+    // board pose (hand-eye) never flips.
+    let r = common::paper_renderer();
+    let det = chessboard();
+    let poses = [
+        common::view(0.3, 0.21, [0.0, 0.0, 0.7], 15.0, -10.0, 180.0),
+        common::view(0.3, 0.21, [0.02, 0.01, 0.7], -20.0, 5.0, 170.0),
+        common::view(0.3, 0.21, [0.0, 0.0, 0.7], 10.0, 20.0, -160.0),
+    ];
+    for (img, truth) in common::render_views(&r, &det, &poses, 50) {
+        let found = det.find(&img.image).unwrap().expect("board found");
+        for (id, px) in found.ids.iter().zip(&found.image_px) {
+            let t = truth.corners_px[*id as usize].unwrap();
+            assert!(
+                (t - px).norm() < 0.5,
+                "{}: corner {id} at {px}, truth {t}",
+                img.name
+            );
+        }
+    }
+}
