@@ -392,6 +392,19 @@ pub fn run_from_configs(
                 .to_owned(),
         });
     };
+    // A latched robot fault waits for a person (`vs-robot reset`), here as in vs-robot.
+    let latch = robot_adapter::latch::LatchFile::for_system(&robot_settings.ipc);
+    let latched = latch.load().map_err(|e| CalibError::File {
+        file: latch.path().display().to_string(),
+        reason: format!("cannot read the robot's fault latch: {e}"),
+    })?;
+    if let Some(cause) = latched {
+        return Err(CalibError::Robot(format!(
+            "a robot fault is latched in {} ({}); reset it with `vs-robot reset` first",
+            latch.path().display(),
+            cause.trim()
+        )));
+    }
     let mut driver = robot_adapter::config::make_driver(&robot_settings.driver)
         .map_err(|e| CalibError::Robot(e.to_string()))?;
     let clock = MonotonicClock;
@@ -434,8 +447,20 @@ pub fn run_from_configs(
             .strip_prefix(samples_dir)
             .map_or(name.clone(), |p| p.display().to_string()))
     };
-    let (list, poses) = collect(&mut robot, &mut capture, &clock, plan, &mut save, stop)?;
+    let collected = collect(&mut robot, &mut capture, &clock, plan, &mut save, stop);
+    if collected.is_err()
+        && robot
+            .driver
+            .read_state(clock.now_ns())
+            .is_ok_and(|st| st.motion == MotionState::Fault)
+    {
+        // The robot faulted: latch it as vs-robot would, for `vs-robot reset`.
+        if let Err(e) = latch.store("robot fault during vs-calibrate --collect", clock.now_ns()) {
+            tracing::error!(file = %latch.path().display(), "cannot write the fault latch: {e}");
+        }
+    }
     let _ = robot.driver.deactivate();
+    let (list, poses) = collected?;
     let text = serde_json::to_string_pretty(&list).map_err(|e| CalibError::File {
         file: samples.display().to_string(),
         reason: e.to_string(),

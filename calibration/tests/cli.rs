@@ -273,17 +273,33 @@ fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
         "--dictionary",
         "aruco_4x4_50",
     ];
-    let out = exe()
-        .args(["hand-eye", "--collect", "--poses", "12"])
-        .args(board_args)
-        .arg("--robot")
-        .arg(config("robot.toml"))
-        .arg("--camera")
-        .arg(config("camera-sim-image.toml"))
-        .arg("--samples")
-        .arg(&samples)
-        .output()
-        .unwrap();
+    // The system's own IPC root, where the robot's fault latch lives.
+    let root = dir.join("ipc");
+    std::fs::create_dir_all(&root).unwrap();
+    let collect = || {
+        exe()
+            .env("VSERVO_IPC_ROOT", &root)
+            .env_remove("STATE_DIRECTORY")
+            .args(["hand-eye", "--collect", "--poses", "12"])
+            .args(board_args)
+            .arg("--robot")
+            .arg(config("robot.toml"))
+            .arg("--camera")
+            .arg(config("camera-sim-image.toml"))
+            .arg("--samples")
+            .arg(&samples)
+            .output()
+            .unwrap()
+    };
+    // A latched robot fault refuses the collection.
+    let latch = root.join("vservo_robot-fault.json");
+    std::fs::write(&latch, "{\"cause\": \"test\"}").unwrap();
+    let out = collect();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("latched"));
+    assert!(!samples.exists());
+    std::fs::remove_file(&latch).unwrap();
+    let out = collect();
     assert!(
         out.status.success(),
         "{}",
