@@ -6,8 +6,11 @@
 pub mod alloc;
 pub mod config;
 pub mod daemon;
+pub mod image;
+pub mod interface;
 pub mod ipc;
 pub mod latency;
+pub mod layout;
 pub mod logging;
 pub mod msg;
 pub mod notify;
@@ -20,6 +23,6 @@ pub mod wait;
 pub use iceoryx2;
 
 pub use msg::{
-    ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS, MotionState,
-    PoseCommand, ResetRequest, RobotState, ServoMode,
+    CameraImage, ControllerState, ControllerStatus, FeatureFrame, FrameStatus, Header, MAX_POINTS,
+    MotionState, PoseCommand, ResetRequest, RobotState, ServoMode,
 };
