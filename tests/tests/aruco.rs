@@ -282,3 +282,84 @@ fn at_a_start_rolled_180_degrees_the_marker_gives_the_true_corners_the_rectangle
         }
     }
 }
+
+/// The shipped law (controller.toml's `two-half-d`) from a start rolled 180° about the optical
+/// axis, closed through rendered marker images: a 0.2 × 0.14 m marker quadrilateral 0.6 m in
+/// front of the desired camera (Table I fills the image and cannot turn in place), so the
+/// features must travel half a turn — the marker keeps every corner's identity all the way.
+#[test]
+fn the_marker_loop_converges_from_a_start_rolled_180_degrees_about_the_optical_axis() {
+    let mut sys = System::new("aruco180");
+    let mut camera = base_config("camera-sim-aruco.toml");
+    let m_ex = true_hand_eye(&camera);
+    let desired_camera = desired_ee() * m_ex;
+    let corners = [(-0.1, -0.07), (0.1, -0.07), (0.1, 0.07), (-0.1, 0.07)];
+    let targets: Vec<toml::Value> = corners
+        .iter()
+        .map(|&(x, y)| {
+            let p = desired_camera * nalgebra::Point3::new(x, y, 0.6);
+            toml::Value::Array(vec![p.x.into(), p.y.into(), p.z.into()])
+        })
+        .collect();
+    set(
+        &mut camera,
+        "sim_points",
+        "target_points_m",
+        toml::Value::Array(targets),
+    );
+    set(&mut camera, "trigger", "mode", "settled");
+    let desired: Vec<toml::Value> = corners
+        .iter()
+        .map(|&(x, y)| toml::Value::Array(vec![(x / 0.6).into(), (y / 0.6).into()]))
+        .collect();
+    let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "", "mode", "step");
+    set(
+        &mut ctl,
+        "",
+        "desired_features",
+        toml::Value::Array(desired),
+    );
+    let half_turn = Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+    );
+    let start = desired_camera * half_turn * m_ex.inverse();
+    let mut robot = robot_config(50.0);
+    set_start(&mut robot, &start);
+
+    let robot = sys.config("robot.toml", robot);
+    let camera = sys.config("camera.toml", camera);
+    let ctl = sys.config("controller.toml", ctl);
+    let node = ipc::open_node("vs-test-aruco", &sys.ipc()).expect("node");
+    let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
+    let got = sys.drain_until_exit_ok(&frames, "controller", Duration::from_mins(4));
+    let s: Summary = read(&summary_path);
+    eprintln!(
+        "180° start: converged {} after {} steps, {} frames, final error {}",
+        s.converged,
+        s.steps,
+        got.len(),
+        s.final_error
+    );
+    assert!(s.converged, "{s:?}");
+    assert!(
+        s.rows.iter().all(|r| r.features_in_view == 4),
+        "{:?}",
+        s.rows
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let last = states.latest().expect("reading").expect("a robot state");
+    let end = desired_ee().inverse() * state_pose(&last);
+    let angle = end.rotation.angle().to_degrees();
+    let dist = end.translation.vector.norm();
+    eprintln!("end pose {angle:.2}° and {dist:.4} m from the desired pose");
+    assert!(
+        angle < 3.0 && dist < 0.03,
+        "end pose {angle}°, {dist} m from the desired"
+    );
+}
