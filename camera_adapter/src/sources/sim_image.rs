@@ -14,9 +14,11 @@ use opencv::core::{Mat, MatTraitConst};
 use servo::camera::{Distortion, Intrinsics};
 use tracing::{debug, debug_span};
 
-use super::ImagePipeline;
+use super::{DetectorKind, ImagePipeline};
 use crate::detector::DetectorConfig;
-use crate::render::{RenderError, RenderOptions, Renderer, Target};
+use crate::detector::aruco::{Dictionary, MarkerConfig};
+use crate::render::marker::{Marker, MarkerScene};
+use crate::render::{GrayImage, RenderError, RenderOptions, Renderer, Target};
 use crate::sim_points::SimPoints;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
@@ -27,8 +29,11 @@ pub struct SimImageConfig {
     pub distortion: Distortion,
     /// The true `M_ex`: camera frame in the end-effector frame.
     pub hand_eye: Isometry3<f64>,
-    /// The pattern's four corners in the robot base frame, in feature order.
+    /// The pattern's four corners in the robot base frame, in feature order (a marker's: its
+    /// TL, TR, BR, BL as printed).
     pub targets: [Point3<f64>; 4],
+    /// Render this marker (dictionary, id) on the target corners instead of the rectangle.
+    pub marker: Option<(Dictionary, u32)>,
     /// Optics blur, Gaussian σ (px), 0 = none.
     pub blur_sigma_px: f64,
     /// Sensor noise, Gaussian σ (grey levels), 0 = none.
@@ -38,6 +43,8 @@ pub struct SimImageConfig {
     /// Seeds the noise; frame k uses `seed + k`.
     pub seed: u64,
     pub detector: DetectorConfig,
+    /// `kind = "aruco"`: the marker detector (else the rectangle's `detector`).
+    pub markers: Option<MarkerConfig>,
     /// Pixels the detector's output order follows (the desired features).
     pub order_reference: Option<[Vector2<f64>; 4]>,
 }
@@ -55,10 +62,14 @@ impl SimImage {
     pub fn new(config: SimImageConfig) -> Result<Self, SourceError> {
         let renderer = Renderer::new(config.intrinsics, config.distortion)
             .map_err(|e| SourceError::Device(format!("renderer: {e}")))?;
+        let kind = config.markers.map_or(
+            DetectorKind::Rectangle(config.detector),
+            DetectorKind::Aruco,
+        );
         let pipeline = ImagePipeline::new(
             config.intrinsics,
             config.distortion,
-            config.detector,
+            kind,
             config.order_reference,
         )?;
         Ok(Self {
@@ -73,10 +84,7 @@ impl SimImage {
     /// camera gives a plain white frame (the detector then reports `Lost`).
     pub fn render(&mut self, camera_pose: &Isometry3<f64>) -> Result<Mat, SourceError> {
         let c = &self.config;
-        let target = Target {
-            pattern: c.targets.map(|p| camera_pose.inverse_transform_point(&p)),
-            board: None,
-        };
+        let corners = c.targets.map(|p| camera_pose.inverse_transform_point(&p));
         let opts = RenderOptions {
             supersample: c.supersample,
             blur_sigma_px: c.blur_sigma_px,
@@ -85,10 +93,30 @@ impl SimImage {
             ..Default::default()
         };
         self.frames += 1;
-        match self.renderer.render(&target, &opts) {
-            Ok(r) => {
-                let (w, h) = (r.image.width as i32, r.image.height as i32);
-                Mat::new_rows_cols_with_data(h, w, &r.image.data)
+        let image: Result<GrayImage, RenderError> = match c.marker {
+            None => {
+                let target = Target {
+                    pattern: corners,
+                    board: None,
+                };
+                self.renderer.render(&target, &opts).map(|r| r.image)
+            }
+            Some((dictionary, id)) => {
+                let scene = MarkerScene {
+                    markers: vec![Marker {
+                        dictionary,
+                        id,
+                        corners,
+                    }],
+                    board: None,
+                };
+                self.renderer.render_markers(&scene, &opts).map(|r| r.image)
+            }
+        };
+        match image {
+            Ok(image) => {
+                let (w, h) = (image.width as i32, image.height as i32);
+                Mat::new_rows_cols_with_data(h, w, &image.data)
                     .and_then(|m| m.try_clone())
                     .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
             }
@@ -164,7 +192,9 @@ mod tests {
             noise_sigma_grey: 3.0,
             supersample: 4,
             seed: 1,
+            marker: None,
             detector: DetectorConfig::default(),
+            markers: None,
             order_reference,
         }
     }
@@ -230,5 +260,37 @@ mod tests {
         let side = Isometry3::translation(1.0, 0.0, 0.0);
         let f = s.next_frame(Some(&state(2, &side)), 2).expect("frame");
         assert_eq!(f.status(), Some(FrameStatus::Lost));
+    }
+
+    #[test]
+    fn a_marker_gives_the_same_physical_corners_whatever_the_rotation() {
+        use crate::detector::aruco::{Dictionary, MarkerConfig};
+        let d = Dictionary::APRILTAG_36H11;
+        let mut c = config(None);
+        c.marker = Some((d, 0));
+        c.markers = Some(MarkerConfig::new(d, &[0], DetectorConfig::default()).expect("config"));
+        let truth: Vec<Vector2<f64>> = c
+            .targets
+            .iter()
+            .map(|p| servo::camera::project(p).unwrap_or_default())
+            .collect();
+        let mut s = SimImage::new(c).expect("source");
+        for (seq, angle) in [(1, 0.0), (2, 90.0f64), (3, 180.0)] {
+            // The camera rolled about its optical axis: the image turns, the corners keep their
+            // identity (the rectangle would reorder them by position).
+            let ee = Isometry3::from_parts(
+                Translation3::identity(),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle.to_radians()),
+            );
+            let f = s.next_frame(Some(&state(seq, &ee)), seq).expect("frame");
+            assert_eq!(f.status(), Some(FrameStatus::Ok), "{angle}°");
+            for (k, t) in truth.iter().enumerate() {
+                let t = ee.inverse_transform_point(&nalgebra::Point3::new(t.x, t.y, 1.0));
+                let (x, y) = (t.x / t.z, t.y / t.z);
+                let n = f.normalized[k];
+                let err = ((n[0] - x).powi(2) + (n[1] - y).powi(2)).sqrt();
+                assert!(err < 2e-4, "{angle}° corner {k}: {n:?} vs ({x}, {y})");
+            }
+        }
     }
 }
