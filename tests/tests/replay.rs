@@ -38,8 +38,9 @@ fn start_recorder(sys: &mut System, name: &str, out: &Path) {
     }
 }
 
-fn controller_config(sys: &System) -> PathBuf {
+fn controller_config(sys: &System, lambda: f64) -> PathBuf {
     let mut ctl = base_config("controller.toml");
+    set(&mut ctl, "law", "lambda", lambda);
     set(&mut ctl, "", "mode", "step");
     // Decisions driven by the wall clock (a feature deadline, a stale frame) are not part of
     // a recording and cannot replay identically on a loaded machine: keep them out of reach in
@@ -50,8 +51,11 @@ fn controller_config(sys: &System) -> PathBuf {
     sys.config("controller.toml", ctl)
 }
 
-fn run_controller(sys: &mut System, name: &str) {
-    let ctl = controller_config(sys);
+/// The shipped gain.
+const LAMBDA: f64 = 0.6;
+
+fn run_controller(sys: &mut System, name: &str, lambda: f64) {
+    let ctl = controller_config(sys, lambda);
     sys.spawn(name, "vs-controller", &ctl, &[]);
 }
 
@@ -117,35 +121,27 @@ fn shifted(path: &Path, out: &Path, by_ns: u64) {
     recorder::write(out, &entries).expect("writing the shifted recording");
 }
 
-/// What must be bit-identical: the increment, k, lambda, hold.
-fn bits(c: &PoseCommand) -> ([u64; 3], [u64; 3], u64, u64, u8) {
-    (
-        c.translation_m.map(f64::to_bits),
-        c.rotation_rad.map(f64::to_bits),
-        c.k.to_bits(),
-        c.lambda.to_bits(),
-        c.hold,
-    )
-}
-
-/// The replayed commands and the system's logs (for failure messages).
-fn replay(recording: &Path, rate: &str) -> (Vec<PoseCommand>, String) {
+/// Replays `recording` into a controller with gain `lambda`, with `vs-replay --verify` (it
+/// compares every live command's increment, k, lambda and hold with the recorded one, bit for
+/// bit); returns its exit
+/// code and the system's logs. The controller must end cleanly either way.
+fn replay(recording: &Path, rate: &str, lambda: f64) -> (Option<i32>, String) {
     let mut sys = System::new(&format!("replay{rate}"));
-    let out = sys.dir.join("replayed.mcap");
-    start_recorder(&mut sys, "recorder", &out);
-    run_controller(&mut sys, "controller");
+    run_controller(&mut sys, "controller", lambda);
     let mut args = ipc_args(&sys);
     args.extend([
         "--in".into(),
         recording.display().to_string(),
         "--rate".into(),
         rate.into(),
+        "--verify".into(),
     ]);
     sys.spawn_args("replay", "vs-replay", &args);
+    let code = sys
+        .wait_exit("replay", Duration::from_secs(25))
+        .and_then(|s| s.code());
     wait_success(&mut sys, "controller");
-    wait_success(&mut sys, "replay");
-    sys.stop("recorder", Duration::from_secs(5));
-    (commands(&out), sys.logs())
+    (code, sys.logs())
 }
 
 #[test]
@@ -156,7 +152,7 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     sys.start_robot_and_camera(robot_config(50.0), "settled");
     start_recorder(&mut sys, "recorder", &recording);
     std::thread::sleep(Duration::from_millis(300)); // frames and states before the controller
-    run_controller(&mut sys, "controller");
+    run_controller(&mut sys, "controller", LAMBDA);
     wait_success(&mut sys, "controller");
     std::thread::sleep(Duration::from_millis(100));
     sys.stop("recorder", Duration::from_secs(5));
@@ -183,21 +179,20 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
         (&recording, "fast"),
         (&future, "fast"),
     ] {
-        let (replayed, logs) = replay(file, rate);
+        let (code, logs) = replay(file, rate, LAMBDA);
         let rate = format!("{rate} ({})", file.display());
-        for (i, (a, b)) in original.iter().zip(&replayed).enumerate() {
-            assert_eq!(
-                bits(a),
-                bits(b),
-                "{rate}: command {i}: {a:?} vs {b:?}\n{logs}"
-            );
-        }
-        assert_eq!(
-            replayed.len(),
-            original.len(),
-            "{rate}: command count\n{logs}"
+        assert_eq!(code, Some(0), "{rate}: vs-replay --verify\n{logs}");
+        let count = format!("commands={}", original.len());
+        assert!(
+            logs.lines()
+                .any(|l| l.contains("verified: every live command") && l.ends_with(&count)),
+            "{rate}: all {count} verified\n{logs}"
         );
     }
+    // The comparison can fail: a controller with another gain sends other commands.
+    let (code, logs) = replay(&recording, "fast", LAMBDA / 2.0);
+    assert_eq!(code, Some(3), "another gain must diverge\n{logs}");
+    assert!(logs.contains("differs from the recorded one"), "{logs}");
     std::fs::remove_file(&recording).ok();
     std::fs::remove_file(&future).ok();
 }

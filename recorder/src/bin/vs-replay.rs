@@ -20,7 +20,10 @@
 //! A truncated recording (a killed recorder's, without summary or footer) is played up to its
 //! last complete chunk, with a warning.
 //!
-//! Exit codes: 0 played, 1 failure.
+//! `--verify` compares every live command with the recorded one, bit for bit.
+//!
+//! Exit codes: 0 played (and, with `--verify`, identical), 1 failure, 3 `--verify` found a
+//! difference.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -66,11 +69,47 @@ struct Cli {
     /// its commands.
     #[arg(long, default_value_t = 10.0)]
     wait_s: f64,
+    /// Compare every command of the live controller with the recorded one (increment, k,
+    /// lambda, hold, bit for bit) and exit 3 unless all are identical and as many. vs-replay
+    /// reads each live command before it plays the next frame, so none can be lost on the
+    /// way, which an observer such as vs-record cannot promise.
+    #[arg(long)]
+    verify: bool,
 }
+
+/// What of a command a replay must reproduce: the increment, k, lambda, hold (not the stamps,
+/// which are this run's).
+fn command_bits(c: &PoseCommand) -> ([u64; 3], [u64; 3], u64, u64, u8) {
+    (
+        c.translation_m.map(f64::to_bits),
+        c.rotation_rad.map(f64::to_bits),
+        c.k.to_bits(),
+        c.lambda.to_bits(),
+        c.hold,
+    )
+}
+
+/// The live commands against the recorded ones (`--verify`).
+#[derive(Default)]
+struct Verdict {
+    /// The first live command that differs: its index, the recorded one and the live one.
+    first_difference: Option<(usize, PoseCommand, PoseCommand)>,
+}
+
+/// `--verify` found the live controller's commands differ from the recorded ones: exit 3.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Diverged(String);
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    ipc_types::daemon::exit("vs-replay", run(&Cli::parse()))
+    match run(&Cli::parse()) {
+        Err(e) if e.downcast_ref::<Diverged>().is_some() => {
+            tracing::error!("{e:#}");
+            ExitCode::from(3)
+        }
+        r => ipc_types::daemon::exit("vs-replay", r),
+    }
 }
 
 /// The messages to play and the recorded controller's commands (log times).
@@ -150,6 +189,14 @@ fn run(cli: &Cli) -> Result<()> {
     }
     let entries = recording.entries;
     let (play, cmds, recorded_session) = plan(&entries, cli.start);
+    let recorded: Vec<PoseCommand> = entries
+        .iter()
+        .filter_map(|e| match e.msg {
+            Recorded::Command(c) if Some(c.session_ns) == recorded_session => Some(c),
+            _ => None,
+        })
+        .collect();
+    let mut verdict = Verdict::default();
     if play.is_empty() {
         bail!(
             "{}: no FeatureFrame or RobotState to play",
@@ -183,9 +230,18 @@ fn run(cli: &Cli) -> Result<()> {
         "replaying"
     );
     let mut live_cmds = 0usize;
-    let count_live = |live_cmds: &mut usize| -> Result<()> {
+    let count_live = |live_cmds: &mut usize, verdict: &mut Verdict| -> Result<()> {
         commands.drain(|c| {
             if Some(c.session_ns) == live_session {
+                let n = *live_cmds;
+                if verdict.first_difference.is_none()
+                    && recorded
+                        .get(n)
+                        .is_none_or(|r| command_bits(r) != command_bits(c))
+                {
+                    let r = recorded.get(n).copied().unwrap_or_default();
+                    verdict.first_difference = Some((n, r, *c));
+                }
                 *live_cmds += 1;
             }
         })?;
@@ -199,7 +255,7 @@ fn run(cli: &Cli) -> Result<()> {
         let due = cmds.partition_point(|&t| t < e.log_time);
         let t0 = Instant::now();
         while live_session.is_some() && !diverged {
-            count_live(&mut live_cmds)?;
+            count_live(&mut live_cmds, &mut verdict)?;
             if live_cmds >= due {
                 break;
             }
@@ -239,7 +295,7 @@ fn run(cli: &Cli) -> Result<()> {
     // The commands that answered the last messages.
     let t0 = Instant::now();
     while live_session.is_some() && !diverged && live_cmds < cmds.len() && t0.elapsed() < wait {
-        count_live(&mut live_cmds)?;
+        count_live(&mut live_cmds, &mut verdict)?;
         std::thread::sleep(Duration::from_millis(1));
     }
     info!(
@@ -248,5 +304,25 @@ fn run(cli: &Cli) -> Result<()> {
         recorded_commands = cmds.len(),
         "replay finished"
     );
+    if cli.verify {
+        if let Some((n, rec, live)) = verdict.first_difference {
+            return Err(Diverged(format!(
+                "the live controller's command {n} differs from the recorded one: \
+                 recorded {rec:?}, live {live:?}"
+            ))
+            .into());
+        }
+        if live_cmds != recorded.len() {
+            return Err(Diverged(format!(
+                "the live controller sent {live_cmds} commands, the recording has {}",
+                recorded.len()
+            ))
+            .into());
+        }
+        info!(
+            commands = live_cmds,
+            "verified: every live command is bit-identical to the recorded one"
+        );
+    }
     Ok(())
 }
