@@ -18,9 +18,10 @@ use servo::handeye::HandEye;
 use crate::driver::{RobotDriver, StepLimits};
 use crate::envelope::{Envelope, MotionTiming};
 use crate::executor::ExecutorSettings;
-use crate::hses::{HsesConfigError, HsesDriver, HsesDriverConfig};
+use crate::hses::{HsesDriver, HsesDriverConfig};
+use crate::section::SectionError;
 use crate::sim::{SimConfig, SimDriver};
-use crate::ur::{UrConfigError, UrDriver, UrDriverConfig};
+use crate::ur::{UrDriver, UrDriverConfig};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -149,70 +150,33 @@ pub enum DriverSettings {
     Ur(UrDriverConfig),
 }
 
-/// The `[hses]` table (with `address` replaced by the `--address` override, if any), parsed and
-/// validated by the driver's own rules; errors name `hses.<key>` and the allowed range.
-fn hses_settings(
+/// A driver's own section (`[hses]`, `[ur]`), with `address` replaced by the `--address`
+/// override if any, parsed and validated by the driver's rules (`from_table`); errors name
+/// `<section>.<key>` and the allowed range. `address_hint` says what the missing address must
+/// be, `keys` lists the section's keys for a parse error.
+fn driver_section<T>(
     check: &Check,
-    table: Option<&toml::Table>,
-    address: Option<&str>,
-) -> Result<HsesDriverConfig, ConfigError> {
+    section: &'static str,
+    (table, address): (Option<&toml::Table>, Option<&str>),
+    address_hint: &str,
+    keys: &str,
+    from_table: fn(&toml::Table) -> Result<T, SectionError>,
+) -> Result<T, ConfigError> {
     let mut t = table.cloned().unwrap_or_default();
     if let Some(a) = address {
         t.insert("address".into(), toml::Value::String(a.into()));
     }
     if !t.contains_key("address") {
-        return Err(check.invalid(
-            "hses.address",
-            &"(missing)",
-            "\"HOST:PORT\" of the controller (required with driver = \"hses\"; port 10040)",
-        ));
+        return Err(check.invalid(&format!("{section}.address"), &"(missing)", address_hint));
     }
-    HsesDriverConfig::from_table(&t).map_err(|e| match e {
-        HsesConfigError::Invalid {
+    from_table(&t).map_err(|e| match e {
+        SectionError::Invalid {
+            section,
             key,
             value,
             allowed,
-        } => check.invalid(&format!("hses.{key}"), &value, &allowed),
-        HsesConfigError::Parse(reason) => check.invalid(
-            "hses",
-            &reason,
-            "the keys address, timeout_ms, read_retries, translation_speed_mm_s, \
-             rotation_speed_deg_s, settle_timeout_ms, poll_interval_ms (docs/HSES.md)",
-        ),
-    })
-}
-
-/// The `[ur]` table (with `address` replaced by the `--address` override, if any), parsed and
-/// validated by the driver's own rules; errors name `ur.<key>` and the allowed range.
-fn ur_settings(
-    check: &Check,
-    table: Option<&toml::Table>,
-    address: Option<&str>,
-) -> Result<UrDriverConfig, ConfigError> {
-    let mut t = table.cloned().unwrap_or_default();
-    if let Some(a) = address {
-        t.insert("address".into(), toml::Value::String(a.into()));
-    }
-    if !t.contains_key("address") {
-        return Err(check.invalid(
-            "ur.address",
-            &"(missing)",
-            "the controller's host name or IP address (required with driver = \"ur\")",
-        ));
-    }
-    UrDriverConfig::from_table(&t).map_err(|e| match e {
-        UrConfigError::Invalid {
-            key,
-            value,
-            allowed,
-        } => check.invalid(&format!("ur.{key}"), &value, &allowed),
-        UrConfigError::Parse(reason) => check.invalid(
-            "ur",
-            &reason,
-            "the keys address, rtde_port, script_port, frequency_hz, connect_timeout_ms, \
-             stale_timeout_ms, translation_speed_mm_s, rotation_speed_deg_s, \
-             acceleration_mm_s2, stop_deceleration_mm_s2, settle_timeout_ms (docs/UR.md)",
-        ),
+        } => check.invalid(&format!("{section}.{key}"), &value, &allowed),
+        SectionError::Parse { section, reason } => check.invalid(section, &reason, keys),
     })
 }
 
@@ -320,25 +284,41 @@ pub fn validate(
         Translation3::from(Vector3::from(s.initial_translation_mm.map(|v| v * 1e-3))),
         UnitQuaternion::from_euler_angles(r, p, y),
     );
-    let driver = if c.driver == DriverKind::Hses {
-        let h = hses_settings(&check, c.hses.as_ref(), address)?;
-        if h.translation_speed_mm_s > max_speed_mm_s {
+    // A driver's own speed may not exceed the envelope's bound on flange speed.
+    let within_speed = |section: &str, speed_mm_s: f64| {
+        if speed_mm_s > max_speed_mm_s {
             return Err(check.invalid(
-                "hses.translation_speed_mm_s",
-                &h.translation_speed_mm_s,
+                &format!("{section}.translation_speed_mm_s"),
+                &speed_mm_s,
                 &format!("up to safety.max_speed_mm_s = {max_speed_mm_s}"),
             ));
         }
+        Ok(())
+    };
+    let driver = if c.driver == DriverKind::Hses {
+        let h = driver_section(
+            &check,
+            "hses",
+            (c.hses.as_ref(), address),
+            "\"HOST:PORT\" of the controller (required with driver = \"hses\"; port 10040)",
+            "the keys address, timeout_ms, read_retries, translation_speed_mm_s, \
+             rotation_speed_deg_s, settle_timeout_ms, poll_interval_ms (docs/HSES.md)",
+            HsesDriverConfig::from_table,
+        )?;
+        within_speed("hses", h.translation_speed_mm_s)?;
         DriverSettings::Hses(h)
     } else if c.driver == DriverKind::Ur {
-        let u = ur_settings(&check, c.ur.as_ref(), address)?;
-        if u.translation_speed_mm_s > max_speed_mm_s {
-            return Err(check.invalid(
-                "ur.translation_speed_mm_s",
-                &u.translation_speed_mm_s,
-                &format!("up to safety.max_speed_mm_s = {max_speed_mm_s}"),
-            ));
-        }
+        let u = driver_section(
+            &check,
+            "ur",
+            (c.ur.as_ref(), address),
+            "the controller's host name or IP address (required with driver = \"ur\")",
+            "the keys address, rtde_port, script_port, frequency_hz, connect_timeout_ms, \
+             stale_timeout_ms, translation_speed_mm_s, rotation_speed_deg_s, \
+             acceleration_mm_s2, stop_deceleration_mm_s2, settle_timeout_ms (docs/UR.md)",
+            UrDriverConfig::from_table,
+        )?;
+        within_speed("ur", u.translation_speed_mm_s)?;
         DriverSettings::Ur(u)
     } else {
         DriverSettings::Sim(SimConfig {
@@ -386,17 +366,10 @@ impl DriverSettings {
     }
 }
 
-/// Why the configured driver could not be built.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum DriverConfigError {
-    #[error(transparent)]
-    Hses(#[from] HsesConfigError),
-    #[error(transparent)]
-    Ur(#[from] UrConfigError),
-}
-
 /// The configured driver, not yet configured or activated (nothing is sent here).
-pub fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>, DriverConfigError> {
+/// A driver's settings are validated again when it is built (`new`), so settings made in code
+/// get the same checks.
+pub fn make_driver(d: &DriverSettings) -> Result<Box<dyn RobotDriver>, SectionError> {
     Ok(match d {
         DriverSettings::Sim(c) => Box::new(SimDriver::new(*c)),
         DriverSettings::Hses(c) => Box::new(HsesDriver::new(c.clone())?),

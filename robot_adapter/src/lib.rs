@@ -12,6 +12,7 @@ pub mod hses;
 pub mod jog;
 pub mod latch;
 pub mod reset;
+pub mod section;
 pub mod sim;
 pub mod ur;
 pub mod watch;

@@ -9,12 +9,11 @@ use ipc_types::ipc::monotonic_ns;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::driver::{DriverError, DriverState, Lifecycle, RobotDriver, StepLimits};
 use robot_adapter::hses::codec::command;
-use robot_adapter::hses::{
-    FakeConfig, FakeServer, HsesConfigError, HsesDriver, HsesDriverConfig, MoveFate,
-};
+use robot_adapter::hses::{FakeConfig, FakeServer, HsesDriver, HsesDriverConfig, MoveFate};
 use robot_adapter::jog::{
     Axis, JogError, JogOptions, jog, jog_with, parse_camera_increment_mm_deg,
 };
+use robot_adapter::section::SectionError;
 use servo::Increment;
 use servo::handeye::HandEye;
 
@@ -535,7 +534,7 @@ fn config_validation_errors_name_the_key_and_range() {
     ];
     for (config, want) in cases {
         let e = config.validate().unwrap_err();
-        let HsesConfigError::Invalid { key, .. } = &e else {
+        let SectionError::Invalid { key, .. } = &e else {
             panic!("{e:?}");
         };
         assert_eq!(*key, want);
@@ -566,7 +565,7 @@ fn config_tables_are_parsed_with_defaults_and_unknown_keys_refused() {
 
     let t: toml::Table = toml::from_str("address = \"10.0.0.2:10040\"\ntimeout = 100\n").unwrap();
     let e = HsesDriverConfig::from_table(&t).unwrap_err();
-    assert!(matches!(e, HsesConfigError::Parse(_)));
+    assert!(matches!(e, SectionError::Parse { .. }));
     assert!(e.to_string().contains("timeout"), "{e}");
 
     let t: toml::Table = toml::from_str("timeout_ms = 100\n").unwrap();
@@ -576,7 +575,7 @@ fn config_tables_are_parsed_with_defaults_and_unknown_keys_refused() {
     let t: toml::Table = toml::from_str("address = \"10.0.0.2:10040\"\ntimeout_ms = 0\n").unwrap();
     assert!(matches!(
         HsesDriverConfig::from_table(&t),
-        Err(HsesConfigError::Invalid {
+        Err(SectionError::Invalid {
             key: "timeout_ms",
             ..
         })

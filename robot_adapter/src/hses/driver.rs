@@ -49,6 +49,7 @@ use super::codec::{
 };
 use super::error::HsesError;
 use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
+use crate::section::SectionError;
 
 /// Allowed range of `timeout_ms`.
 pub const TIMEOUT_MS_RANGE: RangeInclusive<u64> = 1..=10_000;
@@ -113,33 +114,14 @@ fn default_poll_interval_ms() -> u64 {
     10
 }
 
-/// Why an HSES driver configuration was refused.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum HsesConfigError {
-    #[error("hses.{key} = {value}: allowed {allowed}")]
-    Invalid {
-        /// The key inside `[hses]`, e.g. `timeout_ms`.
-        key: &'static str,
-        value: String,
-        allowed: String,
-    },
-    #[error("[hses]: {0}")]
-    Parse(String),
-}
+/// The section of robot.toml this driver's settings live in.
+const SECTION: &str = "hses";
 
-fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), HsesConfigError>
+fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), SectionError>
 where
     T: PartialOrd + Copy + std::fmt::Display,
 {
-    if r.contains(&v) {
-        Ok(())
-    } else {
-        Err(HsesConfigError::Invalid {
-            key,
-            value: v.to_string(),
-            allowed: format!("[{}, {}]", r.start(), r.end()),
-        })
-    }
+    crate::section::check_range(SECTION, key, v, r)
 }
 
 impl HsesDriverConfig {
@@ -157,18 +139,17 @@ impl HsesDriverConfig {
     }
 
     /// Parses and validates a `[hses]` table (unknown keys are refused).
-    pub fn from_table(table: &toml::Table) -> Result<Self, HsesConfigError> {
-        let c: Self = toml::Value::Table(table.clone())
-            .try_into()
-            .map_err(|e: toml::de::Error| HsesConfigError::Parse(e.message().to_owned()))?;
+    pub fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
+        let c: Self = crate::section::parse(SECTION, table)?;
         c.validate()?;
         Ok(c)
     }
 
     /// Checks every key; the error names the key and its allowed range.
-    pub fn validate(&self) -> Result<(), HsesConfigError> {
+    pub fn validate(&self) -> Result<(), SectionError> {
         if !address_is_well_formed(&self.address) {
-            return Err(HsesConfigError::Invalid {
+            return Err(SectionError::Invalid {
+                section: SECTION,
                 key: "address",
                 value: format!("{:?}", self.address),
                 allowed: "\"HOST:PORT\" with a port in [1, 65535] (IPv6 as \"[ADDR]:PORT\")".into(),
@@ -376,7 +357,7 @@ pub struct HsesDriver {
 
 impl HsesDriver {
     /// Validates `config`; nothing is sent until [`RobotDriver::configure`].
-    pub fn new(config: HsesDriverConfig) -> Result<Self, HsesConfigError> {
+    pub fn new(config: HsesDriverConfig) -> Result<Self, SectionError> {
         config.validate()?;
         Ok(Self {
             config,

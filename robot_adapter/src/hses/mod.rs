@@ -17,6 +17,6 @@ pub use codec::{
     AlarmData, CartesianMove, CartesianPosition, MoveKind, MoveSpeed, Reply, Request, ResetKind,
     RobotStatus, SpeedClass, isometry_from_units, tool_increment_from_isometry,
 };
-pub use driver::{HsesConfigError, HsesDriver, HsesDriverConfig, MoveFate, SentMove};
+pub use driver::{HsesDriver, HsesDriverConfig, MoveFate, SentMove};
 pub use error::{CodecError, HsesError};
 pub use fake::{Chaos, FakeConfig, FakeController, FakeServer, MotionEvent, ReplyFault};

@@ -47,6 +47,7 @@ use super::program::{INPUTS, KIND_HOLD, KIND_MOVE, OUTPUTS, control_program, sto
 use super::rtde::{Value, VarType, output_type, robot_mode, runtime_state, safety_mode};
 use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
 use crate::envelope::MotionTiming;
+use crate::section::SectionError;
 
 pub const FREQUENCY_HZ_RANGE: RangeInclusive<f64> = 1.0..=500.0;
 pub const CONNECT_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=10_000;
@@ -121,32 +122,14 @@ fn default_settle_timeout_ms() -> u64 {
     5_000
 }
 
-/// Why a UR driver configuration was refused.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum UrConfigError {
-    #[error("ur.{key} = {value}: allowed {allowed}")]
-    Invalid {
-        key: &'static str,
-        value: String,
-        allowed: String,
-    },
-    #[error("[ur]: {0}")]
-    Parse(String),
-}
+/// The section of robot.toml this driver's settings live in.
+const SECTION: &str = "ur";
 
-fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), UrConfigError>
+fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), SectionError>
 where
     T: PartialOrd + Copy + std::fmt::Display,
 {
-    if r.contains(&v) {
-        Ok(())
-    } else {
-        Err(UrConfigError::Invalid {
-            key,
-            value: v.to_string(),
-            allowed: format!("[{}, {}]", r.start(), r.end()),
-        })
-    }
+    crate::section::check_range(SECTION, key, v, r)
 }
 
 impl UrDriverConfig {
@@ -168,19 +151,18 @@ impl UrDriverConfig {
     }
 
     /// Parses and validates a `[ur]` table (unknown keys are refused).
-    pub fn from_table(table: &toml::Table) -> Result<Self, UrConfigError> {
-        let c: Self = toml::Value::Table(table.clone())
-            .try_into()
-            .map_err(|e: toml::de::Error| UrConfigError::Parse(e.message().to_owned()))?;
+    pub fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
+        let c: Self = crate::section::parse(SECTION, table)?;
         c.validate()?;
         Ok(c)
     }
 
     /// Checks every key; the error names the key and its allowed range.
-    pub fn validate(&self) -> Result<(), UrConfigError> {
+    pub fn validate(&self) -> Result<(), SectionError> {
         let a = &self.address;
         if a.is_empty() || a.contains(char::is_whitespace) || a.contains(['/', ',']) {
-            return Err(UrConfigError::Invalid {
+            return Err(SectionError::Invalid {
+                section: SECTION,
                 key: "address",
                 value: format!("{a:?}"),
                 allowed: "a host name or IP address (no port: see rtde_port, script_port)".into(),
@@ -206,7 +188,8 @@ impl UrDriverConfig {
         // Two package periods at least: one late package alone is not a fault.
         let period_ms = 1000.0 / self.frequency_hz;
         if (self.stale_timeout_ms as f64) < 2.0 * period_ms {
-            return Err(UrConfigError::Invalid {
+            return Err(SectionError::Invalid {
+                section: SECTION,
                 key: "stale_timeout_ms",
                 value: self.stale_timeout_ms.to_string(),
                 allowed: format!(
@@ -354,7 +337,7 @@ pub struct UrDriver {
 
 impl UrDriver {
     /// Validates `config`; nothing is sent until [`RobotDriver::configure`].
-    pub fn new(config: UrDriverConfig) -> Result<Self, UrConfigError> {
+    pub fn new(config: UrDriverConfig) -> Result<Self, SectionError> {
         config.validate()?;
         Ok(Self {
             config,
@@ -967,7 +950,7 @@ mod tests {
         t.insert("speed".into(), 1.into());
         assert!(matches!(
             UrDriverConfig::from_table(&t),
-            Err(UrConfigError::Parse(_))
+            Err(SectionError::Parse { .. })
         ));
     }
 }

@@ -10,6 +10,6 @@ pub mod program;
 pub mod rtde;
 
 pub use client::{RtdeClient, send_script};
-pub use driver::{Sample, UrConfigError, UrDriver, UrDriverConfig};
+pub use driver::{Sample, UrDriver, UrDriverConfig};
 pub use error::RtdeError;
 pub use fake::{FakeEvent, FakeUr, FakeUrConfig, Robot, WireFault};

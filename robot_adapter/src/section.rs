@@ -1,0 +1,59 @@
+//! A driver's own configuration section (`[hses]`, `[ur]`): parsed with unknown keys refused,
+//! every key checked against its allowed range. The errors name `<section>.<key>`, so
+//! [`crate::config`] turns them into file/key/range errors without knowing the driver.
+
+use std::ops::RangeInclusive;
+
+/// Why a driver's section was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SectionError {
+    #[error("{section}.{key} = {value}: allowed {allowed}")]
+    Invalid {
+        /// The section, e.g. `hses`.
+        section: &'static str,
+        /// The key inside it, e.g. `timeout_ms`.
+        key: &'static str,
+        value: String,
+        allowed: String,
+    },
+    #[error("[{section}]: {reason}")]
+    Parse {
+        section: &'static str,
+        reason: String,
+    },
+}
+
+/// Deserializes `table` as `section` (the type's serde rules refuse unknown keys).
+pub fn parse<T: serde::de::DeserializeOwned>(
+    section: &'static str,
+    table: &toml::Table,
+) -> Result<T, SectionError> {
+    toml::Value::Table(table.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| SectionError::Parse {
+            section,
+            reason: e.message().to_owned(),
+        })
+}
+
+/// `section.key = v` must lie in `r`.
+pub fn check_range<T>(
+    section: &'static str,
+    key: &'static str,
+    v: T,
+    r: &RangeInclusive<T>,
+) -> Result<(), SectionError>
+where
+    T: PartialOrd + Copy + std::fmt::Display,
+{
+    if r.contains(&v) {
+        Ok(())
+    } else {
+        Err(SectionError::Invalid {
+            section,
+            key,
+            value: v.to_string(),
+            allowed: format!("[{}, {}]", r.start(), r.end()),
+        })
+    }
+}
