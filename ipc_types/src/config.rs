@@ -13,7 +13,7 @@ use std::path::Path;
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 
-use crate::ipc::{DEFAULT_PREFIX, IpcSettings, Transport};
+use crate::ipc::{DEFAULT_PREFIX, EventKind, IpcSettings, Transport};
 
 pub use desired::{Desired, DesiredFile, desired_features};
 pub use hand_eye::HandEyeSection;
@@ -62,6 +62,11 @@ pub struct IpcSection {
     /// comparison); every daemon of a system must use the same one.
     #[serde(default)]
     pub transport: Transport,
+    /// How iceoryx2 notifications wake a listener: `"socket"` (default, iceoryx2's own, what
+    /// peers in other languages use) or `"semaphore"` (a futex in shared memory, faster; see
+    /// docs/BENCHMARKS.md); every process of a system must use the same one.
+    #[serde(default)]
+    pub event: EventKind,
 }
 
 fn default_prefix() -> String {
@@ -74,6 +79,7 @@ impl Default for IpcSection {
             prefix: default_prefix(),
             root_path: None,
             transport: Transport::Iceoryx2,
+            event: EventKind::Socket,
         }
     }
 }
@@ -85,6 +91,7 @@ impl IpcSection {
             prefix: self.prefix.clone(),
             root_path: self.root_path.clone(),
             transport: self.transport,
+            event: self.event,
         }
         .with_env_overrides();
         if s.prefix.is_empty()
@@ -127,6 +134,9 @@ pub struct IpcArgs {
     /// The system's transport (`[ipc] transport` of its daemons).
     #[arg(long, value_enum, default_value = "iceoryx2")]
     pub transport: Transport,
+    /// The system's iceoryx2 event kind (`[ipc] event` of its daemons).
+    #[arg(long, value_enum, default_value = "socket")]
+    pub ipc_event: EventKind,
 }
 
 impl IpcArgs {
@@ -137,6 +147,7 @@ impl IpcArgs {
             prefix: self.ipc_prefix.clone(),
             root_path: self.ipc_root.clone(),
             transport: self.transport,
+            event: self.ipc_event,
         };
         s.validate()?;
         Ok(s)

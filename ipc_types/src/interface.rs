@@ -189,7 +189,7 @@ fn read_one<T: Message>(
     spec: StreamSpec,
 ) -> Result<ServiceSettings, IpcError> {
     use iceoryx2::service::port_factory::PortFactory as _;
-    let (ps, ev) = crate::ipc::open_pair::<T>(node, &spec)?;
+    let (ps, ev) = crate::ipc::open_pair::<T, _>(node, &spec)?;
     let c = ps.static_config();
     let t = c.message_type_details();
     let e = ev.static_config();

@@ -19,7 +19,11 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2_bb_elementary_traits::testing::abandonable::Abandonable;
+use iceoryx2_cal::shm_allocator::bump_allocator::BumpAllocator;
+use iceoryx2_cal::shm_allocator::pool_allocator::PoolAllocator;
 
 use crate::services::StreamSpec;
 use crate::uds::{UdsBus, UdsReceiver, UdsSender};
@@ -40,8 +44,70 @@ pub enum Transport {
 pub trait Message: Debug + ZeroCopySend + Copy + Pod + 'static {}
 impl<T: Debug + ZeroCopySend + Copy + Pod + 'static> Message for T {}
 
-/// The iceoryx2 service variant: shared memory, inter-process.
+/// The iceoryx2 service variant of `[ipc] event = "socket"`: iceoryx2's own `ipc::Service`,
+/// whose notifications are Unix datagrams (what peers in other languages use by default).
 pub type Svc = ipc::Service;
+
+/// How a stream's notifications wake its listeners (`[ipc] event`). Every process of a system
+/// must use the same one: a notifier of one kind cannot reach a listener of the other, so an
+/// event service records its kind ([`EVENT_ATTRIBUTE`]) and a mismatch is refused at open.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EventKind {
+    /// iceoryx2's default: a Unix datagram per notification, a listener is a file descriptor.
+    #[default]
+    Socket,
+    /// A process-shared semaphore (a futex) in the listener's shared memory: no socket, no
+    /// file descriptor ([`SemSvc`]).
+    Semaphore,
+}
+
+impl EventKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            EventKind::Socket => "socket",
+            EventKind::Semaphore => "semaphore",
+        }
+    }
+}
+
+/// The event service attribute naming its [`EventKind`]; absent means `socket` (a service
+/// created by a peer that sets no attributes, e.g. iceoryx2's Python binding).
+pub const EVENT_ATTRIBUTE: &str = "vservo/event";
+
+/// The iceoryx2 service variant of `[ipc] event = "semaphore"`: `ipc::Service` with the event
+/// concept replaced by iceoryx2-cal's process-shared semaphore. The data path (shared memory,
+/// connections, static storage) is `ipc::Service`'s, so only the event services differ.
+/// Ports are mutex-protected (as in `ipc_threadsafe`) so a [`crate::wait::Waiter`] can hand a
+/// listener or a notifier to its helper threads; uncontended, the lock costs tens of ns.
+#[derive(Debug, Clone)]
+pub struct SemSvc {}
+
+impl iceoryx2::service::Service for SemSvc {
+    type StaticStorage = iceoryx2_cal::static_storage::recommended::Ipc;
+    type ConfigSerializer = iceoryx2_cal::serialize::recommended::Recommended;
+    type PersistentDynamicStorage<T: Debug + Send + Sync + ZeroCopySend + 'static> =
+        iceoryx2_cal::dynamic_storage::recommended::PersistentIpc<T>;
+    type Bag = iceoryx2_cal::bag::recommended::Recommended;
+    type DynamicStorage<T: Debug + Send + Sync + ZeroCopySend + 'static> =
+        iceoryx2_cal::dynamic_storage::recommended::Ipc<T>;
+    type ServiceNameHasher = iceoryx2_cal::hash::recommended::Recommended;
+    type SharedMemory = iceoryx2_cal::shared_memory::recommended::Ipc<PoolAllocator>;
+    type ResizableSharedMemory =
+        iceoryx2_cal::resizable_shared_memory::recommended::Ipc<PoolAllocator>;
+    type Connection = iceoryx2_cal::zero_copy_connection::recommended::Ipc;
+    type Event = iceoryx2_cal::event::SemaphoreShmCountingBitSet;
+    type Monitoring = iceoryx2_cal::monitoring::recommended::Ipc;
+    type Reactor = iceoryx2_cal::reactor::recommended::Ipc;
+    type ArcThreadSafetyPolicy<T: Send + Debug + Abandonable> =
+        iceoryx2_cal::arc_sync_policy::mutex_protected::MutexProtected<T>;
+    type BlackboardMgmt<KeyType: Send + Sync + Debug + ZeroCopySend + 'static> =
+        iceoryx2_cal::dynamic_storage::recommended::Ipc<KeyType>;
+    type BlackboardPayload = iceoryx2_cal::shared_memory::recommended::Ipc<BumpAllocator>;
+    type UniqueId = iceoryx2::unique_id_generator::unique_system_id::UniqueSystemId;
+}
+
+impl iceoryx2::service::internal::ServiceInternal<SemSvc> for SemSvc {}
 
 /// Environment variable overriding the configured iceoryx2 file prefix.
 pub const ENV_PREFIX: &str = "VSERVO_IPC_PREFIX";
@@ -96,6 +162,8 @@ pub struct IpcSettings {
     /// private default of [`default_root`].
     pub root_path: Option<String>,
     pub transport: Transport,
+    /// The iceoryx2 event kind (ignored with the UDS transport).
+    pub event: EventKind,
 }
 
 impl Default for IpcSettings {
@@ -104,6 +172,7 @@ impl Default for IpcSettings {
             prefix: DEFAULT_PREFIX.to_owned(),
             root_path: None,
             transport: Transport::Iceoryx2,
+            event: EventKind::Socket,
         }
     }
 }
@@ -237,6 +306,7 @@ pub struct Node {
 
 enum NodeInner {
     Iceoryx2(iceoryx2::node::Node<Svc>),
+    Semaphore(iceoryx2::node::Node<SemSvc>),
     Uds(UdsBus),
 }
 
@@ -251,9 +321,14 @@ pub fn open_node(name: &str, settings: &IpcSettings) -> Result<Node, IpcError> {
     // (iceoryx2 0.10 asks for owner-only modes on its own files; the umask covers the rest).
     rustix::process::umask(rustix::fs::Mode::from_raw_mode(0o077));
     let inner = match settings.transport {
-        Transport::Iceoryx2 => {
-            NodeInner::Iceoryx2(create_node(name, settings, SignalHandlingMode::Disabled)?)
-        }
+        Transport::Iceoryx2 => match settings.event {
+            EventKind::Socket => {
+                NodeInner::Iceoryx2(create_node(name, settings, SignalHandlingMode::Disabled)?)
+            }
+            EventKind::Semaphore => {
+                NodeInner::Semaphore(create_node(name, settings, SignalHandlingMode::Disabled)?)
+            }
+        },
         Transport::Uds => NodeInner::Uds(UdsBus::open(settings)?),
     };
     owner_only_after(settings);
@@ -321,11 +396,11 @@ pub(crate) fn raw_node(
     create_node(name, settings, SignalHandlingMode::Disabled)
 }
 
-fn create_node(
+fn create_node<S: iceoryx2::service::Service>(
     name: &str,
     settings: &IpcSettings,
     mode: SignalHandlingMode,
-) -> Result<iceoryx2::node::Node<Svc>, IpcError> {
+) -> Result<iceoryx2::node::Node<S>, IpcError> {
     let config = settings.to_config()?;
     let node_name = NodeName::new(name).map_err(|e| IpcError::InvalidName {
         what: "node name",
@@ -336,7 +411,7 @@ fn create_node(
         .name(&node_name)
         .config(&config)
         .signal_handling_mode(mode)
-        .create::<Svc>()
+        .create::<S>()
         .map_err(|e| IpcError::Node {
             name: name.to_owned(),
             reason: format!("{e:?}"),
@@ -484,17 +559,29 @@ fn service_name(spec: &StreamSpec) -> Result<ServiceName, IpcError> {
 }
 
 /// A stream's publish-subscribe and event port factories.
-pub(crate) type Pair<T> = (
-    publish_subscribe::PortFactory<Svc, T, ()>,
-    event::PortFactory<Svc>,
+pub(crate) type Pair<T, S = Svc> = (
+    publish_subscribe::PortFactory<S, T, ()>,
+    event::PortFactory<S>,
 );
+
+/// The event kind a service variant's event services use.
+trait EventVariant: iceoryx2::service::Service {
+    const KIND: EventKind;
+}
+impl EventVariant for Svc {
+    const KIND: EventKind = EventKind::Socket;
+}
+impl EventVariant for SemSvc {
+    const KIND: EventKind = EventKind::Semaphore;
+}
 
 /// Opens (or creates) a stream's two services with the spec's settings. Every daemon passes the
 /// same spec, so whoever comes first creates the service and the others' opens are compatible.
-pub(crate) fn open_pair<T: Message>(
-    node: &iceoryx2::node::Node<Svc>,
+#[allow(private_bounds)]
+pub(crate) fn open_pair<T: Message, S: EventVariant>(
+    node: &iceoryx2::node::Node<S>,
     spec: &StreamSpec,
-) -> Result<Pair<T>, IpcError> {
+) -> Result<Pair<T, S>, IpcError> {
     let name = service_name(spec)?;
     let ps = node
         .service_builder(&name)
@@ -545,12 +632,70 @@ pub(crate) fn open_pair<T: Message>(
             reason: "it was created without safe overflow".into(),
         });
     }
-    let ev = node
-        .service_builder(&name)
-        .event()
-        .open_or_create()
-        .map_err(service_error("opening event service", spec.name))?;
+    let ev = open_event::<S>(node, &name, spec)?;
     Ok((ps, ev))
+}
+
+/// Opens (or creates) a stream's event service, refusing one of the other [`EventKind`]: its
+/// notifications would never reach this process (or this process's never reach its peers).
+/// A semaphore service is created with [`EVENT_ATTRIBUTE`] `= "semaphore"` and requires it on
+/// open; a socket one accepts the attribute absent (peers that set none) or `"socket"`.
+fn open_event<S: EventVariant>(
+    node: &iceoryx2::node::Node<S>,
+    name: &ServiceName,
+    spec: &StreamSpec,
+) -> Result<event::PortFactory<S>, IpcError> {
+    let key = AttributeKey::new(EVENT_ATTRIBUTE.as_bytes()).map_err(|e| IpcError::InvalidName {
+        what: "attribute key",
+        value: EVENT_ATTRIBUTE.into(),
+        reason: format!("{e:?}"),
+    })?;
+    let value = AttributeValue::new(S::KIND.name().as_bytes()).map_err(|e| {
+        IpcError::InvalidName {
+            what: "attribute value",
+            value: S::KIND.name().into(),
+            reason: format!("{e:?}"),
+        }
+    })?;
+    let mut verifier = AttributeVerifier::new();
+    if S::KIND == EventKind::Semaphore {
+        verifier = verifier
+            .require(&key, &value)
+            .map_err(service_error("requiring the event kind of", spec.name))?;
+    }
+    let mismatch = |found: &str| IpcError::Service {
+        op: "refusing the existing event service",
+        service: spec.name,
+        reason: format!(
+            "it uses [ipc] event = \"{found}\", this process \"{}\": every process of a \
+             system must use the same event kind (docs/DAEMONS.md)",
+            S::KIND.name()
+        ),
+    };
+    let ev = node
+        .service_builder(name)
+        .event()
+        .open_or_create_with_attributes(&verifier)
+        .map_err(|e| {
+            let reason = format!("{e:?}");
+            if reason.contains("IncompatibleAttributes") {
+                mismatch(EventKind::Socket.name())
+            } else {
+                IpcError::Service {
+                    op: "opening event service",
+                    service: spec.name,
+                    reason,
+                }
+            }
+        })?;
+    let found = iceoryx2::service::port_factory::PortFactory::attributes(&ev)
+        .key_value(&key, 0)
+        .map(ToString::to_string);
+    let found = found.as_deref().unwrap_or(EventKind::Socket.name());
+    if found != S::KIND.name() {
+        return Err(mismatch(found));
+    }
+    Ok(ev)
 }
 
 /// The error of iceoryx2 operation `op` on the stream named `service`.
@@ -565,23 +710,66 @@ fn service_error<E: std::fmt::Debug>(
     }
 }
 
+/// Event ids vservo's own notifiers use inside a process ([`crate::wait::Waiter`]'s helper
+/// threads): a wake-up of the loop, and a helper thread's stop. They are never counted as a
+/// publisher's notification. Publishers notify with iceoryx2's default id (0).
+pub(crate) const RING_EVENT_ID: usize = 255;
+pub(crate) const STOP_EVENT_ID: usize = 254;
+
 /// The sending end of a stream: an iceoryx2 publisher plus a notifier, or a UDS sender.
 pub struct Sender<T: Message> {
     spec: StreamSpec,
     inner: SenderInner<T>,
 }
 
+struct IoxSender<S: iceoryx2::service::Service, T: Message> {
+    publisher: Publisher<S, T, ()>,
+    notifier: Notifier<S>,
+    _ps: publish_subscribe::PortFactory<S, T, ()>,
+    _ev: event::PortFactory<S>,
+}
+
 // One per stream, made at start: its size does not matter, and a Box would cost an indirection
 // per message.
 #[allow(clippy::large_enum_variant)]
 enum SenderInner<T: Message> {
-    Iceoryx2 {
-        publisher: Publisher<Svc, T, ()>,
-        notifier: Notifier<Svc>,
-        _ps: publish_subscribe::PortFactory<Svc, T, ()>,
-        _ev: event::PortFactory<Svc>,
-    },
+    Iceoryx2(IoxSender<Svc, T>),
+    Semaphore(IoxSender<SemSvc, T>),
     Uds(UdsSender<T>),
+}
+
+impl<S: EventVariant, T: Message> IoxSender<S, T> {
+    fn open(node: &iceoryx2::node::Node<S>, spec: &StreamSpec) -> Result<Self, IpcError> {
+        let (ps, ev) = open_pair::<T, S>(node, spec)?;
+        let publisher = ps
+            .publisher_builder()
+            .create()
+            .map_err(service_error("creating a publisher on", spec.name))?;
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(service_error("creating a notifier on", spec.name))?;
+        Ok(Self {
+            publisher,
+            notifier,
+            _ps: ps,
+            _ev: ev,
+        })
+    }
+
+    fn send(&self, msg: &T, service: &'static str) -> Result<(), IpcError> {
+        crate::alloc::attribute_publish(|| self.publisher.send_copy(*msg)).map_err(|e| {
+            IpcError::Send {
+                service,
+                reason: format!("{e:?}"),
+            }
+        })?;
+        self.notifier.notify().map_err(|e| IpcError::Send {
+            service,
+            reason: format!("{e:?}"),
+        })?;
+        Ok(())
+    }
 }
 
 impl<T: Message> Sender<T> {
@@ -590,23 +778,8 @@ impl<T: Message> Sender<T> {
     pub fn open(node: &Node, spec: StreamSpec) -> Result<Self, IpcError> {
         let inner = match &node.inner {
             NodeInner::Uds(bus) => SenderInner::Uds(UdsSender::open(bus, spec)?),
-            NodeInner::Iceoryx2(node) => {
-                let (ps, ev) = open_pair::<T>(node, &spec)?;
-                let publisher = ps
-                    .publisher_builder()
-                    .create()
-                    .map_err(service_error("creating a publisher on", spec.name))?;
-                let notifier = ev
-                    .notifier_builder()
-                    .create()
-                    .map_err(service_error("creating a notifier on", spec.name))?;
-                SenderInner::Iceoryx2 {
-                    publisher,
-                    notifier,
-                    _ps: ps,
-                    _ev: ev,
-                }
-            }
+            NodeInner::Iceoryx2(node) => SenderInner::Iceoryx2(IoxSender::open(node, &spec)?),
+            NodeInner::Semaphore(node) => SenderInner::Semaphore(IoxSender::open(node, &spec)?),
         };
         Ok(Self { spec, inner })
     }
@@ -616,25 +789,11 @@ impl<T: Message> Sender<T> {
         match &self.inner {
             SenderInner::Uds(tx) => {
                 crate::alloc::attribute_publish(|| tx.send(msg))?;
+                Ok(())
             }
-            SenderInner::Iceoryx2 {
-                publisher,
-                notifier,
-                ..
-            } => {
-                crate::alloc::attribute_publish(|| publisher.send_copy(*msg)).map_err(|e| {
-                    IpcError::Send {
-                        service: self.spec.name,
-                        reason: format!("{e:?}"),
-                    }
-                })?;
-                notifier.notify().map_err(|e| IpcError::Send {
-                    service: self.spec.name,
-                    reason: format!("{e:?}"),
-                })?;
-            }
+            SenderInner::Iceoryx2(tx) => tx.send(msg, self.spec.name),
+            SenderInner::Semaphore(tx) => tx.send(msg, self.spec.name),
         }
-        Ok(())
     }
 }
 
@@ -651,40 +810,92 @@ pub struct Receiver<T: Message> {
 /// Unnotified samples after which a receiver warns (once) that its publisher does not notify.
 pub const UNNOTIFIED_WARNING: u64 = 10;
 
+struct IoxReceiver<S: iceoryx2::service::Service, T: Message> {
+    subscriber: Subscriber<S, T, ()>,
+    listener: Listener<S>,
+    _ps: publish_subscribe::PortFactory<S, T, ()>,
+    ev: event::PortFactory<S>,
+}
+
 // One per stream, made at start: its size does not matter, and a Box would cost an indirection
 // per message.
 #[allow(clippy::large_enum_variant)]
 enum ReceiverInner<T: Message> {
-    Iceoryx2 {
-        subscriber: Subscriber<Svc, T, ()>,
-        listener: Listener<Svc>,
-        _ps: publish_subscribe::PortFactory<Svc, T, ()>,
-        _ev: event::PortFactory<Svc>,
-    },
+    Iceoryx2(IoxReceiver<Svc, T>),
+    Semaphore(IoxReceiver<SemSvc, T>),
     Uds(UdsReceiver<T>),
+}
+
+/// What a [`crate::wait::Waiter`] waits on for a receiver.
+pub(crate) enum WaitSource<'a> {
+    /// Readable when a message may be queued (a socket listener, a UDS socket).
+    Fd(BorrowedFd<'a>),
+    /// A semaphore stream: the Waiter makes listeners of its own on this event service.
+    Semaphore(&'a event::PortFactory<SemSvc>),
+}
+
+impl<S: EventVariant, T: Message> IoxReceiver<S, T> {
+    fn open(node: &iceoryx2::node::Node<S>, spec: &StreamSpec) -> Result<Self, IpcError> {
+        let (ps, ev) = open_pair::<T, S>(node, spec)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(service_error("creating a subscriber on", spec.name))?;
+        let listener = ev
+            .listener_builder()
+            .create()
+            .map_err(service_error("creating a listener on", spec.name))?;
+        Ok(Self {
+            subscriber,
+            listener,
+            _ps: ps,
+            ev,
+        })
+    }
+
+    /// Consumes pending notifications, then hands every queued sample to `f`; returns the
+    /// count and whether a publisher's notification was among those consumed.
+    fn drain(
+        &self,
+        service: &'static str,
+        mut f: impl FnMut(&T),
+    ) -> Result<(usize, bool), IpcError> {
+        // Consume the notifications first: a sample sent after this point re-arms the listener,
+        // so nothing is left queued without a pending wake-up.
+        let mut notified = false;
+        self.listener
+            .try_wait(|a| notified |= a.id.as_value() < STOP_EVENT_ID)
+            .map_err(|e| IpcError::Receive {
+                service,
+                reason: format!("{e:?}"),
+            })?;
+        let mut n = 0;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    n += 1;
+                    f(&*sample);
+                }
+                Ok(None) => return Ok((n, notified)),
+                Err(e) => {
+                    return Err(IpcError::Receive {
+                        service,
+                        reason: format!("{e:?}"),
+                    });
+                }
+            }
+        }
+    }
 }
 
 impl<T: Message> Receiver<T> {
     pub fn open(node: &Node, spec: StreamSpec) -> Result<Self, IpcError> {
         let inner = match &node.inner {
             NodeInner::Uds(bus) => ReceiverInner::Uds(UdsReceiver::open(bus, spec)?),
-            NodeInner::Iceoryx2(node) => {
-                let (ps, ev) = open_pair::<T>(node, &spec)?;
-                let subscriber = ps
-                    .subscriber_builder()
-                    .buffer_size(spec.buffer)
-                    .create()
-                    .map_err(service_error("creating a subscriber on", spec.name))?;
-                let listener = ev
-                    .listener_builder()
-                    .create()
-                    .map_err(service_error("creating a listener on", spec.name))?;
-                ReceiverInner::Iceoryx2 {
-                    subscriber,
-                    listener,
-                    _ps: ps,
-                    _ev: ev,
-                }
+            NodeInner::Iceoryx2(node) => ReceiverInner::Iceoryx2(IoxReceiver::open(node, &spec)?),
+            NodeInner::Semaphore(node) => {
+                ReceiverInner::Semaphore(IoxReceiver::open(node, &spec)?)
             }
         };
         Ok(Self {
@@ -692,6 +903,11 @@ impl<T: Message> Receiver<T> {
             inner,
             unnotified: std::cell::Cell::new(0),
         })
+    }
+
+    /// The stream's name.
+    pub fn name(&self) -> &'static str {
+        self.spec.name
     }
 
     /// Samples found queued by a drain that consumed no notification of this stream: a
@@ -703,59 +919,42 @@ impl<T: Message> Receiver<T> {
         self.unnotified.get()
     }
 
-    /// What a [`crate::wait::Waiter`] waits on: readable when a message may be queued.
-    pub fn fd(&self) -> BorrowedFd<'_> {
+    /// The descriptor that is readable when a message may be queued; `None` for a semaphore
+    /// stream (`[ipc] event = "semaphore"`), which has none: a [`crate::wait::Waiter`] waits
+    /// on its semaphore instead.
+    pub fn fd(&self) -> Option<BorrowedFd<'_>> {
+        match self.wait_source() {
+            WaitSource::Fd(fd) => Some(fd),
+            WaitSource::Semaphore(_) => None,
+        }
+    }
+
+    pub(crate) fn wait_source(&self) -> WaitSource<'_> {
         match &self.inner {
-            ReceiverInner::Uds(rx) => rx.fd(),
-            ReceiverInner::Iceoryx2 { listener, .. } => {
+            ReceiverInner::Uds(rx) => WaitSource::Fd(rx.fd()),
+            ReceiverInner::Iceoryx2(rx) => {
                 // SAFETY: the listener's descriptor stays open while `listener` (and so `self`)
                 // lives, which bounds the returned borrow.
-                unsafe { BorrowedFd::borrow_raw(listener.file_descriptor().native_handle()) }
+                WaitSource::Fd(unsafe {
+                    BorrowedFd::borrow_raw(rx.listener.file_descriptor().native_handle())
+                })
             }
+            ReceiverInner::Semaphore(rx) => WaitSource::Semaphore(&rx.ev),
         }
     }
 
     /// Consumes pending notifications and hands every queued sample, oldest first, to `f`.
     /// Returns how many samples there were.
-    pub fn drain(&self, mut f: impl FnMut(&T)) -> Result<usize, IpcError> {
-        let (subscriber, listener) = match &self.inner {
+    pub fn drain(&self, f: impl FnMut(&T)) -> Result<usize, IpcError> {
+        let (n, notified) = match &self.inner {
             ReceiverInner::Uds(rx) => return rx.drain(f),
-            ReceiverInner::Iceoryx2 {
-                subscriber,
-                listener,
-                ..
-            } => (subscriber, listener),
+            ReceiverInner::Iceoryx2(rx) => rx.drain(self.spec.name, f)?,
+            ReceiverInner::Semaphore(rx) => rx.drain(self.spec.name, f)?,
         };
-        // Consume the notifications first: a sample sent after this point re-arms the listener,
-        // so nothing is left queued without a pending wake-up.
-        let mut notified = false;
-        listener
-            .try_wait(|_| notified = true)
-            .map_err(|e| IpcError::Receive {
-                service: self.spec.name,
-                reason: format!("{e:?}"),
-            })?;
-        let mut n = 0;
-        loop {
-            match subscriber.receive() {
-                Ok(Some(sample)) => {
-                    n += 1;
-                    f(&*sample);
-                }
-                Ok(None) => {
-                    if !notified && n > 0 {
-                        self.count_unnotified(n as u64);
-                    }
-                    return Ok(n);
-                }
-                Err(e) => {
-                    return Err(IpcError::Receive {
-                        service: self.spec.name,
-                        reason: format!("{e:?}"),
-                    });
-                }
-            }
+        if !notified && n > 0 {
+            self.count_unnotified(n as u64);
         }
+        Ok(n)
     }
 
     fn count_unnotified(&self, n: u64) {

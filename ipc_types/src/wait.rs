@@ -15,6 +15,10 @@
 //! the last one plus the median of the last three intervals, so a stream that stops or turns
 //! irregular costs at most one window per wait, and nothing once it has stopped.
 //!
+//! With `[ipc] event = "semaphore"` a stream's listener is a semaphore, not a descriptor: the
+//! loop then sleeps on the semaphore of its anticipated stream and helper threads watch the
+//! rest ([`semaphore`]). Busy polling and spin windows spin on that semaphore the same way.
+//!
 //! A source stays ready until it is consumed: a listener by
 //! [`crate::ipc::Receiver::drain`], a timer by this module (before the callback).
 #![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
@@ -31,7 +35,10 @@ use rustix::time::{
     timerfd_settime,
 };
 
-use crate::ipc::{IpcError, Receiver, monotonic_ns};
+use crate::ipc::{IpcError, Receiver, STOP_EVENT_ID, WaitSource, monotonic_ns};
+
+mod semaphore;
+use semaphore::{Bell, DEADLINE_BIT, FAILED_BIT, SIGNAL_BIT, SemSource, Shared, token_bit};
 
 /// Sources one [`Waiter`] can hold (listeners and timers together).
 pub const MAX_SOURCES: usize = 8;
@@ -105,8 +112,9 @@ pub struct Waiter {
     /// `Some` for timer tokens, indexed by token.
     timers: [Option<Timer>; MAX_SOURCES],
     sources: usize,
-    /// One slot per descriptor in the set: the sources, the signal pipe, the deadline timer.
-    events: [MaybeUninit<epoll::Event>; MAX_SOURCES + 2],
+    /// One slot per descriptor in the set: the sources, the signal pipe, the deadline timer,
+    /// the semaphore streams' eventfd.
+    events: [MaybeUninit<epoll::Event>; MAX_SOURCES + 3],
     busy_poll: bool,
     /// The timeouts' clock: a one-shot timerfd in the set, so a timeout or a spin window
     /// opens to the ns (epoll_pwait's own timeout has whole milliseconds; epoll_pwait2 needs
@@ -118,6 +126,37 @@ pub struct Waiter {
     spin_window_ns: u64,
     cadence: Cadence,
     spin_stats: SpinStats,
+    /// Semaphore streams added, until the first wait starts their threads.
+    sem_sources: Vec<SemSource>,
+    /// Descriptor streams added (a loop sleeping on a semaphore cannot watch them).
+    fd_streams: usize,
+    started: bool,
+    sem: Option<SemState>,
+}
+
+/// The running semaphore path (see [`semaphore`]).
+struct SemState {
+    shared: std::sync::Arc<Shared>,
+    /// The anticipated stream's listener, which the loop sleeps on, if there is one.
+    primary: Option<(Token, iceoryx2::port::listener::Listener<crate::ipc::SemSvc>)>,
+    streams: Vec<semaphore::StreamThread>,
+    /// The epoll helper and its stop eventfd (with a primary).
+    helper: Option<(std::thread::JoinHandle<()>, OwnedFd)>,
+    /// The eventfd the stream threads ring (without a primary; in the epoll set).
+    wake_fd: Option<OwnedFd>,
+}
+
+/// What one semaphore-path wait collected.
+#[derive(Default)]
+struct Got {
+    primary: bool,
+    bits: u64,
+}
+
+impl Got {
+    fn any(&self) -> bool {
+        self.primary || self.bits & !DEADLINE_BIT != 0
+    }
 }
 
 /// Why an internal wait step ended without a ready count.
@@ -136,6 +175,16 @@ impl From<IpcError> for Stop {
 /// epoll user data of the signal pipe and the deadline timer (sources use 0..MAX_SOURCES).
 const SIGNAL_DATA: u64 = u64::MAX;
 const DEADLINE_DATA: u64 = u64::MAX - 1;
+/// epoll user data of the semaphore streams' eventfd (without a primary).
+const WAKE_DATA: u64 = u64::MAX - 3;
+
+fn new_eventfd(what: &str) -> Result<OwnedFd, IpcError> {
+    rustix::event::eventfd(
+        0,
+        rustix::event::EventfdFlags::CLOEXEC | rustix::event::EventfdFlags::NONBLOCK,
+    )
+    .map_err(|e| wait_error(what, e))
+}
 
 fn wait_error(what: &str, e: impl std::fmt::Display) -> IpcError {
     IpcError::Wait {
@@ -205,13 +254,17 @@ impl Waiter {
             signals: rx,
             timers: Default::default(),
             sources: 0,
-            events: [const { MaybeUninit::uninit() }; MAX_SOURCES + 2],
+            events: [const { MaybeUninit::uninit() }; MAX_SOURCES + 3],
             busy_poll: crate::realtime::busy_poll(),
             deadline,
             deadline_armed: None,
             spin_window_ns: crate::realtime::spin_window_ns(),
             cadence: Cadence::default(),
             spin_stats: SpinStats::default(),
+            sem_sources: Vec::new(),
+            fd_streams: 0,
+            started: false,
+            sem: None,
         })
     }
 
@@ -230,8 +283,110 @@ impl Waiter {
         &mut self,
         rx: &Receiver<T>,
     ) -> Result<Token, IpcError> {
-        // epoll keeps its own reference to the open file after this call.
-        self.add_fd(rx.fd(), "adding a stream listener")
+        if self.started {
+            return Err(wait_error(
+                "adding a stream",
+                "streams are added before the first wait",
+            ));
+        }
+        match rx.wait_source() {
+            WaitSource::Fd(fd) => {
+                // epoll keeps its own reference to the open file after this call.
+                let token = self.add_fd(fd, "adding a stream listener")?;
+                self.fd_streams += 1;
+                Ok(token)
+            }
+            WaitSource::Semaphore(ev) => {
+                if self.sources >= MAX_SOURCES {
+                    return Err(wait_error(
+                        "adding a stream",
+                        format!("more than {MAX_SOURCES} sources"),
+                    ));
+                }
+                let token = Token(self.sources as u8);
+                self.sem_sources
+                    .push(SemSource::new(usize::from(token.0), rx.name(), ev)?);
+                self.sources += 1;
+                Ok(token)
+            }
+        }
+    }
+
+    /// Starts the semaphore path's threads (at the first wait, once the anticipated stream is
+    /// known); nothing without semaphore streams.
+    fn start(&mut self) -> Result<(), IpcError> {
+        use std::sync::Arc;
+        self.started = true;
+        if self.sem_sources.is_empty() {
+            return Ok(());
+        }
+        let shared = Arc::new(Shared::new());
+        let anticipated = self.cadence.token.map(|t| usize::from(t.0));
+        let primary = self
+            .sem_sources
+            .iter()
+            .position(|s| Some(s.token) == anticipated);
+        let dup = |fd: &OwnedFd| {
+            fd.try_clone()
+                .map_err(|e| wait_error("duplicating a descriptor", e))
+        };
+        let mut state = SemState {
+            shared: shared.clone(),
+            primary: None,
+            streams: Vec::new(),
+            helper: None,
+            wake_fd: None,
+        };
+        let bell = if let Some(i) = primary {
+            if self.fd_streams > 0 {
+                return Err(wait_error(
+                    "starting the wait",
+                    "a loop sleeping on a semaphore stream cannot also watch descriptor streams",
+                ));
+            }
+            let p = self.sem_sources.swap_remove(i);
+            let stop = new_eventfd("creating the helper's stop eventfd")?;
+            watch_fd(&self.epoll, &stop, semaphore::STOP_DATA, "adding the stop eventfd")?;
+            let mut timers: [Option<OwnedFd>; MAX_SOURCES] = Default::default();
+            for (slot, t) in timers.iter_mut().zip(&self.timers) {
+                if let Some(t) = t {
+                    *slot = Some(dup(&t.fd)?);
+                }
+            }
+            let helper = semaphore::EpollHelper {
+                epoll: dup(&self.epoll)?,
+                timers,
+                signals: self
+                    .signals
+                    .try_clone()
+                    .map_err(|e| wait_error("duplicating the signal pipe", e))?,
+                deadline: dup(&self.deadline)?,
+                stop: dup(&stop)?,
+            };
+            let bell = Arc::new(Bell::Ring {
+                notifier: p.notifier,
+                key: p.key,
+            });
+            let handle = semaphore::spawn_epoll(helper, shared.clone(), bell.clone())?;
+            state.helper = Some((handle, stop));
+            state.primary = Some((Token(p.token as u8), p.listener));
+            bell
+        } else {
+            let fd = new_eventfd("creating the streams' eventfd")?;
+            watch_fd(&self.epoll, &fd, WAKE_DATA, "adding the streams' eventfd")?;
+            let bell = Arc::new(Bell::EventFd(dup(&fd)?));
+            state.wake_fd = Some(fd);
+            bell
+        };
+        // Kept in `self` first: a failure below still stops the threads already started.
+        self.sem = Some(state);
+        for src in std::mem::take(&mut self.sem_sources) {
+            let t = semaphore::spawn_stream(src, shared.clone(), bell.clone())?;
+            if let Some(sem) = &mut self.sem {
+                sem.streams.push(t);
+            }
+        }
+        Ok(())
     }
 
     /// Wakes every `period_ns` (at least 1 µs) on the absolute grid `now + k · period_ns`.
@@ -425,6 +580,12 @@ impl Waiter {
         timeout_ns: Option<u64>,
         mut on_ready: impl FnMut(Token),
     ) -> Result<Wake, IpcError> {
+        if !self.started {
+            self.start()?;
+        }
+        if self.sem.as_ref().is_some_and(|s| s.primary.is_some()) {
+            return self.wait_primary(timeout_ns, &mut on_ready);
+        }
         let now = monotonic_ns();
         let end_ns = timeout_ns.map(|t| now.saturating_add(t));
         let window = (self.spin_window_ns > 0)
@@ -461,6 +622,21 @@ impl Waiter {
                 terminate = true;
                 continue;
             }
+            if data == WAKE_DATA {
+                let Some(sem) = &self.sem else { continue };
+                if let Some(fd) = &sem.wake_fd {
+                    let mut buf = [0u8; 8];
+                    let _ = rustix::io::read(fd, &mut buf);
+                }
+                let bits = sem.shared.pending.swap(0, std::sync::atomic::Ordering::SeqCst);
+                if bits & FAILED_BIT != 0 {
+                    return Err(wait_error("waiting", "a stream's wait thread failed"));
+                }
+                for i in (0..self.sources).filter(|&i| bits & token_bit(i) != 0) {
+                    on_ready(Token(i as u8));
+                }
+                continue;
+            }
             let Ok(i) = usize::try_from(data) else {
                 continue;
             };
@@ -488,6 +664,173 @@ impl Waiter {
             return Ok(Wake::Terminate);
         }
         Ok(Wake::Continue)
+    }
+}
+
+/// The semaphore path with a primary stream (see [`semaphore`]).
+impl Waiter {
+    /// Takes what is ready without blocking: the primary's notifications and the helpers' bits.
+    fn sem_poll(&mut self, got: &mut Got) -> Result<(), Stop> {
+        let Some(sem) = &self.sem else {
+            return Ok(());
+        };
+        if let Some((_, listener)) = &sem.primary {
+            listener
+                .try_wait(|a| got.primary |= a.id.as_value() < STOP_EVENT_ID)
+                .map_err(|e| Stop::Failed(wait_error("polling the main stream", format!("{e:?}"))))?;
+        }
+        got.bits |= sem.shared.pending.swap(0, std::sync::atomic::Ordering::SeqCst);
+        if got.bits & DEADLINE_BIT != 0 {
+            got.bits &= !DEADLINE_BIT;
+            self.deadline_armed = None;
+        }
+        Ok(())
+    }
+
+    /// Blocks on the primary's semaphore (sem_wait) until a notification or a helper's ring.
+    fn sem_block(&mut self, got: &mut Got) -> Result<(), Stop> {
+        use iceoryx2::port::listener::ListenerWaitError;
+        if let Some(sem) = &self.sem
+            && let Some((_, listener)) = &sem.primary
+        {
+            match listener.blocking_wait(|a| got.primary |= a.id.as_value() < STOP_EVENT_ID) {
+                Ok(_) => {}
+                Err(ListenerWaitError::InterruptSignal) => return Err(Stop::Interrupted),
+                Err(e) => {
+                    return Err(Stop::Failed(wait_error(
+                        "waiting on the main stream",
+                        format!("{e:?}"),
+                    )));
+                }
+            }
+        }
+        self.sem_poll(got)
+    }
+
+    /// Sleeps until something is ready or `until_ns` passed.
+    fn sem_sleep(&mut self, until_ns: Option<u64>, got: &mut Got) -> Result<(), Stop> {
+        loop {
+            // The deadline is the helper's timerfd: it rings when the deadline passes.
+            self.arm_deadline(until_ns)?;
+            self.sem_poll(got)?;
+            if !got.any() {
+                self.sem_block(got)?;
+            }
+            if got.any() || until_ns.is_some_and(|u| monotonic_ns() >= u) {
+                return Ok(());
+            }
+        }
+    }
+
+    /// Spins on the primary until something is ready or `until_ns` passed; true if ready.
+    fn sem_spin(&mut self, until_ns: Option<u64>, got: &mut Got) -> Result<bool, Stop> {
+        loop {
+            self.sem_poll(got)?;
+            if got.any() {
+                return Ok(true);
+            }
+            if until_ns.is_some_and(|e| monotonic_ns() >= e) {
+                return Ok(false);
+            }
+            std::hint::spin_loop();
+        }
+    }
+
+    /// [`Waiter::wait_windowed`] on the semaphore; true if the primary came while spinning.
+    fn sem_windowed(
+        &mut self,
+        now: u64,
+        expected: u64,
+        end_ns: Option<u64>,
+        got: &mut Got,
+    ) -> Result<bool, Stop> {
+        let (from, until) = (
+            expected.saturating_sub(self.spin_window_ns),
+            expected.saturating_add(self.spin_window_ns),
+        );
+        let passed = || end_ns.is_some_and(|e| monotonic_ns() >= e);
+        if from > now {
+            self.sem_sleep(Some(end_ns.map_or(from, |e| e.min(from))), got)?;
+            if got.any() || passed() {
+                return Ok(false);
+            }
+        }
+        if self.sem_spin(Some(end_ns.map_or(until, |e| e.min(until))), got)? || passed() {
+            return Ok(got.primary);
+        }
+        self.spin_stats.missed += 1;
+        self.sem_sleep(end_ns, got)?;
+        Ok(false)
+    }
+
+    fn wait_primary(
+        &mut self,
+        timeout_ns: Option<u64>,
+        on_ready: &mut impl FnMut(Token),
+    ) -> Result<Wake, IpcError> {
+        let now = monotonic_ns();
+        let end_ns = timeout_ns.map(|t| now.saturating_add(t));
+        let window = (self.spin_window_ns > 0)
+            .then(|| self.cadence.expected_ns())
+            .flatten()
+            .filter(|&e| e.saturating_add(self.spin_window_ns) > now);
+        let mut got = Got::default();
+        let waited = match window {
+            _ if self.busy_poll => self.sem_spin(end_ns, &mut got).map(|_| false),
+            Some(expected) => self.sem_windowed(now, expected, end_ns, &mut got),
+            None => self.sem_sleep(end_ns, &mut got).map(|()| false),
+        };
+        // What was taken is delivered even when a signal cut the wait short.
+        let spun = match waited {
+            Ok(spun) => spun,
+            Err(Stop::Interrupted) => false,
+            Err(Stop::Failed(e)) => return Err(e),
+        };
+        if got.bits & FAILED_BIT != 0 {
+            return Err(wait_error("waiting", "a wait helper thread failed"));
+        }
+        let primary = self.sem.as_ref().and_then(|s| s.primary.as_ref()).map(|p| p.0);
+        if got.primary
+            && let Some(token) = primary
+        {
+            self.cadence.observe(monotonic_ns());
+            if spun {
+                self.spin_stats.caught += 1;
+            }
+            on_ready(token);
+        }
+        for i in (0..self.sources).filter(|&i| got.bits & token_bit(i) != 0) {
+            if let Some(timer) = &mut self.timers[i] {
+                let n = self.sem.as_ref().map_or(0, |s| {
+                    s.shared.expirations[i].swap(0, std::sync::atomic::Ordering::SeqCst)
+                });
+                if n == 0 {
+                    continue;
+                }
+                timer.missed = timer.missed.saturating_add(n - 1);
+            }
+            on_ready(Token(i as u8));
+        }
+        if got.bits & SIGNAL_BIT != 0 {
+            return Ok(Wake::Terminate);
+        }
+        Ok(Wake::Continue)
+    }
+}
+
+impl Drop for Waiter {
+    fn drop(&mut self) {
+        let Some(sem) = self.sem.take() else { return };
+        sem.shared
+            .stop
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+        if let Some((handle, stop)) = sem.helper {
+            let _ = rustix::io::write(&stop, &1u64.to_ne_bytes());
+            let _ = handle.join();
+        }
+        for t in sem.streams {
+            t.stop();
+        }
     }
 }
 
