@@ -16,7 +16,7 @@ use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-use ipc_types::ipc::{self, IpcSettings, Receiver, Transport};
+use ipc_types::ipc::{self, EventKind, IpcSettings, Receiver, Transport};
 use ipc_types::{ControllerStatus, RobotState, services};
 
 pub use ipc_types::{ControllerState, MotionState};
@@ -82,6 +82,7 @@ pub struct System {
     root: PathBuf,
     daemons: Vec<Daemon>,
     transport: Transport,
+    event: EventKind,
 }
 
 impl System {
@@ -104,6 +105,7 @@ impl System {
             root,
             daemons: Vec::new(),
             transport: Transport::Iceoryx2,
+            event: EventKind::Socket,
         }
     }
 
@@ -112,12 +114,18 @@ impl System {
             prefix: self.prefix.clone(),
             root_path: Some(self.root.display().to_string()),
             transport: self.transport,
+            event: self.event,
         }
     }
 
     /// The daemons of this system (configs written from now on) use `transport`.
     pub fn set_transport(&mut self, transport: Transport) {
         self.transport = transport;
+    }
+
+    /// The daemons of this system (configs written from now on) use the iceoryx2 `event` kind.
+    pub fn set_event(&mut self, event: EventKind) {
+        self.event = event;
     }
 
     /// Writes `table` as `name` into the system's directory, with this system's `[ipc]`.

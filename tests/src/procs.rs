@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use ipc_types::ipc::{IpcSettings, Transport};
+use ipc_types::ipc::{EventKind, IpcSettings, Transport};
 use serde::de::DeserializeOwned;
 
 /// Why starting, stopping or configuring a daemon, or reading one of its files, failed.
@@ -124,6 +124,9 @@ pub fn write_config(
     }
     if ipc.transport == Transport::Uds {
         s.insert("transport".into(), "uds".into());
+    }
+    if ipc.event != EventKind::Socket {
+        s.insert("event".into(), ipc.event.name().into());
     }
     let text = toml::to_string(&table).map_err(|e| ProcError::Parse {
         path: path.display().to_string(),
@@ -312,12 +315,14 @@ mod tests {
             prefix: "vsx_".into(),
             root_path: Some("/tmp/vsx".into()),
             transport: Transport::Uds,
+            event: EventKind::Semaphore,
         };
         let path = write_config(&dir.join("c.toml"), t, &ipc).unwrap();
         let back: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
         assert_eq!(back["ipc"]["prefix"].as_str(), Some("vsx_"));
         assert_eq!(back["ipc"]["root_path"].as_str(), Some("/tmp/vsx"));
         assert_eq!(back["ipc"]["transport"].as_str(), Some("uds"));
+        assert_eq!(back["ipc"]["event"].as_str(), Some("semaphore"));
         assert_eq!(back["law"]["lambda"].as_float(), Some(0.3));
         let e = read_json::<u32>(&path).unwrap_err();
         assert!(e.to_string().contains("c.toml"), "{e}");

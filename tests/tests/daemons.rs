@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use controller::summary::Summary;
-use ipc_types::ipc::{self, Receiver, Transport, monotonic_ns};
+use ipc_types::ipc::{self, EventKind, Receiver, Transport, monotonic_ns};
 use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{PoseCommand, RobotState, services};
 use vservo_tests::{
@@ -18,9 +18,10 @@ fn summary(path: &std::path::Path) -> Summary {
     read(path)
 }
 
-fn converges(mode: &str, transport: Transport) {
+fn converges(mode: &str, transport: Transport, event: EventKind) {
     let mut sys = System::new(&format!("conv{mode}"));
     sys.set_transport(transport);
+    sys.set_event(event);
     // Step mode with the camera triggered by the robot settling; stream mode at the frame rate.
     sys.start_robot_and_camera(
         robot_config(50.0),
@@ -137,22 +138,32 @@ fn latency_logs_pair_every_command_with_an_earlier_frame() {
 
 #[test]
 fn step_mode_converges() {
-    converges("step", Transport::Iceoryx2);
+    converges("step", Transport::Iceoryx2, EventKind::Socket);
 }
 
 #[test]
 fn stream_mode_converges() {
-    converges("stream", Transport::Iceoryx2);
+    converges("stream", Transport::Iceoryx2, EventKind::Socket);
 }
 
 #[test]
 fn step_mode_converges_over_unix_domain_sockets() {
-    converges("step", Transport::Uds);
+    converges("step", Transport::Uds, EventKind::Socket);
 }
 
 #[test]
 fn stream_mode_converges_over_unix_domain_sockets() {
-    converges("stream", Transport::Uds);
+    converges("stream", Transport::Uds, EventKind::Socket);
+}
+
+#[test]
+fn step_mode_converges_with_the_semaphore_event() {
+    converges("step", Transport::Iceoryx2, EventKind::Semaphore);
+}
+
+#[test]
+fn stream_mode_converges_with_the_semaphore_event() {
+    converges("stream", Transport::Iceoryx2, EventKind::Semaphore);
 }
 
 #[test]

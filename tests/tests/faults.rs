@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use ipc_types::ipc::{self, Receiver, monotonic_ns};
+use ipc_types::ipc::{self, EventKind, Receiver, monotonic_ns};
 use ipc_types::{PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use servo::Increment;
@@ -217,8 +217,9 @@ struct Rig {
 }
 
 impl Rig {
-    fn new(name: &str) -> Self {
+    fn new(name: &str, event: EventKind) -> Self {
         let mut sys = System::new(name);
+        sys.set_event(event);
         let (_, camera, mut ctl) = sys.stream_rig(0.1, 300.0);
         let mut robot = vservo_tests::base_config("robot.toml");
         set(&mut robot, "sim", "motion_time_ms", 60.0);
@@ -410,14 +411,14 @@ impl Rig {
 }
 
 /// One process, TRIALS faults.
-fn inject(target: &str) {
+fn inject(target: &str, event: EventKind) {
     // A failed test poisons the lock; the others still run (one at a time).
     let _one = ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let t_start = Instant::now();
     let mut rng = Rng(seed(target));
-    let mut rig = Rig::new(&format!("fault{target}"));
+    let mut rig = Rig::new(&format!("fault{target}{}", event.name()), event);
     let bound = Duration::from_millis(
         match target {
             "controller" => CONTROLLER_TIMEOUT_MS,
@@ -476,15 +477,25 @@ fn inject(target: &str) {
 
 #[test]
 fn controller_faults_leave_the_robot_holding_within_the_controller_timeout() {
-    inject("controller");
+    inject("controller", EventKind::Socket);
 }
 
 #[test]
 fn camera_faults_make_the_loop_hold_within_the_feature_deadline() {
-    inject("camera");
+    inject("camera", EventKind::Socket);
 }
 
 #[test]
 fn robot_faults_never_execute_a_stale_command_and_the_loop_recovers() {
-    inject("robot");
+    inject("robot", EventKind::Socket);
+}
+
+#[test]
+fn controller_faults_leave_the_robot_holding_with_the_semaphore_event() {
+    inject("controller", EventKind::Semaphore);
+}
+
+#[test]
+fn robot_faults_never_execute_a_stale_command_with_the_semaphore_event() {
+    inject("robot", EventKind::Semaphore);
 }

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use ipc_types::ControllerState;
 use ipc_types::alloc::AllocReport;
+use ipc_types::ipc::EventKind;
 use vservo_tests::{System, base_config, read_json, set};
 
 const CYCLES: u64 = 10_000;
@@ -26,7 +27,19 @@ fn read(path: &Path) -> Option<AllocReport> {
 
 #[test]
 fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000_cycles() {
-    let mut sys = System::new("zeroalloc");
+    steady_state(EventKind::Socket);
+}
+
+/// The same with `[ipc] event = "semaphore"`: the loops sleep on semaphores, helper threads
+/// watch the clocks and the other streams (their allocations count too: one allocator).
+#[test]
+fn with_the_semaphore_event_the_steady_state_allocates_nothing_of_its_own() {
+    steady_state(EventKind::Semaphore);
+}
+
+fn steady_state(event: EventKind) {
+    let mut sys = System::new(&format!("zeroalloc{}", event.name()));
+    sys.set_event(event);
     let mut robot = base_config("robot.toml");
     set(&mut robot, "state", "rate_hz", 1000.0);
     set(&mut robot, "sim", "motion_time_ms", 1.0);

@@ -19,6 +19,14 @@
 //!   camera recording each detection's start and end and the stage that produced it
 //!   (`vs-camera run --latency-out`).
 //!
+//! Every rate runs on each of `--transports` (iceoryx2 with the socket event, iceoryx2 with the
+//! semaphore event, UDS: the same daemons, `[ipc] transport` / `[ipc] event`), with each of
+//! `--spin-window-us` (0: off), interleaved so a change of load hits all of them alike, and the
+//! whole sweep `--repeat` times: each iceoryx2 run carries its ratio to the UDS run beside it,
+//! and the summary gives the median p50 and p99.9 over the repeats and in how many repeats the
+//! shared-memory path beat UDS. Each run records the load average and the CPU time stolen by
+//! the hypervisor and spent busy during it (`/proc/stat`).
+//!
 //! Writes `target/bench/latency.json` ([`report::BenchReport`]) and prints a table.
 
 mod report;
@@ -30,13 +38,13 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use controller::summary::Summary;
 use hdrhistogram::Histogram;
-use ipc_types::ipc::{IpcSettings, Transport};
+use ipc_types::ipc::{EventKind, IpcSettings, Transport};
 use ipc_types::latency::{self, LatencyFile};
 
 use crate::procs::{Daemon, build, load_config, read_json, section, write_config};
 use report::{
-    BenchReport, ByStage, DetectRun, Detection, Machine, Percentiles, RateRun, Ratios,
-    print_detection, print_runs,
+    BenchReport, ByStage, DetectRun, Detection, Machine, Percentiles, RateRun, print_detection,
+    print_runs,
 };
 
 #[derive(clap::Args)]
@@ -57,18 +65,56 @@ pub struct BenchArgs {
     /// camera, controller, robot).
     #[arg(long, value_delimiter = ',', value_parser = ["camera", "controller", "robot"])]
     pub busy_poll: Vec<String>,
-    /// Write `[realtime] spin_window_us = N` into the controller's and the robot's configs
-    /// (spin ± N µs around the expected frame / command; 0: off).
-    #[arg(long, default_value_t = 0)]
-    pub spin_window_us: u32,
+    /// Write `[realtime] spin_window_us = N` into every daemon's config (spin ± N µs around
+    /// the expected frame / command / tick; 0: off); each value is a run of its own.
+    #[arg(long, value_delimiter = ',', default_values_t = [0, 100])]
+    pub spin_window_us: Vec<u32>,
     /// Give the controller the last core to itself (`cpu_affinity`) and the camera and the
     /// robot the others.
     #[arg(long)]
     pub pin_controller: bool,
-    /// Also run the same daemons with `[ipc] transport = "uds"` (Unix domain sockets) at every
-    /// rate and report the iceoryx2 / UDS ratio per percentile.
-    #[arg(long)]
-    pub uds: bool,
+    /// The transports each rate runs on: iceoryx2 with `[ipc] event = "socket"` or
+    /// `"semaphore"`, and `[ipc] transport = "uds"` (each iceoryx2 run reports its ratio to UDS).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Variant::Socket, Variant::Semaphore, Variant::Uds])]
+    pub transports: Vec<Variant>,
+    /// Repeat the whole sweep this often (the summary gives the medians over the repeats).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
+}
+
+/// One way of carrying the streams.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Variant {
+    /// iceoryx2, socket event (iceoryx2's default).
+    Socket,
+    /// iceoryx2, semaphore event.
+    Semaphore,
+    /// Unix domain sockets.
+    Uds,
+}
+
+impl Variant {
+    fn transport(self) -> Transport {
+        match self {
+            Variant::Socket | Variant::Semaphore => Transport::Iceoryx2,
+            Variant::Uds => Transport::Uds,
+        }
+    }
+
+    fn event(self) -> EventKind {
+        match self {
+            Variant::Semaphore => EventKind::Semaphore,
+            Variant::Socket | Variant::Uds => EventKind::Socket,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Variant::Socket => "iceoryx2-socket",
+            Variant::Semaphore => "iceoryx2-semaphore",
+            Variant::Uds => "uds",
+        }
+    }
 }
 
 const RATES_HZ: [f64; 3] = [14.0, 100.0, 1000.0];
@@ -83,6 +129,8 @@ struct Run<'a> {
     prefix: String,
     root: String,
     transport: Transport,
+    event: EventKind,
+    spin_window_us: u32,
 }
 
 impl Run<'_> {
@@ -92,17 +140,17 @@ impl Run<'_> {
             let mut priority = i64::from(self.args.sched_fifo);
             // A consumer spinning at the producer's priority would keep the producer off the
             // core until its window ends (SCHED_FIFO does not preempt an equal priority).
-            if daemon == "camera" && priority > 0 && self.args.spin_window_us > 0 {
+            if daemon == "camera" && priority > 0 && self.spin_window_us > 0 {
                 priority = (priority + 1).min(99);
             }
             let r = section(&mut t, "realtime");
             r.insert("sched_fifo_priority".into(), priority.into());
             r.insert("mlockall".into(), self.args.mlockall.into());
         }
-        if self.args.spin_window_us > 0 {
+        if self.spin_window_us > 0 {
             section(&mut t, "realtime").insert(
                 "spin_window_us".into(),
-                i64::from(self.args.spin_window_us).into(),
+                i64::from(self.spin_window_us).into(),
             );
         }
         if self.args.busy_poll.iter().any(|d| d == daemon) {
@@ -124,6 +172,7 @@ impl Run<'_> {
             prefix: self.prefix.clone(),
             root_path: Some(self.root.clone()),
             transport: self.transport,
+            event: self.event,
         };
         Ok(write_config(&self.dir.join(name), t, &ipc)?)
     }
@@ -215,7 +264,8 @@ fn new_run<'a>(
     args: &'a BenchArgs,
     index: usize,
     name: &str,
-    transport: Transport,
+    variant: Variant,
+    spin_window_us: u32,
 ) -> Result<Run<'a>> {
     let dir = crate::target_dir().join("bench").join(name);
     let _ = std::fs::remove_dir_all(&dir);
@@ -225,7 +275,9 @@ fn new_run<'a>(
         prefix: format!("vsbench{}_{index}_", std::process::id()),
         root: format!("{}/", dir.join("ipc").display()),
         dir,
-        transport,
+        transport: variant.transport(),
+        event: variant.event(),
+        spin_window_us,
     })
 }
 
@@ -290,33 +342,41 @@ fn window(stamps: impl Iterator<Item = u64> + Clone) -> Option<(u64, u64)> {
     Some((first + WARMUP_NS, last.saturating_sub(COOLDOWN_NS)))
 }
 
-fn one_rate(
-    args: &BenchArgs,
-    bins: &Path,
-    index: usize,
+/// What one run of the sweep is.
+#[derive(Debug, Clone, Copy)]
+struct Point {
     rate_hz: f64,
-    transport: Transport,
-) -> Result<RateRun> {
+    variant: Variant,
+    spin_window_us: u32,
+    repeat: usize,
+}
+
+fn one_rate(args: &BenchArgs, bins: &Path, index: usize, p: Point) -> Result<RateRun> {
+    let rate_hz = p.rate_hz;
     let period_ms = 1000.0 / rate_hz;
     let period_ns = (period_ms * 1e6) as u64;
     let duration_s = duration_s(args);
-    let name = match transport {
-        Transport::Iceoryx2 => format!("{rate_hz:.0}hz"),
-        Transport::Uds => format!("{rate_hz:.0}hz-uds"),
-    };
-    let run = new_run(args, index, &name, transport)?;
+    let name = format!(
+        "{rate_hz:.0}hz-{}-spin{}-r{}",
+        p.variant.name(),
+        p.spin_window_us,
+        p.repeat
+    );
+    let run = new_run(args, index, &name, p.variant, p.spin_window_us)?;
     let mut camera = load_config("camera.toml")?;
     let trigger = section(&mut camera, "trigger");
     trigger.insert("mode".into(), "rate".into());
     trigger.insert("frame_rate_hz".into(), rate_hz.into());
     run.write("camera.toml", camera)?;
     write_robot_and_controller(&run, period_ms)?;
+    let cpu_before = report::CpuTimes::read();
     let Logs {
         frames,
         commands,
         summary,
         ..
-    } = run_daemons(&run, bins, &format!("{rate_hz} Hz"), duration_s)?;
+    } = run_daemons(&run, bins, &format!("{rate_hz} Hz, {name}"), duration_s)?;
+    let cpu = report::CpuTimes::read().zip(cpu_before).map(|(b, a)| b.since(&a));
 
     let Some((from, to)) = window(frames.iter().map(|r| r[2])) else {
         bail!("{rate_hz} Hz: the controller received no frame");
@@ -361,16 +421,22 @@ fn one_rate(
     }
     Ok(RateRun {
         rate_hz,
-        transport: match transport {
+        transport: match p.variant.transport() {
             Transport::Iceoryx2 => "iceoryx2",
             Transport::Uds => "uds",
         }
         .into(),
+        event: (p.variant.transport() == Transport::Iceoryx2)
+            .then(|| p.variant.event().name().to_owned()),
+        repeat: p.repeat,
+        load_1min: report::load_1min(),
+        steal_pct: cpu.map(|c| c.steal_pct),
+        busy_pct: cpu.map(|c| c.busy_pct),
         duration_s,
         sched_fifo_priority: args.sched_fifo,
         mlockall: args.mlockall,
         busy_poll: args.busy_poll.clone(),
-        spin_window_us: args.spin_window_us,
+        spin_window_us: p.spin_window_us,
         pin_controller: args.pin_controller,
         hop_us: Percentiles::of(&hop),
         e2e_us: Percentiles::of(&e2e),
@@ -383,6 +449,7 @@ fn one_rate(
         frames_received: frames.len(),
         commands_received: commands.len(),
         iceoryx2_over_uds: None,
+        semaphore_over_socket: None,
     })
 }
 
@@ -409,7 +476,8 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detect
             args,
             first_index + i,
             &format!("detect-{stage}"),
-            Transport::Iceoryx2,
+            Variant::Socket,
+            0,
         )?;
         let mut camera = camera_base.clone();
         let trigger = section(&mut camera, "trigger");
@@ -480,22 +548,26 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let bins = build(true)?;
     let before = machine();
     let mut runs = Vec::new();
-    for (i, rate) in RATES_HZ.into_iter().enumerate() {
-        runs.push(one_rate(args, &bins, i, rate, Transport::Iceoryx2)?);
-    }
-    if args.uds {
-        for (i, rate) in RATES_HZ.into_iter().enumerate() {
-            let u = one_rate(args, &bins, RATES_HZ.len() + i, rate, Transport::Uds)?;
-            if let Some(ice) = runs
-                .iter_mut()
-                .find(|r| r.transport == "iceoryx2" && r.rate_hz == rate)
-            {
-                ice.iceoryx2_over_uds = Some(Ratios::of(ice, &u));
+    let mut index = 0;
+    for repeat in 0..args.repeat.max(1) {
+        for &spin_window_us in &args.spin_window_us {
+            for rate_hz in RATES_HZ {
+                for &variant in &args.transports {
+                    let p = Point {
+                        rate_hz,
+                        variant,
+                        spin_window_us,
+                        repeat,
+                    };
+                    runs.push(one_rate(args, &bins, index, p)?);
+                    index += 1;
+                }
             }
-            runs.push(u);
         }
     }
-    let detect = detection(args, &bins, 2 * RATES_HZ.len())?;
+    report::add_ratios(&mut runs);
+    let summary = report::summarise(&runs);
+    let detect = detection(args, &bins, index)?;
     let out = BenchReport {
         machine: Machine {
             load_before: Some(before.load),
@@ -503,6 +575,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         },
         quick: args.quick,
         runs,
+        summary,
         detect,
     };
     let dir = crate::target_dir().join("bench");
@@ -513,14 +586,25 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     print_runs(&out.runs);
     print_detection(&out.detect);
     for r in &out.runs {
+        let what = format!(
+            "{} Hz, spin {} µs, repeat {}",
+            r.rate_hz, r.spin_window_us, r.repeat
+        );
+        let ev = r.event.as_deref().unwrap_or("-");
         if let Some(ratio) = &r.iceoryx2_over_uds {
             println!(
-                "iceoryx2 / UDS at {} Hz: {}",
-                r.rate_hz,
+                "iceoryx2 ({ev}) / UDS, {what}: {}",
+                serde_json::to_string(ratio)?
+            );
+        }
+        if let Some(ratio) = &r.semaphore_over_socket {
+            println!(
+                "semaphore / socket event, {what}: {}",
                 serde_json::to_string(ratio)?
             );
         }
     }
+    report::print_summary(&out.summary);
     let m = &out.machine;
     println!(
         "\nmachine: {} ({} cores), kernel {}, load {} (before: {})\nwritten: {}",
