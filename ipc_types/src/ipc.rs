@@ -650,13 +650,12 @@ fn open_event<S: EventVariant>(
         value: EVENT_ATTRIBUTE.into(),
         reason: format!("{e:?}"),
     })?;
-    let value = AttributeValue::new(S::KIND.name().as_bytes()).map_err(|e| {
-        IpcError::InvalidName {
+    let value =
+        AttributeValue::new(S::KIND.name().as_bytes()).map_err(|e| IpcError::InvalidName {
             what: "attribute value",
             value: S::KIND.name().into(),
             reason: format!("{e:?}"),
-        }
-    })?;
+        })?;
     let mut verifier = AttributeVerifier::new();
     if S::KIND == EventKind::Semaphore {
         verifier = verifier
@@ -894,9 +893,7 @@ impl<T: Message> Receiver<T> {
         let inner = match &node.inner {
             NodeInner::Uds(bus) => ReceiverInner::Uds(UdsReceiver::open(bus, spec)?),
             NodeInner::Iceoryx2(node) => ReceiverInner::Iceoryx2(IoxReceiver::open(node, &spec)?),
-            NodeInner::Semaphore(node) => {
-                ReceiverInner::Semaphore(IoxReceiver::open(node, &spec)?)
-            }
+            NodeInner::Semaphore(node) => ReceiverInner::Semaphore(IoxReceiver::open(node, &spec)?),
         };
         Ok(Self {
             spec,

@@ -138,7 +138,10 @@ pub struct Waiter {
 struct SemState {
     shared: std::sync::Arc<Shared>,
     /// The anticipated stream's listener, which the loop sleeps on, if there is one.
-    primary: Option<(Token, iceoryx2::port::listener::Listener<crate::ipc::SemSvc>)>,
+    primary: Option<(
+        Token,
+        iceoryx2::port::listener::Listener<crate::ipc::SemSvc>,
+    )>,
     streams: Vec<semaphore::StreamThread>,
     /// The epoll helper and its stop eventfd (with a primary).
     helper: Option<(std::thread::JoinHandle<()>, OwnedFd)>,
@@ -283,12 +286,6 @@ impl Waiter {
         &mut self,
         rx: &Receiver<T>,
     ) -> Result<Token, IpcError> {
-        if self.started {
-            return Err(wait_error(
-                "adding a stream",
-                "streams are added before the first wait",
-            ));
-        }
         match rx.wait_source() {
             WaitSource::Fd(fd) => {
                 // epoll keeps its own reference to the open file after this call.
@@ -297,6 +294,12 @@ impl Waiter {
                 Ok(token)
             }
             WaitSource::Semaphore(ev) => {
+                if self.started {
+                    return Err(wait_error(
+                        "adding a semaphore stream",
+                        "such streams are added before the first wait",
+                    ));
+                }
                 if self.sources >= MAX_SOURCES {
                     return Err(wait_error(
                         "adding a stream",
@@ -346,7 +349,12 @@ impl Waiter {
             }
             let p = self.sem_sources.swap_remove(i);
             let stop = new_eventfd("creating the helper's stop eventfd")?;
-            watch_fd(&self.epoll, &stop, semaphore::STOP_DATA, "adding the stop eventfd")?;
+            watch_fd(
+                &self.epoll,
+                &stop,
+                semaphore::STOP_DATA,
+                "adding the stop eventfd",
+            )?;
             let mut timers: [Option<OwnedFd>; MAX_SOURCES] = Default::default();
             for (slot, t) in timers.iter_mut().zip(&self.timers) {
                 if let Some(t) = t {
@@ -628,7 +636,10 @@ impl Waiter {
                     let mut buf = [0u8; 8];
                     let _ = rustix::io::read(fd, &mut buf);
                 }
-                let bits = sem.shared.pending.swap(0, std::sync::atomic::Ordering::SeqCst);
+                let bits = sem
+                    .shared
+                    .pending
+                    .swap(0, std::sync::atomic::Ordering::SeqCst);
                 if bits & FAILED_BIT != 0 {
                     return Err(wait_error("waiting", "a stream's wait thread failed"));
                 }
@@ -677,9 +688,14 @@ impl Waiter {
         if let Some((_, listener)) = &sem.primary {
             listener
                 .try_wait(|a| got.primary |= a.id.as_value() < STOP_EVENT_ID)
-                .map_err(|e| Stop::Failed(wait_error("polling the main stream", format!("{e:?}"))))?;
+                .map_err(|e| {
+                    Stop::Failed(wait_error("polling the main stream", format!("{e:?}")))
+                })?;
         }
-        got.bits |= sem.shared.pending.swap(0, std::sync::atomic::Ordering::SeqCst);
+        got.bits |= sem
+            .shared
+            .pending
+            .swap(0, std::sync::atomic::Ordering::SeqCst);
         if got.bits & DEADLINE_BIT != 0 {
             got.bits &= !DEADLINE_BIT;
             self.deadline_armed = None;
@@ -789,7 +805,11 @@ impl Waiter {
         if got.bits & FAILED_BIT != 0 {
             return Err(wait_error("waiting", "a wait helper thread failed"));
         }
-        let primary = self.sem.as_ref().and_then(|s| s.primary.as_ref()).map(|p| p.0);
+        let primary = self
+            .sem
+            .as_ref()
+            .and_then(|s| s.primary.as_ref())
+            .map(|p| p.0);
         if got.primary
             && let Some(token) = primary
         {

@@ -79,23 +79,34 @@ fn wait_for(w: &mut Waiter, token: Token) {
     loop {
         let mut seen = false;
         assert_eq!(
-            w.wait(Some(5_000_000_000), |t| seen |= t == token).expect("wait"),
+            w.wait(Some(5_000_000_000), |t| seen |= t == token)
+                .expect("wait"),
             Wake::Continue
         );
         if seen {
             return;
         }
-        assert!(monotonic_ns() - t0 < 5_000_000_000, "never woken by {token:?}");
+        assert!(
+            monotonic_ns() - t0 < 5_000_000_000,
+            "never woken by {token:?}"
+        );
     }
 }
 
 fn semaphore_loop(anticipate_frames: bool) {
-    let name = if anticipate_frames { "primary" } else { "epoll" };
+    let name = if anticipate_frames {
+        "primary"
+    } else {
+        "epoll"
+    };
     let (s, dir) = settings(name, EventKind::Semaphore);
     let node = ipc::open_node("vs-loop", &s).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("receiver");
-    assert!(frames.fd().is_none(), "a semaphore stream has no descriptor");
+    assert!(
+        frames.fd().is_none(),
+        "a semaphore stream has no descriptor"
+    );
     let state_tx = Sender::<RobotState>::open(&node, services::ROBOT_STATE).expect("sender");
     let mut w = Waiter::new().expect("waiter");
     let f = w.add_receiver(&frames).expect("add");

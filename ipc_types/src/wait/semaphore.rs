@@ -53,7 +53,8 @@ impl Shared {
     }
 }
 
-/// How a helper wakes the loop.
+/// How a helper wakes the loop. One per Waiter, behind an Arc: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 pub(super) enum Bell {
     /// A notification to the loop's own listener of its anticipated stream.
     Ring {
@@ -226,7 +227,8 @@ pub(super) fn spawn_epoll(
                 deadline,
                 stop: _stop,
             } = h;
-            let mut events = [const { MaybeUninit::<epoll::Event>::uninit() }; super::MAX_SOURCES + 3];
+            let mut events =
+                [const { MaybeUninit::<epoll::Event>::uninit() }; super::MAX_SOURCES + 3];
             loop {
                 let ready = match epoll::wait(&set, &mut events, None) {
                     Ok((ready, _)) => ready.len(),
@@ -254,7 +256,8 @@ pub(super) fn spawn_epoll(
                             bits |= DEADLINE_BIT;
                         }
                         i => {
-                            let Some(Some(fd)) = usize::try_from(i).ok().and_then(|i| timers.get(i))
+                            let Some(Some(fd)) =
+                                usize::try_from(i).ok().and_then(|i| timers.get(i))
                             else {
                                 continue;
                             };

@@ -376,7 +376,9 @@ fn one_rate(args: &BenchArgs, bins: &Path, index: usize, p: Point) -> Result<Rat
         summary,
         ..
     } = run_daemons(&run, bins, &format!("{rate_hz} Hz, {name}"), duration_s)?;
-    let cpu = report::CpuTimes::read().zip(cpu_before).map(|(b, a)| b.since(&a));
+    let cpu = report::CpuTimes::read()
+        .zip(cpu_before)
+        .map(|(b, a)| b.since(&a));
 
     let Some((from, to)) = window(frames.iter().map(|r| r[2])) else {
         bail!("{rate_hz} Hz: the controller received no frame");

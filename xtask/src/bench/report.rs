@@ -212,7 +212,7 @@ fn median(mut v: Vec<f64>) -> Option<f64> {
     match n {
         0 => None,
         _ if n % 2 == 1 => Some(v[n / 2]),
-        _ => Some((v[n / 2 - 1] + v[n / 2]) / 2.0),
+        _ => Some(f64::midpoint(v[n / 2 - 1], v[n / 2])),
     }
 }
 
@@ -231,11 +231,18 @@ pub fn summarise(runs: &[RateRun]) -> Vec<SummaryRow> {
             .iter()
             .filter(|o| (o.rate_hz, o.variant(), o.spin_window_us) == key)
             .collect();
-        let of = |f: &dyn Fn(&RateRun) -> Option<f64>| median(same.iter().filter_map(|r| f(r)).collect());
+        let of = |f: &dyn Fn(&RateRun) -> Option<f64>| {
+            median(same.iter().filter_map(|r| f(r)).collect())
+        };
         let beat = |f: &dyn Fn(&Ratios) -> Option<f64>| {
             (r.transport == "iceoryx2").then(|| {
                 same.iter()
-                    .filter(|r| r.iceoryx2_over_uds.as_ref().and_then(f).is_some_and(|x| x < 1.0))
+                    .filter(|r| {
+                        r.iceoryx2_over_uds
+                            .as_ref()
+                            .and_then(f)
+                            .is_some_and(|x| x < 1.0)
+                    })
                     .count()
             })
         };
@@ -340,10 +347,8 @@ impl CpuTimes {
         let pct = |x: u64| (x as f64 / total * 1000.0).round() / 10.0;
         CpuShare {
             steal_pct: pct(self.steal.saturating_sub(before.steal)),
-            busy_pct: pct(
-                (self.total.saturating_sub(before.total))
-                    .saturating_sub(self.idle.saturating_sub(before.idle)),
-            ),
+            busy_pct: pct((self.total.saturating_sub(before.total))
+                .saturating_sub(self.idle.saturating_sub(before.idle))),
         }
     }
 }
