@@ -17,7 +17,9 @@
 //! `spin_window_us` spins only around the expected arrival of the daemon's main periodic input
 //! (the controller's frames, the robot's commands; [`crate::wait::Waiter::anticipate`]) and
 //! sleeps otherwise: at 100 Hz a 100 µs window costs at most 2 % of a core. It is exclusive
-//! with `busy_poll` (which spins all the time).
+//! with `busy_poll` (which spins all the time). With `[ipc] event = "semaphore"` both spin on
+//! the main stream's semaphore (`sem_trywait`, no system call) instead of a zero-timeout
+//! `epoll_wait`.
 //!
 //! Each knob is applied independently; one refused for lack of privilege (CAP_SYS_NICE /
 //! RLIMIT_RTPRIO, CAP_IPC_LOCK / RLIMIT_MEMLOCK) or an unavailable core logs a warning and the

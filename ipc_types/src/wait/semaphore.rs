@@ -189,10 +189,16 @@ pub(super) fn spawn_stream(
 
 impl StreamThread {
     pub fn stop(self) {
-        let _ = self
+        let woken = self
             .notifier
             .notify_single_listener_with_custom_event_id(&self.key, EventId::new(STOP_EVENT_ID));
-        let _ = self.handle.join();
+        // Without the wake-up the thread would never return: leave it to the process's exit.
+        match woken {
+            Ok(()) => {
+                let _ = self.handle.join();
+            }
+            Err(e) => tracing::warn!("cannot stop a stream's wait thread: {e:?}"),
+        }
     }
 }
 

@@ -273,7 +273,9 @@ fn new_run<'a>(
     Ok(Run {
         args,
         prefix: format!("vsbench{}_{index}_", std::process::id()),
-        root: format!("{}/", dir.join("ipc").display()),
+        // Short and outside the run directory: iceoryx2's socket listeners live below the root,
+        // and a Unix socket path has at most 107 bytes.
+        root: format!("/tmp/vsbench-{}-{index}/", std::process::id()),
         dir,
         transport: variant.transport(),
         event: variant.event(),
@@ -313,7 +315,7 @@ fn run_daemons(run: &Run, bins: &Path, label: &str, duration_s: f64) -> Result<L
     let c_code = controller.terminate(Duration::from_secs(5))?.code();
     let k_code = camera.terminate(Duration::from_secs(5))?.code();
     let r_code = robot.terminate(Duration::from_secs(5))?.code();
-    let _ = std::fs::remove_dir_all(dir.join("ipc"));
+    let _ = std::fs::remove_dir_all(&run.root);
     if c_code != Some(0) || r_code != Some(0) || k_code != Some(0) {
         bail!(
             "{label}: exit codes controller {c_code:?}, camera {k_code:?}, robot {r_code:?} \
