@@ -21,13 +21,14 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3
 use serde::Deserialize;
 use servo::camera::{Distortion, Intrinsics};
 
+use crate::detector::aruco::{Dictionary, MAX_MARKERS, MarkerConfig};
 use crate::detector::{DetectorConfig, SearchMode, ThresholdMode};
 use crate::sim_points::{SimPoints, SimPointsConfig};
 use crate::source::{FrameSource, SourceError};
 use crate::sources::files::{Files, FilesConfig, list_images};
 use crate::sources::sim_image::{SimImage, SimImageConfig};
 use crate::sources::video::{Device, Video, VideoConfig};
-use crate::sources::{ImagePipeline, features_to_pixels};
+use crate::sources::{DetectorKind, ImagePipeline, features_to_pixels};
 
 /// `source = ...`: where the frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -71,6 +72,8 @@ pub struct CameraConfig {
     pub genicam: Option<GenicamSection>,
     #[serde(default)]
     pub teach: TeachSection,
+    #[serde(default)]
+    pub image_stream: ImageStreamSection,
     /// SCHED_FIFO, mlockall, CPU affinity (`ipc_types::realtime`), applied at start.
     #[serde(default)]
     pub realtime: RealtimeSection,
@@ -168,6 +171,9 @@ pub struct SimImageSection {
     pub blur_sigma_px: f64,
     pub noise_sigma_grey: f64,
     pub supersample: u32,
+    /// `[sim_image.marker]`: render this marker on the four target points (its TL, TR, BR,
+    /// BL as printed) instead of the dark rectangle.
+    pub marker: Option<SimMarkerSection>,
 }
 
 impl Default for SimImageSection {
@@ -176,8 +182,25 @@ impl Default for SimImageSection {
             blur_sigma_px: 1.5,
             noise_sigma_grey: 2.0,
             supersample: 8,
+            marker: None,
         }
     }
+}
+
+/// The marker `sim-image` renders.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimMarkerSection {
+    pub dictionary: String,
+    pub id: u32,
+}
+
+/// `[detector] kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DetectorKindKey {
+    Rectangle,
+    Aruco,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -191,17 +214,24 @@ pub enum ThresholdKey {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DetectorSection {
+    /// `"rectangle"` (the dark rectangle's four corners) or `"aruco"` (fiducial markers).
+    pub kind: DetectorKindKey,
+    /// `kind = "aruco"`: OpenCV's predefined dictionary, e.g. `"apriltag_36h11"`.
+    pub dictionary: Option<String>,
+    /// `kind = "aruco"`: 1 to 4 marker ids; the features are their corners in this order.
+    pub marker_ids: Option<Vec<u32>>,
     /// Expected optics blur σ (px); should roughly match the lens (or `sim_image.blur_sigma_px`).
     pub blur_sigma_px: f64,
-    pub threshold: ThresholdKey,
-    pub adaptive_block_px: i32,
-    pub adaptive_c_grey: f64,
+    /// Rectangle only (as `adaptive_*`, `min_area_px`, `first_stage`); absent = the default.
+    pub threshold: Option<ThresholdKey>,
+    pub adaptive_block_px: Option<i32>,
+    pub adaptive_c_grey: Option<f64>,
     pub border_margin_px: f64,
-    pub min_area_px: f64,
+    pub min_area_px: Option<f64>,
     pub min_contrast_grey: f64,
     /// Where the search starts once the previous corners are known: `"track"` (edge band,
     /// then ROI, then full frame), `"roi"` or `"full-frame"`.
-    pub first_stage: SearchMode,
+    pub first_stage: Option<SearchMode>,
     /// Desired features (normalized, undistorted), the order reference.
     pub desired_features: Option<Vec<[f64; 2]>>,
     /// A TOML file with `desired_features` (as `vs-camera teach` writes); relative to this file.
@@ -212,14 +242,17 @@ impl Default for DetectorSection {
     fn default() -> Self {
         let d = DetectorConfig::default();
         Self {
+            kind: DetectorKindKey::Rectangle,
+            dictionary: None,
+            marker_ids: None,
             blur_sigma_px: d.blur_sigma_px,
-            threshold: ThresholdKey::Otsu,
-            adaptive_block_px: 31,
-            adaptive_c_grey: 10.0,
+            threshold: None,
+            adaptive_block_px: None,
+            adaptive_c_grey: None,
             border_margin_px: d.border_margin_px,
-            min_area_px: d.min_area_px,
+            min_area_px: None,
             min_contrast_grey: d.min_contrast,
-            first_stage: d.first_stage,
+            first_stage: None,
             desired_features: None,
             desired_file: None,
         }
@@ -307,6 +340,14 @@ pub struct TeachSection {
     pub attempts: Option<u32>,
 }
 
+/// `[image_stream]`: publish every captured grey image on `vservo/camera_image`
+/// (`camera_adapter::image_out`), for viewers and vs-record. Image sources only, iceoryx2 only.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageStreamSection {
+    pub enabled: bool,
+}
+
 /// A validated source.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SourceSettings {
@@ -329,17 +370,28 @@ pub struct Settings {
     pub keepalive_ns: u64,
     pub intrinsics: Intrinsics,
     pub distortion: Distortion,
+    /// The rectangle detector's settings (with `kind = "aruco"`: the refinement's).
     pub detector: DetectorConfig,
-    /// Desired features (normalized), when configured.
+    /// `kind = "aruco"`: the marker detector.
+    pub markers: Option<MarkerConfig>,
+    /// Desired features (normalized), when configured (the rectangle's order reference).
     pub desired: Option<[[f64; 2]; 4]>,
     pub source: SourceSettings,
     /// `[teach]`: a fixed end-effector pose for sim sources.
     pub teach_pose: Option<Isometry3<f64>>,
     pub teach_timeout: Duration,
     pub teach_attempts: u32,
+    /// `[image_stream] enabled`.
+    pub image_stream: bool,
 }
 
 impl Settings {
+    /// The configured detector.
+    pub fn detector_kind(&self) -> DetectorKind {
+        self.markers
+            .map_or(DetectorKind::Rectangle(self.detector), DetectorKind::Aruco)
+    }
+
     /// The order reference (pixels) of the desired features.
     pub fn order_reference(&self) -> Option<[Vector2<f64>; 4]> {
         self.desired
@@ -389,20 +441,26 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
     check.finite("distortion", &[d.k1, d.k2, d.p1, d.p2])?;
 
     let detector = detector_config(&check, &c.detector)?;
-    // The detector orders exactly four corners.
+    let markers = marker_config(&check, &c.detector, detector)?;
+    // The rectangle orders exactly four corners by the desired features; markers fix their
+    // own order, and a desired-features set is only checked to have their point count.
+    let points = markers.map_or(4, |m| m.point_count());
     let desired = desired_features(
         &check,
         path,
         "detector.",
         c.detector.desired_features.as_deref(),
         c.detector.desired_file.as_deref(),
-        4..=4,
+        points..=points,
     )?
+    .filter(|_| markers.is_none())
     .map(|d| std::array::from_fn(|i| d.points[i]));
 
     let source = match c.source {
         SourceKind::SimPoints => SourceSettings::SimPoints(Box::new(sim_points(&check, c)?)),
-        SourceKind::SimImage => SourceSettings::SimImage(Box::new(sim_image(&check, c, detector)?)),
+        SourceKind::SimImage => {
+            SourceSettings::SimImage(Box::new(sim_image(&check, c, detector, markers)?))
+        }
         SourceKind::Files => {
             let f = required_section(&check, "files", c.files.as_ref())?;
             let spec = relative_to(path, &f.path);
@@ -508,6 +566,21 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
     if !(1..=1000).contains(&attempts) {
         return Err(check.invalid("teach.attempts", &attempts, "[1, 1000]"));
     }
+    let image_stream = c.image_stream.enabled;
+    if image_stream && matches!(c.source, SourceKind::SimPoints) {
+        return Err(check.invalid(
+            "image_stream.enabled",
+            &true,
+            "false with source = \"sim-points\" (it has no images)",
+        ));
+    }
+    if image_stream && ipc.transport != ipc_types::ipc::Transport::Iceoryx2 {
+        return Err(check.invalid(
+            "image_stream.enabled",
+            &true,
+            "false with [ipc] transport = \"uds\" (the image stream is iceoryx2 only)",
+        ));
+    }
     Ok(Settings {
         ipc,
         mode: c.trigger.mode,
@@ -516,11 +589,13 @@ pub fn validate(path: &Path, c: &CameraConfig) -> Result<Settings, ConfigError> 
         intrinsics: *i,
         distortion: *d,
         detector,
+        markers,
         desired,
         source,
         teach_pose,
         teach_timeout: Duration::from_secs_f64(teach_timeout * 1e-3),
         teach_attempts: attempts,
+        image_stream,
     })
 }
 
@@ -534,16 +609,22 @@ fn required_section<'a, T>(
 }
 
 fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig, ConfigError> {
-    let threshold = match d.threshold {
+    let defaults = DetectorConfig::default();
+    let threshold = match d.threshold.unwrap_or(ThresholdKey::Otsu) {
         ThresholdKey::Otsu => ThresholdMode::Otsu,
         ThresholdKey::Adaptive => {
-            let b = d.adaptive_block_px;
+            let b = d.adaptive_block_px.unwrap_or(31);
             if !(3..=255).contains(&b) || b % 2 == 0 {
                 return Err(check.invalid("detector.adaptive_block_px", &b, "odd, [3, 255]"));
             }
             ThresholdMode::Adaptive {
                 block_size: b,
-                c: check.range("detector.adaptive_c_grey", d.adaptive_c_grey, -255.0, 255.0)?,
+                c: check.range(
+                    "detector.adaptive_c_grey",
+                    d.adaptive_c_grey.unwrap_or(10.0),
+                    -255.0,
+                    255.0,
+                )?,
             }
         }
     };
@@ -556,16 +637,73 @@ fn detector_config(check: &Check, d: &DetectorSection) -> Result<DetectorConfig,
             0.0,
             200.0,
         )?,
-        min_area_px: check.range("detector.min_area_px", d.min_area_px, 16.0, 1e9)?,
+        min_area_px: check.range(
+            "detector.min_area_px",
+            d.min_area_px.unwrap_or(defaults.min_area_px),
+            16.0,
+            1e9,
+        )?,
         min_contrast: check.range(
             "detector.min_contrast_grey",
             d.min_contrast_grey,
             1.0,
             255.0,
         )?,
-        first_stage: d.first_stage,
-        ..DetectorConfig::default()
+        first_stage: d.first_stage.unwrap_or(defaults.first_stage),
+        ..defaults
     })
+}
+
+fn marker_config(
+    check: &Check,
+    d: &DetectorSection,
+    refine: DetectorConfig,
+) -> Result<Option<MarkerConfig>, ConfigError> {
+    let names = || Dictionary::names().collect::<Vec<_>>().join(", ");
+    match d.kind {
+        DetectorKindKey::Rectangle => {
+            for (key, set) in [
+                ("detector.dictionary", d.dictionary.is_some()),
+                ("detector.marker_ids", d.marker_ids.is_some()),
+            ] {
+                if set {
+                    return Err(check.invalid(key, &"set", "only with kind = \"aruco\""));
+                }
+            }
+            Ok(None)
+        }
+        DetectorKindKey::Aruco => {
+            for (key, set) in [
+                ("detector.threshold", d.threshold.is_some()),
+                ("detector.adaptive_block_px", d.adaptive_block_px.is_some()),
+                ("detector.adaptive_c_grey", d.adaptive_c_grey.is_some()),
+                ("detector.min_area_px", d.min_area_px.is_some()),
+                ("detector.first_stage", d.first_stage.is_some()),
+            ] {
+                if set {
+                    return Err(check.invalid(key, &"set", "only with kind = \"rectangle\""));
+                }
+            }
+            let name = d.dictionary.as_deref().ok_or_else(|| {
+                check.invalid(
+                    "detector.dictionary",
+                    &"missing",
+                    &format!("one of {}", names()),
+                )
+            })?;
+            let dict = Dictionary::from_name(name).ok_or_else(|| {
+                check.invalid("detector.dictionary", &name, &format!("one of {}", names()))
+            })?;
+            let ids = d.marker_ids.as_deref().unwrap_or(&[]);
+            let range = format!(
+                "1 to {MAX_MARKERS} distinct ids in [0, {}] ({name})",
+                dict.len() - 1
+            );
+            MarkerConfig::new(dict, ids, refine)
+                .map(Some)
+                .map_err(|_| check.invalid("detector.marker_ids", &format!("{ids:?}"), &range))
+        }
+    }
 }
 
 fn sim_points(check: &Check, c: &CameraConfig) -> Result<SimPointsConfig, ConfigError> {
@@ -602,16 +740,38 @@ fn sim_image(
     check: &Check,
     c: &CameraConfig,
     detector: DetectorConfig,
+    markers: Option<MarkerConfig>,
 ) -> Result<SimImageConfig, ConfigError> {
     let scene = sim_points(check, c)?;
     if scene.point_count != 4 {
         return Err(check.invalid(
             "sim_points.target_points_m",
             &format!("{} points", scene.point_count),
-            "exactly the 4 pattern corners for source = \"sim-image\"",
+            "exactly the 4 pattern (or marker) corners for source = \"sim-image\"",
         ));
     }
     let s = &c.sim_image;
+    let marker = match &s.marker {
+        None => None,
+        Some(m) => {
+            let names = || Dictionary::names().collect::<Vec<_>>().join(", ");
+            let dict = Dictionary::from_name(&m.dictionary).ok_or_else(|| {
+                check.invalid(
+                    "sim_image.marker.dictionary",
+                    &m.dictionary,
+                    &format!("one of {}", names()),
+                )
+            })?;
+            if m.id >= dict.len() {
+                return Err(check.invalid(
+                    "sim_image.marker.id",
+                    &m.id,
+                    &format!("[0, {}] ({})", dict.len() - 1, dict.name()),
+                ));
+            }
+            Some((dict, m.id))
+        }
+    };
     if !(1..=16).contains(&s.supersample) {
         return Err(check.invalid("sim_image.supersample", &s.supersample, "[1, 16]"));
     }
@@ -635,6 +795,8 @@ fn sim_image(
         supersample: s.supersample,
         seed: scene.seed,
         detector,
+        markers,
+        marker,
         // Filled by `open_source` from the settings' desired features.
         order_reference: None,
     })
@@ -684,7 +846,14 @@ pub fn open_source(
     s: &Settings,
     order_reference: Option<[Vector2<f64>; 4]>,
 ) -> Result<Box<dyn FrameSource>, SourceError> {
-    let pipeline = || ImagePipeline::new(s.intrinsics, s.distortion, s.detector, order_reference);
+    let pipeline = || {
+        ImagePipeline::new(
+            s.intrinsics,
+            s.distortion,
+            s.detector_kind(),
+            order_reference,
+        )
+    };
     Ok(match &s.source {
         SourceSettings::SimPoints(c) => Box::new(SimPoints::new(**c)),
         SourceSettings::SimImage(c) => {
@@ -749,5 +918,95 @@ mod tests {
         let old = "source = \"sim-points\"\n[sim_points]\nhand_eye_orthonormal_tolerance = 0.1\n";
         let e = parse(old).unwrap_err();
         assert!(e.contains("hand_eye_orthonormal_tolerance"), "{e}");
+    }
+
+    #[test]
+    fn aruco_needs_a_known_dictionary_and_ids_in_it_and_refuses_rectangle_keys() {
+        let base = "source = \"sim-points\"\n[detector]\n";
+        let ok = parse(&format!(
+            "{base}kind = \"aruco\"\ndictionary = \"apriltag_36h11\"\nmarker_ids = [0, 586]\n"
+        ))
+        .unwrap();
+        let m = ok.markers.expect("markers");
+        assert_eq!(
+            (m.dictionary.name(), m.ids()),
+            ("apriltag_36h11", &[0, 586][..])
+        );
+        assert!(matches!(ok.detector_kind(), DetectorKind::Aruco(_)));
+        assert!(matches!(
+            parse(base).unwrap().detector_kind(),
+            DetectorKind::Rectangle(_)
+        ));
+        for (extra, key, allowed) in [
+            (
+                "dictionary = \"aruco_4x4\"\nmarker_ids = [0]",
+                "detector.dictionary",
+                "aruco_6x6_250",
+            ),
+            ("marker_ids = [0]", "detector.dictionary", "apriltag_36h11"),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [50]",
+                "detector.marker_ids",
+                "[0, 49]",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [1, 1]",
+                "detector.marker_ids",
+                "distinct",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"",
+                "detector.marker_ids",
+                "1 to 4",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [0, 1, 2, 3, 4]",
+                "detector.marker_ids",
+                "1 to 4",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [0]\nfirst_stage = \"roi\"",
+                "detector.first_stage",
+                "rectangle",
+            ),
+            (
+                "dictionary = \"aruco_4x4_50\"\nmarker_ids = [0]\ndesired_features = [[0.0, 0.0]]",
+                "detector.desired_features",
+                "4",
+            ),
+        ] {
+            let e = parse(&format!("{base}kind = \"aruco\"\n{extra}\n")).unwrap_err();
+            assert!(
+                e.contains(&format!("`{key}`")) && e.contains(allowed),
+                "{extra}: {e}"
+            );
+        }
+        let e = parse(&format!("{base}marker_ids = [0]\n")).unwrap_err();
+        assert!(
+            e.contains("`detector.marker_ids`") && e.contains("aruco"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn sim_image_renders_a_marker_of_a_known_dictionary() {
+        let base = "source = \"sim-image\"\n[sim_image.marker]\n";
+        let s = parse(&format!("{base}dictionary = \"aruco_6x6_250\"\nid = 249\n")).unwrap();
+        match s.source {
+            SourceSettings::SimImage(c) => {
+                assert_eq!(
+                    c.marker.map(|(d, id)| (d.name(), id)),
+                    Some(("aruco_6x6_250", 249))
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+        let e = parse(&format!("{base}dictionary = \"aruco_6x6_250\"\nid = 250\n")).unwrap_err();
+        assert!(
+            e.contains("`sim_image.marker.id`") && e.contains("[0, 249]"),
+            "{e}"
+        );
+        let e = parse(&format!("{base}dictionary = \"qr\"\nid = 0\n")).unwrap_err();
+        assert!(e.contains("`sim_image.marker.dictionary`"), "{e}");
     }
 }

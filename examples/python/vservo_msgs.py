@@ -45,6 +45,12 @@ class ServoMode:
     STREAM = 2
 
 
+class ImageEncoding:
+    """Wire bytes of `ImageEncoding`."""
+
+    MONO8 = 1
+
+
 class Header(WireStruct):
     """16 bytes."""
 
@@ -180,6 +186,26 @@ class ControllerStatus(WireStruct):
     ]
 
 
+class CameraImage(WireStruct):
+    """2013048 bytes."""
+
+    _vservo_name = "vservo::CameraImage"
+    _vservo_version = 1
+    _fields_ = [
+        ("header", Header),
+        ("session_ns", ctypes.c_uint64),
+        ("capture_ns", ctypes.c_uint64),
+        ("reserved", ctypes.c_uint64),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("stride", ctypes.c_uint32),
+        ("encoding", ctypes.c_uint8),
+        ("_pad", (ctypes.c_uint8 * 3)),
+        ("pixels", (ctypes.c_uint8 * 2012988)),
+        ("_pad_end", (ctypes.c_uint8 * 4)),
+    ]
+
+
 # What the Rust types compute (ipc_types::layout): each class's type_name() must match.
 EXPECTED_TYPE_NAMES = {
     Header: "vservo::Header.v1.b26af1cbdfc7b197",
@@ -188,6 +214,7 @@ EXPECTED_TYPE_NAMES = {
     RobotState: "vservo::RobotState.v3.dbd0a6bf0524ae20",
     ResetRequest: "vservo::ResetRequest.v1.51e5623261b82483",
     ControllerStatus: "vservo::ControllerStatus.v3.6ebc3240f6f5751c",
+    CameraImage: "vservo::CameraImage.v1.29701971cd5dd58f",
 }
 
 # Service name and publish-subscribe settings of each payload type.
@@ -197,4 +224,5 @@ SERVICES = {
     RobotState: dict(name="vservo/robot_state", max_publishers=1, max_subscribers=8, history_size=1, subscriber_max_buffer_size=16),
     ControllerStatus: dict(name="vservo/controller_status", max_publishers=1, max_subscribers=8, history_size=1, subscriber_max_buffer_size=64),
     ResetRequest: dict(name="vservo/robot_reset", max_publishers=2, max_subscribers=2, history_size=0, subscriber_max_buffer_size=4),
+    CameraImage: dict(name="vservo/camera_image", max_publishers=1, max_subscribers=4, history_size=0, subscriber_max_buffer_size=2),
 }

@@ -9,8 +9,8 @@ use std::fmt::Write as _;
 use crate::ipc::{IpcError, IpcSettings, Message};
 use crate::layout::{Base, Layout, Ty, WireRecord};
 use crate::msg::{
-    ControllerState, ControllerStatus, FeatureFrame, FrameStatus, LAYOUTS, MAX_POINTS, MotionState,
-    PoseCommand, ResetRequest, RobotState, ServoMode,
+    CameraImage, ControllerState, ControllerStatus, FeatureFrame, FrameStatus, ImageEncoding,
+    LAYOUTS, MAX_POINTS, MotionState, PoseCommand, ResetRequest, RobotState, ServoMode,
 };
 use crate::services::{self, StreamSpec};
 
@@ -35,14 +35,16 @@ streams!(
     services::ROBOT_STATE => RobotState,
     services::CONTROLLER_STATUS => ControllerStatus,
     services::ROBOT_RESET => ResetRequest,
+    services::CAMERA_IMAGE => CameraImage,
 );
 
 /// Every wire enumeration: its name and its variants' names and bytes.
-pub const ENUMS: [(&str, &[(&str, u8)]); 4] = [
+pub const ENUMS: [(&str, &[(&str, u8)]); 5] = [
     ("FrameStatus", FrameStatus::VARIANTS),
     ("MotionState", MotionState::VARIANTS),
     ("ControllerState", ControllerState::VARIANTS),
     ("ServoMode", ServoMode::VARIANTS),
+    ("ImageEncoding", ImageEncoding::VARIANTS),
 ];
 
 /// The struct's short name (`PoseCommand` of `vservo::PoseCommand`).

@@ -19,6 +19,9 @@
 //!   camera recording each detection's start and end and the stage that produced it
 //!   (`vs-camera run --latency-out`).
 //!
+//! - the camera image hop ([`image_hop`]): a 2 MB grey image over the zero-copy image stream
+//!   against a Unix-domain socket, same payload, same run (`--image-hop-only`: just this).
+//!
 //! Every rate runs on each of `--transports` (iceoryx2 with the socket event, iceoryx2 with the
 //! semaphore event, UDS: the same daemons, `[ipc] transport` / `[ipc] event`), with each of
 //! `--spin-window-us` (0: off), interleaved so a change of load hits all of them alike, and the
@@ -27,8 +30,10 @@
 //! shared-memory path beat UDS. Each run records the load average and the CPU time stolen by
 //! the hypervisor and spent busy during it (`/proc/stat`).
 //!
-//! Writes `target/bench/latency.json` ([`report::BenchReport`]) and prints a table.
+//! Writes `target/bench/latency.json` ([`report::BenchReport`]) and `image_hop.json`, and
+//! prints tables.
 
+mod image_hop;
 mod report;
 
 use std::collections::{HashMap, HashSet};
@@ -73,6 +78,9 @@ pub struct BenchArgs {
     /// robot the others.
     #[arg(long)]
     pub pin_controller: bool,
+    /// Only the camera image hop (zero-copy image stream against UDS), no daemons.
+    #[arg(long)]
+    pub image_hop_only: bool,
     /// The transports each rate runs on: iceoryx2 with `[ipc] event = "socket"` or
     /// `"semaphore"`, and `[ipc] transport = "uds"` (each iceoryx2 run reports its ratio to UDS).
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Variant::Socket, Variant::Semaphore, Variant::Uds])]
@@ -523,7 +531,9 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detect
         });
     }
     let [track_us, roi_us, full_frame_us] = headline;
+    let aruco_full_frame_us = aruco_detection(args, bins, first_index + STAGES.len())?;
     Ok(Detection {
+        aruco_full_frame_us,
         source: "sim-image".into(),
         rate_hz: DETECT_RATE_HZ,
         image_px,
@@ -535,11 +545,51 @@ fn detection(args: &BenchArgs, bins: &Path, first_index: usize) -> Result<Detect
     })
 }
 
+/// The marker detector (`camera-sim-aruco.toml`, `[detector] kind = "aruco"`) in the closed
+/// loop: it searches the full frame every time (stage 3 in the camera's log).
+fn aruco_detection(args: &BenchArgs, bins: &Path, index: usize) -> Result<Percentiles> {
+    let run = new_run(args, index, "detect-aruco", Variant::Socket, 0)?;
+    let mut camera = load_config("camera-sim-aruco.toml")?;
+    let trigger = section(&mut camera, "trigger");
+    trigger.insert("mode".into(), "rate".into());
+    trigger.insert("frame_rate_hz".into(), DETECT_RATE_HZ.into());
+    run.write("camera.toml", camera)?;
+    write_robot_and_controller(&run, 1000.0 / DETECT_RATE_HZ)?;
+    let logs = run_daemons(&run, bins, "detection, markers", duration_s(args))?;
+    let Some((from, to)) = window(logs.detections.iter().map(|r| r[2])) else {
+        bail!("detection (aruco): the camera logged no detection");
+    };
+    let mut h = histogram()?;
+    for &[_seq, _stage, start, end] in &logs.detections {
+        if (from..=to).contains(&start) {
+            h.saturating_record(end.saturating_sub(start).max(1));
+        }
+    }
+    Ok(Percentiles::of(&h))
+}
+
 /// Shortest `--duration-s`: start-up, the unmeasured first second and last 0.3 s, and enough
 /// samples left at 14 Hz.
 const MIN_DURATION_S: f64 = 3.0;
 
+/// The camera image hop ([`image_hop`]): measured, written to `target/bench/image_hop.json`,
+/// printed.
+fn image_hop(args: &BenchArgs) -> Result<()> {
+    let r = image_hop::run(if args.quick { 100 } else { 500 })?;
+    let dir = crate::target_dir().join("bench");
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("image_hop.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&r)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    image_hop::print(&r);
+    println!("written: {}", path.display());
+    Ok(())
+}
+
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if args.image_hop_only {
+        return image_hop(args);
+    }
     let d = duration_s(args);
     if !(MIN_DURATION_S..=3600.0).contains(&d) {
         bail!(
@@ -619,7 +669,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         m.load_before.as_deref().unwrap_or("?"),
         path.display()
     );
-    Ok(())
+    image_hop(args)
 }
 
 #[cfg(test)]

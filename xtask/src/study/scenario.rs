@@ -4,16 +4,19 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use controller::config::MonitorSpec;
 use controller::sim::{self, DepthSource, SimConfig, SimRun};
+use ipc_types::config::Check;
 use nalgebra::{Isometry3, Point3, Vector3};
 use serde::{Deserialize, Deserializer};
 use serde_json::json;
 use servo::camera::Intrinsics;
-use servo::convergence::Convergence;
+use servo::convergence::{Convergence, FinePhase};
 use servo::depth::DepthConfig;
 use servo::features::{MAX_POINTS, MIN_POINTS};
-use servo::monitor::{Monitor, Norm};
+use servo::fov::FovGuard;
 use servo::sim::Scene;
+use servo::two_half_d::DesiredPlane;
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -23,20 +26,21 @@ pub struct Pose {
     pub rotation_vector_rad: [f64; 3],
 }
 
-#[derive(Debug, Clone, Copy, Deserialize)]
+/// `fov_guard`: `{"margin_px": m}` (the paper camera's image).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct MonitorSpec {
-    pub max_translation_step_mm: f64,
-    pub max_rotation_step_deg: f64,
-    pub norm: Norm,
+pub struct FovSpec {
+    pub margin_px: f64,
 }
 
-/// `"true"`, `"estimated"` or `{"constant_m": z}`.
+/// `"true"`, `"estimated"`, `{"constant_m": z}` or `{"start_m": z}`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum DepthSpec {
     True,
     Estimated,
     Constant(f64),
+    /// No probe: `z` at the start, then eq 4 from every executed motion.
+    Start(f64),
 }
 
 impl<'de> Deserialize<'de> for DepthSpec {
@@ -45,18 +49,33 @@ impl<'de> Deserialize<'de> for DepthSpec {
         #[derive(Deserialize)]
         #[serde(deny_unknown_fields)]
         struct Constant {
-            constant_m: f64,
+            constant_m: Option<f64>,
+            start_m: Option<f64>,
         }
         // An untagged enum would only say "did not match any variant": parse by hand.
         let v = serde_json::Value::deserialize(d)?;
         match &v {
             serde_json::Value::String(s) if s == "true" => Ok(Self::True),
             serde_json::Value::String(s) if s == "estimated" => Ok(Self::Estimated),
-            serde_json::Value::Object(_) => serde_json::from_value::<Constant>(v)
-                .map(|c| Self::Constant(c.constant_m))
-                .map_err(|e| D::Error::custom(format!("depth: {e}"))),
+            serde_json::Value::Object(_) => {
+                match serde_json::from_value::<Constant>(v)
+                    .map_err(|e| D::Error::custom(format!("depth: {e}")))?
+                {
+                    Constant {
+                        constant_m: Some(z),
+                        start_m: None,
+                    } => Ok(Self::Constant(z)),
+                    Constant {
+                        constant_m: None,
+                        start_m: Some(z),
+                    } => Ok(Self::Start(z)),
+                    _ => Err(D::Error::custom(
+                        "depth: exactly one of constant_m and start_m",
+                    )),
+                }
+            }
             other => Err(D::Error::custom(format!(
-                "depth must be \"true\", \"estimated\" or {{\"constant_m\": z}}, got {other}"
+                "depth must be \"true\", \"estimated\", {{\"constant_m\": z}} or {{\"start_m\": z}}, got {other}"
             ))),
         }
     }
@@ -75,7 +94,10 @@ pub struct Scenario {
     pub target_points_m: Vec<[f64; 3]>,
     /// The initial camera frame expressed in the desired camera frame.
     pub initial_pose: Pose,
-    pub law: LawKind,
+    /// Absent: the shipped loop (the shipped law, the field-of-view guard and the fine phase,
+    /// unless `fov_guard` / `fine_threshold_px` say otherwise).
+    #[serde(default)]
+    pub law: Option<LawKind>,
     #[serde(default)]
     pub translation_term: TranslationTerm,
     #[serde(default)]
@@ -94,6 +116,59 @@ pub struct Scenario {
     /// Noise seed.
     #[serde(default)]
     pub seed: u64,
+    /// `null`: no guard. Absent: the shipped 20 px guard if `law` is absent, else none.
+    #[serde(default)]
+    pub fov_guard: FovChoice,
+    /// The fine phase's RMS threshold (px); 0: none. Absent: 0.5 if `law` is absent, else 0.
+    #[serde(default)]
+    pub fine_threshold_px: Option<f64>,
+}
+
+/// The `fov_guard` key: absent, `null` or a guard.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub enum FovChoice {
+    /// Absent: the shipped loop's guard if `law` is absent, else none.
+    #[default]
+    Default,
+    Off,
+    On(FovSpec),
+}
+
+impl<'de> Deserialize<'de> for FovChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Ok(Option::<FovSpec>::deserialize(d)?.map_or(Self::Off, Self::On))
+    }
+}
+
+/// The plane through the target points (desired camera frame): what teaching gives the
+/// 2½-D law. Refused unless the points are coplanar to 0.1 mm.
+fn plane_of(points: &[[f64; 3]]) -> Result<DesiredPlane> {
+    let n = points.len() as f64;
+    let c = points
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + Vector3::from(*p))
+        / n;
+    let m = nalgebra::DMatrix::from_fn(points.len(), 3, |r, k| points[r][k] - c[k]);
+    let svd = m.svd(false, true);
+    let v_t = svd.v_t.context("plane fit")?;
+    let k = svd.singular_values.imin();
+    let mut normal = Vector3::new(v_t[(k, 0)], v_t[(k, 1)], v_t[(k, 2)]);
+    if normal.z < 0.0 {
+        normal = -normal;
+    }
+    let off = points
+        .iter()
+        .map(|p| (Vector3::from(*p) - c).dot(&normal).abs())
+        .fold(0.0, f64::max);
+    if off > 1e-4 {
+        bail!(
+            "law two-half-d needs coplanar target_points_m (a point is {off:.2e} m off their plane)"
+        );
+    }
+    Ok(DesiredPlane {
+        normal,
+        distance_m: normal.dot(&c),
+    })
 }
 
 fn default_lambda() -> f64 {
@@ -167,17 +242,38 @@ impl Scenario {
                 self.max_steps
             );
         }
-        let monitor = match self.monitor {
-            None => None,
-            Some(m) => {
-                let m = Monitor {
-                    max_translation_m: m.max_translation_step_mm * 1e-3,
-                    max_rotation_rad: m.max_rotation_step_deg.to_radians(),
-                    norm: m.norm,
-                };
-                m.validate().map_err(|e| anyhow::anyhow!("monitor: {e}"))?;
-                Some(m)
-            }
+        let check = Check::new(Path::new("scenario"));
+        let monitor = self
+            .monitor
+            .map(|m| m.monitor(&check, "monitor"))
+            .transpose()?;
+        let shipped = self.law.is_none();
+        let kind = self.law.unwrap_or(LawKind::SHIPPED);
+        let fov = match self.fov_guard {
+            FovChoice::Off => None,
+            FovChoice::On(f) => Some(FovGuard {
+                margin_px: f.margin_px,
+                ..FovGuard::PAPER
+            }),
+            FovChoice::Default => shipped.then_some(FovGuard::PAPER),
+        };
+        let default_fine = if shipped {
+            servo::convergence::DEFAULT_FINE_THRESHOLD_PX
+        } else {
+            0.0
+        };
+        let fine_px = self.fine_threshold_px.unwrap_or(default_fine);
+        if !(fine_px.is_finite() && fine_px >= 0.0) {
+            bail!("fine_threshold_px must be >= 0 and finite, got {fine_px}");
+        }
+        let fine = (fine_px > 0.0).then(|| FinePhase {
+            lambda: super::fine_phase().lambda,
+            ..FinePhase::from_px(fine_px, Intrinsics::PAPER.pixel_in_normalized())
+        });
+        let plane = if kind == LawKind::TwoHalfD {
+            plane_of(&self.target_points_m)?
+        } else {
+            DesiredPlane::default()
         };
         let depth = match self.depth {
             DepthSpec::True => DepthSource::True,
@@ -188,18 +284,30 @@ impl Scenario {
                 }
                 DepthSource::Constant(z)
             }
+            DepthSpec::Start(z) => {
+                if !(z.is_finite() && z > 0.0) {
+                    bail!("depth.start_m must be > 0 and finite, got {z}");
+                }
+                DepthSource::Tracked {
+                    start_m: z,
+                    config: DepthConfig::default(),
+                }
+            }
         };
         let servo = ServoConfig {
             law: Law {
-                kind: self.law,
+                kind,
                 translation_term: self.translation_term,
                 interaction: self.interaction,
+                plane,
                 ..Law::default()
             },
             lambda: self.lambda,
             monitor,
+            fov,
             convergence: Convergence {
                 threshold: self.threshold,
+                fine,
             },
         };
         servo.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -228,9 +336,17 @@ pub fn parse(text: &str) -> Result<Vec<Scenario>> {
     Ok(list)
 }
 
-pub fn result_json(s: &Scenario, r: &SimRun) -> serde_json::Value {
+pub fn result_json(
+    s: &Scenario,
+    scene: &Scene,
+    start: &Isometry3<f64>,
+    r: &SimRun,
+) -> serde_json::Value {
     let t = r.final_pose.translation.vector;
     let w = r.final_pose.rotation.scaled_axis();
+    let z0 = scene.view(start).map_or(f64::NAN, |(_, d)| {
+        d.as_slice().iter().sum::<f64>() / d.len() as f64
+    });
     json!({
         "name": s.name,
         "converged": r.converged(),
@@ -241,6 +357,10 @@ pub fn result_json(s: &Scenario, r: &SimRun) -> serde_json::Value {
             "rotation_vector_rad": [w.x, w.y, w.z],
         },
         "outcome": format!("{:?}", r.outcome),
+        "max_depth_ratio": r.max_mean_depth / z0,
+        "final_image_error_px": r.final_image_error_px,
+        "coarse_commands": r.commands - r.fine_steps,
+        "fine_commands": r.fine_steps,
     })
 }
 
@@ -253,7 +373,7 @@ pub fn run_all(list: &[Scenario]) -> Result<Vec<serde_json::Value>> {
             let (scene, pose, cfg) = s
                 .build()
                 .with_context(|| format!("scenario {i} ({:?})", s.name))?;
-            Ok(result_json(s, &sim::run(&scene, pose, &cfg)))
+            Ok(result_json(s, &scene, &pose, &sim::run(&scene, pose, &cfg)))
         })
         .collect()
 }
@@ -316,6 +436,37 @@ mod tests {
         assert_eq!(results, again);
     }
 
+    /// `law` absent: the shipped loop, which takes the classical laws' 180° failure; the
+    /// results carry the issue-15 fields.
+    #[test]
+    fn the_shipped_default_takes_half_a_turn_and_reports_the_new_fields() {
+        let list = parse(&example()).unwrap_or_else(|e| panic!("{e:#}"));
+        let results = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
+        for name in [
+            "rotz-180-shipped-default",
+            "tilted-plane-two-half-d-start-depth-x3",
+        ] {
+            let r = results
+                .iter()
+                .find(|r| r["name"] == name)
+                .unwrap_or_else(|| panic!("no {name}"));
+            assert_eq!(r["converged"], true, "{r}");
+            assert_eq!(r["features_in_view_every_step"], true, "{r}");
+            let ratio = r["max_depth_ratio"].as_f64().unwrap_or(f64::NAN);
+            assert!((0.9..1.1).contains(&ratio), "{r}");
+            assert!(
+                r["final_image_error_px"].as_f64().unwrap_or(f64::NAN) < 1.0,
+                "{r}"
+            );
+            let (c, f) = (r["coarse_commands"].as_u64(), r["fine_commands"].as_u64());
+            assert!(f.is_some_and(|f| f > 0), "{r}");
+            assert_eq!(c.zip(f).map(|(c, f)| c + f), r["steps"].as_u64(), "{r}");
+        }
+        let easy = results.iter().find(|r| r["name"] == "easy-traditional");
+        // A named law keeps the single phase: no fine commands.
+        assert_eq!(easy.map(|r| r["fine_commands"].clone()), Some(json!(0)));
+    }
+
     #[test]
     fn the_classic_180_degree_case_is_reported_not_converged_for_the_traditional_law() {
         let list = parse(&example()).unwrap_or_else(|e| panic!("{e:#}"));
@@ -338,6 +489,7 @@ mod tests {
     #[test]
     fn defaults_and_the_minimal_form_parse() {
         let list = parse(&one("")).unwrap_or_else(|e| panic!("{e:#}"));
+        assert_eq!(list[0].law, Some(LawKind::Traditional));
         assert_eq!(list[0].lambda, 0.6);
         assert_eq!(list[0].threshold, 0.02);
         assert_eq!(list[0].depth, DepthSpec::True);
