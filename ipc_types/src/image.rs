@@ -44,7 +44,8 @@ fn no_iceoryx2(spec: &StreamSpec) -> IpcError {
     IpcError::Service {
         op: "opening",
         service: spec.name,
-        reason: "the image stream needs the iceoryx2 transport".into(),
+        reason: "the image stream needs the iceoryx2 transport with [ipc] event = \"socket\""
+            .into(),
     }
 }
 
@@ -60,7 +61,7 @@ impl ImageSender {
     pub fn open(node: &Node) -> Result<Self, IpcError> {
         let spec = CAMERA_IMAGE;
         let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&spec))?;
-        let pair = open_pair::<CameraImage>(node, &spec)?;
+        let pair = open_pair::<CameraImage, _>(node, &spec)?;
         let publisher = pair
             .0
             .publisher_builder()
@@ -167,7 +168,7 @@ impl ImageReceiver {
     pub fn open(node: &Node) -> Result<Self, IpcError> {
         let spec = CAMERA_IMAGE;
         let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&spec))?;
-        let pair = open_pair::<CameraImage>(node, &spec)?;
+        let pair = open_pair::<CameraImage, _>(node, &spec)?;
         let subscriber = pair
             .0
             .subscriber_builder()
