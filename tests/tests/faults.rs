@@ -270,10 +270,25 @@ impl Rig {
         }
     }
 
+    /// Starts `name` again; a robot is waited for until it publishes (its services are all
+    /// open then), so a later restart never kills it while it creates them: iceoryx2 leaves a
+    /// service its creator was killed in the middle of creating "hanging in creation", and no
+    /// robot could start after that (a different fault from the ones injected here).
     fn respawn(&mut self, name: &str) {
+        let old = self.obs.robot.map(|r| r.session_ns);
         let (bin, cfg) = self.config(name);
         self.sys.spawn(name, bin, &cfg, &[]);
         self.restarts += 1;
+        if name == "robot" {
+            let up = self.wait(Duration::from_secs(10), |o| {
+                o.robot.is_some_and(|r| Some(r.session_ns) != old)
+            });
+            assert!(
+                up,
+                "the restarted robot did not publish\n{}",
+                self.sys.logs()
+            );
+        }
     }
 
     /// Polls, checking the audit on every observed RobotState.
@@ -310,17 +325,8 @@ impl Rig {
     /// says Converged, and restarting again would kill the new robot in the middle of its
     /// start-up, again and again on a loaded machine.
     fn restart_robot(&mut self) {
-        let old = self.obs.robot.map(|r| r.session_ns);
         self.sys.kill("robot");
         self.respawn("robot");
-        let up = self.wait(Duration::from_secs(10), |o| {
-            o.robot.is_some_and(|r| Some(r.session_ns) != old)
-        });
-        assert!(
-            up,
-            "the restarted robot did not publish\n{}",
-            self.sys.logs()
-        );
     }
 
     /// Until the controller (a fresh status) is servoing and the robot executes its commands.
