@@ -105,10 +105,14 @@ fn a_protective_stop_in_the_run_latches_and_no_move_follows() {
         distance(later.translation_m, at.translation_m) < 1e-9,
         "moved while latched: {at:?} then {later:?}"
     );
-    assert!(
-        later.rejected_faulted > 0 || later.executed == at.executed,
-        "{later:?}"
-    );
+    // The arm's own account: the fake made exactly the 2 moves before its stop, none after
+    // (`executed` would not tell: it counts holds too, which a latched robot still carries out).
+    let fake_log = std::fs::read_to_string(sys.dir.join("fake.log")).expect("fake log");
+    let moves = fake_log
+        .lines()
+        .filter(|l| l.contains("fake UR: move"))
+        .count();
+    assert_eq!(moves, 2, "moves made by the arm\n{}", sys.logs());
 }
 
 #[test]

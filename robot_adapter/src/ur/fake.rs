@@ -253,7 +253,8 @@ impl Robot {
                 duration_s: self.inputs_double[6],
                 id,
             });
-            debug!(id, ?inc, "fake UR: move");
+            // Logged at info: the tests count the moves the arm made from this log.
+            info!(id, ?inc, "fake UR: move");
         } else {
             self.outputs_int[0] = id;
             self.outputs_int[1] = id;
