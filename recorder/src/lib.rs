@@ -18,6 +18,7 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use serde_json::{Value, json};
 
 pub mod form;
+pub mod replay;
 pub mod wellknown;
 pub mod writer;
 

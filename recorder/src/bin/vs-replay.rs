@@ -34,7 +34,8 @@ use clap::{Parser, ValueEnum};
 use ipc_types::config::IpcArgs;
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
-use recorder::{Entry, Recorded, Retime};
+use recorder::replay::{Plan, Start, Verifier};
+use recorder::{Recorded, Retime};
 use tracing::{info, warn};
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -46,7 +47,7 @@ enum Rate {
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Start {
+enum StartArg {
     /// Where the recorded controller started.
     Controller,
     /// The first recorded message.
@@ -64,7 +65,7 @@ struct Cli {
     #[arg(long, value_enum, default_value = "realtime")]
     rate: Rate,
     #[arg(long, value_enum, default_value = "controller")]
-    start: Start,
+    start: StartArg,
     /// How long to wait for the live controller (its first ControllerStatus), and for each of
     /// its commands.
     #[arg(long, default_value_t = 10.0)]
@@ -75,25 +76,6 @@ struct Cli {
     /// way, which an observer such as vs-record cannot promise.
     #[arg(long)]
     verify: bool,
-}
-
-/// What of a command a replay must reproduce: the increment, k, lambda, hold (not the stamps,
-/// which are this run's).
-fn command_bits(c: &PoseCommand) -> ([u64; 3], [u64; 3], u64, u64, u8) {
-    (
-        c.translation_m.map(f64::to_bits),
-        c.rotation_rad.map(f64::to_bits),
-        c.k.to_bits(),
-        c.lambda.to_bits(),
-        c.hold,
-    )
-}
-
-/// The live commands against the recorded ones (`--verify`).
-#[derive(Default)]
-struct Verdict {
-    /// The first live command that differs: its index, the recorded one and the live one.
-    first_difference: Option<(usize, PoseCommand, PoseCommand)>,
 }
 
 /// `--verify` found the live controller's commands differ from the recorded ones: exit 3.
@@ -112,72 +94,6 @@ fn main() -> ExitCode {
     }
 }
 
-/// The messages to play and the recorded controller's commands (log times).
-fn plan(entries: &[Entry], start: Start) -> (Vec<Entry>, Vec<u64>, Option<u64>) {
-    let session = entries.iter().find_map(|e| match e.msg {
-        Recorded::Command(c) => Some(c.session_ns),
-        Recorded::Status(s) => Some(s.session_ns),
-        _ => None,
-    });
-    // When each recorded command was sent: its stamp, but never before the frame it answers
-    // (an earlier controller stamped a command with its wake-up time, which can precede the
-    // frame read in that same wake-up; waiting for such a command before playing its frame
-    // would deadlock). A camera restart repeats frame numbers: the first one counts.
-    let mut frames = std::collections::HashMap::new();
-    for e in entries {
-        if let Recorded::Frame(f) = e.msg {
-            frames.entry(f.frame_seq).or_insert(e.log_time);
-        }
-    }
-    let frame_time = |seq: u64| frames.get(&seq).copied();
-    let mut cmds: Vec<u64> = entries
-        .iter()
-        .filter_map(|e| match e.msg {
-            Recorded::Command(c) if Some(c.session_ns) == session => Some(
-                frame_time(c.frame_seq)
-                    .filter(|_| c.frame_seq != 0)
-                    .map_or(e.log_time, |t| e.log_time.max(t.saturating_add(1))),
-            ),
-            _ => None,
-        })
-        .collect();
-    cmds.sort_unstable();
-    let mut play: Vec<Entry> = entries
-        .iter()
-        .filter(|e| matches!(e.msg, Recorded::Frame(_) | Recorded::State(_)))
-        .copied()
-        .collect();
-    // Stable: equal stamps keep the file order.
-    play.sort_by_key(|e| e.log_time);
-    // The frame the recorded controller's first command answered: that is where it started
-    // (what iceoryx2's history and the first wake-ups gave it before are superseded by it).
-    let first_frame = entries.iter().find_map(|e| match e.msg {
-        Recorded::Command(c) if Some(c.session_ns) == session && c.frame_seq != 0 => {
-            Some(c.frame_seq)
-        }
-        _ => None,
-    });
-    let start_at = match (start, first_frame) {
-        (Start::Controller, Some(seq)) => play
-            .iter()
-            .position(|e| matches!(e.msg, Recorded::Frame(f) if f.frame_seq == seq)),
-        _ => None,
-    };
-    if let Some(at) = start_at {
-        // With the newest robot state before that frame.
-        let state = play[..at]
-            .iter()
-            .rposition(|e| matches!(e.msg, Recorded::State(_)));
-        play = play
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| *i >= at || Some(*i) == state)
-            .map(|(_, e)| *e)
-            .collect();
-    }
-    (play, cmds, session)
-}
-
 fn run(cli: &Cli) -> Result<()> {
     let recording = recorder::read_recording(&cli.input)?;
     if let Some(why) = &recording.truncated {
@@ -187,17 +103,13 @@ fn run(cli: &Cli) -> Result<()> {
             cli.input.display()
         );
     }
-    let entries = recording.entries;
-    let (play, cmds, recorded_session) = plan(&entries, cli.start);
-    let recorded: Vec<PoseCommand> = entries
-        .iter()
-        .filter_map(|e| match e.msg {
-            Recorded::Command(c) if Some(c.session_ns) == recorded_session => Some(c),
-            _ => None,
-        })
-        .collect();
-    let mut verdict = Verdict::default();
-    if play.is_empty() {
+    let start = match cli.start {
+        StartArg::Controller => Start::Controller,
+        StartArg::Beginning => Start::Beginning,
+    };
+    let plan = Plan::new(&recording.entries, start);
+    let mut verifier = Verifier::new(&plan.commands);
+    if plan.play.is_empty() {
         bail!(
             "{}: no FeatureFrame or RobotState to play",
             cli.input.display()
@@ -225,44 +137,34 @@ fn run(cli: &Cli) -> Result<()> {
         std::thread::sleep(Duration::from_millis(5));
     };
     info!(
-        messages = play.len(),
-        recorded_commands = cmds.len(),
+        messages = plan.play.len(),
+        recorded_commands = plan.command_times.len(),
         "replaying"
     );
-    let mut live_cmds = 0usize;
-    let count_live = |live_cmds: &mut usize, verdict: &mut Verdict| -> Result<()> {
+    let count_live = |verifier: &mut Verifier<'_>| -> Result<()> {
         commands.drain(|c| {
             if Some(c.session_ns) == live_session {
-                let n = *live_cmds;
-                if verdict.first_difference.is_none()
-                    && recorded
-                        .get(n)
-                        .is_none_or(|r| command_bits(r) != command_bits(c))
-                {
-                    let r = recorded.get(n).copied().unwrap_or_default();
-                    verdict.first_difference = Some((n, r, *c));
-                }
-                *live_cmds += 1;
+                verifier.on_live(c);
             }
         })?;
         Ok(())
     };
-    let retime = Retime::new(&play, monotonic_ns());
+    let retime = Retime::new(&plan.play, monotonic_ns());
     let mut prev: Option<(u64, Instant)> = None;
     let mut diverged = false;
-    for e in &play {
+    for e in &plan.play {
         // Causality: the recorded commands sent before this message must have been sent live.
-        let due = cmds.partition_point(|&t| t < e.log_time);
+        let due = plan.commands_due(e.log_time);
         let t0 = Instant::now();
         while live_session.is_some() && !diverged {
-            count_live(&mut live_cmds, &mut verdict)?;
-            if live_cmds >= due {
+            count_live(&mut verifier)?;
+            if verifier.live() >= due {
                 break;
             }
             if t0.elapsed() > wait {
                 warn!(
                     expected = due,
-                    got = live_cmds,
+                    got = verifier.live(),
                     "the live controller did not send the recorded commands: no more waiting"
                 );
                 diverged = true;
@@ -282,7 +184,7 @@ fn run(cli: &Cli) -> Result<()> {
         match retime.apply(e, monotonic_ns()) {
             Recorded::Frame(f) => frames.send(&f)?,
             Recorded::State(mut s) => {
-                if let (Some(live), Some(rec)) = (live_session, recorded_session)
+                if let (Some(live), Some(rec)) = (live_session, plan.session)
                     && s.command_session_ns == retime.session(rec)
                 {
                     s.command_session_ns = live;
@@ -294,33 +196,24 @@ fn run(cli: &Cli) -> Result<()> {
     }
     // The commands that answered the last messages.
     let t0 = Instant::now();
-    while live_session.is_some() && !diverged && live_cmds < cmds.len() && t0.elapsed() < wait {
-        count_live(&mut live_cmds, &mut verdict)?;
+    while live_session.is_some()
+        && !diverged
+        && verifier.live() < plan.command_times.len()
+        && t0.elapsed() < wait
+    {
+        count_live(&mut verifier)?;
         std::thread::sleep(Duration::from_millis(1));
     }
     info!(
-        played = play.len(),
-        live_commands = live_cmds,
-        recorded_commands = cmds.len(),
+        played = plan.play.len(),
+        live_commands = verifier.live(),
+        recorded_commands = plan.command_times.len(),
         "replay finished"
     );
     if cli.verify {
-        if let Some((n, rec, live)) = verdict.first_difference {
-            return Err(Diverged(format!(
-                "the live controller's command {n} differs from the recorded one: \
-                 recorded {rec:?}, live {live:?}"
-            ))
-            .into());
-        }
-        if live_cmds != recorded.len() {
-            return Err(Diverged(format!(
-                "the live controller sent {live_cmds} commands, the recording has {}",
-                recorded.len()
-            ))
-            .into());
-        }
+        verifier.verdict().map_err(|d| Diverged(d.to_string()))?;
         info!(
-            commands = live_cmds,
+            commands = verifier.live(),
             "verified: every live command is bit-identical to the recorded one"
         );
     }
