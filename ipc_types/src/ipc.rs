@@ -430,18 +430,10 @@ fn create_node<S: iceoryx2::service::Service>(
         })?;
     // A daemon restarted after a crash (SIGKILL, power loss of the process) finds its old node
     // dead: remove its stale resources and its ports (a dead robot's RobotState publisher would
-    // otherwise occupy the single publisher slot) before this node opens any service. iceoryx2
-    // would do this on node creation by default (`to_config` turns that off): doing it here
-    // makes it visible in the log.
-    let cleanup = node.try_cleanup_dead_nodes();
-    if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
-        tracing::info!(
-            node = name,
-            cleaned = cleanup.cleanups,
-            failed = cleanup.failed_cleanups,
-            "removed the resources of dead iceoryx2 nodes"
-        );
-    }
+    // otherwise occupy the single publisher slot), and any service it left hanging in creation,
+    // before this node opens any service. iceoryx2 would do the first on node creation by
+    // default (`to_config` turns that off): doing it here makes it visible in the log.
+    crate::stale::recover(&node);
     let orphans = remove_dead_nodes_without_details(&config);
     if orphans > 0 {
         tracing::info!(
@@ -595,6 +587,9 @@ pub(crate) fn open_pair<T: Message, S: EventVariant>(
     spec: &StreamSpec,
 ) -> Result<Pair<T, S>, IpcError> {
     let name = service_name(spec)?;
+    // A peer killed while creating a service since this node started would make the open below
+    // wait for it and fail (`HangsInCreation`).
+    crate::stale::recover(node);
     let ps = node
         .service_builder(&name)
         .publish_subscribe::<T>()

@@ -16,6 +16,7 @@ pub mod msg;
 pub mod notify;
 pub mod realtime;
 pub mod services;
+pub mod stale;
 pub mod uds;
 pub mod wait;
 

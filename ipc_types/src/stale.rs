@@ -1,0 +1,219 @@
+//! Recovery from a process killed inside iceoryx2's service creation, so that a daemon
+//! SIGKILLed (OOM-killed, power-cut) while it creates a service does not block every later
+//! start of itself or of its peers.
+//!
+//! iceoryx2 0.10 creates a service in this order (`service/builder/mod.rs`, `create`): the
+//! creator's service tag (`nodes/<node id>/<prefix><hash>.service_tag`); the static config
+//! (`services/<prefix><hash>.service`, created exclusively, `0600` and empty: "locked"); its
+//! contents, then mode `0400` ("unlocked"); the service's resources; the dynamic config (shared
+//! memory with the creator registered in it). An open waits while the static config is `0600`
+//! or the dynamic config is missing, and gives up after `creation_timeout` (1 s) with
+//! `HangsInCreation`; `open_or_create` then does not try to create it either.
+//!
+//! What a killed creator leaves, and who removes it:
+//! - killed after the unlock: a finalised static config, no or an unfinished dynamic config,
+//!   and a dead node whose tag names the service. iceoryx2's dead-node cleanup
+//!   (`Node::try_cleanup_dead_nodes`) removes such a service whole, as corrupted
+//!   (`__internal_remove_node_from_service`, "Found corrupted service"); [`recover`] runs it.
+//! - killed before the unlock: a `0600` static config. iceoryx2 never removes it: its dead-node
+//!   cleanup reads a static config in creation as "no service" (`read_static_service_config`
+//!   maps `InitializationNotYetFinalized` to `None`) and removes only the dead node's tag, and
+//!   nothing else ever unlinks a locked static config. [`recover`] removes it when no live node
+//!   can be its creator (below); nothing else of the service exists yet at that point.
+//!
+//! Why that is safe: a creator's tag exists before its static config does, and stays while it
+//! creates. So a `0600` static config observed first, then found with no tag of a live node
+//! naming its service (only tags of dead nodes, or none), has a dead creator. The file is
+//! removed only if it is still the same file (device and inode) in the same mode, and only
+//! while holding an exclusive lock on the services directory, so two recovering vservo
+//! processes cannot interleave. A node whose liveness cannot be read (another user's, or in an
+//! undefined state) counts as live: its service is left alone and the open fails as before.
+//! File age plays no part: a live creator is protected by its tag however slow it is.
+
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::prelude::CallbackProgression;
+
+use crate::ipc::{IpcSettings, Svc};
+
+/// The mode iceoryx2 0.10 creates a static config in (`static_storage::file`,
+/// `INIT_PERMISSIONS`) and keeps until its creation is finished (then `0400`).
+const IN_CREATION_MODE: u32 = 0o600;
+
+/// Services hanging in creation this process removed (see [`recover`]).
+static REMOVED: AtomicU64 = AtomicU64::new(0);
+
+/// How many abandoned service creations this process has removed since it started.
+pub fn removed_creations() -> u64 {
+    REMOVED.load(Ordering::Relaxed)
+}
+
+/// Static configs of the system `settings` still in their creation mode: services being
+/// created right now, or whose creator was killed (for tests and diagnostics; removes nothing).
+pub fn services_in_creation(settings: &IpcSettings) -> usize {
+    let Ok(config) = settings.to_config() else {
+        return 0;
+    };
+    static_configs(&config)
+        .into_iter()
+        .filter(|(path, _)| in_creation(path).is_some())
+        .count()
+}
+
+/// Removes what dead nodes left in the system of `node` (iceoryx2's dead-node cleanup), then
+/// every service hanging in creation whose creator is provably dead (see the module
+/// documentation). Logs each removal at warn level and counts it ([`removed_creations`]).
+/// Returns the number of services removed as abandoned creations.
+pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node<S>) -> usize {
+    let node_name = node.name().as_str();
+    let cleanup = node.try_cleanup_dead_nodes();
+    if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
+        tracing::warn!(
+            node = node_name,
+            cleaned = cleanup.cleanups,
+            failed = cleanup.failed_cleanups,
+            "removed the resources of dead iceoryx2 nodes"
+        );
+    }
+    remove_abandoned_creations(node.config(), node_name)
+}
+
+/// The static configs (`<prefix><hash><suffix>` in the services directory) of the system of
+/// `config`, with their service hashes.
+fn static_configs(config: &Config) -> Vec<(PathBuf, String)> {
+    let dir = PathBuf::from(config.global.service_dir().to_string());
+    let prefix = config.global.prefix.to_string();
+    let suffix = config
+        .global
+        .service
+        .static_config_storage_suffix
+        .to_string();
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let hash = name.strip_prefix(&prefix)?.strip_suffix(&suffix)?;
+            (!hash.is_empty()).then(|| (e.path(), hash.to_owned()))
+        })
+        .collect()
+}
+
+/// The file's (device, inode) if it is a regular file of this user in the creation mode.
+fn in_creation(path: &Path) -> Option<(u64, u64)> {
+    let meta = std::fs::symlink_metadata(path).ok()?;
+    let me = rustix::process::geteuid().as_raw();
+    (meta.is_file() && meta.uid() == me && meta.permissions().mode() & 0o777 == IN_CREATION_MODE)
+        .then(|| (meta.dev(), meta.ino()))
+}
+
+/// Whether a node that may be creating service `hash` is alive, or its liveness unknown:
+/// the nodes holding a tag for it, each checked against iceoryx2's node list. A node with a tag
+/// but no entry in the list has no monitor: it is gone (a node's monitor exists from its
+/// creation, before any tag, until its cleanup).
+fn a_live_node_holds_a_tag(config: &Config, hash: &str) -> bool {
+    let node_dir = PathBuf::from(config.global.node_dir().to_string());
+    let tag = format!(
+        "{}{hash}{}",
+        config.global.prefix, config.global.node.service_tag_suffix
+    );
+    let Ok(entries) = std::fs::read_dir(&node_dir) else {
+        // Not readable: liveness unknown.
+        return node_dir.exists();
+    };
+    let holders: Vec<u128> = entries
+        .flatten()
+        .filter(|e| e.path().join(&tag).exists())
+        .filter_map(|e| e.file_name().to_str().and_then(|n| n.parse().ok()))
+        .collect();
+    if holders.is_empty() {
+        return false;
+    }
+    let mut not_dead = false;
+    // The monitors are the same for every service variant of a system.
+    let listed = iceoryx2::node::Node::<Svc>::list(config, |state| {
+        let (id, dead) = match &state {
+            NodeState::Alive(v) => (v.id().value(), false),
+            NodeState::Dead(v) => (v.id().value(), true),
+            NodeState::Inaccessible(id) | NodeState::Undefined(id) => (id.value(), false),
+        };
+        if !dead && holders.contains(&id) {
+            not_dead = true;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    // A list that could not be read proves nothing.
+    not_dead || listed.is_err()
+}
+
+/// Removes every static config left in its creation mode by a dead creator (see the module
+/// documentation). Returns how many were removed.
+fn remove_abandoned_creations(config: &Config, node_name: &str) -> usize {
+    let candidates: Vec<(PathBuf, String, (u64, u64))> = static_configs(config)
+        .into_iter()
+        .filter_map(|(path, hash)| in_creation(&path).map(|id| (path, hash, id)))
+        .collect();
+    if candidates.is_empty() {
+        return 0;
+    }
+    let dir = PathBuf::from(config.global.service_dir().to_string());
+    let Some(_lock) = lock_dir(&dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for (path, hash, id) in candidates {
+        // Observed in creation (above) before the tags are read: its creator's tag, created
+        // first, is visible now if that creator lives.
+        if a_live_node_holds_a_tag(config, &hash) {
+            tracing::debug!(file = %path.display(), "a service in creation by a live node");
+            continue;
+        }
+        if in_creation(&path) != Some(id) {
+            // Finished or replaced meanwhile: not the abandoned file any more.
+            continue;
+        }
+        match std::fs::remove_file(&path) {
+            Ok(()) => {
+                removed += 1;
+                REMOVED.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    node = node_name,
+                    file = %path.display(),
+                    service_hash = hash,
+                    removed_total = removed_creations(),
+                    "removed an iceoryx2 service hanging in creation: its creator was killed \
+                     while creating it (no live node holds it)"
+                );
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => tracing::warn!(
+                file = %path.display(),
+                "cannot remove an iceoryx2 service hanging in creation: {e}"
+            ),
+        }
+    }
+    removed
+}
+
+/// An exclusive `flock` on `dir`, released when the returned descriptor is dropped.
+fn lock_dir(dir: &Path) -> Option<rustix::fd::OwnedFd> {
+    use rustix::fs::{FlockOperation, Mode, OFlags};
+    let fd = rustix::fs::open(
+        dir,
+        OFlags::RDONLY | OFlags::DIRECTORY | OFlags::CLOEXEC,
+        Mode::empty(),
+    )
+    .map_err(|e| tracing::warn!(dir = %dir.display(), "cannot open to lock: {e}"))
+    .ok()?;
+    rustix::fs::flock(&fd, FlockOperation::LockExclusive)
+        .map_err(|e| tracing::warn!(dir = %dir.display(), "cannot lock: {e}"))
+        .ok()?;
+    Some(fd)
+}

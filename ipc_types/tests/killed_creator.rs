@@ -1,0 +1,216 @@
+//! A process SIGKILLed while it creates its iceoryx2 services must not block the next start:
+//! a child opens and closes every vservo stream in a loop (each open creates the services,
+//! each close removes them again, so the child spends most of its time in iceoryx2's creation
+//! path) and is killed at a random moment; then a fresh node (a restarted daemon) must open
+//! every stream, within a bounded time, every time.
+//!
+//! The child is this test binary run again with [`CHILD_ENV`] set (`child_loop`).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
+
+use std::time::{Duration, Instant};
+
+use ipc_types::image::ImageReceiver;
+use ipc_types::ipc::{self, EventKind, IpcSettings, Node, Receiver};
+use ipc_types::stale;
+use ipc_types::{ControllerStatus, FeatureFrame, PoseCommand, ResetRequest, RobotState, services};
+
+/// Set in the child's environment: `child_loop` then runs instead of returning at once.
+const CHILD_ENV: &str = "VSERVO_TEST_KILLED_CREATOR_CHILD";
+/// Kills per event kind, at least: and at least [`HANGS`] of them must have left a service
+/// hanging in creation (most kills land elsewhere in the loop: in iceoryx2's other creation
+/// steps, which its own dead-node cleanup undoes, or in a removal).
+const KILLS: usize = 30;
+/// Kills that left a static config in its creation mode, at least.
+const HANGS: usize = 5;
+/// Gives up finding [`HANGS`] hangs after this many kills (about one kill in eight leaves one).
+const MAX_KILLS: usize = 600;
+/// A fresh open of every stream must take less than this. iceoryx2 gives up on a service hanging
+/// in creation after its `creation_timeout` (1 s) per open; a recovered system opens in
+/// milliseconds, so this leaves room for two CPU burners without admitting a hang.
+const OPEN_BOUND: Duration = Duration::from_secs(5);
+
+fn settings(name: &str, event: EventKind) -> (IpcSettings, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("vservo-kc-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("root dir");
+    let s = IpcSettings {
+        prefix: format!("vskc{}{name}_", std::process::id()),
+        root_path: Some(dir.display().to_string()),
+        event,
+        ..IpcSettings::default()
+    };
+    (s, dir)
+}
+
+/// Opens a receiver on every stream this event kind carries (the image stream needs sockets).
+/// Holding them is what a daemon does; dropping them removes the services again.
+fn open_all(node: &Node, event: EventKind) -> Result<Vec<Box<dyn std::any::Any>>, String> {
+    let e = |e: ipc::IpcError| e.to_string();
+    let mut held: Vec<Box<dyn std::any::Any>> = vec![
+        Box::new(Receiver::<FeatureFrame>::open(node, services::FEATURES).map_err(e)?),
+        Box::new(Receiver::<PoseCommand>::open(node, services::COMMAND).map_err(e)?),
+        Box::new(Receiver::<RobotState>::open(node, services::ROBOT_STATE).map_err(e)?),
+        Box::new(Receiver::<ControllerStatus>::open(node, services::CONTROLLER_STATUS).map_err(e)?),
+        Box::new(Receiver::<ResetRequest>::open(node, services::ROBOT_RESET).map_err(e)?),
+    ];
+    if event == EventKind::Socket {
+        held.push(Box::new(ImageReceiver::open(node).map_err(e)?));
+    }
+    Ok(held)
+}
+
+/// The child: opens and closes every stream until it is killed.
+#[test]
+fn child_loop() {
+    let Ok(spec) = std::env::var(CHILD_ENV) else {
+        return;
+    };
+    let (prefix, root, event) = {
+        let mut parts = spec.splitn(3, '\n');
+        (
+            parts.next().expect("prefix").to_owned(),
+            parts.next().expect("root").to_owned(),
+            if parts.next() == Some("semaphore") {
+                EventKind::Semaphore
+            } else {
+                EventKind::Socket
+            },
+        )
+    };
+    let s = IpcSettings {
+        prefix,
+        root_path: Some(root),
+        event,
+        ..IpcSettings::default()
+    };
+    let node = ipc::open_node("vs-kc-child", &s).expect("child node");
+    loop {
+        // An open can fail while the parent's check node holds nothing; only the loop matters.
+        drop(open_all(&node, event));
+    }
+}
+
+/// A small deterministic generator (xorshift64*), seeded from the clock; the seed is printed.
+struct Rng(u64);
+impl Rng {
+    fn below(&mut self, n: u64) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) % n
+    }
+}
+
+fn kill_while_creating(name: &str, event: EventKind) {
+    let (s, dir) = settings(name, event);
+    let seed = ipc::monotonic_ns() | 1;
+    println!("{name}: seed {seed}");
+    let mut rng = Rng(seed);
+    let exe = std::env::current_exe().expect("test binary");
+    let spec = format!(
+        "{}\n{}\n{}",
+        s.prefix,
+        s.root_path.as_deref().expect("root"),
+        event.name()
+    );
+    let mut hanging_seen = 0;
+    let mut kill = 0;
+    while kill < KILLS || (hanging_seen < HANGS && kill < MAX_KILLS) {
+        kill += 1;
+        let mut child = std::process::Command::new(&exe)
+            .args(["--exact", "child_loop", "--nocapture", "--test-threads=1"])
+            .env(CHILD_ENV, &spec)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("child");
+        // Anywhere from its start-up to well inside its open/close loop.
+        std::thread::sleep(Duration::from_micros(2_000 + rng.below(60_000)));
+        // SIGKILL: no destructor runs, as after an OOM kill or a power cut of the process.
+        child.kill().expect("kill");
+        child.wait().expect("reap");
+        hanging_seen += usize::from(stale::services_in_creation(&s) > 0);
+
+        let start = Instant::now();
+        let node = ipc::open_node("vs-kc-check", &s)
+            .unwrap_or_else(|e| panic!("{name} kill {kill} (seed {seed}): node: {e}"));
+        let held = open_all(&node, event)
+            .unwrap_or_else(|e| panic!("{name} kill {kill} (seed {seed}): open: {e}"));
+        let took = start.elapsed();
+        assert!(
+            took < OPEN_BOUND,
+            "{name} kill {kill} (seed {seed}): opening every stream took {took:?}"
+        );
+        assert_eq!(
+            stale::services_in_creation(&s),
+            0,
+            "{name} kill {kill}: a service still hangs in creation"
+        );
+        drop(held);
+        drop(node);
+    }
+    println!("{name}: {hanging_seen} of {kill} kills left a service hanging in creation");
+    // The reproduction is real: the recovery above was needed, not just allowed.
+    assert!(
+        hanging_seen >= HANGS,
+        "{name}: only {hanging_seen} of {kill} kills left a service in creation"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_creator_killed_at_random_never_blocks_the_next_open_socket() {
+    kill_while_creating("sock", EventKind::Socket);
+}
+
+#[test]
+fn a_creator_killed_at_random_never_blocks_the_next_open_semaphore() {
+    kill_while_creating("sem", EventKind::Semaphore);
+}
+
+/// A service a live node is creating is never removed, however old its file: a static config in
+/// its creation mode plus a live node's service tag is what a creator looks like between
+/// iceoryx2's `create_locked` and its unlock. The same file with no live tag holder is removed.
+#[test]
+fn a_service_a_live_node_is_creating_is_left_alone() {
+    use ipc_types::iceoryx2::prelude::NodeBuilder;
+    use std::os::unix::fs::PermissionsExt;
+    let (s, dir) = settings("live", EventKind::Socket);
+    let config = s.to_config().expect("config");
+    let creator = NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Svc>()
+        .expect("creator node");
+    // Not one of vservo's services: only the recovery may touch it.
+    let hash = "0123456789abcdef0123456789abcdef01234567";
+    let tag = dir
+        .join("nodes")
+        .join(creator.id().value().to_string())
+        .join(format!("{}{hash}.service_tag", s.prefix));
+    std::fs::write(&tag, b"").expect("tag");
+    std::fs::create_dir_all(dir.join("services")).expect("services dir");
+    let file = dir
+        .join("services")
+        .join(format!("{}{hash}.service", s.prefix));
+    let f = std::fs::File::create(&file).expect("static config");
+    f.set_permissions(std::fs::Permissions::from_mode(0o600))
+        .expect("creation mode");
+    let hour_ago = std::time::SystemTime::now() - Duration::from_hours(1);
+    f.set_modified(hour_ago).expect("old");
+    drop(f);
+
+    let node = ipc::open_node("vs-kc-live", &s).expect("node");
+    let _reset = Receiver::<ResetRequest>::open(&node, services::ROBOT_RESET).expect("open");
+    assert!(file.exists(), "a live creator's service was removed");
+    assert_eq!(stale::services_in_creation(&s), 1);
+
+    // The creator is gone (its tag with it): the next open removes the abandoned file.
+    std::fs::remove_file(&tag).expect("untag");
+    let before = stale::removed_creations();
+    let _state = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("open");
+    assert!(!file.exists(), "an abandoned creation was left");
+    assert_eq!(stale::services_in_creation(&s), 0);
+    assert!(stale::removed_creations() > before);
+    drop(creator);
+    std::fs::remove_dir_all(&dir).ok();
+}
