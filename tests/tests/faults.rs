@@ -271,9 +271,9 @@ impl Rig {
     }
 
     /// Starts `name` again; a robot is waited for until it publishes (its services are all
-    /// open then), so a later restart never kills it while it creates them: iceoryx2 leaves a
-    /// service its creator was killed in the middle of creating "hanging in creation", and no
-    /// robot could start after that (a different fault from the ones injected here).
+    /// open then), so the faults injected here hit a running robot, not one starting up. This
+    /// is a rule of the rig, not a workaround: a robot killed while it creates its services no
+    /// longer blocks the next start (`ipc_types::stale`, tests/killed_creator.rs there).
     fn respawn(&mut self, name: &str) {
         let old = self.obs.robot.map(|r| r.session_ns);
         let (bin, cfg) = self.config(name);
