@@ -114,6 +114,7 @@ fn kill_while_creating(name: &str, event: EventKind) {
         event.name()
     );
     let mut hanging_seen = 0;
+    let mut slowest = Duration::ZERO;
     let mut kill = 0;
     while kill < KILLS || (hanging_seen < HANGS && kill < MAX_KILLS) {
         kill += 1;
@@ -137,6 +138,7 @@ fn kill_while_creating(name: &str, event: EventKind) {
         let held = open_all(&node, event)
             .unwrap_or_else(|e| panic!("{name} kill {kill} (seed {seed}): open: {e}"));
         let took = start.elapsed();
+        slowest = slowest.max(took);
         assert!(
             took < OPEN_BOUND,
             "{name} kill {kill} (seed {seed}): opening every stream took {took:?}"
@@ -149,7 +151,10 @@ fn kill_while_creating(name: &str, event: EventKind) {
         drop(held);
         drop(node);
     }
-    println!("{name}: {hanging_seen} of {kill} kills left a service hanging in creation");
+    println!(
+        "{name}: {hanging_seen} of {kill} kills left a service hanging in creation; slowest \
+         recovery and open of every stream {slowest:?}"
+    );
     // The reproduction is real: the recovery above was needed, not just allowed.
     assert!(
         hanging_seen >= HANGS,
