@@ -11,13 +11,9 @@
 use core::mem::MaybeUninit;
 use std::os::fd::BorrowedFd;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use crate::ipc::{IpcError, Node, Pair, Svc, open_pair, service_error};
+use crate::ipc::{IoxReceiver, IoxSender, IpcError, Node, Svc};
 use crate::msg::{CameraImage, Header, IMAGE_MAX_BYTES, ImageEncoding};
 use crate::services::{CAMERA_IMAGE, StreamSpec};
 
@@ -52,33 +48,16 @@ fn no_iceoryx2(spec: &StreamSpec) -> IpcError {
 /// The publishing end of the image stream.
 pub struct ImageSender {
     seq: core::cell::Cell<u64>,
-    publisher: Publisher<Svc, CameraImage, ()>,
-    notifier: Notifier<Svc>,
-    _pair: Pair<CameraImage>,
+    ports: IoxSender<Svc, CameraImage>,
 }
 
 impl ImageSender {
     pub fn open(node: &Node) -> Result<Self, IpcError> {
-        let spec = CAMERA_IMAGE;
-        let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&spec))?;
-        let pair = open_pair::<CameraImage, _>(node, &spec)?;
-        let publisher = pair
-            .0
-            .publisher_builder()
-            // One image is written at a time.
-            .max_loaned_samples(1)
-            .create()
-            .map_err(service_error("creating a publisher on", spec.name))?;
-        let notifier = pair
-            .1
-            .notifier_builder()
-            .create()
-            .map_err(service_error("creating a notifier on", spec.name))?;
+        let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&CAMERA_IMAGE))?;
         Ok(Self {
             seq: core::cell::Cell::new(0),
-            publisher,
-            notifier,
-            _pair: pair,
+            // One image is written at a time.
+            ports: IoxSender::open(node, &CAMERA_IMAGE, Some(1))?,
         })
     }
 
@@ -104,7 +83,7 @@ impl ImageSender {
                 meta.width, meta.height, meta.stride
             )));
         };
-        let mut sample = crate::alloc::attribute_publish(|| self.publisher.loan_uninit())
+        let mut sample = crate::alloc::attribute_publish(|| self.ports.publisher.loan_uninit())
             .map_err(|e| send_err(format!("{e:?}")))?;
         let p: *mut CameraImage = sample.payload_mut().as_mut_ptr();
         // SAFETY: `p` points to the loaned sample's payload, valid and exclusively ours for
@@ -150,7 +129,8 @@ impl ImageSender {
         };
         sample.send().map_err(|e| send_err(format!("{e:?}")))?;
         self.seq.set(seq);
-        self.notifier
+        self.ports
+            .notifier
             .notify()
             .map_err(|e| send_err(format!("{e:?}")))?;
         Ok(seq)
@@ -159,31 +139,14 @@ impl ImageSender {
 
 /// The receiving end of the image stream.
 pub struct ImageReceiver {
-    subscriber: Subscriber<Svc, CameraImage, ()>,
-    listener: Listener<Svc>,
-    _pair: Pair<CameraImage>,
+    ports: IoxReceiver<Svc, CameraImage>,
 }
 
 impl ImageReceiver {
     pub fn open(node: &Node) -> Result<Self, IpcError> {
-        let spec = CAMERA_IMAGE;
-        let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&spec))?;
-        let pair = open_pair::<CameraImage, _>(node, &spec)?;
-        let subscriber = pair
-            .0
-            .subscriber_builder()
-            .buffer_size(spec.buffer)
-            .create()
-            .map_err(service_error("creating a subscriber on", spec.name))?;
-        let listener = pair
-            .1
-            .listener_builder()
-            .create()
-            .map_err(service_error("creating a listener on", spec.name))?;
+        let node = node.iceoryx2().ok_or_else(|| no_iceoryx2(&CAMERA_IMAGE))?;
         Ok(Self {
-            subscriber,
-            listener,
-            _pair: pair,
+            ports: IoxReceiver::open(node, &CAMERA_IMAGE)?,
         })
     }
 
@@ -191,35 +154,20 @@ impl ImageReceiver {
     pub fn fd(&self) -> BorrowedFd<'_> {
         // SAFETY: the listener's descriptor stays open while `self` lives, which bounds the
         // returned borrow.
-        unsafe { BorrowedFd::borrow_raw(self.listener.file_descriptor().native_handle()) }
+        unsafe { BorrowedFd::borrow_raw(self.ports.listener.file_descriptor().native_handle()) }
     }
 
     /// Consumes pending notifications and hands every queued image, oldest first and in
     /// place (in shared memory, not copied), to `f`. Returns how many there were.
-    pub fn drain(&self, mut f: impl FnMut(&CameraImage)) -> Result<usize, IpcError> {
-        let recv_err = |e: String| IpcError::Receive {
-            service: CAMERA_IMAGE.name,
-            reason: e,
-        };
-        self.listener
-            .try_wait(|_| {})
-            .map_err(|e| recv_err(format!("{e:?}")))?;
-        let mut n = 0;
-        while let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| recv_err(format!("{e:?}")))?
-        {
-            n += 1;
-            f(&sample);
-        }
-        Ok(n)
+    pub fn drain(&self, f: impl FnMut(&CameraImage)) -> Result<usize, IpcError> {
+        Ok(self.ports.drain(CAMERA_IMAGE.name, f)?.0)
     }
 
     /// Blocks until a notification arrives or `timeout` passes (for tools and benches; the
     /// daemons wait with a [`crate::wait::Waiter`]).
     pub fn wait(&self, timeout: core::time::Duration) -> Result<(), IpcError> {
-        self.listener
+        self.ports
+            .listener
             .timed_wait(|_| {}, timeout)
             .map(|_| ())
             .map_err(|e| IpcError::Receive {

@@ -178,6 +178,19 @@ impl Default for IpcSettings {
 }
 
 impl IpcSettings {
+    /// The settings of a private system for a test, bench or tool named `name` (letters,
+    /// digits, `_`, `-`): prefix `vs<name><pid>_` and root `<temp dir>/vservo-<name>-<pid>`,
+    /// so runs side by side never meet. Creates nothing ([`open_node`] creates the root).
+    pub fn scratch(name: &str) -> Self {
+        let pid = std::process::id();
+        let root = std::env::temp_dir().join(format!("vservo-{name}-{pid}"));
+        Self {
+            prefix: format!("vs{name}{pid}_"),
+            root_path: Some(root.display().to_string()),
+            ..Self::default()
+        }
+    }
+
     /// Applies [`ENV_PREFIX`] and [`ENV_ROOT`] over the configured values (empty means unset).
     #[must_use]
     pub fn with_env_overrides(mut self) -> Self {
@@ -577,7 +590,7 @@ pub(crate) type Pair<T, S = Svc> = (
 );
 
 /// The event kind a service variant's event services use.
-trait EventVariant: iceoryx2::service::Service {
+pub(crate) trait EventVariant: iceoryx2::service::Service {
     const KIND: EventKind;
 }
 impl EventVariant for Svc {
@@ -733,9 +746,10 @@ pub struct Sender<T: Message> {
     inner: SenderInner<T>,
 }
 
-struct IoxSender<S: iceoryx2::service::Service, T: Message> {
-    publisher: Publisher<S, T, ()>,
-    notifier: Notifier<S>,
+/// An iceoryx2 stream's sending ports (the image stream's too, [`crate::image`]).
+pub(crate) struct IoxSender<S: iceoryx2::service::Service, T: Message> {
+    pub(crate) publisher: Publisher<S, T, ()>,
+    pub(crate) notifier: Notifier<S>,
     _ps: publish_subscribe::PortFactory<S, T, ()>,
     _ev: event::PortFactory<S>,
 }
@@ -750,10 +764,19 @@ enum SenderInner<T: Message> {
 }
 
 impl<S: EventVariant, T: Message> IoxSender<S, T> {
-    fn open(node: &iceoryx2::node::Node<S>, spec: &StreamSpec) -> Result<Self, IpcError> {
+    /// `max_loaned_samples`: how many samples may be loaned at once (`None`: iceoryx2's
+    /// default; [`Sender`] only sends copies).
+    pub(crate) fn open(
+        node: &iceoryx2::node::Node<S>,
+        spec: &StreamSpec,
+        max_loaned_samples: Option<usize>,
+    ) -> Result<Self, IpcError> {
         let (ps, ev) = open_pair::<T, S>(node, spec)?;
-        let publisher = ps
-            .publisher_builder()
+        let mut builder = ps.publisher_builder();
+        if let Some(n) = max_loaned_samples {
+            builder = builder.max_loaned_samples(n);
+        }
+        let publisher = builder
             .create()
             .map_err(service_error("creating a publisher on", spec.name))?;
         let notifier = ev
@@ -789,8 +812,10 @@ impl<T: Message> Sender<T> {
     pub fn open(node: &Node, spec: StreamSpec) -> Result<Self, IpcError> {
         let inner = match &node.inner {
             NodeInner::Uds(bus) => SenderInner::Uds(UdsSender::open(bus, spec)?),
-            NodeInner::Iceoryx2(node) => SenderInner::Iceoryx2(IoxSender::open(node, &spec)?),
-            NodeInner::Semaphore(node) => SenderInner::Semaphore(IoxSender::open(node, &spec)?),
+            NodeInner::Iceoryx2(node) => SenderInner::Iceoryx2(IoxSender::open(node, &spec, None)?),
+            NodeInner::Semaphore(node) => {
+                SenderInner::Semaphore(IoxSender::open(node, &spec, None)?)
+            }
         };
         Ok(Self { spec, inner })
     }
@@ -821,9 +846,10 @@ pub struct Receiver<T: Message> {
 /// Unnotified samples after which a receiver warns (once) that its publisher does not notify.
 pub const UNNOTIFIED_WARNING: u64 = 10;
 
-struct IoxReceiver<S: iceoryx2::service::Service, T: Message> {
+/// An iceoryx2 stream's receiving ports (the image stream's too, [`crate::image`]).
+pub(crate) struct IoxReceiver<S: iceoryx2::service::Service, T: Message> {
     subscriber: Subscriber<S, T, ()>,
-    listener: Listener<S>,
+    pub(crate) listener: Listener<S>,
     _ps: publish_subscribe::PortFactory<S, T, ()>,
     ev: event::PortFactory<S>,
 }
@@ -846,7 +872,10 @@ pub(crate) enum WaitSource<'a> {
 }
 
 impl<S: EventVariant, T: Message> IoxReceiver<S, T> {
-    fn open(node: &iceoryx2::node::Node<S>, spec: &StreamSpec) -> Result<Self, IpcError> {
+    pub(crate) fn open(
+        node: &iceoryx2::node::Node<S>,
+        spec: &StreamSpec,
+    ) -> Result<Self, IpcError> {
         let (ps, ev) = open_pair::<T, S>(node, spec)?;
         let subscriber = ps
             .subscriber_builder()
@@ -867,7 +896,7 @@ impl<S: EventVariant, T: Message> IoxReceiver<S, T> {
 
     /// Consumes pending notifications, then hands every queued sample to `f`; returns the
     /// count and whether a publisher's notification was among those consumed.
-    fn drain(
+    pub(crate) fn drain(
         &self,
         service: &'static str,
         mut f: impl FnMut(&T),

@@ -604,11 +604,7 @@ impl Waiter {
         }
         let now = monotonic_ns();
         let end_ns = timeout_ns.map(|t| now.saturating_add(t));
-        let window = (self.spin_window_ns > 0)
-            .then(|| self.cadence.expected_ns())
-            .flatten()
-            // Not while the window is already past: the stream is late or has stopped.
-            .filter(|&e| e.saturating_add(self.spin_window_ns) > now);
+        let window = self.spin_window(now);
         let waited = match window {
             _ if self.busy_poll => self.spin(end_ns).map(|n| (n, false)),
             Some(expected) => self.wait_windowed(now, expected, end_ns),
@@ -787,6 +783,15 @@ impl Waiter {
         Ok(false)
     }
 
+    /// When the anticipated stream's next sample is expected, if a spin window is configured
+    /// and, at `now`, not already past (then the stream is late or has stopped).
+    fn spin_window(&self, now: u64) -> Option<u64> {
+        (self.spin_window_ns > 0)
+            .then(|| self.cadence.expected_ns())
+            .flatten()
+            .filter(|&e| e.saturating_add(self.spin_window_ns) > now)
+    }
+
     fn wait_primary(
         &mut self,
         timeout_ns: Option<u64>,
@@ -794,10 +799,7 @@ impl Waiter {
     ) -> Result<Wake, IpcError> {
         let now = monotonic_ns();
         let end_ns = timeout_ns.map(|t| now.saturating_add(t));
-        let window = (self.spin_window_ns > 0)
-            .then(|| self.cadence.expected_ns())
-            .flatten()
-            .filter(|&e| e.saturating_add(self.spin_window_ns) > now);
+        let window = self.spin_window(now);
         let mut got = Got::default();
         let waited = match window {
             _ if self.busy_poll => self.sem_spin(end_ns, &mut got).map(|_| false),

@@ -4,32 +4,16 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use ipc_types::iceoryx2::prelude::*;
-use ipc_types::ipc::{self, IpcSettings, Receiver, Sender};
-use ipc_types::msg::Header;
+use ipc_types::ipc::{self, Receiver, Sender};
 use ipc_types::{FeatureFrame, services};
 
-fn settings(name: &str) -> (IpcSettings, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("vservo-ev-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("root dir");
-    let s = IpcSettings {
-        prefix: format!("vsev{}{name}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
-    };
-    (s, dir)
-}
+mod support;
 
-fn frame(seq: u64) -> FeatureFrame {
-    FeatureFrame {
-        header: Header { seq, stamp_ns: seq },
-        ..FeatureFrame::default()
-    }
-}
+use support::frame;
 
 #[test]
 fn samples_published_without_a_notification_are_counted() {
-    let (s, dir) = settings("silent");
+    let (s, dir) = support::fresh("evsilent");
     let node = ipc::open_node("vs-test", &s).expect("node");
     let rx = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     // A peer that publishes with the right settings but never notifies.

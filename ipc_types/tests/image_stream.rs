@@ -13,15 +13,6 @@ use ipc_types::msg::{IMAGE_MAX_BYTES, IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH};
 #[global_allocator]
 static ALLOC: CountingAlloc = CountingAlloc;
 
-fn settings(name: &str) -> IpcSettings {
-    let root = std::env::temp_dir().join(format!("vservo-img-{}-{name}", std::process::id()));
-    IpcSettings {
-        prefix: format!("vsimg{}{name}_", std::process::id()),
-        root_path: Some(root.display().to_string()),
-        ..IpcSettings::default()
-    }
-}
-
 /// A different byte pattern per image.
 fn pixel(k: u64, i: usize) -> u8 {
     (i as u64).wrapping_mul(31).wrapping_add(k * 7) as u8
@@ -29,7 +20,7 @@ fn pixel(k: u64, i: usize) -> u8 {
 
 #[test]
 fn images_arrive_whole_in_place_and_publishing_allocates_only_iceoryx2s_loan_block() {
-    let s = settings("a");
+    let s = IpcSettings::scratch("img");
     let node = open_node("image-test", &s).unwrap();
     let tx = ImageSender::open(&node).unwrap();
     let rx = ImageReceiver::open(&node).unwrap();

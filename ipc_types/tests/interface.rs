@@ -62,13 +62,9 @@ fn the_python_structs_are_generated_from_the_types() {
 
 #[test]
 fn interface_md_tables_and_service_settings_are_those_of_the_types() {
-    let dir = std::env::temp_dir().join(format!("vservo-iface-{}", std::process::id()));
+    let settings = IpcSettings::scratch("iface");
+    let dir = settings.root();
     let _ = std::fs::remove_dir_all(&dir);
-    let settings = IpcSettings {
-        prefix: format!("vsiface{}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
-    };
     let read = interface::read_service_settings(&settings).expect("services");
     std::fs::remove_dir_all(&dir).ok();
     let path = workspace().join("docs/INTERFACE.md");

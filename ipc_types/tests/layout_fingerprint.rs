@@ -5,10 +5,12 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use bytemuck::{Pod, Zeroable};
-use ipc_types::ipc::{self, IpcError, IpcSettings, Receiver, Sender};
+use ipc_types::ipc::{self, IpcError, Receiver, Sender};
 use ipc_types::layout::WireRecord;
 use ipc_types::msg::Header;
 use ipc_types::{PoseCommand, services};
+
+mod support;
 
 /// `PoseCommand` with `k` and `lambda` declared the other way round: same size, same alignment,
 /// same fields, same name and version.
@@ -51,18 +53,6 @@ ipc_types::wire_layout!(PeerPoseCommand, "vservo::PoseCommand", 1, {
     _pad,
 });
 
-fn settings(name: &str) -> (IpcSettings, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("vservo-fp-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("root dir");
-    let s = IpcSettings {
-        prefix: format!("vsfp{}{name}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
-    };
-    (s, dir)
-}
-
 fn assert_incompatible<T>(r: Result<T, IpcError>) {
     match r {
         Err(IpcError::Service { reason, .. }) => {
@@ -86,7 +76,7 @@ fn the_swapped_peer_has_the_size_alignment_and_name_stem_a_weaker_guard_would_ac
 
 #[test]
 fn a_peer_with_two_fields_swapped_is_refused_whoever_opens_first() {
-    let (s, dir) = settings("swap");
+    let (s, dir) = support::fresh("fpswap");
     let node = ipc::open_node("vs-test", &s).expect("node");
     {
         let _tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("vservo's side");
@@ -109,7 +99,7 @@ fn a_peer_with_two_fields_swapped_is_refused_whoever_opens_first() {
 
 #[test]
 fn a_peer_with_the_same_layout_opens_and_reads_the_same_bits() {
-    let (s, dir) = settings("same");
+    let (s, dir) = support::fresh("fpsame");
     let node = ipc::open_node("vs-test", &s).expect("node");
     let tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("vservo's side");
     let rx = Receiver::<PeerPoseCommand>::open(&node, services::COMMAND).expect("peer");

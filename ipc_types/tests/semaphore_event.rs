@@ -6,29 +6,12 @@
 use std::time::Duration;
 
 use ipc_types::ipc::{self, EventKind, IpcSettings, Receiver, Sender, monotonic_ns};
-use ipc_types::msg::Header;
 use ipc_types::wait::{Token, Waiter, Wake};
 use ipc_types::{FeatureFrame, RobotState, services};
 
-fn settings(name: &str, event: EventKind) -> (IpcSettings, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("vservo-sem-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("root dir");
-    let s = IpcSettings {
-        prefix: format!("vssem{}{name}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        event,
-        ..IpcSettings::default()
-    };
-    (s, dir)
-}
+mod support;
 
-fn frame(seq: u64) -> FeatureFrame {
-    FeatureFrame {
-        header: Header { seq, stamp_ns: seq },
-        ..FeatureFrame::default()
-    }
-}
+use support::frame;
 
 #[test]
 fn a_process_of_the_other_event_kind_is_refused_at_open() {
@@ -36,7 +19,7 @@ fn a_process_of_the_other_event_kind_is_refused_at_open() {
         (EventKind::Socket, EventKind::Semaphore),
         (EventKind::Semaphore, EventKind::Socket),
     ] {
-        let (s, dir) = settings(&format!("mix{}", first.name()), first);
+        let (s, dir) = support::fresh_with(&format!("semmix{}", first.name()), first);
         let a = ipc::open_node("vs-a", &s).expect("node");
         let rx = Receiver::<FeatureFrame>::open(&a, services::FEATURES).expect("receiver");
         let other = IpcSettings {
@@ -99,7 +82,7 @@ fn semaphore_loop(anticipate_frames: bool) {
     } else {
         "epoll"
     };
-    let (s, dir) = settings(name, EventKind::Semaphore);
+    let (s, dir) = support::fresh_with(&format!("sem{name}"), EventKind::Semaphore);
     let node = ipc::open_node("vs-loop", &s).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("receiver");
@@ -166,7 +149,7 @@ fn a_loop_without_a_main_semaphore_stream_sees_every_source() {
 
 #[test]
 fn spinning_on_the_semaphore_sees_the_stream_and_times_out() {
-    let (s, dir) = settings("spin", EventKind::Semaphore);
+    let (s, dir) = support::fresh_with("semspin", EventKind::Semaphore);
     let node = ipc::open_node("vs-spin", &s).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     let mut w = Waiter::new().expect("waiter");

@@ -4,24 +4,14 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use ipc_types::iceoryx2::prelude::*;
-use ipc_types::ipc::{self, IpcError, IpcSettings, Receiver, Sender};
+use ipc_types::ipc::{self, IpcError, Receiver, Sender};
 use ipc_types::{PoseCommand, services};
 
-fn settings(name: &str) -> (IpcSettings, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("vservo-svc-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("root dir");
-    let s = IpcSettings {
-        prefix: format!("vssvc{}{name}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
-    };
-    (s, dir)
-}
+mod support;
 
 #[test]
 fn a_command_service_pre_created_with_two_publisher_slots_is_refused() {
-    let (s, dir) = settings("two");
+    let (s, dir) = support::fresh("svctwo");
     let config = s.to_config().expect("config");
     let squatter = NodeBuilder::new()
         .config(&config)
@@ -57,7 +47,7 @@ fn a_command_service_pre_created_with_two_publisher_slots_is_refused() {
 
 #[test]
 fn a_service_created_by_vservo_itself_opens_again() {
-    let (s, dir) = settings("same");
+    let (s, dir) = support::fresh("svcsame");
     let node = ipc::open_node("vs-test", &s).expect("node");
     let rx = Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("first open");
     let tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("second open");

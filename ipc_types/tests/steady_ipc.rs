@@ -14,13 +14,8 @@ static ALLOC: CountingAlloc = CountingAlloc;
 
 #[test]
 fn send_wait_and_drain_do_not_allocate() {
-    let dir = std::env::temp_dir().join(format!("vservo-steady-ipc-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("root dir");
-    let settings = IpcSettings {
-        prefix: format!("vsipc{}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
-    };
+    let settings = IpcSettings::scratch("steadyipc");
+    let dir = settings.root();
     let node = ipc::open_node("steady-ipc", &settings).expect("node");
     let tx = Sender::<RobotState>::open(&node, services::ROBOT_STATE).expect("sender");
     let rx = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("receiver");
