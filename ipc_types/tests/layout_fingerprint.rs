@@ -12,46 +12,35 @@ use ipc_types::{PoseCommand, services};
 
 mod support;
 
-/// `PoseCommand` with `k` and `lambda` declared the other way round: same size, same alignment,
-/// same fields, same name and version.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
-struct SwappedPoseCommand {
-    header: Header,
-    session_ns: u64,
-    frame_seq: u64,
-    deadline_ns: u64,
-    translation_m: [f64; 3],
-    rotation_rad: [f64; 3],
-    lambda: f64,
-    k: f64,
-    hold: u8,
-    _pad: [u8; 7],
+/// `PoseCommand` restated field for field, as a peer would, with `k` and `lambda` declared in
+/// the order given.
+macro_rules! peer_pose_command {
+    ($name:ident, $first:ident, $second:ident) => {
+        #[repr(C)]
+        #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
+        struct $name {
+            header: Header,
+            session_ns: u64,
+            frame_seq: u64,
+            deadline_ns: u64,
+            translation_m: [f64; 3],
+            rotation_rad: [f64; 3],
+            $first: f64,
+            $second: f64,
+            hold: u8,
+            _pad: [u8; 7],
+        }
+        ipc_types::wire_layout!($name, "vservo::PoseCommand", 1, {
+            header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, $first,
+            $second, hold, _pad,
+        });
+    };
 }
-ipc_types::wire_layout!(SwappedPoseCommand, "vservo::PoseCommand", 1, {
-    header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, lambda, k, hold,
-    _pad,
-});
 
-/// `PoseCommand` field for field, as a peer would restate it.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
-struct PeerPoseCommand {
-    header: Header,
-    session_ns: u64,
-    frame_seq: u64,
-    deadline_ns: u64,
-    translation_m: [f64; 3],
-    rotation_rad: [f64; 3],
-    k: f64,
-    lambda: f64,
-    hold: u8,
-    _pad: [u8; 7],
-}
-ipc_types::wire_layout!(PeerPoseCommand, "vservo::PoseCommand", 1, {
-    header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, k, lambda, hold,
-    _pad,
-});
+// `lambda` before `k`: same size, same alignment, same fields, same name and version.
+peer_pose_command!(SwappedPoseCommand, lambda, k);
+// `PoseCommand`'s own order.
+peer_pose_command!(PeerPoseCommand, k, lambda);
 
 fn assert_incompatible<T>(r: Result<T, IpcError>) {
     match r {

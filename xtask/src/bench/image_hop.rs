@@ -69,13 +69,8 @@ fn hop(transport: &str, h: &Histogram<u64>) -> Hop {
 }
 
 fn iceoryx2(images: usize) -> Result<(Histogram<u64>, Histogram<u64>)> {
-    let pid = std::process::id();
-    let root = std::env::temp_dir().join(format!("vservo-bench-image-{pid}"));
-    let settings = IpcSettings {
-        prefix: format!("vsbenchimg{pid}_"),
-        root_path: Some(root.display().to_string()),
-        ..IpcSettings::default()
-    };
+    let settings = IpcSettings::scratch("benchimage");
+    let root = settings.root();
     let img = source();
     let node = open_node("bench-image-pub", &settings)?;
     let tx = ImageSender::open(&node)?;

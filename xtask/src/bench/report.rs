@@ -492,6 +492,37 @@ pub fn print_detection(d: &Detection) {
 mod tests {
     use super::*;
 
+    /// A 5 s run at 100 Hz on `transport` (and `event`) with nothing measured.
+    fn a_run(transport: &str, event: Option<&str>) -> RateRun {
+        RateRun {
+            rate_hz: 100.0,
+            transport: transport.into(),
+            event: event.map(Into::into),
+            repeat: 0,
+            load_1min: None,
+            steal_pct: None,
+            busy_pct: None,
+            duration_s: 5.0,
+            sched_fifo_priority: 0,
+            mlockall: false,
+            busy_poll: vec![],
+            spin_window_us: 0,
+            pin_controller: false,
+            hop_us: Percentiles::default(),
+            e2e_us: Percentiles::default(),
+            step_us: Percentiles::default(),
+            late: 0,
+            late_threshold_us: 2000.0,
+            too_late: 0,
+            lost: 0,
+            unanswered: 0,
+            frames_received: 1,
+            commands_received: 1,
+            iceoryx2_over_uds: None,
+            semaphore_over_socket: None,
+        }
+    }
+
     #[test]
     fn percentiles_are_in_microseconds_and_an_empty_histogram_has_only_a_count() {
         let mut h = Histogram::<u64>::new_with_bounds(1, 100_000_000_000, 3).unwrap();
@@ -525,31 +556,9 @@ mod tests {
             },
         };
         let run = |hop, e2e| RateRun {
-            rate_hz: 100.0,
-            transport: "iceoryx2".into(),
-            event: Some("socket".into()),
-            repeat: 0,
-            load_1min: None,
-            steal_pct: None,
-            busy_pct: None,
-            duration_s: 5.0,
-            sched_fifo_priority: 0,
-            mlockall: false,
-            busy_poll: vec![],
-            spin_window_us: 0,
-            pin_controller: false,
             hop_us: hop,
             e2e_us: e2e,
-            step_us: Percentiles::default(),
-            late: 0,
-            late_threshold_us: 2000.0,
-            too_late: 0,
-            lost: 0,
-            unanswered: 0,
-            frames_received: 1,
-            commands_received: 1,
-            iceoryx2_over_uds: None,
-            semaphore_over_socket: None,
+            ..a_run("iceoryx2", Some("socket"))
         };
         let ice = run(p(Some(30.0), Some(90.0)), p(Some(10.0), None));
         let uds = run(p(Some(60.0), Some(0.0)), p(Some(40.0), Some(50.0)));
@@ -581,23 +590,11 @@ mod tests {
         let run = |variant: &str, repeat, p50: f64| {
             let (transport, event) = match variant {
                 "uds" => ("uds", None),
-                e => ("iceoryx2", Some(e.to_owned())),
+                e => ("iceoryx2", Some(e)),
             };
             RateRun {
-                rate_hz: 100.0,
-                transport: transport.into(),
-                event,
                 repeat,
-                load_1min: None,
                 steal_pct: Some(1.0),
-                busy_pct: None,
-                duration_s: 5.0,
-                sched_fifo_priority: 0,
-                mlockall: false,
-                busy_poll: vec![],
-                spin_window_us: 0,
-                pin_controller: false,
-                hop_us: Percentiles::default(),
                 e2e_us: Percentiles {
                     count: 1,
                     min: Some(p50),
@@ -607,16 +604,7 @@ mod tests {
                         ..Quantiles::default()
                     },
                 },
-                step_us: Percentiles::default(),
-                late: 0,
-                late_threshold_us: 2000.0,
-                too_late: 0,
-                lost: 0,
-                unanswered: 0,
-                frames_received: 1,
-                commands_received: 1,
-                iceoryx2_over_uds: None,
-                semaphore_over_socket: None,
+                ..a_run(transport, event)
             }
         };
         let mut runs = vec![];
