@@ -384,15 +384,28 @@ pub struct Recording {
     pub truncated: Option<String>,
 }
 
+/// The error of an I/O failure on `path`.
+fn io_error(path: &Path) -> impl Fn(std::io::Error) -> RecordingError + Copy + '_ {
+    move |e| RecordingError::Io {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
+}
+
+/// The error of an MCAP failure on `path`.
+fn mcap_error(path: &Path) -> impl Fn(mcap::McapError) -> RecordingError + Copy + '_ {
+    move |e| RecordingError::Mcap {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
+}
+
 /// The reader of every recording: in file order, chunk CRCs checked before a chunk's messages
 /// are taken (so a torn chunk yields nothing), and no summary needed (it is not read).
 fn reader(
     path: &Path,
 ) -> Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>, RecordingError> {
-    let file = std::fs::File::open(path).map_err(|e| RecordingError::Io {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    })?;
+    let file = std::fs::File::open(path).map_err(io_error(path))?;
     Ok(mcap::io::MessageReader::new_with_options(
         std::io::BufReader::new(file),
         mcap::sans_io::LinearReaderOptions::default().with_prevalidate_chunk_crcs(true),
@@ -505,15 +518,8 @@ pub struct Recovered {
 /// topic, with its schema and channel, then a summary and footer. Damage other than a
 /// truncation is an error, as for [`read_recording`].
 pub fn recover(input: &Path, out: &Path) -> Result<Recovered, RecordingError> {
-    let o = out.display().to_string();
-    let out_err = |e: mcap::McapError| RecordingError::Mcap {
-        path: o.clone(),
-        reason: e.to_string(),
-    };
-    let file = std::fs::File::create(out).map_err(|e| RecordingError::Io {
-        path: o.clone(),
-        reason: e.to_string(),
-    })?;
+    let out_err = mcap_error(out);
+    let file = std::fs::File::create(out).map_err(io_error(out))?;
     let mut w = mcap::WriteOptions::new()
         .compression(None)
         .profile("")
@@ -588,15 +594,8 @@ pub fn write_with(
     entries: &[Entry],
     opts: writer::Options,
 ) -> Result<(), RecordingError> {
-    let p = path.display().to_string();
-    let mcap_err = |e: mcap::McapError| RecordingError::Mcap {
-        path: p.clone(),
-        reason: e.to_string(),
-    };
-    let file = std::fs::File::create(path).map_err(|e| RecordingError::Io {
-        path: p.clone(),
-        reason: e.to_string(),
-    })?;
+    let mcap_err = mcap_error(path);
+    let file = std::fs::File::create(path).map_err(io_error(path))?;
     let mut w =
         writer::RecordingWriter::new(std::io::BufWriter::new(file), opts).map_err(mcap_err)?;
     for e in entries {

@@ -16,6 +16,7 @@ use std::io::{Seek, Write};
 
 use ipc_types::{CameraImage, ControllerStatus, FeatureFrame, PoseCommand, RobotState, services};
 use mcap::McapResult;
+use nalgebra::Isometry3;
 use serde_json::Value;
 
 use crate::wellknown::{self, Overlay};
@@ -174,6 +175,26 @@ impl<W: Write + Seek> RecordingWriter<W> {
         Ok(())
     }
 
+    /// Writes `pose` (in the base frame) on `chan` and `tf` (child in parent, parent, child) on
+    /// `/tf`; returns `chan` with its sequence advanced.
+    fn put_pose_and_tf(
+        &mut self,
+        mut chan: Chan,
+        pose: &Isometry3<f64>,
+        (tf, parent, child): (&Isometry3<f64>, &str, &str),
+        stamp_ns: u64,
+        now_ns: u64,
+    ) -> McapResult<Chan> {
+        let wall = self.wall_ns(stamp_ns);
+        let p = wellknown::pose_in_frame(pose, wellknown::FRAME_BASE, wall);
+        chan.next();
+        self.put(chan, stamp_ns, &p, now_ns)?;
+        let t = wellknown::frame_transform(tf, parent, child, wall);
+        self.tf.next();
+        self.put(self.tf, stamp_ns, &t, now_ns)?;
+        Ok(chan)
+    }
+
     /// Writes one vservo message, published at `stamp_ns` (its `header.stamp_ns` as recorded;
     /// CLOCK_MONOTONIC), and the well-known messages derived from it. `now_ns`: the
     /// recorder's clock, for closing chunks.
@@ -186,7 +207,6 @@ impl<W: Write + Seek> RecordingWriter<W> {
         };
         self.core[i].next();
         self.put(self.core[i], stamp_ns, &json, now_ns)?;
-        let wall = self.wall_ns(stamp_ns);
         match msg {
             Recorded::Frame(f) => {
                 // At the capture time, as the image it was detected in.
@@ -201,33 +221,16 @@ impl<W: Write + Seek> RecordingWriter<W> {
             }
             Recorded::State(s) => {
                 if let Some(flange) = wellknown::flange_in_base(s) {
-                    let p = wellknown::pose_in_frame(&flange, wellknown::FRAME_BASE, wall);
-                    self.flange_pose.next();
-                    self.put(self.flange_pose, stamp_ns, &p, now_ns)?;
-                    let t = wellknown::frame_transform(
-                        &flange,
-                        wellknown::FRAME_BASE,
-                        wellknown::FRAME_FLANGE,
-                        wall,
-                    );
-                    self.tf.next();
-                    self.put(self.tf, stamp_ns, &t, now_ns)?;
-                    if let (Some(m_ex), Some(mut chan)) =
+                    let tf = (&flange, wellknown::FRAME_BASE, wellknown::FRAME_FLANGE);
+                    self.flange_pose =
+                        self.put_pose_and_tf(self.flange_pose, &flange, tf, stamp_ns, now_ns)?;
+                    if let (Some(m_ex), Some(chan)) =
                         (self.opts.overlay.camera_in_flange, self.camera_pose)
                     {
-                        let camera = flange * m_ex;
-                        let p = wellknown::pose_in_frame(&camera, wellknown::FRAME_BASE, wall);
-                        chan.next();
+                        let tf = (&m_ex, wellknown::FRAME_FLANGE, wellknown::FRAME_CAMERA);
+                        let chan =
+                            self.put_pose_and_tf(chan, &(flange * m_ex), tf, stamp_ns, now_ns)?;
                         self.camera_pose = Some(chan);
-                        self.put(chan, stamp_ns, &p, now_ns)?;
-                        let t = wellknown::frame_transform(
-                            &m_ex,
-                            wellknown::FRAME_FLANGE,
-                            wellknown::FRAME_CAMERA,
-                            wall,
-                        );
-                        self.tf.next();
-                        self.put(self.tf, stamp_ns, &t, now_ns)?;
                     }
                 }
             }

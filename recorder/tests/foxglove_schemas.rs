@@ -198,19 +198,11 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
             return bad(&format!("matches {n} oneOf alternatives"));
         }
     }
-    if let Some(x) = v.as_f64() {
-        if s.get("minimum")
-            .and_then(Value::as_f64)
-            .is_some_and(|m| x < m)
-        {
-            return bad("below minimum");
-        }
-        if s.get("maximum")
-            .and_then(Value::as_f64)
-            .is_some_and(|m| x > m)
-        {
-            return bad("above maximum");
-        }
+    if let Some(k) = v
+        .as_f64()
+        .and_then(|x| broken_bound(s, x, "minimum", "maximum"))
+    {
+        return bad(&format!("outside its {k}"));
     }
     if s.get("contentEncoding") == Some(&json!("base64")) {
         use base64::Engine;
@@ -240,18 +232,8 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
         }
     }
     if let Some(a) = v.as_array() {
-        let n = a.len() as u64;
-        if s.get("minItems")
-            .and_then(Value::as_u64)
-            .is_some_and(|m| n < m)
-        {
-            return bad("too few items");
-        }
-        if s.get("maxItems")
-            .and_then(Value::as_u64)
-            .is_some_and(|m| n > m)
-        {
-            return bad("too many items");
+        if let Some(k) = broken_bound(s, a.len() as f64, "minItems", "maxItems") {
+            return bad(&format!("item count outside its {k}"));
         }
         if let Some(items) = s.get("items") {
             for (i, x) in a.iter().enumerate() {
@@ -260,6 +242,23 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
         }
     }
     Ok(())
+}
+
+/// Which of schema `s`'s bounds `lo` and `hi` (either may be absent) `x` is outside of.
+fn broken_bound<'k>(
+    s: &serde_json::Map<String, Value>,
+    x: f64,
+    lo: &'k str,
+    hi: &'k str,
+) -> Option<&'k str> {
+    let bound = |k: &str| s.get(k).and_then(Value::as_f64);
+    if bound(lo).is_some_and(|m| x < m) {
+        Some(lo)
+    } else if bound(hi).is_some_and(|m| x > m) {
+        Some(hi)
+    } else {
+        None
+    }
 }
 
 /// A run in miniature: frames (one with a NaN, one lost), commands (one with an infinite k),
