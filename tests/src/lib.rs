@@ -23,8 +23,11 @@ pub use ipc_types::{ControllerState, MotionState};
 
 pub mod procs;
 pub mod python;
+pub mod record;
+pub mod tool;
 
 pub use procs::{Daemon, read_json, set, workspace_root};
+pub use tool::{json_lines, run_tool};
 
 /// The directory holding the binaries of the profile these tests were built with
 /// (`target/<profile>/deps/<test>` → `target/<profile>`).

@@ -4,7 +4,6 @@
 //! the start a rectangle cannot tell from none.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-use std::process::Command;
 use std::time::Duration;
 
 use camera_adapter::detector::aruco::Dictionary;
@@ -17,7 +16,7 @@ use ipc_types::{FeatureFrame, RobotState, services};
 use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3};
 use servo::camera::{Distortion, Intrinsics};
 use vservo_tests::{
-    DESIRED_EE_M, System, base_config, bin_dir, ensure_built, read, robot_config, set,
+    DESIRED_EE_M, System, base_config, json_lines, read, robot_config, run_tool, set,
 };
 
 const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
@@ -28,15 +27,6 @@ const TABLE_I: [[f64; 2]; 4] = [
     [0.3359, 0.2154],
     [-0.3356, 0.2335],
 ];
-
-fn vs_camera(args: &[&str]) -> std::process::Output {
-    ensure_built();
-    Command::new(bin_dir().join("vs-camera"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("running vs-camera")
-}
 
 #[test]
 fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_the_ids() {
@@ -71,19 +61,19 @@ fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_
     rect.image.save(rect_png.to_str().unwrap()).expect("png");
 
     let config = vservo_tests::workspace_root().join("config/camera-aruco.toml");
-    let out = vs_camera(&[
-        "detect",
-        "--config",
-        config.to_str().unwrap(),
-        marker_png.to_str().unwrap(),
-        rect_png.to_str().unwrap(),
-    ]);
+    let out = run_tool(
+        "vs-camera",
+        &[
+            "detect",
+            "--config",
+            config.to_str().unwrap(),
+            marker_png.to_str().unwrap(),
+            rect_png.to_str().unwrap(),
+        ],
+    );
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let lines: Vec<DetectLine> = stdout
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("a DetectLine"))
-        .collect();
+    let lines: Vec<DetectLine> = json_lines(&stdout);
     assert_eq!(lines.len(), 2, "{stdout}");
     let m = &lines[0];
     assert_eq!(

@@ -10,6 +10,7 @@ use ipc_types::image::ImageReceiver;
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::msg::{IMAGE_MAX_HEIGHT, IMAGE_MAX_WIDTH, ImageEncoding};
 use ipc_types::{FeatureFrame, services};
+use vservo_tests::record::start_recorder;
 use vservo_tests::{System, base_config, robot_config, set};
 
 #[test]
@@ -26,28 +27,7 @@ fn the_camera_publishes_every_rendered_image_whole_with_its_frames_capture_stamp
     let images = ImageReceiver::open(&node).expect("image stream");
     // vs-record takes every second image.
     let recording = sys.dir.join("images.mcap");
-    let ipc = sys.ipc();
-    let rec_args: Vec<String> = vec![
-        "--ipc-prefix".into(),
-        ipc.prefix.clone(),
-        "--ipc-root".into(),
-        ipc.root_path.clone().expect("root"),
-        "--out".into(),
-        recording.display().to_string(),
-        "--image-every".into(),
-        "2".into(),
-    ];
-    sys.spawn_args("recorder", "vs-record", &rec_args);
-    let rec_log = sys.dir.join("recorder.log");
-    let t0 = Instant::now();
-    while !std::fs::read_to_string(&rec_log).is_ok_and(|l| l.contains("recording")) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "no recorder\n{}",
-            sys.logs()
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    start_recorder(&mut sys, "recorder", &recording, &["--image-every", "2"]);
     sys.spawn("robot", "vs-robot", &robot, &[]);
     sys.spawn("camera", "vs-camera", &camera, &[]);
 

@@ -121,6 +121,22 @@ print("swapped struct opened")
     assert!(stdout.contains("IncompatibleTypes"), "{stdout}");
 }
 
+/// `examples/python/vs_peer.py` with `roles` (`--camera`, `--robot`, …) in `sys`, with the
+/// shipped configs, for at most 300 s.
+fn peer(sys: &System, roles: &[&str]) -> Command {
+    let mut cmd = Command::new(python::interpreter());
+    cmd.current_dir(examples())
+        .arg("vs_peer.py")
+        .args(roles)
+        .args(["--prefix", &sys.prefix])
+        .arg("--root")
+        .arg(sys.root())
+        .arg("--config-dir")
+        .arg(workspace_root().join("config"))
+        .args(["--max-seconds", "300"]);
+    cmd
+}
+
 /// One line of the Python peer's `--log`: a command as Python decoded it, floats as bits.
 #[derive(Debug, Deserialize)]
 struct Decoded {
@@ -147,23 +163,8 @@ fn a_python_camera_and_robot_converge_with_vs_controller_and_decode_its_commands
     let mut sys = System::new("python_loop");
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
     let log = sys.dir.join("python-commands.jsonl");
-    let root = sys.root().display().to_string();
-    let mut cmd = Command::new(python::interpreter());
-    cmd.current_dir(examples())
-        .arg("vs_peer.py")
-        .args([
-            "--camera",
-            "--robot",
-            "--prefix",
-            &sys.prefix,
-            "--root",
-            &root,
-        ])
-        .arg("--config-dir")
-        .arg(workspace_root().join("config"))
-        .arg("--log")
-        .arg(&log)
-        .args(["--max-seconds", "300"]);
+    let mut cmd = peer(&sys, &["--camera", "--robot"]);
+    cmd.arg("--log").arg(&log);
     let peer_log = sys.dir.join("python-peer.log");
     let mut peer = Daemon::spawn("python-peer", cmd, &peer_log).expect("python peer");
     let summary_path = sys.spawn_controller_with_summary(&ctl);
@@ -267,20 +268,7 @@ fn logged_count(log: &str, key: &str) -> u64 {
 fn a_python_peer_that_does_not_notify_still_converges_and_every_sample_is_counted() {
     let mut sys = System::new("python_silent");
     let ctl = sys.config("controller.toml", base_config("controller.toml"));
-    let root = sys.root().display().to_string();
-    let mut cmd = Command::new(python::interpreter());
-    cmd.current_dir(examples())
-        .arg("vs_peer.py")
-        .args([
-            "--camera",
-            "--robot",
-            "--no-notify",
-            "--prefix",
-            &sys.prefix,
-        ])
-        .args(["--root", &root, "--max-seconds", "300"])
-        .arg("--config-dir")
-        .arg(workspace_root().join("config"));
+    let cmd = peer(&sys, &["--camera", "--robot", "--no-notify"]);
     let peer_log = sys.dir.join("python-peer.log");
     let _peer = Daemon::spawn("python-peer", cmd, &peer_log).expect("python peer");
     let summary_path = sys.spawn_controller_with_summary(&ctl);

@@ -5,38 +5,12 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use ipc_types::PoseCommand;
 use recorder::Recorded;
+use vservo_tests::record::{ipc_args, start_recorder};
 use vservo_tests::{System, base_config, robot_config, set};
-
-fn ipc_args(sys: &System) -> Vec<String> {
-    let ipc = sys.ipc();
-    vec![
-        "--ipc-prefix".into(),
-        ipc.prefix,
-        "--ipc-root".into(),
-        ipc.root_path.expect("root"),
-    ]
-}
-
-/// Starts vs-record on `sys` into `out` and waits until it records.
-fn start_recorder(sys: &mut System, name: &str, out: &Path) {
-    let mut args = ipc_args(sys);
-    args.extend(["--out".into(), out.display().to_string()]);
-    sys.spawn_args(name, "vs-record", &args);
-    let log = sys.dir.join(format!("{name}.log"));
-    let t0 = Instant::now();
-    while !std::fs::read_to_string(&log).is_ok_and(|l| l.contains("recording")) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(10),
-            "no recorder\n{}",
-            sys.logs()
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
 
 fn controller_config(sys: &System, lambda: f64) -> PathBuf {
     let mut ctl = base_config("controller.toml");
@@ -150,7 +124,7 @@ fn a_controller_rerun_on_a_recording_sends_bit_identical_commands() {
     let prefix = sys.prefix.clone();
     let recording = std::env::temp_dir().join(format!("{prefix}recording.mcap"));
     sys.start_robot_and_camera(robot_config(50.0), "settled");
-    start_recorder(&mut sys, "recorder", &recording);
+    start_recorder(&mut sys, "recorder", &recording, &[]);
     std::thread::sleep(Duration::from_millis(300)); // frames and states before the controller
     run_controller(&mut sys, "controller", LAMBDA);
     wait_success(&mut sys, "controller");

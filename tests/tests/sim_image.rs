@@ -4,7 +4,6 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use camera_adapter::detector::{DetectLine, LineStatus};
@@ -15,7 +14,7 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{System, base_config, bin_dir, ensure_built, read, robot_config, set};
+use vservo_tests::{System, base_config, json_lines, read, robot_config, run_tool, set};
 
 const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
 const TABLE_I: [[f64; 2]; 4] = [
@@ -163,31 +162,25 @@ fn default_order(truth: &[Vector2<f64>; 4]) -> [Vector2<f64>; 4] {
     std::array::from_fn(|k| truth[(first + k) % 4])
 }
 
-fn vs_camera(args: &[&str]) -> std::process::Output {
-    ensure_built();
-    Command::new(bin_dir().join("vs-camera"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("running vs-camera")
-}
-
 /// `vs-camera teach --config <config> --out <out>`.
 fn vs_camera_teach(config: &Path, out: &Path) -> std::process::Output {
-    vs_camera(&[
-        "teach",
-        "--config",
-        config.to_str().expect("utf-8"),
-        "--out",
-        out.to_str().expect("utf-8"),
-    ])
+    run_tool(
+        "vs-camera",
+        &[
+            "teach",
+            "--config",
+            config.to_str().expect("utf-8"),
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    )
 }
 
 /// `vs-camera detect --config <config> <images…>`.
 fn vs_camera_detect(config: &str, images: &[&Path]) -> std::process::Output {
     let mut args = vec!["detect", "--config", config];
     args.extend(images.iter().map(|p| p.to_str().expect("utf-8")));
-    vs_camera(&args)
+    run_tool("vs-camera", &args)
 }
 
 #[test]
@@ -202,10 +195,7 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     let out = vs_camera_detect(cfg, &[&tilted, &away]);
     assert!(out.status.success(), "{out:?}");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let lines: Vec<DetectLine> = stdout
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("a DetectLine"))
-        .collect();
+    let lines: Vec<DetectLine> = json_lines(&stdout);
     assert_eq!(lines.len(), 2, "{stdout}");
     let ok = &lines[0];
     assert_eq!(ok.status, LineStatus::Ok, "{ok:?}");
