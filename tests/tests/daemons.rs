@@ -136,34 +136,23 @@ fn latency_logs_pair_every_command_with_an_earlier_frame() {
     assert!(answered >= 6, "{answered} commands answered a frame");
 }
 
-#[test]
-fn step_mode_converges() {
-    converges("step", Transport::Iceoryx2, EventKind::Socket);
+/// One test per row: name, mode, transport, event kind.
+macro_rules! converges_tests {
+    ($($name:ident: $mode:literal, $transport:ident, $event:ident;)*) => {$(
+        #[test]
+        fn $name() {
+            converges($mode, Transport::$transport, EventKind::$event);
+        }
+    )*};
 }
 
-#[test]
-fn stream_mode_converges() {
-    converges("stream", Transport::Iceoryx2, EventKind::Socket);
-}
-
-#[test]
-fn step_mode_converges_over_unix_domain_sockets() {
-    converges("step", Transport::Uds, EventKind::Socket);
-}
-
-#[test]
-fn stream_mode_converges_over_unix_domain_sockets() {
-    converges("stream", Transport::Uds, EventKind::Socket);
-}
-
-#[test]
-fn step_mode_converges_with_the_semaphore_event() {
-    converges("step", Transport::Iceoryx2, EventKind::Semaphore);
-}
-
-#[test]
-fn stream_mode_converges_with_the_semaphore_event() {
-    converges("stream", Transport::Iceoryx2, EventKind::Semaphore);
+converges_tests! {
+    step_mode_converges: "step", Iceoryx2, Socket;
+    stream_mode_converges: "stream", Iceoryx2, Socket;
+    step_mode_converges_over_unix_domain_sockets: "step", Uds, Socket;
+    stream_mode_converges_over_unix_domain_sockets: "stream", Uds, Socket;
+    step_mode_converges_with_the_semaphore_event: "step", Iceoryx2, Semaphore;
+    stream_mode_converges_with_the_semaphore_event: "stream", Iceoryx2, Semaphore;
 }
 
 #[test]

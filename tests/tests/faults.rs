@@ -481,27 +481,20 @@ fn inject(target: &str, event: EventKind) {
     );
 }
 
-#[test]
-fn controller_faults_leave_the_robot_holding_within_the_controller_timeout() {
-    inject("controller", EventKind::Socket);
+/// One test per row: name, the daemon faults are injected into, event kind.
+macro_rules! fault_tests {
+    ($($name:ident: $target:literal, $event:ident;)*) => {$(
+        #[test]
+        fn $name() {
+            inject($target, EventKind::$event);
+        }
+    )*};
 }
 
-#[test]
-fn camera_faults_make_the_loop_hold_within_the_feature_deadline() {
-    inject("camera", EventKind::Socket);
-}
-
-#[test]
-fn robot_faults_never_execute_a_stale_command_and_the_loop_recovers() {
-    inject("robot", EventKind::Socket);
-}
-
-#[test]
-fn controller_faults_leave_the_robot_holding_with_the_semaphore_event() {
-    inject("controller", EventKind::Semaphore);
-}
-
-#[test]
-fn robot_faults_never_execute_a_stale_command_with_the_semaphore_event() {
-    inject("robot", EventKind::Semaphore);
+fault_tests! {
+    controller_faults_leave_the_robot_holding_within_the_controller_timeout: "controller", Socket;
+    camera_faults_make_the_loop_hold_within_the_feature_deadline: "camera", Socket;
+    robot_faults_never_execute_a_stale_command_and_the_loop_recovers: "robot", Socket;
+    controller_faults_leave_the_robot_holding_with_the_semaphore_event: "controller", Semaphore;
+    robot_faults_never_execute_a_stale_command_with_the_semaphore_event: "robot", Semaphore;
 }
