@@ -13,7 +13,7 @@ use support::frame;
 
 #[test]
 fn samples_published_without_a_notification_are_counted() {
-    let (s, dir) = support::fresh("evsilent");
+    let (s, _root) = support::fresh("evsilent");
     let node = ipc::open_node("vs-test", &s).expect("node");
     let rx = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     // A peer that publishes with the right settings but never notifies.
@@ -50,6 +50,4 @@ fn samples_published_without_a_notification_are_counted() {
     tx.send(&frame(8)).expect("send");
     assert_eq!(rx.drain(|_| {}).expect("drain"), 2);
     assert_eq!(rx.unnotified(), 3, "a notifying sender added to the count");
-    drop((tx, rx, node));
-    std::fs::remove_dir_all(&dir).ok();
 }

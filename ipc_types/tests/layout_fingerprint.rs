@@ -65,7 +65,7 @@ fn the_swapped_peer_has_the_size_alignment_and_name_stem_a_weaker_guard_would_ac
 
 #[test]
 fn a_peer_with_two_fields_swapped_is_refused_whoever_opens_first() {
-    let (s, dir) = support::fresh("fpswap");
+    let (s, _root) = support::fresh("fpswap");
     let node = ipc::open_node("vs-test", &s).expect("node");
     {
         let _tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("vservo's side");
@@ -82,13 +82,11 @@ fn a_peer_with_two_fields_swapped_is_refused_whoever_opens_first() {
         assert_incompatible(Sender::<PoseCommand>::open(&node, services::COMMAND));
         assert_incompatible(Receiver::<PoseCommand>::open(&node, services::COMMAND));
     }
-    drop(node);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn a_peer_with_the_same_layout_opens_and_reads_the_same_bits() {
-    let (s, dir) = support::fresh("fpsame");
+    let (s, _root) = support::fresh("fpsame");
     let node = ipc::open_node("vs-test", &s).expect("node");
     let tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("vservo's side");
     let rx = Receiver::<PeerPoseCommand>::open(&node, services::COMMAND).expect("peer");
@@ -106,6 +104,4 @@ fn a_peer_with_the_same_layout_opens_and_reads_the_same_bits() {
     let got = rx.latest().expect("receive").expect("a sample");
     assert_eq!(bytemuck::bytes_of(&got), bytemuck::bytes_of(&cmd));
     assert_eq!((got.k, got.lambda), (1.25, 0.5));
-    drop((tx, rx, node));
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -19,9 +19,9 @@ fn a_process_of_the_other_event_kind_is_refused_at_open() {
         (EventKind::Socket, EventKind::Semaphore),
         (EventKind::Semaphore, EventKind::Socket),
     ] {
-        let (s, dir) = support::fresh_with(&format!("semmix{}", first.name()), first);
+        let (s, _root) = support::fresh_with(&format!("semmix{}", first.name()), first);
         let a = ipc::open_node("vs-a", &s).expect("node");
-        let rx = Receiver::<FeatureFrame>::open(&a, services::FEATURES).expect("receiver");
+        let _rx = Receiver::<FeatureFrame>::open(&a, services::FEATURES).expect("receiver");
         let other = IpcSettings {
             event: second,
             ..s.clone()
@@ -38,8 +38,6 @@ fn a_process_of_the_other_event_kind_is_refused_at_open() {
         // The same kind opens.
         let c = ipc::open_node("vs-c", &s).expect("node");
         Sender::<FeatureFrame>::open(&c, services::FEATURES).expect("same kind");
-        drop((c, b, rx, a));
-        std::fs::remove_dir_all(&dir).ok();
     }
 }
 
@@ -82,7 +80,7 @@ fn semaphore_loop(anticipate_frames: bool) {
     } else {
         "epoll"
     };
-    let (s, dir) = support::fresh_with(&format!("sem{name}"), EventKind::Semaphore);
+    let (s, _root) = support::fresh_with(&format!("sem{name}"), EventKind::Semaphore);
     let node = ipc::open_node("vs-loop", &s).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("receiver");
@@ -133,8 +131,6 @@ fn semaphore_loop(anticipate_frames: bool) {
     let r = w2.wait(Some(15_000_000), |t| panic!("no source: {t:?}"));
     assert_eq!(r.expect("wait"), Wake::Continue);
     assert!(monotonic_ns() - t0 >= 15_000_000);
-    drop((w2, w, state_tx, states, frames, node));
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -149,7 +145,7 @@ fn a_loop_without_a_main_semaphore_stream_sees_every_source() {
 
 #[test]
 fn spinning_on_the_semaphore_sees_the_stream_and_times_out() {
-    let (s, dir) = support::fresh_with("semspin", EventKind::Semaphore);
+    let (s, _root) = support::fresh_with("semspin", EventKind::Semaphore);
     let node = ipc::open_node("vs-spin", &s).expect("node");
     let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("receiver");
     let mut w = Waiter::new().expect("waiter");
@@ -164,6 +160,4 @@ fn spinning_on_the_semaphore_sees_the_stream_and_times_out() {
     let r = w.wait(Some(5_000_000), |t| panic!("no source: {t:?}"));
     assert_eq!(r.expect("wait"), Wake::Continue);
     assert!(monotonic_ns() - t0 >= 5_000_000);
-    drop((w, frames, node));
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -11,7 +11,7 @@ mod support;
 
 #[test]
 fn a_command_service_pre_created_with_two_publisher_slots_is_refused() {
-    let (s, dir) = support::fresh("svctwo");
+    let (s, _root) = support::fresh("svctwo");
     let config = s.to_config().expect("config");
     let squatter = NodeBuilder::new()
         .config(&config)
@@ -41,16 +41,12 @@ fn a_command_service_pre_created_with_two_publisher_slots_is_refused() {
             other => panic!("expected a refusal, got {other:?}"),
         }
     }
-    drop(node);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn a_service_created_by_vservo_itself_opens_again() {
-    let (s, dir) = support::fresh("svcsame");
+    let (s, _root) = support::fresh("svcsame");
     let node = ipc::open_node("vs-test", &s).expect("node");
-    let rx = Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("first open");
-    let tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("second open");
-    drop((tx, rx, node));
-    std::fs::remove_dir_all(&dir).ok();
+    let _rx = Receiver::<PoseCommand>::open(&node, services::COMMAND).expect("first open");
+    let _tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("second open");
 }

@@ -582,6 +582,8 @@ fn test_log() -> String {
 
 /// The scenario's desired end-effector position (m), see config/robot.toml.
 pub const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
+/// Its orientation as roll, pitch, yaw (degrees), see config/scenario.toml.
+pub const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
 
 impl Observer {
     /// Waits up to `timeout` for the robot to hold; then its distance (m) from

@@ -15,18 +15,11 @@ use ipc_types::ipc::{self, Receiver};
 use ipc_types::{FeatureFrame, RobotState, services};
 use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3};
 use servo::camera::{Distortion, Intrinsics};
+use servo::sim::TABLE_I;
 use vservo_tests::{
-    DESIRED_EE_M, System, base_config, json_lines, read, robot_config, run_tool, set,
+    DESIRED_EE_M, DESIRED_EE_RPY_DEG, System, base_config, json_lines, read, robot_config,
+    run_tool, set,
 };
-
-const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
-/// controller.toml's desired features (the paper's Table I).
-const TABLE_I: [[f64; 2]; 4] = [
-    [-0.3442, -0.1831],
-    [0.3331, -0.1916],
-    [0.3359, 0.2154],
-    [-0.3356, 0.2335],
-];
 
 #[test]
 fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_the_ids() {

@@ -14,15 +14,10 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{System, base_config, json_lines, read, robot_config, run_tool, set};
-
-const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
-const TABLE_I: [[f64; 2]; 4] = [
-    [-0.3442, -0.1831],
-    [0.3331, -0.1916],
-    [0.3359, 0.2154],
-    [-0.3356, 0.2335],
-];
+use servo::sim::TABLE_I;
+use vservo_tests::{
+    DESIRED_EE_RPY_DEG, System, base_config, json_lines, read, robot_config, run_tool, set,
+};
 
 fn sim_image_camera(trigger: &str) -> toml::Table {
     let mut camera = base_config("camera-sim-image.toml");

@@ -10,13 +10,14 @@ use ipc_types::ipc::{EventKind, IpcSettings};
 use ipc_types::msg::Header;
 
 /// The settings of test `name`'s own system ([`IpcSettings::scratch`]) with its root emptied
-/// and created; remove the returned root at the end.
-pub fn fresh(name: &str) -> (IpcSettings, PathBuf) {
+/// and created, and the guard that removes the root when the test ends (bind it first, so
+/// that it drops after the nodes).
+pub fn fresh(name: &str) -> (IpcSettings, Root) {
     fresh_with(name, EventKind::Socket)
 }
 
 /// [`fresh`] with the event kind `event`.
-pub fn fresh_with(name: &str, event: EventKind) -> (IpcSettings, PathBuf) {
+pub fn fresh_with(name: &str, event: EventKind) -> (IpcSettings, Root) {
     let s = IpcSettings {
         event,
         ..IpcSettings::scratch(name)
@@ -24,7 +25,16 @@ pub fn fresh_with(name: &str, event: EventKind) -> (IpcSettings, PathBuf) {
     let dir = s.root();
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("root dir");
-    (s, dir)
+    (s, Root(dir))
+}
+
+/// A test system's root directory, removed on drop.
+pub struct Root(PathBuf);
+
+impl Drop for Root {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// An empty frame with sequence number and stamp `seq`.
