@@ -16,6 +16,13 @@ extern "C" {
 #define VSERVO_ALIGNOF(t) _Alignof(t)
 #endif
 
+/* The layout checks below: a struct's size and alignment, a field's offset. */
+#define VSERVO_ASSERT_LAYOUT(t, size, align) \
+    VSERVO_STATIC_ASSERT(sizeof(t) == (size), #t " size"); \
+    VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(t) == (align), #t " alignment")
+#define VSERVO_ASSERT_OFFSET(t, f, offset) \
+    VSERVO_STATIC_ASSERT(offsetof(t, f) == (offset), #t "." #f " offset")
+
 #define VSERVO_MAX_POINTS 16
 
 /* FrameStatus: a uint8_t field; any other byte is invalid. */
@@ -51,10 +58,9 @@ typedef struct vservo_Header {
     uint64_t seq;
     uint64_t stamp_ns;
 } vservo_Header;
-VSERVO_STATIC_ASSERT(sizeof(vservo_Header) == 16, "vservo_Header size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_Header) == 8, "vservo_Header alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_Header, seq) == 0, "vservo_Header.seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_Header, stamp_ns) == 8, "vservo_Header.stamp_ns offset");
+VSERVO_ASSERT_LAYOUT(vservo_Header, 16, 8);
+VSERVO_ASSERT_OFFSET(vservo_Header, seq, 0);
+VSERVO_ASSERT_OFFSET(vservo_Header, stamp_ns, 8);
 
 /* FeatureFrame: 600 bytes, alignment 8. */
 #define VSERVO_FEATURE_FRAME_TYPE_NAME "vservo::FeatureFrame.v1.e65f348272bfdc56"
@@ -74,21 +80,20 @@ typedef struct vservo_FeatureFrame {
     uint8_t status;
     uint8_t _pad[6];
 } vservo_FeatureFrame;
-VSERVO_STATIC_ASSERT(sizeof(vservo_FeatureFrame) == 600, "vservo_FeatureFrame size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_FeatureFrame) == 8, "vservo_FeatureFrame alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, header) == 0, "vservo_FeatureFrame.header offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, session_ns) == 16, "vservo_FeatureFrame.session_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, frame_seq) == 24, "vservo_FeatureFrame.frame_seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, robot_state_seq) == 32, "vservo_FeatureFrame.robot_state_seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, capture_ns) == 40, "vservo_FeatureFrame.capture_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, detect_ns) == 48, "vservo_FeatureFrame.detect_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, publish_ns) == 56, "vservo_FeatureFrame.publish_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, normalized) == 64, "vservo_FeatureFrame.normalized offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, pixels) == 320, "vservo_FeatureFrame.pixels offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, valid) == 576, "vservo_FeatureFrame.valid offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, point_count) == 592, "vservo_FeatureFrame.point_count offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, status) == 593, "vservo_FeatureFrame.status offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_FeatureFrame, _pad) == 594, "vservo_FeatureFrame._pad offset");
+VSERVO_ASSERT_LAYOUT(vservo_FeatureFrame, 600, 8);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, header, 0);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, session_ns, 16);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, frame_seq, 24);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, robot_state_seq, 32);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, capture_ns, 40);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, detect_ns, 48);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, publish_ns, 56);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, normalized, 64);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, pixels, 320);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, valid, 576);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, point_count, 592);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, status, 593);
+VSERVO_ASSERT_OFFSET(vservo_FeatureFrame, _pad, 594);
 
 /* PoseCommand: 112 bytes, alignment 8. */
 #define VSERVO_POSE_COMMAND_TYPE_NAME "vservo::PoseCommand.v1.7c7226f6893585c9"
@@ -105,18 +110,17 @@ typedef struct vservo_PoseCommand {
     uint8_t hold;
     uint8_t _pad[7];
 } vservo_PoseCommand;
-VSERVO_STATIC_ASSERT(sizeof(vservo_PoseCommand) == 112, "vservo_PoseCommand size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_PoseCommand) == 8, "vservo_PoseCommand alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, header) == 0, "vservo_PoseCommand.header offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, session_ns) == 16, "vservo_PoseCommand.session_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, frame_seq) == 24, "vservo_PoseCommand.frame_seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, deadline_ns) == 32, "vservo_PoseCommand.deadline_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, translation_m) == 40, "vservo_PoseCommand.translation_m offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, rotation_rad) == 64, "vservo_PoseCommand.rotation_rad offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, k) == 88, "vservo_PoseCommand.k offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, lambda) == 96, "vservo_PoseCommand.lambda offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, hold) == 104, "vservo_PoseCommand.hold offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, _pad) == 105, "vservo_PoseCommand._pad offset");
+VSERVO_ASSERT_LAYOUT(vservo_PoseCommand, 112, 8);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, header, 0);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, session_ns, 16);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, frame_seq, 24);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, deadline_ns, 32);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, translation_m, 40);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, rotation_rad, 64);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, k, 88);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, lambda, 96);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, hold, 104);
+VSERVO_ASSERT_OFFSET(vservo_PoseCommand, _pad, 105);
 
 /* RobotState: 152 bytes, alignment 8. */
 #define VSERVO_ROBOT_STATE_TYPE_NAME "vservo::RobotState.v3.dbd0a6bf0524ae20"
@@ -143,28 +147,27 @@ typedef struct vservo_RobotState {
     uint8_t fault_latched;
     uint8_t _pad[6];
 } vservo_RobotState;
-VSERVO_STATIC_ASSERT(sizeof(vservo_RobotState) == 152, "vservo_RobotState size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_RobotState) == 8, "vservo_RobotState alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, header) == 0, "vservo_RobotState.header offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, session_ns) == 16, "vservo_RobotState.session_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, translation_m) == 24, "vservo_RobotState.translation_m offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rotation_xyzw) == 48, "vservo_RobotState.rotation_xyzw offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, last_command_seq) == 80, "vservo_RobotState.last_command_seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, command_session_ns) == 88, "vservo_RobotState.command_session_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, settled_ns) == 96, "vservo_RobotState.settled_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, executed) == 104, "vservo_RobotState.executed offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_deadline) == 108, "vservo_RobotState.rejected_deadline offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_sequence) == 112, "vservo_RobotState.rejected_sequence offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_limit) == 116, "vservo_RobotState.rejected_limit offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_invalid) == 120, "vservo_RobotState.rejected_invalid offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_stale) == 124, "vservo_RobotState.rejected_stale offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_envelope) == 128, "vservo_RobotState.rejected_envelope offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, rejected_faulted) == 132, "vservo_RobotState.rejected_faulted offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, executed_late) == 136, "vservo_RobotState.executed_late offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, executed_over_limit) == 140, "vservo_RobotState.executed_over_limit offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, motion_state) == 144, "vservo_RobotState.motion_state offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, fault_latched) == 145, "vservo_RobotState.fault_latched offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_RobotState, _pad) == 146, "vservo_RobotState._pad offset");
+VSERVO_ASSERT_LAYOUT(vservo_RobotState, 152, 8);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, header, 0);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, session_ns, 16);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, translation_m, 24);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rotation_xyzw, 48);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, last_command_seq, 80);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, command_session_ns, 88);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, settled_ns, 96);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, executed, 104);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_deadline, 108);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_sequence, 112);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_limit, 116);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_invalid, 120);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_stale, 124);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_envelope, 128);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, rejected_faulted, 132);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, executed_late, 136);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, executed_over_limit, 140);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, motion_state, 144);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, fault_latched, 145);
+VSERVO_ASSERT_OFFSET(vservo_RobotState, _pad, 146);
 
 /* ResetRequest: 88 bytes, alignment 8. */
 #define VSERVO_RESET_REQUEST_TYPE_NAME "vservo::ResetRequest.v1.51e5623261b82483"
@@ -175,12 +178,11 @@ typedef struct vservo_ResetRequest {
     uint32_t pid;
     uint8_t reason[64];
 } vservo_ResetRequest;
-VSERVO_STATIC_ASSERT(sizeof(vservo_ResetRequest) == 88, "vservo_ResetRequest size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_ResetRequest) == 8, "vservo_ResetRequest alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ResetRequest, header) == 0, "vservo_ResetRequest.header offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ResetRequest, uid) == 16, "vservo_ResetRequest.uid offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ResetRequest, pid) == 20, "vservo_ResetRequest.pid offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ResetRequest, reason) == 24, "vservo_ResetRequest.reason offset");
+VSERVO_ASSERT_LAYOUT(vservo_ResetRequest, 88, 8);
+VSERVO_ASSERT_OFFSET(vservo_ResetRequest, header, 0);
+VSERVO_ASSERT_OFFSET(vservo_ResetRequest, uid, 16);
+VSERVO_ASSERT_OFFSET(vservo_ResetRequest, pid, 20);
+VSERVO_ASSERT_OFFSET(vservo_ResetRequest, reason, 24);
 
 /* ControllerStatus: 208 bytes, alignment 8. */
 #define VSERVO_CONTROLLER_STATUS_TYPE_NAME "vservo::ControllerStatus.v3.6ebc3240f6f5751c"
@@ -219,40 +221,39 @@ typedef struct vservo_ControllerStatus {
     uint8_t features_in_view;
     uint8_t _pad[4];
 } vservo_ControllerStatus;
-VSERVO_STATIC_ASSERT(sizeof(vservo_ControllerStatus) == 208, "vservo_ControllerStatus size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_ControllerStatus) == 8, "vservo_ControllerStatus alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, header) == 0, "vservo_ControllerStatus.header offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, session_ns) == 16, "vservo_ControllerStatus.session_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, step) == 24, "vservo_ControllerStatus.step offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, frame_seq) == 32, "vservo_ControllerStatus.frame_seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, command_seq) == 40, "vservo_ControllerStatus.command_seq offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, feature_error) == 48, "vservo_ControllerStatus.feature_error offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, lambda) == 56, "vservo_ControllerStatus.lambda offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, k) == 64, "vservo_ControllerStatus.k offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, translation_m) == 72, "vservo_ControllerStatus.translation_m offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rotation_rad) == 96, "vservo_ControllerStatus.rotation_rad offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, mean_depth_m) == 120, "vservo_ControllerStatus.mean_depth_m offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, compute_ns) == 128, "vservo_ControllerStatus.compute_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, period_ns) == 136, "vservo_ControllerStatus.period_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, deadline_misses) == 144, "vservo_ControllerStatus.deadline_misses offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, period_misses) == 148, "vservo_ControllerStatus.period_misses offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, monitor_violations) == 152, "vservo_ControllerStatus.monitor_violations offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, frame_age_violations) == 156, "vservo_ControllerStatus.frame_age_violations offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, law_errors) == 160, "vservo_ControllerStatus.law_errors offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, holds) == 164, "vservo_ControllerStatus.holds offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_non_finite) == 168, "vservo_ControllerStatus.rejected_non_finite offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_too_few_points) == 172, "vservo_ControllerStatus.rejected_too_few_points offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_sequence) == 176, "vservo_ControllerStatus.rejected_sequence offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_stamp) == 180, "vservo_ControllerStatus.rejected_stamp offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_malformed) == 184, "vservo_ControllerStatus.rejected_malformed offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_duplicate) == 188, "vservo_ControllerStatus.rejected_duplicate offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, rejected_out_of_range) == 192, "vservo_ControllerStatus.rejected_out_of_range offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, robot_state_age_holds) == 196, "vservo_ControllerStatus.robot_state_age_holds offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, state) == 200, "vservo_ControllerStatus.state offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, mode) == 201, "vservo_ControllerStatus.mode offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, limit_bound) == 202, "vservo_ControllerStatus.limit_bound offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, features_in_view) == 203, "vservo_ControllerStatus.features_in_view offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_ControllerStatus, _pad) == 204, "vservo_ControllerStatus._pad offset");
+VSERVO_ASSERT_LAYOUT(vservo_ControllerStatus, 208, 8);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, header, 0);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, session_ns, 16);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, step, 24);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, frame_seq, 32);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, command_seq, 40);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, feature_error, 48);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, lambda, 56);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, k, 64);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, translation_m, 72);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rotation_rad, 96);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, mean_depth_m, 120);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, compute_ns, 128);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, period_ns, 136);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, deadline_misses, 144);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, period_misses, 148);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, monitor_violations, 152);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, frame_age_violations, 156);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, law_errors, 160);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, holds, 164);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_non_finite, 168);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_too_few_points, 172);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_sequence, 176);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_stamp, 180);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_malformed, 184);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_duplicate, 188);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, rejected_out_of_range, 192);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, robot_state_age_holds, 196);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, state, 200);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, mode, 201);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, limit_bound, 202);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, features_in_view, 203);
+VSERVO_ASSERT_OFFSET(vservo_ControllerStatus, _pad, 204);
 
 /* CameraImage: 2013048 bytes, alignment 8. */
 #define VSERVO_CAMERA_IMAGE_TYPE_NAME "vservo::CameraImage.v1.29701971cd5dd58f"
@@ -270,19 +271,18 @@ typedef struct vservo_CameraImage {
     uint8_t pixels[2012988];
     uint8_t _pad_end[4];
 } vservo_CameraImage;
-VSERVO_STATIC_ASSERT(sizeof(vservo_CameraImage) == 2013048, "vservo_CameraImage size");
-VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(vservo_CameraImage) == 8, "vservo_CameraImage alignment");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, header) == 0, "vservo_CameraImage.header offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, session_ns) == 16, "vservo_CameraImage.session_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, capture_ns) == 24, "vservo_CameraImage.capture_ns offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, reserved) == 32, "vservo_CameraImage.reserved offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, width) == 40, "vservo_CameraImage.width offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, height) == 44, "vservo_CameraImage.height offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, stride) == 48, "vservo_CameraImage.stride offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, encoding) == 52, "vservo_CameraImage.encoding offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, _pad) == 53, "vservo_CameraImage._pad offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, pixels) == 56, "vservo_CameraImage.pixels offset");
-VSERVO_STATIC_ASSERT(offsetof(vservo_CameraImage, _pad_end) == 2013044, "vservo_CameraImage._pad_end offset");
+VSERVO_ASSERT_LAYOUT(vservo_CameraImage, 2013048, 8);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, header, 0);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, session_ns, 16);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, capture_ns, 24);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, reserved, 32);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, width, 40);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, height, 44);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, stride, 48);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, encoding, 52);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, _pad, 53);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, pixels, 56);
+VSERVO_ASSERT_OFFSET(vservo_CameraImage, _pad_end, 2013044);
 
 /* Services: name, then the publish-subscribe settings a peer must use. */
 #define VSERVO_SERVICE_FEATURE_FRAME "vservo/features"

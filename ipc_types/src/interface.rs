@@ -302,6 +302,12 @@ pub fn c_header() -> String {
          #define VSERVO_ALIGNOF(t) alignof(t)\nextern \"C\" {{\n#else\n\
          #define VSERVO_STATIC_ASSERT(c, m) _Static_assert(c, m)\n\
          #define VSERVO_ALIGNOF(t) _Alignof(t)\n#endif\n\n\
+         /* The layout checks below: a struct's size and alignment, a field's offset. */\n\
+         #define VSERVO_ASSERT_LAYOUT(t, size, align) \\\n    \
+         VSERVO_STATIC_ASSERT(sizeof(t) == (size), #t \" size\"); \\\n    \
+         VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF(t) == (align), #t \" alignment\")\n\
+         #define VSERVO_ASSERT_OFFSET(t, f, offset) \\\n    \
+         VSERVO_STATIC_ASSERT(offsetof(t, f) == (offset), #t \".\" #f \" offset\")\n\n\
          #define VSERVO_MAX_POINTS {MAX_POINTS}\n\n"
     );
     for (name, vars) in ENUMS {
@@ -344,18 +350,9 @@ pub fn c_header() -> String {
             let _ = writeln!(s, "    {base} {}{dims};", f.name);
         }
         let _ = writeln!(s, "}} {c};");
-        let _ = writeln!(
-            s,
-            "VSERVO_STATIC_ASSERT(sizeof({c}) == {}, \"{c} size\");\n\
-             VSERVO_STATIC_ASSERT(VSERVO_ALIGNOF({c}) == {}, \"{c} alignment\");",
-            l.size, l.align
-        );
+        let _ = writeln!(s, "VSERVO_ASSERT_LAYOUT({c}, {}, {});", l.size, l.align);
         for f in l.fields {
-            let _ = writeln!(
-                s,
-                "VSERVO_STATIC_ASSERT(offsetof({c}, {}) == {}, \"{c}.{} offset\");",
-                f.name, f.offset, f.name
-            );
+            let _ = writeln!(s, "VSERVO_ASSERT_OFFSET({c}, {}, {});", f.name, f.offset);
         }
         s.push('\n');
     }

@@ -149,8 +149,7 @@ fn the_c_header_compiles_and_its_static_assertions_hold_in_c_and_cpp() {
     let wrong = dir.join("wrong.c");
     std::fs::write(
         &wrong,
-        "#include \"vservo.h\"\nVSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, k) == 80, \
-         \"k\");\n",
+        "#include \"vservo.h\"\nVSERVO_ASSERT_OFFSET(vservo_PoseCommand, k, 80);\n",
     )
     .expect("source");
     let rejected = Command::new("cc")
