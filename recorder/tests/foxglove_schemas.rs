@@ -267,12 +267,14 @@ fn entries() -> Vec<Entry> {
     let mut out = Vec::new();
     for i in 1..=5u64 {
         let t = 1_000_000_000 + i * 20_000_000;
-        let header = Header {
+        // Step i's frame, command, state and status, 1 ms apart, each logged at its stamp.
+        let stamp = |k: u64| t + k * 1_000_000;
+        let header = |k: u64| Header {
             seq: i,
-            stamp_ns: t,
+            stamp_ns: stamp(k),
         };
         let mut f = FeatureFrame {
-            header,
+            header: header(0),
             frame_seq: i,
             capture_ns: t - 3_000_000,
             ..Default::default()
@@ -288,30 +290,16 @@ fn entries() -> Vec<Entry> {
             f.valid = [0; ipc_types::MAX_POINTS];
             f.status = ipc_types::FrameStatus::Lost.as_u8();
         }
-        out.push(Entry {
-            log_time: t,
-            msg: Recorded::Frame(f),
-        });
         let c = PoseCommand {
-            header: Header {
-                seq: i,
-                stamp_ns: t + 1_000_000,
-            },
+            header: header(1),
             frame_seq: i,
             translation_m: [0.01, -0.002, 0.03],
             k: if i == 4 { f64::INFINITY } else { 1.5 },
             lambda: 0.2,
             ..Default::default()
         };
-        out.push(Entry {
-            log_time: t + 1_000_000,
-            msg: Recorded::Command(c),
-        });
         let s = RobotState {
-            header: Header {
-                seq: i,
-                stamp_ns: t + 2_000_000,
-            },
+            header: header(2),
             translation_m: [0.5, 0.0, 0.7],
             rotation_xyzw: if i == 5 {
                 [f64::NAN, 0.0, 0.0, 1.0]
@@ -321,24 +309,23 @@ fn entries() -> Vec<Entry> {
             motion_state: 2,
             ..Default::default()
         };
-        out.push(Entry {
-            log_time: t + 2_000_000,
-            msg: Recorded::State(s),
-        });
         let st = ControllerStatus {
-            header: Header {
-                seq: i,
-                stamp_ns: t + 3_000_000,
-            },
+            header: header(3),
             step: i,
             feature_error: 0.1 / i as f64,
             state: 3,
             ..Default::default()
         };
-        out.push(Entry {
-            log_time: t + 3_000_000,
-            msg: Recorded::Status(st),
-        });
+        let msgs = [
+            Recorded::Frame(f),
+            Recorded::Command(c),
+            Recorded::State(s),
+            Recorded::Status(st),
+        ];
+        out.extend((0..).zip(msgs).map(|(k, msg)| Entry {
+            log_time: stamp(k),
+            msg,
+        }));
     }
     out
 }
