@@ -57,11 +57,10 @@ fn add_fields(
     };
     let mut fields = Vec::new();
     for (name, field) in props {
-        let path = || {
-            let mut p = key_path.to_vec();
-            p.push(name.clone());
-            p.join(".")
-        };
+        // This field's key path, and the type name of its message if it is one.
+        let field_path: Vec<String> = key_path.iter().chain([name]).cloned().collect();
+        let path = || field_path.join(".");
+        let nested = format!("{type_name}.{name}");
         if let Some(one_of) = field.get("oneOf").and_then(Value::as_array) {
             if one_of
                 .iter()
@@ -90,10 +89,7 @@ fn add_fields(
             },
             Some("number" | "integer") => fields.push(f(name, "float64", false, false)),
             Some("object") => {
-                let nested = format!("{type_name}.{name}");
-                let mut kp = key_path.to_vec();
-                kp.push(name.clone());
-                add_fields(field, &nested, &kp, out)?;
+                add_fields(field, &nested, &field_path, out)?;
                 fields.push(f(name, &nested, false, true));
             }
             Some("array") => {
@@ -108,10 +104,7 @@ fn add_fields(
                     }
                     Some("number" | "integer") => fields.push(f(name, "float64", true, false)),
                     Some("object") => {
-                        let nested = format!("{type_name}.{name}");
-                        let mut kp = key_path.to_vec();
-                        kp.push(name.clone());
-                        add_fields(items, &nested, &kp, out)?;
+                        add_fields(items, &nested, &field_path, out)?;
                         fields.push(f(name, &nested, true, true));
                     }
                     _ => {
