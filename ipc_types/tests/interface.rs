@@ -62,13 +62,9 @@ fn the_python_structs_are_generated_from_the_types() {
 
 #[test]
 fn interface_md_tables_and_service_settings_are_those_of_the_types() {
-    let dir = std::env::temp_dir().join(format!("vservo-iface-{}", std::process::id()));
+    let settings = IpcSettings::scratch("iface");
+    let dir = settings.root();
     let _ = std::fs::remove_dir_all(&dir);
-    let settings = IpcSettings {
-        prefix: format!("vsiface{}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
-    };
     let read = interface::read_service_settings(&settings).expect("services");
     std::fs::remove_dir_all(&dir).ok();
     let path = workspace().join("docs/INTERFACE.md");
@@ -153,8 +149,7 @@ fn the_c_header_compiles_and_its_static_assertions_hold_in_c_and_cpp() {
     let wrong = dir.join("wrong.c");
     std::fs::write(
         &wrong,
-        "#include \"vservo.h\"\nVSERVO_STATIC_ASSERT(offsetof(vservo_PoseCommand, k) == 80, \
-         \"k\");\n",
+        "#include \"vservo.h\"\nVSERVO_ASSERT_OFFSET(vservo_PoseCommand, k, 80);\n",
     )
     .expect("source");
     let rejected = Command::new("cc")

@@ -5,63 +5,42 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use bytemuck::{Pod, Zeroable};
-use ipc_types::ipc::{self, IpcError, IpcSettings, Receiver, Sender};
+use ipc_types::ipc::{self, IpcError, Receiver, Sender};
 use ipc_types::layout::WireRecord;
 use ipc_types::msg::Header;
 use ipc_types::{PoseCommand, services};
 
-/// `PoseCommand` with `k` and `lambda` declared the other way round: same size, same alignment,
-/// same fields, same name and version.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
-struct SwappedPoseCommand {
-    header: Header,
-    session_ns: u64,
-    frame_seq: u64,
-    deadline_ns: u64,
-    translation_m: [f64; 3],
-    rotation_rad: [f64; 3],
-    lambda: f64,
-    k: f64,
-    hold: u8,
-    _pad: [u8; 7],
-}
-ipc_types::wire_layout!(SwappedPoseCommand, "vservo::PoseCommand", 1, {
-    header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, lambda, k, hold,
-    _pad,
-});
+mod support;
 
-/// `PoseCommand` field for field, as a peer would restate it.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
-struct PeerPoseCommand {
-    header: Header,
-    session_ns: u64,
-    frame_seq: u64,
-    deadline_ns: u64,
-    translation_m: [f64; 3],
-    rotation_rad: [f64; 3],
-    k: f64,
-    lambda: f64,
-    hold: u8,
-    _pad: [u8; 7],
-}
-ipc_types::wire_layout!(PeerPoseCommand, "vservo::PoseCommand", 1, {
-    header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, k, lambda, hold,
-    _pad,
-});
-
-fn settings(name: &str) -> (IpcSettings, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("vservo-fp-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("root dir");
-    let s = IpcSettings {
-        prefix: format!("vsfp{}{name}_", std::process::id()),
-        root_path: Some(dir.display().to_string()),
-        ..IpcSettings::default()
+/// `PoseCommand` restated field for field, as a peer would, with `k` and `lambda` declared in
+/// the order given.
+macro_rules! peer_pose_command {
+    ($name:ident, $first:ident, $second:ident) => {
+        #[repr(C)]
+        #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
+        struct $name {
+            header: Header,
+            session_ns: u64,
+            frame_seq: u64,
+            deadline_ns: u64,
+            translation_m: [f64; 3],
+            rotation_rad: [f64; 3],
+            $first: f64,
+            $second: f64,
+            hold: u8,
+            _pad: [u8; 7],
+        }
+        ipc_types::wire_layout!($name, "vservo::PoseCommand", 1, {
+            header, session_ns, frame_seq, deadline_ns, translation_m, rotation_rad, $first,
+            $second, hold, _pad,
+        });
     };
-    (s, dir)
 }
+
+// `lambda` before `k`: same size, same alignment, same fields, same name and version.
+peer_pose_command!(SwappedPoseCommand, lambda, k);
+// `PoseCommand`'s own order.
+peer_pose_command!(PeerPoseCommand, k, lambda);
 
 fn assert_incompatible<T>(r: Result<T, IpcError>) {
     match r {
@@ -86,7 +65,7 @@ fn the_swapped_peer_has_the_size_alignment_and_name_stem_a_weaker_guard_would_ac
 
 #[test]
 fn a_peer_with_two_fields_swapped_is_refused_whoever_opens_first() {
-    let (s, dir) = settings("swap");
+    let (s, _root) = support::fresh("fpswap");
     let node = ipc::open_node("vs-test", &s).expect("node");
     {
         let _tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("vservo's side");
@@ -103,13 +82,11 @@ fn a_peer_with_two_fields_swapped_is_refused_whoever_opens_first() {
         assert_incompatible(Sender::<PoseCommand>::open(&node, services::COMMAND));
         assert_incompatible(Receiver::<PoseCommand>::open(&node, services::COMMAND));
     }
-    drop(node);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn a_peer_with_the_same_layout_opens_and_reads_the_same_bits() {
-    let (s, dir) = settings("same");
+    let (s, _root) = support::fresh("fpsame");
     let node = ipc::open_node("vs-test", &s).expect("node");
     let tx = Sender::<PoseCommand>::open(&node, services::COMMAND).expect("vservo's side");
     let rx = Receiver::<PeerPoseCommand>::open(&node, services::COMMAND).expect("peer");
@@ -127,6 +104,4 @@ fn a_peer_with_the_same_layout_opens_and_reads_the_same_bits() {
     let got = rx.latest().expect("receive").expect("a sample");
     assert_eq!(bytemuck::bytes_of(&got), bytemuck::bytes_of(&cmd));
     assert_eq!((got.k, got.lambda), (1.25, 0.5));
-    drop((tx, rx, node));
-    std::fs::remove_dir_all(&dir).ok();
 }

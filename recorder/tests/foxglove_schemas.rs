@@ -57,11 +57,10 @@ fn add_fields(
     };
     let mut fields = Vec::new();
     for (name, field) in props {
-        let path = || {
-            let mut p = key_path.to_vec();
-            p.push(name.clone());
-            p.join(".")
-        };
+        // This field's key path, and the type name of its message if it is one.
+        let field_path: Vec<String> = key_path.iter().chain([name]).cloned().collect();
+        let path = || field_path.join(".");
+        let nested = format!("{type_name}.{name}");
         if let Some(one_of) = field.get("oneOf").and_then(Value::as_array) {
             if one_of
                 .iter()
@@ -90,10 +89,7 @@ fn add_fields(
             },
             Some("number" | "integer") => fields.push(f(name, "float64", false, false)),
             Some("object") => {
-                let nested = format!("{type_name}.{name}");
-                let mut kp = key_path.to_vec();
-                kp.push(name.clone());
-                add_fields(field, &nested, &kp, out)?;
+                add_fields(field, &nested, &field_path, out)?;
                 fields.push(f(name, &nested, false, true));
             }
             Some("array") => {
@@ -108,10 +104,7 @@ fn add_fields(
                     }
                     Some("number" | "integer") => fields.push(f(name, "float64", true, false)),
                     Some("object") => {
-                        let nested = format!("{type_name}.{name}");
-                        let mut kp = key_path.to_vec();
-                        kp.push(name.clone());
-                        add_fields(items, &nested, &kp, out)?;
+                        add_fields(items, &nested, &field_path, out)?;
                         fields.push(f(name, &nested, true, true));
                     }
                     _ => {
@@ -198,19 +191,11 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
             return bad(&format!("matches {n} oneOf alternatives"));
         }
     }
-    if let Some(x) = v.as_f64() {
-        if s.get("minimum")
-            .and_then(Value::as_f64)
-            .is_some_and(|m| x < m)
-        {
-            return bad("below minimum");
-        }
-        if s.get("maximum")
-            .and_then(Value::as_f64)
-            .is_some_and(|m| x > m)
-        {
-            return bad("above maximum");
-        }
+    if let Some(k) = v
+        .as_f64()
+        .and_then(|x| broken_bound(s, x, "minimum", "maximum"))
+    {
+        return bad(&format!("outside its {k}"));
     }
     if s.get("contentEncoding") == Some(&json!("base64")) {
         use base64::Engine;
@@ -240,18 +225,8 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
         }
     }
     if let Some(a) = v.as_array() {
-        let n = a.len() as u64;
-        if s.get("minItems")
-            .and_then(Value::as_u64)
-            .is_some_and(|m| n < m)
-        {
-            return bad("too few items");
-        }
-        if s.get("maxItems")
-            .and_then(Value::as_u64)
-            .is_some_and(|m| n > m)
-        {
-            return bad("too many items");
+        if let Some(k) = broken_bound(s, a.len() as f64, "minItems", "maxItems") {
+            return bad(&format!("item count outside its {k}"));
         }
         if let Some(items) = s.get("items") {
             for (i, x) in a.iter().enumerate() {
@@ -262,18 +237,37 @@ fn validate(v: &Value, s: &Value, path: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Which of schema `s`'s bounds `lo` and `hi` (either may be absent) `x` is outside of.
+fn broken_bound<'k>(
+    s: &serde_json::Map<String, Value>,
+    x: f64,
+    lo: &'k str,
+    hi: &'k str,
+) -> Option<&'k str> {
+    let bound = |k: &str| s.get(k).and_then(Value::as_f64);
+    if bound(lo).is_some_and(|m| x < m) {
+        Some(lo)
+    } else if bound(hi).is_some_and(|m| x > m) {
+        Some(hi)
+    } else {
+        None
+    }
+}
+
 /// A run in miniature: frames (one with a NaN, one lost), commands (one with an infinite k),
 /// robot states (one with a NaN pose) and statuses.
 fn entries() -> Vec<Entry> {
     let mut out = Vec::new();
     for i in 1..=5u64 {
         let t = 1_000_000_000 + i * 20_000_000;
-        let header = Header {
+        // Step i's frame, command, state and status, 1 ms apart, each logged at its stamp.
+        let stamp = |k: u64| t + k * 1_000_000;
+        let header = |k: u64| Header {
             seq: i,
-            stamp_ns: t,
+            stamp_ns: stamp(k),
         };
         let mut f = FeatureFrame {
-            header,
+            header: header(0),
             frame_seq: i,
             capture_ns: t - 3_000_000,
             ..Default::default()
@@ -289,30 +283,16 @@ fn entries() -> Vec<Entry> {
             f.valid = [0; ipc_types::MAX_POINTS];
             f.status = ipc_types::FrameStatus::Lost.as_u8();
         }
-        out.push(Entry {
-            log_time: t,
-            msg: Recorded::Frame(f),
-        });
         let c = PoseCommand {
-            header: Header {
-                seq: i,
-                stamp_ns: t + 1_000_000,
-            },
+            header: header(1),
             frame_seq: i,
             translation_m: [0.01, -0.002, 0.03],
             k: if i == 4 { f64::INFINITY } else { 1.5 },
             lambda: 0.2,
             ..Default::default()
         };
-        out.push(Entry {
-            log_time: t + 1_000_000,
-            msg: Recorded::Command(c),
-        });
         let s = RobotState {
-            header: Header {
-                seq: i,
-                stamp_ns: t + 2_000_000,
-            },
+            header: header(2),
             translation_m: [0.5, 0.0, 0.7],
             rotation_xyzw: if i == 5 {
                 [f64::NAN, 0.0, 0.0, 1.0]
@@ -322,24 +302,23 @@ fn entries() -> Vec<Entry> {
             motion_state: 2,
             ..Default::default()
         };
-        out.push(Entry {
-            log_time: t + 2_000_000,
-            msg: Recorded::State(s),
-        });
         let st = ControllerStatus {
-            header: Header {
-                seq: i,
-                stamp_ns: t + 3_000_000,
-            },
+            header: header(3),
             step: i,
             feature_error: 0.1 / i as f64,
             state: 3,
             ..Default::default()
         };
-        out.push(Entry {
-            log_time: t + 3_000_000,
-            msg: Recorded::Status(st),
-        });
+        let msgs = [
+            Recorded::Frame(f),
+            Recorded::Command(c),
+            Recorded::State(s),
+            Recorded::Status(st),
+        ];
+        out.extend((0..).zip(msgs).map(|(k, msg)| Entry {
+            log_time: stamp(k),
+            msg,
+        }));
     }
     out
 }
