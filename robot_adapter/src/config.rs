@@ -19,7 +19,7 @@ use crate::driver::{RobotDriver, StepLimits};
 use crate::envelope::{Envelope, MotionTiming};
 use crate::executor::ExecutorSettings;
 use crate::hses::{HsesDriver, HsesDriverConfig};
-use crate::section::SectionError;
+use crate::section::{DriverSection, SectionError};
 use crate::sim::{SimConfig, SimDriver};
 use crate::ur::{UrDriver, UrDriverConfig};
 
@@ -151,17 +151,17 @@ pub enum DriverSettings {
 }
 
 /// A driver's own section (`[hses]`, `[ur]`), with `address` replaced by the `--address`
-/// override if any, parsed and validated by the driver's rules (`from_table`); errors name
-/// `<section>.<key>` and the allowed range. `address_hint` says what the missing address must
-/// be, `keys` lists the section's keys for a parse error.
-fn driver_section<T>(
+/// override if any, parsed and validated by the driver's rules
+/// ([`DriverSection::from_table`]); errors name `<section>.<key>` and the allowed range.
+/// `address_hint` says what the missing address must be, `keys` lists the section's keys for
+/// a parse error.
+fn driver_section<T: DriverSection>(
     check: &Check,
-    section: &'static str,
     (table, address): (Option<&toml::Table>, Option<&str>),
     address_hint: &str,
     keys: &str,
-    from_table: fn(&toml::Table) -> Result<T, SectionError>,
 ) -> Result<T, ConfigError> {
+    let section = T::NAME;
     let mut t = table.cloned().unwrap_or_default();
     if let Some(a) = address {
         t.insert("address".into(), toml::Value::String(a.into()));
@@ -169,7 +169,7 @@ fn driver_section<T>(
     if !t.contains_key("address") {
         return Err(check.invalid(&format!("{section}.address"), &"(missing)", address_hint));
     }
-    from_table(&t).map_err(|e| match e {
+    T::from_table(&t).map_err(|e| match e {
         SectionError::Invalid {
             section,
             key,
@@ -296,27 +296,23 @@ pub fn validate(
         Ok(())
     };
     let driver = if c.driver == DriverKind::Hses {
-        let h = driver_section(
+        let h: HsesDriverConfig = driver_section(
             &check,
-            "hses",
             (c.hses.as_ref(), address),
             "\"HOST:PORT\" of the controller (required with driver = \"hses\"; port 10040)",
             "the keys address, timeout_ms, read_retries, translation_speed_mm_s, \
              rotation_speed_deg_s, settle_timeout_ms, poll_interval_ms (docs/HSES.md)",
-            HsesDriverConfig::from_table,
         )?;
         within_speed("hses", h.translation_speed_mm_s)?;
         DriverSettings::Hses(h)
     } else if c.driver == DriverKind::Ur {
-        let u = driver_section(
+        let u: UrDriverConfig = driver_section(
             &check,
-            "ur",
             (c.ur.as_ref(), address),
             "the controller's host name or IP address (required with driver = \"ur\")",
             "the keys address, rtde_port, script_port, frequency_hz, connect_timeout_ms, \
              stale_timeout_ms, translation_speed_mm_s, rotation_speed_deg_s, \
              acceleration_mm_s2, stop_deceleration_mm_s2, settle_timeout_ms (docs/UR.md)",
-            UrDriverConfig::from_table,
         )?;
         within_speed("ur", u.translation_speed_mm_s)?;
         DriverSettings::Ur(u)

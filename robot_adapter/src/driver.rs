@@ -6,9 +6,12 @@
 //! typed [`DriverError`], because a driver that talks to hardware (the HSES UDP driver) can
 //! time out, lose the link or see a robot alarm at any call.
 
+use std::net::{SocketAddr, ToSocketAddrs};
+
 use ipc_types::{MotionState, PoseCommand};
 use nalgebra::Isometry3;
 use servo::Increment;
+use tracing::warn;
 
 /// Where a driver is in its lifecycle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -150,6 +153,106 @@ impl<T: RobotDriver + ?Sized> RobotDriver for Box<T> {
     }
     fn reset(&mut self, now_ns: u64) -> Result<(), DriverError> {
         (**self).reset(now_ns)
+    }
+}
+
+/// A driver's latched fault (see [`RobotDriver::reset`]): the first cause is kept, and every
+/// move is refused without reaching the robot, until an operator's reset clears it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FaultLatch {
+    /// The driver's name in the log line a latch writes (`HSES`, `UR`, `sim`).
+    driver: &'static str,
+    cause: Option<String>,
+}
+
+impl FaultLatch {
+    pub const fn new(driver: &'static str) -> Self {
+        Self {
+            driver,
+            cause: None,
+        }
+    }
+
+    /// The latched cause, if any.
+    pub fn cause(&self) -> Option<&str> {
+        self.cause.as_deref()
+    }
+
+    pub fn is_latched(&self) -> bool {
+        self.cause.is_some()
+    }
+
+    /// Latches `cause` (a cause already latched is kept) and returns it as the error of the
+    /// call that found it.
+    pub fn latch(&mut self, cause: String) -> DriverError {
+        if self.cause.is_none() {
+            warn!(fault = %cause, "{} driver in Fault until reset()", self.driver);
+            self.cause = Some(cause.clone());
+        }
+        DriverError::Fault(cause)
+    }
+
+    /// While latched, the `Fault` error of a move (`call`) refused without sending anything.
+    pub fn refuse(&self, call: &str) -> Result<(), DriverError> {
+        match &self.cause {
+            Some(f) => Err(DriverError::Fault(format!(
+                "{call} refused: the driver is in Fault until reset() ({f})"
+            ))),
+            None => Ok(()),
+        }
+    }
+
+    /// Unlatches (an operator's reset); the cause that was latched.
+    pub fn clear(&mut self) -> Option<String> {
+        self.cause.take()
+    }
+
+    /// Latches `cause` in place of whatever is latched, without a log line (a failed reset
+    /// puts back the fault it took, or latches why it failed).
+    pub fn restore(&mut self, cause: String) {
+        self.cause = Some(cause);
+    }
+}
+
+/// `r`, its `Fault` latched through `latch` (the driver's own, which also forgets what the
+/// fault makes stale); any other result passes.
+pub fn latch_faults<T>(
+    r: Result<T, DriverError>,
+    latch: impl FnOnce(String) -> DriverError,
+) -> Result<T, DriverError> {
+    match r {
+        Err(DriverError::Fault(msg)) => Err(latch(msg)),
+        other => other,
+    }
+}
+
+/// When the robot came to rest, after a read that found it in `motion` at `now_ns`: 0 while
+/// it moves, else the time of the first read that found it still (at least 1), kept.
+pub fn settled_since(settled_ns: u64, motion: MotionState, now_ns: u64) -> u64 {
+    match motion {
+        MotionState::Moving => 0,
+        _ if settled_ns == 0 => now_ns.max(1),
+        _ => settled_ns,
+    }
+}
+
+/// The first socket address `address` (`HOST:PORT`, or a `(host, port)` pair; `shown` names
+/// it in the error) resolves to.
+pub fn resolve(address: impl ToSocketAddrs, shown: &str) -> Result<SocketAddr, DriverError> {
+    address
+        .to_socket_addrs()
+        .map_err(|e| DriverError::Communication(format!("resolving {shown:?}: {e}")))?
+        .next()
+        .ok_or_else(|| DriverError::Communication(format!("{shown:?} resolves to nothing")))
+}
+
+/// What a hardware driver's `Drop` does: an active driver going away stops the robot and
+/// powers it off (best effort; a failure is logged).
+pub fn deactivate_if_active(driver: &mut impl RobotDriver) {
+    if driver.lifecycle() == Lifecycle::Active
+        && let Err(e) = driver.deactivate()
+    {
+        warn!(driver = driver.name(), error = %e, "driver dropped while active: deactivation failed");
     }
 }
 

@@ -23,6 +23,31 @@ pub enum SectionError {
     },
 }
 
+/// A driver's section type: its name in robot.toml and its checks. Parsing and the range
+/// checks are the same for every driver.
+pub trait DriverSection: serde::de::DeserializeOwned {
+    /// The section, e.g. `hses`.
+    const NAME: &'static str;
+
+    /// Checks every key; the error names the key and its allowed range.
+    fn validate(&self) -> Result<(), SectionError>;
+
+    /// Parses and validates a table (unknown keys are refused).
+    fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
+        let c: Self = parse(Self::NAME, table)?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// `key = v` of this section must lie in `r`.
+    fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), SectionError>
+    where
+        T: PartialOrd + Copy + std::fmt::Display,
+    {
+        check_range(Self::NAME, key, v, r)
+    }
+}
+
 /// Deserializes `table` as `section` (the type's serde rules refuse unknown keys).
 pub fn parse<T: serde::de::DeserializeOwned>(
     section: &'static str,

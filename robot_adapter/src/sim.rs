@@ -12,7 +12,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 use servo::Increment;
 
-use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
+use crate::driver::{DriverError, DriverState, FaultLatch, Lifecycle, RobotDriver};
 
 /// Sim settings (SI units).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -46,7 +46,7 @@ pub struct SimDriver {
     holding: bool,
     settled_ns: u64,
     /// An injected fault, latched until `reset`.
-    fault: Option<String>,
+    fault: FaultLatch,
     rng: StdRng,
     noise_t: Option<Normal<f64>>,
     noise_r: Option<Normal<f64>>,
@@ -67,7 +67,7 @@ impl SimDriver {
             motion: None,
             holding: false,
             settled_ns: 0,
-            fault: None,
+            fault: FaultLatch::new("sim"),
             rng: StdRng::seed_from_u64(config.seed),
             noise_t: normal(config.noise_translation_m),
             noise_r: normal(config.noise_rotation_rad),
@@ -82,12 +82,12 @@ impl SimDriver {
         if self.motion.take().is_some() {
             self.settled_ns = now_ns.max(1);
         }
-        self.fault = Some(message.into());
+        self.fault.latch(message.into());
     }
 
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<&str> {
-        self.fault.as_deref()
+        self.fault.cause()
     }
 
     /// Advances the interpolation to `now_ns`.
@@ -147,11 +147,7 @@ impl RobotDriver for SimDriver {
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
         self.require_active("command")?;
-        if let Some(f) = &self.fault {
-            return Err(DriverError::Fault(format!(
-                "command refused: the driver is in Fault until reset() ({f})"
-            )));
-        }
+        self.fault.refuse("command")?;
         let twist = Increment::log(motion);
         if !twist.is_finite() {
             return Err(DriverError::Refused("non-finite motion".into()));
@@ -182,7 +178,7 @@ impl RobotDriver for SimDriver {
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
         self.lifecycle.require_configured("read_state")?;
         self.advance(now_ns);
-        let motion = if self.fault.is_some() {
+        let motion = if self.fault.is_latched() {
             MotionState::Fault
         } else if self.motion.is_some() {
             MotionState::Moving
@@ -208,7 +204,7 @@ impl RobotDriver for SimDriver {
     /// The sim has no alarm of its own: this clears an injected fault, nothing else.
     fn reset(&mut self, _now_ns: u64) -> Result<(), DriverError> {
         self.lifecycle.require_configured("reset")?;
-        self.fault = None;
+        self.fault.clear();
         Ok(())
     }
 }

@@ -13,7 +13,7 @@ use robot_adapter::hses::{FakeConfig, FakeServer, HsesDriver, HsesDriverConfig, 
 use robot_adapter::jog::{
     Axis, JogError, JogOptions, jog, jog_with, parse_camera_increment_mm_deg,
 };
-use robot_adapter::section::SectionError;
+use robot_adapter::section::{DriverSection, SectionError};
 use servo::Increment;
 use servo::handeye::HandEye;
 

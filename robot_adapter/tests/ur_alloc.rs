@@ -39,13 +39,11 @@ fn cycle(d: &mut UrDriver, k: u32) {
 fn reading_commanding_and_holding_allocate_nothing() {
     let fake = FakeUr::spawn_local(FakeUrConfig::default()).unwrap();
     let mut d = UrDriver::new(UrDriverConfig {
-        rtde_port: fake.rtde_addr().port(),
-        script_port: fake.script_addr().port(),
         frequency_hz: 500.0,
         stale_timeout_ms: 400,
         translation_speed_mm_s: 500.0,
         rotation_speed_deg_s: 180.0,
-        ..UrDriverConfig::with_address("127.0.0.1")
+        ..fake.driver_config()
     })
     .unwrap();
     d.configure().unwrap();

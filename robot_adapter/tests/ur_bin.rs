@@ -5,10 +5,9 @@
 
 mod support;
 
-use std::io::{BufRead, BufReader};
 use std::net::{SocketAddr, TcpListener};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Output};
 use std::time::Duration;
 
 use nalgebra::Isometry3;
@@ -17,7 +16,7 @@ use robot_adapter::jog::parse_camera_increment_mm_deg;
 use robot_adapter::ur::RtdeClient;
 use robot_adapter::ur::driver::isometry_from_pose_vector;
 use robot_adapter::ur::rtde::Value;
-use support::spawn_piped;
+use support::spawn_listening;
 
 const VS_ROBOT: &str = env!("CARGO_BIN_EXE_vs-robot");
 const VS_FAKE_UR: &str = env!("CARGO_BIN_EXE_vs-fake-ur");
@@ -37,28 +36,12 @@ struct FakeUr {
 
 impl FakeUr {
     fn spawn(extra: &[&str]) -> FakeUr {
-        let mut child = spawn_piped(
+        let (child, line) = spawn_listening(
             Command::new(VS_FAKE_UR)
                 .args(["--rtde-port", "0", "--script-port", "0"])
                 .args(extra),
-            Stdio::null(),
             "vs-fake-ur",
         );
-        let stdout = child.stdout.take().expect("piped stdout");
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut lines = BufReader::new(stdout).lines();
-            if let Some(Ok(line)) = lines.next() {
-                tx.send(line).ok();
-            }
-            for _ in lines {}
-        });
-        let line = rx
-            .recv_timeout(Duration::from_secs(10))
-            .unwrap_or_else(|e| {
-                child.kill().ok();
-                panic!("vs-fake-ur printed no address: {e}")
-            });
         // "listening on rtde ADDR script ADDR"
         let words: Vec<&str> = line.split_whitespace().collect();
         let (rtde, script) = match words.as_slice() {

@@ -16,8 +16,6 @@ use robot_adapter::ur::{FakeEvent, FakeUr, FakeUrConfig, UrDriver, UrDriverConfi
 
 fn driver_config(fake: &FakeUr) -> UrDriverConfig {
     UrDriverConfig {
-        rtde_port: fake.rtde_addr().port(),
-        script_port: fake.script_addr().port(),
         frequency_hz: 125.0,
         connect_timeout_ms: 2000,
         // Generous against a loaded machine: the late stretch injected below is 1.5 s.
@@ -25,7 +23,7 @@ fn driver_config(fake: &FakeUr) -> UrDriverConfig {
         translation_speed_mm_s: 200.0,
         rotation_speed_deg_s: 90.0,
         settle_timeout_ms: 2000,
-        ..UrDriverConfig::with_address("127.0.0.1")
+        ..fake.driver_config()
     }
 }
 
@@ -38,7 +36,12 @@ fn driver(fake: &FakeUr) -> UrDriver {
 }
 
 fn up(fake: &FakeUr) -> UrDriver {
-    let mut d = driver(fake);
+    up_with(driver_config(fake))
+}
+
+/// A driver with `config`, configured and active.
+fn up_with(config: UrDriverConfig) -> UrDriver {
+    let mut d = UrDriver::new(config).expect("valid config");
     d.configure().expect("configure");
     d.activate().expect("activate");
     d
@@ -132,13 +135,10 @@ fn a_move_is_pose_times_increment_in_the_tool_frame_and_settles() {
 fn a_hold_stops_the_motion_part_way_and_a_newer_command_replaces_a_running_one() {
     let f = fake(FakeUrConfig::default());
     // 100 mm at 50 mm/s: two seconds, far longer than the waits below even on a loaded machine.
-    let mut d = UrDriver::new(UrDriverConfig {
+    let mut d = up_with(UrDriverConfig {
         translation_speed_mm_s: 50.0,
         ..driver_config(&f)
-    })
-    .unwrap();
-    d.configure().unwrap();
-    d.activate().unwrap();
+    });
     let start = read(&mut d).pose;
     d.command(&step([0.1, 0.0, 0.0], [0.0; 3]), monotonic_ns())
         .unwrap();

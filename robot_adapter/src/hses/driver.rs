@@ -30,7 +30,7 @@
 //! client's evidence; the move is never resent, and the driver keeps reporting `Moving` while
 //! the robot executes it. See docs/HSES.md, "Using the hses driver" and "Safety".
 
-use std::net::{SocketAddr, ToSocketAddrs};
+use std::net::SocketAddr;
 use std::ops::RangeInclusive;
 use std::time::{Duration, Instant};
 
@@ -48,8 +48,8 @@ use super::codec::{
     tool_increment_from_isometry,
 };
 use super::error::HsesError;
-use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
-use crate::section::SectionError;
+use crate::driver::{self, DriverError, DriverState, FaultLatch, Lifecycle, RobotDriver};
+use crate::section::{DriverSection, SectionError};
 
 /// Allowed range of `timeout_ms`.
 pub const TIMEOUT_MS_RANGE: RangeInclusive<u64> = 1..=10_000;
@@ -114,14 +114,43 @@ fn default_poll_interval_ms() -> u64 {
     10
 }
 
-/// The section of robot.toml this driver's settings live in.
-const SECTION: &str = "hses";
+/// The `[hses]` section of robot.toml.
+impl DriverSection for HsesDriverConfig {
+    const NAME: &'static str = "hses";
 
-fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), SectionError>
-where
-    T: PartialOrd + Copy + std::fmt::Display,
-{
-    crate::section::check_range(SECTION, key, v, r)
+    fn validate(&self) -> Result<(), SectionError> {
+        if !address_is_well_formed(&self.address) {
+            return Err(SectionError::Invalid {
+                section: Self::NAME,
+                key: "address",
+                value: format!("{:?}", self.address),
+                allowed: "\"HOST:PORT\" with a port in [1, 65535] (IPv6 as \"[ADDR]:PORT\")".into(),
+            });
+        }
+        Self::check_range("timeout_ms", self.timeout_ms, &TIMEOUT_MS_RANGE)?;
+        Self::check_range("read_retries", self.read_retries, &READ_RETRIES_RANGE)?;
+        Self::check_range(
+            "translation_speed_mm_s",
+            self.translation_speed_mm_s,
+            &TRANSLATION_SPEED_MM_S_RANGE,
+        )?;
+        Self::check_range(
+            "rotation_speed_deg_s",
+            self.rotation_speed_deg_s,
+            &ROTATION_SPEED_DEG_S_RANGE,
+        )?;
+        Self::check_range(
+            "settle_timeout_ms",
+            self.settle_timeout_ms,
+            &SETTLE_TIMEOUT_MS_RANGE,
+        )?;
+        Self::check_range(
+            "poll_interval_ms",
+            self.poll_interval_ms,
+            &POLL_INTERVAL_MS_RANGE,
+        )?;
+        Ok(())
+    }
 }
 
 impl HsesDriverConfig {
@@ -136,48 +165,6 @@ impl HsesDriverConfig {
             settle_timeout_ms: default_settle_timeout_ms(),
             poll_interval_ms: default_poll_interval_ms(),
         }
-    }
-
-    /// Parses and validates a `[hses]` table (unknown keys are refused).
-    pub fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
-        let c: Self = crate::section::parse(SECTION, table)?;
-        c.validate()?;
-        Ok(c)
-    }
-
-    /// Checks every key; the error names the key and its allowed range.
-    pub fn validate(&self) -> Result<(), SectionError> {
-        if !address_is_well_formed(&self.address) {
-            return Err(SectionError::Invalid {
-                section: SECTION,
-                key: "address",
-                value: format!("{:?}", self.address),
-                allowed: "\"HOST:PORT\" with a port in [1, 65535] (IPv6 as \"[ADDR]:PORT\")".into(),
-            });
-        }
-        check_range("timeout_ms", self.timeout_ms, &TIMEOUT_MS_RANGE)?;
-        check_range("read_retries", self.read_retries, &READ_RETRIES_RANGE)?;
-        check_range(
-            "translation_speed_mm_s",
-            self.translation_speed_mm_s,
-            &TRANSLATION_SPEED_MM_S_RANGE,
-        )?;
-        check_range(
-            "rotation_speed_deg_s",
-            self.rotation_speed_deg_s,
-            &ROTATION_SPEED_DEG_S_RANGE,
-        )?;
-        check_range(
-            "settle_timeout_ms",
-            self.settle_timeout_ms,
-            &SETTLE_TIMEOUT_MS_RANGE,
-        )?;
-        check_range(
-            "poll_interval_ms",
-            self.poll_interval_ms,
-            &POLL_INTERVAL_MS_RANGE,
-        )?;
-        Ok(())
     }
 
     fn client_config(&self) -> ClientConfig {
@@ -348,7 +335,7 @@ pub struct HsesDriver {
     hold_on: bool,
     settled_ns: u64,
     /// The latched fault: set by any fault (see the module docs), cleared only by `reset`.
-    fault: Option<String>,
+    fault: FaultLatch,
     /// Position of the last poll that saw the robot still with no move pending.
     still: Option<CartesianPosition>,
     moves_sent: u64,
@@ -367,7 +354,7 @@ impl HsesDriver {
             pending: None,
             hold_on: false,
             settled_ns: 0,
-            fault: None,
+            fault: FaultLatch::new("HSES"),
             still: None,
             moves_sent: 0,
             last_move: None,
@@ -390,7 +377,7 @@ impl HsesDriver {
 
     /// The latched fault, if any (cleared only by [`RobotDriver::reset`]).
     pub fn fault(&self) -> Option<&str> {
-        self.fault.as_deref()
+        self.fault.cause()
     }
 
     /// The client's counters, once configured.
@@ -410,32 +397,14 @@ impl HsesDriver {
         self.lifecycle.require(Lifecycle::Active, call)
     }
 
-    /// Latches `msg` as the driver's fault (the first cause is kept) and returns it as the
-    /// error of the call that found it.
+    /// Latches `msg`; the cached state no longer stands.
     fn latch(&mut self, msg: String) -> DriverError {
-        if self.fault.is_none() {
-            warn!(fault = %msg, "HSES driver in Fault until reset()");
-            self.fault = Some(msg.clone());
-        }
         self.cache = None;
-        DriverError::Fault(msg)
+        self.fault.latch(msg)
     }
 
-    /// Latches a `Fault` result.
     fn latch_faults<T>(&mut self, r: Result<T, DriverError>) -> Result<T, DriverError> {
-        match r {
-            Err(DriverError::Fault(msg)) => Err(self.latch(msg)),
-            other => other,
-        }
-    }
-
-    /// The error every move gets while a fault is latched.
-    fn latched_error(&self, call: &str) -> Option<DriverError> {
-        self.fault.as_ref().map(|f| {
-            DriverError::Fault(format!(
-                "{call} refused: the driver is in Fault until reset() ({f})"
-            ))
-        })
+        driver::latch_faults(r, |msg| self.latch(msg))
     }
 
     /// Latches a late move reply the client has seen, if any.
@@ -673,17 +642,13 @@ impl HsesDriver {
     /// Reads status and position and derives the motion state.
     fn poll(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
         let status = self.read_status()?;
-        if (status.alarm || status.error) && self.fault.is_none() {
+        if (status.alarm || status.error) && !self.fault.is_latched() {
             self.alarm_fault("robot controller alarm", &status);
         }
         let pos = self.read_position()?;
         self.check_late().ok();
         let motion = self.classify(&status, &pos, now_ns);
-        if motion == MotionState::Moving {
-            self.settled_ns = 0;
-        } else if self.settled_ns == 0 {
-            self.settled_ns = now_ns.max(1);
-        }
+        self.settled_ns = driver::settled_since(self.settled_ns, motion, now_ns);
         // The next command may skip its status read only after a still, fault-free poll.
         self.still = match motion {
             MotionState::Settled | MotionState::Holding if self.pending.is_none() => Some(pos),
@@ -702,7 +667,7 @@ impl HsesDriver {
             self.pending = None;
             return MotionState::Fault;
         }
-        if self.fault.is_some() {
+        if self.fault.is_latched() {
             return MotionState::Fault;
         }
         if self.lifecycle == Lifecycle::Active && !(st.servo_on && st.remote) {
@@ -813,17 +778,7 @@ impl RobotDriver for HsesDriver {
     fn configure(&mut self) -> Result<(), DriverError> {
         self.lifecycle
             .require(Lifecycle::Unconfigured, "configure")?;
-        let addr = self
-            .config
-            .address
-            .to_socket_addrs()
-            .map_err(|e| {
-                DriverError::Communication(format!("resolving {:?}: {e}", self.config.address))
-            })?
-            .next()
-            .ok_or_else(|| {
-                DriverError::Communication(format!("{:?} resolves to nothing", self.config.address))
-            })?;
+        let addr = driver::resolve(self.config.address.as_str(), &self.config.address)?;
         self.client =
             Some(HsesClient::connect(addr, self.config.client_config()).map_err(map_err)?);
         let result = (|| {
@@ -862,9 +817,7 @@ impl RobotDriver for HsesDriver {
 
     fn activate(&mut self) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Inactive, "activate")?;
-        if let Some(e) = self.latched_error("activate") {
-            return Err(e);
-        }
+        self.fault.refuse("activate")?;
         let r = (|| {
             let st = self.read_status()?;
             if st.alarm || st.error {
@@ -915,9 +868,7 @@ impl RobotDriver for HsesDriver {
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
         self.require_active("command")?;
-        if let Some(e) = self.latched_error("command") {
-            return Err(e);
-        }
+        self.fault.refuse("command")?;
         let units = tool_increment_from_isometry(motion).map_err(map_err)?;
         let speed = self.speed_for(motion)?;
         let r = self.command_inner(motion, units, speed, now_ns);
@@ -967,7 +918,7 @@ impl RobotDriver for HsesDriver {
         self.lifecycle.require_configured("reset")?;
         self.cache = None;
         self.reset_inner()?;
-        let cleared = self.fault.take();
+        let cleared = self.fault.clear();
         // Nothing about earlier moves is assumed: the next command reads status and position.
         self.pending = None;
         self.still = None;
@@ -984,10 +935,6 @@ impl RobotDriver for HsesDriver {
 impl Drop for HsesDriver {
     /// An active driver going away stops the robot and turns the servo off (best effort).
     fn drop(&mut self) {
-        if self.lifecycle == Lifecycle::Active
-            && let Err(e) = self.deactivate()
-        {
-            warn!(error = %e, "HSES driver dropped while active: deactivation failed");
-        }
+        driver::deactivate_if_active(self);
     }
 }

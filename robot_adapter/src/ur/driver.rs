@@ -31,7 +31,7 @@
 //! robot mode other than running while active, the control program not playing or not ours
 //! while active, a command not finished within its motion time + `settle_timeout_ms`.
 
-use std::net::{SocketAddr, ToSocketAddrs};
+use std::net::SocketAddr;
 use std::ops::RangeInclusive;
 use std::time::{Duration, Instant};
 
@@ -45,9 +45,9 @@ use super::client::{RtdeClient, send_script};
 use super::error::RtdeError;
 use super::program::{INPUTS, KIND_HOLD, KIND_MOVE, OUTPUTS, control_program, stop_program};
 use super::rtde::{Value, VarType, output_type, robot_mode, runtime_state, safety_mode};
-use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
+use crate::driver::{self, DriverError, DriverState, FaultLatch, Lifecycle, RobotDriver};
 use crate::envelope::MotionTiming;
-use crate::section::SectionError;
+use crate::section::{DriverSection, SectionError};
 
 pub const FREQUENCY_HZ_RANGE: RangeInclusive<f64> = 1.0..=500.0;
 pub const CONNECT_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=10_000;
@@ -122,14 +122,78 @@ fn default_settle_timeout_ms() -> u64 {
     5_000
 }
 
-/// The section of robot.toml this driver's settings live in.
-const SECTION: &str = "ur";
+/// The `[ur]` section of robot.toml.
+impl DriverSection for UrDriverConfig {
+    const NAME: &'static str = "ur";
 
-fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), SectionError>
-where
-    T: PartialOrd + Copy + std::fmt::Display,
-{
-    crate::section::check_range(SECTION, key, v, r)
+    fn validate(&self) -> Result<(), SectionError> {
+        let a = &self.address;
+        if a.is_empty() || a.contains(char::is_whitespace) || a.contains(['/', ',']) {
+            return Err(SectionError::Invalid {
+                section: Self::NAME,
+                key: "address",
+                value: format!("{a:?}"),
+                allowed: "a host name or IP address (no port: see rtde_port, script_port)".into(),
+            });
+        }
+        for (key, p) in [
+            ("rtde_port", self.rtde_port),
+            ("script_port", self.script_port),
+        ] {
+            Self::check_range(key, p, &(1..=u16::MAX))?;
+        }
+        Self::check_range("frequency_hz", self.frequency_hz, &FREQUENCY_HZ_RANGE)?;
+        Self::check_range(
+            "connect_timeout_ms",
+            self.connect_timeout_ms,
+            &CONNECT_TIMEOUT_MS_RANGE,
+        )?;
+        Self::check_range(
+            "stale_timeout_ms",
+            self.stale_timeout_ms,
+            &STALE_TIMEOUT_MS_RANGE,
+        )?;
+        // Two package periods at least: one late package alone is not a fault.
+        let period_ms = 1000.0 / self.frequency_hz;
+        if (self.stale_timeout_ms as f64) < 2.0 * period_ms {
+            return Err(SectionError::Invalid {
+                section: Self::NAME,
+                key: "stale_timeout_ms",
+                value: self.stale_timeout_ms.to_string(),
+                allowed: format!(
+                    "at least two package periods of ur.frequency_hz = {} ({:.1} ms)",
+                    self.frequency_hz,
+                    2.0 * period_ms
+                ),
+            });
+        }
+        Self::check_range(
+            "translation_speed_mm_s",
+            self.translation_speed_mm_s,
+            &TRANSLATION_SPEED_MM_S_RANGE,
+        )?;
+        Self::check_range(
+            "rotation_speed_deg_s",
+            self.rotation_speed_deg_s,
+            &ROTATION_SPEED_DEG_S_RANGE,
+        )?;
+        Self::check_range(
+            "acceleration_mm_s2",
+            self.acceleration_mm_s2,
+            &ACCELERATION_MM_S2_RANGE,
+        )?;
+        Self::check_range(
+            "stop_deceleration_mm_s2",
+            self.stop_deceleration_mm_s2,
+            &ACCELERATION_MM_S2_RANGE,
+        )?;
+        Self::check_range(
+            "settle_timeout_ms",
+            self.settle_timeout_ms,
+            &SETTLE_TIMEOUT_MS_RANGE,
+        )?;
+        Ok(())
+    }
 }
 
 impl UrDriverConfig {
@@ -150,83 +214,6 @@ impl UrDriverConfig {
         }
     }
 
-    /// Parses and validates a `[ur]` table (unknown keys are refused).
-    pub fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
-        let c: Self = crate::section::parse(SECTION, table)?;
-        c.validate()?;
-        Ok(c)
-    }
-
-    /// Checks every key; the error names the key and its allowed range.
-    pub fn validate(&self) -> Result<(), SectionError> {
-        let a = &self.address;
-        if a.is_empty() || a.contains(char::is_whitespace) || a.contains(['/', ',']) {
-            return Err(SectionError::Invalid {
-                section: SECTION,
-                key: "address",
-                value: format!("{a:?}"),
-                allowed: "a host name or IP address (no port: see rtde_port, script_port)".into(),
-            });
-        }
-        for (key, p) in [
-            ("rtde_port", self.rtde_port),
-            ("script_port", self.script_port),
-        ] {
-            check_range(key, p, &(1..=u16::MAX))?;
-        }
-        check_range("frequency_hz", self.frequency_hz, &FREQUENCY_HZ_RANGE)?;
-        check_range(
-            "connect_timeout_ms",
-            self.connect_timeout_ms,
-            &CONNECT_TIMEOUT_MS_RANGE,
-        )?;
-        check_range(
-            "stale_timeout_ms",
-            self.stale_timeout_ms,
-            &STALE_TIMEOUT_MS_RANGE,
-        )?;
-        // Two package periods at least: one late package alone is not a fault.
-        let period_ms = 1000.0 / self.frequency_hz;
-        if (self.stale_timeout_ms as f64) < 2.0 * period_ms {
-            return Err(SectionError::Invalid {
-                section: SECTION,
-                key: "stale_timeout_ms",
-                value: self.stale_timeout_ms.to_string(),
-                allowed: format!(
-                    "at least two package periods of ur.frequency_hz = {} ({:.1} ms)",
-                    self.frequency_hz,
-                    2.0 * period_ms
-                ),
-            });
-        }
-        check_range(
-            "translation_speed_mm_s",
-            self.translation_speed_mm_s,
-            &TRANSLATION_SPEED_MM_S_RANGE,
-        )?;
-        check_range(
-            "rotation_speed_deg_s",
-            self.rotation_speed_deg_s,
-            &ROTATION_SPEED_DEG_S_RANGE,
-        )?;
-        check_range(
-            "acceleration_mm_s2",
-            self.acceleration_mm_s2,
-            &ACCELERATION_MM_S2_RANGE,
-        )?;
-        check_range(
-            "stop_deceleration_mm_s2",
-            self.stop_deceleration_mm_s2,
-            &ACCELERATION_MM_S2_RANGE,
-        )?;
-        check_range(
-            "settle_timeout_ms",
-            self.settle_timeout_ms,
-            &SETTLE_TIMEOUT_MS_RANGE,
-        )?;
-        Ok(())
-    }
-
     /// How long a motion takes (the envelope's speed bound and the program's time register).
     pub fn timing(&self) -> MotionTiming {
         MotionTiming::Speeds {
@@ -236,13 +223,7 @@ impl UrDriverConfig {
     }
 
     fn resolve(&self, port: u16) -> Result<SocketAddr, DriverError> {
-        (self.address.as_str(), port)
-            .to_socket_addrs()
-            .map_err(|e| DriverError::Communication(format!("resolving {:?}: {e}", self.address)))?
-            .next()
-            .ok_or_else(|| {
-                DriverError::Communication(format!("{:?} resolves to nothing", self.address))
-            })
+        driver::resolve((self.address.as_str(), port), &self.address)
     }
 }
 
@@ -324,7 +305,7 @@ pub struct UrDriver {
     sample: Option<Sample>,
     /// The caller's clock when the last data package was read.
     last_package_ns: u64,
-    fault: Option<String>,
+    fault: FaultLatch,
     /// The id of the last command written (0 at configure).
     last_id: i32,
     token: i32,
@@ -346,7 +327,7 @@ impl UrDriver {
             values: Vec::with_capacity(OUTPUTS.len()),
             sample: None,
             last_package_ns: 0,
-            fault: None,
+            fault: FaultLatch::new("UR"),
             last_id: 0,
             token: 0,
             pending: None,
@@ -363,7 +344,7 @@ impl UrDriver {
 
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<&str> {
-        self.fault.as_deref()
+        self.fault.cause()
     }
 
     /// Move and hold commands written to the input registers so far.
@@ -381,28 +362,14 @@ impl UrDriver {
         self.sample
     }
 
+    /// Latches `msg`; the move in progress is no longer tracked.
     fn latch(&mut self, msg: String) -> DriverError {
-        if self.fault.is_none() {
-            warn!(fault = %msg, "UR driver in Fault until reset()");
-            self.fault = Some(msg.clone());
-        }
         self.pending = None;
-        DriverError::Fault(msg)
+        self.fault.latch(msg)
     }
 
     fn latch_faults<T>(&mut self, r: Result<T, DriverError>) -> Result<T, DriverError> {
-        match r {
-            Err(DriverError::Fault(msg)) => Err(self.latch(msg)),
-            other => other,
-        }
-    }
-
-    fn latched_error(&self, call: &str) -> Option<DriverError> {
-        self.fault.as_ref().map(|f| {
-            DriverError::Fault(format!(
-                "{call} refused: the driver is in Fault until reset() ({f})"
-            ))
-        })
+        driver::latch_faults(r, |msg| self.latch(msg))
     }
 
     fn settle_timeout(&self) -> Duration {
@@ -688,9 +655,7 @@ impl RobotDriver for UrDriver {
 
     fn activate(&mut self) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Inactive, "activate")?;
-        if let Some(e) = self.latched_error("activate") {
-            return Err(e);
-        }
+        self.fault.refuse("activate")?;
         let r = self.start_program();
         self.latch_faults(r)?;
         self.lifecycle = Lifecycle::Active;
@@ -703,9 +668,7 @@ impl RobotDriver for UrDriver {
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Active, "command")?;
-        if let Some(e) = self.latched_error("command") {
-            return Err(e);
-        }
+        self.fault.refuse("command")?;
         let inc = pose_vector_from_isometry(motion);
         if !inc.iter().all(|v| v.is_finite()) {
             return Err(DriverError::Refused("the motion is not finite".into()));
@@ -738,7 +701,7 @@ impl RobotDriver for UrDriver {
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
         self.lifecycle.require_configured("read_state")?;
         let polled = self.poll(now_ns);
-        let motion = match (&polled, self.fault.is_some()) {
+        let motion = match (&polled, self.fault.is_latched()) {
             (_, true) | (Err(_), _) => MotionState::Fault,
             (Ok(s), false) => match self.pending {
                 Some(p) if s.done == p.id => {
@@ -774,11 +737,7 @@ impl RobotDriver for UrDriver {
                 .err()
                 .unwrap_or_else(|| DriverError::Communication("no RTDE data package".into())));
         };
-        if motion == MotionState::Moving {
-            self.settled_ns = 0;
-        } else if self.settled_ns == 0 {
-            self.settled_ns = now_ns.max(1);
-        }
+        self.settled_ns = driver::settled_since(self.settled_ns, motion, now_ns);
         Ok(DriverState {
             pose: isometry_from_pose_vector(&s.tcp_pose),
             motion,
@@ -788,10 +747,10 @@ impl RobotDriver for UrDriver {
 
     fn deactivate(&mut self) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Active, "deactivate")?;
-        let held = if self.fault.is_none() {
-            self.hold(monotonic_ns())
-        } else {
+        let held = if self.fault.is_latched() {
             Ok(())
+        } else {
+            self.hold(monotonic_ns())
         };
         self.lifecycle = Lifecycle::Inactive;
         self.pending = None;
@@ -807,7 +766,7 @@ impl RobotDriver for UrDriver {
                 .map_err(|e| DriverError::Communication(format!("secondary interface: {e}")))
             })
             .and_then(|()| {
-                if self.fault.is_some() {
+                if self.fault.is_latched() {
                     return Ok(());
                 }
                 self.wait_for(
@@ -841,7 +800,7 @@ impl RobotDriver for UrDriver {
             self.write_command(id, KIND_HOLD, [0.0; 6], 0.0)
                 .map_err(|e| DriverError::Communication(format!("writing the inputs: {e}")))?;
         }
-        let fault = self.fault.take();
+        let fault = self.fault.clear();
         self.pending = None;
         let lifecycle = self.lifecycle;
         // Judged as inactive: a stopped program is restarted below, not a fault.
@@ -870,7 +829,7 @@ impl RobotDriver for UrDriver {
         self.lifecycle = lifecycle;
         match r {
             Ok(()) => {
-                self.fault = None;
+                self.fault.clear();
                 self.hold_on = true;
                 self.settled_ns = 0;
                 info!(
@@ -884,7 +843,7 @@ impl RobotDriver for UrDriver {
                     DriverError::Fault(m) => format!("the fault persists after the reset: {m}"),
                     other => other.to_string(),
                 };
-                self.fault = Some(fault.unwrap_or_else(|| msg.clone()));
+                self.fault.restore(fault.unwrap_or_else(|| msg.clone()));
                 warn!("{msg}");
                 Err(DriverError::Fault(msg))
             }
@@ -895,11 +854,7 @@ impl RobotDriver for UrDriver {
 impl Drop for UrDriver {
     /// An active driver going away stops the arm and the control program (best effort).
     fn drop(&mut self) {
-        if self.lifecycle == Lifecycle::Active
-            && let Err(e) = self.deactivate()
-        {
-            warn!(error = %e, "UR driver dropped while active: deactivation failed");
-        }
+        driver::deactivate_if_active(self);
     }
 }
 

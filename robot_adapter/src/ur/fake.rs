@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 use nalgebra::{Isometry3, Translation3};
 use tracing::{debug, info, warn};
 
-use super::driver::{isometry_from_pose_vector, pose_vector_from_isometry};
+use super::driver::{UrDriverConfig, isometry_from_pose_vector, pose_vector_from_isometry};
 use super::program::{KIND_MOVE, PROGRAM_HEADER, PROGRAM_MARKER, STOP_HEADER};
 use super::rtde::{
     Deframer, Message, PROTOCOL_VERSION, Recipe, Value, VarType, input_type, kind, output_type,
@@ -407,6 +407,16 @@ impl FakeUr {
 
     pub fn script_addr(&self) -> SocketAddr {
         self.script_addr
+    }
+
+    /// The UR driver's settings for this fake: its address and ports, every other key at its
+    /// default.
+    pub fn driver_config(&self) -> UrDriverConfig {
+        UrDriverConfig {
+            rtde_port: self.rtde_addr.port(),
+            script_port: self.script_addr.port(),
+            ..UrDriverConfig::with_address(self.rtde_addr.ip().to_string())
+        }
     }
 
     /// Runs `f` on the robot at `Instant::now()`.

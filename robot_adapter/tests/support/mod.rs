@@ -1,5 +1,6 @@
-//! What the robot_adapter integration tests share: `vs-fake-hses` as a process (`hses_bin.rs`,
-//! `jog_cli.rs`; the daemon tests in `tests/` have the harness's `System::spawn_fake_hses`).
+//! What the robot_adapter integration tests share: the fake controllers as processes
+//! (`vs-fake-hses` for `hses_bin.rs` and `jog_cli.rs`, `vs-fake-ur` for `ur_bin.rs`; the daemon
+//! tests in `tests/` have the harness's `System::spawn_fake_hses`).
 #![allow(dead_code)] // each test binary uses its part
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
@@ -23,6 +24,30 @@ pub fn spawn_piped(cmd: &mut Command, stderr: Stdio, what: &str) -> Child {
         .unwrap_or_else(|e| panic!("spawning {what}: {e:?}"))
 }
 
+/// A fake controller process (`what`: `vs-fake-hses`, `vs-fake-ur`), spawned by
+/// [`spawn_piped`], and the first line it printed (where it listens), within 10 s; its
+/// further output is drained so it never writes into a closed pipe.
+pub fn spawn_listening(cmd: &mut Command, what: &str) -> (Child, String) {
+    let mut child = spawn_piped(cmd, Stdio::null(), what);
+    let stdout = child.stdout.take().expect("piped stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut lines = BufReader::new(stdout).lines();
+        if let Some(Ok(line)) = lines.next() {
+            tx.send(line).ok();
+        }
+        for _ in lines {}
+    });
+    match rx.recv_timeout(Duration::from_secs(10)) {
+        Ok(line) => (child, line),
+        Err(e) => {
+            child.kill().ok();
+            child.wait().ok();
+            panic!("{what} printed no address: {e}");
+        }
+    }
+}
+
 /// A `vs-fake-hses` process on 127.0.0.1 with an ephemeral port; killed on drop.
 pub struct Fake {
     child: Child,
@@ -31,31 +56,12 @@ pub struct Fake {
 
 impl Fake {
     pub fn spawn(extra: &[&str]) -> Fake {
-        let mut child = spawn_piped(
+        let (child, line) = spawn_listening(
             Command::new(VS_FAKE_HSES)
                 .args(["--bind", "127.0.0.1:0"])
                 .args(extra),
-            Stdio::null(),
             "vs-fake-hses",
         );
-        let stdout = child.stdout.take().expect("piped stdout");
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut lines = BufReader::new(stdout).lines();
-            if let Some(Ok(line)) = lines.next() {
-                tx.send(line).ok();
-            }
-            // Keep draining so the fake never writes into a closed pipe.
-            for _ in lines {}
-        });
-        let line = match rx.recv_timeout(Duration::from_secs(10)) {
-            Ok(l) => l,
-            Err(e) => {
-                child.kill().ok();
-                child.wait().ok();
-                panic!("vs-fake-hses printed no address: {e}");
-            }
-        };
         let addr = line
             .strip_prefix("listening on ")
             .and_then(|a| a.trim().parse().ok())
