@@ -23,6 +23,7 @@ pub use ipc_types::{ControllerState, MotionState};
 
 pub mod procs;
 pub mod python;
+pub mod rig;
 
 pub use procs::{Daemon, read_json, set, workspace_root};
 

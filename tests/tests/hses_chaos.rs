@@ -20,12 +20,9 @@
 //! deadline that only catches a hang.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-mod hses_rig;
-
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use hses_rig::{hses_rig, sim_initial_pose};
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::{PoseCommand, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
@@ -33,6 +30,7 @@ use robot_adapter::hses::codec::tool_increment_from_isometry;
 use robot_adapter::hses::{ClientConfig, HsesClient, MotionEvent};
 use servo::Increment;
 use servo::handeye::HandEye;
+use vservo_tests::rig::sim_initial_pose;
 use vservo_tests::{System, vs_robot_reset};
 
 /// Per reply: 3 % dropped, 3 % delayed, 3 % duplicated, 3 % reordered; 1.5 % of requests held
@@ -108,19 +106,16 @@ fn chaos_on_the_hses_link_moves_the_robot_by_exactly_the_moves_admitted() {
     let mut sys = System::new("hseschaos");
     let move_log = sys.dir.join("fake-moves.jsonl");
     let log_arg = move_log.display().to_string();
-    let rig = hses_rig(
-        &mut sys,
-        &[
-            "--chaos-percent",
-            CHAOS_PERCENT,
-            "--chaos-delay-ms",
-            CHAOS_DELAY_MS,
-            "--chaos-seed",
-            "14",
-            "--move-log",
-            &log_arg,
-        ],
-    );
+    let rig = sys.hses_rig(&[
+        "--chaos-percent",
+        CHAOS_PERCENT,
+        "--chaos-delay-ms",
+        CHAOS_DELAY_MS,
+        "--chaos-seed",
+        "14",
+        "--move-log",
+        &log_arg,
+    ]);
     // The robot's calibrated hand-eye matrix (eq 16), from the robot's own config.
     let robot_settings = robot_adapter::config::load_run(&rig.robot)
         .expect("robot config")

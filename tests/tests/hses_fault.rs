@@ -5,8 +5,6 @@
 //! pings come back, and the loop servoes again.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-mod hses_rig;
-
 use std::os::unix::net::UnixDatagram;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -14,7 +12,6 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use hses_rig::hses_rig;
 use vservo_tests::{System, distance};
 
 /// The fake watchdog period: pings every 100 ms while healthy.
@@ -89,7 +86,7 @@ impl Drop for Notifications {
 #[test]
 fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
     let mut sys = System::new("hsesfault");
-    let rig = hses_rig(&mut sys, &["--alarm-after", "3"]);
+    let rig = sys.hses_rig(&["--alarm-after", "3"]);
     let notify_path = sys.dir.join("robot.notify");
     let notify = Notifications::bind(&notify_path);
     let env = [

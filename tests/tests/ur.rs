@@ -3,40 +3,24 @@
 //! isolated system; and a protective stop in the run latches the robot's fault.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-mod ur_rig;
-
 use std::time::Duration;
 
 use controller::summary::Summary;
-use nalgebra::{Quaternion, UnitQuaternion};
-use ur_rig::{sim_initial_pose, ur_rig};
-use vservo_tests::{DESIRED_EE_M, MotionState, System, distance, read};
+use vservo_tests::rig::{pose_error, sim_initial_pose};
+use vservo_tests::{MotionState, System, distance, read};
 
 #[test]
 fn ur_closed_loop_converges() {
     let mut sys = System::new("urloop");
-    let (t_mm, rpy_deg) = sim_initial_pose();
-    let rig = ur_rig(&mut sys, &[]);
+    let rig = sys.ur_rig(&[]);
     let mut obs = sys.observer();
     sys.spawn("robot", "vs-robot", &rig.robot, &[]);
-    sys.wait_until(
-        &mut obs,
-        Duration::from_secs(10),
-        "vs-robot did not come up on the fake",
-        |o| o.robot_motion() == Some(MotionState::Settled),
-    );
-    let first = obs.robot.expect("robot state");
-    let want = t_mm.map(|v| v * 1e-3);
+    let first = sys.robot_up_on_fake(&mut obs);
+    let (dt, dr) = pose_error(&first, sim_initial_pose());
     assert!(
-        distance(first.translation_m, want) < 1e-9,
-        "initial position {:?}, want {want:?}",
-        first.translation_m
+        dt < 1e-9 && dr < 1e-6,
+        "initial pose {dt} m, {dr} rad off: {first:?}"
     );
-    let [x, y, z, w] = first.rotation_xyzw;
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
-    let [r, p, yaw] = rpy_deg.map(f64::to_radians);
-    let angle = q.angle_to(&UnitQuaternion::from_euler_angles(r, p, yaw));
-    assert!(angle < 1e-6, "initial orientation {angle} rad off");
 
     sys.spawn("camera", "vs-camera", &rig.camera, &[]);
     let summary_path = sys.spawn_controller_with_summary(&rig.controller);
@@ -46,15 +30,7 @@ fn ur_closed_loop_converges() {
     assert!(s.rows.len() >= 6, "{} steps", s.rows.len());
     assert!(s.final_error < 0.02);
 
-    sys.wait_until(&mut obs, Duration::from_secs(3), "robot not holding", |o| {
-        o.robot_motion() == Some(MotionState::Holding)
-    });
-    let end = obs.robot.expect("robot state");
-    let err = distance(end.translation_m, DESIRED_EE_M);
-    assert!(
-        err < 0.03,
-        "end effector {err:.4} m from the desired position"
-    );
+    let end = sys.robot_held_at_desired(&mut obs);
     assert_eq!(
         (
             end.rejected_deadline,
@@ -70,25 +46,16 @@ fn ur_closed_loop_converges() {
     assert!(end.executed as usize > s.rows.len(), "{end:?}");
 
     // It really was the fake: without it, no data packages, and the robot faults.
-    sys.kill("fake");
-    assert!(
-        obs.wait_for(Duration::from_secs(5), |o| o.robot_motion()
-            == Some(MotionState::Fault)),
-        "robot state without the controller: {:?}\n{}",
-        obs.robot_motion(),
-        sys.logs()
-    );
+    sys.kill_fake_and_see_the_fault(&mut obs);
 }
 
 #[test]
 fn a_protective_stop_in_the_run_latches_and_no_move_follows() {
     let mut sys = System::new("urpstop");
-    let rig = ur_rig(&mut sys, &["--protective-stop-after", "2"]);
+    let rig = sys.ur_rig(&["--protective-stop-after", "2"]);
     let mut obs = sys.observer();
     sys.spawn("robot", "vs-robot", &rig.robot, &[]);
-    sys.wait_until(&mut obs, Duration::from_secs(10), "robot not up", |o| {
-        o.robot_motion() == Some(MotionState::Settled)
-    });
+    sys.robot_up_on_fake(&mut obs);
     sys.spawn("camera", "vs-camera", &rig.camera, &[]);
     sys.spawn_controller_with_summary(&rig.controller);
     sys.wait_until(&mut obs, Duration::from_secs(20), "no latched fault", |o| {
@@ -128,7 +95,7 @@ fn a_setup_the_controller_refuses_ends_vs_robot_run_with_exit_2() {
         ),
     ] {
         let mut sys = System::new("urrefused");
-        let rig = ur_rig(&mut sys, fake_args);
+        let rig = sys.ur_rig(fake_args);
         sys.spawn("robot", "vs-robot", &rig.robot, &[]);
         let status = sys.wait_exit("robot", Duration::from_secs(10));
         assert_eq!(

@@ -7,15 +7,13 @@
 //! tested against the protocol.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-mod ur_rig;
-
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_adapter::config::load_jog;
 use robot_adapter::jog::parse_camera_increment_mm_deg;
-use ur_rig::{free_port, spawn_fake_ur, start_arg};
+use vservo_tests::rig::{free_port, start_arg};
 use vservo_tests::{System, base_config, bin_dir, ensure_built, python, set};
 
 /// Reads the pose, prints it, waits for a line on stdin, reads it again, prints it: one
@@ -59,13 +57,7 @@ fn ur_rtde_reads_the_pose_eq_16_gives_after_a_jog() {
     let py = python::interpreter();
     let mut sys = System::new("urinterop");
     let script_port = free_port();
-    spawn_fake_ur(
-        &mut sys,
-        "fake",
-        30004,
-        script_port,
-        &["--start", &start_arg()],
-    );
+    sys.spawn_fake_ur("fake", 30004, script_port, &["--start", &start_arg()]);
 
     let mut reader = Command::new(&py)
         .args(["-c", READER])
