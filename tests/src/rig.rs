@@ -129,19 +129,39 @@ impl System {
         }
     }
 
-    /// Waits until vs-robot, started on a fake, reports `Settled`; its first state.
-    pub fn robot_up_on_fake(&self, obs: &mut Observer) -> RobotState {
+    /// Starts vs-robot ("robot") on `rig`, waits until it reports `Settled` and checks that
+    /// the pose it read from the fake is [`sim_initial_pose`] within `(m, rad)`; an observer
+    /// of the system.
+    pub fn start_robot_on_fake(&mut self, rig: &Rig, (tol_m, tol_rad): (f64, f64)) -> Observer {
+        let mut obs = self.observer();
+        self.spawn("robot", "vs-robot", &rig.robot, &[]);
         self.wait_until(
-            obs,
+            &mut obs,
             Duration::from_secs(10),
             "vs-robot did not come up on the fake",
             |o| o.robot_motion() == Some(MotionState::Settled),
         );
-        obs.robot.expect("robot state")
+        let first = obs.robot.expect("robot state");
+        let (dt, dr) = pose_error(&first, sim_initial_pose());
+        assert!(
+            dt < tol_m && dr < tol_rad,
+            "initial pose {dt} m, {dr} rad off: {first:?}"
+        );
+        obs
+    }
+
+    /// Starts the camera and the controller of `rig` (vs-robot is up) and waits until the
+    /// controller has exited 0 (25 s at most); the path of its summary.
+    pub fn servo_on_fake(&mut self, rig: &Rig) -> PathBuf {
+        self.spawn("camera", "vs-camera", &rig.camera, &[]);
+        let summary = self.spawn_controller_with_summary(&rig.controller);
+        self.wait_exit_ok("controller", Duration::from_secs(25));
+        summary
     }
 
     /// After a converged run: waits until the robot holds, checks that it holds within 3 cm of
-    /// [`DESIRED_EE_M`]; its state.
+    /// [`DESIRED_EE_M`] and that it rejected no command (deadline, sequence, limit, invalid,
+    /// envelope); its state.
     pub fn robot_held_at_desired(&self, obs: &mut Observer) -> RobotState {
         self.wait_until(obs, Duration::from_secs(3), "robot not holding", |o| {
             o.robot_motion() == Some(MotionState::Holding)
@@ -151,6 +171,18 @@ impl System {
         assert!(
             err < 0.03,
             "end effector {err:.4} m from the desired position"
+        );
+        assert_eq!(
+            (
+                end.rejected_deadline,
+                end.rejected_sequence,
+                end.rejected_limit,
+                end.rejected_invalid,
+                end.rejected_envelope
+            ),
+            (0, 0, 0, 0, 0),
+            "{end:?}\n{}",
+            self.logs()
         );
         end
     }

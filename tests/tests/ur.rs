@@ -6,43 +6,22 @@
 use std::time::Duration;
 
 use controller::summary::Summary;
-use vservo_tests::rig::{pose_error, sim_initial_pose};
 use vservo_tests::{MotionState, System, distance, read};
+
+/// The pose read back from the fake (RTDE doubles): (m, rad).
+const UR_POSE_TOLERANCE: (f64, f64) = (1e-9, 1e-6);
 
 #[test]
 fn ur_closed_loop_converges() {
     let mut sys = System::new("urloop");
     let rig = sys.ur_rig(&[]);
-    let mut obs = sys.observer();
-    sys.spawn("robot", "vs-robot", &rig.robot, &[]);
-    let first = sys.robot_up_on_fake(&mut obs);
-    let (dt, dr) = pose_error(&first, sim_initial_pose());
-    assert!(
-        dt < 1e-9 && dr < 1e-6,
-        "initial pose {dt} m, {dr} rad off: {first:?}"
-    );
-
-    sys.spawn("camera", "vs-camera", &rig.camera, &[]);
-    let summary_path = sys.spawn_controller_with_summary(&rig.controller);
-    sys.wait_exit_ok("controller", Duration::from_secs(25));
-    let s: Summary = read(&summary_path);
+    let mut obs = sys.start_robot_on_fake(&rig, UR_POSE_TOLERANCE);
+    let s: Summary = read(&sys.servo_on_fake(&rig));
     assert!(s.converged, "{s:?}");
     assert!(s.rows.len() >= 6, "{} steps", s.rows.len());
     assert!(s.final_error < 0.02);
 
     let end = sys.robot_held_at_desired(&mut obs);
-    assert_eq!(
-        (
-            end.rejected_deadline,
-            end.rejected_sequence,
-            end.rejected_limit,
-            end.rejected_invalid,
-            end.rejected_envelope
-        ),
-        (0, 0, 0, 0, 0),
-        "{end:?}\n{}",
-        sys.logs()
-    );
     assert!(end.executed as usize > s.rows.len(), "{end:?}");
 
     // It really was the fake: without it, no data packages, and the robot faults.
@@ -53,9 +32,7 @@ fn ur_closed_loop_converges() {
 fn a_protective_stop_in_the_run_latches_and_no_move_follows() {
     let mut sys = System::new("urpstop");
     let rig = sys.ur_rig(&["--protective-stop-after", "2"]);
-    let mut obs = sys.observer();
-    sys.spawn("robot", "vs-robot", &rig.robot, &[]);
-    sys.robot_up_on_fake(&mut obs);
+    let mut obs = sys.start_robot_on_fake(&rig, UR_POSE_TOLERANCE);
     sys.spawn("camera", "vs-camera", &rig.camera, &[]);
     sys.spawn_controller_with_summary(&rig.controller);
     sys.wait_until(&mut obs, Duration::from_secs(20), "no latched fault", |o| {

@@ -69,49 +69,25 @@ const STILL_TOLERANCE: i32 = 2;
 
 /// Settings of the HSES driver: the `[hses]` section of robot.toml.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+// A missing key takes its default; a missing address is empty, which `validate` refuses.
+#[serde(deny_unknown_fields, default = "HsesDriverConfig::unaddressed")]
 pub struct HsesDriverConfig {
     /// Controller address, `HOST:PORT` (the robot-control port is 10040).
     pub address: String,
     /// Reply timeout per attempt.
-    #[serde(default = "default_timeout_ms")]
     pub timeout_ms: u64,
     /// Extra attempts for idempotent requests (status, position, servo, hold); never moves.
-    #[serde(default = "default_read_retries")]
     pub read_retries: u32,
     /// Straight-move speed V when translation dominates the motion time.
-    #[serde(default = "default_translation_speed")]
     pub translation_speed_mm_s: f64,
     /// Straight-move speed VR when rotation dominates the motion time.
-    #[serde(default = "default_rotation_speed")]
     pub rotation_speed_deg_s: f64,
     /// How long to wait for the robot to stop (hold, deactivate), the servo to come on, and an
     /// accepted move to show motion.
-    #[serde(default = "default_settle_timeout_ms")]
     pub settle_timeout_ms: u64,
     /// Shortest time between two status/position polls of `read_state`; also the polling period
     /// while waiting for a stop.
-    #[serde(default = "default_poll_interval_ms")]
     pub poll_interval_ms: u64,
-}
-
-fn default_timeout_ms() -> u64 {
-    200
-}
-fn default_read_retries() -> u32 {
-    2
-}
-fn default_translation_speed() -> f64 {
-    50.0
-}
-fn default_rotation_speed() -> f64 {
-    10.0
-}
-fn default_settle_timeout_ms() -> u64 {
-    10_000
-}
-fn default_poll_interval_ms() -> u64 {
-    10
 }
 
 /// The `[hses]` section of robot.toml.
@@ -154,16 +130,21 @@ impl DriverSection for HsesDriverConfig {
 }
 
 impl HsesDriverConfig {
+    /// No address, every other key at its default (serde's default for a missing key).
+    fn unaddressed() -> Self {
+        Self::with_address(String::new())
+    }
+
     /// `address` with every other key at its default.
     pub fn with_address(address: impl Into<String>) -> Self {
         Self {
             address: address.into(),
-            timeout_ms: default_timeout_ms(),
-            read_retries: default_read_retries(),
-            translation_speed_mm_s: default_translation_speed(),
-            rotation_speed_deg_s: default_rotation_speed(),
-            settle_timeout_ms: default_settle_timeout_ms(),
-            poll_interval_ms: default_poll_interval_ms(),
+            timeout_ms: 200,
+            read_retries: 2,
+            translation_speed_mm_s: 50.0,
+            rotation_speed_deg_s: 10.0,
+            settle_timeout_ms: 10_000,
+            poll_interval_ms: 10,
         }
     }
 

@@ -59,67 +59,27 @@ pub const SETTLE_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=600_000;
 
 /// Settings of the UR driver: the `[ur]` section of robot.toml.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+// A missing key takes its default; a missing address is empty, which `validate` refuses.
+#[serde(deny_unknown_fields, default = "UrDriverConfig::unaddressed")]
 pub struct UrDriverConfig {
     /// The controller's host name or IP address (no port).
     pub address: String,
-    #[serde(default = "default_rtde_port")]
     pub rtde_port: u16,
-    #[serde(default = "default_script_port")]
     pub script_port: u16,
     /// RTDE output frequency (125 Hz on CB3, up to 500 Hz on e-Series).
-    #[serde(default = "default_frequency_hz")]
     pub frequency_hz: f64,
     /// Connecting and each handshake reply.
-    #[serde(default = "default_connect_timeout_ms")]
     pub connect_timeout_ms: u64,
     /// No data package for this long is a fault.
-    #[serde(default = "default_stale_timeout_ms")]
     pub stale_timeout_ms: u64,
-    #[serde(default = "default_translation_speed")]
     pub translation_speed_mm_s: f64,
-    #[serde(default = "default_rotation_speed")]
     pub rotation_speed_deg_s: f64,
     /// `movel`'s acceleration.
-    #[serde(default = "default_acceleration")]
     pub acceleration_mm_s2: f64,
     /// `stopl`'s deceleration (hold, a replaced move, deactivate).
-    #[serde(default = "default_deceleration")]
     pub stop_deceleration_mm_s2: f64,
     /// Longest wait for the program to start, a hold to finish, and beyond a move's time.
-    #[serde(default = "default_settle_timeout_ms")]
     pub settle_timeout_ms: u64,
-}
-
-fn default_rtde_port() -> u16 {
-    30004
-}
-fn default_script_port() -> u16 {
-    30002
-}
-fn default_frequency_hz() -> f64 {
-    125.0
-}
-fn default_connect_timeout_ms() -> u64 {
-    1000
-}
-fn default_stale_timeout_ms() -> u64 {
-    100
-}
-fn default_translation_speed() -> f64 {
-    50.0
-}
-fn default_rotation_speed() -> f64 {
-    10.0
-}
-fn default_acceleration() -> f64 {
-    500.0
-}
-fn default_deceleration() -> f64 {
-    1000.0
-}
-fn default_settle_timeout_ms() -> u64 {
-    5_000
 }
 
 /// The `[ur]` section of robot.toml.
@@ -197,20 +157,25 @@ impl DriverSection for UrDriverConfig {
 }
 
 impl UrDriverConfig {
+    /// No address, every other key at its default (serde's default for a missing key).
+    fn unaddressed() -> Self {
+        Self::with_address(String::new())
+    }
+
     /// `address` with every other key at its default.
     pub fn with_address(address: impl Into<String>) -> Self {
         Self {
             address: address.into(),
-            rtde_port: default_rtde_port(),
-            script_port: default_script_port(),
-            frequency_hz: default_frequency_hz(),
-            connect_timeout_ms: default_connect_timeout_ms(),
-            stale_timeout_ms: default_stale_timeout_ms(),
-            translation_speed_mm_s: default_translation_speed(),
-            rotation_speed_deg_s: default_rotation_speed(),
-            acceleration_mm_s2: default_acceleration(),
-            stop_deceleration_mm_s2: default_deceleration(),
-            settle_timeout_ms: default_settle_timeout_ms(),
+            rtde_port: 30004,
+            script_port: 30002,
+            frequency_hz: 125.0,
+            connect_timeout_ms: 1000,
+            stale_timeout_ms: 100,
+            translation_speed_mm_s: 50.0,
+            rotation_speed_deg_s: 10.0,
+            acceleration_mm_s2: 500.0,
+            stop_deceleration_mm_s2: 1000.0,
+            settle_timeout_ms: 5_000,
         }
     }
 
@@ -907,5 +872,13 @@ mod tests {
             UrDriverConfig::from_table(&t),
             Err(SectionError::Parse { .. })
         ));
+        // A missing key takes its default; a missing address is refused by name.
+        t.remove("speed");
+        assert_eq!(
+            UrDriverConfig::from_table(&t),
+            Ok(UrDriverConfig::with_address("h"))
+        );
+        let e = UrDriverConfig::from_table(&toml::Table::new()).unwrap_err();
+        assert!(e.to_string().contains("ur.address"), "{e}");
     }
 }
