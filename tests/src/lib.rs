@@ -24,6 +24,7 @@ pub use ipc_types::{ControllerState, MotionState};
 pub mod procs;
 pub mod python;
 pub mod record;
+pub mod rig;
 pub mod tool;
 
 pub use procs::{Daemon, read_json, set, workspace_root};

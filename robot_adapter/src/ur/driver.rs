@@ -31,7 +31,7 @@
 //! robot mode other than running while active, the control program not playing or not ours
 //! while active, a command not finished within its motion time + `settle_timeout_ms`.
 
-use std::net::{SocketAddr, ToSocketAddrs};
+use std::net::SocketAddr;
 use std::ops::RangeInclusive;
 use std::time::{Duration, Instant};
 
@@ -45,9 +45,9 @@ use super::client::{RtdeClient, send_script};
 use super::error::RtdeError;
 use super::program::{INPUTS, KIND_HOLD, KIND_MOVE, OUTPUTS, control_program, stop_program};
 use super::rtde::{Value, VarType, output_type, robot_mode, runtime_state, safety_mode};
-use crate::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
+use crate::driver::{self, DriverError, DriverState, FaultLatch, Lifecycle, RobotDriver};
 use crate::envelope::MotionTiming;
-use crate::section::SectionError;
+use crate::section::{DriverSection, SectionError};
 
 pub const FREQUENCY_HZ_RANGE: RangeInclusive<f64> = 1.0..=500.0;
 pub const CONNECT_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=10_000;
@@ -59,110 +59,38 @@ pub const SETTLE_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=600_000;
 
 /// Settings of the UR driver: the `[ur]` section of robot.toml.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+// A missing key takes its default; a missing address is empty, which `validate` refuses.
+#[serde(deny_unknown_fields, default = "UrDriverConfig::unaddressed")]
 pub struct UrDriverConfig {
     /// The controller's host name or IP address (no port).
     pub address: String,
-    #[serde(default = "default_rtde_port")]
     pub rtde_port: u16,
-    #[serde(default = "default_script_port")]
     pub script_port: u16,
     /// RTDE output frequency (125 Hz on CB3, up to 500 Hz on e-Series).
-    #[serde(default = "default_frequency_hz")]
     pub frequency_hz: f64,
     /// Connecting and each handshake reply.
-    #[serde(default = "default_connect_timeout_ms")]
     pub connect_timeout_ms: u64,
     /// No data package for this long is a fault.
-    #[serde(default = "default_stale_timeout_ms")]
     pub stale_timeout_ms: u64,
-    #[serde(default = "default_translation_speed")]
     pub translation_speed_mm_s: f64,
-    #[serde(default = "default_rotation_speed")]
     pub rotation_speed_deg_s: f64,
     /// `movel`'s acceleration.
-    #[serde(default = "default_acceleration")]
     pub acceleration_mm_s2: f64,
     /// `stopl`'s deceleration (hold, a replaced move, deactivate).
-    #[serde(default = "default_deceleration")]
     pub stop_deceleration_mm_s2: f64,
     /// Longest wait for the program to start, a hold to finish, and beyond a move's time.
-    #[serde(default = "default_settle_timeout_ms")]
     pub settle_timeout_ms: u64,
 }
 
-fn default_rtde_port() -> u16 {
-    30004
-}
-fn default_script_port() -> u16 {
-    30002
-}
-fn default_frequency_hz() -> f64 {
-    125.0
-}
-fn default_connect_timeout_ms() -> u64 {
-    1000
-}
-fn default_stale_timeout_ms() -> u64 {
-    100
-}
-fn default_translation_speed() -> f64 {
-    50.0
-}
-fn default_rotation_speed() -> f64 {
-    10.0
-}
-fn default_acceleration() -> f64 {
-    500.0
-}
-fn default_deceleration() -> f64 {
-    1000.0
-}
-fn default_settle_timeout_ms() -> u64 {
-    5_000
-}
+/// The `[ur]` section of robot.toml.
+impl DriverSection for UrDriverConfig {
+    const NAME: &'static str = "ur";
 
-/// The section of robot.toml this driver's settings live in.
-const SECTION: &str = "ur";
-
-fn check_range<T>(key: &'static str, v: T, r: &RangeInclusive<T>) -> Result<(), SectionError>
-where
-    T: PartialOrd + Copy + std::fmt::Display,
-{
-    crate::section::check_range(SECTION, key, v, r)
-}
-
-impl UrDriverConfig {
-    /// `address` with every other key at its default.
-    pub fn with_address(address: impl Into<String>) -> Self {
-        Self {
-            address: address.into(),
-            rtde_port: default_rtde_port(),
-            script_port: default_script_port(),
-            frequency_hz: default_frequency_hz(),
-            connect_timeout_ms: default_connect_timeout_ms(),
-            stale_timeout_ms: default_stale_timeout_ms(),
-            translation_speed_mm_s: default_translation_speed(),
-            rotation_speed_deg_s: default_rotation_speed(),
-            acceleration_mm_s2: default_acceleration(),
-            stop_deceleration_mm_s2: default_deceleration(),
-            settle_timeout_ms: default_settle_timeout_ms(),
-        }
-    }
-
-    /// Parses and validates a `[ur]` table (unknown keys are refused).
-    pub fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
-        let c: Self = crate::section::parse(SECTION, table)?;
-        c.validate()?;
-        Ok(c)
-    }
-
-    /// Checks every key; the error names the key and its allowed range.
-    pub fn validate(&self) -> Result<(), SectionError> {
+    fn validate(&self) -> Result<(), SectionError> {
         let a = &self.address;
         if a.is_empty() || a.contains(char::is_whitespace) || a.contains(['/', ',']) {
             return Err(SectionError::Invalid {
-                section: SECTION,
+                section: Self::NAME,
                 key: "address",
                 value: format!("{a:?}"),
                 allowed: "a host name or IP address (no port: see rtde_port, script_port)".into(),
@@ -172,15 +100,15 @@ impl UrDriverConfig {
             ("rtde_port", self.rtde_port),
             ("script_port", self.script_port),
         ] {
-            check_range(key, p, &(1..=u16::MAX))?;
+            Self::check_range(key, p, &(1..=u16::MAX))?;
         }
-        check_range("frequency_hz", self.frequency_hz, &FREQUENCY_HZ_RANGE)?;
-        check_range(
+        Self::check_range("frequency_hz", self.frequency_hz, &FREQUENCY_HZ_RANGE)?;
+        Self::check_range(
             "connect_timeout_ms",
             self.connect_timeout_ms,
             &CONNECT_TIMEOUT_MS_RANGE,
         )?;
-        check_range(
+        Self::check_range(
             "stale_timeout_ms",
             self.stale_timeout_ms,
             &STALE_TIMEOUT_MS_RANGE,
@@ -189,7 +117,7 @@ impl UrDriverConfig {
         let period_ms = 1000.0 / self.frequency_hz;
         if (self.stale_timeout_ms as f64) < 2.0 * period_ms {
             return Err(SectionError::Invalid {
-                section: SECTION,
+                section: Self::NAME,
                 key: "stale_timeout_ms",
                 value: self.stale_timeout_ms.to_string(),
                 allowed: format!(
@@ -199,32 +127,56 @@ impl UrDriverConfig {
                 ),
             });
         }
-        check_range(
+        Self::check_range(
             "translation_speed_mm_s",
             self.translation_speed_mm_s,
             &TRANSLATION_SPEED_MM_S_RANGE,
         )?;
-        check_range(
+        Self::check_range(
             "rotation_speed_deg_s",
             self.rotation_speed_deg_s,
             &ROTATION_SPEED_DEG_S_RANGE,
         )?;
-        check_range(
+        Self::check_range(
             "acceleration_mm_s2",
             self.acceleration_mm_s2,
             &ACCELERATION_MM_S2_RANGE,
         )?;
-        check_range(
+        Self::check_range(
             "stop_deceleration_mm_s2",
             self.stop_deceleration_mm_s2,
             &ACCELERATION_MM_S2_RANGE,
         )?;
-        check_range(
+        Self::check_range(
             "settle_timeout_ms",
             self.settle_timeout_ms,
             &SETTLE_TIMEOUT_MS_RANGE,
         )?;
         Ok(())
+    }
+}
+
+impl UrDriverConfig {
+    /// No address, every other key at its default (serde's default for a missing key).
+    fn unaddressed() -> Self {
+        Self::with_address(String::new())
+    }
+
+    /// `address` with every other key at its default.
+    pub fn with_address(address: impl Into<String>) -> Self {
+        Self {
+            address: address.into(),
+            rtde_port: 30004,
+            script_port: 30002,
+            frequency_hz: 125.0,
+            connect_timeout_ms: 1000,
+            stale_timeout_ms: 100,
+            translation_speed_mm_s: 50.0,
+            rotation_speed_deg_s: 10.0,
+            acceleration_mm_s2: 500.0,
+            stop_deceleration_mm_s2: 1000.0,
+            settle_timeout_ms: 5_000,
+        }
     }
 
     /// How long a motion takes (the envelope's speed bound and the program's time register).
@@ -236,13 +188,7 @@ impl UrDriverConfig {
     }
 
     fn resolve(&self, port: u16) -> Result<SocketAddr, DriverError> {
-        (self.address.as_str(), port)
-            .to_socket_addrs()
-            .map_err(|e| DriverError::Communication(format!("resolving {:?}: {e}", self.address)))?
-            .next()
-            .ok_or_else(|| {
-                DriverError::Communication(format!("{:?} resolves to nothing", self.address))
-            })
+        driver::resolve((self.address.as_str(), port), &self.address)
     }
 }
 
@@ -324,7 +270,7 @@ pub struct UrDriver {
     sample: Option<Sample>,
     /// The caller's clock when the last data package was read.
     last_package_ns: u64,
-    fault: Option<String>,
+    fault: FaultLatch,
     /// The id of the last command written (0 at configure).
     last_id: i32,
     token: i32,
@@ -346,7 +292,7 @@ impl UrDriver {
             values: Vec::with_capacity(OUTPUTS.len()),
             sample: None,
             last_package_ns: 0,
-            fault: None,
+            fault: FaultLatch::new("UR"),
             last_id: 0,
             token: 0,
             pending: None,
@@ -363,7 +309,7 @@ impl UrDriver {
 
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<&str> {
-        self.fault.as_deref()
+        self.fault.cause()
     }
 
     /// Move and hold commands written to the input registers so far.
@@ -381,28 +327,14 @@ impl UrDriver {
         self.sample
     }
 
+    /// Latches `msg`; the move in progress is no longer tracked.
     fn latch(&mut self, msg: String) -> DriverError {
-        if self.fault.is_none() {
-            warn!(fault = %msg, "UR driver in Fault until reset()");
-            self.fault = Some(msg.clone());
-        }
         self.pending = None;
-        DriverError::Fault(msg)
+        self.fault.latch(msg)
     }
 
     fn latch_faults<T>(&mut self, r: Result<T, DriverError>) -> Result<T, DriverError> {
-        match r {
-            Err(DriverError::Fault(msg)) => Err(self.latch(msg)),
-            other => other,
-        }
-    }
-
-    fn latched_error(&self, call: &str) -> Option<DriverError> {
-        self.fault.as_ref().map(|f| {
-            DriverError::Fault(format!(
-                "{call} refused: the driver is in Fault until reset() ({f})"
-            ))
-        })
+        driver::latch_faults(r, |msg| self.latch(msg))
     }
 
     fn settle_timeout(&self) -> Duration {
@@ -688,9 +620,7 @@ impl RobotDriver for UrDriver {
 
     fn activate(&mut self) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Inactive, "activate")?;
-        if let Some(e) = self.latched_error("activate") {
-            return Err(e);
-        }
+        self.fault.refuse("activate")?;
         let r = self.start_program();
         self.latch_faults(r)?;
         self.lifecycle = Lifecycle::Active;
@@ -703,9 +633,7 @@ impl RobotDriver for UrDriver {
 
     fn command(&mut self, motion: &Isometry3<f64>, now_ns: u64) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Active, "command")?;
-        if let Some(e) = self.latched_error("command") {
-            return Err(e);
-        }
+        self.fault.refuse("command")?;
         let inc = pose_vector_from_isometry(motion);
         if !inc.iter().all(|v| v.is_finite()) {
             return Err(DriverError::Refused("the motion is not finite".into()));
@@ -738,7 +666,7 @@ impl RobotDriver for UrDriver {
     fn read_state(&mut self, now_ns: u64) -> Result<DriverState, DriverError> {
         self.lifecycle.require_configured("read_state")?;
         let polled = self.poll(now_ns);
-        let motion = match (&polled, self.fault.is_some()) {
+        let motion = match (&polled, self.fault.is_latched()) {
             (_, true) | (Err(_), _) => MotionState::Fault,
             (Ok(s), false) => match self.pending {
                 Some(p) if s.done == p.id => {
@@ -774,11 +702,7 @@ impl RobotDriver for UrDriver {
                 .err()
                 .unwrap_or_else(|| DriverError::Communication("no RTDE data package".into())));
         };
-        if motion == MotionState::Moving {
-            self.settled_ns = 0;
-        } else if self.settled_ns == 0 {
-            self.settled_ns = now_ns.max(1);
-        }
+        self.settled_ns = driver::settled_since(self.settled_ns, motion, now_ns);
         Ok(DriverState {
             pose: isometry_from_pose_vector(&s.tcp_pose),
             motion,
@@ -788,10 +712,10 @@ impl RobotDriver for UrDriver {
 
     fn deactivate(&mut self) -> Result<(), DriverError> {
         self.lifecycle.require(Lifecycle::Active, "deactivate")?;
-        let held = if self.fault.is_none() {
-            self.hold(monotonic_ns())
-        } else {
+        let held = if self.fault.is_latched() {
             Ok(())
+        } else {
+            self.hold(monotonic_ns())
         };
         self.lifecycle = Lifecycle::Inactive;
         self.pending = None;
@@ -807,7 +731,7 @@ impl RobotDriver for UrDriver {
                 .map_err(|e| DriverError::Communication(format!("secondary interface: {e}")))
             })
             .and_then(|()| {
-                if self.fault.is_some() {
+                if self.fault.is_latched() {
                     return Ok(());
                 }
                 self.wait_for(
@@ -841,7 +765,7 @@ impl RobotDriver for UrDriver {
             self.write_command(id, KIND_HOLD, [0.0; 6], 0.0)
                 .map_err(|e| DriverError::Communication(format!("writing the inputs: {e}")))?;
         }
-        let fault = self.fault.take();
+        let fault = self.fault.clear();
         self.pending = None;
         let lifecycle = self.lifecycle;
         // Judged as inactive: a stopped program is restarted below, not a fault.
@@ -870,7 +794,7 @@ impl RobotDriver for UrDriver {
         self.lifecycle = lifecycle;
         match r {
             Ok(()) => {
-                self.fault = None;
+                self.fault.clear();
                 self.hold_on = true;
                 self.settled_ns = 0;
                 info!(
@@ -884,7 +808,7 @@ impl RobotDriver for UrDriver {
                     DriverError::Fault(m) => format!("the fault persists after the reset: {m}"),
                     other => other.to_string(),
                 };
-                self.fault = Some(fault.unwrap_or_else(|| msg.clone()));
+                self.fault.restore(fault.unwrap_or_else(|| msg.clone()));
                 warn!("{msg}");
                 Err(DriverError::Fault(msg))
             }
@@ -895,11 +819,7 @@ impl RobotDriver for UrDriver {
 impl Drop for UrDriver {
     /// An active driver going away stops the arm and the control program (best effort).
     fn drop(&mut self) {
-        if self.lifecycle == Lifecycle::Active
-            && let Err(e) = self.deactivate()
-        {
-            warn!(error = %e, "UR driver dropped while active: deactivation failed");
-        }
+        driver::deactivate_if_active(self);
     }
 }
 
@@ -952,5 +872,13 @@ mod tests {
             UrDriverConfig::from_table(&t),
             Err(SectionError::Parse { .. })
         ));
+        // A missing key takes its default; a missing address is refused by name.
+        t.remove("speed");
+        assert_eq!(
+            UrDriverConfig::from_table(&t),
+            Ok(UrDriverConfig::with_address("h"))
+        );
+        let e = UrDriverConfig::from_table(&toml::Table::new()).unwrap_err();
+        assert!(e.to_string().contains("ur.address"), "{e}");
     }
 }
