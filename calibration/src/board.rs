@@ -8,6 +8,7 @@
 //! corner of the square grid (metres); an inner corner's object point is
 //! `((x + 1)·s, (y + 1)·s, 0)` and its id `y·(cols − 1) + x`, as OpenCV's ChArUco board.
 
+use camera_adapter::detector::aruco::Dictionary;
 use camera_adapter::render::board::{Board, BoardMarker};
 use nalgebra::Vector2;
 use opencv::core::{self, Mat, MatTraitConst, Point2f, Point3f, Ptr, Size, TermCriteria, Vector};
@@ -15,35 +16,6 @@ use opencv::prelude::*;
 use opencv::{aruco, calib3d, imgproc};
 
 use crate::CalibError;
-
-/// The ArUco dictionaries a ChArUco board can use (`--dictionary`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Dictionary {
-    #[value(name = "aruco_4x4_50")]
-    Aruco4x4_50,
-    #[value(name = "aruco_4x4_100")]
-    Aruco4x4_100,
-    #[value(name = "aruco_5x5_100")]
-    Aruco5x5_100,
-    #[value(name = "aruco_6x6_250")]
-    Aruco6x6_250,
-    #[value(name = "apriltag_36h11")]
-    Apriltag36h11,
-}
-
-impl Dictionary {
-    pub(crate) fn opencv(self) -> aruco::PREDEFINED_DICTIONARY_NAME {
-        use aruco::PREDEFINED_DICTIONARY_NAME as D;
-        match self {
-            Self::Aruco4x4_50 => D::DICT_4X4_50,
-            Self::Aruco4x4_100 => D::DICT_4X4_100,
-            Self::Aruco5x5_100 => D::DICT_5X5_100,
-            Self::Aruco6x6_250 => D::DICT_6X6_250,
-            Self::Apriltag36h11 => D::DICT_APRILTAG_36h11,
-        }
-    }
-}
 
 /// Which board, with its sizes (SI).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -146,13 +118,13 @@ impl BoardDetector {
                         "(0, --square-mm) mm",
                     );
                 }
-                let dict = aruco::get_predefined_dictionary(dictionary.opencv())?;
+                let dict = dictionary.opencv()?;
                 let needed = (spec.cols * spec.rows).div_ceil(2);
-                let available = dict.bytes_list().rows() as usize;
+                let available = dictionary.len() as usize;
                 if needed > available {
                     return Err(CalibError::BadOption {
                         option: "--dictionary",
-                        value: format!("{dictionary:?} ({available} markers)"),
+                        value: format!("{} ({available} markers)", dictionary.name()),
                         allowed: "a dictionary with at least one marker per white square",
                     });
                 }

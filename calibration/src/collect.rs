@@ -13,6 +13,10 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use std::cell::RefCell;
+use std::rc::Rc;
+
+use camera_adapter::source::{FrameSource, ImageSink, SourceError};
 use ipc_types::MotionState;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, MatTraitConst};
@@ -111,10 +115,16 @@ impl Clock for MonotonicClock {
     }
 }
 
-/// Takes an image at the flange pose the robot reports (a real camera ignores it; the
-/// simulated one renders the board from it).
+/// Takes an image at the flange pose the robot reports once it has settled there at
+/// `settled_ns` (a real camera ignores the pose but must not hand over a frame exposed before
+/// `settled_ns`; the simulated one renders the board from the pose).
 pub trait Capture {
-    fn capture(&mut self, base_from_flange: &Isometry3<f64>) -> Result<Mat, CalibError>;
+    fn capture(
+        &mut self,
+        base_from_flange: &Isometry3<f64>,
+        settled_ns: u64,
+        clock: &dyn Clock,
+    ) -> Result<Mat, CalibError>;
 }
 
 /// Where each generated pose ended.
@@ -287,7 +297,7 @@ pub fn collect(
                 continue;
             }
             let at = move_to(robot, clock, &target, &start, stop)?;
-            let image = camera.capture(&at)?;
+            let image = camera.capture(&at, clock.now_ns(), clock)?;
             let file = save(i, &image)?;
             samples.push(Sample {
                 flange_pose: PoseMmDeg::from_isometry(&at),
@@ -304,6 +314,16 @@ pub fn collect(
     // Back to the start after a complete run; after an error the robot stays where it
     // stopped (held), for a person to look at.
     result?;
+    if samples.is_empty() {
+        // Nothing was commanded (every pose was skipped before it moved): no move back either.
+        return Err(CalibError::EnvelopeRefusesAll {
+            poses: outcomes.len(),
+            first: outcomes
+                .first()
+                .map(|o| o.outcome.trim_start_matches("skipped: ").to_owned())
+                .unwrap_or_default(),
+        });
+    }
     move_to(robot, clock, &start, &start, stop)?;
     Ok((samples, outcomes))
 }
@@ -338,6 +358,34 @@ impl SimBoardCapture {
         }
     }
 
+    /// camera.toml's `sim-image` camera (its lens, blur, noise and true M_ex) looking at the
+    /// calibration board placed `plan.board_distance_m` ahead of the camera at the start flange
+    /// pose `start`.
+    pub fn from_config(
+        sim: &camera_adapter::sources::sim_image::SimImageConfig,
+        detector: &crate::board::BoardDetector,
+        start: &Isometry3<f64>,
+        plan: &CollectPlan,
+    ) -> Result<Self, CalibError> {
+        let board = detector.render_board(0.02)?;
+        let renderer = camera_adapter::render::Renderer::new(sim.intrinsics, sim.distortion)
+            .map_err(|e| CalibError::Camera(format!("sim camera: {e}")))?;
+        let base_from_board =
+            Self::board_ahead(&board, &(start * sim.hand_eye), plan.board_distance_m);
+        Ok(Self::new(
+            renderer,
+            board,
+            base_from_board,
+            sim.hand_eye,
+            camera_adapter::render::RenderOptions {
+                blur_sigma_px: sim.blur_sigma_px,
+                noise_sigma: sim.noise_sigma_grey,
+                supersample: sim.supersample,
+                ..camera_adapter::render::RenderOptions::default()
+            },
+        ))
+    }
+
     /// The board centred `distance_m` ahead of the camera at `base_from_camera`, facing it.
     pub fn board_ahead(
         board: &camera_adapter::render::board::Board,
@@ -353,7 +401,12 @@ impl SimBoardCapture {
 }
 
 impl Capture for SimBoardCapture {
-    fn capture(&mut self, base_from_flange: &Isometry3<f64>) -> Result<Mat, CalibError> {
+    fn capture(
+        &mut self,
+        base_from_flange: &Isometry3<f64>,
+        _settled_ns: u64,
+        _clock: &dyn Clock,
+    ) -> Result<Mat, CalibError> {
         let camera_from_board = (base_from_flange * self.m_ex).inverse() * self.base_from_board;
         let opts = camera_adapter::render::RenderOptions {
             seed: self.options.seed.wrapping_add(self.frames),
@@ -363,15 +416,90 @@ impl Capture for SimBoardCapture {
         let out = self
             .renderer
             .render_board(&self.board, &camera_from_board, &opts)
-            .map_err(|e| CalibError::Robot(format!("sim camera: {e}")))?;
+            .map_err(|e| CalibError::Camera(format!("sim camera: {e}")))?;
         Ok(out.image.as_mat()?.try_clone()?)
     }
 }
 
-/// `--collect` from the config files: robot.toml's driver and envelope, camera.toml's source
-/// (`sim-image`: the board is rendered, placed `board_distance_m` ahead of the start camera;
-/// real cameras are not captured by `--collect` yet: take the images with the camera's own
-/// tool and write samples.json by hand). Images go to `image_dir`, the samples to `samples`.
+/// Frames a camera may hand over from before the robot settled (a streaming camera's queued
+/// buffers) before the capture gives up.
+pub const MAX_STALE_FRAMES: usize = 16;
+
+/// A camera.toml image source (`files`, `video`, `v4l2`, `genicam`), built as vs-camera builds
+/// it ([`camera_adapter::config::open_source`]): its detector runs as in the daemon and every
+/// captured grey image comes back through [`FrameSource::set_image_sink`].
+pub struct SourceCapture {
+    source: Box<dyn FrameSource>,
+    grabbed: Rc<RefCell<Option<(Mat, u64)>>>,
+}
+
+/// Keeps the last image the source captured, with its exposure stamp.
+struct Grab(Rc<RefCell<Option<(Mat, u64)>>>);
+
+impl ImageSink for Grab {
+    fn image(&mut self, grey: &Mat, capture_ns: u64) {
+        // A copy: the source reuses its buffer for the next frame.
+        let copy = grey.try_clone().ok().map(|m| (m, capture_ns));
+        *self.0.borrow_mut() = copy;
+    }
+}
+
+impl SourceCapture {
+    /// `source`: an image source (`sim-points` has no images and is refused).
+    pub fn new(mut source: Box<dyn FrameSource>) -> Result<Self, CalibError> {
+        let grabbed = Rc::new(RefCell::new(None));
+        if !source.set_image_sink(Box::new(Grab(Rc::clone(&grabbed)))) {
+            return Err(CalibError::Camera(format!(
+                "source `{}` produces no images",
+                source.name()
+            )));
+        }
+        Ok(Self { source, grabbed })
+    }
+}
+
+impl Capture for SourceCapture {
+    fn capture(
+        &mut self,
+        _base_from_flange: &Isometry3<f64>,
+        settled_ns: u64,
+        clock: &dyn Clock,
+    ) -> Result<Mat, CalibError> {
+        let name = self.source.name();
+        for _ in 0..MAX_STALE_FRAMES {
+            self.grabbed.borrow_mut().take();
+            // The frame's detection is the daemon's (the servo target's), not used here.
+            let frame = self
+                .source
+                .next_frame(None, clock.now_ns())
+                .map_err(|e| match e {
+                    SourceError::EndOfStream => CalibError::Camera(format!(
+                        "source `{name}` ran out of images (fewer than the poses)"
+                    )),
+                    e => CalibError::Camera(format!("source `{name}`: {e}")),
+                })?;
+            let Some((image, capture_ns)) = self.grabbed.borrow_mut().take() else {
+                return Err(CalibError::Camera(format!(
+                    "source `{name}` gave a frame without its image"
+                )));
+            };
+            if capture_ns >= settled_ns && frame.capture_ns >= settled_ns {
+                return Ok(image);
+            }
+        }
+        Err(CalibError::Camera(format!(
+            "source `{name}` gave no frame exposed after the robot settled in {MAX_STALE_FRAMES} \
+             frames"
+        )))
+    }
+}
+
+/// `--collect` from the config files: robot.toml's driver and envelope, camera.toml's source.
+/// `sim-image` renders the calibration board (not the servo target), placed `board_distance_m`
+/// ahead of the start camera and seen through `[sim_points.hand_eye]` as the true M_ex; every
+/// other image source (`files`, `video`, `v4l2`, `genicam`) is captured as vs-camera captures
+/// it, after the robot has settled at each pose. Images go to `image_dir`, the samples to
+/// `samples` (not written when the collection fails).
 pub fn run_from_configs(
     robot_toml: &Path,
     camera_toml: &Path,
@@ -384,14 +512,17 @@ pub fn run_from_configs(
     use camera_adapter::config::SourceSettings;
     let robot_settings = robot_adapter::config::load_jog(robot_toml, None, None)?;
     let camera = camera_adapter::config::load_settings(camera_toml)?;
-    let SourceSettings::SimImage(sim) = &camera.source else {
-        return Err(CalibError::File {
-            file: camera_toml.display().to_string(),
-            reason: "--collect captures from `source = \"sim-image\"` only; with a real camera \
-                     take the images with its own tool and write samples.json (docs/BRINGUP.md)"
-                .to_owned(),
-        });
+    let camera_err = |reason: String| CalibError::File {
+        file: camera_toml.display().to_string(),
+        reason,
     };
+    if matches!(camera.source, SourceSettings::SimPoints(_)) {
+        return Err(camera_err(
+            "`source = \"sim-points\"` has no images to calibrate from: use an image source \
+             (sim-image, files, video, v4l2, genicam)"
+                .to_owned(),
+        ));
+    }
     // A latched robot fault waits for a person (`vs-robot reset`), here as in vs-robot.
     let latch = robot_adapter::latch::LatchFile::for_system(&robot_settings.ipc);
     let latched = latch.load().map_err(|e| CalibError::File {
@@ -405,6 +536,15 @@ pub fn run_from_configs(
             cause.trim()
         )));
     }
+    // The camera opens before the robot is touched: a camera that cannot start moves nothing.
+    let real = match &camera.source {
+        SourceSettings::SimImage(_) => None,
+        _ => {
+            let source = camera_adapter::config::open_source(&camera, None)
+                .map_err(|e| camera_err(format!("cannot open the camera: {e}")))?;
+            Some(SourceCapture::new(source).map_err(|e| camera_err(e.to_string()))?)
+        }
+    };
     let mut driver = robot_adapter::config::make_driver(&robot_settings.driver)
         .map_err(|e| CalibError::Robot(e.to_string()))?;
     let clock = MonotonicClock;
@@ -414,23 +554,13 @@ pub fn run_from_configs(
         .and_then(|()| driver.read_state(clock.now_ns()))
         .map_err(|e| CalibError::Robot(e.to_string()))?
         .pose;
-    let board = detector.render_board(0.02)?;
-    let renderer = camera_adapter::render::Renderer::new(sim.intrinsics, sim.distortion)
-        .map_err(|e| CalibError::Robot(format!("sim camera: {e}")))?;
-    let base_from_board =
-        SimBoardCapture::board_ahead(&board, &(start * sim.hand_eye), plan.board_distance_m);
-    let mut capture = SimBoardCapture::new(
-        renderer,
-        board,
-        base_from_board,
-        sim.hand_eye,
-        camera_adapter::render::RenderOptions {
-            blur_sigma_px: sim.blur_sigma_px,
-            noise_sigma: sim.noise_sigma_grey,
-            supersample: sim.supersample,
-            ..camera_adapter::render::RenderOptions::default()
-        },
-    );
+    let mut capture: Box<dyn Capture> = match (real, &camera.source) {
+        (Some(real), _) => Box::new(real),
+        (None, SourceSettings::SimImage(sim)) => {
+            Box::new(SimBoardCapture::from_config(sim, detector, &start, plan)?)
+        }
+        (None, _) => return Err(camera_err("no image source".to_owned())),
+    };
     let mut robot = Robot {
         driver: driver.as_mut(),
         envelope: robot_settings.envelope,
@@ -447,7 +577,14 @@ pub fn run_from_configs(
             .strip_prefix(samples_dir)
             .map_or(name.clone(), |p| p.display().to_string()))
     };
-    let collected = collect(&mut robot, &mut capture, &clock, plan, &mut save, stop);
+    let collected =
+        collect(&mut robot, capture.as_mut(), &clock, plan, &mut save, stop).map_err(|e| match e {
+            e @ CalibError::EnvelopeRefusesAll { .. } => CalibError::File {
+                file: robot_toml.display().to_string(),
+                reason: e.to_string(),
+            },
+            e => e,
+        });
     if collected.is_err()
         && robot
             .driver

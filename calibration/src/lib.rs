@@ -51,6 +51,15 @@ pub enum CalibError {
     Config(#[from] ipc_types::config::ConfigError),
     #[error("the robot: {0}")]
     Robot(String),
+    /// `--collect`: the envelope refused the path of every generated pose; nothing moved.
+    #[error(
+        "the [safety] envelope refuses the path of every one of the {poses} generated poses \
+         (pose 0: {first}); nothing moved: widen the envelope or lower --max-tilt-deg, \
+         --max-roll-deg"
+    )]
+    EnvelopeRefusesAll { poses: usize, first: String },
+    #[error("the camera: {0}")]
+    Camera(String),
     #[error("OpenCV: {0}")]
     OpenCv(#[from] opencv::Error),
     #[error("unexpected OpenCV data: {0}")]
@@ -62,7 +71,7 @@ impl CalibError {
     pub fn is_input_error(&self) -> bool {
         !matches!(
             self,
-            Self::OpenCv(_) | Self::OpenCvLayout(_) | Self::Robot(_)
+            Self::OpenCv(_) | Self::OpenCvLayout(_) | Self::Robot(_) | Self::Camera(_)
         )
     }
 }

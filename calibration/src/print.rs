@@ -11,7 +11,7 @@ use opencv::core::{self, Mat, Scalar};
 use opencv::prelude::*;
 
 use crate::CalibError;
-use crate::board::Dictionary;
+use camera_adapter::detector::aruco::Dictionary;
 
 /// Largest printable image side (pixels): A0 at 600 dpi is ~28 000.
 pub const MAX_SIDE_PX: f64 = 30_000.0;
@@ -100,9 +100,8 @@ pub fn marker_image(
     side_mm: f64,
     px_per_mm: f64,
 ) -> Result<Mat, CalibError> {
-    let dict = aruco::get_predefined_dictionary(dictionary.opencv())?;
-    let count = dict.bytes_list().rows();
-    if !(0..count).contains(&id) {
+    let dict = dictionary.opencv()?;
+    if !u32::try_from(id).is_ok_and(|i| i < dictionary.len()) {
         return Err(CalibError::BadOption {
             option: "--id",
             value: id.to_string(),
@@ -134,12 +133,16 @@ mod tests {
     use super::*;
     use crate::board::{BoardDetector, BoardKind, BoardSpec};
 
+    fn aruco_4x4_50() -> Dictionary {
+        Dictionary::from_name("aruco_4x4_50").unwrap()
+    }
+
     #[test]
     fn printed_boards_are_found_whole_by_the_detector() {
         for kind in [
             BoardKind::Chessboard,
             BoardKind::Charuco {
-                dictionary: Dictionary::Aruco4x4_50,
+                dictionary: aruco_4x4_50(),
                 marker_m: 0.022,
             },
         ] {
@@ -165,12 +168,12 @@ mod tests {
 
     #[test]
     fn a_printed_marker_has_its_quiet_zone_and_bad_ids_are_refused() {
-        let m = marker_image(Dictionary::Apriltag36h11, 0, 100.0, 2.0).unwrap();
+        let m = marker_image(Dictionary::APRILTAG_36H11, 0, 100.0, 2.0).unwrap();
         assert_eq!((m.cols(), m.rows()), (300, 300));
         assert_eq!(*m.at_2d::<u8>(10, 10).unwrap(), 255);
         assert_eq!(*m.at_2d::<u8>(55, 55).unwrap(), 0, "the black border");
         assert!(matches!(
-            marker_image(Dictionary::Aruco4x4_50, 50, 100.0, 2.0),
+            marker_image(aruco_4x4_50(), 50, 100.0, 2.0),
             Err(CalibError::BadOption { option: "--id", .. })
         ));
     }

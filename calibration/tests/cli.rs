@@ -8,10 +8,9 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use calibration::board::{BoardDetector, BoardKind, BoardSpec, Dictionary};
 use calibration::collect::{CollectPlan, SimBoardCapture};
 use calibration::handeye::{PoseMmDeg, Sample};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use servo::handeye::HandEye;
 
 fn exe() -> Command {
@@ -25,6 +24,23 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
+/// The JSON object a successful run printed.
+fn json_ok(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Every key of `keys` is in the printed object `j`.
+fn assert_keys(j: &serde_json::Value, keys: &[&str]) {
+    for k in keys {
+        assert!(j.get(k).is_some(), "missing {k}: {j}");
+    }
+}
+
 fn config(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../config")
@@ -35,13 +51,7 @@ fn config(name: &str) -> PathBuf {
 fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
     let dir = scratch("intrinsics");
     let r = common::paper_renderer();
-    let det = BoardDetector::new(BoardSpec {
-        kind: BoardKind::Chessboard,
-        cols: 10,
-        rows: 7,
-        square_m: 0.03,
-    })
-    .unwrap();
+    let det = common::chessboard();
     let poses = common::calibration_views(0.3, 0.21);
     let mut files = Vec::new();
     for (i, (img, _)) in common::render_views(&r, &det, &poses[..8], 3)
@@ -77,29 +87,25 @@ fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
         .args(&files)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let j = json_ok(&out);
+    assert_keys(
+        &j,
+        &[
+            "fx",
+            "fy",
+            "cx",
+            "cy",
+            "k1",
+            "k2",
+            "p1",
+            "p2",
+            "rms_px",
+            "width",
+            "height",
+            "images_used",
+            "images_rejected",
+        ],
     );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    for k in [
-        "fx",
-        "fy",
-        "cx",
-        "cy",
-        "k1",
-        "k2",
-        "p1",
-        "p2",
-        "rms_px",
-        "width",
-        "height",
-        "images_used",
-        "images_rejected",
-    ] {
-        assert!(j.get(k).is_some(), "missing {k}: {j}");
-    }
     assert_eq!(j["images_used"], 8);
     let s = camera_adapter::config::load_settings(&camera_toml).unwrap();
     assert!(
@@ -134,24 +140,10 @@ fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
 #[test]
 fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
     let dir = scratch("hand-eye");
-    let det = BoardDetector::new(BoardSpec {
-        kind: BoardKind::Charuco {
-            dictionary: Dictionary::Aruco4x4_50,
-            marker_m: 0.022,
-        },
-        cols: 10,
-        rows: 7,
-        square_m: 0.03,
-    })
-    .unwrap();
+    let det = common::charuco();
     let board = det.render_board(0.02).unwrap();
-    let m_ex = HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
-        .unwrap()
-        .m_ex;
-    let cam0 = Isometry3::from_parts(
-        Translation3::new(0.6, 0.0, 0.75),
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-    );
+    let m_ex = common::true_m_ex();
+    let cam0 = common::start_camera();
     let base_from_board = SimBoardCapture::board_ahead(&board, &cam0, 0.6);
     let plan = CollectPlan {
         poses: 8,
@@ -181,20 +173,7 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
     std::fs::write(&samples_json, serde_json::to_string(&samples).unwrap()).unwrap();
     let robot_toml = dir.join("robot.toml");
     std::fs::copy(config("robot.toml"), &robot_toml).unwrap();
-    let board_args = [
-        "--board",
-        "charuco",
-        "--cols",
-        "10",
-        "--rows",
-        "7",
-        "--square-mm",
-        "30",
-        "--marker-mm",
-        "22",
-        "--dictionary",
-        "aruco_4x4_50",
-    ];
+    let board_args = common::CHARUCO_ARGS;
     let out = exe()
         .arg("hand-eye")
         .args(board_args)
@@ -206,21 +185,17 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
         .arg(&robot_toml)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let j = json_ok(&out);
+    assert_keys(
+        &j,
+        &[
+            "translation_mm",
+            "rotation_vector_deg",
+            "methods",
+            "residual_mm",
+            "residual_deg",
+        ],
     );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    for k in [
-        "translation_mm",
-        "rotation_vector_deg",
-        "methods",
-        "residual_mm",
-        "residual_deg",
-    ] {
-        assert!(j.get(k).is_some(), "missing {k}: {j}");
-    }
     assert!(j["methods"].get("tsai").is_some() && j["methods"].get("park").is_some());
     let s = robot_adapter::config::load_jog(&robot_toml, None, None).unwrap();
     let (et, er) = (
@@ -259,20 +234,7 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
 fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
     let dir = scratch("collect");
     let samples = dir.join("samples.json");
-    let board_args = [
-        "--board",
-        "charuco",
-        "--cols",
-        "10",
-        "--rows",
-        "7",
-        "--square-mm",
-        "30",
-        "--marker-mm",
-        "22",
-        "--dictionary",
-        "aruco_4x4_50",
-    ];
+    let board_args = common::CHARUCO_ARGS;
     // The system's own IPC root, where the robot's fault latch lives.
     let root = dir.join("ipc");
     std::fs::create_dir_all(&root).unwrap();
@@ -320,12 +282,7 @@ fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
         .arg(&samples)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let j = json_ok(&out);
     // camera-sim-image.toml's true M_ex: the paper's (eq 15) translation.
     let t: Vec<f64> = j["translation_mm"]
         .as_array()
@@ -357,4 +314,193 @@ fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("cols + rows odd"));
+}
+
+/// The flange poses `--collect` visits with `robot.toml`'s sim driver, in order (the plan's
+/// camera moves through robot.toml's calibrated `[hand_eye]`, about the start camera).
+fn planned_flange_poses(
+    robot: &robot_adapter::config::Settings,
+    plan: &CollectPlan,
+) -> Vec<Isometry3<f64>> {
+    let robot_adapter::config::DriverSettings::Sim(sim) = &robot.driver else {
+        panic!("robot.toml's driver is not sim");
+    };
+    let he = robot.hand_eye.m_ex;
+    plan.camera_moves()
+        .iter()
+        .map(|m| sim.initial_pose * he * m * he.inverse())
+        .collect()
+}
+
+#[test]
+fn collect_from_a_files_camera_takes_one_image_per_settled_pose_and_calibrates() {
+    let dir = scratch("collect-files");
+    let robot_toml = config("robot.toml");
+    let robot = robot_adapter::config::load_jog(&robot_toml, None, None).unwrap();
+    let plan = CollectPlan {
+        poses: 10,
+        board_distance_m: 0.6,
+        max_tilt_rad: 20f64.to_radians(),
+        max_roll_rad: 20f64.to_radians(),
+    };
+    // A real camera's images: the board rendered at the poses the robot will settle at, seen
+    // through the true M_ex (the paper's), in the order the files source replays them.
+    let det = common::charuco();
+    let board = det.render_board(0.02).unwrap();
+    let m_ex = common::true_m_ex();
+    let flanges = planned_flange_poses(&robot, &plan);
+    let robot_adapter::config::DriverSettings::Sim(sim) = &robot.driver else {
+        unreachable!()
+    };
+    let base_from_board = SimBoardCapture::board_ahead(&board, &(sim.initial_pose * m_ex), 0.6);
+    let r = common::paper_renderer();
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    for (i, flange) in flanges.iter().enumerate() {
+        let out = r
+            .render_board(
+                &board,
+                &((flange * m_ex).inverse() * base_from_board),
+                &common::options(60 + i as u64),
+            )
+            .unwrap();
+        out.image
+            .save(frames.join(format!("f{i:02}.png")).to_str().unwrap())
+            .unwrap();
+    }
+    let mut camera: toml::Table =
+        toml::from_str(&std::fs::read_to_string(config("camera-aruco.toml")).unwrap()).unwrap();
+    camera["files"]["path"] = "frames".into();
+    let camera_toml = dir.join("camera.toml");
+    std::fs::write(&camera_toml, toml::to_string(&camera).unwrap()).unwrap();
+
+    let samples = dir.join("samples.json");
+    let root = dir.join("ipc");
+    std::fs::create_dir_all(&root).unwrap();
+    let out = exe()
+        .env("VSERVO_IPC_ROOT", &root)
+        .env_remove("STATE_DIRECTORY")
+        .args(["hand-eye", "--collect", "--poses", "10"])
+        .args(common::CHARUCO_ARGS)
+        .arg("--robot")
+        .arg(&robot_toml)
+        .arg("--camera")
+        .arg(&camera_toml)
+        .arg("--samples")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    let report = json_ok(&out);
+    let list: Vec<Sample> =
+        serde_json::from_str(&std::fs::read_to_string(&samples).unwrap()).unwrap();
+    assert_eq!(list.len(), 10, "{report}");
+    for (i, s) in list.iter().enumerate() {
+        // Sample i is file i, pixel for pixel, at the pose the robot reported there.
+        let read = |p: &Path| {
+            opencv::imgcodecs::imread(p.to_str().unwrap(), opencv::imgcodecs::IMREAD_UNCHANGED)
+                .unwrap()
+        };
+        let (got, want) = (
+            read(&dir.join(&s.image)),
+            read(&frames.join(format!("f{i:02}.png"))),
+        );
+        let diff = opencv::core::norm2(
+            &got,
+            &want,
+            opencv::core::NORM_INF,
+            &opencv::core::no_array(),
+        )
+        .unwrap();
+        assert!(
+            diff == 0.0,
+            "sample {i}: {} differs from f{i:02}.png",
+            s.image
+        );
+        let d =
+            (s.flange_pose.isometry().translation.vector - flanges[i].translation.vector).norm();
+        assert!(d < 1e-4, "sample {i}: flange {d} m from the planned pose");
+    }
+    let j = json_ok(
+        &exe()
+            .arg("hand-eye")
+            .args(common::CHARUCO_ARGS)
+            .arg("--intrinsics")
+            .arg(&camera_toml)
+            .arg("--samples")
+            .arg(&samples)
+            .output()
+            .unwrap(),
+    );
+    let t: Vec<f64> = j["translation_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() * 1e-3)
+        .collect();
+    let err = (Vector3::new(t[0], t[1], t[2]) - m_ex.translation.vector).norm() * 1e3;
+    eprintln!("files camera: M_ex {err:.3} mm from the truth");
+    assert!(err < 2.0, "{err} mm: {j}");
+
+    // Fewer images than poses: the source runs out, the run fails (exit 1) and writes nothing.
+    std::fs::remove_file(&samples).unwrap();
+    std::fs::remove_file(frames.join("f09.png")).unwrap();
+    let out = exe()
+        .env("VSERVO_IPC_ROOT", &root)
+        .env_remove("STATE_DIRECTORY")
+        .args(["hand-eye", "--collect", "--poses", "10"])
+        .args(common::CHARUCO_ARGS)
+        .arg("--robot")
+        .arg(&robot_toml)
+        .arg("--camera")
+        .arg(&camera_toml)
+        .arg("--samples")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("ran out of images"), "{err}");
+    assert!(!samples.exists());
+}
+
+#[test]
+fn collect_refused_at_every_pose_by_the_envelope_exits_2_naming_it_and_writes_nothing() {
+    let dir = scratch("collect-refused");
+    let mut robot: toml::Table =
+        toml::from_str(&std::fs::read_to_string(config("robot.toml")).unwrap()).unwrap();
+    // 0.5 mm from the start: every pose's first step is beyond it.
+    robot["safety"]["max_distance_from_start_mm"] = 0.5.into();
+    let robot_toml = dir.join("robot.toml");
+    std::fs::write(&robot_toml, toml::to_string(&robot).unwrap()).unwrap();
+    let samples = dir.join("samples.json");
+    let root = dir.join("ipc");
+    std::fs::create_dir_all(&root).unwrap();
+    let out = exe()
+        .env("VSERVO_IPC_ROOT", &root)
+        .env_remove("STATE_DIRECTORY")
+        .args(["hand-eye", "--collect"])
+        .args(common::CHARUCO_ARGS)
+        .arg("--robot")
+        .arg(&robot_toml)
+        .arg("--camera")
+        .arg(config("camera-sim-image.toml"))
+        .arg("--samples")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(robot_toml.to_str().unwrap())
+            && err.contains("[safety] envelope refuses the path of every one of the 15")
+            && err.contains("max_distance_from_start_mm")
+            && err.contains("nothing moved"),
+        "{err}"
+    );
+    assert!(!samples.exists(), "no samples.json written");
+    let images = dir.join("images");
+    assert!(
+        std::fs::read_dir(&images).map_or(true, |mut d| d.next().is_none()),
+        "no image written"
+    );
 }

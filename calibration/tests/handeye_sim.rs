@@ -9,11 +9,11 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use calibration::CalibError;
-use calibration::board::{BoardDetector, BoardKind, BoardSpec, Dictionary, Found};
+use calibration::board::Found;
 use calibration::collect::{self, CollectPlan, MonotonicClock, Robot, SimBoardCapture};
 use calibration::handeye::{self, View};
 use ipc_types::MotionState;
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Isometry3, Point3, Vector2, Vector3};
 use opencv::core::Mat;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -22,34 +22,8 @@ use robot_adapter::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
 use robot_adapter::envelope::{Envelope, MotionTiming};
 use robot_adapter::sim::{SimConfig, SimDriver};
 use servo::camera::{Distortion, Intrinsics, project};
-use servo::handeye::HandEye;
 
-fn true_m_ex() -> Isometry3<f64> {
-    HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
-        .unwrap()
-        .m_ex
-}
-
-fn charuco() -> BoardDetector {
-    BoardDetector::new(BoardSpec {
-        kind: BoardKind::Charuco {
-            dictionary: Dictionary::Aruco4x4_50,
-            marker_m: 0.022,
-        },
-        cols: 10,
-        rows: 7,
-        square_m: 0.03,
-    })
-    .unwrap()
-}
-
-/// The start camera 0.6 m above the board, looking straight down.
-fn start_camera() -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(0.6, 0.0, 0.75),
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-    )
-}
+use common::{charuco, start_camera, true_m_ex};
 
 fn errors(m: &Isometry3<f64>) -> (f64, f64) {
     let t = true_m_ex();
@@ -191,14 +165,11 @@ fn envelope(workspace_min_m: Vector3<f64>) -> Envelope {
     }
 }
 
-fn collect_rendered(
-    workspace_min_m: Vector3<f64>,
-) -> (
-    Vec<calibration::handeye::Sample>,
-    Vec<collect::PoseOutcome>,
-    Vec<Mat>,
-    Recording,
-) {
+type Collected = Result<(Vec<calibration::handeye::Sample>, Vec<collect::PoseOutcome>), CalibError>;
+
+/// A collection of 15 poses with the sim driver at [`start_camera`] in `env`, the board
+/// rendered; the images captured, and the driver.
+fn collect_in(env: Envelope) -> (Collected, Vec<Mat>, Recording) {
     let det = charuco();
     let board = det.render_board(0.02).unwrap();
     let m_ex = true_m_ex();
@@ -211,7 +182,6 @@ fn collect_rendered(
         m_ex,
         common::options(40),
     );
-    let env = envelope(workspace_min_m);
     let mut driver = Recording {
         inner: SimDriver::new(SimConfig {
             initial_pose: flange0,
@@ -238,7 +208,7 @@ fn collect_rendered(
     };
     let mut images = Vec::new();
     let stop = AtomicBool::new(false);
-    let (samples, outcomes) = {
+    let collected = {
         let mut robot = Robot {
             driver: &mut driver,
             envelope: env,
@@ -257,13 +227,56 @@ fn collect_rendered(
             &mut save,
             &stop,
         )
-        .unwrap()
     };
+    (collected, images, driver)
+}
+
+fn collect_rendered(
+    workspace_min_m: Vector3<f64>,
+) -> (
+    Vec<calibration::handeye::Sample>,
+    Vec<collect::PoseOutcome>,
+    Vec<Mat>,
+    Recording,
+) {
+    let (collected, images, mut driver) = collect_in(envelope(workspace_min_m));
+    let (samples, outcomes) = collected.unwrap();
     // Back where it started, at rest.
+    let flange0 = start_camera() * true_m_ex().inverse();
     let end = driver.read_state(ipc_types::ipc::monotonic_ns()).unwrap();
     assert_eq!(end.motion, MotionState::Settled);
     assert!((end.pose.translation.vector - flange0.translation.vector).norm() < 1e-6);
     (samples, outcomes, images, driver)
+}
+
+#[test]
+fn an_envelope_that_refuses_every_pose_moves_nothing_and_says_so() {
+    // 0.1 mm from the start: every tilt's first step is out.
+    let env = Envelope {
+        max_distance_from_start_m: 1e-4,
+        ..envelope(Vector3::new(0.2, -0.6, 0.2))
+    };
+    let (collected, images, mut driver) = collect_in(env);
+    let e = collected.unwrap_err();
+    assert!(
+        matches!(e, CalibError::EnvelopeRefusesAll { poses: 15, .. }),
+        "{e}"
+    );
+    assert!(e.is_input_error());
+    let msg = e.to_string();
+    assert!(
+        msg.contains("[safety] envelope") && msg.contains("distance"),
+        "{msg}"
+    );
+    assert_eq!(driver.commands, 0, "no command sent");
+    assert!(images.is_empty(), "nothing captured");
+    let end = driver.read_state(ipc_types::ipc::monotonic_ns()).unwrap();
+    let flange0 = start_camera() * true_m_ex().inverse();
+    assert_eq!(
+        end.pose.to_homogeneous(),
+        flange0.to_homogeneous(),
+        "the pose unchanged to the bit"
+    );
 }
 
 #[test]

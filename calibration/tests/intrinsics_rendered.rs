@@ -5,21 +5,10 @@
 mod common;
 
 use calibration::CalibError;
-use calibration::board::{BoardDetector, BoardKind, BoardSpec, Dictionary};
+use calibration::board::{BoardDetector, BoardKind, BoardSpec};
 use calibration::intrinsics::{IntrinsicsResult, calibrate};
 use nalgebra::Vector2;
 use servo::camera::{Distortion, Intrinsics};
-
-fn chessboard() -> BoardDetector {
-    // 10 × 7 squares of 30 mm: 9 × 6 inner corners.
-    BoardDetector::new(BoardSpec {
-        kind: BoardKind::Chessboard,
-        cols: 10,
-        rows: 7,
-        square_m: 0.03,
-    })
-    .unwrap()
-}
 
 fn check_targets(label: &str, r: &IntrinsicsResult) {
     let p = Intrinsics::PAPER;
@@ -65,18 +54,11 @@ fn check_targets(label: &str, r: &IntrinsicsResult) {
 #[test]
 fn chessboard_views_give_the_paper_camera_within_the_targets() {
     let r = common::paper_renderer();
-    let det = chessboard();
+    let det = common::chessboard();
     let poses = common::calibration_views(0.3, 0.21);
     let views = common::render_views(&r, &det, &poses, 1);
     // Every corner the detector reports is where the renderer put it.
-    let mut worst: f64 = 0.0;
-    for (img, truth) in &views {
-        let found = det.find(&img.image).unwrap().expect("board found");
-        for (id, px) in found.ids.iter().zip(&found.image_px) {
-            let t = truth.corners_px[*id as usize].unwrap();
-            worst = worst.max((t - px).norm());
-        }
-    }
+    let (_, worst, _) = common::corner_errors(&det, &views);
     eprintln!(
         "chessboard: worst corner error {worst:.3} px over {} views",
         views.len()
@@ -91,29 +73,10 @@ fn chessboard_views_give_the_paper_camera_within_the_targets() {
 #[test]
 fn charuco_views_give_the_paper_camera_within_the_targets() {
     let r = common::paper_renderer();
-    let det = BoardDetector::new(BoardSpec {
-        kind: BoardKind::Charuco {
-            dictionary: Dictionary::Aruco4x4_50,
-            marker_m: 0.022,
-        },
-        cols: 10,
-        rows: 7,
-        square_m: 0.03,
-    })
-    .unwrap();
+    let det = common::charuco();
     let poses = common::calibration_views(0.3, 0.21);
     let views = common::render_views(&r, &det, &poses, 100);
-    let (mut worst, mut sum, mut n): (f64, f64, usize) = (0.0, 0.0, 0);
-    for (img, truth) in &views {
-        let found = det.find(&img.image).unwrap().expect("board found");
-        for (id, px) in found.ids.iter().zip(&found.image_px) {
-            let t = truth.corners_px[*id as usize].unwrap();
-            worst = worst.max((t - px).norm());
-            sum += (t - px).norm();
-            n += 1;
-        }
-    }
-    let mean = sum / n as f64;
+    let (mean, worst, n) = common::corner_errors(&det, &views);
     eprintln!("charuco: corner error mean {mean:.3} px, worst {worst:.3} px over {n} corners");
     // A wrong id would be a square (≥ 40 px) off.
     assert!(
@@ -128,7 +91,7 @@ fn charuco_views_give_the_paper_camera_within_the_targets() {
 #[test]
 fn bad_sets_are_refused_with_the_reason() {
     let r = common::paper_renderer();
-    let det = chessboard();
+    let det = common::chessboard();
     let poses = common::calibration_views(0.3, 0.21);
     let views = common::render_views(&r, &det, &poses[..6], 7);
     let mut images: Vec<_> = views.into_iter().map(|(i, _)| i).collect();
@@ -200,21 +163,16 @@ fn a_chessboard_turned_by_180_degrees_keeps_its_corner_order() {
     // cols + rows odd: the turned board is told apart by its black top-left square, so the
     // board pose (hand-eye) never flips.
     let r = common::paper_renderer();
-    let det = chessboard();
+    let det = common::chessboard();
     let poses = [
         common::view(0.3, 0.21, [0.0, 0.0, 0.7], 15.0, -10.0, 180.0),
         common::view(0.3, 0.21, [0.02, 0.01, 0.7], -20.0, 5.0, 170.0),
         common::view(0.3, 0.21, [0.0, 0.0, 0.7], 10.0, 20.0, -160.0),
     ];
-    for (img, truth) in common::render_views(&r, &det, &poses, 50) {
-        let found = det.find(&img.image).unwrap().expect("board found");
-        for (id, px) in found.ids.iter().zip(&found.image_px) {
-            let t = truth.corners_px[*id as usize].unwrap();
-            assert!(
-                (t - px).norm() < 0.5,
-                "{}: corner {id} at {px}, truth {t}",
-                img.name
-            );
-        }
-    }
+    // A reversed order would put corners a board's width off.
+    let (_, worst, n) = common::corner_errors(&det, &common::render_views(&r, &det, &poses, 50));
+    assert!(
+        worst < 0.5 && n == 3 * 54,
+        "worst corner error {worst} px of {n}"
+    );
 }

@@ -16,10 +16,11 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
-use calibration::board::{BoardDetector, BoardKind, BoardSpec, Dictionary};
+use calibration::board::{BoardDetector, BoardKind, BoardSpec};
 use calibration::collect::{self, CollectPlan};
 use calibration::handeye::{self, View};
 use calibration::{CalibError, NamedImage, Rejected, intrinsics, toml_out};
+use camera_adapter::detector::aruco::Dictionary;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use opencv::core::Mat;
 use opencv::imgcodecs;
@@ -82,7 +83,8 @@ enum Command {
     },
     /// A printable image of one fiducial marker (PNG) with a white quiet zone.
     PrintMarker {
-        #[arg(long, value_enum, default_value = "apriltag_36h11")]
+        /// OpenCV's predefined dictionary (apriltag_36h11, aruco_4x4_50, aruco_6x6_250, …).
+        #[arg(long, value_parser = dictionary, default_value = "apriltag_36h11")]
         dictionary: Dictionary,
         #[arg(long, default_value_t = 0)]
         id: i32,
@@ -117,8 +119,9 @@ struct BoardArgs {
     /// Side of one square (mm), as measured on the print.
     #[arg(long)]
     square_mm: f64,
-    /// ChArUco: the markers' dictionary.
-    #[arg(long, value_enum, default_value = "aruco_4x4_50")]
+    /// ChArUco: the markers' dictionary (OpenCV's predefined: aruco_4x4_50, aruco_6x6_250,
+    /// apriltag_36h11, …).
+    #[arg(long, value_parser = dictionary, default_value = "aruco_4x4_50")]
     dictionary: Dictionary,
     /// ChArUco: side of one marker (mm), as measured on the print.
     #[arg(long)]
@@ -148,6 +151,16 @@ struct CollectArgs {
     /// --collect: where the images go (default: next to --samples).
     #[arg(long)]
     image_dir: Option<PathBuf>,
+}
+
+/// `--dictionary NAME`: the names camera.toml's `[detector] dictionary` takes.
+fn dictionary(name: &str) -> Result<Dictionary, String> {
+    Dictionary::from_name(name).ok_or_else(|| {
+        format!(
+            "unknown dictionary {name:?}; one of: {}",
+            Dictionary::names().collect::<Vec<_>>().join(", ")
+        )
+    })
 }
 
 impl BoardArgs {

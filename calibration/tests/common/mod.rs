@@ -2,11 +2,89 @@
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 use calibration::NamedImage;
-use calibration::board::BoardDetector;
+use calibration::board::{BoardDetector, BoardKind, BoardSpec};
+use camera_adapter::detector::aruco::Dictionary;
+use camera_adapter::render::board::RenderedBoard;
 use camera_adapter::render::{RenderOptions, Renderer};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, MatTraitConst};
 use servo::camera::{Distortion, Intrinsics};
+use servo::handeye::HandEye;
+
+/// 10 × 7 squares of 30 mm (9 × 6 inner corners).
+pub fn chessboard() -> BoardDetector {
+    BoardDetector::new(BoardSpec {
+        kind: BoardKind::Chessboard,
+        cols: 10,
+        rows: 7,
+        square_m: 0.03,
+    })
+    .unwrap()
+}
+
+/// 10 × 7 squares of 30 mm with 22 mm markers of `aruco_4x4_50`: [`CHARUCO_ARGS`].
+pub fn charuco() -> BoardDetector {
+    BoardDetector::new(BoardSpec {
+        kind: BoardKind::Charuco {
+            dictionary: Dictionary::from_name("aruco_4x4_50").unwrap(),
+            marker_m: 0.022,
+        },
+        cols: 10,
+        rows: 7,
+        square_m: 0.03,
+    })
+    .unwrap()
+}
+
+/// [`charuco`] as vs-calibrate's options.
+pub const CHARUCO_ARGS: [&str; 12] = [
+    "--board",
+    "charuco",
+    "--cols",
+    "10",
+    "--rows",
+    "7",
+    "--square-mm",
+    "30",
+    "--marker-mm",
+    "22",
+    "--dictionary",
+    "aruco_4x4_50",
+];
+
+/// The paper's M_ex (eq 15), made a rotation.
+pub fn true_m_ex() -> Isometry3<f64> {
+    HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
+        .unwrap()
+        .m_ex
+}
+
+/// A start camera 0.6 m above the board, looking straight down.
+pub fn start_camera() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(0.6, 0.0, 0.75),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+    )
+}
+
+/// Corner errors (px) of `detector` against the renderer's truth over `views`: (mean, worst,
+/// corners compared).
+pub fn corner_errors(
+    detector: &BoardDetector,
+    views: &[(NamedImage, RenderedBoard)],
+) -> (f64, f64, usize) {
+    let (mut worst, mut sum, mut n): (f64, f64, usize) = (0.0, 0.0, 0);
+    for (img, truth) in views {
+        let found = detector.find(&img.image).unwrap().expect("board found");
+        for (id, px) in found.ids.iter().zip(&found.image_px) {
+            let t = truth.corners_px[*id as usize].unwrap();
+            worst = worst.max((t - px).norm());
+            sum += (t - px).norm();
+            n += 1;
+        }
+    }
+    (sum / n as f64, worst, n)
+}
 
 pub fn paper_renderer() -> Renderer {
     Renderer::new(Intrinsics::PAPER, Distortion::PAPER).unwrap()
@@ -79,7 +157,7 @@ pub fn render_views(
     detector: &BoardDetector,
     poses: &[Isometry3<f64>],
     seed: u64,
-) -> Vec<(NamedImage, camera_adapter::render::board::RenderedBoard)> {
+) -> Vec<(NamedImage, RenderedBoard)> {
     let board = detector.render_board(0.02).unwrap();
     poses
         .iter()
