@@ -23,6 +23,7 @@ pub use ipc_types::{ControllerState, MotionState};
 
 pub mod procs;
 pub mod python;
+pub mod scene;
 
 pub use procs::{Daemon, read_json, set, workspace_root};
 
@@ -575,6 +576,16 @@ impl Observer {
 /// The daemons' log level: `VSERVO_TEST_LOG`, else `info`.
 fn test_log() -> String {
     std::env::var("VSERVO_TEST_LOG").unwrap_or_else(|_| "info".into())
+}
+
+/// `vs-camera ARGS…` (built first), its output; `RUST_LOG=warn`.
+pub fn vs_camera(args: &[&str]) -> std::process::Output {
+    ensure_built();
+    Command::new(bin_dir().join("vs-camera"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("running vs-camera")
 }
 
 /// The scenario's desired end-effector position (m), see config/robot.toml.

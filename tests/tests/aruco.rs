@@ -4,7 +4,6 @@
 //! the start a rectangle cannot tell from none.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-use std::process::Command;
 use std::time::Duration;
 
 use camera_adapter::detector::aruco::Dictionary;
@@ -14,29 +13,9 @@ use camera_adapter::render::{RenderOptions, Renderer, Target};
 use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::{FeatureFrame, RobotState, services};
-use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{
-    DESIRED_EE_M, System, base_config, bin_dir, ensure_built, read, robot_config, set,
-};
-
-const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
-/// controller.toml's desired features (the paper's Table I).
-const TABLE_I: [[f64; 2]; 4] = [
-    [-0.3442, -0.1831],
-    [0.3331, -0.1916],
-    [0.3359, 0.2154],
-    [-0.3356, 0.2335],
-];
-
-fn vs_camera(args: &[&str]) -> std::process::Output {
-    ensure_built();
-    Command::new(bin_dir().join("vs-camera"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("running vs-camera")
-}
+use vservo_tests::{System, base_config, read, robot_config, scene, set, vs_camera};
 
 #[test]
 fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_the_ids() {
@@ -109,71 +88,53 @@ fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_
     assert_eq!(l.corners_px, [None; 4]);
 }
 
-fn rotation_of(t: &toml::Table) -> Matrix3<f64> {
-    let rows: Vec<Vec<f64>> = t["rotation"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| {
-            r.as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_float().unwrap())
-                .collect()
-        })
-        .collect();
-    Matrix3::from_fn(|i, j| rows[i][j])
+/// vs-robot and vs-camera in `sys` with these configs; the feature frames (from before the
+/// camera starts) and the node they are read through.
+fn start_robot_and_camera(
+    sys: &mut System,
+    robot: toml::Table,
+    camera: toml::Table,
+) -> (ipc::Node, Receiver<FeatureFrame>) {
+    let robot = sys.config("robot.toml", robot);
+    let camera = sys.config("camera.toml", camera);
+    let node = ipc::open_node("vs-test-aruco", &sys.ipc()).expect("node");
+    let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn("camera", "vs-camera", &camera, &[]);
+    (node, frames)
 }
 
-/// The TRUE hand-eye transform of a sim camera config (`[sim_points.hand_eye]`).
-fn true_hand_eye(camera: &toml::Table) -> Isometry3<f64> {
-    let he = camera["sim_points"]["hand_eye"].as_table().unwrap();
-    let t: Vec<f64> = he["translation_mm"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_float().unwrap() * 1e-3)
-        .collect();
-    let r = Rotation3::from_matrix(&rotation_of(he));
-    Isometry3::from_parts(
-        Translation3::new(t[0], t[1], t[2]),
-        UnitQuaternion::from_rotation_matrix(&r),
-    )
+/// A closed loop's outcome; the receivers go before the node they were opened through.
+struct Run {
+    summary: Summary,
+    frames: Vec<FeatureFrame>,
+    states: Receiver<RobotState>,
+    observer: vservo_tests::Observer,
+    _node: ipc::Node,
 }
 
-fn desired_ee() -> Isometry3<f64> {
-    let [r, p, y] = DESIRED_EE_RPY_DEG.map(f64::to_radians);
-    Isometry3::from_parts(
-        Translation3::from(Vector3::from(DESIRED_EE_M)),
-        UnitQuaternion::from_euler_angles(r, p, y),
-    )
-}
-
-fn state_pose(s: &RobotState) -> Isometry3<f64> {
-    let [x, y, z, w] = s.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::from(Vector3::from(s.translation_m)),
-        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-    )
-}
-
-/// The robot.toml `[sim]` start keys for an end-effector pose.
-fn set_start(robot: &mut toml::Table, start: &Isometry3<f64>) {
-    let (r, p, y) = start.rotation.euler_angles();
-    let t = start.translation.vector * 1e3;
-    let array = |v: [f64; 3]| toml::Value::Array(v.iter().map(|&x| x.into()).collect());
-    set(
-        robot,
-        "sim",
-        "initial_translation_mm",
-        array([t.x, t.y, t.z]),
-    );
-    set(
-        robot,
-        "sim",
-        "initial_rpy_deg",
-        array([r, p, y].map(f64::to_degrees)),
-    );
+/// Robot, camera and controller in `sys` with these configs, the controller writing its
+/// summary, until the controller exits (within `timeout`).
+fn run_loop(
+    sys: &mut System,
+    robot: toml::Table,
+    camera: toml::Table,
+    ctl: toml::Table,
+    timeout: Duration,
+) -> Run {
+    let ctl = sys.config("controller.toml", ctl);
+    let (node, frames) = start_robot_and_camera(sys, robot, camera);
+    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
+    let observer = sys.observer();
+    let summary_path = sys.spawn_controller_with_summary(&ctl);
+    let frames = sys.drain_until_exit_ok(&frames, "controller", timeout);
+    Run {
+        summary: read(&summary_path),
+        frames,
+        states,
+        observer,
+        _node: node,
+    }
 }
 
 #[test]
@@ -183,18 +144,20 @@ fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
     set(&mut camera, "trigger", "mode", "settled");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
-    let robot = sys.config("robot.toml", robot_config(50.0));
-    let camera = sys.config("camera.toml", camera);
-    let ctl = sys.config("controller.toml", ctl);
-    let node = ipc::open_node("vs-test-aruco", &sys.ipc()).expect("node");
-    let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
-    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
-    let mut obs = sys.observer();
-    let summary_path = sys.spawn_controller_with_summary(&ctl);
-    let got = sys.drain_until_exit_ok(&frames, "controller", Duration::from_mins(2));
-    let s: Summary = read(&summary_path);
+    // The node first: bound first, dropped last.
+    let Run {
+        _node: _kept,
+        summary: s,
+        frames: got,
+        states,
+        observer: mut obs,
+    } = run_loop(
+        &mut sys,
+        robot_config(50.0),
+        camera,
+        ctl,
+        Duration::from_mins(2),
+    );
     eprintln!(
         "marker loop: converged {} after {} steps, {} frames, final error {}",
         s.converged,
@@ -216,7 +179,7 @@ fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
         "end effector {err:?} m from the desired position"
     );
     let last = states.latest().expect("reading").expect("a robot state");
-    let angle = (desired_ee().inverse() * state_pose(&last))
+    let angle = (scene::desired_ee().inverse() * scene::state_pose(&last))
         .rotation
         .angle()
         .to_degrees();
@@ -231,13 +194,8 @@ fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
 fn first_frame(name: &str, camera: toml::Table, start: &Isometry3<f64>) -> FeatureFrame {
     let mut sys = System::new(name);
     let mut robot = robot_config(50.0);
-    set_start(&mut robot, start);
-    let robot = sys.config("robot.toml", robot);
-    let camera = sys.config("camera.toml", camera);
-    let node = ipc::open_node("vs-test-aruco", &sys.ipc()).expect("node");
-    let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
+    scene::set_start(&mut robot, start);
+    let (_node, frames) = start_robot_and_camera(&mut sys, robot, camera);
     let t0 = std::time::Instant::now();
     while t0.elapsed() < Duration::from_secs(30) {
         if let Some(f) = frames.latest().expect("reading")
@@ -257,16 +215,16 @@ fn first_frame(name: &str, camera: toml::Table, start: &Isometry3<f64>) -> Featu
 #[test]
 fn at_a_start_rolled_180_degrees_the_marker_gives_the_true_corners_the_rectangle_cannot() {
     let marker_camera = base_config("camera-sim-aruco.toml");
-    let m_ex = true_hand_eye(&marker_camera);
+    let m_ex = scene::true_hand_eye(&marker_camera).expect("the true hand-eye");
     let roll = Isometry3::from_parts(
         Translation3::new(0.0, 0.0, -0.1),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
     );
-    let start = desired_ee() * m_ex * roll * m_ex.inverse();
+    let start = scene::desired_ee() * m_ex * roll * m_ex.inverse();
     let marker = first_frame("aruco180m", marker_camera, &start);
     let rectangle = first_frame("aruco180r", base_config("camera-sim-image.toml"), &start);
     assert_eq!((marker.point_count, rectangle.point_count), (4, 4));
-    for (k, d) in TABLE_I.iter().enumerate() {
+    for (k, d) in scene::TABLE_I.iter().enumerate() {
         let (m, r) = (marker.normalized[k], rectangle.normalized[k]);
         eprintln!("point {k}: desired {d:?}, marker {m:.4?}, rectangle {r:.4?}");
         // 0.1 m further away: the view shrinks by ~0.6 / 0.7 about the centre.
@@ -291,54 +249,25 @@ fn at_a_start_rolled_180_degrees_the_marker_gives_the_true_corners_the_rectangle
 fn the_marker_loop_converges_from_a_start_rolled_180_degrees_about_the_optical_axis() {
     let mut sys = System::new("aruco180");
     let mut camera = base_config("camera-sim-aruco.toml");
-    let m_ex = true_hand_eye(&camera);
-    let desired_camera = desired_ee() * m_ex;
-    let corners = [(-0.1, -0.07), (0.1, -0.07), (0.1, 0.07), (-0.1, 0.07)];
-    let targets: Vec<toml::Value> = corners
-        .iter()
-        .map(|&(x, y)| {
-            let p = desired_camera * nalgebra::Point3::new(x, y, 0.6);
-            toml::Value::Array(vec![p.x.into(), p.y.into(), p.z.into()])
-        })
-        .collect();
-    set(
-        &mut camera,
-        "sim_points",
-        "target_points_m",
-        toml::Value::Array(targets),
-    );
     set(&mut camera, "trigger", "mode", "settled");
-    let desired: Vec<toml::Value> = corners
-        .iter()
-        .map(|&(x, y)| toml::Value::Array(vec![(x / 0.6).into(), (y / 0.6).into()]))
-        .collect();
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
-    set(
-        &mut ctl,
-        "",
-        "desired_features",
-        toml::Value::Array(desired),
-    );
-    let half_turn = Isometry3::from_parts(
-        Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
-    );
-    let start = desired_camera * half_turn * m_ex.inverse();
     let mut robot = robot_config(50.0);
-    set_start(&mut robot, &start);
-
-    let robot = sys.config("robot.toml", robot);
-    let camera = sys.config("camera.toml", camera);
-    let ctl = sys.config("controller.toml", ctl);
-    let node = ipc::open_node("vs-test-aruco", &sys.ipc()).expect("node");
-    let frames = Receiver::<FeatureFrame>::open(&node, services::FEATURES).expect("features");
-    sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn("camera", "vs-camera", &camera, &[]);
-    let states = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("states");
-    let summary_path = sys.spawn_controller_with_summary(&ctl);
-    let got = sys.drain_until_exit_ok(&frames, "controller", Duration::from_mins(4));
-    let s: Summary = read(&summary_path);
+    scene::turned_start(
+        &mut camera,
+        &mut ctl,
+        &mut robot,
+        &scene::desired_ee(),
+        std::f64::consts::PI,
+    )
+    .expect("the turned start");
+    let Run {
+        _node: _kept,
+        summary: s,
+        frames: got,
+        states,
+        ..
+    } = run_loop(&mut sys, robot, camera, ctl, Duration::from_mins(4));
     eprintln!(
         "180° start: converged {} after {} steps, {} frames, final error {}",
         s.converged,
@@ -354,7 +283,7 @@ fn the_marker_loop_converges_from_a_start_rolled_180_degrees_about_the_optical_a
     );
     std::thread::sleep(Duration::from_millis(300));
     let last = states.latest().expect("reading").expect("a robot state");
-    let end = desired_ee().inverse() * state_pose(&last);
+    let end = scene::desired_ee().inverse() * scene::state_pose(&last);
     let angle = end.rotation.angle().to_degrees();
     let dist = end.translation.vector.norm();
     eprintln!("end pose {angle:.2}° and {dist:.4} m from the desired pose");

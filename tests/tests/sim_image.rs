@@ -4,7 +4,6 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use camera_adapter::detector::{DetectLine, LineStatus};
@@ -15,15 +14,8 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{System, base_config, bin_dir, ensure_built, read, robot_config, set};
-
-const DESIRED_EE_RPY_DEG: [f64; 3] = [-178.3726, -0.7389, 90.6829];
-const TABLE_I: [[f64; 2]; 4] = [
-    [-0.3442, -0.1831],
-    [0.3331, -0.1916],
-    [0.3359, 0.2154],
-    [-0.3356, 0.2335],
-];
+use vservo_tests::scene::{DESIRED_EE_RPY_DEG, TABLE_I};
+use vservo_tests::{System, base_config, read, robot_config, set, vs_camera};
 
 fn sim_image_camera(trigger: &str) -> toml::Table {
     let mut camera = base_config("camera-sim-image.toml");
@@ -161,15 +153,6 @@ fn default_order(truth: &[Vector2<f64>; 4]) -> [Vector2<f64>; 4] {
         .min_by(|&a, &b| truth[a].norm().total_cmp(&truth[b].norm()))
         .unwrap_or(0);
     std::array::from_fn(|k| truth[(first + k) % 4])
-}
-
-fn vs_camera(args: &[&str]) -> std::process::Output {
-    ensure_built();
-    Command::new(bin_dir().join("vs-camera"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("running vs-camera")
 }
 
 /// `vs-camera teach --config <config> --out <out>`.

@@ -27,10 +27,29 @@ pub struct DemoArgs {
     /// (the UR driver, closing the loop through a vs-fake-ur started on its ports).
     #[arg(long, default_value = "robot.toml")]
     pub robot: String,
+    /// Start turned this far about the desired camera's optical axis (deg, sim driver), on a
+    /// compact target that stays in view all the way round; only the shipped law runs. 180 is
+    /// the start a rectangle cannot tell from none: use it with `camera-sim-aruco.toml`.
+    #[arg(long, allow_negative_numbers = true, value_parser = start_rotz_deg)]
+    pub start_rotz_deg: Option<f64>,
+}
+
+fn start_rotz_deg(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{s:?}: {e}"))?;
+    if (-180.0..=180.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v} is outside [-180, 180] degrees"))
+    }
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {
     if args.in_process {
+        if args.start_rotz_deg.is_some() {
+            anyhow::bail!(
+                "--start-rotz-deg is for the daemons; --in-process has its own 180° start"
+            );
+        }
         in_process::run()
     } else {
         daemons::run(args)
@@ -119,6 +138,40 @@ pub fn write_summary(v: &DemoSummary) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        demo: DemoArgs,
+    }
+
+    #[test]
+    fn a_turned_start_is_parsed_in_degrees_and_checked() {
+        let c = Cli::try_parse_from([
+            "demo",
+            "--camera",
+            "camera-sim-aruco.toml",
+            "--start-rotz-deg",
+            "180",
+        ])
+        .unwrap();
+        assert_eq!(c.demo.start_rotz_deg, Some(180.0));
+        assert_eq!(c.demo.camera, "camera-sim-aruco.toml");
+        let c = Cli::try_parse_from(["demo", "--start-rotz-deg", "-90"]).unwrap();
+        assert_eq!(c.demo.start_rotz_deg, Some(-90.0));
+        assert_eq!(
+            Cli::try_parse_from(["demo"]).unwrap().demo.start_rotz_deg,
+            None
+        );
+        for bad in ["181", "-200", "half", "NaN"] {
+            let e = Cli::try_parse_from(["demo", "--start-rotz-deg", bad])
+                .err()
+                .unwrap_or_else(|| panic!("{bad} accepted"))
+                .to_string();
+            assert!(e.contains("--start-rotz-deg"), "{bad}: {e}");
+        }
+    }
 
     #[test]
     fn the_demo_summary_has_the_documented_fields_and_reads_back() {

@@ -11,7 +11,7 @@ use controller::config::{ControllerConfig, validate};
 use controller::summary::Summary;
 use ipc_types::ipc::{self, IpcSettings, Receiver};
 use ipc_types::{RobotState, services};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 use super::{DemoArgs, DemoRun, DemoSummary, Pids, PoseError, Row, print_table, write_summary};
@@ -97,14 +97,6 @@ fn start_fake_ur(bins: &Path, dir: &Path, robot: &toml::Table) -> Result<Option<
     Ok(Some(fake))
 }
 
-fn state_pose(s: &RobotState) -> Isometry3<f64> {
-    let [x, y, z, w] = s.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::from(Vector3::from(s.translation_m)),
-        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-    )
-}
-
 pub fn run(args: &DemoArgs) -> Result<()> {
     let bins = build(false)?;
     let robot_config = load_config(&args.robot)?;
@@ -145,8 +137,26 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             ""
         }
     );
+    // A turned start: the shipped law only (the others' behaviour there is the study's,
+    // docs/STUDY.md "rotz 180°").
+    let laws = if args.start_rotz_deg.is_some() {
+        &LAWS[..1]
+    } else {
+        &LAWS[..]
+    };
+    if let Some(deg) = args.start_rotz_deg {
+        if driver != "sim" {
+            bail!(
+                "--start-rotz-deg sets the sim driver's start: use a robot.toml with driver = \"sim\""
+            );
+        }
+        println!(
+            "start: the desired camera turned {deg}° about its optical axis, on a 0.2 x 0.14 m \
+             target 0.6 m in front of it (controller.toml's desired features replaced by its view)\n"
+        );
+    }
     let mut runs = Vec::new();
-    for (kind, term) in LAWS {
+    for &(kind, term) in laws {
         let dir = crate::target_dir().join("demo").join(kind);
         std::fs::create_dir_all(&dir)?;
         let ipc = IpcSettings {
@@ -155,6 +165,18 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             ..IpcSettings::default()
         };
         let mut controller = load_config("controller.toml")?;
+        let mut camera_config = load_config(&args.camera)?;
+        let mut robot_config = robot_config.clone();
+        if let Some(deg) = args.start_rotz_deg {
+            vservo_tests::scene::turned_start(
+                &mut camera_config,
+                &mut controller,
+                &mut robot_config,
+                &desired,
+                deg.to_radians(),
+            )
+            .with_context(|| format!("config/{}", args.camera))?;
+        }
         let law = section(&mut controller, "law");
         law.insert("kind".into(), kind.into());
         law.insert("translation_term".into(), term.into());
@@ -166,7 +188,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             .desired
             .len();
         write_config(&dir, "robot.toml", robot_config.clone(), &ipc)?;
-        write_config(&dir, "camera.toml", load_config(&args.camera)?, &ipc)?;
+        write_config(&dir, "camera.toml", camera_config, &ipc)?;
         let summary_path = dir.join("summary.json");
         let _ = std::fs::remove_file(&summary_path);
 
@@ -250,7 +272,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             .all(|r| usize::from(r.features_in_view) == points);
         let (t_mm, r_deg) = match &last {
             Some(s) => {
-                let e = desired.inverse() * state_pose(s);
+                let e = desired.inverse() * vservo_tests::scene::state_pose(s);
                 let t = e.translation.vector * 1e3;
                 let r = e.rotation.scaled_axis().map(f64::to_degrees);
                 ([t.x, t.y, t.z], [r.x, r.y, r.z])
