@@ -82,6 +82,23 @@ pub const SEARCH_SIDE_PX: i32 = 1024;
 /// one marker's worth of corners from deciding a view).
 pub const MIN_CHARUCO_CORNERS: usize = 8;
 
+/// `cornerSubPix` at full resolution in a `2·half + 1` window (it must not reach the next
+/// corner).
+fn refine_corners(gray: &Mat, corners: &mut Vector<Point2f>, half: i32) -> Result<(), CalibError> {
+    imgproc::corner_sub_pix(
+        gray,
+        corners,
+        Size::new(half, half),
+        Size::new(-1, -1),
+        TermCriteria::new(
+            core::TermCriteria_Type::COUNT as i32 | core::TermCriteria_Type::EPS as i32,
+            50,
+            1e-3,
+        )?,
+    )?;
+    Ok(())
+}
+
 impl BoardDetector {
     /// Validates the sizes (errors name the option) and builds the OpenCV board.
     pub fn new(spec: BoardSpec) -> Result<Self, CalibError> {
@@ -271,17 +288,7 @@ impl BoardDetector {
             }
         }
         let half = (spacing / 3.0).floor().clamp(2.0, 11.0) as i32;
-        imgproc::corner_sub_pix(
-            gray,
-            &mut corners,
-            Size::new(half, half),
-            Size::new(-1, -1),
-            TermCriteria::new(
-                core::TermCriteria_Type::COUNT as i32 | core::TermCriteria_Type::EPS as i32,
-                50,
-                1e-3,
-            )?,
-        )?;
+        refine_corners(gray, &mut corners, half)?;
         let mut pts: Vec<Vector2<f64>> = corners
             .iter()
             .map(|p| Vector2::new(f64::from(p.x), f64::from(p.y)))
@@ -398,17 +405,7 @@ impl BoardDetector {
         };
         let gap_px = side_px / marker_m * (self.spec.square_m - marker_m) / 2.0;
         let half = (gap_px * 0.8).floor().clamp(2.0, 11.0) as i32;
-        imgproc::corner_sub_pix(
-            gray,
-            &mut corners,
-            Size::new(half, half),
-            Size::new(-1, -1),
-            TermCriteria::new(
-                core::TermCriteria_Type::COUNT as i32 | core::TermCriteria_Type::EPS as i32,
-                50,
-                1e-3,
-            )?,
-        )?;
+        refine_corners(gray, &mut corners, half)?;
         let max = self.corner_count();
         let mut out = Found {
             ids: Vec::with_capacity(ids.len()),

@@ -537,13 +537,12 @@ pub fn run_from_configs(
         )));
     }
     // The camera opens before the robot is touched: a camera that cannot start moves nothing.
-    let real = match &camera.source {
-        SourceSettings::SimImage(_) => None,
-        _ => {
-            let source = camera_adapter::config::open_source(&camera, None)
-                .map_err(|e| camera_err(format!("cannot open the camera: {e}")))?;
-            Some(SourceCapture::new(source).map_err(|e| camera_err(e.to_string()))?)
-        }
+    let real = if matches!(camera.source, SourceSettings::SimImage(_)) {
+        None
+    } else {
+        let source = camera_adapter::config::open_source(&camera, None)
+            .map_err(|e| camera_err(format!("cannot open the camera: {e}")))?;
+        Some(SourceCapture::new(source).map_err(|e| camera_err(e.to_string()))?)
     };
     let mut driver = robot_adapter::config::make_driver(&robot_settings.driver)
         .map_err(|e| CalibError::Robot(e.to_string()))?;
@@ -611,4 +610,91 @@ pub fn run_from_configs(
         poses,
         samples_file: samples.display().to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use ipc_types::{FeatureFrame, RobotState};
+    use opencv::core::{CV_8UC1, Scalar};
+
+    /// A camera whose frames carry these exposure stamps; frame k's pixels are all k.
+    struct Stamped {
+        stamps: Vec<u64>,
+        next: usize,
+        sink: Option<Box<dyn ImageSink>>,
+        images: bool,
+    }
+
+    impl FrameSource for Stamped {
+        fn name(&self) -> &'static str {
+            "stamped"
+        }
+        fn next_frame(
+            &mut self,
+            _latest: Option<&RobotState>,
+            _now_ns: u64,
+        ) -> Result<FeatureFrame, SourceError> {
+            let k = self.next;
+            let capture_ns = *self.stamps.get(k).ok_or(SourceError::EndOfStream)?;
+            self.next += 1;
+            let img =
+                Mat::new_rows_cols_with_default(4, 4, CV_8UC1, Scalar::all(k as f64)).unwrap();
+            if let Some(s) = self.sink.as_mut() {
+                s.image(&img, capture_ns);
+            }
+            Ok(FeatureFrame {
+                capture_ns,
+                ..FeatureFrame::default()
+            })
+        }
+        fn set_image_sink(&mut self, sink: Box<dyn ImageSink>) -> bool {
+            self.sink = Some(sink);
+            self.images
+        }
+    }
+
+    fn camera(stamps: Vec<u64>) -> SourceCapture {
+        SourceCapture::new(Box::new(Stamped {
+            stamps,
+            next: 0,
+            sink: None,
+            images: true,
+        }))
+        .unwrap()
+    }
+
+    fn level(m: &Mat) -> u8 {
+        *m.at_2d::<u8>(0, 0).unwrap()
+    }
+
+    #[test]
+    fn a_frame_exposed_before_the_robot_settled_is_never_taken() {
+        let mut c = camera(vec![1, 4, 9, 12, 30]);
+        let pose = Isometry3::identity();
+        // Settled at 5: frames 0 and 1 (stamps 1, 4) are stale, frame 2 is taken.
+        assert_eq!(level(&c.capture(&pose, 5, &MonotonicClock).unwrap()), 2);
+        assert_eq!(level(&c.capture(&pose, 12, &MonotonicClock).unwrap()), 3);
+        // Out of frames.
+        let e = c.capture(&pose, 100, &MonotonicClock).unwrap_err();
+        assert!(e.to_string().contains("ran out of images"), "{e}");
+        // Only stale frames: refused after MAX_STALE_FRAMES, none taken.
+        let mut c = camera(vec![1; MAX_STALE_FRAMES + 1]);
+        let e = c.capture(&pose, 5, &MonotonicClock).unwrap_err();
+        assert!(e.to_string().contains("after the robot settled"), "{e}");
+    }
+
+    #[test]
+    fn a_source_without_images_is_refused() {
+        let e = SourceCapture::new(Box::new(Stamped {
+            stamps: vec![],
+            next: 0,
+            sink: None,
+            images: false,
+        }))
+        .err()
+        .unwrap();
+        assert!(e.to_string().contains("produces no images"), "{e}");
+    }
 }

@@ -24,6 +24,31 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
+/// `vs-calibrate hand-eye --collect` of `poses` poses with [`common::CHARUCO_ARGS`]; `root`:
+/// the system's IPC root (where the robot's fault latch lives).
+fn collect(
+    root: &Path,
+    robot: &Path,
+    camera: &Path,
+    samples: &Path,
+    poses: usize,
+) -> std::process::Output {
+    std::fs::create_dir_all(root).unwrap();
+    exe()
+        .env("VSERVO_IPC_ROOT", root)
+        .env_remove("STATE_DIRECTORY")
+        .args(["hand-eye", "--collect", "--poses", &poses.to_string()])
+        .args(common::CHARUCO_ARGS)
+        .arg("--robot")
+        .arg(robot)
+        .arg("--camera")
+        .arg(camera)
+        .arg("--samples")
+        .arg(samples)
+        .output()
+        .unwrap()
+}
+
 /// The JSON object a successful run printed.
 fn json_ok(out: &std::process::Output) -> serde_json::Value {
     assert!(
@@ -235,33 +260,25 @@ fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
     let dir = scratch("collect");
     let samples = dir.join("samples.json");
     let board_args = common::CHARUCO_ARGS;
-    // The system's own IPC root, where the robot's fault latch lives.
     let root = dir.join("ipc");
-    std::fs::create_dir_all(&root).unwrap();
-    let collect = || {
-        exe()
-            .env("VSERVO_IPC_ROOT", &root)
-            .env_remove("STATE_DIRECTORY")
-            .args(["hand-eye", "--collect", "--poses", "12"])
-            .args(board_args)
-            .arg("--robot")
-            .arg(config("robot.toml"))
-            .arg("--camera")
-            .arg(config("camera-sim-image.toml"))
-            .arg("--samples")
-            .arg(&samples)
-            .output()
-            .unwrap()
+    let collect_sim = || {
+        collect(
+            &root,
+            &config("robot.toml"),
+            &config("camera-sim-image.toml"),
+            &samples,
+            12,
+        )
     };
     // A latched robot fault refuses the collection.
     let latch = root.join("vservo_robot-fault.json");
     std::fs::write(&latch, "{\"cause\": \"test\"}").unwrap();
-    let out = collect();
+    let out = collect_sim();
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("latched"));
     assert!(!samples.exists());
     std::fs::remove_file(&latch).unwrap();
-    let out = collect();
+    let out = collect_sim();
     assert!(
         out.status.success(),
         "{}",
@@ -376,21 +393,7 @@ fn collect_from_a_files_camera_takes_one_image_per_settled_pose_and_calibrates()
 
     let samples = dir.join("samples.json");
     let root = dir.join("ipc");
-    std::fs::create_dir_all(&root).unwrap();
-    let out = exe()
-        .env("VSERVO_IPC_ROOT", &root)
-        .env_remove("STATE_DIRECTORY")
-        .args(["hand-eye", "--collect", "--poses", "10"])
-        .args(common::CHARUCO_ARGS)
-        .arg("--robot")
-        .arg(&robot_toml)
-        .arg("--camera")
-        .arg(&camera_toml)
-        .arg("--samples")
-        .arg(&samples)
-        .output()
-        .unwrap();
-    let report = json_ok(&out);
+    let report = json_ok(&collect(&root, &robot_toml, &camera_toml, &samples, 10));
     let list: Vec<Sample> =
         serde_json::from_str(&std::fs::read_to_string(&samples).unwrap()).unwrap();
     assert_eq!(list.len(), 10, "{report}");
@@ -444,19 +447,7 @@ fn collect_from_a_files_camera_takes_one_image_per_settled_pose_and_calibrates()
     // Fewer images than poses: the source runs out, the run fails (exit 1) and writes nothing.
     std::fs::remove_file(&samples).unwrap();
     std::fs::remove_file(frames.join("f09.png")).unwrap();
-    let out = exe()
-        .env("VSERVO_IPC_ROOT", &root)
-        .env_remove("STATE_DIRECTORY")
-        .args(["hand-eye", "--collect", "--poses", "10"])
-        .args(common::CHARUCO_ARGS)
-        .arg("--robot")
-        .arg(&robot_toml)
-        .arg("--camera")
-        .arg(&camera_toml)
-        .arg("--samples")
-        .arg(&samples)
-        .output()
-        .unwrap();
+    let out = collect(&root, &robot_toml, &camera_toml, &samples, 10);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("ran out of images"), "{err}");
@@ -473,21 +464,13 @@ fn collect_refused_at_every_pose_by_the_envelope_exits_2_naming_it_and_writes_no
     let robot_toml = dir.join("robot.toml");
     std::fs::write(&robot_toml, toml::to_string(&robot).unwrap()).unwrap();
     let samples = dir.join("samples.json");
-    let root = dir.join("ipc");
-    std::fs::create_dir_all(&root).unwrap();
-    let out = exe()
-        .env("VSERVO_IPC_ROOT", &root)
-        .env_remove("STATE_DIRECTORY")
-        .args(["hand-eye", "--collect"])
-        .args(common::CHARUCO_ARGS)
-        .arg("--robot")
-        .arg(&robot_toml)
-        .arg("--camera")
-        .arg(config("camera-sim-image.toml"))
-        .arg("--samples")
-        .arg(&samples)
-        .output()
-        .unwrap();
+    let out = collect(
+        &dir.join("ipc"),
+        &robot_toml,
+        &config("camera-sim-image.toml"),
+        &samples,
+        15,
+    );
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(

@@ -355,6 +355,38 @@ impl Renderer {
         self.intrinsics.to_pixel(self.distortion.distort(n))
     }
 
+    /// The mean of `level` over `s × s` samples inside pixel (u, v), each sample's ideal
+    /// normalized coordinates bilinear in the lattice around the pixel.
+    pub(crate) fn supersampled(
+        &self,
+        u: usize,
+        v: usize,
+        s: usize,
+        level: impl Fn(f64, f64) -> f64,
+    ) -> f32 {
+        let lw = self.intrinsics.width as usize + 1;
+        let l = |i: usize, j: usize| {
+            let n = self.lattice[j * lw + i];
+            (f64::from(n[0]), f64::from(n[1]))
+        };
+        let (n00, n10, n01, n11) = (l(u, v), l(u + 1, v), l(u, v + 1), l(u + 1, v + 1));
+        let inv_s = 1.0 / s as f64;
+        let mut acc = 0.0;
+        for sj in 0..s {
+            let b = (sj as f64 + 0.5) * inv_s;
+            // Bilinear in the lattice: left and right edges at this sub-row.
+            let lx = n00.0 + (n01.0 - n00.0) * b;
+            let ly = n00.1 + (n01.1 - n00.1) * b;
+            let rx = n10.0 + (n11.0 - n10.0) * b;
+            let ry = n10.1 + (n11.1 - n10.1) * b;
+            for si in 0..s {
+                let a = (si as f64 + 0.5) * inv_s;
+                acc += level(lx + (rx - lx) * a, ly + (ry - ly) * a);
+            }
+        }
+        (acc * (1.0 / (s * s) as f64)) as f32
+    }
+
     /// Rasterizes a planar scene: `classify` maps an ideal normalized point to its class
     /// (`BACKGROUND`, `BOARD`, `PATTERN`); pixels whose lattice corners disagree, and those
     /// around `vertices_px`, are supersampled. Then clutter (kept clear of `keep_out_px`'s
@@ -394,30 +426,9 @@ impl Renderer {
         }
 
         let s = opts.supersample as usize;
-        let inv_s = 1.0 / s as f64;
-        let inv_ss = 1.0 / (s * s) as f64;
         let mut canvas = vec![0f32; w * h];
         let shade_mixed = |u: usize, v: usize| -> f32 {
-            let l = |i: usize, j: usize| {
-                let n = self.lattice[j * lw + i];
-                (f64::from(n[0]), f64::from(n[1]))
-            };
-            let (n00, n10, n01, n11) = (l(u, v), l(u + 1, v), l(u, v + 1), l(u + 1, v + 1));
-            let mut acc = 0.0;
-            for sj in 0..s {
-                let b = (sj as f64 + 0.5) * inv_s;
-                // Bilinear in the lattice: left and right edges at this sub-row.
-                let lx = n00.0 + (n01.0 - n00.0) * b;
-                let ly = n00.1 + (n01.1 - n00.1) * b;
-                let rx = n10.0 + (n11.0 - n10.0) * b;
-                let ry = n10.1 + (n11.1 - n10.1) * b;
-                for si in 0..s {
-                    let a = (si as f64 + 0.5) * inv_s;
-                    let c = classify(lx + (rx - lx) * a, ly + (ry - ly) * a);
-                    acc += levels[c as usize];
-                }
-            }
-            (acc * inv_ss) as f32
+            self.supersampled(u, v, s, |x, y| levels[classify(x, y) as usize])
         };
         for v in 0..h {
             let top = &codes[v * lw..(v + 1) * lw];

@@ -2,21 +2,17 @@
 //! Run with `--nocapture` to see the measured numbers (they are quoted in docs/DETECTOR.md).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-use std::sync::OnceLock;
+mod common;
 
 use camera_adapter::detector::{
     Detection, Detector, DetectorConfig, Hints, SearchMode, Status, ThresholdMode,
 };
-use camera_adapter::render::{Lighting, Occluder, RenderOptions, Rendered, Renderer, Target};
+use camera_adapter::render::{Lighting, Occluder, RenderOptions, Rendered, Target};
+use common::renderer;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2};
 use opencv::core::{CV_8UC1, CV_8UC3, Mat, Scalar};
 use proptest::prelude::*;
 use servo::camera::{Distortion, Intrinsics};
-
-fn renderer() -> &'static Renderer {
-    static R: OnceLock<Renderer> = OnceLock::new();
-    R.get_or_init(|| Renderer::new(Intrinsics::PAPER, Distortion::PAPER).unwrap())
-}
 
 fn detector() -> Detector {
     Detector::new(
@@ -97,12 +93,7 @@ fn assert_accuracy(
         eprintln!("{label}: pose {k}: errors px {e:.3?}");
         all.extend(e);
     }
-    let mean = all.iter().sum::<f64>() / all.len() as f64;
-    let max = all.iter().copied().fold(0.0, f64::max);
-    eprintln!(
-        "{label}: {} corners, mean {mean:.3} px, max {max:.3} px",
-        all.len()
-    );
+    let (mean, max) = common::mean_max(label, &all);
     assert!(mean <= mean_limit_px, "{label}: mean {mean}");
     assert!(max <= max_limit_px, "{label}: max {max}");
 }

@@ -4,19 +4,15 @@
 //! are quoted in docs/DETECTOR.md).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-use std::sync::OnceLock;
+mod common;
 
 use camera_adapter::detector::aruco::{Dictionary, MarkerConfig, MarkerDetector};
 use camera_adapter::detector::{DetectorConfig, Features, Status};
+use camera_adapter::render::RenderOptions;
 use camera_adapter::render::marker::{Marker, MarkerScene, RenderedMarkers};
-use camera_adapter::render::{RenderOptions, Renderer};
+use common::renderer;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-
-fn renderer() -> &'static Renderer {
-    static R: OnceLock<Renderer> = OnceLock::new();
-    R.get_or_init(|| Renderer::new(Intrinsics::PAPER, Distortion::PAPER).unwrap())
-}
 
 fn dict(name: &str) -> Dictionary {
     Dictionary::from_name(name).unwrap()
@@ -101,17 +97,11 @@ fn corners_are_within_0_2_px_on_average_at_5_to_60_degrees_tilt_in_every_diction
             eprintln!("{name} case {k}: errors px {e:.3?}");
             errs.extend(e);
         }
-        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-        let max = errs.iter().copied().fold(0.0, f64::max);
-        eprintln!(
-            "{name}: {} corners, mean {mean:.3} px, max {max:.3} px",
-            errs.len()
-        );
+        let (mean, _) = common::mean_max(name, &errs);
         all.extend(errs);
         assert!(mean <= 0.2, "{name}: mean {mean}");
     }
-    let mean = all.iter().sum::<f64>() / all.len() as f64;
-    eprintln!("all: {} corners, mean {mean:.3} px", all.len());
+    common::mean_max("all", &all);
 }
 
 /// The per-corner errors of configured marker `k` against rendered marker `m`.
@@ -312,10 +302,6 @@ fn markers_are_found_under_a_lighting_gradient_with_clutter() {
         assert_eq!(f.status, Status::Ok, "case {k}: {f:?}");
         errs.extend(marker_errors(&f, 0, &img, 0));
     }
-    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-    eprintln!(
-        "lighting gradient + clutter: {} corners, mean {mean:.3} px",
-        errs.len()
-    );
+    let (mean, _) = common::mean_max("lighting gradient + clutter", &errs);
     assert!(mean <= 0.2, "{mean}");
 }

@@ -588,6 +588,15 @@ pub fn vs_camera(args: &[&str]) -> std::process::Output {
         .expect("running vs-camera")
 }
 
+/// The JSON lines a successful run printed (`vs-camera detect`), one `T` each.
+pub fn json_lines<T: serde::de::DeserializeOwned>(out: &std::process::Output) -> Vec<T> {
+    assert!(out.status.success(), "{out:?}");
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect()
+}
+
 /// The scenario's desired end-effector position (m), see config/robot.toml.
 pub const DESIRED_EE_M: [f64; 3] = [0.568029, 0.020696, 0.548604];
 

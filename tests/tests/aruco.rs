@@ -15,7 +15,7 @@ use ipc_types::ipc::{self, Receiver};
 use ipc_types::{FeatureFrame, RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use vservo_tests::{System, base_config, read, robot_config, scene, set, vs_camera};
+use vservo_tests::{System, base_config, json_lines, read, robot_config, scene, set, vs_camera};
 
 #[test]
 fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_the_ids() {
@@ -57,13 +57,8 @@ fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_
         marker_png.to_str().unwrap(),
         rect_png.to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{out:?}");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let lines: Vec<DetectLine> = stdout
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("a DetectLine"))
-        .collect();
-    assert_eq!(lines.len(), 2, "{stdout}");
+    let lines: Vec<DetectLine> = json_lines(&out);
+    assert_eq!(lines.len(), 2, "{lines:?}");
     let m = &lines[0];
     assert_eq!(
         (m.status, m.ids.as_deref()),

@@ -15,7 +15,7 @@ use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
 use vservo_tests::scene::{DESIRED_EE_RPY_DEG, TABLE_I};
-use vservo_tests::{System, base_config, read, robot_config, set, vs_camera};
+use vservo_tests::{System, base_config, json_lines, read, robot_config, set, vs_camera};
 
 fn sim_image_camera(trigger: &str) -> toml::Table {
     let mut camera = base_config("camera-sim-image.toml");
@@ -183,13 +183,8 @@ fn detect_prints_one_json_line_per_image_and_exits_2_on_an_unreadable_one() {
     std::fs::write(&broken, b"not a PNG").expect("writing");
     let cfg = config.to_str().expect("utf-8");
     let out = vs_camera_detect(cfg, &[&tilted, &away]);
-    assert!(out.status.success(), "{out:?}");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let lines: Vec<DetectLine> = stdout
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("a DetectLine"))
-        .collect();
-    assert_eq!(lines.len(), 2, "{stdout}");
+    let lines: Vec<DetectLine> = json_lines(&out);
+    assert_eq!(lines.len(), 2, "{lines:?}");
     let ok = &lines[0];
     assert_eq!(ok.status, LineStatus::Ok, "{ok:?}");
     assert!(ok.file.ends_with("tilted.png"), "{ok:?}");

@@ -259,24 +259,20 @@ impl MarkerDetector {
                 0.0,
                 imgproc::INTER_AREA,
             )?;
-            aruco::detect_markers(
-                &self.small,
-                &self.dictionary,
-                &mut self.corners,
-                &mut self.ids,
-                &self.params,
-                &mut core::no_array(),
-            )?;
-        } else {
-            aruco::detect_markers(
-                image,
-                &self.dictionary,
-                &mut self.corners,
-                &mut self.ids,
-                &self.params,
-                &mut core::no_array(),
-            )?;
         }
+        let searched = if f > 1 {
+            self.small.input_array()?
+        } else {
+            image.input_array()?
+        };
+        aruco::detect_markers(
+            &searched,
+            &self.dictionary,
+            &mut self.corners,
+            &mut self.ids,
+            &self.params,
+            &mut core::no_array(),
+        )?;
 
         let n = self.config.count;
         let mut out = Features::lost(4 * n, SearchMode::FullFrame);
@@ -336,24 +332,7 @@ impl MarkerDetector {
             // cornerSubPix's window must stay inside the black border cell, away from the bits.
             let blur_win = (3.0 * refine.blur_sigma_px + 2.0).ceil();
             let half_win = blur_win.min((0.7 * cell).floor()).max(2.0) as i32;
-            self.subpix.clear();
-            for c in &coarse {
-                self.subpix.push(Point2f::new(c.x as f32, c.y as f32));
-            }
-            imgproc::corner_sub_pix(
-                image,
-                &mut self.subpix,
-                Size::new(half_win, half_win),
-                Size::new(-1, -1),
-                TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 0.01)?,
-            )?;
-            let mut seeds = coarse;
-            for (s, p) in seeds.iter_mut().zip(self.subpix.iter()) {
-                let q = V2::new(f64::from(p.x), f64::from(p.y));
-                if q.x.is_finite() && q.y.is_finite() && (q - *s).norm() <= f64::from(half_win) {
-                    *s = q;
-                }
-            }
+            let seeds = super::subpix_seeds(image, &mut self.subpix, coarse, half_win)?;
             // The edge refinement's profiles reach 3σ + 3 px plus the search into the marker:
             // they must stay in the black border cell.
             let search_px = 2.0;

@@ -608,6 +608,36 @@ impl From<&Detection> for Features {
 }
 
 /// Shoelace sum; positive for clockwise order in y-down image coordinates.
+/// `cornerSubPix` of four coarse corners in a `2·half_win + 1` window (`buf`: its reused
+/// point buffer). A corner it moved off the window or to a non-finite place (it can wander
+/// off a blunt or occluded corner) keeps its coarse position.
+fn subpix_seeds(
+    image: &(impl MatTraitConst + ToInputArray),
+    buf: &mut Vector<Point2f>,
+    coarse: [V2; 4],
+    half_win: i32,
+) -> Result<[V2; 4], DetectorError> {
+    buf.clear();
+    for c in &coarse {
+        buf.push(Point2f::new(c.x as f32, c.y as f32));
+    }
+    imgproc::corner_sub_pix(
+        image,
+        buf,
+        Size::new(half_win, half_win),
+        Size::new(-1, -1),
+        TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 0.01)?,
+    )?;
+    let mut seeds = coarse;
+    for (s, p) in seeds.iter_mut().zip(buf.iter()) {
+        let q = V2::new(f64::from(p.x), f64::from(p.y));
+        if q.x.is_finite() && q.y.is_finite() && (q - *s).norm() <= f64::from(half_win) {
+            *s = q;
+        }
+    }
+    Ok(seeds)
+}
+
 fn signed_area2(c: &[V2; 4]) -> f64 {
     (0..4)
         .map(|i| c[i].x * c[(i + 1) % 4].y - c[(i + 1) % 4].x * c[i].y)
@@ -814,25 +844,7 @@ impl Search<'_> {
             .subpix_half_window
             .unwrap_or_else(|| ((3.0 * config.blur_sigma_px + 2.0).ceil() as i32).clamp(3, 12));
         for cand in cands.iter().take(3) {
-            cv.subpix.clear();
-            for c in &cand.corners {
-                cv.subpix.push(Point2f::new(c.x as f32, c.y as f32));
-            }
-            imgproc::corner_sub_pix(
-                image,
-                &mut cv.subpix,
-                Size::new(half_win, half_win),
-                Size::new(-1, -1),
-                TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 0.01)?,
-            )?;
-            let mut seeds = cand.corners;
-            for (s, p) in seeds.iter_mut().zip(cv.subpix.iter()) {
-                let q = V2::new(f64::from(p.x), f64::from(p.y));
-                // cornerSubPix can wander off a blunt or occluded corner; keep the coarse seed then.
-                if q.x.is_finite() && q.y.is_finite() && (q - *s).norm() <= f64::from(half_win) {
-                    *s = q;
-                }
-            }
+            let seeds = subpix_seeds(image, &mut cv.subpix, cand.corners, half_win)?;
             // cornerSubPix seeds are within a pixel or so, but a coarse seed it rejected can be
             // off by a couple of coarse pixels at a blurred corner.
             let search = f64::from(1u32 << config.coarse_levels) + 2.0;

@@ -293,27 +293,8 @@ impl Renderer {
             .map(|n| scene.classify(f64::from(n[0]), f64::from(n[1])))
             .collect();
         let s = opts.supersample as usize;
-        let inv_s = 1.0 / s as f64;
-        let inv_ss = 1.0 / (s * s) as f64;
         let shade_mixed = |u: usize, v: usize| -> f32 {
-            let l = |i: usize, j: usize| {
-                let n = self.lattice[j * lw + i];
-                (f64::from(n[0]), f64::from(n[1]))
-            };
-            let (n00, n10, n01, n11) = (l(u, v), l(u + 1, v), l(u, v + 1), l(u + 1, v + 1));
-            let mut acc = 0.0f64;
-            for sj in 0..s {
-                let b = (sj as f64 + 0.5) * inv_s;
-                let lx = n00.0 + (n01.0 - n00.0) * b;
-                let ly = n00.1 + (n01.1 - n00.1) * b;
-                let rx = n10.0 + (n11.0 - n10.0) * b;
-                let ry = n10.1 + (n11.1 - n10.1) * b;
-                for si in 0..s {
-                    let a = (si as f64 + 0.5) * inv_s;
-                    acc += f64::from(scene.classify(lx + (rx - lx) * a, ly + (ry - ly) * a).1);
-                }
-            }
-            (acc * inv_ss) as f32
+            self.supersampled(u, v, s, |x, y| f64::from(scene.classify(x, y).1))
         };
         let mut canvas = vec![0f32; w * h];
         for v in 0..h {
