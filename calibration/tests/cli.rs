@@ -271,6 +271,7 @@ fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
         )
     };
     // A latched robot fault refuses the collection.
+    std::fs::create_dir_all(&root).unwrap();
     let latch = root.join("vservo_robot-fault.json");
     std::fs::write(&latch, "{\"cause\": \"test\"}").unwrap();
     let out = collect_sim();
