@@ -14,10 +14,8 @@ use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
-use servo::sim::TABLE_I;
-use vservo_tests::{
-    DESIRED_EE_RPY_DEG, System, base_config, json_lines, read, robot_config, run_tool, set,
-};
+use vservo_tests::scene::{DESIRED_EE_RPY_DEG, TABLE_I};
+use vservo_tests::{System, base_config, json_lines, read, robot_config, run_tool, set};
 
 fn sim_image_camera(trigger: &str) -> toml::Table {
     let mut camera = base_config("camera-sim-image.toml");
