@@ -180,6 +180,26 @@ pub struct Rendered {
     pub occluded: [bool; 4],
 }
 
+/// What [`Renderer::render_into`] reuses from frame to frame, so a steady render allocates
+/// nothing: the lattice's classes, the forced-supersample list, the float canvas (~8 MB for
+/// the paper's camera) and the blurred canvas (an OpenCV `Mat`, reallocated by OpenCV only
+/// when the size changes).
+#[derive(Default)]
+pub struct RenderScratch {
+    codes: Vec<u8>,
+    forced: Vec<(usize, usize)>,
+    canvas: Vec<f32>,
+    blurred: Mat,
+}
+
+impl std::fmt::Debug for RenderScratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RenderScratch")
+            .field("canvas_px", &self.canvas.len())
+            .finish_non_exhaustive()
+    }
+}
+
 /// Renders images for one camera; holds the precomputed undistortion lattice (~16 MB).
 pub struct Renderer {
     intrinsics: Intrinsics,
@@ -315,6 +335,39 @@ impl Renderer {
 
     /// Renders one frame.
     pub fn render(&self, target: &Target, opts: &RenderOptions) -> Result<Rendered, RenderError> {
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let mut data = vec![0; w as usize * h as usize];
+        let pattern_n = self.render_into(target, opts, &mut RenderScratch::default(), &mut data)?;
+        let corners_px = pattern_n.map(|n| self.ideal_to_px(n));
+        let in_image = corners_px.map(|c| self.intrinsics.contains(c, 0.0));
+        let reach = 3.0 * opts.blur_sigma_px + 2.0;
+        let occluded =
+            corners_px.map(|c| opts.occluders.iter().any(|o| occluder_near(o, c, reach)));
+        Ok(Rendered {
+            image: GrayImage {
+                width: w,
+                height: h,
+                data,
+            },
+            corners_px,
+            corners_normalized: pattern_n,
+            in_image,
+            occluded,
+        })
+    }
+
+    /// Renders one frame into `out` (`width × height` grey bytes of the intrinsics, rows
+    /// packed: the camera's image memory, e.g. a loaned shared-memory sample) with the
+    /// buffers of `scratch`; returns the pattern corners' ideal normalized coordinates.
+    /// Allocation-free once `scratch` has rendered a frame of this size, unless `opts` asks
+    /// for clutter or occluders.
+    pub fn render_into(
+        &self,
+        target: &Target,
+        opts: &RenderOptions,
+        scratch: &mut RenderScratch,
+        out: &mut [u8],
+    ) -> Result<[Vector2<f64>; 4], RenderError> {
         validate(opts)?;
         let pattern_n = ideal(&target.pattern)?;
         let board_n = target.board.as_ref().map(ideal).transpose()?;
@@ -331,23 +384,18 @@ impl Renderer {
         };
         let corners_px = pattern_n.map(|n| self.ideal_to_px(n));
         // Pixels holding a target vertex must be supersampled even if their corners agree.
-        let vertices: Vec<Vector2<f64>> = corners_px
+        let mut vertices = [Vector2::zeros(); 8];
+        let mut nv = 0;
+        for v in corners_px
             .iter()
             .copied()
             .chain(board_n.iter().flatten().map(|&n| self.ideal_to_px(n)))
-            .collect();
-        let image = self.rasterize(classify, &vertices, &corners_px, opts)?;
-        let in_image = corners_px.map(|c| self.intrinsics.contains(c, 0.0));
-        let reach = 3.0 * opts.blur_sigma_px + 2.0;
-        let occluded =
-            corners_px.map(|c| opts.occluders.iter().any(|o| occluder_near(o, c, reach)));
-        Ok(Rendered {
-            image,
-            corners_px,
-            corners_normalized: pattern_n,
-            in_image,
-            occluded,
-        })
+        {
+            vertices[nv] = v;
+            nv += 1;
+        }
+        self.rasterize_into(classify, &vertices[..nv], &corners_px, opts, scratch, out)?;
+        Ok(pattern_n)
     }
 
     /// Distorted pixel position of an ideal normalized point (eq 14 then eq 1).
@@ -366,21 +414,63 @@ impl Renderer {
         keep_out_px: &[Vector2<f64>],
         opts: &RenderOptions,
     ) -> Result<GrayImage, RenderError> {
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let mut data = vec![0; w as usize * h as usize];
+        let mut scratch = RenderScratch::default();
+        self.rasterize_into(
+            classify,
+            vertices_px,
+            keep_out_px,
+            opts,
+            &mut scratch,
+            &mut data,
+        )?;
+        Ok(GrayImage {
+            width: w,
+            height: h,
+            data,
+        })
+    }
+
+    /// [`Renderer::rasterize`] into `out` (the image's packed grey bytes) with the buffers of
+    /// `scratch`.
+    fn rasterize_into(
+        &self,
+        classify: impl Fn(f64, f64) -> u8,
+        vertices_px: &[Vector2<f64>],
+        keep_out_px: &[Vector2<f64>],
+        opts: &RenderOptions,
+        scratch: &mut RenderScratch,
+        out: &mut [u8],
+    ) -> Result<(), RenderError> {
         let (w, h) = (
             self.intrinsics.width as usize,
             self.intrinsics.height as usize,
         );
+        if out.len() != w * h {
+            return Err(RenderError::BadSize {
+                width: self.intrinsics.width,
+                height: self.intrinsics.height,
+            });
+        }
         let levels = [opts.background_level, opts.board_level, opts.pattern_level];
+        let RenderScratch {
+            codes,
+            forced,
+            canvas,
+            blurred,
+        } = scratch;
 
         // Class of every lattice point.
         let lw = w + 1;
-        let codes: Vec<u8> = self
-            .lattice
-            .iter()
-            .map(|n| classify(f64::from(n[0]), f64::from(n[1])))
-            .collect();
+        codes.clear();
+        codes.extend(
+            self.lattice
+                .iter()
+                .map(|n| classify(f64::from(n[0]), f64::from(n[1]))),
+        );
 
-        let mut forced: Vec<(usize, usize)> = Vec::new();
+        forced.clear();
         for c in vertices_px {
             let (cu, cv) = (c.x.round() as i64, c.y.round() as i64);
             for dv in -1..=1 {
@@ -396,7 +486,8 @@ impl Renderer {
         let s = opts.supersample as usize;
         let inv_s = 1.0 / s as f64;
         let inv_ss = 1.0 / (s * s) as f64;
-        let mut canvas = vec![0f32; w * h];
+        // Every pixel is written below.
+        canvas.resize(w * h, 0.0);
         let shade_mixed = |u: usize, v: usize| -> f32 {
             let l = |i: usize, j: usize| {
                 let n = self.lattice[j * lw + i];
@@ -432,13 +523,13 @@ impl Renderer {
                 };
             }
         }
-        for (u, v) in forced {
+        for &(u, v) in forced.iter() {
             canvas[v * w + u] = shade_mixed(u, v);
         }
 
         let mut rng = StdRng::seed_from_u64(opts.seed);
         {
-            let mut mat = Mat::new_rows_cols_with_data_mut(h as i32, w as i32, &mut canvas)?;
+            let mut mat = Mat::new_rows_cols_with_data_mut(h as i32, w as i32, &mut canvas[..])?;
             if opts.clutter > 0 {
                 draw_clutter(&mut mat, keep_out_px, opts, &mut rng)?;
             }
@@ -466,20 +557,20 @@ impl Renderer {
                 }
             }
         }
-        if opts.blur_sigma_px > 0.0 {
-            let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &canvas)?;
-            let mut dst = Mat::default();
+        let shaded: &[f32] = if opts.blur_sigma_px > 0.0 {
+            let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &canvas[..])?;
             imgproc::gaussian_blur(
                 &src,
-                &mut dst,
+                blurred,
                 Size::new(0, 0),
                 opts.blur_sigma_px,
                 opts.blur_sigma_px,
                 core::BORDER_REPLICATE,
             )?;
-            let blurred = core::MatTraitConstManual::data_typed::<f32>(&dst)?;
-            canvas.copy_from_slice(blurred);
-        }
+            core::MatTraitConstManual::data_typed::<f32>(&*blurred)?
+        } else {
+            &canvas[..]
+        };
         let noise = if opts.noise_sigma > 0.0 {
             Some(Normal::new(0.0, opts.noise_sigma as f32).map_err(|_| {
                 RenderError::InvalidOption("noise_sigma must be finite and non-negative")
@@ -487,19 +578,11 @@ impl Renderer {
         } else {
             None
         };
-        let data: Vec<u8> = canvas
-            .iter()
-            .map(|&g| {
-                let g = g + noise.map_or(0.0, |n| n.sample(&mut rng));
-                g.round().clamp(0.0, 255.0) as u8
-            })
-            .collect();
-
-        Ok(GrayImage {
-            width: w as u32,
-            height: h as u32,
-            data,
-        })
+        for (px, &g) in out.iter_mut().zip(shaded) {
+            let g = g + noise.map_or(0.0, |n| n.sample(&mut rng));
+            *px = g.round().clamp(0.0, 255.0) as u8;
+        }
+        Ok(())
     }
 }
 

@@ -44,12 +44,28 @@ pub enum SourceError {
     EndOfStream,
 }
 
-/// Where an image source hands every captured grey image (`[image_stream]` of vs-camera:
-/// [`crate::image_out::ImageOut`]), after detecting in it.
+/// Where an image source puts every captured grey image (`[image_stream]` of vs-camera:
+/// [`crate::image_out::ImageOut`], a loaned shared-memory sample; any in-memory consumer,
+/// e.g. a `Vec<u8>`).
+///
+/// Per frame: the source asks for [`ImageSink::buffer`] before capturing, writes the grey
+/// image into it (sim-image renders into it; the other sources decode or receive into a
+/// buffer of their own and copy or convert into it once), runs the detector on it in place,
+/// then calls [`ImageSink::filled`]. The daemon calls [`ImageSink::frame_published`] once the
+/// FeatureFrame detected in it is out (the image stream sends the sample then).
 pub trait ImageSink {
-    /// `grey`: the 8-bit grey image the detector ran on; `capture_ns`: its exposure stamp
-    /// (the frame's `capture_ns`).
-    fn image(&mut self, grey: &opencv::core::Mat, capture_ns: u64);
+    /// Memory for the next image: `width × height` bytes, rows packed (no padding). It may
+    /// hold an earlier image; the source overwrites all of it. `None`: no memory now (the
+    /// source captures into its own buffer and this image is not handed on).
+    fn buffer(&mut self, width: u32, height: u32) -> Option<&mut [u8]>;
+
+    /// The last [`ImageSink::buffer`] now holds the whole image, exposed at `capture_ns`
+    /// (the frame's `capture_ns`), and the detector has run on it.
+    fn filled(&mut self, capture_ns: u64);
+
+    /// The frame of the filled image has been published: pass the image on. Default: nothing
+    /// (a consumer that keeps the image in [`ImageSink::filled`]).
+    fn frame_published(&mut self) {}
 }
 
 /// A producer of feature frames.
@@ -82,10 +98,16 @@ pub trait FrameSource {
         None
     }
 
-    /// Hands every captured image to `sink` from now on. False for a source without images
+    /// Captures every image into `sink` from now on. False for a source without images
     /// (`sim-points`).
     fn set_image_sink(&mut self, sink: Box<dyn ImageSink>) -> bool {
         drop(sink);
         false
+    }
+
+    /// The sink [`FrameSource::set_image_sink`] gave, if any (the daemon tells it when a
+    /// frame is published).
+    fn image_sink(&mut self) -> Option<&mut dyn ImageSink> {
+        None
     }
 }

@@ -15,6 +15,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::prelude::*;
 
 use crate::ipc::{IpcError, Node, Pair, Svc, open_pair, service_error};
@@ -49,12 +50,42 @@ fn no_iceoryx2(spec: &StreamSpec) -> IpcError {
     }
 }
 
+/// Sample addresses whose pixel memory [`ImageSender`] has initialised (see
+/// [`ImageSender::loan`]); more than the pool holds (publisher loan + subscribers' buffers).
+const KNOWN_SAMPLES: usize = 64;
+
 /// The publishing end of the image stream.
 pub struct ImageSender {
     seq: core::cell::Cell<u64>,
     publisher: Publisher<Svc, CameraImage, ()>,
     notifier: Notifier<Svc>,
+    /// Samples whose pixels were zeroed once: a later loan of one finds its bytes initialised
+    /// (by that zeroing or the images written since), so they can be lent as `&mut [u8]`.
+    known: core::cell::RefCell<([usize; KNOWN_SAMPLES], usize)>,
     _pair: Pair<CameraImage>,
+}
+
+/// A loaned image sample: the camera writes the image into [`ImageLoan::pixels_mut`] (the
+/// shared memory subscribers will read), then [`ImageSender::send`]s it.
+pub struct ImageLoan {
+    sample: SampleMutUninit<Svc, MaybeUninit<CameraImage>, ()>,
+}
+
+impl ImageLoan {
+    /// The sample's pixel memory, [`IMAGE_MAX_BYTES`] bytes; an image of `meta` takes its
+    /// first `meta.bytes()`. It holds whatever an earlier image left there.
+    pub fn pixels_mut(&mut self) -> &mut [u8] {
+        let p: *mut CameraImage = self.sample.payload_mut().as_mut_ptr();
+        // SAFETY: the payload is ours until sent; its pixel bytes are initialised (zeroed by
+        // `ImageSender::loan` the first time this sample was lent, written only with bytes
+        // since), and the slice borrows `self` mutably, so nothing else touches them.
+        unsafe {
+            core::slice::from_raw_parts_mut(
+                core::ptr::addr_of_mut!((*p).pixels).cast::<u8>(),
+                IMAGE_MAX_BYTES,
+            )
+        }
+    }
 }
 
 impl ImageSender {
@@ -78,59 +109,65 @@ impl ImageSender {
             seq: core::cell::Cell::new(0),
             publisher,
             notifier,
+            known: core::cell::RefCell::new(([0; KNOWN_SAMPLES], 0)),
             _pair: pair,
         })
     }
 
-    /// Loans a sample, lets `fill` write the image's `meta.bytes()` bytes into it in place
-    /// (it must write every one of them and returns how many it wrote; the rest of the sample
-    /// is zeroed), then publishes it and notifies. Returns the image's `header.seq`.
+    fn send_err(reason: String) -> IpcError {
+        IpcError::Send {
+            service: CAMERA_IMAGE.name,
+            reason,
+        }
+    }
+
+    /// Loans a sample for the next image (one at a time: drop or send the last one first).
+    /// The first loan of each pool sample zeroes its pixels (2 MB, once per sample: at
+    /// start-up), so that every loan lends initialised bytes without writing them.
     ///
-    /// Allocation-free apart from iceoryx2's one small block per loan (the loan is attributed
-    /// to the publish, see [`crate::alloc`]).
-    pub fn publish(
-        &self,
-        meta: &ImageMeta,
-        fill: impl FnOnce(&mut [MaybeUninit<u8>]) -> usize,
-    ) -> Result<u64, IpcError> {
-        let name = CAMERA_IMAGE.name;
-        let send_err = |e: String| IpcError::Send {
-            service: name,
-            reason: e,
-        };
+    /// Allocation-free apart from iceoryx2's one small block per loan (attributed to the
+    /// publish, see [`crate::alloc`]).
+    pub fn loan(&self) -> Result<ImageLoan, IpcError> {
+        let mut sample = crate::alloc::attribute_publish(|| self.publisher.loan_uninit())
+            .map_err(|e| Self::send_err(format!("{e:?}")))?;
+        let p: *mut CameraImage = sample.payload_mut().as_mut_ptr();
+        let addr = p as usize;
+        let mut known = self.known.borrow_mut();
+        let (list, n) = &mut *known;
+        if !list[..*n].contains(&addr) {
+            // SAFETY: `p` points to the loaned payload, ours for writes until sent; the
+            // pixels are written as bytes through a raw pointer (no reference to uninitialised
+            // memory is made).
+            unsafe { core::ptr::addr_of_mut!((*p).pixels).write_bytes(0, 1) };
+            if *n < KNOWN_SAMPLES {
+                list[*n] = addr;
+                *n += 1;
+            }
+        }
+        Ok(ImageLoan { sample })
+    }
+
+    /// Publishes a loaned sample whose first `meta.bytes()` pixel bytes hold the image (the
+    /// rest of the pixels are zeroed) and notifies. Returns the image's `header.seq`.
+    pub fn send(&self, mut loan: ImageLoan, meta: &ImageMeta) -> Result<u64, IpcError> {
         let Some(n) = meta.bytes() else {
-            return Err(send_err(format!(
+            return Err(Self::send_err(format!(
                 "{}×{} (stride {}) does not fit the image stream's {IMAGE_MAX_BYTES} bytes",
                 meta.width, meta.height, meta.stride
             )));
         };
-        let mut sample = crate::alloc::attribute_publish(|| self.publisher.loan_uninit())
-            .map_err(|e| send_err(format!("{e:?}")))?;
-        let p: *mut CameraImage = sample.payload_mut().as_mut_ptr();
-        // SAFETY: `p` points to the loaned sample's payload, valid and exclusively ours for
-        // writes until it is sent; fields are written through raw pointers (no reference to
-        // uninitialised memory), and the pixels as `MaybeUninit<u8>`, which may be uninit.
-        let pixels: &mut [MaybeUninit<u8>] = unsafe {
-            core::slice::from_raw_parts_mut(
-                core::ptr::addr_of_mut!((*p).pixels).cast::<MaybeUninit<u8>>(),
-                IMAGE_MAX_BYTES,
-            )
-        };
-        let written = fill(&mut pixels[..n]);
-        if written != n {
-            return Err(send_err(format!("the image filled {written} of {n} bytes")));
-        }
-        for b in &mut pixels[n..] {
-            b.write(0);
-        }
+        loan.pixels_mut()[n..].fill(0);
         let seq = self.seq.get() + 1;
         let header = Header {
             seq,
             stamp_ns: crate::ipc::monotonic_ns(),
         };
-        // SAFETY: as above; after these writes every field and every byte of the payload is
-        // initialised (pixels: `fill` wrote the first `n`, the loop the rest), which is what
-        // `assume_init` requires.
+        let mut sample = loan.sample;
+        let p: *mut CameraImage = sample.payload_mut().as_mut_ptr();
+        // SAFETY: `p` points to the loaned payload, ours until sent; fields are written through
+        // raw pointers (no reference to uninitialised memory). After these writes every field
+        // is initialised, and so is every pixel byte (see `ImageLoan::pixels_mut`), which is
+        // what `assume_init` requires.
         let sample = unsafe {
             core::ptr::addr_of_mut!((*p).header).write(header);
             core::ptr::addr_of_mut!((*p).session_ns).write(meta.session_ns);
@@ -148,12 +185,38 @@ impl ImageSender {
             }
             sample.assume_init()
         };
-        sample.send().map_err(|e| send_err(format!("{e:?}")))?;
+        sample
+            .send()
+            .map_err(|e| Self::send_err(format!("{e:?}")))?;
         self.seq.set(seq);
         self.notifier
             .notify()
-            .map_err(|e| send_err(format!("{e:?}")))?;
+            .map_err(|e| Self::send_err(format!("{e:?}")))?;
         Ok(seq)
+    }
+
+    /// [`ImageSender::loan`], `fill` writes the image's `meta.bytes()` bytes in place (and
+    /// returns how many it wrote: all of them, or the image is refused), then
+    /// [`ImageSender::send`].
+    pub fn publish(
+        &self,
+        meta: &ImageMeta,
+        fill: impl FnOnce(&mut [u8]) -> usize,
+    ) -> Result<u64, IpcError> {
+        let Some(n) = meta.bytes() else {
+            return Err(Self::send_err(format!(
+                "{}×{} (stride {}) does not fit the image stream's {IMAGE_MAX_BYTES} bytes",
+                meta.width, meta.height, meta.stride
+            )));
+        };
+        let mut loan = self.loan()?;
+        let written = fill(&mut loan.pixels_mut()[..n]);
+        if written != n {
+            return Err(Self::send_err(format!(
+                "the image filled {written} of {n} bytes"
+            )));
+        }
+        self.send(loan, meta)
     }
 }
 

@@ -52,7 +52,7 @@ fn images_arrive_whole_in_place_and_publishing_allocates_only_iceoryx2s_loan_blo
         };
         let seq = tx
             .publish(&meta, |dst| {
-                dst.write_copy_of_slice(&source);
+                dst.copy_from_slice(&source);
                 source.len()
             })
             .unwrap();
@@ -85,7 +85,7 @@ fn images_arrive_whole_in_place_and_publishing_allocates_only_iceoryx2s_loan_blo
     };
     tx.publish(&small, |dst| {
         for (i, b) in dst.iter_mut().enumerate() {
-            b.write(i as u8 + 1);
+            *b = i as u8 + 1;
         }
         dst.len()
     })

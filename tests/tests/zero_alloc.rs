@@ -5,6 +5,10 @@
 //!
 //! The camera and the controller wait with `[realtime] spin_window_us`, the robot without.
 //!
+//! And the camera alone on rendered images with the image stream on (`source = "sim-image"`,
+//! `[image_stream]`): each frame is rendered into a loaned sample, detected there and sent
+//! after its FeatureFrame, with no allocation of its own.
+//!
 //! Asserted: none outside iceoryx2's publish. Inside it, iceoryx2 0.10 allocates one small block
 //! per loaned sample (upstream issue #101); that is asserted to be at most one per sample, so
 //! a regression there is caught too.
@@ -35,6 +39,64 @@ fn the_three_daemons_steady_state_loops_allocate_nothing_of_their_own_over_10000
 #[test]
 fn with_the_semaphore_event_the_steady_state_allocates_nothing_of_its_own() {
     steady_state(EventKind::Semaphore);
+}
+
+/// vs-camera on sim-image with the image stream: rendering into the loaned sample, the detector
+/// and both publishes allocate nothing of their own once warm. The robot sends states at
+/// 1 kHz, so the camera's loop cycles about 1000 times a second between its 10 frames.
+/// Only Rust's allocator is counted (OpenCV's C++ allocations: docs/BENCHMARKS.md).
+#[test]
+fn the_camera_rendering_into_the_image_stream_allocates_nothing_of_its_own() {
+    const CAMERA_CYCLES: u64 = 4_000;
+    let mut sys = System::new("zeroallocimage");
+    let mut robot = base_config("robot.toml");
+    set(&mut robot, "state", "rate_hz", 1000.0);
+    let robot = sys.config("robot.toml", robot);
+    let mut camera = base_config("camera-sim-image.toml");
+    set(&mut camera, "trigger", "mode", "rate");
+    set(&mut camera, "trigger", "frame_rate_hz", 10.0);
+    set(&mut camera, "image_stream", "enabled", true);
+    let camera = sys.config("camera.toml", camera);
+    let report = sys.dir.join("camera-alloc.json");
+    let (path, cycles) = (report.display().to_string(), CAMERA_CYCLES.to_string());
+    sys.spawn("robot", "vs-robot", &robot, &[]);
+    sys.spawn(
+        "camera",
+        "vs-camera",
+        &camera,
+        &["--alloc-report", &path, "--alloc-cycles", &cycles],
+    );
+    let t0 = Instant::now();
+    let r = loop {
+        if let Some(r) = read(&report) {
+            break r;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_mins(2),
+            "camera: no allocation report after 120 s\n{}",
+            sys.logs()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    sys.stop("camera", Duration::from_secs(10));
+    sys.stop("robot", Duration::from_secs(10));
+    let logs = sys.logs();
+    assert!(r.counting, "{r:?}");
+    assert_eq!(r.steady_cycles, CAMERA_CYCLES, "{r:?}");
+    // Frames and images went out in the window: a FeatureFrame publish and an image loan
+    // each per frame, at 10 frames/s for at least a second.
+    assert!(r.published >= 20, "published {} samples: {r:?}\n{logs}", r.published);
+    assert_eq!(
+        (r.other, r.first_alloc_cycle),
+        (0, None),
+        "camera: allocations of its own in the steady state: {r:?}\n{logs}"
+    );
+    assert!(r.in_publish <= r.published && r.allocations == r.in_publish, "{r:?}");
+    let line = logs
+        .lines()
+        .find(|l| l.contains("image stream") && l.contains("published="))
+        .unwrap_or_else(|| panic!("no image stream summary\n{logs}"));
+    assert!(line.contains("failed=0"), "{line}");
 }
 
 fn steady_state(event: EventKind) {

@@ -7,8 +7,9 @@
 //! `vs-camera detect --config camera.toml IMAGE...`: one JSON line per image.
 //! `vs-camera teach --config camera.toml --out desired.toml`: the desired-features file.
 //!
-//! `[image_stream] enabled = true` (image sources): every captured grey image is also published
-//! on `vservo/camera_image`, written in place into a loaned sample (`camera_adapter::image_out`).
+//! `[image_stream] enabled = true` (image sources): every grey image is captured into a loaned
+//! sample of `vservo/camera_image` and published after its FeatureFrame
+//! (`camera_adapter::image_out`).
 //!
 //! This file is the wiring: when to take a frame is `camera_adapter::trigger`, the
 //! configuration → exit 2, realtime, systemd notifications and reports skeleton is
@@ -140,6 +141,10 @@ impl FrameOut {
                 self.last_ns = now;
                 self.failing = false;
                 self.sender.send(&frame)?;
+                // The image it was detected in follows it (`[image_stream]`).
+                if let Some(images) = source.image_sink() {
+                    images.frame_published();
+                }
                 if let (Some(log), Some(t)) = (latency, source.last_detection()) {
                     let stage = match t.mode {
                         SearchMode::Track => 1,
@@ -203,7 +208,7 @@ fn run(s: &Settings, args: &RunArgs) -> Result<()> {
     let mut source = open_source(s, s.order_reference())
         .map_err(|e| anyhow!("opening the camera source: {e}"))?;
     let session_ns = monotonic_ns();
-    // `[image_stream]`: every captured image, written in place into a loaned sample.
+    // `[image_stream]`: every image captured into a loaned sample, sent after its frame.
     let images = if s.image_stream {
         let out = ImageOut::new(ImageSender::open(&node)?, session_ns);
         let counts = (out.published.clone(), out.failed.clone());

@@ -123,4 +123,8 @@ impl FrameSource for Files {
         self.pipeline.set_sink(sink);
         true
     }
+
+    fn image_sink(&mut self) -> Option<&mut dyn crate::source::ImageSink> {
+        self.pipeline.sink()
+    }
 }

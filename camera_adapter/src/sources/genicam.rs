@@ -1,8 +1,8 @@
 //! `genicam`: GigE Vision / USB3 Vision cameras through Aravis (cargo feature `genicam`,
 //! Debian `libaravis-dev` 0.8). The camera runs in continuous acquisition with a small pool
 //! of buffers; each `next_frame` takes the newest completed buffer (older ones are returned
-//! to the pool, so a frame is never older than the call), converts Mono8 to a `Mat` and runs
-//! the detector. Only `Mono8` is accepted (`PixelFormat` is set to it at start).
+//! to the pool, so a frame is never older than the call) and runs the detector on it in
+//! place (with `[image_stream]`: on its one copy in the loaned sample). Only `Mono8` is accepted (`PixelFormat` is set to it at start).
 #![allow(unsafe_code)] // FFI or allocator: each block has its SAFETY comment
 
 use std::time::Duration;
@@ -10,7 +10,7 @@ use std::time::Duration;
 use aravis::prelude::*;
 use aravis::{Buffer, BufferStatus, Camera, PixelFormat, Stream};
 use ipc_types::{FeatureFrame, RobotState};
-use opencv::core::{CV_8UC1, Mat, MatTraitConst, MatTraitManual};
+use opencv::core::Mat;
 use tracing::{debug_span, info, warn};
 
 use super::ImagePipeline;
@@ -47,7 +47,6 @@ pub struct GenICam {
     stream: Stream,
     pipeline: ImagePipeline,
     timeout_us: u64,
-    image: Mat,
 }
 
 impl std::fmt::Debug for GenICam {
@@ -116,7 +115,6 @@ impl GenICam {
             stream,
             pipeline,
             timeout_us: config.timeout.as_micros().min(u128::from(u64::MAX)) as u64,
-            image: Mat::default(),
         })
     }
 
@@ -132,8 +130,9 @@ impl GenICam {
         Ok(newest)
     }
 
-    /// Copies a Mono8 buffer into the reused `Mat`.
-    fn copy_into_image(&mut self, b: &Buffer) -> Result<(), SourceError> {
+    /// The Mono8 image of a completed buffer: its width, height and bytes (Aravis's memory,
+    /// valid until the buffer is pushed back).
+    fn mono8(b: &Buffer) -> Result<(i32, i32, &[u8]), SourceError> {
         if b.status() != BufferStatus::Success {
             return Err(SourceError::Decode(format!(
                 "buffer status {:?}",
@@ -154,19 +153,10 @@ impl GenICam {
                 "buffer of {len} bytes for a {w}x{h} image"
             )));
         }
-        // SAFETY: Aravis owns `len` readable bytes at `ptr` until the buffer is pushed back,
-        // which happens only after this copy.
+        // SAFETY: Aravis owns `len` readable bytes at `ptr` while the buffer is popped; the
+        // slice borrows `b`, which is pushed back only after its last use.
         let data = unsafe { std::slice::from_raw_parts(ptr.cast_const(), need) };
-        if self.image.rows() != h || self.image.cols() != w || self.image.typ() != CV_8UC1 {
-            self.image = Mat::new_rows_cols_with_default(h, w, CV_8UC1, 0.into())
-                .map_err(|e| SourceError::Decode(format!("image buffer: {e}")))?;
-        }
-        let dst = self
-            .image
-            .data_bytes_mut()
-            .map_err(|e| SourceError::Decode(format!("image buffer: {e}")))?;
-        dst.copy_from_slice(data);
-        Ok(())
+        Ok((w, h, data))
     }
 }
 
@@ -193,10 +183,15 @@ impl FrameSource for GenICam {
             let b = self.newest()?;
             (b, ipc_types::ipc::monotonic_ns())
         };
-        let copied = self.copy_into_image(&buffer);
+        // Detected in Aravis's buffer; with an image sink, copied once into its memory first
+        // (Aravis fills its own buffers, asynchronously: see docs/INTERFACE.md).
+        let frame = Self::mono8(&buffer).and_then(|(w, h, data)| {
+            let image = Mat::new_rows_cols_with_data(h, w, data)
+                .map_err(|e| SourceError::Decode(format!("image header: {e}")))?;
+            self.pipeline.frame(&image, capture_ns, latest)
+        });
         self.stream.push_buffer(buffer);
-        copied?;
-        self.pipeline.frame(&self.image, capture_ns, latest)
+        frame
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {
@@ -206,5 +201,9 @@ impl FrameSource for GenICam {
     fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
         self.pipeline.set_sink(sink);
         true
+    }
+
+    fn image_sink(&mut self) -> Option<&mut dyn crate::source::ImageSink> {
+        self.pipeline.sink()
     }
 }

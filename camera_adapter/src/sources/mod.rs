@@ -20,6 +20,7 @@ use ipc_types::{FeatureFrame, FrameStatus, RobotState};
 use nalgebra::Vector2;
 use opencv::core::{CV_8UC1, CV_8UC3, CV_8UC4, Mat, MatTraitConst, ToInputArray};
 use opencv::imgproc;
+use opencv::prelude::MatTraitConstManual;
 use servo::camera::{Distortion, Intrinsics};
 use tracing::debug_span;
 
@@ -51,14 +52,18 @@ impl std::fmt::Debug for AnyDetector {
     }
 }
 
-/// The corner detector with its order reference and a grey-conversion buffer.
+/// The corner detector with its order reference, a grey-conversion buffer and where the
+/// captured images go.
 pub struct ImagePipeline {
     detector: AnyDetector,
     intrinsics: Intrinsics,
     gray: Mat,
     last: Option<DetectionTiming>,
-    /// Gets every image [`ImagePipeline::frame`] detects in (`[image_stream]`).
+    /// Where every image [`ImagePipeline::capture_frame`] detects in is captured
+    /// (`[image_stream]`).
     sink: Option<Box<dyn ImageSink>>,
+    /// The image memory when no sink lends any (reused: allocated once).
+    own: Vec<u8>,
 }
 
 impl std::fmt::Debug for ImagePipeline {
@@ -107,6 +112,7 @@ impl ImagePipeline {
             gray: Mat::default(),
             last: None,
             sink: None,
+            own: Vec::new(),
         })
     }
 
@@ -114,32 +120,15 @@ impl ImagePipeline {
         &self.intrinsics
     }
 
-    /// Checks a captured 8-bit image (grey, BGR or BGRA) and returns the colour conversion
-    /// it needs (`None`: already grey).
-    fn gray_code(&self, image: &Mat) -> Result<Option<i32>, SourceError> {
-        let (w, h) = (image.cols(), image.rows());
-        if image.empty() {
-            return Err(SourceError::Decode("empty image".into()));
-        }
-        let (iw, ih) = (self.intrinsics.width, self.intrinsics.height);
-        if i64::from(w) != i64::from(iw) || i64::from(h) != i64::from(ih) {
-            return Err(SourceError::Decode(format!(
-                "image is {w}x{h} but the intrinsics are for {iw}x{ih}"
-            )));
-        }
-        match image.typ() {
-            CV_8UC1 => Ok(None),
-            CV_8UC3 => Ok(Some(imgproc::COLOR_BGR2GRAY)),
-            CV_8UC4 => Ok(Some(imgproc::COLOR_BGRA2GRAY)),
-            t => Err(SourceError::Decode(format!(
-                "unsupported pixel type {t} (need 8-bit grey, BGR or BGRA)"
-            ))),
-        }
-    }
-
-    /// Hands every image [`ImagePipeline::frame`] detects in to `sink`.
+    /// Captures every image [`ImagePipeline::capture_frame`] and [`ImagePipeline::frame`]
+    /// detect in into `sink`.
     pub fn set_sink(&mut self, sink: Box<dyn ImageSink>) {
         self.sink = Some(sink);
+    }
+
+    /// The sink [`ImagePipeline::set_sink`] gave.
+    pub fn sink(&mut self) -> Option<&mut dyn ImageSink> {
+        self.sink.as_deref_mut().map(|s| s as &mut dyn ImageSink)
     }
 
     /// The timing of the last successful detection.
@@ -147,28 +136,17 @@ impl ImagePipeline {
         self.last
     }
 
-    /// Times a detection and keeps its timing for [`ImagePipeline::last_detection`].
-    fn timed(
-        &mut self,
-        detect: impl FnOnce(&mut Self) -> Result<Features, SourceError>,
-    ) -> Result<Features, SourceError> {
-        let start_ns = monotonic_ns();
-        let det = detect(self);
-        self.last = det.as_ref().ok().map(|d| DetectionTiming {
-            mode: d.mode,
-            start_ns,
-            end_ns: monotonic_ns(),
-        });
-        det
-    }
 
     /// `image` as grey, converted into the reused buffer if needed.
     fn detect_on(&mut self, image: &Mat, tracked: bool) -> Result<Features, SourceError> {
-        self.timed(|p| p.detect_grey(image, tracked))
+        let start_ns = monotonic_ns();
+        let det = self.detect_grey(image, tracked);
+        self.last = timing(&det, start_ns);
+        det
     }
 
     fn detect_grey(&mut self, image: &Mat, tracked: bool) -> Result<Features, SourceError> {
-        let gray = match self.gray_code(image)? {
+        let gray = match gray_code(&self.intrinsics, image)? {
             None => image,
             Some(code) => {
                 imgproc::cvt_color_def(image, &mut self.gray, code)
@@ -185,25 +163,88 @@ impl ImagePipeline {
         self.detect_on(image, true)
     }
 
-    /// The frame of one captured image ([`ImagePipeline::track`]), captured at `capture_ns`
-    /// after the robot state `latest` (`robot_state_seq` 0 before the first).
-    pub fn frame(
+    /// The frame of one image captured at `capture_ns` after the robot state `latest`
+    /// (`robot_state_seq` 0 before the first), tracked from the previous frame. Captures the
+    /// grey image into the memory the sink lends (`capture` writes all `width × height`
+    /// bytes of the intrinsics' size, rows packed, and returns the capture stamp), or
+    /// without a sink into the pipeline's own reused buffer; detects in it there; then
+    /// [`ImageSink::filled`].
+    pub fn capture_frame(
         &mut self,
-        image: &Mat,
-        capture_ns: u64,
         latest: Option<&RobotState>,
+        capture: impl FnOnce(&mut [u8]) -> Result<u64, SourceError>,
     ) -> Result<FeatureFrame, SourceError> {
-        let det = self.track(image)?;
-        if self.sink.is_some() {
-            // The image the detector ran on: the converted one, or the capture if grey.
-            let converted = self.gray_code(image)?.is_some();
-            let grey = if converted { &self.gray } else { image };
-            if let Some(sink) = self.sink.as_mut() {
-                sink.image(grey, capture_ns);
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let n = w as usize * h as usize;
+        let Self {
+            detector,
+            sink,
+            own,
+            last,
+            ..
+        } = self;
+        let lent = sink.as_mut().and_then(|s| s.buffer(w, h));
+        let (buf, lent) = match lent {
+            Some(b) if b.len() == n => (b, true),
+            _ => {
+                if own.len() != n {
+                    own.resize(n, 0);
+                }
+                (own.as_mut_slice(), false)
             }
+        };
+        let capture_ns = capture(buf)?;
+        let det = {
+            let _span = debug_span!("detect").entered();
+            let (rows, cols) = (h as i32, w as i32);
+            let grey = Mat::new_rows_cols_with_data(rows, cols, &*buf)
+                .map_err(|e| SourceError::Detector(format!("image header: {e}")))?;
+            timed(last, || run(detector, &grey, true))?
+        };
+        if lent && let Some(s) = sink.as_mut() {
+            s.filled(capture_ns);
         }
         let robot_state_seq = latest.map_or(0, |s| s.header.seq);
         Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+    }
+
+    /// The frame of one image a source captured into memory of its own (a decoded file,
+    /// a video frame, an Aravis buffer), at `capture_ns`. With a sink the image is copied
+    /// (converted to grey if it is colour) once into the sink's memory and detected there
+    /// ([`ImagePipeline::capture_frame`]); without one it is detected where it is.
+    pub fn frame(
+        &mut self,
+        image: &(impl MatTraitConst + ToInputArray),
+        capture_ns: u64,
+        latest: Option<&RobotState>,
+    ) -> Result<FeatureFrame, SourceError> {
+        let intrinsics = self.intrinsics;
+        if self.sink.is_none() {
+            let code = gray_code(&intrinsics, image)?;
+            let det = {
+                let _span = debug_span!("detect").entered();
+                let Self {
+                    detector,
+                    gray,
+                    last,
+                    ..
+                } = self;
+                timed(last, || match code {
+                    None => run(detector, image, true),
+                    Some(code) => {
+                        imgproc::cvt_color_def(image, gray, code)
+                            .map_err(|e| SourceError::Decode(format!("grey conversion: {e}")))?;
+                        run(detector, gray, true)
+                    }
+                })?
+            };
+            let robot_state_seq = latest.map_or(0, |s| s.header.seq);
+            return Ok(frame_from_detection(&det, capture_ns, robot_state_seq));
+        }
+        self.capture_frame(latest, |buf| {
+            write_grey(&intrinsics, image, buf)?;
+            Ok(capture_ns)
+        })
     }
 
     /// Detection of a grey `CV_8UC1` image without any conversion (the renderer's output).
@@ -212,13 +253,95 @@ impl ImagePipeline {
         gray: &(impl MatTraitConst + ToInputArray),
     ) -> Result<Features, SourceError> {
         let _span = debug_span!("detect").entered();
-        self.timed(|p| run(&mut p.detector, gray, true))
+        timed(&mut self.last, || run(&mut self.detector, gray, true))
     }
 
     /// A single full-frame detection in the detector's default order (no tracking state).
     pub fn detect_once(&mut self, image: &Mat) -> Result<Features, SourceError> {
         self.detect_on(image, false)
     }
+}
+
+/// Times a detection and keeps its timing for [`ImagePipeline::last_detection`].
+fn timed(
+    last: &mut Option<DetectionTiming>,
+    detect: impl FnOnce() -> Result<Features, SourceError>,
+) -> Result<Features, SourceError> {
+    let start_ns = monotonic_ns();
+    let det = detect();
+    *last = timing(&det, start_ns);
+    det
+}
+
+fn timing(det: &Result<Features, SourceError>, start_ns: u64) -> Option<DetectionTiming> {
+    det.as_ref().ok().map(|d| DetectionTiming {
+        mode: d.mode,
+        start_ns,
+        end_ns: monotonic_ns(),
+    })
+}
+
+/// Checks a captured 8-bit image (grey, BGR or BGRA) of the intrinsics' size and returns the
+/// colour conversion it needs (`None`: already grey).
+fn gray_code(
+    intrinsics: &Intrinsics,
+    image: &impl MatTraitConst,
+) -> Result<Option<i32>, SourceError> {
+    let (w, h) = (image.cols(), image.rows());
+    if image.empty() {
+        return Err(SourceError::Decode("empty image".into()));
+    }
+    let (iw, ih) = (intrinsics.width, intrinsics.height);
+    if i64::from(w) != i64::from(iw) || i64::from(h) != i64::from(ih) {
+        return Err(SourceError::Decode(format!(
+            "image is {w}x{h} but the intrinsics are for {iw}x{ih}"
+        )));
+    }
+    match image.typ() {
+        CV_8UC1 => Ok(None),
+        CV_8UC3 => Ok(Some(imgproc::COLOR_BGR2GRAY)),
+        CV_8UC4 => Ok(Some(imgproc::COLOR_BGRA2GRAY)),
+        t => Err(SourceError::Decode(format!(
+            "unsupported pixel type {t} (need 8-bit grey, BGR or BGRA)"
+        ))),
+    }
+}
+
+/// Writes a captured image (grey, BGR or BGRA, of the intrinsics' size) as packed grey rows
+/// into `dst`: the one copy (or the colour conversion) between a source's own buffer and the
+/// image sink's memory.
+fn write_grey(
+    intrinsics: &Intrinsics,
+    image: &(impl MatTraitConst + ToInputArray),
+    dst: &mut [u8],
+) -> Result<(), SourceError> {
+    let bad = |e: opencv::Error| SourceError::Decode(format!("image copy: {e}"));
+    let code = gray_code(intrinsics, image)?;
+    let (rows, cols) = (image.rows(), image.cols());
+    let w = usize::try_from(cols).unwrap_or(0);
+    if dst.len() != w * usize::try_from(rows).unwrap_or(0) {
+        return Err(SourceError::Decode("image memory of the wrong size".into()));
+    }
+    match code {
+        None => {
+            // Row by row: a Mat's rows may be padded (a region of a larger buffer).
+            for (r, out) in (0..rows).zip(dst.chunks_exact_mut(w)) {
+                out.copy_from_slice(image.at_row::<u8>(r).map_err(bad)?);
+            }
+        }
+        Some(code) => {
+            let start = dst.as_ptr();
+            let mut out = Mat::new_rows_cols_with_data_mut(rows, cols, dst).map_err(bad)?;
+            imgproc::cvt_color_def(image, &mut out, code).map_err(bad)?;
+            // Converted into `dst`, not into memory OpenCV reallocated.
+            if out.data() != start {
+                return Err(SourceError::Decode(
+                    "grey conversion left the image memory".into(),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// One detection; `tracked`: the rectangle tracks from its previous frame (markers are found

@@ -18,7 +18,7 @@ use super::{DetectorKind, ImagePipeline};
 use crate::detector::DetectorConfig;
 use crate::detector::aruco::{Dictionary, MarkerConfig};
 use crate::render::marker::{Marker, MarkerScene};
-use crate::render::{GrayImage, RenderError, RenderOptions, Renderer, Target};
+use crate::render::{RenderError, RenderOptions, RenderScratch, Renderer, Target};
 use crate::sim_points::SimPoints;
 use crate::source::{DetectionTiming, FrameSource, SourceError};
 
@@ -54,6 +54,8 @@ pub struct SimImageConfig {
 pub struct SimImage {
     config: SimImageConfig,
     renderer: Renderer,
+    /// The renderer's buffers, reused from frame to frame.
+    scratch: RenderScratch,
     pipeline: ImagePipeline,
     frames: u64,
 }
@@ -75,64 +77,30 @@ impl SimImage {
         Ok(Self {
             config,
             renderer,
+            scratch: RenderScratch::default(),
             pipeline,
             frames: 0,
         })
     }
 
-    /// Renders what a camera at `camera_pose` (base frame) sees. A pattern corner behind the
-    /// camera gives a plain white frame (the detector then reports `Lost`).
+    /// Renders what a camera at `camera_pose` (base frame) sees, as a new `Mat`
+    /// (`vs-camera teach`; the daemon renders in place, [`FrameSource::next_frame`]).
     pub fn render(&mut self, camera_pose: &Isometry3<f64>) -> Result<Mat, SourceError> {
-        let c = &self.config;
-        let corners = c.targets.map(|p| camera_pose.inverse_transform_point(&p));
-        let opts = RenderOptions {
-            supersample: c.supersample,
-            blur_sigma_px: c.blur_sigma_px,
-            noise_sigma: c.noise_sigma_grey,
-            seed: c.seed.wrapping_add(self.frames),
-            ..Default::default()
-        };
+        let i = &self.config.intrinsics;
+        let (w, h) = (i.width as i32, i.height as i32);
+        let mut data = vec![0; i.width as usize * i.height as usize];
+        render_into(
+            &self.config,
+            &self.renderer,
+            &mut self.scratch,
+            self.frames,
+            camera_pose,
+            &mut data,
+        )?;
         self.frames += 1;
-        let image: Result<GrayImage, RenderError> = match c.marker {
-            None => {
-                let target = Target {
-                    pattern: corners,
-                    board: None,
-                };
-                self.renderer.render(&target, &opts).map(|r| r.image)
-            }
-            Some((dictionary, id)) => {
-                let scene = MarkerScene {
-                    markers: vec![Marker {
-                        dictionary,
-                        id,
-                        corners,
-                    }],
-                    board: None,
-                };
-                self.renderer.render_markers(&scene, &opts).map(|r| r.image)
-            }
-        };
-        match image {
-            Ok(image) => {
-                let (w, h) = (image.width as i32, image.height as i32);
-                Mat::new_rows_cols_with_data(h, w, &image.data)
-                    .and_then(|m| m.try_clone())
-                    .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
-            }
-            Err(RenderError::BehindCamera { index, z }) => {
-                debug!(index, z, "pattern corner behind the camera: blank frame");
-                let i = &c.intrinsics;
-                Mat::new_rows_cols_with_default(
-                    i.height as i32,
-                    i.width as i32,
-                    opencv::core::CV_8UC1,
-                    opts.board_level.into(),
-                )
-                .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
-            }
-            Err(e) => Err(SourceError::Device(format!("render: {e}"))),
-        }
+        Mat::new_rows_cols_with_data(h, w, &data)
+            .and_then(|m| m.try_clone())
+            .map_err(|e| SourceError::Device(format!("image buffer: {e}")))
     }
 
     /// The image at a given end-effector pose (for `vs-camera teach` at a configured pose).
@@ -153,11 +121,23 @@ impl FrameSource for SimImage {
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError> {
         let (_, ee) = SimPoints::latest_pose(latest)?;
-        let image = {
+        let pose = ee * self.config.hand_eye;
+        let frame = self.frames;
+        self.frames += 1;
+        // Rendered straight into the image sink's memory (the loaned sample of the image
+        // stream), and detected there.
+        self.pipeline.capture_frame(latest, |out| {
             let _span = debug_span!("capture", source = "sim-image").entered();
-            self.render_at_ee(&ee)?
-        };
-        self.pipeline.frame(&image, now_ns, latest)
+            render_into(
+                &self.config,
+                &self.renderer,
+                &mut self.scratch,
+                frame,
+                &pose,
+                out,
+            )?;
+            Ok(now_ns)
+        })
     }
 
     fn last_detection(&self) -> Option<DetectionTiming> {
@@ -167,6 +147,74 @@ impl FrameSource for SimImage {
     fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
         self.pipeline.set_sink(sink);
         true
+    }
+
+    fn image_sink(&mut self) -> Option<&mut dyn crate::source::ImageSink> {
+        self.pipeline.sink()
+    }
+}
+
+/// Renders frame number `frame` as seen by a camera at `camera_pose` (base frame) into `out`
+/// (the intrinsics' `width × height` grey bytes). A pattern corner behind the camera gives a
+/// plain white frame (the detector then reports `Lost`). The rectangle renders with the
+/// reused buffers of `scratch` (allocation-free); a marker through `render_markers`, which
+/// allocates its picture, then copied into `out`.
+fn render_into(
+    c: &SimImageConfig,
+    renderer: &Renderer,
+    scratch: &mut RenderScratch,
+    frame: u64,
+    camera_pose: &Isometry3<f64>,
+    out: &mut [u8],
+) -> Result<(), SourceError> {
+    let corners = c.targets.map(|p| camera_pose.inverse_transform_point(&p));
+    let opts = RenderOptions {
+        supersample: c.supersample,
+        blur_sigma_px: c.blur_sigma_px,
+        noise_sigma: c.noise_sigma_grey,
+        seed: c.seed.wrapping_add(frame),
+        ..Default::default()
+    };
+    let rendered: Result<(), RenderError> = match c.marker {
+        None => {
+            let target = Target {
+                pattern: corners,
+                board: None,
+            };
+            renderer
+                .render_into(&target, &opts, scratch, out)
+                .map(|_| ())
+        }
+        Some((dictionary, id)) => {
+            let scene = MarkerScene {
+                markers: vec![Marker {
+                    dictionary,
+                    id,
+                    corners,
+                }],
+                board: None,
+            };
+            renderer.render_markers(&scene, &opts).and_then(|r| {
+                if r.image.data.len() == out.len() {
+                    out.copy_from_slice(&r.image.data);
+                    Ok(())
+                } else {
+                    Err(RenderError::BadSize {
+                        width: r.image.width,
+                        height: r.image.height,
+                    })
+                }
+            })
+        }
+    };
+    match rendered {
+        Ok(()) => Ok(()),
+        Err(RenderError::BehindCamera { index, z }) => {
+            debug!(index, z, "pattern corner behind the camera: blank frame");
+            out.fill(opts.board_level.round().clamp(0.0, 255.0) as u8);
+            Ok(())
+        }
+        Err(e) => Err(SourceError::Device(format!("render: {e}"))),
     }
 }
 

@@ -244,4 +244,8 @@ impl FrameSource for Video {
         self.pipeline.set_sink(sink);
         true
     }
+
+    fn image_sink(&mut self) -> Option<&mut dyn crate::source::ImageSink> {
+        self.pipeline.sink()
+    }
 }

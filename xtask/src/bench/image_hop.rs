@@ -122,7 +122,7 @@ fn iceoryx2(images: usize) -> Result<(Histogram<u64>, Histogram<u64>)> {
             stride: w,
         };
         tx.publish(&meta, |dst| {
-            dst.write_copy_of_slice(&img);
+            dst.copy_from_slice(&img);
             img.len()
         })?;
     }
