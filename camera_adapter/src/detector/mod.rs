@@ -245,6 +245,8 @@ pub struct Detector {
     cv: CvBuffers,
     /// Copy of a non-contiguous input.
     contiguous: Mat,
+    /// The coarse search's candidates (reused).
+    cands: Vec<Candidate>,
     scratch: Scratch,
     last: Option<[V2; 4]>,
     reference: Option<[V2; 4]>,
@@ -303,6 +305,7 @@ impl Detector {
                 undist_dst: Mat::default(),
             },
             contiguous: Mat::default(),
+            cands: Vec::new(),
             scratch: Scratch::default(),
             last: None,
             reference: None,
@@ -371,6 +374,7 @@ impl Detector {
             cv,
             scratch,
             contiguous,
+            cands,
             ..
         } = self;
         // Borrow the pixels; a non-contiguous Mat (a ROI view) is copied once.
@@ -408,12 +412,12 @@ impl Detector {
             && let Some(prev) = previous_for(SearchMode::Roi)
             && let Some(roi) = roi_rect(config, &prev, w, h)
         {
-            let cands = search_coarse(config, cv, image, roi, Some(&prev))?;
-            done = search.try_candidates(cv, image, &cands, SearchMode::Roi, scratch, &mut best)?;
+            search_coarse(config, cv, image, roi, Some(&prev), cands)?;
+            done = search.try_candidates(cv, image, cands, SearchMode::Roi, scratch, &mut best)?;
         }
         if !done {
-            let cands = search_coarse(config, cv, image, Rect::new(0, 0, w, h), None)?;
-            search.try_candidates(cv, image, &cands, SearchMode::FullFrame, scratch, &mut best)?;
+            search_coarse(config, cv, image, Rect::new(0, 0, w, h), None, cands)?;
+            search.try_candidates(cv, image, cands, SearchMode::FullFrame, scratch, &mut best)?;
         }
         let Some((corners, valid, mode)) = best else {
             let mode = if previous_for(SearchMode::Roi).is_some() {
@@ -664,19 +668,21 @@ fn roi_rect(config: &DetectorConfig, prev: &[V2; 4], w: i32, h: i32) -> Option<R
     (r - l >= 32 && b - t >= 32).then(|| Rect::new(l, t, r - l, b - t))
 }
 
-/// Coarse search in `roi`: candidates sorted best first.
+/// Coarse search in `roi`: candidates sorted best first, into `out` (reused).
 fn search_coarse(
     config: &DetectorConfig,
     cv: &mut CvBuffers,
     image: &(impl MatTraitConst + ToInputArray),
     roi: Rect,
     previous: Option<&[V2; 4]>,
-) -> Result<Vec<Candidate>, DetectorError> {
+    out: &mut Vec<Candidate>,
+) -> Result<(), DetectorError> {
+    out.clear();
     let f = 1i32 << config.coarse_levels;
     // A multiple of the factor keeps INTER_AREA on its fast integer path.
     let (cw, ch) = (roi.width / f, roi.height / f);
     if cw < 16 || ch < 16 {
-        return Ok(Vec::new());
+        return Ok(());
     }
     let sub = Mat::roi(image, Rect::new(roi.x, roi.y, cw * f, ch * f))?;
     if f > 1 {
@@ -725,7 +731,6 @@ fn search_coarse(
     let fs = f64::from(f);
     let margin = ((config.border_margin_px / fs).ceil() as i32).max(1);
     let total_area = f64::from(image.cols()) * f64::from(image.rows());
-    let mut out = Vec::new();
     for (i, contour) in cv.contours.iter().enumerate() {
         // Outer boundaries of dark blobs only (holes have a parent in RETR_CCOMP).
         let Ok(hier) = cv.hierarchy.get(i) else {
@@ -782,11 +787,12 @@ fn search_coarse(
                     .map(|i| (c.corners[(i + r) % 4] - prev[i]).norm())
                     .sum::<f64>()
             };
-            out.sort_by(|a, b| d(a).total_cmp(&d(b)));
+            // Unstable sorts: the stable one takes a heap buffer for more than 20.
+            out.sort_unstable_by(|a, b| d(a).total_cmp(&d(b)));
         }
-        None => out.sort_by(|a, b| b.area.total_cmp(&a.area)),
+        None => out.sort_unstable_by(|a, b| b.area.total_cmp(&a.area)),
     }
-    Ok(out)
+    Ok(())
 }
 
 /// What the refinement stages of one `detect` call share: the image, the lens and the

@@ -103,8 +103,12 @@ pub(crate) struct EdgeParams {
     pub min_contrast: f32,
 }
 
+/// Most profiles a side is measured with (a pass's `max_profiles` is capped at it): they live
+/// in the [`SideFit`], not on the heap.
+pub(crate) const MAX_PROFILES: usize = 48;
+
 /// One profile across a side.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct Profile {
     /// Distance along the side from its start corner (ideal px).
     pub t: f64,
@@ -122,16 +126,27 @@ pub(crate) struct SideFit {
     pub dir: V2,
     pub length: f64,
     pub end_skip: f64,
-    pub profiles: Vec<Profile>,
+    profiles: [Profile; MAX_PROFILES],
+    profile_count: usize,
 }
 
-/// Reusable scratch space.
+impl SideFit {
+    /// The side's profiles, from its start corner on.
+    pub fn profiles(&self) -> &[Profile] {
+        &self.profiles[..self.profile_count]
+    }
+}
+
+/// Reusable scratch space (a steady detection allocates nothing).
 #[derive(Debug, Default)]
 pub(crate) struct Scratch {
     samples: Vec<f32>,
     pts: Vec<V2>,
     resid: Vec<f64>,
     sorted: Vec<f64>,
+    /// Per edge point: its profile's index, and whether it is an inlier of the line.
+    idx: Vec<usize>,
+    inl: Vec<bool>,
 }
 
 /// Finds the dark→bright edge along `p + s·n`: plateaus at `s ≈ ±half`, the crossing searched
@@ -285,11 +300,13 @@ pub(crate) fn fit_side(
     }
     let dir = (b - a) / length;
     let usable = length - 2.0 * end_skip;
-    let count = ((usable / 5.0).round() as usize).clamp(8, pass.max_profiles.max(8));
-    let mut profiles = Vec::with_capacity(count);
+    let count = ((usable / 5.0).round() as usize)
+        .clamp(8, pass.max_profiles.max(8))
+        .min(MAX_PROFILES);
+    let mut profiles = [Profile::default(); MAX_PROFILES];
     scratch.pts.clear();
-    let mut idx = Vec::with_capacity(count);
-    for k in 0..count {
+    scratch.idx.clear();
+    for (k, slot) in profiles.iter_mut().enumerate().take(count) {
         let t = end_skip + usable * (k as f64 + 0.5) / count as f64;
         let q = a + dir * t;
         let p = lens.distort_px(q);
@@ -323,10 +340,10 @@ pub(crate) fn fit_side(
             prof.edge = Some(e);
             prof.dark = dark;
             prof.bright = bright;
-            idx.push(profiles.len());
+            scratch.idx.push(k);
             scratch.pts.push(e);
         }
-        profiles.push(prof);
+        *slot = prof;
     }
     let pts = &scratch.pts;
     let min_support = (count / 3).max(6);
@@ -354,7 +371,9 @@ pub(crate) fn fit_side(
         }
     }
     let (_, mut point, mut ldir) = best;
-    let mut inl = vec![false; m];
+    let inl = &mut scratch.inl;
+    inl.clear();
+    inl.resize(m, false);
     for _ in 0..4 {
         scratch.resid.clear();
         scratch
@@ -378,7 +397,7 @@ pub(crate) fn fit_side(
     if n_in < min_support {
         return None;
     }
-    for (k, &pi) in idx.iter().enumerate() {
+    for (k, &pi) in scratch.idx.iter().enumerate() {
         profiles[pi].inlier = inl[k];
     }
     Some(SideFit {
@@ -387,6 +406,7 @@ pub(crate) fn fit_side(
         length,
         end_skip,
         profiles,
+        profile_count: count,
     })
 }
 
@@ -404,27 +424,32 @@ pub(crate) fn intersect(p1: V2, d1: V2, p2: V2, d2: V2) -> Option<V2> {
 /// Support and levels of the profiles of `side` within the 30 % next to one of its ends.
 fn near_end(side: &SideFit, at_start: bool) -> Option<(f32, f32)> {
     let reach = side.end_skip + 0.3 * (side.length - 2.0 * side.end_skip);
-    let near: Vec<&Profile> = side
-        .profiles
-        .iter()
-        .filter(|p| {
-            if at_start {
-                p.t <= reach
-            } else {
-                p.t >= side.length - reach
-            }
-        })
-        .collect();
-    let inl: Vec<&&Profile> = near.iter().filter(|p| p.inlier).collect();
+    let mut near = 0;
+    // The inliers' levels (at most MAX_PROFILES, on the stack).
+    let (mut d, mut b) = ([0f32; MAX_PROFILES], [0f32; MAX_PROFILES]);
+    let mut n = 0;
+    for p in side.profiles().iter().filter(|p| {
+        if at_start {
+            p.t <= reach
+        } else {
+            p.t >= side.length - reach
+        }
+    }) {
+        near += 1;
+        if p.inlier {
+            (d[n], b[n]) = (p.dark, p.bright);
+            n += 1;
+        }
+    }
     // An occluder near the corner removes or displaces these edge points.
-    if near.is_empty() || inl.len() < 3 || (inl.len() as f64) < 0.7 * near.len() as f64 {
+    if near == 0 || n < 3 || (n as f64) < 0.7 * f64::from(near) {
         return None;
     }
-    let mut d: Vec<f32> = inl.iter().map(|p| p.dark).collect();
-    let mut b: Vec<f32> = inl.iter().map(|p| p.bright).collect();
-    d.sort_by(f32::total_cmp);
-    b.sort_by(f32::total_cmp);
-    Some((d[d.len() / 2], b[b.len() / 2]))
+    let (d, b) = (&mut d[..n], &mut b[..n]);
+    // Unstable: the stable sort takes a heap buffer for more than 20 elements.
+    d.sort_unstable_by(f32::total_cmp);
+    b.sort_unstable_by(f32::total_cmp);
+    Some((d[n / 2], b[n / 2]))
 }
 
 /// Standard normal CDF (Abramowitz–Stegun 7.1.26, |error| < 1.5e-7).
