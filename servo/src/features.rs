@@ -14,39 +14,42 @@ pub const MIN_POINTS: usize = 4;
 /// Below this sine of the angle between two sides, three points count as collinear.
 pub const COLLINEAR_SINE: f64 = 1e-3;
 
-/// Up to [`MAX_POINTS`] points `(x, y)` in normalized image coordinates (eq 1), on the stack.
+/// Up to [`MAX_POINTS`] values, one per feature point, on the stack: [`Features`] and
+/// [`Depths`].
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Features {
+pub struct PerPoint<T> {
     len: usize,
-    xy: [Vector2<f64>; MAX_POINTS],
+    items: [T; MAX_POINTS],
 }
 
-impl Features {
-    /// Builds a set from `[x, y]` pairs; refuses more than the capacity and non-finite values.
-    pub fn from_slice(points: &[[f64; 2]]) -> Result<Self, ServoError> {
-        Self::from_iter_checked("features", points.iter().map(|p| Vector2::new(p[0], p[1])))
-    }
+/// Up to [`MAX_POINTS`] points `(x, y)` in normalized image coordinates (eq 1), on the stack.
+pub type Features = PerPoint<Vector2<f64>>;
 
-    /// Builds a set from points; `what` names the set in errors.
-    pub fn from_iter_checked(
-        what: &'static str,
-        points: impl IntoIterator<Item = Vector2<f64>>,
+/// One depth per feature point (m, in the camera frame), on the stack.
+pub type Depths = PerPoint<f64>;
+
+impl<T: Copy> PerPoint<T> {
+    /// Collects `values` after `check(index, value)`; refuses more than the capacity (naming
+    /// how many there were).
+    fn collect(
+        fill: T,
+        values: impl IntoIterator<Item = T>,
+        check: impl Fn(usize, &T) -> Result<(), ServoError>,
     ) -> Result<Self, ServoError> {
         let mut out = Self {
             len: 0,
-            xy: [Vector2::zeros(); MAX_POINTS],
+            items: [fill; MAX_POINTS],
         };
-        for (i, p) in points.into_iter().enumerate() {
+        let mut values = values.into_iter();
+        for (i, v) in values.by_ref().enumerate() {
             if i >= MAX_POINTS {
                 return Err(ServoError::TooManyPoints {
-                    n: i + 1,
+                    n: i + 1 + values.count(),
                     max: MAX_POINTS,
                 });
             }
-            if !(p.x.is_finite() && p.y.is_finite()) {
-                return Err(ServoError::NonFinite { what, index: i });
-            }
-            out.xy[i] = p;
+            check(i, &v)?;
+            out.items[i] = v;
             out.len = i + 1;
         }
         Ok(out)
@@ -63,8 +66,35 @@ impl Features {
     }
 
     #[inline]
+    pub fn as_slice(&self) -> &[T] {
+        &self.items[..self.len]
+    }
+}
+
+impl Features {
+    /// Builds a set from `[x, y]` pairs; refuses more than the capacity and non-finite values.
+    pub fn from_slice(points: &[[f64; 2]]) -> Result<Self, ServoError> {
+        Self::from_iter_checked("features", points.iter().map(|p| Vector2::new(p[0], p[1])))
+    }
+
+    /// Builds a set from points; `what` names the set in errors.
+    pub fn from_iter_checked(
+        what: &'static str,
+        points: impl IntoIterator<Item = Vector2<f64>>,
+    ) -> Result<Self, ServoError> {
+        Self::collect(Vector2::zeros(), points, |index, p| {
+            if p.x.is_finite() && p.y.is_finite() {
+                Ok(())
+            } else {
+                Err(ServoError::NonFinite { what, index })
+            }
+        })
+    }
+
+    /// The points (the same as [`PerPoint::as_slice`]).
+    #[inline]
     pub fn points(&self) -> &[Vector2<f64>] {
-        &self.xy[..self.len]
+        self.as_slice()
     }
 
     /// Checks what the laws need of a set: enough points and, for four, no three collinear
@@ -79,7 +109,7 @@ impl Features {
         if self.len == 4 {
             const TRIPLES: [[usize; 3]; 4] = [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]];
             for [i, j, k] in TRIPLES {
-                let sine = triangle_sine(self.xy[i], self.xy[j], self.xy[k]);
+                let sine = triangle_sine(self.items[i], self.items[j], self.items[k]);
                 if sine < COLLINEAR_SINE {
                     return Err(ServoError::Collinear { i, j, k, sine });
                 }
@@ -113,40 +143,18 @@ fn triangle_sine(a: Vector2<f64>, b: Vector2<f64>, c: Vector2<f64>) -> f64 {
     }
 }
 
-/// One depth per feature point (m, in the camera frame), on the stack.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Depths {
-    len: usize,
-    z: [f64; MAX_POINTS],
-}
-
 impl Depths {
     /// Builds depths; refuses more than the capacity, non-finite and non-positive values.
     pub fn from_slice(what: &'static str, z: &[f64]) -> Result<Self, ServoError> {
-        if z.len() > MAX_POINTS {
-            return Err(ServoError::TooManyPoints {
-                n: z.len(),
-                max: MAX_POINTS,
-            });
-        }
-        let mut out = Self {
-            len: z.len(),
-            z: [0.0; MAX_POINTS],
-        };
-        for (i, &v) in z.iter().enumerate() {
-            if !v.is_finite() {
-                return Err(ServoError::NonFinite { what, index: i });
+        Self::collect(0.0, z.iter().copied(), |index, &value| {
+            if !value.is_finite() {
+                Err(ServoError::NonFinite { what, index })
+            } else if value <= 0.0 {
+                Err(ServoError::NonPositiveDepth { what, index, value })
+            } else {
+                Ok(())
             }
-            if v <= 0.0 {
-                return Err(ServoError::NonPositiveDepth {
-                    what,
-                    index: i,
-                    value: v,
-                });
-            }
-            out.z[i] = v;
-        }
-        Ok(out)
+        })
     }
 
     /// The same depth for `n` points.
@@ -157,21 +165,6 @@ impl Depths {
             buf.get(..n)
                 .ok_or(ServoError::TooManyPoints { n, max: MAX_POINTS })?,
         )
-    }
-
-    #[inline]
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    #[inline]
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
-    #[inline]
-    pub fn as_slice(&self) -> &[f64] {
-        &self.z[..self.len]
     }
 }
 

@@ -6,11 +6,12 @@
 //! increment `T = exp(s·u)`: `P' = T⁻¹ P`, projected. A point already inside the margin band
 //! (or the law's target is there) may stay where it is or move inward, never further out.
 
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
 use crate::error::ServoError;
-use crate::features::{Depths, Features};
+use crate::features::{Depths, Features, MAX_POINTS};
 use crate::pose::Increment;
 
 /// Halvings of the step tried before it is refused: down to 2⁻¹⁰ of the monitored step.
@@ -58,21 +59,38 @@ impl FovGuard {
     }
 
     /// Whether the step `cmd` keeps every point in front of the camera and none further
-    /// outside the safe rectangle than it is now; `Err(i)` names the first point that is not.
-    fn safe(&self, features: &Features, depths: &Depths, cmd: &Increment) -> Result<(), usize> {
+    /// outside the safe rectangle than it is now (`now[i]`, from [`FovGuard::outside`]);
+    /// `Err(i)` names the first point that is not.
+    fn safe(
+        &self,
+        features: &Features,
+        depths: &Depths,
+        now: &[f64; MAX_POINTS],
+        cmd: &Increment,
+    ) -> Result<(), usize> {
+        // P' = T⁻¹ P = Rᵀ (P − t): one rotation matrix for all the points.
         let t = cmd.exp();
+        let r_t = t.rotation.to_rotation_matrix().transpose();
+        let o = t.translation.vector;
         for (i, (m, &z)) in features.points().iter().zip(depths.as_slice()).enumerate() {
-            let p = nalgebra::Point3::new(m.x * z, m.y * z, z);
-            let q = t.inverse_transform_point(&p);
+            let q = r_t * (Vector3::new(m.x * z, m.y * z, z) - o);
             if q.z < MIN_DEPTH_M {
                 return Err(i);
             }
-            let now = self.outside(m.x, m.y);
-            if self.outside(q.x / q.z, q.y / q.z) > now + 1e-9 {
+            if self.outside(q.x / q.z, q.y / q.z) > now[i] + 1e-9 {
                 return Err(i);
             }
         }
         Ok(())
+    }
+
+    /// How far each current point lies outside the safe rectangle (px; 0 inside).
+    fn outside_now(&self, features: &Features) -> [f64; MAX_POINTS] {
+        let mut now = [0.0; MAX_POINTS];
+        for (o, m) in now.iter_mut().zip(features.points()) {
+            *o = self.outside(m.x, m.y);
+        }
+        now
     }
 
     /// The factor in `(0, 1]` the step `cmd` must be scaled by to be safe (1: as it is), by
@@ -90,10 +108,11 @@ impl FovGuard {
                 expected: features.len(),
             });
         }
+        let now = self.outside_now(features);
         let mut s = 1.0;
         let mut first = 0;
         for i in 0..=MAX_HALVINGS {
-            match self.safe(features, depths, &cmd.scaled(s)) {
+            match self.safe(features, depths, &now, &cmd.scaled(s)) {
                 Ok(()) => return Ok(s),
                 Err(p) if i == 0 => first = p,
                 Err(_) => {}
@@ -106,8 +125,6 @@ impl FovGuard {
 
 #[cfg(test)]
 mod tests {
-    use nalgebra::Vector3;
-
     use super::*;
 
     fn square() -> (Features, Depths) {
@@ -133,8 +150,9 @@ mod tests {
         let s = g.scale(&f, &z, &cmd).unwrap();
         assert!(s < 1.0 && s > 0.0, "{s}");
         // The scaled step is safe and twice it is not: the largest power of two.
-        assert!(g.safe(&f, &z, &cmd.scaled(s)).is_ok());
-        assert!(g.safe(&f, &z, &cmd.scaled(2.0 * s)).is_err());
+        let now = g.outside_now(&f);
+        assert!(g.safe(&f, &z, &now, &cmd.scaled(s)).is_ok());
+        assert!(g.safe(&f, &z, &now, &cmd.scaled(2.0 * s)).is_err());
         // Direction unchanged: the result is a multiple of the command by construction.
     }
 

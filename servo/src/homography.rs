@@ -7,14 +7,18 @@
 //! `H = R + t n*ᵀ / d*` (Malis, Chaumette, Boudet, IEEE T-RA 15(2) 1999, eq 9–10; Ma, Soatto,
 //! Košecká, Sastry, *An Invitation to 3-D Vision* 2004, § 5.3).
 //!
-//! - [`estimate`]: `H` up to scale from 4+ point pairs by the normalized DLT (Hartley &
-//!   Zisserman, *Multiple View Geometry* 2nd ed., alg. 4.2; § 4.1.2 for `h₃₃ = 1`), solved in
-//!   least squares by nalgebra's Cholesky (checked against nalgebra's SVD of the full DLT in
-//!   the tests). Then scaled to the Euclidean homography (middle singular value 1) and signed
-//!   so that every `Z/Z* > 0`.
-//! - [`decompose`]: the four solutions `(R, t/d*, n)` of Ma et al. § 5.3.3 (Faugeras & Lustman
-//!   1988) from nalgebra's symmetric eigen-decomposition of `HᵀH`; the one with every desired
-//!   point in front of the plane and the normal nearest the known `n*` is chosen.
+//! - [`estimate`]: `H` up to a positive scale from 4+ point pairs by the normalized DLT
+//!   (Hartley & Zisserman, *Multiple View Geometry* 2nd ed., alg. 4.2; § 4.1.2 for `h₃₃ = 1`),
+//!   solved in least squares by nalgebra's Cholesky (checked against nalgebra's SVD of the full
+//!   DLT in the tests), signed so that every `Z/Z* > 0`.
+//! - [`decompose_with_normal`] (the control path): with the desired plane's normal `n*` known
+//!   from teaching, `R`, `t/d*` and the Euclidean scale in closed form — no eigen- or singular
+//!   value decomposition (see its documentation).
+//! - [`Homography::euclidean`], [`solutions`], [`decompose`] (the general decomposition, for
+//!   an unknown normal; tests and checks): the four solutions `(R, t/d*, n)` of Ma et al.
+//!   § 5.3.3 (Faugeras & Lustman 1988) from nalgebra's symmetric eigen-decomposition of `HᵀH`;
+//!   the one with every desired point in front of the plane and the normal nearest `n*` is
+//!   chosen.
 //!
 //! Everything is on the stack: no heap allocation (servo/tests/no_alloc.rs).
 
@@ -23,31 +27,54 @@ use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 use crate::error::ServoError;
 use crate::features::Features;
 
-/// An estimated Euclidean homography `H = R + t n*ᵀ/d*`, with how well the points fixed it.
+/// An estimated homography `H ∝ R + t n*ᵀ/d*` (up to a positive scale), with how well the
+/// points fixed it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Homography {
-    /// Scaled so its middle singular value is 1, signed so that `(H m*)_z > 0`.
+    /// Signed so that `(H m*)_z > 0` for every desired point `m*`; scale arbitrary (> 0).
     pub h: Matrix3<f64>,
     /// The condition number (bound) of the DLT's normal equations' matrix `A`: large when the
     /// points leave the homography nearly free in some direction (near-degenerate geometry).
     pub condition: f64,
-    /// `HᵀH = V diag(σ²) Vᵀ`: the eigenvalues `σ²` (unsorted) and `V`, for [`solutions`].
-    hth_values: Vector3<f64>,
-    hth_vectors: Matrix3<f64>,
 }
 
 impl Homography {
-    /// `Z/Z*` of the point seen at `m*` in the desired view: `(H m*)_z`.
-    #[inline]
-    pub fn depth_ratio(&self, m_star: &Vector3<f64>) -> f64 {
-        (self.h * m_star).z
-    }
-
-    /// The current image `m = H m* / (H m*)_z` of the point seen at `m*` in the desired view.
+    /// The current image `m = H m* / (H m*)_z` of the point seen at `m*` in the desired view
+    /// (free of `H`'s scale).
     #[inline]
     pub fn transfer(&self, m_star: &Vector3<f64>) -> Vector3<f64> {
         let p = self.h * m_star;
         p / p.z
+    }
+
+    /// The Euclidean homography without knowing the plane: `H` scaled so that its middle
+    /// singular value is 1 (`σ₂(R + t nᵀ/d) = 1`, Ma et al. lemma 5.18), from nalgebra's
+    /// eigenvalues of `HᵀH`. The control path uses [`decompose_with_normal`]'s scale instead.
+    pub fn euclidean(&self) -> Result<Euclidean, ServoError> {
+        let mut e = (self.h.transpose() * self.h).symmetric_eigenvalues();
+        e.as_mut_slice().sort_unstable_by(|a, b| b.total_cmp(a));
+        if !(e[1] > 0.0 && e[1].is_finite()) {
+            return Err(ServoError::RankDeficient {
+                which: "homography (scale)",
+            });
+        }
+        Ok(Euclidean {
+            h: self.h / e[1].sqrt(),
+        })
+    }
+}
+
+/// The Euclidean homography `H = R + t n*ᵀ/d*` (the estimate at its metric scale).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Euclidean {
+    pub h: Matrix3<f64>,
+}
+
+impl Euclidean {
+    /// `Z/Z*` of the point seen at `m*` in the desired view: `(H m*)_z` (Malis et al. eq 11).
+    #[inline]
+    pub fn depth_ratio(&self, m_star: &Vector3<f64>) -> f64 {
+        (self.h * m_star).z
     }
 }
 
@@ -129,19 +156,8 @@ pub fn estimate(
     let hn = Matrix3::new(x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], 1.0);
     // Undo the normalization: H = T_c⁻¹ Hn T_d.
     let t_c_inv = Matrix3::new(1.0 / sc, 0.0, cx, 0.0, 1.0 / sc, cy, 0.0, 0.0, 1.0);
-    let h = t_c_inv * hn * denormalizer(sd, dx, dy);
-    // The Euclidean scale: σ₂(R + t nᵀ/d) = 1 (Ma et al. lemma 5.18); σ² are the
-    // eigenvalues of HᵀH, whose eigenvectors the decomposition needs too.
-    let eig = (h.transpose() * h).symmetric_eigen();
-    let mut sorted = eig.eigenvalues;
-    sorted
-        .as_mut_slice()
-        .sort_unstable_by(|a, b| b.total_cmp(a));
-    if !(sorted[1] > 0.0 && sorted[1].is_finite()) {
-        return Err(ServoError::RankDeficient { which: WHICH });
-    }
-    let mut h = h / sorted[1].sqrt();
-    // Sign: every point in front of both cameras, Z/Z* = (H m*)_z > 0.
+    let mut h = t_c_inv * hn * denormalizer(sd, dx, dy);
+    // Sign: every point in front of both cameras, Z/Z* ∝ (H m*)_z > 0.
     let positive = desired
         .points()
         .iter()
@@ -160,8 +176,6 @@ pub fn estimate(
     Ok(Homography {
         h,
         condition: sol.condition,
-        hth_values: eig.eigenvalues / sorted[1],
-        hth_vectors: eig.eigenvectors,
     })
 }
 
@@ -174,6 +188,71 @@ pub struct Motion {
     pub translation_over_d: Vector3<f64>,
     /// The plane's normal in the desired frame.
     pub normal: Vector3<f64>,
+}
+
+/// The decomposition for a target of known plane normal `n*` (desired frame, unit), in closed
+/// form: the control path's.
+///
+/// For any `a ⊥ n*`, `H a = s (R + t n*ᵀ/d*) a = s R a`: the translation term vanishes on the
+/// plane's directions (Malis, Chaumette, Boudet 1999, eq 10 with `n*` from teaching; Faugeras &
+/// Lustman 1988, eq 2). With `(a, b)` an orthonormal basis of that plane and `a × b = n*`:
+/// - the scale `s = ‖H [a b]‖_F / √2` (`|Ha| = |Hb| = s`; the estimate's sign makes `s > 0` the
+///   one with positive depths), free of the basis chosen;
+/// - `R a`, `R b` from `H a`, `H b` made orthonormal by the polar factor of `[Ha/|Ha|, Hb/|Hb|]`
+///   (the bisector construction; exact for a Euclidean `H`, the nearest orthonormal pair for a
+///   measured one), `R n* = R a × R b`, so `R = [Ra Rb Rn*] [a b n*]ᵀ`, a rotation by
+///   construction;
+/// - `t/d* = (H/s − R) n*`, and `H/s` the Euclidean homography (for `Z/Z*`).
+///
+/// No eigen- or singular value decomposition, and no special case: exact at a pure rotation
+/// (`t = 0`, where the general decomposition's normal is unobservable) and at any angle,
+/// 180° included. It equals the general [`decompose`] when `n*` is the target's normal (the
+/// tests); a taught normal off the true one biases `R` by `(t/d*)(n − n*)ᵀ`, which vanishes
+/// with `t` at the goal.
+pub fn decompose_with_normal(
+    h: &Homography,
+    n_star: &Vector3<f64>,
+) -> Result<(Euclidean, Motion), ServoError> {
+    const WHICH: &str = "homography decomposition (known normal)";
+    let n = n_star
+        .try_normalize(1e-12)
+        .ok_or(ServoError::RankDeficient { which: WHICH })?;
+    // Any unit a ⊥ n (from the axis least aligned with n), then b = n × a: a × b = n.
+    let axis = if n.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let a = axis.cross(&n).normalize();
+    let b = n.cross(&a);
+    let (ha, hb) = (h.h * a, h.h * b);
+    let s = (0.5 * (ha.norm_squared() + hb.norm_squared())).sqrt();
+    // Below these norms H is singular on the plane's directions (no homography of a plane).
+    let (Some(u), Some(w)) = (ha.try_normalize(1e-12 * s), hb.try_normalize(1e-12 * s)) else {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    };
+    // The polar factor of [u w]: the orthonormal pair symmetric about their bisector.
+    let (Some(sum), Some(diff)) = ((u + w).try_normalize(1e-12), (u - w).try_normalize(1e-12))
+    else {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    };
+    let (ra, rb) = (
+        (sum + diff) * std::f64::consts::FRAC_1_SQRT_2,
+        (sum - diff) * std::f64::consts::FRAC_1_SQRT_2,
+    );
+    let rn = ra.cross(&rb);
+    let rotation =
+        Matrix3::from_columns(&[ra, rb, rn]) * Matrix3::from_columns(&[a, b, n]).transpose();
+    let euclidean = Euclidean { h: h.h / s };
+    let motion = Motion {
+        rotation,
+        translation_over_d: euclidean.h * n - rn,
+        normal: n,
+    };
+    if !(s.is_finite() && motion.rotation.iter().all(|v| v.is_finite())) {
+        return Err(ServoError::RankDeficient { which: WHICH });
+    }
+    Ok((euclidean, motion))
 }
 
 /// Below this gap between the largest and smallest singular value of `H` the motion is a pure
@@ -198,10 +277,10 @@ fn nearest_rotation(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
 /// The four solutions `(R, t/d*, n)` of `H = R + (t/d*) nᵀ` (Ma et al. 2004, § 5.3.3, after
 /// Faugeras & Lustman 1988), from the SVD `HᵀH = V Σ² Vᵀ`; `None` for a pure rotation (`H`'s
 /// singular values equal: `t = 0`, the normal unobservable).
-pub fn solutions(h: &Homography) -> Result<Option<[Motion; 4]>, ServoError> {
+pub fn solutions(h: &Euclidean) -> Result<Option<[Motion; 4]>, ServoError> {
     let hm = h.h;
-    // HᵀH = V Σ² Vᵀ (estimate()'s symmetric eigen-decomposition).
-    let (e, vectors) = (h.hth_values, h.hth_vectors);
+    let eig = (hm.transpose() * hm).symmetric_eigen();
+    let (e, vectors) = (eig.eigenvalues, eig.eigenvectors);
     let mut idx = [0usize, 1, 2];
     idx.sort_unstable_by(|&a, &b| e[b].total_cmp(&e[a]));
     let (s1, s3) = (e[idx[0]].max(0.0).sqrt(), e[idx[2]].max(0.0).sqrt());
@@ -256,7 +335,7 @@ pub fn solutions(h: &Homography) -> Result<Option<[Motion; 4]>, ServoError> {
 /// none is, the nearest of all). A pure rotation gives `H`'s nearest rotation, no translation
 /// and `n_star`.
 pub fn decompose(
-    h: &Homography,
+    h: &Euclidean,
     desired: &Features,
     n_star: &Vector3<f64>,
 ) -> Result<Motion, ServoError> {
@@ -353,20 +432,28 @@ mod tests {
         let current = on_plane(&pose);
         let h = estimate(&desired, &current, 1e8).unwrap();
         let (n, d) = plane();
-        let m = decompose(&h, &desired, &n).unwrap();
+        let general = h.euclidean().unwrap();
+        let m = decompose(&general, &desired, &n).unwrap();
+        let (fast, mf) = decompose_with_normal(&h, &n).unwrap();
         // (R, t) of P = R P* + t is the inverse of the camera pose.
         let inv = pose.inverse();
         let r_true = inv.rotation.to_rotation_matrix();
-        let err = angle(&(m.rotation.transpose() * r_true.matrix()));
-        assert!(err < 1e-8, "rotation error {err} rad");
         let t_true = inv.translation.vector / d;
-        assert!(
-            (m.translation_over_d - t_true).norm() < 1e-8,
-            "{:?} vs {t_true:?}",
-            m.translation_over_d
-        );
-        if t_true.norm() > 1e-6 {
-            assert!((m.normal - n).norm() < 1e-7, "{:?} vs {n:?}", m.normal);
+        for (which, m) in [("general", m), ("known normal", mf)] {
+            let err = angle(&(m.rotation.transpose() * r_true.matrix()));
+            assert!(err < 1e-8, "{which}: rotation error {err} rad");
+            assert!(
+                (m.translation_over_d - t_true).norm() < 1e-8,
+                "{which}: {:?} vs {t_true:?}",
+                m.translation_over_d
+            );
+            if t_true.norm() > 1e-6 {
+                assert!(
+                    (m.normal - n).norm() < 1e-7,
+                    "{which}: {:?} vs {n:?}",
+                    m.normal
+                );
+            }
         }
         // Z/Z* and the transfer of a desired point.
         let p0 = target()[0];
@@ -375,7 +462,9 @@ mod tests {
         let (nn, dd) = plane();
         let off = nn.dot(&p0.coords) - dd;
         assert!(off.abs() < 1e-12);
-        assert!((h.depth_ratio(&ms) - c0.z / p0.z).abs() < 1e-9);
+        for e in [general, fast] {
+            assert!((e.depth_ratio(&ms) - c0.z / p0.z).abs() < 1e-9);
+        }
         let m0 = h.transfer(&ms);
         assert!((m0.x - c0.x / c0.z).abs() < 1e-9 && (m0.y - c0.y / c0.z).abs() < 1e-9);
     }
@@ -409,14 +498,17 @@ mod tests {
         check(Isometry3::identity());
         let desired = on_plane(&Isometry3::identity());
         let h = estimate(&desired, &desired, 1e8).unwrap();
-        assert!((h.h - Matrix3::identity()).norm() < 1e-9);
+        assert!((h.euclidean().unwrap().h - Matrix3::identity()).norm() < 1e-9);
     }
 
     #[test]
     fn the_known_normal_chooses_between_the_two_physical_solutions() {
         let pose = Isometry3::new(Vector3::new(0.1, 0.0, -0.05), Vector3::new(0.0, 0.4, 0.0));
         let desired = on_plane(&Isometry3::identity());
-        let h = estimate(&desired, &on_plane(&pose), 1e8).unwrap();
+        let h = estimate(&desired, &on_plane(&pose), 1e8)
+            .unwrap()
+            .euclidean()
+            .unwrap();
         let all = solutions(&h).unwrap().unwrap();
         let physical: Vec<Motion> = all
             .into_iter()
@@ -435,6 +527,141 @@ mod tests {
         }
         let diff = angle(&(physical[0].rotation.transpose() * physical[1].rotation));
         assert!(diff > 0.05, "{diff}");
+    }
+
+    /// A random plane (normal within ~50° of the optical axis, 0.3–1.2 m away) and a random
+    /// rigid motion `(R, t)` of the camera that keeps 5 of its points in front of both views:
+    /// `(desired, current, n*, d*, R, t)`.
+    fn random_scene(
+        rng: &mut rand::rngs::StdRng,
+        max_angle: f64,
+        max_t: f64,
+    ) -> (
+        Features,
+        Features,
+        Vector3<f64>,
+        f64,
+        Matrix3<f64>,
+        Vector3<f64>,
+    ) {
+        use rand::Rng;
+        loop {
+            let n = Vector3::new(
+                rng.random_range(-0.8..0.8),
+                rng.random_range(-0.8..0.8),
+                1.0,
+            )
+            .normalize();
+            let d = rng.random_range(0.3..1.2);
+            let axis = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
+            let Some(axis) = axis.try_normalize(0.1) else {
+                continue;
+            };
+            let r = *Rotation3::from_scaled_axis(axis * rng.random_range(0.0..max_angle)).matrix();
+            // max_t may be 0 (a pure rotation).
+            let t = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            ) * max_t;
+            // Rays of the desired view onto the plane: P* = m* d / (nᵀ m*).
+            let rays: Vec<Vector3<f64>> = (0..5)
+                .map(|_| {
+                    Vector3::new(
+                        rng.random_range(-0.3..0.3),
+                        rng.random_range(-0.3..0.3),
+                        1.0,
+                    )
+                })
+                .collect();
+            let pts: Vec<Vector3<f64>> = rays.iter().map(|m| m * (d / n.dot(m))).collect();
+            let now: Vec<Vector3<f64>> = pts.iter().map(|p| r * p + t).collect();
+            if now.iter().any(|p| p.z < 0.1) {
+                continue;
+            }
+            let proj = |v: &[Vector3<f64>]| {
+                Features::from_iter_checked("v", v.iter().map(|p| p.xy() / p.z))
+            };
+            let (Ok(desired), Ok(current)) = (proj(&pts), proj(&now)) else {
+                continue;
+            };
+            return (desired, current, n, d, r, t);
+        }
+    }
+
+    /// The closed form with the known normal equals the general (Faugeras–Lustman)
+    /// decomposition, and the truth, on random noise-free scenes.
+    #[test]
+    fn the_known_normal_closed_form_equals_the_general_decomposition() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(15);
+        let mut compared = 0;
+        while compared < 500 {
+            let (desired, current, n, d, r, t) = random_scene(&mut rng, 3.0, 0.3);
+            // The general one needs a translation to observe the normal by.
+            if t.norm() < 0.05 {
+                continue;
+            }
+            let Ok(h) = estimate(&desired, &current, 1e8) else {
+                continue;
+            };
+            let general = h.euclidean().unwrap();
+            let g = decompose(&general, &desired, &n).unwrap();
+            let (fast, f) = decompose_with_normal(&h, &n).unwrap();
+            let tol = 1e-9;
+            assert!(
+                (fast.h - general.h).norm() < tol,
+                "{:?} vs {:?}",
+                fast.h,
+                general.h
+            );
+            assert!((f.rotation - g.rotation).norm() < tol, "{f:?} vs {g:?}");
+            assert!(
+                (f.translation_over_d - g.translation_over_d).norm() < tol,
+                "{f:?} vs {g:?}"
+            );
+            assert!((f.rotation - r).norm() < tol && (f.translation_over_d - t / d).norm() < tol);
+            compared += 1;
+        }
+    }
+
+    /// The closed form has no special case: a pure rotation, one with a translation of 1e-7
+    /// d*, and half a turn about the optical axis (exactly and nearly) are recovered exactly.
+    #[test]
+    fn the_closed_form_is_exact_near_pure_rotation_and_at_half_a_turn() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(180);
+        for max_t in [0.0, 1e-7, 1e-4] {
+            for _ in 0..200 {
+                let (desired, current, n, d, r, t) = random_scene(&mut rng, 3.1, max_t);
+                let (_, f) =
+                    decompose_with_normal(&estimate(&desired, &current, 1e8).unwrap(), &n).unwrap();
+                assert!((f.rotation - r).norm() < 1e-9, "{max_t}: {f:?} vs {r:?}");
+                assert!(
+                    (f.translation_over_d - t / d).norm() < 1e-9,
+                    "{max_t}: {f:?}"
+                );
+            }
+        }
+        let (n, d) = plane();
+        let desired = on_plane(&Isometry3::identity());
+        for deg in [180.0, -180.0, 179.999, 179.0] {
+            for t in [Vector3::zeros(), Vector3::new(0.02, -0.01, 0.05)] {
+                let pose = Isometry3::new(t, Vector3::z() * f64::to_radians(deg));
+                let h = estimate(&desired, &on_plane(&pose), 1e8).unwrap();
+                let (_, f) = decompose_with_normal(&h, &n).unwrap();
+                let inv = pose.inverse();
+                let err =
+                    angle(&(f.rotation.transpose() * inv.rotation.to_rotation_matrix().matrix()));
+                assert!(err < 1e-9, "{deg}°: {err}");
+                assert!((f.translation_over_d - inv.translation.vector / d).norm() < 1e-9);
+                assert!((f.rotation.determinant() - 1.0).abs() < 1e-12);
+            }
+        }
     }
 
     /// The Cholesky DLT against nalgebra's SVD of the homogeneous 2n × 9 system (the textbook

@@ -119,23 +119,20 @@ mod tests {
         let d = rect();
         let f = turned(&d, 2.5, 0.5);
         let z = Depths::constant("depths", 4, 1.2).unwrap();
-        let input = LawInput {
-            features: &f,
-            desired: &d,
-            depths: &z,
-            desired_depths: None,
+        let command = |features: &Features| {
+            let input = LawInput {
+                features,
+                desired: &d,
+                depths: &z,
+                desired_depths: None,
+            };
+            unit_command(&input, 1e6).unwrap().per_unit_gain
         };
-        let u = unit_command(&input, 1e6).unwrap().per_unit_gain;
+        let u = command(&f);
         assert!((u.rotation.z - 2.5).abs() < 1e-12, "{u:?}");
         assert!((u.translation.z - 1.2 * 2f64.ln()).abs() < 1e-12, "{u:?}");
         // At the desired view: nothing to do.
-        let input = LawInput {
-            features: &d,
-            desired: &d,
-            depths: &z,
-            desired_depths: None,
-        };
-        let u = unit_command(&input, 1e6).unwrap().per_unit_gain;
+        let u = command(&d);
         assert!(u.translation.norm() < 1e-12 && u.rotation.norm() < 1e-12);
     }
 }

@@ -2,7 +2,9 @@
 //! 15(2), 1999): the rotation from the homography between the desired and the current view,
 //! the translation from one image point and the log of its depth ratio.
 //!
-//! With `R, t` the desired camera frame in the current one ([`crate::homography`]):
+//! With `R, t` the desired camera frame in the current one, from the homography and the taught
+//! plane normal `n*` in closed form ([`homography::decompose_with_normal`]: no eigen-
+//! decomposition, no choice among the general decomposition's solutions):
 //! - rotation error `θu` of `R` (§ III-A): `ω = λ θu` makes `θu` decay exponentially
 //!   (`d(θu)/dt = L_ω ω`, `L_ω θu = θu`), so a rotation of any angle below π, and of exactly π,
 //!   is taken along its geodesic — no retreat, no singularity at 180° about the optical axis;
@@ -67,7 +69,7 @@ pub fn unit_command(
     max_condition: f64,
 ) -> Result<UnitCommand, ServoError> {
     let h = homography::estimate(desired, current, max_condition)?;
-    let motion = homography::decompose(&h, desired, &plane.normal)?;
+    let (euclidean, motion) = homography::decompose_with_normal(&h, &plane.normal)?;
     // θu of R (the desired frame's orientation in the current one): the rotation to make.
     // Through the quaternion (Shepperd's method): exact at 0 and at π, where acos of the
     // trace is not.
@@ -84,7 +86,7 @@ pub fn unit_command(
         / n;
     let m_star = Vector3::new(c.x, c.y, 1.0);
     let z_star = plane.distance_m / plane.normal.dot(&m_star);
-    let ratio = h.depth_ratio(&m_star);
+    let ratio = euclidean.depth_ratio(&m_star);
     if !(z_star > 0.0 && ratio > 0.0 && z_star.is_finite() && ratio.is_finite()) {
         return Err(ServoError::RankDeficient {
             which: "2.5-D reference point (behind the camera)",

@@ -11,7 +11,8 @@ use servo::convergence::{Convergence, FinePhase, Phase, Tracker};
 use servo::depth::{DepthConfig, DepthEstimator};
 use servo::fov::FovGuard;
 use servo::{
-    Depths, Features, Increment, Law, LawInput, LawKind, Servo, ServoConfig, TranslationTerm,
+    Depths, Features, Increment, InteractionChoice, Law, LawInput, LawKind, Servo, ServoConfig,
+    ServoError, TranslationTerm,
 };
 
 struct Counting;
@@ -65,6 +66,93 @@ fn points(n: usize) -> Vec<[f64; 2]> {
         .collect()
 }
 
+/// Every law with every interaction matrix (and, for the paper's law, both translation
+/// terms), in the issue-15 loop: the monitor (if `monitored`), then the FOV guard.
+fn every_law(fov: FovGuard, lambda: f64, monitored: bool) -> Vec<Servo> {
+    let mut out = Vec::new();
+    for kind in LawKind::ALL {
+        for interaction in [
+            InteractionChoice::Current,
+            InteractionChoice::Desired,
+            InteractionChoice::Mean,
+        ] {
+            let terms: &[TranslationTerm] = if kind == LawKind::RotationalCompensation {
+                &[TranslationTerm::Full, TranslationTerm::TranslationOnly]
+            } else {
+                &[TranslationTerm::Full]
+            };
+            for &translation_term in terms {
+                let law = Law {
+                    kind,
+                    translation_term,
+                    interaction,
+                    ..Law::default()
+                };
+                let mut config = ServoConfig {
+                    law,
+                    lambda,
+                    fov: Some(fov),
+                    ..ServoConfig::default()
+                };
+                if !monitored {
+                    config.monitor = None;
+                }
+                out.push(Servo::new(config).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// The guard's other paths allocate nothing either: a step it halves (from every law, at full
+/// gain and unmonitored, toward a view 3× as large: far forward) and one it refuses.
+#[test]
+fn the_fov_guard_halving_and_refusing_do_not_allocate() {
+    let pts = points(4);
+    let f = Features::from_slice(&pts).unwrap();
+    let near: Vec<[f64; 2]> = pts.iter().map(|p| [p[0] * 3.0, p[1] * 3.0]).collect();
+    let d = Features::from_slice(&near).unwrap();
+    let z = Depths::from_slice("depths", &[0.6; 4]).unwrap();
+    let servos = every_law(FovGuard::PAPER, 1.0, false);
+    // A point on the margin's edge moving outward: no scale makes it safe.
+    let g = FovGuard::PAPER;
+    let x = (g.margin_px - g.intrinsics.u0) / g.intrinsics.kx;
+    let edge = Features::from_slice(&[[x, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]]).unwrap();
+    let outward = Increment::new(Vector3::new(0.05, 0.0, 0.0), Vector3::zeros());
+
+    let before = allocations();
+    let mut halved = 0;
+    let mut refused = 0;
+    for _ in 0..300 {
+        for servo in &servos {
+            let input = LawInput {
+                features: &f,
+                desired: &d,
+                depths: &z,
+                desired_depths: Some(&z),
+            };
+            match servo.step(&input) {
+                Ok(step) if step.fov_scale < 1.0 => halved += 1,
+                Ok(_) => {}
+                Err(ServoError::FieldOfView { .. }) => refused += 1,
+                Err(e) => panic!("{e}"),
+            }
+        }
+        if g.scale(&edge, &z, &outward).is_err() {
+            refused += 1;
+        }
+    }
+    let after = allocations();
+    assert_eq!(after - before, 0, "{} allocations", after - before);
+    // Every law's step was halved (or refused): the guard's loop ran, not just its first try.
+    assert_eq!(
+        halved + refused,
+        300 * (servos.len() + 1),
+        "{halved} halved, {refused} refused"
+    );
+    assert!(halved >= 300 * servos.len() / 2, "{halved} halved");
+}
+
 #[test]
 fn control_step_and_depth_update_do_not_allocate() {
     for n in [4usize, 8, 16] {
@@ -78,32 +166,7 @@ fn control_step_and_depth_update_do_not_allocate() {
         let z = Depths::from_slice("depths", &vec![0.6; n]).unwrap();
         let mut est = DepthEstimator::new(DepthConfig::default()).unwrap();
         let motion = Increment::new(Vector3::new(0.02, 0.01, 0.0), Vector3::zeros());
-        let servos: Vec<Servo> = [
-            (LawKind::Traditional, TranslationTerm::Full),
-            (LawKind::RotationalCompensation, TranslationTerm::Full),
-            (
-                LawKind::RotationalCompensation,
-                TranslationTerm::TranslationOnly,
-            ),
-            (LawKind::TwoHalfD, TranslationTerm::Full),
-            (LawKind::Partitioned, TranslationTerm::Full),
-        ]
-        .iter()
-        .map(|&(kind, translation_term)| {
-            let law = Law {
-                kind,
-                translation_term,
-                ..Law::default()
-            };
-            // The issue-15 loop: the FOV guard after the monitor (its halvings included).
-            Servo::new(ServoConfig {
-                law,
-                fov: Some(FovGuard::PAPER),
-                ..ServoConfig::default()
-            })
-            .unwrap()
-        })
-        .collect();
+        let servos = every_law(FovGuard::PAPER, servo::servo::PAPER_LAMBDA, true);
         let fine = Convergence {
             fine: Some(FinePhase::from_px(0.5, 1.0 / 1900.0)),
             ..Convergence::default()
@@ -112,8 +175,9 @@ fn control_step_and_depth_update_do_not_allocate() {
 
         let before = allocations();
         let mut acc = 0.0;
-        // 10,000 cycles at the common size, fewer at the larger ones (debug builds are slow).
-        let cycles = if n == 4 { 10_000 } else { 1_000 };
+        // 3,000 cycles of all 15 configurations at the common size, fewer at the larger ones
+        // (debug builds are slow).
+        let cycles = if n == 4 { 3_000 } else { 300 };
         for _ in 0..cycles {
             for servo in &servos {
                 let input = LawInput {
