@@ -194,9 +194,9 @@ mod tests {
         ] {
             let pose = Isometry3::translation(t.x, t.y, t.z);
             let c = command(&pose);
-            // Along z two singular values of H are equal: the SVD basis is arbitrary there,
-            // and the rotation is recovered to ~1e-8 only.
-            assert!(c.rotation.norm() < 1e-6, "{t:?}: {c:?}");
+            // Along z two singular values of H are equal (the general decomposition's basis
+            // is arbitrary there); the closed form with the known normal has no such case.
+            assert!(c.rotation.norm() < 1e-9, "{t:?}: {c:?}");
             // Moving toward the desired pose: against the offset (camera frame = desired's).
             assert!(c.translation.dot(&t) < 0.0, "{t:?}: {c:?}");
             // A small step along the command reduces the pose error.

@@ -66,6 +66,16 @@ fn points(n: usize) -> Vec<[f64; 2]> {
         .collect()
 }
 
+/// The step's input, the current depths standing in for the desired ones.
+fn input<'a>(f: &'a Features, d: &'a Features, z: &'a Depths) -> LawInput<'a> {
+    LawInput {
+        features: f,
+        desired: d,
+        depths: z,
+        desired_depths: Some(z),
+    }
+}
+
 /// Every law with every interaction matrix (and, for the paper's law, both translation
 /// terms), in the issue-15 loop: the monitor (if `monitored`), then the FOV guard.
 fn every_law(fov: FovGuard, lambda: f64, monitored: bool) -> Vec<Servo> {
@@ -120,17 +130,12 @@ fn the_fov_guard_halving_and_refusing_do_not_allocate() {
     let edge = Features::from_slice(&[[x, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]]).unwrap();
     let outward = Increment::new(Vector3::new(0.05, 0.0, 0.0), Vector3::zeros());
 
+    let input = input(&f, &d, &z);
     let before = allocations();
     let mut halved = 0;
     let mut refused = 0;
     for _ in 0..300 {
         for servo in &servos {
-            let input = LawInput {
-                features: &f,
-                desired: &d,
-                depths: &z,
-                desired_depths: Some(&z),
-            };
             match servo.step(&input) {
                 Ok(step) if step.fov_scale < 1.0 => halved += 1,
                 Ok(_) => {}
@@ -172,6 +177,7 @@ fn control_step_and_depth_update_do_not_allocate() {
             ..Convergence::default()
         };
         let mut tracker = Tracker::default();
+        let input = input(&f, &d, &z);
 
         let before = allocations();
         let mut acc = 0.0;
@@ -180,12 +186,6 @@ fn control_step_and_depth_update_do_not_allocate() {
         let cycles = if n == 4 { 3_000 } else { 300 };
         for _ in 0..cycles {
             for servo in &servos {
-                let input = LawInput {
-                    features: &f,
-                    desired: &d,
-                    depths: &z,
-                    desired_depths: Some(&z),
-                };
                 let step = servo.step(&input).unwrap();
                 acc +=
                     step.increment.translation.x + f64::from(u8::from(servo.is_converged(&input)));
