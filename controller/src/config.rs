@@ -140,9 +140,20 @@ pub struct LawSection {
     pub threshold: f64,
     /// Desired depth of every point (m), for the `desired` and `mean` interaction matrices.
     pub desired_depth_m: f64,
-    /// After `threshold`, servo on until the RMS image error is below this (px) or stops
-    /// improving; 0: converged at `threshold` (the paper's single phase).
+    /// After `threshold`, servo on (the fine phase, `servo::convergence::FinePhase`) until
+    /// the averaged frames' RMS image error is below this (px) and the pose is known within
+    /// the fine tolerances; 0: converged at `threshold` (the paper's single phase).
     pub fine_threshold_px: f64,
+    /// The fine phase's gain on the averaged frames.
+    pub fine_lambda: f64,
+    /// Averaged frames before the fine phase may end (>= 2).
+    pub fine_min_frames: u32,
+    /// Averaged frames after which the fine phase ends whatever the estimate says.
+    pub fine_max_frames: u32,
+    /// The expected final translation error (mm) the fine phase ends at.
+    pub fine_tolerance_mm: f64,
+    /// The expected final rotation error (°) the fine phase ends at.
+    pub fine_tolerance_deg: f64,
     /// The target plane's unit normal in the desired camera frame (`two-half-d`).
     pub plane_normal: [f64; 3],
     /// The desired camera's distance to the target plane, m (`two-half-d`).
@@ -161,6 +172,11 @@ impl Default for LawSection {
             threshold: servo::convergence::PAPER_THRESHOLD,
             desired_depth_m: 0.6,
             fine_threshold_px: servo::convergence::DEFAULT_FINE_THRESHOLD_PX,
+            fine_lambda: servo::convergence::DEFAULT_FINE_LAMBDA,
+            fine_min_frames: servo::convergence::DEFAULT_FINE_MIN_FRAMES,
+            fine_max_frames: servo::convergence::DEFAULT_FINE_MAX_FRAMES,
+            fine_tolerance_mm: servo::convergence::DEFAULT_FINE_TOLERANCE_M * 1e3,
+            fine_tolerance_deg: servo::convergence::DEFAULT_FINE_TOLERANCE_RAD.to_degrees(),
             plane_normal: [0.0, 0.0, 1.0],
             plane_distance_m: 0.6,
         }
@@ -431,10 +447,8 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
     let max_condition = check.range("law.max_condition", l.max_condition, 1.0 + 1e-9, 1e12)?;
     let threshold = check.range_open_low("law.threshold", l.threshold, 0.0, 1.0)?;
     let dz = check.range_open_low("law.desired_depth_m", l.desired_depth_m, 0.0, 100.0)?;
-    let desired_depths = Some(
-        Depths::constant("desired depths", n, dz)
-            .map_err(|e| check.invalid("law.desired_depth_m", &e, "> 0"))?,
-    );
+    let constant_depths = Depths::constant("desired depths", n, dz)
+        .map_err(|e| check.invalid("law.desired_depth_m", &e, "> 0"))?;
     if l.kind == LawKind::Traditional && l.translation_term != TranslationTerm::Full {
         return Err(check.invalid(
             "law.translation_term",
@@ -480,8 +494,30 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
         None
     };
     let fine_px = check.range("law.fine_threshold_px", l.fine_threshold_px, 0.0, 100.0)?;
-    let fine =
-        (fine_px > 0.0).then(|| FinePhase::from_px(fine_px, intrinsics.pixel_in_normalized()));
+    let fine_lambda = check.range_open_low("law.fine_lambda", l.fine_lambda, 0.0, 1.0)?;
+    let fine_min = l.fine_min_frames;
+    if !(2..=10_000).contains(&fine_min) {
+        return Err(check.invalid("law.fine_min_frames", &fine_min, "[2, 10000]"));
+    }
+    let fine_max = l.fine_max_frames;
+    if !(fine_min..=10_000).contains(&fine_max) {
+        return Err(check.invalid(
+            "law.fine_max_frames",
+            &fine_max,
+            &format!("[law.fine_min_frames = {fine_min}, 10000]"),
+        ));
+    }
+    let tol_mm = check.range_open_low("law.fine_tolerance_mm", l.fine_tolerance_mm, 0.0, 1000.0)?;
+    let tol_deg =
+        check.range_open_low("law.fine_tolerance_deg", l.fine_tolerance_deg, 0.0, 90.0)?;
+    let fine = (fine_px > 0.0).then(|| FinePhase {
+        lambda: fine_lambda,
+        min_frames: fine_min,
+        max_frames: fine_max,
+        tolerance_m: tol_mm * 1e-3,
+        tolerance_rad: tol_deg.to_radians(),
+        ..FinePhase::from_px(fine_px, intrinsics.pixel_in_normalized())
+    });
     check.finite("law.plane_normal", &l.plane_normal)?;
     let normal = Vector3::from(l.plane_normal);
     let plane = DesiredPlane {
@@ -495,6 +531,23 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
             &format!("a non-zero vector with z > 0 ({e})"),
         )
     })?;
+    // The 2½-D law's taught plane gives every desired point its depth, `d*/(n*ᵀ m*)` (the fine
+    // phase carries its average with them); the other laws' is `law.desired_depth_m`.
+    let desired_depths = Some(if l.kind == LawKind::TwoHalfD {
+        let z = desired.points().iter().map(|m| {
+            plane.distance_m / (plane.normal.x * m.x + plane.normal.y * m.y + plane.normal.z)
+        });
+        let z: Vec<f64> = z.collect();
+        Depths::from_slice("desired depths", &z).map_err(|e| {
+            check.invalid(
+                "law.plane_normal, law.plane_distance_m",
+                &e,
+                "a plane in front of every desired point",
+            )
+        })?
+    } else {
+        constant_depths
+    });
     let servo = ServoConfig {
         law: Law {
             kind: l.kind,
@@ -666,6 +719,19 @@ mod tests {
         let fine = s.servo.convergence.fine.unwrap();
         assert!((fine.threshold_rms - 0.5 * Intrinsics::PAPER.pixel_in_normalized()).abs() < 1e-15);
         assert_eq!(s.servo.law.plane, DesiredPlane::default());
+        assert_eq!(
+            fine,
+            FinePhase::from_px(0.5, Intrinsics::PAPER.pixel_in_normalized())
+        );
+        let s = parse(
+            "mode = \"step\"\n[law]\nfine_lambda = 0.4\nfine_min_frames = 3\nfine_max_frames = 9\n\
+             fine_tolerance_mm = 0.5\nfine_tolerance_deg = 0.05",
+        )
+        .unwrap();
+        let fine = s.servo.convergence.fine.unwrap();
+        assert_eq!((fine.lambda, fine.min_frames, fine.max_frames), (0.4, 3, 9));
+        assert!((fine.tolerance_m - 5e-4).abs() < 1e-15);
+        assert!((fine.tolerance_rad - 0.05f64.to_radians()).abs() < 1e-15);
         let s = parse(
             "mode = \"step\"\ndepth = { start_m = 1.8 }\n[law]\nkind = \"partitioned\"\n\
              fine_threshold_px = 0.0\n[fov_guard]\nenabled = false\n\
@@ -685,6 +751,19 @@ mod tests {
             ("[law]\nplane_normal = [0.0, 0.0, -1.0]", "law.plane_normal"),
             ("[law]\nplane_distance_m = 0.0", "law.plane_distance_m"),
             ("[law]\nfine_threshold_px = -1.0", "law.fine_threshold_px"),
+            (
+                "[law]\nplane_normal = [0.99, 0.0, 0.1]",
+                "law.plane_normal, law.plane_distance_m",
+            ),
+            ("[law]\nfine_lambda = 0.0", "law.fine_lambda"),
+            ("[law]\nfine_lambda = 1.5", "(0, 1]"),
+            ("[law]\nfine_min_frames = 1", "law.fine_min_frames"),
+            (
+                "[law]\nfine_min_frames = 5\nfine_max_frames = 4",
+                "law.fine_max_frames",
+            ),
+            ("[law]\nfine_tolerance_mm = 0.0", "law.fine_tolerance_mm"),
+            ("[law]\nfine_tolerance_deg = -0.1", "law.fine_tolerance_deg"),
             ("[fov_guard]\nmargin_px = 700.0", "fov_guard.margin_px"),
             ("depth = { start_m = 0.0 }", "depth.start_m"),
             (

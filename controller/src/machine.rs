@@ -34,7 +34,7 @@ use ipc_types::{
 };
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
-use servo::convergence::{Phase, Tracker};
+use servo::convergence::{Frame as TrackerFrame, Phase, Tracker};
 use servo::depth::DepthEstimator;
 use servo::{Depths, Features, Increment, LawInput, Servo, ServoError};
 use tracing::{debug, error, info, warn};
@@ -57,6 +57,21 @@ pub struct Row {
     pub features_in_view: u8,
     pub mean_depth_m: f64,
     pub compute_us: f64,
+    /// The convergence phase the step was computed in.
+    #[serde(default)]
+    pub phase: StepPhase,
+}
+
+/// The convergence phase of a step ([`servo::convergence::Phase`] while stepping).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StepPhase {
+    /// Before the paper's threshold.
+    #[default]
+    Coarse,
+    /// Past it: the fine phase (on the average of the frames once within 3 × the fine
+    /// threshold).
+    Fine,
 }
 
 /// Message counts for the summary.
@@ -349,6 +364,10 @@ impl Machine {
     /// The convergence phase the last step's frame was in.
     pub fn phase(&self) -> Phase {
         self.tracker.phase()
+    }
+    /// Frames the fine phase has averaged so far (0 before it settles).
+    pub fn averaged_frames(&self) -> u32 {
+        self.tracker.averaged_frames()
     }
     /// Servo steps commanded in the coarse phase and in the fine phase (so far).
     pub fn phase_steps(&self) -> (u64, u64) {
@@ -885,10 +904,13 @@ impl Machine {
 
     fn step(&mut self, now_ns: u64, f: &Frame, clock: impl FnOnce() -> u64) {
         self.last_used_frame_seq = f.frame_seq;
-        // Depth update from the last motion, if this frame was captured after it finished.
-        if let Some(lm) = self.last_motion.take()
-            && let Some(done) = lm.done_state_seq
-            && f.robot_state_seq >= done
+        // The last motion, if this frame was captured after it finished: the depth update and
+        // the fine phase's average use it.
+        let executed = self.last_motion.take().filter(|lm| {
+            lm.done_state_seq
+                .is_some_and(|done| f.robot_state_seq >= done)
+        });
+        if let Some(lm) = &executed
             && let Some(est) = self.estimator.as_mut()
             && let Err(e) = est.update(&lm.before, &f.features, &lm.increment)
         {
@@ -909,19 +931,41 @@ impl Machine {
         self.status.mean_depth_m = mean(&depths);
         // Stack copies, so the checks below may borrow `self` mutably.
         let (desired, desired_depths) = (self.s.desired, self.s.desired_depths);
-        let input = LawInput {
-            features: &f.features,
-            desired: &desired,
-            depths: &depths,
-            desired_depths: desired_depths.as_ref(),
-        };
         let error = f.features.max_abs_error(&desired);
         self.status.feature_error = error;
         self.status.frame_seq = f.frame_seq;
         let was_coarse = self.tracker.phase() == Phase::Coarse;
-        let phase = self
-            .tracker
-            .update(&self.s.servo.convergence, &f.features, &desired);
+        // The fine phase is millimetres from the taught pose: its average is carried, and its
+        // pose uncertainty computed, with the taught depths (exact there; the estimate, from
+        // the coarse phase's parallax, is a few per cent off), else with the step's.
+        let fine_depths = desired_depths
+            .as_ref()
+            .filter(|d| d.len() == f.features.len())
+            .unwrap_or(&depths);
+        let frame = TrackerFrame {
+            current: &f.features,
+            desired: &desired,
+            depths: fine_depths,
+            motion: executed.as_ref().map(|lm| (&lm.increment, fine_depths)),
+        };
+        let phase = match self.tracker.update(&self.s.servo.convergence, &frame) {
+            Ok(p) => p,
+            Err(e) => {
+                // The average could not be carried (a point predicted behind the camera):
+                // start it again from the next frame.
+                debug!("fine-phase average restarted: {e}");
+                self.tracker.restart_average();
+                self.tracker.phase()
+            }
+        };
+        // In the fine phase the law acts on the average of the frames, not on this one.
+        let features = self.tracker.estimate().copied().unwrap_or(f.features);
+        let input = LawInput {
+            features: &features,
+            desired: &desired,
+            depths: &depths,
+            desired_depths: desired_depths.as_ref(),
+        };
         if was_coarse && phase != Phase::Coarse {
             self.fine_from_step = Some(self.status.step);
             if phase == Phase::Fine {
@@ -976,11 +1020,9 @@ impl Machine {
             return;
         }
         let lambda = servo::convergence::gain(
-            phase,
+            &self.tracker,
             &self.s.servo.convergence,
             self.s.servo.lambda,
-            &f.features,
-            &desired,
         );
         let step = match self.servo.step_with_gain(&input, lambda) {
             Ok(s) => s,
@@ -1056,6 +1098,11 @@ impl Machine {
                 features_in_view: f.n_valid,
                 mean_depth_m: self.status.mean_depth_m,
                 compute_us: compute as f64 * 1e-3,
+                phase: if phase == Phase::Fine {
+                    StepPhase::Fine
+                } else {
+                    StepPhase::Coarse
+                },
             });
         }
         debug!(step = self.status.step, error, k = step.k, "step");
@@ -1621,14 +1668,32 @@ mod tests {
         assert_eq!(m.exit_code(), None);
         servoing_after_one_step(&mut m);
         assert_eq!(m.exit_code(), None);
-        let mut f = frame(2, 100 * MS, 2);
-        for (i, p) in crate::config::TABLE_I.iter().enumerate() {
-            f.normalized[i] = *p;
+        // Frames at the goal: the first ends the coarse phase and starts the fine phase's
+        // average (a fine step); the second, after that step executed, shows no noise, so the
+        // pose is known: converged.
+        let (mut t, mut state_seq) = (100 * MS, 2);
+        for seq in 2..=3 {
+            let mut f = frame(seq, t, state_seq);
+            for (i, p) in crate::config::TABLE_I.iter().enumerate() {
+                f.normalized[i] = *p;
+            }
+            m.on_frame(&f, t);
+            m.decide(t, || t);
+            if let Some(c) = m.take_command().filter(|c| !c.is_hold()) {
+                state_seq += 1;
+                t += 50 * MS;
+                m.on_robot_state(
+                    &state_at(state_seq, c.header.seq, MotionState::Settled, t),
+                    t,
+                );
+            }
+            t += 50 * MS;
         }
-        m.on_frame(&f, 100 * MS);
-        m.decide(100 * MS, || 100 * MS);
         assert_eq!(m.state(), ControllerState::Converged);
         assert_eq!((m.should_exit(), m.exit_code()), (true, Some(0)));
+        assert_eq!(m.phase_steps(), (1, 1));
+        let phases: Vec<StepPhase> = m.rows().iter().map(|r| r.phase).collect();
+        assert_eq!(phases, [StepPhase::Coarse, StepPhase::Fine]);
     }
 
     /// Issue 14: in stream mode the controller commanded whatever the age of the newest

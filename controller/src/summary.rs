@@ -102,6 +102,7 @@ mod tests {
 
     use super::*;
     use crate::config::{ControllerConfig, validate};
+    use crate::machine::StepPhase;
 
     #[test]
     fn the_summary_reads_back_as_written() {
@@ -127,6 +128,7 @@ mod tests {
             features_in_view: 4,
             mean_depth_m: 1.0,
             compute_us: 555.9,
+            phase: StepPhase::Fine,
         });
         let json = serde_json::to_string_pretty(&s).unwrap();
         let v: serde_json::Value = serde_json::from_str(&json).unwrap();
@@ -134,6 +136,7 @@ mod tests {
         assert_eq!(v["law"], "rotational-compensation");
         assert_eq!(v["translation_term"], "full");
         assert_eq!(v["rows"][0]["features_in_view"], 4);
+        assert_eq!(v["rows"][0]["phase"], "fine");
         assert_eq!(serde_json::from_str::<Summary>(&json).unwrap(), s);
         // A summary written before `violations.robot_state_age` existed still reads.
         let mut old = v.clone();

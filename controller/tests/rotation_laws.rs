@@ -167,7 +167,8 @@ fn the_fine_phase_goes_on_from_the_papers_threshold() {
         translation_mm(&two) < translation_mm(&one),
         "{two:?} {one:?}"
     );
-    // 0.5 px RMS, or a frame no better than the best of the last three.
+    // It ends on the averaged frames: the last frame as measured is at the noise (0.42 px RMS
+    // for 0.3 px per coordinate).
     assert!(
         two.final_image_error_px < 1.0,
         "{}",

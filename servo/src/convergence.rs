@@ -1,21 +1,39 @@
 //! The convergence test: every `|x_i − x_i*|` and `|y_i − y_i*|` below a threshold (the
-//! paper's, § IV-B), then optionally a fine phase ([`FinePhase`], [`Tracker`]): the loop goes
-//! on until the RMS image error is below a pixel threshold or stops improving.
+//! paper's, § IV-B), then optionally a fine phase ([`FinePhase`], [`Tracker`]): the law acts on
+//! the motion-compensated average of the frames ([`crate::feature_filter`]) until the pose is
+//! known to be within a tolerance.
+//!
+//! The fine phase's stopping rule: with `ŝ` the averaged features, `σ²` their variance per
+//! coordinate and `L` the interaction matrix (eq 5) at `ŝ` and the depths, the remaining
+//! correction is `c = L⁺(ŝ − s*)` and its covariance `σ²(LᵀL)⁻¹`; the expected squared
+//! pose error is `|c|² + tr Cov`, for the translation and the rotation blocks apart. The
+//! phase ends when both are below the tolerances: a pattern that fixes the pose well (large,
+//! many points) needs few frames, a small one more.
+
+use nalgebra::{Cholesky, Matrix6, Vector6};
 
 use crate::error::ServoError;
-use crate::features::Features;
+use crate::feature_filter::FeatureFilter;
+use crate::features::{Depths, Features};
+use crate::interaction::Interaction;
+use crate::pose::Increment;
 
 /// The paper's threshold: 0.02 in normalized image coordinates.
 pub const PAPER_THRESHOLD: f64 = 0.02;
 
-/// The fine phase's default RMS threshold (px).
+/// The fine phase's default RMS threshold (px) on the averaged features.
 pub const DEFAULT_FINE_THRESHOLD_PX: f64 = 0.5;
-/// The fine phase's default gain.
-pub const DEFAULT_FINE_LAMBDA: f64 = 0.2;
-/// The fine phase's default minimum length (steps).
-pub const DEFAULT_FINE_MIN_STEPS: u32 = 0;
-/// Steps without a new best RMS error after which the fine phase ends anyway.
-pub const DEFAULT_FINE_PATIENCE: u32 = 3;
+/// The fine phase's default gain (on the averaged features).
+pub const DEFAULT_FINE_LAMBDA: f64 = 0.6;
+/// The fine phase's default minimum length (averaged frames before the rule is looked at).
+pub const DEFAULT_FINE_MIN_FRAMES: u32 = 2;
+/// The fine phase's default maximum length (averaged frames): it ends there whatever the
+/// estimate says (noise too large for the tolerance).
+pub const DEFAULT_FINE_MAX_FRAMES: u32 = 40;
+/// The default tolerance on the expected final translation error (m).
+pub const DEFAULT_FINE_TOLERANCE_M: f64 = 1e-3;
+/// The default tolerance on the expected final rotation error (rad): 0.1°.
+pub const DEFAULT_FINE_TOLERANCE_RAD: f64 = 0.1 * core::f64::consts::PI / 180.0;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Convergence {
@@ -25,34 +43,44 @@ pub struct Convergence {
     pub fine: Option<FinePhase>,
 }
 
-/// The fine phase: converged once the RMS point error is below `threshold_rms` (normalized
-/// units: the pixel threshold times [`crate::camera::Intrinsics::pixel_in_normalized`]), or
-/// after `patience` steps without a new best (noise floor reached).
+/// The fine phase. Until the RMS point error is within [`SETTLE_FACTOR`] × `threshold_rms`
+/// the coarse gain applies to the frames as measured; from there the frames are averaged
+/// ([`FeatureFilter`]), the law acts on the average at the gain `lambda`, and the phase ends
+/// (converged) once, after `min_frames` averaged frames, the average's RMS error is below
+/// `threshold_rms` and the expected pose error (module doc) below both tolerances — or after
+/// `max_frames` averaged frames.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FinePhase {
+    /// Normalized units: the pixel threshold times
+    /// [`crate::camera::Intrinsics::pixel_in_normalized`].
     pub threshold_rms: f64,
-    pub patience: u32,
-    /// The set gain λ_pd in the fine phase once the RMS error is within [`SETTLE_FACTOR`] ×
-    /// `threshold_rms` (before that, the coarse gain): below the coarse one, the steps average
-    /// the feature noise instead of following it (a first-order loop of gain λ keeps
-    /// `λ/(2 − λ)` of the measurement's variance).
+    /// The set gain λ_pd on the averaged features.
     pub lambda: f64,
-    /// Fine steps taken before the thresholds are looked at: one noisy frame below the
-    /// threshold is no proof (the fine gain needs about `1/λ` steps to average the noise).
-    pub min_steps: u32,
+    /// Averaged frames before the rule is looked at (at least 2: the noise is estimated from
+    /// the second frame on).
+    pub min_frames: u32,
+    /// Averaged frames after which the phase ends anyway.
+    pub max_frames: u32,
+    /// Expected final translation error (m) to reach.
+    pub tolerance_m: f64,
+    /// Expected final rotation error (rad) to reach.
+    pub tolerance_rad: f64,
 }
 
-/// Within this factor of the fine threshold the fine phase's gain applies.
+/// Within this factor of the fine threshold the averaging and the fine gain apply.
 pub const SETTLE_FACTOR: f64 = 3.0;
 
 impl FinePhase {
-    /// `threshold_px` for a camera with `pixel_in_normalized` normalized units per pixel.
+    /// `threshold_px` for a camera with `pixel_in_normalized` normalized units per pixel; the
+    /// other settings at their defaults.
     pub fn from_px(threshold_px: f64, pixel_in_normalized: f64) -> Self {
         Self {
             threshold_rms: threshold_px * pixel_in_normalized,
-            patience: DEFAULT_FINE_PATIENCE,
             lambda: DEFAULT_FINE_LAMBDA,
-            min_steps: DEFAULT_FINE_MIN_STEPS,
+            min_frames: DEFAULT_FINE_MIN_FRAMES,
+            max_frames: DEFAULT_FINE_MAX_FRAMES,
+            tolerance_m: DEFAULT_FINE_TOLERANCE_M,
+            tolerance_rad: DEFAULT_FINE_TOLERANCE_RAD,
         }
     }
 }
@@ -71,6 +99,8 @@ impl Convergence {
         ServoError::check_positive("threshold", self.threshold)?;
         if let Some(f) = &self.fine {
             ServoError::check_positive("fine threshold", f.threshold_rms)?;
+            ServoError::check_positive("fine tolerance (m)", f.tolerance_m)?;
+            ServoError::check_positive("fine tolerance (rad)", f.tolerance_rad)?;
             if !(f.lambda.is_finite() && f.lambda > 0.0 && f.lambda <= 1.0) {
                 return Err(ServoError::InvalidParameter {
                     key: "fine lambda",
@@ -78,11 +108,11 @@ impl Convergence {
                     allowed: "(0, 1]",
                 });
             }
-            if f.patience == 0 {
+            if f.min_frames < 2 || f.max_frames < f.min_frames {
                 return Err(ServoError::InvalidParameter {
-                    key: "fine patience",
-                    value: 0.0,
-                    allowed: ">= 1",
+                    key: "fine min_frames, max_frames",
+                    value: f64::from(f.min_frames),
+                    allowed: "2 <= min_frames <= max_frames",
                 });
             }
         }
@@ -109,52 +139,76 @@ pub fn rms_error(current: &Features, desired: &Features) -> f64 {
     (sq / n).sqrt()
 }
 
-/// The gain for a step on `current`: the fine phase's once it is settling, else `coarse`.
-pub fn gain(
-    phase: Phase,
-    c: &Convergence,
-    coarse: f64,
-    current: &Features,
+/// The expected final pose error of stopping on the averaged features `estimate`: the root of
+/// `|c|² + tr Cov` for the translation (m) and the rotation (rad) (module doc), with
+/// `variance` the estimate's per coordinate. `None` if `L` is rank-deficient there.
+pub fn expected_pose_error(
+    estimate: &Features,
     desired: &Features,
-) -> f64 {
-    match (phase, &c.fine) {
-        (Phase::Fine, Some(f)) if rms_error(current, desired) < SETTLE_FACTOR * f.threshold_rms => {
-            f.lambda
+    depths: &Depths,
+    variance: f64,
+) -> Option<(f64, f64)> {
+    if estimate.len() != desired.len() || depths.len() != estimate.len() {
+        return None;
+    }
+    let l = Interaction::new(estimate, depths);
+    let mut g = Matrix6::zeros();
+    let mut h = Vector6::zeros();
+    for (i, (s, d)) in estimate.points().iter().zip(desired.points()).enumerate() {
+        let e = s - d;
+        for r in 0..2 {
+            let row = l.matrix().fixed_view::<1, 6>(2 * i + r, 0).transpose();
+            g.ger(1.0, &row, &row, 1.0);
+            h.axpy(e[r], &row, 1.0);
         }
+    }
+    let chol = Cholesky::new(g)?;
+    let c = chol.solve(&h);
+    let cov = chol.inverse() * variance;
+    let t = c.fixed_rows::<3>(0).norm_squared() + cov[(0, 0)] + cov[(1, 1)] + cov[(2, 2)];
+    let r = c.fixed_rows::<3>(3).norm_squared() + cov[(3, 3)] + cov[(4, 4)] + cov[(5, 5)];
+    (t.is_finite() && r.is_finite()).then(|| (t.max(0.0).sqrt(), r.max(0.0).sqrt()))
+}
+
+/// The gain for a step: the fine phase's once its frames are averaged, else `coarse`.
+pub fn gain(tracker: &Tracker, c: &Convergence, coarse: f64) -> f64 {
+    match (&c.fine, tracker.estimate()) {
+        (Some(f), Some(_)) => f.lambda,
         _ => coarse,
     }
 }
 
 /// Which phase a run is in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Phase {
     /// Before the paper's threshold.
+    #[default]
     Coarse,
-    /// Past it, before the fine threshold (or the end of improvement).
+    /// Past it, before the fine phase's rule ends it.
     Fine,
     /// Converged.
     Done,
 }
 
-/// The two-phase convergence state of one run (the controller keeps one; no heap).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Tracker {
-    phase: Phase,
-    best_rms: f64,
-    stale: u32,
-    /// Frames seen in the fine phase.
-    fine_frames: u32,
+/// One frame as the tracker sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    pub current: &'a Features,
+    pub desired: &'a Features,
+    /// The depths of `current`'s points (the law's).
+    pub depths: &'a Depths,
+    /// The increment executed since the previous frame the tracker saw, and the depths of the
+    /// points before it; `None` if unknown (the average then starts again).
+    pub motion: Option<(&'a Increment, &'a Depths)>,
 }
 
-impl Default for Tracker {
-    fn default() -> Self {
-        Self {
-            phase: Phase::Coarse,
-            best_rms: f64::INFINITY,
-            stale: 0,
-            fine_frames: 0,
-        }
-    }
+/// The two-phase convergence state of one run (the controller keeps one; no heap).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Tracker {
+    phase: Phase,
+    filter: FeatureFilter,
+    /// The expected pose error (m, rad) at the last averaged frame.
+    expected: Option<(f64, f64)>,
 }
 
 impl Tracker {
@@ -167,36 +221,68 @@ impl Tracker {
         *self = Self::default();
     }
 
-    /// The phase after seeing `current`: called once per frame a step would be computed on.
-    pub fn update(&mut self, c: &Convergence, current: &Features, desired: &Features) -> Phase {
-        if self.phase == Phase::Coarse && c.is_converged(current, desired) {
+    /// The averaged features the law acts on in the fine phase; `None` before (the frame as
+    /// measured is used).
+    pub fn estimate(&self) -> Option<&Features> {
+        match self.phase {
+            Phase::Fine => self.filter.estimate(),
+            _ => None,
+        }
+    }
+
+    /// Forget the fine phase's average (it starts again from the next frame).
+    pub fn restart_average(&mut self) {
+        self.filter.reset();
+        self.expected = None;
+    }
+
+    /// Frames averaged in the fine phase so far.
+    pub fn averaged_frames(&self) -> u32 {
+        self.filter.frames()
+    }
+
+    /// The expected final pose error (m, rad) of the last averaged frame, once known.
+    pub fn expected_error(&self) -> Option<(f64, f64)> {
+        self.expected
+    }
+
+    /// The phase after seeing `frame`: called once per frame a step would be computed on.
+    pub fn update(&mut self, c: &Convergence, frame: &Frame<'_>) -> Result<Phase, ServoError> {
+        if self.phase == Phase::Coarse && c.is_converged(frame.current, frame.desired) {
             self.phase = if c.fine.is_some() {
                 Phase::Fine
             } else {
                 Phase::Done
             };
         }
-        if self.phase == Phase::Fine
-            && let Some(f) = &c.fine
+        let Some(f) = &c.fine else {
+            return Ok(self.phase);
+        };
+        if self.phase != Phase::Fine {
+            return Ok(self.phase);
+        }
+        let averaging = self.filter.frames() > 0;
+        if !averaging && rms_error(frame.current, frame.desired) >= SETTLE_FACTOR * f.threshold_rms
         {
-            let rms = rms_error(current, desired);
-            self.fine_frames += 1;
-            // The first fine frame is the one the coarse phase ended on: no fine step yet.
-            if self.fine_frames <= f.min_steps {
-                self.best_rms = self.best_rms.min(rms);
-            } else if rms < f.threshold_rms {
+            return Ok(self.phase);
+        }
+        self.filter
+            .update(frame.current, frame.motion.filter(|_| averaging))?;
+        let n = self.filter.frames();
+        self.expected = None;
+        if let (Some(est), Some(var)) = (self.filter.estimate(), self.filter.variance()) {
+            self.expected = expected_pose_error(est, frame.desired, frame.depths, var);
+            let known = self
+                .expected
+                .is_some_and(|(t, r)| t <= f.tolerance_m && r <= f.tolerance_rad);
+            if n >= f.min_frames && known && rms_error(est, frame.desired) < f.threshold_rms {
                 self.phase = Phase::Done;
-            } else if rms < self.best_rms {
-                self.best_rms = rms;
-                self.stale = 0;
-            } else {
-                self.stale += 1;
-                if self.stale >= f.patience {
-                    self.phase = Phase::Done;
-                }
             }
         }
-        self.phase
+        if n >= f.max_frames {
+            self.phase = Phase::Done;
+        }
+        Ok(self.phase)
     }
 }
 
@@ -204,49 +290,148 @@ impl Tracker {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_fine_phase_ends_below_its_threshold_or_when_it_stops_improving() {
-        let d = Features::from_slice(&[[0.0, 0.0], [0.1, 0.0], [0.1, 0.1], [0.0, 0.1]]).unwrap();
-        let off =
-            |e: f64| Features::from_slice(&[[e, 0.0], [0.1, e], [0.1, 0.1], [0.0, 0.1]]).unwrap();
-        let c = Convergence {
+    fn square(dx: f64, dy: f64) -> Features {
+        Features::from_slice(&[
+            [-0.1 + dx, -0.1 + dy],
+            [0.1 + dx, -0.1 - dy],
+            [0.1 + dx, 0.1 + dy],
+            [-0.1 + dx, 0.1 - dy],
+        ])
+        .unwrap()
+    }
+
+    fn fine(tolerance_m: f64) -> Convergence {
+        Convergence {
             threshold: 0.02,
             fine: Some(FinePhase {
-                threshold_rms: 1e-4,
-                patience: 2,
-                lambda: 0.3,
-                min_steps: 0,
+                tolerance_m,
+                tolerance_rad: 1.0,
+                ..FinePhase::from_px(0.5, 1e-3)
             }),
+        }
+    }
+
+    /// Frames at rest whose points jitter by ±`e` (a noise of standard deviation `e`).
+    fn run(c: &Convergence, e: f64, frames: usize) -> Vec<Phase> {
+        let d = square(0.0, 0.0);
+        let z = Depths::constant("z", 4, 0.5).unwrap();
+        let still = Increment::default();
+        let mut t = Tracker::default();
+        (0..frames)
+            .map(|i| {
+                let s = if i % 2 == 0 { e } else { -e };
+                let cur = square(s, s);
+                let frame = Frame {
+                    current: &cur,
+                    desired: &d,
+                    depths: &z,
+                    motion: Some((&still, &z)),
+                };
+                t.update(c, &frame).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_fine_phase_stops_once_the_pose_is_known_within_the_tolerance() {
+        // A jitter of 1e-5 (normalized; 0.02 px of a 1900 px focal length) at 0.5 m on a 0.2
+        // square fixes a frame's pose to 0.4 mm: the phase ends at its minimum length.
+        let p = run(&fine(1e-3), 1e-5, 10);
+        assert_eq!(p[0], Phase::Fine, "one frame is no estimate of its noise");
+        assert_eq!(p[1], Phase::Done);
+        // The same jitter and a 1 µm tolerance: never known well enough; the phase goes on
+        // to its maximum length.
+        let p = run(&fine(1e-6), 1e-5, 60);
+        let end = p.iter().position(|&p| p == Phase::Done).unwrap();
+        assert_eq!(end + 1, DEFAULT_FINE_MAX_FRAMES as usize);
+        // A jitter of 1e-4 (0.19 px, below the 0.5 px RMS threshold) fixes a frame's pose only
+        // to 3.6 mm: averaging goes on until the expected error is below 1 mm, ≈ 13 frames.
+        let p = run(&fine(1e-3), 1e-4, 60);
+        let end = p.iter().position(|&p| p == Phase::Done).unwrap();
+        assert!((9..=16).contains(&end), "{end}");
+        assert!(p[..end].iter().all(|&p| p == Phase::Fine));
+    }
+
+    #[test]
+    fn the_expected_pose_error_is_the_correction_and_its_spread() {
+        let d = square(0.0, 0.0);
+        let z = Depths::constant("z", 4, 0.5).unwrap();
+        // The view 5 mm to the side: a correction of 5 mm (first order), no rotation.
+        let inc = Increment::new(
+            nalgebra::Vector3::new(0.005, 0.0, 0.0),
+            nalgebra::Vector3::zeros(),
+        );
+        let seen = crate::feature_filter::predict(&d, &z, &inc).unwrap();
+        let (t, r) = expected_pose_error(&seen, &d, &z, 0.0).unwrap();
+        assert!((t - 0.005).abs() < 2e-4 && r < 1e-3, "{t} {r}");
+        // At the goal, only the spread: it grows as the square root of the variance.
+        let (t1, _) = expected_pose_error(&d, &d, &z, 1e-8).unwrap();
+        let (t4, _) = expected_pose_error(&d, &d, &z, 4e-8).unwrap();
+        assert!(t1 > 0.0 && (t4 / t1 - 2.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_coarse_threshold_starts_the_fine_phase_or_ends_the_run() {
+        let d = square(0.0, 0.0);
+        let z = Depths::constant("z", 4, 0.5).unwrap();
+        let frame = |cur: &Features| {
+            let cur = *cur;
+            move |t: &mut Tracker, c: &Convergence| {
+                t.update(
+                    c,
+                    &Frame {
+                        current: &cur,
+                        desired: &d,
+                        depths: &z,
+                        motion: None,
+                    },
+                )
+                .unwrap()
+            }
         };
+        let c = fine(1e-3);
         let mut t = Tracker::default();
-        assert_eq!(t.update(&c, &off(0.05), &d), Phase::Coarse);
-        assert_eq!(t.update(&c, &off(0.01), &d), Phase::Fine);
-        assert_eq!(t.update(&c, &off(0.001), &d), Phase::Fine);
-        // rms of off(1e-4) is 1e-4·√2/2 < 1e-4: done.
-        assert_eq!(t.update(&c, &off(1e-4), &d), Phase::Done);
-        // Stuck at a noise floor: done after `patience` steps without a new best.
-        let mut t = Tracker::default();
-        assert_eq!(t.update(&c, &off(0.01), &d), Phase::Fine);
-        assert_eq!(t.update(&c, &off(0.002), &d), Phase::Fine);
-        assert_eq!(t.update(&c, &off(0.003), &d), Phase::Fine);
-        assert_eq!(t.update(&c, &off(0.0025), &d), Phase::Done);
+        assert_eq!(frame(&square(0.05, 0.0))(&mut t, &c), Phase::Coarse);
+        // Past the paper's threshold but far from the fine one: fine phase, coarse gain, the
+        // frame as measured.
+        assert_eq!(frame(&square(0.01, 0.0))(&mut t, &c), Phase::Fine);
+        assert!(t.estimate().is_none());
+        assert_eq!(gain(&t, &c, 0.6), 0.6);
+        // Within 3 × 0.5 px RMS: averaged, at the fine gain.
+        assert_eq!(frame(&square(1e-3, 0.0))(&mut t, &c), Phase::Fine);
+        assert!(t.estimate().is_some());
+        assert_eq!(gain(&t, &c, 0.6), DEFAULT_FINE_LAMBDA);
         // Without a fine phase, the coarse threshold is convergence.
         let mut t = Tracker::default();
         let coarse = Convergence::default();
-        assert_eq!(t.update(&coarse, &off(0.01), &d), Phase::Done);
-        assert!(
-            Convergence {
-                fine: Some(FinePhase {
-                    threshold_rms: 0.0,
-                    patience: 1,
-                    lambda: 0.3,
-                    min_steps: 0,
-                }),
-                ..coarse
-            }
-            .validate()
-            .is_err()
-        );
+        assert_eq!(frame(&square(0.01, 0.0))(&mut t, &coarse), Phase::Done);
+        let bad = |f: FinePhase| Convergence {
+            fine: Some(f),
+            ..coarse
+        };
+        let ok = FinePhase::from_px(0.5, 1e-3);
+        assert!(bad(ok).validate().is_ok());
+        for f in [
+            FinePhase {
+                threshold_rms: 0.0,
+                ..ok
+            },
+            FinePhase { lambda: 0.0, ..ok },
+            FinePhase {
+                min_frames: 1,
+                ..ok
+            },
+            FinePhase {
+                max_frames: 1,
+                ..ok
+            },
+            FinePhase {
+                tolerance_m: 0.0,
+                ..ok
+            },
+        ] {
+            assert!(bad(f).validate().is_err(), "{f:?}");
+        }
     }
 
     #[test]

@@ -21,6 +21,16 @@ pub struct Features {
     xy: [Vector2<f64>; MAX_POINTS],
 }
 
+impl Default for Features {
+    /// The empty set.
+    fn default() -> Self {
+        Self {
+            len: 0,
+            xy: [Vector2::zeros(); MAX_POINTS],
+        }
+    }
+}
+
 impl Features {
     /// Builds a set from `[x, y]` pairs; refuses more than the capacity and non-finite values.
     pub fn from_slice(points: &[[f64; 2]]) -> Result<Self, ServoError> {

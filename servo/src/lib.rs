@@ -7,7 +7,7 @@
 //! - [`two_half_d`] (Malis et al. 1999) on [`homography`], and [`partitioned`] (Corke &
 //!   Hutchinson 2001): laws that take rotations about the optical axis up to 180°.
 //! - [`depth`]: eq 4 and its exact least-squares form.
-//! - [`convergence`], [`servo`] (one control step), [`sim`] (the simulated plant: scene,
+//! - [`convergence`] (with [`feature_filter`], the fine phase's average), [`servo`] (one control step), [`sim`] (the simulated plant: scene,
 //!   camera noise, the robot's executed motion; the closed loop is `controller::sim`).
 //! - [`camera`] (eq 1, 13, 14), [`handeye`] (eq 15, 16), [`pose`] (SE(3) increments).
 //!
@@ -20,6 +20,7 @@ pub mod camera;
 pub mod convergence;
 pub mod depth;
 pub mod error;
+pub mod feature_filter;
 pub mod features;
 pub mod fov;
 pub mod handeye;

@@ -7,7 +7,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use nalgebra::Vector3;
-use servo::convergence::{Convergence, FinePhase, Phase, Tracker};
+use servo::convergence::{Convergence, FinePhase, Frame, Phase, Tracker};
 use servo::depth::{DepthConfig, DepthEstimator};
 use servo::fov::FovGuard;
 use servo::{
@@ -109,6 +109,8 @@ fn control_step_and_depth_update_do_not_allocate() {
             ..Convergence::default()
         };
         let mut tracker = Tracker::default();
+        let still = Increment::new(Vector3::new(1e-4, 0.0, 0.0), Vector3::zeros());
+        let (mut ends, mut averaged) = (0u64, 0u64);
 
         let before = allocations();
         let mut acc = 0.0;
@@ -125,7 +127,20 @@ fn control_step_and_depth_update_do_not_allocate() {
                 let step = servo.step(&input).unwrap();
                 acc +=
                     step.increment.translation.x + f64::from(u8::from(servo.is_converged(&input)));
-                acc += f64::from(u8::from(tracker.update(&fine, &f, &d) == Phase::Done));
+                // The fine phase's average and stopping rule: the view at the goal, carried
+                // through a known motion (restarted once it ends).
+                let frame = Frame {
+                    current: &d,
+                    desired: &d,
+                    depths: &z,
+                    motion: Some((&still, &z)),
+                };
+                let phase = tracker.update(&fine, &frame).unwrap();
+                averaged += u64::from(tracker.averaged_frames() > 1);
+                if phase == Phase::Done {
+                    tracker.reset();
+                    ends += 1;
+                }
             }
             let _ = est.update(&f, &d, &motion);
         }
@@ -137,5 +152,6 @@ fn control_step_and_depth_update_do_not_allocate() {
             after - before
         );
         assert!(acc.is_finite());
+        assert!(ends > 0 && averaged > 0, "{ends} {averaged}");
     }
 }
