@@ -48,7 +48,8 @@ pub struct Convergence {
 /// ([`FeatureFilter`]), the law acts on the average at the gain `lambda`, and the phase ends
 /// (converged) once, after `min_frames` averaged frames, the average's RMS error is below
 /// `threshold_rms` and the expected pose error (module doc) below both tolerances — or after
-/// `max_frames` averaged frames.
+/// `max_frames` frames from there (averaged, or restarted by an unknown motion, e.g. in
+/// stream mode, where no frame is known to follow a finished motion).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FinePhase {
     /// Normalized units: the pixel threshold times
@@ -59,7 +60,7 @@ pub struct FinePhase {
     /// Averaged frames before the rule is looked at (at least 2: the noise is estimated from
     /// the second frame on).
     pub min_frames: u32,
-    /// Averaged frames after which the phase ends anyway.
+    /// Frames after settling after which the phase ends anyway.
     pub max_frames: u32,
     /// Expected final translation error (m) to reach.
     pub tolerance_m: f64,
@@ -207,6 +208,9 @@ pub struct Frame<'a> {
 pub struct Tracker {
     phase: Phase,
     filter: FeatureFilter,
+    /// Frames seen since the fine phase settled (the average restarts on an unknown motion;
+    /// this count does not).
+    settled_frames: u32,
     /// The expected pose error (m, rad) at the last averaged frame.
     expected: Option<(f64, f64)>,
 }
@@ -262,10 +266,12 @@ impl Tracker {
             return Ok(self.phase);
         }
         let averaging = self.filter.frames() > 0;
-        if !averaging && rms_error(frame.current, frame.desired) >= SETTLE_FACTOR * f.threshold_rms
+        if self.settled_frames == 0
+            && rms_error(frame.current, frame.desired) >= SETTLE_FACTOR * f.threshold_rms
         {
             return Ok(self.phase);
         }
+        self.settled_frames += 1;
         self.filter
             .update(frame.current, frame.motion.filter(|_| averaging))?;
         let n = self.filter.frames();
@@ -279,7 +285,7 @@ impl Tracker {
                 self.phase = Phase::Done;
             }
         }
-        if n >= f.max_frames {
+        if self.settled_frames >= f.max_frames {
             self.phase = Phase::Done;
         }
         Ok(self.phase)
@@ -313,6 +319,11 @@ mod tests {
 
     /// Frames at rest whose points jitter by ±`e` (a noise of standard deviation `e`).
     fn run(c: &Convergence, e: f64, frames: usize) -> Vec<Phase> {
+        run_with(c, e, frames, true)
+    }
+
+    /// [`run`], the motion between the frames known or not.
+    fn run_with(c: &Convergence, e: f64, frames: usize, known: bool) -> Vec<Phase> {
         let d = square(0.0, 0.0);
         let z = Depths::constant("z", 4, 0.5).unwrap();
         let still = Increment::default();
@@ -325,7 +336,7 @@ mod tests {
                     current: &cur,
                     desired: &d,
                     depths: &z,
-                    motion: Some((&still, &z)),
+                    motion: known.then_some((&still, &z)),
                 };
                 t.update(c, &frame).unwrap()
             })
@@ -350,6 +361,10 @@ mod tests {
         let end = p.iter().position(|&p| p == Phase::Done).unwrap();
         assert!((9..=16).contains(&end), "{end}");
         assert!(p[..end].iter().all(|&p| p == Phase::Fine));
+        // Motions not known: nothing is averaged, the pose never known; the phase still ends.
+        let p = run_with(&fine(1e-3), 1e-5, 60, false);
+        let end = p.iter().position(|&p| p == Phase::Done).unwrap();
+        assert_eq!(end + 1, DEFAULT_FINE_MAX_FRAMES as usize);
     }
 
     #[test]
