@@ -19,7 +19,7 @@ use servo::law::DEFAULT_MAX_CONDITION;
 use servo::two_half_d::DesiredPlane;
 use servo::{
     Depths, Features, Increment, InteractionChoice, Law, LawKind, Monitor, Norm, ServoConfig,
-    TranslationTerm,
+    ServoError, TranslationTerm,
 };
 
 /// Table I of the paper: the desired features (normalized coordinates).
@@ -420,6 +420,20 @@ fn probe_config(check: &Check, p: &ProbeSection) -> Result<DepthConfig, ConfigEr
     })
 }
 
+/// The depth of each desired point on the taught plane: `d*/(n*ᵀ m*)`.
+pub fn plane_depths(plane: &DesiredPlane, desired: &Features) -> Result<Depths, ServoError> {
+    let n = plane.normal;
+    let z = desired
+        .points()
+        .iter()
+        .map(|m| plane.distance_m / (n.x * m.x + n.y * m.y + n.z));
+    let mut buf = [0.0; MAX_POINTS];
+    for (b, z) in buf.iter_mut().zip(z) {
+        *b = z;
+    }
+    Depths::from_slice("desired depths", &buf[..desired.len()])
+}
+
 pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigError> {
     let check = Check::new(path);
     let ipc = c.ipc.settings(&check)?;
@@ -534,11 +548,7 @@ pub fn validate(path: &Path, c: &ControllerConfig) -> Result<Settings, ConfigErr
     // The 2½-D law's taught plane gives every desired point its depth, `d*/(n*ᵀ m*)` (the fine
     // phase carries its average with them); the other laws' is `law.desired_depth_m`.
     let desired_depths = Some(if l.kind == LawKind::TwoHalfD {
-        let z = desired.points().iter().map(|m| {
-            plane.distance_m / (plane.normal.x * m.x + plane.normal.y * m.y + plane.normal.z)
-        });
-        let z: Vec<f64> = z.collect();
-        Depths::from_slice("desired depths", &z).map_err(|e| {
+        plane_depths(&plane, &desired).map_err(|e| {
             check.invalid(
                 "law.plane_normal, law.plane_distance_m",
                 &e,
@@ -747,6 +757,20 @@ mod tests {
             parse("mode = \"step\"\n[law]\nplane_normal = [0.0, 0.6, 0.8]\nplane_distance_m = 0.7")
                 .unwrap();
         assert!((s.servo.law.plane.normal - Vector3::new(0.0, 0.6, 0.8)).norm() < 1e-12);
+        // The 2½-D law's desired depths are on its plane: d*/(n*ᵀ m*).
+        let z = s.desired_depths.unwrap();
+        for (m, z) in s.desired.points().iter().zip(z.as_slice()) {
+            assert!((z - 0.7 / (0.6 * m.y + 0.8)).abs() < 1e-12, "{z}");
+        }
+        let s =
+            parse("mode = \"step\"\n[law]\nkind = \"traditional\"\ndesired_depth_m = 0.9").unwrap();
+        assert!(
+            s.desired_depths
+                .unwrap()
+                .as_slice()
+                .iter()
+                .all(|&z| z == 0.9)
+        );
         for (text, key) in [
             ("[law]\nplane_normal = [0.0, 0.0, -1.0]", "law.plane_normal"),
             ("[law]\nplane_distance_m = 0.0", "law.plane_distance_m"),

@@ -20,7 +20,7 @@ use ipc_types::{
 use nalgebra::{Isometry3, Vector3};
 use servo::depth::DepthConfig;
 use servo::sim::{Observation, Plant, Scene, ViewLost};
-use servo::{Depths, Features, Increment, ServoConfig, ServoError};
+use servo::{Depths, Features, Increment, LawKind, ServoConfig, ServoError};
 
 use crate::config::{self, Settings, TimingSection};
 use crate::machine::{FaultReason, Machine, Violation};
@@ -173,7 +173,14 @@ pub fn settings(
         DepthSource::Estimated(d) => (config::DepthSource::Estimated(d), desired_depths),
         DepthSource::Constant(z) => {
             let d = Depths::constant("constant depth", n, z)?;
-            (config::DepthSource::Constant(d), d)
+            // As in controller.toml: one depth for every point, desired ones included, except
+            // for the 2½-D law, whose desired depths come from its taught plane.
+            let desired_depths = if cfg.servo.law.kind == LawKind::TwoHalfD {
+                config::plane_depths(&cfg.servo.law.plane, &desired)?
+            } else {
+                d
+            };
+            (config::DepthSource::Constant(d), desired_depths)
         }
         DepthSource::Tracked { start_m, config } => (
             config::DepthSource::Tracked {
