@@ -28,6 +28,16 @@ pub type Features = PerPoint<Vector2<f64>>;
 /// One depth per feature point (m, in the camera frame), on the stack.
 pub type Depths = PerPoint<f64>;
 
+impl<T: Copy + Default> Default for PerPoint<T> {
+    /// The empty set.
+    fn default() -> Self {
+        Self {
+            len: 0,
+            items: [T::default(); MAX_POINTS],
+        }
+    }
+}
+
 impl<T: Copy> PerPoint<T> {
     /// Collects `values` after `check(index, value)`; refuses more than the capacity (naming
     /// how many there were).
