@@ -9,6 +9,7 @@ use std::time::Duration;
 use ipc_types::{FeatureFrame, RobotState};
 
 use crate::detector::SearchMode;
+use crate::sources::ImagePipeline;
 
 /// How the corner detector of the last frame ran (image sources; `vs-camera run
 /// --latency-out`, read by `cargo xtask bench`).
@@ -92,22 +93,38 @@ pub trait FrameSource {
         now_ns: u64,
     ) -> Result<FeatureFrame, SourceError>;
 
+    /// The image pipeline (detector, image sink) of an image source; `None` for sources
+    /// without images (`sim-points`). The methods below act on it.
+    fn pipeline(&self) -> Option<&ImagePipeline> {
+        None
+    }
+
+    /// [`FrameSource::pipeline`], mutably.
+    fn pipeline_mut(&mut self) -> Option<&mut ImagePipeline> {
+        None
+    }
+
     /// The detector timing of the last frame `next_frame` returned; `None` for sources
     /// without a detector (`sim-points`) or before the first detection.
     fn last_detection(&self) -> Option<DetectionTiming> {
-        None
+        self.pipeline().and_then(ImagePipeline::last_detection)
     }
 
     /// Captures every image into `sink` from now on. False for a source without images
     /// (`sim-points`).
     fn set_image_sink(&mut self, sink: Box<dyn ImageSink>) -> bool {
-        drop(sink);
-        false
+        match self.pipeline_mut() {
+            Some(p) => {
+                p.set_sink(sink);
+                true
+            }
+            None => false,
+        }
     }
 
     /// The sink [`FrameSource::set_image_sink`] gave, if any (the daemon tells it when a
     /// frame is published).
     fn image_sink(&mut self) -> Option<&mut dyn ImageSink> {
-        None
+        self.pipeline_mut().and_then(ImagePipeline::sink)
     }
 }

@@ -29,6 +29,15 @@
 //! processes cannot interleave. A node whose liveness cannot be read (another user's, or in an
 //! undefined state) counts as live: its service is left alone and the open fails as before.
 //! File age plays no part: a live creator is protected by its tag however slow it is.
+//!
+//! A listener killed in its own creation leaks too: iceoryx2 0.10 creates the port tag, then
+//! the listener's event resource, then registers the listener in the service's dynamic config
+//! (`port/listener.rs`, `Listener::new`), but its dead-node cleanup removes a listener's event
+//! only through that registration (`__internal_remove_node_from_service`); the port tag's own
+//! cleanup (`remove_stale_port_resources`) removes data segments and connections, not events.
+//! Killed between the two steps, the listener's event files (`<prefix><port id>.event…`) stay
+//! forever. [`recover`] removes the event named by every port tag of a dead node before
+//! iceoryx2's cleanup deletes the tags: port ids are unique, so no live listener has that name.
 
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
@@ -70,6 +79,7 @@ pub fn services_in_creation(settings: &IpcSettings) -> usize {
 /// Returns the number of services removed as abandoned creations.
 pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node<S>) -> usize {
     let node_name = node.name().as_str();
+    remove_events_of_dead_ports::<S>(node.config(), node_name);
     let cleanup = node.try_cleanup_dead_nodes();
     if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
         tracing::warn!(
@@ -80,6 +90,70 @@ pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node
         );
     }
     remove_abandoned_creations(node.config(), node_name)
+}
+
+/// Removes the event resource named by each port tag of each dead node (see the module
+/// documentation); for a port that is no listener, or whose event is already gone, there is
+/// nothing to remove. Returns how many events were removed.
+fn remove_events_of_dead_ports<S: iceoryx2::service::Service>(
+    config: &Config,
+    node_name: &str,
+) -> usize {
+    use iceoryx2::prelude::{FileName, SemanticString};
+    use iceoryx2_cal::named_concept::{NamedConceptConfiguration, NamedConceptMgmt};
+
+    let mut dead = Vec::new();
+    let listed = iceoryx2::node::Node::<S>::list(config, |state| {
+        if let NodeState::Dead(v) = &state {
+            dead.push(v.id().value());
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() || dead.is_empty() {
+        return 0;
+    }
+    let g = &config.global;
+    let event_config = <<S::Event as NamedConceptMgmt>::Configuration>::default()
+        .prefix(&g.prefix)
+        .suffix(&g.service.event_connection_suffix)
+        .path_hint(g.root_path());
+    let (prefix, tag_suffix) = (g.prefix.to_string(), g.node.port_tag_suffix.to_string());
+    let node_dir = PathBuf::from(g.node_dir().to_string());
+    let mut removed = 0;
+    for id in dead {
+        let Ok(entries) = std::fs::read_dir(node_dir.join(id.to_string())) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let Some(port) = name
+                .strip_prefix(&prefix)
+                .and_then(|n| n.strip_suffix(&tag_suffix))
+                .and_then(|n| n.parse::<u128>().ok())
+            else {
+                continue;
+            };
+            let Ok(event) = FileName::new(port.to_string().as_bytes()) else {
+                continue;
+            };
+            // SAFETY: the event is named by a dead node's port id; port ids are unique, so no
+            // live process uses it (iceoryx2's own cleanup removes it the same way).
+            match unsafe { <S::Event as NamedConceptMgmt>::remove_cfg(&event, &event_config) } {
+                Ok(true) => {
+                    removed += 1;
+                    tracing::warn!(
+                        node = node_name,
+                        dead_node = %id,
+                        port = %port,
+                        "removed the event of a listener killed while it was being created"
+                    );
+                }
+                Ok(false) => {}
+                Err(e) => tracing::warn!(port = %port, "cannot remove a dead listener's event: {e:?}"),
+            }
+        }
+    }
+    removed
 }
 
 /// The static configs (`<prefix><hash><suffix>` in the services directory) of the system of

@@ -90,6 +90,31 @@ fn child_loop() {
     }
 }
 
+/// Files of the system `prefix` under `root` and in /dev/shm, but iceoryx2's per-domain node
+/// counter (`….global_mgmt`, persistent by design).
+fn leftovers(prefix: &str, root: &std::path::Path) -> Vec<String> {
+    fn walk(dir: &std::path::Path, out: &mut Vec<String>) {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else {
+                out.push(p.display().to_string());
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(root, &mut out);
+    for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        if e.file_name().to_string_lossy().starts_with(prefix) {
+            out.push(e.path().display().to_string());
+        }
+    }
+    out.retain(|f| !f.ends_with(".global_mgmt"));
+    out.sort();
+    out
+}
+
 /// A small deterministic generator (xorshift64*), seeded from the clock; the seed is printed.
 struct Rng(u64);
 impl Rng {
@@ -160,6 +185,11 @@ fn kill_while_creating(name: &str, event: EventKind) {
         hanging_seen >= HANGS,
         "{name}: only {hanging_seen} of {kill} kills left a service in creation"
     );
+    // Every node is gone and each dead child was cleaned up by the next check node: nothing of
+    // the system is left (a listener killed inside its creation included), but iceoryx2's
+    // persistent node counter.
+    let left = leftovers(&s.prefix, &dir);
+    assert!(left.is_empty(), "{name}: left after {kill} kills: {left:#?}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -140,17 +140,12 @@ impl FrameSource for SimImage {
         })
     }
 
-    fn last_detection(&self) -> Option<DetectionTiming> {
-        self.pipeline.last_detection()
+    fn pipeline(&self) -> Option<&ImagePipeline> {
+        Some(&self.pipeline)
     }
 
-    fn set_image_sink(&mut self, sink: Box<dyn crate::source::ImageSink>) -> bool {
-        self.pipeline.set_sink(sink);
-        true
-    }
-
-    fn image_sink(&mut self) -> Option<&mut dyn crate::source::ImageSink> {
-        self.pipeline.sink()
+    fn pipeline_mut(&mut self) -> Option<&mut ImagePipeline> {
+        Some(&mut self.pipeline)
     }
 }
 
