@@ -433,14 +433,31 @@ pub struct SourceCapture {
     grabbed: Rc<RefCell<Option<(Mat, u64)>>>,
 }
 
-/// Keeps the last image the source captured, with its exposure stamp.
-struct Grab(Rc<RefCell<Option<(Mat, u64)>>>);
+/// Keeps the last image the source captured, with its exposure stamp: the source captures
+/// into `buf`, and a filled image is kept as a `Mat` of its own (the source reuses the buffer).
+struct Grab {
+    buf: Vec<u8>,
+    size: (u32, u32),
+    out: Rc<RefCell<Option<(Mat, u64)>>>,
+}
 
 impl ImageSink for Grab {
-    fn image(&mut self, grey: &Mat, capture_ns: u64) {
-        // A copy: the source reuses its buffer for the next frame.
-        let copy = grey.try_clone().ok().map(|m| (m, capture_ns));
-        *self.0.borrow_mut() = copy;
+    fn buffer(&mut self, width: u32, height: u32) -> Option<&mut [u8]> {
+        self.buf.resize(width as usize * height as usize, 0);
+        self.size = (width, height);
+        Some(&mut self.buf)
+    }
+
+    fn filled(&mut self, capture_ns: u64) {
+        let (w, h) = self.size;
+        // A failed copy keeps nothing: the capture then reports a frame without its image.
+        let copy = i32::try_from(h)
+            .ok()
+            .zip(i32::try_from(w).ok())
+            .and_then(|(rows, cols)| Mat::new_rows_cols_with_data(rows, cols, &self.buf).ok())
+            .and_then(|m| m.try_clone().ok())
+            .map(|m| (m, capture_ns));
+        *self.out.borrow_mut() = copy;
     }
 }
 
@@ -448,7 +465,12 @@ impl SourceCapture {
     /// `source`: an image source (`sim-points` has no images and is refused).
     pub fn new(mut source: Box<dyn FrameSource>) -> Result<Self, CalibError> {
         let grabbed = Rc::new(RefCell::new(None));
-        if !source.set_image_sink(Box::new(Grab(Rc::clone(&grabbed)))) {
+        let grab = Grab {
+            buf: Vec::new(),
+            size: (0, 0),
+            out: Rc::clone(&grabbed),
+        };
+        if !source.set_image_sink(Box::new(grab)) {
             return Err(CalibError::Camera(format!(
                 "source `{}` produces no images",
                 source.name()
@@ -617,7 +639,6 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use ipc_types::{FeatureFrame, RobotState};
-    use opencv::core::{CV_8UC1, Scalar};
 
     /// A camera whose frames carry these exposure stamps; frame k's pixels are all k.
     struct Stamped {
@@ -639,10 +660,11 @@ mod tests {
             let k = self.next;
             let capture_ns = *self.stamps.get(k).ok_or(SourceError::EndOfStream)?;
             self.next += 1;
-            let img =
-                Mat::new_rows_cols_with_default(4, 4, CV_8UC1, Scalar::all(k as f64)).unwrap();
-            if let Some(s) = self.sink.as_mut() {
-                s.image(&img, capture_ns);
+            if let Some(s) = self.sink.as_mut()
+                && let Some(buf) = s.buffer(4, 4)
+            {
+                buf.fill(k as u8);
+                s.filled(capture_ns);
             }
             Ok(FeatureFrame {
                 capture_ns,

@@ -80,7 +80,8 @@ fn the_camera_publishes_its_grey_image_unchanged_without_allocating() {
     out.filled(9);
     out.frame_published();
     let mut got = Vec::new();
-    rx.drain(|img| got.push((img.capture_ns, img.data()[0]))).unwrap();
+    rx.drain(|img| got.push((img.capture_ns, img.data()[0])))
+        .unwrap();
     assert_eq!(got, [(9, 2)]);
     // Too large for the stream: counted, no memory lent.
     assert!(out.buffer(1627, 1238).is_none());

@@ -136,6 +136,7 @@ fn remove_events_of_dead_ports<S: iceoryx2::service::Service>(
             let Ok(event) = FileName::new(port.to_string().as_bytes()) else {
                 continue;
             };
+            #[allow(unsafe_code)] // iceoryx2's removal of a named concept is unsafe
             // SAFETY: the event is named by a dead node's port id; port ids are unique, so no
             // live process uses it (iceoryx2's own cleanup removes it the same way).
             match unsafe { <S::Event as NamedConceptMgmt>::remove_cfg(&event, &event_config) } {
@@ -149,7 +150,9 @@ fn remove_events_of_dead_ports<S: iceoryx2::service::Service>(
                     );
                 }
                 Ok(false) => {}
-                Err(e) => tracing::warn!(port = %port, "cannot remove a dead listener's event: {e:?}"),
+                Err(e) => {
+                    tracing::warn!(port = %port, "cannot remove a dead listener's event: {e:?}");
+                }
             }
         }
     }

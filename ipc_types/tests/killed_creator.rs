@@ -105,7 +105,11 @@ fn leftovers(prefix: &str, root: &std::path::Path) -> Vec<String> {
     }
     let mut out = Vec::new();
     walk(root, &mut out);
-    for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+    for e in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
         if e.file_name().to_string_lossy().starts_with(prefix) {
             out.push(e.path().display().to_string());
         }
@@ -189,7 +193,10 @@ fn kill_while_creating(name: &str, event: EventKind) {
     // the system is left (a listener killed inside its creation included), but iceoryx2's
     // persistent node counter.
     let left = leftovers(&s.prefix, &dir);
-    assert!(left.is_empty(), "{name}: left after {kill} kills: {left:#?}");
+    assert!(
+        left.is_empty(),
+        "{name}: left after {kill} kills: {left:#?}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

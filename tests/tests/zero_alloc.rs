@@ -85,13 +85,20 @@ fn the_camera_rendering_into_the_image_stream_allocates_nothing_of_its_own() {
     assert_eq!(r.steady_cycles, CAMERA_CYCLES, "{r:?}");
     // Frames and images went out in the window: a FeatureFrame publish and an image loan
     // each per frame, at 10 frames/s for at least a second.
-    assert!(r.published >= 20, "published {} samples: {r:?}\n{logs}", r.published);
+    assert!(
+        r.published >= 20,
+        "published {} samples: {r:?}\n{logs}",
+        r.published
+    );
     assert_eq!(
         (r.other, r.first_alloc_cycle),
         (0, None),
         "camera: allocations of its own in the steady state: {r:?}\n{logs}"
     );
-    assert!(r.in_publish <= r.published && r.allocations == r.in_publish, "{r:?}");
+    assert!(
+        r.in_publish <= r.published && r.allocations == r.in_publish,
+        "{r:?}"
+    );
     let line = logs
         .lines()
         .find(|l| l.contains("image stream") && l.contains("published="))

@@ -10,7 +10,7 @@ use opencv::imgcodecs;
 use tracing::debug_span;
 
 use super::ImagePipeline;
-use crate::source::{DetectionTiming, FrameSource, SourceError};
+use crate::source::{FrameSource, SourceError};
 
 /// File extensions a directory listing picks up (case-insensitive).
 pub const IMAGE_EXTENSIONS: [&str; 9] = [

@@ -14,7 +14,7 @@ use opencv::core::Mat;
 use tracing::{debug_span, info, warn};
 
 use super::ImagePipeline;
-use crate::source::{DetectionTiming, FrameSource, SourceError};
+use crate::source::{FrameSource, SourceError};
 
 /// Buffers in the acquisition pool.
 const BUFFERS: usize = 4;

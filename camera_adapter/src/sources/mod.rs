@@ -136,7 +136,6 @@ impl ImagePipeline {
         self.last
     }
 
-
     /// `image` as grey, converted into the reused buffer if needed.
     fn detect_on(&mut self, image: &Mat, tracked: bool) -> Result<Features, SourceError> {
         let start_ns = monotonic_ns();

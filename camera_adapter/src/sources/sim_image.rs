@@ -20,7 +20,7 @@ use crate::detector::aruco::{Dictionary, MarkerConfig};
 use crate::render::marker::{Marker, MarkerScene};
 use crate::render::{RenderError, RenderOptions, RenderScratch, Renderer, Target};
 use crate::sim_points::SimPoints;
-use crate::source::{DetectionTiming, FrameSource, SourceError};
+use crate::source::{FrameSource, SourceError};
 
 /// Settings of the image simulation.
 #[derive(Debug, Clone, PartialEq)]

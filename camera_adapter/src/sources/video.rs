@@ -13,7 +13,7 @@ use opencv::videoio::{self, VideoCapture};
 use tracing::{debug_span, info, warn};
 
 use super::ImagePipeline;
-use crate::source::{DetectionTiming, FrameSource, SourceError};
+use crate::source::{FrameSource, SourceError};
 
 /// A V4L2 device: an index (`/dev/video<index>`) or a device path.
 #[derive(Debug, Clone, PartialEq, Eq)]
