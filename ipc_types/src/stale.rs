@@ -78,7 +78,15 @@ pub fn services_in_creation(settings: &IpcSettings) -> usize {
 /// documentation). Logs each removal at warn level and counts it ([`removed_creations`]).
 /// Returns the number of services removed as abandoned creations.
 pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node<S>) -> usize {
+    // iceoryx2 lets one thread per process clean dead nodes at a time and makes a concurrent
+    // call skip its cleanup (`AnotherInstanceIsCleaningUpTheNode`): a second thread opening a
+    // service meanwhile would find the dead node's services uncleaned. One recovery at a time.
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let node_name = node.name().as_str();
+    remove_unsized_dynamic_configs(node.config(), node_name);
     remove_events_of_dead_ports::<S>(node.config(), node_name);
     let cleanup = node.try_cleanup_dead_nodes();
     if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
@@ -90,6 +98,116 @@ pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node
         );
     }
     remove_abandoned_creations(node.config(), node_name)
+        + remove_abandoned_removals::<S>(node.config(), node_name)
+}
+
+/// Removes every finished service that no node owns and no live node holds a tag for: what a
+/// process killed inside iceoryx2's service removal leaves. iceoryx2 0.10 removes a service
+/// whose last owner leaves in this order: the owner deregisters from the dynamic config, its
+/// service tag is removed, then the dynamic and the static config are deleted
+/// (`ServiceState::drop`). Killed after the tag, it leaves a static config with a dynamic
+/// config nobody owns (later opens fail `IsMarkedForDestruction`) or with none (`HangsInCreation`),
+/// and no dead node's tag names the service, so the dead-node cleanup never finds it. A live
+/// creator or opener is protected as above: it holds its tag from before it touches the files.
+/// Returns how many services were removed.
+fn remove_abandoned_removals<S: iceoryx2::service::Service>(
+    config: &Config,
+    node_name: &str,
+) -> usize {
+    let mut candidates = Vec::new();
+    let listed = S::list(config, |d| {
+        if d.dynamic_details
+            .as_ref()
+            .is_none_or(|dd| dd.nodes.is_empty())
+        {
+            candidates.push(d.static_details);
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() || candidates.is_empty() {
+        return 0;
+    }
+    let dir = PathBuf::from(config.global.service_dir().to_string());
+    let Some(_lock) = lock_dir(&dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for service in candidates {
+        let hash = service.service_hash().as_str().to_owned();
+        if a_live_node_holds_a_tag(config, &hash) {
+            continue;
+        }
+        #[allow(unsafe_code)] // iceoryx2's removal of a whole service is unsafe
+        // SAFETY: no node owns the service and no live node holds a tag for it (checked under
+        // the services directory's lock), so no process uses it.
+        match unsafe { S::__internal_remove_service(&service, config) } {
+            Ok(()) => {
+                removed += 1;
+                REMOVED.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    node = node_name,
+                    service = %service.name(),
+                    service_hash = hash,
+                    "removed an iceoryx2 service its last owner was killed while removing"
+                );
+            }
+            Err(e) => tracing::warn!(
+                service = %service.name(),
+                "cannot remove an abandoned iceoryx2 service: {e:?}"
+            ),
+        }
+    }
+    removed
+}
+
+/// Removes every dynamic config (`/dev/shm/<prefix><hash>_<id>.dynamic`) still of size zero
+/// and in its write-only creation mode whose service no live node holds a tag for: a creator
+/// killed between creating the shared memory and sizing it. iceoryx2 0.10 waits for such a
+/// segment to be sized without a timeout (`dynamic_storage::posix_shared_memory`, `open_impl`,
+/// `MappingSizeIsZero`), so its own dead-node cleanup, and every open of the service, would
+/// hang forever. The creator holds its service tag from before the segment exists. Returns how
+/// many were removed.
+fn remove_unsized_dynamic_configs(config: &Config, node_name: &str) -> usize {
+    let g = &config.global;
+    let (prefix, suffix) = (
+        g.prefix.to_string(),
+        g.service.dynamic_config_storage_suffix.to_string(),
+    );
+    let me = rustix::process::geteuid().as_raw();
+    let unsized_in_creation = |path: &Path| {
+        std::fs::symlink_metadata(path).ok().is_some_and(|m| {
+            m.is_file() && m.uid() == me && m.len() == 0 && m.permissions().mode() & 0o777 == 0o200
+        })
+    };
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else {
+        return 0;
+    };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(hash) = name
+            .strip_prefix(&prefix)
+            .and_then(|n| n.strip_suffix(&suffix))
+            .and_then(|n| n.split('_').next())
+        else {
+            continue;
+        };
+        let path = e.path();
+        // Observed unsized before the tags are read: a live creator's tag is visible now.
+        if !unsized_in_creation(&path) || a_live_node_holds_a_tag(config, hash) {
+            continue;
+        }
+        if unsized_in_creation(&path) && std::fs::remove_file(&path).is_ok() {
+            removed += 1;
+            tracing::warn!(
+                node = node_name,
+                file = %path.display(),
+                service_hash = hash,
+                "removed an iceoryx2 dynamic config its creator was killed before sizing"
+            );
+        }
+    }
+    removed
 }
 
 /// Removes the event resource named by each port tag of each dead node (see the module

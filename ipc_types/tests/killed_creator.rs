@@ -90,14 +90,16 @@ fn child_loop() {
     }
 }
 
-/// Files of the system `prefix` under `root` and in /dev/shm, but iceoryx2's per-domain node
-/// counter (`….global_mgmt`, persistent by design).
+/// Files of the system `prefix` under `root` (its `nodes` directory aside) and in /dev/shm, but
+/// iceoryx2's per-domain node counter (`….global_mgmt`, persistent by design).
 fn leftovers(prefix: &str, root: &std::path::Path) -> Vec<String> {
     fn walk(dir: &std::path::Path, out: &mut Vec<String>) {
         for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
             let p = e.path();
             if p.is_dir() {
-                walk(&p, out);
+                if e.file_name() != "nodes" {
+                    walk(&p, out);
+                }
             } else {
                 out.push(p.display().to_string());
             }
@@ -115,6 +117,22 @@ fn leftovers(prefix: &str, root: &std::path::Path) -> Vec<String> {
         }
     }
     out.retain(|f| !f.ends_with(".global_mgmt"));
+    out.sort();
+    out
+}
+
+/// The services directory's files with their modes (a failure's report).
+fn service_files(root: &std::path::Path) -> Vec<String> {
+    use std::os::unix::fs::PermissionsExt;
+    let mut out: Vec<String> = std::fs::read_dir(root.join("services"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| {
+            let mode = e.metadata().map_or(0, |m| m.permissions().mode() & 0o777);
+            format!("{:o} {}", mode, e.file_name().to_string_lossy())
+        })
+        .collect();
     out.sort();
     out
 }
@@ -161,24 +179,43 @@ fn kill_while_creating(name: &str, event: EventKind) {
         child.wait().expect("reap");
         hanging_seen += usize::from(stale::services_in_creation(&s) > 0);
 
-        let start = Instant::now();
-        let node = ipc::open_node("vs-kc-check", &s)
-            .unwrap_or_else(|e| panic!("{name} kill {kill} (seed {seed}): node: {e}"));
-        let held = open_all(&node, event)
-            .unwrap_or_else(|e| panic!("{name} kill {kill} (seed {seed}): open: {e}"));
-        let took = start.elapsed();
+        // The restarted daemon's open, on a thread of its own so that a hang inside iceoryx2
+        // fails the test instead of blocking it (the stuck thread ends with the process).
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (s2, dir2) = (s.clone(), dir.clone());
+        std::thread::spawn(move || {
+            let start = Instant::now();
+            let outcome = ipc::open_node("vs-kc-check", &s2)
+                .map_err(|e| format!("node: {e}"))
+                .and_then(|node| {
+                    let held = open_all(&node, event)
+                        .map_err(|e| format!("open: {e}\n{:#?}", service_files(&dir2)))?;
+                    let took = start.elapsed();
+                    let in_creation = stale::services_in_creation(&s2);
+                    drop(held);
+                    drop(node);
+                    Ok((took, in_creation))
+                });
+            let _ = tx.send(outcome);
+        });
+        let outcome = rx.recv_timeout(OPEN_BOUND * 2).unwrap_or_else(|_| {
+            panic!(
+                "{name} kill {kill} (seed {seed}): the open hung for {:?}\n{:#?}",
+                OPEN_BOUND * 2,
+                service_files(&dir)
+            )
+        });
+        let (took, in_creation) =
+            outcome.unwrap_or_else(|e| panic!("{name} kill {kill} (seed {seed}): {e}"));
         slowest = slowest.max(took);
         assert!(
             took < OPEN_BOUND,
             "{name} kill {kill} (seed {seed}): opening every stream took {took:?}"
         );
         assert_eq!(
-            stale::services_in_creation(&s),
-            0,
+            in_creation, 0,
             "{name} kill {kill}: a service still hangs in creation"
         );
-        drop(held);
-        drop(node);
     }
     println!(
         "{name}: {hanging_seen} of {kill} kills left a service hanging in creation; slowest \
@@ -189,9 +226,10 @@ fn kill_while_creating(name: &str, event: EventKind) {
         hanging_seen >= HANGS,
         "{name}: only {hanging_seen} of {kill} kills left a service in creation"
     );
-    // Every node is gone and each dead child was cleaned up by the next check node: nothing of
-    // the system is left (a listener killed inside its creation included), but iceoryx2's
-    // persistent node counter.
+    // Every node is gone and each dead child was cleaned up by the next check node: no service,
+    // event or data segment is left (a listener killed inside its creation included). The node
+    // directory is not checked: a child killed inside its node's creation leaves files that
+    // are removed only once they are old enough to be surely dead (`ipc::open_node`).
     let left = leftovers(&s.prefix, &dir);
     assert!(
         left.is_empty(),
