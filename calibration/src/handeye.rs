@@ -88,6 +88,54 @@ pub fn parse_samples(file: &str, text: &str) -> Result<Vec<Sample>, CalibError> 
     Ok(samples)
 }
 
+/// The views of `samples` (image files relative to `base`, each of the camera's size in
+/// `camera_file`): the board's pose in each image with its flange pose; an image without the
+/// board is rejected, one of another size is an error.
+pub fn views_from_files(
+    detector: &crate::board::BoardDetector,
+    samples: &[Sample],
+    base: &std::path::Path,
+    camera_file: &std::path::Path,
+    intrinsics: &Intrinsics,
+    distortion: &Distortion,
+) -> Result<(Vec<View>, Vec<Rejected>), CalibError> {
+    use opencv::prelude::MatTraitConst;
+    let mut views = Vec::new();
+    let mut rejected = Vec::new();
+    for s in samples {
+        let img = crate::NamedImage::read_gray(&base.join(&s.image))?;
+        let size = img.image.size()?;
+        if (size.width as u32, size.height as u32) != (intrinsics.width, intrinsics.height) {
+            return Err(CalibError::File {
+                file: img.name,
+                reason: format!(
+                    "image is {}x{}, {} says the camera is {}x{}",
+                    size.width,
+                    size.height,
+                    camera_file.display(),
+                    intrinsics.width,
+                    intrinsics.height
+                ),
+            });
+        }
+        match detector.find(&img.image)? {
+            None => rejected.push(Rejected {
+                file: img.name,
+                reason: "board not found".to_owned(),
+            }),
+            Some(found) => {
+                let (pose, rms) = board_pose(&found, intrinsics, distortion)?;
+                views.push(View {
+                    base_from_flange: s.flange_pose.isometry(),
+                    camera_from_board: pose,
+                    reprojection_rms_px: rms,
+                });
+            }
+        }
+    }
+    Ok((views, rejected))
+}
+
 /// Refuses a board whose pose can flip between images: a chessboard with `cols + rows` even
 /// looks the same turned by 180°, so its corner order (and the pose) is ambiguous.
 pub fn check_board(spec: &crate::board::BoardSpec) -> Result<(), CalibError> {

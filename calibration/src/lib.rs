@@ -82,6 +82,23 @@ pub struct NamedImage {
     pub image: opencv::core::Mat,
 }
 
+impl NamedImage {
+    /// The image file at `path`, in grey; an unreadable file is a [`CalibError::File`].
+    pub fn read_gray(path: &std::path::Path) -> Result<Self, CalibError> {
+        use opencv::prelude::MatTraitConst;
+        let name = path.display().to_string();
+        let image = opencv::imgcodecs::imread(&name, opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+        if image.empty() {
+            return Err(CalibError::File {
+                file: name,
+                reason: "cannot read it as an image (missing, unreadable or not an image format)"
+                    .to_owned(),
+            });
+        }
+        Ok(Self { name, image })
+    }
+}
+
 /// An image left out of a calibration, and why.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct Rejected {
