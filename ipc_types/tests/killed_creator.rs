@@ -249,8 +249,9 @@ fn a_creator_killed_at_random_never_blocks_the_next_open_semaphore() {
 }
 
 /// A service a live node is creating is never removed, however old its file: a static config in
-/// its creation mode plus a live node's service tag is what a creator looks like between
-/// iceoryx2's `create_locked` and its unlock. The same file with no live tag holder is removed.
+/// its creation mode (or an unsized dynamic config) plus a live node's service tag is what a
+/// creator looks like between iceoryx2's `create_locked` and its unlock (or its sizing of the
+/// shared memory). The same files with no live tag holder are removed.
 #[test]
 fn a_service_a_live_node_is_creating_is_left_alone() {
     use ipc_types::iceoryx2::prelude::NodeBuilder;
@@ -278,10 +279,21 @@ fn a_service_a_live_node_is_creating_is_left_alone() {
     let hour_ago = std::time::SystemTime::now() - Duration::from_hours(1);
     f.set_modified(hour_ago).expect("old");
     drop(f);
+    // Its dynamic config as the creator has it between creating the shared memory and sizing
+    // it: empty and write-only (iceoryx2 would wait for it forever).
+    let dynamic = std::path::Path::new("/dev/shm").join(format!("{}{hash}_1.dynamic", s.prefix));
+    let d = std::fs::File::create(&dynamic).expect("dynamic config");
+    d.set_permissions(std::fs::Permissions::from_mode(0o200))
+        .expect("write-only");
+    drop(d);
 
     let node = ipc::open_node("vs-kc-live", &s).expect("node");
     let _reset = Receiver::<ResetRequest>::open(&node, services::ROBOT_RESET).expect("open");
     assert!(file.exists(), "a live creator's service was removed");
+    assert!(
+        dynamic.exists(),
+        "a live creator's dynamic config was removed"
+    );
     assert_eq!(stale::services_in_creation(&s), 1);
 
     // The creator is gone (its tag with it): the next open removes the abandoned file.
@@ -289,6 +301,10 @@ fn a_service_a_live_node_is_creating_is_left_alone() {
     let before = stale::removed_creations();
     let _state = Receiver::<RobotState>::open(&node, services::ROBOT_STATE).expect("open");
     assert!(!file.exists(), "an abandoned creation was left");
+    assert!(
+        !dynamic.exists(),
+        "an abandoned unsized dynamic config was left"
+    );
     assert_eq!(stale::services_in_creation(&s), 0);
     assert!(stale::removed_creations() > before);
     drop(creator);
