@@ -160,13 +160,19 @@ fn remove_abandoned_removals<S: iceoryx2::service::Service>(
     removed
 }
 
-/// Removes every dynamic config (`/dev/shm/<prefix><hash>_<id>.dynamic`) still of size zero
-/// and in its write-only creation mode whose service no live node holds a tag for: a creator
-/// killed between creating the shared memory and sizing it. iceoryx2 0.10 waits for such a
-/// segment to be sized without a timeout (`dynamic_storage::posix_shared_memory`, `open_impl`,
+/// How long a dynamic config may stay unsized before it counts as abandoned: iceoryx2's own
+/// `creation_timeout`, after which it reports a service still in creation as hanging. A live
+/// creator sizes the segment microseconds after creating it.
+const UNSIZED_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Removes every dynamic config (`/dev/shm/<prefix><root hash>_<unique service id>.dynamic`) that
+/// has stayed of size zero and in its write-only creation mode for [`UNSIZED_TIMEOUT`]: a
+/// creator killed between creating the shared memory and sizing it. iceoryx2 0.10 waits for
+/// such a segment to be sized without a timeout (`dynamic_storage::posix_shared_memory`, `open_impl`,
 /// `MappingSizeIsZero`), so its own dead-node cleanup, and every open of the service, would
-/// hang forever. The creator holds its service tag from before the segment exists. Returns how
-/// many were removed.
+/// hang forever. The name carries no service hash (no tag can vouch for its creator), so the
+/// rule is its age: a younger one is waited for, then checked again. Returns how many were
+/// removed.
 fn remove_unsized_dynamic_configs(config: &Config, node_name: &str) -> usize {
     let g = &config.global;
     let (prefix, suffix) = (
@@ -174,35 +180,53 @@ fn remove_unsized_dynamic_configs(config: &Config, node_name: &str) -> usize {
         g.service.dynamic_config_storage_suffix.to_string(),
     );
     let me = rustix::process::geteuid().as_raw();
-    let unsized_in_creation = |path: &Path| {
-        std::fs::symlink_metadata(path).ok().is_some_and(|m| {
-            m.is_file() && m.uid() == me && m.len() == 0 && m.permissions().mode() & 0o777 == 0o200
-        })
+    // Its age if it is an unsized segment of this user in the creation mode.
+    let unsized_age = |path: &Path| {
+        let m = std::fs::symlink_metadata(path).ok()?;
+        (m.is_file() && m.uid() == me && m.len() == 0 && m.permissions().mode() & 0o777 == 0o200)
+            .then(|| {
+                m.modified()
+                    .ok()
+                    .and_then(|t| t.elapsed().ok())
+                    .unwrap_or_default()
+            })
     };
     let Ok(entries) = std::fs::read_dir("/dev/shm") else {
         return 0;
     };
+    let candidates: Vec<PathBuf> = entries
+        .flatten()
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.strip_prefix(&prefix)
+                .and_then(|n| n.strip_suffix(&suffix))
+                // `<hash of the root path>_<unique service id>`
+                .and_then(|n| n.rsplit_once('_'))
+                .is_some_and(|(root, id)| {
+                    root.bytes().all(|b| b.is_ascii_hexdigit())
+                        && !id.is_empty()
+                        && id.bytes().all(|b| b.is_ascii_digit())
+                })
+        })
+        .map(|e| e.path())
+        .filter(|p| unsized_age(p).is_some())
+        .collect();
     let mut removed = 0;
-    for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(hash) = name
-            .strip_prefix(&prefix)
-            .and_then(|n| n.strip_suffix(&suffix))
-            .and_then(|n| n.split('_').next())
-        else {
+    for path in candidates {
+        let Some(age) = unsized_age(&path) else {
             continue;
         };
-        let path = e.path();
-        // Observed unsized before the tags are read: a live creator's tag is visible now.
-        if !unsized_in_creation(&path) || a_live_node_holds_a_tag(config, hash) {
-            continue;
+        if let Some(left) = UNSIZED_TIMEOUT.checked_sub(age) {
+            std::thread::sleep(left);
         }
-        if unsized_in_creation(&path) && std::fs::remove_file(&path).is_ok() {
+        // Still unsized after the timeout: its creator is gone.
+        if unsized_age(&path).is_some_and(|a| a >= UNSIZED_TIMEOUT)
+            && std::fs::remove_file(&path).is_ok()
+        {
             removed += 1;
             tracing::warn!(
                 node = node_name,
                 file = %path.display(),
-                service_hash = hash,
                 "removed an iceoryx2 dynamic config its creator was killed before sizing"
             );
         }

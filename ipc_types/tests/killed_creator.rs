@@ -249,9 +249,10 @@ fn a_creator_killed_at_random_never_blocks_the_next_open_semaphore() {
 }
 
 /// A service a live node is creating is never removed, however old its file: a static config in
-/// its creation mode (or an unsized dynamic config) plus a live node's service tag is what a
-/// creator looks like between iceoryx2's `create_locked` and its unlock (or its sizing of the
-/// shared memory). The same files with no live tag holder are removed.
+/// its creation mode plus a live node's service tag is what a creator looks like between
+/// iceoryx2's `create_locked` and its unlock; the same file with no live tag holder is removed.
+/// An unsized dynamic config carries no service hash: it is kept while it gets sized within
+/// iceoryx2's creation timeout (1 s) and removed once it stays unsized longer.
 #[test]
 fn a_service_a_live_node_is_creating_is_left_alone() {
     use ipc_types::iceoryx2::prelude::NodeBuilder;
@@ -279,21 +280,33 @@ fn a_service_a_live_node_is_creating_is_left_alone() {
     let hour_ago = std::time::SystemTime::now() - Duration::from_hours(1);
     f.set_modified(hour_ago).expect("old");
     drop(f);
-    // Its dynamic config as the creator has it between creating the shared memory and sizing
-    // it: empty and write-only (iceoryx2 would wait for it forever).
-    let dynamic = std::path::Path::new("/dev/shm").join(format!("{}{hash}_1.dynamic", s.prefix));
-    let d = std::fs::File::create(&dynamic).expect("dynamic config");
-    d.set_permissions(std::fs::Permissions::from_mode(0o200))
-        .expect("write-only");
-    drop(d);
+    // A dynamic config as a creator has it between creating the shared memory and sizing it:
+    // empty and write-only (iceoryx2 would wait for it forever). A live creator sizes it soon
+    // (here after 200 ms, slower than any real one); a dead one never does.
+    let unsized_segment = |n: u32| {
+        let path = std::path::Path::new("/dev/shm").join(format!("{}{hash}_{n}.dynamic", s.prefix));
+        let d = std::fs::File::create(&path).expect("dynamic config");
+        d.set_permissions(std::fs::Permissions::from_mode(0o200))
+            .expect("write-only");
+        (path, d)
+    };
+    let (dynamic, d) = unsized_segment(1);
+    let sizing = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(200));
+        d.set_len(4096).expect("sized");
+    });
 
     let node = ipc::open_node("vs-kc-live", &s).expect("node");
     let _reset = Receiver::<ResetRequest>::open(&node, services::ROBOT_RESET).expect("open");
     assert!(file.exists(), "a live creator's service was removed");
+    sizing.join().expect("sizing thread");
     assert!(
         dynamic.exists(),
-        "a live creator's dynamic config was removed"
+        "a dynamic config sized within the timeout was removed"
     );
+    std::fs::remove_file(&dynamic).expect("remove the sized one");
+    let (dynamic, d) = unsized_segment(2);
+    drop(d);
     assert_eq!(stale::services_in_creation(&s), 1);
 
     // The creator is gone (its tag with it): the next open removes the abandoned file.
