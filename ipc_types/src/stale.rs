@@ -53,10 +53,11 @@ use crate::ipc::{IpcSettings, Svc};
 /// `INIT_PERMISSIONS`) and keeps until its creation is finished (then `0400`).
 const IN_CREATION_MODE: u32 = 0o600;
 
-/// Services hanging in creation this process removed (see [`recover`]).
+/// Abandoned services this process removed (see [`recover`]).
 static REMOVED: AtomicU64 = AtomicU64::new(0);
 
-/// How many abandoned service creations this process has removed since it started.
+/// How many abandoned services (left in creation, or in removal) this process has removed
+/// since it started.
 pub fn removed_creations() -> u64 {
     REMOVED.load(Ordering::Relaxed)
 }
@@ -142,8 +143,7 @@ fn remove_abandoned_removals<S: iceoryx2::service::Service>(
         // the services directory's lock), so no process uses it.
         match unsafe { S::__internal_remove_service(&service, config) } {
             Ok(()) => {
-                removed += 1;
-                REMOVED.fetch_add(1, Ordering::Relaxed);
+                count_removal(&mut removed);
                 tracing::warn!(
                     node = node_name,
                     service = %service.name(),
@@ -400,8 +400,7 @@ fn remove_abandoned_creations(config: &Config, node_name: &str) -> usize {
         }
         match std::fs::remove_file(&path) {
             Ok(()) => {
-                removed += 1;
-                REMOVED.fetch_add(1, Ordering::Relaxed);
+                count_removal(&mut removed);
                 tracing::warn!(
                     node = node_name,
                     file = %path.display(),
@@ -419,6 +418,12 @@ fn remove_abandoned_creations(config: &Config, node_name: &str) -> usize {
         }
     }
     removed
+}
+
+/// One more abandoned service removed: this call's count and the process's.
+fn count_removal(removed: &mut usize) {
+    *removed += 1;
+    REMOVED.fetch_add(1, Ordering::Relaxed);
 }
 
 /// An exclusive `flock` on `dir`, released when the returned descriptor is dropped.
