@@ -32,6 +32,9 @@ pub trait DriverSection: serde::de::DeserializeOwned {
     /// Checks every key; the error names the key and its allowed range.
     fn validate(&self) -> Result<(), SectionError>;
 
+    /// `address` with every other key at its default.
+    fn with_address(address: impl Into<String>) -> Self;
+
     /// Parses and validates a table (unknown keys are refused).
     fn from_table(table: &toml::Table) -> Result<Self, SectionError> {
         let c: Self = parse(Self::NAME, table)?;
@@ -46,6 +49,22 @@ pub trait DriverSection: serde::de::DeserializeOwned {
     {
         check_range(Self::NAME, key, v, r)
     }
+}
+
+/// `check_ranges!(self, key => RANGE, ...)` inside [`DriverSection::validate`]: each
+/// `self.key` must lie in `RANGE`, checked in order. The error's key is the field's name, so the
+/// config key and the field cannot drift apart.
+macro_rules! check_ranges {
+    ($s:ident, $($key:ident => $range:expr),+ $(,)?) => {
+        $( Self::check_range(stringify!($key), $s.$key, &$range)?; )+
+    };
+}
+pub(crate) use check_ranges;
+
+/// A section with no address and every other key at its default: serde's default for a missing
+/// key (`#[serde(default = "crate::section::unaddressed")]`); `validate` refuses the address.
+pub fn unaddressed<T: DriverSection>() -> T {
+    T::with_address(String::new())
 }
 
 /// Deserializes `table` as `section` (the type's serde rules refuse unknown keys).

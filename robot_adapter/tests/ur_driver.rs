@@ -11,6 +11,7 @@ use ipc_types::MotionState;
 use ipc_types::ipc::monotonic_ns;
 use nalgebra::{Isometry3, Vector3};
 use robot_adapter::driver::{DriverError, DriverState, Lifecycle, RobotDriver};
+use robot_adapter::section::DriverSection;
 use robot_adapter::ur::rtde::robot_mode;
 use robot_adapter::ur::{FakeEvent, FakeUr, FakeUrConfig, UrDriver, UrDriverConfig, WireFault};
 

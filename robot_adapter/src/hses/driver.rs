@@ -49,7 +49,7 @@ use super::codec::{
 };
 use super::error::HsesError;
 use crate::driver::{self, DriverError, DriverState, FaultLatch, Lifecycle, RobotDriver};
-use crate::section::{DriverSection, SectionError};
+use crate::section::{DriverSection, SectionError, check_ranges};
 
 /// Allowed range of `timeout_ms`.
 pub const TIMEOUT_MS_RANGE: RangeInclusive<u64> = 1..=10_000;
@@ -70,7 +70,7 @@ const STILL_TOLERANCE: i32 = 2;
 /// Settings of the HSES driver: the `[hses]` section of robot.toml.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 // A missing key takes its default; a missing address is empty, which `validate` refuses.
-#[serde(deny_unknown_fields, default = "HsesDriverConfig::unaddressed")]
+#[serde(deny_unknown_fields, default = "crate::section::unaddressed")]
 pub struct HsesDriverConfig {
     /// Controller address, `HOST:PORT` (the robot-control port is 10040).
     pub address: String,
@@ -94,49 +94,8 @@ pub struct HsesDriverConfig {
 impl DriverSection for HsesDriverConfig {
     const NAME: &'static str = "hses";
 
-    fn validate(&self) -> Result<(), SectionError> {
-        if !address_is_well_formed(&self.address) {
-            return Err(SectionError::Invalid {
-                section: Self::NAME,
-                key: "address",
-                value: format!("{:?}", self.address),
-                allowed: "\"HOST:PORT\" with a port in [1, 65535] (IPv6 as \"[ADDR]:PORT\")".into(),
-            });
-        }
-        Self::check_range("timeout_ms", self.timeout_ms, &TIMEOUT_MS_RANGE)?;
-        Self::check_range("read_retries", self.read_retries, &READ_RETRIES_RANGE)?;
-        Self::check_range(
-            "translation_speed_mm_s",
-            self.translation_speed_mm_s,
-            &TRANSLATION_SPEED_MM_S_RANGE,
-        )?;
-        Self::check_range(
-            "rotation_speed_deg_s",
-            self.rotation_speed_deg_s,
-            &ROTATION_SPEED_DEG_S_RANGE,
-        )?;
-        Self::check_range(
-            "settle_timeout_ms",
-            self.settle_timeout_ms,
-            &SETTLE_TIMEOUT_MS_RANGE,
-        )?;
-        Self::check_range(
-            "poll_interval_ms",
-            self.poll_interval_ms,
-            &POLL_INTERVAL_MS_RANGE,
-        )?;
-        Ok(())
-    }
-}
-
-impl HsesDriverConfig {
-    /// No address, every other key at its default (serde's default for a missing key).
-    fn unaddressed() -> Self {
-        Self::with_address(String::new())
-    }
-
     /// `address` with every other key at its default.
-    pub fn with_address(address: impl Into<String>) -> Self {
+    fn with_address(address: impl Into<String>) -> Self {
         Self {
             address: address.into(),
             timeout_ms: 200,
@@ -148,6 +107,28 @@ impl HsesDriverConfig {
         }
     }
 
+    fn validate(&self) -> Result<(), SectionError> {
+        if !address_is_well_formed(&self.address) {
+            return Err(SectionError::Invalid {
+                section: Self::NAME,
+                key: "address",
+                value: format!("{:?}", self.address),
+                allowed: "\"HOST:PORT\" with a port in [1, 65535] (IPv6 as \"[ADDR]:PORT\")".into(),
+            });
+        }
+        check_ranges!(self,
+            timeout_ms => TIMEOUT_MS_RANGE,
+            read_retries => READ_RETRIES_RANGE,
+            translation_speed_mm_s => TRANSLATION_SPEED_MM_S_RANGE,
+            rotation_speed_deg_s => ROTATION_SPEED_DEG_S_RANGE,
+            settle_timeout_ms => SETTLE_TIMEOUT_MS_RANGE,
+            poll_interval_ms => POLL_INTERVAL_MS_RANGE,
+        );
+        Ok(())
+    }
+}
+
+impl HsesDriverConfig {
     fn client_config(&self) -> ClientConfig {
         ClientConfig {
             timeout: Duration::from_millis(self.timeout_ms),

@@ -47,7 +47,7 @@ use super::program::{INPUTS, KIND_HOLD, KIND_MOVE, OUTPUTS, control_program, sto
 use super::rtde::{Value, VarType, output_type, robot_mode, runtime_state, safety_mode};
 use crate::driver::{self, DriverError, DriverState, FaultLatch, Lifecycle, RobotDriver};
 use crate::envelope::MotionTiming;
-use crate::section::{DriverSection, SectionError};
+use crate::section::{DriverSection, SectionError, check_ranges};
 
 pub const FREQUENCY_HZ_RANGE: RangeInclusive<f64> = 1.0..=500.0;
 pub const CONNECT_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=10_000;
@@ -60,7 +60,7 @@ pub const SETTLE_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 10..=600_000;
 /// Settings of the UR driver: the `[ur]` section of robot.toml.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 // A missing key takes its default; a missing address is empty, which `validate` refuses.
-#[serde(deny_unknown_fields, default = "UrDriverConfig::unaddressed")]
+#[serde(deny_unknown_fields, default = "crate::section::unaddressed")]
 pub struct UrDriverConfig {
     /// The controller's host name or IP address (no port).
     pub address: String,
@@ -86,6 +86,23 @@ pub struct UrDriverConfig {
 impl DriverSection for UrDriverConfig {
     const NAME: &'static str = "ur";
 
+    /// `address` with every other key at its default.
+    fn with_address(address: impl Into<String>) -> Self {
+        Self {
+            address: address.into(),
+            rtde_port: 30004,
+            script_port: 30002,
+            frequency_hz: 125.0,
+            connect_timeout_ms: 1000,
+            stale_timeout_ms: 100,
+            translation_speed_mm_s: 50.0,
+            rotation_speed_deg_s: 10.0,
+            acceleration_mm_s2: 500.0,
+            stop_deceleration_mm_s2: 1000.0,
+            settle_timeout_ms: 5_000,
+        }
+    }
+
     fn validate(&self) -> Result<(), SectionError> {
         let a = &self.address;
         if a.is_empty() || a.contains(char::is_whitespace) || a.contains(['/', ',']) {
@@ -102,17 +119,11 @@ impl DriverSection for UrDriverConfig {
         ] {
             Self::check_range(key, p, &(1..=u16::MAX))?;
         }
-        Self::check_range("frequency_hz", self.frequency_hz, &FREQUENCY_HZ_RANGE)?;
-        Self::check_range(
-            "connect_timeout_ms",
-            self.connect_timeout_ms,
-            &CONNECT_TIMEOUT_MS_RANGE,
-        )?;
-        Self::check_range(
-            "stale_timeout_ms",
-            self.stale_timeout_ms,
-            &STALE_TIMEOUT_MS_RANGE,
-        )?;
+        check_ranges!(self,
+            frequency_hz => FREQUENCY_HZ_RANGE,
+            connect_timeout_ms => CONNECT_TIMEOUT_MS_RANGE,
+            stale_timeout_ms => STALE_TIMEOUT_MS_RANGE,
+        );
         // Two package periods at least: one late package alone is not a fault.
         let period_ms = 1000.0 / self.frequency_hz;
         if (self.stale_timeout_ms as f64) < 2.0 * period_ms {
@@ -127,58 +138,18 @@ impl DriverSection for UrDriverConfig {
                 ),
             });
         }
-        Self::check_range(
-            "translation_speed_mm_s",
-            self.translation_speed_mm_s,
-            &TRANSLATION_SPEED_MM_S_RANGE,
-        )?;
-        Self::check_range(
-            "rotation_speed_deg_s",
-            self.rotation_speed_deg_s,
-            &ROTATION_SPEED_DEG_S_RANGE,
-        )?;
-        Self::check_range(
-            "acceleration_mm_s2",
-            self.acceleration_mm_s2,
-            &ACCELERATION_MM_S2_RANGE,
-        )?;
-        Self::check_range(
-            "stop_deceleration_mm_s2",
-            self.stop_deceleration_mm_s2,
-            &ACCELERATION_MM_S2_RANGE,
-        )?;
-        Self::check_range(
-            "settle_timeout_ms",
-            self.settle_timeout_ms,
-            &SETTLE_TIMEOUT_MS_RANGE,
-        )?;
+        check_ranges!(self,
+            translation_speed_mm_s => TRANSLATION_SPEED_MM_S_RANGE,
+            rotation_speed_deg_s => ROTATION_SPEED_DEG_S_RANGE,
+            acceleration_mm_s2 => ACCELERATION_MM_S2_RANGE,
+            stop_deceleration_mm_s2 => ACCELERATION_MM_S2_RANGE,
+            settle_timeout_ms => SETTLE_TIMEOUT_MS_RANGE,
+        );
         Ok(())
     }
 }
 
 impl UrDriverConfig {
-    /// No address, every other key at its default (serde's default for a missing key).
-    fn unaddressed() -> Self {
-        Self::with_address(String::new())
-    }
-
-    /// `address` with every other key at its default.
-    pub fn with_address(address: impl Into<String>) -> Self {
-        Self {
-            address: address.into(),
-            rtde_port: 30004,
-            script_port: 30002,
-            frequency_hz: 125.0,
-            connect_timeout_ms: 1000,
-            stale_timeout_ms: 100,
-            translation_speed_mm_s: 50.0,
-            rotation_speed_deg_s: 10.0,
-            acceleration_mm_s2: 500.0,
-            stop_deceleration_mm_s2: 1000.0,
-            settle_timeout_ms: 5_000,
-        }
-    }
-
     /// How long a motion takes (the envelope's speed bound and the program's time register).
     pub fn timing(&self) -> MotionTiming {
         MotionTiming::Speeds {

@@ -39,6 +39,7 @@ use super::rtde::{
     Deframer, Message, PROTOCOL_VERSION, Recipe, Value, VarType, input_type, kind, output_type,
     robot_mode, runtime_state, safety_mode, split_names, text_message_payload,
 };
+use crate::section::DriverSection;
 
 /// What goes wrong on a connection after some data packages.
 #[derive(Debug, Clone, Copy, PartialEq)]
