@@ -18,15 +18,15 @@
 use nalgebra::Vector2;
 use opencv::aruco;
 use opencv::core::{
-    self, CV_64FC2, Mat, MatTraitConst, MatTraitConstManual, MatTraitManual, Point2f, Ptr, Rect,
-    Size, TermCriteria, ToInputArray, Vec2d, Vector,
+    self, Mat, MatTraitConst, MatTraitConstManual, Point2f, Ptr, Rect, Size, ToInputArray, Vector,
 };
+use opencv::imgproc;
 use opencv::prelude::{DetectorParametersTrait, DictionaryTraitConst};
-use opencv::{calib3d, imgproc};
 use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
 
 use super::refine::{EdgeParams, Lens, Scratch, View};
+use super::undistort::Undistorter;
 use super::{DetectorConfig, DetectorError, Features, MarkerIds, SearchMode, Status};
 
 type V2 = Vector2<f64>;
@@ -169,26 +169,16 @@ pub struct MarkerDetector {
     lens: Lens,
     dictionary: Ptr<aruco::Dictionary>,
     params: Ptr<aruco::DetectorParameters>,
-    camera_matrix: Mat,
-    dist_coeffs: Mat,
+    undistorter: Undistorter,
     small: Mat,
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
     subpix: Vector<Point2f>,
-    undist_src: Mat,
-    undist_dst: Mat,
     contiguous: Mat,
     scratch: Scratch,
 }
 
-impl std::fmt::Debug for MarkerDetector {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("MarkerDetector")
-            .field("config", &self.config)
-            .field("lens", &self.lens)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(MarkerDetector { config, lens });
 
 impl MarkerDetector {
     pub fn new(
@@ -200,7 +190,7 @@ impl MarkerDetector {
         if config.coarse_levels > 2 {
             return Err(DetectorError::InvalidConfig("coarse_levels must be 0..=2"));
         }
-        let (camera_matrix, dist_coeffs) = super::camera_mats(&intrinsics, &distortion)?;
+        let undistorter = Undistorter::new(&intrinsics, &distortion)?;
         let mut params = aruco::DetectorParameters::create()?;
         // The coarse corners only seed the full-resolution refinement.
         params.set_corner_refinement_method(aruco::CORNER_REFINE_SUBPIX);
@@ -218,19 +208,11 @@ impl MarkerDetector {
             },
             dictionary: config.dictionary.opencv()?,
             params,
-            camera_matrix,
-            dist_coeffs,
+            undistorter,
             small: Mat::default(),
             corners: Vector::new(),
             ids: Vector::new(),
             subpix: Vector::new(),
-            undist_src: Mat::new_rows_cols_with_default(
-                1,
-                MAX_POINTS as i32,
-                CV_64FC2,
-                0.0.into(),
-            )?,
-            undist_dst: Mat::default(),
             contiguous: Mat::default(),
             scratch: Scratch::default(),
         })
@@ -362,39 +344,12 @@ impl MarkerDetector {
     /// Undistorts the valid corners, blanks the others and sets the status.
     fn finish(&mut self, out: &mut Features) -> Result<(), DetectorError> {
         let n = out.point_count;
-        {
-            let src = self.undist_src.data_typed_mut::<Vec2d>()?;
-            for (s, c) in src.iter_mut().zip(&out.corners_px[..n]) {
-                // Undistortion of a NaN is harmless (it stays NaN) but keep OpenCV's input finite.
-                let c = if c.x.is_finite() && c.y.is_finite() {
-                    *c
-                } else {
-                    V2::zeros()
-                };
-                *s = Vec2d::from([c.x, c.y]);
-            }
-        }
-        let src = self.undist_src.col_range(&core::Range::new(0, n as i32)?)?;
-        calib3d::undistort_points_iter(
-            &src,
-            &mut self.undist_dst,
-            &self.camera_matrix,
-            &self.dist_coeffs,
-            &core::no_array(),
-            &core::no_array(),
-            TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 50, 1e-12)?,
-        )?;
-        let dst = self.undist_dst.data_typed::<Vec2d>()?;
+        self.undistorter
+            .undistort(&out.corners_px[..n], &mut out.normalized[..n])?;
         let nan = V2::new(f64::NAN, f64::NAN);
-        for i in 0..n {
-            match dst.get(i) {
-                Some(d) if out.valid[i] => out.normalized[i] = V2::new(d[0], d[1]),
-                _ => {
-                    out.valid[i] = false;
-                    out.corners_px[i] = nan;
-                    out.normalized[i] = nan;
-                }
-            }
+        for i in (0..n).filter(|&i| !out.valid[i]) {
+            out.corners_px[i] = nan;
+            out.normalized[i] = nan;
         }
         let valid = out.valid[..n].iter().filter(|&&v| v).count();
         out.status = match valid {

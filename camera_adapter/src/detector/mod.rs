@@ -17,18 +17,20 @@
 pub mod aruco;
 mod detect_line;
 mod refine;
+mod undistort;
 
 pub use detect_line::{DetectLine, LineStatus};
 
 use nalgebra::Vector2;
 use opencv::core::{
-    self, CV_8UC1, CV_64F, CV_64FC2, Mat, MatTraitConst, MatTraitConstManual, MatTraitManual,
-    Point, Point2f, Rect, Size, TermCriteria, ToInputArray, Vec2d, Vec4i, Vector,
+    self, CV_8UC1, Mat, MatTraitConst, MatTraitConstManual, Point, Point2f, Rect, Size,
+    TermCriteria, ToInputArray, Vec4i, Vector,
 };
-use opencv::{calib3d, imgproc};
+use opencv::imgproc;
 use refine::{EdgeParams, Lens, PassSpec, Scratch, SideFit, View};
 use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
+use undistort::Undistorter;
 
 type V2 = Vector2<f64>;
 
@@ -232,16 +234,13 @@ struct CvBuffers {
     hierarchy: Vector<Vec4i>,
     approx: Vector<Point>,
     subpix: Vector<Point2f>,
-    undist_src: Mat,
-    undist_dst: Mat,
 }
 
 /// The detector; holds its OpenCV buffers so steady-state frames reuse them.
 pub struct Detector {
     config: DetectorConfig,
     lens: Lens,
-    camera_matrix: Mat,
-    dist_coeffs: Mat,
+    undistorter: Undistorter,
     cv: CvBuffers,
     /// Copy of a non-contiguous input.
     contiguous: Mat,
@@ -252,15 +251,7 @@ pub struct Detector {
     reference: Option<[V2; 4]>,
 }
 
-impl std::fmt::Debug for Detector {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Detector")
-            .field("config", &self.config)
-            .field("lens", &self.lens)
-            .field("last", &self.last)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(Detector { config, lens, last });
 
 /// The best result so far: corners (clockwise, distorted px), validity, stage.
 type Found = ([V2; 4], [bool; 4], SearchMode);
@@ -285,15 +276,14 @@ impl Detector {
         config: DetectorConfig,
     ) -> Result<Self, DetectorError> {
         config.validate()?;
-        let (camera_matrix, dist_coeffs) = camera_mats(&intrinsics, &distortion)?;
+        let undistorter = Undistorter::new(&intrinsics, &distortion)?;
         Ok(Self {
             config,
             lens: Lens {
                 intrinsics,
                 distortion,
             },
-            camera_matrix,
-            dist_coeffs,
+            undistorter,
             cv: CvBuffers {
                 small: Mat::default(),
                 binary: Mat::default(),
@@ -301,8 +291,6 @@ impl Detector {
                 hierarchy: Vector::new(),
                 approx: Vector::new(),
                 subpix: Vector::new(),
-                undist_src: Mat::new_rows_cols_with_default(1, 4, CV_64FC2, 0.0.into())?,
-                undist_dst: Mat::default(),
             },
             contiguous: Mat::default(),
             cands: Vec::new(),
@@ -444,32 +432,15 @@ impl Detector {
         };
         let corners: [V2; 4] = std::array::from_fn(|i| corners[(i + r) % 4]);
         let valid: [bool; 4] = std::array::from_fn(|i| valid[(i + r) % 4]);
-        {
-            let src = self.cv.undist_src.data_typed_mut::<Vec2d>()?;
-            for (s, c) in src.iter_mut().zip(&corners) {
-                *s = Vec2d::from([c.x, c.y]);
-            }
-        }
-        // Iterate to convergence rather than OpenCV's default 5 fixed-point steps.
-        calib3d::undistort_points_iter(
-            &self.cv.undist_src,
-            &mut self.cv.undist_dst,
-            &self.camera_matrix,
-            &self.dist_coeffs,
-            &core::no_array(),
-            &core::no_array(),
-            TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 50, 1e-12)?,
-        )?;
-        let dst = self.cv.undist_dst.data_typed::<Vec2d>()?;
         let nan = V2::new(f64::NAN, f64::NAN);
         let mut normalized = [nan; 4];
+        self.undistorter.undistort(&corners, &mut normalized)?;
         let mut px = [nan; 4];
         for i in 0..4 {
-            if valid[i]
-                && let Some(n) = dst.get(i)
-            {
-                normalized[i] = V2::new(n[0], n[1]);
+            if valid[i] {
                 px[i] = corners[i];
+            } else {
+                normalized[i] = nan;
             }
         }
         let status = match count(valid) {
@@ -485,36 +456,6 @@ impl Detector {
             mode,
         })
     }
-}
-
-/// The camera matrix and the 4 distortion coefficients as OpenCV wants them, after checking
-/// they are finite.
-fn camera_mats(
-    intrinsics: &Intrinsics,
-    distortion: &Distortion,
-) -> Result<(Mat, Mat), DetectorError> {
-    let vals = [intrinsics.kx, intrinsics.ky, intrinsics.u0, intrinsics.v0];
-    if vals.iter().any(|v| !v.is_finite()) || intrinsics.kx <= 0.0 || intrinsics.ky <= 0.0 {
-        return Err(DetectorError::InvalidConfig(
-            "intrinsics must be finite, kx, ky > 0",
-        ));
-    }
-    let d = [distortion.k1, distortion.k2, distortion.p1, distortion.p2];
-    if d.iter().any(|v| !v.is_finite()) {
-        return Err(DetectorError::InvalidConfig("distortion must be finite"));
-    }
-    let mut camera_matrix = Mat::new_rows_cols_with_default(3, 3, CV_64F, 0.0.into())?;
-    {
-        let k = camera_matrix.data_typed_mut::<f64>()?;
-        k[0] = intrinsics.kx;
-        k[2] = intrinsics.u0;
-        k[4] = intrinsics.ky;
-        k[5] = intrinsics.v0;
-        k[8] = 1.0;
-    }
-    let mut dist_coeffs = Mat::new_rows_cols_with_default(1, 4, CV_64F, 0.0.into())?;
-    dist_coeffs.data_typed_mut::<f64>()?.copy_from_slice(&d);
-    Ok((camera_matrix, dist_coeffs))
 }
 
 /// A non-empty 2-D `CV_8UC1` image of the intrinsics' size.
