@@ -67,13 +67,7 @@ pub struct BoardDetector {
     charuco: Option<(Ptr<aruco::Dictionary>, Ptr<aruco::CharucoBoard>)>,
 }
 
-impl std::fmt::Debug for BoardDetector {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("BoardDetector")
-            .field("spec", &self.spec)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(BoardDetector { spec });
 
 /// Longest image side the chessboard search runs at (larger images are scaled down for it).
 pub const SEARCH_SIDE_PX: i32 = 1024;

@@ -208,14 +208,10 @@ pub struct Renderer {
     lattice: Vec<[f32; 2]>,
 }
 
-impl std::fmt::Debug for Renderer {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Renderer")
-            .field("intrinsics", &self.intrinsics)
-            .field("distortion", &self.distortion)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(Renderer {
+    intrinsics,
+    distortion
+});
 
 /// Ideal → distorted normalized point and the 2×2 Jacobian (row-major) of eq 14.
 #[inline]

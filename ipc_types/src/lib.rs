@@ -6,6 +6,7 @@
 pub mod alloc;
 pub mod config;
 pub mod daemon;
+pub mod debug_fields;
 pub mod image;
 pub mod interface;
 pub mod ipc;

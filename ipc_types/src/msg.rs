@@ -400,20 +400,16 @@ crate::wire_layout!(CameraImage, "vservo::CameraImage", 1, {
     _pad_end,
 });
 
-impl core::fmt::Debug for CameraImage {
-    // Not the 2 MB of pixels.
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("CameraImage")
-            .field("header", &self.header)
-            .field("session_ns", &self.session_ns)
-            .field("capture_ns", &self.capture_ns)
-            .field("width", &self.width)
-            .field("height", &self.height)
-            .field("stride", &self.stride)
-            .field("encoding", &self.encoding)
-            .finish_non_exhaustive()
-    }
-}
+// Not the 2 MB of pixels.
+crate::debug_fields!(CameraImage {
+    header,
+    session_ns,
+    capture_ns,
+    width,
+    height,
+    stride,
+    encoding
+});
 
 impl CameraImage {
     /// The image's bytes (`stride × height`, clamped to the capacity).

@@ -54,12 +54,8 @@ impl Board {
             .map(|i| (i % cols + i / cols).is_multiple_of(2))
             .collect();
         Self {
-            cols,
-            rows,
-            square_m,
-            margin_m,
             black_squares,
-            markers: Vec::new(),
+            ..Self::with_markers(cols, rows, square_m, margin_m, Vec::new())
         }
     }
 

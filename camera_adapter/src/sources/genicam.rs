@@ -49,13 +49,7 @@ pub struct GenICam {
     timeout_us: u64,
 }
 
-impl std::fmt::Debug for GenICam {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("GenICam")
-            .field("timeout_us", &self.timeout_us)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(GenICam { timeout_us });
 
 fn dev(what: &str) -> impl FnOnce(aravis::glib::Error) -> SourceError + '_ {
     move |e| SourceError::Device(format!("{what}: {e}"))

@@ -66,13 +66,7 @@ pub struct ImagePipeline {
     own: Vec<u8>,
 }
 
-impl std::fmt::Debug for ImagePipeline {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ImagePipeline")
-            .field("detector", &self.detector)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(ImagePipeline { detector });
 
 /// The distorted pixel positions of normalized (undistorted) features: the detector's order
 /// reference for a desired-features set (eq 14, then eq 1).

@@ -53,14 +53,7 @@ pub struct Video {
     name: &'static str,
 }
 
-impl std::fmt::Debug for Video {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Video")
-            .field("name", &self.name)
-            .field("period", &self.period)
-            .finish_non_exhaustive()
-    }
-}
+ipc_types::debug_fields!(Video { name, period });
 
 fn cv(what: &str) -> impl FnOnce(opencv::Error) -> SourceError + '_ {
     move |e| SourceError::Device(format!("{what}: {e}"))
