@@ -131,6 +131,19 @@ pub struct UnitCommand {
     pub condition: f64,
 }
 
+impl UnitCommand {
+    /// A law's result, refused if any component is not finite (a degenerate solve).
+    pub fn checked(per_unit_gain: Increment, condition: f64) -> Result<Self, ServoError> {
+        if !per_unit_gain.is_finite() {
+            return Err(ServoError::NonFiniteCommand);
+        }
+        Ok(Self {
+            per_unit_gain,
+            condition,
+        })
+    }
+}
+
 /// What a law needs for one step. `desired_depths` is needed by the `desired` and `mean`
 /// interaction matrices only.
 #[derive(Debug, Clone, Copy)]
@@ -257,13 +270,6 @@ impl Law {
         } else {
             (Vector3::new(u[0], u[1], u[2]), full.condition)
         };
-        let per_unit_gain = Increment::new(v, w);
-        if !per_unit_gain.is_finite() {
-            return Err(ServoError::NonFiniteCommand);
-        }
-        Ok(UnitCommand {
-            per_unit_gain,
-            condition,
-        })
+        UnitCommand::checked(Increment::new(v, w), condition)
     }
 }

@@ -67,17 +67,13 @@ pub fn unit_command(input: &LawInput<'_>, max_condition: f64) -> Result<UnitComm
     let l = Interaction::new(input.features, input.depths);
     let normal = l.normal(&input.error());
     let xy = normal.solve_xy(&Vector2::new(v_z, w_z), max_condition)?;
-    let per_unit_gain = Increment::new(
-        Vector3::new(-xy.x[0], -xy.x[1], v_z),
-        Vector3::new(-xy.x[2], -xy.x[3], w_z),
-    );
-    if !per_unit_gain.is_finite() {
-        return Err(ServoError::NonFiniteCommand);
-    }
-    Ok(UnitCommand {
-        per_unit_gain,
-        condition: xy.condition,
-    })
+    UnitCommand::checked(
+        Increment::new(
+            Vector3::new(-xy.x[0], -xy.x[1], v_z),
+            Vector3::new(-xy.x[2], -xy.x[3], w_z),
+        ),
+        xy.condition,
+    )
 }
 
 #[cfg(test)]

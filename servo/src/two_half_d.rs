@@ -108,14 +108,7 @@ pub fn unit_command(
     );
     let l_v_inv = Matrix3::new(-1.0, 0.0, -x, 0.0, -1.0, -y, 0.0, 0.0, -1.0) * z;
     let v = -(l_v_inv * (e_v + l_vw * w));
-    let per_unit_gain = Increment::new(v, w);
-    if !per_unit_gain.is_finite() {
-        return Err(ServoError::NonFiniteCommand);
-    }
-    Ok(UnitCommand {
-        per_unit_gain,
-        condition: h.condition,
-    })
+    UnitCommand::checked(Increment::new(v, w), h.condition)
 }
 
 #[cfg(test)]
