@@ -24,7 +24,7 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-/// `vs-calibrate hand-eye --collect` of `poses` poses with [`common::CHARUCO_ARGS`]; `root`:
+/// `vs-calibrate hand-eye --collect` of `poses` poses with [`common::charuco_args()`]; `root`:
 /// the system's IPC root (where the robot's fault latch lives).
 fn collect(
     root: &Path,
@@ -38,7 +38,7 @@ fn collect(
         .env("VSERVO_IPC_ROOT", root)
         .env_remove("STATE_DIRECTORY")
         .args(["hand-eye", "--collect", "--poses", &poses.to_string()])
-        .args(common::CHARUCO_ARGS)
+        .args(common::charuco_args())
         .arg("--robot")
         .arg(robot)
         .arg("--camera")
@@ -47,6 +47,18 @@ fn collect(
         .arg(samples)
         .output()
         .unwrap()
+}
+
+/// `vs-calibrate hand-eye` with [`common::charuco_args()`] on `intrinsics` and `samples`.
+fn hand_eye(intrinsics: &Path, samples: &Path) -> Command {
+    let mut c = exe();
+    c.arg("hand-eye")
+        .args(common::charuco_args())
+        .arg("--intrinsics")
+        .arg(intrinsics)
+        .arg("--samples")
+        .arg(samples);
+    c
 }
 
 /// The JSON object a successful run printed.
@@ -94,19 +106,9 @@ fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
     }
     let camera_toml = dir.join("camera.toml");
     std::fs::copy(config("camera.toml"), &camera_toml).unwrap();
-    let board = [
-        "--board",
-        "chessboard",
-        "--cols",
-        "10",
-        "--rows",
-        "7",
-        "--square-mm",
-        "30",
-    ];
     let out = exe()
         .arg("intrinsics")
-        .args(board)
+        .args(common::chessboard_args())
         .arg("--out")
         .arg(&camera_toml)
         .args(&files)
@@ -143,7 +145,7 @@ fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
 
     let out = exe()
         .arg("intrinsics")
-        .args(board)
+        .args(common::chessboard_args())
         .args(&files[..3])
         .output()
         .unwrap();
@@ -154,7 +156,7 @@ fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
     let missing = dir.join("nope.png");
     let out = exe()
         .arg("intrinsics")
-        .args(board)
+        .args(common::chessboard_args())
         .arg(&missing)
         .output()
         .unwrap();
@@ -170,12 +172,7 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
     let m_ex = common::true_m_ex();
     let cam0 = common::start_camera();
     let base_from_board = SimBoardCapture::board_ahead(&board, &cam0, 0.6);
-    let plan = CollectPlan {
-        poses: 8,
-        board_distance_m: 0.6,
-        max_tilt_rad: 20f64.to_radians(),
-        max_roll_rad: 20f64.to_radians(),
-    };
+    let plan = common::plan(8);
     let r = common::paper_renderer();
     let mut samples = Vec::new();
     for (i, m) in plan.camera_moves().iter().enumerate() {
@@ -198,14 +195,7 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
     std::fs::write(&samples_json, serde_json::to_string(&samples).unwrap()).unwrap();
     let robot_toml = dir.join("robot.toml");
     std::fs::copy(config("robot.toml"), &robot_toml).unwrap();
-    let board_args = common::CHARUCO_ARGS;
-    let out = exe()
-        .arg("hand-eye")
-        .args(board_args)
-        .arg("--intrinsics")
-        .arg(config("camera.toml"))
-        .arg("--samples")
-        .arg(&samples_json)
+    let out = hand_eye(&config("camera.toml"), &samples_json)
         .arg("--out")
         .arg(&robot_toml)
         .output()
@@ -238,13 +228,7 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
         "[{\"flange_pose\": {}, \"image\": \"s0.png\"}]",
     )
     .unwrap();
-    let out = exe()
-        .arg("hand-eye")
-        .args(board_args)
-        .arg("--intrinsics")
-        .arg(config("camera.toml"))
-        .arg("--samples")
-        .arg(&samples_json)
+    let out = hand_eye(&config("camera.toml"), &samples_json)
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
@@ -259,7 +243,6 @@ fn hand_eye_reads_samples_prints_every_method_and_writes_robot_toml() {
 fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
     let dir = scratch("collect");
     let samples = dir.join("samples.json");
-    let board_args = common::CHARUCO_ARGS;
     let root = dir.join("ipc");
     let collect_sim = || {
         collect(
@@ -291,13 +274,7 @@ fn collect_in_simulation_writes_samples_that_calibrate_to_the_true_m_ex() {
         serde_json::from_str(&std::fs::read_to_string(&samples).unwrap()).unwrap();
     assert_eq!(list.len(), 12);
     assert!(dir.join(&list[0].image).exists());
-    let out = exe()
-        .arg("hand-eye")
-        .args(board_args)
-        .arg("--intrinsics")
-        .arg(config("camera-sim-image.toml"))
-        .arg("--samples")
-        .arg(&samples)
+    let out = hand_eye(&config("camera-sim-image.toml"), &samples)
         .output()
         .unwrap();
     let j = json_ok(&out);
@@ -355,12 +332,7 @@ fn collect_from_a_files_camera_takes_one_image_per_settled_pose_and_calibrates()
     let dir = scratch("collect-files");
     let robot_toml = config("robot.toml");
     let robot = robot_adapter::config::load_jog(&robot_toml, None, None).unwrap();
-    let plan = CollectPlan {
-        poses: 10,
-        board_distance_m: 0.6,
-        max_tilt_rad: 20f64.to_radians(),
-        max_roll_rad: 20f64.to_radians(),
-    };
+    let plan = common::plan(10);
     // A real camera's images: the board rendered at the poses the robot will settle at, seen
     // through the true M_ex (the paper's), in the order the files source replays them.
     let det = common::charuco();
@@ -424,17 +396,7 @@ fn collect_from_a_files_camera_takes_one_image_per_settled_pose_and_calibrates()
             (s.flange_pose.isometry().translation.vector - flanges[i].translation.vector).norm();
         assert!(d < 1e-4, "sample {i}: flange {d} m from the planned pose");
     }
-    let j = json_ok(
-        &exe()
-            .arg("hand-eye")
-            .args(common::CHARUCO_ARGS)
-            .arg("--intrinsics")
-            .arg(&camera_toml)
-            .arg("--samples")
-            .arg(&samples)
-            .output()
-            .unwrap(),
-    );
+    let j = json_ok(&hand_eye(&camera_toml, &samples).output().unwrap());
     let t: Vec<f64> = j["translation_mm"]
         .as_array()
         .unwrap()

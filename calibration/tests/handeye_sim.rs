@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use calibration::CalibError;
 use calibration::board::Found;
-use calibration::collect::{self, CollectPlan, MonotonicClock, Robot, SimBoardCapture};
+use calibration::collect::{self, MonotonicClock, Robot, SimBoardCapture};
 use calibration::handeye::{self, View};
 use ipc_types::MotionState;
 use nalgebra::{Isometry3, Point3, Vector2, Vector3};
@@ -23,7 +23,7 @@ use robot_adapter::envelope::{Envelope, MotionTiming};
 use robot_adapter::sim::{SimConfig, SimDriver};
 use servo::camera::{Distortion, Intrinsics, project};
 
-use common::{charuco, start_camera, true_m_ex};
+use common::{charuco, plan, start_camera, true_m_ex};
 
 fn errors(m: &Isometry3<f64>) -> (f64, f64) {
     let t = true_m_ex();
@@ -39,12 +39,7 @@ fn fifteen_poses_with_0_3_px_noise_recover_m_ex_within_0_3_deg_and_2_mm() {
     let board = det.render_board(0.02).unwrap();
     let cam0 = start_camera();
     let base_from_board = SimBoardCapture::board_ahead(&board, &cam0, 0.6);
-    let plan = CollectPlan {
-        poses: 15,
-        board_distance_m: 0.6,
-        max_tilt_rad: 20f64.to_radians(),
-        max_roll_rad: 20f64.to_radians(),
-    };
+    let plan = plan(15);
     let m_ex = true_m_ex();
     let (intr, dist) = (Intrinsics::PAPER, Distortion::PAPER);
     let noise = Normal::new(0.0, 0.3).unwrap();
@@ -200,12 +195,7 @@ fn collect_in(env: Envelope) -> (Collected, Vec<Mat>, Recording) {
         Vector3::new(0.01, -0.01, 0.005),
         Vector3::new(0.05, 0.0, 0.0),
     ) * m_ex;
-    let plan = CollectPlan {
-        poses: 15,
-        board_distance_m: 0.6,
-        max_tilt_rad: 20f64.to_radians(),
-        max_roll_rad: 20f64.to_radians(),
-    };
+    let plan = plan(15);
     let mut images = Vec::new();
     let stop = AtomicBool::new(false);
     let collected = {

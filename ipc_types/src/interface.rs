@@ -219,58 +219,88 @@ fn read_one<T: Message>(
     })
 }
 
+/// A Markdown table: `columns` as (title, right-aligned), then one line per row of cells.
+fn md_table(s: &mut String, columns: &[(&str, bool)], rows: impl IntoIterator<Item = Vec<String>>) {
+    let mut line = |cells: Vec<String>| {
+        let _ = writeln!(s, "| {} |", cells.join(" | "));
+    };
+    line(columns.iter().map(|(t, _)| (*t).to_owned()).collect());
+    line(
+        columns
+            .iter()
+            .map(|(_, right)| if *right { "---:" } else { "---" }.to_owned())
+            .collect(),
+    );
+    rows.into_iter().for_each(line);
+}
+
+/// The publish-subscribe columns of [`services_table`]: (title, right-aligned).
+const PUBSUB_COLUMNS: [(&str, bool); 9] = [
+    ("service", false),
+    ("payload (size, alignment)", false),
+    ("max publishers", true),
+    ("max subscribers", true),
+    ("history", true),
+    ("subscriber max buffer", true),
+    ("safe overflow", false),
+    ("max borrowed", true),
+    ("max nodes", true),
+];
+
+/// The event columns of [`services_table`].
+const EVENT_COLUMNS: [(&str, bool); 7] = [
+    ("event service (same name)", false),
+    ("max notifiers", true),
+    ("max listeners", true),
+    ("max nodes", true),
+    ("event id max value", true),
+    ("deadline", false),
+    ("notifier created / dropped / dead event", false),
+];
+
+fn pubsub_row(x: &ServiceSettings) -> Vec<String> {
+    let spec = &x.spec;
+    vec![
+        format!("`{}`", spec.name),
+        format!("`{}` ({}, {})", x.payload, x.payload_size, x.payload_align),
+        spec.max_publishers.to_string(),
+        spec.max_subscribers.to_string(),
+        spec.history.to_string(),
+        spec.buffer.to_string(),
+        x.safe_overflow.to_string(),
+        x.max_borrowed.to_string(),
+        x.max_nodes.to_string(),
+    ]
+}
+
+fn event_row(x: &ServiceSettings) -> Vec<String> {
+    let id = |v: Option<usize>| v.map_or_else(|| "none".to_owned(), |v| v.to_string());
+    let [created, dropped, dead] = x.notifier_events.map(id);
+    let deadline = x.event_deadline.map(|d| format!("{d:?}"));
+    vec![
+        format!("`{}`", x.spec.name),
+        x.event_max_notifiers.to_string(),
+        x.event_max_listeners.to_string(),
+        x.event_max_nodes.to_string(),
+        x.event_id_max_value.to_string(),
+        deadline.unwrap_or_else(|| "none".to_owned()),
+        format!("{created} / {dropped} / {dead}"),
+    ]
+}
+
 /// The settings table of docs/INTERFACE.md.
 pub fn services_table(all: &[ServiceSettings]) -> String {
-    let opt = |v: Option<usize>| v.map_or_else(|| "none".to_owned(), |v| v.to_string());
-    let mut s = String::from(
-        "| service | payload (size, alignment) | max publishers | max subscribers | history | \
-         subscriber max buffer | safe overflow | max borrowed | max nodes |\n\
-         | --- | --- | ---: | ---: | ---: | ---: | --- | ---: | ---: |\n",
-    );
-    for x in all {
-        let _ = writeln!(
-            s,
-            "| `{}` | `{}` ({}, {}) | {} | {} | {} | {} | {} | {} | {} |",
-            x.spec.name,
-            x.payload,
-            x.payload_size,
-            x.payload_align,
-            x.spec.max_publishers,
-            x.spec.max_subscribers,
-            x.spec.history,
-            x.spec.buffer,
-            x.safe_overflow,
-            x.max_borrowed,
-            x.max_nodes
-        );
-    }
+    let mut s = String::new();
+    md_table(&mut s, &PUBSUB_COLUMNS, all.iter().map(pubsub_row));
     s.push_str("\nUser header of every publish-subscribe service: ");
     if let Some(x) = all.first() {
         let _ = write!(
             s,
-            "`{}` (size {}, alignment {}), iceoryx2's default.\n\n\
-             | event service (same name) | max notifiers | max listeners | max nodes | \
-             event id max value | deadline | notifier created / dropped / dead event |\n\
-             | --- | ---: | ---: | ---: | ---: | --- | --- |\n",
+            "`{}` (size {}, alignment {}), iceoryx2's default.\n\n",
             x.user_header, x.user_header_size, x.user_header_align
         );
     }
-    for x in all {
-        let _ = writeln!(
-            s,
-            "| `{}` | {} | {} | {} | {} | {} | {} / {} / {} |",
-            x.spec.name,
-            x.event_max_notifiers,
-            x.event_max_listeners,
-            x.event_max_nodes,
-            x.event_id_max_value,
-            x.event_deadline
-                .map_or_else(|| "none".to_owned(), |d| format!("{d:?}")),
-            opt(x.notifier_events[0]),
-            opt(x.notifier_events[1]),
-            opt(x.notifier_events[2]),
-        );
-    }
+    md_table(&mut s, &EVENT_COLUMNS, all.iter().map(event_row));
     s
 }
 

@@ -3,6 +3,7 @@
 
 use calibration::NamedImage;
 use calibration::board::{BoardDetector, BoardKind, BoardSpec};
+use calibration::collect::CollectPlan;
 use camera_adapter::detector::aruco::Dictionary;
 use camera_adapter::render::board::RenderedBoard;
 use camera_adapter::render::{RenderOptions, Renderer};
@@ -22,7 +23,7 @@ pub fn chessboard() -> BoardDetector {
     .unwrap()
 }
 
-/// 10 × 7 squares of 30 mm with 22 mm markers of `aruco_4x4_50`: [`CHARUCO_ARGS`].
+/// 10 × 7 squares of 30 mm with 22 mm markers of `aruco_4x4_50`: [`charuco_args`].
 pub fn charuco() -> BoardDetector {
     BoardDetector::new(BoardSpec {
         kind: BoardKind::Charuco {
@@ -36,27 +37,35 @@ pub fn charuco() -> BoardDetector {
     .unwrap()
 }
 
+/// The squares of [`chessboard`] and [`charuco`] (10 × 7 of 30 mm) as vs-calibrate's options.
+const SQUARES_ARGS: [&str; 6] = ["--cols", "10", "--rows", "7", "--square-mm", "30"];
+
+/// [`chessboard`] as vs-calibrate's options.
+pub fn chessboard_args() -> Vec<&'static str> {
+    [&["--board", "chessboard"][..], &SQUARES_ARGS].concat()
+}
+
 /// [`charuco`] as vs-calibrate's options.
-pub const CHARUCO_ARGS: [&str; 12] = [
-    "--board",
-    "charuco",
-    "--cols",
-    "10",
-    "--rows",
-    "7",
-    "--square-mm",
-    "30",
-    "--marker-mm",
-    "22",
-    "--dictionary",
-    "aruco_4x4_50",
-];
+pub fn charuco_args() -> Vec<&'static str> {
+    let markers = ["--marker-mm", "22", "--dictionary", "aruco_4x4_50"];
+    [&["--board", "charuco"][..], &SQUARES_ARGS, &markers].concat()
+}
 
 /// The paper's M_ex (eq 15), made a rotation.
 pub fn true_m_ex() -> Isometry3<f64> {
     HandEye::from_matrix(HandEye::PAPER_ROTATION, HandEye::PAPER_TRANSLATION_M, 0.1)
         .unwrap()
         .m_ex
+}
+
+/// `poses` poses tilting and rolling up to 20° about a board 0.6 m ahead (the tests' plan).
+pub fn plan(poses: usize) -> CollectPlan {
+    CollectPlan {
+        poses,
+        board_distance_m: 0.6,
+        max_tilt_rad: 20f64.to_radians(),
+        max_roll_rad: 20f64.to_radians(),
+    }
 }
 
 /// A start camera 0.6 m above the board, looking straight down.
