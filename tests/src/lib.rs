@@ -370,6 +370,27 @@ impl System {
         );
     }
 
+    /// Calls `f` every `period` until it gives a value; fails the test with `what()` and the
+    /// logs if it does not within `timeout`. For what no [`Observer`] sees (files, sockets).
+    pub fn poll_until<T>(
+        &self,
+        timeout: Duration,
+        period: Duration,
+        what: impl FnOnce() -> String,
+        mut f: impl FnMut() -> Option<T>,
+    ) -> T {
+        let t0 = Instant::now();
+        loop {
+            if let Some(v) = f() {
+                return v;
+            }
+            if t0.elapsed() >= timeout {
+                panic!("{}\n{}", what(), self.logs());
+            }
+            std::thread::sleep(period);
+        }
+    }
+
     /// Polls `obs` until `pred` holds; fails the test with `what` and the logs if it does not
     /// within `timeout`.
     pub fn wait_until(

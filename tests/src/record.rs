@@ -1,7 +1,7 @@
 //! vs-record (and the other tools that join a system by flags) in a test's [`System`].
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crate::System;
 
@@ -24,13 +24,14 @@ pub fn start_recorder(sys: &mut System, name: &str, out: &Path, extra: &[&str]) 
     args.extend(extra.iter().map(|&a| a.to_owned()));
     sys.spawn_args(name, "vs-record", &args);
     let log = sys.dir.join(format!("{name}.log"));
-    let t0 = Instant::now();
-    while !std::fs::read_to_string(&log).is_ok_and(|l| l.contains("recording")) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "no recorder\n{}",
-            sys.logs()
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    sys.poll_until(
+        Duration::from_secs(20),
+        Duration::from_millis(10),
+        || "no recorder".into(),
+        || {
+            std::fs::read_to_string(&log)
+                .is_ok_and(|l| l.contains("recording"))
+                .then_some(())
+        },
+    );
 }

@@ -5,7 +5,7 @@
 
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use ipc_types::RobotState;
 use nalgebra::{Quaternion, UnitQuaternion};
@@ -118,15 +118,12 @@ impl System {
         args.extend_from_slice(extra);
         self.spawn_args(name, "vs-fake-ur", &args);
         let addr = SocketAddr::from(([127, 0, 0, 1], rtde_port));
-        let t0 = Instant::now();
-        while TcpStream::connect_timeout(&addr, Duration::from_millis(100)).is_err() {
-            assert!(
-                t0.elapsed() < Duration::from_secs(10),
-                "vs-fake-ur does not listen on {addr}\n{}",
-                self.logs()
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        self.poll_until(
+            Duration::from_secs(10),
+            Duration::from_millis(20),
+            || format!("vs-fake-ur does not listen on {addr}"),
+            || TcpStream::connect_timeout(&addr, Duration::from_millis(100)).ok(),
+        );
     }
 
     /// Starts vs-robot ("robot") on `rig`, waits until it reports `Settled` and checks that

@@ -113,19 +113,12 @@ fn a_robot_alarm_latches_stops_the_watchdog_and_only_a_reset_resumes() {
             .iter()
             .position(|(_, l)| l.starts_with("STATUS=FAULT LATCHED"))
     };
-    let t0 = Instant::now();
-    let first = loop {
-        if let Some(i) = latched_line(&notify.lines()) {
-            break i;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "no FAULT LATCHED status line: {:?}\n{}",
-            notify.lines(),
-            sys.logs()
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let first = sys.poll_until(
+        Duration::from_secs(5),
+        Duration::from_millis(5),
+        || format!("no FAULT LATCHED status line: {:?}", notify.lines()),
+        || latched_line(&notify.lines()),
+    );
     let seen_at = notify.lines()[first].0;
     std::thread::sleep(
         (seen_at + Duration::from_secs(1)).saturating_duration_since(Instant::now()),

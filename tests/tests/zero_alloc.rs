@@ -15,7 +15,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use ipc_types::ControllerState;
 use ipc_types::alloc::AllocReport;
@@ -23,6 +23,8 @@ use ipc_types::ipc::EventKind;
 use vservo_tests::{System, base_config, read_json, set};
 
 const CYCLES: u64 = 10_000;
+/// How long a daemon may take to write its allocation report (a loaded CI machine).
+const REPORT_TIMEOUT: Duration = Duration::from_mins(2);
 
 /// The report, once the daemon has written it whole (read with the type that writes it).
 fn read(path: &Path) -> Option<AllocReport> {
@@ -66,18 +68,12 @@ fn the_camera_rendering_into_the_image_stream_allocates_nothing_of_its_own() {
         &camera,
         &["--alloc-report", &path, "--alloc-cycles", &cycles],
     );
-    let t0 = Instant::now();
-    let r = loop {
-        if let Some(r) = read(&report) {
-            break r;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_mins(2),
-            "camera: no allocation report after 120 s\n{}",
-            sys.logs()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let r = sys.poll_until(
+        REPORT_TIMEOUT,
+        Duration::from_millis(50),
+        || "camera: no allocation report after 120 s".into(),
+        || read(&report),
+    );
     sys.stop("camera", Duration::from_secs(10));
     sys.stop("robot", Duration::from_secs(10));
     let logs = sys.logs();
@@ -163,21 +159,15 @@ fn steady_state(event: EventKind) {
     let steps_at_start = obs.controller.map_or(0, |c| c.step);
 
     // Each daemon writes its report once its window is complete.
-    let t0 = Instant::now();
     let mut reports = Vec::new();
     for (name, _, _) in &daemons {
         let path = sys.dir.join(format!("{name}-alloc.json"));
-        let r = loop {
-            if let Some(r) = read(&path) {
-                break r;
-            }
-            assert!(
-                t0.elapsed() < Duration::from_mins(2),
-                "{name}: no allocation report after 120 s\n{}",
-                sys.logs()
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        };
+        let r = sys.poll_until(
+            REPORT_TIMEOUT,
+            Duration::from_millis(50),
+            || format!("{name}: no allocation report after 120 s"),
+            || read(&path),
+        );
         reports.push((*name, r));
     }
     // Still servoing at the end: the window was the steady state, not a hold or a fault.
