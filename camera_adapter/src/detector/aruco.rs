@@ -26,7 +26,6 @@ use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
 
 use super::refine::{EdgeParams, Lens, Scratch, View};
-use super::undistort::Undistorter;
 use super::{DetectorConfig, DetectorError, Features, MarkerIds, SearchMode, Status};
 
 type V2 = Vector2<f64>;
@@ -169,7 +168,6 @@ pub struct MarkerDetector {
     lens: Lens,
     dictionary: Ptr<aruco::Dictionary>,
     params: Ptr<aruco::DetectorParameters>,
-    undistorter: Undistorter,
     small: Mat,
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
@@ -190,7 +188,6 @@ impl MarkerDetector {
         if config.coarse_levels > 2 {
             return Err(DetectorError::InvalidConfig("coarse_levels must be 0..=2"));
         }
-        let undistorter = Undistorter::new(&intrinsics, &distortion)?;
         let mut params = aruco::DetectorParameters::create()?;
         // The coarse corners only seed the full-resolution refinement.
         params.set_corner_refinement_method(aruco::CORNER_REFINE_SUBPIX);
@@ -202,13 +199,9 @@ impl MarkerDetector {
         params.set_adaptive_thresh_win_size_step(10);
         Ok(Self {
             config,
-            lens: Lens {
-                intrinsics,
-                distortion,
-            },
+            lens: Lens::new(intrinsics, distortion)?,
             dictionary: config.dictionary.opencv()?,
             params,
-            undistorter,
             small: Mat::default(),
             corners: Vector::new(),
             ids: Vector::new(),
@@ -337,19 +330,21 @@ impl MarkerDetector {
             }
         }
         out.markers = Some(markers);
-        self.finish(&mut out)?;
+        self.finish(&mut out);
         Ok(out)
     }
 
     /// Undistorts the valid corners, blanks the others and sets the status.
-    fn finish(&mut self, out: &mut Features) -> Result<(), DetectorError> {
+    fn finish(&self, out: &mut Features) {
         let n = out.point_count;
-        self.undistorter
-            .undistort(&out.corners_px[..n], &mut out.normalized[..n])?;
         let nan = V2::new(f64::NAN, f64::NAN);
-        for i in (0..n).filter(|&i| !out.valid[i]) {
-            out.corners_px[i] = nan;
-            out.normalized[i] = nan;
+        for i in 0..n {
+            if out.valid[i] {
+                out.normalized[i] = self.lens.normalized(out.corners_px[i]);
+            } else {
+                out.corners_px[i] = nan;
+                out.normalized[i] = nan;
+            }
         }
         let valid = out.valid[..n].iter().filter(|&&v| v).count();
         out.status = match valid {
@@ -357,7 +352,6 @@ impl MarkerDetector {
             v if v == n => Status::Ok,
             _ => Status::Partial,
         };
-        Ok(())
     }
 }
 

@@ -17,7 +17,6 @@
 pub mod aruco;
 mod detect_line;
 mod refine;
-mod undistort;
 
 pub use detect_line::{DetectLine, LineStatus};
 
@@ -30,7 +29,6 @@ use opencv::imgproc;
 use refine::{EdgeParams, Lens, PassSpec, Scratch, SideFit, View};
 use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
-use undistort::Undistorter;
 
 type V2 = Vector2<f64>;
 
@@ -210,6 +208,14 @@ impl Detection {
     }
 }
 
+/// Packed grey rows borrowed for one detection: `width × height` bytes, row after row.
+#[derive(Debug, Clone, Copy)]
+pub struct GrayView<'a> {
+    pub data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+}
+
 /// Optional per-frame knowledge.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Hints {
@@ -240,7 +246,6 @@ struct CvBuffers {
 pub struct Detector {
     config: DetectorConfig,
     lens: Lens,
-    undistorter: Undistorter,
     cv: CvBuffers,
     /// Copy of a non-contiguous input.
     contiguous: Mat,
@@ -276,14 +281,9 @@ impl Detector {
         config: DetectorConfig,
     ) -> Result<Self, DetectorError> {
         config.validate()?;
-        let undistorter = Undistorter::new(&intrinsics, &distortion)?;
         Ok(Self {
             config,
-            lens: Lens {
-                intrinsics,
-                distortion,
-            },
-            undistorter,
+            lens: Lens::new(intrinsics, distortion)?,
             cv: CvBuffers {
                 small: Mat::default(),
                 binary: Mat::default(),
@@ -351,7 +351,51 @@ impl Detector {
         hints: &Hints,
     ) -> Result<Detection, DetectorError> {
         check_image(image, &self.lens.intrinsics)?;
-        let (w, h) = (image.cols(), image.rows());
+        let (w, h) = (image.cols() as usize, image.rows() as usize);
+        let view = |data| GrayView {
+            data,
+            width: w,
+            height: h,
+        };
+        if image.is_continuous() {
+            return self.detect_in(view(image.data_bytes()?), Some(image), hints);
+        }
+        // A non-contiguous Mat (a ROI view) is copied once into the reused buffer.
+        let mut contiguous = std::mem::take(&mut self.contiguous);
+        image.copy_to(&mut contiguous)?;
+        let det = match contiguous.data_bytes() {
+            Ok(data) => self.detect_in(view(data), Some(&contiguous), hints),
+            Err(e) => Err(e.into()),
+        };
+        self.contiguous = contiguous;
+        det
+    }
+
+    /// [`Detector::track`] on packed grey rows (`width × height` bytes of the intrinsics'
+    /// size), e.g. a loaned sample. A frame the edge-band tracking answers makes no OpenCV
+    /// call and no allocation; only a coarse search wraps the bytes in a `Mat`.
+    pub fn track_view(&mut self, view: GrayView<'_>) -> Result<Detection, DetectorError> {
+        check_view(&view, &self.lens.intrinsics)?;
+        let hints = Hints {
+            previous: self.last,
+            order_reference: self.reference.or(self.last),
+        };
+        let det = self.detect_in(view, None::<&Mat>, &hints)?;
+        if det.status == Status::Ok {
+            self.last = Some(det.corners_px);
+        }
+        Ok(det)
+    }
+
+    /// The stages on checked pixels; `image`: the same pixels as a `Mat` if the caller has
+    /// one, else a header over `view` is made when a coarse search needs OpenCV.
+    fn detect_in(
+        &mut self,
+        view: GrayView<'_>,
+        image: Option<&(impl MatTraitConst + ToInputArray)>,
+        hints: &Hints,
+    ) -> Result<Detection, DetectorError> {
+        let (w, h) = (view.width as i32, view.height as i32);
         let finite4 = |c: &[V2; 4]| c.iter().all(|p| p.x.is_finite() && p.y.is_finite());
         let previous = hints.previous.filter(finite4);
         let order_ref = hints.order_reference.filter(finite4).or(previous);
@@ -361,22 +405,14 @@ impl Detector {
             lens,
             cv,
             scratch,
-            contiguous,
             cands,
             ..
         } = self;
-        // Borrow the pixels; a non-contiguous Mat (a ROI view) is copied once.
-        let data: &[u8] = if image.is_continuous() {
-            image.data_bytes()?
-        } else {
-            image.copy_to(contiguous)?;
-            contiguous.data_bytes()?
-        };
         let search = Search {
             view: View {
-                data,
-                width: w as usize,
-                height: h as usize,
+                data: view.data,
+                width: view.width,
+                height: view.height,
             },
             lens,
             config,
@@ -396,16 +432,14 @@ impl Detector {
                 done = keep(&mut best, (c, v, SearchMode::Track));
             }
         }
-        if !done
-            && let Some(prev) = previous_for(SearchMode::Roi)
-            && let Some(roi) = roi_rect(config, &prev, w, h)
-        {
-            search_coarse(config, cv, image, roi, Some(&prev), cands)?;
-            done = search.try_candidates(cv, image, cands, SearchMode::Roi, scratch, &mut best)?;
-        }
         if !done {
-            search_coarse(config, cv, image, Rect::new(0, 0, w, h), None, cands)?;
-            search.try_candidates(cv, image, cands, SearchMode::FullFrame, scratch, &mut best)?;
+            let roi_prev = previous_for(SearchMode::Roi);
+            if let Some(image) = image {
+                search.coarse(cv, image, roi_prev, cands, scratch, &mut best)?;
+            } else {
+                let header = Mat::new_rows_cols_with_data(h, w, view.data)?;
+                search.coarse(cv, &header, roi_prev, cands, scratch, &mut best)?;
+            }
         }
         let Some((corners, valid, mode)) = best else {
             let mode = if previous_for(SearchMode::Roi).is_some() {
@@ -415,17 +449,17 @@ impl Detector {
             };
             return Ok(Detection::lost(mode));
         };
-        self.finish(corners, valid, mode, order_ref)
+        Ok(self.finish(corners, valid, mode, order_ref))
     }
 
     /// Orders, undistorts, and blanks invalid corners.
     fn finish(
-        &mut self,
+        &self,
         corners: [V2; 4],
         valid: [bool; 4],
         mode: SearchMode,
         order_ref: Option<[V2; 4]>,
-    ) -> Result<Detection, DetectorError> {
+    ) -> Detection {
         let r = match order_ref {
             Some(reference) => best_rotation(&corners, &reference),
             None => top_left_index(&corners),
@@ -434,28 +468,49 @@ impl Detector {
         let valid: [bool; 4] = std::array::from_fn(|i| valid[(i + r) % 4]);
         let nan = V2::new(f64::NAN, f64::NAN);
         let mut normalized = [nan; 4];
-        self.undistorter.undistort(&corners, &mut normalized)?;
         let mut px = [nan; 4];
-        for i in 0..4 {
-            if valid[i] {
-                px[i] = corners[i];
-            } else {
-                normalized[i] = nan;
-            }
+        for i in (0..4).filter(|&i| valid[i]) {
+            normalized[i] = self.lens.normalized(corners[i]);
+            px[i] = corners[i];
         }
         let status = match count(valid) {
             4 => Status::Ok,
             0 => Status::Lost,
             _ => Status::Partial,
         };
-        Ok(Detection {
+        Detection {
             status,
             corners_px: px,
             normalized,
             valid,
             mode,
-        })
+        }
     }
+}
+
+/// A view of the intrinsics' size whose bytes are all there.
+fn check_view(view: &GrayView<'_>, intr: &Intrinsics) -> Result<(), DetectorError> {
+    let (w, h) = (view.width, view.height);
+    if w as u64 != u64::from(intr.width) || h as u64 != u64::from(intr.height) {
+        return Err(DetectorError::SizeMismatch {
+            got_w: i32::try_from(w).unwrap_or(i32::MAX),
+            got_h: i32::try_from(h).unwrap_or(i32::MAX),
+            want_w: intr.width,
+            want_h: intr.height,
+        });
+    }
+    if view.data.len() != w * h {
+        return Err(DetectorError::InvalidImage(format!(
+            "{} bytes for a {w}x{h} image",
+            view.data.len()
+        )));
+    }
+    if w < 64 || h < 64 {
+        return Err(DetectorError::InvalidImage(format!(
+            "image {w}x{h} is too small"
+        )));
+    }
+    Ok(())
 }
 
 /// A non-empty 2-D `CV_8UC1` image of the intrinsics' size.
@@ -776,6 +831,32 @@ struct Search<'a> {
 }
 
 impl Search<'_> {
+    /// The coarse stages on the whole `image`: the padded box around `prev` (the previous
+    /// corners, if the ROI stage is configured), then the full frame if that found nothing.
+    fn coarse(
+        &self,
+        cv: &mut CvBuffers,
+        image: &(impl MatTraitConst + ToInputArray),
+        prev: Option<[V2; 4]>,
+        cands: &mut Vec<Candidate>,
+        scratch: &mut Scratch,
+        best: &mut Option<Found>,
+    ) -> Result<(), DetectorError> {
+        let config = self.config;
+        let (w, h) = (image.cols(), image.rows());
+        if let Some(prev) = prev
+            && let Some(roi) = roi_rect(config, &prev, w, h)
+        {
+            search_coarse(config, cv, image, roi, Some(&prev), cands)?;
+            if self.try_candidates(cv, image, cands, SearchMode::Roi, scratch, best)? {
+                return Ok(());
+            }
+        }
+        search_coarse(config, cv, image, Rect::new(0, 0, w, h), None, cands)?;
+        self.try_candidates(cv, image, cands, SearchMode::FullFrame, scratch, best)?;
+        Ok(())
+    }
+
     /// cornerSubPix then edge refinement of the first few candidates.
     fn try_candidates(
         &self,

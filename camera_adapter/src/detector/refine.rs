@@ -6,6 +6,7 @@
 //! image (where the pixels are) and its edge point moved to ideal pixels with the local
 //! Jacobian of the lens, which needs no iterative undistortion per point.
 
+use super::DetectorError;
 use nalgebra::{Matrix2, Vector2};
 use servo::camera::{Distortion, Intrinsics};
 
@@ -19,6 +20,33 @@ pub(crate) struct Lens {
 }
 
 impl Lens {
+    /// Checks that the intrinsics and distortion are finite (`kx`, `ky` > 0).
+    pub fn new(intrinsics: Intrinsics, distortion: Distortion) -> Result<Self, DetectorError> {
+        let i = &intrinsics;
+        let vals = [i.kx, i.ky, i.u0, i.v0];
+        if vals.iter().any(|v| !v.is_finite()) || i.kx <= 0.0 || i.ky <= 0.0 {
+            return Err(DetectorError::InvalidConfig(
+                "intrinsics must be finite, kx, ky > 0",
+            ));
+        }
+        let d = [distortion.k1, distortion.k2, distortion.p1, distortion.p2];
+        if d.iter().any(|v| !v.is_finite()) {
+            return Err(DetectorError::InvalidConfig("distortion must be finite"));
+        }
+        Ok(Self {
+            intrinsics,
+            distortion,
+        })
+    }
+
+    /// Distorted pixel → ideal normalized coordinates: the features the detector reports. The
+    /// same lens model as the refinement's line fits (servo::camera), so a corner and the
+    /// edges it was fitted from are undistorted alike; no OpenCV call, so nothing allocates.
+    #[inline]
+    pub fn normalized(&self, p: V2) -> V2 {
+        self.distortion.undistort(self.intrinsics.normalize(p))
+    }
+
     /// Ideal pixel → distorted pixel.
     #[inline]
     pub fn distort_px(&self, q: V2) -> V2 {

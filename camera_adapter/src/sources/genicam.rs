@@ -10,7 +10,6 @@ use std::time::Duration;
 use aravis::prelude::*;
 use aravis::{Buffer, BufferStatus, Camera, PixelFormat, Stream};
 use ipc_types::{FeatureFrame, RobotState};
-use opencv::core::Mat;
 use tracing::{debug_span, info, warn};
 
 use super::ImagePipeline;
@@ -180,9 +179,8 @@ impl FrameSource for GenICam {
         // Detected in Aravis's buffer; with an image sink, copied once into its memory first
         // (Aravis fills its own buffers, asynchronously: see docs/INTERFACE.md).
         let frame = Self::mono8(&buffer).and_then(|(w, h, data)| {
-            let image = Mat::new_rows_cols_with_data(h, w, data)
-                .map_err(|e| SourceError::Decode(format!("image header: {e}")))?;
-            self.pipeline.frame(&image, capture_ns, latest)
+            let size = (w as usize, h as usize);
+            self.pipeline.frame_gray(size, data, capture_ns, latest)
         });
         self.stream.push_buffer(buffer);
         frame

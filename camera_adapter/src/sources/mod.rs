@@ -25,7 +25,7 @@ use servo::camera::{Distortion, Intrinsics};
 use tracing::debug_span;
 
 use crate::detector::aruco::{MarkerConfig, MarkerDetector};
-use crate::detector::{Detector, DetectorConfig, Features, Status};
+use crate::detector::{Detector, DetectorConfig, DetectorError, Features, GrayView, Status};
 use crate::source::{DetectionTiming, ImageSink, SourceError};
 use ipc_types::ipc::monotonic_ns;
 
@@ -189,10 +189,12 @@ impl ImagePipeline {
         let capture_ns = capture(buf)?;
         let det = {
             let _span = debug_span!("detect").entered();
-            let (rows, cols) = (h as i32, w as i32);
-            let grey = Mat::new_rows_cols_with_data(rows, cols, &*buf)
-                .map_err(|e| SourceError::Detector(format!("image header: {e}")))?;
-            timed(last, || run(detector, &grey, true))?
+            let view = GrayView {
+                data: buf,
+                width: w as usize,
+                height: h as usize,
+            };
+            timed(last, || run_view(detector, view))?
         };
         if lent && let Some(s) = sink.as_mut() {
             s.filled(capture_ns);
@@ -238,6 +240,50 @@ impl ImagePipeline {
             write_grey(&intrinsics, image, buf)?;
             Ok(capture_ns)
         })
+    }
+
+    /// [`ImagePipeline::frame`] of packed grey rows (`width × height` bytes, the intrinsics'
+    /// size) in a source's own memory, e.g. an Aravis buffer: detected there, or copied once
+    /// into the sink's memory and detected in it. No `Mat` is made for a tracked frame.
+    pub fn frame_gray(
+        &mut self,
+        (width, height): (usize, usize),
+        data: &[u8],
+        capture_ns: u64,
+        latest: Option<&RobotState>,
+    ) -> Result<FeatureFrame, SourceError> {
+        let (w, h) = (
+            self.intrinsics.width as usize,
+            self.intrinsics.height as usize,
+        );
+        if (width, height) != (w, h) {
+            return Err(SourceError::Decode(format!(
+                "image is {width}x{height} but the intrinsics are for {w}x{h}"
+            )));
+        }
+        if data.len() != w * h {
+            return Err(SourceError::Decode(format!(
+                "{} bytes for a {w}x{h} image",
+                data.len()
+            )));
+        }
+        if self.sink.is_some() {
+            return self.capture_frame(latest, |buf| {
+                buf.copy_from_slice(data);
+                Ok(capture_ns)
+            });
+        }
+        let det = {
+            let _span = debug_span!("detect").entered();
+            let view = GrayView {
+                data,
+                width: w,
+                height: h,
+            };
+            timed(&mut self.last, || run_view(&mut self.detector, view))?
+        };
+        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
+        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
     }
 
     /// Detection of a grey `CV_8UC1` image without any conversion (the renderer's output).
@@ -335,6 +381,21 @@ fn write_grey(
         }
     }
     Ok(())
+}
+
+/// One tracked detection in packed grey rows: the rectangle's edge-band tracking reads them
+/// directly; the markers (found in the full frame every time) get a `Mat` header over them.
+fn run_view(detector: &mut AnyDetector, view: GrayView<'_>) -> Result<Features, SourceError> {
+    let err = |e: DetectorError| SourceError::Detector(e.to_string());
+    match detector {
+        AnyDetector::Rectangle(d) => d.track_view(view).map(|d| Features::from(&d)).map_err(err),
+        AnyDetector::Markers(d) => {
+            let (rows, cols) = (view.height as i32, view.width as i32);
+            let header = Mat::new_rows_cols_with_data(rows, cols, view.data)
+                .map_err(|e| SourceError::Detector(format!("image header: {e}")))?;
+            d.detect(&header).map_err(err)
+        }
+    }
 }
 
 /// One detection; `tracked`: the rectangle tracks from its previous frame (markers are found
