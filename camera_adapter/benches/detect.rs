@@ -1,16 +1,17 @@
 //! Detector speed on a 1626 × 1238 rendered frame (blur σ 1.5 px, noise σ 5): full-frame
 //! search, tracked detection, the ROI search alone, and OpenCV goodFeaturesToTrack as the
 //! naive baseline; the marker detector (`kind = "aruco"`, always full frame) on an AprilTag
-//! 36h11 marker (noise σ 2); plus the renderer itself.
+//! 36h11 marker (noise σ 2); plus the renderer itself and its optics blur against OpenCV's.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
 use camera_adapter::detector::aruco::{Dictionary, MarkerConfig, MarkerDetector};
 use camera_adapter::detector::{Detector, DetectorConfig, Hints, SearchMode, Status};
+use camera_adapter::render::blur::Blur;
 use camera_adapter::render::marker::{Marker, MarkerScene};
-use camera_adapter::render::{RenderOptions, Renderer, Target};
+use camera_adapter::render::{RenderOptions, RenderScratch, Renderer, Target};
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
-use opencv::core::{Mat, Point2f, Vector, no_array};
+use opencv::core::{Mat, Point2f, Size, Vector, no_array};
 use opencv::imgproc;
 use servo::camera::{Distortion, Intrinsics};
 use std::hint::black_box;
@@ -133,6 +134,32 @@ fn bench(c: &mut Criterion) {
     r.sample_size(10);
     r.bench_function("blur_noise", |b| {
         b.iter(|| black_box(renderer.render(&target, &opts).unwrap()));
+    });
+    // What the sim-image camera does per frame: the same render into reused buffers.
+    let mut scratch = RenderScratch::default();
+    let mut image = vec![0u8; 1626 * 1238];
+    r.bench_function("blur_noise_reused_buffers", |b| {
+        b.iter(|| {
+            let r = renderer.render_into(&target, &opts, &mut scratch, &mut image);
+            black_box(r.unwrap())
+        });
+    });
+    // The optics blur alone (σ 1.5 px on the float canvas, buffers reused as in the daemon):
+    // the renderer's own, against OpenCV's GaussianBlur into a reused Mat.
+    let (w, h) = (1626, 1238);
+    let canvas: Vec<f32> = (0..w * h).map(|i| ((i * 7919) % 256) as f32).collect();
+    let mut blur = Blur::default();
+    let mut out = Vec::new();
+    r.bench_function("blur_only", |b| {
+        b.iter(|| blur.apply(black_box(&canvas), w, h, 1.5, &mut out));
+    });
+    let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &canvas).unwrap();
+    let mut dst = Mat::default();
+    r.bench_function("opencv_gaussian_blur", |b| {
+        b.iter(|| {
+            let (s, k) = (Size::new(0, 0), opencv::core::BORDER_REPLICATE);
+            imgproc::gaussian_blur(black_box(&src), &mut dst, s, 1.5, 1.5, k).unwrap();
+        });
     });
     r.finish();
     let _ = Mat::default();

@@ -13,11 +13,12 @@
 //! are supersampled (`S × S` samples, bilinear in the lattice, which is affine to ~1e-4 px
 //! over one pixel for this lens).
 
+pub mod blur;
 pub mod board;
 
 use nalgebra::{Isometry3, Point3, Vector2};
 use opencv::boxed_ref::BoxedRef;
-use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Scalar, Size};
+use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Scalar};
 use opencv::imgproc;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -182,14 +183,14 @@ pub struct Rendered {
 
 /// What [`Renderer::render_into`] reuses from frame to frame, so a steady render allocates
 /// nothing: the lattice's classes, the forced-supersample list, the float canvas (~8 MB for
-/// the paper's camera) and the blurred canvas (an OpenCV `Mat`, reallocated by OpenCV only
-/// when the size changes).
+/// the paper's camera), the blur's kernel and rows, and the blurred canvas.
 #[derive(Default)]
 pub struct RenderScratch {
     codes: Vec<u8>,
     forced: Vec<(usize, usize)>,
     canvas: Vec<f32>,
-    blurred: Mat,
+    blur: blur::Blur,
+    blurred: Vec<f32>,
 }
 
 impl std::fmt::Debug for RenderScratch {
@@ -486,6 +487,7 @@ impl Renderer {
             codes,
             forced,
             canvas,
+            blur,
             blurred,
         } = scratch;
 
@@ -535,7 +537,9 @@ impl Renderer {
         }
 
         let mut rng = StdRng::seed_from_u64(opts.seed);
-        {
+        // Clutter and occluders are drawn by OpenCV (tests and studies; the daemon's scene has
+        // neither), so only they need a Mat header over the canvas.
+        if opts.clutter > 0 || !opts.occluders.is_empty() {
             let mut mat = Mat::new_rows_cols_with_data_mut(h as i32, w as i32, &mut canvas[..])?;
             if opts.clutter > 0 {
                 draw_clutter(&mut mat, keep_out_px, opts, &mut rng)?;
@@ -565,16 +569,8 @@ impl Renderer {
             }
         }
         let shaded: &[f32] = if opts.blur_sigma_px > 0.0 {
-            let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &canvas[..])?;
-            imgproc::gaussian_blur(
-                &src,
-                blurred,
-                Size::new(0, 0),
-                opts.blur_sigma_px,
-                opts.blur_sigma_px,
-                core::BORDER_REPLICATE,
-            )?;
-            core::MatTraitConstManual::data_typed::<f32>(&*blurred)?
+            blur.apply(canvas, w, h, opts.blur_sigma_px, blurred);
+            blurred
         } else {
             &canvas[..]
         };
