@@ -8,8 +8,11 @@
 //! at exit and, with `--alloc-report FILE`, writes it as JSON, which the zero-allocation test
 //! asserts on.
 //!
-//! Only Rust's allocator is counted: memory a C/C++ library (OpenCV in the image detector)
-//! takes from `malloc` directly is not seen here.
+//! Rust's allocator is counted here; memory a C/C++ library (OpenCV) takes from `malloc`
+//! directly is not. To see that too, run the daemon with the LD_PRELOAD counter
+//! `tools/malloc_count` (which counts every `malloc` of the thread, Rust's included): the window
+//! finds it with `dlsym` and reports its count over the same cycles as
+//! [`AllocReport::c_heap_allocations`].
 //!
 //! iceoryx2 0.10 allocates one small reference-counted block (48 bytes) for every sample a
 //! publisher loans, so `send_copy` is not allocation-free (upstream iceoryx2 issue #101, "Rc
@@ -147,6 +150,21 @@ pub struct AllocWindow {
     last_in_publish: u64,
     first_alloc_cycle: Option<u64>,
     counting: bool,
+    /// The preloaded C-heap counter's per-thread count, if it is there.
+    c_heap: Option<CHeapCounter>,
+    start_c_heap: u64,
+    last_c_heap: u64,
+}
+
+/// `malloc_count_thread_allocs` of `tools/malloc_count`, found in the process at run time.
+type CHeapCounter = unsafe extern "C" fn() -> u64;
+
+/// The preloaded C-heap counter, or `None` when the process runs without it.
+fn c_heap_counter() -> Option<CHeapCounter> {
+    // SAFETY: dlsym with a NUL-terminated name; RTLD_DEFAULT searches the loaded objects.
+    let sym = unsafe { libc::dlsym(libc::RTLD_DEFAULT, c"malloc_count_thread_allocs".as_ptr()) };
+    // SAFETY: the symbol is tools/malloc_count's `uint64_t malloc_count_thread_allocs(void)`.
+    (!sym.is_null()).then(|| unsafe { std::mem::transmute::<*mut libc::c_void, CHeapCounter>(sym) })
 }
 
 /// What an [`AllocWindow`] saw, for the log and `--alloc-report` (the file is this type in
@@ -169,6 +187,11 @@ pub struct AllocReport {
     pub other: u64,
     /// The first steady cycle (counted from 1) with an allocation outside a publish.
     pub first_alloc_cycle: Option<u64>,
+    /// Every `malloc` of the loop's thread over the same cycles, C/C++ libraries' and Rust's
+    /// together, when the daemon runs with the LD_PRELOAD counter `tools/malloc_count`; `None`
+    /// without it. Equal to `allocations` when no C/C++ code allocated.
+    #[serde(default)]
+    pub c_heap_allocations: Option<u64>,
 }
 
 impl AllocWindow {
@@ -186,7 +209,17 @@ impl AllocWindow {
             last_in_publish: 0,
             first_alloc_cycle: None,
             counting: counting(),
+            c_heap: c_heap_counter(),
+            start_c_heap: 0,
+            last_c_heap: 0,
         }
+    }
+
+    /// The preloaded counter's count for this thread (0 without it).
+    #[inline]
+    fn c_heap_now(&self) -> u64 {
+        // SAFETY: the counter only reads a thread-local; it takes no arguments.
+        self.c_heap.map_or(0, |f| unsafe { f() })
     }
 
     /// Whether the `limit` steady cycles have been counted.
@@ -202,6 +235,7 @@ impl AllocWindow {
             return false;
         }
         self.cycles += 1;
+        let c_heap = self.c_heap_now();
         let now = allocations();
         let in_publish = get(&IN_PUBLISH);
         if self.cycles == self.warmup {
@@ -209,6 +243,7 @@ impl AllocWindow {
             self.start_bytes = allocated_bytes();
             self.start_in_publish = in_publish;
             self.start_published = get(&PUBLISHED);
+            self.start_c_heap = c_heap;
         } else if self.cycles > self.warmup
             && now - self.last_allocs != in_publish - self.last_in_publish
             && self.first_alloc_cycle.is_none()
@@ -217,6 +252,7 @@ impl AllocWindow {
         }
         self.last_allocs = now;
         self.last_in_publish = in_publish;
+        self.last_c_heap = c_heap;
         self.complete()
     }
 
@@ -251,6 +287,9 @@ impl AllocWindow {
             published: since(get(&PUBLISHED), self.start_published),
             other: allocations.saturating_sub(in_publish),
             first_alloc_cycle: self.first_alloc_cycle,
+            c_heap_allocations: self
+                .c_heap
+                .map(|_| since(self.last_c_heap, self.start_c_heap)),
         }
     }
 }
@@ -275,6 +314,7 @@ impl AllocReport {
                 published = self.published,
                 other = self.other,
                 first_alloc_cycle = self.first_alloc_cycle,
+                c_heap_allocations = self.c_heap_allocations,
                 "heap allocations in the steady-state loop"
             );
         }

@@ -380,15 +380,14 @@ impl System {
         mut f: impl FnMut() -> Option<T>,
     ) -> T {
         let t0 = Instant::now();
-        loop {
+        while t0.elapsed() < timeout {
             if let Some(v) = f() {
                 return v;
             }
-            if t0.elapsed() >= timeout {
-                panic!("{}\n{}", what(), self.logs());
-            }
             std::thread::sleep(period);
         }
+        // One last look: a value that came during the last sleep is not a timeout.
+        f().unwrap_or_else(|| panic!("{}\n{}", what(), self.logs()))
     }
 
     /// Polls `obs` until `pred` holds; fails the test with `what` and the logs if it does not

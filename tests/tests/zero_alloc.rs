@@ -12,15 +12,20 @@
 //! Asserted: none outside iceoryx2's publish. Inside it, iceoryx2 0.10 allocates one small block
 //! per loaned sample (upstream issue #101); that is asserted to be at most one per sample, so
 //! a regression there is caught too.
+//!
+//! The camera runs under the LD_PRELOAD counter `tools/malloc_count` (built here with `cc`),
+//! which also sees what C and C++ code (OpenCV) takes from `malloc`: its count over the same
+//! cycles must equal the Rust allocator's, i.e. no C/C++ allocation per frame either.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::Duration;
 
 use ipc_types::ControllerState;
 use ipc_types::alloc::AllocReport;
 use ipc_types::ipc::EventKind;
-use vservo_tests::{System, base_config, read_json, set};
+use vservo_tests::{System, base_config, read_json, set, workspace_root};
 
 const CYCLES: u64 = 10_000;
 /// How long a daemon may take to write its allocation report (a loaded CI machine).
@@ -46,7 +51,8 @@ fn with_the_semaphore_event_the_steady_state_allocates_nothing_of_its_own() {
 /// vs-camera on sim-image with the image stream: rendering into the loaned sample, the detector
 /// and both publishes allocate nothing of their own once warm. The robot sends states at
 /// 1 kHz, so the camera's loop cycles about 1000 times a second between its 10 frames.
-/// Only Rust's allocator is counted (OpenCV's C++ allocations: docs/BENCHMARKS.md).
+/// The C heap is counted too, by the LD_PRELOAD counter: rendering (the blur included), the
+/// tracking detector and the publishes make no C/C++ allocation (no OpenCV call per frame).
 #[test]
 fn the_camera_rendering_into_the_image_stream_allocates_nothing_of_its_own() {
     const CAMERA_CYCLES: u64 = 4_000;
@@ -62,11 +68,13 @@ fn the_camera_rendering_into_the_image_stream_allocates_nothing_of_its_own() {
     let report = sys.dir.join("camera-alloc.json");
     let (path, cycles) = (report.display().to_string(), CAMERA_CYCLES.to_string());
     sys.spawn("robot", "vs-robot", &robot, &[]);
-    sys.spawn(
+    let shim = malloc_counter(&sys.dir);
+    sys.spawn_env(
         "camera",
         "vs-camera",
         &camera,
         &["--alloc-report", &path, "--alloc-cycles", &cycles],
+        &[("LD_PRELOAD", shim.display().to_string())],
     );
     let r = sys.poll_until(
         REPORT_TIMEOUT,
@@ -95,11 +103,32 @@ fn the_camera_rendering_into_the_image_stream_allocates_nothing_of_its_own() {
         r.in_publish <= r.published && r.allocations == r.in_publish,
         "{r:?}"
     );
+    // Every malloc of the loop's thread is one of those Rust allocations: none from OpenCV.
+    assert_eq!(
+        r.c_heap_allocations,
+        Some(r.allocations),
+        "camera: C/C++ heap allocations in the steady state (None: the counter was not \
+         preloaded): {r:?}\n{logs}"
+    );
     let line = logs
         .lines()
         .find(|l| l.contains("image stream") && l.contains("published="))
         .unwrap_or_else(|| panic!("no image stream summary\n{logs}"));
     assert!(line.contains("failed=0"), "{line}");
+}
+
+/// `tools/malloc_count` built into `dir` (the C compiler the opencv crate's build needs).
+fn malloc_counter(dir: &Path) -> PathBuf {
+    let src = workspace_root().join("tools/malloc_count/malloc_count.c");
+    let out = dir.join("malloc_count.so");
+    let status = Command::new("cc")
+        .args(["-O2", "-shared", "-fPIC", "-o"])
+        .arg(&out)
+        .arg(&src)
+        .status()
+        .expect("running cc");
+    assert!(status.success(), "cc {}: {status}", src.display());
+    out
 }
 
 fn steady_state(event: EventKind) {

@@ -2,8 +2,10 @@
  * aligned_alloc, memalign): what the Rust counting allocator cannot see (OpenCV's C++ `new`
  * and `cv::fastMalloc`). Rust's own allocations go through malloc too and are counted here
  * as well. SIGUSR2 writes "allocs=N bytes=M" to stderr (async-signal-safe), so two snapshots
- * taken some frames apart give the steady-state allocations per frame. Measurement tool for
- * docs/BENCHMARKS.md ("Heap allocations in the camera"); not part of the product.
+ * taken some frames apart give the steady-state allocations per frame. The daemons' allocation
+ * window (ipc_types::alloc) finds malloc_count_thread_allocs() with dlsym and reports the
+ * calling thread's count over its window (`c_heap_allocations`), which tests/zero_alloc.rs
+ * asserts on. Measurement tool for docs/BENCHMARKS.md; not part of the product.
  *
  *   cc -O2 -shared -fPIC -o target/malloc_count.so tools/malloc_count/malloc_count.c
  *   LD_PRELOAD=$PWD/target/malloc_count.so vs-camera run ...;  kill -USR2 <pid>
@@ -20,11 +22,18 @@ extern void *__libc_realloc(void *, size_t);
 extern void *__libc_memalign(size_t, size_t);
 
 static uint64_t allocs, bytes;
+/* Initial-exec: a preloaded library's TLS is in the static block, so reading it inside malloc
+ * never calls __tls_get_addr (which may itself allocate). */
+static __thread uint64_t thread_allocs __attribute__((tls_model("initial-exec")));
 
 static inline void count(size_t n) {
     __atomic_add_fetch(&allocs, 1, __ATOMIC_RELAXED);
     __atomic_add_fetch(&bytes, n, __ATOMIC_RELAXED);
+    thread_allocs++;
 }
+
+/* Allocations so far by the calling thread (Rust's included: they go through malloc too). */
+uint64_t malloc_count_thread_allocs(void) { return thread_allocs; }
 
 void *malloc(size_t n) { count(n); return __libc_malloc(n); }
 void *calloc(size_t a, size_t b) { count(a * b); return __libc_calloc(a, b); }
