@@ -339,8 +339,11 @@ impl MarkerDetector {
         let n = out.point_count;
         let nan = V2::new(f64::NAN, f64::NAN);
         for i in 0..n {
+            let p = self.lens.normalized(out.corners_px[i]);
+            // A corner the lens model gives no finite point for is not reported.
+            out.valid[i] &= p.x.is_finite() && p.y.is_finite();
             if out.valid[i] {
-                out.normalized[i] = self.lens.normalized(out.corners_px[i]);
+                out.normalized[i] = p;
             } else {
                 out.corners_px[i] = nan;
                 out.normalized[i] = nan;

@@ -333,15 +333,24 @@ impl Detector {
         &mut self,
         image: &(impl MatTraitConst + ToInputArray),
     ) -> Result<Detection, DetectorError> {
-        let hints = Hints {
+        let det = self.detect_with(image, &self.tracking_hints())?;
+        Ok(self.remember(det))
+    }
+
+    /// What tracking starts from: the last `Ok` corners, ordered like the reference.
+    fn tracking_hints(&self) -> Hints {
+        Hints {
             previous: self.last,
             order_reference: self.reference.or(self.last),
-        };
-        let det = self.detect_with(image, &hints)?;
+        }
+    }
+
+    /// Keeps an `Ok` detection's corners for the next tracked frame.
+    fn remember(&mut self, det: Detection) -> Detection {
         if det.status == Status::Ok {
             self.last = Some(det.corners_px);
         }
-        Ok(det)
+        det
     }
 
     /// Detection with explicit hints.
@@ -376,15 +385,8 @@ impl Detector {
     /// call and no allocation; only a coarse search wraps the bytes in a `Mat`.
     pub fn track_view(&mut self, view: GrayView<'_>) -> Result<Detection, DetectorError> {
         check_view(&view, &self.lens.intrinsics)?;
-        let hints = Hints {
-            previous: self.last,
-            order_reference: self.reference.or(self.last),
-        };
-        let det = self.detect_in(view, None::<&Mat>, &hints)?;
-        if det.status == Status::Ok {
-            self.last = Some(det.corners_px);
-        }
-        Ok(det)
+        let det = self.detect_in(view, None::<&Mat>, &self.tracking_hints())?;
+        Ok(self.remember(det))
     }
 
     /// The stages on checked pixels; `image`: the same pixels as a `Mat` if the caller has
@@ -465,13 +467,18 @@ impl Detector {
             None => top_left_index(&corners),
         };
         let corners: [V2; 4] = std::array::from_fn(|i| corners[(i + r) % 4]);
-        let valid: [bool; 4] = std::array::from_fn(|i| valid[(i + r) % 4]);
+        let mut valid: [bool; 4] = std::array::from_fn(|i| valid[(i + r) % 4]);
         let nan = V2::new(f64::NAN, f64::NAN);
         let mut normalized = [nan; 4];
         let mut px = [nan; 4];
-        for i in (0..4).filter(|&i| valid[i]) {
-            normalized[i] = self.lens.normalized(corners[i]);
-            px[i] = corners[i];
+        for i in 0..4 {
+            let n = self.lens.normalized(corners[i]);
+            // A corner the lens model gives no finite point for is not reported.
+            valid[i] &= n.x.is_finite() && n.y.is_finite();
+            if valid[i] {
+                normalized[i] = n;
+                px[i] = corners[i];
+            }
         }
         let status = match count(valid) {
             4 => Status::Ok,
