@@ -77,7 +77,7 @@ pub fn services_in_creation(settings: &IpcSettings) -> usize {
 /// Removes what dead nodes left in the system of `node` (iceoryx2's dead-node cleanup), then
 /// every service hanging in creation whose creator is provably dead (see the module
 /// documentation). Logs each removal at warn level and counts it ([`removed_creations`]).
-/// Returns the number of services removed as abandoned creations.
+/// Returns how many abandoned creations and removals it removed.
 pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node<S>) -> usize {
     // iceoryx2 lets one thread per process clean dead nodes at a time and makes a concurrent
     // call skip its cleanup (`AnotherInstanceIsCleaningUpTheNode`): a second thread opening a
@@ -87,7 +87,7 @@ pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let node_name = node.name().as_str();
-    remove_unsized_dynamic_configs(node.config(), node_name);
+    let unsized_removed = remove_unsized_dynamic_configs(node.config(), node_name);
     remove_events_of_dead_ports::<S>(node.config(), node_name);
     let cleanup = node.try_cleanup_dead_nodes();
     if cleanup.cleanups > 0 || cleanup.failed_cleanups > 0 {
@@ -98,7 +98,8 @@ pub(crate) fn recover<S: iceoryx2::service::Service>(node: &iceoryx2::node::Node
             "removed the resources of dead iceoryx2 nodes"
         );
     }
-    remove_abandoned_creations(node.config(), node_name)
+    unsized_removed
+        + remove_abandoned_creations(node.config(), node_name)
         + remove_abandoned_removals::<S>(node.config(), node_name)
 }
 
@@ -209,7 +210,6 @@ fn remove_unsized_dynamic_configs(config: &Config, node_name: &str) -> usize {
                 })
         })
         .map(|e| e.path())
-        .filter(|p| unsized_age(p).is_some())
         .collect();
     let mut removed = 0;
     for path in candidates {
@@ -223,10 +223,11 @@ fn remove_unsized_dynamic_configs(config: &Config, node_name: &str) -> usize {
         if unsized_age(&path).is_some_and(|a| a >= UNSIZED_TIMEOUT)
             && std::fs::remove_file(&path).is_ok()
         {
-            removed += 1;
+            count_removal(&mut removed);
             tracing::warn!(
                 node = node_name,
                 file = %path.display(),
+                removed_total = removed_creations(),
                 "removed an iceoryx2 dynamic config its creator was killed before sizing"
             );
         }

@@ -319,7 +319,8 @@ fn a_service_a_live_node_is_creating_is_left_alone() {
         "an abandoned unsized dynamic config was left"
     );
     assert_eq!(stale::services_in_creation(&s), 0);
-    assert!(stale::removed_creations() > before);
+    // Both removals counted (at least: the other tests of this binary count theirs too).
+    assert!(stale::removed_creations() >= before + 2);
     drop(creator);
     std::fs::remove_dir_all(&dir).ok();
 }
