@@ -187,26 +187,23 @@ impl ImagePipeline {
             }
         };
         let capture_ns = capture(buf)?;
-        let det = {
-            let _span = debug_span!("detect").entered();
-            let view = GrayView {
-                data: buf,
-                width: w as usize,
-                height: h as usize,
-            };
-            timed(last, || run_view(detector, view))?
+        let view = GrayView {
+            data: buf,
+            width: w as usize,
+            height: h as usize,
         };
+        let frame = tracked_frame(detector, last, view, capture_ns, latest)?;
         if lent && let Some(s) = sink.as_mut() {
             s.filled(capture_ns);
         }
-        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
-        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+        Ok(frame)
     }
 
     /// The frame of one image a source captured into memory of its own (a decoded file,
-    /// a video frame, an Aravis buffer), at `capture_ns`. With a sink the image is copied
-    /// (converted to grey if it is colour) once into the sink's memory and detected there
-    /// ([`ImagePipeline::capture_frame`]); without one it is detected where it is.
+    /// a video frame), at `capture_ns`. A packed grey image without a sink is detected where
+    /// it is ([`ImagePipeline::frame_gray`]); otherwise it is copied (converted to grey if it is
+    /// colour) once into the sink's memory, or the pipeline's own buffer, and detected there
+    /// ([`ImagePipeline::capture_frame`]).
     pub fn frame(
         &mut self,
         image: &(impl MatTraitConst + ToInputArray),
@@ -214,27 +211,14 @@ impl ImagePipeline {
         latest: Option<&RobotState>,
     ) -> Result<FeatureFrame, SourceError> {
         let intrinsics = self.intrinsics;
-        if self.sink.is_none() {
-            let code = gray_code(&intrinsics, image)?;
-            let det = {
-                let _span = debug_span!("detect").entered();
-                let Self {
-                    detector,
-                    gray,
-                    last,
-                    ..
-                } = self;
-                timed(last, || match code {
-                    None => run(detector, image, true),
-                    Some(code) => {
-                        imgproc::cvt_color_def(image, gray, code)
-                            .map_err(|e| SourceError::Decode(format!("grey conversion: {e}")))?;
-                        run(detector, gray, true)
-                    }
-                })?
-            };
-            let robot_state_seq = latest.map_or(0, |s| s.header.seq);
-            return Ok(frame_from_detection(&det, capture_ns, robot_state_seq));
+        let code = gray_code(&intrinsics, image)?;
+        if self.sink.is_none() && code.is_none() && image.is_continuous() {
+            let data = image
+                .data_bytes()
+                .map_err(|e| SourceError::Decode(format!("image data: {e}")))?;
+            // gray_code checked the size against the intrinsics.
+            let size = (image.cols() as usize, image.rows() as usize);
+            return self.frame_gray(size, data, capture_ns, latest);
         }
         self.capture_frame(latest, |buf| {
             write_grey(&intrinsics, image, buf)?;
@@ -273,17 +257,12 @@ impl ImagePipeline {
                 Ok(capture_ns)
             });
         }
-        let det = {
-            let _span = debug_span!("detect").entered();
-            let view = GrayView {
-                data,
-                width: w,
-                height: h,
-            };
-            timed(&mut self.last, || run_view(&mut self.detector, view))?
+        let view = GrayView {
+            data,
+            width: w,
+            height: h,
         };
-        let robot_state_seq = latest.map_or(0, |s| s.header.seq);
-        Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
+        tracked_frame(&mut self.detector, &mut self.last, view, capture_ns, latest)
     }
 
     /// Detection of a grey `CV_8UC1` image without any conversion (the renderer's output).
@@ -381,6 +360,23 @@ fn write_grey(
         }
     }
     Ok(())
+}
+
+/// The frame of the tracked detection in `view`, captured at `capture_ns` after the robot
+/// state `latest` (`robot_state_seq` 0 before the first); its timing kept in `last`.
+fn tracked_frame(
+    detector: &mut AnyDetector,
+    last: &mut Option<DetectionTiming>,
+    view: GrayView<'_>,
+    capture_ns: u64,
+    latest: Option<&RobotState>,
+) -> Result<FeatureFrame, SourceError> {
+    let det = {
+        let _span = debug_span!("detect").entered();
+        timed(last, || run_view(detector, view))?
+    };
+    let robot_state_seq = latest.map_or(0, |s| s.header.seq);
+    Ok(frame_from_detection(&det, capture_ns, robot_state_seq))
 }
 
 /// One tracked detection in packed grey rows: the rectangle's edge-band tracking reads them
