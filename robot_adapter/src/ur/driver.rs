@@ -812,16 +812,91 @@ mod tests {
     fn every_key_is_checked_with_its_range() {
         let ok = UrDriverConfig::with_address("127.0.0.1");
         assert_eq!(ok.validate(), Ok(()));
-        let bad = UrDriverConfig {
-            frequency_hz: 600.0,
-            ..ok.clone()
-        };
-        assert!(
-            bad.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("ur.frequency_hz")
-        );
+        // Each key just outside its range is refused by its own name.
+        let cases: [(&str, UrDriverConfig); 10] = [
+            (
+                "rtde_port",
+                UrDriverConfig {
+                    rtde_port: 0,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "script_port",
+                UrDriverConfig {
+                    script_port: 0,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "frequency_hz",
+                UrDriverConfig {
+                    frequency_hz: 600.0,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "connect_timeout_ms",
+                UrDriverConfig {
+                    connect_timeout_ms: 5,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "stale_timeout_ms",
+                UrDriverConfig {
+                    stale_timeout_ms: 6_000,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "translation_speed_mm_s",
+                UrDriverConfig {
+                    translation_speed_mm_s: f64::NAN,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "rotation_speed_deg_s",
+                UrDriverConfig {
+                    rotation_speed_deg_s: 181.0,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "acceleration_mm_s2",
+                UrDriverConfig {
+                    acceleration_mm_s2: 5.0,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "stop_deceleration_mm_s2",
+                UrDriverConfig {
+                    stop_deceleration_mm_s2: 6_000.0,
+                    ..ok.clone()
+                },
+            ),
+            (
+                "settle_timeout_ms",
+                UrDriverConfig {
+                    settle_timeout_ms: 1,
+                    ..ok.clone()
+                },
+            ),
+        ];
+        for (want, bad) in cases {
+            let e = bad.validate().unwrap_err();
+            let SectionError::Invalid { key, .. } = &e else {
+                panic!("{want}: {e:?}");
+            };
+            assert_eq!(*key, want);
+            let text = e.to_string();
+            assert!(
+                text.contains(&format!("ur.{want}")) && text.contains("allowed"),
+                "{text}"
+            );
+        }
         let bad = UrDriverConfig {
             stale_timeout_ms: 10,
             frequency_hz: 125.0,
