@@ -2,6 +2,8 @@
 //! ephemeral ports, short timeouts).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
+mod support;
+
 use std::time::{Duration, Instant};
 
 use ipc_types::MotionState;
@@ -533,14 +535,7 @@ fn config_validation_errors_name_the_key_and_range() {
         ),
     ];
     for (config, want) in cases {
-        let e = config.validate().unwrap_err();
-        let SectionError::Invalid { key, .. } = &e else {
-            panic!("{e:?}");
-        };
-        assert_eq!(*key, want);
-        let text = e.to_string();
-        assert!(text.contains(&format!("hses.{want}")), "{text}");
-        assert!(text.contains("allowed"), "{text}");
+        support::assert_refused_key(&config.validate().unwrap_err(), "hses", want);
         assert!(HsesDriver::new(config).is_err());
     }
     let e = HsesDriverConfig {

@@ -3,6 +3,8 @@
 //! simulated arm where it was and, once active, latch a fault until a deliberate reset.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a panic is a test's failure report
 
+mod support;
+
 use std::io::{Read, Write};
 use std::net::TcpListener;
 use std::time::{Duration, Instant};
@@ -447,5 +449,87 @@ fn a_server_that_answers_garbage_or_nothing_fails_the_handshake_in_time() {
         assert!(e.to_string().contains(want), "{reply:?}: {e}");
         assert!(t0.elapsed() < Duration::from_secs(2), "{reply:?}");
         assert_eq!(d.lifecycle(), Lifecycle::Unconfigured);
+    }
+}
+
+/// Each range-checked key of `[ur]`, just outside its range, is refused by its own name.
+#[test]
+fn every_key_outside_its_range_is_refused_by_its_name() {
+    let ok = UrDriverConfig::with_address("127.0.0.1");
+    assert_eq!(ok.validate(), Ok(()));
+    let cases: [(&str, UrDriverConfig); 10] = [
+        (
+            "rtde_port",
+            UrDriverConfig {
+                rtde_port: 0,
+                ..ok.clone()
+            },
+        ),
+        (
+            "script_port",
+            UrDriverConfig {
+                script_port: 0,
+                ..ok.clone()
+            },
+        ),
+        (
+            "frequency_hz",
+            UrDriverConfig {
+                frequency_hz: 600.0,
+                ..ok.clone()
+            },
+        ),
+        (
+            "connect_timeout_ms",
+            UrDriverConfig {
+                connect_timeout_ms: 5,
+                ..ok.clone()
+            },
+        ),
+        (
+            "stale_timeout_ms",
+            UrDriverConfig {
+                stale_timeout_ms: 6_000,
+                ..ok.clone()
+            },
+        ),
+        (
+            "translation_speed_mm_s",
+            UrDriverConfig {
+                translation_speed_mm_s: f64::NAN,
+                ..ok.clone()
+            },
+        ),
+        (
+            "rotation_speed_deg_s",
+            UrDriverConfig {
+                rotation_speed_deg_s: 181.0,
+                ..ok.clone()
+            },
+        ),
+        (
+            "acceleration_mm_s2",
+            UrDriverConfig {
+                acceleration_mm_s2: 5.0,
+                ..ok.clone()
+            },
+        ),
+        (
+            "stop_deceleration_mm_s2",
+            UrDriverConfig {
+                stop_deceleration_mm_s2: 6_000.0,
+                ..ok.clone()
+            },
+        ),
+        (
+            "settle_timeout_ms",
+            UrDriverConfig {
+                settle_timeout_ms: 1,
+                ..ok.clone()
+            },
+        ),
+    ];
+    for (want, bad) in cases {
+        support::assert_refused_key(&bad.validate().unwrap_err(), "ur", want);
     }
 }

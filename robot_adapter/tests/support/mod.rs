@@ -10,6 +10,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use robot_adapter::hses::{ClientConfig, HsesClient};
+use robot_adapter::section::SectionError;
 
 const VS_FAKE_HSES: &str = env!("CARGO_BIN_EXE_vs-fake-hses");
 
@@ -79,4 +80,17 @@ impl Drop for Fake {
         self.child.kill().ok();
         self.child.wait().ok();
     }
+}
+
+/// `e` refuses the key `want` of `section` by name (`section.want`) with its allowed range.
+pub fn assert_refused_key(e: &SectionError, section: &str, want: &str) {
+    let SectionError::Invalid { key, .. } = e else {
+        panic!("{section}.{want}: {e:?}");
+    };
+    assert_eq!(*key, want);
+    let text = e.to_string();
+    assert!(
+        text.contains(&format!("{section}.{want}")) && text.contains("allowed"),
+        "{text}"
+    );
 }
