@@ -683,15 +683,19 @@ fn top_left_index(c: &[V2; 4]) -> usize {
         .unwrap_or(0)
 }
 
+/// The bounding box of `points` (its smallest and largest corner); `None` for no point.
+pub(crate) fn bounds(points: &[V2]) -> Option<(V2, V2)> {
+    let (first, rest) = points.split_first()?;
+    Some(
+        rest.iter()
+            .fold((*first, *first), |(lo, hi), p| (lo.inf(p), hi.sup(p))),
+    )
+}
+
 /// Padded bounding box of `prev`, clamped to the image; `None` if it leaves nothing.
 fn roi_rect(config: &DetectorConfig, prev: &[V2; 4], w: i32, h: i32) -> Option<Rect> {
-    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-    for p in prev {
-        x0 = x0.min(p.x);
-        y0 = y0.min(p.y);
-        x1 = x1.max(p.x);
-        y1 = y1.max(p.y);
-    }
+    let (lo, hi) = bounds(prev)?;
+    let ([x0, y0], [x1, y1]) = (lo.into(), hi.into());
     let pad_x = config.roi_pad_px + config.roi_pad_frac * (x1 - x0);
     let pad_y = config.roi_pad_px + config.roi_pad_frac * (y1 - y0);
     let l = (x0 - pad_x).floor().clamp(0.0, f64::from(w)) as i32;
