@@ -378,10 +378,13 @@ impl SimBoardCapture {
             base_from_board,
             sim.hand_eye,
             camera_adapter::render::RenderOptions {
-                blur_sigma_px: sim.blur_sigma_px,
-                noise_sigma: sim.noise_sigma_grey,
                 supersample: sim.supersample,
-                ..camera_adapter::render::RenderOptions::default()
+                // Seeded per frame at capture.
+                ..camera_adapter::render::RenderOptions::camera(
+                    sim.blur_sigma_px,
+                    sim.noise_sigma_grey,
+                    0,
+                )
             },
         ))
     }

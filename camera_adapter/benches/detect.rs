@@ -23,12 +23,7 @@ fn bench(c: &mut Criterion) {
         UnitQuaternion::from_euler_angles(8f64.to_radians(), -6f64.to_radians(), 0.03),
     );
     let target = Target::rectangle(&iso, 0.3, 0.2, Some(0.03));
-    let opts = RenderOptions {
-        blur_sigma_px: 1.5,
-        noise_sigma: 5.0,
-        seed: 1,
-        ..Default::default()
-    };
+    let opts = RenderOptions::camera(1.5, 5.0, 1);
     let frame = renderer.render(&target, &opts).unwrap();
     let mat = frame.image.as_mat().unwrap();
     let mut det = Detector::new(

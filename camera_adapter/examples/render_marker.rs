@@ -45,12 +45,7 @@ fn main() -> Result<()> {
             markers: vec![Marker::square(&pose, dictionary, id, side)],
             board: None,
         },
-        &RenderOptions {
-            blur_sigma_px: 1.5,
-            noise_sigma: noise,
-            seed: 1,
-            ..RenderOptions::default()
-        },
+        &RenderOptions::camera(1.5, noise, 1),
     )?;
     img.image.save(out)?;
     let c = img.corners_px[0].map(|p| [p.x, p.y]);

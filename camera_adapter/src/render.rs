@@ -167,6 +167,26 @@ impl Default for RenderOptions {
     }
 }
 
+impl RenderOptions {
+    /// A camera's image: optics blur (σ in px) and sensor noise (σ in grey levels, drawn from
+    /// `seed`), the rest [`Default`].
+    ///
+    /// ```
+    /// use camera_adapter::render::RenderOptions;
+    /// let o = RenderOptions::camera(1.5, 2.0, 7);
+    /// assert_eq!((o.blur_sigma_px, o.noise_sigma, o.seed), (1.5, 2.0, 7));
+    /// assert_eq!(o.supersample, RenderOptions::default().supersample);
+    /// ```
+    pub fn camera(blur_sigma_px: f64, noise_sigma: f64, seed: u64) -> Self {
+        Self {
+            blur_sigma_px,
+            noise_sigma,
+            seed,
+            ..Self::default()
+        }
+    }
+}
+
 /// A rendered frame and its ground truth.
 #[derive(Debug, Clone)]
 pub struct Rendered {
@@ -714,19 +734,16 @@ fn draw_clutter(
     ];
     let (w, h) = (mat.cols(), mat.rows());
     let clear = opts.clutter_clearance_px;
-    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-    for c in keep_out_px {
-        x0 = x0.min(c.x);
-        y0 = y0.min(c.y);
-        x1 = x1.max(c.x);
-        y1 = y1.max(c.y);
-    }
-    let keep_out = (x0 - clear, y0 - clear, x1 + clear, y1 + clear);
+    // Nothing to keep clear of: every place is free.
+    let keep_out = crate::detector::bounds(keep_out_px)
+        .map(|(lo, hi)| (lo.add_scalar(-clear), hi.add_scalar(clear)));
     let overlaps = |r: Rect| {
-        f64::from(r.x) < keep_out.2
-            && f64::from(r.x + r.width) > keep_out.0
-            && f64::from(r.y) < keep_out.3
-            && f64::from(r.y + r.height) > keep_out.1
+        keep_out.is_some_and(|(lo, hi)| {
+            f64::from(r.x) < hi.x
+                && f64::from(r.x + r.width) > lo.x
+                && f64::from(r.y) < hi.y
+                && f64::from(r.y + r.height) > lo.y
+        })
     };
     let mut placed = 0;
     for _ in 0..opts.clutter * 50 {

@@ -51,12 +51,7 @@ fn poses() -> Vec<Isometry3<f64>> {
 }
 
 fn noisy(seed: u64) -> RenderOptions {
-    RenderOptions {
-        blur_sigma_px: 1.5,
-        noise_sigma: 5.0,
-        seed,
-        ..RenderOptions::default()
-    }
+    RenderOptions::camera(1.5, 5.0, seed)
 }
 
 fn detect(d: &mut Detector, img: &Rendered) -> Detection {

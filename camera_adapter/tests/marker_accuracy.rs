@@ -24,12 +24,7 @@ fn detector(d: Dictionary, ids: &[u32]) -> MarkerDetector {
 }
 
 fn opts(seed: u64) -> RenderOptions {
-    RenderOptions {
-        blur_sigma_px: 1.5,
-        noise_sigma: 2.0,
-        seed,
-        ..RenderOptions::default()
-    }
+    RenderOptions::camera(1.5, 2.0, seed)
 }
 
 /// The marker frame in the camera frame: centre `t` (m); tilted by `tilt_deg` about an axis
@@ -105,6 +100,29 @@ fn corners_are_within_0_2_px_on_average_at_5_to_60_degrees_tilt_in_every_diction
 }
 
 /// The per-corner errors of configured marker `k` against rendered marker `m`.
+/// A square marker of `side` m centred at `xy` (m) on `plane`.
+fn on_plane(plane: &Isometry3<f64>, xy: [f64; 2], d: Dictionary, id: u32, side: f64) -> Marker {
+    Marker::square(
+        &(plane * Isometry3::translation(xy[0], xy[1], 0.0)),
+        d,
+        id,
+        side,
+    )
+}
+
+/// 0.1 m markers `(x, id)` along `plane`'s x axis, rendered.
+fn render_row(
+    plane: &Isometry3<f64>,
+    d: Dictionary,
+    row: &[(f64, u32)],
+    seed: u64,
+) -> RenderedMarkers {
+    let markers = row
+        .iter()
+        .map(|&(x, id)| on_plane(plane, [x, 0.0], d, id, 0.1));
+    render(markers.collect(), seed)
+}
+
 fn marker_errors(f: &Features, k: usize, img: &RenderedMarkers, m: usize) -> [f64; 4] {
     std::array::from_fn(|i| (f.corners_px[4 * k + i] - img.corners_px[m][i]).norm())
 }
@@ -114,9 +132,7 @@ fn several_markers_give_their_corners_in_the_order_of_marker_ids() {
     let d = dict("apriltag_36h11");
     // Four 0.08 m markers in a 2 × 2 grid on one tilted plane, spun by 180°.
     let plane = pose([0.01, -0.01, 0.6], 30.0, 20.0, 180.0);
-    let at = |x: f64, y: f64, id| {
-        Marker::square(&(plane * Isometry3::translation(x, y, 0.0)), d, id, 0.08)
-    };
+    let at = |x, y, id| on_plane(&plane, [x, y], d, id, 0.08);
     let scene = vec![
         at(-0.06, -0.06, 10),
         at(0.06, -0.06, 11),
@@ -146,10 +162,8 @@ fn several_markers_give_their_corners_in_the_order_of_marker_ids() {
 fn a_marker_out_of_view_is_partial_and_none_in_view_is_lost() {
     let d = dict("aruco_4x4_50");
     let plane = pose([0.0, 0.0, 0.6], 10.0, 0.0, 0.0);
-    let at =
-        |x: f64, id| Marker::square(&(plane * Isometry3::translation(x, 0.0, 0.0)), d, id, 0.1);
     // Marker 2 at x = +0.4 m is beyond the image's right edge (half-width ~0.26 m at 0.6 m).
-    let img = render(vec![at(-0.1, 1), at(0.4, 2)], 6);
+    let img = render_row(&plane, d, &[(-0.1, 1), (0.4, 2)], 6);
     assert!(img.in_image[0].iter().all(|&v| v) && img.in_image[1].iter().all(|&v| !v));
     let mut det = detector(d, &[1, 2]);
     let f = detect(&mut det, &img);
@@ -174,9 +188,7 @@ fn a_marker_out_of_view_is_partial_and_none_in_view_is_lost() {
 fn an_id_seen_twice_is_ambiguous_and_not_reported() {
     let d = dict("apriltag_36h11");
     let plane = pose([0.0, 0.0, 0.6], 15.0, 45.0, 0.0);
-    let at =
-        |x: f64, id| Marker::square(&(plane * Isometry3::translation(x, 0.0, 0.0)), d, id, 0.1);
-    let img = render(vec![at(-0.08, 4), at(0.08, 4)], 8);
+    let img = render_row(&plane, d, &[(-0.08, 4), (0.08, 4)], 8);
     let f = detect(&mut detector(d, &[4]), &img);
     assert_eq!(f.status, Status::Lost, "{f:?}");
 }
@@ -203,12 +215,7 @@ fn no_wrong_marker_id_is_ever_reported() {
                 .enumerate()
                 .map(|(j, &id)| {
                     let x = -0.12 + 0.12 * j as f64;
-                    Marker::square(
-                        &(plane * Isometry3::translation(x, 0.0, 0.0)),
-                        shown,
-                        id,
-                        0.09,
-                    )
+                    on_plane(&plane, [x, 0.0], shown, id, 0.09)
                 })
                 .collect();
             let img = renderer()

@@ -32,12 +32,7 @@ fn render(dx: f64) -> (camera_adapter::render::GrayImage, [Vector2<f64>; 4]) {
         Translation3::new(dx, 0.0, 0.6),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.05),
     );
-    let opts = RenderOptions {
-        blur_sigma_px: 1.5,
-        noise_sigma: 2.0,
-        seed: 3,
-        ..Default::default()
-    };
+    let opts = RenderOptions::camera(1.5, 2.0, 3);
     let out = r
         .render(&Target::rectangle(&pose, 0.3, 0.2, Some(0.03)), &opts)
         .expect("render");

@@ -27,12 +27,7 @@ fn detect_with_the_shipped_aruco_config_prints_the_corners_in_printed_order_and_
         UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.4)
             * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
     );
-    let opts = RenderOptions {
-        blur_sigma_px: 1.5,
-        noise_sigma: 2.0,
-        seed: 3,
-        ..Default::default()
-    };
+    let opts = RenderOptions::camera(1.5, 2.0, 3);
     let scene = MarkerScene {
         markers: vec![Marker::square(&pose, Dictionary::APRILTAG_36H11, 0, 0.15)],
         board: None,
@@ -137,13 +132,33 @@ fn run_loop(
     }
 }
 
-#[test]
-fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
-    let mut sys = System::new("arucoloop");
+/// The marker camera and the controller in step mode: a frame after each settled move.
+fn step_mode() -> (toml::Table, toml::Table) {
     let mut camera = base_config("camera-sim-aruco.toml");
     set(&mut camera, "trigger", "mode", "settled");
     let mut ctl = base_config("controller.toml");
     set(&mut ctl, "", "mode", "step");
+    (camera, ctl)
+}
+
+/// The run converged with all four marker corners in view at every step.
+fn assert_converged_in_view(what: &str, s: &Summary, frames: usize) {
+    eprintln!(
+        "{what}: converged {} after {} steps, {frames} frames, final error {}",
+        s.converged, s.steps, s.final_error
+    );
+    assert!(s.converged, "{s:?}");
+    assert!(
+        s.rows.iter().all(|r| r.features_in_view == 4),
+        "{:?}",
+        s.rows
+    );
+}
+
+#[test]
+fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
+    let mut sys = System::new("arucoloop");
+    let (camera, ctl) = step_mode();
     // The node first: bound first, dropped last.
     let Run {
         _node: _kept,
@@ -158,19 +173,8 @@ fn the_marker_loop_converges_through_the_real_detector_to_the_desired_pose() {
         ctl,
         Duration::from_mins(2),
     );
-    eprintln!(
-        "marker loop: converged {} after {} steps, {} frames, final error {}",
-        s.converged,
-        s.steps,
-        got.len(),
-        s.final_error
-    );
-    assert!(s.converged && s.final_error < 0.02, "{s:?}");
-    assert!(
-        s.rows.iter().all(|r| r.features_in_view == 4),
-        "{:?}",
-        s.rows
-    );
+    assert_converged_in_view("marker loop", &s, got.len());
+    assert!(s.final_error < 0.02, "{s:?}");
     // Rendered and detected, not projected: capture → detection covers a 1626 × 1238 render.
     assert!(got.iter().all(|f| f.detect_ns - f.capture_ns > 2_000_000));
     let err = obs.held_distance_from_desired(Duration::from_secs(2));
@@ -248,10 +252,7 @@ fn at_a_start_rolled_180_degrees_the_marker_gives_the_true_corners_the_rectangle
 #[test]
 fn the_marker_loop_converges_from_a_start_rolled_180_degrees_about_the_optical_axis() {
     let mut sys = System::new("aruco180");
-    let mut camera = base_config("camera-sim-aruco.toml");
-    set(&mut camera, "trigger", "mode", "settled");
-    let mut ctl = base_config("controller.toml");
-    set(&mut ctl, "", "mode", "step");
+    let (mut camera, mut ctl) = step_mode();
     let mut robot = robot_config(50.0);
     scene::turned_start(
         &mut camera,
@@ -268,19 +269,7 @@ fn the_marker_loop_converges_from_a_start_rolled_180_degrees_about_the_optical_a
         states,
         ..
     } = run_loop(&mut sys, robot, camera, ctl, Duration::from_mins(4));
-    eprintln!(
-        "180° start: converged {} after {} steps, {} frames, final error {}",
-        s.converged,
-        s.steps,
-        got.len(),
-        s.final_error
-    );
-    assert!(s.converged, "{s:?}");
-    assert!(
-        s.rows.iter().all(|r| r.features_in_view == 4),
-        "{:?}",
-        s.rows
-    );
+    assert_converged_in_view("180° start", &s, got.len());
     std::thread::sleep(Duration::from_millis(300));
     let last = states.latest().expect("reading").expect("a robot state");
     let end = scene::desired_ee().inverse() * scene::state_pose(&last);

@@ -23,11 +23,7 @@ fn files_source_publishes_counts_a_bad_file_and_exits_at_the_end() {
             Translation3::new(dx, 0.0, 0.6),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.1),
         );
-        let opts = RenderOptions {
-            blur_sigma_px: 1.5,
-            noise_sigma: 2.0,
-            ..Default::default()
-        };
+        let opts = RenderOptions::camera(1.5, 2.0, 0);
         let img = r
             .render(&Target::rectangle(&pose, 0.3, 0.2, Some(0.03)), &opts)
             .expect("render")

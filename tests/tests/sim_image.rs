@@ -133,12 +133,7 @@ fn rendered(dir: &Path, name: &str, roll: f64, dx: f64) -> (PathBuf, [Vector2<f6
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll),
     );
     let target = Target::rectangle(&pose, 0.3, 0.2, Some(0.03));
-    let opts = RenderOptions {
-        blur_sigma_px: 1.5,
-        noise_sigma: 3.0,
-        seed: 4,
-        ..Default::default()
-    };
+    let opts = RenderOptions::camera(1.5, 3.0, 4);
     let out = r.render(&target, &opts).expect("render");
     let path = dir.join(name);
     out.image

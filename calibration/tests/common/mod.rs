@@ -102,11 +102,8 @@ pub fn paper_renderer() -> Renderer {
 /// Blur 1.0 px, noise 2 grey levels: a sharp but real-looking image.
 pub fn options(seed: u64) -> RenderOptions {
     RenderOptions {
-        blur_sigma_px: 1.0,
-        noise_sigma: 2.0,
         supersample: 6,
-        seed,
-        ..RenderOptions::default()
+        ..RenderOptions::camera(1.0, 2.0, seed)
     }
 }
 

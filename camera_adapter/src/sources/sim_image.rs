@@ -165,10 +165,11 @@ fn render_into(
     let corners = c.targets.map(|p| camera_pose.inverse_transform_point(&p));
     let opts = RenderOptions {
         supersample: c.supersample,
-        blur_sigma_px: c.blur_sigma_px,
-        noise_sigma: c.noise_sigma_grey,
-        seed: c.seed.wrapping_add(frame),
-        ..Default::default()
+        ..RenderOptions::camera(
+            c.blur_sigma_px,
+            c.noise_sigma_grey,
+            c.seed.wrapping_add(frame),
+        )
     };
     let rendered: Result<(), RenderError> = match c.marker {
         None => {
