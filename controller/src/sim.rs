@@ -23,7 +23,7 @@ use servo::sim::{Observation, Plant, Scene, ViewLost};
 use servo::{Depths, Features, Increment, LawKind, ServoConfig, ServoError};
 
 use crate::config::{self, Settings, TimingSection};
-use crate::machine::{FaultReason, Machine, Violation};
+use crate::machine::{FaultReason, Machine, Row, Violation};
 
 /// Virtual time per cycle (a 10 Hz step-mode loop; well inside the default timing checks).
 pub const CYCLE_NS: u64 = 100_000_000;
@@ -130,6 +130,8 @@ pub struct SimRun {
     pub outcome: Outcome,
     /// Every commanded motion, probes included.
     pub records: Vec<StepRecord>,
+    /// The machine's summary rows (one per servo step, as the daemon's `--summary` has them).
+    pub rows: Vec<Row>,
     /// Motions commanded (probes included; holds not).
     pub commands: usize,
     /// Holds commanded (the one that goes with convergence included).
@@ -274,6 +276,7 @@ pub fn run(scene: &Scene, start_pose: Isometry3<f64>, cfg: &SimConfig) -> SimRun
     let mut out = SimRun {
         outcome: Outcome::StepLimit,
         records: Vec::new(),
+        rows: Vec::new(),
         commands: 0,
         holds: 0,
         features_in_view_every_step: true,
@@ -476,6 +479,9 @@ fn simulate(
                 pose_after: lp.plant().pose(),
             });
         }
+        let rows = lp.machine().rows();
+        out.rows
+            .extend_from_slice(rows.get(out.rows.len()..).unwrap_or_default());
         out.final_pose = lp.plant().pose();
         out.final_image_error_px = servo::convergence::rms_error(&o.features, &desired)
             / scene.intrinsics.pixel_in_normalized();

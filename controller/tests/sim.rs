@@ -53,6 +53,17 @@ fn the_paper_start_converges_through_the_probe_and_the_monitor() {
         assert_eq!(rec.depths.len(), 4);
     }
     assert_eq!(r.commands, r.records.len());
+    // The summary rows are the machine's, one per servo step, as the daemon writes them.
+    assert_eq!(r.rows.len(), r.records.len() - 1);
+    for (row, rec) in r.rows.iter().zip(&r.records[1..]) {
+        assert_eq!(row.step as usize, rec.step);
+        assert_eq!(row.error, rec.error);
+        assert_eq!(row.k, rec.k);
+        assert_eq!(
+            row.translation_m,
+            <[f64; 3]>::from(rec.increment.translation)
+        );
+    }
     // 28° in 5° steps: the monitor bound at the start.
     assert!(r.records[1].limited && r.records[1].k > 1.0);
     // The machine stopped on a view below the threshold, with the hold that goes with it.

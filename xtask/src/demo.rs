@@ -8,7 +8,7 @@ mod in_process;
 pub use in_process::initial_pose;
 
 use anyhow::{Context, Result};
-use controller::machine::Counts;
+use controller::machine::{Counts, Row};
 use serde::{Deserialize, Serialize};
 
 #[derive(clap::Args)]
@@ -56,16 +56,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     }
 }
 
-/// One row of the per-step table.
-pub struct Row {
-    pub label: String,
-    pub error: f64,
-    pub translation_m: [f64; 3],
-    pub rotation_rad: [f64; 3],
-    pub k: f64,
-    pub lambda: f64,
-}
-
+/// The per-step table: the controller's summary rows (the daemon's `--summary`, or the
+/// in-process machine's).
 pub fn print_table(rows: &[Row]) {
     println!(
         "  {:>5} {:>9}  {:>26}  {:>23}  {:>6} {:>6}",
@@ -76,7 +68,7 @@ pub fn print_table(rows: &[Row]) {
         let w = r.rotation_rad.map(f64::to_degrees);
         println!(
             "  {:>5} {:>9.5}  {:>8.2} {:>8.2} {:>8.2}  {:>7.3} {:>7.3} {:>7.3}  {:>6.3} {:>6.3}",
-            r.label, r.error, t[0], t[1], t[2], w[0], w[1], w[2], r.k, r.lambda
+            r.step, r.error, t[0], t[1], t[2], w[0], w[1], w[2], r.k, r.lambda
         );
     }
 }

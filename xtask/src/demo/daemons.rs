@@ -14,7 +14,7 @@ use ipc_types::{RobotState, services};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
-use super::{DemoArgs, DemoRun, DemoSummary, Pids, PoseError, Row, print_table, write_summary};
+use super::{DemoArgs, DemoRun, DemoSummary, Pids, PoseError, print_table, write_summary};
 use crate::procs::{Daemon, build, load_config, read_json, section};
 
 /// The laws the demo compares: (kind, translation_term) as in controller.toml; the shipped
@@ -249,22 +249,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         // Read with the type vs-controller writes it with (controller::summary).
         let summary: Summary = read_json(&summary_path)
             .with_context(|| format!("{kind}: controller exited {code:?} without a summary"))?;
-        let rows: Vec<Row> = summary
-            .rows
-            .iter()
-            .map(|r| Row {
-                label: if r.step == 0 {
-                    "probe".into()
-                } else {
-                    r.step.to_string()
-                },
-                error: r.error,
-                translation_m: r.translation_m,
-                rotation_rad: r.rotation_rad,
-                k: r.k,
-                lambda: r.lambda,
-            })
-            .collect();
+
         // `features_in_view` is a count of valid points, not a flag.
         let in_view = summary
             .rows
@@ -280,7 +265,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             None => ([f64::NAN; 3], [f64::NAN; 3]),
         };
         println!("== {kind} (translation term: {term}) ==");
-        print_table(&rows);
+        print_table(&summary.rows);
         let converged = summary.converged;
         println!(
             "  {} after {} steps (controller exit {code:?}, camera {camera_code:?}, robot \

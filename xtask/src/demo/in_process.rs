@@ -8,7 +8,7 @@ use servo::depth::DepthConfig;
 use servo::sim::{Scene, offset_pose};
 use servo::{Law, LawKind, ServoConfig, TranslationTerm};
 
-use super::{DemoRun, DemoSummary, PoseError, Row, print_table, write_summary};
+use super::{DemoRun, DemoSummary, PoseError, print_table, write_summary};
 
 /// The in-process starting pose: the camera backed off 0.25 m and turned 28° (mostly about the
 /// optical axis, some tilt) from the desired pose, every corner in view.
@@ -126,23 +126,7 @@ pub fn run() -> Result<()> {
         let run = sim::run(scene, start, &cfg);
         let (t, r) = pose_error(&run.final_pose);
         println!("== {law_name} (translation term: {term}){what} ==");
-        let rows: Vec<Row> = run
-            .records
-            .iter()
-            .map(|r| Row {
-                label: if r.probe {
-                    "probe".into()
-                } else {
-                    r.step.to_string()
-                },
-                error: r.error,
-                translation_m: r.increment.translation.into(),
-                rotation_rad: r.increment.rotation.into(),
-                k: r.k,
-                lambda: r.lambda,
-            })
-            .collect();
-        print_table(&rows);
+        print_table(&run.rows);
         println!(
             "  outcome {:?} after {} commands; final camera pose error \
              ({:.2} mm, {:.2} mm, {:.2} mm, {:.2}°, {:.2}°, {:.2}°)\n",
