@@ -111,6 +111,34 @@ where
     self::run::<C, R, E>(name, &args.config, |s| run(&s, args))
 }
 
+/// A daemon's command line: one of its subcommands `C` (`run` and the daemon's own tools).
+#[derive(Debug, clap::Parser)]
+#[command(version)]
+pub struct Cli<C: clap::Subcommand> {
+    #[command(subcommand)]
+    pub command: C,
+}
+
+impl<C: clap::Subcommand> Cli<C> {
+    /// The command line's definition, under the binary's `name` and with its `about` line.
+    pub fn definition(name: &'static str, about: &'static str) -> clap::Command {
+        <Self as clap::CommandFactory>::command()
+            .name(name)
+            .bin_name(name)
+            .about(about)
+    }
+
+    /// The subcommand of the process's arguments; `--help`, `--version` and a bad command
+    /// line end the process as clap does (exit 0, or 2 with its message).
+    pub fn parse_as(name: &'static str, about: &'static str) -> C {
+        let matches = Self::definition(name, about).get_matches();
+        match <Self as clap::FromArgMatches>::from_arg_matches(&matches) {
+            Ok(cli) => cli.command,
+            Err(e) => e.exit(),
+        }
+    }
+}
+
 /// The options of every daemon's `run` command (`#[command(flatten)]`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -345,5 +373,40 @@ mod tests {
         let mut none = Lifecycle::new("test", &args(None), ["a"; 4], "rows");
         assert!(none.latency().is_none());
         std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[derive(Debug, clap::Subcommand)]
+    enum Tool {
+        /// Runs.
+        Run(RunArgs),
+        /// Another.
+        Other {
+            #[arg(long)]
+            out: PathBuf,
+        },
+    }
+
+    #[test]
+    fn a_daemon_command_line_carries_the_binarys_name_and_its_subcommands() {
+        let def = Cli::<Tool>::definition("vs-test", "a test daemon");
+        def.clone().debug_assert();
+        let help = def.clone().render_help().to_string();
+        assert!(
+            help.contains("a test daemon") && help.contains("vs-test"),
+            "{help}"
+        );
+        let m = def
+            .clone()
+            .try_get_matches_from(["vs-test", "run", "--config", "c.toml"])
+            .expect("a run command line");
+        let cli = <Cli<Tool> as clap::FromArgMatches>::from_arg_matches(&m).expect("parsed");
+        let Tool::Run(args) = cli.command else {
+            panic!("{:?}", cli.command)
+        };
+        assert_eq!(args.config, PathBuf::from("c.toml"));
+        let e = def
+            .try_get_matches_from(["vs-test", "other"])
+            .expect_err("--out is required");
+        assert_eq!(e.exit_code(), 2);
     }
 }

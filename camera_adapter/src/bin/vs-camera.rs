@@ -30,7 +30,7 @@ use camera_adapter::detector::SearchMode;
 use camera_adapter::image_out::ImageOut;
 use camera_adapter::source::{FrameSource, SourceError};
 use camera_adapter::trigger::Trigger;
-use clap::{Parser, Subcommand};
+use clap::Subcommand;
 use ipc_types::daemon::{self, Lifecycle, RunArgs};
 use ipc_types::image::ImageSender;
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
@@ -43,13 +43,6 @@ use tracing::{debug, debug_span, info, warn};
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
 #[global_allocator]
 static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
-
-#[derive(Parser)]
-#[command(name = "vs-camera", version, about = "vservo camera daemon")]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
 
 #[derive(Subcommand)]
 enum Command {
@@ -80,7 +73,7 @@ enum Command {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    match Cli::parse().command {
+    match daemon::Cli::<Command>::parse_as(NAME, "vservo camera daemon") {
         Command::Run(args) => daemon::run_command::<CameraConfig, _, _>(NAME, &args, run),
         Command::Detect { config, images } => commands::detect(&config, &images),
         Command::Teach { config, out } => commands::teach(&config, &out),

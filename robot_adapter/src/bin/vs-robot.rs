@@ -34,7 +34,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::Subcommand;
 use ipc_types::daemon::{self, Lifecycle, RunArgs};
 use ipc_types::ipc::{self, Receiver, Sender, monotonic_ns};
 use ipc_types::notify::write_status;
@@ -49,13 +49,6 @@ use tracing::{error, info};
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
 #[global_allocator]
 static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
-
-#[derive(Parser)]
-#[command(name = "vs-robot", version, about = "vservo robot daemon")]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
 
 #[derive(Subcommand)]
 enum Command {
@@ -101,7 +94,7 @@ enum Command {
 
 fn main() -> ExitCode {
     ipc_types::logging::init();
-    match Cli::parse().command {
+    match daemon::Cli::<Command>::parse_as(NAME, "vservo robot daemon") {
         Command::Run(args) => daemon::run_command::<RobotConfig, _, _>(NAME, &args, run),
         Command::Jog {
             config,

@@ -5,18 +5,15 @@ mod run;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::Subcommand;
+use ipc_types::daemon::Cli;
+
+const NAME: &str = "vs-controller";
+const ABOUT: &str = "vservo IBVS controller";
 
 /// Counts heap allocations, so the steady-state loop can show it makes none (`--alloc-report`).
 #[global_allocator]
 static ALLOC: ipc_types::alloc::CountingAlloc = ipc_types::alloc::CountingAlloc;
-
-#[derive(Parser)]
-#[command(name = "vs-controller", version, about = "vservo IBVS controller")]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
 
 #[derive(Subcommand)]
 enum Command {
@@ -27,8 +24,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
-    match cli.command {
+    match Cli::<Command>::parse_as(NAME, ABOUT) {
         Command::Law => law_cmd::main(),
         Command::Run(args) => run::main(&args),
     }
@@ -40,6 +36,6 @@ mod tests {
     /// clap checks a command line only when it is built: a flattened `RunArgs` beside one of
     /// the same name once broke `vs-controller run` at start.
     fn the_command_line_is_consistent() {
-        <super::Cli as clap::CommandFactory>::command().debug_assert();
+        super::Cli::<super::Command>::definition(super::NAME, super::ABOUT).debug_assert();
     }
 }
