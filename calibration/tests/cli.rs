@@ -87,14 +87,9 @@ fn config(name: &str) -> PathBuf {
 #[test]
 fn intrinsics_prints_the_calibration_writes_camera_toml_and_refuses_too_few() {
     let dir = scratch("intrinsics");
-    let r = common::paper_renderer();
     let det = common::chessboard();
-    let poses = common::calibration_views(0.3, 0.21);
     let mut files = Vec::new();
-    for (i, (img, _)) in common::render_views(&r, &det, &poses[..8], 3)
-        .iter()
-        .enumerate()
-    {
+    for (i, (img, _)) in common::paper_views(&det, 8, 3).iter().enumerate() {
         let p = dir.join(format!("board{i}.png"));
         opencv::imgcodecs::imwrite(
             p.to_str().unwrap(),

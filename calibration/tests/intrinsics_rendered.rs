@@ -53,10 +53,8 @@ fn check_targets(label: &str, r: &IntrinsicsResult) {
 
 #[test]
 fn chessboard_views_give_the_paper_camera_within_the_targets() {
-    let r = common::paper_renderer();
     let det = common::chessboard();
-    let poses = common::calibration_views(0.3, 0.21);
-    let views = common::render_views(&r, &det, &poses, 1);
+    let views = common::paper_views(&det, 15, 1);
     // Every corner the detector reports is where the renderer put it.
     let (_, worst, _) = common::corner_errors(&det, &views);
     eprintln!(
@@ -72,10 +70,8 @@ fn chessboard_views_give_the_paper_camera_within_the_targets() {
 
 #[test]
 fn charuco_views_give_the_paper_camera_within_the_targets() {
-    let r = common::paper_renderer();
     let det = common::charuco();
-    let poses = common::calibration_views(0.3, 0.21);
-    let views = common::render_views(&r, &det, &poses, 100);
+    let views = common::paper_views(&det, 15, 100);
     let (mean, worst, n) = common::corner_errors(&det, &views);
     eprintln!("charuco: corner error mean {mean:.3} px, worst {worst:.3} px over {n} corners");
     // A wrong id would be a square (≥ 40 px) off.
@@ -90,10 +86,8 @@ fn charuco_views_give_the_paper_camera_within_the_targets() {
 
 #[test]
 fn bad_sets_are_refused_with_the_reason() {
-    let r = common::paper_renderer();
     let det = common::chessboard();
-    let poses = common::calibration_views(0.3, 0.21);
-    let views = common::render_views(&r, &det, &poses[..6], 7);
+    let views = common::paper_views(&det, 6, 7);
     let mut images: Vec<_> = views.into_iter().map(|(i, _)| i).collect();
 
     let t0 = std::time::Instant::now();
@@ -151,7 +145,7 @@ fn bad_sets_are_refused_with_the_reason() {
     .iter()
     .map(|&c| common::view(0.3, 0.21, c, 0.0, 0.0, 0.0))
     .collect();
-    let views = common::render_views(&r, &det, &parallel, 20);
+    let views = common::render_views(&common::paper_renderer(), &det, &parallel, 20);
     let images: Vec<_> = views.into_iter().map(|(i, _)| i).collect();
     let e = calibrate(&det, &images).unwrap_err();
     assert!(matches!(&e, CalibError::Degenerate(_)), "{e}");

@@ -177,6 +177,17 @@ pub fn render_views(
         .collect()
 }
 
+/// The first `count` of the fifteen [`calibration_views`] of `detector`'s 0.3 × 0.21 m board,
+/// rendered by the paper camera (seeds from `seed`).
+pub fn paper_views(
+    detector: &BoardDetector,
+    count: usize,
+    seed: u64,
+) -> Vec<(NamedImage, RenderedBoard)> {
+    let poses = calibration_views(0.3, 0.21);
+    render_views(&paper_renderer(), detector, &poses[..count], seed)
+}
+
 pub fn blank(name: &str, w: i32, h: i32) -> NamedImage {
     NamedImage {
         name: name.to_owned(),
