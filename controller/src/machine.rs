@@ -885,6 +885,28 @@ impl Machine {
         self.set_state(ControllerState::DepthProbe);
     }
 
+    /// A step the servo core refused: counted, kept as the last refusal, and acted on by
+    /// kind. A monitor violation is a check that failed (`violation_policy`); no scale of the
+    /// step that keeps the view holds, to try again on the next frame; any other (degenerate
+    /// geometry, an ill-conditioned matrix) sends nothing for this frame.
+    fn refused_step(&mut self, now_ns: u64, e: ServoError) {
+        let monitor = matches!(e, ServoError::MonitorViolation { .. });
+        let view = matches!(e, ServoError::FieldOfView { .. });
+        let counter = if monitor {
+            &mut self.status.monitor_violations
+        } else {
+            &mut self.status.law_errors
+        };
+        *counter = counter.saturating_add(1);
+        warn!("the law refused the step: {e}");
+        self.refusal = Some(e);
+        if monitor {
+            self.violation(now_ns, Violation::Monitor);
+        } else if view {
+            self.hold(now_ns, ControllerState::Holding);
+        }
+    }
+
     /// Handles a violation by policy; returns true if the step must not be commanded.
     fn violation(&mut self, now_ns: u64, v: Violation) -> bool {
         warn!(what = v.name(), policy = ?self.s.policy, "limit violated");
@@ -1026,25 +1048,8 @@ impl Machine {
         );
         let step = match self.servo.step_with_gain(&input, lambda) {
             Ok(s) => s,
-            Err(e @ ServoError::FieldOfView { .. }) => {
-                // No scale of the step keeps the view: hold (and try again on the next frame).
-                self.status.law_errors = self.status.law_errors.saturating_add(1);
-                warn!("{e}");
-                self.refusal = Some(e);
-                self.hold(now_ns, ControllerState::Holding);
-                return;
-            }
-            Err(e @ ServoError::MonitorViolation { .. }) => {
-                self.status.monitor_violations = self.status.monitor_violations.saturating_add(1);
-                warn!("{e}");
-                self.refusal = Some(e);
-                self.violation(now_ns, Violation::Monitor);
-                return;
-            }
             Err(e) => {
-                self.status.law_errors = self.status.law_errors.saturating_add(1);
-                warn!("the law refused the step: {e}");
-                self.refusal = Some(e);
+                self.refused_step(now_ns, e);
                 return;
             }
         };
@@ -1427,6 +1432,36 @@ mod tests {
         assert!(m.take_command().is_some_and(|c| !c.is_hold()));
         let s = m.status_snapshot();
         assert_eq!((s.compute_ns, s.deadline_misses, s.holds), (MS, 0, 0));
+    }
+
+    /// How a refused step is acted on, by kind: the view guard holds, a monitor violation is a
+    /// violation (the default policy holds), anything else sends nothing. Each is counted.
+    #[test]
+    fn a_refused_step_is_counted_and_acted_on_by_its_kind() {
+        let refuse = |e: ServoError| {
+            let mut m = machine(CONSTANT);
+            servoing_after_one_step(&mut m);
+            m.refused_step(100 * MS, e.clone());
+            assert_eq!(m.last_refusal(), Some(&e));
+            let s = *m.status_snapshot();
+            let hold = m.take_command().map(|c| c.is_hold());
+            (hold, m.state(), s.law_errors, s.monitor_violations)
+        };
+        assert_eq!(
+            refuse(ServoError::FieldOfView { index: 2 }),
+            (Some(true), ControllerState::Holding, 1, 0)
+        );
+        let over = ServoError::MonitorViolation {
+            what: "translation",
+            value: 0.3,
+            limit: 0.2,
+            k: 1.5,
+        };
+        assert_eq!(refuse(over), (Some(true), ControllerState::Holding, 0, 1));
+        assert_eq!(
+            refuse(ServoError::NonFiniteCommand),
+            (None, ControllerState::Servoing, 1, 0)
+        );
     }
 
     /// `warn` stays selectable for experiments, and does what the docs say: the arm moves.
