@@ -49,6 +49,15 @@ pub struct GrayImage {
 }
 
 impl GrayImage {
+    /// A `width × height` image of one grey `level`.
+    pub fn filled(width: u32, height: u32, level: u8) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![level; width as usize * height as usize],
+        }
+    }
+
     /// A zero-copy `CV_8UC1` view for OpenCV.
     pub fn as_mat(&self) -> Result<BoxedRef<'_, Mat>, opencv::Error> {
         Mat::new_rows_cols_with_data(self.height as i32, self.width as i32, &self.data)
@@ -352,20 +361,16 @@ impl Renderer {
 
     /// Renders one frame.
     pub fn render(&self, target: &Target, opts: &RenderOptions) -> Result<Rendered, RenderError> {
-        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
-        let mut data = vec![0; w as usize * h as usize];
-        let pattern_n = self.render_into(target, opts, &mut RenderScratch::default(), &mut data)?;
+        let mut image = self.blank();
+        let pattern_n =
+            self.render_into(target, opts, &mut RenderScratch::default(), &mut image.data)?;
         let corners_px = pattern_n.map(|n| self.ideal_to_px(n));
         let in_image = corners_px.map(|c| self.intrinsics.contains(c, 0.0));
         let reach = 3.0 * opts.blur_sigma_px + 2.0;
         let occluded =
             corners_px.map(|c| opts.occluders.iter().any(|o| occluder_near(o, c, reach)));
         Ok(Rendered {
-            image: GrayImage {
-                width: w,
-                height: h,
-                data,
-            },
+            image,
             corners_px,
             corners_normalized: pattern_n,
             in_image,
@@ -452,37 +457,16 @@ impl Renderer {
         (acc * (1.0 / (s * s) as f64)) as f32
     }
 
+    /// A black image of the camera's size, to render into.
+    fn blank(&self) -> GrayImage {
+        GrayImage::filled(self.intrinsics.width, self.intrinsics.height, 0)
+    }
+
     /// Rasterizes a planar scene: `classify` maps an ideal normalized point to its class
     /// (`BACKGROUND`, `BOARD`, `PATTERN`); pixels whose lattice corners disagree, and those
     /// around `vertices_px`, are supersampled. Then clutter (kept clear of `keep_out_px`'s
-    /// bounding box), occluders, lighting, blur and noise, as `opts` says.
-    fn rasterize(
-        &self,
-        classify: impl Fn(f64, f64) -> u8,
-        vertices_px: &[Vector2<f64>],
-        keep_out_px: &[Vector2<f64>],
-        opts: &RenderOptions,
-    ) -> Result<GrayImage, RenderError> {
-        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
-        let mut data = vec![0; w as usize * h as usize];
-        let mut scratch = RenderScratch::default();
-        self.rasterize_into(
-            classify,
-            vertices_px,
-            keep_out_px,
-            opts,
-            &mut scratch,
-            &mut data,
-        )?;
-        Ok(GrayImage {
-            width: w,
-            height: h,
-            data,
-        })
-    }
-
-    /// [`Renderer::rasterize`] into `out` (the image's packed grey bytes) with the buffers of
-    /// `scratch`.
+    /// bounding box), occluders, lighting, blur and noise, as `opts` says, into `out` (the
+    /// image's packed grey bytes) with the buffers of `scratch`.
     fn rasterize_into(
         &self,
         classify: impl Fn(f64, f64) -> u8,

@@ -32,11 +32,7 @@ fn files_source_publishes_counts_a_bad_file_and_exits_at_the_end() {
         img.save(p.to_str().expect("utf-8")).expect("png");
     }
     // A blank image: the detector must say lost.
-    let blank = camera_adapter::render::GrayImage {
-        width: 1626,
-        height: 1238,
-        data: vec![200; 1626 * 1238],
-    };
+    let blank = camera_adapter::render::GrayImage::filled(1626, 1238, 200);
     blank
         .save(frames_dir.join("004.png").to_str().expect("utf-8"))
         .expect("png");

@@ -12,8 +12,8 @@ use nalgebra::{Isometry3, Matrix3, Point3, SMatrix, SVector, Vector2, Vector3};
 use opencv::core::{Mat, MatTraitConst, MatTraitConstManual};
 
 use super::{
-    BACKGROUND, BOARD, ConvexQuad, GrayImage, PATTERN, RenderError, RenderOptions, Renderer, ideal,
-    validate,
+    BACKGROUND, BOARD, ConvexQuad, GrayImage, PATTERN, RenderError, RenderOptions, RenderScratch,
+    Renderer, ideal, validate,
 };
 use crate::detector::aruco::Dictionary;
 
@@ -216,7 +216,16 @@ impl Renderer {
             .map(|n| n.map(|q| self.ideal_to_px(q)))
             .collect();
         let keep_out: Vec<V2> = corners_px.iter().flatten().copied().collect();
-        let image = self.rasterize(classify, &vertices, &keep_out, opts)?;
+        let mut image = self.blank();
+        let scratch = &mut RenderScratch::default();
+        self.rasterize_into(
+            classify,
+            &vertices,
+            &keep_out,
+            opts,
+            scratch,
+            &mut image.data,
+        )?;
         let in_image = corners_px
             .iter()
             .map(|c| c.map(|p| self.intrinsics.contains(p, 0.0)))
