@@ -66,7 +66,7 @@ pub fn run(args: &StudyArgs) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
+pub(crate) fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<()> {
     let text = serde_json::to_string_pretty(v)? + "\n";
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }

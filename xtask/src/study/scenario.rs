@@ -8,8 +8,7 @@ use controller::config::MonitorSpec;
 use controller::sim::{self, DepthSource, SimConfig, SimRun};
 use ipc_types::config::Check;
 use nalgebra::{Isometry3, Point3, Vector3};
-use serde::{Deserialize, Deserializer};
-use serde_json::json;
+use serde::{Deserialize, Deserializer, Serialize};
 use servo::camera::Intrinsics;
 use servo::convergence::{Convergence, FinePhase};
 use servo::depth::DepthConfig;
@@ -19,7 +18,7 @@ use servo::sim::Scene;
 use servo::two_half_d::DesiredPlane;
 use servo::{InteractionChoice, Law, LawKind, ServoConfig, TranslationTerm};
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pose {
     pub translation_m: [f64; 3],
@@ -336,36 +335,57 @@ pub fn parse(text: &str) -> Result<Vec<Scenario>> {
     Ok(list)
 }
 
-pub fn result_json(
-    s: &Scenario,
-    scene: &Scene,
-    start: &Isometry3<f64>,
-    r: &SimRun,
-) -> serde_json::Value {
-    let t = r.final_pose.translation.vector;
-    let w = r.final_pose.rotation.scaled_axis();
-    let z0 = scene.view(start).map_or(f64::NAN, |(_, d)| {
-        d.as_slice().iter().sum::<f64>() / d.len() as f64
-    });
-    json!({
-        "name": s.name,
-        "converged": r.converged(),
-        "steps": r.commands,
-        "features_in_view_every_step": r.features_in_view_every_step,
-        "final_pose": {
-            "translation_m": [t.x, t.y, t.z],
-            "rotation_vector_rad": [w.x, w.y, w.z],
-        },
-        "outcome": format!("{:?}", r.outcome),
-        "max_depth_ratio": r.max_mean_depth / z0,
-        "final_image_error_px": r.final_image_error_px,
-        "coarse_commands": r.commands - r.fine_steps,
-        "fine_commands": r.fine_steps,
-    })
+/// One scenario's result: an entry of DIR/results.json (docs/STUDY.md "Scenario files"),
+/// written and read through this type.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioResult {
+    pub name: String,
+    pub converged: bool,
+    /// Motions commanded, the probe included, holds not.
+    pub steps: usize,
+    pub features_in_view_every_step: bool,
+    /// The camera in the desired camera frame at the end.
+    pub final_pose: Pose,
+    /// How the run ended ([`sim::Outcome`] as `{:?}` prints it).
+    pub outcome: String,
+    /// The largest mean point depth over the run over the start's; `None` (null) if the start
+    /// sees no point.
+    pub max_depth_ratio: Option<f64>,
+    /// RMS point error of the last frame (px); `None` (null) if no frame was seen.
+    pub final_image_error_px: Option<f64>,
+    /// `coarse_commands + fine_commands = steps`; the fine ones after the paper's threshold.
+    pub coarse_commands: usize,
+    pub fine_commands: usize,
+}
+
+impl ScenarioResult {
+    pub fn new(s: &Scenario, scene: &Scene, start: &Isometry3<f64>, r: &SimRun) -> Self {
+        let t = r.final_pose.translation.vector;
+        let w = r.final_pose.rotation.scaled_axis();
+        let z0 = scene
+            .view(start)
+            .map(|(_, d)| d.as_slice().iter().sum::<f64>() / d.len() as f64);
+        Self {
+            name: s.name.clone(),
+            converged: r.converged(),
+            steps: r.commands,
+            features_in_view_every_step: r.features_in_view_every_step,
+            final_pose: Pose {
+                translation_m: t.into(),
+                rotation_vector_rad: w.into(),
+            },
+            outcome: format!("{:?}", r.outcome),
+            max_depth_ratio: z0.map(|z0| r.max_mean_depth / z0),
+            final_image_error_px: Some(r.final_image_error_px).filter(|e| e.is_finite()),
+            coarse_commands: r.commands - r.fine_steps,
+            fine_commands: r.fine_steps,
+        }
+    }
 }
 
 /// Runs every scenario; the list of results in file order.
-pub fn run_all(list: &[Scenario]) -> Result<Vec<serde_json::Value>> {
+pub fn run_all(list: &[Scenario]) -> Result<Vec<ScenarioResult>> {
     use rayon::prelude::*;
     list.par_iter()
         .enumerate()
@@ -373,7 +393,12 @@ pub fn run_all(list: &[Scenario]) -> Result<Vec<serde_json::Value>> {
             let (scene, pose, cfg) = s
                 .build()
                 .with_context(|| format!("scenario {i} ({:?})", s.name))?;
-            Ok(result_json(s, &scene, &pose, &sim::run(&scene, pose, &cfg)))
+            Ok(ScenarioResult::new(
+                s,
+                &scene,
+                &pose,
+                &sim::run(&scene, pose, &cfg),
+            ))
         })
         .collect()
 }
@@ -384,14 +409,9 @@ pub fn run_file(file: &Path, out: &Path) -> Result<()> {
     let list = parse(&text).with_context(|| format!("in {}", file.display()))?;
     let results = run_all(&list)?;
     let path = out.join("results.json");
-    super::write_json(&path, &serde_json::Value::Array(results.clone()))?;
+    super::write_json(&path, &results)?;
     for r in &results {
-        eprintln!(
-            "{}: {} after {} commands",
-            r["name"].as_str().unwrap_or("?"),
-            r["outcome"].as_str().unwrap_or("?"),
-            r["steps"]
-        );
+        eprintln!("{}: {} after {} commands", r.name, r.outcome, r.steps);
     }
     eprintln!("{} scenarios written to {}", results.len(), path.display());
     Ok(())
@@ -413,24 +433,25 @@ mod tests {
         assert_eq!(results.len(), list.len());
         let easy = results
             .iter()
-            .find(|r| r["name"] == "easy-true-depth")
+            .find(|r| r.name == "easy-true-depth")
             .unwrap_or_else(|| panic!("no easy-true-depth scenario"));
-        assert_eq!(easy["converged"], true);
-        assert_eq!(easy["features_in_view_every_step"], true);
-        let steps = easy["steps"].as_u64().unwrap_or(0);
-        assert!((2..50).contains(&steps), "steps {steps}");
-        let t: Vec<f64> = easy["final_pose"]["translation_m"]
-            .as_array()
-            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
-            .unwrap_or_default();
-        assert_eq!(t.len(), 3);
-        assert!(t.iter().map(|v| v * v).sum::<f64>().sqrt() < 0.05, "{t:?}");
-        assert_eq!(
-            easy["final_pose"]["rotation_vector_rad"]
-                .as_array()
-                .map(Vec::len),
-            Some(3)
+        assert!(
+            easy.converged && easy.features_in_view_every_step,
+            "{easy:?}"
         );
+        assert!((2..50).contains(&easy.steps), "steps {}", easy.steps);
+        let t = Vector3::from(easy.final_pose.translation_m);
+        assert!(t.norm() < 0.05, "{t:?}");
+        // results.json reads back through the same type.
+        let dir = std::env::temp_dir().join(format!("vs-scenarios-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.join("results.json");
+        crate::study::write_json(&path, &results).unwrap_or_else(|e| panic!("{e:#}"));
+        let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{e}"));
+        let back: Vec<ScenarioResult> =
+            serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(back, results);
+        std::fs::remove_dir_all(&dir).ok();
         // Deterministic with true depths and no noise.
         let again = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
         assert_eq!(results, again);
@@ -448,23 +469,18 @@ mod tests {
         ] {
             let r = results
                 .iter()
-                .find(|r| r["name"] == name)
+                .find(|r| r.name == name)
                 .unwrap_or_else(|| panic!("no {name}"));
-            assert_eq!(r["converged"], true, "{r}");
-            assert_eq!(r["features_in_view_every_step"], true, "{r}");
-            let ratio = r["max_depth_ratio"].as_f64().unwrap_or(f64::NAN);
-            assert!((0.9..1.1).contains(&ratio), "{r}");
-            assert!(
-                r["final_image_error_px"].as_f64().unwrap_or(f64::NAN) < 1.0,
-                "{r}"
-            );
-            let (c, f) = (r["coarse_commands"].as_u64(), r["fine_commands"].as_u64());
-            assert!(f.is_some_and(|f| f > 0), "{r}");
-            assert_eq!(c.zip(f).map(|(c, f)| c + f), r["steps"].as_u64(), "{r}");
+            assert!(r.converged && r.features_in_view_every_step, "{r:?}");
+            let ratio = r.max_depth_ratio.unwrap_or(f64::NAN);
+            assert!((0.9..1.1).contains(&ratio), "{r:?}");
+            assert!(r.final_image_error_px.is_some_and(|e| e < 1.0), "{r:?}");
+            assert!(r.fine_commands > 0, "{r:?}");
+            assert_eq!(r.coarse_commands + r.fine_commands, r.steps, "{r:?}");
         }
-        let easy = results.iter().find(|r| r["name"] == "easy-traditional");
+        let easy = results.iter().find(|r| r.name == "easy-traditional");
         // A named law keeps the single phase: no fine commands.
-        assert_eq!(easy.map(|r| r["fine_commands"].clone()), Some(json!(0)));
+        assert_eq!(easy.map(|r| r.fine_commands), Some(0));
     }
 
     #[test]
@@ -473,9 +489,9 @@ mod tests {
         let results = run_all(&list).unwrap_or_else(|e| panic!("{e:#}"));
         let r = results
             .iter()
-            .find(|r| r["name"] == "rotz-180-traditional-unmonitored")
+            .find(|r| r.name == "rotz-180-traditional-unmonitored")
             .unwrap_or_else(|| panic!("no rotz-180 scenario"));
-        assert_eq!(r["converged"], false);
+        assert!(!r.converged, "{r:?}");
     }
 
     fn one(extra: &str) -> String {
