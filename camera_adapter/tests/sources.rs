@@ -11,7 +11,7 @@ use camera_adapter::config::{load_settings, open_source};
 use camera_adapter::render::{RenderOptions, Renderer, Target};
 use camera_adapter::source::{FrameSource, SourceError};
 use ipc_types::{FeatureFrame, FrameStatus};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Isometry3, Vector2, Vector3};
 use opencv::core::{Mat, Size};
 use opencv::prelude::{VideoWriterTrait, VideoWriterTraitConst};
 use opencv::videoio::VideoWriter;
@@ -28,10 +28,7 @@ fn temp_dir(name: &str) -> PathBuf {
 /// true corners (top-left first, clockwise: the detector's default order for these poses).
 fn render(dx: f64) -> (camera_adapter::render::GrayImage, [Vector2<f64>; 4]) {
     let r = Renderer::new(Intrinsics::PAPER, Distortion::PAPER).expect("renderer");
-    let pose = Isometry3::from_parts(
-        Translation3::new(dx, 0.0, 0.6),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.05),
-    );
+    let pose = Isometry3::new(Vector3::new(dx, 0.0, 0.6), Vector3::z() * 0.05);
     let opts = RenderOptions::camera(1.5, 2.0, 3);
     let out = r
         .render(&Target::rectangle(&pose, 0.3, 0.2, Some(0.03)), &opts)

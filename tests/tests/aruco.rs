@@ -220,9 +220,9 @@ fn first_frame(name: &str, camera: toml::Table, start: &Isometry3<f64>) -> Featu
 fn at_a_start_rolled_180_degrees_the_marker_gives_the_true_corners_the_rectangle_cannot() {
     let marker_camera = base_config("camera-sim-aruco.toml");
     let m_ex = scene::true_hand_eye(&marker_camera).expect("the true hand-eye");
-    let roll = Isometry3::from_parts(
-        Translation3::new(0.0, 0.0, -0.1),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+    let roll = Isometry3::new(
+        Vector3::new(0.0, 0.0, -0.1),
+        Vector3::z() * std::f64::consts::PI,
     );
     let start = scene::desired_ee() * m_ex * roll * m_ex.inverse();
     let marker = first_frame("aruco180m", marker_camera, &start);

@@ -8,7 +8,7 @@ use std::time::Duration;
 use camera_adapter::render::{RenderOptions, Renderer, Target};
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::{FeatureFrame, FrameStatus, services};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use servo::camera::{Distortion, Intrinsics};
 use vservo_tests::{System, set};
 
@@ -19,10 +19,7 @@ fn files_source_publishes_counts_a_bad_file_and_exits_at_the_end() {
     std::fs::create_dir_all(&frames_dir).expect("dir");
     let r = Renderer::new(Intrinsics::PAPER, Distortion::PAPER).expect("renderer");
     for (i, dx) in [(0, -0.01), (1, 0.0), (3, 0.01)] {
-        let pose = Isometry3::from_parts(
-            Translation3::new(dx, 0.0, 0.6),
-            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.1),
-        );
+        let pose = Isometry3::new(Vector3::new(dx, 0.0, 0.6), Vector3::z() * 0.1);
         let opts = RenderOptions::camera(1.5, 2.0, 0);
         let img = r
             .render(&Target::rectangle(&pose, 0.3, 0.2, Some(0.03)), &opts)

@@ -12,7 +12,7 @@ use controller::summary::Summary;
 use ipc_types::ipc::{self, Receiver};
 use ipc_types::latency::{self, LatencyFile};
 use ipc_types::{FeatureFrame, services};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Isometry3, Vector2, Vector3};
 use servo::camera::{Distortion, Intrinsics};
 use vservo_tests::scene::{DESIRED_EE_RPY_DEG, TABLE_I};
 use vservo_tests::{System, base_config, json_lines, read, robot_config, run_tool, set};
@@ -128,10 +128,7 @@ fn sim_image_loop_converges() {
 /// in-plane by `roll` so the default order must be worked out, not assumed.
 fn rendered(dir: &Path, name: &str, roll: f64, dx: f64) -> (PathBuf, [Vector2<f64>; 4]) {
     let r = Renderer::new(Intrinsics::PAPER, Distortion::PAPER).expect("renderer");
-    let pose = Isometry3::from_parts(
-        Translation3::new(dx, 0.01, 0.6),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll),
-    );
+    let pose = Isometry3::new(Vector3::new(dx, 0.01, 0.6), Vector3::z() * roll);
     let target = Target::rectangle(&pose, 0.3, 0.2, Some(0.03));
     let opts = RenderOptions::camera(1.5, 3.0, 4);
     let out = r.render(&target, &opts).expect("render");
