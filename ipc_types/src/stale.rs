@@ -143,15 +143,13 @@ fn remove_abandoned_removals<S: iceoryx2::service::Service>(
         // SAFETY: no node owns the service and no live node holds a tag for it (checked under
         // the services directory's lock), so no process uses it.
         match unsafe { S::__internal_remove_service(&service, config) } {
-            Ok(()) => {
-                count_removal(&mut removed);
-                tracing::warn!(
-                    node = node_name,
-                    service = %service.name(),
-                    service_hash = hash,
-                    "removed an iceoryx2 service its last owner was killed while removing"
-                );
-            }
+            Ok(()) => count_removal(
+                &mut removed,
+                node_name,
+                Some(&hash),
+                "removed an iceoryx2 service its last owner was killed while removing",
+                &service.name(),
+            ),
             Err(e) => tracing::warn!(
                 service = %service.name(),
                 "cannot remove an abandoned iceoryx2 service: {e:?}"
@@ -223,12 +221,12 @@ fn remove_unsized_dynamic_configs(config: &Config, node_name: &str) -> usize {
         if unsized_age(&path).is_some_and(|a| a >= UNSIZED_TIMEOUT)
             && std::fs::remove_file(&path).is_ok()
         {
-            count_removal(&mut removed);
-            tracing::warn!(
-                node = node_name,
-                file = %path.display(),
-                removed_total = removed_creations(),
-                "removed an iceoryx2 dynamic config its creator was killed before sizing"
+            count_removal(
+                &mut removed,
+                node_name,
+                None,
+                "removed an iceoryx2 dynamic config its creator was killed before sizing",
+                &path.display(),
             );
         }
     }
@@ -400,17 +398,14 @@ fn remove_abandoned_creations(config: &Config, node_name: &str) -> usize {
             continue;
         }
         match std::fs::remove_file(&path) {
-            Ok(()) => {
-                count_removal(&mut removed);
-                tracing::warn!(
-                    node = node_name,
-                    file = %path.display(),
-                    service_hash = hash,
-                    removed_total = removed_creations(),
-                    "removed an iceoryx2 service hanging in creation: its creator was killed \
-                     while creating it (no live node holds it)"
-                );
-            }
+            Ok(()) => count_removal(
+                &mut removed,
+                node_name,
+                Some(&hash),
+                "removed an iceoryx2 service hanging in creation: its creator was killed while \
+                 creating it (no live node holds it)",
+                &path.display(),
+            ),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
             Err(e) => tracing::warn!(
                 file = %path.display(),
@@ -421,10 +416,20 @@ fn remove_abandoned_creations(config: &Config, node_name: &str) -> usize {
     removed
 }
 
-/// One more abandoned service removed: this call's count and the process's.
-fn count_removal(removed: &mut usize) {
+/// One more abandoned service removed: this call's count and the process's, and the warning
+/// an operator sees (`why` it was abandoned, then the service or file it was; the service's
+/// hash where it is known).
+fn count_removal(
+    removed: &mut usize,
+    node: &str,
+    service_hash: Option<&str>,
+    why: &str,
+    what: &dyn std::fmt::Display,
+) {
     *removed += 1;
-    REMOVED.fetch_add(1, Ordering::Relaxed);
+    let removed_total = REMOVED.fetch_add(1, Ordering::Relaxed) + 1;
+    let service_hash = service_hash.unwrap_or("unknown");
+    tracing::warn!(node, service_hash, removed_total, "{why}: {what}");
 }
 
 /// An exclusive `flock` on `dir`, released when the returned descriptor is dropped.
