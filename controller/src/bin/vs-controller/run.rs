@@ -30,6 +30,8 @@ use ipc_types::wait::{Waiter, Wake};
 use ipc_types::{ControllerState, ControllerStatus, FeatureFrame, PoseCommand, RobotState};
 use tracing::{error, info};
 
+use crate::NAME;
+
 /// `--latency-out`: every received frame (frame_seq, header.seq, publish_ns, receive time).
 #[derive(clap::Args)]
 pub struct RunCommand {
@@ -39,8 +41,6 @@ pub struct RunCommand {
     #[arg(long)]
     pub summary: Option<PathBuf>,
 }
-
-const NAME: &str = "vs-controller";
 
 pub fn main(args: &RunCommand) -> ExitCode {
     ipc_types::logging::init();
