@@ -303,6 +303,31 @@ fn a_robot_that_is_not_running_is_refused_at_configure() {
     assert_configure_fails(&f, "power off");
 }
 
+/// The control program reads the command id and the session token once, when it starts. A
+/// controller that puts an RTDE input write into its registers late (here 300 ms after it
+/// arrived; the program upload travels on another connection) must still start the program
+/// with this session's token: the driver sends it only once the registers hold them.
+#[test]
+fn the_program_is_sent_only_once_the_controller_holds_the_sessions_registers() {
+    let f = fake(FakeUrConfig {
+        input_delay: Duration::from_millis(300),
+        ..FakeUrConfig::default()
+    });
+    let start = pose_of(&f);
+    let mut d = driver(&f);
+    d.configure().expect("configure");
+    d.activate().expect("activate with late registers");
+    let motion = step([0.01, 0.0, 0.005], [0.0, 0.0, 0.02]);
+    d.command(&motion, monotonic_ns()).expect("command");
+    let end = wait_motion(&mut d, MotionState::Settled);
+    let (dt, dr) = distance(&end.pose, &(start * motion));
+    assert!(
+        dt < 1e-9 && dr < 1e-9,
+        "{dt} m, {dr} rad from start · motion"
+    );
+    assert_eq!(f.with_robot(|r, _| r.moves()), 1);
+}
+
 #[test]
 fn a_program_that_does_not_start_is_a_latched_fault_and_nothing_moves() {
     let f = fake(FakeUrConfig {

@@ -64,6 +64,10 @@ struct Args {
     /// A variable this controller does not have (NOT_FOUND in a recipe setup); repeatable.
     #[arg(long, value_name = "NAME")]
     missing_variable: Vec<String>,
+    /// Put each input data package into the registers this long after it arrives (a busy
+    /// controller).
+    #[arg(long, default_value_t = 0)]
+    input_delay_ms: u64,
 }
 
 fn parse_version(s: &str) -> Result<[u32; 4]> {
@@ -105,6 +109,7 @@ fn main() -> Result<()> {
         protective_stop_after_moves: a.protective_stop_after,
         wire_fault,
         missing_variables: a.missing_variable,
+        input_delay: Duration::from_millis(a.input_delay_ms),
     };
     let mut fake = FakeUr::spawn(
         SocketAddr::new(a.listen, a.rtde_port),

@@ -8,9 +8,11 @@
 //!   safety mode normal or reduced, else `Refused`. Every handshake failure (refused
 //!   connection, refused version, a recipe with `NOT_FOUND` or `IN_USE`) is `Communication` or
 //!   `Refused` with the controller's words; nothing was sent to the arm.
-//! - `activate`: refused while a fault is latched; sends the control program over the
-//!   secondary interface (30002) and waits until `runtime_state` is playing and the program
-//!   echoes the session token; otherwise `Fault` ("the control program did not start").
+//! - `activate`: refused while a fault is latched; waits until the controller's input
+//!   registers hold this session's command id and token (read back in the output recipe),
+//!   sends the control program over the secondary interface (30002) and waits until
+//!   `runtime_state` is playing and the program echoes the session token; otherwise `Fault`
+//!   ("the control program did not start").
 //! - `command`: `Fault` while latched, without writing anything; otherwise the next command id
 //!   with the increment `p[x, y, z, rx, ry, rz]` (tool frame) and its motion time at the
 //!   configured speeds. The program acknowledges the id, stops a motion in progress and
@@ -193,6 +195,9 @@ pub struct Sample {
     pub done: i32,
     /// The session token the program echoed.
     pub token: i32,
+    /// The command id and session token the controller's input registers hold.
+    pub held_id: i32,
+    pub held_token: i32,
 }
 
 impl Sample {
@@ -207,6 +212,8 @@ impl Sample {
             Value::Int32(ack),
             Value::Int32(done),
             Value::Int32(token),
+            Value::Int32(held_id),
+            Value::Int32(held_token),
         ] = *v
         else {
             return None;
@@ -220,6 +227,8 @@ impl Sample {
             ack,
             done,
             token,
+            held_id,
+            held_token,
         })
     }
 }
@@ -461,13 +470,16 @@ impl UrDriver {
             }
             if t0.elapsed() >= timeout {
                 return Err(DriverError::Fault(format!(
-                    "{what} within {} ms (runtime_state {}, ack {}, done {}, token {} of {})",
+                    "{what} within {} ms (runtime_state {}, ack {}, done {}, token {} of {}; \
+                     the registers hold id {} and token {})",
                     timeout.as_millis(),
                     runtime_state::name(s.runtime_state),
                     s.ack,
                     s.done,
                     s.token,
-                    self.token
+                    self.token,
+                    s.held_id,
+                    s.held_token
                 )));
             }
             std::thread::sleep(Duration::from_millis(2));
@@ -492,10 +504,19 @@ impl UrDriver {
             c.stop_deceleration_mm_s2 * 1e-3,
             c.translation_speed_mm_s * 1e-3,
         );
-        send_script(addr, &program, Duration::from_millis(c.connect_timeout_ms))
-            .map_err(|e| DriverError::Communication(format!("secondary interface: {e}")))?;
+        let connect_timeout = Duration::from_millis(c.connect_timeout_ms);
         let token = self.token;
         let id = self.last_id;
+        // The program reads the id and token once, at its start: they must be in the
+        // controller's registers before it is sent (the RTDE write that put them there may
+        // still be on its way, on another connection).
+        self.wait_for(
+            self.settle_timeout(),
+            "the controller did not take this session's command registers",
+            |s| s.held_id == id && s.held_token == token,
+        )?;
+        send_script(addr, &program, connect_timeout)
+            .map_err(|e| DriverError::Communication(format!("secondary interface: {e}")))?;
         // Not yet Active: check_modes does not demand the program while it starts.
         self.wait_for(
             self.settle_timeout(),

@@ -74,6 +74,9 @@ pub struct FakeUrConfig {
     pub wire_fault: Option<(u32, WireFault)>,
     /// Variables this controller does not have (an older PolyScope): `NOT_FOUND` in a setup.
     pub missing_variables: Vec<String>,
+    /// How long after its arrival an input data package reaches the registers (a busy
+    /// controller, or its RTDE thread descheduled); the output stream goes on meanwhile.
+    pub input_delay: Duration,
 }
 
 impl Default for FakeUrConfig {
@@ -90,6 +93,7 @@ impl Default for FakeUrConfig {
             protective_stop_after_moves: None,
             wire_fault: None,
             missing_variables: Vec::new(),
+            input_delay: Duration::ZERO,
         }
     }
 }
@@ -507,6 +511,9 @@ struct Session {
     sent: u32,
     fault_done: bool,
     frozen_timestamp: Option<f64>,
+    /// Input packages not yet in the registers ([`FakeUrConfig::input_delay`]): when each is
+    /// due, in arrival order.
+    delayed: std::collections::VecDeque<(Instant, Vec<Value>)>,
 }
 
 fn serve_rtde(
@@ -539,12 +546,22 @@ fn serve_rtde_inner(
         sent: 0,
         fault_done: false,
         frozen_timestamp: None,
+        delayed: std::collections::VecDeque::new(),
     };
     let mut next_send = Instant::now();
     let mut values = Vec::new();
     let wire_fault = lock(robot).config.wire_fault;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
+        while let (Some((due, _)), Some(r)) = (session.delayed.front(), &session.input)
+            && *due <= now
+        {
+            if let Some((_, v)) = session.delayed.pop_front() {
+                let mut rb = lock(robot);
+                rb.write_inputs(r, &v);
+                rb.advance(now);
+            }
+        }
         if session.streaming && now >= next_send {
             if let (Some((after, fault)), false) = (wire_fault, session.fault_done)
                 && session.sent >= after
@@ -732,8 +749,13 @@ fn handle(
             match &session.input {
                 Some(r) if r.decode_into(p, &mut values).is_ok() => {
                     let mut rb = lock(robot);
-                    rb.write_inputs(r, &values);
-                    rb.advance(Instant::now());
+                    let delay = rb.config.input_delay;
+                    if delay.is_zero() {
+                        rb.write_inputs(r, &values);
+                        rb.advance(Instant::now());
+                    } else {
+                        session.delayed.push_back((Instant::now() + delay, values));
+                    }
                     Ok(())
                 }
                 _ => send(

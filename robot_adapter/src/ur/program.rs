@@ -33,8 +33,11 @@ pub const STOP_HEADER: &str = "def vservo_stop():";
 pub const KIND_MOVE: i32 = 1;
 pub const KIND_HOLD: i32 = 2;
 
-/// The output recipe, in this order ([`Sample`](super::driver::Sample) reads it by index).
-pub const OUTPUTS: [&str; 9] = [
+/// The output recipe, in this order ([`Sample`](super::driver::Sample) reads it by index). The
+/// last two read back the command id and token registers as the controller holds them: the
+/// program reads them once when it starts, so the driver sends it only once they hold this
+/// session's values (an input write and a program upload travel on different connections).
+pub const OUTPUTS: [&str; 11] = [
     "timestamp",
     "actual_TCP_pose",
     "actual_q",
@@ -44,6 +47,8 @@ pub const OUTPUTS: [&str; 9] = [
     "output_int_register_0",
     "output_int_register_1",
     "output_int_register_2",
+    "input_int_register_0",
+    "input_int_register_2",
 ];
 
 /// The input recipe, in this order.
