@@ -68,9 +68,9 @@ impl Default for FakeConfig {
     fn default() -> Self {
         Self {
             // 0.5 m in front, 0.4 m up, tool pointing down (Rx = 180°).
-            start_pose: Isometry3::from_parts(
-                Translation3::new(0.5, 0.0, 0.4),
-                UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+            start_pose: Isometry3::new(
+                Vector3::new(0.5, 0.0, 0.4),
+                Vector3::x() * std::f64::consts::PI,
             ),
             servo_on: false,
             remote: true,

@@ -30,7 +30,7 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use nalgebra::{Isometry3, Translation3};
+use nalgebra::{Isometry3, Translation3, Vector3};
 use tracing::{debug, info, warn};
 
 use super::driver::{UrDriverConfig, isometry_from_pose_vector, pose_vector_from_isometry};
@@ -82,9 +82,9 @@ pub struct FakeUrConfig {
 impl Default for FakeUrConfig {
     fn default() -> Self {
         Self {
-            start_pose: Isometry3::from_parts(
-                Translation3::new(0.4, 0.0, 0.4),
-                nalgebra::UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+            start_pose: Isometry3::new(
+                Vector3::new(0.4, 0.0, 0.4),
+                Vector3::x() * std::f64::consts::PI,
             ),
             controller_version: [5, 12, 0, 0],
             accept_protocol: true,
