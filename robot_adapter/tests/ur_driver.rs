@@ -328,6 +328,36 @@ fn the_program_is_sent_only_once_the_controller_holds_the_sessions_registers() {
     assert_eq!(f.with_robot(|r, _| r.moves()), 1);
 }
 
+/// A controller whose registers never take this session's id and token (its input writes
+/// lost): activation is a latched fault before any program is sent, and nothing moves.
+#[test]
+fn registers_that_never_hold_the_session_fault_the_activation_and_nothing_moves() {
+    let f = fake(FakeUrConfig {
+        input_delay: Duration::from_secs(600),
+        ..FakeUrConfig::default()
+    });
+    let start = pose_of(&f);
+    let mut d = driver(&f);
+    d.configure().expect("configure");
+    let e = d
+        .activate()
+        .expect_err("registers that never hold the session");
+    assert!(
+        matches!(&e, DriverError::Fault(m) if m.contains("did not take this session's command registers")),
+        "{e}"
+    );
+    assert_eq!(d.lifecycle(), Lifecycle::Inactive);
+    assert!(
+        d.command(&step([0.01, 0.0, 0.0], [0.0; 3]), monotonic_ns())
+            .is_err()
+    );
+    let events = f.with_robot(|r, _| r.events().to_vec());
+    assert!(events.is_empty(), "no program, no move: {events:?}");
+    let (dt, dr) = distance(&pose_of(&f), &start);
+    assert!(dt < 1e-12 && dr < 1e-12, "moved {dt} m, {dr} rad");
+    assert_eq!(f.with_robot(|r, _| r.moves()), 0);
+}
+
 #[test]
 fn a_program_that_does_not_start_is_a_latched_fault_and_nothing_moves() {
     let f = fake(FakeUrConfig {
