@@ -25,7 +25,8 @@ use opencv::prelude::{DetectorParametersTrait, DictionaryTraitConst};
 use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
 
-use super::refine::{EdgeParams, Lens, Scratch, View};
+use super::GrayView;
+use super::refine::{EdgeParams, Lens, Scratch};
 use super::{DetectorConfig, DetectorError, Features, MarkerIds, SearchMode, Status};
 
 type V2 = Vector2<f64>;
@@ -262,7 +263,7 @@ impl MarkerDetector {
             image.copy_to(&mut self.contiguous)?;
             self.contiguous.data_bytes()?
         };
-        let view = View {
+        let view = GrayView {
             data,
             width: w as usize,
             height: h as usize,

@@ -26,7 +26,7 @@ use opencv::core::{
     TermCriteria, ToInputArray, Vec4i, Vector,
 };
 use opencv::imgproc;
-use refine::{EdgeParams, Lens, PassSpec, Scratch, SideFit, View};
+use refine::{EdgeParams, Lens, PassSpec, Scratch, SideFit};
 use servo::MAX_POINTS;
 use servo::camera::{Distortion, Intrinsics};
 
@@ -411,11 +411,7 @@ impl Detector {
             ..
         } = self;
         let search = Search {
-            view: View {
-                data: view.data,
-                width: view.width,
-                height: view.height,
-            },
+            view,
             lens,
             config,
             params: EdgeParams {
@@ -835,7 +831,7 @@ fn search_coarse(
 /// What the refinement stages of one `detect` call share: the image, the lens and the
 /// settings.
 struct Search<'a> {
-    view: View<'a>,
+    view: GrayView<'a>,
     lens: &'a Lens,
     config: &'a DetectorConfig,
     params: EdgeParams,

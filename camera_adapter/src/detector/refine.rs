@@ -6,7 +6,7 @@
 //! image (where the pixels are) and its edge point moved to ideal pixels with the local
 //! Jacobian of the lens, which needs no iterative undistortion per point.
 
-use super::DetectorError;
+use super::{DetectorError, GrayView};
 use nalgebra::{Matrix2, Vector2};
 use servo::camera::{Distortion, Intrinsics};
 
@@ -71,15 +71,8 @@ impl Lens {
     }
 }
 
-/// Borrowed 8-bit image with bilinear sampling.
-#[derive(Clone, Copy)]
-pub(crate) struct View<'a> {
-    pub data: &'a [u8],
-    pub width: usize,
-    pub height: usize,
-}
-
-impl View<'_> {
+/// Bilinear sampling of the detector's borrowed grey image.
+impl GrayView<'_> {
     #[inline]
     fn at(&self, x: usize, y: usize) -> f32 {
         f32::from(self.data[y * self.width + x])
@@ -181,7 +174,7 @@ pub(crate) struct Scratch {
 /// in `[−fine_half, fine_half]`. Returns (s, dark, bright).
 #[allow(clippy::too_many_arguments)]
 fn measure_profile(
-    view: &View<'_>,
+    view: &GrayView<'_>,
     p: V2,
     n: V2,
     tangent: V2,
@@ -312,7 +305,7 @@ pub(crate) struct PassSpec {
 
 /// Fits one side from ideal-pixel endpoints `a → b` (quad clockwise in the image).
 pub(crate) fn fit_side(
-    view: &View<'_>,
+    view: &GrayView<'_>,
     lens: &Lens,
     a: V2,
     b: V2,
@@ -503,7 +496,7 @@ fn phi(x: f64) -> f64 {
 /// the vertex for 60–120°; an occluder over or touching the corner, even one hiding only
 /// the tip inside the blur band, breaks it.
 pub(crate) fn verify_corner(
-    view: &View<'_>,
+    view: &GrayView<'_>,
     c: V2,
     prev_corner: V2,
     next_corner: V2,
