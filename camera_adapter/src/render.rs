@@ -218,8 +218,49 @@ pub struct RenderScratch {
     codes: Vec<u8>,
     forced: Vec<(usize, usize)>,
     canvas: Vec<f32>,
+    sensor: Sensor,
+}
+
+/// The simulated camera's optics and sensor, applied to a shaded float canvas: the blur (its
+/// kernel and rows reused, and the blurred canvas), the sensor noise and the rounding to grey
+/// levels. Every renderer (targets, markers, calibration boards) exposes through it.
+#[derive(Debug, Default)]
+pub(crate) struct Sensor {
     blur: blur::Blur,
     blurred: Vec<f32>,
+}
+
+impl Sensor {
+    /// `out` (`w × h` grey bytes) from `canvas`: blurred with σ `opts.blur_sigma_px`, plus
+    /// Gaussian noise of σ `opts.noise_sigma` grey levels drawn from `rng`, rounded and clamped.
+    pub(crate) fn expose(
+        &mut self,
+        canvas: &[f32],
+        (w, h): (usize, usize),
+        opts: &RenderOptions,
+        rng: &mut StdRng,
+        out: &mut [u8],
+    ) -> Result<(), RenderError> {
+        let shaded: &[f32] = if opts.blur_sigma_px > 0.0 {
+            self.blur
+                .apply(canvas, w, h, opts.blur_sigma_px, &mut self.blurred);
+            &self.blurred
+        } else {
+            canvas
+        };
+        let noise = if opts.noise_sigma > 0.0 {
+            Some(Normal::new(0.0, opts.noise_sigma as f32).map_err(|_| {
+                RenderError::InvalidOption("noise_sigma must be finite and non-negative")
+            })?)
+        } else {
+            None
+        };
+        for (px, &g) in out.iter_mut().zip(shaded) {
+            let g = g + noise.map_or(0.0, |n| n.sample(rng));
+            *px = g.round().clamp(0.0, 255.0) as u8;
+        }
+        Ok(())
+    }
 }
 
 impl std::fmt::Debug for RenderScratch {
@@ -491,8 +532,7 @@ impl Renderer {
             codes,
             forced,
             canvas,
-            blur,
-            blurred,
+            sensor,
         } = scratch;
 
         // Class of every lattice point.
@@ -572,24 +612,7 @@ impl Renderer {
                 }
             }
         }
-        let shaded: &[f32] = if opts.blur_sigma_px > 0.0 {
-            blur.apply(canvas, w, h, opts.blur_sigma_px, blurred);
-            blurred
-        } else {
-            &canvas[..]
-        };
-        let noise = if opts.noise_sigma > 0.0 {
-            Some(Normal::new(0.0, opts.noise_sigma as f32).map_err(|_| {
-                RenderError::InvalidOption("noise_sigma must be finite and non-negative")
-            })?)
-        } else {
-            None
-        };
-        for (px, &g) in out.iter_mut().zip(shaded) {
-            let g = g + noise.map_or(0.0, |n| n.sample(&mut rng));
-            *px = g.round().clamp(0.0, 255.0) as u8;
-        }
-        Ok(())
+        sensor.expose(canvas, (w, h), opts, &mut rng, out)
     }
 }
 

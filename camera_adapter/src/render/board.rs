@@ -13,13 +13,10 @@
 //! others are supersampled (`S × S`, bilinear in the lattice). Then blur and sensor noise.
 
 use nalgebra::{Isometry3, Matrix3, Point3, Vector2, Vector3};
-use opencv::core::{self, Mat, Size};
-use opencv::imgproc;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use rand_distr::{Distribution, Normal};
 
-use super::{GrayImage, RenderError, RenderOptions, Renderer};
+use super::{GrayImage, RenderError, RenderOptions, Renderer, Sensor};
 
 /// A marker printed on a board: its corners in the board plane (m) in the printed order
 /// top-left, top-right, bottom-right, bottom-left, and its `cells × cells` bit matrix
@@ -306,7 +303,9 @@ impl Renderer {
                 };
             }
         }
-        let data = blur_and_noise(canvas, w, h, opts)?;
+        let mut data = vec![0; w * h];
+        let mut rng = StdRng::seed_from_u64(opts.seed);
+        Sensor::default().expose(&canvas, (w, h), opts, &mut rng, &mut data)?;
 
         let project = |p: &Point3<f64>| self.project_px(&(camera_from_board * p));
         let corners_px: Vec<Option<Vector2<f64>>> =
@@ -331,45 +330,6 @@ impl Renderer {
             marker_corners_px,
         })
     }
-}
-
-/// Optics blur and sensor noise, then 8-bit quantisation (as [`Renderer::render`] does).
-fn blur_and_noise(
-    mut canvas: Vec<f32>,
-    w: usize,
-    h: usize,
-    opts: &RenderOptions,
-) -> Result<Vec<u8>, RenderError> {
-    if opts.blur_sigma_px > 0.0 {
-        let src = Mat::new_rows_cols_with_data(h as i32, w as i32, &canvas)?;
-        let mut dst = Mat::default();
-        imgproc::gaussian_blur(
-            &src,
-            &mut dst,
-            Size::new(0, 0),
-            opts.blur_sigma_px,
-            opts.blur_sigma_px,
-            core::BORDER_REPLICATE,
-        )?;
-        let blurred = core::MatTraitConstManual::data_typed::<f32>(&dst)?;
-        canvas.copy_from_slice(blurred);
-    }
-    let mut rng = StdRng::seed_from_u64(opts.seed);
-    let noise = if opts.noise_sigma > 0.0 {
-        Some(
-            Normal::new(0.0, opts.noise_sigma as f32)
-                .map_err(|_| RenderError::InvalidOption("noise_sigma must be finite"))?,
-        )
-    } else {
-        None
-    };
-    Ok(canvas
-        .iter()
-        .map(|&g| {
-            let g = g + noise.map_or(0.0, |n| n.sample(&mut rng));
-            g.round().clamp(0.0, 255.0) as u8
-        })
-        .collect())
 }
 
 #[cfg(test)]
