@@ -442,12 +442,14 @@ mod tests {
         assert!((2..50).contains(&easy.steps), "steps {}", easy.steps);
         let t = Vector3::from(easy.final_pose.translation_m);
         assert!(t.norm() < 0.05, "{t:?}");
-        // results.json reads back through the same type.
+        // The file `--scenarios` writes reads back through the same type (the run is
+        // deterministic: the same results).
         let dir = std::env::temp_dir().join(format!("vs-scenarios-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{e}"));
-        let path = dir.join("results.json");
-        crate::study::write_json(&path, &results).unwrap_or_else(|e| panic!("{e:#}"));
-        let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{e}"));
+        let file = crate::root().join("scenarios/example.json");
+        run_file(&file, &dir).unwrap_or_else(|e| panic!("{e:#}"));
+        let text =
+            std::fs::read_to_string(dir.join("results.json")).unwrap_or_else(|e| panic!("{e}"));
         let back: Vec<ScenarioResult> =
             serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(back, results);
