@@ -303,19 +303,26 @@ fn a_robot_that_is_not_running_is_refused_at_configure() {
     assert_configure_fails(&f, "power off");
 }
 
+/// A fake that puts input writes into its registers `delay` late, its start pose, and a driver
+/// configured on it.
+fn configured_with_input_delay(delay: Duration) -> (FakeUr, Isometry3<f64>, UrDriver) {
+    let f = fake(FakeUrConfig {
+        input_delay: delay,
+        ..FakeUrConfig::default()
+    });
+    let start = pose_of(&f);
+    let mut d = driver(&f);
+    d.configure().expect("configure");
+    (f, start, d)
+}
+
 /// The control program reads the command id and the session token once, when it starts. A
 /// controller that puts an RTDE input write into its registers late (here 300 ms after it
 /// arrived; the program upload travels on another connection) must still start the program
 /// with this session's token: the driver sends it only once the registers hold them.
 #[test]
 fn the_program_is_sent_only_once_the_controller_holds_the_sessions_registers() {
-    let f = fake(FakeUrConfig {
-        input_delay: Duration::from_millis(300),
-        ..FakeUrConfig::default()
-    });
-    let start = pose_of(&f);
-    let mut d = driver(&f);
-    d.configure().expect("configure");
+    let (f, start, mut d) = configured_with_input_delay(Duration::from_millis(300));
     d.activate().expect("activate with late registers");
     let motion = step([0.01, 0.0, 0.005], [0.0, 0.0, 0.02]);
     d.command(&motion, monotonic_ns()).expect("command");
@@ -332,13 +339,7 @@ fn the_program_is_sent_only_once_the_controller_holds_the_sessions_registers() {
 /// lost): activation is a latched fault before any program is sent, and nothing moves.
 #[test]
 fn registers_that_never_hold_the_session_fault_the_activation_and_nothing_moves() {
-    let f = fake(FakeUrConfig {
-        input_delay: Duration::from_secs(600),
-        ..FakeUrConfig::default()
-    });
-    let start = pose_of(&f);
-    let mut d = driver(&f);
-    d.configure().expect("configure");
+    let (f, start, mut d) = configured_with_input_delay(Duration::from_mins(10));
     let e = d
         .activate()
         .expect_err("registers that never hold the session");
